@@ -1,0 +1,197 @@
+"""Message data types exchanged on the mesh (no encoding here: see ``common.codec``).
+
+Every message carries a :class:`Header` (schema version, sender, step, sim time).
+Arrays are numpy float64 in memory; the codec decides their wire form.
+Positions are metres in the world frame, states are ``[x, y, vx, vy]``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+SCHEMA_VERSION = 1
+
+
+@dataclass(frozen=True)
+class Header:
+    """Who sent a message, for which step, at which simulated time."""
+
+    sender: str
+    step: int
+    t_s: float
+    version: int = SCHEMA_VERSION
+
+
+@dataclass(frozen=True)
+class Footprint:
+    """Where one camera looked at one step: enough to add its knowledge gain (eq. 3.13)
+    to any map without a raster.
+
+    The gain in a cell centred at ``r`` inside the rectangle
+    ``|r - center| <= half_width`` (per axis) is
+    ``1 / (sigma_disc^2 + sigma_lens^2 |r - center|^2)`` (eq. 3.12/3.13).
+    """
+
+    sender: str
+    step: int
+    center_m: tuple[float, float]
+    half_width_m: tuple[float, float]
+    sigma_disc_m: float
+    sigma_lens: float
+
+    @property
+    def order_key(self) -> tuple[int, str]:
+        """Footprints are applied sorted by (step, sender)."""
+        return (self.step, self.sender)
+
+
+@dataclass(frozen=True)
+class Detection:
+    """A camera's noisy position measurement of one identified target."""
+
+    sender: str
+    step: int
+    target_id: int
+    position_m: tuple[float, float]
+    variance_m2: float  # isotropic, eq. 3.12 at the target's true position
+
+    @property
+    def key(self) -> tuple[str, int, int]:
+        """Unique id of a measurement, so that each one is applied once."""
+        return (self.sender, self.step, self.target_id)
+
+
+@dataclass(frozen=True)
+class TrackEstimate:
+    """One agent's Kalman estimate of one target at ``step``.
+
+    Attributes
+    ----------
+    state : ndarray, shape (4,)
+    covariance : ndarray, shape (4, 4), symmetric positive definite
+    """
+
+    target_id: int
+    step: int
+    state: np.ndarray
+    covariance: np.ndarray
+    last_detection_step: int
+
+
+@dataclass(frozen=True)
+class Sense:
+    """world -> agent, step k: own state measurement, footprint, detections, roster."""
+
+    header: Header
+    agent: str
+    state: np.ndarray  # shape (4,)
+    footprint: Footprint
+    detections: tuple[Detection, ...]
+    roster: tuple[str, ...]  # live agents at step k, sorted
+    final: bool = False      # True on the run's last step
+
+
+@dataclass(frozen=True)
+class LinkStats:
+    """Counters of one agent's receive path (cumulative)."""
+
+    delivered: int = 0
+    dropped: int = 0    # by the fault model
+    malformed: int = 0  # failed decoding or validation
+    late: int = 0       # arrived after the bounded wait
+
+
+@dataclass(frozen=True)
+class Share:
+    """agent -> peers, step k: what this agent saw and plans.
+
+    Attributes
+    ----------
+    state : ndarray, shape (4,)
+    waypoint_m : ndarray, shape (2,)
+    map_summary : ndarray, shape (by, bx), float
+        Block means of the consolidated knowledge map (for divergence metrics).
+    """
+
+    header: Header
+    region: str
+    state: np.ndarray
+    waypoint_m: np.ndarray
+    footprint: Footprint
+    detections: tuple[Detection, ...]
+    tracks: tuple[TrackEstimate, ...]
+    map_step: int          # last step whose footprints the consolidated map holds
+    map_digest: str        # hex digest of the consolidated knowledge map
+    map_summary: np.ndarray
+    mission_achievement: float  # mean of this agent's C_global (thesis 4.2)
+    stats: LinkStats = field(default_factory=LinkStats)
+
+
+@dataclass(frozen=True)
+class Cmd:
+    """agent -> world, step k: control input (acceleration) and chosen waypoint."""
+
+    header: Header
+    u_mps2: np.ndarray       # shape (2,)
+    waypoint_m: np.ndarray   # shape (2,)
+
+
+@dataclass(frozen=True)
+class Truth:
+    """world -> recorder only, step k: ground truth and what every camera did.
+
+    Attributes
+    ----------
+    agent_states : dict agent id -> ndarray shape (4,)
+    target_states : dict target id -> ndarray shape (4,)
+    """
+
+    header: Header
+    agent_states: dict[str, np.ndarray]
+    target_states: dict[int, np.ndarray]
+    footprints: tuple[Footprint, ...]
+    roster: tuple[str, ...]
+    silent: tuple[str, ...]  # roster agents whose cmd did not arrive in time at this step
+    lost: tuple[str, ...]    # agents that left the roster at this step
+
+
+@dataclass(frozen=True)
+class MissionWeights:
+    """operator -> agents: new cost weights (mixed-initiative control, thesis 4.4)."""
+
+    header: Header
+    weights: dict[str, float]
+
+
+@dataclass(frozen=True)
+class FaultChange:
+    """launcher/operator -> agents: fault model change during a run.
+
+    ``links`` maps ``"sender>receiver"`` (``*`` allowed on either side) to a loss probability.
+    """
+
+    header: Header
+    loss: float | None = None
+    links: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class MapSnapshot:
+    """Queryable reply: an agent's consolidated knowledge map (late join, recovery, plots).
+
+    Attributes
+    ----------
+    knowledge : ndarray, shape (ny, nx)
+    cost_terms : dict name -> ndarray shape (ny, nx); empty unless asked for
+    """
+
+    header: Header
+    region: str
+    map_step: int
+    digest: str
+    knowledge: np.ndarray
+    cost_terms: dict[str, np.ndarray] = field(default_factory=dict)
+    waypoint_m: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    link_stats: dict[str, LinkStats] = field(default_factory=dict)  # by sender

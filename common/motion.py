@@ -1,0 +1,159 @@
+"""Point-mass motion model of thesis 3.3, shared by truth, prediction and filtering.
+
+State ``x = [x, y, vx, vy]`` (eq. 3.5), input ``u = [ax, ay]`` (force over mass).
+
+The thesis text (eq. 3.10) gives ``B = [dt^2/2 I; dt I] / m``; its appendix code
+(MovingObject.m) builds ``[-dt^2/2 I; I] / m``. We follow the text: the appendix's
+minus sign and missing ``dt`` are transcription slips (they make a forward push move
+the object backwards).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+
+
+class WallMode(str, Enum):
+    """What happens at the region border (thesis 3.3.4)."""
+
+    BOUNCE = "bounce"  # BounceOffWalls: invert the velocity component normal to the wall
+    STOP = "stop"      # StopAtWalls: zero that component
+    NONE = "none"      # travel independently of the region limits
+
+
+@dataclass(frozen=True)
+class MotionLimits:
+    """Bounds on one moving object.
+
+    Parameters
+    ----------
+    max_speed_mps : float
+        Bound on the velocity norm.
+    max_accel_mps2 : float
+        Bound on the input norm.
+    walls : WallMode
+        Border behaviour.
+    bounds_m : tuple
+        ``(x_min, x_max, y_min, y_max)`` used by the wall modes.
+    """
+
+    max_speed_mps: float
+    max_accel_mps2: float
+    walls: WallMode
+    bounds_m: tuple[float, float, float, float]
+
+
+def transition(dt_s: float, mass_kg: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Discrete-time matrices of eq. 3.10.
+
+    Returns
+    -------
+    F : ndarray, shape (4, 4)
+    B : ndarray, shape (4, 2)
+    """
+    eye = np.eye(2)
+    # F = [[I, dt I], [0, I]]
+    f = np.block([[eye, dt_s * eye], [np.zeros((2, 2)), eye]])
+    # B = [[dt^2/2 I], [dt I]] / m
+    b = np.vstack([dt_s ** 2 / 2.0 * eye, dt_s * eye]) / mass_kg
+    return f, b
+
+
+def process_noise(dt_s: float, accel_sigma_mps2: float) -> np.ndarray:
+    """Q of a white-noise acceleration of standard deviation ``accel_sigma_mps2``.
+
+    ``Q = B B^T sigma^2`` with the ``B`` of eq. 3.10 (discrete white noise model).
+
+    Returns
+    -------
+    ndarray, shape (4, 4)
+    """
+    _, b = transition(dt_s)
+    return accel_sigma_mps2 ** 2 * (b @ b.T)
+
+
+def clamp_input(u: np.ndarray, max_accel_mps2: float) -> np.ndarray:
+    """Scale ``u`` (shape (2,)) down so that ``|u| <= max_accel_mps2``."""
+    norm = float(np.hypot(u[0], u[1]))
+    if norm > max_accel_mps2 > 0.0:
+        return u * (max_accel_mps2 / norm)
+    if max_accel_mps2 <= 0.0:
+        return np.zeros(2)
+    return np.asarray(u, dtype=float)
+
+
+def apply_limits(state: np.ndarray, limits: MotionLimits) -> np.ndarray:
+    """Walls then velocity-norm bound (the order of MovingObject.set.State).
+
+    Parameters
+    ----------
+    state : ndarray, shape (4,)
+
+    Returns
+    -------
+    ndarray, shape (4,), a new array.
+    """
+    s = np.array(state, dtype=float)
+    x_min, x_max, y_min, y_max = limits.bounds_m
+    if limits.walls is not WallMode.NONE:
+        for pos, vel, lo, hi in ((0, 2, x_min, x_max), (1, 3, y_min, y_max)):
+            if s[pos] < lo or s[pos] > hi:
+                if limits.walls is WallMode.BOUNCE:
+                    # reflect the overshoot so the object stays inside and moves back in
+                    s[pos] = 2 * lo - s[pos] if s[pos] < lo else 2 * hi - s[pos]
+                    s[pos] = min(max(s[pos], lo), hi)
+                    s[vel] = -s[vel]
+                else:
+                    s[pos] = min(max(s[pos], lo), hi)
+                    s[vel] = 0.0
+    speed = float(np.hypot(s[2], s[3]))
+    if speed > limits.max_speed_mps:
+        s[2:] *= limits.max_speed_mps / speed
+    return s
+
+
+def step(state: np.ndarray, u: np.ndarray, dt_s: float, limits: MotionLimits,
+         noise: np.ndarray | None = None) -> np.ndarray:
+    """One step of eq. 3.8/3.10 with bounds: ``x_k = F x_{k-1} + B u_{k-1} + w_k``.
+
+    Parameters
+    ----------
+    state : ndarray, shape (4,)
+    u : ndarray, shape (2,)
+        Input, clamped to ``limits.max_accel_mps2``.
+    noise : ndarray, shape (4,), optional
+        Process noise sample ``w_k`` (drawn by the caller from its own Generator).
+    """
+    f, b = transition(dt_s)
+    u = clamp_input(np.asarray(u, dtype=float), limits.max_accel_mps2)
+    # x_k = F x_{k-1} + B u_{k-1} (+ w_k)
+    nxt = f @ np.asarray(state, dtype=float) + b @ u
+    if noise is not None:
+        nxt = nxt + noise
+    return apply_limits(nxt, limits)
+
+
+def predict(state: np.ndarray, seconds: float, dt_s: float, limits: MotionLimits | None = None,
+            u: np.ndarray | None = None) -> np.ndarray:
+    """Noise-free prediction ``seconds`` ahead (MovingObject.predict).
+
+    The input is applied on the first step only, then zero, as in the thesis. With
+    ``limits`` the walls and speed bound are applied each step.
+
+    Returns
+    -------
+    ndarray, shape (4,)
+    """
+    n = int(round(seconds / dt_s))
+    s = np.array(state, dtype=float)
+    f, b = transition(dt_s)
+    uu = np.zeros(2) if u is None else np.asarray(u, dtype=float)
+    for _ in range(n):
+        s = f @ s + b @ uu
+        if limits is not None:
+            s = apply_limits(s, limits)
+        uu = np.zeros(2)
+    return s
