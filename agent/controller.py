@@ -1,0 +1,631 @@
+"""Cost-map controller (thesis 4.1-4.3): waypoint = argmin of the agent's cost map, input =
+waypoint follower minus the local cost gradient.
+
+Cost terms (each a pure function over the grid, arrays of shape ``(ny, nx)``)
+-------------------------------------------------------------------------------
+- :func:`base_map` ``C_base``: squared distance from the region centre normalised to max 1
+  (createBaseMap), and ``NFZ_COST`` inside no-fly zones, whose cells are never eligible
+  as waypoints.
+- :func:`exploration` ``C_region = K`` (eq. 4.8), the knowledge map.
+- :func:`target_attraction` ``C_targets = -sum_t a_t G_t`` (eq. 4.9): negative axis-aligned
+  Gaussians at each target's position predicted ``horizon_s`` ahead (4.3), standard
+  deviations the predicted position standard deviations floored at one grid cell (a
+  narrower Gaussian falls between cell centres and its attraction flickers or vanishes;
+  with the floor the nearest cell centre sees at least ``exp(-1/4)`` of the peak), peak
+  ``a_t = sqrt(|sigma_state|)`` with ``sigma_state`` the 4 standard deviations of the
+  predicted state. The covariance is predicted with the tracking filter's process noise;
+  the position with walls that bounce (targets stay in the region).
+- :func:`agent_repulsion` ``C_agents = sum_a min(10, 1 / ((dx/hx)^2 + (dy/hy)^2))`` (eq. 4.11,
+  the cap from getAgentRepulsionMap) at every other agent's position predicted
+  ``horizon_s`` ahead (with zero input), ``(hx, hy)`` that agent's camera half widths.
+- :func:`waypoint_repulsion` ``C_waypoints = sum_a exp(-dx^2/2hx^2 - dy^2/2hy^2)`` (eq. 4.12)
+  at the other agents' waypoints.
+- :func:`state_deviation` ``C_time = 1e-2 |r - r_pred|^2 / (2 v_max^2)`` (eq. 4.13 with the
+  normalisation of getStateDeviationMap) around the agent's own predicted position.
+
+``C_local = sum_i w_i C_i`` (eq. 4.14) with :class:`~common.config.CostWeights`;
+``C_global = C_region + C_targets`` (eq. 4.10) is the mission achievement map.
+
+Where the text and appendix A.4 differ we follow the text: the exploration map is ``K``
+(the appendix uses a variance map); target Gaussians have ``sigma`` = the position
+standard deviation (the appendix multiplies it by 10); agent repulsion is the capped
+``1/x^2`` alone (the appendix scales it by 10 and adds a Gaussian of peak 10); waypoint
+Gaussians have peak 1 (the appendix uses 3 on top of the weight 3); the gradient gain
+``K_grad`` multiplies the gradient directly (eq. 4.3/4.4; the appendix puts it inside the
+feedback gain's bracket, scaling it by ``K``). Eq. 4.3 prints both ``-K_grad grad J`` and
+``+K_grad [dJ/dx, dJ/dy]``; we use ``u_grad = -K_grad grad J`` (descend the cost).
+
+Input (eq. 4.1-4.4)::
+
+    u = K (r_wp - r - K_vel v) - K_grad grad J(r_pred)            (4.1, 4.3, 4.4)
+    u = K (r_wp - r + K_vel (v_wp - v)) - K_grad grad J(r_pred)   (4.2 variant)
+
+clamped to the agent's maximum acceleration. ``grad J`` is the mean of ``np.gradient`` of the
+cost map over the window of cells within ``+-v_max dt`` of the agent's predicted position
+(computeLocalGradient); zero when that position is outside the region or the window is
+thinner than two cells. In the eq. 4.2 variant the waypoint velocity is the predicted
+velocity of the target the waypoint sits on (the waypoint within 2 standard deviations of
+its Gaussian; of several, the one attracting most there), else zero.
+
+Waypoint: the eligible cell of least cost; ties go to the first in row-major order.
+
+Fast path (:func:`plan`) versus reference (:func:`plan_naive`)
+-------------------------------------------------------------
+Every term but the agent repulsion is a sum of separable (rank-1) functions: the base and
+travel terms are ``f(x) + g(y)`` (plus a sparse no-fly-zone correction), and axis-aligned
+Gaussians are ``gx(x) gy(y)``. ``1/q`` is written as an exponential sum
+``1/q ~= sum_m c_m exp(-t_m q)`` (fitted once per range, relative error at most
+``REPULSION_RTOL`` for ``q >= 1``), which makes it separable too, because
+``exp(-t q) = exp(-t dx^2/hx^2) exp(-t dy^2/hy^2)``; inside each agent's camera rectangle
+(``q < 2``) the exact capped value replaces it. The whole cost map is then one float32
+matrix product ``C = w_region K + GX GY^T`` (one BLAS call, no truncated far fields)
+plus the small exact corrections. It agrees with the float64 reference to
+``fast_tolerance(...)`` (float32 rounding plus the exponential-sum error), checked by the
+tests. :func:`mission_achievement_mean` uses the exact separable sums of the Gaussians.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from functools import lru_cache
+from typing import Sequence
+
+import numpy as np
+from scipy.linalg import blas
+
+from common.config import ControllerGains, CostWeights, NoFlyZone
+from common.grid import Grid, points_in_polygon
+from common.motion import MotionLimits, WallMode, clamp_input, predict, process_noise, transition
+
+NFZ_COST = 10.0          # base map inside no-fly zones: ten times the largest distance cost
+REPULSION_CAP = 10.0     # min(10, 1/q) of getAgentRepulsionMap
+STATE_DEVIATION_SCALE = 1e-2
+FEEDFORWARD_SIGMAS = 2.0  # "on a target": waypoint within this many standard deviations
+REPULSION_RTOL = 2e-4    # relative error bound of the exponential sum for q >= 1
+_Q_NEAR = 1.0            # exact repulsion where max(|dx|/hx, |dy|/hy) <= 1
+_COST_RTOL = 2e-6        # float32 rounding of the assembled map, relative to max |C|
+
+Peer = tuple  # (state (4,), waypoint (2,), half_width (2,))
+Target = tuple  # (state (4,), covariance (4, 4))
+
+
+# --------------------------------------------------------------------------- data
+
+
+@dataclass(frozen=True, eq=False)
+class BaseMap:
+    """The region's base map (createBaseMap plus no-fly zones), computed once per region.
+
+    Attributes
+    ----------
+    grid : Grid
+    values : ndarray, shape (ny, nx), float64
+        ``C_base``: ``|r - center|^2 / max |r - center|^2``, ``NFZ_COST`` in no-fly zones.
+    eligible : ndarray, shape (ny, nx), bool
+        Cells outside every no-fly zone (possible waypoints).
+    x_part : ndarray, shape (nx,)
+    y_part : ndarray, shape (ny,)
+        ``values = x_part[None, :] + y_part[:, None]`` outside no-fly zones.
+    nfz_flat : ndarray of int, shape (k,)
+        Flat (row-major) indices of the no-fly cells.
+    nfz_extra : ndarray, shape (k,)
+        ``values - (x_part + y_part)`` at those cells.
+    """
+
+    grid: Grid
+    values: np.ndarray
+    eligible: np.ndarray
+    x_part: np.ndarray
+    y_part: np.ndarray
+    nfz_flat: np.ndarray
+    nfz_extra: np.ndarray
+
+
+@dataclass(frozen=True)
+class TargetBlob:
+    """A target as the cost map sees it: predicted ``horizon_s`` ahead.
+
+    Attributes
+    ----------
+    position_m : ndarray, shape (2,)
+    sigma_m : ndarray, shape (2,)
+        Gaussian standard deviations, floored at one cell.
+    amplitude : float
+        ``sqrt(|sigma_state|)`` (eq. 4.9).
+    velocity_mps : ndarray, shape (2,)
+    """
+
+    position_m: np.ndarray
+    sigma_m: np.ndarray
+    amplitude: float
+    velocity_mps: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class Plan:
+    """One planning step's result.
+
+    Attributes
+    ----------
+    waypoint_m : ndarray, shape (2,)
+    u_mps2 : ndarray, shape (2,)
+        Commanded acceleration, norm at most the agent's maximum.
+    cost_map : ndarray, shape (ny, nx) or None
+        ``C_local`` when asked for.
+    terms : dict name -> ndarray (ny, nx) or None
+        Unweighted terms ``base, region, targets, agents, waypoints, deviation`` when asked for.
+    gradient : ndarray, shape (2,)
+        ``grad J`` at the predicted position (cost per metre).
+    waypoint_velocity_mps : ndarray, shape (2,)
+        ``v_wp`` of eq. 4.2 (zero unless ``gains.velocity_feedforward`` finds a target).
+    """
+
+    waypoint_m: np.ndarray
+    u_mps2: np.ndarray
+    cost_map: np.ndarray | None = None
+    terms: dict | None = None
+    gradient: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    waypoint_velocity_mps: np.ndarray = field(default_factory=lambda: np.zeros(2))
+
+
+class Workspace:
+    """Scratch memory for :func:`plan` on one grid (reused between steps; results never alias it)."""
+
+    def __init__(self, grid: Grid):
+        self.grid = grid
+        self.cost = np.empty(grid.shape, dtype=np.float32)
+
+
+# --------------------------------------------------------------------------- validation
+
+
+def _vec(v, n: int, what: str) -> np.ndarray:
+    a = np.asarray(v, dtype=float)
+    if a.shape != (n,) or not np.all(np.isfinite(a)):
+        raise ValueError(f"{what} must be {n} finite numbers (got {v!r})")
+    return a
+
+
+def _half_width(v, what: str) -> np.ndarray:
+    a = _vec(v, 2, what)
+    if np.any(a <= 0):
+        raise ValueError(f"{what} must be positive (got {v!r})")
+    return a
+
+
+def _check_knowledge(grid: Grid, knowledge: np.ndarray) -> np.ndarray:
+    k = np.asarray(knowledge)
+    if k.shape != grid.shape:
+        raise ValueError(f"knowledge values have shape {k.shape}; the grid needs (ny, nx) = {grid.shape}")
+    return k
+
+
+# --------------------------------------------------------------------------- predictions (4.3)
+
+
+def _free_limits(walls: WallMode, bounds_m) -> MotionLimits:
+    return MotionLimits(max_speed_mps=math.inf, max_accel_mps2=math.inf, walls=walls, bounds_m=tuple(bounds_m))
+
+
+def predict_target(state, covariance, grid: Grid, horizon_s: float, dt_s: float,
+                   accel_sigma_mps2: float) -> TargetBlob:
+    """A target estimate predicted ``horizon_s`` ahead, as the cost map's Gaussian (eq. 4.9).
+
+    Position: the motion model with walls that bounce; covariance:
+    ``P = F P F^T + Q`` repeated (the filter's prediction, eq. 3.17).
+    """
+    x = _vec(state, 4, "target state")
+    p = np.asarray(covariance, dtype=float)
+    if p.shape != (4, 4) or not np.all(np.isfinite(p)):
+        raise ValueError("target covariance must be a finite 4x4 matrix")
+    n = int(round(horizon_s / dt_s))
+    f, _ = transition(dt_s)
+    q = process_noise(dt_s, accel_sigma_mps2)
+    for _ in range(n):
+        # P = F P F^T + Q (3.17)
+        p = f @ p @ f.T + q
+    xp = predict(x, n * dt_s, dt_s, _free_limits(WallMode.BOUNCE, grid.bounds_m))
+    sd = np.sqrt(np.maximum(np.diag(p), 0.0))
+    sigma = np.maximum(sd[:2], (grid.dx_m, grid.dy_m))
+    # a = sqrt(|sigma_state|) (4.9)
+    return TargetBlob(position_m=xp[:2], sigma_m=sigma, amplitude=float(np.sqrt(np.linalg.norm(sd))),
+                      velocity_mps=xp[2:].copy())
+
+
+def predict_peer(state, horizon_s: float, dt_s: float, walls: WallMode, bounds_m) -> np.ndarray:
+    """Another agent's position ``horizon_s`` ahead (zero input: its input is not shared)."""
+    s = _vec(state, 4, "peer state")
+    return predict(s, horizon_s, dt_s, _free_limits(walls, bounds_m))[:2]
+
+
+def predict_own(state, last_u_mps2, horizon_s: float, dt_s: float, limits: MotionLimits) -> np.ndarray:
+    """The agent's own state ``horizon_s`` ahead (MovingObject.predict: last input on the first step)."""
+    return predict(_vec(state, 4, "own state"), horizon_s, dt_s, limits, u=_vec(last_u_mps2, 2, "last input"))
+
+
+# --------------------------------------------------------------------------- cost terms
+
+
+def base_map(grid: Grid, center_m, no_fly_zones: Sequence[NoFlyZone] = ()) -> BaseMap:
+    """``C_base`` of a region (createBaseMap) with its no-fly zones.
+
+    Raises ValueError when the no-fly zones cover every cell (no waypoint possible).
+    """
+    cx, cy = _vec(center_m, 2, "region centre")
+    x2 = (grid.x_centers_m - cx) ** 2
+    y2 = (grid.y_centers_m - cy) ** 2
+    top = float(x2.max() + y2.max())
+    x_part, y_part = x2 / top, y2 / top
+    # C_base = |r - c|^2 / max |r - c|^2
+    values = x_part[None, :] + y_part[:, None]
+    nfz = np.zeros(grid.shape, dtype=bool)
+    if no_fly_zones:
+        x, y = grid.mesh()
+        for z in no_fly_zones:
+            verts = np.asarray(z.vertices_m, dtype=float)
+            if verts.ndim != 2 or verts.shape[0] < 3 or verts.shape[1] != 2 or not np.all(np.isfinite(verts)):
+                raise ValueError(f"no-fly zone {z.name!r} needs at least 3 finite (x, y) vertices")
+            nfz |= points_in_polygon(x, y, verts)
+    if nfz.all():
+        raise ValueError("the no-fly zones cover the whole region: no cell can be a waypoint")
+    values[nfz] = NFZ_COST
+    flat = np.flatnonzero(nfz)
+    values.flags.writeable = False
+    eligible = ~nfz
+    eligible.flags.writeable = False
+    return BaseMap(grid=grid, values=values, eligible=eligible, x_part=x_part, y_part=y_part, nfz_flat=flat,
+                   nfz_extra=NFZ_COST - (x_part[flat % grid.nx] + y_part[flat // grid.nx]))
+
+
+def exploration(knowledge: np.ndarray) -> np.ndarray:
+    """``C_region = K`` (eq. 4.8), float64."""
+    return np.array(knowledge, dtype=np.float64)
+
+
+def _gauss_1d(centres: np.ndarray, mean: float, sigma: float) -> np.ndarray:
+    return np.exp(-0.5 * ((centres - mean) / sigma) ** 2)
+
+
+def target_attraction(grid: Grid, targets: Sequence[TargetBlob]) -> np.ndarray:
+    """``C_targets = -sum a G(position, sigma)`` (eq. 4.9), full grid, float64."""
+    x, y = grid.mesh()
+    out = np.zeros(grid.shape)
+    for t in targets:
+        (mx, my), (sx, sy) = t.position_m, t.sigma_m
+        out -= t.amplitude * np.exp(-0.5 * (((x - mx) / sx) ** 2 + ((y - my) / sy) ** 2))
+    return out
+
+
+def agent_repulsion(grid: Grid, positions_m: Sequence, half_widths_m: Sequence) -> np.ndarray:
+    """``C_agents = sum min(10, 1 / ((dx/hx)^2 + (dy/hy)^2))`` (eq. 4.11), full grid, float64."""
+    x, y = grid.mesh()
+    out = np.zeros(grid.shape)
+    for (px, py), (hx, hy) in zip(positions_m, half_widths_m):
+        q = ((x - px) / hx) ** 2 + ((y - py) / hy) ** 2
+        # min(10, 1/q) without dividing by zero
+        out += 1.0 / np.maximum(q, 1.0 / REPULSION_CAP)
+    return out
+
+
+def waypoint_repulsion(grid: Grid, waypoints_m: Sequence, half_widths_m: Sequence) -> np.ndarray:
+    """``C_waypoints = sum G(waypoint, sigma = half widths)`` (eq. 4.12), peak 1, full grid, float64."""
+    x, y = grid.mesh()
+    out = np.zeros(grid.shape)
+    for (wx, wy), (hx, hy) in zip(waypoints_m, half_widths_m):
+        out += np.exp(-0.5 * (((x - wx) / hx) ** 2 + ((y - wy) / hy) ** 2))
+    return out
+
+
+def state_deviation(grid: Grid, predicted_m, max_speed_mps: float) -> np.ndarray:
+    """``C_time = 1e-2 |r - r_pred|^2 / (2 v_max^2)`` (eq. 4.13, getStateDeviationMap), float64."""
+    px, py = _vec(predicted_m, 2, "predicted position")
+    x, y = grid.mesh()
+    return STATE_DEVIATION_SCALE * ((x - px) ** 2 + (y - py) ** 2) / (2.0 * max_speed_mps ** 2)
+
+
+def mission_achievement(knowledge: np.ndarray, targets: Sequence[Target], grid: Grid, horizon_s: float,
+                        dt_s: float, target_accel_sigma_mps2: float) -> tuple[np.ndarray, float]:
+    """``C_global = C_region + C_targets`` (eq. 4.10) and its mean over the grid.
+
+    ``targets`` are ``(state, covariance)`` estimates, predicted ``horizon_s`` ahead as in
+    the cost map, so ``C_global`` is the sum of the two agent-invariant cost terms.
+
+    Returns
+    -------
+    c_global : ndarray, shape (ny, nx), float64
+    mean : float
+    """
+    k = _check_knowledge(grid, knowledge)
+    blobs = [predict_target(s, p, grid, horizon_s, dt_s, target_accel_sigma_mps2) for s, p in targets]
+    c = exploration(k) + target_attraction(grid, blobs)
+    return c, float(c.mean())
+
+
+def mission_achievement_mean(knowledge: np.ndarray, targets: Sequence[Target], grid: Grid, horizon_s: float,
+                             dt_s: float, target_accel_sigma_mps2: float) -> float:
+    """The mean of :func:`mission_achievement`'s map without forming it.
+
+    ``mean C_targets = -sum a (sum_j gx_j)(sum_i gy_i) / (nx ny)`` exactly (separable).
+    """
+    k = _check_knowledge(grid, knowledge)
+    total = float(np.sum(k, dtype=np.float64))
+    for s, p in targets:
+        b = predict_target(s, p, grid, horizon_s, dt_s, target_accel_sigma_mps2)
+        gx = _gauss_1d(grid.x_centers_m, b.position_m[0], b.sigma_m[0])
+        gy = _gauss_1d(grid.y_centers_m, b.position_m[1], b.sigma_m[1])
+        total -= b.amplitude * float(gx.sum()) * float(gy.sum())
+    return total / (grid.nx * grid.ny)
+
+
+# --------------------------------------------------------------------------- exponential sum for 1/q
+
+
+@lru_cache(maxsize=32)
+def _inverse_exp_sum(log2_ratio: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """``1/u ~= sum_m c_m exp(-t_m u)`` on ``1 <= u <= 2^log2_ratio``, relative error <= REPULSION_RTOL.
+
+    Exponents log-spaced from ``exp(-ln R - 1)`` to ``exp(1.5)``, weights by least squares on
+    the relative error; terms are added until the bound holds on a dense check.
+    """
+    ratio = 2.0 ** log2_ratio
+    u = np.geomspace(1.0, ratio, 4000)
+    check = np.geomspace(1.0, ratio, 40000)
+    for m in range(4, 41):
+        t = np.exp(np.linspace(-math.log(ratio) - 1.0, 1.5, m))
+        a = u[:, None] * np.exp(-np.outer(u, t))
+        c, *_ = np.linalg.lstsq(a, np.ones_like(u), rcond=None)
+        err = float(np.abs(check * (np.exp(-np.outer(check, t)) @ c) - 1.0).max())
+        if err <= REPULSION_RTOL:
+            break
+    else:
+        raise ValueError(f"no exponential sum reaches {REPULSION_RTOL} up to 2^{log2_ratio}")
+    t.flags.writeable = False
+    c.flags.writeable = False
+    return t, c, err
+
+
+def _repulsion_ratio(grid: Grid, positions: np.ndarray, half_widths: np.ndarray) -> int:
+    """``ceil(log2(max q / q_near))`` over all cells and agents, at least 1."""
+    xs, ys = grid.x_centers_m, grid.y_centers_m
+    dx = np.maximum(np.abs(xs[0] - positions[:, 0]), np.abs(xs[-1] - positions[:, 0])) / half_widths[:, 0]
+    dy = np.maximum(np.abs(ys[0] - positions[:, 1]), np.abs(ys[-1] - positions[:, 1])) / half_widths[:, 1]
+    qmax = float((dx * dx + dy * dy).max()) / _Q_NEAR
+    return max(1, int(math.ceil(math.log2(max(qmax, 2.0)))))
+
+
+def fast_tolerance(weights: CostWeights, n_peers: int, cost_scale: float) -> float:
+    """Bound on ``|plan cost map - plan_naive cost map|`` per cell.
+
+    ``cost_scale`` is ``max |C_local|``. Float32 assembly rounds to about ``_COST_RTOL`` of it;
+    the exponential sum errs by at most ``REPULSION_RTOL / q <= REPULSION_RTOL`` per agent
+    outside the agents' rectangles (exact inside).
+    """
+    return _COST_RTOL * cost_scale + weights.agent_repulsion * n_peers * REPULSION_RTOL * 1.01 + 1e-6
+
+
+# --------------------------------------------------------------------------- planning
+
+
+def _prepare(grid, knowledge, own_state, own_limits, peers, targets, gains, dt_s, target_accel_sigma_mps2,
+             last_u_mps2):
+    k = _check_knowledge(grid, knowledge)
+    state = _vec(own_state, 4, "own state")
+    if not (isinstance(dt_s, (int, float)) and math.isfinite(dt_s) and dt_s > 0):
+        raise ValueError(f"dt_s must be a positive finite number (got {dt_s!r})")
+    if not own_limits.max_speed_mps > 0:
+        raise ValueError(f"own max speed must be positive (got {own_limits.max_speed_mps!r})")
+    u_last = np.zeros(2) if last_u_mps2 is None else _vec(last_u_mps2, 2, "last input")
+    own_pred = predict_own(state, u_last, gains.horizon_s, dt_s, own_limits)[:2]
+    peer_pos, peer_wp, peer_hw = [], [], []
+    for i, pr in enumerate(peers):
+        try:
+            ps, pw, ph = pr
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"peer {i} must be (state, waypoint, half_width)") from exc
+        peer_pos.append(predict_peer(ps, gains.horizon_s, dt_s, own_limits.walls, own_limits.bounds_m))
+        peer_wp.append(_vec(pw, 2, f"peer {i} waypoint"))
+        peer_hw.append(_half_width(ph, f"peer {i} half width"))
+    blobs = []
+    for i, tr in enumerate(targets):
+        try:
+            ts, tp = tr
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"target {i} must be (state, covariance)") from exc
+        blobs.append(predict_target(ts, tp, grid, gains.horizon_s, dt_s, target_accel_sigma_mps2))
+    return k, state, own_pred, peer_pos, peer_wp, peer_hw, blobs
+
+
+def _local_gradient(grid: Grid, cost: np.ndarray, pos: np.ndarray, radius_m: float) -> np.ndarray:
+    """Mean ``np.gradient`` of the cost over the cells within ``radius_m`` of ``pos`` (computeLocalGradient)."""
+    if not grid.contains(pos[0], pos[1]):
+        return np.zeros(2)
+    rows, cols = grid.window(pos[0] - radius_m, pos[0] + radius_m, pos[1] - radius_m, pos[1] + radius_m)
+    win = np.asarray(cost[rows, cols], dtype=np.float64)
+    if win.shape[0] < 2 or win.shape[1] < 2:
+        return np.zeros(2)
+    gy, gx = np.gradient(win, grid.dy_m, grid.dx_m)
+    return np.array([gx.mean(), gy.mean()])
+
+
+def _input(state, waypoint, wp_velocity, gradient, gains: ControllerGains, max_accel: float) -> np.ndarray:
+    r, v = state[:2], state[2:]
+    if gains.velocity_feedforward:
+        # u_wp = K (r_wp - r + K_vel (v_wp - v))  (4.2)
+        u_wp = gains.feedback_gain * (waypoint - r + gains.velocity_gain * (wp_velocity - v))
+    else:
+        # u_wp = K (r_wp - r - K_vel v)  (4.1)
+        u_wp = gains.feedback_gain * (waypoint - r - gains.velocity_gain * v)
+    # u = u_wp + u_grad, u_grad = -K_grad grad J  (4.3, 4.4)
+    return clamp_input(u_wp - gains.gradient_gain * gradient, max_accel)
+
+
+def _waypoint_velocity(waypoint, blobs: Sequence[TargetBlob], gains: ControllerGains) -> np.ndarray:
+    if not gains.velocity_feedforward:
+        return np.zeros(2)
+    best, best_val = None, 0.0
+    for b in blobs:
+        m2 = float(np.sum(((waypoint - b.position_m) / b.sigma_m) ** 2))
+        if m2 <= FEEDFORWARD_SIGMAS ** 2:
+            val = b.amplitude * math.exp(-0.5 * m2)
+            if best is None or val > best_val:
+                best, best_val = b, val
+    return np.zeros(2) if best is None else best.velocity_mps.copy()
+
+
+def _argmin_eligible(cost: np.ndarray, eligible: np.ndarray) -> int:
+    idx = int(np.argmin(cost))
+    if eligible.reshape(-1)[idx]:
+        return idx
+    return int(np.argmin(np.where(eligible, cost, np.inf)))
+
+
+def _cell_centre(grid: Grid, idx: int) -> np.ndarray:
+    i, j = divmod(idx, grid.nx)
+    return np.array([grid.x_centers_m[j], grid.y_centers_m[i]])
+
+
+def _terms(grid, k, base, own_pred, vmax, peer_pos, peer_wp, peer_hw, blobs) -> dict:
+    return {
+        "base": np.array(base.values),
+        "region": exploration(k),
+        "targets": target_attraction(grid, blobs),
+        "agents": agent_repulsion(grid, peer_pos, peer_hw),
+        "waypoints": waypoint_repulsion(grid, peer_wp, peer_hw),
+        "deviation": state_deviation(grid, own_pred, vmax),
+    }
+
+
+def _weighted(terms: dict, w: CostWeights) -> np.ndarray:
+    # C_local = sum w_i C_i  (4.14)
+    return (w.base_multiplier * terms["base"] + w.region_exploration * terms["region"]
+            + w.target_attraction * terms["targets"] + w.agent_repulsion * terms["agents"]
+            + w.waypoint_repulsion * terms["waypoints"] + w.state_deviation * terms["deviation"])
+
+
+def _check_base(grid: Grid, base: BaseMap) -> None:
+    if base.grid != grid:
+        raise ValueError("the base map was made for another grid")
+
+
+def plan_naive(grid: Grid, knowledge: np.ndarray, own_state, own_limits: MotionLimits, peers: Sequence[Peer],
+               targets: Sequence[Target], base: BaseMap, weights: CostWeights, gains: ControllerGains,
+               dt_s: float, *, target_accel_sigma_mps2: float, last_u_mps2=None, want_cost_map: bool = False,
+               want_terms: bool = False) -> Plan:
+    """Reference planner: every term over the full grid in float64, summed (eq. 4.14)."""
+    _check_base(grid, base)
+    k, state, own_pred, peer_pos, peer_wp, peer_hw, blobs = _prepare(
+        grid, knowledge, own_state, own_limits, peers, targets, gains, dt_s, target_accel_sigma_mps2, last_u_mps2)
+    terms = _terms(grid, k, base, own_pred, own_limits.max_speed_mps, peer_pos, peer_wp, peer_hw, blobs)
+    cost = _weighted(terms, weights)
+    wp = _cell_centre(grid, _argmin_eligible(cost, base.eligible))
+    grad = _local_gradient(grid, cost, own_pred, own_limits.max_speed_mps * dt_s)
+    v_wp = _waypoint_velocity(wp, blobs, gains)
+    u = _input(state, wp, v_wp, grad, gains, own_limits.max_accel_mps2)
+    return Plan(waypoint_m=wp, u_mps2=u, cost_map=cost if want_cost_map else None,
+                terms=terms if want_terms else None, gradient=grad, waypoint_velocity_mps=v_wp)
+
+
+def _fast_cost(grid: Grid, k: np.ndarray, base: BaseMap, weights: CostWeights, own_pred, vmax: float,
+               peer_pos, peer_wp, peer_hw, blobs, out: np.ndarray) -> None:
+    """``C_local`` into ``out`` (float32): ``w_r K + GX GY^T`` plus exact corrections."""
+    xs, ys = grid.x_centers_m, grid.y_centers_m
+    w = weights
+    cols_x: list[np.ndarray] = []
+    cols_y: list[np.ndarray] = []
+    # base and travel terms: f(x) + g(y) = [f, 1] . [1, g]
+    dev = w.state_deviation * STATE_DEVIATION_SCALE / (2.0 * vmax * vmax)
+    cols_x += [w.base_multiplier * base.x_part + dev * (xs - own_pred[0]) ** 2, np.ones(grid.nx)]
+    cols_y += [np.ones(grid.ny), w.base_multiplier * base.y_part + dev * (ys - own_pred[1]) ** 2]
+    for b in blobs:
+        # -w_t a gx(x) gy(y)  (4.9)
+        cols_x.append(-w.target_attraction * b.amplitude * _gauss_1d(xs, b.position_m[0], b.sigma_m[0]))
+        cols_y.append(_gauss_1d(ys, b.position_m[1], b.sigma_m[1]))
+    for (wx, wy), (hx, hy) in zip(peer_wp, peer_hw):
+        # w_w gx(x) gy(y)  (4.12)
+        cols_x.append(w.waypoint_repulsion * _gauss_1d(xs, wx, hx))
+        cols_y.append(_gauss_1d(ys, wy, hy))
+    fixes = []
+    if peer_pos and w.agent_repulsion != 0.0:
+        pos, hws = np.array(peer_pos), np.array(peer_hw)
+        t, c, _ = _inverse_exp_sum(_repulsion_ratio(grid, pos, hws))
+        tq, cq = t / _Q_NEAR, c / _Q_NEAR
+        for (px, py), (hx, hy) in zip(pos, hws):
+            ax = ((xs - px) / hx) ** 2
+            ay = ((ys - py) / hy) ** 2
+            # 1/q ~= sum_m c_m exp(-t_m ax) exp(-t_m ay)  (4.11 far field)
+            ex = np.exp(-np.outer(ax, tq))
+            ey = np.exp(-np.outer(ay, tq))
+            cols_x.append(w.agent_repulsion * ex * cq)
+            cols_y.append(ey)
+            rows, colsl = grid.window(px - hx * _Q_NEAR ** 0.5, px + hx * _Q_NEAR ** 0.5,
+                                      py - hy * _Q_NEAR ** 0.5, py + hy * _Q_NEAR ** 0.5)
+            if rows.stop > rows.start and colsl.stop > colsl.start:
+                exact = 1.0 / np.maximum(ay[rows, None] + ax[None, colsl], 1.0 / REPULSION_CAP)
+                approx = (ey[rows] * cq) @ ex[colsl].T
+                fixes.append((rows, colsl, w.agent_repulsion * (exact - approx)))
+    gx = np.asfortranarray(np.column_stack(cols_x), dtype=np.float32)   # (nx, r)
+    gy = np.asfortranarray(np.column_stack(cols_y).T, dtype=np.float32)  # (r, ny)
+    # C = w_r K (4.8, 4.14)
+    np.multiply(k, np.float32(w.region_exploration), out=out, casting="unsafe")
+    # C += GX GY^T: out.T is the Fortran-order (nx, ny) view of the C-order map
+    res = blas.sgemm(1.0, gx, gy, beta=1.0, c=out.T, overwrite_c=True)
+    if not np.shares_memory(res, out):
+        out[...] = res.T
+    flat = out.reshape(-1)
+    if len(base.nfz_flat):
+        flat[base.nfz_flat] += (w.base_multiplier * base.nfz_extra).astype(np.float32)
+    for rows, colsl, fix in fixes:
+        out[rows, colsl] += fix.astype(np.float32)
+
+
+def plan(grid: Grid, knowledge: np.ndarray, own_state, own_limits: MotionLimits, peers: Sequence[Peer],
+         targets: Sequence[Target], base: BaseMap, weights: CostWeights, gains: ControllerGains, dt_s: float,
+         *, target_accel_sigma_mps2: float, last_u_mps2=None, want_cost_map: bool = False,
+         want_terms: bool = False, workspace: Workspace | None = None) -> Plan:
+    """Waypoint and input of one agent (fast path; equal to :func:`plan_naive` within ``fast_tolerance``).
+
+    Parameters
+    ----------
+    grid : Grid
+        The region's grid.
+    knowledge : ndarray, shape (ny, nx)
+        Consolidated knowledge map ``K``.
+    own_state : ndarray, shape (4,)
+    own_limits : MotionLimits
+        The agent's max speed (travel cost, gradient window), max acceleration (input
+        clamp), walls and region bounds (predictions).
+    peers : sequence of (state (4,), waypoint (2,), half_width (2,))
+        The other agents: last known state, waypoint and camera half widths.
+    targets : sequence of (state (4,), covariance (4, 4))
+        Target estimates (predicted here ``gains.horizon_s`` ahead).
+    base : BaseMap
+        From :func:`base_map` for this grid (computed once per region).
+    weights, gains : CostWeights, ControllerGains
+    dt_s : float
+    target_accel_sigma_mps2 : float
+        Process noise of the target filters, to predict their covariance.
+    last_u_mps2 : ndarray, shape (2,), optional
+        Input of the previous step, used on the first step of the own prediction.
+    want_cost_map, want_terms : bool
+        Return ``C_local`` / the unweighted terms (the terms are computed by the reference
+        functions: for plots, not the hot path).
+    workspace : Workspace, optional
+        Scratch memory for this grid, reused between calls.
+    """
+    _check_base(grid, base)
+    k, state, own_pred, peer_pos, peer_wp, peer_hw, blobs = _prepare(
+        grid, knowledge, own_state, own_limits, peers, targets, gains, dt_s, target_accel_sigma_mps2, last_u_mps2)
+    if workspace is None or workspace.grid != grid:
+        workspace = Workspace(grid)
+    cost = workspace.cost
+    _fast_cost(grid, k, base, weights, own_pred, own_limits.max_speed_mps, peer_pos, peer_wp, peer_hw, blobs, cost)
+    wp = _cell_centre(grid, _argmin_eligible(cost, base.eligible))
+    grad = _local_gradient(grid, cost, own_pred, own_limits.max_speed_mps * dt_s)
+    v_wp = _waypoint_velocity(wp, blobs, gains)
+    u = _input(state, wp, v_wp, grad, gains, own_limits.max_accel_mps2)
+    terms = None
+    if want_terms:
+        terms = _terms(grid, k, base, own_pred, own_limits.max_speed_mps, peer_pos, peer_wp, peer_hw, blobs)
+    return Plan(waypoint_m=wp, u_mps2=u, cost_map=cost.astype(np.float64) if want_cost_map else None,
+                terms=terms, gradient=grad, waypoint_velocity_mps=v_wp)

@@ -1,0 +1,286 @@
+"""One UAV's agent process: the imperative shell around ``agent.core``.
+
+The node never sees ground truth. Per step k (lockstep):
+
+1. wait for the world's ``Sense`` of step k (own state, footprint, detections, roster);
+2. wait, bounded by ``comm.share_wait_s``, for the ``Share`` of step k-1 of every peer
+   that was in the roster at k-1 and k and whose message the link fault model lets through
+   (the decision is a pure function of (seed, sender, receiver, step), so the node knows
+   which ones it will drop and does not wait for them);
+3. run the pure core step, publish ``Share`` of step k, then ``Cmd`` of step k.
+
+In realtime mode nobody waits: each new ``Sense`` triggers a step with whatever shares
+arrived. Zenoh callbacks only decode-free enqueue into bounded inboxes; decoding,
+validation and counting happen on the main thread, once per step, so a malformed
+message is dropped and counted and never reaches the core.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import signal
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from common import codec, keys
+from common.config import Scenario, load_scenario
+from common.faults import LinkFaults, apply_change, delivered
+from common.messages import (Cmd, FaultChange, Header, LinkStats, MapSnapshot, MissionWeights, Sense,
+                             Share)
+from common.session import Inbox, MeshConfig, add_mesh_arguments, mesh_config_from_args, open_session
+from agent.core import AgentCore, core_step, cost_terms_of, new_core, with_weights
+from agent.knowledge import digest
+
+log = logging.getLogger("swarmtrack.agent")
+
+
+@dataclasses.dataclass
+class _Counters:
+    delivered: int = 0
+    dropped: int = 0
+    malformed: int = 0
+    late: int = 0
+
+    def frozen(self) -> LinkStats:
+        return LinkStats(self.delivered, self.dropped, self.malformed, self.late)
+
+
+class AgentNode:
+    """The agent's mesh endpoints and its per-step loop."""
+
+    def __init__(self, session: zenoh.Session, scenario: Scenario, agent_id: str, run: str,
+                 realtime: bool, stop: threading.Event):
+        self.session, self.scenario, self.me, self.run = session, scenario, agent_id, run
+        self.realtime, self.stop = realtime, stop
+        self.core: AgentCore = new_core(agent_id, scenario)
+        self.faults = LinkFaults(loss=scenario.comm.loss)
+        self.links: dict[str, _Counters] = {}
+        self.total = _Counters()
+        self.pending: dict[tuple[int, str], Share] = {}
+        self.consumed_step = -1  # shares of steps <= this are late
+        self.snapshot: MapSnapshot | None = None
+        self.wake = threading.Event()
+        self.sense_inbox = Inbox(maxlen=64)
+        self.share_inbox = Inbox(maxlen=4096)
+        self.control_inbox = Inbox(maxlen=256)
+        self.pending_control: list = []
+        self.core_step_done = -1
+        block = zenoh.CongestionControl.BLOCK
+        self.share_pub = session.declare_publisher(keys.share(run, agent_id), congestion_control=block)
+        self.cmd_pub = session.declare_publisher(keys.cmd(run, agent_id), congestion_control=block)
+        self.subs = [
+            session.declare_subscriber(keys.sense(run, agent_id), self._enqueue(self.sense_inbox)),
+            session.declare_subscriber(keys.all_shares(run), self._enqueue(self.share_inbox)),
+            session.declare_subscriber(keys.mission_weights(run), self._enqueue(self.control_inbox)),
+            session.declare_subscriber(keys.faults(run), self._enqueue(self.control_inbox)),
+        ]
+        self.queryable = session.declare_queryable(keys.map_query(run, agent_id), self._on_map_query)
+        # declared last: whoever sees the token can rely on our subscriptions existing
+        self.token = session.liveliness().declare_token(keys.alive(run, agent_id))
+
+    def _enqueue(self, inbox: Inbox):
+        def callback(sample: zenoh.Sample) -> None:
+            inbox.put(str(sample.key_expr), sample.payload.to_bytes(), time.monotonic())
+            self.wake.set()
+        return callback
+
+    def _on_map_query(self, query: zenoh.Query) -> None:
+        snap = self.snapshot
+        if snap is None:
+            query.reply_err(b"no map yet")
+            return
+        if "terms" in str(query.parameters):
+            snap = dataclasses.replace(snap, cost_terms=cost_terms_of(self.core))
+        query.reply(keys.map_query(self.run, self.me), codec.encode(snap))
+
+    # ------------------------------------------------------------------ receive path
+
+    def _link(self, sender: str) -> _Counters:
+        return self.links.setdefault(sender, _Counters())
+
+    def _count(self, sender: str, what: str) -> None:
+        setattr(self._link(sender), what, getattr(self._link(sender), what) + 1)
+        setattr(self.total, what, getattr(self.total, what) + 1)
+
+    def _drain_shares(self) -> None:
+        for key, payload, _ in self.share_inbox.drain():
+            sender = keys.agent_of(key) or "?"
+            if sender == self.me:
+                continue
+            try:
+                msg = codec.decode(payload, expected_kind="share")
+            except codec.DecodeError as exc:
+                self._count(sender, "malformed")
+                log.debug("malformed share on %s: %s", key, exc)
+                continue
+            if msg.header.sender != sender:
+                self._count(sender, "malformed")
+                continue
+            step = msg.header.step
+            if not delivered(self.faults, self.scenario.seed, sender, self.me, step):
+                self._count(sender, "dropped")
+                continue
+            if step <= self.consumed_step and not self.realtime:
+                self._count(sender, "late")
+                continue
+            self._count(sender, "delivered")
+            self.pending[(step, sender)] = msg
+
+    def _drain_control(self) -> None:
+        for key, payload, _ in self.control_inbox.drain():
+            try:
+                msg = codec.decode(payload)
+            except codec.DecodeError:
+                self._count("operator", "malformed")
+                continue
+            if isinstance(msg, (MissionWeights, FaultChange)):
+                self.pending_control.append(msg)
+            else:
+                self._count("operator", "malformed")
+
+    def _apply_control(self, step: int) -> None:
+        """Changes take effect at the step their header names (deterministic in lockstep)."""
+        keep = []
+        for msg in sorted(self.pending_control, key=lambda m: (m.header.step, m.header.sender)):
+            if msg.header.step > step and not self.realtime:
+                keep.append(msg)
+            elif isinstance(msg, MissionWeights):
+                self.core = with_weights(self.core, msg.weights)
+                log.info("step %d: new weights %s", step, msg.weights)
+            else:
+                self.faults = apply_change(self.faults, msg)
+                log.info("step %d: fault model now %s", step, self.faults)
+        self.pending_control = keep
+
+    def _next_sense(self) -> Sense | None:
+        """Newest valid Sense in the inbox (older ones are skipped in realtime)."""
+        newest = None
+        for key, payload, _ in self.sense_inbox.drain():
+            try:
+                msg = codec.decode(payload, expected_kind="sense")
+            except codec.DecodeError:
+                self._count("world", "malformed")
+                continue
+            if msg.agent != self.me or msg.header.sender != "world":
+                self._count("world", "malformed")
+                continue
+            if msg.header.step <= self.core_step_done:
+                continue
+            if newest is None or msg.header.step > newest.header.step:
+                newest = msg
+        return newest
+
+    # ------------------------------------------------------------------ loop
+
+    def loop(self) -> int:
+        prev_roster: tuple[str, ...] = ()
+        held: Sense | None = None
+        while not self.stop.is_set():
+            sense = held or self._next_sense()
+            held = None
+            if sense is None:
+                self.wake.wait(0.2)
+                self.wake.clear()
+                self._drain_shares()
+                self._drain_control()
+                continue
+            k = sense.header.step
+            peers = self._expected_peers(k, prev_roster, sense.roster)
+            if not self.realtime and k > 0:
+                self._wait_shares(k - 1, peers)
+            self._drain_shares()
+            self._drain_control()
+            self._apply_control(k)
+            if self.realtime:
+                shares = [self.pending.pop(key) for key in sorted(self.pending)]
+            else:
+                shares = [self.pending.pop(key) for key in sorted(self.pending) if key[0] == k - 1]
+                self.consumed_step = k - 1
+                for key in [key for key in self.pending if key[0] <= k - 1]:
+                    self.pending.pop(key)
+                    self._count(key[1], "late")
+            self.core, out = core_step(self.core, sense, shares)
+            header = Header(self.me, k, sense.header.t_s)
+            share = Share(header=header, region=out.region, state=sense.state, waypoint_m=out.waypoint_m,
+                          footprint=out.footprint, detections=out.detections, tracks=out.tracks,
+                          map_step=out.map_step, map_digest=out.map_digest, map_summary=out.map_summary,
+                          mission_achievement=out.mission_achievement, stats=self.total.frozen())
+            self.share_pub.put(codec.encode(share))
+            self.cmd_pub.put(codec.encode(Cmd(header=header, u_mps2=out.u_mps2, waypoint_m=out.waypoint_m)))
+            km = self.core.knowledge
+            self.snapshot = MapSnapshot(header=header, region=km.region, map_step=km.step, digest=digest(km),
+                                        knowledge=km.values, waypoint_m=out.waypoint_m,
+                                        link_stats={s: c.frozen() for s, c in sorted(self.links.items())})
+            self.core_step_done = k
+            prev_roster = sense.roster
+        return 0
+
+    def _expected_peers(self, k: int, prev: tuple[str, ...], now: tuple[str, ...]) -> set[str]:
+        both = set(prev) & set(now)
+        both.discard(self.me)
+        return {p for p in both if delivered(self.faults, self.scenario.seed, p, self.me, k - 1)}
+
+    def _wait_shares(self, step: int, peers: set[str]) -> None:
+        deadline = time.monotonic() + self.scenario.comm.share_wait_s
+        while not self.stop.is_set():
+            self._drain_shares()
+            have = {s for (st, s) in self.pending if st == step}
+            if peers <= have:
+                return
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                log.warning("step %d: no share from %s within %.1f s", step + 1, sorted(peers - have),
+                            self.scenario.comm.share_wait_s)
+                return
+            self.wake.wait(min(remaining, 0.1))
+            self.wake.clear()
+
+    def close(self) -> None:
+        self.token.undeclare()
+        for sub in self.subs:
+            sub.undeclare()
+        self.queryable.undeclare()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m agent",
+        description="swarmtrack agent process: one UAV's knowledge map, target filters and controller.",
+        epilog="example: python -m agent --id uav_3 --run r1 --scenario runs/r1/scenario.toml "
+               "--connect tcp/127.0.0.1:7447")
+    p.add_argument("--id", required=True, dest="agent_id", help="agent id, e.g. uav_3")
+    p.add_argument("--run", required=True, help="run id (key prefix swarmtrack/<run>/...)")
+    p.add_argument("--scenario", required=True, type=Path, help="resolved scenario TOML")
+    p.add_argument("--realtime", action="store_true", help="step on each Sense; wait for nobody")
+    p.add_argument("--loss", type=float, default=None, help="override the scenario's comm.loss")
+    p.add_argument("--log-level", default="INFO")
+    add_mesh_arguments(p)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level,
+                        format=f"%(asctime)s {args.agent_id} %(levelname)s %(message)s")
+    scenario = load_scenario(args.scenario)
+    if args.loss is not None:
+        scenario = scenario.with_overrides(loss=args.loss)
+    keys.alive(args.run, args.agent_id)  # validates both ids before anything opens
+    if args.agent_id not in scenario.agent_ids():
+        raise SystemExit(f"agent id {args.agent_id!r} is not in the scenario's team {scenario.agent_ids()}")
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    mesh: MeshConfig = mesh_config_from_args(args)
+    with open_session(mesh) as session:
+        node = AgentNode(session, scenario, args.agent_id, args.run, args.realtime, stop)
+        try:
+            return node.loop()
+        finally:
+            node.close()

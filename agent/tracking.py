@@ -1,0 +1,441 @@
+"""Target state estimation (thesis 3.8, eq. 3.16-3.22) and track-to-track fusion.
+
+One Kalman filter per target id (identities are known, 3.4), on the motion model of
+``common.motion``: state ``[x, y, vx, vy]``, ``F`` of eq. 3.10, ``Q = sigma_a^2 B B^T``
+(white acceleration of ``TrackingConfig.accel_sigma_mps2``), unknown target input
+``u = 0``, measurement ``z = H x + v`` with ``H = [I2 0]`` and ``R = variance_m2 I2`` from
+each :class:`~common.messages.Detection` (eq. 3.12).
+
+Filter equations (filterpy's ``KalmanFilter`` does the arithmetic)::
+
+    x = F x                                  (3.16)
+    P = F P F^T + Q                          (3.17)
+    y = z - H x                              (3.18)
+    S = H P H^T + R                          (3.19)
+    K = P H^T S^-1                           (3.20)
+    x = x + K y                              (3.21)
+    P = (I - K H) P (I - K H)^T + K R K^T    (3.22, Joseph form)
+
+The Joseph form equals eq. 3.22 ``P = (I - K H) P`` for the optimal gain but stays
+symmetric positive definite under rounding; we also symmetrise ``P`` after each step.
+
+A track is created on a target's first detection: ``x = [z, 0, 0]``,
+``P = diag(R, R, v0^2, v0^2)`` with ``v0 = TrackingConfig.init_velocity_sigma_mps`` (the
+filter's prior velocity; the position prior is the measurement itself).
+
+Sequencing (out-of-sequence measurements)
+-----------------------------------------
+All tracks of a bank sit at the bank's step (``predict_to`` moves them together).
+:func:`update` applies detections sorted by ``(step, sender, target_id)``; a detection of a
+later step first predicts the whole bank to that step. A detection whose ``key`` was
+already applied is skipped (counted in ``duplicates``); a detection of a step older than
+its track's step is skipped (counted in ``out_of_sequence``) rather than retrodicted: the
+agent core's order -- at step k peers' detections of k-1, then ``predict_to(k)``, then own
+detections of k -- never produces one, and a late peer's information still reaches us
+through covariance intersection of its track estimates (:func:`fuse`), which is
+consistent whatever the correlation. A new target's first detection may be older than the
+bank: its track is created at the detection's step and predicted to the bank's step.
+
+Track-to-track fusion
+---------------------
+:func:`fuse` merges peers' :class:`~common.messages.TrackEstimate` s by covariance
+intersection (CI, Julier and Uhlmann 1997)::
+
+    P^-1 = w Pa^-1 + (1 - w) Pb^-1,   x = P (w Pa^-1 xa + (1 - w) Pb^-1 xb),   w in [0, 1]
+
+with ``w`` minimising ``trace(P)``. CI is consistent for any unknown cross-correlation, so a
+peer estimate that contains measurements we already applied is never double counted. The
+minimiser is found exactly: with the generalised eigendecomposition ``Pa = W D W^T``,
+``Pb = W W^T``, ``trace P(w) = sum_i c_i mu_i / (mu_i + w (1 - mu_i))`` (``c_i = |W_i|^2``,
+``mu_i = D_ii``), a convex function of ``w`` whose derivative is zeroed by safeguarded
+Newton iterations. A peer estimate our track dominates (``Pb - Pa`` positive semidefinite up
+to ``DOMINANCE_RTOL * trace``) has optimum ``w = 1`` (``P(w) >= Pa`` for every ``w``) and is
+skipped without computing -- the usual case with no message loss, since our track then
+holds a superset of the peer's measurements.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import Iterable, Sequence
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+
+from common.config import TrackingConfig
+from common.messages import Detection, TrackEstimate
+from common.motion import process_noise, transition
+
+# Applied detection keys are remembered for this many steps before the track's step
+# (older detections are out of sequence anyway, so forgetting them changes no result,
+# only which counter a stale repeat lands in).
+KEY_MEMORY_STEPS = 4
+# A peer estimate counts as dominated by ours when min eig(Pb - Pa) >= -this * trace(Pa + Pb).
+DOMINANCE_RTOL = 1e-9
+
+_H = np.hstack([np.eye(2), np.zeros((2, 2))])
+_NEWTON_ITERATIONS = 60
+
+
+@dataclass(frozen=True, eq=False)
+class Track:
+    """One target's filter state.
+
+    Attributes
+    ----------
+    target_id : int
+    x : ndarray, shape (4,)
+        State estimate ``[x, y, vx, vy]``. Do not mutate.
+    P : ndarray, shape (4, 4)
+        Its covariance, symmetric positive definite. Do not mutate.
+    step : int
+        Step the estimate refers to.
+    last_detection_step : int
+        Step of the newest measurement (own, a peer's, or inside a fused estimate).
+    applied : frozenset of (sender, step, target_id)
+        Keys of the detections applied in the last ``KEY_MEMORY_STEPS`` steps.
+    """
+
+    target_id: int
+    x: np.ndarray
+    P: np.ndarray
+    step: int
+    last_detection_step: int
+    applied: frozenset = frozenset()
+
+
+@dataclass(frozen=True, eq=False)
+class TrackBank:
+    """All of one agent's tracks, by target id; immutable by convention.
+
+    Attributes
+    ----------
+    tracks : dict target id -> Track
+        Every track is at ``step``.
+    step : int
+        Step the bank has been predicted to; -1 for a new bank.
+    duplicates, out_of_sequence : int
+        Detections skipped by :func:`update` (cumulative).
+    estimates_ahead : int
+        Peer estimates skipped by :func:`fuse` because they were newer than the bank.
+    """
+
+    tracks: dict = field(default_factory=dict)
+    step: int = -1
+    duplicates: int = 0
+    out_of_sequence: int = 0
+    estimates_ahead: int = 0
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _check(cfg: TrackingConfig, dt_s: float) -> None:
+    if not (isinstance(dt_s, (int, float)) and math.isfinite(dt_s) and dt_s > 0):
+        raise ValueError(f"dt_s must be a positive finite number (got {dt_s!r})")
+    if not (cfg.accel_sigma_mps2 > 0 and math.isfinite(cfg.accel_sigma_mps2)):
+        raise ValueError(f"tracking.accel_sigma_mps2 must be positive (got {cfg.accel_sigma_mps2!r})")
+    if not (cfg.init_velocity_sigma_mps > 0 and math.isfinite(cfg.init_velocity_sigma_mps)):
+        raise ValueError("tracking.init_velocity_sigma_mps must be positive "
+                         f"(got {cfg.init_velocity_sigma_mps!r})")
+
+
+def _check_step(step, what: str) -> int:
+    if isinstance(step, bool) or not isinstance(step, (int, np.integer)):
+        raise ValueError(f"{what} must be an integer (got {step!r})")
+    return int(step)
+
+
+def _new_filter(cfg: TrackingConfig, dt_s: float) -> KalmanFilter:
+    """The filter of this motion model; tracks are loaded into it one at a time."""
+    kf = KalmanFilter(dim_x=4, dim_z=2)
+    kf.F, _ = transition(dt_s)
+    kf.Q = process_noise(dt_s, cfg.accel_sigma_mps2)
+    kf.H = _H.copy()
+    return kf
+
+
+def _predict_track(kf: KalmanFilter, t: Track, step: int) -> Track:
+    if step <= t.step:
+        return t
+    kf.x, kf.P = t.x.copy(), t.P.copy()
+    for _ in range(step - t.step):
+        # x = F x (3.16, target input unknown: u = 0); P = F P F^T + Q (3.17)
+        kf.predict()
+    p = 0.5 * (kf.P + kf.P.T)
+    return replace(t, x=kf.x.copy(), P=p, step=step)
+
+
+def _forget(keys: Iterable, step: int) -> frozenset:
+    return frozenset(k for k in keys if k[1] >= step - KEY_MEMORY_STEPS)
+
+
+def _check_detection(d: Detection) -> tuple[np.ndarray, float]:
+    try:
+        z = np.array(d.position_m, dtype=float).reshape(2)
+        var = float(d.variance_m2)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"detection {getattr(d, 'key', d)!r} is malformed: {exc}") from exc
+    if not np.all(np.isfinite(z)):
+        raise ValueError(f"detection {d.key!r} has a non-finite position {d.position_m!r}")
+    if not (math.isfinite(var) and var > 0):
+        raise ValueError(f"detection {d.key!r} needs a positive finite variance_m2 (got {var!r})")
+    _check_step(d.step, f"detection {d.key!r} step")
+    return z, var
+
+
+def new_track(d: Detection, cfg: TrackingConfig) -> Track:
+    """The track a target's first detection creates: ``x = [z, 0, 0]``, ``P = diag(R, R, v0^2, v0^2)``."""
+    z, var = _check_detection(d)
+    v0 = cfg.init_velocity_sigma_mps
+    return Track(target_id=int(d.target_id), x=np.array([z[0], z[1], 0.0, 0.0]),
+                 P=np.diag([var, var, v0 * v0, v0 * v0]), step=int(d.step),
+                 last_detection_step=int(d.step), applied=frozenset([d.key]))
+
+
+# --------------------------------------------------------------------------- predict / update
+
+
+def predict_to(bank: TrackBank, step: int, cfg: TrackingConfig, dt_s: float) -> TrackBank:
+    """All tracks predicted to ``step`` (eq. 3.16/3.17 applied ``step - track.step`` times).
+
+    Raises ValueError when ``step`` is before the bank's step (filters do not run backwards).
+    """
+    _check(cfg, dt_s)
+    step = _check_step(step, "step")
+    if step < bank.step:
+        raise ValueError(f"track bank is at step {bank.step}; cannot predict back to step {step}")
+    if step == bank.step:
+        return bank
+    kf = _new_filter(cfg, dt_s)
+    tracks = {tid: _predict_track(kf, t, step) for tid, t in bank.tracks.items()}
+    return replace(bank, tracks=tracks, step=step)
+
+
+def update(bank: TrackBank, detections: Sequence[Detection], cfg: TrackingConfig, dt_s: float) -> TrackBank:
+    """Apply detections (own or peers', this step or earlier ones), each key at most once.
+
+    Detections are applied in ``(step, sender, target_id)`` order. One of a step after the
+    bank's predicts the bank there first; one already applied is skipped and counted in
+    ``duplicates``; one older than its track is skipped and counted in ``out_of_sequence``
+    (see the module docstring). A target's first detection creates its track.
+    """
+    _check(cfg, dt_s)
+    for d in detections:
+        _check_detection(d)
+    ordered = sorted(detections, key=lambda d: (int(d.step), str(d.sender), int(d.target_id)))
+    kf = _new_filter(cfg, dt_s)
+    tracks = dict(bank.tracks)
+    step, dup, oos = bank.step, bank.duplicates, bank.out_of_sequence
+    for d in ordered:
+        if d.step > step:
+            tracks = {tid: _predict_track(kf, t, d.step) for tid, t in tracks.items()}
+            step = int(d.step)
+        tid = int(d.target_id)
+        t = tracks.get(tid)
+        if t is None:
+            tracks[tid] = _predict_track(kf, new_track(d, cfg), step)
+            continue
+        if d.key in t.applied:
+            dup += 1
+            continue
+        if d.step < t.step:
+            oos += 1
+            continue
+        z, var = _check_detection(d)
+        kf.x, kf.P = t.x.copy(), t.P.copy()
+        # y = z - Hx (3.18); S = HPH' + R (3.19); K = PH'S^-1 (3.20); x = x + Ky (3.21);
+        # P = (I-KH)P(I-KH)' + KRK' (3.22, Joseph form)
+        kf.update(z, R=np.eye(2) * var)
+        p = 0.5 * (kf.P + kf.P.T)
+        tracks[tid] = replace(t, x=kf.x.copy(), P=p, last_detection_step=max(t.last_detection_step, int(d.step)),
+                              applied=_forget(t.applied | {d.key}, t.step))
+    return replace(bank, tracks=tracks, step=step, duplicates=dup, out_of_sequence=oos)
+
+
+# --------------------------------------------------------------------------- covariance intersection
+
+
+def _check_spd(p: np.ndarray, what: str) -> None:
+    if p.shape[-2:] != (4, 4) or not np.all(np.isfinite(p)):
+        raise ValueError(f"{what} must be a finite 4x4 matrix")
+    if not np.allclose(p, np.swapaxes(p, -1, -2), rtol=1e-9, atol=1e-12 * max(1.0, float(np.abs(p).max()))):
+        raise ValueError(f"{what} is not symmetric")
+
+
+def covariance_intersection_batch(xa: np.ndarray, pa: np.ndarray, xb: np.ndarray, pb: np.ndarray
+                                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Covariance intersection of ``m`` pairs at once, ``w`` minimising ``trace(P)``.
+
+    Parameters
+    ----------
+    xa, xb : ndarray, shape (m, n)
+    pa, pb : ndarray, shape (m, n, n), symmetric positive definite
+
+    Returns
+    -------
+    x : ndarray, shape (m, n)
+    P : ndarray, shape (m, n, n)
+    w : ndarray, shape (m,), the weight of ``a`` in [0, 1]
+    """
+    try:
+        lb = np.linalg.cholesky(pb)
+        np.linalg.cholesky(pa)
+    except np.linalg.LinAlgError as exc:
+        raise ValueError("covariance intersection needs positive definite covariances") from exc
+    # M = Lb^-1 Pa Lb^-T = V D V^T, W = Lb V: Pa = W D W^T, Pb = W W^T
+    li = np.linalg.inv(lb)
+    m = li @ pa @ np.swapaxes(li, -1, -2)
+    mu, v = np.linalg.eigh(0.5 * (m + np.swapaxes(m, -1, -2)))
+    mu = np.maximum(mu, np.finfo(float).tiny)
+    w_mat = lb @ v
+    c = np.sum(w_mat * w_mat, axis=-2)            # c_i = |W_:,i|^2
+    g = c * mu * (1.0 - mu)                       # f'(w) = -sum g_i / d_i(w)^2
+    h = c * mu * (1.0 - mu) ** 2                  # f''(w) = 2 sum h_i / d_i(w)^3
+
+    def d_of(w):
+        # d_i(w) = mu_i + w (1 - mu_i) > 0 on [0, 1]
+        return mu + w[:, None] * (1.0 - mu)
+
+    def f1(w):
+        return -np.sum(g / d_of(w) ** 2, axis=-1)
+
+    lo = np.zeros(len(mu))
+    hi = np.ones(len(mu))
+    w = np.where(f1(lo) >= 0, 0.0, np.where(f1(hi) <= 0, 1.0, 0.5))
+    interior = (w > 0) & (w < 1)
+    for _ in range(_NEWTON_ITERATIONS):
+        if not interior.any():
+            break
+        d = d_of(w)
+        fp = -np.sum(g / d ** 2, axis=-1)
+        fpp = 2.0 * np.sum(h / d ** 3, axis=-1)
+        lo = np.where(interior & (fp < 0), w, lo)
+        hi = np.where(interior & (fp > 0), w, hi)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            newton = w - fp / fpp
+        # safeguard: bisect whenever Newton leaves the bracket
+        nxt = np.where((newton > lo) & (newton < hi), newton, 0.5 * (lo + hi))
+        done = np.abs(nxt - w) <= 1e-15 + 1e-12 * w
+        w = np.where(interior, nxt, w)
+        interior &= ~done
+    # P(w) = W diag(mu / d(w)) W^T; x = W ((w a / mu + (1 - w) b) mu / d(w)), a = W^-1 xa, b = W^-1 xb
+    d = d_of(w)
+    a = np.linalg.solve(w_mat, xa[..., None])[..., 0]
+    b = np.linalg.solve(w_mat, xb[..., None])[..., 0]
+    s = mu / d
+    p = (w_mat * s[:, None, :]) @ np.swapaxes(w_mat, -1, -2)
+    x = (w_mat @ ((w[:, None] * a / mu + (1.0 - w[:, None]) * b) * s)[..., None])[..., 0]
+    # the end points are the inputs exactly
+    x = np.where((w == 1.0)[:, None], xa, np.where((w == 0.0)[:, None], xb, x))
+    p = np.where((w == 1.0)[:, None, None], pa, np.where((w == 0.0)[:, None, None], pb, p))
+    return x, 0.5 * (p + np.swapaxes(p, -1, -2)), w
+
+
+def covariance_intersection(xa: np.ndarray, pa: np.ndarray, xb: np.ndarray, pb: np.ndarray
+                            ) -> tuple[np.ndarray, np.ndarray, float]:
+    """Covariance intersection of two estimates, ``w`` minimising ``trace(P)``.
+
+    ``P^-1 = w Pa^-1 + (1 - w) Pb^-1`` and ``x = P (w Pa^-1 xa + (1 - w) Pb^-1 xb)``.
+
+    Parameters
+    ----------
+    xa, xb : ndarray, shape (n,)
+    pa, pb : ndarray, shape (n, n), symmetric positive definite
+
+    Returns
+    -------
+    x : ndarray, shape (n,)
+    P : ndarray, shape (n, n)
+    w : float in [0, 1]
+    """
+    xa, xb = np.asarray(xa, dtype=float), np.asarray(xb, dtype=float)
+    pa, pb = np.asarray(pa, dtype=float), np.asarray(pb, dtype=float)
+    n = xa.shape[0]
+    if xa.shape != (n,) or xb.shape != (n,) or pa.shape != (n, n) or pb.shape != (n, n):
+        raise ValueError(f"covariance intersection: shapes {xa.shape}, {pa.shape}, {xb.shape}, {pb.shape} "
+                         "do not match (n,), (n, n), (n,), (n, n)")
+    x, p, w = covariance_intersection_batch(xa[None], pa[None], xb[None], pb[None])
+    return x[0], p[0], float(w[0])
+
+
+def _dominated(pa: np.ndarray, pb: np.ndarray) -> np.ndarray:
+    """Whether ``Pb - Pa`` is positive semidefinite (to ``DOMINANCE_RTOL``), per pair."""
+    diff = pb - pa
+    tol = DOMINANCE_RTOL * (np.trace(pa, axis1=-2, axis2=-1) + np.trace(pb, axis1=-2, axis2=-1))
+    return np.linalg.eigvalsh(0.5 * (diff + np.swapaxes(diff, -1, -2)))[..., 0] >= -tol
+
+
+def _predict_batch(x: np.ndarray, p: np.ndarray, lags: np.ndarray, cfg: TrackingConfig, dt_s: float
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. 3.16/3.17 applied ``lags[i]`` times to estimate ``i`` (the same arithmetic as the filter)."""
+    f, _ = transition(dt_s)
+    q = process_noise(dt_s, cfg.accel_sigma_mps2)
+    x, p = x.copy(), p.copy()
+    for _ in range(int(lags.max(initial=0))):
+        on = lags > 0
+        # x = F x (3.16); P = F P F^T + Q (3.17)
+        x[on] = x[on] @ f.T
+        p[on] = f @ p[on] @ f.T + q
+        lags = lags - 1
+    return x, 0.5 * (p + np.swapaxes(p, -1, -2))
+
+
+def fuse(bank: TrackBank, estimates: Sequence[TrackEstimate], cfg: TrackingConfig, dt_s: float) -> TrackBank:
+    """Fuse peers' track estimates into ours by covariance intersection (never double counts).
+
+    Each estimate is predicted to the bank's step, then, in the order given (the agent core
+    passes them sorted by sender), fused into our track of its target; an estimate of a
+    target we have no track for is adopted as our track. Estimates newer than the bank are
+    skipped and counted in ``estimates_ahead``.
+    """
+    _check(cfg, dt_s)
+    valid = []
+    ahead = bank.estimates_ahead
+    for e in estimates:
+        st = _check_step(e.step, f"estimate of target {e.target_id!r} step")
+        xs = np.asarray(e.state, dtype=float)
+        ps = np.asarray(e.covariance, dtype=float)
+        if xs.shape != (4,) or not np.all(np.isfinite(xs)):
+            raise ValueError(f"estimate of target {e.target_id!r}: state must be 4 finite numbers")
+        _check_spd(ps, f"estimate of target {e.target_id!r}: covariance")
+        if st > bank.step:
+            ahead += 1
+            continue
+        valid.append((int(e.target_id), st, xs, ps, int(e.last_detection_step)))
+    if not valid:
+        return replace(bank, estimates_ahead=ahead)
+    xb, pb = _predict_batch(np.array([v[2] for v in valid]), np.array([v[3] for v in valid]),
+                            np.array([bank.step - v[1] for v in valid]), cfg, dt_s)
+    tracks = dict(bank.tracks)
+    # quick pass: estimates of known targets that our current tracks dominate change nothing
+    known = [i for i, v in enumerate(valid) if v[0] in tracks]
+    skip = np.zeros(len(valid), dtype=bool)
+    if known:
+        pa = np.array([tracks[valid[i][0]].P for i in known])
+        skip[known] = _dominated(pa, pb[known])
+    changed: set[int] = set()
+    for i, (tid, _, _, _, last) in enumerate(valid):
+        t = tracks.get(tid)
+        if t is None:
+            tracks[tid] = Track(target_id=tid, x=xb[i].copy(), P=pb[i].copy(), step=bank.step,
+                                last_detection_step=last)
+            changed.add(tid)
+            continue
+        newest = max(t.last_detection_step, last)
+        # a dominated estimate has CI optimum w = 1 (ours): P(w) >= Pa for every w
+        if (skip[i] and tid not in changed) or _dominated(t.P[None], pb[i][None])[0]:
+            tracks[tid] = replace(t, last_detection_step=newest)
+            continue
+        x, p, _ = covariance_intersection_batch(t.x[None], t.P[None], xb[i][None], pb[i][None])
+        tracks[tid] = replace(t, x=x[0], P=p[0], last_detection_step=newest)
+        changed.add(tid)
+    return replace(bank, tracks=tracks, estimates_ahead=ahead)
+
+
+def estimates(bank: TrackBank) -> tuple[TrackEstimate, ...]:
+    """The bank's tracks as shareable estimates, sorted by target id (copies)."""
+    return tuple(TrackEstimate(target_id=t.target_id, step=t.step, state=t.x.copy(), covariance=t.P.copy(),
+                               last_detection_step=t.last_detection_step)
+                 for _, t in sorted(bank.tracks.items()))

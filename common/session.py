@@ -1,0 +1,395 @@
+"""Zenoh sessions: configuration, opening, and the small receive-path helpers. The only module
+that opens Zenoh sessions.
+
+Defaults that keep a run on loopback (Zenoh's own defaults leak onto the network, see
+ZENOH-NOTES.md):
+
+- multicast scouting OFF unless asked for (Zenoh turns it on in every mode);
+- a peer with no listen endpoint listens on ``tcp/127.0.0.1:0`` (Zenoh: ``tcp/[::]:0``), a router
+  on ``tcp/127.0.0.1:7447`` (Zenoh: ``tcp/[::]:7447``);
+- gossip scouting stays on for peers (Zenoh's default): it only travels over links a peer
+  already has and advertises the endpoints it listens on, so peers that connect to one router
+  or peer find each other without multicast;
+- ``transport/link/tx/lease`` 1000 ms, so a frozen or partitioned process is noticed in about
+  a second (Zenoh: 10 s).
+
+A user's own Zenoh JSON5 file (``config_file``) is the base; only what the :class:`MeshConfig`
+states explicitly is inserted over it (non-empty ``connect``/``listen``, ``multicast_scouting``
+when true, ``lease_ms`` when not None, and ``mode``). The loopback defaults above fill in only
+what the file leaves unset.
+
+Shutdown: always open sessions in a ``with open_session(mc) as session:`` block (or call
+``session.close()`` in a ``finally``). A session left open with a Python-callback subscriber
+keeps the interpreter from exiting at the end of the program -- the process hangs instead of
+ending, and ``atexit`` handlers cannot help because the callback thread is joined first.
+Never fork after a session is open (start children with ``subprocess`` or the ``spawn``
+multiprocessing context).
+
+Callbacks: each callback subscriber runs on its own thread, and a slow callback (or a full
+``FifoChannel``) stalls the session's receiving. Callbacks therefore only enqueue into an
+:class:`Inbox` (:func:`subscribe_into`); the node drains it once per step on its main thread.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import socket
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import zenoh
+
+MODES = ("peer", "client", "router")
+PEER_DEFAULT_LISTEN = "tcp/127.0.0.1:0"
+ROUTER_DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+DEFAULT_LEASE_MS = 1000
+
+_ENDPOINT = re.compile(r"(?P<proto>[a-z][a-z0-9-]*)/(?P<addr>[^?#]+)(?P<meta>\?[^#]*)?(?P<cfg>#.*)?")
+_IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+_OTHER_PROTOCOLS = ("unixsock-stream", "unixpipe", "serial", "vsock")
+_HOST_PORT = re.compile(r"(?P<host>\[[0-9A-Fa-f:.%a-zA-Z]+\]|[A-Za-z0-9_.\-]+):(?P<port>[0-9]{1,5})")
+
+
+class MeshConfigError(ValueError):
+    """A mesh configuration that cannot work (bad mode, endpoint, file, lease); names it."""
+
+
+class MeshOpenError(ConnectionError):
+    """Zenoh refused to open the session (e.g. client mode and no router reachable)."""
+
+
+def validate_endpoint(endpoint: object, where: str = "endpoint") -> str:
+    """Return ``endpoint`` if it is a Zenoh locator such as ``tcp/127.0.0.1:7447``.
+
+    Raises MeshConfigError naming the endpoint and ``where`` it came from (``--connect``, ...).
+    """
+    def bad(problem: str) -> MeshConfigError:
+        return MeshConfigError(f"bad Zenoh endpoint {endpoint!r} in {where}: {problem}")
+
+    if not isinstance(endpoint, str):
+        raise bad("not a string")
+    m = _ENDPOINT.fullmatch(endpoint)
+    if m is None:
+        raise bad("expected <protocol>/<address>, e.g. tcp/127.0.0.1:7447")
+    proto, addr = m["proto"], m["addr"]
+    if proto in _IP_PROTOCOLS:
+        hp = _HOST_PORT.fullmatch(addr)
+        if hp is None:
+            raise bad(f"expected {proto}/<host>:<port> (IPv6 hosts in brackets)")
+        if int(hp["port"]) > 65535:
+            raise bad(f"port {hp['port']} > 65535")
+    elif proto not in _OTHER_PROTOCOLS:
+        raise bad(f"unknown protocol {proto!r} (known: {', '.join(_IP_PROTOCOLS + _OTHER_PROTOCOLS)})")
+    try:
+        zenoh.Config().insert_json5("connect/endpoints", json.dumps([endpoint]))
+    except Exception as e:  # noqa: BLE001 - Zenoh's own parser has the last word
+        raise bad(f"rejected by Zenoh: {e}") from None
+    return endpoint
+
+
+@dataclass(frozen=True)
+class MeshConfig:
+    """How a process joins the mesh.
+
+    Attributes
+    ----------
+    mode : "peer", "client" or "router"
+    connect, listen : tuple of Zenoh endpoints (``tcp/127.0.0.1:7447``)
+    multicast_scouting : bool
+        Enable UDP multicast discovery (off by default: it leaves loopback).
+    config_file : str or None
+        A user's Zenoh JSON5 file used as the base configuration.
+    lease_ms : int or None
+        ``transport/link/tx/lease``; None keeps the file's (or Zenoh's 10 s) value.
+    """
+
+    mode: str = "client"
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    multicast_scouting: bool = False
+    config_file: str | None = None
+    lease_ms: int | None = DEFAULT_LEASE_MS
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise MeshConfigError(f"bad Zenoh mode {self.mode!r}: expected one of {', '.join(MODES)}")
+        for name in ("connect", "listen"):
+            value = getattr(self, name)
+            if isinstance(value, str) or not isinstance(value, (tuple, list)):
+                raise MeshConfigError(f"{name} must be a tuple of endpoints (got {value!r})")
+            object.__setattr__(self, name, tuple(validate_endpoint(e, name) for e in value))
+        if not isinstance(self.multicast_scouting, bool):
+            raise MeshConfigError(f"multicast_scouting must be a bool (got {self.multicast_scouting!r})")
+        if self.config_file is not None and not isinstance(self.config_file, (str, Path)):
+            raise MeshConfigError(f"config_file must be a path (got {self.config_file!r})")
+        if self.config_file is not None:
+            object.__setattr__(self, "config_file", str(self.config_file))
+        if self.lease_ms is not None and (isinstance(self.lease_ms, bool) or not isinstance(self.lease_ms, int)
+                                          or self.lease_ms <= 0):
+            raise MeshConfigError(f"lease_ms must be a positive integer or None (got {self.lease_ms!r})")
+
+
+def _load_file(path: str) -> zenoh.Config:
+    if not Path(path).is_file():
+        raise MeshConfigError(f"Zenoh config file {path!r} does not exist")
+    try:
+        return zenoh.Config.from_file(path)
+    except Exception as e:  # noqa: BLE001
+        raise MeshConfigError(f"Zenoh config file {path!r} is invalid: {e}") from None
+
+
+def _insert(conf: zenoh.Config, key: str, value: Any) -> None:
+    try:
+        conf.insert_json5(key, json.dumps(value))
+    except Exception as e:  # noqa: BLE001
+        raise MeshConfigError(f"Zenoh rejected {key} = {value!r}: {e}") from None
+
+
+def zenoh_config(mc: MeshConfig) -> zenoh.Config:
+    """The Zenoh configuration of ``mc`` (see the module docstring for what is inserted)."""
+    conf = _load_file(mc.config_file) if mc.config_file is not None else zenoh.Config()
+    unset_listen = zenoh.Config().get_json("listen/endpoints")
+    _insert(conf, "mode", mc.mode)
+    if mc.connect:
+        _insert(conf, "connect/endpoints", list(mc.connect))
+    if mc.listen:
+        _insert(conf, "listen/endpoints", list(mc.listen))
+    elif conf.get_json("listen/endpoints") == unset_listen:
+        if mc.mode == "peer":
+            _insert(conf, "listen/endpoints", [PEER_DEFAULT_LISTEN])
+        elif mc.mode == "router":
+            _insert(conf, "listen/endpoints", [ROUTER_DEFAULT_LISTEN])
+    if mc.multicast_scouting:
+        _insert(conf, "scouting/multicast/enabled", True)
+    elif json.loads(conf.get_json("scouting/multicast/enabled")) is None:
+        _insert(conf, "scouting/multicast/enabled", False)
+    if mc.lease_ms is not None:
+        _insert(conf, "transport/link/tx/lease", mc.lease_ms)
+    if (mc.mode == "client" and not json.loads(conf.get_json("connect/endpoints"))
+            and json.loads(conf.get_json("scouting/multicast/enabled")) is False):
+        raise MeshConfigError("client mode needs a router to connect to: give --connect tcp/HOST:PORT "
+                              "(or --multicast-scouting, or a --zenoh-config that sets connect/endpoints)")
+    return conf
+
+
+def open_session(mc: MeshConfig) -> zenoh.Session:
+    """Open a Zenoh session for ``mc``; use as ``with open_session(mc) as session:``.
+
+    Raises MeshConfigError for a bad configuration, MeshOpenError when Zenoh cannot open it.
+    """
+    conf = zenoh_config(mc)
+    try:
+        return zenoh.open(conf)
+    except Exception as e:  # noqa: BLE001
+        where = f"connect={list(mc.connect)} listen={list(mc.listen)}"
+        if mc.config_file:
+            where += f" config_file={mc.config_file!r}"
+        raise MeshOpenError(f"could not open a Zenoh {mc.mode} session ({where}): {e}") from None
+
+
+# ---------------------------------------------------------------- command line
+
+def add_mesh_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add ``--mode --connect --listen --zenoh-config --multicast-scouting --lease-ms``."""
+    g = parser.add_argument_group("Zenoh mesh")
+    g.add_argument("--mode", choices=MODES, default=None,
+                   help="Zenoh mode (default: the --zenoh-config file's, else client)")
+    g.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                   help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    g.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                   help="endpoint to listen on (repeatable; peer default tcp/127.0.0.1:0)")
+    g.add_argument("--zenoh-config", default=None, metavar="FILE",
+                   help="a Zenoh JSON5 configuration file used as the base")
+    g.add_argument("--multicast-scouting", action="store_true",
+                   help="enable UDP multicast discovery (leaves loopback; off by default)")
+    g.add_argument("--lease-ms", type=int, default=None, metavar="MS",
+                   help=f"link lease (default {DEFAULT_LEASE_MS}; with --zenoh-config: the file's)")
+
+
+def mesh_config_from_args(ns: argparse.Namespace) -> MeshConfig:
+    """The :class:`MeshConfig` of parsed :func:`add_mesh_arguments` options.
+
+    With ``--zenoh-config``, options not given keep the file's values (mode, lease).
+    """
+    config_file = ns.zenoh_config
+    mode = ns.mode
+    if mode is None:
+        mode = "client"
+        if config_file is not None:
+            file_mode = json.loads(_load_file(config_file).get_json("mode"))
+            mode = file_mode if file_mode in MODES else "client"
+    for flag, endpoints in (("--connect", ns.connect), ("--listen", ns.listen)):
+        for endpoint in endpoints or ():
+            validate_endpoint(endpoint, flag)
+    lease_ms = ns.lease_ms
+    if lease_ms is None and config_file is None:
+        lease_ms = DEFAULT_LEASE_MS
+    return MeshConfig(mode=mode, connect=tuple(ns.connect or ()), listen=tuple(ns.listen or ()),
+                      multicast_scouting=bool(ns.multicast_scouting), config_file=config_file,
+                      lease_ms=lease_ms)
+
+
+# ---------------------------------------------------------------- helpers
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago (bind to port 0, read, release)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def declare_publisher(session: zenoh.Session, key_expr: str, *, block: bool = True,
+                      express: bool = False) -> zenoh.Publisher:
+    """A publisher with congestion control BLOCK (default) or DROP.
+
+    Use BLOCK for every message a lockstep step waits for: DROP loses messages silently under load.
+    """
+    cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+    return session.declare_publisher(key_expr, congestion_control=cc, express=express)
+
+
+def _last_chunk(key: str) -> str:
+    return key.rsplit("/", 1)[-1]
+
+
+def wait_for_liveliness(session: zenoh.Session, key_expr: str, expected: set[str], timeout_s: float,
+                        poll_s: float = 0.05) -> set[str]:
+    """Poll liveliness tokens on ``key_expr`` until every id of ``expected`` is alive or
+    ``timeout_s`` passed; return the ids (last key chunk) alive at the last poll.
+
+    The caller compares the result with ``expected``; an empty ``expected`` polls once.
+    """
+    deadline = time.monotonic() + float(timeout_s)
+    while True:
+        remaining = deadline - time.monotonic()
+        seen: set[str] = set()
+        for reply in session.liveliness().get(key_expr, timeout=max(0.05, min(remaining, 1.0))):
+            if reply.ok is not None:
+                seen.add(_last_chunk(str(reply.ok.key_expr)))
+        if set(expected) <= seen or time.monotonic() + poll_s >= deadline:
+            return seen
+        time.sleep(poll_s)
+
+
+class Inbox:
+    """A thread-safe bounded queue between Zenoh callbacks and a node's main loop.
+
+    The callback only calls ``put(key, payload, recv_time_s)``; the main loop calls
+    :meth:`drain` once per tick (and :meth:`wait` to sleep until something arrives). When full,
+    the OLDEST item is dropped (the newest data are the useful ones) and counted in ``dropped``.
+    """
+
+    def __init__(self, maxlen: int):
+        if isinstance(maxlen, bool) or not isinstance(maxlen, int) or maxlen < 1:
+            raise ValueError(f"Inbox maxlen must be a positive integer (got {maxlen!r})")
+        self.maxlen = maxlen
+        self._items: deque[tuple[str, bytes, float]] = deque()
+        self._cond = threading.Condition()
+        self.received = 0
+        self.dropped = 0
+
+    def put(self, key: str, payload: bytes, recv_time_s: float) -> None:
+        with self._cond:
+            if len(self._items) >= self.maxlen:
+                self._items.popleft()
+                self.dropped += 1
+            self._items.append((key, payload, recv_time_s))
+            self.received += 1
+            self._cond.notify_all()
+
+    def drain(self) -> list[tuple[str, bytes, float]]:
+        """Everything queued, oldest first, and empty the queue."""
+        with self._cond:
+            items = list(self._items)
+            self._items.clear()
+            return items
+
+    def wait(self, timeout_s: float) -> bool:
+        """Block until the queue is non-empty or ``timeout_s`` passed; True if non-empty."""
+        with self._cond:
+            return self._cond.wait_for(lambda: len(self._items) > 0, timeout=max(0.0, float(timeout_s)))
+
+    def __len__(self) -> int:
+        with self._cond:
+            return len(self._items)
+
+
+def subscribe_into(session: zenoh.Session, key_expr: str, inbox: Inbox,
+                   clock: Callable[[], float] = time.time) -> zenoh.Subscriber:
+    """A subscriber whose callback puts ``(key, payload bytes, clock())`` of each PUT sample into
+    ``inbox`` (DELETE samples are skipped). Undeclared when the session closes."""
+    put_kind = zenoh.SampleKind.PUT
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        if sample.kind == put_kind:
+            inbox.put(str(sample.key_expr), sample.payload.to_bytes(), clock())
+
+    return session.declare_subscriber(key_expr, on_sample)
+
+
+class LivelinessWatcher:
+    """The set of live ids (last key chunk) under a liveliness key expression, kept current by a
+    liveliness subscriber with history (tokens that exist at declaration count as alive).
+
+    ``alive()`` the current set; ``events()`` drains ``(id, is_alive, recv_time_s)`` transitions
+    (a token declared while the history query is in flight is reported twice by Zenoh; the
+    duplicate is dropped here);
+    ``wait_for(expected, timeout_s)`` blocks until all of ``expected`` are alive. Use as a
+    context manager or call :meth:`close` (before the session closes, or let the session do it).
+    """
+
+    def __init__(self, session: zenoh.Session, key_expr: str, clock: Callable[[], float] = time.time):
+        self._cond = threading.Condition()
+        self._alive: set[str] = set()
+        self._events: list[tuple[str, bool, float]] = []
+        self._clock = clock
+        self._sub = session.liveliness().declare_subscriber(key_expr, self._on_sample, history=True)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        who = _last_chunk(str(sample.key_expr))
+        is_alive = sample.kind == zenoh.SampleKind.PUT
+        with self._cond:
+            # history and live declarations can both report one token: keep transitions only
+            if is_alive == (who in self._alive):
+                return
+            if is_alive:
+                self._alive.add(who)
+            else:
+                self._alive.discard(who)
+            self._events.append((who, is_alive, self._clock()))
+            self._cond.notify_all()
+
+    def alive(self) -> frozenset[str]:
+        with self._cond:
+            return frozenset(self._alive)
+
+    def events(self) -> list[tuple[str, bool, float]]:
+        with self._cond:
+            out, self._events = self._events, []
+            return out
+
+    def wait_for(self, expected: set[str], timeout_s: float) -> frozenset[str]:
+        """Wait until ``expected`` are all alive (or timeout); return the live set then."""
+        with self._cond:
+            self._cond.wait_for(lambda: set(expected) <= self._alive, timeout=max(0.0, float(timeout_s)))
+            return frozenset(self._alive)
+
+    def wait_gone(self, who: str, timeout_s: float) -> bool:
+        """Wait until ``who`` is not alive; True if it went (or never was)."""
+        with self._cond:
+            return self._cond.wait_for(lambda: who not in self._alive, timeout=max(0.0, float(timeout_s)))
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+    def __enter__(self) -> "LivelinessWatcher":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

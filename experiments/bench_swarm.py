@@ -1,0 +1,70 @@
+"""``swarmtrack bench swarm``: lockstep runtime speed against a bare Zenoh exchange.
+
+For each N: one lockstep run at 160x100 with N agents and N targets (no plots), then N
+bare processes exchanging messages of the run's measured share size all-to-all through
+the same kind of router. Prints one JSON line per N.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from common.config import load_scenario
+from common.session import MeshConfig, free_port, open_session
+from experiments.launcher import RunOptions, launch
+
+DEFAULT = Path(__file__).parent / "scenarios" / "default.toml"
+
+
+def bare_rounds_per_s(n: int, rounds: int, n_bytes: int) -> float:
+    """All-to-all rounds per second of n processes through one Python router."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    run = f"bare{port}"
+    with open_session(MeshConfig(mode="router", listen=(endpoint,))):
+        procs = [subprocess.Popen([sys.executable, "-m", "experiments.bare_peer", "--id", f"p{i}", "--n", str(n),
+                                   "--rounds", str(rounds), "--bytes", str(n_bytes), "--run", run,
+                                   "--connect", endpoint], stdout=subprocess.PIPE, text=True)
+                 for i in range(n)]
+        try:
+            outs = [p.communicate(timeout=300)[0] for p in procs]
+        finally:
+            for p in procs:
+                if p.poll() is None:
+                    p.kill()
+                    p.wait()
+    elapsed = []
+    for out in outs:
+        line = json.loads(out.strip().splitlines()[-1])
+        if "error" in line:
+            raise RuntimeError(line["error"])
+        elapsed.append(line["elapsed_s"])
+    return rounds / max(elapsed)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="swarmtrack bench swarm", description=__doc__)
+    p.add_argument("--n", default="4,8,20", help="team sizes")
+    p.add_argument("--steps", type=int, default=300)
+    p.add_argument("--rounds", type=int, default=1000)
+    args = p.parse_args(argv)
+    base = load_scenario(DEFAULT)
+    for n in [int(x) for x in args.n.split(",")]:
+        sc = base.with_overrides(agents=n, targets=n, steps=args.steps, seed=1)
+        with tempfile.TemporaryDirectory() as tmp:
+            run = f"bench-n{n}-{int(time.time())}"
+            summary = launch(RunOptions(scenario=sc, run=run, out_dir=Path(tmp) / run, progress=False,
+                                        plots=False))
+        share_bytes = summary["share_bytes_per_agent_step"]
+        bare = bare_rounds_per_s(n, args.rounds, int(round(share_bytes)))
+        steps_per_s = summary["steps_per_s"]
+        print(json.dumps({"n": n, "grid": "160x100", "steps": args.steps, "steps_per_s": steps_per_s,
+                          "bare_rounds_per_s": round(bare, 1), "ratio": round(steps_per_s / bare, 3),
+                          "share_bytes_per_agent_step": round(share_bytes, 1)}), flush=True)
+    return 0

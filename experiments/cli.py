@@ -1,0 +1,165 @@
+"""The ``swarmtrack`` command line: run, replay, plot, sweep, bench."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from common.config import Scenario, ScenarioError, load_scenario
+
+BUILTIN_SCENARIOS = Path(__file__).parent / "scenarios"
+
+EXAMPLES = {
+    "run": "swarmtrack run --agents 6 --targets 4 --steps 300 --loss 0.2 --seed 7 --out runs/study1",
+    "replay": "swarmtrack replay runs/study1",
+    "plot": "swarmtrack plot runs/study1 --animate 40",
+    "sweep": "swarmtrack sweep --agents 2,4,8 --loss 0,0.2,0.5 --seeds 5 --jobs 2 --out runs/sweep1",
+    "bench": "swarmtrack bench core   |   swarmtrack bench swarm",
+}
+
+
+def _scenario_from_args(args: argparse.Namespace) -> Scenario:
+    path = Path(args.scenario) if args.scenario else BUILTIN_SCENARIOS / "default.toml"
+    if args.scenario and not path.exists() and (BUILTIN_SCENARIOS / f"{args.scenario}.toml").exists():
+        path = BUILTIN_SCENARIOS / f"{args.scenario}.toml"
+    sc = load_scenario(path)
+    return sc.with_overrides(agents=args.agents, targets=args.targets, steps=args.steps, seed=args.seed,
+                             loss=args.loss)
+
+
+def _run_name(sc: Scenario) -> str:
+    return f"{sc.name}-n{sc.agents.count}-s{sc.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from experiments.launcher import RunFailed, RunOptions, launch
+
+    sc = _scenario_from_args(args)
+    run = args.run or _run_name(sc)
+    out = Path(args.out) if args.out else Path("runs") / run
+    opts = RunOptions(scenario=sc, run=run, out_dir=out, realtime=args.realtime,
+                      progress=not args.no_progress, plots=not args.no_plots, animate_frames=args.animate)
+    try:
+        summary = launch(opts)
+    except RunFailed as exc:
+        print(f"swarmtrack run: {exc}", file=sys.stderr)
+        return 1
+    keys = ("agents", "targets", "steps", "seed", "loss", "wall_s", "steps_per_s", "coverage_final",
+            "targets_detected", "tracking_rmse_m", "mission_achievement_mean", "ospa_mean",
+            "map_divergence_final")
+    print(json.dumps({k: summary.get(k) for k in keys}))
+    print(f"run folder: {out}")
+    return 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from experiments.results import replay
+
+    summary = replay(Path(args.run_dir), out_name=args.out_name)
+    print(json.dumps(summary, sort_keys=True))
+    return 0
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from experiments.results import replot
+
+    for p in replot(Path(args.run_dir), animate_frames=args.animate):
+        print(p)
+    return 0
+
+
+def _floats(text: str) -> list[float]:
+    try:
+        return [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+
+
+def _ints(text: str) -> list[int]:
+    try:
+        return [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from experiments.study import sweep_main
+
+    return sweep_main(args)
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    if args.what == "core":
+        return subprocess.call([sys.executable, "-m", "agent.bench", *args.rest])
+    from experiments.bench_swarm import main as bench_swarm
+
+    return bench_swarm(args.rest)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="swarmtrack",
+        description="Decentralised multi-UAV search and tracking over an Eclipse Zenoh mesh.",
+        epilog="examples:\n  " + "\n  ".join(EXAMPLES.values()),
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    def add(name: str, help_text: str) -> argparse.ArgumentParser:
+        return sub.add_parser(name, help=help_text, description=help_text,
+                              epilog=f"example:\n  {EXAMPLES[name]}",
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+
+    r = add("run", "Run a world and N agent processes over Zenoh; write a run folder.")
+    r.add_argument("--scenario", help="scenario TOML file or built-in name (default: built-in 'default')")
+    r.add_argument("--agents", type=int, help="team size (overrides the scenario)")
+    r.add_argument("--targets", type=int, help="number of targets")
+    r.add_argument("--steps", type=int, help="number of steps")
+    r.add_argument("--seed", type=int, help="run seed")
+    r.add_argument("--loss", type=float, help="inter-agent packet loss probability")
+    r.add_argument("--realtime", action="store_true", help="wall-clock steps of dt; nobody waits")
+    r.add_argument("--out", help="run folder (default runs/<run>)")
+    r.add_argument("--run", help="run id (default: derived from scenario, team, seed and time)")
+    r.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    r.add_argument("--no-progress", action="store_true", help="no progress bar")
+    r.add_argument("--animate", type=int, default=0, metavar="FRAMES", help="also write an animated GIF")
+    r.set_defaults(func=cmd_run)
+
+    rp = add("replay", "Re-derive a run's metrics from its recording, without processes.")
+    rp.add_argument("run_dir")
+    rp.add_argument("--out-name", default="summary_replay.json", help="file written in the run folder")
+    rp.set_defaults(func=cmd_replay)
+
+    pl = add("plot", "Redraw a run's plots from its folder.")
+    pl.add_argument("run_dir")
+    pl.add_argument("--animate", type=int, default=0, metavar="FRAMES", help="also write an animated GIF")
+    pl.set_defaults(func=cmd_plot)
+
+    sw = add("sweep", "Run a grid of runs (team size x loss x seeds) and aggregate them.")
+    sw.add_argument("--spec", help="sweep TOML file (instead of the list options)")
+    sw.add_argument("--agents", type=_ints, help="team sizes, e.g. 2,4,8")
+    sw.add_argument("--loss", type=_floats, help="loss probabilities, e.g. 0,0.2,0.5")
+    sw.add_argument("--seeds", type=int, help="number of seeds per cell")
+    sw.add_argument("--scenario", help="base scenario TOML (default: built-in)")
+    sw.add_argument("--steps", type=int, help="steps per run")
+    sw.add_argument("--jobs", type=int, default=1, help="runs in parallel")
+    sw.add_argument("--out", default="runs/sweep", help="sweep folder")
+    sw.set_defaults(func=cmd_sweep)
+
+    b = add("bench", "Benchmarks that print JSON lines: 'core' (numeric core) or 'swarm' (runtime).")
+    b.add_argument("what", choices=("core", "swarm"))
+    b.add_argument("rest", nargs=argparse.REMAINDER, help="options passed to the benchmark")
+    b.set_defaults(func=cmd_bench)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except ScenarioError as exc:
+        print(f"swarmtrack: bad scenario: {exc}", file=sys.stderr)
+        return 2

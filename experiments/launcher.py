@@ -1,0 +1,233 @@
+"""``swarmtrack run``: one decentralised run on this machine.
+
+Opens a Zenoh router (a Python session in router mode on a free loopback port; measured
+here, 20 clients through one router ran about twice the all-to-all rounds of a 20-peer
+mesh), records the run's key space on it, starts one OS process per agent and the world
+as clients, shows progress, and ends every child it started, by PID: at the end, on
+Ctrl-C, or when a child fails. An agent killed by a signal is a fault under study (the
+world drops it from the roster and the run goes on); an agent or world that exits with an
+error ends the run with a message naming it and the tail of its log.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from common import codec, keys
+from common.config import Scenario, dump_scenario
+from common.messages import MapSnapshot
+from common.session import MeshConfig, free_port, open_session
+from experiments.recorder import Recorder, load_records
+
+
+class RunFailed(RuntimeError):
+    """A child process failed; the message names it and why."""
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """One run's launch options (the scenario holds the rest)."""
+
+    scenario: Scenario
+    run: str
+    out_dir: Path
+    realtime: bool = False
+    progress: bool = True
+    plots: bool = True
+    animate_frames: int = 0
+    cost_agent: str | None = None  # whose cost-map terms to keep for the panel plot (default: first)
+    start_timeout_s: float = 90.0
+    agent_args: tuple[str, ...] = ()
+    extra_env: dict[str, str] = field(default_factory=dict)
+    on_step: Callable[[int, "RunContext"], None] | None = None  # called as steps complete (tests, fault scripts)
+
+
+@dataclass(frozen=True)
+class RunContext:
+    """What a step hook may use: the router session, the run id and the children's PIDs."""
+
+    session: object
+    run: str
+    endpoint: str
+    pids: dict[str, int]
+
+
+@dataclass
+class _Child:
+    name: str
+    proc: subprocess.Popen
+    log_path: Path
+
+    def tail(self, n: int = 15) -> str:
+        try:
+            lines = self.log_path.read_text(errors="replace").splitlines()
+        except OSError:
+            return ""
+        return "\n".join(lines[-n:])
+
+
+def _spawn(name: str, module: str, args: list[str], log_dir: Path, env: dict[str, str]) -> _Child:
+    log_path = log_dir / f"{name}.log"
+    log_file = open(log_path, "wb")
+    proc = subprocess.Popen([sys.executable, "-m", module, *args], stdout=log_file, stderr=subprocess.STDOUT,
+                            stdin=subprocess.DEVNULL, env=env, start_new_session=True)
+    log_file.close()
+    return _Child(name, proc, log_path)
+
+
+def _end(children: list[_Child], grace_s: float = 5.0) -> None:
+    """SIGTERM every live child we started, then SIGKILL what is left after the grace time."""
+    for c in children:
+        if c.proc.poll() is None:
+            c.proc.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + grace_s
+    for c in children:
+        remaining = max(0.0, deadline - time.monotonic())
+        try:
+            c.proc.wait(timeout=remaining)
+        except subprocess.TimeoutExpired:
+            c.proc.kill()
+            c.proc.wait(timeout=5.0)
+
+
+def _describe_exit(code: int) -> str:
+    if code < 0:
+        try:
+            return f"killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exited with code {code}"
+
+
+def launch(opts: RunOptions) -> dict:
+    """Run one scenario end to end and write its run folder; returns the summary."""
+    from experiments.results import write_results  # late: keeps `swarmtrack --help` fast
+
+    sc = opts.scenario
+    out = opts.out_dir
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    scenario_path = out / "scenario.toml"
+    dump_scenario(sc, scenario_path)
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    env = dict(os.environ)
+    env.update(opts.extra_env)
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    common_args = ["--run", opts.run, "--scenario", str(scenario_path), "--connect", endpoint]
+    if opts.realtime:
+        common_args.append("--realtime")
+    children: list[_Child] = []
+    lost: list[dict] = []
+    t_start = time.monotonic()
+    bar = None
+    with open_session(MeshConfig(mode="router", listen=(endpoint,))) as router:
+        recorder = Recorder(router, opts.run, out / "recording.bin")
+        try:
+            for a in sc.agent_ids():
+                children.append(_spawn(a, "agent", ["--id", a, *common_args, *opts.agent_args],
+                                       out / "logs", env))
+            world = _spawn("world", "world", [*common_args, "--start-timeout", str(opts.start_timeout_s)],
+                           out / "logs", env)
+            children.append(world)
+            pids = {c.name: c.proc.pid for c in children}
+            (out / "logs" / "pids.json").write_text(json.dumps(pids, indent=2))
+            ctx = RunContext(session=router, run=opts.run, endpoint=endpoint, pids=pids)
+            if opts.progress:
+                from tqdm import tqdm
+                bar = tqdm(total=sc.steps, desc=f"run {opts.run}", unit="step", file=sys.stderr)
+            t_first = None
+            done_steps = 0
+            while True:
+                code = world.proc.poll()
+                steps_now = recorder.truth_steps
+                if steps_now and t_first is None:
+                    t_first = time.monotonic()
+                if steps_now > done_steps:
+                    if bar is not None:
+                        bar.update(steps_now - done_steps)
+                    if opts.on_step is not None:
+                        opts.on_step(steps_now, ctx)
+                done_steps = steps_now
+                for c in children[:-1]:
+                    rc = c.proc.poll()
+                    if rc is None or any(x["agent"] == c.name for x in lost):
+                        continue
+                    if rc < 0 and code is None:
+                        lost.append({"agent": c.name, "step": steps_now, "why": _describe_exit(rc)})
+                        continue
+                    if code is None:
+                        raise RunFailed(f"agent {c.name} {_describe_exit(rc)} at step {steps_now}; "
+                                        f"log {c.log_path}:\n{c.tail()}")
+                if code is not None:
+                    if code != 0:
+                        raise RunFailed(f"world {_describe_exit(code)} at step {steps_now}; "
+                                        f"log {world.log_path}:\n{world.tail()}")
+                    break
+                time.sleep(0.02)
+            t_end = time.monotonic()
+            _await_final_shares(recorder, sc, timeout_s=3.0)
+            _collect_final_maps(router, opts, out)
+            wall_s = t_end - (t_first or t_start)
+            recorder.write_timing({"wall_s": round(wall_s, 3), "steps_per_s": round(sc.steps / wall_s, 2),
+                                   "launch_s": round(t_end - t_start, 3), "killed": lost})
+        except KeyboardInterrupt:
+            raise RunFailed("interrupted (Ctrl-C); all children ended") from None
+        finally:
+            if bar is not None:
+                bar.close()
+            _end(children)
+            recorder.close()
+    records, timing, undecodable = load_records(out / "recording.bin")
+    summary = write_results(out, records, sc, timing, undecodable, plots=opts.plots,
+                            animate_frames=opts.animate_frames)
+    return summary
+
+
+def _await_final_shares(recorder: Recorder, sc: Scenario, timeout_s: float) -> None:
+    """The last step's shares may reach the router a moment after the world exits."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        with recorder.lock:
+            n = recorder.shares_by_step.get(sc.steps - 1, 0)
+        if n >= sc.agents.count:
+            return
+        time.sleep(0.02)
+
+
+def _collect_final_maps(router, opts: RunOptions, out: Path) -> None:
+    """Ask every live agent for its knowledge map (and one agent for its cost terms)."""
+    cost_agent = opts.cost_agent or opts.scenario.agent_ids()[0]
+    maps: dict[str, np.ndarray] = {}
+    links: dict[str, dict] = {}
+    terms: dict[str, np.ndarray] = {}
+    for a in opts.scenario.agent_ids():
+        selector = keys.map_query(opts.run, a) + ("?terms" if a == cost_agent else "")
+        for reply in router.get(selector, timeout=10.0):
+            if reply.ok is None:
+                continue
+            try:
+                snap = codec.decode(reply.ok.payload.to_bytes(), expected_kind="map")
+            except codec.DecodeError:
+                continue
+            assert isinstance(snap, MapSnapshot)
+            maps[a] = snap.knowledge
+            links[a] = {s: dataclasses.asdict(st) for s, st in snap.link_stats.items()}
+            if snap.cost_terms:
+                terms = dict(snap.cost_terms)
+                terms["_step"] = np.array(snap.map_step)
+    if maps:
+        np.savez_compressed(out / "final_maps.npz", **maps)
+    if terms:
+        np.savez_compressed(out / f"cost_terms_{cost_agent}.npz", **terms)
+    (out / "links.json").write_text(json.dumps(links, indent=2, sort_keys=True))

@@ -1,0 +1,76 @@
+"""A run folder's derived files: summary, per-step metrics, plots; replay and replot.
+
+Everything here is computed from files in the run folder (the recording, the resolved
+scenario, the final maps), so ``swarmtrack replay`` gets the live run's numbers exactly.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from common.config import Scenario, load_scenario
+from experiments.metrics import compute_metrics, write_metrics_csv, write_summary
+from experiments.recorder import Record, load_records
+
+
+def summarise(records: list[Record], scenario: Scenario, timing: dict, undecodable: int
+              ) -> tuple[list[dict], dict]:
+    """Metrics rows and the summary, with the launcher's timing figures merged in."""
+    rows, summary = compute_metrics(records, scenario)
+    summary["wall_s"] = timing.get("wall_s")
+    summary["steps_per_s"] = timing.get("steps_per_s")
+    summary["launch_s"] = timing.get("launch_s")
+    summary["killed"] = timing.get("killed", [])
+    summary["recording_undecodable"] = undecodable
+    return rows, summary
+
+
+def _load_npz(path: Path) -> dict[str, np.ndarray] | None:
+    if not path.exists():
+        return None
+    with np.load(path) as data:
+        return {k: data[k] for k in data.files}
+
+
+def draw(run_dir: Path, records: list[Record], scenario: Scenario, animate_frames: int = 0) -> list[Path]:
+    from experiments.plots import plot_run
+
+    final_maps = _load_npz(run_dir / "final_maps.npz")
+    cost_files = sorted(run_dir.glob("cost_terms_*.npz"))
+    cost_terms = _load_npz(cost_files[0]) if cost_files else None
+    return plot_run(run_dir, records, scenario, final_maps, cost_terms, animate_frames=animate_frames)
+
+
+def write_results(run_dir: Path, records: list[Record], scenario: Scenario, timing: dict, undecodable: int,
+                  plots: bool = True, animate_frames: int = 0) -> dict:
+    rows, summary = summarise(records, scenario, timing, undecodable)
+    links = run_dir / "links.json"
+    if links.exists():
+        summary["links"] = json.loads(links.read_text())
+    write_metrics_csv(rows, run_dir / "metrics.csv")
+    write_summary(summary, run_dir / "summary.json")
+    if plots:
+        draw(run_dir, records, scenario, animate_frames)
+    return json.loads((run_dir / "summary.json").read_text())
+
+
+def replay(run_dir: Path, out_name: str = "summary_replay.json") -> dict:
+    """Re-derive the summary from the recording alone; writes ``out_name`` beside it."""
+    scenario = load_scenario(run_dir / "scenario.toml")
+    records, timing, undecodable = load_records(run_dir / "recording.bin")
+    rows, summary = summarise(records, scenario, timing, undecodable)
+    links = run_dir / "links.json"
+    if links.exists():
+        summary["links"] = json.loads(links.read_text())
+    write_summary(summary, run_dir / out_name)
+    write_metrics_csv(rows, run_dir / "metrics_replay.csv")
+    return json.loads((run_dir / out_name).read_text())
+
+
+def replot(run_dir: Path, animate_frames: int = 0) -> list[Path]:
+    scenario = load_scenario(run_dir / "scenario.toml")
+    records, _, _ = load_records(run_dir / "recording.bin")
+    return draw(run_dir, records, scenario, animate_frames)

@@ -1,0 +1,429 @@
+"""Parameter sweeps over team size, message loss and seeds: the pure parts and the runner.
+
+A sweep is a :class:`SweepSpec`; :func:`cells` expands it into one :class:`RunCell` per
+``(agents, loss, seed)`` with a stable run name (``n4_loss0.2_s3``); :func:`run_sweep`
+runs the cells through an injected ``run_one(cell) -> run folder`` (the launcher starts
+``swarmtrack run ...`` as a subprocess), skipping any cell whose run folder already holds a
+``summary.json`` (resume); :func:`aggregate` gives mean and 95 % confidence interval per
+``(agents, loss)``; :func:`write_sweep_csv` and :func:`plot_sweep` write the results.
+
+Sweep TOML file (paths relative to the file's folder)::
+
+    [sweep]
+    scenario = "scenarios/default.toml"   # optional; default: the built-in scenario
+    agents = [2, 4, 8]
+    loss = [0.0, 0.1, 0.3]
+    seeds = 5                            # a count (seeds 1..5) or a list [1, 2, 7]
+    steps = 300                          # optional override
+    jobs = 2                             # optional, runs at once
+    metrics = ["coverage_final"]         # optional, summary fields to aggregate
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+import tomllib
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence
+
+import numpy as np
+from scipy.stats import t as student_t
+from tqdm import tqdm
+
+from common.config import Scenario, ScenarioError, load_scenario
+from experiments.metrics import write_rows_csv
+
+DEFAULT_METRICS = ("coverage_final", "mission_achievement_mean", "tracking_rmse_m", "ospa_mean",
+                   "gospa_mean", "nees_mean", "map_divergence_mean", "messages_per_agent_step",
+                   "bytes_per_agent_step", "near_misses", "nfz_violations", "missed_deadlines")
+
+
+class SweepError(ScenarioError):
+    """A sweep definition that cannot run: names the source, the field and the value."""
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    """What to sweep.
+
+    Attributes
+    ----------
+    agents : team sizes, each >= 1
+    loss : message loss probabilities, each in [0, 1]
+    seeds : the seeds every (agents, loss) cell is run with
+    scenario : base scenario file, or None for the built-in default
+    steps : steps override, or None for the scenario's
+    jobs : runs at once
+    metrics : summary fields to aggregate
+    """
+
+    agents: tuple[int, ...]
+    loss: tuple[float, ...]
+    seeds: tuple[int, ...]
+    scenario: Path | None = None
+    steps: int | None = None
+    jobs: int = 1
+    metrics: tuple[str, ...] = DEFAULT_METRICS
+
+
+@dataclass(frozen=True)
+class RunCell:
+    """One run of a sweep; ``run_dir`` is where ``run_one`` must put the run's folder."""
+
+    name: str
+    agents: int
+    loss: float
+    seed: int
+    scenario: Path | None
+    steps: int | None
+    run_dir: Path
+
+    def overrides(self) -> dict[str, Any]:
+        """Keyword arguments of :meth:`common.config.Scenario.with_overrides`."""
+        return {"agents": self.agents, "loss": self.loss, "seed": self.seed, "steps": self.steps}
+
+    def resolve(self) -> Scenario:
+        """The cell's scenario: the base file (or the default) with the cell's overrides."""
+        base = load_scenario(self.scenario) if self.scenario is not None else Scenario()
+        return base.with_overrides(**self.overrides())
+
+
+# --------------------------------------------------------------------------- building
+
+
+def _ints(source: str, name: str, v: Any, lo: int) -> tuple[int, ...]:
+    if isinstance(v, int) and not isinstance(v, bool):
+        v = [v]
+    if not isinstance(v, (list, tuple)) or not v or any(
+            isinstance(e, bool) or not isinstance(e, int) for e in v):
+        raise SweepError(source, name, "must be an integer or a non-empty list of integers", v)
+    bad = [e for e in v if e < lo]
+    if bad:
+        raise SweepError(source, name, f"values must be >= {lo}", bad[0])
+    if len(set(v)) != len(v):
+        raise SweepError(source, name, "values must be unique", list(v))
+    return tuple(sorted(int(e) for e in v))
+
+
+def _losses(source: str, v: Any) -> tuple[float, ...]:
+    if isinstance(v, (int, float)) and not isinstance(v, bool):
+        v = [v]
+    if not isinstance(v, (list, tuple)) or not v or any(
+            isinstance(e, bool) or not isinstance(e, (int, float)) for e in v):
+        raise SweepError(source, "loss", "must be a number or a non-empty list of numbers", v)
+    bad = [e for e in v if not (math.isfinite(e) and 0.0 <= e <= 1.0)]
+    if bad:
+        raise SweepError(source, "loss", "values must be probabilities in [0, 1]", bad[0])
+    if len({float(e) for e in v}) != len(v):
+        raise SweepError(source, "loss", "values must be unique", list(v))
+    return tuple(sorted(float(e) for e in v))
+
+
+def _seeds(source: str, v: Any) -> tuple[int, ...]:
+    if isinstance(v, int) and not isinstance(v, bool):
+        if v < 1:
+            raise SweepError(source, "seeds", "a seed count must be >= 1", v)
+        return tuple(range(1, v + 1))
+    if not isinstance(v, (list, tuple)):
+        raise SweepError(source, "seeds", "must be a count or a non-empty list of integers", v)
+    return _ints(source, "seeds", list(v), lo=0)
+
+
+def _parse_list(source: str, name: str, text: str, kind: type) -> list:
+    try:
+        return [kind(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        kind_name = "integers" if kind is int else "numbers"
+        raise SweepError(source, name, f"must be a comma-separated list of {kind_name}", text) from None
+
+
+def sweep_from_values(agents: Any, loss: Any, seeds: Any, scenario: str | Path | None = None,
+                      steps: int | None = None, jobs: int = 1,
+                      metrics: Sequence[str] | None = None, source: str = "command line") -> SweepSpec:
+    """A validated :class:`SweepSpec` from CLI-style values.
+
+    ``agents`` and ``loss`` are lists or comma-separated strings (``"2,4,8"``); ``seeds`` is
+    a count (``5`` -> seeds 1..5), a list, or a string (``"5"`` or ``"1,2,7"``).
+    """
+    if isinstance(agents, str):
+        agents = _parse_list(source, "agents", agents, int)
+    if isinstance(loss, str):
+        loss = _parse_list(source, "loss", loss, float)
+    if isinstance(seeds, str):
+        parts = _parse_list(source, "seeds", seeds, int)
+        seeds = parts[0] if len(parts) == 1 and "," not in seeds else parts
+    path = None
+    if scenario is not None:
+        path = Path(scenario)
+        if not path.is_file():
+            raise SweepError(source, "scenario", "names no readable file", str(scenario))
+    if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int) or steps < 1):
+        raise SweepError(source, "steps", "must be an integer >= 1", steps)
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise SweepError(source, "jobs", "must be an integer >= 1", jobs)
+    if metrics is None:
+        metric_names = DEFAULT_METRICS
+    else:
+        if isinstance(metrics, str) or not all(isinstance(m, str) and m for m in metrics) or not metrics:
+            raise SweepError(source, "metrics", "must be a non-empty list of summary field names", metrics)
+        metric_names = tuple(metrics)
+    return SweepSpec(agents=_ints(source, "agents", agents, lo=1), loss=_losses(source, loss),
+                     seeds=_seeds(source, seeds), scenario=path, steps=steps, jobs=jobs,
+                     metrics=metric_names)
+
+
+_SWEEP_KEYS = ("scenario", "agents", "loss", "seeds", "steps", "jobs", "metrics")
+
+
+def load_sweep(path: str | Path) -> SweepSpec:
+    """Read a sweep TOML file (see the module docstring); errors name file, field and value."""
+    p = Path(path)
+    src = str(p)
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise SweepError(src, "<file>", f"cannot be read: {exc.strerror or exc}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise SweepError(src, "<file>", f"is not valid TOML: {exc}") from exc
+    extra = sorted(set(data) - {"sweep"})
+    if extra:
+        raise SweepError(src, extra[0], "unknown table (expected [sweep])", data[extra[0]])
+    table = data.get("sweep")
+    if not isinstance(table, dict):
+        raise SweepError(src, "sweep", "missing [sweep] table", table)
+    extra = sorted(set(table) - set(_SWEEP_KEYS))
+    if extra:
+        raise SweepError(src, f"sweep.{extra[0]}", "unknown field", table[extra[0]])
+    for required in ("agents", "loss", "seeds"):
+        if required not in table:
+            raise SweepError(src, f"sweep.{required}", "is required")
+        if isinstance(table[required], str):
+            raise SweepError(src, f"sweep.{required}", "must be a number or a list of numbers, not a string",
+                             table[required])
+    scenario = table.get("scenario")
+    if scenario is not None:
+        if not isinstance(scenario, str) or not scenario:
+            raise SweepError(src, "sweep.scenario", "must be a path string", scenario)
+        scen_path = Path(scenario)
+        if not scen_path.is_absolute():
+            scen_path = p.parent / scen_path
+        if not scen_path.is_file():
+            raise SweepError(src, "sweep.scenario", "names no readable file", scenario)
+        scenario = scen_path
+    try:
+        return sweep_from_values(table["agents"], table["loss"], table["seeds"], scenario,
+                                 table.get("steps"), table.get("jobs", 1), table.get("metrics"),
+                                 source=src)
+    except SweepError as exc:
+        if exc.field_path.startswith("sweep."):
+            raise
+        raise SweepError(src, f"sweep.{exc.field_path}", exc.problem, exc.value) from None
+
+
+def _loss_text(loss: float) -> str:
+    """Shortest exact text of a loss: 0.0 -> "0", 0.2 -> "0.2", 1.0 -> "1"."""
+    text = repr(float(loss))
+    return text[:-2] if text.endswith(".0") else text
+
+
+def run_name(agents: int, loss: float, seed: int) -> str:
+    """Stable run folder name of a sweep cell, e.g. ``n4_loss0.2_s3``."""
+    return f"n{agents}_loss{_loss_text(loss)}_s{seed}"
+
+
+def cells(spec: SweepSpec, out_dir: str | Path | None = None) -> list[RunCell]:
+    """The runs of a sweep, ordered by (agents, loss, seed); ``run_dir = out_dir / name``."""
+    base = Path(out_dir) if out_dir is not None else Path(".")
+    return [RunCell(name=run_name(n, loss, s), agents=n, loss=loss, seed=s, scenario=spec.scenario,
+                    steps=spec.steps, run_dir=base / run_name(n, loss, s))
+            for n in sorted(spec.agents) for loss in sorted(spec.loss) for s in sorted(spec.seeds)]
+
+
+# --------------------------------------------------------------------------- running
+
+
+def flatten_summary(summary: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Scalar fields of a run summary; nested dicts become dotted names, lists are dropped."""
+    out: dict[str, Any] = {}
+    for key in sorted(summary):
+        v = summary[key]
+        name = f"{prefix}{key}"
+        if isinstance(v, dict):
+            out.update(flatten_summary(v, prefix=f"{name}."))
+        elif v is None or isinstance(v, (bool, int, float, str)):
+            out[name] = v
+    return out
+
+
+def _row(cell: RunCell, status: str, summary: dict[str, Any] | None, error: str = "") -> dict[str, Any]:
+    row: dict[str, Any] = {"run": cell.name, "agents": cell.agents, "loss": cell.loss, "seed": cell.seed,
+                           "status": status, "error": error}
+    if summary is not None:
+        for key, v in flatten_summary(summary).items():
+            if key not in ("agents", "loss", "seed"):
+                row[key] = v
+    return row
+
+
+def _read_summary(run_dir: Path) -> dict[str, Any]:
+    data = json.loads((run_dir / "summary.json").read_text(encoding="utf-8"))
+    if not isinstance(data, dict):
+        raise ValueError(f"{run_dir / 'summary.json'}: not a JSON object")
+    return data
+
+
+def run_sweep(spec: SweepSpec, out_dir: str | Path, run_one: Callable[[RunCell], Path],
+              jobs: int | None = None, progress: bool | None = None) -> list[dict[str, Any]]:
+    """Run every cell not yet finished and return one row per cell, in :func:`cells` order.
+
+    A cell is finished when ``out_dir/<name>/summary.json`` exists; it is then read, not
+    run again (resume). ``run_one(cell)`` must create the run in ``cell.run_dir`` and
+    return the run folder holding ``summary.json``. Up to ``jobs`` (default
+    ``spec.jobs``) cells run at once on a thread pool: each ``run_one`` waits on its own
+    subprocess, so the threads only wait. A failing cell gets ``status = "failed"`` with
+    the error text and does not stop the others. ``progress=None`` shows a tqdm bar only
+    on a terminal.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = spec.jobs if jobs is None else jobs
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise ValueError(f"jobs must be an integer >= 1, got {jobs!r}")
+    todo = cells(spec, out)
+    results: dict[str, dict[str, Any]] = {}
+    pending: list[RunCell] = []
+    for cell in todo:
+        if (cell.run_dir / "summary.json").is_file():
+            try:
+                results[cell.name] = _row(cell, "skipped", _read_summary(cell.run_dir))
+                continue
+            except (OSError, ValueError):
+                pass  # an unreadable summary is an unfinished run: run it again
+        pending.append(cell)
+
+    lock = threading.Lock()
+    bar = tqdm(total=len(todo), initial=len(todo) - len(pending), unit="run", desc="sweep",
+               disable=(None if progress is None else not progress))
+
+    def one(cell: RunCell) -> None:
+        try:
+            run_dir = Path(run_one(cell))
+            row = _row(cell, "ok", _read_summary(run_dir))
+        except Exception as exc:  # a failed run is reported in its row, the sweep goes on
+            row = _row(cell, "failed", None, f"{type(exc).__name__}: {exc}")
+        with lock:
+            results[cell.name] = row
+            bar.update(1)
+
+    try:
+        if jobs == 1:
+            for cell in pending:
+                one(cell)
+        else:
+            with ThreadPoolExecutor(max_workers=jobs) as pool:
+                list(pool.map(one, pending))
+    finally:
+        bar.close()
+    return [results[c.name] for c in todo]
+
+
+# --------------------------------------------------------------------------- aggregation
+
+
+def mean_ci95(values: Iterable[float]) -> tuple[float, float, int]:
+    """Mean, 95 % CI half-width (Student t) and count of the finite values.
+
+    ``half = t.ppf(0.975, n - 1) * s / sqrt(n)`` with the sample standard deviation ``s``
+    (ddof = 1). With one value the interval is undefined: NaN. With none: (NaN, NaN, 0).
+    """
+    a = np.asarray([v for v in values if v is not None], dtype=float)
+    a = a[np.isfinite(a)]
+    n = int(a.size)
+    if n == 0:
+        return math.nan, math.nan, 0
+    mean = float(a.mean())
+    if n == 1:
+        return mean, math.nan, 1
+    s = float(a.std(ddof=1))
+    # CI half-width = t_{0.975, n-1} * s / sqrt(n)
+    return mean, float(student_t.ppf(0.975, n - 1) * s / math.sqrt(n)), n
+
+
+def aggregate(rows: Sequence[dict[str, Any]], metrics: Sequence[str] = DEFAULT_METRICS) -> list[dict[str, Any]]:
+    """Mean and 95 % CI of each metric per (agents, loss), over the finished runs' rows.
+
+    Each output row: ``agents``, ``loss``, ``runs`` (finished runs in the cell), and per metric
+    ``<m>_mean``, ``<m>_ci95`` (half-width; NaN for a single run), ``<m>_n`` (finite values).
+    Rows with ``status == "failed"`` are left out. Sorted by (agents, loss).
+    """
+    groups: dict[tuple[int, float], list[dict[str, Any]]] = {}
+    for r in rows:
+        if r.get("status") == "failed":
+            continue
+        groups.setdefault((int(r["agents"]), float(r["loss"])), []).append(r)
+    out = []
+    for (n, loss) in sorted(groups):
+        members = sorted(groups[(n, loss)], key=lambda r: (r.get("seed", 0), r.get("run", "")))
+        row: dict[str, Any] = {"agents": n, "loss": loss, "runs": len(members)}
+        for m in metrics:
+            vals = [r.get(m) for r in members]
+            vals = [v for v in vals if isinstance(v, (int, float)) and not isinstance(v, bool)]
+            mean, half, count = mean_ci95(vals)
+            row[f"{m}_mean"], row[f"{m}_ci95"], row[f"{m}_n"] = mean, half, count
+        out.append(row)
+    return out
+
+
+def write_sweep_csv(rows: Sequence[dict[str, Any]], path: str | Path) -> Path:
+    """CSV of per-run or aggregate rows (header = union of keys in first-seen order)."""
+    return write_rows_csv(rows, path)
+
+
+def plot_sweep(aggregate_rows: Sequence[dict[str, Any]], out_dir: str | Path,
+               metrics: Sequence[str] | None = None) -> list[Path]:
+    """One PNG per metric (``sweep_<metric>.png``, 800 x 500 px): metric vs loss, one line
+    per team size, 95 % CI error bars."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if metrics is None:
+        metrics = [k[:-5] for k in (aggregate_rows[0] if aggregate_rows else {}) if k.endswith("_mean")]
+    sizes = sorted({int(r["agents"]) for r in aggregate_rows})
+    paths = []
+    for m in metrics:
+        fig = Figure(figsize=(8, 5), dpi=100)
+        FigureCanvasAgg(fig)
+        ax = fig.add_subplot(1, 1, 1)
+        for n in sizes:
+            pts = sorted((float(r["loss"]), r.get(f"{m}_mean", math.nan), r.get(f"{m}_ci95", math.nan))
+                         for r in aggregate_rows if int(r["agents"]) == n)
+            x = np.array([q[0] for q in pts])
+            y = np.array([math.nan if q[1] is None else q[1] for q in pts], dtype=float)
+            e = np.array([math.nan if q[2] is None else q[2] for q in pts], dtype=float)
+            ax.errorbar(x, y, yerr=np.where(np.isfinite(e), e, 0.0), marker="o", capsize=3,
+                        label=f"{n} agents")
+        ax.set_xlabel("message loss probability")
+        ax.set_ylabel(m)
+        ax.set_title(f"{m} vs loss (mean, 95 % CI)")
+        ax.grid(True, alpha=0.3)
+        if sizes:
+            ax.legend(loc="best", fontsize=8)
+        path = out / f"sweep_{m.replace('.', '_')}.png"
+        fig.savefig(path, dpi=100, format="png")
+        paths.append(path)
+    return paths
+
+
+def summarise_sweep(rows: Sequence[dict[str, Any]], out_dir: str | Path,
+                    metrics: Sequence[str] = DEFAULT_METRICS) -> list[Path]:
+    """Write ``sweep.csv`` (one row per run), ``aggregate.csv`` and the sweep plots into ``out_dir``."""
+    out = Path(out_dir)
+    agg = aggregate(rows, metrics)
+    return [write_sweep_csv(rows, out / "sweep.csv"), write_sweep_csv(agg, out / "aggregate.csv"),
+            *plot_sweep(agg, out, metrics)]

@@ -1,0 +1,217 @@
+import dataclasses
+import json
+import math
+import random
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from common.config import AgentsConfig, NoFlyZone, RegionConfig, Scenario, TargetsConfig
+from common.messages import Cmd, Detection, Footprint, Header, LinkStats, Sense, Share, TrackEstimate, Truth
+from experiments.bench_metrics import synthetic_records
+from experiments.metrics import analyse_records, compute_metrics, write_metrics_csv, write_summary
+
+# 5 x 3 cells of 1 m: x centres 0.5 .. 4.5, y centres 0.5 .. 2.5
+TINY = Scenario(
+    regions=(RegionConfig(name="main", center_m=(2.5, 1.5), size_m=(5.0, 3.0), grid=(5, 3)),),
+    agents=AgentsConfig(count=2), targets=TargetsConfig(count=1), near_miss_m=1.0,
+    no_fly_zones=(NoFlyZone("zone", ((3.0, 0.0), (5.0, 0.0), (5.0, 1.0), (3.0, 1.0))),))
+
+
+def fp(sender, step, center, half):
+    return Footprint(sender, step, center, half, 2.0, 0.02)
+
+
+def truth(k, agents, targets=None, fps=(), silent=(), lost=()):
+    states = {a: np.array([x, y, 0.0, 0.0]) for a, (x, y) in agents.items()}
+    tstates = {t: np.asarray(s, float) for t, s in (targets or {}).items()}
+    roster = tuple(sorted(agents))
+    return (0.1 * k, "swarmtrack/t/world/truth",
+            Truth(Header("world", k, float(k)), states, tstates, tuple(fps), roster, tuple(silent), tuple(lost)),
+            100)
+
+
+def share(agent, k, tracks=(), summary=None, ma=0.0, stats=LinkStats(), detections=(), digest="d", n_bytes=50):
+    summ = np.ones((2, 3)) if summary is None else np.asarray(summary, float)
+    f = fp(agent, k, (0.5, 0.5), (0.1, 0.1))
+    msg = Share(Header(agent, k, float(k)), "main", np.zeros(4), np.zeros(2), f, tuple(detections),
+                tuple(tracks), k, digest, summ, float(ma), stats)
+    return (0.1 * k + 0.01, f"swarmtrack/t/agent/{agent}/share", msg, n_bytes)
+
+
+def est(tid, step, state, cov=None, last=0):
+    return TrackEstimate(tid, step, np.asarray(state, float), np.eye(4) if cov is None else np.asarray(cov, float),
+                         last)
+
+
+def row_at(rows, step):
+    return next(r for r in rows if r["step"] == step)
+
+
+def test_coverage_rises_and_matches_hand_count_on_non_square_grid():
+    far = {"uav_0": (0.5, 2.5), "uav_1": (4.5, 2.5)}
+    recs = [truth(0, far, fps=[fp("uav_0", 0, (1.0, 1.0), (0.6, 0.6))]),          # 2 cols x 2 rows
+            truth(1, far, fps=[fp("uav_1", 1, (4.5, 2.5), (0.2, 1.2))]),          # 1 col x 2 rows
+            truth(2, far, fps=[fp("uav_0", 2, (1.0, 1.0), (0.6, 0.6))]),          # nothing new
+            truth(3, far, fps=[fp("uav_1", 3, (2.5, 0.5), (2.1, 0.1))])]          # 5 cols x 1 row (2 seen)
+    rows, summary = compute_metrics(recs, TINY)
+    assert [r["coverage"] for r in rows] == [4 / 15, 6 / 15, 6 / 15, 9 / 15]
+    assert summary["coverage_final"] == 9 / 15
+    an = analyse_records(recs, TINY)
+    expected = np.array([[1, 1, 1, 1, 1],
+                         [1, 1, 0, 0, 1],
+                         [0, 0, 0, 0, 1]], dtype=bool)
+    assert an.seen.shape == (3, 5)
+    assert np.array_equal(an.seen, expected)
+
+
+def test_map_divergence_zero_for_identical_and_hand_value_otherwise():
+    agents = {"uav_0": (0.5, 2.5), "uav_1": (4.5, 2.5), "uav_2": (2.5, 2.5)}
+    scen = dataclasses.replace(TINY, agents=dataclasses.replace(TINY.agents, count=3))
+    same = [truth(0, agents)] + [share(a, 0, summary=np.full((2, 3), 0.3)) for a in agents]
+    rows, summary = compute_metrics(same, scen)
+    assert rows[0]["map_divergence"] == 0.0
+    assert summary["map_divergence_final"] == 0.0
+    # pairs (1,1) -> 0, (1,2) -> 1/2, (1,2) -> 1/2: mean 1/3
+    diff = [truth(0, agents), share("uav_0", 0, summary=np.ones((2, 3))),
+            share("uav_1", 0, summary=np.ones((2, 3))), share("uav_2", 0, summary=2 * np.ones((2, 3)))]
+    rows, _ = compute_metrics(diff, scen)
+    assert rows[0]["map_divergence"] == pytest.approx(1 / 3, rel=1e-12)
+    # a single agent has no pair: undefined
+    rows, summary = compute_metrics([truth(0, agents), share("uav_0", 0)], scen)
+    assert math.isnan(rows[0]["map_divergence"])
+    assert summary["map_divergence_mean"] is None
+
+
+def test_nees_of_perfect_and_known_estimates():
+    agents = {"uav_0": (0.5, 2.5), "uav_1": (4.5, 2.5)}
+    target = {0: [1.0, 2.0, 0.5, -0.5]}
+    perfect = [truth(0, agents, target), share("uav_0", 0, [est(0, 0, target[0])])]
+    rows, summary = compute_metrics(perfect, TINY)
+    assert rows[0]["nees_mean"] == 0.0
+    assert rows[0]["rmse_m"] == 0.0 and rows[0]["ospa"] == 0.0 and rows[0]["gospa"] == 0.0
+    assert summary["nees_samples"] == 1
+    # off by 1 m in x with variance 4: NEES 1/4; off by 2 m/s in vx with variance 1: 4
+    off = [truth(0, agents, target),
+           share("uav_0", 0, [est(0, 0, [2.0, 2.0, 0.5, -0.5], np.diag([4.0, 4.0, 1.0, 1.0]))]),
+           share("uav_1", 0, [est(0, 0, [1.0, 2.0, 2.5, -0.5], np.diag([9.0, 9.0, 1.0, 1.0]))])]
+    rows, summary = compute_metrics(off, TINY)
+    assert rows[0]["nees_mean"] == pytest.approx((0.25 + 4.0) / 2)
+    assert summary["nees_samples"] == 2
+    lo, hi = chi2.ppf(0.025, 8) / 2, chi2.ppf(0.975, 8) / 2
+    assert summary["nees_band_95"] == [pytest.approx(lo), pytest.approx(hi)]
+    assert (round(lo, 3), round(hi, 3)) == (1.090, 8.767)  # chi2(8) 2.5 % and 97.5 % points / 2
+    assert summary["nees_inside_band"] is True
+    # the team estimate is the smaller position covariance (uav_0's): 1 m off
+    assert rows[0]["rmse_m"] == pytest.approx(1.0)
+    assert rows[0]["ospa"] == pytest.approx(1.0)
+
+
+def test_stale_estimate_is_brought_to_the_step():
+    agents = {"uav_0": (0.5, 2.5), "uav_1": (4.5, 2.5)}
+    recs = [truth(2, agents, {0: [2.0, 1.0, 1.0, 0.0]}),
+            share("uav_0", 2, [est(0, 0, [0.0, 1.0, 1.0, 0.0])])]  # estimate of step 0, moving 1 m/s
+    rows, _ = compute_metrics(recs, TINY)
+    assert rows[0]["rmse_m"] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_ospa_with_a_missed_target_and_tracked_counts():
+    agents = {"uav_0": (0.5, 2.5), "uav_1": (4.5, 2.5)}
+    scen = dataclasses.replace(TINY, targets=dataclasses.replace(TINY.targets, count=2))
+    targets = {0: [0.0, 0.0, 0, 0], 1: [10.0, 0.0, 0, 0]}
+    recs = [truth(0, agents, targets), share("uav_0", 0, [est(0, 0, [3.0, 4.0, 0, 0])]),
+            truth(1, agents, targets), share("uav_1", 1, [est(1, 1, [10.0, 0.0, 0, 0]), est(0, 1, [0, 0, 0, 0])])]
+    rows, summary = compute_metrics(recs, scen)
+    assert rows[0]["n_tracked"] == 1 and rows[1]["n_tracked"] == 2
+    assert rows[0]["ospa"] == pytest.approx(math.sqrt((25 + 100.0 ** 2) / 2))
+    assert rows[0]["gospa"] == pytest.approx(math.sqrt(25 + 100.0 ** 2 / 2))
+    assert rows[0]["gospa_missed"] == 5000.0 and rows[0]["gospa_false"] == 0.0
+    assert rows[0]["gospa_loc"] == pytest.approx(25.0)
+    assert rows[1]["ospa"] == 0.0
+    assert summary["fraction_tracked"] == {"0": 1.0, "1": 0.5}
+    assert summary["tracking_rmse_m"] == pytest.approx(math.sqrt(25 / 3))
+    assert summary["ospa_c_m"] == 100.0 and summary["ospa_p"] == 2.0
+
+
+def test_near_misses_and_no_fly_violations():
+    recs = [truth(0, {"uav_0": (1.0, 2.0), "uav_1": (1.5, 2.0)}),      # 0.5 m apart: near miss
+            truth(1, {"uav_0": (1.0, 2.0), "uav_1": (2.5, 2.0)}),      # 1.5 m apart
+            truth(2, {"uav_0": (4.0, 0.5), "uav_1": (3.5, 0.5)}),      # both in the zone, 0.5 m apart
+            truth(3, {"uav_0": (4.0, 1.5), "uav_1": (1.0, 1.0)})]      # just outside the zone
+    rows, summary = compute_metrics(recs, TINY)
+    assert [r["near_misses"] for r in rows] == [1, 0, 1, 0]
+    assert [r["nfz_violations"] for r in rows] == [0, 0, 2, 0]
+    assert summary["near_misses"] == 2 and summary["nfz_violations"] == 2
+    assert summary["min_separation_m"] == pytest.approx(0.5)
+
+
+def test_mission_achievement_messages_stats_and_detections():
+    agents = {"uav_0": (0.5, 2.5), "uav_1": (4.5, 2.5)}
+    det = Detection("uav_1", 2, 0, (1.0, 1.0), 4.0)
+    recs = [truth(0, agents), share("uav_0", 0, ma=0.2, n_bytes=40), share("uav_1", 0, ma=0.4, n_bytes=60),
+            (0.05, "swarmtrack/t/agent/uav_0/cmd", Cmd(Header("uav_0", 0, 0.0), np.zeros(2), np.zeros(2)), 10),
+            truth(1, agents, silent=("uav_1",)), share("uav_0", 1, ma=0.3, stats=LinkStats(5, 1, 0, 2), digest="a1"),
+            truth(2, agents, lost=("uav_1",)),
+            share("uav_1", 2, ma=0.6, stats=LinkStats(7, 0, 1, 0), detections=(det,), digest="b2"),
+            (0.3, "swarmtrack/t/world/sense/uav_1",
+             Sense(Header("world", 2, 2.0), "uav_1", np.zeros(4), fp("uav_1", 2, (1, 1), (1, 1)), (det,), ()), 30)]
+    rows, summary = compute_metrics(recs, TINY)
+    assert [r["mission_achievement_team"] for r in rows] == [pytest.approx(0.3), 0.3, 0.6]
+    assert rows[0]["mission_achievement_uav_1"] == 0.4
+    assert math.isnan(rows[1]["mission_achievement_uav_1"])
+    assert summary["mission_achievement_mean"] == pytest.approx(0.4)
+    assert [r["messages"] for r in rows] == [4, 2, 3]
+    assert [r["bytes"] for r in rows] == [210, 150, 180]
+    assert [r["silent"] for r in rows] == [0, 1, 0] and rows[0]["roster_size"] == 2
+    assert summary["messages"] == {"sent": 5, "delivered": 12, "dropped": 1, "malformed": 1, "late": 2}
+    assert summary["agent_steps"] == 6
+    assert summary["messages_per_agent_step"] == pytest.approx(5 / 6)
+    assert summary["share_bytes_per_agent_step"] == pytest.approx(200 / 6)
+    assert summary["bytes_per_agent_step"] == pytest.approx(210 / 6)
+    assert summary["targets_detected"] == [0]
+    assert summary["time_to_first_detection_s"] == {"0": 2.0}
+    assert summary["lost_agents"] == [{"agent": "uav_1", "step": 2}]
+    assert summary["map_digests"] == {"uav_0": "a1", "uav_1": "b2"}
+    assert summary["missed_deadlines"] == 1
+
+
+def test_shuffled_records_and_jittered_receive_times_give_identical_output():
+    scen = dataclasses.replace(Scenario(), steps=30, agents=dataclasses.replace(Scenario().agents, count=4))
+    records = synthetic_records(scen, seed=3)
+    rows, summary = compute_metrics(records, scen)
+    shuffled = list(records)
+    random.Random(5).shuffle(shuffled)
+    jitter = np.random.default_rng(1).uniform(0.0, 0.5, len(shuffled))
+    shuffled = [(t + j, key, msg, n) for (t, key, msg, n), j in zip(shuffled, jitter)]
+    rows2, summary2 = compute_metrics(shuffled, scen)
+    assert repr(rows2) == repr(rows)
+    assert json.dumps(summary2, sort_keys=True) == json.dumps(summary, sort_keys=True)
+    assert [r["step"] for r in rows] == list(range(30))
+    assert 0.0 < rows[0]["coverage"] <= rows[-1]["coverage"] <= 1.0
+    assert all(b["coverage"] >= a["coverage"] for a, b in zip(rows, rows[1:]))
+
+
+def test_csv_and_summary_files(tmp_path):
+    agents = {"uav_0": (0.5, 2.5), "uav_1": (4.5, 2.5)}
+    recs = [truth(0, agents), share("uav_0", 0, ma=0.25), truth(1, agents)]
+    rows, summary = compute_metrics(recs, TINY)
+    csv_path = write_metrics_csv(rows, tmp_path / "metrics.csv")
+    lines = csv_path.read_text().splitlines()
+    header = lines[0].split(",")
+    assert header[:6] == ["step", "t_s", "coverage", "mission_achievement_team",
+                          "mission_achievement_uav_0", "mission_achievement_uav_1"]
+    assert len(lines) == 3
+    first = dict(zip(header, lines[1].split(",")))
+    assert first["mission_achievement_uav_0"] == "0.25" and first["mission_achievement_uav_1"] == ""
+    path = write_summary(summary, tmp_path / "summary.json")
+    text = path.read_text()
+    back = json.loads(text)
+    assert back["ospa_mean"] == 0.0 and back["nees_mean"] is None
+    assert list(back) == sorted(back)
+    assert "NaN" not in text
+
+
+def test_bad_record_is_named():
+    with pytest.raises(ValueError, match="record 1"):
+        compute_metrics([truth(0, {"uav_0": (0, 0)}), ("only", "three", None)], TINY)

@@ -1,0 +1,147 @@
+"""The decentralised runtime end to end: real world and agent processes over real Zenoh.
+
+Loopback only: the launcher opens its router on a free 127.0.0.1 port per run, clients
+connect to it explicitly, multicast scouting is off, every run has its own key prefix,
+and every wait is bounded. The launcher ends its children by PID; the tests check that
+every PID is gone afterwards.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import uuid
+from pathlib import Path
+
+import pytest
+from scipy.stats import binom
+
+from common import keys
+from common.config import load_scenario
+from experiments.launcher import RunContext, RunOptions, launch
+
+DEFAULT = Path(__file__).resolve().parents[1] / "experiments" / "scenarios" / "default.toml"
+TIMING = ("wall_s", "steps_per_s", "launch_s", "killed")
+
+
+def scenario(**overrides):
+    base = load_scenario(DEFAULT)
+    values = dict(agents=3, targets=2, steps=60, seed=11)
+    values.update(overrides)
+    return base.with_overrides(**values)
+
+
+def run_once(tmp: Path, name: str, sc, on_step=None) -> tuple[dict, Path]:
+    run = f"t-{name}-{uuid.uuid4().hex[:8]}"
+    out = tmp / run
+    summary = launch(RunOptions(scenario=sc, run=run, out_dir=out, progress=False, plots=False,
+                                on_step=on_step))
+    pids = json.loads((out / "logs" / "pids.json").read_text())
+    for who, pid in pids.items():
+        assert not Path(f"/proc/{pid}").exists(), f"{who} (pid {pid}) still running"
+    return summary, out
+
+
+def without_timing(summary: dict) -> dict:
+    return {k: v for k, v in summary.items() if k not in TIMING}
+
+
+@pytest.fixture(scope="module")
+def baseline(tmp_path_factory):
+    return run_once(tmp_path_factory.mktemp("base"), "base", scenario())
+
+
+def test_three_agents_detect_every_target_and_coverage_rises(baseline):
+    summary, out = baseline
+    assert summary["agents"] == 3 and summary["targets"] == 2 and summary["steps"] == 60
+    assert sorted(summary["targets_detected"]) == [0, 1]
+    with open(out / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 60
+    coverage = [float(r["coverage"]) for r in rows]
+    assert all(b >= a for a, b in zip(coverage, coverage[1:]))
+    assert coverage[-1] > coverage[0] > 0.0
+    assert summary["coverage_final"] == pytest.approx(coverage[-1])
+    assert summary["messages"]["malformed"] == 0
+    assert (out / "scenario.toml").exists() and (out / "recording.bin").stat().st_size > 0
+
+
+def test_same_seed_gives_the_same_run(baseline, tmp_path):
+    summary_a, out_a = baseline
+    summary_b, out_b = run_once(tmp_path, "again", scenario())
+    assert without_timing(summary_a) == without_timing(summary_b)
+    assert (out_a / "metrics.csv").read_bytes() == (out_b / "metrics.csv").read_bytes()
+
+
+def test_no_loss_gives_identical_maps(baseline):
+    summary, _ = baseline
+    digests = summary["map_digests"]
+    assert len(digests) == 3 and len(set(digests.values())) == 1
+    assert summary["messages"]["dropped"] == 0
+    assert summary["map_divergence_final"] == 0.0
+
+
+def test_total_loss_applies_no_peer_footprint(tmp_path):
+    summary, out = run_once(tmp_path, "loss1", scenario(loss=1.0))
+    assert summary["messages"]["delivered"] == 0
+    assert summary["messages"]["dropped"] > 0
+    assert len(set(summary["map_digests"].values())) == 3
+    assert summary["map_divergence_final"] > 0.0
+    links = json.loads((out / "links.json").read_text())
+    assert all(stats["delivered"] == 0 for per_agent in links.values() for stats in per_agent.values())
+
+
+def test_partial_loss_drops_a_binomial_fraction(tmp_path):
+    p = 0.3
+    summary, _ = run_once(tmp_path, "loss03", scenario(loss=p, steps=80))
+    m = summary["messages"]
+    n = m["delivered"] + m["dropped"]
+    assert n >= 3 * 2 * 79 - 6  # every share of every peer was decided once
+    lo, hi = binom.ppf(0.0005, n, p), binom.ppf(0.9995, n, p)
+    assert lo <= m["dropped"] <= hi, (m, lo, hi)
+
+
+def test_a_killed_agent_leaves_the_roster_and_the_run_completes(tmp_path):
+    killed = {}
+
+    def kill_at_20(step: int, ctx: RunContext) -> None:
+        if step >= 20 and not killed:
+            os.kill(ctx.pids["uav_1"], signal.SIGKILL)
+            killed["step"] = step
+
+    summary, out = run_once(tmp_path, "kill", scenario(steps=60), on_step=kill_at_20)
+    assert summary["steps"] == 60
+    lost = summary["lost_agents"]
+    assert [x["agent"] for x in lost] == ["uav_1"]
+    # the world notices within the liveliness lease (~1 s of 1-s steps: a few steps at most)
+    assert killed["step"] <= lost[0]["step"] <= killed["step"] + 5
+    with open(out / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert int(rows[-1]["roster_size"]) == 2 and int(rows[0]["roster_size"]) == 3
+    assert set(summary["map_digests"]) >= {"uav_0", "uav_2"}
+
+
+def test_garbage_on_agent_keys_is_counted_and_changes_nothing(baseline, tmp_path):
+    import msgpack  # only to forge a wrong-schema message in the test
+
+    sent = {}
+
+    def inject(step: int, ctx: RunContext) -> None:
+        if step >= 10 and not sent:
+            s = ctx.session
+            wrong_schema = msgpack.packb({"v": 99, "kind": "share", "sender": "uav_1", "step": step})
+            for agent in ("uav_0", "uav_1", "uav_2"):
+                s.put(keys.share(ctx.run, agent), b"\x00garbage\xff" * 3)
+                s.put(keys.share(ctx.run, agent), wrong_schema)
+                s.put(keys.cmd(ctx.run, agent), b"\xc1")
+                s.put(keys.sense(ctx.run, agent), wrong_schema)
+            sent["n"] = 12
+
+    summary, _ = run_once(tmp_path, "garbage", scenario(), on_step=inject)
+    base, _ = baseline
+    assert summary["messages"]["malformed"] > 0
+    for key in ("coverage_final", "targets_detected", "tracking_rmse_m", "map_digests",
+                "mission_achievement_mean", "ospa_mean"):
+        assert summary[key] == base[key], key

@@ -1,0 +1,242 @@
+"""Zenoh sessions over loopback (common/session.py): real Zenoh, explicit 127.0.0.1 endpoints,
+multicast scouting off, a free port and a unique run prefix per test, bounded waits."""
+
+import argparse
+import json
+import threading
+import time
+import uuid
+
+import pytest
+
+from common import keys
+from common import session as ms
+from common.session import Inbox, MeshConfig, MeshConfigError, MeshOpenError
+
+
+def _run_id():
+    return f"test-{uuid.uuid4().hex[:12]}"
+
+
+def _router_and_client(port):
+    router = MeshConfig(mode="router", listen=(f"tcp/127.0.0.1:{port}",))
+    client = MeshConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",))
+    return router, client
+
+
+def _get(conf, key):
+    return json.loads(conf.get_json(key))
+
+
+def _drain_until(inbox, n, timeout_s=10.0):
+    """Items drained until ``n`` arrived or ``timeout_s`` passed (a bound, not an assertion)."""
+    items, deadline = [], time.monotonic() + timeout_s
+    while len(items) < n and time.monotonic() < deadline:
+        inbox.wait(deadline - time.monotonic())
+        items.extend(inbox.drain())
+    return items
+
+
+def test_two_clients_exchange_through_router_with_block():
+    run, port = _run_id(), ms.free_port()
+    router, client = _router_and_client(port)
+    with ms.open_session(router), ms.open_session(client) as a, ms.open_session(client) as b:
+        inbox = Inbox(1000)
+        ms.subscribe_into(b, keys.all_shares(run), inbox)
+        token = b.liveliness().declare_token(keys.alive(run, "b"))  # dropping it would undeclare it
+        assert ms.wait_for_liveliness(a, keys.all_alive(run), {"b"}, 10.0) == {"b"}
+        pub = ms.declare_publisher(a, keys.share(run, "a"), block=True)
+        sent = [f"msg {i}".encode() for i in range(200)]
+        for payload in sent:
+            pub.put(payload)
+        items = _drain_until(inbox, len(sent))
+    assert [p for _, p, _ in items] == sent
+    assert {k for k, _, _ in items} == {keys.share(run, "a")}
+    assert all(isinstance(t, float) for _, _, t in items)
+    assert inbox.dropped == 0
+
+
+def test_liveliness_token_put_and_delete_seen():
+    run, port = _run_id(), ms.free_port()
+    router, client = _router_and_client(port)
+    with ms.open_session(router), ms.open_session(client) as observer:
+        with ms.LivelinessWatcher(observer, keys.all_alive(run)) as watch:
+            with ms.open_session(client) as a, ms.open_session(client) as c:
+                token = a.liveliness().declare_token(keys.alive(run, "uav_a"))
+                token_c = c.liveliness().declare_token(keys.alive(run, "uav_c"))  # held until c closes
+                assert watch.wait_for({"uav_a", "uav_c"}, 10.0) == {"uav_a", "uav_c"}
+                assert ms.wait_for_liveliness(observer, keys.all_alive(run), {"uav_a", "uav_c"}, 10.0) \
+                    == {"uav_a", "uav_c"}
+                token.undeclare()
+                assert watch.wait_gone("uav_a", 10.0)
+                assert watch.alive() == {"uav_c"}
+            # leaving the with block closed c's session: its token goes too
+            assert watch.wait_gone("uav_c", 10.0)
+            events = [(who, up) for who, up, _ in watch.events()]
+    assert token_c is not None
+    assert sorted(events[:2]) == [("uav_a", True), ("uav_c", True)]
+    assert events[2:] == [("uav_a", False), ("uav_c", False)]
+
+
+def test_wait_for_liveliness_returns_what_is_alive_on_timeout():
+    run, port = _run_id(), ms.free_port()
+    router, client = _router_and_client(port)
+    with ms.open_session(router), ms.open_session(client) as a:
+        token = a.liveliness().declare_token(keys.alive(run, "uav_0"))
+        assert ms.wait_for_liveliness(a, keys.all_alive(run), {"uav_0"}, 10.0) == {"uav_0"}
+        assert ms.wait_for_liveliness(a, keys.all_alive(run), {"uav_0", "uav_9"}, 0.3) == {"uav_0"}
+        token.undeclare()
+
+
+def test_user_json5_file_is_the_base(tmp_path):
+    port = ms.free_port()
+    path = tmp_path / "zenoh.json5"
+    path.write_text(
+        "// a user's own Zenoh file\n"
+        "{\n"
+        '  mode: "peer",\n'
+        f'  listen: {{ endpoints: ["tcp/127.0.0.1:{port}"] }},\n'
+        "  scouting: { multicast: { enabled: false } },\n"
+        "  transport: { link: { tx: { lease: 3000 } } },\n"
+        '  metadata: { name: "test-peer" },\n'
+        "}\n")
+    ns = _parse(["--zenoh-config", str(path)])
+    mc = ms.mesh_config_from_args(ns)
+    assert mc.mode == "peer" and mc.lease_ms is None and mc.config_file == str(path)
+    conf = ms.zenoh_config(mc)
+    assert _get(conf, "listen/endpoints") == [f"tcp/127.0.0.1:{port}"]
+    assert _get(conf, "transport/link/tx/lease") == 3000
+    assert _get(conf, "metadata") == {"name": "test-peer"}
+    # explicit options win over the file
+    over = ms.zenoh_config(ms.mesh_config_from_args(_parse(
+        ["--zenoh-config", str(path), "--lease-ms", "500", "--listen", "tcp/127.0.0.1:0"])))
+    assert _get(over, "transport/link/tx/lease") == 500
+    assert _get(over, "listen/endpoints") == ["tcp/127.0.0.1:0"]
+    # and the file really is what the session runs with: a client reaches the peer on its port
+    run = _run_id()
+    client = MeshConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",))
+    with ms.open_session(mc) as peer, ms.open_session(client) as c:
+        inbox = Inbox(10)
+        ms.subscribe_into(peer, keys.faults(run), inbox)
+        token = peer.liveliness().declare_token(keys.alive(run, "peer"))
+        assert ms.wait_for_liveliness(c, keys.all_alive(run), {"peer"}, 10.0) == {"peer"}
+        ms.declare_publisher(c, keys.faults(run)).put(b"x")
+        assert [p for _, p, _ in _drain_until(inbox, 1)] == [b"x"]
+        token.undeclare()
+
+
+def test_file_without_scouting_gets_multicast_off(tmp_path):
+    path = tmp_path / "z.json5"
+    path.write_text('{ mode: "router" }')
+    conf = ms.zenoh_config(MeshConfig(mode="router", config_file=str(path)))
+    assert _get(conf, "scouting/multicast/enabled") is False
+    assert _get(conf, "listen/endpoints") == [ms.ROUTER_DEFAULT_LISTEN]
+
+
+def test_bad_config_file_named(tmp_path):
+    with pytest.raises(MeshConfigError, match="does not exist"):
+        ms.zenoh_config(MeshConfig(mode="peer", config_file=str(tmp_path / "missing.json5")))
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ mode: 'peer', no_such_key: 1 }")
+    with pytest.raises(MeshConfigError, match="bad.json5"):
+        ms.zenoh_config(MeshConfig(mode="peer", config_file=str(bad)))
+
+
+@pytest.mark.parametrize("endpoint", ["tcp/127.0.0.1", "bogus", "tcp/127.0.0.1:99999", "xyz/1.2.3.4:5",
+                                      "tcp/:7447", "", "tcp/127.0.0.1:74a7"])
+def test_bad_endpoint_error_names_it(endpoint):
+    with pytest.raises(MeshConfigError) as err:
+        MeshConfig(connect=(endpoint,))
+    assert repr(endpoint) in str(err.value) and "connect" in str(err.value)
+    with pytest.raises(MeshConfigError, match="--listen"):
+        ms.mesh_config_from_args(_parse(["--mode", "peer", "--listen", endpoint]))
+
+
+def test_good_endpoints_accepted():
+    for endpoint in ("tcp/127.0.0.1:7447", "tcp/[::1]:0", "udp/127.0.0.1:7447", "tcp/localhost:7447",
+                     "tcp/127.0.0.1:7447#iface=lo"):
+        assert MeshConfig(connect=(endpoint,)).connect == (endpoint,)
+
+
+def test_other_bad_settings_named():
+    with pytest.raises(MeshConfigError, match="mode"):
+        MeshConfig(mode="server")
+    with pytest.raises(MeshConfigError, match="lease_ms"):
+        MeshConfig(lease_ms=0)
+    with pytest.raises(MeshConfigError, match="tuple of endpoints"):
+        MeshConfig(connect="tcp/127.0.0.1:7447")
+    with pytest.raises(MeshConfigError, match="--connect"):
+        ms.zenoh_config(MeshConfig(mode="client"))
+
+
+def test_multicast_off_and_loopback_by_default():
+    for mode in ms.MODES:
+        mc = MeshConfig(mode=mode, connect=("tcp/127.0.0.1:7447",) if mode == "client" else ())
+        conf = ms.zenoh_config(mc)
+        assert _get(conf, "mode") == mode
+        assert _get(conf, "scouting/multicast/enabled") is False
+        assert _get(conf, "transport/link/tx/lease") == 1000
+    assert _get(ms.zenoh_config(MeshConfig(mode="peer")), "listen/endpoints") == ["tcp/127.0.0.1:0"]
+    assert _get(ms.zenoh_config(MeshConfig(mode="router")), "listen/endpoints") == ["tcp/127.0.0.1:7447"]
+    assert _get(ms.zenoh_config(MeshConfig(mode="peer", multicast_scouting=True)),
+                "scouting/multicast/enabled") is True
+    assert _get(ms.zenoh_config(MeshConfig(mode="peer", lease_ms=None)), "transport/link/tx/lease") == 10000
+
+
+def test_arguments_to_mesh_config():
+    mc = ms.mesh_config_from_args(_parse(["--connect", "tcp/127.0.0.1:1", "--connect", "tcp/127.0.0.1:2"]))
+    assert mc == MeshConfig(mode="client", connect=("tcp/127.0.0.1:1", "tcp/127.0.0.1:2"))
+    mc = ms.mesh_config_from_args(_parse(["--mode", "peer", "--multicast-scouting", "--lease-ms", "250"]))
+    assert mc == MeshConfig(mode="peer", multicast_scouting=True, lease_ms=250)
+
+
+def test_client_without_router_fails_clearly():
+    port = ms.free_port()
+    with pytest.raises(MeshOpenError, match=f"127.0.0.1:{port}"):
+        ms.open_session(MeshConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",)))
+
+
+def test_free_port_is_bindable_loopback():
+    import socket
+    port = ms.free_port()
+    assert 0 < port < 65536
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", port))
+
+
+def test_inbox_bounded_drops_oldest_and_counts():
+    inbox = Inbox(3)
+    for i in range(5):
+        inbox.put(f"k{i}", bytes([i]), float(i))
+    assert len(inbox) == 3 and inbox.dropped == 2 and inbox.received == 5
+    assert inbox.drain() == [("k2", b"\x02", 2.0), ("k3", b"\x03", 3.0), ("k4", b"\x04", 4.0)]
+    assert inbox.drain() == [] and not inbox.wait(0.0)
+    with pytest.raises(ValueError, match="maxlen"):
+        Inbox(0)
+
+
+def test_inbox_from_many_threads():
+    inbox = Inbox(100000)
+
+    def work(t):
+        for i in range(2000):
+            inbox.put(f"t{t}", b"", float(i))
+
+    threads = [threading.Thread(target=work, args=(t,)) for t in range(4)]
+    for th in threads:
+        th.start()
+    got = []
+    while any(th.is_alive() for th in threads):
+        got.extend(inbox.drain())
+    for th in threads:
+        th.join()
+    got.extend(inbox.drain())
+    assert len(got) == 8000 and inbox.dropped == 0
+    for t in range(4):
+        assert [x for k, _, x in got if k == f"t{t}"] == [float(i) for i in range(2000)]
+
+
+def _parse(argv):
+    parser = argparse.ArgumentParser()
+    ms.add_mesh_arguments(parser)
+    return parser.parse_args(argv)

@@ -1,0 +1,166 @@
+import json
+import math
+import threading
+from pathlib import Path
+
+import pytest
+from PIL import Image
+
+from common.config import ScenarioError
+from experiments.sweep import (RunCell, SweepError, aggregate, cells, load_sweep, mean_ci95, plot_sweep,
+                               run_name, run_sweep, summarise_sweep, sweep_from_values, write_sweep_csv)
+
+SPEC = sweep_from_values(agents=[4, 2], loss=[0.2, 0.0], seeds=2)
+
+
+class FakeRunner:
+    """Stands in for the launcher: writes a summary.json derived from the cell."""
+
+    def __init__(self, fail: set[str] = frozenset()):
+        self.calls: list[str] = []
+        self.fail = fail
+        self.lock = threading.Lock()
+
+    def __call__(self, cell: RunCell) -> Path:
+        with self.lock:
+            self.calls.append(cell.name)
+        if cell.name in self.fail:
+            raise RuntimeError("world crashed")
+        cell.run_dir.mkdir(parents=True, exist_ok=True)
+        summary = {"agents": cell.agents, "loss": cell.loss, "seed": cell.seed,
+                   "coverage_final": 0.1 * cell.agents - cell.loss + 0.01 * cell.seed,
+                   "nees_mean": None, "messages": {"sent": 10 * cell.agents, "late": 0},
+                   "targets_detected": [0, 1]}
+        (cell.run_dir / "summary.json").write_text(json.dumps(summary))
+        return cell.run_dir
+
+
+def test_cells_and_names_are_stable(tmp_path):
+    cs = cells(SPEC, tmp_path)
+    assert [c.name for c in cs] == ["n2_loss0_s1", "n2_loss0_s2", "n2_loss0.2_s1", "n2_loss0.2_s2",
+                                    "n4_loss0_s1", "n4_loss0_s2", "n4_loss0.2_s1", "n4_loss0.2_s2"]
+    assert cs[0].run_dir == tmp_path / "n2_loss0_s1"
+    assert run_name(4, 0.2, 3) == "n4_loss0.2_s3" and run_name(8, 1.0, 0) == "n8_loss1_s0"
+    assert cs[2].overrides() == {"agents": 2, "loss": 0.2, "seed": 1, "steps": None}
+    scen = cs[2].resolve()
+    assert (scen.agents.count, scen.comm.loss, scen.seed) == (2, 0.2, 1)
+
+
+def test_run_aggregate_and_resume(tmp_path):
+    runner = FakeRunner()
+    rows = run_sweep(SPEC, tmp_path, runner, progress=False)
+    assert len(runner.calls) == 8 and len(rows) == 8
+    assert [r["status"] for r in rows] == ["ok"] * 8
+    assert rows[0]["run"] == "n2_loss0_s1" and rows[0]["messages.sent"] == 20
+    assert "targets_detected" not in rows[0]
+    # everything finished: a rerun runs nothing
+    again = run_sweep(SPEC, tmp_path, runner, progress=False)
+    assert len(runner.calls) == 8
+    assert [r["status"] for r in again] == ["skipped"] * 8
+    assert [r["coverage_final"] for r in again] == [r["coverage_final"] for r in rows]
+    # one run lost its summary: only that one runs again
+    (tmp_path / "n4_loss0.2_s1" / "summary.json").unlink()
+    run_sweep(SPEC, tmp_path, runner, progress=False)
+    assert runner.calls[8:] == ["n4_loss0.2_s1"]
+
+    agg = aggregate(rows, ["coverage_final", "nees_mean", "messages.sent"])
+    assert [(r["agents"], r["loss"], r["runs"]) for r in agg] == [(2, 0.0, 2), (2, 0.2, 2), (4, 0.0, 2), (4, 0.2, 2)]
+    # cell (2, 0.0): values 0.21, 0.22 -> mean 0.215, s = 0.01/sqrt(2), t(0.975, 1) = 12.706204736
+    first = agg[0]
+    assert first["coverage_final_mean"] == pytest.approx(0.215)
+    assert first["coverage_final_ci95"] == pytest.approx(12.706204736 * (0.01 / math.sqrt(2)) / math.sqrt(2))
+    assert first["coverage_final_n"] == 2
+    assert math.isnan(first["nees_mean_mean"]) and first["nees_mean_n"] == 0
+    assert first["messages.sent_mean"] == 20.0 and first["messages.sent_ci95"] == 0.0
+
+
+def test_parallel_jobs_and_failures(tmp_path):
+    runner = FakeRunner(fail={"n2_loss0.2_s2"})
+    rows = run_sweep(SPEC, tmp_path, runner, jobs=3, progress=False)
+    assert sorted(runner.calls) == sorted(c.name for c in cells(SPEC))
+    assert [r["run"] for r in rows] == [c.name for c in cells(SPEC)]
+    bad = [r for r in rows if r["status"] == "failed"]
+    assert [b["run"] for b in bad] == ["n2_loss0.2_s2"] and "world crashed" in bad[0]["error"]
+    agg = aggregate(rows, ["coverage_final"])
+    cell = next(r for r in agg if (r["agents"], r["loss"]) == (2, 0.2))
+    assert cell["runs"] == 1 and math.isnan(cell["coverage_final_ci95"])
+    # the failed run is retried on resume, the rest are not
+    run_sweep(SPEC, tmp_path, runner, progress=False)
+    assert runner.calls[8:] == ["n2_loss0.2_s2"]
+
+
+def test_mean_ci95_by_hand():
+    mean, half, n = mean_ci95([1.0, 2.0, 3.0, float("nan"), None])
+    # s = 1, t(0.975, 2) = 4.302652730
+    assert (mean, n) == (2.0, 3)
+    assert half == pytest.approx(4.302652730 / math.sqrt(3), rel=1e-9)
+    mean, half, n = mean_ci95([5.0])
+    assert (mean, n) == (5.0, 1) and math.isnan(half)
+    assert mean_ci95([])[2] == 0
+
+
+def test_csv_and_plots(tmp_path):
+    rows = run_sweep(SPEC, tmp_path / "runs", FakeRunner(), progress=False)
+    agg = aggregate(rows, ["coverage_final", "messages.sent"])
+    csv_path = write_sweep_csv(agg, tmp_path / "aggregate.csv")
+    header = csv_path.read_text().splitlines()[0].split(",")
+    assert header[:3] == ["agents", "loss", "runs"] and "coverage_final_ci95" in header
+    paths = plot_sweep(agg, tmp_path / "plots", ["coverage_final", "messages.sent"])
+    assert [p.name for p in paths] == ["sweep_coverage_final.png", "sweep_messages_sent.png"]
+    for p in paths:
+        with Image.open(p) as im:
+            assert im.size == (800, 500)
+    written = summarise_sweep(rows, tmp_path / "out", ["coverage_final"])
+    assert [p.name for p in written] == ["sweep.csv", "aggregate.csv", "sweep_coverage_final.png"]
+
+
+def _write(tmp_path, text, name="sweep.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def test_load_sweep_file(tmp_path):
+    (tmp_path / "scen").mkdir()
+    (tmp_path / "scen" / "base.toml").write_text("[run]\nsteps = 20\n")
+    p = _write(tmp_path, '[sweep]\nscenario = "scen/base.toml"\nagents = [2, 4]\nloss = [0.0, 0.3]\n'
+                         'seeds = [7, 3]\nsteps = 50\njobs = 2\nmetrics = ["coverage_final"]\n')
+    spec = load_sweep(p)
+    assert spec.agents == (2, 4) and spec.loss == (0.0, 0.3) and spec.seeds == (3, 7)
+    assert spec.scenario == tmp_path / "scen" / "base.toml"
+    assert (spec.steps, spec.jobs, spec.metrics) == (50, 2, ("coverage_final",))
+    scen = cells(spec)[0].resolve()
+    assert (scen.steps, scen.agents.count, scen.seed) == (50, 2, 3)
+
+
+@pytest.mark.parametrize("body, field, words", [
+    ("[sweep]\nagents = [2]\nloss = [1.5]\nseeds = 2\n", "sweep.loss", "[0, 1]"),
+    ("[sweep]\nagents = [0, 2]\nloss = 0.1\nseeds = 2\n", "sweep.agents", ">= 1"),
+    ("[sweep]\nagents = [2]\nloss = [0.1]\nseeds = 0\n", "sweep.seeds", ">= 1"),
+    ("[sweep]\nagents = [2, 2]\nloss = [0.1]\nseeds = 1\n", "sweep.agents", "unique"),
+    ("[sweep]\nloss = [0.1]\nseeds = 1\n", "sweep.agents", "required"),
+    ("[sweep]\nagents = [2]\nloss = [0.1]\nseeds = 1\nspeed = 3\n", "sweep.speed", "unknown field"),
+    ("[sweep]\nagents = [2]\nloss = [0.1]\nseeds = 1\nscenario = \"nope.toml\"\n", "sweep.scenario", "no readable"),
+    ("[sweep]\nagents = [2]\nloss = [0.1]\nseeds = 1\njobs = 0\n", "sweep.jobs", ">= 1"),
+    ("[sweep]\nagents = \"two\"\nloss = [0.1]\nseeds = 1\n", "sweep.agents", "not a string"),
+    ("[sweeps]\n", "sweeps", "unknown table"),
+    ("[sweep\n", "<file>", "not valid TOML"),
+])
+def test_sweep_file_errors_name_file_field_value(tmp_path, body, field, words):
+    p = _write(tmp_path, body)
+    with pytest.raises(SweepError) as info:
+        load_sweep(p)
+    msg = str(info.value)
+    assert str(p) in msg and field in msg and words in msg
+    assert info.value.field_path == field
+    assert isinstance(info.value, ScenarioError)
+
+
+def test_cli_values():
+    spec = sweep_from_values("2,4", "0,0.1", "3", steps=10, jobs=2)
+    assert (spec.agents, spec.loss, spec.seeds, spec.steps, spec.jobs) == ((2, 4), (0.0, 0.1), (1, 2, 3), 10, 2)
+    assert sweep_from_values("2", "0", "5,9").seeds == (5, 9)
+    with pytest.raises(SweepError, match=r"command line: loss: must be a comma-separated list of numbers \(got 'x'\)"):
+        sweep_from_values("2", "x", 1)
+    with pytest.raises(SweepError, match="missing.toml"):
+        sweep_from_values([2], [0.0], 1, scenario="missing.toml")

@@ -1,0 +1,275 @@
+"""Ground-truth dynamics of targets and agents (thesis 3.3, 3.4, 3.5).
+
+Everything moves with the one point-mass model of :mod:`common.motion` (eq. 3.10):
+
+- Random targets (thesis 3.4) start at a uniform position in the standard region (the
+  scenario's first region, as the thesis's ``Environment.Region``) with a velocity uniform
+  over the disc of radius ``targets.speed_of(i)``. Each step they get no input and a white
+  acceleration ``a ~ N(0, accel_sigma^2 I2)`` applied as ``w = B a`` with the ``B`` of eq. 3.10,
+  then the walls (default bounce) and the speed bound.
+- Scripted targets follow ``routes[i]``: they start on its first waypoint and travel the
+  polyline at ``speed_mps`` (the closing leg back to the first waypoint when ``loop``;
+  otherwise they stop on the last one). They ignore walls and speed bounds.
+- Agents (thesis 3.5) start at rest, at ``agents.start_positions_m`` or at uniform positions
+  in the agents' region at least ``near_miss_m`` from every no-fly zone and from each other.
+  Each step they take their commanded acceleration (clamped to ``max_accel_mps2``), then the
+  walls (default stop) and the speed bound ``agents.speed_of(i)``. Agents have no process
+  noise (the thesis sets ``agent.Noise = 0``).
+
+Randomness: pass separate Generators for targets and agents, e.g.
+``common.rng.stream(seed, "world", "targets")`` (target init, then target noise each step)
+and ``common.rng.stream(seed, "world", "agents")`` (agent init), so that changing the
+number of agents never changes the targets' paths.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Mapping
+
+import numpy as np
+
+from common.config import Scenario
+from common.grid import points_in_polygon
+from common.motion import MotionLimits, WallMode, step as motion_step, transition
+
+_MAX_PLACEMENT_TRIES = 10_000
+
+
+@dataclass(frozen=True, eq=False)
+class TruthState:
+    """The world's true state at one step. Treat as immutable (functions return new ones).
+
+    Attributes
+    ----------
+    targets : dict target id -> ndarray, shape (4,)
+        ``[x, y, vx, vy]`` of each target.
+    route_progress_m : dict target id -> float
+        Distance travelled along its route, for scripted targets only.
+    agents : dict agent id -> ndarray, shape (4,)
+        True state of each live agent.
+    step : int
+    """
+
+    targets: dict[int, np.ndarray]
+    route_progress_m: dict[int, float]
+    agents: dict[str, np.ndarray]
+    step: int = 0
+
+
+# --------------------------------------------------------------------------- limits
+
+
+def target_limits(scenario: Scenario, index: int) -> MotionLimits:
+    """Motion limits of the ``index``-th target (no input; walls in the standard region)."""
+    t = scenario.targets
+    return MotionLimits(max_speed_mps=t.speed_of(index), max_accel_mps2=0.0, walls=WallMode(t.walls),
+                        bounds_m=scenario.regions[0].to_grid().bounds_m)
+
+
+def agent_limits(scenario: Scenario, agent_id: str) -> MotionLimits:
+    """Motion limits of one agent (by id ``uav_<i>``), in the agents' region."""
+    a = scenario.agents
+    return MotionLimits(max_speed_mps=a.speed_of(_agent_index(scenario, agent_id)),
+                        max_accel_mps2=a.max_accel_mps2, walls=WallMode(a.walls),
+                        bounds_m=scenario.region(a.region).to_grid().bounds_m)
+
+
+def _agent_index(scenario: Scenario, agent_id: str) -> int:
+    ids = scenario.agent_ids()
+    if agent_id not in ids:
+        raise KeyError(f"unknown agent {agent_id!r} (scenario has {', '.join(ids)})")
+    return ids.index(agent_id)
+
+
+# --------------------------------------------------------------------------- routes
+
+
+def _route_points(scenario: Scenario, index: int) -> tuple[np.ndarray, np.ndarray, bool, float]:
+    """Route polyline vertices (closed when looping), cumulative lengths, loop flag, speed."""
+    route = scenario.targets.routes[index]
+    pts = np.asarray(route.waypoints_m, dtype=float).reshape(-1, 2)
+    if route.loop and len(pts) > 1:
+        pts = np.vstack([pts, pts[:1]])
+    seg = np.hypot(*np.diff(pts, axis=0).T) if len(pts) > 1 else np.zeros(0)
+    return pts, np.concatenate([[0.0], np.cumsum(seg)]), route.loop, float(route.speed_mps)
+
+
+def _route_state(scenario: Scenario, index: int, progress_m: float) -> tuple[np.ndarray, float]:
+    """State on the route after travelling ``progress_m`` and the wrapped progress."""
+    pts, cum, loop, speed = _route_points(scenario, index)
+    total = float(cum[-1])
+    if total == 0.0:
+        return np.array([pts[0, 0], pts[0, 1], 0.0, 0.0]), 0.0
+    if loop:
+        progress_m = math.fmod(progress_m, total)
+    elif progress_m >= total:
+        return np.array([pts[-1, 0], pts[-1, 1], 0.0, 0.0]), total
+    leg = int(np.searchsorted(cum, progress_m, side="right")) - 1
+    # cum[leg] <= progress < cum[leg + 1], so the leg has positive length
+    leg = min(max(leg, 0), len(pts) - 2)
+    d = pts[leg + 1] - pts[leg]
+    length = float(cum[leg + 1] - cum[leg])
+    frac = (progress_m - cum[leg]) / length
+    pos = pts[leg] + frac * d
+    vel = d / length * speed
+    return np.array([pos[0], pos[1], vel[0], vel[1]]), progress_m
+
+
+# --------------------------------------------------------------------------- targets
+
+
+def init_targets(scenario: Scenario, rng: np.random.Generator) -> tuple[dict[int, np.ndarray], dict[int, float]]:
+    """Initial target states and route progress.
+
+    Returns
+    -------
+    targets : dict target id -> ndarray, shape (4,)
+    route_progress_m : dict target id -> float (scripted targets only)
+    """
+    t = scenario.targets
+    targets: dict[int, np.ndarray] = {}
+    progress: dict[int, float] = {}
+    if t.mode == "scripted":
+        if len(t.routes) < t.count:
+            raise ValueError(f"targets: scripted mode needs one route per target ({t.count}), got {len(t.routes)}")
+        for i, tid in enumerate(scenario.target_ids()):
+            targets[tid], progress[tid] = _route_state(scenario, i, 0.0)
+        return targets, progress
+    x0, x1, y0, y1 = scenario.regions[0].to_grid().bounds_m
+    for i, tid in enumerate(scenario.target_ids()):
+        x, y = rng.uniform(x0, x1), rng.uniform(y0, y1)
+        # velocity uniform over the disc |v| <= v_max
+        speed = t.speed_of(i) * math.sqrt(rng.uniform())
+        heading = rng.uniform(0.0, 2.0 * math.pi)
+        targets[tid] = np.array([x, y, speed * math.cos(heading), speed * math.sin(heading)])
+    return targets, progress
+
+
+def step_targets(targets: Mapping[int, np.ndarray], route_progress_m: Mapping[int, float],
+                 scenario: Scenario, rng: np.random.Generator
+                 ) -> tuple[dict[int, np.ndarray], dict[int, float]]:
+    """Advance every target one step (``scenario.dt_s``); new dicts, inputs untouched.
+
+    Random targets draw two standard normals each, in increasing id.
+    """
+    t = scenario.targets
+    ids = scenario.target_ids()
+    new_targets: dict[int, np.ndarray] = {}
+    new_progress: dict[int, float] = {}
+    if t.mode == "scripted":
+        for i, tid in enumerate(ids):
+            if tid not in route_progress_m:
+                raise KeyError(f"scripted target {tid} has no route progress")
+            dist = route_progress_m[tid] + t.routes[i].speed_mps * scenario.dt_s
+            new_targets[tid], new_progress[tid] = _route_state(scenario, i, dist)
+        return new_targets, new_progress
+    _, b = transition(scenario.dt_s)
+    zero = np.zeros(2)
+    for i, tid in enumerate(ids):
+        if tid not in targets:
+            raise KeyError(f"target {tid} has no state")
+        # w = B a, a ~ N(0, sigma^2 I2) (white acceleration through eq. 3.10)
+        w = b @ (rng.standard_normal(2) * t.accel_sigma_mps2)
+        new_targets[tid] = motion_step(targets[tid], zero, scenario.dt_s, target_limits(scenario, i), noise=w)
+    return new_targets, new_progress
+
+
+# --------------------------------------------------------------------------- agents
+
+
+def _zone_clearance_m(x: float, y: float, vertices: np.ndarray) -> float:
+    """Distance from a point to a polygon's boundary, negative inside."""
+    a, b = vertices, np.roll(vertices, -1, axis=0)
+    ab = b - a
+    t = np.clip(((x - a[:, 0]) * ab[:, 0] + (y - a[:, 1]) * ab[:, 1]) / np.maximum((ab ** 2).sum(1), 1e-300), 0, 1)
+    d = float(np.min(np.hypot(a[:, 0] + t * ab[:, 0] - x, a[:, 1] + t * ab[:, 1] - y)))
+    inside = bool(points_in_polygon(np.array([x]), np.array([y]), vertices)[0])
+    return -d if inside else d
+
+
+def init_agents(scenario: Scenario, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """Initial agent states, at rest.
+
+    ``agents.start == "list"``: the given positions (each must lie in the agents' region).
+    ``"random"``: uniform in the agents' region, redrawn until at least ``near_miss_m`` from
+    every no-fly zone and from the agents already placed.
+
+    Returns
+    -------
+    dict agent id -> ndarray, shape (4,)
+    """
+    a = scenario.agents
+    x0, x1, y0, y1 = scenario.region(a.region).to_grid().bounds_m
+    ids = scenario.agent_ids()
+    out: dict[str, np.ndarray] = {}
+    if a.start == "list":
+        if len(a.start_positions_m) < len(ids):
+            raise ValueError(f"agents.start_positions_m: needs one position per agent ({len(ids)})")
+        for aid, (x, y) in zip(ids, a.start_positions_m):
+            if not (x0 <= x <= x1 and y0 <= y <= y1):
+                raise ValueError(f"agents.start_positions_m: {aid} at ({x}, {y}) is outside region "
+                                 f"{a.region!r} {(x0, x1, y0, y1)}")
+            out[aid] = np.array([x, y, 0.0, 0.0])
+        return out
+    margin = scenario.near_miss_m
+    zones = [np.asarray(z.vertices_m, dtype=float) for z in scenario.no_fly_zones]
+    for aid in ids:
+        for _ in range(_MAX_PLACEMENT_TRIES):
+            x, y = rng.uniform(x0, x1), rng.uniform(y0, y1)
+            if all(_zone_clearance_m(x, y, z) >= margin for z in zones) and all(
+                    math.hypot(x - s[0], y - s[1]) >= margin for s in out.values()):
+                out[aid] = np.array([x, y, 0.0, 0.0])
+                break
+        else:
+            raise ValueError(f"cannot place {aid} in region {a.region!r} at least {margin} m from the "
+                             f"no-fly zones and other agents after {_MAX_PLACEMENT_TRIES} tries")
+    return out
+
+
+def step_agents(agents: Mapping[str, np.ndarray], inputs: Mapping[str, np.ndarray],
+                scenario: Scenario) -> dict[str, np.ndarray]:
+    """Advance every agent one step with its commanded acceleration (zero when missing).
+
+    Parameters
+    ----------
+    agents : dict agent id -> ndarray, shape (4,)
+    inputs : dict agent id -> ndarray, shape (2,), m/s^2
+        Every key must be a live agent.
+    """
+    unknown = sorted(set(inputs) - set(agents))
+    if unknown:
+        raise KeyError(f"inputs for agents that are not live: {', '.join(map(str, unknown))}")
+    out: dict[str, np.ndarray] = {}
+    for aid in agents:
+        u = np.asarray(inputs.get(aid, np.zeros(2)), dtype=float)
+        if u.shape != (2,) or not np.all(np.isfinite(u)):
+            raise ValueError(f"input of {aid}: must be 2 finite numbers [ax, ay], got {u.tolist()}")
+        out[aid] = motion_step(agents[aid], u, scenario.dt_s, agent_limits(scenario, aid))
+    return out
+
+
+# --------------------------------------------------------------------------- whole world
+
+
+def init_truth(scenario: Scenario, target_rng: np.random.Generator,
+               agent_rng: np.random.Generator) -> TruthState:
+    """The world at step 0. ``target_rng`` and ``agent_rng`` are separate streams."""
+    targets, progress = init_targets(scenario, target_rng)
+    return TruthState(targets=targets, route_progress_m=progress, agents=init_agents(scenario, agent_rng), step=0)
+
+
+def advance_truth(truth: TruthState, inputs: Mapping[str, np.ndarray], scenario: Scenario,
+                  rng: np.random.Generator) -> TruthState:
+    """The world one step later. ``rng`` drives the target noise (the targets' stream)."""
+    targets, progress = step_targets(truth.targets, truth.route_progress_m, scenario, rng)
+    return TruthState(targets=targets, route_progress_m=progress,
+                      agents=step_agents(truth.agents, inputs, scenario), step=truth.step + 1)
+
+
+def remove_agent(truth: TruthState, agent_id: str) -> TruthState:
+    """The world without ``agent_id`` (crashed or left)."""
+    if agent_id not in truth.agents:
+        raise KeyError(f"cannot remove agent {agent_id!r}: not live (live: {', '.join(sorted(truth.agents))})")
+    return replace(truth, agents={k: v for k, v in truth.agents.items() if k != agent_id})
