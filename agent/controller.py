@@ -85,6 +85,8 @@ FEEDFORWARD_SIGMAS = 2.0  # "on a target": waypoint within this many standard de
 REPULSION_RTOL = 2e-4    # relative error bound of the exponential sum for q >= 1
 _Q_NEAR = 1.0            # exact repulsion where max(|dx|/hx, |dy|/hy) <= 1
 _COST_RTOL = 2e-6        # float32 rounding of the assembled map, relative to max |C|
+_SCATTER_MAX_CELLS = 50_000  # repulsion corrections up to this size go in one scatter-add
+_EXP_ARG_CAP = 36.0      # exp(-36) = 2.3e-16: smallest factor in the fast path's product
 
 Peer = tuple  # (state (4,), waypoint (2,), half_width (2,))
 Target = tuple  # (state (4,), covariance (4, 4))
@@ -175,6 +177,16 @@ class Workspace:
     def __init__(self, grid: Grid):
         self.grid = grid
         self.cost = np.empty(grid.shape, dtype=np.float32)
+        self._rank = 0
+        self.gx = self.gy = np.empty((0, 0), dtype=np.float32)
+
+    def factors(self, rank: int) -> tuple[np.ndarray, np.ndarray]:
+        """Fortran-order float32 buffers ``(nx, rank)`` and ``(ny, rank)`` for the separable factors."""
+        if rank > self._rank:
+            self._rank = max(rank, 2 * self._rank)
+            self.gx = np.empty((self.grid.nx, self._rank), dtype=np.float32, order="F")
+            self.gy = np.empty((self.grid.ny, self._rank), dtype=np.float32, order="F")
+        return self.gx[:, :rank], self.gy[:, :rank]
 
 
 # --------------------------------------------------------------------------- validation
@@ -208,6 +220,86 @@ def _free_limits(walls: WallMode, bounds_m) -> MotionLimits:
     return MotionLimits(max_speed_mps=math.inf, max_accel_mps2=math.inf, walls=walls, bounds_m=tuple(bounds_m))
 
 
+def _steps(horizon_s: float, dt_s: float) -> int:
+    return int(round(horizon_s / dt_s))
+
+
+@lru_cache(maxsize=64)
+def _prediction_matrices(dt_s: float, n: int, accel_sigma_mps2: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(F, F^n, Q_n)``: ``n`` steps of eq. 3.16/3.17, ``P_n = F^n P F^nT + Q_n``."""
+    f, _ = transition(dt_s)
+    q = process_noise(dt_s, accel_sigma_mps2)
+    fn, qn = np.eye(4), np.zeros((4, 4))
+    for _ in range(n):
+        # P = F P F^T + Q (3.17)
+        fn, qn = f @ fn, f @ qn @ f.T + q
+    for m in (f, fn, qn):
+        m.flags.writeable = False
+    return f, fn, qn
+
+
+def predict_states(states: np.ndarray, n: int, dt_s: float, walls: WallMode, bounds_m) -> np.ndarray:
+    """States ``(m, 4)`` predicted ``n`` steps with zero input (MovingObject.predict); returns (m, 4).
+
+    With zero input the path is a straight line, ``x_n = F^n x``; the region is convex, so
+    a path that starts and ends inside never meets a wall. The others are redone step by
+    step by ``common.motion.predict`` with the wall mode (no speed bound: nothing speeds up).
+    """
+    _, fn, _ = _prediction_matrices(float(dt_s), n, 1.0)
+    s = np.asarray(states, dtype=float).reshape(-1, 4)
+    # x_n = F^n x (3.10, u = 0)
+    cur = s @ fn.T
+    if walls is not WallMode.NONE:
+        x_min, x_max, y_min, y_max = bounds_m
+        out = ((cur[:, 0] < x_min) | (cur[:, 0] > x_max) | (cur[:, 1] < y_min) | (cur[:, 1] > y_max)
+               | (s[:, 0] < x_min) | (s[:, 0] > x_max) | (s[:, 1] < y_min) | (s[:, 1] > y_max))
+        for i in np.flatnonzero(out):
+            cur[i] = predict(s[i], n * dt_s, dt_s, _free_limits(walls, bounds_m))
+    return cur
+
+
+@dataclass(frozen=True, eq=False)
+class _Targets:
+    """Predicted targets as arrays: position, sigma, velocity (m, 2); amplitude (m,)."""
+
+    position_m: np.ndarray
+    sigma_m: np.ndarray
+    amplitude: np.ndarray
+    velocity_mps: np.ndarray
+
+    def blobs(self) -> list[TargetBlob]:
+        return [TargetBlob(self.position_m[i], self.sigma_m[i], float(self.amplitude[i]), self.velocity_mps[i])
+                for i in range(len(self.amplitude))]
+
+
+def _predict_targets(targets: Sequence[Target], grid: Grid, horizon_s: float, dt_s: float,
+                     accel_sigma_mps2: float) -> _Targets:
+    m = len(targets)
+    states = np.zeros((m, 4))
+    covs = np.zeros((m, 4, 4))
+    for i, tr in enumerate(targets):
+        try:
+            ts, tp = tr
+            states[i] = ts
+            covs[i] = tp
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"target {i} must be (state (4,), covariance (4, 4)): {exc}") from exc
+    if not (np.all(np.isfinite(states)) and np.all(np.isfinite(covs))):
+        raise ValueError("target states and covariances must be finite")
+    if not (math.isfinite(accel_sigma_mps2) and accel_sigma_mps2 >= 0):
+        raise ValueError(f"target_accel_sigma_mps2 must be finite and >= 0 (got {accel_sigma_mps2!r})")
+    n = _steps(horizon_s, dt_s)
+    _, fn, qn = _prediction_matrices(float(dt_s), n, float(accel_sigma_mps2))
+    xp = predict_states(states, n, dt_s, WallMode.BOUNCE, grid.bounds_m)
+    # P_n = F^n P F^nT + Q_n (3.17 applied n times)
+    p = fn @ covs @ fn.T + qn
+    sd = np.sqrt(np.maximum(np.diagonal(p, axis1=1, axis2=2), 0.0))
+    sigma = np.maximum(sd[:, :2], np.array([grid.dx_m, grid.dy_m]))
+    # a = sqrt(|sigma_state|) (4.9)
+    amp = np.sqrt(np.linalg.norm(sd, axis=1))
+    return _Targets(position_m=xp[:, :2], sigma_m=sigma, amplitude=amp, velocity_mps=xp[:, 2:])
+
+
 def predict_target(state, covariance, grid: Grid, horizon_s: float, dt_s: float,
                    accel_sigma_mps2: float) -> TargetBlob:
     """A target estimate predicted ``horizon_s`` ahead, as the cost map's Gaussian (eq. 4.9).
@@ -215,28 +307,7 @@ def predict_target(state, covariance, grid: Grid, horizon_s: float, dt_s: float,
     Position: the motion model with walls that bounce; covariance:
     ``P = F P F^T + Q`` repeated (the filter's prediction, eq. 3.17).
     """
-    x = _vec(state, 4, "target state")
-    p = np.asarray(covariance, dtype=float)
-    if p.shape != (4, 4) or not np.all(np.isfinite(p)):
-        raise ValueError("target covariance must be a finite 4x4 matrix")
-    n = int(round(horizon_s / dt_s))
-    f, _ = transition(dt_s)
-    q = process_noise(dt_s, accel_sigma_mps2)
-    for _ in range(n):
-        # P = F P F^T + Q (3.17)
-        p = f @ p @ f.T + q
-    xp = predict(x, n * dt_s, dt_s, _free_limits(WallMode.BOUNCE, grid.bounds_m))
-    sd = np.sqrt(np.maximum(np.diag(p), 0.0))
-    sigma = np.maximum(sd[:2], (grid.dx_m, grid.dy_m))
-    # a = sqrt(|sigma_state|) (4.9)
-    return TargetBlob(position_m=xp[:2], sigma_m=sigma, amplitude=float(np.sqrt(np.linalg.norm(sd))),
-                      velocity_mps=xp[2:].copy())
-
-
-def predict_peer(state, horizon_s: float, dt_s: float, walls: WallMode, bounds_m) -> np.ndarray:
-    """Another agent's position ``horizon_s`` ahead (zero input: its input is not shared)."""
-    s = _vec(state, 4, "peer state")
-    return predict(s, horizon_s, dt_s, _free_limits(walls, bounds_m))[:2]
+    return _predict_targets([(state, covariance)], grid, horizon_s, dt_s, accel_sigma_mps2).blobs()[0]
 
 
 def predict_own(state, last_u_mps2, horizon_s: float, dt_s: float, limits: MotionLimits) -> np.ndarray:
@@ -281,10 +352,6 @@ def base_map(grid: Grid, center_m, no_fly_zones: Sequence[NoFlyZone] = ()) -> Ba
 def exploration(knowledge: np.ndarray) -> np.ndarray:
     """``C_region = K`` (eq. 4.8), float64."""
     return np.array(knowledge, dtype=np.float64)
-
-
-def _gauss_1d(centres: np.ndarray, mean: float, sigma: float) -> np.ndarray:
-    return np.exp(-0.5 * ((centres - mean) / sigma) ** 2)
 
 
 def target_attraction(grid: Grid, targets: Sequence[TargetBlob]) -> np.ndarray:
@@ -337,7 +404,7 @@ def mission_achievement(knowledge: np.ndarray, targets: Sequence[Target], grid: 
     mean : float
     """
     k = _check_knowledge(grid, knowledge)
-    blobs = [predict_target(s, p, grid, horizon_s, dt_s, target_accel_sigma_mps2) for s, p in targets]
+    blobs = _predict_targets(targets, grid, horizon_s, dt_s, target_accel_sigma_mps2).blobs()
     c = exploration(k) + target_attraction(grid, blobs)
     return c, float(c.mean())
 
@@ -350,11 +417,11 @@ def mission_achievement_mean(knowledge: np.ndarray, targets: Sequence[Target], g
     """
     k = _check_knowledge(grid, knowledge)
     total = float(np.sum(k, dtype=np.float64))
-    for s, p in targets:
-        b = predict_target(s, p, grid, horizon_s, dt_s, target_accel_sigma_mps2)
-        gx = _gauss_1d(grid.x_centers_m, b.position_m[0], b.sigma_m[0])
-        gy = _gauss_1d(grid.y_centers_m, b.position_m[1], b.sigma_m[1])
-        total -= b.amplitude * float(gx.sum()) * float(gy.sum())
+    if len(targets):
+        t = _predict_targets(targets, grid, horizon_s, dt_s, target_accel_sigma_mps2)
+        gx = _gauss_cols(grid.x_centers_m, t.position_m[:, 0], t.sigma_m[:, 0]).sum(axis=0)
+        gy = _gauss_cols(grid.y_centers_m, t.position_m[:, 1], t.sigma_m[:, 1]).sum(axis=0)
+        total -= float(np.sum(t.amplitude * gx * gy))
     return total / (grid.nx * grid.ny)
 
 
@@ -366,8 +433,12 @@ def _inverse_exp_sum(log2_ratio: int) -> tuple[np.ndarray, np.ndarray, float]:
     """``1/u ~= sum_m c_m exp(-t_m u)`` on ``1 <= u <= 2^log2_ratio``, relative error <= REPULSION_RTOL.
 
     Exponents log-spaced from ``exp(-ln R - 1)`` to ``exp(1.5)``, weights by least squares on
-    the relative error; terms are added until the bound holds on a dense check.
+    the relative error; terms are added until the bound holds on a dense check with all
+    weights positive (a sum of positive terms has no cancellation in float32). When no
+    such fit exists the fit for twice the range is used (it covers this one).
     """
+    if log2_ratio > 40:
+        raise ValueError(f"agent repulsion range 2^{log2_ratio} is too large for the exponential sum")
     ratio = 2.0 ** log2_ratio
     u = np.geomspace(1.0, ratio, 4000)
     check = np.geomspace(1.0, ratio, 40000)
@@ -376,13 +447,11 @@ def _inverse_exp_sum(log2_ratio: int) -> tuple[np.ndarray, np.ndarray, float]:
         a = u[:, None] * np.exp(-np.outer(u, t))
         c, *_ = np.linalg.lstsq(a, np.ones_like(u), rcond=None)
         err = float(np.abs(check * (np.exp(-np.outer(check, t)) @ c) - 1.0).max())
-        if err <= REPULSION_RTOL:
-            break
-    else:
-        raise ValueError(f"no exponential sum reaches {REPULSION_RTOL} up to 2^{log2_ratio}")
-    t.flags.writeable = False
-    c.flags.writeable = False
-    return t, c, err
+        if err <= REPULSION_RTOL and np.all(c > 0):
+            t.flags.writeable = False
+            c.flags.writeable = False
+            return t, c, err
+    return _inverse_exp_sum(log2_ratio + 1)
 
 
 def _repulsion_ratio(grid: Grid, positions: np.ndarray, half_widths: np.ndarray) -> int:
@@ -407,33 +476,43 @@ def fast_tolerance(weights: CostWeights, n_peers: int, cost_scale: float) -> flo
 # --------------------------------------------------------------------------- planning
 
 
-def _prepare(grid, knowledge, own_state, own_limits, peers, targets, gains, dt_s, target_accel_sigma_mps2,
-             last_u_mps2):
+@dataclass(frozen=True, eq=False)
+class _Inputs:
+    k: np.ndarray
+    state: np.ndarray
+    own_pred: np.ndarray   # (2,)
+    peer_pos: np.ndarray   # (p, 2), predicted
+    peer_wp: np.ndarray    # (p, 2)
+    peer_hw: np.ndarray    # (p, 2)
+    targets: _Targets
+
+
+def _prepare(grid: Grid, knowledge, own_state, own_limits: MotionLimits, peers, targets, gains: ControllerGains,
+             dt_s: float, target_accel_sigma_mps2: float, last_u_mps2) -> _Inputs:
     k = _check_knowledge(grid, knowledge)
     state = _vec(own_state, 4, "own state")
     if not (isinstance(dt_s, (int, float)) and math.isfinite(dt_s) and dt_s > 0):
         raise ValueError(f"dt_s must be a positive finite number (got {dt_s!r})")
     if not own_limits.max_speed_mps > 0:
         raise ValueError(f"own max speed must be positive (got {own_limits.max_speed_mps!r})")
+    if not (math.isfinite(gains.horizon_s) and gains.horizon_s >= 0):
+        raise ValueError(f"controller horizon_s must be finite and >= 0 (got {gains.horizon_s!r})")
     u_last = np.zeros(2) if last_u_mps2 is None else _vec(last_u_mps2, 2, "last input")
     own_pred = predict_own(state, u_last, gains.horizon_s, dt_s, own_limits)[:2]
-    peer_pos, peer_wp, peer_hw = [], [], []
+    m = len(peers)
+    ps, pw, ph = np.zeros((m, 4)), np.zeros((m, 2)), np.zeros((m, 2))
     for i, pr in enumerate(peers):
         try:
-            ps, pw, ph = pr
+            ps[i], pw[i], ph[i] = pr
         except (TypeError, ValueError) as exc:
-            raise ValueError(f"peer {i} must be (state, waypoint, half_width)") from exc
-        peer_pos.append(predict_peer(ps, gains.horizon_s, dt_s, own_limits.walls, own_limits.bounds_m))
-        peer_wp.append(_vec(pw, 2, f"peer {i} waypoint"))
-        peer_hw.append(_half_width(ph, f"peer {i} half width"))
-    blobs = []
-    for i, tr in enumerate(targets):
-        try:
-            ts, tp = tr
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"target {i} must be (state, covariance)") from exc
-        blobs.append(predict_target(ts, tp, grid, gains.horizon_s, dt_s, target_accel_sigma_mps2))
-    return k, state, own_pred, peer_pos, peer_wp, peer_hw, blobs
+            raise ValueError(f"peer {i} must be (state (4,), waypoint (2,), half_width (2,)): {exc}") from exc
+    if not (np.all(np.isfinite(ps)) and np.all(np.isfinite(pw)) and np.all(np.isfinite(ph))):
+        raise ValueError("peer states, waypoints and half widths must be finite")
+    if np.any(ph <= 0):
+        raise ValueError("peer camera half widths must be positive")
+    peer_pos = predict_states(ps, _steps(gains.horizon_s, dt_s), dt_s, own_limits.walls, own_limits.bounds_m)[:, :2]
+    tg = _predict_targets(targets, grid, gains.horizon_s, dt_s, target_accel_sigma_mps2)
+    return _Inputs(k=k, state=state, own_pred=own_pred, peer_pos=peer_pos, peer_wp=pw, peer_hw=ph, targets=tg)
 
 
 def _local_gradient(grid: Grid, cost: np.ndarray, pos: np.ndarray, radius_m: float) -> np.ndarray:
@@ -460,17 +539,14 @@ def _input(state, waypoint, wp_velocity, gradient, gains: ControllerGains, max_a
     return clamp_input(u_wp - gains.gradient_gain * gradient, max_accel)
 
 
-def _waypoint_velocity(waypoint, blobs: Sequence[TargetBlob], gains: ControllerGains) -> np.ndarray:
-    if not gains.velocity_feedforward:
+def _waypoint_velocity(waypoint: np.ndarray, t: _Targets, gains: ControllerGains) -> np.ndarray:
+    """``v_wp`` of eq. 4.2: the velocity of the target the waypoint sits on, else zero."""
+    if not gains.velocity_feedforward or len(t.amplitude) == 0:
         return np.zeros(2)
-    best, best_val = None, 0.0
-    for b in blobs:
-        m2 = float(np.sum(((waypoint - b.position_m) / b.sigma_m) ** 2))
-        if m2 <= FEEDFORWARD_SIGMAS ** 2:
-            val = b.amplitude * math.exp(-0.5 * m2)
-            if best is None or val > best_val:
-                best, best_val = b, val
-    return np.zeros(2) if best is None else best.velocity_mps.copy()
+    m2 = np.sum(((waypoint[None, :] - t.position_m) / t.sigma_m) ** 2, axis=1)
+    pull = np.where(m2 <= FEEDFORWARD_SIGMAS ** 2, t.amplitude * np.exp(-0.5 * m2), -1.0)
+    best = int(np.argmax(pull))
+    return t.velocity_mps[best].copy() if pull[best] >= 0 else np.zeros(2)
 
 
 def _argmin_eligible(cost: np.ndarray, eligible: np.ndarray) -> int:
@@ -485,14 +561,14 @@ def _cell_centre(grid: Grid, idx: int) -> np.ndarray:
     return np.array([grid.x_centers_m[j], grid.y_centers_m[i]])
 
 
-def _terms(grid, k, base, own_pred, vmax, peer_pos, peer_wp, peer_hw, blobs) -> dict:
+def _terms(grid: Grid, base: BaseMap, inp: _Inputs, vmax: float) -> dict:
     return {
         "base": np.array(base.values),
-        "region": exploration(k),
-        "targets": target_attraction(grid, blobs),
-        "agents": agent_repulsion(grid, peer_pos, peer_hw),
-        "waypoints": waypoint_repulsion(grid, peer_wp, peer_hw),
-        "deviation": state_deviation(grid, own_pred, vmax),
+        "region": exploration(inp.k),
+        "targets": target_attraction(grid, inp.targets.blobs()),
+        "agents": agent_repulsion(grid, inp.peer_pos, inp.peer_hw),
+        "waypoints": waypoint_repulsion(grid, inp.peer_wp, inp.peer_hw),
+        "deviation": state_deviation(grid, inp.own_pred, vmax),
     }
 
 
@@ -508,75 +584,169 @@ def _check_base(grid: Grid, base: BaseMap) -> None:
         raise ValueError("the base map was made for another grid")
 
 
+def _finish(grid: Grid, cost: np.ndarray, base: BaseMap, inp: _Inputs, own_limits: MotionLimits,
+            gains: ControllerGains, dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    wp = _cell_centre(grid, _argmin_eligible(cost, base.eligible))
+    grad = _local_gradient(grid, cost, inp.own_pred, own_limits.max_speed_mps * dt_s)
+    v_wp = _waypoint_velocity(wp, inp.targets, gains)
+    u = _input(inp.state, wp, v_wp, grad, gains, own_limits.max_accel_mps2)
+    return wp, u, grad, v_wp
+
+
 def plan_naive(grid: Grid, knowledge: np.ndarray, own_state, own_limits: MotionLimits, peers: Sequence[Peer],
                targets: Sequence[Target], base: BaseMap, weights: CostWeights, gains: ControllerGains,
                dt_s: float, *, target_accel_sigma_mps2: float, last_u_mps2=None, want_cost_map: bool = False,
                want_terms: bool = False) -> Plan:
-    """Reference planner: every term over the full grid in float64, summed (eq. 4.14)."""
+    """Reference planner: every term over the full grid in float64, summed (eq. 4.14).
+
+    Same parameters as :func:`plan` (no workspace).
+    """
     _check_base(grid, base)
-    k, state, own_pred, peer_pos, peer_wp, peer_hw, blobs = _prepare(
-        grid, knowledge, own_state, own_limits, peers, targets, gains, dt_s, target_accel_sigma_mps2, last_u_mps2)
-    terms = _terms(grid, k, base, own_pred, own_limits.max_speed_mps, peer_pos, peer_wp, peer_hw, blobs)
+    inp = _prepare(grid, knowledge, own_state, own_limits, peers, targets, gains, dt_s, target_accel_sigma_mps2,
+                   last_u_mps2)
+    terms = _terms(grid, base, inp, own_limits.max_speed_mps)
     cost = _weighted(terms, weights)
-    wp = _cell_centre(grid, _argmin_eligible(cost, base.eligible))
-    grad = _local_gradient(grid, cost, own_pred, own_limits.max_speed_mps * dt_s)
-    v_wp = _waypoint_velocity(wp, blobs, gains)
-    u = _input(state, wp, v_wp, grad, gains, own_limits.max_accel_mps2)
+    wp, u, grad, v_wp = _finish(grid, cost, base, inp, own_limits, gains, dt_s)
     return Plan(waypoint_m=wp, u_mps2=u, cost_map=cost if want_cost_map else None,
                 terms=terms if want_terms else None, gradient=grad, waypoint_velocity_mps=v_wp)
 
 
-def _fast_cost(grid: Grid, k: np.ndarray, base: BaseMap, weights: CostWeights, own_pred, vmax: float,
-               peer_pos, peer_wp, peer_hw, blobs, out: np.ndarray) -> None:
-    """``C_local`` into ``out`` (float32): ``w_r K + GX GY^T`` plus exact corrections."""
+def _gauss_cols(centres: np.ndarray, means: np.ndarray, sigmas: np.ndarray) -> np.ndarray:
+    """``exp(-(c - mu)^2 / 2 sigma^2)``, shape (len(centres), len(means)), float64."""
+    z = (centres[:, None] - means[None, :]) / sigmas[None, :]
+    return np.exp(-0.5 * z * z)
+
+
+def _exp_neg32(arg: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """``exp(-arg)`` in float32 for ``arg >= 0``, the argument capped at ``_EXP_ARG_CAP``.
+
+    The cap keeps every factor of the matrix product a normal float32 (>= 2e-16), so that
+    no product is subnormal: subnormal arithmetic slows BLAS down by an order of magnitude.
+    The values it raises were below 2e-16 of their term's peak.
+    """
+    a = np.minimum(arg, np.float32(_EXP_ARG_CAP), out=out, dtype=np.float32)
+    np.negative(a, out=a)
+    return np.exp(a, out=a)
+
+
+def _fast_cost(grid: Grid, base: BaseMap, weights: CostWeights, inp: _Inputs, vmax: float,
+               ws: Workspace) -> None:
+    """``C_local`` into ``ws.cost`` (float32, C order): ``w_r K + GX GY^T`` plus exact corrections.
+
+    Columns of ``GX`` / ``GY``: two for the separable quadratic part, then one axis-aligned
+    Gaussian ``w exp(-(x - mu)^2 / 2 s^2)`` per target, per peer waypoint and per term of
+    each peer's exponential sum (``exp(-t (dx/hx)^2)`` is a Gaussian of ``s = hx / sqrt(2 t)``).
+    """
     xs, ys = grid.x_centers_m, grid.y_centers_m
     w = weights
-    cols_x: list[np.ndarray] = []
-    cols_y: list[np.ndarray] = []
-    # base and travel terms: f(x) + g(y) = [f, 1] . [1, g]
+    tg = inp.targets
+    n_t, n_p = len(tg.amplitude), len(inp.peer_pos)
+    repel = n_p > 0 and w.agent_repulsion != 0.0
+    mu_x, mu_y, s_x, s_y, amp = [tg.position_m[:, 0]], [tg.position_m[:, 1]], [tg.sigma_m[:, 0]], \
+        [tg.sigma_m[:, 1]], [-w.target_attraction * tg.amplitude]
+    if n_p:
+        mu_x.append(inp.peer_wp[:, 0])
+        mu_y.append(inp.peer_wp[:, 1])
+        s_x.append(inp.peer_hw[:, 0])
+        s_y.append(inp.peer_hw[:, 1])
+        amp.append(np.full(n_p, w.waypoint_repulsion))
+    if repel:
+        t, c, _ = _inverse_exp_sum(_repulsion_ratio(grid, inp.peer_pos, inp.peer_hw))
+        tq, cq = t / _Q_NEAR, w.agent_repulsion * c / _Q_NEAR
+        n_m = len(t)
+        # 1/q ~= sum_m c_m exp(-t_m (dx/hx)^2) exp(-t_m (dy/hy)^2)  (4.11, exponential sum)
+        root = 1.0 / np.sqrt(2.0 * tq)
+        mu_x.append(np.repeat(inp.peer_pos[:, 0], n_m))
+        mu_y.append(np.repeat(inp.peer_pos[:, 1], n_m))
+        s_x.append((inp.peer_hw[:, :1] * root[None, :]).reshape(-1))
+        s_y.append((inp.peer_hw[:, 1:] * root[None, :]).reshape(-1))
+        amp.append(np.tile(cq, n_p))
+    mu_x, mu_y = np.concatenate(mu_x), np.concatenate(mu_y)
+    inv_x, inv_y = 1.0 / (math.sqrt(2.0) * np.concatenate(s_x)), 1.0 / (math.sqrt(2.0) * np.concatenate(s_y))
+    amp = np.concatenate(amp)
+    rank = 2 + len(amp)
+    out = ws.cost
+    gx, gy = ws.factors(rank)
+    # base and travel terms: f(x) + g(y) = [f, 1] . [1, g]  (createBaseMap, 4.13)
     dev = w.state_deviation * STATE_DEVIATION_SCALE / (2.0 * vmax * vmax)
-    cols_x += [w.base_multiplier * base.x_part + dev * (xs - own_pred[0]) ** 2, np.ones(grid.nx)]
-    cols_y += [np.ones(grid.ny), w.base_multiplier * base.y_part + dev * (ys - own_pred[1]) ** 2]
-    for b in blobs:
-        # -w_t a gx(x) gy(y)  (4.9)
-        cols_x.append(-w.target_attraction * b.amplitude * _gauss_1d(xs, b.position_m[0], b.sigma_m[0]))
-        cols_y.append(_gauss_1d(ys, b.position_m[1], b.sigma_m[1]))
-    for (wx, wy), (hx, hy) in zip(peer_wp, peer_hw):
-        # w_w gx(x) gy(y)  (4.12)
-        cols_x.append(w.waypoint_repulsion * _gauss_1d(xs, wx, hx))
-        cols_y.append(_gauss_1d(ys, wy, hy))
-    fixes = []
-    if peer_pos and w.agent_repulsion != 0.0:
-        pos, hws = np.array(peer_pos), np.array(peer_hw)
-        t, c, _ = _inverse_exp_sum(_repulsion_ratio(grid, pos, hws))
-        tq, cq = t / _Q_NEAR, c / _Q_NEAR
-        for (px, py), (hx, hy) in zip(pos, hws):
-            ax = ((xs - px) / hx) ** 2
-            ay = ((ys - py) / hy) ** 2
-            # 1/q ~= sum_m c_m exp(-t_m ax) exp(-t_m ay)  (4.11 far field)
-            ex = np.exp(-np.outer(ax, tq))
-            ey = np.exp(-np.outer(ay, tq))
-            cols_x.append(w.agent_repulsion * ex * cq)
-            cols_y.append(ey)
-            rows, colsl = grid.window(px - hx * _Q_NEAR ** 0.5, px + hx * _Q_NEAR ** 0.5,
-                                      py - hy * _Q_NEAR ** 0.5, py + hy * _Q_NEAR ** 0.5)
-            if rows.stop > rows.start and colsl.stop > colsl.start:
-                exact = 1.0 / np.maximum(ay[rows, None] + ax[None, colsl], 1.0 / REPULSION_CAP)
-                approx = (ey[rows] * cq) @ ex[colsl].T
-                fixes.append((rows, colsl, w.agent_repulsion * (exact - approx)))
-    gx = np.asfortranarray(np.column_stack(cols_x), dtype=np.float32)   # (nx, r)
-    gy = np.asfortranarray(np.column_stack(cols_y).T, dtype=np.float32)  # (r, ny)
-    # C = w_r K (4.8, 4.14)
-    np.multiply(k, np.float32(w.region_exploration), out=out, casting="unsafe")
-    # C += GX GY^T: out.T is the Fortran-order (nx, ny) view of the C-order map
-    res = blas.sgemm(1.0, gx, gy, beta=1.0, c=out.T, overwrite_c=True)
+    gx[:, 0] = w.base_multiplier * base.x_part + dev * (xs - inp.own_pred[0]) ** 2
+    gy[:, 0] = 1.0
+    gx[:, 1] = 1.0
+    gy[:, 1] = w.base_multiplier * base.y_part + dev * (ys - inp.own_pred[1]) ** 2
+    if rank > 2:
+        # targets (4.9), waypoints (4.12), exponential sums (4.11): a exp(-((x - mu) / (sqrt2 s))^2)
+        _gaussian_columns(xs, mu_x, inv_x, amp, gx[:, 2:])
+        _gaussian_columns(ys, mu_y, inv_y, None, gy[:, 2:])
+    # C = w_r K  (4.8, 4.14)
+    np.multiply(inp.k, np.float32(w.region_exploration), out=out, casting="unsafe")
+    # C += GX GY^T; out.T is the Fortran-order (nx, ny) view of the C-order map
+    res = blas.sgemm(1.0, gx, gy, beta=1.0, c=out.T, overwrite_c=True, trans_b=True)
     if not np.shares_memory(res, out):
         out[...] = res.T
-    flat = out.reshape(-1)
     if len(base.nfz_flat):
+        flat = out.reshape(-1)
         flat[base.nfz_flat] += (w.base_multiplier * base.nfz_extra).astype(np.float32)
-    for rows, colsl, fix in fixes:
-        out[rows, colsl] += fix.astype(np.float32)
+    if repel:
+        first = 2 + n_t + n_p
+        _repulsion_fix(grid, inp, gx[:, first:], gy[:, first:], n_m, w.agent_repulsion, out)
+
+
+def _gaussian_columns(centres: np.ndarray, mu: np.ndarray, inv: np.ndarray, amp: np.ndarray | None,
+                      out: np.ndarray) -> None:
+    """``out[i, c] = amp[c] exp(-((centres[i] - mu[c]) inv[c])^2)`` in float32 (``out`` (n, r))."""
+    np.subtract(centres.astype(np.float32)[:, None], mu.astype(np.float32)[None, :], out=out)
+    np.multiply(out, inv.astype(np.float32)[None, :], out=out)
+    np.square(out, out=out)
+    _exp_neg32(out, out=out)
+    if amp is not None:
+        np.multiply(out, amp.astype(np.float32)[None, :], out=out)
+
+
+def _windows(grid: Grid, centre: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, ...]:
+    """:meth:`Grid.window` of ``centre +- half`` for many rectangles: ``i0, i1, j0, j1`` arrays."""
+    j0 = np.ceil((centre[:, 0] - half[:, 0] - grid.x0_m) / grid.dx_m - 0.5).astype(np.int64)
+    j1 = np.floor((centre[:, 0] + half[:, 0] - grid.x0_m) / grid.dx_m - 0.5).astype(np.int64) + 1
+    i0 = np.ceil((centre[:, 1] - half[:, 1] - grid.y0_m) / grid.dy_m - 0.5).astype(np.int64)
+    i1 = np.floor((centre[:, 1] + half[:, 1] - grid.y0_m) / grid.dy_m - 0.5).astype(np.int64) + 1
+    j0, j1 = np.maximum(j0, 0), np.minimum(j1, grid.nx)
+    i0, i1 = np.maximum(i0, 0), np.minimum(i1, grid.ny)
+    return i0, np.maximum(i0, i1), j0, np.maximum(j0, j1)
+
+
+def _repulsion_fix(grid: Grid, inp: _Inputs, ex: np.ndarray, ey: np.ndarray, n_m: int, weight: float,
+                   out: np.ndarray) -> None:
+    """Inside each agent's camera rectangle replace the exponential sum by the exact ``w min(10, 1/q)``.
+
+    ``ex`` (nx, p m), ``ey`` (ny, p m): the sum's columns of ``GX``, ``GY`` (weights in ``ex``),
+    read back so that the correction cancels exactly what the product added.
+    """
+    i0, i1, j0, j1 = _windows(grid, inp.peer_pos, inp.peer_hw * math.sqrt(_Q_NEAR))
+    hb, wb = i1 - i0, j1 - j0
+    if hb.max(initial=0) == 0 or wb.max(initial=0) == 0:
+        return
+    n_p = len(i0)
+    ii = np.minimum(i0[:, None] + np.arange(hb.max()), grid.ny - 1)     # (p, H)
+    jj = np.minimum(j0[:, None] + np.arange(wb.max()), grid.nx - 1)     # (p, W)
+    ax = (((grid.x_centers_m[jj] - inp.peer_pos[:, :1]) / inp.peer_hw[:, :1]) ** 2).astype(np.float32)
+    ay = (((grid.y_centers_m[ii] - inp.peer_pos[:, 1:]) / inp.peer_hw[:, 1:]) ** 2).astype(np.float32)
+    # w min(10, 1/q), float32
+    fix = np.add(ay[:, :, None], ax[:, None, :])
+    np.maximum(fix, np.float32(1.0 / REPULSION_CAP), out=fix)
+    np.divide(np.float32(weight), fix, out=fix)
+    # minus the product's value there: sum_m ey[i, (p, m)] ex[j, (p, m)]
+    cols = np.arange(n_p)[:, None, None] * n_m + np.arange(n_m)[None, None, :]   # (p, 1, m)
+    ey_b = ey[ii[:, :, None], cols]                                               # (p, H, m)
+    ex_b = ex[jj[:, :, None], cols]                                               # (p, W, m)
+    fix -= ey_b @ np.swapaxes(ex_b, 1, 2)
+    if fix.size <= _SCATTER_MAX_CELLS:
+        # one scatter-add for all rectangles (they may overlap: added in agent order)
+        valid = (np.arange(ii.shape[1]) < hb[:, None])[:, :, None] & (np.arange(jj.shape[1]) < wb[:, None])[:, None, :]
+        flat = ii[:, :, None] * grid.nx + jj[:, None, :]
+        np.add.at(out.reshape(-1), flat[valid], fix[valid])
+        return
+    for p in range(n_p):
+        if hb[p] and wb[p]:
+            out[i0[p]:i1[p], j0[p]:j1[p]] += fix[p, :hb[p], :wb[p]]
 
 
 def plan(grid: Grid, knowledge: np.ndarray, own_state, own_limits: MotionLimits, peers: Sequence[Peer],
@@ -614,18 +784,13 @@ def plan(grid: Grid, knowledge: np.ndarray, own_state, own_limits: MotionLimits,
         Scratch memory for this grid, reused between calls.
     """
     _check_base(grid, base)
-    k, state, own_pred, peer_pos, peer_wp, peer_hw, blobs = _prepare(
-        grid, knowledge, own_state, own_limits, peers, targets, gains, dt_s, target_accel_sigma_mps2, last_u_mps2)
+    inp = _prepare(grid, knowledge, own_state, own_limits, peers, targets, gains, dt_s, target_accel_sigma_mps2,
+                   last_u_mps2)
     if workspace is None or workspace.grid != grid:
         workspace = Workspace(grid)
+    _fast_cost(grid, base, weights, inp, own_limits.max_speed_mps, workspace)
     cost = workspace.cost
-    _fast_cost(grid, k, base, weights, own_pred, own_limits.max_speed_mps, peer_pos, peer_wp, peer_hw, blobs, cost)
-    wp = _cell_centre(grid, _argmin_eligible(cost, base.eligible))
-    grad = _local_gradient(grid, cost, own_pred, own_limits.max_speed_mps * dt_s)
-    v_wp = _waypoint_velocity(wp, blobs, gains)
-    u = _input(state, wp, v_wp, grad, gains, own_limits.max_accel_mps2)
-    terms = None
-    if want_terms:
-        terms = _terms(grid, k, base, own_pred, own_limits.max_speed_mps, peer_pos, peer_wp, peer_hw, blobs)
+    wp, u, grad, v_wp = _finish(grid, cost, base, inp, own_limits, gains, dt_s)
+    terms = _terms(grid, base, inp, own_limits.max_speed_mps) if want_terms else None
     return Plan(waypoint_m=wp, u_mps2=u, cost_map=cost.astype(np.float64) if want_cost_map else None,
                 terms=terms, gradient=grad, waypoint_velocity_mps=v_wp)

@@ -466,10 +466,14 @@ def advance_naive(kmap: KnowledgeMap, footprints: Iterable[Footprint], cfg: Know
 
 
 def digest(kmap: KnowledgeMap) -> str:
-    """Hex blake2b (16 bytes) of the values' shape, dtype and bytes: equal iff bit-identical."""
-    v = np.ascontiguousarray(kmap.values)
+    """Hex blake2b (16 bytes) of the map's shape and float32 value bytes.
+
+    Equal digests mean bit-identical float32 maps. Values are hashed as float32, the map's
+    dtype, so a map that travelled as float64 (the snapshot wire form) keeps its digest.
+    """
+    v = np.ascontiguousarray(kmap.values, dtype=DTYPE)
     h = hashlib.blake2b(digest_size=16)
-    h.update(repr((v.shape, v.dtype.str)).encode("ascii"))
+    h.update(repr(v.shape).encode("ascii"))
     h.update(v.tobytes())
     return h.hexdigest()
 

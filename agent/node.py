@@ -109,6 +109,8 @@ class AgentNode:
         setattr(self.total, what, getattr(self.total, what) + 1)
 
     def _drain_shares(self) -> None:
+        """Decode and stash; the fault model decides and counts when a step consumes them,
+        so the counters do not depend on how early a message happened to arrive."""
         for key, payload, _ in self.share_inbox.drain():
             sender = keys.agent_of(key) or "?"
             if sender == self.me:
@@ -122,15 +124,30 @@ class AgentNode:
             if msg.header.sender != sender:
                 self._count(sender, "malformed")
                 continue
-            step = msg.header.step
-            if not delivered(self.faults, self.scenario.seed, sender, self.me, step):
-                self._count(sender, "dropped")
-                continue
-            if step <= self.consumed_step and not self.realtime:
+            if msg.header.step <= self.consumed_step and not self.realtime:
                 self._count(sender, "late")
                 continue
-            self._count(sender, "delivered")
-            self.pending[(step, sender)] = msg
+            self.pending[(msg.header.step, sender)] = msg
+
+    def _consume(self, up_to_step: int) -> list[Share]:
+        """Pending shares of ``up_to_step`` (lockstep) or all of them (realtime) that the
+        link fault model delivers, sorted by (step, sender); older ones count as late."""
+        out = []
+        for key in sorted(self.pending):
+            step, sender = key
+            if step > up_to_step:
+                continue
+            msg = self.pending.pop(key)
+            if step < up_to_step and not self.realtime:
+                self._count(sender, "late")
+            elif delivered(self.faults, self.scenario.seed, sender, self.me, step):
+                self._count(sender, "delivered")
+                out.append(msg)
+            else:
+                self._count(sender, "dropped")
+        if not self.realtime:
+            self.consumed_step = up_to_step
+        return out
 
     def _drain_control(self) -> None:
         for key, payload, _ in self.control_inbox.drain():
@@ -197,14 +214,7 @@ class AgentNode:
             self._drain_shares()
             self._drain_control()
             self._apply_control(k)
-            if self.realtime:
-                shares = [self.pending.pop(key) for key in sorted(self.pending)]
-            else:
-                shares = [self.pending.pop(key) for key in sorted(self.pending) if key[0] == k - 1]
-                self.consumed_step = k - 1
-                for key in [key for key in self.pending if key[0] <= k - 1]:
-                    self.pending.pop(key)
-                    self._count(key[1], "late")
+            shares = self._consume(k if self.realtime else k - 1)
             self.core, out = core_step(self.core, sense, shares)
             header = Header(self.me, k, sense.header.t_s)
             share = Share(header=header, region=out.region, state=sense.state, waypoint_m=out.waypoint_m,

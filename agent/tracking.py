@@ -58,6 +58,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from functools import lru_cache
 from typing import Iterable, Sequence
 
 import numpy as np
@@ -147,24 +148,58 @@ def _check_step(step, what: str) -> int:
     return int(step)
 
 
+@lru_cache(maxsize=32)
+def _model(dt_s: float, accel_sigma_mps2: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(F, Q)`` of eq. 3.10 and the white-acceleration noise, read-only."""
+    f, _ = transition(dt_s)
+    q = process_noise(dt_s, accel_sigma_mps2)
+    f.flags.writeable = False
+    q.flags.writeable = False
+    return f, q
+
+
 def _new_filter(cfg: TrackingConfig, dt_s: float) -> KalmanFilter:
     """The filter of this motion model; tracks are loaded into it one at a time."""
+    f, q = _model(float(dt_s), float(cfg.accel_sigma_mps2))
     kf = KalmanFilter(dim_x=4, dim_z=2)
-    kf.F, _ = transition(dt_s)
-    kf.Q = process_noise(dt_s, cfg.accel_sigma_mps2)
-    kf.H = _H.copy()
+    kf.F, kf.Q, kf.H = f.copy(), q.copy(), _H.copy()
     return kf
 
 
-def _predict_track(kf: KalmanFilter, t: Track, step: int) -> Track:
-    if step <= t.step:
-        return t
-    kf.x, kf.P = t.x.copy(), t.P.copy()
-    for _ in range(step - t.step):
-        # x = F x (3.16, target input unknown: u = 0); P = F P F^T + Q (3.17)
-        kf.predict()
-    p = 0.5 * (kf.P + kf.P.T)
-    return replace(t, x=kf.x.copy(), P=p, step=step)
+def _predict_arrays(x: np.ndarray, p: np.ndarray, lags: np.ndarray, f: np.ndarray, q: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. 3.16/3.17 applied ``lags[i]`` times to state ``i`` of ``x`` (m, 4), ``p`` (m, 4, 4).
+
+    The same arithmetic as filterpy's ``KalmanFilter.predict`` (``x = F x``, ``P = F P F' + Q``),
+    for all tracks at once; ``P`` is symmetrised afterwards.
+    """
+    x, p = x.copy(), p.copy()
+    lags = np.asarray(lags)
+    for _ in range(int(lags.max(initial=0))):
+        on = lags > 0
+        if on.all():
+            # x = F x (3.16, target input unknown: u = 0); P = F P F^T + Q (3.17)
+            x = x @ f.T
+            p = f @ p @ f.T + q
+        else:
+            x[on] = x[on] @ f.T
+            p[on] = f @ p[on] @ f.T + q
+        lags = lags - 1
+    return x, 0.5 * (p + np.swapaxes(p, -1, -2))
+
+
+def _predict_tracks(tracks: dict, step: int, cfg: TrackingConfig, dt_s: float) -> dict:
+    """The tracks behind ``step`` predicted to it (all at once), the others unchanged."""
+    behind = [t for t in tracks.values() if t.step < step]
+    if not behind:
+        return tracks
+    f, q = _model(float(dt_s), float(cfg.accel_sigma_mps2))
+    x, p = _predict_arrays(np.array([t.x for t in behind]), np.array([t.P for t in behind]),
+                           np.array([step - t.step for t in behind]), f, q)
+    out = dict(tracks)
+    for i, t in enumerate(behind):
+        out[t.target_id] = Track(t.target_id, x[i], p[i], step, t.last_detection_step, t.applied)
+    return out
 
 
 def _forget(keys: Iterable, step: int) -> frozenset:
@@ -181,7 +216,8 @@ def _check_detection(d: Detection) -> tuple[np.ndarray, float]:
         raise ValueError(f"detection {d.key!r} has a non-finite position {d.position_m!r}")
     if not (math.isfinite(var) and var > 0):
         raise ValueError(f"detection {d.key!r} needs a positive finite variance_m2 (got {var!r})")
-    _check_step(d.step, f"detection {d.key!r} step")
+    if isinstance(d.step, bool) or not isinstance(d.step, (int, np.integer)):
+        raise ValueError(f"detection {d.key!r}: step must be an integer")
     return z, var
 
 
@@ -208,9 +244,7 @@ def predict_to(bank: TrackBank, step: int, cfg: TrackingConfig, dt_s: float) -> 
         raise ValueError(f"track bank is at step {bank.step}; cannot predict back to step {step}")
     if step == bank.step:
         return bank
-    kf = _new_filter(cfg, dt_s)
-    tracks = {tid: _predict_track(kf, t, step) for tid, t in bank.tracks.items()}
-    return replace(bank, tracks=tracks, step=step)
+    return replace(bank, tracks=_predict_tracks(bank.tracks, step, cfg, dt_s), step=step)
 
 
 def update(bank: TrackBank, detections: Sequence[Detection], cfg: TrackingConfig, dt_s: float) -> TrackBank:
@@ -222,20 +256,21 @@ def update(bank: TrackBank, detections: Sequence[Detection], cfg: TrackingConfig
     (see the module docstring). A target's first detection creates its track.
     """
     _check(cfg, dt_s)
-    for d in detections:
-        _check_detection(d)
-    ordered = sorted(detections, key=lambda d: (int(d.step), str(d.sender), int(d.target_id)))
+    if not detections:
+        return bank
+    checked = [(d, *_check_detection(d)) for d in detections]
+    checked.sort(key=lambda c: (int(c[0].step), str(c[0].sender), int(c[0].target_id)))
     kf = _new_filter(cfg, dt_s)
     tracks = dict(bank.tracks)
     step, dup, oos = bank.step, bank.duplicates, bank.out_of_sequence
-    for d in ordered:
+    for d, z, var in checked:
         if d.step > step:
-            tracks = {tid: _predict_track(kf, t, d.step) for tid, t in tracks.items()}
             step = int(d.step)
+            tracks = _predict_tracks(tracks, step, cfg, dt_s)
         tid = int(d.target_id)
         t = tracks.get(tid)
         if t is None:
-            tracks[tid] = _predict_track(kf, new_track(d, cfg), step)
+            tracks[tid] = _predict_tracks({tid: new_track(d, cfg)}, step, cfg, dt_s)[tid]
             continue
         if d.key in t.applied:
             dup += 1
@@ -243,25 +278,17 @@ def update(bank: TrackBank, detections: Sequence[Detection], cfg: TrackingConfig
         if d.step < t.step:
             oos += 1
             continue
-        z, var = _check_detection(d)
         kf.x, kf.P = t.x.copy(), t.P.copy()
         # y = z - Hx (3.18); S = HPH' + R (3.19); K = PH'S^-1 (3.20); x = x + Ky (3.21);
         # P = (I-KH)P(I-KH)' + KRK' (3.22, Joseph form)
         kf.update(z, R=np.eye(2) * var)
         p = 0.5 * (kf.P + kf.P.T)
-        tracks[tid] = replace(t, x=kf.x.copy(), P=p, last_detection_step=max(t.last_detection_step, int(d.step)),
-                              applied=_forget(t.applied | {d.key}, t.step))
+        tracks[tid] = Track(tid, kf.x.copy(), p, t.step, max(t.last_detection_step, int(d.step)),
+                            _forget(t.applied | {d.key}, t.step))
     return replace(bank, tracks=tracks, step=step, duplicates=dup, out_of_sequence=oos)
 
 
 # --------------------------------------------------------------------------- covariance intersection
-
-
-def _check_spd(p: np.ndarray, what: str) -> None:
-    if p.shape[-2:] != (4, 4) or not np.all(np.isfinite(p)):
-        raise ValueError(f"{what} must be a finite 4x4 matrix")
-    if not np.allclose(p, np.swapaxes(p, -1, -2), rtol=1e-9, atol=1e-12 * max(1.0, float(np.abs(p).max()))):
-        raise ValueError(f"{what} is not symmetric")
 
 
 def covariance_intersection_batch(xa: np.ndarray, pa: np.ndarray, xb: np.ndarray, pb: np.ndarray
@@ -367,19 +394,54 @@ def _dominated(pa: np.ndarray, pb: np.ndarray) -> np.ndarray:
     return np.linalg.eigvalsh(0.5 * (diff + np.swapaxes(diff, -1, -2)))[..., 0] >= -tol
 
 
-def _predict_batch(x: np.ndarray, p: np.ndarray, lags: np.ndarray, cfg: TrackingConfig, dt_s: float
-                   ) -> tuple[np.ndarray, np.ndarray]:
-    """Eq. 3.16/3.17 applied ``lags[i]`` times to estimate ``i`` (the same arithmetic as the filter)."""
-    f, _ = transition(dt_s)
-    q = process_noise(dt_s, cfg.accel_sigma_mps2)
-    x, p = x.copy(), p.copy()
-    for _ in range(int(lags.max(initial=0))):
-        on = lags > 0
-        # x = F x (3.16); P = F P F^T + Q (3.17)
-        x[on] = x[on] @ f.T
-        p[on] = f @ p[on] @ f.T + q
-        lags = lags - 1
-    return x, 0.5 * (p + np.swapaxes(p, -1, -2))
+def _estimate_arrays(estimates: Sequence[TrackEstimate]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Validated ``(state (m, 4), covariance (m, 4, 4), step (m,))`` of the estimates.
+
+    Checked all at once; on a failure the first offending estimate is named.
+    """
+    def bad(problem: str):
+        for e in estimates:
+            try:
+                xs = np.asarray(e.state, dtype=float)
+                ps = np.asarray(e.covariance, dtype=float)
+                ok = (xs.shape == (4,) and ps.shape == (4, 4) and np.all(np.isfinite(xs))
+                      and np.all(np.isfinite(ps)) and not isinstance(e.step, bool)
+                      and isinstance(e.step, (int, np.integer)))
+                if ok:
+                    ok = _symmetric(ps[None])[0]
+                if ok:
+                    np.linalg.cholesky(ps)
+            except (TypeError, ValueError, np.linalg.LinAlgError):
+                ok = False
+            if not ok:
+                return ValueError(f"estimate of target {getattr(e, 'target_id', '?')!r}: {problem}")
+        return ValueError(f"track estimates: {problem}")
+
+    try:
+        x = np.array([e.state for e in estimates], dtype=float)
+        p = np.array([e.covariance for e in estimates], dtype=float)
+        steps = np.array([e.step for e in estimates])
+    except (TypeError, ValueError):
+        raise bad("state must be 4 numbers, covariance 4x4, step an integer") from None
+    m = len(estimates)
+    if x.shape != (m, 4) or p.shape != (m, 4, 4) or steps.dtype.kind not in "iu":
+        raise bad("state must be 4 numbers, covariance 4x4, step an integer")
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(p))):
+        raise bad("state and covariance must be finite")
+    if not np.all(_symmetric(p)):
+        raise bad("covariance is not symmetric")
+    try:
+        np.linalg.cholesky(p)
+    except np.linalg.LinAlgError:
+        raise bad("covariance is not positive definite") from None
+    return x, p, steps.astype(np.int64)
+
+
+def _symmetric(p: np.ndarray) -> np.ndarray:
+    """Per matrix: ``|P - P'| <= 1e-9 |P'| + 1e-12 max(1, max |P|)`` everywhere."""
+    pt = np.swapaxes(p, -1, -2)
+    scale = np.maximum(1.0, np.abs(p).max(axis=(-2, -1), initial=0.0))
+    return np.all(np.abs(p - pt) <= 1e-9 * np.abs(pt) + 1e-12 * scale[:, None, None], axis=(-2, -1))
 
 
 def fuse(bank: TrackBank, estimates: Sequence[TrackEstimate], cfg: TrackingConfig, dt_s: float) -> TrackBank:
@@ -388,49 +450,50 @@ def fuse(bank: TrackBank, estimates: Sequence[TrackEstimate], cfg: TrackingConfi
     Each estimate is predicted to the bank's step, then, in the order given (the agent core
     passes them sorted by sender), fused into our track of its target; an estimate of a
     target we have no track for is adopted as our track. Estimates newer than the bank are
-    skipped and counted in ``estimates_ahead``.
+    skipped and counted in ``estimates_ahead``. Raises ValueError naming the target of a
+    malformed estimate (shape, non-finite, not symmetric positive definite).
     """
     _check(cfg, dt_s)
-    valid = []
-    ahead = bank.estimates_ahead
-    for e in estimates:
-        st = _check_step(e.step, f"estimate of target {e.target_id!r} step")
-        xs = np.asarray(e.state, dtype=float)
-        ps = np.asarray(e.covariance, dtype=float)
-        if xs.shape != (4,) or not np.all(np.isfinite(xs)):
-            raise ValueError(f"estimate of target {e.target_id!r}: state must be 4 finite numbers")
-        _check_spd(ps, f"estimate of target {e.target_id!r}: covariance")
-        if st > bank.step:
-            ahead += 1
-            continue
-        valid.append((int(e.target_id), st, xs, ps, int(e.last_detection_step)))
-    if not valid:
+    if not estimates:
+        return bank
+    xs, ps, steps = _estimate_arrays(estimates)
+    now = steps <= bank.step
+    ahead = bank.estimates_ahead + int((~now).sum())
+    if not now.any():
         return replace(bank, estimates_ahead=ahead)
-    xb, pb = _predict_batch(np.array([v[2] for v in valid]), np.array([v[3] for v in valid]),
-                            np.array([bank.step - v[1] for v in valid]), cfg, dt_s)
+    idx = np.flatnonzero(now)
+    f, q = _model(float(dt_s), float(cfg.accel_sigma_mps2))
+    xb, pb = _predict_arrays(xs[idx], ps[idx], bank.step - steps[idx], f, q)
+    tids = [int(estimates[i].target_id) for i in idx]
+    lasts = [int(estimates[i].last_detection_step) for i in idx]
     tracks = dict(bank.tracks)
-    # quick pass: estimates of known targets that our current tracks dominate change nothing
-    known = [i for i, v in enumerate(valid) if v[0] in tracks]
-    skip = np.zeros(len(valid), dtype=bool)
+    groups: dict[int, list[int]] = {}
+    for n, tid in enumerate(tids):
+        groups.setdefault(tid, []).append(n)
+    # quick pass: estimates our current tracks dominate change nothing (CI optimum w = 1)
+    known = [n for n, tid in enumerate(tids) if tid in tracks]
+    skip = np.zeros(len(tids), dtype=bool)
     if known:
-        pa = np.array([tracks[valid[i][0]].P for i in known])
-        skip[known] = _dominated(pa, pb[known])
-    changed: set[int] = set()
-    for i, (tid, _, _, _, last) in enumerate(valid):
+        skip[known] = _dominated(np.array([tracks[tids[n]].P for n in known]), pb[known])
+    for tid, members in groups.items():
         t = tracks.get(tid)
-        if t is None:
-            tracks[tid] = Track(target_id=tid, x=xb[i].copy(), P=pb[i].copy(), step=bank.step,
-                                last_detection_step=last)
-            changed.add(tid)
+        newest = max(lasts[n] for n in members)
+        if t is not None and skip[members].all():
+            if newest > t.last_detection_step:
+                tracks[tid] = Track(tid, t.x, t.P, t.step, newest, t.applied)
             continue
-        newest = max(t.last_detection_step, last)
-        # a dominated estimate has CI optimum w = 1 (ours): P(w) >= Pa for every w
-        if (skip[i] and tid not in changed) or _dominated(t.P[None], pb[i][None])[0]:
-            tracks[tid] = replace(t, last_detection_step=newest)
-            continue
-        x, p, _ = covariance_intersection_batch(t.x[None], t.P[None], xb[i][None], pb[i][None])
-        tracks[tid] = replace(t, x=x[0], P=p[0], last_detection_step=newest)
-        changed.add(tid)
+        for n in members:
+            if t is None:
+                t = Track(tid, xb[n].copy(), pb[n].copy(), bank.step, lasts[n])
+                continue
+            last = max(t.last_detection_step, lasts[n])
+            # a dominated estimate has CI optimum w = 1 (ours): P(w) >= Pa for every w
+            if not _dominated(t.P[None], pb[n][None])[0]:
+                x, p, _ = covariance_intersection_batch(t.x[None], t.P[None], xb[n][None], pb[n][None])
+                t = Track(tid, x[0], p[0], t.step, last, t.applied)
+            elif last > t.last_detection_step:
+                t = Track(tid, t.x, t.P, t.step, last, t.applied)
+        tracks[tid] = t
     return replace(bank, tracks=tracks, estimates_ahead=ahead)
 
 

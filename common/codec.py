@@ -7,7 +7,7 @@ A payload is one msgpack map::
     {"v": SCHEMA_VERSION, "kind": "<kind>", "sender": id, "step": int, "t_s": float, ...body}
 
 Kinds: ``sense``, ``share``, ``cmd``, ``truth``, ``mission_weights``, ``fault_change``,
-``map_snapshot`` (see :data:`KINDS`). Sub-records are positional arrays to stay small:
+``map`` (MapSnapshot; see :data:`KINDS`). Sub-records are positional arrays to stay small:
 
 - footprint: ``[sender, step, cx, cy, hx, hy, sigma_disc_m, sigma_lens]``
 - detection: ``[sender, step, target_id, x, y, variance_m2]``
@@ -76,7 +76,7 @@ KINDS: dict[str, type] = {
     "truth": Truth,
     "mission_weights": MissionWeights,
     "fault_change": FaultChange,
-    "map_snapshot": MapSnapshot,
+    "map": MapSnapshot,
 }
 _KIND_OF_TYPE = {cls: kind for kind, cls in KINDS.items()}
 
@@ -87,7 +87,7 @@ SIZE_CAPS: dict[str, int] = {
     "truth": 8 * MIB,
     "mission_weights": 16 * KIB,
     "fault_change": 64 * KIB,
-    "map_snapshot": 64 * MIB,
+    "map": 64 * MIB,
 }
 MAX_PAYLOAD = max(SIZE_CAPS.values())
 JSON_LIKE_CAP = 1 * MIB
@@ -126,6 +126,11 @@ def kind_of(msg: object) -> str:
 
 # ---------------------------------------------------------------- encoding: Python -> wire objects
 
+def _plain(v: Any) -> Any:
+    """numpy scalars as Python numbers (msgpack packs only the latter)."""
+    return v.item() if isinstance(v, np.generic) else v
+
+
 def _f8(a: Any, n: int) -> bytes:
     return np.ascontiguousarray(np.asarray(a, dtype=np.float64).reshape(n), dtype="<f8").tobytes()
 
@@ -134,7 +139,8 @@ def _grid_array(a: Any, dtype: str) -> list:
     arr = np.asarray(a, dtype=np.float64)
     if arr.ndim != 2:
         raise EncodeError(f"expected a 2-d array, got shape {arr.shape}")
-    return [dtype, int(arr.shape[0]), int(arr.shape[1]), np.ascontiguousarray(arr, dtype=_DTYPES[dtype]).tobytes()]
+    data = np.ascontiguousarray(arr, dtype=_DTYPES[dtype]).tobytes()
+    return [dtype, int(arr.shape[0]), int(arr.shape[1]), data]
 
 
 def _summary_dtype(a: Any) -> str:
@@ -198,7 +204,8 @@ def _enc_body(msg: Any) -> dict:
         agents = list(msg.agent_states)
         targets = list(msg.target_states)
         return {"agents": [agents, b"".join(_f8(msg.agent_states[a], 4) for a in agents)],
-                "targets": [[int(t) for t in targets], b"".join(_f8(msg.target_states[t], 4) for t in targets)],
+                "targets": [[int(t) for t in targets],
+                            b"".join(_f8(msg.target_states[t], 4) for t in targets)],
                 "fps": [_enc_footprint(fp) for fp in msg.footprints], "roster": list(msg.roster),
                 "silent": list(msg.silent), "lost": list(msg.lost)}
     if isinstance(msg, MissionWeights):
@@ -226,11 +233,9 @@ def encode(msg: Any) -> bytes:
     if not isinstance(h, Header):
         raise EncodeError(f"cannot encode {kind}: header is a {type(h).__name__}, not a Header")
     try:
-        wire = {"v": h.version, "kind": kind, "sender": h.sender, "step": h.step,
-                "t_s": float(h.t_s) if isinstance(h.t_s, (int, float, np.floating, np.integer))
-                and not isinstance(h.t_s, bool) else h.t_s}
-        if isinstance(wire["step"], np.integer):
-            wire["step"] = int(wire["step"])
+        t_s = _plain(h.t_s)
+        wire = {"v": _plain(h.version), "kind": kind, "sender": h.sender, "step": _plain(h.step),
+                "t_s": float(t_s) if type(t_s) is int else t_s}
         wire.update(_enc_body(msg))
         _check_wire(wire, None, 0)
         payload = msgpack.packb(wire, use_bin_type=True)
@@ -408,7 +413,8 @@ def _dec_body(kind: str, header: Header, w: dict) -> Any:
                      final=_bool(w["final"], "final"))
     if kind == "share":
         return Share(header=header, region=_id(w["region"], "region"), state=_vec(w["state"], "state", 4),
-                     waypoint_m=_vec(w["wp"], "waypoint_m", 2), footprint=_dec_footprint(w["fp"], "footprint"),
+                     waypoint_m=_vec(w["wp"], "waypoint_m", 2),
+                     footprint=_dec_footprint(w["fp"], "footprint"),
                      detections=_dec_detections(w["det"], "detections"),
                      tracks=_dec_tracks(w["trk"], "tracks", header.step),
                      map_step=_int(w["mstep"], "map_step", -1), map_digest=_digest(w["digest"], "map_digest"),
@@ -422,7 +428,8 @@ def _dec_body(kind: str, header: Header, w: dict) -> Any:
         a_ids = _ids(a_ids, "agent_states.ids")
         a_x = _vec(a_x, "agent_states", 4 * len(a_ids)).reshape(-1, 4)
         t_ids, t_x = _list(w["targets"], "target_states", 2)
-        t_ids = [_int(t, f"target_states.ids[{i}]", 0) for i, t in enumerate(_list(t_ids, "target_states.ids"))]
+        t_ids = [_int(t, f"target_states.ids[{i}]", 0)
+                 for i, t in enumerate(_list(t_ids, "target_states.ids"))]
         t_x = _vec(t_x, "target_states", 4 * len(t_ids)).reshape(-1, 4)
         if len(set(a_ids)) != len(a_ids) or len(set(t_ids)) != len(t_ids):
             raise DecodeError("truth: duplicate agent or target id")
@@ -446,11 +453,12 @@ def _dec_body(kind: str, header: Header, w: dict) -> Any:
             links[k] = _prob(v, f"links[{k}]")
         loss = None if w["loss"] is None else _prob(w["loss"], "loss")
         return FaultChange(header=header, loss=loss, links=links)
-    if kind == "map_snapshot":
+    if kind == "map":
         knowledge = _grid(w["knowledge"], "knowledge", ("f8",))
         cost = {_name(k, "cost_terms key"): _grid(v, f"cost_terms[{k}]", ("f4",), knowledge.shape)
                 for k, v in _map_of(w["cost"], "cost_terms").items()}
-        return MapSnapshot(header=header, region=_id(w["region"], "region"), map_step=_int(w["mstep"], "map_step", -1),
+        return MapSnapshot(header=header, region=_id(w["region"], "region"),
+                           map_step=_int(w["mstep"], "map_step", -1),
                            digest=_digest(w["digest"], "digest"), knowledge=knowledge, cost_terms=cost,
                            waypoint_m=_vec(w["wp"], "waypoint_m", 2),
                            link_stats={_id(k, "link_stats key"): _dec_stats(v, f"link_stats[{k}]")
@@ -477,7 +485,7 @@ _BODY_FIELDS: dict[str, tuple[str, ...]] = {
     "truth": ("agents", "targets", "fps", "roster", "silent", "lost"),
     "mission_weights": ("weights",),
     "fault_change": ("loss", "links"),
-    "map_snapshot": ("region", "mstep", "digest", "knowledge", "cost", "wp", "stats"),
+    "map": ("region", "mstep", "digest", "knowledge", "cost", "wp", "stats"),
 }
 
 
@@ -526,6 +534,19 @@ def decode(payload: bytes, expected_kind: str | None = None) -> Any:
         raise
     except Exception as e:  # noqa: BLE001 - the contract: nothing but DecodeError escapes
         raise DecodeError(f"invalid payload: {type(e).__name__}: {e}") from None
+
+
+def peek_step(payload: bytes) -> int | None:
+    """The header step of a payload without validating the rest (for counters in callbacks);
+    None when the payload is not a map with an integer ``step`` (never raises)."""
+    try:
+        if not isinstance(payload, (bytes, bytearray, memoryview)) or len(payload) > MAX_PAYLOAD:
+            return None
+        obj = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+        step = obj.get("step") if isinstance(obj, dict) else None
+        return step if isinstance(step, int) and not isinstance(step, bool) else None
+    except Exception:  # noqa: BLE001
+        return None
 
 
 # ---------------------------------------------------------------- small dict payloads

@@ -25,6 +25,11 @@ ending, and ``atexit`` handlers cannot help because the callback thread is joine
 Never fork after a session is open (start children with ``subprocess`` or the ``spawn``
 multiprocessing context).
 
+Lifetimes (measured on 1.10.2): a ``LivelinessToken`` is undeclared as soon as the Python object
+is dropped -- keep a reference for as long as the process should look alive. Callback
+subscribers and queryables are the opposite: they stay declared after the Python object is
+dropped, until ``undeclare()`` or the session closes.
+
 Callbacks: each callback subscriber runs on its own thread, and a slow callback (or a full
 ``FifoChannel``) stalls the session's receiving. Callbacks therefore only enqueue into an
 :class:`Inbox` (:func:`subscribe_into`); the node drains it once per step on its main thread.
@@ -130,8 +135,8 @@ class MeshConfig:
             raise MeshConfigError(f"config_file must be a path (got {self.config_file!r})")
         if self.config_file is not None:
             object.__setattr__(self, "config_file", str(self.config_file))
-        if self.lease_ms is not None and (isinstance(self.lease_ms, bool) or not isinstance(self.lease_ms, int)
-                                          or self.lease_ms <= 0):
+        lease = self.lease_ms
+        if lease is not None and (isinstance(lease, bool) or not isinstance(lease, int) or lease <= 0):
             raise MeshConfigError(f"lease_ms must be a positive integer or None (got {self.lease_ms!r})")
 
 

@@ -124,6 +124,9 @@ def launch(opts: RunOptions) -> dict:
     env = dict(os.environ)
     env.update(opts.extra_env)
     env.setdefault("PYTHONUNBUFFERED", "1")
+    # N processes on few cores: BLAS thread pools would spin against each other
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        env.setdefault(var, "1")
     common_args = ["--run", opts.run, "--scenario", str(scenario_path), "--connect", endpoint]
     if opts.realtime:
         common_args.append("--realtime")

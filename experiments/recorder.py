@@ -47,6 +47,8 @@ class Recorder:
         self.sub = session.declare_subscriber(keys.everything(run), self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
         key = str(sample.key_expr)
         payload = sample.payload.to_bytes()
         self.writer.write(time.monotonic() - self.t0, key, payload)

@@ -27,7 +27,8 @@ def _fp(sender="uav_1", step=7):
 
 
 def _det(i, sender="uav_1", step=7):
-    return Detection(sender=sender, step=step, target_id=i, position_m=(1.0 + i, -2.5 * i), variance_m2=4.0 + i)
+    return Detection(sender=sender, step=step, target_id=i, position_m=(1.0 + i, -2.5 * i),
+                     variance_m2=4.0 + i)
 
 
 def _track(rng, i, step=7):
@@ -419,3 +420,10 @@ def test_record_writer_rejects_bad_arguments(tmp_path):
             rec.write(1.0, b"k", b"")
         with pytest.raises(ValueError, match="recv_time_s"):
             rec.write("1", "k", b"")
+
+
+def test_peek_step():
+    assert codec.peek_step(encode(_share(step=42))) == 42
+    assert codec.peek_step(_pack({"step": True})) is None
+    for junk in (b"", b"\xc1", _pack([1]), _pack({"step": "3"}), None):
+        assert codec.peek_step(junk) is None

@@ -27,7 +27,8 @@ def test_wildcards():
     assert keys.everything("r1") == "swarmtrack/r1/**"
 
 
-@pytest.mark.parametrize("bad", ["", "a/b", "a*", "*", "**", "a$b", "a?b", "a#b", "a b", "é", "x" * 129, None, 3])
+@pytest.mark.parametrize("bad", ["", "a/b", "a*", "*", "**", "a$b", "a?b", "a#b", "a b", "é", "x" * 129,
+                                 None, 3])
 def test_invalid_ids_raise_naming_the_id(bad):
     with pytest.raises(ValueError, match="invalid run id"):
         keys.run_prefix(bad)

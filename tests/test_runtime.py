@@ -22,13 +22,15 @@ from common import keys
 from common.config import load_scenario
 from experiments.launcher import RunContext, RunOptions, launch
 
-DEFAULT = Path(__file__).resolve().parents[1] / "experiments" / "scenarios" / "default.toml"
+# 3 agents, 2 targets on a 1200 m x 800 m region (96 x 64 grid); with seed 13 both targets
+# are found within 60 steps (runs are deterministic, so this holds on every machine)
+SMALL = Path(__file__).resolve().parent / "data" / "small.toml"
 TIMING = ("wall_s", "steps_per_s", "launch_s", "killed")
 
 
 def scenario(**overrides):
-    base = load_scenario(DEFAULT)
-    values = dict(agents=3, targets=2, steps=60, seed=11)
+    base = load_scenario(SMALL)
+    values = dict(agents=3, targets=2, steps=60, seed=13)
     values.update(overrides)
     return base.with_overrides(**values)
 

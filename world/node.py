@@ -33,7 +33,7 @@ from common.messages import Cmd, Header, Sense, Truth
 from common.rng import stream
 from common.session import Inbox, MeshConfig, add_mesh_arguments, mesh_config_from_args, open_session
 from world.camera import sense as camera_sense
-from world.truth import TruthState, advance_truth, init_truth
+from world.truth import TruthState, advance_truth, init_truth, remove_agent
 
 log = logging.getLogger("swarmtrack.world")
 
@@ -153,7 +153,8 @@ class WorldNode:
             if self.opts.realtime:
                 self._sleep_until(t0 + k * sc.dt_s)
             _, left = self._drain_alive()
-            roster = tuple(sorted(self.alive))
+            # a crashed vehicle is gone from the truth; a restarted process does not bring it back
+            roster = tuple(sorted(a for a in self.alive if a in truth.agents))
             t_s = k * sc.dt_s
             footprints = []
             for a in roster:
@@ -182,6 +183,9 @@ class WorldNode:
             self.truth_pub.put(codec.encode(truth_msg))
             for a in left:
                 log.warning("step %d: agent %s left the roster (liveliness token gone)", k, a)
+                if a in truth.agents:
+                    truth = remove_agent(truth, a)
+            inputs = {a: u for a, u in inputs.items() if a in truth.agents}
             truth = advance_truth(truth, inputs, sc, rng_truth)
         wall = time.monotonic() - t0
         log.info("done: %d steps in %.2f s (%.1f steps/s), %d malformed cmds", sc.steps, wall,

@@ -16,10 +16,11 @@ Everything moves with the one point-mass model of :mod:`common.motion` (eq. 3.10
   walls (default stop) and the speed bound ``agents.speed_of(i)``. Agents have no process
   noise (the thesis sets ``agent.Noise = 0``).
 
-Randomness: pass separate Generators for targets and agents, e.g.
+Randomness: targets and agents draw from separate Generators, e.g.
 ``common.rng.stream(seed, "world", "targets")`` (target init, then target noise each step)
 and ``common.rng.stream(seed, "world", "agents")`` (agent init), so that changing the
-number of agents never changes the targets' paths.
+number of agents never changes the targets' paths (:func:`init_truth` spawns the agents'
+stream from the targets' one when it is given only one).
 """
 
 from __future__ import annotations
@@ -253,10 +254,17 @@ def step_agents(agents: Mapping[str, np.ndarray], inputs: Mapping[str, np.ndarra
 # --------------------------------------------------------------------------- whole world
 
 
-def init_truth(scenario: Scenario, target_rng: np.random.Generator,
-               agent_rng: np.random.Generator) -> TruthState:
-    """The world at step 0. ``target_rng`` and ``agent_rng`` are separate streams."""
-    targets, progress = init_targets(scenario, target_rng)
+def init_truth(scenario: Scenario, rng: np.random.Generator,
+               agent_rng: np.random.Generator | None = None) -> TruthState:
+    """The world at step 0.
+
+    ``rng`` places the targets and ``agent_rng`` the agents. Without ``agent_rng`` the agents
+    draw from a child stream spawned from ``rng`` (``rng.spawn(1)``, which consumes none of
+    ``rng``'s numbers), so either way the number of agents never shifts the targets.
+    """
+    if agent_rng is None:
+        agent_rng = rng.spawn(1)[0]
+    targets, progress = init_targets(scenario, rng)
     return TruthState(targets=targets, route_progress_m=progress, agents=init_agents(scenario, agent_rng), step=0)
 
 

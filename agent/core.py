@@ -1,0 +1,378 @@
+"""The pure agent step: what one UAV does with one step's sensing and its peers' shares.
+
+The Zenoh node (``agent.node``) calls :func:`core_step` once per step ``k`` with the world's
+:class:`~common.messages.Sense` of step ``k`` and the peers' :class:`~common.messages.Share`
+messages it received, and publishes the :class:`StepOutput` as its ``Share`` and ``Cmd``.
+
+Order inside step ``k`` (with no loss every agent then holds a bit-identical knowledge map)
+-----------------------------------------------------------------------------------------
+1. Knowledge (thesis 3.7): the consolidated map holds every footprint up to step ``k - 2``;
+   it is advanced to ``k - 1`` with the footprints of step ``k - 1``: our own (kept from the
+   last step) and the peers' from their shares of ``k - 1``, applied sorted by
+   ``(step, sender)`` (:func:`agent.knowledge.advance`).
+2. Tracking (thesis 3.8): the peers' detections of ``k - 1``, then ``predict_to(k)``, then our
+   own detections of ``k``, then covariance intersection of the peers' track estimates
+   (sorted by sender).
+3. Planning (thesis 4.1-4.3) on the consolidated map, with the peers' last known states
+   (predicted to step ``k``, then ``horizon_s`` ahead by the controller) and waypoints.
+
+Shares of other steps
+---------------------
+- A share of step ``k - 1`` is the normal case.
+- Late shares (step ``< k - 1``, e.g. delayed): their footprints are applied only when that
+  step is not consolidated yet (possible only after this agent missed steps); otherwise
+  they are skipped and counted in ``AgentCore.late_footprints``. Their detections go to the
+  filter, which skips those older than its tracks (counted in the track bank); their track
+  estimates are fused (predicted to ``k``) -- this is how lost or late detections still
+  reach the tracks. Their state and waypoint update the peer's record if they are newer.
+- Early shares (step ``>= k``, a peer running ahead in realtime mode) are kept whole and
+  processed at the step where they are ``k - 1`` (at most ``MAX_DEFERRED`` of them; more are
+  dropped and counted in ``deferred_dropped``).
+- A peer not heard from this step keeps its last record (predicted from its age) for
+  ``PEER_MEMORY_STEPS`` steps, or until it leaves the roster.
+- A duplicate footprint (same ``(step, sender)``) is applied once.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field, replace
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from agent import controller, knowledge, tracking
+from agent.controller import BaseMap, Workspace
+from agent.knowledge import KnowledgeMap
+from agent.tracking import TrackBank
+from common.config import (CameraConfig, ControllerGains, CostWeights, KnowledgeConfig, RegionConfig, Scenario,
+                           TrackingConfig)
+from common.messages import Footprint, Sense, Share
+from common.motion import MotionLimits, WallMode
+
+PEER_MEMORY_STEPS = 10   # forget a silent peer after this many steps
+MAX_DEFERRED = 64        # early shares kept for later steps
+SUMMARY_BLOCKS = (16, 10)
+
+
+@dataclass(frozen=True)
+class AgentParams:
+    """What an agent takes from the scenario."""
+
+    agent_id: str
+    dt_s: float
+    region: RegionConfig
+    limits: MotionLimits
+    camera: CameraConfig
+    knowledge: KnowledgeConfig
+    tracking: TrackingConfig
+    gains: ControllerGains
+    weights: CostWeights
+
+
+@dataclass(frozen=True)
+class PeerRecord:
+    """The newest share of one peer: its state and waypoint at ``step``, its camera half widths."""
+
+    step: int
+    state: np.ndarray
+    waypoint_m: np.ndarray
+    half_width_m: tuple[float, float]
+
+
+@dataclass(frozen=True, eq=False)
+class AgentCore:
+    """One agent's whole state between steps (immutable by convention).
+
+    Attributes
+    ----------
+    params : AgentParams
+    knowledge : KnowledgeMap
+        The consolidated map: every footprint up to step ``step - 1``.
+    tracks : TrackBank
+    waypoint_m, last_u_mps2 : ndarray, shape (2,)
+        Last plan's waypoint and input.
+    state : ndarray, shape (4,)
+        Own state at ``step`` (as sensed).
+    base : BaseMap
+        The region's base map (computed once).
+    step : int
+        Last step computed; -1 before the first.
+    own_footprint : Footprint or None
+        Our footprint of ``step``, consolidated at the next step.
+    peers : dict sender -> PeerRecord
+    deferred : tuple of Share
+        Early shares kept for later steps.
+    late_footprints, deferred_dropped, duplicate_footprints : int
+        Counters (cumulative).
+    workspace : Workspace
+        The planner's scratch memory (holds no state between steps).
+    """
+
+    params: AgentParams
+    knowledge: KnowledgeMap
+    tracks: TrackBank
+    waypoint_m: np.ndarray
+    last_u_mps2: np.ndarray
+    base: BaseMap
+    state: np.ndarray = field(default_factory=lambda: np.zeros(4))
+    step: int = -1
+    own_footprint: Footprint | None = None
+    peers: dict = field(default_factory=dict)
+    deferred: tuple = ()
+    late_footprints: int = 0
+    deferred_dropped: int = 0
+    duplicate_footprints: int = 0
+    workspace: Workspace | None = None
+
+    @property
+    def agent_id(self) -> str:
+        return self.params.agent_id
+
+
+@dataclass(frozen=True, eq=False)
+class StepOutput:
+    """Everything the node publishes for step ``k``: the ``Share`` content and the ``Cmd``.
+
+    Attributes
+    ----------
+    region : str
+    footprint : Footprint
+        Our footprint of step ``k``.
+    detections : tuple of Detection
+        Our detections of step ``k``.
+    tracks : tuple of TrackEstimate
+        Our track estimates at step ``k``.
+    waypoint_m, u_mps2 : ndarray, shape (2,)
+    map_step : int
+        Last step the consolidated map holds (``k - 1``).
+    map_digest : str
+    map_summary : ndarray, shape (by, bx)
+    mission_achievement : float
+        Mean of ``C_global`` (thesis 4.2).
+    """
+
+    region: str
+    footprint: Footprint
+    detections: tuple
+    tracks: tuple
+    waypoint_m: np.ndarray
+    u_mps2: np.ndarray
+    map_step: int
+    map_digest: str
+    map_summary: np.ndarray
+    mission_achievement: float
+
+
+# --------------------------------------------------------------------------- construction
+
+
+def _agent_index(scenario: Scenario, agent_id: str) -> int:
+    ids = scenario.agent_ids()
+    if agent_id not in ids:
+        raise ValueError(f"agent id {agent_id!r} is not in the scenario's team {ids}")
+    return ids.index(agent_id)
+
+
+def params_of(agent_id: str, scenario: Scenario) -> AgentParams:
+    """The scenario's settings for one agent (its speed from ``agents.speed_of``)."""
+    a = scenario.agents
+    region = scenario.region(a.region)
+    limits = MotionLimits(max_speed_mps=a.speed_of(_agent_index(scenario, agent_id)), max_accel_mps2=a.max_accel_mps2,
+                          walls=WallMode(a.walls), bounds_m=region.to_grid().bounds_m)
+    return AgentParams(agent_id=agent_id, dt_s=scenario.dt_s, region=region, limits=limits, camera=a.camera,
+                       knowledge=scenario.knowledge, tracking=scenario.tracking, gains=scenario.controller,
+                       weights=scenario.weights)
+
+
+def new_core(agent_id: str, scenario: Scenario) -> AgentCore:
+    """An agent that has seen nothing yet (empty map and tracks, waypoint at the region centre)."""
+    p = params_of(agent_id, scenario)
+    kmap = knowledge.new_map(p.region)
+    grid = kmap.grid
+    base = controller.base_map(grid, p.region.center_m, scenario.no_fly_zones)
+    return AgentCore(params=p, knowledge=kmap, tracks=TrackBank(), waypoint_m=np.array(grid.center_m),
+                     last_u_mps2=np.zeros(2), base=base, workspace=Workspace(grid))
+
+
+def with_weights(core: AgentCore, weights: Mapping[str, float]) -> AgentCore:
+    """The core with some cost weights changed (mixed-initiative control, thesis 4.4).
+
+    ``weights`` maps :class:`~common.config.CostWeights` field names to finite values >= 0.
+    """
+    names = {f.name for f in dataclasses.fields(CostWeights)}
+    changes = {}
+    for name, value in weights.items():
+        if name not in names:
+            raise ValueError(f"unknown cost weight {name!r} (known: {', '.join(sorted(names))})")
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+            raise ValueError(f"cost weight {name!r} must be a finite number >= 0 (got {value!r})")
+        changes[name] = float(value)
+    return replace(core, params=replace(core.params, weights=replace(core.params.weights, **changes)))
+
+
+# --------------------------------------------------------------------------- the step
+
+
+def _check_sense(core: AgentCore, sense: Sense) -> int:
+    k = sense.header.step
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)):
+        raise ValueError(f"sense step must be an integer (got {k!r})")
+    k = int(k)
+    if sense.agent != core.agent_id:
+        raise ValueError(f"sense for {sense.agent!r} given to agent {core.agent_id!r}")
+    if k <= core.step:
+        raise ValueError(f"agent {core.agent_id!r} is at step {core.step}; got sense of step {k}")
+    if sense.footprint.step != k or sense.footprint.sender != core.agent_id:
+        raise ValueError(f"own footprint {sense.footprint.order_key!r} does not belong to step {k} of "
+                         f"{core.agent_id!r}")
+    for d in sense.detections:
+        if d.step != k or d.sender != core.agent_id:
+            raise ValueError(f"own detection {d.key!r} does not belong to step {k} of {core.agent_id!r}")
+    s = np.asarray(sense.state, dtype=float)
+    if s.shape != (4,) or not np.all(np.isfinite(s)):
+        raise ValueError(f"own state must be 4 finite numbers (got {sense.state!r})")
+    return k
+
+
+def _consolidate(core: AgentCore, kmap: KnowledgeMap, footprints: list[Footprint], k: int, reference: bool
+                 ) -> tuple[KnowledgeMap, int, int]:
+    """Advance the map to ``k - 1`` with the footprints of the steps it does not hold yet."""
+    late = dup = 0
+    by_key: dict[tuple[int, str], Footprint] = {}
+    for fp in footprints:
+        if fp.step <= kmap.step:
+            late += 1
+        elif fp.order_key in by_key:
+            dup += 1
+        else:
+            by_key[fp.order_key] = fp
+    advance = knowledge.advance_naive if reference else knowledge.advance
+    cfg = core.params.knowledge
+    steps = sorted({key[0] for key in by_key})
+    for s in steps:
+        kmap = advance(kmap, [fp for key, fp in sorted(by_key.items()) if key[0] == s], cfg, s)
+    if k - 1 > kmap.step:
+        kmap = advance(kmap, [], cfg, k - 1)
+    return kmap, late, dup
+
+
+def _peer_list(core: AgentCore, peers: dict[str, PeerRecord], k: int) -> list[tuple]:
+    """``(state at k, waypoint, half width)`` of every remembered peer, sorted by id.
+
+    A record of step ``s`` is predicted ``k - s`` steps with zero input (its input is not shared).
+    """
+    p = core.params
+    ids = sorted(peers)
+    if not ids:
+        return []
+    states = np.array([peers[i].state for i in ids])
+    ages = np.array([k - peers[i].step for i in ids])
+    for age in np.unique(ages):
+        on = ages == age
+        states[on] = controller.predict_states(states[on], int(age), p.dt_s, p.limits.walls, p.limits.bounds_m)
+    return [(states[n], peers[i].waypoint_m, peers[i].half_width_m) for n, i in enumerate(ids)]
+
+
+def core_step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], *, reference: bool = False
+              ) -> tuple[AgentCore, StepOutput]:
+    """One step ``k = sense.header.step`` of the agent (see the module docstring for the order).
+
+    Parameters
+    ----------
+    core : AgentCore
+    sense : Sense
+        The world's sensing of step ``k`` for this agent.
+    peer_shares : sequence of Share
+        Whatever peers' shares arrived (normally those of step ``k - 1``); our own are ignored.
+    reference : bool
+        Use the reference implementations (``advance_naive``, ``plan_naive``) instead of the
+        fast paths (benchmarks and tests).
+
+    Returns
+    -------
+    (AgentCore, StepOutput)
+    """
+    k = _check_sense(core, sense)
+    p = core.params
+    roster = set(sense.roster)
+    # shares: ours are ignored, early ones wait for their step
+    now: list[Share] = []
+    deferred: list[Share] = []
+    for sh in sorted(list(core.deferred) + list(peer_shares), key=lambda s: (s.header.step, s.header.sender)):
+        if sh.header.sender == core.agent_id:
+            continue
+        (deferred if sh.header.step >= k else now).append(sh)
+    dropped = core.deferred_dropped + max(0, len(deferred) - MAX_DEFERRED)
+    deferred = deferred[:MAX_DEFERRED]
+
+    # 1. knowledge: footprints of k - 1 (own and peers'), older ones only if not consolidated
+    footprints = [sh.footprint for sh in now]
+    if core.own_footprint is not None:
+        footprints.append(core.own_footprint)
+    kmap, late, dup = _consolidate(core, core.knowledge, footprints, k, reference)
+
+    # 2. tracking: peers' detections (k - 1), predict to k, own detections (k), fuse estimates
+    dt = p.dt_s
+    bank = tracking.update(core.tracks, [d for sh in now for d in sh.detections], p.tracking, dt)
+    bank = tracking.predict_to(bank, k, p.tracking, dt)
+    bank = tracking.update(bank, sense.detections, p.tracking, dt)
+    bank = tracking.fuse(bank, [e for sh in now for e in sh.tracks], p.tracking, dt)
+
+    # 3. peers: newest record per peer, forget the silent and the gone
+    peers = dict(core.peers)
+    for sh in now:
+        rec = peers.get(sh.header.sender)
+        if rec is None or sh.header.step > rec.step:
+            peers[sh.header.sender] = PeerRecord(step=int(sh.header.step), state=np.asarray(sh.state, dtype=float),
+                                                 waypoint_m=np.asarray(sh.waypoint_m, dtype=float),
+                                                 half_width_m=tuple(float(h) for h in sh.footprint.half_width_m))
+    peers = {pid: r for pid, r in peers.items()
+             if k - r.step <= PEER_MEMORY_STEPS and (not roster or pid in roster)}
+
+    # 4. plan on the consolidated map
+    state = np.asarray(sense.state, dtype=float)
+    targets = [(t.x, t.P) for _, t in sorted(bank.tracks.items())]
+    args = (kmap.grid, kmap.values, state, p.limits, _peer_list(core, peers, k), targets, core.base, p.weights,
+            p.gains, dt)
+    kw = dict(target_accel_sigma_mps2=p.tracking.accel_sigma_mps2, last_u_mps2=core.last_u_mps2)
+    if reference:
+        result = controller.plan_naive(*args, **kw)
+    else:
+        result = controller.plan(*args, **kw, workspace=core.workspace)
+    achievement = controller.mission_achievement_mean(kmap.values, targets, kmap.grid, p.gains.horizon_s, dt,
+                                                      p.tracking.accel_sigma_mps2)
+
+    out = StepOutput(region=kmap.region, footprint=sense.footprint, detections=tuple(sense.detections),
+                     tracks=tracking.estimates(bank), waypoint_m=result.waypoint_m, u_mps2=result.u_mps2,
+                     map_step=kmap.step, map_digest=knowledge.digest(kmap),
+                     map_summary=knowledge.summary(kmap, SUMMARY_BLOCKS), mission_achievement=achievement)
+    new = replace(core, knowledge=kmap, tracks=bank, waypoint_m=result.waypoint_m, last_u_mps2=result.u_mps2,
+                  state=state, step=k, own_footprint=sense.footprint, peers=peers, deferred=tuple(deferred),
+                  late_footprints=core.late_footprints + late, deferred_dropped=dropped,
+                  duplicate_footprints=core.duplicate_footprints + dup)
+    return new, out
+
+
+def cost_terms_of(core: AgentCore) -> dict[str, np.ndarray]:
+    """The cost terms of the agent's current situation, for plots and map queries.
+
+    Unweighted terms ``base, region, targets, agents, waypoints, deviation`` plus ``local``
+    (``C_local``, eq. 4.14) and ``global`` (``C_global``, eq. 4.10), each ``(ny, nx)`` float64,
+    computed by the reference planner from the consolidated map, the tracks, the own state
+    and the remembered peers at the core's step.
+    """
+    p = core.params
+    grid = core.knowledge.grid
+    state = core.state if core.step >= 0 else np.array([*grid.center_m, 0.0, 0.0])
+    k = max(core.step, 0)
+    targets = [(t.x, t.P) for _, t in sorted(core.tracks.tracks.items())]
+    res = controller.plan_naive(grid, core.knowledge.values, state, p.limits, _peer_list(core, core.peers, k),
+                                targets, core.base, p.weights, p.gains, p.dt_s,
+                                target_accel_sigma_mps2=p.tracking.accel_sigma_mps2, last_u_mps2=core.last_u_mps2,
+                                want_cost_map=True, want_terms=True)
+    terms = dict(res.terms)
+    terms["local"] = res.cost_map
+    terms["global"] = terms["region"] + terms["targets"]
+    return terms

@@ -1,0 +1,304 @@
+"""Target filters (thesis 3.8) and covariance intersection, against hand-computed numbers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.optimize import minimize_scalar
+from scipy.stats import chi2
+
+from agent import tracking as T
+from common.config import TrackingConfig
+from common.messages import Detection, TrackEstimate
+
+CFG = TrackingConfig(accel_sigma_mps2=0.3, init_velocity_sigma_mps=10.0)
+
+
+def det(step, tid, x, y, var=4.0, sender="uav_0"):
+    return Detection(sender=sender, step=step, target_id=tid, position_m=(x, y), variance_m2=var)
+
+
+def random_spd(rng, n=4, scale=1.0):
+    a = rng.normal(size=(n, n))
+    return scale * (a @ a.T + 0.05 * np.eye(n))
+
+
+# --------------------------------------------------------------------------- Kalman equations
+
+
+def test_first_detection_creates_the_track_prior():
+    bank = T.update(T.TrackBank(), [det(3, 7, 10.0, 20.0, var=4.0)], CFG, 1.0)
+    t = bank.tracks[7]
+    assert bank.step == 3 and t.step == 3 and t.last_detection_step == 3
+    np.testing.assert_array_equal(t.x, [10.0, 20.0, 0.0, 0.0])
+    np.testing.assert_array_equal(t.P, np.diag([4.0, 4.0, 100.0, 100.0]))
+
+
+def test_predict_and_update_match_hand_computed_numbers():
+    # prior x = [10, 20, 0, 0], P = diag(4, 4, 100, 100); dt = 1, sigma_a = 0.3
+    bank = T.update(T.TrackBank(), [det(0, 1, 10.0, 20.0, var=4.0)], CFG, 1.0)
+    bank = T.predict_to(bank, 1, CFG, 1.0)
+    t = bank.tracks[1]
+    q = 0.09
+    # per axis: P = F P F' + Q with F = [[1, 1], [0, 1]], Q = q [[1/4, 1/2], [1/2, 1]]
+    pxx, pxv, pvv = 4.0 + 100.0 + q / 4, 100.0 + q / 2, 100.0 + q
+    np.testing.assert_allclose(t.P[[0, 0, 2], [0, 2, 2]], [pxx, pxv, pvv], rtol=1e-12)
+    np.testing.assert_allclose(t.P[[1, 1, 3], [1, 3, 3]], [pxx, pxv, pvv], rtol=1e-12)
+    assert t.P[0, 1] == 0.0 and t.P[0, 3] == 0.0
+    np.testing.assert_array_equal(t.x, [10.0, 20.0, 0.0, 0.0])
+
+    bank = T.update(bank, [det(1, 1, 12.0, 19.0, var=4.0)], CFG, 1.0)
+    t = bank.tracks[1]
+    s = pxx + 4.0                       # S = H P H' + R
+    kx, kv = pxx / s, pxv / s           # K = P H' S^-1
+    # x = x + K (z - H x): residuals +2 in x, -1 in y
+    np.testing.assert_allclose(t.x, [10.0 + 2 * kx, 20.0 - kx, 2 * kv, -kv], rtol=1e-12)
+    # P = (I - K H) P: [[pxx - kx pxx, pxv - kx pxv], [., pvv - kv pxv]]
+    np.testing.assert_allclose(t.P[[0, 0, 2], [0, 2, 2]], [pxx * (1 - kx), pxv * (1 - kx), pvv - kv * pxv],
+                               rtol=1e-10)
+    assert t.last_detection_step == 1 and t.applied == {("uav_0", 0, 1), ("uav_0", 1, 1)}
+
+
+def test_covariance_stays_symmetric_positive_definite_over_long_runs():
+    rng = np.random.default_rng(4)
+    bank = T.TrackBank()
+    truth = np.array([0.0, 0.0, 3.0, -2.0])
+    f = np.array([[1, 0, 1, 0], [0, 1, 0, 1], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+    for k in range(3000):
+        truth = f @ truth
+        if k == 0 or rng.random() < 0.3:
+            var = float(rng.choice([0.01, 4.0, 400.0]))
+            z = truth[:2] + rng.normal(scale=np.sqrt(var), size=2)
+            bank = T.update(bank, [det(k, 0, z[0], z[1], var=var)], CFG, 1.0)
+        bank = T.predict_to(bank, k + 1, CFG, 1.0)
+        p = bank.tracks[0].P
+        assert np.array_equal(p, p.T), k
+        assert np.linalg.eigvalsh(p)[0] > 0, k
+
+
+def test_nees_is_inside_the_95_percent_chi_square_band():
+    """200 Monte Carlo runs x 50 steps; truth from the filter's own model (F, Q = sigma^2 B B')."""
+    runs, steps, dt = 200, 50, 1.0
+    rng = np.random.default_rng(2024)
+    f = np.array([[1, 0, dt, 0], [0, 1, 0, dt], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+    b = np.array([[dt * dt / 2, 0], [0, dt * dt / 2], [dt, 0], [0, dt]])
+    var = rng.uniform(1.0, 25.0, size=(steps, runs))
+    seen = rng.random((steps, runs)) < 0.7
+    seen[0] = True
+    truth = np.zeros((runs, 4))
+    truth[:, 2:] = rng.normal(scale=CFG.init_velocity_sigma_mps, size=(runs, 2))
+    bank = T.TrackBank()
+    nees = np.zeros(steps)
+    for k in range(steps):
+        if k > 0:
+            truth = truth @ f.T + rng.normal(scale=CFG.accel_sigma_mps2, size=(runs, 2)) @ b.T
+            bank = T.predict_to(bank, k, CFG, dt)
+        z = truth[:, :2] + rng.normal(size=(runs, 2)) * np.sqrt(var[k])[:, None]
+        bank = T.update(bank, [det(k, i, z[i, 0], z[i, 1], var=var[k, i]) for i in range(runs) if seen[k, i]],
+                        CFG, dt)
+        e = np.array([bank.tracks[i].x - truth[i] for i in range(runs)])
+        p = np.array([bank.tracks[i].P for i in range(runs)])
+        nees[k] = np.mean(np.einsum("ri,ri->r", e, np.linalg.solve(p, e[..., None])[..., 0]))
+    lo, hi = chi2.ppf([0.025, 0.975], 4 * runs) / runs
+    inside = (nees >= lo) & (nees <= hi)
+    # 95 % band per step: expect ~2.5 of 50 outside by chance; allow 6
+    assert inside.sum() >= steps - 6, (nees, lo, hi)
+    assert lo <= nees.mean() <= hi
+
+
+def test_each_detection_key_is_applied_once_and_old_ones_are_skipped():
+    bank = T.update(T.TrackBank(), [det(0, 0, 0.0, 0.0)], CFG, 1.0)
+    bank = T.update(bank, [det(1, 0, 1.0, 0.0), det(1, 0, 1.0, 0.0, sender="uav_1")], CFG, 1.0)
+    before = bank.tracks[0]
+    again = T.update(bank, [det(1, 0, 1.0, 0.0), det(1, 0, 1.0, 0.0, sender="uav_1")], CFG, 1.0)
+    assert again.duplicates == 2 and again.tracks[0] is before
+    bank = T.predict_to(bank, 3, CFG, 1.0)
+    late = T.update(bank, [det(2, 0, 2.0, 0.0, sender="uav_2")], CFG, 1.0)
+    assert late.out_of_sequence == 1
+    np.testing.assert_array_equal(late.tracks[0].x, bank.tracks[0].x)
+
+
+def test_detection_of_a_later_step_predicts_the_whole_bank_first():
+    bank = T.update(T.TrackBank(), [det(0, 0, 0.0, 0.0), det(0, 1, 50.0, 50.0)], CFG, 1.0)
+    out = T.update(bank, [det(2, 0, 1.0, 1.0)], CFG, 1.0)
+    assert out.step == 2 and out.tracks[0].step == 2 and out.tracks[1].step == 2
+    ref = T.predict_to(bank, 2, CFG, 1.0)
+    np.testing.assert_array_equal(out.tracks[1].P, ref.tracks[1].P)
+
+
+def test_new_target_seen_at_an_older_step_is_created_and_predicted_to_the_bank():
+    bank = T.predict_to(T.update(T.TrackBank(), [det(0, 0, 0.0, 0.0)], CFG, 1.0), 4, CFG, 1.0)
+    out = T.update(bank, [det(2, 9, 5.0, 5.0, sender="uav_1")], CFG, 1.0)
+    t = out.tracks[9]
+    assert t.step == 4 and t.last_detection_step == 2
+    ref = T.predict_to(T.update(T.TrackBank(), [det(2, 9, 5.0, 5.0, sender="uav_1")], CFG, 1.0), 4, CFG, 1.0)
+    np.testing.assert_array_equal(t.P, ref.tracks[9].P)
+
+
+def test_applied_keys_are_bounded():
+    bank = T.TrackBank()
+    for k in range(40):
+        bank = T.update(bank, [det(k, 0, float(k), 0.0), det(k, 0, float(k), 0.0, sender="uav_1")], CFG, 1.0)
+    steps = {key[1] for key in bank.tracks[0].applied}
+    assert min(steps) >= 39 - T.KEY_MEMORY_STEPS and len(bank.tracks[0].applied) <= 2 * (T.KEY_MEMORY_STEPS + 1)
+
+
+def test_bad_input_is_named():
+    with pytest.raises(ValueError, match="variance_m2"):
+        T.update(T.TrackBank(), [det(0, 0, 0.0, 0.0, var=-1.0)], CFG, 1.0)
+    with pytest.raises(ValueError, match="non-finite position"):
+        T.update(T.TrackBank(), [det(0, 0, float("nan"), 0.0)], CFG, 1.0)
+    with pytest.raises(ValueError, match="predict back"):
+        T.predict_to(T.TrackBank(step=5), 4, CFG, 1.0)
+    with pytest.raises(ValueError, match="dt_s"):
+        T.predict_to(T.TrackBank(), 1, CFG, 0.0)
+
+
+# --------------------------------------------------------------------------- covariance intersection
+
+
+def test_ci_satisfies_its_defining_equations_and_minimises_the_trace():
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        pa, pb = random_spd(rng, scale=rng.uniform(0.1, 10)), random_spd(rng, scale=rng.uniform(0.1, 10))
+        xa, xb = rng.normal(size=4), rng.normal(size=4)
+        x, p, w = T.covariance_intersection(xa, pa, xb, pb)
+        assert 0.0 <= w <= 1.0
+        ia, ib = np.linalg.inv(pa), np.linalg.inv(pb)
+        info = w * ia + (1 - w) * ib
+        np.testing.assert_allclose(np.linalg.inv(p), info, rtol=1e-7, atol=1e-9)
+        np.testing.assert_allclose(x, np.linalg.solve(info, w * ia @ xa + (1 - w) * ib @ xb), rtol=1e-7, atol=1e-9)
+        assert np.trace(p) <= min(np.trace(pa), np.trace(pb)) * (1 + 1e-12)
+
+        def tr(v):
+            return np.trace(np.linalg.inv(v * ia + (1 - v) * ib))
+
+        best = minimize_scalar(tr, bounds=(0.0, 1.0), method="bounded", options={"xatol": 1e-10})
+        grid = min(tr(v) for v in np.linspace(0, 1, 201))
+        assert np.trace(p) <= min(best.fun, grid) * (1 + 1e-9)
+
+
+def test_ci_never_claims_the_independent_fusion_information():
+    rng = np.random.default_rng(8)
+    for _ in range(200):
+        pa, pb = random_spd(rng), random_spd(rng, scale=rng.uniform(0.1, 10))
+        _, p, _ = T.covariance_intersection(np.zeros(4), pa, np.zeros(4), pb)
+        independent = np.linalg.inv(np.linalg.inv(pa) + np.linalg.inv(pb))
+        assert np.linalg.eigvalsh(p - independent)[0] >= -1e-9 * np.trace(p)
+
+
+def test_ci_is_consistent_for_any_cross_correlation():
+    """For joint error covariances [[Pa, Pab], [Pab', Pb]], the fused error covariance is <= P."""
+    rng = np.random.default_rng(9)
+    for _ in range(300):
+        j = random_spd(rng, n=8, scale=rng.uniform(0.1, 5))
+        if rng.random() < 0.3:  # fully correlated: the same errors
+            j = np.block([[j[:4, :4], j[:4, :4]], [j[:4, :4], j[:4, :4]]])
+        pa, pb = j[:4, :4], j[4:, 4:]
+        _, p, w = T.covariance_intersection(np.zeros(4), pa, np.zeros(4), pb)
+        m = np.hstack([w * p @ np.linalg.inv(pa), (1 - w) * p @ np.linalg.inv(pb)])
+        actual = m @ j @ m.T
+        assert np.linalg.eigvalsh(p - actual)[0] >= -1e-8 * np.trace(p)
+
+
+def test_ci_end_points_return_the_inputs():
+    pa = np.diag([1.0, 1.0, 2.0, 2.0])
+    pb = 3.0 * pa
+    x, p, w = T.covariance_intersection(np.ones(4), pa, np.zeros(4), pb)
+    assert w == 1.0
+    np.testing.assert_array_equal(p, pa)
+    np.testing.assert_array_equal(x, np.ones(4))
+    x, p, w = T.covariance_intersection(np.ones(4), pb, np.zeros(4), pa)
+    assert w == 0.0
+    np.testing.assert_array_equal(x, np.zeros(4))
+
+
+def test_ci_rejects_non_positive_definite():
+    with pytest.raises(ValueError, match="positive definite"):
+        T.covariance_intersection(np.zeros(4), -np.eye(4), np.zeros(4), np.eye(4))
+
+
+# --------------------------------------------------------------------------- fuse
+
+
+def estimate(tid, step, x, p, last=None):
+    return TrackEstimate(target_id=tid, step=step, state=np.asarray(x, float), covariance=np.asarray(p, float),
+                         last_detection_step=step if last is None else last)
+
+
+def test_fuse_adopts_a_peer_track_predicted_to_our_step():
+    bank = T.TrackBank(step=5)
+    e = estimate(3, 4, [1.0, 2.0, 1.0, 0.0], np.diag([4.0, 4.0, 1.0, 1.0]))
+    out = T.fuse(bank, [e], CFG, 1.0)
+    ref = T.predict_to(T.TrackBank(tracks={3: T.Track(3, e.state, e.covariance, 4, 4)}, step=4), 5, CFG, 1.0)
+    t = out.tracks[3]
+    assert t.step == 5 and t.last_detection_step == 4
+    np.testing.assert_allclose(t.x, [2.0, 2.0, 1.0, 0.0])
+    np.testing.assert_allclose(t.P, ref.tracks[3].P, rtol=1e-12)
+
+
+def test_fuse_with_a_dominated_estimate_keeps_our_track():
+    bank = T.update(T.TrackBank(), [det(0, 0, 0.0, 0.0), det(0, 0, 1.0, 0.0, sender="b")], CFG, 1.0)
+    ours = bank.tracks[0]
+    worse = estimate(0, 0, ours.x + 1.0, ours.P * 2.0, last=0)
+    same = estimate(0, 0, ours.x, ours.P, last=0)
+    out = T.fuse(bank, [worse, same], CFG, 1.0)
+    np.testing.assert_array_equal(out.tracks[0].x, ours.x)
+    np.testing.assert_array_equal(out.tracks[0].P, ours.P)
+
+
+def test_fuse_with_a_better_estimate_shrinks_our_covariance_consistently():
+    bank = T.predict_to(T.update(T.TrackBank(), [det(0, 0, 0.0, 0.0)], CFG, 1.0), 10, CFG, 1.0)
+    ours = bank.tracks[0]
+    better = estimate(0, 10, [3.0, 0.0, 0.0, 0.0], np.diag([1.0, 1.0, 1.0, 1.0]), last=9)
+    out = T.fuse(bank, [better], CFG, 1.0)
+    t = out.tracks[0]
+    x, p, _ = T.covariance_intersection(ours.x, ours.P, better.state, better.covariance)
+    np.testing.assert_allclose(t.P, p)
+    np.testing.assert_allclose(t.x, x)
+    assert np.trace(t.P) < np.trace(ours.P) and t.last_detection_step == 9
+
+
+def test_fuse_skips_estimates_from_after_the_bank():
+    bank = T.TrackBank(step=2)
+    out = T.fuse(bank, [estimate(0, 3, np.zeros(4), np.eye(4))], CFG, 1.0)
+    assert out.estimates_ahead == 1 and not out.tracks
+
+
+def test_estimates_are_copies_sorted_by_target():
+    bank = T.update(T.TrackBank(), [det(0, 5, 0.0, 0.0), det(0, 2, 1.0, 1.0)], CFG, 1.0)
+    es = T.estimates(bank)
+    assert [e.target_id for e in es] == [2, 5]
+    es[0].state[0] = 99.0
+    assert bank.tracks[2].x[0] == 1.0
+
+
+def test_bank_prediction_is_filterpys_predict():
+    from filterpy.kalman import KalmanFilter
+
+    from common.motion import process_noise, transition
+    rng = np.random.default_rng(11)
+    x, p = rng.normal(size=4), random_spd(rng)
+    bank = T.TrackBank({0: T.Track(0, x, p, 0, 0)}, step=0)
+    out = T.predict_to(bank, 3, CFG, 0.5).tracks[0]
+    kf = KalmanFilter(dim_x=4, dim_z=2)
+    kf.F, _ = transition(0.5)
+    kf.Q = process_noise(0.5, CFG.accel_sigma_mps2)
+    kf.x, kf.P = x.copy(), p.copy()
+    for _ in range(3):
+        kf.predict()
+    np.testing.assert_allclose(out.x, kf.x, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(out.P, kf.P, rtol=1e-12, atol=1e-12)
+
+
+def test_malformed_estimates_are_named():
+    bank = T.TrackBank(step=3)
+    good = estimate(1, 2, np.zeros(4), np.eye(4))
+    with pytest.raises(ValueError, match="target 7.*symmetric"):
+        T.fuse(bank, [good, estimate(7, 2, np.zeros(4), np.triu(np.ones((4, 4))))], CFG, 1.0)
+    with pytest.raises(ValueError, match="target 8.*positive definite"):
+        T.fuse(bank, [good, estimate(8, 2, np.zeros(4), -np.eye(4))], CFG, 1.0)
+    with pytest.raises(ValueError, match="target 9.*finite"):
+        T.fuse(bank, [good, estimate(9, 2, [0, 0, np.nan, 0], np.eye(4))], CFG, 1.0)
+    with pytest.raises(ValueError, match="target 6"):
+        T.fuse(bank, [good, estimate(6, 2, np.zeros(3), np.eye(4))], CFG, 1.0)
