@@ -54,14 +54,29 @@ Fast path (:func:`plan`) versus reference (:func:`plan_naive`)
 Every term but the agent repulsion is a sum of separable (rank-1) functions: the base and
 travel terms are ``f(x) + g(y)`` (plus a sparse no-fly-zone correction), and axis-aligned
 Gaussians are ``gx(x) gy(y)``. ``1/q`` is written as an exponential sum
-``1/q ~= sum_m c_m exp(-t_m q)`` (fitted once per range, relative error at most
-``REPULSION_RTOL`` for ``q >= 1``), which makes it separable too, because
+``1/q ~= sum_m c_m exp(-t_m q)`` (positive weights, fitted once per range of ``q``, relative
+error at most ``REPULSION_RTOL`` for ``q >= 1``), which is separable too, because
 ``exp(-t q) = exp(-t dx^2/hx^2) exp(-t dy^2/hy^2)``; inside each agent's camera rectangle
-(``q < 2``) the exact capped value replaces it. The whole cost map is then one float32
-matrix product ``C = w_region K + GX GY^T`` (one BLAS call, no truncated far fields)
-plus the small exact corrections. It agrees with the float64 reference to
-``fast_tolerance(...)`` (float32 rounding plus the exponential-sum error), checked by the
-tests. :func:`mission_achievement_mean` uses the exact separable sums of the Gaussians.
+(``|dx| <= hx``, ``|dy| <= hy``, the only cells where ``q`` can be below 1) the exact capped
+value replaces it. The whole cost map is then ``C = w_region K + GX GY^T``, one float32
+BLAS matrix product with ``2 + targets + agents (1 + m)`` columns (``m`` about 12), plus the
+small exact corrections; no far field is truncated. Exponent arguments are capped at
+``_EXP_ARG_CAP`` (factors below 2.3e-16 of their peak are raised to it) so no float32
+product is subnormal, which would slow BLAS tenfold. Per cell the fast map agrees with the
+float64 reference within :func:`fast_tolerance` (float32 rounding, ``2e-6`` of ``max |C|``,
+plus ``REPULSION_RTOL`` per agent); the waypoint is a minimiser of the reference map to
+twice that, and the gradient agrees to the tolerance over the cell size (tests check all
+three on non-square grids). :func:`mission_achievement_mean` uses the exact separable sums
+of the Gaussians instead of the map.
+
+Values the thesis leaves open (chosen here): ``NFZ_COST = 10`` (a no-fly cell costs ten
+times the farthest corner, so the gradient term pushes agents out of zones; eligibility,
+not the cost, keeps waypoints out); ``FEEDFORWARD_SIGMAS = 2``; the one-cell sigma floor;
+peers predicted with zero input (their input is not shared) and the agent's own wall mode;
+targets predicted with bouncing walls and the filter's process noise.
+
+Determinism: the same inputs give bit-identical outputs with the same BLAS library on the
+same CPU type; a different BLAS build may round the float32 product differently.
 """
 
 from __future__ import annotations
@@ -161,6 +176,9 @@ class Plan:
         ``grad J`` at the predicted position (cost per metre).
     waypoint_velocity_mps : ndarray, shape (2,)
         ``v_wp`` of eq. 4.2 (zero unless ``gains.velocity_feedforward`` finds a target).
+    targets_mean : float
+        Mean over the grid of ``C_targets`` as this plan predicted the targets, so that
+        ``mean(K) + targets_mean`` is the mission achievement (eq. 4.10).
     """
 
     waypoint_m: np.ndarray
@@ -169,6 +187,7 @@ class Plan:
     terms: dict | None = None
     gradient: np.ndarray = field(default_factory=lambda: np.zeros(2))
     waypoint_velocity_mps: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    targets_mean: float = 0.0
 
 
 class Workspace:
@@ -416,13 +435,17 @@ def mission_achievement_mean(knowledge: np.ndarray, targets: Sequence[Target], g
     ``mean C_targets = -sum a (sum_j gx_j)(sum_i gy_i) / (nx ny)`` exactly (separable).
     """
     k = _check_knowledge(grid, knowledge)
-    total = float(np.sum(k, dtype=np.float64))
-    if len(targets):
-        t = _predict_targets(targets, grid, horizon_s, dt_s, target_accel_sigma_mps2)
-        gx = _gauss_cols(grid.x_centers_m, t.position_m[:, 0], t.sigma_m[:, 0]).sum(axis=0)
-        gy = _gauss_cols(grid.y_centers_m, t.position_m[:, 1], t.sigma_m[:, 1]).sum(axis=0)
-        total -= float(np.sum(t.amplitude * gx * gy))
-    return total / (grid.nx * grid.ny)
+    t = _predict_targets(targets, grid, horizon_s, dt_s, target_accel_sigma_mps2)
+    return float(np.sum(k, dtype=np.float64)) / (grid.nx * grid.ny) + _targets_mean(grid, t)
+
+
+def _targets_mean(grid: Grid, t: _Targets) -> float:
+    """Mean over the grid of ``C_targets`` (eq. 4.9), from the separable sums."""
+    if len(t.amplitude) == 0:
+        return 0.0
+    gx = _gauss_cols(grid.x_centers_m, t.position_m[:, 0], t.sigma_m[:, 0]).sum(axis=0)
+    gy = _gauss_cols(grid.y_centers_m, t.position_m[:, 1], t.sigma_m[:, 1]).sum(axis=0)
+    return -float(np.sum(t.amplitude * gx * gy)) / (grid.nx * grid.ny)
 
 
 # --------------------------------------------------------------------------- exponential sum for 1/q
@@ -608,13 +631,15 @@ def plan_naive(grid: Grid, knowledge: np.ndarray, own_state, own_limits: MotionL
     cost = _weighted(terms, weights)
     wp, u, grad, v_wp = _finish(grid, cost, base, inp, own_limits, gains, dt_s)
     return Plan(waypoint_m=wp, u_mps2=u, cost_map=cost if want_cost_map else None,
-                terms=terms if want_terms else None, gradient=grad, waypoint_velocity_mps=v_wp)
+                terms=terms if want_terms else None, gradient=grad, waypoint_velocity_mps=v_wp,
+                targets_mean=_targets_mean(grid, inp.targets))
 
 
 def _gauss_cols(centres: np.ndarray, means: np.ndarray, sigmas: np.ndarray) -> np.ndarray:
     """``exp(-(c - mu)^2 / 2 sigma^2)``, shape (len(centres), len(means)), float64."""
     z = (centres[:, None] - means[None, :]) / sigmas[None, :]
-    return np.exp(-0.5 * z * z)
+    # exp(-708) is still normal in float64: no slow underflow for far-away cells
+    return np.exp(-np.minimum(0.5 * z * z, 708.0))
 
 
 def _exp_neg32(arg: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
@@ -793,4 +818,4 @@ def plan(grid: Grid, knowledge: np.ndarray, own_state, own_limits: MotionLimits,
     wp, u, grad, v_wp = _finish(grid, cost, base, inp, own_limits, gains, dt_s)
     terms = _terms(grid, base, inp, own_limits.max_speed_mps) if want_terms else None
     return Plan(waypoint_m=wp, u_mps2=u, cost_map=cost.astype(np.float64) if want_cost_map else None,
-                terms=terms, gradient=grad, waypoint_velocity_mps=v_wp)
+                terms=terms, gradient=grad, waypoint_velocity_mps=v_wp, targets_mean=_targets_mean(grid, inp.targets))

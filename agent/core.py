@@ -341,8 +341,8 @@ def core_step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], *, re
         result = controller.plan_naive(*args, **kw)
     else:
         result = controller.plan(*args, **kw, workspace=core.workspace)
-    achievement = controller.mission_achievement_mean(kmap.values, targets, kmap.grid, p.gains.horizon_s, dt,
-                                                      p.tracking.accel_sigma_mps2)
+    # mission achievement (4.2, eq. 4.10): mean C_global = mean K + mean C_targets
+    achievement = float(np.sum(kmap.values, dtype=np.float64)) / kmap.values.size + result.targets_mean
 
     out = StepOutput(region=kmap.region, footprint=sense.footprint, detections=tuple(sense.detections),
                      tracks=tracking.estimates(bank), waypoint_m=result.waypoint_m, u_mps2=result.u_mps2,

@@ -35,7 +35,6 @@ from common.messages import (Cmd, FaultChange, Header, LinkStats, MapSnapshot, M
                              Share)
 from common.session import Inbox, MeshConfig, add_mesh_arguments, mesh_config_from_args, open_session
 from agent.core import AgentCore, core_step, cost_terms_of, new_core, with_weights
-from agent.knowledge import digest
 
 log = logging.getLogger("swarmtrack.agent")
 
@@ -76,7 +75,9 @@ class AgentNode:
         self.cmd_pub = session.declare_publisher(keys.cmd(run, agent_id), congestion_control=block)
         self.subs = [
             session.declare_subscriber(keys.sense(run, agent_id), self._enqueue(self.sense_inbox)),
-            session.declare_subscriber(keys.all_shares(run), self._enqueue(self.share_inbox)),
+            # own shares would only loop back locally
+            session.declare_subscriber(keys.all_shares(run), self._enqueue(self.share_inbox),
+                                       allowed_origin=zenoh.Locality.REMOTE),
             session.declare_subscriber(keys.mission_weights(run), self._enqueue(self.control_inbox)),
             session.declare_subscriber(keys.faults(run), self._enqueue(self.control_inbox)),
         ]
@@ -198,6 +199,9 @@ class AgentNode:
     def loop(self) -> int:
         prev_roster: tuple[str, ...] = ()
         held: Sense | None = None
+        clock = time.perf_counter
+        spent = dict.fromkeys(("wait", "receive", "core", "publish"), 0.0)
+        steps = 0
         while not self.stop.is_set():
             sense = held or self._next_sense()
             held = None
@@ -208,14 +212,18 @@ class AgentNode:
                 self._drain_control()
                 continue
             k = sense.header.step
+            t0 = clock()
             peers = self._expected_peers(k, prev_roster, sense.roster)
             if not self.realtime and k > 0:
                 self._wait_shares(k - 1, peers)
+            t1 = clock()
             self._drain_shares()
             self._drain_control()
             self._apply_control(k)
             shares = self._consume(k if self.realtime else k - 1)
+            t2 = clock()
             self.core, out = core_step(self.core, sense, shares)
+            t3 = clock()
             header = Header(self.me, k, sense.header.t_s)
             share = Share(header=header, region=out.region, state=sense.state, waypoint_m=out.waypoint_m,
                           footprint=out.footprint, detections=out.detections, tracks=out.tracks,
@@ -224,11 +232,18 @@ class AgentNode:
             self.share_pub.put(codec.encode(share))
             self.cmd_pub.put(codec.encode(Cmd(header=header, u_mps2=out.u_mps2, waypoint_m=out.waypoint_m)))
             km = self.core.knowledge
-            self.snapshot = MapSnapshot(header=header, region=km.region, map_step=km.step, digest=digest(km),
+            self.snapshot = MapSnapshot(header=header, region=km.region, map_step=km.step, digest=out.map_digest,
                                         knowledge=km.values, waypoint_m=out.waypoint_m,
                                         link_stats={s: c.frozen() for s, c in sorted(self.links.items())})
             self.core_step_done = k
             prev_roster = sense.roster
+            t4 = clock()
+            for name, dt in (("wait", t1 - t0), ("receive", t2 - t1), ("core", t3 - t2), ("publish", t4 - t3)):
+                spent[name] += dt
+            steps += 1
+        if steps:
+            log.info("%d steps; ms per step: %s; links %s", steps,
+                     ", ".join(f"{n} {1e3 * v / steps:.3f}" for n, v in spent.items()), self.total.frozen())
         return 0
 
     def _expected_peers(self, k: int, prev: tuple[str, ...], now: tuple[str, ...]) -> set[str]:

@@ -76,6 +76,7 @@ KEY_MEMORY_STEPS = 4
 DOMINANCE_RTOL = 1e-9
 
 _H = np.hstack([np.eye(2), np.zeros((2, 2))])
+_EYE2 = np.eye(2)
 _NEWTON_ITERATIONS = 60
 
 
@@ -158,11 +159,25 @@ def _model(dt_s: float, accel_sigma_mps2: float) -> tuple[np.ndarray, np.ndarray
     return f, q
 
 
+def _inv2(s: np.ndarray) -> np.ndarray:
+    """Inverse of a 2x2 matrix in closed form (``S`` of eq. 3.19 is 2x2 and positive definite)."""
+    a, b, c, d = s[0, 0], s[0, 1], s[1, 0], s[1, 1]
+    det = a * d - b * c
+    if not det > 0.0:
+        raise ValueError(f"innovation covariance S is not positive definite (det {det!r})")
+    return np.array([[d, -b], [-c, a]]) / det
+
+
 def _new_filter(cfg: TrackingConfig, dt_s: float) -> KalmanFilter:
-    """The filter of this motion model; tracks are loaded into it one at a time."""
+    """The filter of this motion model; tracks are loaded into it one at a time.
+
+    ``kf.inv`` (filterpy's hook for the inverse of ``S``) is the closed-form 2x2 inverse,
+    several times faster than ``numpy.linalg.inv`` on a 2x2.
+    """
     f, q = _model(float(dt_s), float(cfg.accel_sigma_mps2))
     kf = KalmanFilter(dim_x=4, dim_z=2)
     kf.F, kf.Q, kf.H = f.copy(), q.copy(), _H.copy()
+    kf.inv = _inv2
     return kf
 
 
@@ -281,7 +296,7 @@ def update(bank: TrackBank, detections: Sequence[Detection], cfg: TrackingConfig
         kf.x, kf.P = t.x.copy(), t.P.copy()
         # y = z - Hx (3.18); S = HPH' + R (3.19); K = PH'S^-1 (3.20); x = x + Ky (3.21);
         # P = (I-KH)P(I-KH)' + KRK' (3.22, Joseph form)
-        kf.update(z, R=np.eye(2) * var)
+        kf.update(z, R=_EYE2 * var)
         p = 0.5 * (kf.P + kf.P.T)
         tracks[tid] = Track(tid, kf.x.copy(), p, t.step, max(t.last_detection_step, int(d.step)),
                             _forget(t.applied | {d.key}, t.step))
@@ -387,17 +402,36 @@ def covariance_intersection(xa: np.ndarray, pa: np.ndarray, xb: np.ndarray, pb: 
     return x[0], p[0], float(w[0])
 
 
+_CROSS = (np.array([0, 0, 1, 2, 1, 3]), np.array([1, 3, 2, 3, 0, 2]))  # x-y couplings of [x, y, vx, vy]
+
+
+def _min_eig_2x2(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Smallest eigenvalue of ``[[a, b], [b, c]]``, elementwise."""
+    return 0.5 * (a + c) - np.hypot(0.5 * (a - c), b)
+
+
 def _dominated(pa: np.ndarray, pb: np.ndarray) -> np.ndarray:
-    """Whether ``Pb - Pa`` is positive semidefinite (to ``DOMINANCE_RTOL``), per pair."""
-    diff = pb - pa
+    """Whether ``Pb - Pa`` is positive semidefinite (to ``DOMINANCE_RTOL``), per pair.
+
+    Covariances of this model have no x-y coupling (``F``, ``Q``, ``H``, isotropic ``R`` and CI
+    keep the (x, vx) and (y, vy) blocks apart); for those the smallest eigenvalue is the
+    closed form of two 2x2 blocks, for any other ``eigvalsh``.
+    """
+    d = pb - pa
+    d = 0.5 * (d + np.swapaxes(d, -1, -2))
     tol = DOMINANCE_RTOL * (np.trace(pa, axis1=-2, axis2=-1) + np.trace(pb, axis1=-2, axis2=-1))
-    return np.linalg.eigvalsh(0.5 * (diff + np.swapaxes(diff, -1, -2)))[..., 0] >= -tol
+    blocky = np.all(d[:, _CROSS[0], _CROSS[1]] == 0.0, axis=-1)
+    lam = np.minimum(_min_eig_2x2(d[:, 0, 0], d[:, 0, 2], d[:, 2, 2]), _min_eig_2x2(d[:, 1, 1], d[:, 1, 3], d[:, 3, 3]))
+    if not blocky.all():
+        lam[~blocky] = np.linalg.eigvalsh(d[~blocky])[:, 0]
+    return lam >= -tol
 
 
 def _estimate_arrays(estimates: Sequence[TrackEstimate]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Validated ``(state (m, 4), covariance (m, 4, 4), step (m,))`` of the estimates.
 
-    Checked all at once; on a failure the first offending estimate is named.
+    Shapes, finiteness and symmetry are checked all at once (positive definiteness where a
+    covariance is used: adoption and CI); on a failure the first offending estimate is named.
     """
     def bad(problem: str):
         for e in estimates:
@@ -407,41 +441,45 @@ def _estimate_arrays(estimates: Sequence[TrackEstimate]) -> tuple[np.ndarray, np
                 ok = (xs.shape == (4,) and ps.shape == (4, 4) and np.all(np.isfinite(xs))
                       and np.all(np.isfinite(ps)) and not isinstance(e.step, bool)
                       and isinstance(e.step, (int, np.integer)))
-                if ok:
-                    ok = _symmetric(ps[None])[0]
-                if ok:
-                    np.linalg.cholesky(ps)
-            except (TypeError, ValueError, np.linalg.LinAlgError):
+                ok = ok and bool(_symmetric(ps[None])[0])
+            except (TypeError, ValueError):
                 ok = False
             if not ok:
                 return ValueError(f"estimate of target {getattr(e, 'target_id', '?')!r}: {problem}")
         return ValueError(f"track estimates: {problem}")
 
+    shape_problem = "state must be 4 numbers, covariance 4x4, step an integer"
     try:
-        x = np.array([e.state for e in estimates], dtype=float)
-        p = np.array([e.covariance for e in estimates], dtype=float)
+        if ({getattr(e.state, "shape", None) for e in estimates} != {(4,)}
+                or {getattr(e.covariance, "shape", None) for e in estimates} != {(4, 4)}):
+            raise bad(shape_problem)
+        x = np.concatenate([e.state for e in estimates]).astype(float, copy=False).reshape(-1, 4)
+        p = np.concatenate([e.covariance for e in estimates]).astype(float, copy=False).reshape(-1, 4, 4)
         steps = np.array([e.step for e in estimates])
-    except (TypeError, ValueError):
-        raise bad("state must be 4 numbers, covariance 4x4, step an integer") from None
-    m = len(estimates)
-    if x.shape != (m, 4) or p.shape != (m, 4, 4) or steps.dtype.kind not in "iu":
-        raise bad("state must be 4 numbers, covariance 4x4, step an integer")
+    except (TypeError, ValueError) as exc:
+        if isinstance(exc, ValueError) and str(exc).startswith("estimate of target"):
+            raise
+        raise bad(shape_problem) from None
+    if steps.dtype.kind not in "iu":
+        raise bad(shape_problem)
     if not (np.all(np.isfinite(x)) and np.all(np.isfinite(p))):
         raise bad("state and covariance must be finite")
     if not np.all(_symmetric(p)):
         raise bad("covariance is not symmetric")
-    try:
-        np.linalg.cholesky(p)
-    except np.linalg.LinAlgError:
-        raise bad("covariance is not positive definite") from None
     return x, p, steps.astype(np.int64)
 
 
 def _symmetric(p: np.ndarray) -> np.ndarray:
-    """Per matrix: ``|P - P'| <= 1e-9 |P'| + 1e-12 max(1, max |P|)`` everywhere."""
-    pt = np.swapaxes(p, -1, -2)
+    """Per matrix: ``max |P - P'| <= 1e-9 max(1, max |P|)``."""
     scale = np.maximum(1.0, np.abs(p).max(axis=(-2, -1), initial=0.0))
-    return np.all(np.abs(p - pt) <= 1e-9 * np.abs(pt) + 1e-12 * scale[:, None, None], axis=(-2, -1))
+    return np.abs(p - np.swapaxes(p, -1, -2)).max(axis=(-2, -1), initial=0.0) <= 1e-9 * scale
+
+
+def _check_pd(p: np.ndarray, tid: int) -> None:
+    try:
+        np.linalg.cholesky(p)
+    except np.linalg.LinAlgError:
+        raise ValueError(f"estimate of target {tid!r}: covariance is not positive definite") from None
 
 
 def fuse(bank: TrackBank, estimates: Sequence[TrackEstimate], cfg: TrackingConfig, dt_s: float) -> TrackBank:
@@ -464,31 +502,35 @@ def fuse(bank: TrackBank, estimates: Sequence[TrackEstimate], cfg: TrackingConfi
     idx = np.flatnonzero(now)
     f, q = _model(float(dt_s), float(cfg.accel_sigma_mps2))
     xb, pb = _predict_arrays(xs[idx], ps[idx], bank.step - steps[idx], f, q)
-    tids = [int(estimates[i].target_id) for i in idx]
-    lasts = [int(estimates[i].last_detection_step) for i in idx]
+    tids = np.array([e.target_id for e in estimates], dtype=np.int64)[idx]
+    lasts = np.array([e.last_detection_step for e in estimates], dtype=np.int64)[idx]
     tracks = dict(bank.tracks)
-    groups: dict[int, list[int]] = {}
-    for n, tid in enumerate(tids):
-        groups.setdefault(tid, []).append(n)
     # quick pass: estimates our current tracks dominate change nothing (CI optimum w = 1)
-    known = [n for n, tid in enumerate(tids) if tid in tracks]
+    ours = np.array(sorted(tracks), dtype=np.int64)
+    rows = np.minimum(np.searchsorted(ours, tids), max(len(ours) - 1, 0))
+    known = (ours[rows] == tids) if len(ours) else np.zeros(len(tids), dtype=bool)
     skip = np.zeros(len(tids), dtype=bool)
-    if known:
-        skip[known] = _dominated(np.array([tracks[tids[n]].P for n in known]), pb[known])
-    for tid, members in groups.items():
+    if known.any():
+        pa = np.array([tracks[int(t)].P for t in ours])
+        skip[known] = _dominated(pa[rows[known]], pb[known])
+    order = np.argsort(tids, kind="stable")
+    ids, starts = np.unique(tids[order], return_index=True)
+    for tid, members in zip(ids.tolist(), np.split(order, starts[1:])):
         t = tracks.get(tid)
-        newest = max(lasts[n] for n in members)
         if t is not None and skip[members].all():
+            newest = int(lasts[members].max())
             if newest > t.last_detection_step:
                 tracks[tid] = Track(tid, t.x, t.P, t.step, newest, t.applied)
             continue
-        for n in members:
+        for n in members.tolist():
             if t is None:
-                t = Track(tid, xb[n].copy(), pb[n].copy(), bank.step, lasts[n])
+                _check_pd(pb[n], tid)
+                t = Track(tid, xb[n].copy(), pb[n].copy(), bank.step, int(lasts[n]))
                 continue
-            last = max(t.last_detection_step, lasts[n])
+            last = max(t.last_detection_step, int(lasts[n]))
             # a dominated estimate has CI optimum w = 1 (ours): P(w) >= Pa for every w
             if not _dominated(t.P[None], pb[n][None])[0]:
+                _check_pd(pb[n], tid)
                 x, p, _ = covariance_intersection_batch(t.x[None], t.P[None], xb[n][None], pb[n][None])
                 t = Track(tid, x[0], p[0], t.step, last, t.applied)
             elif last > t.last_detection_step:

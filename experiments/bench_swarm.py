@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -17,7 +18,7 @@ from pathlib import Path
 
 from common.config import load_scenario
 from common.session import MeshConfig, free_port, open_session
-from experiments.launcher import RunOptions, launch
+from experiments.launcher import ZENOH_RUNTIME_LEAN, RunOptions, launch
 
 DEFAULT = Path(__file__).parent / "scenarios" / "default.toml"
 
@@ -28,9 +29,10 @@ def bare_rounds_per_s(n: int, rounds: int, n_bytes: int) -> float:
     endpoint = f"tcp/127.0.0.1:{port}"
     run = f"bare{port}"
     with open_session(MeshConfig(mode="router", listen=(endpoint,))):
+        env = dict(os.environ, ZENOH_RUNTIME=os.environ.get("ZENOH_RUNTIME", ZENOH_RUNTIME_LEAN))
         procs = [subprocess.Popen([sys.executable, "-m", "experiments.bare_peer", "--id", f"p{i}", "--n", str(n),
                                    "--rounds", str(rounds), "--bytes", str(n_bytes), "--run", run,
-                                   "--connect", endpoint], stdout=subprocess.PIPE, text=True)
+                                   "--connect", endpoint], stdout=subprocess.PIPE, text=True, env=env)
                  for i in range(n)]
         try:
             outs = [p.communicate(timeout=300)[0] for p in procs]

@@ -31,6 +31,10 @@ from common.session import MeshConfig, free_port, open_session
 from experiments.recorder import Recorder, load_records
 
 
+ZENOH_RUNTIME_LEAN = ("(app: (worker_threads: 1), acc: (worker_threads: 1), rx: (worker_threads: 1), "
+                      "net: (worker_threads: 1))")
+
+
 class RunFailed(RuntimeError):
     """A child process failed; the message names it and why."""
 
@@ -127,6 +131,8 @@ def launch(opts: RunOptions) -> dict:
     # N processes on few cores: BLAS thread pools would spin against each other
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         env.setdefault(var, "1")
+    # and so would Zenoh's default runtime pools (measured: 8-process all-to-all 253 -> 536 rounds/s)
+    env.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME_LEAN)
     common_args = ["--run", opts.run, "--scenario", str(scenario_path), "--connect", endpoint]
     if opts.realtime:
         common_args.append("--realtime")

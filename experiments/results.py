@@ -35,12 +35,20 @@ def _load_npz(path: Path) -> dict[str, np.ndarray] | None:
         return {k: data[k] for k in data.files}
 
 
+# the agent's names for its cost terms -> the panel names of thesis Fig. 4.3
+_PANEL_NAMES = {"region": "exploration", "deviation": "state_deviation", "local": "total",
+                "global": "mission_achievement"}
+
+
 def draw(run_dir: Path, records: list[Record], scenario: Scenario, animate_frames: int = 0) -> list[Path]:
     from experiments.plots import plot_run
 
     final_maps = _load_npz(run_dir / "final_maps.npz")
     cost_files = sorted(run_dir.glob("cost_terms_*.npz"))
     cost_terms = _load_npz(cost_files[0]) if cost_files else None
+    if cost_terms is not None:
+        cost_terms.pop("_step", None)
+        cost_terms = {_PANEL_NAMES.get(k, k): v for k, v in cost_terms.items()}
     return plot_run(run_dir, records, scenario, final_maps, cost_terms, animate_frames=animate_frames)
 
 

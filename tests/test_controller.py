@@ -296,3 +296,13 @@ def test_bad_input_is_named():
     with pytest.raises(ValueError, match="target 0"):
         C.plan(GRID, np.zeros(GRID.shape), [0, 0, 0, 0], LIMITS, [], [(np.zeros(4),)], base, ZERO, GAINS, 1.0,
                **args)
+
+
+def test_plan_reports_the_mission_achievement_of_its_targets():
+    rng = np.random.default_rng(5)
+    args = random_case(rng, GRID, n_peers=2, n_targets=3)
+    k = args[1]
+    for fn in (C.plan, C.plan_naive):
+        res = fn(*args, target_accel_sigma_mps2=0.3)
+        _, mean = C.mission_achievement(k, args[5], GRID, GAINS.horizon_s, 1.0, 0.3)
+        assert float(np.mean(k, dtype=np.float64)) + res.targets_mean == pytest.approx(mean, rel=1e-9)

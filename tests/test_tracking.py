@@ -302,3 +302,18 @@ def test_malformed_estimates_are_named():
         T.fuse(bank, [good, estimate(9, 2, [0, 0, np.nan, 0], np.eye(4))], CFG, 1.0)
     with pytest.raises(ValueError, match="target 6"):
         T.fuse(bank, [good, estimate(6, 2, np.zeros(3), np.eye(4))], CFG, 1.0)
+
+
+def test_dominance_test_matches_eigenvalues():
+    rng = np.random.default_rng(12)
+    pa = np.array([random_spd(rng) for _ in range(300)])
+    pb = pa + np.array([random_spd(rng) * rng.uniform(-0.2, 1.0) for _ in range(300)])
+    # half of them with the model's block structure (no x-y coupling)
+    block = np.zeros((4, 4), dtype=bool)
+    block[np.ix_([0, 2], [0, 2])] = block[np.ix_([1, 3], [1, 3])] = True
+    pa[:150] *= block
+    pb[:150] *= block
+    expect = np.linalg.eigvalsh(pb - pa)[:, 0] >= -T.DOMINANCE_RTOL * (np.trace(pa, axis1=1, axis2=2)
+                                                                      + np.trace(pb, axis1=1, axis2=2))
+    np.testing.assert_array_equal(T._dominated(pa, pb), expect)
+    assert 0 < expect[:150].sum() < 150 and 0 < expect[150:].sum() < 150

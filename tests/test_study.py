@@ -1,0 +1,111 @@
+"""The study side on real runs: replay, plot and sweep commands, map divergence.
+
+Each run is a real world + agent processes over Zenoh on a free loopback port with its
+own key prefix (see test_runtime.py); the CLI commands run as the user runs them.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+import uuid
+from pathlib import Path
+
+import pytest
+from PIL import Image
+
+from common.config import load_scenario
+from experiments.launcher import RunOptions, launch
+
+SMALL = Path(__file__).resolve().parent / "data" / "small.toml"
+
+
+def swarmtrack(*args: str, timeout_s: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "experiments", *args], capture_output=True, text=True,
+                          timeout=timeout_s, stdin=subprocess.DEVNULL)
+
+
+def rows_of(path: Path) -> list[dict]:
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("study") / "run"
+    proc = swarmtrack("run", "--scenario", str(SMALL), "--steps", "40", "--seed", "13", "--no-progress",
+                      "--out", str(out), "--run", f"study-{uuid.uuid4().hex[:8]}")
+    assert proc.returncode == 0, proc.stderr
+    return out
+
+
+def test_run_command_prints_the_summary_and_writes_the_run_folder(finished_run):
+    summary = json.loads((finished_run / "summary.json").read_text())
+    assert summary["steps"] == 40 and summary["agents"] == 3
+    for name in ("scenario.toml", "recording.bin", "metrics.csv", "final_maps.npz", "links.json",
+                 "trajectories.png", "estimates.png", "mission.png", "ospa.png", "cost_map.png"):
+        assert (finished_run / name).stat().st_size > 0, name
+    assert load_scenario(finished_run / "scenario.toml").steps == 40
+
+
+def test_replay_reproduces_the_live_summary_exactly(finished_run):
+    proc = swarmtrack("replay", str(finished_run))
+    assert proc.returncode == 0, proc.stderr
+    live = json.loads((finished_run / "summary.json").read_text())
+    replayed = json.loads((finished_run / "summary_replay.json").read_text())
+    assert replayed == live
+    assert (finished_run / "metrics_replay.csv").read_bytes() == (finished_run / "metrics.csv").read_bytes()
+
+
+def test_plot_command_redraws_pngs_of_the_fixed_size_and_a_gif_of_the_asked_frames(finished_run):
+    for png in finished_run.glob("*.png"):
+        png.unlink()
+    proc = swarmtrack("plot", str(finished_run), "--animate", "6")
+    assert proc.returncode == 0, proc.stderr
+    with Image.open(finished_run / "trajectories.png") as im:
+        assert im.size == (1000, 640)
+    with Image.open(finished_run / "cost_map.png") as im:
+        assert im.size[0] > 1000
+    with Image.open(finished_run / "animation.gif") as gif:
+        assert gif.n_frames == 6
+
+
+def test_map_divergence_is_zero_without_loss_and_positive_with_loss(finished_run, tmp_path):
+    assert all(float(r["map_divergence"]) == 0.0 for r in rows_of(finished_run / "metrics.csv"))
+    sc = load_scenario(SMALL).with_overrides(steps=40, seed=13, loss=0.5)
+    out = tmp_path / "lossy"
+    summary = launch(RunOptions(scenario=sc, run=f"div-{uuid.uuid4().hex[:8]}", out_dir=out, progress=False,
+                                plots=False))
+    divergence = [float(r["map_divergence"]) for r in rows_of(out / "metrics.csv")]
+    assert divergence[-1] > 0.0 and summary["map_divergence_final"] > 0.0
+
+
+def test_bad_scenario_stops_before_anything_starts(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[agents]\ncount = -2\n")
+    out = tmp_path / "never"
+    proc = swarmtrack("run", "--scenario", str(bad), "--out", str(out))
+    assert proc.returncode == 2
+    assert "bad.toml" in proc.stderr and "agents.count" in proc.stderr and "-2" in proc.stderr
+    assert not out.exists()
+
+
+def test_sweep_runs_the_grid_resumes_and_aggregates(tmp_path):
+    out = tmp_path / "sweep"
+    args = ("sweep", "--scenario", str(SMALL), "--agents", "2,3", "--loss", "0,0.5", "--seeds", "2",
+            "--steps", "15", "--jobs", "2", "--out", str(out))
+    proc = swarmtrack(*args, timeout_s=600)
+    assert proc.returncode == 0, proc.stderr + proc.stdout
+    runs = rows_of(out / "sweep.csv")
+    assert len(runs) == 8 and {r["status"] for r in runs} == {"ok"}
+    agg = rows_of(out / "aggregate.csv")
+    assert len(agg) == 4
+    mtimes = {p: p.stat().st_mtime for p in out.glob("*/summary.json")}
+    assert len(mtimes) == 8
+    again = swarmtrack(*args, timeout_s=600)
+    assert again.returncode == 0, again.stderr
+    assert {r["status"] for r in rows_of(out / "sweep.csv")} == {"skipped"}
+    assert {p: p.stat().st_mtime for p in out.glob("*/summary.json")} == mtimes
+    assert list(out.glob("sweep_*.png"))
