@@ -11,16 +11,26 @@ world); then ``core_step`` of ``uav_0`` at the next step is timed repeatedly on 
 inputs (the step is pure), the fast path and the reference path (``advance_naive`` +
 ``plan_naive``, ``reference=True``). Figures are medians over the repetitions; stage
 figures time the stages' calls alone on the same inputs. The machine's other load adds
-noise: compare medians, not single runs. BLAS threads follow ``OPENBLAS_NUM_THREADS``.
+noise: compare medians, not single runs.
+
+BLAS threads: ``OPENBLAS_NUM_THREADS`` defaults to 1 here (set it to compare). Agents run one
+per core; with several processes on two cores a multi-threaded BLAS waits for descheduled
+threads and the planner's matrix product becomes erratic (0.7 ms -> 15-65 ms measured at
+160x100 under load), so agent processes should run with ``OPENBLAS_NUM_THREADS=1``.
 """
 
 from __future__ import annotations
+
+import os
+
+# One agent per core: single-threaded BLAS unless the caller says otherwise. Must be set
+# before numpy loads OpenBLAS (``agent/__init__`` imports nothing).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
 import dataclasses
 import json
 import math
-import os
 import statistics
 import sys
 import time
@@ -28,7 +38,7 @@ import time
 import numpy as np
 
 from agent import controller, knowledge, tracking
-from agent.core import _peer_list, core_step, new_core
+from agent.core import PeerRecord, _peer_list, core_step, new_core
 from common.config import NoFlyZone, RegionConfig, Scenario
 from common.messages import Detection, Footprint, Header, Sense, Share
 
@@ -144,8 +154,7 @@ def _stages(core, sense, shares, reps: int) -> dict[str, float]:
             "peers": len(peers)}
 
 
-def _record(share: Share):
-    from agent.core import PeerRecord
+def _record(share: Share) -> PeerRecord:
     return PeerRecord(step=share.header.step, state=np.asarray(share.state), waypoint_m=np.asarray(share.waypoint_m),
                       half_width_m=tuple(share.footprint.half_width_m))
 

@@ -21,6 +21,7 @@ import argparse
 import dataclasses
 import logging
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -29,7 +30,7 @@ import numpy as np
 import zenoh
 
 from common import codec, keys
-from common.config import Scenario, load_scenario
+from common.config import Scenario, ScenarioError, load_scenario
 from common.faults import LinkFaults, apply_change, delivered
 from common.messages import (Cmd, FaultChange, Header, LinkStats, MapSnapshot, MissionWeights, Sense,
                              Share)
@@ -291,6 +292,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    try:
+        return _main(args)
+    except ScenarioError as exc:
+        print(f"python -m agent: bad scenario: {exc}", file=sys.stderr)
+        return 2
+
+
+def _main(args: argparse.Namespace) -> int:
     logging.basicConfig(level=args.log_level,
                         format=f"%(asctime)s {args.agent_id} %(levelname)s %(message)s")
     scenario = load_scenario(args.scenario)

@@ -450,11 +450,17 @@ def _estimate_arrays(estimates: Sequence[TrackEstimate]) -> tuple[np.ndarray, np
 
     shape_problem = "state must be 4 numbers, covariance 4x4, step an integer"
     try:
-        if ({getattr(e.state, "shape", None) for e in estimates} != {(4,)}
-                or {getattr(e.covariance, "shape", None) for e in estimates} != {(4, 4)}):
-            raise bad(shape_problem)
-        x = np.concatenate([e.state for e in estimates]).astype(float, copy=False).reshape(-1, 4)
-        p = np.concatenate([e.covariance for e in estimates]).astype(float, copy=False).reshape(-1, 4, 4)
+        states = [e.state for e in estimates]
+        covs = [e.covariance for e in estimates]
+        if ({getattr(a, "shape", None) for a in states} != {(4,)}
+                or {getattr(a, "shape", None) for a in covs} != {(4, 4)}):
+            # not all arrays of the right shape: convert one by one (array_like allowed)
+            states = [np.asarray(a, dtype=float) for a in states]
+            covs = [np.asarray(a, dtype=float) for a in covs]
+            if any(a.shape != (4,) for a in states) or any(a.shape != (4, 4) for a in covs):
+                raise bad(shape_problem)
+        x = np.concatenate(states).astype(float, copy=False).reshape(-1, 4)
+        p = np.concatenate(covs).astype(float, copy=False).reshape(-1, 4, 4)
         steps = np.array([e.step for e in estimates])
     except (TypeError, ValueError) as exc:
         if isinstance(exc, ValueError) and str(exc).startswith("estimate of target"):

@@ -197,6 +197,8 @@ def launch(opts: RunOptions) -> dict:
                 bar.close()
             _end(children)
             recorder.close()
+            exits = {c.name: c.proc.returncode for c in children}
+            (out / "logs" / "exits.json").write_text(json.dumps(exits, indent=2))
     records, timing, undecodable = load_records(out / "recording.bin")
     summary = write_results(out, records, sc, timing, undecodable, plots=opts.plots,
                             animate_frames=opts.animate_frames)

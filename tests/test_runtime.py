@@ -147,3 +147,60 @@ def test_garbage_on_agent_keys_is_counted_and_changes_nothing(baseline, tmp_path
     for key in ("coverage_final", "targets_detected", "tracking_rmse_m", "map_digests",
                 "mission_achievement_mean", "ospa_mean"):
         assert summary[key] == base[key], key
+
+
+def test_every_child_exits_cleanly_on_sigterm_at_the_end(baseline):
+    _, out = baseline
+    exits = json.loads((out / "logs" / "exits.json").read_text())
+    assert exits == {"uav_0": 0, "uav_1": 0, "uav_2": 0, "world": 0}
+
+
+def test_a_crashing_agent_ends_the_run_with_an_error_naming_it(tmp_path):
+    from experiments.launcher import RunFailed
+
+    run = f"t-crash-{uuid.uuid4().hex[:8]}"
+    out = tmp_path / run
+    with pytest.raises(RunFailed, match=r"(?s)agent uav_\d exited with code 2.*comm\.loss: must be <= 1.0 \(got 7.0\)"):
+        launch(RunOptions(scenario=scenario(), run=run, out_dir=out, progress=False, plots=False,
+                          agent_args=("--loss", "7")))
+    for who, pid in json.loads((out / "logs" / "pids.json").read_text()).items():
+        assert not Path(f"/proc/{pid}").exists(), who
+
+
+def test_ctrl_c_ends_every_child(tmp_path):
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "interrupted"
+    proc = subprocess.Popen([sys.executable, "-m", "experiments", "run", "--scenario", str(SMALL),
+                             "--steps", "100000", "--no-progress", "--no-plots", "--out", str(out),
+                             "--run", f"t-int-{uuid.uuid4().hex[:8]}"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not (out / "recording.bin").exists() or (out / "recording.bin").stat().st_size < 20000:
+            assert time.monotonic() < deadline and proc.poll() is None, proc.stderr.read() if proc.poll() else ""
+            time.sleep(0.1)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 1 and "interrupted" in err
+    for who, pid in json.loads((out / "logs" / "pids.json").read_text()).items():
+        assert not Path(f"/proc/{pid}").exists(), who
+
+
+def test_realtime_paces_steps_by_the_wall_clock(tmp_path):
+    import dataclasses
+
+    sc = dataclasses.replace(scenario(steps=30), dt_s=0.1)
+    run = f"t-rt-{uuid.uuid4().hex[:8]}"
+    summary = launch(RunOptions(scenario=sc, run=run, out_dir=tmp_path / run, progress=False, plots=False,
+                                realtime=True))
+    assert summary["steps"] == 30
+    # 30 steps of 0.1 s cannot take less than 29 intervals of wall time
+    assert summary["wall_s"] >= 2.8
+    assert summary["coverage_final"] > 0.0

@@ -317,3 +317,9 @@ def test_dominance_test_matches_eigenvalues():
                                                                       + np.trace(pb, axis1=1, axis2=2))
     np.testing.assert_array_equal(T._dominated(pa, pb), expect)
     assert 0 < expect[:150].sum() < 150 and 0 < expect[150:].sum() < 150
+
+
+def test_fuse_accepts_array_likes():
+    bank = T.TrackBank(step=1)
+    out = T.fuse(bank, [TrackEstimate(4, 1, [1.0, 2.0, 0.0, 0.0], np.eye(4).tolist(), 1)], CFG, 1.0)
+    np.testing.assert_array_equal(out.tracks[4].x, [1.0, 2.0, 0.0, 0.0])

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import logging
 import signal
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -28,7 +29,7 @@ import numpy as np
 import zenoh
 
 from common import codec, keys
-from common.config import Scenario, load_scenario
+from common.config import Scenario, ScenarioError, load_scenario
 from common.messages import Cmd, Header, Sense, Truth
 from common.rng import stream
 from common.session import Inbox, MeshConfig, add_mesh_arguments, mesh_config_from_args, open_session
@@ -238,6 +239,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    try:
+        return _main(args)
+    except ScenarioError as exc:
+        print(f"python -m world: bad scenario: {exc}", file=sys.stderr)
+        return 2
+
+
+def _main(args: argparse.Namespace) -> int:
     logging.basicConfig(level=args.log_level, format="%(asctime)s world %(levelname)s %(message)s")
     scenario = load_scenario(args.scenario)
     keys.run_prefix(args.run)
