@@ -42,7 +42,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     run = args.run or _run_name(sc)
     out = Path(args.out) if args.out else Path("runs") / run
     opts = RunOptions(scenario=sc, run=run, out_dir=out, realtime=args.realtime,
-                      progress=not args.no_progress, plots=not args.no_plots, animate_frames=args.animate)
+                      progress=not args.no_progress, plots=not args.no_plots, animate_frames=args.animate,
+                      cost_step=args.cost_step, cost_agent=args.cost_agent)
     try:
         summary = launch(opts)
     except RunFailed as exc:
@@ -126,6 +127,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     r.add_argument("--animate", type=int, default=0, metavar="FRAMES", help="also write an animated GIF")
+    r.add_argument("--cost-step", type=int, metavar="K",
+                   help="take the cost-map panel around step K (default: the last step)")
+    r.add_argument("--cost-agent", metavar="ID", help="whose cost map to draw (default: uav_0)")
     r.set_defaults(func=cmd_run)
 
     rp = add("replay", "Re-derive a run's metrics from its recording, without processes.")

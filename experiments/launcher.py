@@ -51,6 +51,7 @@ class RunOptions:
     plots: bool = True
     animate_frames: int = 0
     cost_agent: str | None = None  # whose cost-map terms to keep for the panel plot (default: first)
+    cost_step: int | None = None   # about when to take them (default: the end); the file states the step
     start_timeout_s: float = 90.0
     agent_args: tuple[str, ...] = ()
     extra_env: dict[str, str] = field(default_factory=dict)
@@ -157,6 +158,8 @@ def launch(opts: RunOptions) -> dict:
                 bar = tqdm(total=sc.steps, desc=f"run {opts.run}", unit="step", file=sys.stderr)
             t_first = None
             done_steps = 0
+            terms_saved = False
+            cost_agent = opts.cost_agent or sc.agent_ids()[0]
             while True:
                 code = world.proc.poll()
                 steps_now = recorder.truth_steps
@@ -167,6 +170,11 @@ def launch(opts: RunOptions) -> dict:
                         bar.update(steps_now - done_steps)
                     if opts.on_step is not None:
                         opts.on_step(steps_now, ctx)
+                    if opts.cost_step is not None and not terms_saved and steps_now >= opts.cost_step:
+                        snap = _query_map(router, opts.run, cost_agent, terms=True)
+                        if snap is not None and snap.cost_terms:
+                            _save_cost_terms(snap, out, cost_agent)
+                            terms_saved = True
                 done_steps = steps_now
                 for c in children[:-1]:
                     rc = c.proc.poll()
@@ -186,7 +194,7 @@ def launch(opts: RunOptions) -> dict:
                 time.sleep(0.02)
             t_end = time.monotonic()
             _await_final_shares(recorder, sc, timeout_s=3.0)
-            _collect_final_maps(router, opts, out)
+            _collect_final_maps(router, opts, out, terms_saved)
             wall_s = t_end - (t_first or t_start)
             recorder.write_timing({"wall_s": round(wall_s, 3), "steps_per_s": round(sc.steps / wall_s, 2),
                                    "launch_s": round(t_end - t_start, 3), "killed": lost})
@@ -216,29 +224,38 @@ def _await_final_shares(recorder: Recorder, sc: Scenario, timeout_s: float) -> N
         time.sleep(0.02)
 
 
-def _collect_final_maps(router, opts: RunOptions, out: Path) -> None:
-    """Ask every live agent for its knowledge map (and one agent for its cost terms)."""
+def _query_map(router, run: str, agent: str, terms: bool) -> MapSnapshot | None:
+    """One agent's map snapshot over the mesh (``?terms`` adds its cost-map terms)."""
+    for reply in router.get(keys.map_query(run, agent) + ("?terms" if terms else ""), timeout=10.0):
+        if reply.ok is None:
+            continue
+        try:
+            snap = codec.decode(reply.ok.payload.to_bytes(), expected_kind="map")
+        except codec.DecodeError:
+            continue
+        assert isinstance(snap, MapSnapshot)
+        return snap
+    return None
+
+
+def _save_cost_terms(snap: MapSnapshot, out: Path, agent: str) -> None:
+    np.savez_compressed(out / f"cost_terms_{agent}.npz", _step=np.array(snap.map_step + 1), **snap.cost_terms)
+
+
+def _collect_final_maps(router, opts: RunOptions, out: Path, terms_saved: bool) -> None:
+    """Ask every live agent for its knowledge map (and, unless saved during the run, one
+    agent for its cost terms)."""
     cost_agent = opts.cost_agent or opts.scenario.agent_ids()[0]
     maps: dict[str, np.ndarray] = {}
     links: dict[str, dict] = {}
-    terms: dict[str, np.ndarray] = {}
     for a in opts.scenario.agent_ids():
-        selector = keys.map_query(opts.run, a) + ("?terms" if a == cost_agent else "")
-        for reply in router.get(selector, timeout=10.0):
-            if reply.ok is None:
-                continue
-            try:
-                snap = codec.decode(reply.ok.payload.to_bytes(), expected_kind="map")
-            except codec.DecodeError:
-                continue
-            assert isinstance(snap, MapSnapshot)
-            maps[a] = snap.knowledge
-            links[a] = {s: dataclasses.asdict(st) for s, st in snap.link_stats.items()}
-            if snap.cost_terms:
-                terms = dict(snap.cost_terms)
-                terms["_step"] = np.array(snap.map_step)
+        snap = _query_map(router, opts.run, a, terms=(a == cost_agent and not terms_saved))
+        if snap is None:
+            continue
+        maps[a] = snap.knowledge
+        links[a] = {s: dataclasses.asdict(st) for s, st in snap.link_stats.items()}
+        if snap.cost_terms:
+            _save_cost_terms(snap, out, a)
     if maps:
         np.savez_compressed(out / "final_maps.npz", **maps)
-    if terms:
-        np.savez_compressed(out / f"cost_terms_{cost_agent}.npz", **terms)
     (out / "links.json").write_text(json.dumps(links, indent=2, sort_keys=True))

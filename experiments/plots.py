@@ -278,7 +278,7 @@ def animate_run(an: Analysis, scenario: Scenario, path: Path, frames: int) -> Pa
 
 def plot_run(run_dir: str | Path, records: Iterable[Sequence], scenario: Scenario,
              final_maps: dict[str, np.ndarray] | None = None, cost_terms: dict | None = None,
-             animate_frames: int = 0, *, c_m: float = DEFAULT_C_M, p: float = DEFAULT_P,
+             animate_frames: int = 0, *, cost_title: str = "", c_m: float = DEFAULT_C_M, p: float = DEFAULT_P,
              analysis: Analysis | None = None) -> list[Path]:
     """Write the run's figures into ``run_dir`` and return their paths.
 
@@ -303,7 +303,7 @@ def plot_run(run_dir: str | Path, records: Iterable[Sequence], scenario: Scenari
              plot_ospa(an, out / "ospa.png", c_m, p)]
     if cost_terms:
         paths.append(plot_cost_terms(cost_terms, an.grid.shape, an.grid.bounds_m, out / "cost_map.png",
-                                     title=f"{scenario.name}: cost map terms (thesis Fig. 4.3)"))
+                                     title=f"{scenario.name}: cost map terms (thesis Fig. 4.3){cost_title}"))
     if animate_frames > 0:
         paths.append(animate_run(an, scenario, out / "animation.gif", animate_frames))
     return paths

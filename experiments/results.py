@@ -46,10 +46,14 @@ def draw(run_dir: Path, records: list[Record], scenario: Scenario, animate_frame
     final_maps = _load_npz(run_dir / "final_maps.npz")
     cost_files = sorted(run_dir.glob("cost_terms_*.npz"))
     cost_terms = _load_npz(cost_files[0]) if cost_files else None
+    cost_title = ""
     if cost_terms is not None:
-        cost_terms.pop("_step", None)
+        step = cost_terms.pop("_step", None)
+        agent = cost_files[0].stem.removeprefix("cost_terms_")
+        cost_title = f", {agent}" + ("" if step is None else f" at step {int(step)}")
         cost_terms = {_PANEL_NAMES.get(k, k): v for k, v in cost_terms.items()}
-    return plot_run(run_dir, records, scenario, final_maps, cost_terms, animate_frames=animate_frames)
+    return plot_run(run_dir, records, scenario, final_maps, cost_terms, cost_title=cost_title,
+                    animate_frames=animate_frames)
 
 
 def write_results(run_dir: Path, records: list[Record], scenario: Scenario, timing: dict, undecodable: int,
