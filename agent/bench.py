@@ -9,9 +9,10 @@ fuse) and plans around ``n - 1`` other agents.
 The team runs a few warm-up steps in this process (synthetic straight-line motion, no
 world); then ``core_step`` of ``uav_0`` at the next step is timed repeatedly on the same
 inputs (the step is pure), the fast path and the reference path (``advance_naive`` +
-``plan_naive``, ``reference=True``). Figures are medians over the repetitions; stage
-figures time the stages' calls alone on the same inputs. The machine's other load adds
-noise: compare medians, not single runs.
+``plan_naive``, ``reference=True``). Figures are medians over the repetitions (``ms_p10`` and
+``ms_p90`` show the spread of the fast step); stage figures time the stages' calls alone on
+the same inputs. Other processes on the machine inflate the figures: a busy second core
+doubles them.
 
 BLAS threads: ``OPENBLAS_NUM_THREADS`` defaults to 1 here (set it to compare). Agents run one
 per core; with several processes on two cores a multi-threaded BLAS waits for descheduled
@@ -109,14 +110,18 @@ def build_case(grid: tuple[int, int], n: int, seed: int = 1):
     raise AssertionError("unreachable")
 
 
-def _median_ms(fn, reps: int) -> float:
+def _times_ms(fn, reps: int) -> list[float]:
     fn()  # warm caches (fits, allocations)
     times = []
     for _ in range(reps):
         t = time.perf_counter()
         fn()
-        times.append(time.perf_counter() - t)
-    return 1e3 * statistics.median(times)
+        times.append(1e3 * (time.perf_counter() - t))
+    return times
+
+
+def _median_ms(fn, reps: int) -> float:
+    return statistics.median(_times_ms(fn, reps))
 
 
 def _stages(core, sense, shares, reps: int) -> dict[str, float]:
@@ -162,9 +167,10 @@ def _record(share: Share) -> PeerRecord:
 def run_case(grid: tuple[int, int], n: int, reps_scale: float = 1.0, naive: bool = True) -> dict:
     core, sense, shares = build_case(grid, n)
     cells = grid[0] * grid[1]
-    reps = max(5, int(reps_scale * min(300, 3e6 / cells)))
-    row = {"grid": f"{grid[0]}x{grid[1]}", "n": n, "cells": cells,
-           "ms_per_agent_step": _median_ms(lambda: core_step(core, sense, shares), reps), "reps": reps}
+    reps = max(9, int(reps_scale * min(300, 3e6 / cells)))
+    times = _times_ms(lambda: core_step(core, sense, shares), reps)
+    row = {"grid": f"{grid[0]}x{grid[1]}", "n": n, "cells": cells, "ms_per_agent_step": statistics.median(times),
+           "ms_p10": float(np.percentile(times, 10)), "ms_p90": float(np.percentile(times, 90)), "reps": reps}
     if naive:
         nreps = max(3, int(reps_scale * min(30, 2e5 / cells)))
         row["naive_ms_per_agent_step"] = _median_ms(lambda: core_step(core, sense, shares, reference=True), nreps)

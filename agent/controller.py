@@ -478,12 +478,26 @@ def _inverse_exp_sum(log2_ratio: int) -> tuple[np.ndarray, np.ndarray, float]:
 
 
 def _repulsion_ratio(grid: Grid, positions: np.ndarray, half_widths: np.ndarray) -> int:
-    """``ceil(log2(max q / q_near))`` over all cells and agents, at least 1."""
+    """``ceil(log2(max q / q_near))``, at least 1, over all cells and agents.
+
+    The distance per axis is at least the grid's span, so agents inside the region always
+    get the same range (one fit per grid and camera, see :func:`warm_up`).
+    """
     xs, ys = grid.x_centers_m, grid.y_centers_m
-    dx = np.maximum(np.abs(xs[0] - positions[:, 0]), np.abs(xs[-1] - positions[:, 0])) / half_widths[:, 0]
-    dy = np.maximum(np.abs(ys[0] - positions[:, 1]), np.abs(ys[-1] - positions[:, 1])) / half_widths[:, 1]
+    span_x, span_y = xs[-1] - xs[0], ys[-1] - ys[0]
+    dx = np.maximum.reduce([np.abs(xs[0] - positions[:, 0]), np.abs(xs[-1] - positions[:, 0]),
+                            np.full(len(positions), span_x)]) / half_widths[:, 0]
+    dy = np.maximum.reduce([np.abs(ys[0] - positions[:, 1]), np.abs(ys[-1] - positions[:, 1]),
+                            np.full(len(positions), span_y)]) / half_widths[:, 1]
     qmax = float((dx * dx + dy * dy).max()) / _Q_NEAR
     return max(1, int(math.ceil(math.log2(max(qmax, 2.0)))))
+
+
+def warm_up(grid: Grid, half_width_m) -> None:
+    """Fit the agent-repulsion exponential sum for this grid and camera now (cached per
+    process) rather than in the first :func:`plan` (tens of milliseconds)."""
+    hw = _half_width(half_width_m, "camera half width")
+    _inverse_exp_sum(_repulsion_ratio(grid, np.array([grid.center_m]), hw[None, :]))
 
 
 def fast_tolerance(weights: CostWeights, n_peers: int, cost_scale: float) -> float:
@@ -536,6 +550,13 @@ def _prepare(grid: Grid, knowledge, own_state, own_limits: MotionLimits, peers, 
     peer_pos = predict_states(ps, _steps(gains.horizon_s, dt_s), dt_s, own_limits.walls, own_limits.bounds_m)[:, :2]
     tg = _predict_targets(targets, grid, gains.horizon_s, dt_s, target_accel_sigma_mps2)
     return _Inputs(k=k, state=state, own_pred=own_pred, peer_pos=peer_pos, peer_wp=pw, peer_hw=ph, targets=tg)
+
+
+def plan_inputs_ok(state: np.ndarray, waypoint_m: np.ndarray, half_width_m: np.ndarray) -> None:
+    """Raise ValueError unless a peer's ``(state, waypoint, half_width)`` is usable by :func:`plan`."""
+    _vec(state, 4, "peer state")
+    _vec(waypoint_m, 2, "peer waypoint")
+    _half_width(half_width_m, "peer half width")
 
 
 def _local_gradient(grid: Grid, cost: np.ndarray, pos: np.ndarray, radius_m: float) -> np.ndarray:

@@ -15,6 +15,12 @@ Order inside step ``k`` (with no loss every agent then holds a bit-identical kno
    (sorted by sender).
 3. Planning (thesis 4.1-4.3) on the consolidated map, with the peers' last known states
    (predicted to step ``k``, then ``horizon_s`` ahead by the controller) and waypoints.
+   The mission achievement shared is the mean of ``C_global = K + C_targets`` (eq. 4.10)
+   over the consolidated map and the tracks as the plan predicted them.
+
+Performance note: the planner's one large operation is a float32 BLAS matrix product; run
+agent processes with ``OPENBLAS_NUM_THREADS=1`` (several agents share the cores, and a
+multi-threaded BLAS then waits for descheduled threads: measured 0.7 ms -> 15-65 ms).
 
 Shares of other steps
 ---------------------
@@ -104,7 +110,7 @@ class AgentCore:
     peers : dict sender -> PeerRecord
     deferred : tuple of Share
         Early shares kept for later steps.
-    late_footprints, deferred_dropped, duplicate_footprints : int
+    late_footprints, deferred_dropped, duplicate_footprints, rejected_shares : int
         Counters (cumulative).
     workspace : Workspace
         The planner's scratch memory (holds no state between steps).
@@ -124,6 +130,7 @@ class AgentCore:
     late_footprints: int = 0
     deferred_dropped: int = 0
     duplicate_footprints: int = 0
+    rejected_shares: int = 0
     workspace: Workspace | None = None
 
     @property
@@ -192,6 +199,7 @@ def new_core(agent_id: str, scenario: Scenario) -> AgentCore:
     kmap = knowledge.new_map(p.region)
     grid = kmap.grid
     base = controller.base_map(grid, p.region.center_m, scenario.no_fly_zones)
+    controller.warm_up(grid, p.camera.half_width_m)
     return AgentCore(params=p, knowledge=kmap, tracks=TrackBank(), waypoint_m=np.array(grid.center_m),
                      last_u_mps2=np.zeros(2), base=base, workspace=Workspace(grid))
 
@@ -279,6 +287,10 @@ def core_step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], *, re
               ) -> tuple[AgentCore, StepOutput]:
     """One step ``k = sense.header.step`` of the agent (see the module docstring for the order).
 
+    A peer share whose content is invalid (a footprint, detection, track estimate, state,
+    waypoint or half width that the numeric core rejects) is dropped whole and counted in
+    ``AgentCore.rejected_shares``; invalid own sensing raises ValueError.
+
     Parameters
     ----------
     core : AgentCore
@@ -294,6 +306,34 @@ def core_step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], *, re
     -------
     (AgentCore, StepOutput)
     """
+    try:
+        return _step(core, sense, peer_shares, reference)
+    except ValueError:
+        good = [sh for sh in peer_shares if _share_ok(core, sh)]
+        if len(good) == len(peer_shares):
+            raise
+        new, out = _step(core, sense, good, reference)
+        return replace(new, rejected_shares=new.rejected_shares + len(peer_shares) - len(good)), out
+
+
+def _share_ok(core: AgentCore, sh: Share) -> bool:
+    """Whether the numeric core accepts every part of one peer share."""
+    try:
+        knowledge.footprint_gain(core.knowledge.grid, sh.footprint)
+        for d in sh.detections:
+            tracking.update(tracking.TrackBank(), [d], core.params.tracking, core.params.dt_s)
+        if sh.tracks:
+            tracking.fuse(tracking.TrackBank(step=max(e.step for e in sh.tracks)), sh.tracks, core.params.tracking,
+                          core.params.dt_s)
+        controller.plan_inputs_ok(np.asarray(sh.state, dtype=float), np.asarray(sh.waypoint_m, dtype=float),
+                                  np.asarray(sh.footprint.half_width_m, dtype=float))
+    except (ValueError, TypeError, AttributeError):
+        return False
+    return True
+
+
+def _step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], reference: bool
+          ) -> tuple[AgentCore, StepOutput]:
     k = _check_sense(core, sense)
     p = core.params
     roster = set(sense.roster)

@@ -39,6 +39,9 @@ from agent.core import AgentCore, core_step, cost_terms_of, new_core, with_weigh
 
 log = logging.getLogger("swarmtrack.agent")
 
+SHARE_RING_CAPACITY = 8192  # peers' shares held between two drains (a step drains them all)
+SHARE_POLL_S = 0.0005       # poll interval while waiting for a late share
+
 
 @dataclasses.dataclass
 class _Counters:
@@ -67,18 +70,22 @@ class AgentNode:
         self.snapshot: MapSnapshot | None = None
         self.wake = threading.Event()
         self.sense_inbox = Inbox(maxlen=64)
-        self.share_inbox = Inbox(maxlen=4096)
+        # shares go to a Rust-side ring buffer drained by the main thread: no Python callback
+        # thread wakes up for each of the N-1 shares of a step (measured: fewer context
+        # switches when N processes share 2 cores)
+        share_ring = zenoh.handlers.RingChannel(SHARE_RING_CAPACITY)
         self.control_inbox = Inbox(maxlen=256)
         self.pending_control: list = []
         self.core_step_done = -1
         block = zenoh.CongestionControl.BLOCK
         self.share_pub = session.declare_publisher(keys.share(run, agent_id), congestion_control=block)
         self.cmd_pub = session.declare_publisher(keys.cmd(run, agent_id), congestion_control=block)
+        # own shares would only loop back locally
+        self.share_sub = session.declare_subscriber(keys.all_shares(run), share_ring,
+                                                    allowed_origin=zenoh.Locality.REMOTE)
         self.subs = [
+            self.share_sub,
             session.declare_subscriber(keys.sense(run, agent_id), self._enqueue(self.sense_inbox)),
-            # own shares would only loop back locally
-            session.declare_subscriber(keys.all_shares(run), self._enqueue(self.share_inbox),
-                                       allowed_origin=zenoh.Locality.REMOTE),
             session.declare_subscriber(keys.mission_weights(run), self._enqueue(self.control_inbox)),
             session.declare_subscriber(keys.faults(run), self._enqueue(self.control_inbox)),
         ]
@@ -113,7 +120,8 @@ class AgentNode:
     def _drain_shares(self) -> None:
         """Decode and stash; the fault model decides and counts when a step consumes them,
         so the counters do not depend on how early a message happened to arrive."""
-        for key, payload, _ in self.share_inbox.drain():
+        while (sample := self.share_sub.handler.try_recv()) is not None:
+            key, payload = str(sample.key_expr), sample.payload.to_bytes()
             sender = keys.agent_of(key) or "?"
             if sender == self.me:
                 continue
@@ -264,8 +272,9 @@ class AgentNode:
                 log.warning("step %d: no share from %s within %.1f s", step + 1, sorted(peers - have),
                             self.scenario.comm.share_wait_s)
                 return
-            self.wake.wait(min(remaining, 0.1))
-            self.wake.clear()
+            # shares land in a ring without waking us: poll (in lockstep they are almost always
+            # there already: each was published before its sender's cmd of the last step)
+            self.stop.wait(min(remaining, SHARE_POLL_S))
 
     def close(self) -> None:
         self.token.undeclare()

@@ -6,7 +6,7 @@ One Kalman filter per target id (identities are known, 3.4), on the motion model
 ``u = 0``, measurement ``z = H x + v`` with ``H = [I2 0]`` and ``R = variance_m2 I2`` from
 each :class:`~common.messages.Detection` (eq. 3.12).
 
-Filter equations (filterpy's ``KalmanFilter`` does the arithmetic)::
+Filter equations::
 
     x = F x                                  (3.16)
     P = F P F^T + Q                          (3.17)
@@ -16,8 +16,12 @@ Filter equations (filterpy's ``KalmanFilter`` does the arithmetic)::
     x = x + K y                              (3.21)
     P = (I - K H) P (I - K H)^T + K R K^T    (3.22, Joseph form)
 
-The Joseph form equals eq. 3.22 ``P = (I - K H) P`` for the optimal gain but stays
-symmetric positive definite under rounding; we also symmetrise ``P`` after each step.
+The update is filterpy's ``KalmanFilter.update`` (one filter per call, each target's
+``x, P`` loaded in turn; its ``inv`` hook set to a closed-form 2x2 inverse), which uses the
+Joseph form: it equals eq. 3.22 ``P = (I - K H) P`` for the optimal gain but stays symmetric
+positive definite under rounding. The prediction is filterpy's ``predict`` arithmetic
+(``x = F x``, ``P = F P F' + Q``) applied to all tracks at once (a test checks it against
+``KalmanFilter.predict``). ``P`` is symmetrised after each step.
 
 A track is created on a target's first detection: ``x = [z, 0, 0]``,
 ``P = diag(R, R, v0^2, v0^2)`` with ``v0 = TrackingConfig.init_velocity_sigma_mps`` (the
@@ -51,7 +55,9 @@ minimiser is found exactly: with the generalised eigendecomposition ``Pa = W D W
 Newton iterations. A peer estimate our track dominates (``Pb - Pa`` positive semidefinite up
 to ``DOMINANCE_RTOL * trace``) has optimum ``w = 1`` (``P(w) >= Pa`` for every ``w``) and is
 skipped without computing -- the usual case with no message loss, since our track then
-holds a superset of the peer's measurements.
+holds a superset of the peer's measurements. All estimates are validated, predicted and
+tested for dominance at once; only targets with a non-dominated estimate are fused one
+estimate at a time.
 """
 
 from __future__ import annotations
@@ -59,7 +65,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
-from typing import Iterable, Sequence
+from typing import Sequence
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
@@ -217,10 +223,6 @@ def _predict_tracks(tracks: dict, step: int, cfg: TrackingConfig, dt_s: float) -
     return out
 
 
-def _forget(keys: Iterable, step: int) -> frozenset:
-    return frozenset(k for k in keys if k[1] >= step - KEY_MEMORY_STEPS)
-
-
 def _check_detection(d: Detection) -> tuple[np.ndarray, float]:
     try:
         z = np.array(d.position_m, dtype=float).reshape(2)
@@ -273,33 +275,36 @@ def update(bank: TrackBank, detections: Sequence[Detection], cfg: TrackingConfig
     _check(cfg, dt_s)
     if not detections:
         return bank
-    checked = [(d, *_check_detection(d)) for d in detections]
-    checked.sort(key=lambda c: (int(c[0].step), str(c[0].sender), int(c[0].target_id)))
+    checked = []
+    for d in detections:
+        z, var = _check_detection(d)
+        checked.append((int(d.step), str(d.sender), int(d.target_id), d.key, z, var, d))
+    checked.sort(key=lambda c: c[:3])
     kf = _new_filter(cfg, dt_s)
     tracks = dict(bank.tracks)
     step, dup, oos = bank.step, bank.duplicates, bank.out_of_sequence
-    for d, z, var in checked:
-        if d.step > step:
-            step = int(d.step)
+    for d_step, _, tid, key, z, var, d in checked:
+        if d_step > step:
+            step = d_step
             tracks = _predict_tracks(tracks, step, cfg, dt_s)
-        tid = int(d.target_id)
         t = tracks.get(tid)
         if t is None:
             tracks[tid] = _predict_tracks({tid: new_track(d, cfg)}, step, cfg, dt_s)[tid]
             continue
-        if d.key in t.applied:
+        if key in t.applied:
             dup += 1
             continue
-        if d.step < t.step:
+        if d_step < t.step:
             oos += 1
             continue
-        kf.x, kf.P = t.x.copy(), t.P.copy()
+        # filterpy rebinds x and P (never writes into them), so the track's arrays are safe
+        kf.x, kf.P = t.x, t.P
         # y = z - Hx (3.18); S = HPH' + R (3.19); K = PH'S^-1 (3.20); x = x + Ky (3.21);
         # P = (I-KH)P(I-KH)' + KRK' (3.22, Joseph form)
         kf.update(z, R=_EYE2 * var)
-        p = 0.5 * (kf.P + kf.P.T)
-        tracks[tid] = Track(tid, kf.x.copy(), p, t.step, max(t.last_detection_step, int(d.step)),
-                            _forget(t.applied | {d.key}, t.step))
+        lo = t.step - KEY_MEMORY_STEPS
+        applied = frozenset([k for k in t.applied if k[1] >= lo] + [key])
+        tracks[tid] = Track(tid, kf.x, 0.5 * (kf.P + kf.P.T), t.step, max(t.last_detection_step, d_step), applied)
     return replace(bank, tracks=tracks, step=step, duplicates=dup, out_of_sequence=oos)
 
 
@@ -494,10 +499,16 @@ def fuse(bank: TrackBank, estimates: Sequence[TrackEstimate], cfg: TrackingConfi
     Each estimate is predicted to the bank's step, then, in the order given (the agent core
     passes them sorted by sender), fused into our track of its target; an estimate of a
     target we have no track for is adopted as our track. Estimates newer than the bank are
-    skipped and counted in ``estimates_ahead``. Raises ValueError naming the target of a
+    skipped and counted in ``estimates_ahead``; so are estimates with no detection newer than
+    our track's (see the comment in the body). Raises ValueError naming the target of a
     malformed estimate (shape, non-finite, not symmetric positive definite).
     """
     _check(cfg, dt_s)
+    # an estimate whose newest detection is not newer than our track's brings no detection we
+    # lack (exactly so with no loss; under loss a peer's older lost detections are not
+    # recovered while we keep detecting the target ourselves): skip it before any arithmetic
+    estimates = [e for e in estimates
+                 if (t := bank.tracks.get(e.target_id)) is None or e.last_detection_step > t.last_detection_step]
     if not estimates:
         return bank
     xs, ps, steps = _estimate_arrays(estimates)
@@ -521,14 +532,17 @@ def fuse(bank: TrackBank, estimates: Sequence[TrackEstimate], cfg: TrackingConfi
         skip[known] = _dominated(pa[rows[known]], pb[known])
     order = np.argsort(tids, kind="stable")
     ids, starts = np.unique(tids[order], return_index=True)
-    for tid, members in zip(ids.tolist(), np.split(order, starts[1:])):
+    all_skip = np.logical_and.reduceat(skip[order], starts)
+    newest = np.maximum.reduceat(lasts[order], starts)
+    ends = np.append(starts[1:], len(order))
+    for g in range(len(ids)):
+        tid = int(ids[g])
         t = tracks.get(tid)
-        if t is not None and skip[members].all():
-            newest = int(lasts[members].max())
-            if newest > t.last_detection_step:
-                tracks[tid] = Track(tid, t.x, t.P, t.step, newest, t.applied)
+        if t is not None and all_skip[g]:
+            if newest[g] > t.last_detection_step:
+                tracks[tid] = Track(tid, t.x, t.P, t.step, int(newest[g]), t.applied)
             continue
-        for n in members.tolist():
+        for n in order[starts[g]:ends[g]].tolist():
             if t is None:
                 _check_pd(pb[n], tid)
                 t = Track(tid, xb[n].copy(), pb[n].copy(), bank.step, int(lasts[n]))

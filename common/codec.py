@@ -42,6 +42,17 @@ variances, covariances that violate ``|P_ij| <= sqrt(P_ii P_jj)``, oversized pay
 (:data:`SIZE_CAPS`), invalid ids. :func:`encode` runs the same validation and raises
 :class:`EncodeError` instead of ever sending what a receiver would reject.
 
+Validation has two paths with one verdict. The *reference* path checks field by field and
+names the first problem. The *fast* path handles the per-step kinds (sense, share, cmd,
+truth) in their plain form -- exact msgpack types, values in range -- with a few comparisons
+per field and one finiteness test per float buffer; it accepts only what the reference
+accepts and builds the same message, and hands everything else (all invalid payloads, and
+valid oddities such as an integer ``t_s`` or a track whose last detection is after its step)
+to the reference. :func:`encode` checks an outgoing Share on the values as they are sent,
+the other kinds on their wire objects, the same two ways. Decoded arrays are writable
+float64 and own their data, except that a Share's track states and covariances are
+(disjoint) views into one array per message.
+
 Recording file
 --------------
 A stream of msgpack arrays ``[recv_time_s: float, key: str, payload: bytes]``
@@ -50,8 +61,11 @@ A stream of msgpack arrays ``[recv_time_s: float, key: str, payload: bytes]``
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import operator
 import re
+import struct
 import threading
 import time
 from pathlib import Path
@@ -99,7 +113,18 @@ _DIGEST = re.compile(r"[0-9A-Fa-f]{1,128}")
 _LOWER_HEX = re.compile(r"[0-9a-f]{2,128}")
 _NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]{0,63}")
 _TRIU = np.triu_indices(4)
+_F4 = np.dtype("<f4")
+_F8 = np.dtype("<f8")
+# index maps between a (4, 4) matrix flattened row-major and its 10 upper-triangle values
+_UPPER_OF = {(int(i), int(j)): k for k, (i, j) in enumerate(zip(*_TRIU))}
+_UPPER_IJ = _TRIU[0] * 4 + _TRIU[1]
+_UPPER_JI = _TRIU[1] * 4 + _TRIU[0]
+_UPPER_DIAG = np.array([_UPPER_OF[i, i] for i in range(4)])
+_UPPER_II = np.array([_UPPER_OF[i, i] for i in _TRIU[0]])
+_UPPER_JJ = np.array([_UPPER_OF[j, j] for j in _TRIU[1]])
+_SYM_FROM_UPPER = np.array([_UPPER_OF[min(i, j), max(i, j)] for i in range(4) for j in range(4)])
 _F16_MAX = float(np.finfo(np.float16).max)
+_INT_ONLY = {int}
 _DTYPES = {"f2": np.dtype("<f2"), "f4": np.dtype("<f4"), "f8": np.dtype("<f8")}
 
 
@@ -132,21 +157,28 @@ def _plain(v: Any) -> Any:
 
 
 def _f8(a: Any, n: int) -> bytes:
-    return np.ascontiguousarray(np.asarray(a, dtype=np.float64).reshape(n), dtype="<f8").tobytes()
+    return np.asarray(a, dtype=_F8).reshape(n).tobytes()
 
 
 def _grid_array(a: Any, dtype: str) -> list:
     arr = np.asarray(a, dtype=np.float64)
     if arr.ndim != 2:
         raise EncodeError(f"expected a 2-d array, got shape {arr.shape}")
-    data = np.ascontiguousarray(arr, dtype=_DTYPES[dtype]).tobytes()
-    return [dtype, int(arr.shape[0]), int(arr.shape[1]), data]
+    return [dtype, int(arr.shape[0]), int(arr.shape[1]), arr.astype(_DTYPES[dtype]).tobytes()]
 
 
 def _summary_dtype(a: Any) -> str:
     arr = np.asarray(a, dtype=np.float64)
     finite = arr[np.isfinite(arr)]
     return "f2" if finite.size == 0 or float(np.max(np.abs(finite))) <= _F16_MAX else "f4"
+
+
+def _enc_summary(a: Any) -> tuple[list, bool]:
+    """The map summary as a grid array (float16 when every value fits, else float32) and
+    whether every value fitted float16 (then all are finite too)."""
+    arr = np.asarray(a, dtype=np.float64)
+    fits = _all(np.abs(arr) <= _F16_MAX)
+    return _grid_array(arr, "f2" if fits else _summary_dtype(arr)), fits
 
 
 def _enc_digest(digest: Any) -> Any:
@@ -157,33 +189,58 @@ def _enc_digest(digest: Any) -> Any:
 
 
 def _enc_footprint(fp: Footprint) -> list:
-    return [fp.sender, int(fp.step), float(fp.center_m[0]), float(fp.center_m[1]),
-            float(fp.half_width_m[0]), float(fp.half_width_m[1]),
+    c, hw = fp.center_m, fp.half_width_m
+    return [fp.sender, int(fp.step), float(c[0]), float(c[1]), float(hw[0]), float(hw[1]),
             float(fp.sigma_disc_m), float(fp.sigma_lens)]
 
 
 def _enc_detection(d: Detection) -> list:
-    return [d.sender, int(d.step), int(d.target_id), float(d.position_m[0]), float(d.position_m[1]),
-            float(d.variance_m2)]
+    p = d.position_m
+    return [d.sender, int(d.step), int(d.target_id), float(p[0]), float(p[1]), float(d.variance_m2)]
 
 
 def _enc_stats(s: LinkStats) -> list:
     return [int(s.delivered), int(s.dropped), int(s.malformed), int(s.late)]
 
 
-def _enc_tracks(tracks: tuple[TrackEstimate, ...], step: int) -> dict:
-    n = len(tracks)
+_TRACK_FIELDS = operator.attrgetter("target_id", "step", "last_detection_step", "state", "covariance")
+
+
+def _track_arrays(states: tuple, covariances: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """States ``(n, 4)`` and covariances ``(n, 4, 4)`` of the tracks, float64.
+
+    Stacks them in one go; anything but plain ``(4,)`` / ``(4, 4)`` arrays goes track by
+    track, where each is reshaped (so a ``(4, 1)`` state still encodes, a wrong size fails).
+    """
+    n = len(states)
+    try:
+        return (np.array(states, dtype=np.float64).reshape(n, 4),
+                np.array(covariances, dtype=np.float64).reshape(n, 4, 4))
+    except (TypeError, ValueError):
+        pass
     x = np.zeros((n, 4))
-    p = np.zeros((n, 10))
-    for i, t in enumerate(tracks):
-        x[i] = np.asarray(t.state, dtype=np.float64).reshape(4)
-        cov = np.asarray(t.covariance, dtype=np.float64).reshape(4, 4)
-        # P_sym = (P + P^T) / 2, sent as its upper triangle
-        p[i] = (0.5 * (cov + cov.T))[_TRIU]
+    cov = np.zeros((n, 4, 4))
+    for i, (s, c) in enumerate(zip(states, covariances)):
+        x[i] = np.asarray(s, dtype=np.float64).reshape(4)
+        cov[i] = np.asarray(c, dtype=np.float64).reshape(4, 4)
+    return x, cov
+
+
+def _enc_tracks(tracks: tuple[TrackEstimate, ...], step: int) -> tuple[dict, list[int], list[int]]:
+    """The columnar wire form of the tracks, their steps and their last detection steps."""
+    n = len(tracks)
+    ids, steps, lasts, states, covariances = zip(*map(_TRACK_FIELDS, tracks)) if n else ((),) * 5
+    ids, steps, lasts = list(ids), list(steps), list(lasts)
+    if n and set(map(type, ids + steps + lasts)) != _INT_ONLY:
+        ids, steps, lasts = [int(v) for v in ids], [int(v) for v in steps], [int(v) for v in lasts]
+    x, cov = _track_arrays(states, covariances)
+    flat = cov.reshape(n, 16)
+    # P_sym = (P + P^T) / 2, sent as its upper triangle
+    upper = 0.5 * (flat.take(_UPPER_IJ, 1) + flat.take(_UPPER_JI, 1))
     # steps as small deltas: header step - track step, track step - last detection step
-    return {"id": [int(t.target_id) for t in tracks], "step": [step - int(t.step) for t in tracks],
-            "last": [int(t.step) - int(t.last_detection_step) for t in tracks],
-            "x": x.astype("<f4").tobytes(), "P": p.astype("<f4").tobytes()}
+    wire = {"id": ids, "step": [step - s for s in steps], "last": list(map(operator.sub, steps, lasts)),
+            "x": x.astype(_F4).tobytes(), "P": upper.astype(_F4).tobytes()}
+    return wire, steps, lasts
 
 
 def _enc_body(msg: Any) -> dict:
@@ -194,9 +251,8 @@ def _enc_body(msg: Any) -> dict:
     if isinstance(msg, Share):
         return {"region": msg.region, "state": _f8(msg.state, 4), "wp": _f8(msg.waypoint_m, 2),
                 "fp": _enc_footprint(msg.footprint), "det": [_enc_detection(d) for d in msg.detections],
-                "trk": _enc_tracks(msg.tracks, int(msg.header.step)), "mstep": int(msg.map_step),
-                "digest": _enc_digest(msg.map_digest),
-                "summary": _grid_array(msg.map_summary, _summary_dtype(msg.map_summary)),
+                "trk": _enc_tracks(msg.tracks, int(msg.header.step))[0], "mstep": int(msg.map_step),
+                "digest": _enc_digest(msg.map_digest), "summary": _enc_summary(msg.map_summary)[0],
                 "ma": float(msg.mission_achievement), "stats": _enc_stats(msg.stats)}
     if isinstance(msg, Cmd):
         return {"u": _f8(msg.u_mps2, 2), "wp": _f8(msg.waypoint_m, 2)}
@@ -236,8 +292,14 @@ def encode(msg: Any) -> bytes:
         t_s = _plain(h.t_s)
         wire = {"v": _plain(h.version), "kind": kind, "sender": h.sender, "step": _plain(h.step),
                 "t_s": float(t_s) if type(t_s) is int else t_s}
-        wire.update(_enc_body(msg))
-        _check_wire(wire, None, 0)
+        body = _share_body_checked(msg, wire) if kind == "share" else None
+        if body is None:
+            wire.update(_enc_body(msg))
+            # the receiver's checks on exactly these wire objects: the fast ones, else the reference
+            if not _fast_valid(wire, kind):
+                _check_wire_reference(wire, None, 0)
+        else:
+            wire.update(body)
         payload = msgpack.packb(wire, use_bin_type=True)
     except EncodeError:
         raise
@@ -488,9 +550,8 @@ _BODY_FIELDS: dict[str, tuple[str, ...]] = {
     "map": ("region", "mstep", "digest", "knowledge", "cost", "wp", "stats"),
 }
 
-
-def _check_wire(obj: Any, expected_kind: str | None, size: int) -> Any:
-    """Validate one unpacked wire object and build its message (shared by encode and decode)."""
+def _check_wire_reference(obj: Any, expected_kind: str | None, size: int) -> Any:
+    """Validate one unpacked wire object and build its message, naming the first problem found."""
     if not isinstance(obj, dict):
         raise DecodeError(f"payload is a msgpack {type(obj).__name__}, not a map")
     if "v" not in obj:
@@ -508,6 +569,410 @@ def _check_wire(obj: Any, expected_kind: str | None, size: int) -> Any:
     header = Header(sender=_id(w["sender"], "sender"), step=_int(w["step"], "step", -1),
                     t_s=_float(w["t_s"], "t_s"), version=SCHEMA_VERSION)
     return _dec_body(kind, header, w)
+
+# ---------------------------------------------------------------- fast path: the plain valid case
+#
+# The reference validator above formats a path for every element it looks at; here the messages
+# of the per-step hot loop (sense, share, cmd, truth) are checked with a few comparisons per
+# field and one finiteness test per float buffer. The fast path accepts a subset of what the
+# reference accepts (exact msgpack types: str, int, float, bytes, list) and builds the same
+# message; anything else -- every invalid payload, and valid oddities such as an integer t_s --
+# makes it give up, and the reference decides. So error texts come from one place and are only
+# ever formatted when raised.
+
+class _Fallback(Exception):
+    """The fast path cannot vouch for this wire object; the reference path decides."""
+
+
+_ID_CACHE: set[str] = set()
+_ID_CACHE_MAX = 4096
+_FAST_INT = _MAX_INT // 2  # fast-path range of the step arithmetic in tracks
+_SUMMARY_DTYPES = {"f2": _DTYPES["f2"], "f4": _DTYPES["f4"]}
+_VEC_UNPACK = {n: struct.Struct(f"<{n}d").unpack for n in (2, 4)}
+_TRACK_KEYS = frozenset(("id", "step", "last", "x", "P"))
+
+
+def _ok_id(v: Any) -> bool:
+    """True for a str that :func:`common.keys.is_valid_id` accepts (False also for str
+    subclasses). Ids repeat every step, so up to :data:`_ID_CACHE_MAX` valid ones are remembered."""
+    if type(v) is not str:
+        return False
+    if v in _ID_CACHE:
+        return True
+    if not is_valid_id(v):
+        return False
+    if len(_ID_CACHE) < _ID_CACHE_MAX:
+        _ID_CACHE.add(v)
+    return True
+
+
+def _ok_ids(v: Any) -> bool:
+    return type(v) is list and all(map(_ok_id, v))
+
+
+def _ok_int(v: Any, lo: int) -> bool:
+    return type(v) is int and lo <= v <= _MAX_INT
+
+
+def _ok_ints(v: Any, lo: int) -> bool:
+    """A list of plain ints (no bools), all in ``[lo, _MAX_INT]``."""
+    return type(v) is list and (not v or (set(map(type, v)) == _INT_ONLY
+                                          and lo <= min(v) and max(v) <= _MAX_INT))
+
+
+def _ok_float(v: Any) -> bool:
+    return type(v) is float and math.isfinite(v)
+
+
+def _ok_footprint(v: Any) -> bool:
+    if type(v) is not list or len(v) != 8:
+        return False
+    sender, step, cx, cy, hx, hy, sd, sl = v
+    # a sum of floats is finite only if every term is (an overflow merely means the long way)
+    return (type(step) is int and -1 <= step <= _MAX_INT
+            and type(cx) is type(cy) is type(hx) is type(hy) is type(sd) is type(sl) is float
+            and math.isfinite(cx + cy + hx + hy + sd + sl)
+            and hx >= 0.0 and hy >= 0.0 and sd >= 0.0 and sl >= 0.0 and _ok_id(sender))
+
+
+def _ok_detection(v: Any) -> bool:
+    if type(v) is not list or len(v) != 6:
+        return False
+    sender, step, tid, x, y, var = v
+    return (type(step) is int and type(tid) is int and -1 <= step <= _MAX_INT and 0 <= tid <= _MAX_INT
+            and type(x) is type(y) is type(var) is float and math.isfinite(x + y + var) and var >= 0.0
+            and _ok_id(sender))
+
+
+def _ok_stats(v: Any) -> bool:
+    if type(v) is not list or len(v) != 4:
+        return False
+    a, b, c, d = v
+    return type(a) is type(b) is type(c) is type(d) is int and min(v) >= 0 and max(v) <= _MAX_INT
+
+
+def _all(mask: np.ndarray) -> bool:
+    """``mask.all()`` of a boolean array from a ufunc, without a ufunc reduction (about 1 us
+    on the tiny arrays of a message): its bytes are 0 exactly where it is False."""
+    return 0 not in mask.tobytes()
+
+
+def _ok_vec(v: Any, n: int) -> bool:
+    """``n`` finite little-endian float64 (``n`` in :data:`_VEC_UNPACK`)."""
+    return type(v) is bytes and len(v) == 8 * n and math.isfinite(sum(_VEC_UNPACK[n](v)))
+
+
+def _fast_vec(v: Any, n: int) -> np.ndarray:
+    """``n`` finite little-endian float64 as a writable array of its own."""
+    if not _ok_vec(v, n):
+        raise _Fallback
+    return np.frombuffer(bytearray(v), _F8)
+
+
+def _fast_rows(v: Any, n: int) -> np.ndarray:
+    """``n`` rows of 4 finite little-endian float64, shape ``(n, 4)``."""
+    if type(v) is not bytes or len(v) != 32 * n:
+        raise _Fallback
+    flat = np.frombuffer(v, _F8).copy()
+    if not _all(np.isfinite(flat)):
+        raise _Fallback
+    return flat.reshape(n, 4)
+
+
+def _fast_digest(v: Any) -> str:
+    if type(v) is bytes and 1 <= len(v) <= 64:
+        return v.hex()
+    if type(v) is str and _DIGEST.fullmatch(v) is not None:
+        return v
+    raise _Fallback
+
+
+def _fast_grid(v: Any, dtypes: dict[str, np.dtype]) -> np.ndarray:
+    """``[dtype, rows, cols, bytes]`` as a finite float64 ``(rows, cols)`` array."""
+    if type(v) is not list or len(v) != 4:
+        raise _Fallback
+    dt, rows, cols, data = v
+    dtype = dtypes.get(dt) if type(dt) is str else None
+    if (dtype is None or type(rows) is not int or type(cols) is not int or not 1 <= rows <= _MAX_DIM
+            or not 1 <= cols <= _MAX_DIM or type(data) is not bytes
+            or len(data) != rows * cols * dtype.itemsize):
+        raise _Fallback
+    arr = np.frombuffer(data, dtype).astype(np.float64)
+    if not _all(np.isfinite(arr)):
+        raise _Fallback
+    return arr.reshape(rows, cols)
+
+
+def _track_ranges_ok(ids: list, dlast: list, steps: list, lasts: list, step: int) -> bool:
+    """The reference's integer ranges for ``n >= 1`` tracks of a message at ``step``, in few passes.
+
+    With 0 <= id, dl and -1 <= last <= step <= _FAST_INT (the tracker keeps last <= step; other
+    tracks take the long way) all of them hold: 0 <= id; -1 <= step, last <= _MAX_INT; and the
+    wire deltas d = header step - step and dl = step - last within +-_MAX_INT.
+    """
+    nonneg = ids + dlast
+    return (step <= _FAST_INT and min(nonneg) >= 0 and max(nonneg) <= _FAST_INT and max(steps) <= _FAST_INT
+            and min(lasts) >= -1)
+
+
+def _track_upper(a: np.ndarray, n: int) -> np.ndarray | None:
+    """The ``(n, 10)`` covariance upper triangles in ``a`` (float64 of the wire's float32: ``n``
+    states then ``n`` upper triangles) when every value is finite and every covariance passes
+    the reference's test, else None."""
+    upper = a[4 * n:].reshape(n, 10)
+    # P_ij^2 <= P_ii |P_jj| for all i <= j: the diagonal terms (i = j) fail for a negative
+    # variance, the others imply the reference's |P_ij| <= sqrt(P_ii P_jj) (1 + 1e-5)
+    bound = upper.take(_UPPER_II, 1) * np.abs(upper.take(_UPPER_JJ, 1))
+    return upper if _all(np.isfinite(a)) and _all(upper * upper <= bound) else None
+
+
+def _fast_tracks(t: Any, step: int) -> tuple[list, list, list, np.ndarray, np.ndarray]:
+    """Columnar tracks as ``(ids, steps, last_detection_steps, states (n, 4), upper (n, 10))``."""
+    if type(t) is not dict or t.keys() != _TRACK_KEYS:
+        raise _Fallback
+    ids, dsteps, dlast, xb, pb = t["id"], t["step"], t["last"], t["x"], t["P"]
+    if not (type(ids) is type(dsteps) is type(dlast) is list and type(xb) is type(pb) is bytes):
+        raise _Fallback
+    n = len(ids)
+    if len(dsteps) != n or len(dlast) != n or len(xb) != 16 * n or len(pb) != 40 * n:
+        raise _Fallback
+    if n == 0:
+        return [], [], [], np.zeros((0, 4)), np.zeros((0, 10))
+    if set(map(type, ids + dsteps + dlast)) != _INT_ONLY:
+        raise _Fallback
+    steps = [step - d for d in dsteps]
+    lasts = list(map(operator.sub, steps, dlast))
+    # states and covariance upper triangles of all tracks in one float64 buffer
+    a = np.frombuffer(xb + pb, _F4).astype(np.float64)
+    upper = _track_upper(a, n) if _track_ranges_ok(ids, dlast, steps, lasts, step) else None
+    if upper is None:
+        raise _Fallback
+    return ids, steps, lasts, a[:4 * n].reshape(n, 4), upper
+
+
+# Message objects straight from their field values: the frozen dataclasses' __init__ sets each
+# field through object.__setattr__, several times slower than filling the instance dict at once,
+# which matters for the many small records of a Share. The builders below write the layouts in
+# _RAW_LAYOUTS; should common.messages ever differ (fields, __post_init__, slots), the fast
+# decode path switches itself off.
+
+_new = object.__new__
+_setattr = object.__setattr__
+
+_RAW_LAYOUTS = {
+    Header: ("sender", "step", "t_s", "version"),
+    Footprint: ("sender", "step", "center_m", "half_width_m", "sigma_disc_m", "sigma_lens"),
+    Detection: ("sender", "step", "target_id", "position_m", "variance_m2"),
+    TrackEstimate: ("target_id", "step", "state", "covariance", "last_detection_step"),
+    LinkStats: ("delivered", "dropped", "malformed", "late"),
+    Share: ("header", "region", "state", "waypoint_m", "footprint", "detections", "tracks", "map_step",
+            "map_digest", "map_summary", "mission_achievement", "stats"),
+    Sense: ("header", "agent", "state", "footprint", "detections", "roster", "final"),
+    Cmd: ("header", "u_mps2", "waypoint_m"),
+}
+
+
+def _layout_is(cls: type, names: tuple[str, ...]) -> bool:
+    return (tuple(f.name for f in dataclasses.fields(cls)) == names and not hasattr(cls, "__post_init__")
+            and not hasattr(cls, "__slots__"))
+
+
+_RAW_BUILD = all(_layout_is(cls, names) for cls, names in _RAW_LAYOUTS.items())
+
+
+def _header_of(w: dict) -> Header:
+    obj = _new(Header)
+    _setattr(obj, "__dict__", {"sender": w["sender"], "step": w["step"], "t_s": w["t_s"],
+                               "version": SCHEMA_VERSION})
+    return obj
+
+
+def _footprint_of(v: list) -> Footprint:
+    sender, step, cx, cy, hx, hy, sd, sl = v
+    obj = _new(Footprint)
+    _setattr(obj, "__dict__", {"sender": sender, "step": step, "center_m": (cx, cy), "half_width_m": (hx, hy),
+                               "sigma_disc_m": sd, "sigma_lens": sl})
+    return obj
+
+
+def _detection_of(v: list) -> Detection:
+    sender, step, tid, x, y, var = v
+    obj = _new(Detection)
+    _setattr(obj, "__dict__", {"sender": sender, "step": step, "target_id": tid, "position_m": (x, y),
+                               "variance_m2": var})
+    return obj
+
+
+def _track_of(target_id: int, step: int, state: np.ndarray, covariance: np.ndarray,
+              last_detection_step: int) -> TrackEstimate:
+    obj = _new(TrackEstimate)
+    _setattr(obj, "__dict__", {"target_id": target_id, "step": step, "state": state, "covariance": covariance,
+                               "last_detection_step": last_detection_step})
+    return obj
+
+
+def _stats_of(v: list) -> LinkStats:
+    delivered, dropped, malformed, late = v
+    obj = _new(LinkStats)
+    _setattr(obj, "__dict__", {"delivered": delivered, "dropped": dropped, "malformed": malformed,
+                               "late": late})
+    return obj
+
+
+def _share_parts(w: dict, step: int) -> tuple:
+    det = w["det"]
+    if not (_ok_id(w["region"]) and _ok_footprint(w["fp"]) and type(det) is list
+            and all(map(_ok_detection, det)) and _ok_int(w["mstep"], -1) and _ok_float(w["ma"])
+            and _ok_stats(w["stats"])):
+        raise _Fallback
+    return (_fast_vec(w["state"], 4), _fast_vec(w["wp"], 2), _fast_tracks(w["trk"], step),
+            _fast_digest(w["digest"]), _fast_grid(w["summary"], _SUMMARY_DTYPES))
+
+
+def _build_share(header: Header, w: dict, parts: tuple) -> Share:
+    state, wp, (ids, steps, lasts, x, upper), digest, summary = parts
+    cov = upper.take(_SYM_FROM_UPPER, 1).reshape(-1, 4, 4)
+    obj = _new(Share)
+    _setattr(obj, "__dict__", {
+        "header": header, "region": w["region"], "state": state, "waypoint_m": wp,
+        "footprint": _footprint_of(w["fp"]), "detections": tuple(map(_detection_of, w["det"])),
+        "tracks": tuple(map(_track_of, ids, steps, x, cov, lasts)), "map_step": w["mstep"],
+        "map_digest": digest, "map_summary": summary, "mission_achievement": w["ma"],
+        "stats": _stats_of(w["stats"])})
+    return obj
+
+
+def _sense_parts(w: dict, step: int) -> np.ndarray:
+    det = w["det"]
+    if not (_ok_id(w["agent"]) and _ok_footprint(w["fp"]) and type(det) is list
+            and all(map(_ok_detection, det)) and _ok_ids(w["roster"]) and type(w["final"]) is bool):
+        raise _Fallback
+    return _fast_vec(w["state"], 4)
+
+
+def _build_sense(header: Header, w: dict, state: np.ndarray) -> Sense:
+    obj = _new(Sense)
+    _setattr(obj, "__dict__", {
+        "header": header, "agent": w["agent"], "state": state, "footprint": _footprint_of(w["fp"]),
+        "detections": tuple(map(_detection_of, w["det"])), "roster": tuple(w["roster"]), "final": w["final"]})
+    return obj
+
+
+def _cmd_parts(w: dict, step: int) -> tuple[np.ndarray, np.ndarray]:
+    return _fast_vec(w["u"], 2), _fast_vec(w["wp"], 2)
+
+
+def _build_cmd(header: Header, w: dict, parts: tuple[np.ndarray, np.ndarray]) -> Cmd:
+    obj = _new(Cmd)
+    _setattr(obj, "__dict__", {"header": header, "u_mps2": parts[0], "waypoint_m": parts[1]})
+    return obj
+
+
+def _truth_parts(w: dict, step: int) -> tuple[np.ndarray, np.ndarray]:
+    agents, targets, fps = w["agents"], w["targets"], w["fps"]
+    if not (type(agents) is list and len(agents) == 2 and type(targets) is list and len(targets) == 2
+            and _ok_ids(agents[0]) and _ok_ints(targets[0], 0) and type(fps) is list
+            and all(map(_ok_footprint, fps)) and _ok_ids(w["roster"]) and _ok_ids(w["silent"])
+            and _ok_ids(w["lost"])
+            and len(set(agents[0])) == len(agents[0]) and len(set(targets[0])) == len(targets[0])):
+        raise _Fallback
+    return _fast_rows(agents[1], len(agents[0])), _fast_rows(targets[1], len(targets[0]))
+
+
+def _build_truth(header: Header, w: dict, parts: tuple[np.ndarray, np.ndarray]) -> Truth:
+    return Truth(header=header, agent_states=dict(zip(w["agents"][0], parts[0])),
+                 target_states=dict(zip(w["targets"][0], parts[1])),
+                 footprints=tuple(map(_footprint_of, w["fps"])), roster=tuple(w["roster"]),
+                 silent=tuple(w["silent"]), lost=tuple(w["lost"]))
+
+
+# kind -> (check the body and parse its arrays, build the message from the wire and those)
+_FAST: dict[str, tuple[Any, Any]] = {
+    "share": (_share_parts, _build_share),
+    "sense": (_sense_parts, _build_sense),
+    "cmd": (_cmd_parts, _build_cmd),
+    "truth": (_truth_parts, _build_truth),
+}
+_KEYSETS = {kind: frozenset(_HEADER_FIELDS + _BODY_FIELDS[kind]) for kind in _FAST}
+
+
+def _fast_head(obj: Any, expected_kind: str | None, size: int) -> tuple[Any, Any] | None:
+    """The fast-path pair of a plain wire map of a hot kind with a plain valid header, else None."""
+    if type(obj) is not dict:
+        return None
+    kind = obj.get("kind")
+    fast = _FAST.get(kind) if type(kind) is str else None
+    if (fast is None or (expected_kind is not None and kind != expected_kind) or size > SIZE_CAPS[kind]
+            or obj.keys() != _KEYSETS[kind]):
+        return None
+    return fast if _fast_header_ok(obj) else None
+
+
+def _fast_header_ok(w: dict) -> bool:
+    v = w["v"]
+    return (type(v) is int and v == SCHEMA_VERSION and _ok_int(w["step"], -1) and _ok_float(w["t_s"])
+            and _ok_id(w["sender"]))
+
+
+def _decode_fast(obj: Any, expected_kind: str | None, size: int) -> Any:
+    """The message of a plain valid wire object of a hot kind, else None (never raises)."""
+    try:
+        fast = _fast_head(obj, expected_kind, size) if _RAW_BUILD else None
+        if fast is None:
+            return None
+        return fast[1](_header_of(obj), obj, fast[0](obj, obj["step"]))
+    except Exception:  # noqa: BLE001 - _Fallback, or any surprise: the reference path decides
+        return None
+
+
+def _fast_valid(wire: dict, kind: str) -> bool:
+    """True when an outgoing wire object passes the fast checks (False: ask the reference)."""
+    try:
+        fast = _fast_head(wire, kind, 0)
+        if fast is None:
+            return False
+        fast[0](wire, wire["step"])
+        return True
+    except Exception:  # noqa: BLE001 - as in _decode_fast
+        return False
+
+
+def _share_body_checked(msg: Share, wire: dict) -> dict | None:
+    """The wire body of a Share when it and the header already in ``wire`` pass the fast
+    checks, run on the values as they will be sent; None otherwise (encode then builds the
+    generic way and asks the reference, which names the problem)."""
+    try:
+        if not _fast_header_ok(wire):
+            return None
+        step = wire["step"]
+        fp = _enc_footprint(msg.footprint)
+        det = [_enc_detection(d) for d in msg.detections]
+        trk, steps, lasts = _enc_tracks(msg.tracks, step)
+        summary, fits = _enc_summary(msg.map_summary)
+        body = {"region": msg.region, "state": _f8(msg.state, 4), "wp": _f8(msg.waypoint_m, 2), "fp": fp,
+                "det": det, "trk": trk, "mstep": int(msg.map_step), "digest": _enc_digest(msg.map_digest),
+                "summary": summary, "ma": float(msg.mission_achievement), "stats": _enc_stats(msg.stats)}
+        n = len(steps)
+        ok = (_ok_id(body["region"]) and _ok_vec(body["state"], 4) and _ok_vec(body["wp"], 2)
+              and _ok_footprint(fp) and all(map(_ok_detection, det)) and _ok_int(body["mstep"], -1)
+              and _ok_float(body["ma"]) and _ok_stats(body["stats"])
+              and (n == 0 or (_track_ranges_ok(trk["id"], trk["last"], steps, lasts, step)
+                              and _track_upper(np.frombuffer(trk["x"] + trk["P"], _F4).astype(np.float64), n)
+                              is not None)))
+        if fits:  # float16 values that fitted are finite
+            ok = ok and 1 <= summary[1] <= _MAX_DIM and 1 <= summary[2] <= _MAX_DIM
+        else:
+            _fast_grid(summary, _SUMMARY_DTYPES)
+        _fast_digest(body["digest"])
+        return body if ok else None
+    except Exception:  # noqa: BLE001 - _Fallback, or a conversion failure the generic way will name
+        return None
+
+
+def _check_wire(obj: Any, expected_kind: str | None, size: int) -> Any:
+    """Validate one unpacked wire object and build its message: fast path, else the reference."""
+    msg = _decode_fast(obj, expected_kind, size)
+    return _check_wire_reference(obj, expected_kind, size) if msg is None else msg
 
 
 def decode(payload: bytes, expected_kind: str | None = None) -> Any:

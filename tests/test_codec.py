@@ -427,3 +427,257 @@ def test_peek_step():
     assert codec.peek_step(_pack({"step": True})) is None
     for junk in (b"", b"\xc1", _pack([1]), _pack({"step": "3"}), None):
         assert codec.peek_step(junk) is None
+
+
+# ---------------------------------------------------------------- fast path against the reference
+
+def _hot():
+    """The test messages of the kinds with a fast path."""
+    return [m for m in _messages() if codec.kind_of(m) in codec._FAST]
+
+
+def _reference(obj):
+    """What the field-by-field reference validator makes of a wire object (None: rejected)."""
+    try:
+        return codec._check_wire_reference(obj, None, 0)
+    except DecodeError:
+        return None
+
+
+def _generic_payload(msg):
+    """The payload as the generic encoder builds it (the fused Share encoder must match it)."""
+    h = msg.header
+    t_s = codec._plain(h.t_s)
+    wire = {"v": codec._plain(h.version), "kind": codec.kind_of(msg), "sender": h.sender,
+            "step": codec._plain(h.step), "t_s": float(t_s) if type(t_s) is int else t_s}
+    wire.update(codec._enc_body(msg))
+    return msgpack.packb(wire, use_bin_type=True)
+
+
+def test_fast_builders_match_the_message_layouts():
+    assert codec._RAW_BUILD
+
+    @dataclasses.dataclass(frozen=True)
+    class Checked:
+        a: int
+
+        def __post_init__(self):
+            pass
+
+    assert not codec._layout_is(Checked, ("a",))
+    assert not codec._layout_is(Header, ("sender", "step", "t_s"))
+
+
+@pytest.mark.parametrize("msg", _hot(), ids=lambda m: type(m).__name__)
+def test_fast_path_takes_plain_messages_and_builds_what_the_reference_builds(msg):
+    fast = codec._decode_fast(_wire(msg), None, 0)
+    assert fast is not None
+    assert_same(_reference(_wire(msg)), fast)
+    assert codec._fast_valid(_wire(msg), codec.kind_of(msg))
+
+
+def test_fused_share_encoder_is_used_and_sends_the_generic_bytes():
+    for share in (_share(), _share(n_tracks=20, n_det=3, step=1234), _share(n_tracks=0, n_det=0, digest="ABC")):
+        h = share.header
+        head = {"v": h.version, "kind": "share", "sender": h.sender, "step": h.step, "t_s": float(h.t_s)}
+        assert codec._share_body_checked(share, head) is not None
+        assert encode(share) == _generic_payload(share)
+
+
+def _mutations(rng, obj, depth=0):
+    """Yield ``(path, copy)`` pairs of a wire object, each copy with one change at ``path``: a
+    value replaced, a byte of a binary set, a list element dropped or a map key renamed."""
+    pool = [None, True, False, 0, -1, -2, 1, 7, 2 ** 61, 2 ** 62, 2 ** 62 + 1, 2 ** 63, -2 ** 62 - 1, 1.5,
+            -0.0, float("nan"), float("inf"), -float("inf"), 1e308, -1e308, "", "a/b", "uav_0", "f2", "f8",
+            b"", b"\x00" * 4, [], {}, [1, 2], "0a"]
+    paths = []
+
+    def walk(node, path):
+        paths.append(path)
+        if isinstance(node, dict):
+            for k, v in node.items():
+                walk(v, path + (k,))
+        elif isinstance(node, list):
+            for i, v in enumerate(node):
+                walk(v, path + (i,))
+
+    walk(obj, ())
+    for _ in range(400):
+        path = paths[int(rng.integers(1, len(paths)))]
+        new = msgpack.unpackb(msgpack.packb(obj, use_bin_type=True), raw=False)
+        parent = new
+        for key in path[:-1]:
+            parent = parent[key]
+        key = path[-1]
+        old = parent[key]
+        op = int(rng.integers(4))
+        if isinstance(old, bytes) and old and op < 2:
+            b = bytearray(old)
+            i = int(rng.integers(len(b)))
+            b[i] = int(rng.choice([0x7f, 0xff, 0x80, 0x00, 0xfc, 0x7c, int(rng.integers(256))]))
+            parent[key] = bytes(b)
+        elif op == 2 and isinstance(parent, list):
+            del parent[key]
+        elif op == 2 and isinstance(parent, dict):
+            parent[key + "_x" if isinstance(key, str) else key] = parent.pop(key)
+        else:
+            parent[key] = pool[int(rng.integers(len(pool)))]
+        yield path, new
+
+
+def test_fast_path_never_accepts_what_the_reference_rejects():
+    rng = np.random.default_rng(7)
+    fast_accepted = rejected = 0
+    for msg in _hot():
+        for path, obj in _mutations(rng, _wire(msg)):
+            fast = codec._decode_fast(obj, None, 0)
+            ref = _reference(obj)
+            if ref is None:
+                rejected += 1
+            if fast is not None:
+                fast_accepted += 1
+                assert ref is not None, path
+                assert_same(ref, fast)
+            # and decode agrees with the reference whichever path it took
+            if ref is None:
+                with pytest.raises(DecodeError):
+                    decode(_pack(obj))
+            else:
+                assert_same(ref, decode(_pack(obj)))
+    assert fast_accepted > 100 and rejected > 500
+
+
+@pytest.mark.filterwarnings("ignore:overflow encountered in cast")
+def test_encode_rejects_exactly_what_the_reference_rejects():
+    base = _share(n_tracks=3, n_det=2)
+    t0 = base.tracks[0]
+    bad_cov = t0.covariance.copy()
+    bad_cov[0, 1] = bad_cov[1, 0] = 1e3 * np.sqrt(bad_cov[0, 0] * bad_cov[1, 1])
+    neg_var = t0.covariance.copy()
+    neg_var[2, 2] = -1.0
+    def track(**changes):
+        return dataclasses.replace(base, tracks=(dataclasses.replace(t0, **changes),))
+
+    variants = {
+        "nan state": dataclasses.replace(base, state=np.array([0.0, np.nan, 0.0, 0.0])),
+        "inf waypoint": dataclasses.replace(base, waypoint_m=np.array([np.inf, 0.0])),
+        "bad region": dataclasses.replace(base, region="a b"),
+        "bad det sender": dataclasses.replace(base, detections=(dataclasses.replace(base.detections[0],
+                                                                                    sender="*"),)),
+        "negative variance_m2": dataclasses.replace(base, detections=(dataclasses.replace(base.detections[0],
+                                                                                          variance_m2=-1.0),)),
+        "negative target id": dataclasses.replace(base, detections=(dataclasses.replace(base.detections[0],
+                                                                                        target_id=-3),)),
+        "fp step": dataclasses.replace(base, footprint=dataclasses.replace(base.footprint, step=-2)),
+        "map_step": dataclasses.replace(base, map_step=-5),
+        "mission nan": dataclasses.replace(base, mission_achievement=float("nan")),
+        "stats": dataclasses.replace(base, stats=LinkStats(delivered=-1)),
+        "digest": dataclasses.replace(base, map_digest="not hex"),
+        "summary inf": dataclasses.replace(base, map_summary=np.full((10, 16), np.inf)),
+        "summary empty": dataclasses.replace(base, map_summary=np.zeros((0, 16))),
+        "summary huge": dataclasses.replace(base, map_summary=np.full((10, 16), 1e39)),
+        "track nan": track(state=np.full(4, np.nan)),
+        "track cov": track(covariance=bad_cov),
+        "track var": track(covariance=neg_var),
+        "track id": track(target_id=-1),
+        "track last": track(last_detection_step=-2),
+        "track step": track(step=-2, last_detection_step=-2),
+        "last after step": track(last_detection_step=t0.step + 3),
+        "column state": track(state=t0.state.reshape(4, 1)),
+        "short state": track(state=t0.state[:3]),
+        "huge state": dataclasses.replace(base, state=np.full(4, 1e308)),
+        "int t_s": dataclasses.replace(base, header=Header(sender="uav_1", step=7, t_s=7)),
+        "numpy ints": dataclasses.replace(base, map_step=np.int64(6), tracks=tuple(
+            dataclasses.replace(t, target_id=np.int32(t.target_id), step=np.int64(t.step)) for t in base.tracks)),
+        "bad header step": dataclasses.replace(base, header=Header(sender="uav_1", step=-3, t_s=1.0)),
+    }
+    outcomes = set()
+    for name, msg in variants.items():
+        try:
+            generic = _generic_payload(msg)
+            ref = _reference(msgpack.unpackb(generic, raw=False))
+        except (EncodeError, ValueError):  # the generic builder fails: encode must refuse
+            ref = generic = None
+        if ref is None:
+            with pytest.raises(EncodeError):
+                encode(msg)
+            outcomes.add("rejected")
+        else:
+            assert encode(msg) == generic, name
+            outcomes.add("sent")
+    assert outcomes == {"rejected", "sent"}
+
+
+def _wire_with(msg, **changes):
+    w = _wire(msg)
+    w.update(changes)
+    return w
+
+
+def test_valid_oddities_take_the_reference_path_and_decode():
+    s = _share(n_tracks=2, n_det=1)
+    w = _wire(s)
+    upper = np.frombuffer(w["trk"]["P"], dtype="<f4").reshape(2, 10).copy()
+    # |P_01| a hair above sqrt(P_00 P_11): inside the reference's 1e-5 float32 slack only
+    upper[0] = [1.0, 1.0 + 2.0 ** -20, 0, 0, 1.0, 0, 0, 1.0, 0, 1.0]
+    oddities = {
+        "covariance at the slack": {**w, "trk": {**w["trk"], "P": upper.tobytes()}},
+        "last detection after step": {**w, "trk": {**w["trk"], "last": [-2, 1]}},
+        "integer t_s": {**w, "t_s": 7},
+        "float version": {**w, "v": 1.0},
+        "float sum overflows": {**w, "fp": [*w["fp"][:2], 1e308, 0.0, 1e308, 1.0, 2.0, 0.02]},
+    }
+    for name, obj in oddities.items():
+        assert codec._decode_fast(obj, None, 0) is None, name
+        ref = _reference(obj)
+        assert ref is not None, name
+        assert_same(ref, decode(_pack(obj)))
+    out = decode(_pack(oddities["last detection after step"]))
+    assert out.tracks[0].last_detection_step == out.tracks[0].step + 2
+
+
+def test_decoded_arrays_are_writable_float64_and_independent():
+    payload = encode(_share(n_tracks=3))
+    out = decode(payload)
+    arrays = [out.state, out.waypoint_m, out.map_summary]
+    arrays += [a for t in out.tracks for a in (t.state, t.covariance)]
+    for a in arrays:
+        assert a.dtype == np.float64 and a.flags.writeable
+    for i, a in enumerate(arrays):
+        for b in arrays[i + 1:]:
+            assert not np.shares_memory(a, b)
+    before = out.tracks[1].state.copy()
+    out.tracks[0].state[:] = 0.0
+    out.tracks[0].covariance[:] = 0.0
+    assert np.array_equal(out.tracks[1].state, before)
+    assert_same(decode(payload), decode(payload))  # nothing shared with the payload either
+    truth = decode(encode([m for m in _messages() if isinstance(m, Truth)][0]))
+    rows = list(truth.agent_states.values()) + list(truth.target_states.values())
+    assert all(r.flags.writeable and r.shape == (4,) for r in rows)
+
+
+def test_id_cache_holds_only_valid_ids_and_is_bounded(monkeypatch):
+    monkeypatch.setattr(codec, "_ID_CACHE", set())
+    w = _wire(_share())
+    _reject(_pack({**w, "sender": "a/b"}), match="sender")
+    assert "a/b" not in codec._ID_CACHE and "uav_1" in codec._ID_CACHE
+    monkeypatch.setattr(codec, "_ID_CACHE", set())
+    monkeypatch.setattr(codec, "_ID_CACHE_MAX", 0)
+    assert_same(_rounded(_share()), decode(_pack(w)))
+    assert codec._ID_CACHE == set()
+
+
+def test_combined_defects_the_fast_checks_must_catch():
+    w = _wire(_share(n_tracks=2))
+    upper = np.frombuffer(w["trk"]["P"], dtype="<f4").reshape(2, 10).copy()
+    upper[1] = [-1.0, 0, 0, 0, -2.0, 0, 0, -3.0, 0, -4.0]  # every variance negative: products stay >= 0
+    bad = {**w, "trk": {**w["trk"], "P": upper.tobytes()}}
+    assert codec._decode_fast(bad, None, 0) is None
+    _reject(_pack(bad), match="negative variance")
+    truth = _wire([m for m in _messages() if isinstance(m, Truth)][0])
+    ids, states = truth["agents"]
+    twice = {**truth, "agents": [[ids[0], ids[0]], states]}
+    assert codec._decode_fast(twice, None, 0) is None
+    _reject(_pack(twice), match="duplicate")
+    tids, tstates = truth["targets"]
+    _reject(_pack({**truth, "targets": [[tids[0], tids[0]], tstates]}), match="duplicate")

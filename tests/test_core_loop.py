@@ -229,3 +229,23 @@ def test_bad_sense_is_rejected():
         core_step(core, step_inputs(sc, "uav_0", 0, np.array([0.0, 1000.0, 0.0, 0.0])), [])
     with pytest.raises(ValueError, match="not in the scenario"):
         new_core("uav_9", sc)
+
+
+def test_an_invalid_peer_share_is_dropped_and_counted():
+    import dataclasses
+
+    from common.messages import Detection
+    sc = load_scenario(DEFAULT).with_overrides(agents=3, targets=0)
+    s0, s1, s2 = (np.array([x, 1000.0, 0.0, 0.0]) for x in (0.0, 300.0, -300.0))
+    core = new_core("uav_0", sc)
+    core, _ = core_step(core, step_inputs(sc, "uav_0", 0, s0), [])
+    good = peer_share(sc, "uav_1", 0, s1)
+    bad = dataclasses.replace(peer_share(sc, "uav_2", 0, s2),
+                              detections=(Detection("uav_2", 0, 5, (0.0, 0.0), -1.0),))
+    with_bad, out_bad = core_step(core, step_inputs(sc, "uav_0", 1, s0), [good, bad])
+    without, out_ok = core_step(core, step_inputs(sc, "uav_0", 1, s0), [good])
+    assert with_bad.rejected_shares == 1 and without.rejected_shares == 0
+    assert out_bad.map_digest == out_ok.map_digest
+    np.testing.assert_array_equal(out_bad.u_mps2, out_ok.u_mps2)
+    with pytest.raises(ValueError, match="given to agent"):
+        core_step(core, step_inputs(sc, "uav_1", 1, s0), [good, bad])
