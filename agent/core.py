@@ -356,7 +356,7 @@ def _step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], reference
     # 2. tracking: peers' detections (k - 1), predict to k, own detections (k), fuse estimates
     dt = p.dt_s
     bank = tracking.update(core.tracks, [d for sh in now for d in sh.detections], p.tracking, dt)
-    bank = tracking.predict_to(bank, k, p.tracking, dt)
+    bank = tracking.predict_to(bank, k, p.tracking, dt, bounds_m=core.knowledge.grid.bounds_m)
     bank = tracking.update(bank, sense.detections, p.tracking, dt)
     bank = tracking.fuse(bank, [e for sh in now for e in sh.tracks], p.tracking, dt)
 

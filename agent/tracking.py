@@ -127,6 +127,8 @@ class TrackBank:
         Detections skipped by :func:`update` (cumulative).
     estimates_ahead : int
         Peer estimates skipped by :func:`fuse` because they were newer than the bank.
+    lost : int
+        Tracks deleted by :func:`predict_to` as too uncertain (cumulative).
     """
 
     tracks: dict = field(default_factory=dict)
@@ -134,6 +136,7 @@ class TrackBank:
     duplicates: int = 0
     out_of_sequence: int = 0
     estimates_ahead: int = 0
+    lost: int = 0
 
 
 # --------------------------------------------------------------------------- helpers
@@ -250,8 +253,16 @@ def new_track(d: Detection, cfg: TrackingConfig) -> Track:
 # --------------------------------------------------------------------------- predict / update
 
 
-def predict_to(bank: TrackBank, step: int, cfg: TrackingConfig, dt_s: float) -> TrackBank:
+def predict_to(bank: TrackBank, step: int, cfg: TrackingConfig, dt_s: float,
+               bounds_m: tuple[float, float, float, float] | None = None) -> TrackBank:
     """All tracks predicted to ``step`` (eq. 3.16/3.17 applied ``step - track.step`` times).
+
+    With ``bounds_m = (x_min, x_max, y_min, y_max)`` the predicted means bounce off the
+    region's walls as the targets do (3.8.1: "the same model as for the target is used";
+    the covariance, a linear model's, is left as it is). A track whose position standard
+    deviation ``sqrt((P_xx + P_yy) / 2)`` exceeds ``cfg.drop_position_sigma_m`` is lost and
+    deleted: its ever wider Gaussian would otherwise pull every agent towards a place the
+    target has long left (thesis silent; counted in ``TrackBank.lost``).
 
     Raises ValueError when ``step`` is before the bank's step (filters do not run backwards).
     """
@@ -261,7 +272,33 @@ def predict_to(bank: TrackBank, step: int, cfg: TrackingConfig, dt_s: float) -> 
         raise ValueError(f"track bank is at step {bank.step}; cannot predict back to step {step}")
     if step == bank.step:
         return bank
-    return replace(bank, tracks=_predict_tracks(bank.tracks, step, cfg, dt_s), step=step)
+    tracks = _predict_tracks(bank.tracks, step, cfg, dt_s)
+    if bounds_m is not None:
+        tracks = {tid: _bounce(t, bounds_m) for tid, t in tracks.items()}
+    limit_m2 = 2.0 * cfg.drop_position_sigma_m ** 2
+    kept = {tid: t for tid, t in tracks.items() if t.P[0, 0] + t.P[1, 1] <= limit_m2}
+    return replace(bank, tracks=kept, step=step, lost=bank.lost + len(tracks) - len(kept))
+
+
+def _bounce(t: Track, bounds_m: tuple[float, float, float, float]) -> Track:
+    """The track reflected back inside the walls (BounceOffWalls, 3.3.4).
+
+    A reflection on one axis is the affine map ``x' = 2 wall - x, v' = -v`` with Jacobian
+    ``J = diag(...-1 on that axis's position and velocity...)``, so ``P' = J P J^T``.
+    """
+    x = t.x
+    if bounds_m[0] <= x[0] <= bounds_m[1] and bounds_m[2] <= x[1] <= bounds_m[3]:
+        return t
+    x = x.copy()
+    j = np.ones(4)
+    for pos, vel, lo, hi in ((0, 2, bounds_m[0], bounds_m[1]), (1, 3, bounds_m[2], bounds_m[3])):
+        if x[pos] < lo or x[pos] > hi:
+            x[pos] = min(max(2 * lo - x[pos] if x[pos] < lo else 2 * hi - x[pos], lo), hi)
+            x[vel] = -x[vel]
+            j[pos] = j[vel] = -1.0
+    # P' = J P J^T with J diagonal
+    p = t.P * np.outer(j, j)
+    return Track(t.target_id, x, p, t.step, t.last_detection_step, t.applied)
 
 
 def update(bank: TrackBank, detections: Sequence[Detection], cfg: TrackingConfig, dt_s: float) -> TrackBank:
@@ -522,6 +559,7 @@ def fuse(bank: TrackBank, estimates: Sequence[TrackEstimate], cfg: TrackingConfi
     tids = np.array([e.target_id for e in estimates], dtype=np.int64)[idx]
     lasts = np.array([e.last_detection_step for e in estimates], dtype=np.int64)[idx]
     tracks = dict(bank.tracks)
+    lost_m2 = 2.0 * cfg.drop_position_sigma_m ** 2
     # quick pass: estimates our current tracks dominate change nothing (CI optimum w = 1)
     ours = np.array(sorted(tracks), dtype=np.int64)
     rows = np.minimum(np.searchsorted(ours, tids), max(len(ours) - 1, 0))
@@ -544,6 +582,8 @@ def fuse(bank: TrackBank, estimates: Sequence[TrackEstimate], cfg: TrackingConfi
             continue
         for n in order[starts[g]:ends[g]].tolist():
             if t is None:
+                if pb[n][0, 0] + pb[n][1, 1] > lost_m2:
+                    continue  # a peer's lost track is not adopted (else it circulates for ever)
                 _check_pd(pb[n], tid)
                 t = Track(tid, xb[n].copy(), pb[n].copy(), bank.step, int(lasts[n]))
                 continue
@@ -555,7 +595,8 @@ def fuse(bank: TrackBank, estimates: Sequence[TrackEstimate], cfg: TrackingConfi
                 t = Track(tid, x[0], p[0], t.step, last, t.applied)
             elif last > t.last_detection_step:
                 t = Track(tid, t.x, t.P, t.step, last, t.applied)
-        tracks[tid] = t
+        if t is not None:
+            tracks[tid] = t
     return replace(bank, tracks=tracks, estimates_ahead=ahead)
 
 

@@ -117,12 +117,12 @@ _F4 = np.dtype("<f4")
 _F8 = np.dtype("<f8")
 # index maps between a (4, 4) matrix flattened row-major and its 10 upper-triangle values
 _UPPER_OF = {(int(i), int(j)): k for k, (i, j) in enumerate(zip(*_TRIU))}
-_UPPER_IJ = _TRIU[0] * 4 + _TRIU[1]
-_UPPER_JI = _TRIU[1] * 4 + _TRIU[0]
-_UPPER_DIAG = np.array([_UPPER_OF[i, i] for i in range(4)])
-_UPPER_II = np.array([_UPPER_OF[i, i] for i in _TRIU[0]])
-_UPPER_JJ = np.array([_UPPER_OF[j, j] for j in _TRIU[1]])
-_SYM_FROM_UPPER = np.array([_UPPER_OF[min(i, j), max(i, j)] for i in range(4) for j in range(4)])
+_UPPER_IJ = _TRIU[0] * 4 + _TRIU[1]  # flat index of P_ij of each upper P_ij
+_UPPER_JI = _TRIU[1] * 4 + _TRIU[0]  # flat index of P_ji of each upper P_ij
+_UPPER_II = np.array([_UPPER_OF[int(i), int(i)] for i in _TRIU[0]])  # P_ii of each upper P_ij
+_UPPER_JJ = np.array([_UPPER_OF[int(j), int(j)] for j in _TRIU[1]])  # P_jj of each upper P_ij
+# upper index of each P_ij, shape (4, 4) (P symmetric)
+_SYM_FROM_UPPER = np.array([[_UPPER_OF[min(i, j), max(i, j)] for j in range(4)] for i in range(4)])
 _F16_MAX = float(np.finfo(np.float16).max)
 _INT_ONLY = {int}
 _DTYPES = {"f2": np.dtype("<f2"), "f4": np.dtype("<f4"), "f8": np.dtype("<f8")}
@@ -164,7 +164,7 @@ def _grid_array(a: Any, dtype: str) -> list:
     arr = np.asarray(a, dtype=np.float64)
     if arr.ndim != 2:
         raise EncodeError(f"expected a 2-d array, got shape {arr.shape}")
-    return [dtype, int(arr.shape[0]), int(arr.shape[1]), arr.astype(_DTYPES[dtype]).tobytes()]
+    return [dtype, int(arr.shape[0]), int(arr.shape[1]), arr.astype(_DTYPES[dtype], copy=False).tobytes()]
 
 
 def _summary_dtype(a: Any) -> str:
@@ -831,7 +831,7 @@ def _share_parts(w: dict, step: int) -> tuple:
 
 def _build_share(header: Header, w: dict, parts: tuple) -> Share:
     state, wp, (ids, steps, lasts, x, upper), digest, summary = parts
-    cov = upper.take(_SYM_FROM_UPPER, 1).reshape(-1, 4, 4)
+    cov = upper.take(_SYM_FROM_UPPER, 1)  # (n, 4, 4)
     obj = _new(Share)
     _setattr(obj, "__dict__", {
         "header": header, "region": w["region"], "state": state, "waypoint_m": wp,

@@ -115,6 +115,7 @@ class TrackingConfig:
 
     accel_sigma_mps2: float = 0.3
     init_velocity_sigma_mps: float = 10.0
+    drop_position_sigma_m: float = 150.0  # a track this uncertain is lost: deleted (thesis silent)
 
 
 @dataclass(frozen=True)
@@ -412,7 +413,9 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     tracking = TrackingConfig(
         accel_sigma_mps2=trt.number("accel_sigma_mps2", TrackingConfig.accel_sigma_mps2, lo=0.0, lo_open=True),
         init_velocity_sigma_mps=trt.number("init_velocity_sigma_mps",
-                                           TrackingConfig.init_velocity_sigma_mps, lo=0.0, lo_open=True))
+                                           TrackingConfig.init_velocity_sigma_mps, lo=0.0, lo_open=True),
+        drop_position_sigma_m=trt.number("drop_position_sigma_m", TrackingConfig.drop_position_sigma_m,
+                                         lo=0.0, lo_open=True))
     trt.done()
 
     gt = top.table("controller")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from scipy.optimize import minimize_scalar
@@ -323,3 +325,44 @@ def test_fuse_accepts_array_likes():
     bank = T.TrackBank(step=1)
     out = T.fuse(bank, [TrackEstimate(4, 1, [1.0, 2.0, 0.0, 0.0], np.eye(4).tolist(), 1)], CFG, 1.0)
     np.testing.assert_array_equal(out.tracks[4].x, [1.0, 2.0, 0.0, 0.0])
+
+
+# --------------------------------------------------------------------------- walls and deletion
+
+
+def test_predicted_mean_bounces_off_the_walls_with_the_reflected_covariance():
+    bank = T.TrackBank(tracks={0: T.Track(0, np.array([95.0, 50.0, 10.0, 1.0]),
+                                          np.array([[4.0, 0.5, 2.0, 0.1], [0.5, 4.0, 0.2, 1.0],
+                                                    [2.0, 0.2, 1.0, 0.05], [0.1, 1.0, 0.05, 1.0]]), 0, 0)},
+                       step=0)
+    bounds = (0.0, 100.0, 0.0, 80.0)
+    free = T.predict_to(bank, 1, CFG, 1.0).tracks[0]
+    walled = T.predict_to(bank, 1, CFG, 1.0, bounds_m=bounds).tracks[0]
+    # free flight ends at x = 105: reflected to 95 with vx negated, y untouched
+    assert free.x[0] == pytest.approx(105.0)
+    np.testing.assert_allclose(walled.x, [95.0, free.x[1], -free.x[2], free.x[3]])
+    j = np.diag([-1.0, 1.0, -1.0, 1.0])
+    np.testing.assert_allclose(walled.P, j @ free.P @ j.T)
+    assert np.all(np.linalg.eigvalsh(walled.P) > 0)
+
+
+def test_a_track_too_uncertain_is_deleted_and_counted():
+    cfg = dataclasses.replace(CFG, drop_position_sigma_m=20.0)
+    bank = T.update(T.TrackBank(), [det(0, 0, 0.0, 0.0), det(0, 1, 50.0, 0.0)], cfg, 1.0)
+    # a fresh track's velocity is uncertain (init_velocity_sigma_mps): it soon is lost unseen
+    steps = 0
+    while 0 in bank.tracks:
+        steps += 1
+        bank = T.predict_to(bank, steps, cfg, 1.0)
+        assert steps < 100
+    t_sigma = CFG.init_velocity_sigma_mps
+    assert steps <= int(np.ceil(20.0 / t_sigma)) + 1
+    assert bank.lost == 2 and not bank.tracks
+
+
+def test_a_peers_lost_track_is_not_adopted():
+    cfg = dataclasses.replace(CFG, drop_position_sigma_m=20.0)
+    lost = estimate(5, 3, [0.0, 0.0, 0.0, 0.0], np.diag([900.0, 900.0, 1.0, 1.0]))
+    fresh = estimate(6, 3, [0.0, 0.0, 0.0, 0.0], np.diag([9.0, 9.0, 1.0, 1.0]))
+    bank = T.fuse(T.TrackBank(step=3), [lost, fresh], cfg, 1.0)
+    assert 5 not in bank.tracks and 6 in bank.tracks
