@@ -21,16 +21,14 @@ import argparse
 import dataclasses
 import logging
 import signal
-import sys
 import threading
 import time
 from pathlib import Path
 
-import numpy as np
 import zenoh
 
 from common import codec, keys
-from common.config import Scenario, ScenarioError, load_scenario
+from common.config import Scenario, exit_code_of, load_scenario
 from common.faults import LinkFaults, apply_change, delivered
 from common.messages import (Cmd, FaultChange, Header, LinkStats, MapSnapshot, MissionWeights, Sense,
                              Share)
@@ -301,11 +299,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    try:
-        return _main(args)
-    except ScenarioError as exc:
-        print(f"python -m agent: bad scenario: {exc}", file=sys.stderr)
-        return 2
+    return exit_code_of("python -m agent", lambda: _main(args))
 
 
 def _main(args: argparse.Namespace) -> int:

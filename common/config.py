@@ -11,10 +11,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import tomli_w
 
@@ -444,6 +445,16 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     return Scenario(name=name, dt_s=dt_s, steps=steps, seed=seed, near_miss_m=near_miss_m,
                     regions=tuple(regions), no_fly_zones=tuple(zones), agents=agents, targets=targets,
                     knowledge=knowledge, tracking=tracking, controller=gains, weights=weights, comm=comm)
+
+
+def exit_code_of(prog: str, body: Callable[[], int]) -> int:
+    """Run a command's body; a bad scenario ends it with exit code 2 and one line on stderr
+    that names the file, the field and the value (no traceback)."""
+    try:
+        return body()
+    except ScenarioError as exc:
+        print(f"{prog}: bad scenario: {exc}", file=sys.stderr)
+        return 2
 
 
 def load_scenario(path: str | Path) -> Scenario:

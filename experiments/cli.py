@@ -9,7 +9,7 @@ import sys
 import time
 from pathlib import Path
 
-from common.config import Scenario, ScenarioError, load_scenario
+from common.config import Scenario, exit_code_of, load_scenario
 
 BUILTIN_SCENARIOS = Path(__file__).parent / "scenarios"
 
@@ -162,8 +162,4 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    try:
-        return args.func(args)
-    except ScenarioError as exc:
-        print(f"swarmtrack: bad scenario: {exc}", file=sys.stderr)
-        return 2
+    return exit_code_of("swarmtrack", lambda: args.func(args))

@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import logging
 import signal
-import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -29,7 +28,7 @@ import numpy as np
 import zenoh
 
 from common import codec, keys
-from common.config import Scenario, ScenarioError, load_scenario
+from common.config import Scenario, exit_code_of, load_scenario
 from common.messages import Cmd, Header, Sense, Truth
 from common.rng import stream
 from common.session import Inbox, MeshConfig, add_mesh_arguments, mesh_config_from_args, open_session
@@ -239,11 +238,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    try:
-        return _main(args)
-    except ScenarioError as exc:
-        print(f"python -m world: bad scenario: {exc}", file=sys.stderr)
-        return 2
+    return exit_code_of("python -m world", lambda: _main(args))
 
 
 def _main(args: argparse.Namespace) -> int:
