@@ -466,16 +466,17 @@ def advance_naive(kmap: KnowledgeMap, footprints: Iterable[Footprint], cfg: Know
 
 
 def digest(kmap: KnowledgeMap) -> str:
-    """Hex blake2b (16 bytes) of the map's shape and float32 value bytes.
+    """Hex SHA-1 (first 16 bytes) of the map's shape and float32 value bytes.
 
     Equal digests mean bit-identical float32 maps. Values are hashed as float32, the map's
     dtype, so a map that travelled as float64 (the snapshot wire form) keeps its digest.
+    SHA-1 rather than blake2b: 4x faster here on a 1600 x 1000 map (3.4 vs 15 ms), and the
+    digest only has to tell maps apart, not resist an adversary.
     """
     v = np.ascontiguousarray(kmap.values, dtype=DTYPE)
-    h = hashlib.blake2b(digest_size=16)
-    h.update(repr(v.shape).encode("ascii"))
-    h.update(v.tobytes())
-    return h.hexdigest()
+    h = hashlib.sha1(repr(v.shape).encode("ascii"))
+    h.update(memoryview(v).cast("B"))
+    return h.hexdigest()[:32]
 
 
 def summary(kmap: KnowledgeMap, blocks: tuple[int, int] = (16, 10)) -> np.ndarray:
@@ -498,6 +499,7 @@ def summary(kmap: KnowledgeMap, blocks: tuple[int, int] = (16, 10)) -> np.ndarra
                          f"(nx, ny) = ({nx}, {ny})")
     ex = (np.arange(bx + 1) * nx) // bx
     ey = (np.arange(by + 1) * ny) // by
-    v = np.asarray(kmap.values, dtype=np.float64)
-    sums = np.add.reduceat(np.add.reduceat(v, ey[:-1], axis=0), ex[:-1], axis=1)
+    # accumulate in float64 without first copying the whole float32 map
+    rows = np.add.reduceat(kmap.values, ey[:-1], axis=0, dtype=np.float64)
+    sums = np.add.reduceat(rows, ex[:-1], axis=1)
     return sums / (np.diff(ey)[:, None] * np.diff(ex)[None, :])

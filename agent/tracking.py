@@ -228,17 +228,18 @@ def _predict_tracks(tracks: dict, step: int, cfg: TrackingConfig, dt_s: float) -
 
 def _check_detection(d: Detection) -> tuple[np.ndarray, float]:
     try:
-        z = np.array(d.position_m, dtype=float).reshape(2)
-        var = float(d.variance_m2)
+        px, py = d.position_m
+        zx, zy, var = float(px), float(py), float(d.variance_m2)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"detection {getattr(d, 'key', d)!r} is malformed: {exc}") from exc
-    if not np.all(np.isfinite(z)):
+    # math.isfinite on two floats: far cheaper than numpy on a 2-vector, per detection
+    if not (math.isfinite(zx) and math.isfinite(zy)):
         raise ValueError(f"detection {d.key!r} has a non-finite position {d.position_m!r}")
     if not (math.isfinite(var) and var > 0):
         raise ValueError(f"detection {d.key!r} needs a positive finite variance_m2 (got {var!r})")
     if isinstance(d.step, bool) or not isinstance(d.step, (int, np.integer)):
         raise ValueError(f"detection {d.key!r}: step must be an integer")
-    return z, var
+    return np.array((zx, zy)), var
 
 
 def new_track(d: Detection, cfg: TrackingConfig) -> Track:
