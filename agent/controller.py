@@ -102,6 +102,7 @@ _Q_NEAR = 1.0            # exact repulsion where max(|dx|/hx, |dy|/hy) <= 1
 _COST_RTOL = 2e-6        # float32 rounding of the assembled map, relative to max |C|
 _SCATTER_MAX_CELLS = 50_000  # repulsion corrections up to this size go in one scatter-add
 _EXP_ARG_CAP = 36.0      # exp(-36) = 2.3e-16: smallest factor in the fast path's product
+_EXP_ARG_CAP64 = 700.0   # exp(-700) = 9.9e-305: smallest float64 Gaussian factor (normal)
 
 Peer = tuple  # (state (4,), waypoint (2,), half_width (2,))
 Target = tuple  # (state (4,), covariance (4, 4))
@@ -270,8 +271,9 @@ def predict_states(states: np.ndarray, n: int, dt_s: float, walls: WallMode, bou
     cur = s @ fn.T
     if walls is not WallMode.NONE:
         x_min, x_max, y_min, y_max = bounds_m
-        out = ((cur[:, 0] < x_min) | (cur[:, 0] > x_max) | (cur[:, 1] < y_min) | (cur[:, 1] > y_max)
-               | (s[:, 0] < x_min) | (s[:, 0] > x_max) | (s[:, 1] < y_min) | (s[:, 1] > y_max))
+        lo, hi = (x_min, y_min), (x_max, y_max)
+        # outside at the start or the end, either axis (both axes in one comparison)
+        out = ((cur[:, :2] < lo) | (cur[:, :2] > hi) | (s[:, :2] < lo) | (s[:, :2] > hi)).any(axis=1)
         for i in np.flatnonzero(out):
             cur[i] = predict(s[i], n * dt_s, dt_s, _free_limits(walls, bounds_m))
     return cur
@@ -294,15 +296,23 @@ class _Targets:
 def _predict_targets(targets: Sequence[Target], grid: Grid, horizon_s: float, dt_s: float,
                      accel_sigma_mps2: float) -> _Targets:
     m = len(targets)
-    states = np.zeros((m, 4))
-    covs = np.zeros((m, 4, 4))
-    for i, tr in enumerate(targets):
-        try:
-            ts, tp = tr
-            states[i] = ts
-            covs[i] = tp
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"target {i} must be (state (4,), covariance (4, 4)): {exc}") from exc
+    try:
+        # fast path: one conversion of all targets; any doubt goes to the checks one by one
+        states = np.array([ts for ts, _ in targets], dtype=float)
+        covs = np.array([tp for _, tp in targets], dtype=float)
+        ok = states.shape == (m, 4) and covs.shape == (m, 4, 4)
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        states = np.zeros((m, 4))
+        covs = np.zeros((m, 4, 4))
+        for i, tr in enumerate(targets):
+            try:
+                ts, tp = tr
+                states[i] = ts
+                covs[i] = tp
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"target {i} must be (state (4,), covariance (4, 4)): {exc}") from exc
     if not (np.all(np.isfinite(states)) and np.all(np.isfinite(covs))):
         raise ValueError("target states and covariances must be finite")
     if not (math.isfinite(accel_sigma_mps2) and accel_sigma_mps2 >= 0):
@@ -330,8 +340,36 @@ def predict_target(state, covariance, grid: Grid, horizon_s: float, dt_s: float,
 
 
 def predict_own(state, last_u_mps2, horizon_s: float, dt_s: float, limits: MotionLimits) -> np.ndarray:
-    """The agent's own state ``horizon_s`` ahead (MovingObject.predict: last input on the first step)."""
-    return predict(_vec(state, 4, "own state"), horizon_s, dt_s, limits, u=_vec(last_u_mps2, 2, "last input"))
+    """The agent's own state ``horizon_s`` ahead (MovingObject.predict: last input on the first step).
+
+    The steps of ``common.motion.predict`` with ``apply_limits`` (walls, then the speed
+    bound) on Python floats: equal to it up to rounding, about ten times faster than its
+    per-step small numpy calls.
+    """
+    x, y, vx, vy = _vec(state, 4, "own state").tolist()
+    ux, uy = _vec(last_u_mps2, 2, "last input").tolist()
+    x_min, x_max, y_min, y_max = limits.bounds_m
+    bounce, walls = limits.walls is WallMode.BOUNCE, limits.walls is not WallMode.NONE
+    vmax = limits.max_speed_mps
+    h = dt_s ** 2 / 2.0
+    for _ in range(int(round(horizon_s / dt_s))):
+        # x_k = F x_{k-1} + B u_{k-1} (3.10), the input on the first step only
+        x, y, vx, vy = x + dt_s * vx + h * ux, y + dt_s * vy + h * uy, vx + dt_s * ux, vy + dt_s * uy
+        ux = uy = 0.0
+        if walls and (x < x_min or x > x_max):
+            if bounce:
+                x, vx = min(max(2 * x_min - x if x < x_min else 2 * x_max - x, x_min), x_max), -vx
+            else:
+                x, vx = min(max(x, x_min), x_max), 0.0
+        if walls and (y < y_min or y > y_max):
+            if bounce:
+                y, vy = min(max(2 * y_min - y if y < y_min else 2 * y_max - y, y_min), y_max), -vy
+            else:
+                y, vy = min(max(y, y_min), y_max), 0.0
+        speed = math.hypot(vx, vy)
+        if speed > vmax:
+            vx, vy = vx * (vmax / speed), vy * (vmax / speed)
+    return np.array([x, y, vx, vy])
 
 
 # --------------------------------------------------------------------------- cost terms
@@ -485,10 +523,10 @@ def _repulsion_ratio(grid: Grid, positions: np.ndarray, half_widths: np.ndarray)
     """
     xs, ys = grid.x_centers_m, grid.y_centers_m
     span_x, span_y = xs[-1] - xs[0], ys[-1] - ys[0]
-    dx = np.maximum.reduce([np.abs(xs[0] - positions[:, 0]), np.abs(xs[-1] - positions[:, 0]),
-                            np.full(len(positions), span_x)]) / half_widths[:, 0]
-    dy = np.maximum.reduce([np.abs(ys[0] - positions[:, 1]), np.abs(ys[-1] - positions[:, 1]),
-                            np.full(len(positions), span_y)]) / half_widths[:, 1]
+    dx = np.maximum(np.maximum(np.abs(xs[0] - positions[:, 0]), np.abs(xs[-1] - positions[:, 0])),
+                    span_x) / half_widths[:, 0]
+    dy = np.maximum(np.maximum(np.abs(ys[0] - positions[:, 1]), np.abs(ys[-1] - positions[:, 1])),
+                    span_y) / half_widths[:, 1]
     qmax = float((dx * dx + dy * dy).max()) / _Q_NEAR
     return max(1, int(math.ceil(math.log2(max(qmax, 2.0)))))
 
@@ -537,12 +575,21 @@ def _prepare(grid: Grid, knowledge, own_state, own_limits: MotionLimits, peers, 
     u_last = np.zeros(2) if last_u_mps2 is None else _vec(last_u_mps2, 2, "last input")
     own_pred = predict_own(state, u_last, gains.horizon_s, dt_s, own_limits)[:2]
     m = len(peers)
-    ps, pw, ph = np.zeros((m, 4)), np.zeros((m, 2)), np.zeros((m, 2))
-    for i, pr in enumerate(peers):
-        try:
-            ps[i], pw[i], ph[i] = pr
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"peer {i} must be (state (4,), waypoint (2,), half_width (2,)): {exc}") from exc
+    try:
+        # fast path: one conversion per array; any doubt goes to the checks one by one
+        ps = np.array([a for a, _, _ in peers], dtype=float)
+        pw = np.array([b for _, b, _ in peers], dtype=float)
+        ph = np.array([c for _, _, c in peers], dtype=float)
+        ok = ps.shape == (m, 4) and pw.shape == (m, 2) and ph.shape == (m, 2)
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        ps, pw, ph = np.zeros((m, 4)), np.zeros((m, 2)), np.zeros((m, 2))
+        for i, pr in enumerate(peers):
+            try:
+                ps[i], pw[i], ph[i] = pr
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"peer {i} must be (state (4,), waypoint (2,), half_width (2,)): {exc}") from exc
     if not (np.all(np.isfinite(ps)) and np.all(np.isfinite(pw)) and np.all(np.isfinite(ph))):
         raise ValueError("peer states, waypoints and half widths must be finite")
     if np.any(ph <= 0):
@@ -567,8 +614,13 @@ def _local_gradient(grid: Grid, cost: np.ndarray, pos: np.ndarray, radius_m: flo
     win = np.asarray(cost[rows, cols], dtype=np.float64)
     if win.shape[0] < 2 or win.shape[1] < 2:
         return np.zeros(2)
-    gy, gx = np.gradient(win, grid.dy_m, grid.dx_m)
-    return np.array([gx.mean(), gy.mean()])
+    # mean of np.gradient (one-sided at the edges, central inside): the central differences
+    # telescope, leaving 1.5 (w_last - w_0) - 0.5 (w_last-1 - w_1) per line
+    h, w = win.shape
+    c, r = win.sum(axis=0).tolist(), win.sum(axis=1).tolist()
+    sx = 1.5 * (c[-1] - c[0]) - 0.5 * (c[-2] - c[1])
+    sy = 1.5 * (r[-1] - r[0]) - 0.5 * (r[-2] - r[1])
+    return np.array([sx / (grid.dx_m * h * w), sy / (grid.dy_m * h * w)])
 
 
 def _input(state, waypoint, wp_velocity, gradient, gains: ControllerGains, max_accel: float) -> np.ndarray:
@@ -659,8 +711,9 @@ def plan_naive(grid: Grid, knowledge: np.ndarray, own_state, own_limits: MotionL
 def _gauss_cols(centres: np.ndarray, means: np.ndarray, sigmas: np.ndarray) -> np.ndarray:
     """``exp(-(c - mu)^2 / 2 sigma^2)``, shape (len(centres), len(means)), float64."""
     z = (centres[:, None] - means[None, :]) / sigmas[None, :]
-    # exp(-708) is still normal in float64: no slow underflow for far-away cells
-    return np.exp(-np.minimum(0.5 * z * z, 708.0))
+    # exp(-700) is still normal in float64: no slow underflow for far-away cells; the cap
+    # stays clear of exp's range edge (near -708 numpy's vector exp takes a ~15x slower path)
+    return np.exp(-np.minimum(0.5 * z * z, _EXP_ARG_CAP64))
 
 
 def _exp_neg32(arg: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
@@ -696,21 +749,16 @@ def _fast_cost(grid: Grid, base: BaseMap, weights: CostWeights, inp: _Inputs, vm
         s_x.append(inp.peer_hw[:, 0])
         s_y.append(inp.peer_hw[:, 1])
         amp.append(np.full(n_p, w.waypoint_repulsion))
+    n_m = 0
     if repel:
         t, c, _ = _inverse_exp_sum(_repulsion_ratio(grid, inp.peer_pos, inp.peer_hw))
         tq, cq = t / _Q_NEAR, w.agent_repulsion * c / _Q_NEAR
         n_m = len(t)
-        # 1/q ~= sum_m c_m exp(-t_m (dx/hx)^2) exp(-t_m (dy/hy)^2)  (4.11, exponential sum)
-        root = 1.0 / np.sqrt(2.0 * tq)
-        mu_x.append(np.repeat(inp.peer_pos[:, 0], n_m))
-        mu_y.append(np.repeat(inp.peer_pos[:, 1], n_m))
-        s_x.append((inp.peer_hw[:, :1] * root[None, :]).reshape(-1))
-        s_y.append((inp.peer_hw[:, 1:] * root[None, :]).reshape(-1))
-        amp.append(np.tile(cq, n_p))
     mu_x, mu_y = np.concatenate(mu_x), np.concatenate(mu_y)
     inv_x, inv_y = 1.0 / (math.sqrt(2.0) * np.concatenate(s_x)), 1.0 / (math.sqrt(2.0) * np.concatenate(s_y))
     amp = np.concatenate(amp)
-    rank = 2 + len(amp)
+    first = 2 + len(amp)
+    rank = first + n_p * n_m
     out = ws.cost
     gx, gy = ws.factors(rank)
     # base and travel terms: f(x) + g(y) = [f, 1] . [1, g]  (createBaseMap, 4.13)
@@ -719,10 +767,14 @@ def _fast_cost(grid: Grid, base: BaseMap, weights: CostWeights, inp: _Inputs, vm
     gy[:, 0] = 1.0
     gx[:, 1] = 1.0
     gy[:, 1] = w.base_multiplier * base.y_part + dev * (ys - inp.own_pred[1]) ** 2
-    if rank > 2:
-        # targets (4.9), waypoints (4.12), exponential sums (4.11): a exp(-((x - mu) / (sqrt2 s))^2)
-        _gaussian_columns(xs, mu_x, inv_x, amp, gx[:, 2:])
-        _gaussian_columns(ys, mu_y, inv_y, None, gy[:, 2:])
+    if first > 2:
+        # targets (4.9), waypoints (4.12): a exp(-((x - mu) / (sqrt2 s))^2)
+        _gaussian_columns(xs, mu_x, inv_x, amp, gx[:, 2:first])
+        _gaussian_columns(ys, mu_y, inv_y, None, gy[:, 2:first])
+    if repel:
+        # 1/q ~= sum_m c_m exp(-t_m (dx/hx)^2) exp(-t_m (dy/hy)^2)  (4.11, exponential sum)
+        _exp_sum_columns(xs, inp.peer_pos[:, 0], inp.peer_hw[:, 0], tq, cq, gx[:, first:])
+        _exp_sum_columns(ys, inp.peer_pos[:, 1], inp.peer_hw[:, 1], tq, None, gy[:, first:])
     # C = w_r K  (4.8, 4.14)
     np.multiply(inp.k, np.float32(w.region_exploration), out=out, casting="unsafe")
     # C += GX GY^T; out.T is the Fortran-order (nx, ny) view of the C-order map
@@ -733,37 +785,74 @@ def _fast_cost(grid: Grid, base: BaseMap, weights: CostWeights, inp: _Inputs, vm
         flat = out.reshape(-1)
         flat[base.nfz_flat] += (w.base_multiplier * base.nfz_extra).astype(np.float32)
     if repel:
-        first = 2 + n_t + n_p
         _repulsion_fix(grid, inp, gx[:, first:], gy[:, first:], n_m, w.agent_repulsion, out)
 
 
 def _gaussian_columns(centres: np.ndarray, mu: np.ndarray, inv: np.ndarray, amp: np.ndarray | None,
                       out: np.ndarray) -> None:
-    """``out[i, c] = amp[c] exp(-((centres[i] - mu[c]) inv[c])^2)`` in float32 (``out`` (n, r))."""
-    np.subtract(centres.astype(np.float32)[:, None], mu.astype(np.float32)[None, :], out=out)
-    np.multiply(out, inv.astype(np.float32)[None, :], out=out)
-    np.square(out, out=out)
-    _exp_neg32(out, out=out)
+    """``out[i, c] = amp[c] exp(-((centres[i] - mu[c]) inv[c])^2)`` in float32 (``out`` (n, r)).
+
+    Computed on ``out.T`` (C-ordered for the Fortran-ordered blocks of ``Workspace.factors``):
+    numpy's broadcasting is several times faster with one scalar per contiguous row.
+    """
+    o = out.T
+    np.subtract(centres.astype(np.float32)[None, :], mu.astype(np.float32)[:, None], out=o)
+    np.multiply(o, inv.astype(np.float32)[:, None], out=o)
+    np.square(o, out=o)
+    _exp_neg32(o, out=o)
     if amp is not None:
-        np.multiply(out, amp.astype(np.float32)[None, :], out=out)
+        np.multiply(o, amp.astype(np.float32)[:, None], out=o)
+
+
+def _exp_sum_columns(centres: np.ndarray, pos: np.ndarray, half: np.ndarray, t: np.ndarray, amp: np.ndarray | None,
+                     out: np.ndarray) -> None:
+    """``out[i, k p_n + p] = amp[k] exp(-t[k] ((centres[i] - pos[p]) / half[p])^2)`` in float32.
+
+    ``out`` (n, m p_n) holds the ``p_n`` agents' columns of term ``k`` side by side (term-major:
+    then every pass below runs over contiguous rows with one scalar per term). The squared
+    distance ``(dx / hx)^2`` is formed once per agent and scaled by each ``-t_k`` (the argument
+    capped as in :func:`_exp_neg32`): two passes over the block fewer than
+    :func:`_gaussian_columns`.
+    """
+    n, n_p, n_m = len(centres), len(pos), len(t)
+    d = np.subtract(centres.astype(np.float32)[None, :], pos.astype(np.float32)[:, None])
+    d /= half.astype(np.float32)[:, None]
+    d *= d
+    # out.T is C-ordered (m p_n, n) when out is a Fortran-ordered block (Workspace.factors)
+    blk = out.T.reshape(n_m, n_p, n) if out.T.flags.c_contiguous else np.empty((n_m, n_p, n), dtype=np.float32)
+    # -t_k (dx/hx)^2, capped at -_EXP_ARG_CAP, then exp
+    np.multiply((-t).astype(np.float32)[:, None, None], d[None, :, :], out=blk)
+    np.maximum(blk, np.float32(-_EXP_ARG_CAP), out=blk)
+    np.exp(blk, out=blk)
+    if amp is not None:
+        np.multiply(blk, amp.astype(np.float32)[:, None, None], out=blk)
+    if not np.shares_memory(blk, out):
+        out[...] = blk.reshape(n_m * n_p, n).T
 
 
 def _windows(grid: Grid, centre: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, ...]:
     """:meth:`Grid.window` of ``centre +- half`` for many rectangles: ``i0, i1, j0, j1`` arrays."""
-    j0 = np.ceil((centre[:, 0] - half[:, 0] - grid.x0_m) / grid.dx_m - 0.5).astype(np.int64)
-    j1 = np.floor((centre[:, 0] + half[:, 0] - grid.x0_m) / grid.dx_m - 0.5).astype(np.int64) + 1
-    i0 = np.ceil((centre[:, 1] - half[:, 1] - grid.y0_m) / grid.dy_m - 0.5).astype(np.int64)
-    i1 = np.floor((centre[:, 1] + half[:, 1] - grid.y0_m) / grid.dy_m - 0.5).astype(np.int64) + 1
-    j0, j1 = np.maximum(j0, 0), np.minimum(j1, grid.nx)
-    i0, i1 = np.maximum(i0, 0), np.minimum(i1, grid.ny)
-    return i0, np.maximum(i0, i1), j0, np.maximum(j0, j1)
+    # both axes at once, columns (x, y): the same arithmetic per element as Grid.window
+    origin, cell = _origin_cell(grid)
+    lo = np.maximum(np.ceil((centre - half - origin) / cell - 0.5).astype(np.int64), 0)
+    hi = np.minimum(np.floor((centre + half - origin) / cell - 0.5).astype(np.int64) + 1, (grid.nx, grid.ny))
+    hi = np.maximum(lo, hi)
+    return lo[:, 1], hi[:, 1], lo[:, 0], hi[:, 0]
+
+
+@lru_cache(maxsize=16)
+def _origin_cell(grid: Grid) -> tuple[np.ndarray, np.ndarray]:
+    """``(x0, y0)`` and ``(dx, dy)`` of the grid, read-only."""
+    origin, cell = np.array([grid.x0_m, grid.y0_m]), np.array([grid.dx_m, grid.dy_m])
+    origin.flags.writeable = cell.flags.writeable = False
+    return origin, cell
 
 
 def _repulsion_fix(grid: Grid, inp: _Inputs, ex: np.ndarray, ey: np.ndarray, n_m: int, weight: float,
                    out: np.ndarray) -> None:
     """Inside each agent's camera rectangle replace the exponential sum by the exact ``w min(10, 1/q)``.
 
-    ``ex`` (nx, p m), ``ey`` (ny, p m): the sum's columns of ``GX``, ``GY`` (weights in ``ex``),
+    ``ex`` (nx, m p), ``ey`` (ny, m p): the sum's columns of ``GX``, ``GY``, term-major (weights in ``ex``),
     read back so that the correction cancels exactly what the product added.
     """
     i0, i1, j0, j1 = _windows(grid, inp.peer_pos, inp.peer_hw * math.sqrt(_Q_NEAR))
@@ -779,8 +868,8 @@ def _repulsion_fix(grid: Grid, inp: _Inputs, ex: np.ndarray, ey: np.ndarray, n_m
     fix = np.add(ay[:, :, None], ax[:, None, :])
     np.maximum(fix, np.float32(1.0 / REPULSION_CAP), out=fix)
     np.divide(np.float32(weight), fix, out=fix)
-    # minus the product's value there: sum_m ey[i, (p, m)] ex[j, (p, m)]
-    cols = np.arange(n_p)[:, None, None] * n_m + np.arange(n_m)[None, None, :]   # (p, 1, m)
+    # minus the product's value there: sum_m ey[i, (m, p)] ex[j, (m, p)]
+    cols = np.arange(n_m)[None, None, :] * n_p + np.arange(n_p)[:, None, None]   # (p, 1, m), term-major
     ey_b = ey[ii[:, :, None], cols]                                               # (p, H, m)
     ex_b = ex[jj[:, :, None], cols]                                               # (p, W, m)
     fix -= ey_b @ np.swapaxes(ex_b, 1, 2)

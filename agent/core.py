@@ -276,10 +276,15 @@ def _peer_list(core: AgentCore, peers: dict[str, PeerRecord], k: int) -> list[tu
     if not ids:
         return []
     states = np.array([peers[i].state for i in ids])
-    ages = np.array([k - peers[i].step for i in ids])
-    for age in np.unique(ages):
-        on = ages == age
-        states[on] = controller.predict_states(states[on], int(age), p.dt_s, p.limits.walls, p.limits.bounds_m)
+    ages = [k - peers[i].step for i in ids]
+    if min(ages) == max(ages):
+        # the usual case, every record of the last step: one prediction of all rows
+        states = controller.predict_states(states, int(ages[0]), p.dt_s, p.limits.walls, p.limits.bounds_m)
+    else:
+        ages = np.array(ages)
+        for age in np.unique(ages):
+            on = ages == age
+            states[on] = controller.predict_states(states[on], int(age), p.dt_s, p.limits.walls, p.limits.bounds_m)
     return [(states[n], peers[i].waypoint_m, peers[i].half_width_m) for n, i in enumerate(ids)]
 
 
@@ -365,9 +370,9 @@ def _step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], reference
     for sh in now:
         rec = peers.get(sh.header.sender)
         if rec is None or sh.header.step > rec.step:
-            peers[sh.header.sender] = PeerRecord(step=int(sh.header.step), state=np.asarray(sh.state, dtype=float),
-                                                 waypoint_m=np.asarray(sh.waypoint_m, dtype=float),
-                                                 half_width_m=tuple(float(h) for h in sh.footprint.half_width_m))
+            peers[sh.header.sender] = PeerRecord(int(sh.header.step), np.asarray(sh.state, dtype=float),
+                                                 np.asarray(sh.waypoint_m, dtype=float),
+                                                 tuple(map(float, sh.footprint.half_width_m)))
     peers = {pid: r for pid, r in peers.items()
              if k - r.step <= PEER_MEMORY_STEPS and (not roster or pid in roster)}
 

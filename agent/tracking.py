@@ -16,8 +16,9 @@ Filter equations::
     x = x + K y                              (3.21)
     P = (I - K H) P (I - K H)^T + K R K^T    (3.22, Joseph form)
 
-The update is filterpy's ``KalmanFilter.update`` (one filter per call, each target's
-``x, P`` loaded in turn; its ``inv`` hook set to a closed-form 2x2 inverse), which uses the
+The update is filterpy's ``KalmanFilter.update`` (one filter per motion model and process,
+each target's ``x, P`` and ``R`` loaded in turn; its ``inv`` hook set to a closed-form 2x2
+inverse; not for concurrent use from several threads), which uses the
 Joseph form: it equals eq. 3.22 ``P = (I - K H) P`` for the optimal gain but stays symmetric
 positive definite under rounding. The prediction is filterpy's ``predict`` arithmetic
 (``x = F x``, ``P = F P F' + Q``) applied to all tracks at once (a test checks it against
@@ -170,7 +171,8 @@ def _model(dt_s: float, accel_sigma_mps2: float) -> tuple[np.ndarray, np.ndarray
 
 def _inv2(s: np.ndarray) -> np.ndarray:
     """Inverse of a 2x2 matrix in closed form (``S`` of eq. 3.19 is 2x2 and positive definite)."""
-    a, b, c, d = s[0, 0], s[0, 1], s[1, 0], s[1, 1]
+    # Python floats: the same IEEE arithmetic as numpy scalars, without their overhead
+    (a, b), (c, d) = s.tolist()
     det = a * d - b * c
     if not det > 0.0:
         raise ValueError(f"innovation covariance S is not positive definite (det {det!r})")
@@ -181,9 +183,16 @@ def _new_filter(cfg: TrackingConfig, dt_s: float) -> KalmanFilter:
     """The filter of this motion model; tracks are loaded into it one at a time.
 
     ``kf.inv`` (filterpy's hook for the inverse of ``S``) is the closed-form 2x2 inverse,
-    several times faster than ``numpy.linalg.inv`` on a 2x2.
+    several times faster than ``numpy.linalg.inv`` on a 2x2. One filter per model is kept
+    (:func:`_filter_of`): every update loads ``x``, ``P`` and ``R`` first, so nothing of one
+    update reaches the next.
     """
-    f, q = _model(float(dt_s), float(cfg.accel_sigma_mps2))
+    return _filter_of(float(dt_s), float(cfg.accel_sigma_mps2))
+
+
+@lru_cache(maxsize=32)
+def _filter_of(dt_s: float, accel_sigma_mps2: float) -> KalmanFilter:
+    f, q = _model(dt_s, accel_sigma_mps2)
     kf = KalmanFilter(dim_x=4, dim_z=2)
     kf.F, kf.Q, kf.H = f.copy(), q.copy(), _H.copy()
     kf.inv = _inv2
@@ -273,12 +282,35 @@ def predict_to(bank: TrackBank, step: int, cfg: TrackingConfig, dt_s: float,
         raise ValueError(f"track bank is at step {bank.step}; cannot predict back to step {step}")
     if step == bank.step:
         return bank
-    tracks = _predict_tracks(bank.tracks, step, cfg, dt_s)
-    if bounds_m is not None:
-        tracks = {tid: _bounce(t, bounds_m) for tid, t in tracks.items()}
     limit_m2 = 2.0 * cfg.drop_position_sigma_m ** 2
-    kept = {tid: t for tid, t in tracks.items() if t.P[0, 0] + t.P[1, 1] <= limit_m2}
-    return replace(bank, tracks=kept, step=step, lost=bank.lost + len(tracks) - len(kept))
+    behind = [t for t in bank.tracks.values() if t.step < step]
+    tracks = dict(bank.tracks)
+    if behind:
+        # the tracks behind, predicted all at once; wall and loss tests on the arrays (one
+        # numpy call each, not a few per track)
+        f, q = _model(float(dt_s), float(cfg.accel_sigma_mps2))
+        x, p = _predict_arrays(np.array([t.x for t in behind]), np.array([t.P for t in behind]),
+                               np.array([step - t.step for t in behind]), f, q)
+        inside = np.ones(len(behind), dtype=bool)
+        if bounds_m is not None:
+            inside = ((bounds_m[0] <= x[:, 0]) & (x[:, 0] <= bounds_m[1])
+                      & (bounds_m[2] <= x[:, 1]) & (x[:, 1] <= bounds_m[3]))
+        # a bounce (P' = J P J^T, J = diag(+-1)) leaves the diagonal of P as it is
+        gone = ~(p[:, 0, 0] + p[:, 1, 1] <= limit_m2)
+        for i, t in enumerate(behind):
+            if gone[i]:
+                del tracks[t.target_id]
+                continue
+            nt = Track(t.target_id, x[i], p[i], step, t.last_detection_step, t.applied)
+            tracks[t.target_id] = nt if inside[i] else _bounce(nt, bounds_m)
+    # tracks already at the step (none while the bank's invariant holds) one by one
+    for t in bank.tracks.values():
+        if t.step >= step:
+            if bounds_m is not None:
+                t = tracks[t.target_id] = _bounce(t, bounds_m)
+            if not t.P[0, 0] + t.P[1, 1] <= limit_m2:
+                del tracks[t.target_id]
+    return replace(bank, tracks=tracks, step=step, lost=bank.lost + len(bank.tracks) - len(tracks))
 
 
 def _bounce(t: Track, bounds_m: tuple[float, float, float, float]) -> Track:
@@ -336,10 +368,12 @@ def update(bank: TrackBank, detections: Sequence[Detection], cfg: TrackingConfig
             oos += 1
             continue
         # filterpy rebinds x and P (never writes into them), so the track's arrays are safe
-        kf.x, kf.P = t.x, t.P
+        # R = variance I2 (3.12) set on the filter and H passed: filterpy then skips its
+        # per-call conversions of a scalar R and of z (z is already the (2,) vector x needs)
+        kf.x, kf.P, kf.R = t.x, t.P, _EYE2 * var
         # y = z - Hx (3.18); S = HPH' + R (3.19); K = PH'S^-1 (3.20); x = x + Ky (3.21);
         # P = (I-KH)P(I-KH)' + KRK' (3.22, Joseph form)
-        kf.update(z, R=_EYE2 * var)
+        kf.update(z, H=_H)
         lo = t.step - KEY_MEMORY_STEPS
         applied = frozenset([k for k in t.applied if k[1] >= lo] + [key])
         tracks[tid] = Track(tid, kf.x, 0.5 * (kf.P + kf.P.T), t.step, max(t.last_detection_step, d_step), applied)
@@ -545,8 +579,9 @@ def fuse(bank: TrackBank, estimates: Sequence[TrackEstimate], cfg: TrackingConfi
     # an estimate whose newest detection is not newer than our track's brings no detection we
     # lack (exactly so with no loss; under loss a peer's older lost detections are not
     # recovered while we keep detecting the target ourselves): skip it before any arithmetic
+    tracks = bank.tracks
     estimates = [e for e in estimates
-                 if (t := bank.tracks.get(e.target_id)) is None or e.last_detection_step > t.last_detection_step]
+                 if e.target_id not in tracks or e.last_detection_step > tracks[e.target_id].last_detection_step]
     if not estimates:
         return bank
     xs, ps, steps = _estimate_arrays(estimates)

@@ -306,3 +306,64 @@ def test_plan_reports_the_mission_achievement_of_its_targets():
         res = fn(*args, target_accel_sigma_mps2=0.3)
         _, mean = C.mission_achievement(k, args[5], GRID, GAINS.horizon_s, 1.0, 0.3)
         assert float(np.mean(k, dtype=np.float64)) + res.targets_mean == pytest.approx(mean, rel=1e-9)
+
+
+# --------------------------------------------------------------------------- fast helpers
+
+
+@pytest.mark.parametrize("walls", list(WallMode))
+def test_own_prediction_equals_the_motion_model(walls):
+    from common.motion import predict
+
+    rng = np.random.default_rng(11)
+    lim = MotionLimits(max_speed_mps=12.0, max_accel_mps2=5.0, walls=walls, bounds_m=GRID.bounds_m)
+    for _ in range(200):
+        x0, x1, y0, y1 = GRID.bounds_m
+        s = np.array([rng.uniform(x0 - 50, x1 + 50), rng.uniform(y0 - 50, y1 + 50), *rng.normal(0, 15, 2)])
+        u = rng.normal(0, 3, 2)
+        got = C.predict_own(s, u, 5.0, 0.5, lim)
+        np.testing.assert_allclose(got, predict(s, 5.0, 0.5, lim, u=u), rtol=1e-12, atol=1e-9)
+        assert np.hypot(got[2], got[3]) <= 12.0 * (1 + 1e-12)
+
+
+def test_local_gradient_is_the_mean_of_numpy_gradient():
+    rng = np.random.default_rng(12)
+    for h, w in ((2, 2), (2, 7), (5, 2), (9, 13)):
+        cost = np.zeros(GRID.shape, dtype=np.float32)
+        cost[10:10 + h, 20:20 + w] = rng.normal(size=(h, w))
+        pos = np.array([GRID.x_centers_m[20] + (w - 1) * GRID.dx_m / 2, GRID.y_centers_m[10] + (h - 1) * GRID.dy_m / 2])
+        half = (GRID.dx_m * (w - 1) / 2 + 1.0, GRID.dy_m * (h - 1) / 2 + 1.0)
+        # a square window of radius r around pos: pick r covering exactly the block on the wider axis
+        r = max(half)
+        rows, cols = GRID.window(pos[0] - r, pos[0] + r, pos[1] - r, pos[1] + r)
+        win = cost[rows, cols].astype(np.float64)
+        gy, gx = np.gradient(win, GRID.dy_m, GRID.dx_m)
+        np.testing.assert_allclose(C._local_gradient(GRID, cost, pos, r), [gx.mean(), gy.mean()], rtol=1e-12,
+                                   atol=1e-15)
+
+
+def test_exponential_sum_columns_by_formula():
+    rng = np.random.default_rng(13)
+    xs = GRID.x_centers_m
+    pos, half = rng.uniform(-600, 600, 3), rng.uniform(50, 120, 3)
+    t, c = np.array([0.01, 0.3, 2.0]), np.array([0.5, 1.5, 3.0])
+    buf = np.empty((len(xs), 12), dtype=np.float32, order="F")
+    C._exp_sum_columns(xs, pos, half, t, c, buf[:, 2:11])
+    for k in range(3):
+        for p in range(3):
+            arg = np.minimum(t[k] * ((xs - pos[p]) / half[p]) ** 2, 36.0)
+            # float32: the argument (<= 36) rounds to a few ulps, so the value to ~36 * 4 eps
+            np.testing.assert_allclose(buf[:, 2 + 3 * k + p], c[k] * np.exp(-arg), rtol=2e-5)
+
+
+def test_malformed_peer_or_target_is_named_after_the_fast_conversion():
+    state = np.array([0.0, 500.0, 0.0, 0.0])
+    base = C.base_map(GRID, CENTER)
+    good_peer = (np.array([10.0, 400.0, 1.0, 0.0]), np.array([0.0, 300.0]), (100.0, 75.0))
+    args = dict(target_accel_sigma_mps2=0.3)
+    with pytest.raises(ValueError, match="peer 1 must be"):
+        C.plan(GRID, np.zeros(GRID.shape, np.float32), state, LIMITS, [good_peer, (np.zeros(3), np.zeros(2), (1, 1))],
+               [], base, ZERO, GAINS, 0.5, **args)
+    with pytest.raises(ValueError, match="target 0 must be"):
+        C.plan(GRID, np.zeros(GRID.shape, np.float32), state, LIMITS, [good_peer],
+               [(np.zeros(4), np.eye(2))], base, ZERO, GAINS, 0.5, **args)

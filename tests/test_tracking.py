@@ -366,3 +366,50 @@ def test_a_peers_lost_track_is_not_adopted():
     fresh = estimate(6, 3, [0.0, 0.0, 0.0, 0.0], np.diag([9.0, 9.0, 1.0, 1.0]))
     bank = T.fuse(T.TrackBank(step=3), [lost, fresh], cfg, 1.0)
     assert 5 not in bank.tracks and 6 in bank.tracks
+
+
+# --------------------------------------------------------------------------- fast paths
+
+
+def test_update_equals_a_fresh_filterpy_filter_bit_for_bit():
+    # the cached filter (R set, H passed) computes exactly what a new KalmanFilter computes
+    from filterpy.kalman import KalmanFilter
+
+    bank = T.update(T.TrackBank(), [det(0, 1, 10.0, 20.0, var=4.0), det(0, 2, -5.0, 3.0, var=9.0)], CFG, 0.5)
+    bank = T.predict_to(bank, 2, CFG, 0.5)
+    before = {tid: (t.x.copy(), t.P.copy()) for tid, t in bank.tracks.items()}
+    out = T.update(bank, [det(2, 1, 11.0, 19.5, var=2.0), det(2, 2, -4.0, 3.5, var=25.0, sender="uav_1")], CFG, 0.5)
+    for tid, z, var in ((1, (11.0, 19.5), 2.0), (2, (-4.0, 3.5), 25.0)):
+        kf = KalmanFilter(dim_x=4, dim_z=2)
+        kf.H = np.hstack([np.eye(2), np.zeros((2, 2))])
+        kf.x, kf.P = before[tid]
+        kf.update(np.array(z), R=var)
+        np.testing.assert_array_equal(out.tracks[tid].x, kf.x)
+        np.testing.assert_array_equal(out.tracks[tid].P, 0.5 * (kf.P + kf.P.T))
+
+
+def test_predict_to_with_walls_and_loss_equals_track_by_track():
+    rng = np.random.default_rng(5)
+    bounds = (0.0, 100.0, 0.0, 50.0)
+    tracks = {}
+    for tid, (x, vx) in enumerate([(50.0, 1.0), (99.0, 8.0), (1.0, -9.0), (30.0, 0.0)]):
+        p = random_spd(rng, scale=2.0)
+        p[[0, 0, 1, 1, 2, 3], [1, 3, 0, 2, 3, 1]] = 0.0  # no x-y coupling, symmetric
+        p[[1, 3, 0, 2, 3, 1], [0, 0, 1, 1, 2, 3]] = 0.0
+        if tid == 3:
+            p[0, 0] = p[1, 1] = 1e9  # lost after prediction
+        tracks[tid] = T.Track(tid, np.array([x, 25.0 + tid, vx, -0.5]), p + 10 * np.eye(4), 4, 4)
+    bank = T.TrackBank(tracks=tracks, step=4, lost=2)
+    out = T.predict_to(bank, 6, CFG, 0.5, bounds_m=bounds)
+    ref = T._predict_tracks(tracks, 6, CFG, 0.5)
+    ref = {tid: T._bounce(t, bounds) for tid, t in ref.items()}
+    limit = 2.0 * CFG.drop_position_sigma_m ** 2
+    ref = {tid: t for tid, t in ref.items() if t.P[0, 0] + t.P[1, 1] <= limit}
+    assert list(out.tracks) == list(ref) == [0, 1, 2]
+    assert out.lost == 3 and out.step == 6
+    for tid in ref:
+        np.testing.assert_array_equal(out.tracks[tid].x, ref[tid].x)
+        np.testing.assert_array_equal(out.tracks[tid].P, ref[tid].P)
+        assert out.tracks[tid].step == 6
+    assert out.tracks[1].x[0] <= 100.0 and out.tracks[1].x[2] < 0  # bounced off x_max
+    assert out.tracks[2].x[0] >= 0.0 and out.tracks[2].x[2] > 0    # bounced off x_min
