@@ -739,7 +739,7 @@ def _fast_cost(grid: Grid, base: BaseMap, weights: CostWeights, inp: _Inputs, vm
     xs, ys = grid.x_centers_m, grid.y_centers_m
     w = weights
     tg = inp.targets
-    n_t, n_p = len(tg.amplitude), len(inp.peer_pos)
+    n_p = len(inp.peer_pos)
     repel = n_p > 0 and w.agent_repulsion != 0.0
     mu_x, mu_y, s_x, s_y, amp = [tg.position_m[:, 0]], [tg.position_m[:, 1]], [tg.sigma_m[:, 0]], \
         [tg.sigma_m[:, 1]], [-w.target_attraction * tg.amplitude]
