@@ -73,7 +73,7 @@ from filterpy.kalman import KalmanFilter
 
 from common.config import TrackingConfig
 from common.messages import Detection, TrackEstimate
-from common.motion import process_noise, transition
+from common.motion import bounce_off_walls, process_noise, transition
 
 # Applied detection keys are remembered for this many steps before the track's step
 # (older detections are out of sequence anyway, so forgetting them changes no result,
@@ -322,13 +322,7 @@ def _bounce(t: Track, bounds_m: tuple[float, float, float, float]) -> Track:
     x = t.x
     if bounds_m[0] <= x[0] <= bounds_m[1] and bounds_m[2] <= x[1] <= bounds_m[3]:
         return t
-    x = x.copy()
-    j = np.ones(4)
-    for pos, vel, lo, hi in ((0, 2, bounds_m[0], bounds_m[1]), (1, 3, bounds_m[2], bounds_m[3])):
-        if x[pos] < lo or x[pos] > hi:
-            x[pos] = min(max(2 * lo - x[pos] if x[pos] < lo else 2 * hi - x[pos], lo), hi)
-            x[vel] = -x[vel]
-            j[pos] = j[vel] = -1.0
+    x, j = bounce_off_walls(x, bounds_m)
     # P' = J P J^T with J diagonal
     p = t.P * np.outer(j, j)
     return Track(t.target_id, x, p, t.step, t.last_detection_step, t.applied)

@@ -85,6 +85,33 @@ def clamp_input(u: np.ndarray, max_accel_mps2: float) -> np.ndarray:
     return np.asarray(u, dtype=float)
 
 
+def bounce_off_walls(state: np.ndarray, bounds_m: tuple[float, float, float, float]
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """BounceOffWalls (3.3.4): reflect an overshoot back inside and invert that velocity.
+
+    Parameters
+    ----------
+    state : ndarray, shape (4,)
+    bounds_m : ``(x_min, x_max, y_min, y_max)``
+
+    Returns
+    -------
+    new_state : ndarray, shape (4,), a new array
+    jacobian : ndarray, shape (4,)
+        Diagonal of the map's Jacobian: -1 on the position and velocity of each reflected
+        axis, else 1 (a filter's covariance becomes ``J P J^T``).
+    """
+    s = np.array(state, dtype=float)
+    j = np.ones(4)
+    for pos, vel, lo, hi in ((0, 2, bounds_m[0], bounds_m[1]), (1, 3, bounds_m[2], bounds_m[3])):
+        if s[pos] < lo or s[pos] > hi:
+            # reflect the overshoot so the object stays inside and moves back in
+            s[pos] = min(max(2 * lo - s[pos] if s[pos] < lo else 2 * hi - s[pos], lo), hi)
+            s[vel] = -s[vel]
+            j[pos] = j[vel] = -1.0
+    return s, j
+
+
 def apply_limits(state: np.ndarray, limits: MotionLimits) -> np.ndarray:
     """Walls then velocity-norm bound (the order of MovingObject.set.State).
 
@@ -96,19 +123,16 @@ def apply_limits(state: np.ndarray, limits: MotionLimits) -> np.ndarray:
     -------
     ndarray, shape (4,), a new array.
     """
-    s = np.array(state, dtype=float)
-    x_min, x_max, y_min, y_max = limits.bounds_m
-    if limits.walls is not WallMode.NONE:
+    if limits.walls is WallMode.BOUNCE:
+        s, _ = bounce_off_walls(state, limits.bounds_m)
+    else:
+        s = np.array(state, dtype=float)
+    if limits.walls is WallMode.STOP:
+        x_min, x_max, y_min, y_max = limits.bounds_m
         for pos, vel, lo, hi in ((0, 2, x_min, x_max), (1, 3, y_min, y_max)):
             if s[pos] < lo or s[pos] > hi:
-                if limits.walls is WallMode.BOUNCE:
-                    # reflect the overshoot so the object stays inside and moves back in
-                    s[pos] = 2 * lo - s[pos] if s[pos] < lo else 2 * hi - s[pos]
-                    s[pos] = min(max(s[pos], lo), hi)
-                    s[vel] = -s[vel]
-                else:
-                    s[pos] = min(max(s[pos], lo), hi)
-                    s[vel] = 0.0
+                s[pos] = min(max(s[pos], lo), hi)
+                s[vel] = 0.0
     speed = float(np.hypot(s[2], s[3]))
     if speed > limits.max_speed_mps:
         s[2:] *= limits.max_speed_mps / speed

@@ -193,7 +193,9 @@ def launch(opts: RunOptions) -> dict:
                     break
                 time.sleep(0.02)
             t_end = time.monotonic()
-            _await_final_shares(recorder, sc, timeout_s=3.0)
+            # a lost agent sends no last share: wait only for the agents still running
+            running = sum(c.proc.poll() is None for c in children[:-1])
+            _await_final_shares(recorder, sc.steps - 1, running, timeout_s=3.0)
             _collect_final_maps(router, opts, out, terms_saved)
             wall_s = t_end - (t_first or t_start)
             recorder.write_timing({"wall_s": round(wall_s, 3), "steps_per_s": round(sc.steps / wall_s, 2),
@@ -213,13 +215,13 @@ def launch(opts: RunOptions) -> dict:
     return summary
 
 
-def _await_final_shares(recorder: Recorder, sc: Scenario, timeout_s: float) -> None:
+def _await_final_shares(recorder: Recorder, last_step: int, expected: int, timeout_s: float) -> None:
     """The last step's shares may reach the router a moment after the world exits."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         with recorder.lock:
-            n = recorder.shares_by_step.get(sc.steps - 1, 0)
-        if n >= sc.agents.count:
+            n = recorder.shares_by_step.get(last_step, 0)
+        if n >= expected:
             return
         time.sleep(0.02)
 

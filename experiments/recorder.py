@@ -98,13 +98,8 @@ def load_records(path: Path) -> tuple[list[Record], dict, int]:
         if isinstance(msg, Share) and keys.agent_of(key) != msg.header.sender:
             bad += 1
             continue
-        if isinstance(msg, Truth) and key != keys.truth(msg_run(key)):
+        if isinstance(msg, Truth) and key != keys.truth(keys.run_of(key) or ""):
             bad += 1
             continue
         records.append(Record(t, key, msg, len(payload)))
     return records, timing, bad
-
-
-def msg_run(key: str) -> str:
-    """The run id of a key ``swarmtrack/<run>/...``."""
-    return key.split("/")[1]

@@ -16,15 +16,19 @@ from experiments.metrics import compute_metrics, write_metrics_csv, write_summar
 from experiments.recorder import Record, load_records
 
 
-def summarise(records: list[Record], scenario: Scenario, timing: dict, undecodable: int
+def summarise(run_dir: Path, records: list[Record], scenario: Scenario, timing: dict, undecodable: int
               ) -> tuple[list[dict], dict]:
-    """Metrics rows and the summary, with the launcher's timing figures merged in."""
+    """Metrics rows and the summary, with the launcher's timing figures and the run folder's
+    per-link counters merged in."""
     rows, summary = compute_metrics(records, scenario)
     summary["wall_s"] = timing.get("wall_s")
     summary["steps_per_s"] = timing.get("steps_per_s")
     summary["launch_s"] = timing.get("launch_s")
     summary["killed"] = timing.get("killed", [])
     summary["recording_undecodable"] = undecodable
+    links = run_dir / "links.json"
+    if links.exists():
+        summary["links"] = json.loads(links.read_text())
     return rows, summary
 
 
@@ -58,10 +62,7 @@ def draw(run_dir: Path, records: list[Record], scenario: Scenario, animate_frame
 
 def write_results(run_dir: Path, records: list[Record], scenario: Scenario, timing: dict, undecodable: int,
                   plots: bool = True, animate_frames: int = 0) -> dict:
-    rows, summary = summarise(records, scenario, timing, undecodable)
-    links = run_dir / "links.json"
-    if links.exists():
-        summary["links"] = json.loads(links.read_text())
+    rows, summary = summarise(run_dir, records, scenario, timing, undecodable)
     write_metrics_csv(rows, run_dir / "metrics.csv")
     write_summary(summary, run_dir / "summary.json")
     if plots:
@@ -73,10 +74,7 @@ def replay(run_dir: Path, out_name: str = "summary_replay.json") -> dict:
     """Re-derive the summary from the recording alone; writes ``out_name`` beside it."""
     scenario = load_scenario(run_dir / "scenario.toml")
     records, timing, undecodable = load_records(run_dir / "recording.bin")
-    rows, summary = summarise(records, scenario, timing, undecodable)
-    links = run_dir / "links.json"
-    if links.exists():
-        summary["links"] = json.loads(links.read_text())
+    rows, summary = summarise(run_dir, records, scenario, timing, undecodable)
     write_summary(summary, run_dir / out_name)
     write_metrics_csv(rows, run_dir / "metrics_replay.csv")
     return json.loads((run_dir / out_name).read_text())
