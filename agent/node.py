@@ -69,8 +69,8 @@ class AgentNode:
         self.wake = threading.Event()
         self.sense_inbox = Inbox(maxlen=64)
         # shares go to a Rust-side ring buffer drained by the main thread: no Python callback
-        # thread wakes up for each of the N-1 shares of a step (measured: fewer context
-        # switches when N processes share 2 cores)
+        # runs for each of the N-1 shares of a step (measured: fewer context switches when N
+        # processes share 2 cores)
         share_ring = zenoh.handlers.RingChannel(SHARE_RING_CAPACITY)
         self.control_inbox = Inbox(maxlen=256)
         self.pending_control: list = []
@@ -206,10 +206,12 @@ class AgentNode:
     def loop(self) -> int:
         prev_roster: tuple[str, ...] = ()
         held: Sense | None = None
-        clock = time.perf_counter
-        spent = dict.fromkeys(("wait", "receive", "core", "publish"), 0.0)
+        clock, cpu_clock = time.perf_counter, time.thread_time
+        spent = dict.fromkeys(("idle", "wait", "receive", "core", "publish"), 0.0)
+        cpu_spent = dict.fromkeys(spent, 0.0)
         steps = 0
         while not self.stop.is_set():
+            ti, ci = clock(), cpu_clock()
             sense = held or self._next_sense()
             held = None
             if sense is None:
@@ -217,20 +219,22 @@ class AgentNode:
                 self.wake.clear()
                 self._drain_shares()
                 self._drain_control()
+                spent["idle"] += clock() - ti
+                cpu_spent["idle"] += cpu_clock() - ci
                 continue
             k = sense.header.step
-            t0 = clock()
+            t0, c0 = clock(), cpu_clock()
             peers = self._expected_peers(k, prev_roster, sense.roster)
             if not self.realtime and k > 0:
                 self._wait_shares(k - 1, peers)
-            t1 = clock()
+            t1, c1 = clock(), cpu_clock()
             self._drain_shares()
             self._drain_control()
             self._apply_control(k)
             shares = self._consume(k if self.realtime else k - 1)
-            t2 = clock()
+            t2, c2 = clock(), cpu_clock()
             self.core, out = core_step(self.core, sense, shares)
-            t3 = clock()
+            t3, c3 = clock(), cpu_clock()
             header = Header(self.me, k, sense.header.t_s)
             share = Share(header=header, region=out.region, state=sense.state, waypoint_m=out.waypoint_m,
                           footprint=out.footprint, detections=out.detections, tracks=out.tracks,
@@ -244,13 +248,16 @@ class AgentNode:
                                         link_stats={s: c.frozen() for s, c in sorted(self.links.items())})
             self.core_step_done = k
             prev_roster = sense.roster
-            t4 = clock()
-            for name, dt in (("wait", t1 - t0), ("receive", t2 - t1), ("core", t3 - t2), ("publish", t4 - t3)):
+            t4, c4 = clock(), cpu_clock()
+            for name, dt, dc in (("wait", t1 - t0, c1 - c0), ("receive", t2 - t1, c2 - c1), ("core", t3 - t2, c3 - c2),
+                                 ("publish", t4 - t3, c4 - c3)):
                 spent[name] += dt
+                cpu_spent[name] += dc
             steps += 1
         if steps:
-            log.info("%d steps; ms per step: %s; links %s", steps,
-                     ", ".join(f"{n} {1e3 * v / steps:.3f}" for n, v in spent.items()), self.total.frozen())
+            log.info("%d steps; ms per step (wall/cpu): %s; links %s", steps,
+                     ", ".join(f"{n} {1e3 * spent[n] / steps:.3f}/{1e3 * cpu_spent[n] / steps:.3f}" for n in spent),
+                     self.total.frozen())
         return 0
 
     def _expected_peers(self, k: int, prev: tuple[str, ...], now: tuple[str, ...]) -> set[str]:

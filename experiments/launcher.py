@@ -4,7 +4,7 @@ Opens a Zenoh router (a Python session in router mode on a free loopback port; m
 here, 20 clients through one router ran about twice the all-to-all rounds of a 20-peer
 mesh), records the run's key space on it, starts one OS process per agent and the world
 as clients, shows progress, and ends every child it started, by PID: at the end, on
-Ctrl-C, or when a child fails. An agent killed by a signal is a fault under study (the
+Ctrl-C or SIGTERM (a batch system or a sweep stopping it), or when a child fails. An agent killed by a signal is a fault under study (the
 world drops it from the roster and the run goes on); an agent or world that exits with an
 error ends the run with a message naming it and the tail of its log.
 """
@@ -17,6 +17,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -115,8 +116,30 @@ def _describe_exit(code: int) -> str:
     return f"exited with code {code}"
 
 
+class _Terminated(Exception):
+    """SIGTERM reached the launcher."""
+
+
+def _on_sigterm(signum: int, frame: object) -> None:
+    raise _Terminated()
+
+
 def launch(opts: RunOptions) -> dict:
-    """Run one scenario end to end and write its run folder; returns the summary."""
+    """Run one scenario end to end and write its run folder; returns the summary.
+
+    Raises RunFailed when a child fails or the launcher is interrupted (Ctrl-C, or SIGTERM
+    when called from the main thread); every child has ended by then.
+    """
+    on_main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _on_sigterm) if on_main else None
+    try:
+        return _launch(opts)
+    finally:
+        if on_main:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _launch(opts: RunOptions) -> dict:
     from experiments.results import write_results  # late: keeps `swarmtrack --help` fast
 
     sc = opts.scenario
@@ -202,6 +225,8 @@ def launch(opts: RunOptions) -> dict:
                                    "launch_s": round(t_end - t_start, 3), "killed": lost})
         except KeyboardInterrupt:
             raise RunFailed("interrupted (Ctrl-C); all children ended") from None
+        except _Terminated:
+            raise RunFailed("interrupted (SIGTERM); all children ended") from None
         finally:
             if bar is not None:
                 bar.close()

@@ -167,7 +167,8 @@ def test_a_crashing_agent_ends_the_run_with_an_error_naming_it(tmp_path):
         assert not Path(f"/proc/{pid}").exists(), who
 
 
-def test_ctrl_c_ends_every_child(tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_interrupting_the_launcher_ends_every_child(tmp_path, sig):
     import subprocess
     import sys
     import time
@@ -182,13 +183,13 @@ def test_ctrl_c_ends_every_child(tmp_path):
         while not (out / "recording.bin").exists() or (out / "recording.bin").stat().st_size < 20000:
             assert time.monotonic() < deadline and proc.poll() is None, proc.stderr.read() if proc.poll() else ""
             time.sleep(0.1)
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(sig)
         _, err = proc.communicate(timeout=30)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    assert proc.returncode == 1 and "interrupted" in err
+    assert proc.returncode == 1 and f"interrupted ({'Ctrl-C' if sig == signal.SIGINT else 'SIGTERM'})" in err
     for who, pid in json.loads((out / "logs" / "pids.json").read_text()).items():
         assert not Path(f"/proc/{pid}").exists(), who
 
