@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import Enum
+from functools import lru_cache
 
 import numpy as np
 
@@ -47,18 +48,27 @@ class MotionLimits:
 
 
 def transition(dt_s: float, mass_kg: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-    """Discrete-time matrices of eq. 3.10.
+    """Discrete-time matrices of eq. 3.10 (new arrays, the caller's to change).
 
     Returns
     -------
     F : ndarray, shape (4, 4)
     B : ndarray, shape (4, 2)
     """
+    f, b = _transition(float(dt_s), float(mass_kg))
+    return f.copy(), b.copy()
+
+
+@lru_cache(maxsize=64)
+def _transition(dt_s: float, mass_kg: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`transition`, built once per ``(dt_s, mass_kg)`` and read-only: every object of
+    the world and every prediction steps with it, every step."""
     eye = np.eye(2)
     # F = [[I, dt I], [0, I]]
     f = np.block([[eye, dt_s * eye], [np.zeros((2, 2)), eye]])
     # B = [[dt^2/2 I], [dt I]] / m
     b = np.vstack([dt_s ** 2 / 2.0 * eye, dt_s * eye]) / mass_kg
+    f.flags.writeable = b.flags.writeable = False
     return f, b
 
 
@@ -151,7 +161,7 @@ def step(state: np.ndarray, u: np.ndarray, dt_s: float, limits: MotionLimits,
     noise : ndarray, shape (4,), optional
         Process noise sample ``w_k`` (drawn by the caller from its own Generator).
     """
-    f, b = transition(dt_s)
+    f, b = _transition(float(dt_s), 1.0)
     u = clamp_input(np.asarray(u, dtype=float), limits.max_accel_mps2)
     # x_k = F x_{k-1} + B u_{k-1} (+ w_k)
     nxt = f @ np.asarray(state, dtype=float) + b @ u
@@ -173,7 +183,7 @@ def predict(state: np.ndarray, seconds: float, dt_s: float, limits: MotionLimits
     """
     n = int(round(seconds / dt_s))
     s = np.array(state, dtype=float)
-    f, b = transition(dt_s)
+    f, b = _transition(float(dt_s), 1.0)
     uu = np.zeros(2) if u is None else np.asarray(u, dtype=float)
     for _ in range(n):
         s = f @ s + b @ uu

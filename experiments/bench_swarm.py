@@ -3,6 +3,13 @@
 For each N: one lockstep run at 160x100 with N agents and N targets (no plots), then N
 bare processes exchanging messages of the run's measured share size all-to-all through
 the same kind of router. Prints one JSON line per N.
+
+Besides the speed, each line carries the run's CPU figures (``summary.json``'s ``cpu``,
+measured by the launcher from ``/proc`` over the steady 10-90 % window of the run):
+CPU milliseconds per step of one agent process, of the world, of the launcher (router and
+recorder), their total, how many cores were busy, and ``cpu_bound_steps_per_s``: the rate
+at which the machine's cores would be saturated by that total -- the ceiling for this
+code on this machine, however well the processes were scheduled.
 """
 
 from __future__ import annotations
@@ -66,7 +73,13 @@ def main(argv: list[str] | None = None) -> int:
         share_bytes = summary["share_bytes_per_agent_step"]
         bare = bare_rounds_per_s(n, args.rounds, int(round(share_bytes)))
         steps_per_s = summary["steps_per_s"]
-        print(json.dumps({"n": n, "grid": "160x100", "steps": args.steps, "steps_per_s": steps_per_s,
-                          "bare_rounds_per_s": round(bare, 1), "ratio": round(steps_per_s / bare, 3),
-                          "share_bytes_per_agent_step": round(share_bytes, 1)}), flush=True)
+        line = {"n": n, "grid": "160x100", "steps": args.steps, "steps_per_s": steps_per_s,
+                "bare_rounds_per_s": round(bare, 1), "ratio": round(steps_per_s / bare, 3),
+                "share_bytes_per_agent_step": round(share_bytes, 1)}
+        cpu = summary.get("cpu") or {}
+        if cpu:
+            line.update({k: cpu[k] for k in ("agent_ms_per_step", "world_ms_per_step", "launcher_ms_per_step",
+                                             "total_ms_per_step", "cores_busy")})
+            line["cpu_bound_steps_per_s"] = round(1e3 * cpu["cores"] / cpu["total_ms_per_step"], 1)
+        print(json.dumps(line), flush=True)
     return 0

@@ -107,6 +107,53 @@ def _end(children: list[_Child], grace_s: float = 5.0) -> None:
             c.proc.wait(timeout=5.0)
 
 
+def _cpu_s(pid: int) -> float | None:
+    """CPU seconds (user + system, all threads) a live process has used; None where unknown
+    (no ``/proc``, or the process is gone)."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            fields = f.read().rsplit(b")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+class _CpuWindow:
+    """CPU used per step by each role, over a steady window of the run (10 % to 90 % of its
+    steps: process start-up and shutdown left out), from ``/proc``: the cost that sets how
+    many steps per second a machine's cores can carry."""
+
+    def __init__(self, steps: int, pids: dict[str, int]):
+        self.lo, self.hi = max(1, steps // 10), max(2, (9 * steps) // 10)
+        self.pids = dict(pids, launcher=os.getpid())
+        self.first: tuple[int, float, dict] | None = None
+        self.figures: dict | None = None
+
+    def _sample(self) -> dict[str, float | None]:
+        return {name: _cpu_s(pid) for name, pid in self.pids.items()}
+
+    def at(self, step: int) -> None:
+        if self.first is None and step >= self.lo:
+            self.first = (step, time.monotonic(), self._sample())
+        elif self.first is not None and self.figures is None and step >= self.hi:
+            s0, t0, c0 = self.first
+            c1, n, wall = self._sample(), step - s0, time.monotonic() - t0
+            used = {k: c1[k] - c0[k] for k in c0 if c0[k] is not None and c1[k] is not None}
+            agents = [v for k, v in used.items() if k not in ("world", "launcher")]
+            if n <= 0 or wall <= 0 or "world" not in used or "launcher" not in used or not agents:
+                self.figures = {}
+                return
+            self.figures = {
+                "window_steps": n,
+                "agent_ms_per_step": round(1e3 * sum(agents) / len(agents) / n, 3),
+                "world_ms_per_step": round(1e3 * used["world"] / n, 3),
+                "launcher_ms_per_step": round(1e3 * used["launcher"] / n, 3),  # router + recorder
+                "total_ms_per_step": round(1e3 * sum(used.values()) / n, 3),
+                "cores_busy": round(sum(used.values()) / wall, 3),
+                "cores": os.cpu_count(),
+            }
+
+
 def _describe_exit(code: int) -> str:
     if code < 0:
         try:
@@ -176,6 +223,7 @@ def _launch(opts: RunOptions) -> dict:
             pids = {c.name: c.proc.pid for c in children}
             (out / "logs" / "pids.json").write_text(json.dumps(pids, indent=2))
             ctx = RunContext(session=router, run=opts.run, endpoint=endpoint, pids=pids)
+            cpu = _CpuWindow(sc.steps, pids)
             if opts.progress:
                 from tqdm import tqdm
                 bar = tqdm(total=sc.steps, desc=f"run {opts.run}", unit="step", file=sys.stderr)
@@ -189,6 +237,7 @@ def _launch(opts: RunOptions) -> dict:
                 if steps_now and t_first is None:
                     t_first = time.monotonic()
                 if steps_now > done_steps:
+                    cpu.at(steps_now)
                     if bar is not None:
                         bar.update(steps_now - done_steps)
                     if opts.on_step is not None:
@@ -222,7 +271,8 @@ def _launch(opts: RunOptions) -> dict:
             _collect_final_maps(router, opts, out, terms_saved)
             wall_s = t_end - (t_first or t_start)
             recorder.write_timing({"wall_s": round(wall_s, 3), "steps_per_s": round(sc.steps / wall_s, 2),
-                                   "launch_s": round(t_end - t_start, 3), "killed": lost})
+                                   "launch_s": round(t_end - t_start, 3), "killed": lost,
+                                   "cpu": cpu.figures or {}})
         except KeyboardInterrupt:
             raise RunFailed("interrupted (Ctrl-C); all children ended") from None
         except _Terminated:

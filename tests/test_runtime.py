@@ -25,7 +25,7 @@ from experiments.launcher import RunContext, RunOptions, launch
 # 3 agents, 2 targets on a 1200 m x 800 m region (96 x 64 grid); with seed 13 both targets
 # are found within 60 steps (runs are deterministic, so this holds on every machine)
 SMALL = Path(__file__).resolve().parent / "data" / "small.toml"
-TIMING = ("wall_s", "steps_per_s", "launch_s", "killed")
+TIMING = ("wall_s", "steps_per_s", "launch_s", "killed", "cpu")
 
 
 def scenario(**overrides):
@@ -68,6 +68,17 @@ def test_three_agents_detect_every_target_and_coverage_rises(baseline):
     assert summary["coverage_final"] == pytest.approx(coverage[-1])
     assert summary["messages"]["malformed"] == 0
     assert (out / "scenario.toml").exists() and (out / "recording.bin").stat().st_size > 0
+
+
+def test_the_summary_says_what_cpu_each_role_used(baseline):
+    cpu = baseline[0]["cpu"]
+    # window 10 %..90 % of 60 steps
+    assert 40 <= cpu["window_steps"] <= 54
+    parts = (cpu["agent_ms_per_step"], cpu["world_ms_per_step"], cpu["launcher_ms_per_step"])
+    assert all(p > 0 for p in parts)
+    # 3 agents + world + launcher
+    assert cpu["total_ms_per_step"] == pytest.approx(3 * parts[0] + parts[1] + parts[2], abs=0.01)
+    assert 0 < cpu["cores_busy"] <= cpu["cores"]
 
 
 def test_same_seed_gives_the_same_run(baseline, tmp_path):
