@@ -4,9 +4,10 @@ Opens a Zenoh router (a Python session in router mode on a free loopback port; m
 here, 20 clients through one router ran about twice the all-to-all rounds of a 20-peer
 mesh), records the run's key space on it, starts one OS process per agent and the world
 as clients, shows progress, and ends every child it started, by PID: at the end, on
-Ctrl-C or SIGTERM (a batch system or a sweep stopping it), or when a child fails. An agent killed by a signal is a fault under study (the
-world drops it from the roster and the run goes on); an agent or world that exits with an
-error ends the run with a message naming it and the tail of its log.
+Ctrl-C or SIGTERM (a batch system or a sweep stopping it), or when a child fails. An
+agent killed by a signal is a fault under study (the world drops it from the roster and
+the run goes on); an agent or world that exits with an error ends the run with a message
+naming it and the tail of its log.
 """
 
 from __future__ import annotations
@@ -19,9 +20,10 @@ import subprocess
 import sys
 import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 import numpy as np
 
@@ -163,12 +165,42 @@ def _describe_exit(code: int) -> str:
     return f"exited with code {code}"
 
 
-class _Terminated(Exception):
-    """SIGTERM reached the launcher."""
+class Terminated(BaseException):
+    """SIGTERM reached this process (a BaseException, as KeyboardInterrupt: it stops the work
+    instead of being handled as one failed item)."""
 
 
-def _on_sigterm(signum: int, frame: object) -> None:
-    raise _Terminated()
+def _raise_terminated(signum: int, frame: object) -> None:
+    raise Terminated()
+
+
+@contextmanager
+def sigterm_raises() -> Iterator[None]:
+    """Within the block, SIGTERM raises :class:`Terminated` in the main thread (elsewhere
+    this does nothing: Python delivers signals to the main thread only)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+@contextmanager
+def signals_held() -> Iterator[None]:
+    """Within the block (a clean-up), Ctrl-C and SIGTERM are ignored so that a second one
+    cannot cut it short; the previous handlers come back afterwards."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 def launch(opts: RunOptions) -> dict:
@@ -177,13 +209,8 @@ def launch(opts: RunOptions) -> dict:
     Raises RunFailed when a child fails or the launcher is interrupted (Ctrl-C, or SIGTERM
     when called from the main thread); every child has ended by then.
     """
-    on_main = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGTERM, _on_sigterm) if on_main else None
-    try:
+    with sigterm_raises():
         return _launch(opts)
-    finally:
-        if on_main:
-            signal.signal(signal.SIGTERM, previous)
 
 
 def _launch(opts: RunOptions) -> dict:
@@ -275,15 +302,16 @@ def _launch(opts: RunOptions) -> dict:
                                    "cpu": cpu.figures or {}})
         except KeyboardInterrupt:
             raise RunFailed("interrupted (Ctrl-C); all children ended") from None
-        except _Terminated:
+        except Terminated:
             raise RunFailed("interrupted (SIGTERM); all children ended") from None
         finally:
-            if bar is not None:
-                bar.close()
-            _end(children)
-            recorder.close()
-            exits = {c.name: c.proc.returncode for c in children}
-            (out / "logs" / "exits.json").write_text(json.dumps(exits, indent=2))
+            with signals_held():
+                if bar is not None:
+                    bar.close()
+                _end(children)
+                recorder.close()
+                exits = {c.name: c.proc.returncode for c in children}
+                (out / "logs" / "exits.json").write_text(json.dumps(exits, indent=2))
     records, timing, undecodable = load_records(out / "recording.bin")
     summary = write_results(out, records, sc, timing, undecodable, plots=opts.plots,
                             animate_frames=opts.animate_frames)

@@ -319,13 +319,24 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, run_one: Callable[[RunCell],
             results[cell.name] = row
             bar.update(1)
 
+    interrupt = getattr(run_one, "interrupt", None)
     try:
         if jobs == 1:
             for cell in pending:
                 one(cell)
         else:
-            with ThreadPoolExecutor(max_workers=jobs) as pool:
+            pool = ThreadPoolExecutor(max_workers=jobs)
+            try:
                 list(pool.map(one, pending))
+            except BaseException:
+                # Ctrl-C or SIGTERM reaches the main thread only: start no more cells and
+                # let the runner stop the running ones before the workers are joined
+                pool.shutdown(wait=False, cancel_futures=True)
+                if interrupt is not None:
+                    interrupt()
+                raise
+            finally:
+                pool.shutdown(wait=True)
     finally:
         bar.close()
     return [results[c.name] for c in todo]

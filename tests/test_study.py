@@ -109,3 +109,52 @@ def test_sweep_runs_the_grid_resumes_and_aggregates(tmp_path):
     assert {r["status"] for r in rows_of(out / "sweep.csv")} == {"skipped"}
     assert {p: p.stat().st_mtime for p in out.glob("*/summary.json")} == mtimes
     assert list(out.glob("sweep_*.png"))
+
+
+def _pids_of_sweep(out: Path) -> dict[str, int]:
+    pids = {}
+    for f in out.glob("*/logs/pids.json"):
+        pids.update({f"{f.parents[1].name}/{k}": v for k, v in json.loads(f.read_text()).items()})
+    return pids
+
+
+@pytest.mark.parametrize("how,jobs", [("ctrl-c", 1), ("sigterm", 1), ("ctrl-c", 2), ("sigterm", 2)])
+def test_interrupting_a_sweep_ends_its_runs_and_starts_no_more(tmp_path, how, jobs):
+    import os
+    import signal
+    import time
+
+    out = tmp_path / "sweep"
+    # three long cells, ``jobs`` at a time: interrupted during the first ones
+    proc = subprocess.Popen([sys.executable, "-m", "experiments", "sweep", "--scenario", str(SMALL),
+                             "--agents", "2", "--loss", "0", "--seeds", "3", "--steps", "100000",
+                             "--jobs", str(jobs), "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL,
+                            start_new_session=True)
+    pids: dict[str, int] = {}
+    try:
+        deadline = time.monotonic() + 90
+        while (len(list(out.glob("*/logs/pids.json"))) < jobs
+               or not any(p.stat().st_size > 20000 for p in out.glob("*/recording.bin"))):
+            assert time.monotonic() < deadline and proc.poll() is None, "the first runs did not start"
+            time.sleep(0.1)
+        pids = _pids_of_sweep(out)
+        if how == "ctrl-c":
+            os.killpg(proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole foreground group
+        else:
+            proc.send_signal(signal.SIGTERM)     # a batch system stopping the sweep process alone
+        _, err = proc.communicate(timeout=60)
+        assert proc.returncode == 1 and "interrupted" in err, err
+        pids = _pids_of_sweep(out)
+        # a world and two agents per started run; the third cell never started
+        assert len(pids) == 3 * jobs, pids
+        assert len([d for d in out.iterdir() if d.is_dir()]) == jobs
+        for who, pid in pids.items():
+            assert not Path(f"/proc/{pid}").exists(), f"{who} (pid {pid}) still running"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        for pid in pids.values():
+            if Path(f"/proc/{pid}").exists():
+                os.kill(pid, signal.SIGKILL)
