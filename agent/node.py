@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
-import signal
 import threading
 import time
 from pathlib import Path
@@ -30,6 +29,7 @@ import zenoh
 from common import codec, keys
 from common.config import Scenario, exit_code_of, load_scenario
 from common.faults import LinkFaults, apply_change, delivered
+from common.lifecycle import add_lifecycle_arguments, stop_event
 from common.messages import (Cmd, FaultChange, Header, LinkStats, MapSnapshot, MissionWeights, Sense,
                              Share)
 from common.session import Inbox, MeshConfig, add_mesh_arguments, mesh_config_from_args, open_session
@@ -301,6 +301,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--loss", type=float, default=None, help="override the scenario's comm.loss")
     p.add_argument("--log-level", default="INFO")
     add_mesh_arguments(p)
+    add_lifecycle_arguments(p)
     return p
 
 
@@ -318,9 +319,7 @@ def _main(args: argparse.Namespace) -> int:
     keys.alive(args.run, args.agent_id)  # validates both ids before anything opens
     if args.agent_id not in scenario.agent_ids():
         raise SystemExit(f"agent id {args.agent_id!r} is not in the scenario's team {scenario.agent_ids()}")
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_event(args.exit_with_parent)
     mesh: MeshConfig = mesh_config_from_args(args)
     with open_session(mesh) as session:
         node = AgentNode(session, scenario, args.agent_id, args.run, args.realtime, stop)

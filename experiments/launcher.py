@@ -231,7 +231,8 @@ def _launch(opts: RunOptions) -> dict:
         env.setdefault(var, "1")
     # and so would Zenoh's default runtime pools (measured: 8-process all-to-all 253 -> 536 rounds/s)
     env.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME_LEAN)
-    common_args = ["--run", opts.run, "--scenario", str(scenario_path), "--connect", endpoint]
+    # --exit-with-parent: should this launcher be killed outright, its children stop by themselves
+    common_args = ["--run", opts.run, "--scenario", str(scenario_path), "--connect", endpoint, "--exit-with-parent"]
     if opts.realtime:
         common_args.append("--realtime")
     children: list[_Child] = []

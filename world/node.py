@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import threading
 import time
 from dataclasses import dataclass
@@ -29,6 +28,7 @@ import zenoh
 
 from common import codec, keys
 from common.config import Scenario, exit_code_of, load_scenario
+from common.lifecycle import add_lifecycle_arguments, stop_event
 from common.messages import Cmd, Header, Sense, Truth
 from common.rng import stream
 from common.session import Inbox, MeshConfig, add_mesh_arguments, mesh_config_from_args, open_session
@@ -48,21 +48,10 @@ class WorldOptions:
     min_agents: int | None = None  # default: every scenario agent must be alive to start
 
 
-class _Stop:
-    """Set by SIGTERM/SIGINT; the main loop checks it between waits."""
-
-    def __init__(self) -> None:
-        self.event = threading.Event()
-
-    def install(self) -> None:
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, lambda *_: self.event.set())
-
-
 class WorldNode:
     """One run's world over an open Zenoh session."""
 
-    def __init__(self, session: zenoh.Session, scenario: Scenario, opts: WorldOptions, stop: _Stop):
+    def __init__(self, session: zenoh.Session, scenario: Scenario, opts: WorldOptions, stop: threading.Event):
         self.session, self.scenario, self.opts, self.stop = session, scenario, opts, stop
         self.run = opts.run
         self.agent_ids = scenario.agent_ids()
@@ -127,7 +116,7 @@ class WorldNode:
         need = len(self.agent_ids) if self.opts.min_agents is None else self.opts.min_agents
         deadline = time.monotonic() + self.opts.start_timeout_s
         while len(self.alive) < need:
-            if self.stop.event.is_set():
+            if self.stop.is_set():
                 raise SystemExit(0)
             if time.monotonic() > deadline:
                 raise RuntimeError(f"only {sorted(self.alive)} of {self.agent_ids} came alive "
@@ -147,7 +136,7 @@ class WorldNode:
         self.wait_for_team()
         t0 = time.monotonic()
         for k in range(sc.steps):
-            if self.stop.event.is_set():
+            if self.stop.is_set():
                 log.info("stopped at step %d", k)
                 return 1
             if self.opts.realtime:
@@ -202,7 +191,7 @@ class WorldNode:
             _, gone = self._drain_alive()
             left.extend(gone)
             waiting -= set(gone)
-            if waiting <= set(got) or self.stop.event.is_set():
+            if waiting <= set(got) or self.stop.is_set():
                 break
             remaining = deadline - time.monotonic()
             if remaining <= 0:
@@ -213,11 +202,11 @@ class WorldNode:
         return silent, left
 
     def _sleep_until(self, t: float) -> None:
-        while not self.stop.event.is_set():
+        while not self.stop.is_set():
             remaining = t - time.monotonic()
             if remaining <= 0:
                 return
-            self.stop.event.wait(min(remaining, 0.05))
+            self.stop.wait(min(remaining, 0.05))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -233,6 +222,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--min-agents", type=int, default=None, help="start once this many agents are alive")
     p.add_argument("--log-level", default="INFO")
     add_mesh_arguments(p)
+    add_lifecycle_arguments(p)
     return p
 
 
@@ -248,8 +238,7 @@ def _main(args: argparse.Namespace) -> int:
     mesh: MeshConfig = mesh_config_from_args(args)
     opts = WorldOptions(run=args.run, realtime=args.realtime, start_timeout_s=args.start_timeout,
                         min_agents=args.min_agents)
-    stop = _Stop()
-    stop.install()
+    stop = stop_event(args.exit_with_parent)
     with open_session(mesh) as session:
         node = WorldNode(session, scenario, opts, stop)
         return node.run_steps()
