@@ -13,6 +13,11 @@ In realtime mode nobody waits: each new ``Sense`` triggers a step with whatever 
 arrived. Zenoh callbacks only decode-free enqueue into bounded inboxes; decoding,
 validation and counting happen on the main thread, once per step, so a malformed
 message is dropped and counted and never reaches the core.
+
+The node stops on SIGTERM/SIGINT, with ``--exit-with-parent`` when its starter ends, and
+by itself ``--linger-s`` (default ``FINAL_LINGER_S``) after the run's final step (it
+answers map queries until then), so that a process started by hand does not outlive its
+run.
 """
 
 from __future__ import annotations
@@ -37,6 +42,7 @@ from agent.core import AgentCore, core_step, cost_terms_of, new_core, with_weigh
 
 log = logging.getLogger("swarmtrack.agent")
 
+FINAL_LINGER_S = 30.0       # default: after the run's last step, serve map queries this long, then exit
 SHARE_RING_CAPACITY = 8192  # peers' shares held between two drains (a step drains them all)
 SHARE_POLL_S = 0.0005       # poll interval while waiting for a late share
 
@@ -56,9 +62,9 @@ class AgentNode:
     """The agent's mesh endpoints and its per-step loop."""
 
     def __init__(self, session: zenoh.Session, scenario: Scenario, agent_id: str, run: str,
-                 realtime: bool, stop: threading.Event):
+                 realtime: bool, stop: threading.Event, linger_s: float = FINAL_LINGER_S):
         self.session, self.scenario, self.me, self.run = session, scenario, agent_id, run
-        self.realtime, self.stop = realtime, stop
+        self.realtime, self.stop, self.linger_s = realtime, stop, linger_s
         self.core: AgentCore = new_core(agent_id, scenario)
         self.faults = LinkFaults(loss=scenario.comm.loss)
         self.links: dict[str, _Counters] = {}
@@ -210,11 +216,15 @@ class AgentNode:
         spent = dict.fromkeys(("idle", "wait", "receive", "core", "publish"), 0.0)
         cpu_spent = dict.fromkeys(spent, 0.0)
         steps = 0
+        done_by = None  # after the final step: when to exit unless told earlier
         while not self.stop.is_set():
             ti, ci = clock(), cpu_clock()
             sense = held or self._next_sense()
             held = None
             if sense is None:
+                if done_by is not None and time.monotonic() > done_by:
+                    log.info("run over (final step done %.1f s ago): exiting", self.linger_s)
+                    break
                 self.wake.wait(0.2)
                 self.wake.clear()
                 self._drain_shares()
@@ -248,6 +258,8 @@ class AgentNode:
                                         link_stats={s: c.frozen() for s, c in sorted(self.links.items())})
             self.core_step_done = k
             prev_roster = sense.roster
+            if sense.final:
+                done_by = time.monotonic() + self.linger_s
             t4, c4 = clock(), cpu_clock()
             for name, dt, dc in (("wait", t1 - t0, c1 - c0), ("receive", t2 - t1, c2 - c1), ("core", t3 - t2, c3 - c2),
                                  ("publish", t4 - t3, c4 - c3)):
@@ -299,6 +311,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", required=True, type=Path, help="resolved scenario TOML")
     p.add_argument("--realtime", action="store_true", help="step on each Sense; wait for nobody")
     p.add_argument("--loss", type=float, default=None, help="override the scenario's comm.loss")
+    p.add_argument("--linger-s", type=float, default=FINAL_LINGER_S,
+                   help="after the run's final step, answer map queries this long, then exit")
     p.add_argument("--log-level", default="INFO")
     add_mesh_arguments(p)
     add_lifecycle_arguments(p)
@@ -317,12 +331,14 @@ def _main(args: argparse.Namespace) -> int:
     if args.loss is not None:
         scenario = scenario.with_overrides(loss=args.loss)
     keys.alive(args.run, args.agent_id)  # validates both ids before anything opens
+    if not args.linger_s >= 0:
+        raise SystemExit(f"--linger-s must be a number of seconds >= 0 (got {args.linger_s!r})")
     if args.agent_id not in scenario.agent_ids():
         raise SystemExit(f"agent id {args.agent_id!r} is not in the scenario's team {scenario.agent_ids()}")
     stop = stop_event(args.exit_with_parent)
     mesh: MeshConfig = mesh_config_from_args(args)
     with open_session(mesh) as session:
-        node = AgentNode(session, scenario, args.agent_id, args.run, args.realtime, stop)
+        node = AgentNode(session, scenario, args.agent_id, args.run, args.realtime, stop, linger_s=args.linger_s)
         try:
             return node.loop()
         finally:

@@ -145,6 +145,8 @@ class Truth:
     Attributes
     ----------
     agent_states : dict agent id -> ndarray shape (4,)
+        Every vehicle in the world: the roster's and those coasting while their agent
+        process is gone.
     target_states : dict target id -> ndarray shape (4,)
     """
 

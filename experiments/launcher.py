@@ -63,12 +63,16 @@ class RunOptions:
 
 @dataclass(frozen=True)
 class RunContext:
-    """What a step hook may use: the router session, the run id and the children's PIDs."""
+    """What a step hook may use: the router session, the run id, the children's current PIDs
+    and ``restart_agent(agent_id) -> pid``, which starts a new process for an agent whose
+    process is gone (same arguments; its log is ``<agent>.restart<n>.log``). The launcher
+    owns the new process as its other children: it ends it with the run."""
 
     session: object
     run: str
     endpoint: str
     pids: dict[str, int]
+    restart_agent: Callable[[str], int]
 
 
 @dataclass
@@ -85,8 +89,9 @@ class _Child:
         return "\n".join(lines[-n:])
 
 
-def _spawn(name: str, module: str, args: list[str], log_dir: Path, env: dict[str, str]) -> _Child:
-    log_path = log_dir / f"{name}.log"
+def _spawn(name: str, module: str, args: list[str], log_dir: Path, env: dict[str, str],
+           log_name: str | None = None) -> _Child:
+    log_path = log_dir / f"{log_name or name}.log"
     log_file = open(log_path, "wb")
     proc = subprocess.Popen([sys.executable, "-m", module, *args], stdout=log_file, stderr=subprocess.STDOUT,
                             stdin=subprocess.DEVNULL, env=env, start_new_session=True)
@@ -235,22 +240,58 @@ def _launch(opts: RunOptions) -> dict:
     common_args = ["--run", opts.run, "--scenario", str(scenario_path), "--connect", endpoint, "--exit-with-parent"]
     if opts.realtime:
         common_args.append("--realtime")
-    children: list[_Child] = []
+    agents: dict[str, _Child] = {}   # each agent's current process
+    retired: list[_Child] = []       # processes of agents that were restarted
+    children: list[_Child] = []      # everything started, for the end: agents, retired, world
     lost: list[dict] = []
+    restarted: list[dict] = []
+    noted: set[int] = set()          # id() of the children whose loss is recorded
+    at_step = [0]                    # steps done, as the step hook was told
     t_start = time.monotonic()
     bar = None
     with open_session(MeshConfig(mode="router", listen=(endpoint,))) as router:
         recorder = Recorder(router, opts.run, out / "recording.bin")
         try:
             for a in sc.agent_ids():
-                children.append(_spawn(a, "agent", ["--id", a, *common_args, *opts.agent_args],
-                                       out / "logs", env))
+                agents[a] = _spawn(a, "agent", ["--id", a, *common_args, *opts.agent_args], out / "logs", env)
+                children.append(agents[a])
             world = _spawn("world", "world", [*common_args, "--start-timeout", str(opts.start_timeout_s)],
                            out / "logs", env)
             children.append(world)
             pids = {c.name: c.proc.pid for c in children}
-            (out / "logs" / "pids.json").write_text(json.dumps(pids, indent=2))
-            ctx = RunContext(session=router, run=opts.run, endpoint=endpoint, pids=pids)
+
+            def write_pids() -> None:
+                # current processes, then the earlier ones of restarted agents as "<agent>#<n>"
+                every = dict(pids)
+                for n, c in enumerate(retired):
+                    every[f"{c.name}#{n}"] = c.proc.pid
+                (out / "logs" / "pids.json").write_text(json.dumps(every, indent=2))
+
+            def restart_agent(a: str) -> int:
+                old = agents.get(a)
+                if old is None:
+                    raise ValueError(f"no agent {a!r} in this run (agents: {', '.join(agents)})")
+                if old.proc.poll() is None:
+                    raise ValueError(f"agent {a!r} is still running (pid {old.proc.pid}); end it first")
+                n = sum(c.name == a for c in retired) + 1
+                new = _spawn(a, "agent", ["--id", a, *common_args, *opts.agent_args], out / "logs", env,
+                             log_name=f"{a}.restart{n}")
+                retired.append(old)
+                agents[a] = new
+                children.insert(0, new)
+                pids[a] = new.proc.pid
+                restarted.append({"agent": a, "step": at_step[0], "pid": new.proc.pid})
+                write_pids()
+                return new.proc.pid
+
+            write_pids()
+            # what a user needs to reach this run's mesh or start one of its processes by hand
+            # (a restarted agent, an extra tool): the router endpoint and every command line
+            launch_info = {"run": opts.run, "endpoint": endpoint, "scenario": str(scenario_path),
+                           "commands": {c.name: c.proc.args for c in children}}
+            (out / "logs" / "launch.json").write_text(json.dumps(launch_info, indent=2))
+            ctx = RunContext(session=router, run=opts.run, endpoint=endpoint, pids=pids,
+                             restart_agent=restart_agent)
             cpu = _CpuWindow(sc.steps, pids)
             if opts.progress:
                 from tqdm import tqdm
@@ -265,6 +306,7 @@ def _launch(opts: RunOptions) -> dict:
                 if steps_now and t_first is None:
                     t_first = time.monotonic()
                 if steps_now > done_steps:
+                    at_step[0] = steps_now
                     cpu.at(steps_now)
                     if bar is not None:
                         bar.update(steps_now - done_steps)
@@ -276,11 +318,12 @@ def _launch(opts: RunOptions) -> dict:
                             _save_cost_terms(snap, out, cost_agent)
                             terms_saved = True
                 done_steps = steps_now
-                for c in children[:-1]:
+                for c in list(agents.values()):
                     rc = c.proc.poll()
-                    if rc is None or any(x["agent"] == c.name for x in lost):
+                    if rc is None or id(c) in noted:
                         continue
                     if rc < 0 and code is None:
+                        noted.add(id(c))
                         lost.append({"agent": c.name, "step": steps_now, "why": _describe_exit(rc)})
                         continue
                     if code is None:
@@ -294,13 +337,13 @@ def _launch(opts: RunOptions) -> dict:
                 time.sleep(0.02)
             t_end = time.monotonic()
             # a lost agent sends no last share: wait only for the agents still running
-            running = sum(c.proc.poll() is None for c in children[:-1])
+            running = sum(c.proc.poll() is None for c in agents.values())
             _await_final_shares(recorder, sc.steps - 1, running, timeout_s=3.0)
             _collect_final_maps(router, opts, out, terms_saved)
             wall_s = t_end - (t_first or t_start)
             recorder.write_timing({"wall_s": round(wall_s, 3), "steps_per_s": round(sc.steps / wall_s, 2),
                                    "launch_s": round(t_end - t_start, 3), "killed": lost,
-                                   "cpu": cpu.figures or {}})
+                                   "restarted": restarted, "cpu": cpu.figures or {}})
         except KeyboardInterrupt:
             raise RunFailed("interrupted (Ctrl-C); all children ended") from None
         except Terminated:
@@ -311,7 +354,8 @@ def _launch(opts: RunOptions) -> dict:
                     bar.close()
                 _end(children)
                 recorder.close()
-                exits = {c.name: c.proc.returncode for c in children}
+                exits = {c.name: c.proc.returncode for c in children if c not in retired}
+                exits.update({f"{c.name}#{n}": c.proc.returncode for n, c in enumerate(retired)})
                 (out / "logs" / "exits.json").write_text(json.dumps(exits, indent=2))
     records, timing, undecodable = load_records(out / "recording.bin")
     summary = write_results(out, records, sc, timing, undecodable, plots=opts.plots,

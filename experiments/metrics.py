@@ -321,6 +321,8 @@ def analyse_records(records: Iterable[Sequence], scenario: Scenario, c_m: float 
     nees_cov: list[np.ndarray] = []
     nees_row: list[int] = []
     lost: list[dict[str, Any]] = []
+    rejoined: list[dict[str, Any]] = []
+    gone: set[str] = set()   # lost and not back yet
 
     for si, k in enumerate(steps):
         tr = truths.get(k)
@@ -338,7 +340,12 @@ def analyse_records(records: Iterable[Sequence], scenario: Scenario, c_m: float 
                 seen[rows, cols] = True
             silent[si] = len(tr.silent)
             roster[si] = len(tr.roster)
+            # back first: an agent lost during step k was still in step k's roster
+            back = sorted(gone.intersection(map(str, tr.roster)), key=natural_key)
+            rejoined.extend({"agent": a, "step": k} for a in back)
+            gone.difference_update(back)
             lost.extend({"agent": str(a), "step": k} for a in sorted(tr.lost, key=natural_key))
+            gone.update(str(a) for a in tr.lost)
         coverage[si] = n_seen / seen.size
 
         by = shares.get(k, {})
@@ -478,6 +485,7 @@ def analyse_records(records: Iterable[Sequence], scenario: Scenario, c_m: float 
         "nfz_violations": int(nfz.sum()),
         "missed_deadlines": int(silent.sum()),
         "lost_agents": lost,
+        "rejoined_agents": rejoined,
         "map_digests": {a: str(last_share[a].map_digest) for a in sorted(last_share, key=natural_key)},
     }
     return Analysis(grid=grid, steps=np.asarray(steps, dtype=int), agent_ids=agent_ids,

@@ -25,6 +25,7 @@ def summarise(run_dir: Path, records: list[Record], scenario: Scenario, timing: 
     summary["steps_per_s"] = timing.get("steps_per_s")
     summary["launch_s"] = timing.get("launch_s")
     summary["killed"] = timing.get("killed", [])
+    summary["restarted"] = timing.get("restarted", [])
     summary["cpu"] = timing.get("cpu", {})
     summary["recording_undecodable"] = undecodable
     links = run_dir / "links.json"

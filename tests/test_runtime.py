@@ -25,7 +25,7 @@ from experiments.launcher import RunContext, RunOptions, launch
 # 3 agents, 2 targets on a 1200 m x 800 m region (96 x 64 grid); with seed 13 both targets
 # are found within 60 steps (runs are deterministic, so this holds on every machine)
 SMALL = Path(__file__).resolve().parent / "data" / "small.toml"
-TIMING = ("wall_s", "steps_per_s", "launch_s", "killed", "cpu")
+TIMING = ("wall_s", "steps_per_s", "launch_s", "killed", "restarted", "cpu")
 
 
 def scenario(**overrides):
@@ -136,6 +136,46 @@ def test_a_killed_agent_leaves_the_roster_and_the_run_completes(tmp_path):
     assert set(summary["map_digests"]) >= {"uav_0", "uav_2"}
 
 
+def test_a_killed_and_restarted_agent_rejoins_and_steers_its_vehicle_again(tmp_path):
+    events = {}
+
+    def kill_then_restart(step: int, ctx: RunContext) -> None:
+        if step >= 15 and "killed" not in events:
+            events["old_pid"] = ctx.pids["uav_1"]
+            os.kill(ctx.pids["uav_1"], signal.SIGKILL)
+            events["killed"] = step
+        elif "killed" in events and "restarted" not in events and not Path(f"/proc/{events['old_pid']}").exists():
+            if step >= events["killed"] + 5:
+                events["new_pid"] = ctx.restart_agent("uav_1")
+                events["restarted"] = step
+
+    # long enough for the new process to start (about 1 s) and steer for a while
+    steps = 1200
+    summary, out = run_once(tmp_path, "restart", scenario(steps=steps), on_step=kill_then_restart)
+    assert summary["steps"] == steps
+    assert [x["agent"] for x in summary["lost_agents"]] == ["uav_1"]
+    back = summary["rejoined_agents"]
+    assert [x["agent"] for x in back] == ["uav_1"]
+    assert events["restarted"] < back[0]["step"] < steps - 100
+    assert summary["restarted"] == [{"agent": "uav_1", "step": events["restarted"], "pid": events["new_pid"]}]
+    with open(out / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    roster = [int(r["roster_size"]) for r in rows]
+    assert roster[0] == 3 and roster[-1] == 3 and min(roster) == 2
+    # the new process shares again (the last step's map digest is its own), from an empty map:
+    # its knowledge differs from the two that kept theirs
+    assert set(summary["map_digests"]) == {"uav_0", "uav_1", "uav_2"}
+    digests = summary["map_digests"]
+    assert digests["uav_0"] == digests["uav_2"] != digests["uav_1"]
+    # both processes of uav_1 are in pids.json, and gone (run_once checks every PID)
+    pids = json.loads((out / "logs" / "pids.json").read_text())
+    assert pids["uav_1"] == events["new_pid"] and pids["uav_1#0"] == events["old_pid"]
+    assert (out / "logs" / "uav_1.restart1.log").exists()
+    launch = json.loads((out / "logs" / "launch.json").read_text())
+    assert launch["endpoint"].startswith("tcp/127.0.0.1:")
+    assert launch["commands"]["uav_1"][1:5] == ["-m", "agent", "--id", "uav_1"]
+
+
 def test_garbage_on_agent_keys_is_counted_and_changes_nothing(baseline, tmp_path):
     import msgpack  # only to forge a wrong-schema message in the test
 
@@ -237,6 +277,36 @@ def test_children_stop_by_themselves_when_the_launcher_is_killed_outright(tmp_pa
         for pid in pids.values():
             if Path(f"/proc/{pid}").exists():
                 os.kill(pid, signal.SIGKILL)
+
+
+def test_a_world_and_an_agent_started_by_hand_run_and_both_end_by_themselves(tmp_path):
+    import subprocess
+    import sys
+
+    from common.config import dump_scenario
+    from common.session import MeshConfig, free_port, open_session
+
+    path = tmp_path / "one.toml"
+    dump_scenario(scenario(agents=1, targets=1, steps=20), path)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    run = f"t-hand-{uuid.uuid4().hex[:8]}"
+    common = ["--run", run, "--scenario", str(path), "--connect", endpoint]
+    with open_session(MeshConfig(mode="router", listen=(endpoint,))):
+        agent = subprocess.Popen([sys.executable, "-m", "agent", "--id", "uav_0", "--linger-s", "1", *common],
+                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        world = subprocess.Popen([sys.executable, "-m", "world", *common], stdout=subprocess.PIPE,
+                                 stderr=subprocess.STDOUT, text=True)
+        try:
+            world_log, _ = world.communicate(timeout=60)
+            # nobody sends SIGTERM: the agent ends about --linger-s after the final step
+            agent_log, _ = agent.communicate(timeout=20)
+        finally:
+            for proc in (agent, world):
+                if proc.poll() is None:
+                    proc.kill()
+                    proc.wait()
+    assert world.returncode == 0 and "done: 20 steps" in world_log, world_log
+    assert agent.returncode == 0 and "run over" in agent_log and "20 steps" in agent_log, agent_log
 
 
 def test_realtime_paces_steps_by_the_wall_clock(tmp_path):

@@ -10,8 +10,11 @@ Imperative shell around ``world.truth`` and ``world.camera``. Per step k (lockst
 In realtime mode step k starts at ``t0 + k * dt_s`` by the wall clock and the world
 uses whatever command arrived last from each agent (held), waiting for nobody.
 
-The roster is the set of scenario agents whose liveliness token is alive. Callbacks
-only enqueue; all logic runs on the main thread.
+The roster is the set of scenario agents whose liveliness token is alive. A vehicle whose
+agent process goes (crash, kill) stays in the world and coasts with zero input, outside
+the roster; when a process with its id comes back (a restart), the vehicle rejoins the
+roster at the next step and the new process steers it from its own, empty, knowledge.
+Callbacks only enqueue; all logic runs on the main thread.
 """
 
 from __future__ import annotations
@@ -33,7 +36,7 @@ from common.messages import Cmd, Header, Sense, Truth
 from common.rng import stream
 from common.session import Inbox, MeshConfig, add_mesh_arguments, mesh_config_from_args, open_session
 from world.camera import sense as camera_sense
-from world.truth import TruthState, advance_truth, init_truth, remove_agent
+from world.truth import TruthState, advance_truth, init_truth
 
 log = logging.getLogger("swarmtrack.world")
 
@@ -141,8 +144,10 @@ class WorldNode:
                 return 1
             if self.opts.realtime:
                 self._sleep_until(t0 + k * sc.dt_s)
-            _, left = self._drain_alive()
-            # a crashed vehicle is gone from the truth; a restarted process does not bring it back
+            joined, left = self._drain_alive()
+            for a in joined:
+                if k > 0:
+                    log.warning("step %d: agent %s joined the roster (liveliness token)", k, a)
             roster = tuple(sorted(a for a in self.alive if a in truth.agents))
             t_s = k * sc.dt_s
             footprints = []
@@ -164,17 +169,18 @@ class WorldNode:
                 inputs = {a: got.get(a, np.zeros(2)) for a in roster}
             if silent and not self.opts.realtime:
                 log.warning("step %d: no cmd from %s in %.1f s, zero input", k, list(silent), sc.comm.cmd_wait_s)
+            # every vehicle, in the roster or coasting without its agent process
             truth_msg = Truth(header=Header("world", k, t_s),
-                              agent_states={a: truth.agents[a].copy() for a in roster},
+                              agent_states={a: s.copy() for a, s in truth.agents.items()},
                               target_states={i: s.copy() for i, s in truth.targets.items()},
                               footprints=tuple(footprints), roster=roster, silent=tuple(silent),
                               lost=tuple(sorted(left)))
             self.truth_pub.put(codec.encode(truth_msg))
             for a in left:
                 log.warning("step %d: agent %s left the roster (liveliness token gone)", k, a)
-                if a in truth.agents:
-                    truth = remove_agent(truth, a)
-            inputs = {a: u for a, u in inputs.items() if a in truth.agents}
+                # its vehicle coasts (zero input) until a process with its id comes back
+                inputs.pop(a, None)
+                self.latest_cmd.pop(a, None)
             truth = advance_truth(truth, inputs, sc, rng_truth)
         wall = time.monotonic() - t0
         log.info("done: %d steps in %.2f s (%.1f steps/s), %d malformed cmds", sc.steps, wall,
