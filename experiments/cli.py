@@ -1,4 +1,4 @@
-"""The ``swarmtrack`` command line: run, replay, plot, sweep, bench."""
+"""The ``swarmtrack`` command line: run, inject, replay, plot, sweep, bench."""
 
 from __future__ import annotations
 
@@ -15,6 +15,7 @@ BUILTIN_SCENARIOS = Path(__file__).parent / "scenarios"
 
 EXAMPLES = {
     "run": "swarmtrack run --agents 6 --targets 4 --steps 300 --loss 0.2 --seed 7 --out runs/study1",
+    "inject": "swarmtrack inject runs/study1 --loss 0.5 --link 'uav_0>*=1'   (while it runs)",
     "replay": "swarmtrack replay runs/study1",
     "plot": "swarmtrack plot runs/study1 --animate 40",
     "sweep": "swarmtrack sweep --agents 2,4,8 --loss 0,0.2,0.5 --seeds 5 --jobs 2 --out runs/sweep1",
@@ -93,6 +94,12 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return sweep_main(args)
 
 
+def cmd_inject(args: argparse.Namespace) -> int:
+    from experiments.inject import main as inject
+
+    return inject(args.rest)
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "core":
         return subprocess.call([sys.executable, "-m", "agent.bench", *args.rest])
@@ -152,6 +159,10 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--jobs", type=int, default=1, help="runs in parallel")
     sw.add_argument("--out", default="runs/sweep", help="sweep folder")
     sw.set_defaults(func=cmd_sweep)
+
+    inj = add("inject", "Change a running team's link faults or cost weights (swarmtrack inject RUN_DIR -h).")
+    inj.add_argument("rest", nargs=argparse.REMAINDER, help="RUN_DIR and options (see swarmtrack inject RUN_DIR -h)")
+    inj.set_defaults(func=cmd_inject)
 
     b = add("bench", "Benchmarks that print JSON lines: 'core' (numeric core) or 'swarm' (runtime).")
     b.add_argument("what", choices=("core", "swarm"))

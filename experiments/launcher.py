@@ -287,7 +287,7 @@ def _launch(opts: RunOptions) -> dict:
             write_pids()
             # what a user needs to reach this run's mesh or start one of its processes by hand
             # (a restarted agent, an extra tool): the router endpoint and every command line
-            launch_info = {"run": opts.run, "endpoint": endpoint, "scenario": str(scenario_path),
+            launch_info = {"run": opts.run, "endpoint": endpoint, "scenario": str(scenario_path), "dt_s": sc.dt_s,
                            "commands": {c.name: c.proc.args for c in children}}
             (out / "logs" / "launch.json").write_text(json.dumps(launch_info, indent=2))
             ctx = RunContext(session=router, run=opts.run, endpoint=endpoint, pids=pids,

@@ -48,7 +48,7 @@ from scipy.stats import chi2
 
 from common.config import Scenario
 from common.grid import Grid, points_in_polygon
-from common.messages import Cmd, Sense, Share, Truth
+from common.messages import Cmd, FaultChange, MissionWeights, Sense, Share, Truth
 from common.motion import process_noise, transition
 from experiments.ospa import DEFAULT_C_M, DEFAULT_P, gospa, ospa
 
@@ -151,6 +151,7 @@ class _Collected:
     share_bytes: int = 0
     undecodable: int = 0
     total: int = 0
+    changes: list = field(default_factory=list)                         # operator's, in arrival order
 
 
 def _collect(records: Iterable[Sequence]) -> _Collected:
@@ -182,6 +183,12 @@ def _collect(records: Iterable[Sequence]) -> _Collected:
         elif isinstance(msg, Cmd):
             col.sent += 1
             col.sent_bytes += rec[3]
+        elif isinstance(msg, FaultChange):
+            col.changes.append({"step": int(msg.header.step), "sender": str(msg.header.sender), "kind": "faults",
+                                "loss": msg.loss, "links": dict(sorted(msg.links.items()))})
+        elif isinstance(msg, MissionWeights):
+            col.changes.append({"step": int(msg.header.step), "sender": str(msg.header.sender), "kind": "weights",
+                                "weights": dict(sorted(msg.weights.items()))})
         if isinstance(msg, (Share, Sense)):
             for det in msg.detections:
                 tid = int(det.target_id)
@@ -486,6 +493,9 @@ def analyse_records(records: Iterable[Sequence], scenario: Scenario, c_m: float 
         "missed_deadlines": int(silent.sum()),
         "lost_agents": lost,
         "rejoined_agents": rejoined,
+        # fault and weight changes sent during the run, at the step they asked for (an agent
+        # that received one later applies it at its next step: see its log)
+        "operator_changes": col.changes,
         "map_digests": {a: str(last_share[a].map_digest) for a in sorted(last_share, key=natural_key)},
     }
     return Analysis(grid=grid, steps=np.asarray(steps, dtype=int), agent_ids=agent_ids,

@@ -158,3 +158,63 @@ def test_interrupting_a_sweep_ends_its_runs_and_starts_no_more(tmp_path, how, jo
         for pid in pids.values():
             if Path(f"/proc/{pid}").exists():
                 os.kill(pid, signal.SIGKILL)
+
+
+def test_inject_changes_a_running_teams_faults_and_weights_at_one_step(tmp_path):
+    import os
+    import signal
+    import time
+
+    out = tmp_path / "inj"
+    run = subprocess.Popen([sys.executable, "-m", "experiments", "run", "--scenario", str(SMALL), "--steps", "1500",
+                            "--no-progress", "--no-plots", "--out", str(out), "--run", f"inj-{uuid.uuid4().hex[:8]}"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL)
+    pids: dict[str, int] = {}
+    try:
+        deadline = time.monotonic() + 60
+        while not (out / "recording.bin").exists() or (out / "recording.bin").stat().st_size < 20000:
+            assert time.monotonic() < deadline and run.poll() is None, "the run did not start"
+            time.sleep(0.1)
+        pids = json.loads((out / "logs" / "pids.json").read_text())
+        proc = swarmtrack("inject", str(out), "--loss", "1", "--link", "uav_0>uav_1=0",
+                          "--weight", "target_attraction=2", timeout_s=60)
+        assert proc.returncode == 0, proc.stderr
+        sent = [json.loads(line) for line in proc.stdout.splitlines()]
+        assert [s["sent"] for s in sent] == ["fault_change", "mission_weights"]
+        step = sent[0]["step"]
+        _, err = run.communicate(timeout=120)
+        assert run.returncode == 0, err
+    finally:
+        if run.poll() is None:
+            run.kill()
+            run.wait()
+        for pid in pids.values():
+            if Path(f"/proc/{pid}").exists():
+                os.kill(pid, signal.SIGKILL)
+    summary = json.loads((out / "summary.json").read_text())
+    assert [(c["kind"], c["step"]) for c in summary["operator_changes"]] == [("faults", step), ("weights", step)]
+    # every agent switched at the step asked for
+    for a in ("uav_0", "uav_1", "uav_2"):
+        log = (out / "logs" / f"{a}.log").read_text()
+        assert f"step {step}: fault model now LinkFaults(loss=1.0" in log
+        assert f"step {step}: new weights {{'target_attraction': 2.0}}" in log
+    links = json.loads((out / "links.json").read_text())   # receiver -> sender -> counters
+    assert links["uav_1"]["uav_0"]["dropped"] == 0          # kept open by the link override
+    assert links["uav_1"]["uav_2"]["dropped"] > 0 and links["uav_2"]["uav_0"]["dropped"] > 0
+    assert summary["messages"]["dropped"] > 0               # the scenario itself has no loss
+
+
+@pytest.mark.parametrize("args,words", [
+    (["--link", "uav_0-uav_1=1"], ["--link", "uav_0-uav_1=1", "sender>receiver"]),
+    (["--loss", "1.5"], ["--loss", "1.5"]),
+    (["--weight", "target_attraction=-1"], ["--weight", "target_attraction=-1"]),
+    ([], ["nothing to inject"]),
+])
+def test_inject_names_bad_input_and_sends_nothing(tmp_path, args, words):
+    proc = swarmtrack("inject", str(tmp_path), *args)
+    assert proc.returncode == 2 and all(w in proc.stderr for w in words), proc.stderr
+
+
+def test_inject_into_a_folder_that_is_not_a_run_says_so(tmp_path):
+    proc = swarmtrack("inject", str(tmp_path), "--loss", "0.5")
+    assert proc.returncode == 2 and "launch.json" in proc.stderr and str(tmp_path) in proc.stderr
