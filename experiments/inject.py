@@ -133,7 +133,9 @@ def _publish(session: zenoh.Session, key: str, payload: bytes) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="swarmtrack inject", description=__doc__.split("\n\n")[0],
+    p = argparse.ArgumentParser(prog="swarmtrack inject",
+                                description="Change a running team's link faults or cost weights over the mesh; "
+                                            "every agent applies the change at the same step.",
                                 epilog="example: swarmtrack inject runs/r1 --loss 0.5 --link 'uav_0>*=1'")
     p.add_argument("run_dir", type=Path, help="the run's folder (its logs/launch.json names the mesh)")
     p.add_argument("--loss", type=float, default=None, help="new default loss probability of every link")
