@@ -66,7 +66,7 @@ class AgentNode:
         self.session, self.scenario, self.me, self.run = session, scenario, agent_id, run
         self.realtime, self.stop, self.linger_s = realtime, stop, linger_s
         self.core: AgentCore = new_core(agent_id, scenario)
-        self.faults = LinkFaults(loss=scenario.comm.loss)
+        self.faults = LinkFaults(loss=scenario.comm.loss, links=dict(scenario.comm.links))
         self.links: dict[str, _Counters] = {}
         self.total = _Counters()
         self.pending: dict[tuple[int, str], Share] = {}
@@ -79,7 +79,10 @@ class AgentNode:
         # processes share 2 cores)
         share_ring = zenoh.handlers.RingChannel(SHARE_RING_CAPACITY)
         self.control_inbox = Inbox(maxlen=256)
-        self.pending_control: list = []
+        # the scenario's scheduled link changes take the path of an operator's (swarmtrack inject)
+        self.pending_control: list = [
+            FaultChange(header=Header("scenario", c.step, c.step * scenario.dt_s), loss=c.loss, links=dict(c.links))
+            for c in scenario.comm.changes]
         self.core_step_done = -1
         block = zenoh.CongestionControl.BLOCK
         self.share_pub = session.declare_publisher(keys.share(run, agent_id), congestion_control=block)

@@ -19,6 +19,7 @@ from typing import Any, Callable
 
 import tomli_w
 
+from common.faults import parse_link
 from common.grid import Grid
 
 
@@ -143,12 +144,39 @@ class CostWeights:
 
 
 @dataclass(frozen=True)
+class CommChange:
+    """A scheduled change of the link faults: from ``step`` on (as ``swarmtrack inject`` does
+    during a run, but written in the scenario, so that sweeps repeat it).
+
+    Attributes
+    ----------
+    step : int
+        First step at which the change holds (shares of ``step - 1`` on).
+    loss : float or None
+        New default loss of every link; None keeps it.
+    links : tuple of (pattern, loss)
+        Per-link overrides merged over the current ones; pattern ``"sender>receiver"``
+        with ``*`` on either side.
+    """
+
+    step: int
+    loss: float | None = None
+    links: tuple[tuple[str, float], ...] = ()
+
+
+@dataclass(frozen=True)
 class CommConfig:
-    """Imperfect communication and lockstep waits."""
+    """Imperfect communication and lockstep waits.
+
+    ``loss`` is every link's loss probability, ``links`` per-link overrides
+    (``(("uav_0>*", 1.0),)``: nothing uav_0 sends arrives), ``changes`` scheduled changes.
+    """
 
     loss: float = 0.0
     share_wait_s: float = 2.0
     cmd_wait_s: float = 3.0
+    links: tuple[tuple[str, float], ...] = ()
+    changes: tuple[CommChange, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -316,6 +344,23 @@ class _Table:
             raise self.err(extra[0], "unknown field", self.data[extra[0]])
 
 
+def _links(t: _Table) -> tuple[tuple[str, float], ...]:
+    """``links = { "sender>receiver" = loss, ... }`` as sorted pairs."""
+    v = t.raw("links", {})
+    if not isinstance(v, dict):
+        raise t.err("links", 'must be a table of "sender>receiver" = loss (ids or * on either side)', v)
+    out = []
+    for pattern, loss in v.items():
+        try:
+            parse_link(pattern)
+        except ValueError as exc:
+            raise t.err("links", str(exc), pattern) from None
+        if isinstance(loss, bool) or not isinstance(loss, (int, float)) or not 0.0 <= loss <= 1.0:
+            raise t.err(f"links.{pattern}", "must be a loss probability in [0, 1]", loss)
+        out.append((pattern, float(loss)))
+    return tuple(sorted(out))
+
+
 def _walls(t: _Table, default: str) -> str:
     return t.string("walls", default, ("bounce", "stop", "none"))
 
@@ -436,9 +481,23 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
 
     cmt = top.table("comm")
     c0 = CommConfig()
+    changes = []
+    for ct in cmt.tables("changes"):
+        if not ct.has("step"):
+            raise ct.err("step", "is required (the first step the change holds)")
+        step = ct.integer("step", 0, lo=0)
+        loss = ct.raw("loss", None)
+        if loss is not None:
+            loss = ct.number("loss", 0.0, lo=0.0, hi=1.0)
+        links = _links(ct)
+        if loss is None and not links:
+            raise ct.err("loss", "a change needs a loss, links or both", None)
+        ct.done()
+        changes.append(CommChange(step=step, loss=loss, links=links))
     comm = CommConfig(loss=cmt.number("loss", c0.loss, lo=0.0, hi=1.0),
                       share_wait_s=cmt.number("share_wait_s", c0.share_wait_s, lo=0.0, lo_open=True),
-                      cmd_wait_s=cmt.number("cmd_wait_s", c0.cmd_wait_s, lo=0.0, lo_open=True))
+                      cmd_wait_s=cmt.number("cmd_wait_s", c0.cmd_wait_s, lo=0.0, lo_open=True),
+                      links=_links(cmt), changes=tuple(sorted(changes, key=lambda c: c.step)))
     cmt.done()
     top.done()
 
@@ -497,8 +556,15 @@ def scenario_to_dict(s: Scenario) -> dict:
                       "routes": [{"waypoints_m": lists(r.waypoints_m), "speed_mps": r.speed_mps,
                                   "loop": r.loop} for r in t.routes]}
     for key, obj in (("knowledge", s.knowledge), ("tracking", s.tracking), ("controller", s.controller),
-                     ("weights", s.weights), ("comm", s.comm)):
+                     ("weights", s.weights)):
         out[key] = dataclasses.asdict(obj)
+    c = s.comm
+    out["comm"] = {"loss": c.loss, "share_wait_s": c.share_wait_s, "cmd_wait_s": c.cmd_wait_s,
+                   "links": dict(c.links),
+                   "changes": [{"step": ch.step, **({} if ch.loss is None else {"loss": ch.loss}),
+                                "links": dict(ch.links)} for ch in c.changes]}
+    if not out["comm"]["changes"]:
+        del out["comm"]["changes"]
     if not out["no_fly_zones"]:
         del out["no_fly_zones"]
     if not out["targets"]["routes"]:

@@ -38,6 +38,20 @@ def test_round_trip_through_toml(tmp_path):
     assert parse_scenario(scenario_to_dict(sc)) == sc
 
 
+def test_link_overrides_and_scheduled_changes_round_trip(tmp_path):
+    path = tmp_path / "links.toml"
+    path.write_text("[comm]\nloss = 0.1\nlinks = { 'uav_0>*' = 1.0 }\n"
+                    "[[comm.changes]]\nstep = 30\nloss = 0.5\n"
+                    "[[comm.changes]]\nstep = 10\nlinks = { '*>uav_2' = 1 }\n")
+    sc = load_scenario(path)
+    assert sc.comm.links == (("uav_0>*", 1.0),)
+    # sorted by step; a change keeps the default loss unless it names one
+    assert [(c.step, c.loss, c.links) for c in sc.comm.changes] == [(10, None, (("*>uav_2", 1.0),)),
+                                                                    (30, 0.5, ())]
+    dump_scenario(sc, tmp_path / "again.toml")
+    assert load_scenario(tmp_path / "again.toml") == sc
+
+
 def test_scenarios_are_frozen():
     sc = Scenario()
     with pytest.raises(dataclasses.FrozenInstanceError):
@@ -57,6 +71,13 @@ def test_scenarios_are_frozen():
     ("[[no_fly_zones]]\nkind = 'polygon'\nvertices_m = [[0, 0], [1, 1]]\n", "no_fly_zones[0].vertices_m", "[[0, 0], [1, 1]]"),
     ("[agents]\nregion = 'elsewhere'\n", "agents.region", "'elsewhere'"),
     ("[weights]\ntarget_attraction = -1\n", "weights.target_attraction", "-1"),
+    ("[comm]\nlinks = { 'uav_0-uav_1' = 1.0 }\n", "comm.links", "'uav_0-uav_1'"),
+    ("[comm]\nlinks = { 'uav_0>*' = 2.0 }\n", "comm.links.uav_0>*", "2.0"),
+    ("[comm]\nlinks = 0.5\n", "comm.links", "0.5"),
+    ("[[comm.changes]]\nloss = 0.5\n", "comm.changes[0].step", "is required"),
+    ("[[comm.changes]]\nstep = -3\nloss = 0.5\n", "comm.changes[0].step", "-3"),
+    ("[[comm.changes]]\nstep = 3\n", "comm.changes[0].loss", "needs a loss, links or both"),
+    ("[[comm.changes]]\nstep = 3\nloss = 0.5\nburst = 2\n", "comm.changes[0].burst", "2"),
 ])
 def test_bad_fields_name_file_field_and_value(tmp_path, text, field, value):
     path = tmp_path / "bad.toml"

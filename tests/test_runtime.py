@@ -116,6 +116,26 @@ def test_partial_loss_drops_a_binomial_fraction(tmp_path):
     assert lo <= m["dropped"] <= hi, (m, lo, hi)
 
 
+def test_scenario_link_overrides_and_a_scheduled_change_hold_exactly(tmp_path):
+    import dataclasses
+
+    from common.config import CommChange
+
+    base = scenario(steps=60)
+    # nothing uav_0 sends arrives; from step 30 on nothing arrives at uav_2 either
+    comm = dataclasses.replace(base.comm, links=(("uav_0>*", 1.0),),
+                               changes=(CommChange(step=30, links=(("*>uav_2", 1.0),)),))
+    summary, out = run_once(tmp_path, "links", dataclasses.replace(base, comm=comm))
+    links = json.loads((out / "links.json").read_text())   # receiver -> sender -> counters
+    # 59 shares per link are decided (steps 0..58, each at the next step)
+    for receiver in ("uav_1", "uav_2"):
+        assert links[receiver]["uav_0"]["delivered"] == 0 and links[receiver]["uav_0"]["dropped"] == 59
+    assert links["uav_0"]["uav_1"] == {"delivered": 59, "dropped": 0, "late": 0, "malformed": 0}
+    # the change holds from step 30: the shares of steps 29..58 are dropped
+    assert links["uav_2"]["uav_1"]["delivered"] == 29 and links["uav_2"]["uav_1"]["dropped"] == 30
+    assert (out / "logs" / "uav_2.log").read_text().count("step 30: fault model now") == 1
+
+
 def test_a_killed_agent_leaves_the_roster_and_the_run_completes(tmp_path):
     killed = {}
 
