@@ -220,6 +220,44 @@ def with_weights(core: AgentCore, weights: Mapping[str, float]) -> AgentCore:
     return replace(core, params=replace(core.params, weights=replace(core.params.weights, **changes)))
 
 
+def with_recovered_map(core: AgentCore, region: str, values, map_step: int) -> AgentCore:
+    """The core of an agent that joins a run late (or restarts) holding a peer's consolidated
+    knowledge map instead of an empty one (DESIGN: the ``map`` queryable, late join / recovery).
+
+    With the map of step ``k - 1`` adopted before its first step ``k``, the agent consolidates
+    the same footprints as its peers from then on: with no loss its map is bit-identical to
+    theirs. Only for a core that has not stepped yet.
+
+    Parameters
+    ----------
+    region : str
+        The region the map covers; must be the core's.
+    values : array_like, shape (ny, nx)
+        Finite, non-negative knowledge (float32 on the grid, as the peer holds it).
+    map_step : int
+        Last step whose footprints the map holds (>= 0).
+
+    Raises
+    ------
+    ValueError
+        When the core has stepped, or the region, shape, values or step do not fit.
+    """
+    if core.step >= 0:
+        raise ValueError(f"agent {core.agent_id!r} is at step {core.step}: only a new agent adopts a peer's map")
+    km = core.knowledge
+    if region != km.region:
+        raise ValueError(f"peer map is of region {region!r}, agent {core.agent_id!r} is in {km.region!r}")
+    if isinstance(map_step, bool) or not isinstance(map_step, (int, np.integer)) or map_step < 0:
+        raise ValueError(f"peer map step must be an integer >= 0 (got {map_step!r})")
+    v = np.asarray(values, dtype=np.float64)
+    if v.shape != km.grid.shape or not np.all(np.isfinite(v)) or np.any(v < 0):
+        raise ValueError(f"peer map must be finite, non-negative and of shape {km.grid.shape} "
+                         f"(got shape {v.shape})")
+    return replace(core, knowledge=KnowledgeMap(region=region, grid=km.grid,
+                                                values=np.ascontiguousarray(v, dtype=knowledge.DTYPE),
+                                                step=int(map_step)))
+
+
 # --------------------------------------------------------------------------- the step
 
 

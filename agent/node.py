@@ -38,7 +38,7 @@ from common.lifecycle import add_lifecycle_arguments, stop_event
 from common.messages import (Cmd, FaultChange, Header, LinkStats, MapSnapshot, MissionWeights, Sense,
                              Share)
 from common.session import Inbox, MeshConfig, add_mesh_arguments, mesh_config_from_args, open_session
-from agent.core import AgentCore, core_step, cost_terms_of, new_core, with_weights
+from agent.core import AgentCore, core_step, cost_terms_of, new_core, with_recovered_map, with_weights
 
 log = logging.getLogger("swarmtrack.agent")
 
@@ -238,7 +238,9 @@ class AgentNode:
             k = sense.header.step
             t0, c0 = clock(), cpu_clock()
             peers = self._expected_peers(k, prev_roster, sense.roster)
-            if not self.realtime and k > 0:
+            if self.core.step < 0 and k > 0:
+                self._recover_map(k, sense.roster)
+            elif not self.realtime and k > 0:
                 self._wait_shares(k - 1, peers)
             t1, c1 = clock(), cpu_clock()
             self._drain_shares()
@@ -295,6 +297,45 @@ class AgentNode:
             # shares land in a ring without waking us: poll (in lockstep they are almost always
             # there already: each was published before its sender's cmd of the last step)
             self.stop.wait(min(remaining, SHARE_POLL_S))
+
+    def _recover_map(self, k: int, roster: tuple[str, ...]) -> None:
+        """Joining at step ``k > 0`` (late start, restart): adopt a peer's map of step ``k - 1``.
+
+        In lockstep a peer's snapshot reaches step ``k - 1`` when it has done step ``k``, and
+        it cannot go further before our ``Cmd`` of step ``k``: poll (bounded by
+        ``comm.share_wait_s``) until one does. In realtime take the first map offered.
+        """
+        peers = sorted(p for p in roster if p != self.me)
+        deadline = time.monotonic() + self.scenario.comm.share_wait_s
+        while peers and not self.stop.is_set() and time.monotonic() < deadline:
+            for p in peers:
+                snap = self._peer_map(p)
+                if snap is None or not (self.realtime or snap.map_step == k - 1):
+                    continue
+                try:
+                    self.core = with_recovered_map(self.core, snap.region, snap.knowledge, snap.map_step)
+                except ValueError as exc:
+                    self._count(p, "malformed")
+                    log.warning("step %d: map of %s not usable: %s", k, p, exc)
+                    continue
+                log.info("step %d: joined late: recovered the knowledge map of step %d from %s (digest %s)",
+                         k, snap.map_step, p, snap.digest)
+                return
+            self.stop.wait(0.02)
+        log.warning("step %d: joined late and found no peer map of step %d: starting from an empty map", k, k - 1)
+
+    def _peer_map(self, peer: str) -> MapSnapshot | None:
+        for reply in self.session.get(keys.map_query(self.run, peer), timeout=0.5):
+            if reply.ok is None:
+                continue
+            try:
+                snap = codec.decode(reply.ok.payload.to_bytes(), expected_kind="map")
+            except codec.DecodeError:
+                self._count(peer, "malformed")
+                continue
+            if isinstance(snap, MapSnapshot) and snap.header.sender == peer:
+                return snap
+        return None
 
     def close(self) -> None:
         self.token.undeclare()

@@ -249,3 +249,27 @@ def test_an_invalid_peer_share_is_dropped_and_counted():
     np.testing.assert_array_equal(out_bad.u_mps2, out_ok.u_mps2)
     with pytest.raises(ValueError, match="given to agent"):
         core_step(core, step_inputs(sc, "uav_1", 1, s0), [good, bad])
+
+
+def test_a_recovered_map_is_checked_and_taken_whole():
+    from agent.core import with_recovered_map
+
+    sc = load_scenario(DEFAULT).with_overrides(agents=2, targets=1, seed=3)
+    fresh = new_core("uav_1", sc)
+    shape = fresh.knowledge.grid.shape
+    values = np.random.default_rng(0).random(shape).astype(np.float32)
+    core = with_recovered_map(fresh, fresh.knowledge.region, values.astype(np.float64), 41)
+    assert core.knowledge.step == 41 and core.knowledge.values.dtype == np.float32
+    assert knowledge.digest(core.knowledge) == knowledge.digest(
+        knowledge.KnowledgeMap(core.knowledge.region, core.knowledge.grid, values, 41))
+    bad = [("elsewhere", values, 41, "region"),
+           (fresh.knowledge.region, values[:-1], 41, "shape"),
+           (fresh.knowledge.region, -values, 41, "non-negative"),
+           (fresh.knowledge.region, np.full(shape, np.nan), 41, "finite"),
+           (fresh.knowledge.region, values, -1, "step")]
+    for region, v, step, words in bad:
+        with pytest.raises(ValueError, match=words):
+            with_recovered_map(fresh, region, v, step)
+    stepped = next(cores for k, tr, cores, outs in team_run(sc, 1))["uav_1"]
+    with pytest.raises(ValueError, match="only a new agent"):
+        with_recovered_map(stepped, fresh.knowledge.region, values, 41)

@@ -182,11 +182,12 @@ def test_a_killed_and_restarted_agent_rejoins_and_steers_its_vehicle_again(tmp_p
         rows = list(csv.DictReader(f))
     roster = [int(r["roster_size"]) for r in rows]
     assert roster[0] == 3 and roster[-1] == 3 and min(roster) == 2
-    # the new process shares again (the last step's map digest is its own), from an empty map:
-    # its knowledge differs from the two that kept theirs
-    assert set(summary["map_digests"]) == {"uav_0", "uav_1", "uav_2"}
+    # the new process adopted a peer's map of the step before it joined (the map queryable),
+    # so with no loss it ends with the very map of the two that kept theirs
+    log = (out / "logs" / "uav_1.restart1.log").read_text()
+    assert f"step {back[0]['step']}: joined late: recovered the knowledge map of step {back[0]['step'] - 1}" in log
     digests = summary["map_digests"]
-    assert digests["uav_0"] == digests["uav_2"] != digests["uav_1"]
+    assert set(digests) == {"uav_0", "uav_1", "uav_2"} and len(set(digests.values())) == 1, digests
     # both processes of uav_1 are in pids.json, and gone (run_once checks every PID)
     pids = json.loads((out / "logs" / "pids.json").read_text())
     assert pids["uav_1"] == events["new_pid"] and pids["uav_1#0"] == events["old_pid"]
