@@ -184,12 +184,19 @@ class AgentNode:
         for msg in sorted(self.pending_control, key=lambda m: (m.header.step, m.header.sender)):
             if msg.header.step > step and not self.realtime:
                 keep.append(msg)
-            elif isinstance(msg, MissionWeights):
-                self.core = with_weights(self.core, msg.weights)
-                log.info("step %d: new weights %s", step, msg.weights)
-            else:
-                self.faults = apply_change(self.faults, msg)
-                log.info("step %d: fault model now %s", step, self.faults)
+                continue
+            try:
+                if isinstance(msg, MissionWeights):
+                    self.core = with_weights(self.core, msg.weights)
+                    log.info("step %d: new weights %s", step, msg.weights)
+                else:
+                    self.faults = apply_change(self.faults, msg)
+                    log.info("step %d: fault model now %s", step, self.faults)
+            except ValueError as exc:
+                # well-formed on the wire but not applicable (an unknown weight, say): dropped
+                self._count("operator", "malformed")
+                log.warning("step %d: %s from %s not applied: %s", step, type(msg).__name__, msg.header.sender,
+                            exc)
         self.pending_control = keep
 
     def _next_sense(self) -> Sense | None:

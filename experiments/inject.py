@@ -12,6 +12,7 @@ then stays reproducible given that step). Prints one JSON line per message sent.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -21,6 +22,7 @@ from pathlib import Path
 import zenoh
 
 from common import codec, keys
+from common.config import CostWeights
 from common.faults import parse_link
 from common.messages import FaultChange, Header, MissionWeights
 from common.session import MeshConfig, open_session
@@ -72,7 +74,9 @@ def parse_links(items: list[str]) -> dict[str, float]:
 
 
 def parse_weights(items: list[str]) -> dict[str, float]:
-    """``["target_attraction=2"]`` -> ``{"target_attraction": 2.0}`` (agents check the names)."""
+    """``["target_attraction=2"]`` -> ``{"target_attraction": 2.0}``; names are
+    :class:`~common.config.CostWeights` fields."""
+    names = sorted(f.name for f in dataclasses.fields(CostWeights))
     weights = {}
     for item in items:
         name, sep, value = item.partition("=")
@@ -82,6 +86,8 @@ def parse_weights(items: list[str]) -> dict[str, float]:
             w = math.nan
         if not (math.isfinite(w) and w >= 0.0):
             raise InjectError(f"--weight {item!r}: expected NAME=VALUE with a finite VALUE >= 0")
+        if name not in names:
+            raise InjectError(f"--weight {item!r}: unknown cost weight {name!r} (known: {', '.join(names)})")
         weights[name] = w
     return weights
 

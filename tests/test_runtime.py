@@ -18,7 +18,8 @@ from pathlib import Path
 import pytest
 from scipy.stats import binom
 
-from common import keys
+from common import codec, keys
+from common.messages import Header, MissionWeights
 from common.config import load_scenario
 from experiments.launcher import RunContext, RunOptions, launch
 
@@ -211,11 +212,20 @@ def test_garbage_on_agent_keys_is_counted_and_changes_nothing(baseline, tmp_path
                 s.put(keys.share(ctx.run, agent), wrong_schema)
                 s.put(keys.cmd(ctx.run, agent), b"\xc1")
                 s.put(keys.sense(ctx.run, agent), wrong_schema)
-            sent["n"] = 12
+            # the operator's keys: garbage, and well-formed changes that no agent can apply
+            s.put(keys.faults(ctx.run), b"\x00garbage\xff")
+            s.put(keys.mission_weights(ctx.run), wrong_schema)
+            header = Header("operator", step + 1, 0.0)
+            s.put(keys.mission_weights(ctx.run), codec.encode(MissionWeights(header, {"no_such_weight": 1.0})))
+            s.put(keys.mission_weights(ctx.run), codec.encode(MissionWeights(header, {"target_attraction": -4.0})))
+            sent["n"] = 16
 
-    summary, _ = run_once(tmp_path, "garbage", scenario(), on_step=inject)
+    summary, out = run_once(tmp_path, "garbage", scenario(), on_step=inject)
     base, _ = baseline
     assert summary["messages"]["malformed"] > 0
+    for a in ("uav_0", "uav_1", "uav_2"):
+        log = (out / "logs" / f"{a}.log").read_text()
+        assert log.count("MissionWeights from operator not applied") == 2, a
     for key in ("coverage_final", "targets_detected", "tracking_rmse_m", "map_digests",
                 "mission_achievement_mean", "ospa_mean"):
         assert summary[key] == base[key], key

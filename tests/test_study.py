@@ -208,6 +208,7 @@ def test_inject_changes_a_running_teams_faults_and_weights_at_one_step(tmp_path)
     (["--link", "uav_0-uav_1=1"], ["--link", "uav_0-uav_1=1", "sender>receiver"]),
     (["--loss", "1.5"], ["--loss", "1.5"]),
     (["--weight", "target_attraction=-1"], ["--weight", "target_attraction=-1"]),
+    (["--weight", "target_atraction=2"], ["unknown cost weight", "target_atraction", "target_attraction"]),
     ([], ["nothing to inject"]),
 ])
 def test_inject_names_bad_input_and_sends_nothing(tmp_path, args, words):
