@@ -261,6 +261,13 @@ def with_recovered_map(core: AgentCore, region: str, values, map_step: int) -> A
 # --------------------------------------------------------------------------- the step
 
 
+def check_sense(core: AgentCore, sense: Sense) -> int:
+    """The step of ``sense`` if the core can take it; ValueError naming the problem otherwise
+    (another agent's, not after the core's step, own footprint or detections of another
+    step or sender, a state that is not 4 finite numbers)."""
+    return _check_sense(core, sense)
+
+
 def _check_sense(core: AgentCore, sense: Sense) -> int:
     k = sense.header.step
     if isinstance(k, bool) or not isinstance(k, (int, np.integer)):

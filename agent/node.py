@@ -38,7 +38,8 @@ from common.lifecycle import add_lifecycle_arguments, stop_event
 from common.messages import (Cmd, FaultChange, Header, LinkStats, MapSnapshot, MissionWeights, Sense,
                              Share)
 from common.session import Inbox, MeshConfig, add_mesh_arguments, mesh_config_from_args, open_session
-from agent.core import AgentCore, core_step, cost_terms_of, new_core, with_recovered_map, with_weights
+from agent.core import (AgentCore, check_sense, core_step, cost_terms_of, new_core, with_recovered_map,
+                        with_weights)
 
 log = logging.getLogger("swarmtrack.agent")
 
@@ -212,6 +213,14 @@ class AgentNode:
                 self._count("world", "malformed")
                 continue
             if msg.header.step <= self.core_step_done:
+                continue
+            try:
+                # well-formed on the wire but not a sensing the core can take: dropped here, so
+                # that it can neither crash the step nor hide the real Sense of the step
+                check_sense(self.core, msg)
+            except ValueError as exc:
+                self._count("world", "malformed")
+                log.warning("dropped a Sense of step %s: %s", msg.header.step, exc)
                 continue
             if newest is None or msg.header.step > newest.header.step:
                 newest = msg

@@ -15,11 +15,12 @@ import signal
 import uuid
 from pathlib import Path
 
+import numpy as np
 import pytest
 from scipy.stats import binom
 
 from common import codec, keys
-from common.messages import Header, MissionWeights
+from common.messages import Footprint, Header, MissionWeights, Sense
 from common.config import load_scenario
 from experiments.launcher import RunContext, RunOptions, launch
 
@@ -218,7 +219,12 @@ def test_garbage_on_agent_keys_is_counted_and_changes_nothing(baseline, tmp_path
             header = Header("operator", step + 1, 0.0)
             s.put(keys.mission_weights(ctx.run), codec.encode(MissionWeights(header, {"no_such_weight": 1.0})))
             s.put(keys.mission_weights(ctx.run), codec.encode(MissionWeights(header, {"target_attraction": -4.0})))
-            sent["n"] = 16
+            # a well-formed Sense far ahead whose footprint is of another step: it must neither
+            # crash uav_0 nor, as the newest, hide the real Sense of its step
+            forged = Sense(Header("world", step + 1000, 0.0), "uav_0", np.zeros(4),
+                           Footprint("uav_0", step + 999, (0.0, 0.0), (60.0, 45.0), 2.0, 0.02), (), ("uav_0",))
+            s.put(keys.sense(ctx.run, "uav_0"), codec.encode(forged))
+            sent["n"] = 17
 
     summary, out = run_once(tmp_path, "garbage", scenario(), on_step=inject)
     base, _ = baseline
@@ -226,6 +232,7 @@ def test_garbage_on_agent_keys_is_counted_and_changes_nothing(baseline, tmp_path
     for a in ("uav_0", "uav_1", "uav_2"):
         log = (out / "logs" / f"{a}.log").read_text()
         assert log.count("MissionWeights from operator not applied") == 2, a
+    assert "dropped a Sense of step" in (out / "logs" / "uav_0.log").read_text()
     for key in ("coverage_final", "targets_detected", "tracking_rmse_m", "map_digests",
                 "mission_achievement_mean", "ospa_mean"):
         assert summary[key] == base[key], key
