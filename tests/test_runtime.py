@@ -358,3 +358,29 @@ def test_realtime_paces_steps_by_the_wall_clock(tmp_path):
     # 30 steps of 0.1 s cannot take less than 29 intervals of wall time
     assert summary["wall_s"] >= 2.8
     assert summary["coverage_final"] > 0.0
+
+
+def test_in_realtime_a_restarted_agent_rejoins_with_a_peers_map(tmp_path):
+    import dataclasses
+
+    events = {}
+
+    def kill_then_restart(step: int, ctx: RunContext) -> None:
+        if step >= 10 and "killed" not in events:
+            events["old_pid"] = ctx.pids["uav_2"]
+            os.kill(events["old_pid"], signal.SIGKILL)
+            events["killed"] = step
+        elif "killed" in events and "restarted" not in events and not Path(f"/proc/{events['old_pid']}").exists():
+            events["restarted"] = ctx.restart_agent("uav_2")
+
+    # 0.1 s steps: the new process (about 1 s to start) joins with some 3 s to go
+    sc = dataclasses.replace(scenario(steps=60), dt_s=0.1)
+    run = f"t-rtrestart-{uuid.uuid4().hex[:8]}"
+    out = tmp_path / run
+    summary = launch(RunOptions(scenario=sc, run=run, out_dir=out, progress=False, plots=False, realtime=True,
+                                on_step=kill_then_restart))
+    for who, pid in json.loads((out / "logs" / "pids.json").read_text()).items():
+        assert not Path(f"/proc/{pid}").exists(), who
+    assert [x["agent"] for x in summary["lost_agents"]] == ["uav_2"]
+    assert [x["agent"] for x in summary["rejoined_agents"]] == ["uav_2"]
+    assert "joined late: recovered the knowledge map of step" in (out / "logs" / "uav_2.restart1.log").read_text()
