@@ -180,6 +180,18 @@ class CommConfig:
 
 
 @dataclass(frozen=True)
+class Crash:
+    """A scheduled crash of one agent's process, carried out by the launcher: SIGKILL when the
+    run reaches ``step``, and with ``restart_step`` a new process for the agent then (it
+    rejoins with a peer's map; see ``swarmtrack run``'s README section on crashes).
+    """
+
+    agent: str
+    step: int
+    restart_step: int | None = None
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A whole run's configuration."""
 
@@ -197,6 +209,7 @@ class Scenario:
     controller: ControllerGains = field(default_factory=ControllerGains)
     weights: CostWeights = field(default_factory=CostWeights)
     comm: CommConfig = field(default_factory=CommConfig)
+    crashes: tuple[Crash, ...] = ()
 
     def region(self, name: str | None = None) -> RegionConfig:
         """The region called ``name`` (default: the agents' region)."""
@@ -499,11 +512,31 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
                       cmd_wait_s=cmt.number("cmd_wait_s", c0.cmd_wait_s, lo=0.0, lo_open=True),
                       links=_links(cmt), changes=tuple(sorted(changes, key=lambda c: c.step)))
     cmt.done()
+
+    crashes = []
+    team = [agent_id(i) for i in range(agents.count)]
+    for ct in top.tables("crashes"):
+        who = ct.string("agent", "")
+        if who not in team:
+            raise ct.err("agent", f"is not in the team ({', '.join(team)})", who)
+        if not ct.has("step"):
+            raise ct.err("step", "is required (the step at which the process is killed)")
+        step = ct.integer("step", 1, lo=1)
+        if step >= steps:
+            raise ct.err("step", f"must be before the run's last step ({steps - 1})", step)
+        restart = ct.raw("restart_step", None)
+        if restart is not None:
+            restart = ct.integer("restart_step", 0, lo=step + 1)
+            if restart >= steps:
+                raise ct.err("restart_step", f"must be before the run's last step ({steps - 1})", restart)
+        ct.done()
+        crashes.append(Crash(agent=who, step=step, restart_step=restart))
     top.done()
 
     return Scenario(name=name, dt_s=dt_s, steps=steps, seed=seed, near_miss_m=near_miss_m,
                     regions=tuple(regions), no_fly_zones=tuple(zones), agents=agents, targets=targets,
-                    knowledge=knowledge, tracking=tracking, controller=gains, weights=weights, comm=comm)
+                    knowledge=knowledge, tracking=tracking, controller=gains, weights=weights, comm=comm,
+                    crashes=tuple(sorted(crashes, key=lambda c: (c.step, c.agent))))
 
 
 def exit_code_of(prog: str, body: Callable[[], int]) -> int:
@@ -565,6 +598,10 @@ def scenario_to_dict(s: Scenario) -> dict:
                                 "links": dict(ch.links)} for ch in c.changes]}
     if not out["comm"]["changes"]:
         del out["comm"]["changes"]
+    if s.crashes:
+        out["crashes"] = [{"agent": c.agent, "step": c.step,
+                           **({} if c.restart_step is None else {"restart_step": c.restart_step})}
+                          for c in s.crashes]
     if not out["no_fly_zones"]:
         del out["no_fly_zones"]
     if not out["targets"]["routes"]:

@@ -293,6 +293,7 @@ def _launch(opts: RunOptions) -> dict:
             ctx = RunContext(session=router, run=opts.run, endpoint=endpoint, pids=pids,
                              restart_agent=restart_agent)
             cpu = _CpuWindow(sc.steps, pids)
+            crash_state = ["pending"] * len(sc.crashes)
             if opts.progress:
                 from tqdm import tqdm
                 bar = tqdm(total=sc.steps, desc=f"run {opts.run}", unit="step", file=sys.stderr)
@@ -318,6 +319,7 @@ def _launch(opts: RunOptions) -> dict:
                             _save_cost_terms(snap, out, cost_agent)
                             terms_saved = True
                 done_steps = steps_now
+                _carry_out_crashes(sc, crash_state, steps_now, agents, restart_agent)
                 for c in list(agents.values()):
                     rc = c.proc.poll()
                     if rc is None or id(c) in noted:
@@ -361,6 +363,22 @@ def _launch(opts: RunOptions) -> dict:
     summary = write_results(out, records, sc, timing, undecodable, plots=opts.plots,
                             animate_frames=opts.animate_frames)
     return summary
+
+
+def _carry_out_crashes(sc: Scenario, state: list[str], step: int, agents: dict[str, _Child],
+                       restart_agent: Callable[[str], int]) -> None:
+    """The scenario's ``[[crashes]]``: SIGKILL an agent's process at its step, start a new one at
+    its restart step (once the old one is gone). ``state[i]`` goes pending -> killed -> restarted."""
+    for i, crash in enumerate(sc.crashes):
+        proc = agents[crash.agent].proc
+        if state[i] == "pending" and step >= crash.step:
+            if proc.poll() is None:
+                proc.kill()
+            state[i] = "killed"
+        elif (state[i] == "killed" and crash.restart_step is not None and step >= crash.restart_step
+              and proc.poll() is not None):
+            restart_agent(crash.agent)
+            state[i] = "restarted"
 
 
 def _await_final_shares(recorder: Recorder, last_step: int, expected: int, timeout_s: float) -> None:

@@ -78,6 +78,11 @@ def test_scenarios_are_frozen():
     ("[[comm.changes]]\nstep = -3\nloss = 0.5\n", "comm.changes[0].step", "-3"),
     ("[[comm.changes]]\nstep = 3\n", "comm.changes[0].loss", "needs a loss, links or both"),
     ("[[comm.changes]]\nstep = 3\nloss = 0.5\nburst = 2\n", "comm.changes[0].burst", "2"),
+    ("[[crashes]]\nagent = 'uav_9'\nstep = 5\n", "crashes[0].agent", "'uav_9'"),
+    ("[[crashes]]\nagent = 'uav_1'\n", "crashes[0].step", "is required"),
+    ("[run]\nsteps = 50\n[[crashes]]\nagent = 'uav_1'\nstep = 50\n", "crashes[0].step", "50"),
+    ("[[crashes]]\nagent = 'uav_1'\nstep = 20\nrestart_step = 20\n", "crashes[0].restart_step", "20"),
+    ("[[crashes]]\nagent = 'uav_1'\nstep = 20\nwhen = 3\n", "crashes[0].when", "3"),
 ])
 def test_bad_fields_name_file_field_and_value(tmp_path, text, field, value):
     path = tmp_path / "bad.toml"

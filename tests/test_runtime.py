@@ -199,6 +199,21 @@ def test_a_killed_and_restarted_agent_rejoins_and_steers_its_vehicle_again(tmp_p
     assert launch["commands"]["uav_1"][1:5] == ["-m", "agent", "--id", "uav_1"]
 
 
+def test_a_scenario_crash_schedule_kills_and_restarts_an_agent(tmp_path):
+    import dataclasses
+
+    from common.config import Crash
+
+    sc = dataclasses.replace(scenario(steps=1200), crashes=(Crash("uav_2", step=15, restart_step=300),))
+    summary, out = run_once(tmp_path, "crashes", sc)
+    assert [(x["agent"], x["why"]) for x in summary["killed"]] == [("uav_2", "killed by SIGKILL")]
+    assert [x["agent"] for x in summary["lost_agents"]] == ["uav_2"] and 15 <= summary["lost_agents"][0]["step"]
+    assert [x["agent"] for x in summary["restarted"]] == ["uav_2"] and summary["restarted"][0]["step"] >= 300
+    back = summary["rejoined_agents"]
+    assert [x["agent"] for x in back] == ["uav_2"] and back[0]["step"] > 300
+    assert len(set(summary["map_digests"].values())) == 1
+
+
 def test_garbage_on_agent_keys_is_counted_and_changes_nothing(baseline, tmp_path):
     import msgpack  # only to forge a wrong-schema message in the test
 
