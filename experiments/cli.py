@@ -42,6 +42,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     sc = _scenario_from_args(args)
     run = args.run or _run_name(sc)
     out = Path(args.out) if args.out else Path("runs") / run
+    if (out / "summary.json").exists() and not args.overwrite:
+        print(f"swarmtrack run: {out} holds a finished run ({out / 'summary.json'}); choose another --out "
+              "or pass --overwrite", file=sys.stderr)
+        return 2
     opts = RunOptions(scenario=sc, run=run, out_dir=out, realtime=args.realtime,
                       progress=not args.no_progress, plots=not args.no_plots, animate_frames=args.animate,
                       cost_step=args.cost_step, cost_agent=args.cost_agent)
@@ -130,6 +134,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--loss", type=float, help="inter-agent packet loss probability")
     r.add_argument("--realtime", action="store_true", help="wall-clock steps of dt; nobody waits")
     r.add_argument("--out", help="run folder (default runs/<run>)")
+    r.add_argument("--overwrite", action="store_true", help="run even if the folder holds a finished run")
     r.add_argument("--run", help="run id (default: derived from scenario, team, seed and time)")
     r.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")

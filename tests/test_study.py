@@ -82,6 +82,23 @@ def test_map_divergence_is_zero_without_loss_and_positive_with_loss(finished_run
     assert divergence[-1] > 0.0 and summary["map_divergence_final"] > 0.0
 
 
+def test_a_finished_run_folder_is_not_overwritten_unless_asked(finished_run):
+    before = (finished_run / "summary.json").read_bytes()
+    proc = swarmtrack("run", "--scenario", str(SMALL), "--steps", "5", "--no-progress", "--no-plots",
+                      "--out", str(finished_run))
+    assert proc.returncode == 2 and str(finished_run) in proc.stderr and "--overwrite" in proc.stderr
+    assert (finished_run / "summary.json").read_bytes() == before
+
+
+def test_overwrite_runs_again_in_a_finished_folder(tmp_path):
+    out = tmp_path / "again"
+    args = ("run", "--scenario", str(SMALL), "--no-progress", "--no-plots", "--out", str(out))
+    assert swarmtrack(*args, "--steps", "5").returncode == 0
+    proc = swarmtrack(*args, "--steps", "7", "--overwrite")
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads((out / "summary.json").read_text())["steps"] == 7
+
+
 def test_bad_scenario_stops_before_anything_starts(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[agents]\ncount = -2\n")
