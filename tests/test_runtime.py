@@ -272,64 +272,40 @@ def test_a_crashing_agent_ends_the_run_with_an_error_naming_it(tmp_path):
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
-def test_interrupting_the_launcher_ends_every_child(tmp_path, sig):
+def test_interrupting_the_launcher_ends_every_child(tmp_path, sig, processes):
     import subprocess
-    import sys
-    import time
 
     out = tmp_path / "interrupted"
-    proc = subprocess.Popen([sys.executable, "-m", "experiments", "run", "--scenario", str(SMALL),
-                             "--steps", "100000", "--no-progress", "--no-plots", "--out", str(out),
-                             "--run", f"t-int-{uuid.uuid4().hex[:8]}"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        deadline = time.monotonic() + 60
-        while not (out / "recording.bin").exists() or (out / "recording.bin").stat().st_size < 20000:
-            assert time.monotonic() < deadline and proc.poll() is None, proc.stderr.read() if proc.poll() else ""
-            time.sleep(0.1)
-        proc.send_signal(sig)
-        _, err = proc.communicate(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    proc = processes.swarmtrack("run", "--scenario", str(SMALL), "--steps", "100000", "--no-progress", "--no-plots",
+                                "--out", str(out), "--run", f"t-int-{uuid.uuid4().hex[:8]}",
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    processes.wait_started(proc, lambda: [out / "recording.bin"])
+    processes.children_of([out])
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=30)
     assert proc.returncode == 1 and f"interrupted ({'Ctrl-C' if sig == signal.SIGINT else 'SIGTERM'})" in err
     for who, pid in json.loads((out / "logs" / "pids.json").read_text()).items():
         assert not Path(f"/proc/{pid}").exists(), who
 
 
-def test_children_stop_by_themselves_when_the_launcher_is_killed_outright(tmp_path):
+def test_children_stop_by_themselves_when_the_launcher_is_killed_outright(tmp_path, processes):
     import subprocess
-    import sys
     import time
 
     out = tmp_path / "orphaned"
-    proc = subprocess.Popen([sys.executable, "-m", "experiments", "run", "--scenario", str(SMALL),
-                             "--steps", "100000", "--no-progress", "--no-plots", "--out", str(out),
-                             "--run", f"t-orphan-{uuid.uuid4().hex[:8]}"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    pids: dict[str, int] = {}
-    try:
-        deadline = time.monotonic() + 60
-        while not (out / "recording.bin").exists() or (out / "recording.bin").stat().st_size < 20000:
-            assert time.monotonic() < deadline and proc.poll() is None, "the run did not start"
-            time.sleep(0.1)
-        pids = json.loads((out / "logs" / "pids.json").read_text())
-        proc.kill()  # SIGKILL: the launcher cannot end anybody
-        proc.wait()
-        # each child polls its parent every 0.5 s, then stops as on SIGTERM
-        deadline = time.monotonic() + 15
-        while any(Path(f"/proc/{pid}").exists() for pid in pids.values()) and time.monotonic() < deadline:
-            time.sleep(0.1)
-        alive = [who for who, pid in pids.items() if Path(f"/proc/{pid}").exists()]
-        assert not alive, f"still running after the launcher died: {alive}"
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        for pid in pids.values():
-            if Path(f"/proc/{pid}").exists():
-                os.kill(pid, signal.SIGKILL)
+    proc = processes.swarmtrack("run", "--scenario", str(SMALL), "--steps", "100000", "--no-progress", "--no-plots",
+                                "--out", str(out), "--run", f"t-orphan-{uuid.uuid4().hex[:8]}",
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    processes.wait_started(proc, lambda: [out / "recording.bin"])
+    pids = processes.children_of([out])
+    proc.kill()  # SIGKILL: the launcher cannot end anybody
+    proc.wait()
+    # each child polls its parent every 0.5 s, then stops as on SIGTERM
+    deadline = time.monotonic() + 15
+    while any(Path(f"/proc/{pid}").exists() for pid in pids.values()) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    alive = [who for who, pid in pids.items() if Path(f"/proc/{pid}").exists()]
+    assert not alive, f"still running after the launcher died: {alive}"
 
 
 def test_a_world_and_an_agent_started_by_hand_run_and_both_end_by_themselves(tmp_path):

@@ -128,86 +128,48 @@ def test_sweep_runs_the_grid_resumes_and_aggregates(tmp_path):
     assert list(out.glob("sweep_*.png"))
 
 
-def _pids_of_sweep(out: Path) -> dict[str, int]:
-    pids = {}
-    for f in out.glob("*/logs/pids.json"):
-        pids.update({f"{f.parents[1].name}/{k}": v for k, v in json.loads(f.read_text()).items()})
-    return pids
-
-
 @pytest.mark.parametrize("how,jobs", [("ctrl-c", 1), ("sigterm", 1), ("ctrl-c", 2), ("sigterm", 2)])
-def test_interrupting_a_sweep_ends_its_runs_and_starts_no_more(tmp_path, how, jobs):
+def test_interrupting_a_sweep_ends_its_runs_and_starts_no_more(tmp_path, how, jobs, processes):
     import os
     import signal
-    import time
 
     out = tmp_path / "sweep"
     # three long cells, ``jobs`` at a time: interrupted during the first ones
-    proc = subprocess.Popen([sys.executable, "-m", "experiments", "sweep", "--scenario", str(SMALL),
-                             "--agents", "2", "--loss", "0", "--seeds", "3", "--steps", "100000",
-                             "--jobs", str(jobs), "--out", str(out)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL,
-                            start_new_session=True)
-    pids: dict[str, int] = {}
-    try:
-        deadline = time.monotonic() + 90
-        while (len(list(out.glob("*/logs/pids.json"))) < jobs
-               or not any(p.stat().st_size > 20000 for p in out.glob("*/recording.bin"))):
-            assert time.monotonic() < deadline and proc.poll() is None, "the first runs did not start"
-            time.sleep(0.1)
-        pids = _pids_of_sweep(out)
-        if how == "ctrl-c":
-            os.killpg(proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole foreground group
-        else:
-            proc.send_signal(signal.SIGTERM)     # a batch system stopping the sweep process alone
-        _, err = proc.communicate(timeout=60)
-        assert proc.returncode == 1 and "interrupted" in err, err
-        pids = _pids_of_sweep(out)
-        # a world and two agents per started run; the third cell never started
-        assert len(pids) == 3 * jobs, pids
-        assert len([d for d in out.iterdir() if d.is_dir()]) == jobs
-        for who, pid in pids.items():
-            assert not Path(f"/proc/{pid}").exists(), f"{who} (pid {pid}) still running"
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        for pid in pids.values():
-            if Path(f"/proc/{pid}").exists():
-                os.kill(pid, signal.SIGKILL)
+    proc = processes.swarmtrack("sweep", "--scenario", str(SMALL), "--agents", "2", "--loss", "0", "--seeds", "3",
+                                "--steps", "100000", "--jobs", str(jobs), "--out", str(out),
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    processes.wait_started(proc, lambda: out.glob("*/recording.bin"), timeout_s=90,
+                           ready=lambda: len(list(out.glob("*/logs/pids.json"))) >= jobs)
+    processes.children_of(out.iterdir())
+    if how == "ctrl-c":
+        os.killpg(proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole foreground group
+    else:
+        proc.send_signal(signal.SIGTERM)     # a batch system stopping the sweep process alone
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 1 and "interrupted" in err, err
+    pids = processes.children_of(out.iterdir())
+    # a world and two agents per started run; the third cell never started
+    assert len(pids) == 3 * jobs, pids
+    assert len([d for d in out.iterdir() if d.is_dir()]) == jobs
+    for who, pid in pids.items():
+        assert not Path(f"/proc/{pid}").exists(), f"{who} (pid {pid}) still running"
 
 
-def test_inject_changes_a_running_teams_faults_and_weights_at_one_step(tmp_path):
-    import os
-    import signal
-    import time
-
+def test_inject_changes_a_running_teams_faults_and_weights_at_one_step(tmp_path, processes):
     out = tmp_path / "inj"
-    run = subprocess.Popen([sys.executable, "-m", "experiments", "run", "--scenario", str(SMALL), "--steps", "1500",
-                            "--no-progress", "--no-plots", "--out", str(out), "--run", f"inj-{uuid.uuid4().hex[:8]}"],
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL)
-    pids: dict[str, int] = {}
-    try:
-        deadline = time.monotonic() + 60
-        while not (out / "recording.bin").exists() or (out / "recording.bin").stat().st_size < 20000:
-            assert time.monotonic() < deadline and run.poll() is None, "the run did not start"
-            time.sleep(0.1)
-        pids = json.loads((out / "logs" / "pids.json").read_text())
-        proc = swarmtrack("inject", str(out), "--loss", "1", "--link", "uav_0>uav_1=0",
-                          "--weight", "target_attraction=2", timeout_s=60)
-        assert proc.returncode == 0, proc.stderr
-        sent = [json.loads(line) for line in proc.stdout.splitlines()]
-        assert [s["sent"] for s in sent] == ["fault_change", "mission_weights"]
-        step = sent[0]["step"]
-        _, err = run.communicate(timeout=120)
-        assert run.returncode == 0, err
-    finally:
-        if run.poll() is None:
-            run.kill()
-            run.wait()
-        for pid in pids.values():
-            if Path(f"/proc/{pid}").exists():
-                os.kill(pid, signal.SIGKILL)
+    run = processes.swarmtrack("run", "--scenario", str(SMALL), "--steps", "1500", "--no-progress", "--no-plots",
+                               "--out", str(out), "--run", f"inj-{uuid.uuid4().hex[:8]}",
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    processes.wait_started(run, lambda: [out / "recording.bin"])
+    processes.children_of([out])
+    proc = swarmtrack("inject", str(out), "--loss", "1", "--link", "uav_0>uav_1=0",
+                      "--weight", "target_attraction=2", timeout_s=60)
+    assert proc.returncode == 0, proc.stderr
+    sent = [json.loads(line) for line in proc.stdout.splitlines()]
+    assert [s["sent"] for s in sent] == ["fault_change", "mission_weights"]
+    step = sent[0]["step"]
+    _, err = run.communicate(timeout=120)
+    assert run.returncode == 0, err
     summary = json.loads((out / "summary.json").read_text())
     assert [(c["kind"], c["step"]) for c in summary["operator_changes"]] == [("faults", step), ("weights", step)]
     # every agent switched at the step asked for

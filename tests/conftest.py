@@ -1,0 +1,70 @@
+"""Shared test fixtures: processes a test starts in the background, ended by PID."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Callable, Iterable
+
+import pytest
+
+# a recording this large holds several steps of a small run: the run is under way
+STARTED_BYTES = 20000
+
+
+class Processes:
+    """What a test started: its ``swarmtrack`` commands and the PIDs of their children."""
+
+    def __init__(self) -> None:
+        self.procs: list[subprocess.Popen] = []
+        self.pids: dict[str, int] = {}
+
+    def swarmtrack(self, *args: str, **popen: object) -> subprocess.Popen:
+        """``python -m experiments ARGS`` in the background (stdin closed)."""
+        proc = subprocess.Popen([sys.executable, "-m", "experiments", *args], stdin=subprocess.DEVNULL, **popen)
+        self.procs.append(proc)
+        return proc
+
+    def wait_started(self, proc: subprocess.Popen, recordings: Callable[[], Iterable[Path]],
+                     timeout_s: float = 60.0, ready: Callable[[], bool] = lambda: True) -> None:
+        """Until one of ``recordings()`` holds ``STARTED_BYTES`` and ``ready()``; fails if
+        ``proc`` ends first or ``timeout_s`` passes."""
+        deadline = time.monotonic() + timeout_s
+        while not (ready() and any(p.exists() and p.stat().st_size >= STARTED_BYTES for p in recordings())):
+            assert time.monotonic() < deadline and proc.poll() is None, "the run did not start"
+            time.sleep(0.1)
+
+    def children_of(self, run_dirs: Iterable[Path]) -> dict[str, int]:
+        """The PIDs in each run folder's ``logs/pids.json``, as ``"<folder>/<name>"``; kept for the end."""
+        found = {}
+        for d in run_dirs:
+            f = d / "logs" / "pids.json"
+            if f.exists():
+                found.update({f"{d.name}/{k}": v for k, v in json.loads(f.read_text()).items()})
+        self.pids.update(found)
+        return found
+
+    def end(self) -> None:
+        for proc in self.procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        for pid in self.pids.values():
+            if Path(f"/proc/{pid}").exists():
+                os.kill(pid, signal.SIGKILL)
+
+
+@pytest.fixture
+def processes():
+    """Start background processes through this; whatever is still running when the test ends
+    (its commands, and the children whose PIDs it read) is killed by PID."""
+    procs = Processes()
+    try:
+        yield procs
+    finally:
+        procs.end()
