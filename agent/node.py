@@ -35,6 +35,7 @@ from common import codec, keys
 from common.config import Scenario, exit_code_of, load_scenario
 from common.faults import LinkFaults, apply_change, delivered
 from common.lifecycle import add_lifecycle_arguments, stop_event
+from common.mapquery import query_map
 from common.messages import (Cmd, FaultChange, Header, LinkStats, MapSnapshot, MissionWeights, Sense,
                              Share)
 from common.session import Inbox, MeshConfig, add_mesh_arguments, mesh_config_from_args, open_session
@@ -46,6 +47,7 @@ log = logging.getLogger("swarmtrack.agent")
 FINAL_LINGER_S = 30.0       # default: after the run's last step, serve map queries this long, then exit
 SHARE_RING_CAPACITY = 8192  # peers' shares held between two drains (a step drains them all)
 SHARE_POLL_S = 0.0005       # poll interval while waiting for a late share
+PEER_MAP_TIMEOUT_S = 0.5    # one map query to a peer when joining late
 
 
 @dataclasses.dataclass
@@ -325,7 +327,9 @@ class AgentNode:
         deadline = time.monotonic() + self.scenario.comm.share_wait_s
         while peers and not self.stop.is_set() and time.monotonic() < deadline:
             for p in peers:
-                snap = self._peer_map(p)
+                snap, malformed = query_map(self.session, self.run, p, PEER_MAP_TIMEOUT_S)
+                for _ in range(malformed):
+                    self._count(p, "malformed")
                 if snap is None or not (self.realtime or snap.map_step == k - 1):
                     continue
                 try:
@@ -339,19 +343,6 @@ class AgentNode:
                 return
             self.stop.wait(0.02)
         log.warning("step %d: joined late and found no peer map of step %d: starting from an empty map", k, k - 1)
-
-    def _peer_map(self, peer: str) -> MapSnapshot | None:
-        for reply in self.session.get(keys.map_query(self.run, peer), timeout=0.5):
-            if reply.ok is None:
-                continue
-            try:
-                snap = codec.decode(reply.ok.payload.to_bytes(), expected_kind="map")
-            except codec.DecodeError:
-                self._count(peer, "malformed")
-                continue
-            if isinstance(snap, MapSnapshot) and snap.header.sender == peer:
-                return snap
-        return None
 
     def close(self) -> None:
         self.token.undeclare()

@@ -27,13 +27,14 @@ from typing import Callable, Iterator
 
 import numpy as np
 
-from common import codec, keys
 from common.config import Scenario, dump_scenario
+from common.mapquery import query_map
 from common.messages import MapSnapshot
 from common.session import MeshConfig, free_port, open_session
 from experiments.recorder import Recorder, load_records
 
 
+MAP_QUERY_TIMEOUT_S = 10.0  # an agent's map (and cost terms) at the end or at --cost-step
 ZENOH_RUNTIME_LEAN = ("(app: (worker_threads: 1), acc: (worker_threads: 1), rx: (worker_threads: 1), "
                       "net: (worker_threads: 1))")
 
@@ -242,7 +243,18 @@ def _launch(opts: RunOptions) -> dict:
         common_args.append("--realtime")
     agents: dict[str, _Child] = {}   # each agent's current process
     retired: list[_Child] = []       # processes of agents that were restarted
-    children: list[_Child] = []      # everything started, for the end: agents, retired, world
+    world: _Child | None = None
+
+    def every_child() -> dict[str, _Child]:
+        """Everything started, by name: the current processes, then the earlier ones of
+        restarted agents as ``<agent>#<n>`` (the names of pids.json and exits.json)."""
+        named = dict(agents, **({} if world is None else {"world": world}))
+        named.update({f"{c.name}#{n}": c for n, c in enumerate(retired)})
+        return named
+
+    def spawn_agent(a: str, log_name: str | None = None) -> _Child:
+        return _spawn(a, "agent", ["--id", a, *common_args, *opts.agent_args], out / "logs", env, log_name=log_name)
+
     lost: list[dict] = []
     restarted: list[dict] = []
     noted: set[int] = set()          # id() of the children whose loss is recorded
@@ -253,19 +265,14 @@ def _launch(opts: RunOptions) -> dict:
         recorder = Recorder(router, opts.run, out / "recording.bin")
         try:
             for a in sc.agent_ids():
-                agents[a] = _spawn(a, "agent", ["--id", a, *common_args, *opts.agent_args], out / "logs", env)
-                children.append(agents[a])
+                agents[a] = spawn_agent(a)
             world = _spawn("world", "world", [*common_args, "--start-timeout", str(opts.start_timeout_s)],
                            out / "logs", env)
-            children.append(world)
-            pids = {c.name: c.proc.pid for c in children}
+            pids = {name: c.proc.pid for name, c in every_child().items()}  # current ones, for the step hook
 
             def write_pids() -> None:
-                # current processes, then the earlier ones of restarted agents as "<agent>#<n>"
-                every = dict(pids)
-                for n, c in enumerate(retired):
-                    every[f"{c.name}#{n}"] = c.proc.pid
-                (out / "logs" / "pids.json").write_text(json.dumps(every, indent=2))
+                (out / "logs" / "pids.json").write_text(
+                    json.dumps({name: c.proc.pid for name, c in every_child().items()}, indent=2))
 
             def restart_agent(a: str) -> int:
                 old = agents.get(a)
@@ -274,11 +281,9 @@ def _launch(opts: RunOptions) -> dict:
                 if old.proc.poll() is None:
                     raise ValueError(f"agent {a!r} is still running (pid {old.proc.pid}); end it first")
                 n = sum(c.name == a for c in retired) + 1
-                new = _spawn(a, "agent", ["--id", a, *common_args, *opts.agent_args], out / "logs", env,
-                             log_name=f"{a}.restart{n}")
+                new = spawn_agent(a, log_name=f"{a}.restart{n}")
                 retired.append(old)
                 agents[a] = new
-                children.insert(0, new)
                 pids[a] = new.proc.pid
                 restarted.append({"agent": a, "step": at_step[0], "pid": new.proc.pid})
                 write_pids()
@@ -288,7 +293,7 @@ def _launch(opts: RunOptions) -> dict:
             # what a user needs to reach this run's mesh or start one of its processes by hand
             # (a restarted agent, an extra tool): the router endpoint and every command line
             launch_info = {"run": opts.run, "endpoint": endpoint, "scenario": str(scenario_path), "dt_s": sc.dt_s,
-                           "commands": {c.name: c.proc.args for c in children}}
+                           "commands": {name: c.proc.args for name, c in every_child().items()}}
             (out / "logs" / "launch.json").write_text(json.dumps(launch_info, indent=2))
             ctx = RunContext(session=router, run=opts.run, endpoint=endpoint, pids=pids,
                              restart_agent=restart_agent)
@@ -314,7 +319,7 @@ def _launch(opts: RunOptions) -> dict:
                     if opts.on_step is not None:
                         opts.on_step(steps_now, ctx)
                     if opts.cost_step is not None and not terms_saved and steps_now >= opts.cost_step:
-                        snap = _query_map(router, opts.run, cost_agent, terms=True)
+                        snap, _ = query_map(router, opts.run, cost_agent, MAP_QUERY_TIMEOUT_S, terms=True)
                         if snap is not None and snap.cost_terms:
                             _save_cost_terms(snap, out, cost_agent)
                             terms_saved = True
@@ -354,10 +359,9 @@ def _launch(opts: RunOptions) -> dict:
             with signals_held():
                 if bar is not None:
                     bar.close()
-                _end(children)
+                _end(list(every_child().values()))
                 recorder.close()
-                exits = {c.name: c.proc.returncode for c in children if c not in retired}
-                exits.update({f"{c.name}#{n}": c.proc.returncode for n, c in enumerate(retired)})
+                exits = {name: c.proc.returncode for name, c in every_child().items()}
                 (out / "logs" / "exits.json").write_text(json.dumps(exits, indent=2))
     records, timing, undecodable = load_records(out / "recording.bin")
     summary = write_results(out, records, sc, timing, undecodable, plots=opts.plots,
@@ -392,20 +396,6 @@ def _await_final_shares(recorder: Recorder, last_step: int, expected: int, timeo
         time.sleep(0.02)
 
 
-def _query_map(router, run: str, agent: str, terms: bool) -> MapSnapshot | None:
-    """One agent's map snapshot over the mesh (``?terms`` adds its cost-map terms)."""
-    for reply in router.get(keys.map_query(run, agent) + ("?terms" if terms else ""), timeout=10.0):
-        if reply.ok is None:
-            continue
-        try:
-            snap = codec.decode(reply.ok.payload.to_bytes(), expected_kind="map")
-        except codec.DecodeError:
-            continue
-        assert isinstance(snap, MapSnapshot)
-        return snap
-    return None
-
-
 def _save_cost_terms(snap: MapSnapshot, out: Path, agent: str) -> None:
     np.savez_compressed(out / f"cost_terms_{agent}.npz", _step=np.array(snap.map_step + 1), **snap.cost_terms)
 
@@ -417,7 +407,7 @@ def _collect_final_maps(router, opts: RunOptions, out: Path, terms_saved: bool) 
     maps: dict[str, np.ndarray] = {}
     links: dict[str, dict] = {}
     for a in opts.scenario.agent_ids():
-        snap = _query_map(router, opts.run, a, terms=(a == cost_agent and not terms_saved))
+        snap, _ = query_map(router, opts.run, a, MAP_QUERY_TIMEOUT_S, terms=(a == cost_agent and not terms_saved))
         if snap is None:
             continue
         maps[a] = snap.knowledge

@@ -1,0 +1,30 @@
+"""Asking one agent for its knowledge map over the ``map`` queryable (late join, recovery,
+the launcher's final maps and cost terms)."""
+
+from __future__ import annotations
+
+import zenoh
+
+from common import codec, keys
+from common.messages import MapSnapshot
+
+
+def query_map(session: zenoh.Session, run: str, agent: str, timeout_s: float, terms: bool = False
+              ) -> tuple[MapSnapshot | None, int]:
+    """The first valid snapshot ``agent`` replies with (``terms`` asks for its cost-map terms
+    too), and how many replies were malformed (undecodable, or claiming another sender).
+    ``(None, n)`` when none came within ``timeout_s`` (an agent that is not there replies at once
+    with nothing)."""
+    malformed = 0
+    for reply in session.get(keys.map_query(run, agent) + ("?terms" if terms else ""), timeout=timeout_s):
+        if reply.ok is None:
+            continue
+        try:
+            snap = codec.decode(reply.ok.payload.to_bytes(), expected_kind="map")
+        except codec.DecodeError:
+            malformed += 1
+            continue
+        if isinstance(snap, MapSnapshot) and snap.header.sender == agent:
+            return snap, malformed
+        malformed += 1
+    return None, malformed
