@@ -19,7 +19,7 @@ from typing import Any, Callable
 
 import tomli_w
 
-from common.faults import parse_link
+from common.faults import check_probability, parse_link
 from common.grid import Grid
 
 
@@ -368,9 +368,10 @@ def _links(t: _Table) -> tuple[tuple[str, float], ...]:
             parse_link(pattern)
         except ValueError as exc:
             raise t.err("links", str(exc), pattern) from None
-        if isinstance(loss, bool) or not isinstance(loss, (int, float)) or not 0.0 <= loss <= 1.0:
-            raise t.err(f"links.{pattern}", "must be a loss probability in [0, 1]", loss)
-        out.append((pattern, float(loss)))
+        try:
+            out.append((pattern, check_probability(loss, "a link's loss")))
+        except ValueError as exc:
+            raise t.err(f"links.{pattern}", str(exc)) from None
     return tuple(sorted(out))
 
 

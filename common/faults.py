@@ -42,7 +42,8 @@ def parse_link(pattern: object) -> tuple[str, str]:
     return sender, receiver
 
 
-def _check_probability(value: object, what: str) -> float:
+def check_probability(value: object, what: str) -> float:
+    """``value`` as a float in [0, 1]; ValueError naming ``what`` and the value otherwise."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ValueError(f"{what} must be a number in [0, 1] (got {value!r})")
     p = float(value)
@@ -67,13 +68,13 @@ class LinkFaults:
     links: Mapping[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "loss", _check_probability(self.loss, "loss"))
+        object.__setattr__(self, "loss", check_probability(self.loss, "loss"))
         if not isinstance(self.links, Mapping):
             raise ValueError(f"links must be a mapping 'sender>receiver' -> loss (got {self.links!r})")
         checked: dict[str, float] = {}
         for pattern, p in self.links.items():
             parse_link(pattern)
-            checked[pattern] = _check_probability(p, f"loss of link {pattern!r}")
+            checked[pattern] = check_probability(p, f"loss of link {pattern!r}")
         object.__setattr__(self, "links", checked)
 
 

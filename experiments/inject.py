@@ -23,7 +23,7 @@ import zenoh
 
 from common import codec, keys
 from common.config import CostWeights
-from common.faults import parse_link
+from common.faults import check_probability, parse_link
 from common.messages import FaultChange, Header, MissionWeights
 from common.session import MeshConfig, open_session
 
@@ -64,9 +64,7 @@ def parse_links(items: list[str]) -> dict[str, float]:
             if not sep:
                 raise ValueError("expected SENDER>RECEIVER=P")
             parse_link(pattern)
-            p = float(value)
-            if not (math.isfinite(p) and 0.0 <= p <= 1.0):
-                raise ValueError(f"loss probability must be in [0, 1], got {value}")
+            p = check_probability(float(value), "the link's loss")
         except ValueError as exc:
             raise InjectError(f"--link {item!r}: {exc}") from None
         links[pattern] = p
@@ -164,8 +162,11 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(args: argparse.Namespace) -> int:
-    if args.loss is not None and not (math.isfinite(args.loss) and 0.0 <= args.loss <= 1.0):
-        raise InjectError(f"--loss must be a probability in [0, 1], got {args.loss}")
+    if args.loss is not None:
+        try:
+            check_probability(args.loss, "--loss")
+        except ValueError as exc:
+            raise InjectError(str(exc)) from None
     links, weights = parse_links(args.link), parse_weights(args.weight)
     if args.loss is None and not links and not weights:
         raise InjectError("nothing to inject: give --loss, --link or --weight")
