@@ -265,10 +265,6 @@ def check_sense(core: AgentCore, sense: Sense) -> int:
     """The step of ``sense`` if the core can take it; ValueError naming the problem otherwise
     (another agent's, not after the core's step, own footprint or detections of another
     step or sender, a state that is not 4 finite numbers)."""
-    return _check_sense(core, sense)
-
-
-def _check_sense(core: AgentCore, sense: Sense) -> int:
     k = sense.header.step
     if isinstance(k, bool) or not isinstance(k, (int, np.integer)):
         raise ValueError(f"sense step must be an integer (got {k!r})")
@@ -384,7 +380,7 @@ def _share_ok(core: AgentCore, sh: Share) -> bool:
 
 def _step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], reference: bool
           ) -> tuple[AgentCore, StepOutput]:
-    k = _check_sense(core, sense)
+    k = check_sense(core, sense)
     p = core.params
     roster = set(sense.roster)
     # shares: ours are ignored, early ones wait for their step
