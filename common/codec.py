@@ -1,24 +1,43 @@
-"""Wire format of every mesh message, and the recording file. The only module importing msgpack.
+"""Wire format of every mesh message, and the recording file. The only module importing
+msgpack and msgspec.
 
 Message payloads
 ----------------
-A payload is one msgpack map::
+A payload is one msgpack map, declared once below as msgspec Structs (``_SenseW``,
+``_ShareW``, ...) and decoded through one tagged union on ``kind``::
 
-    {"v": SCHEMA_VERSION, "kind": "<kind>", "sender": id, "step": int, "t_s": float, ...body}
+    {"kind": "<kind>", "v": SCHEMA_VERSION, "sender": id, "step": int, "t_s": float, ...body}
 
-Kinds: ``sense``, ``share``, ``cmd``, ``truth``, ``mission_weights``, ``fault_change``,
-``map`` (MapSnapshot; see :data:`KINDS`). Sub-records are positional arrays to stay small:
+Kinds (:data:`KINDS`) and their bodies (wire key: meaning)::
 
-- footprint: ``[sender, step, cx, cy, hx, hy, sigma_disc_m, sigma_lens]``
-- detection: ``[sender, step, target_id, x, y, variance_m2]``
+    sense            agent: id, state: [4], fp: footprint, det: [detection], roster: [id], final: bool
+    share            region: id, state: [4], wp: [2], fp: footprint, det: [detection], trk: tracks,
+                     mstep: map_step, digest: bin, summary: grid, ma: mission_achievement,
+                     stats: link stats
+    cmd              u: [2] (u_mps2), wp: [2] (waypoint_m)
+    truth            agents: [[id, [4]]], targets: [[target id, [4]]], fps: [[id, footprint]],
+                     roster, silent, lost: [id]
+    mission_weights  weights: {name of a common.config.CostWeights field: float >= 0}
+    fault_change     loss: float in [0, 1] or nil, links: {"sender>receiver": float in [0, 1]}
+    map              region: id, mstep: map_step, digest: bin, knowledge: grid, cost: {name: grid},
+                     wp: [2], stats: {id: link stats}
+
+Sub-records are positional arrays (msgspec ``array_like``) to stay small:
+
+- vectors (states ``[x, y, vx, vy]``, inputs, waypoints): arrays of float64
+- footprint: ``[cx, cy, hx, hy, sigma_disc_m, sigma_lens]``; its sender and step are not sent
+  but are the message's: ``agent`` and ``step`` for a Sense, ``sender`` and ``step`` for a
+  Share, the paired id and ``step`` in a Truth
+- detection: ``[target_id, x, y, variance_m2]``; sender and step likewise the message's
 - link stats: ``[delivered, dropped, malformed, late]``
-- fixed-shape vectors (states ``(4,)``, inputs/waypoints ``(2,)``): raw little-endian float64 bytes
-- tracks (columnar): ``{"id": [int], "step": [int], "last": [int], "x": bytes, "P": bytes}`` with
-  ``step`` = header step - track step, ``last`` = track step - last detection step (small ints),
-  ``x`` the ``(n, 4)`` states and ``P`` the 10 upper-triangle values (row-major) of each ``(4, 4)``
-  covariance, both little-endian **float32** (a Share with 20 tracks must fit in 2 KiB)
-- variable-shape arrays: ``[dtype, rows, cols, bytes]`` with dtype ``"f2"``, ``"f4"`` or ``"f8"``
-- map digests: bytes when lowercase hex of even length (decoded back to that hex text), else text
+- tracks (columnar): ``[ids, age, since, xp]``: ``age`` = header step - track step and
+  ``since`` = track step - last detection step (small ints >= 0, so the track relations hold
+  by the schema), ``xp`` the ``(n, 14)`` little-endian **float32** rows ``[x (4), P (10)]``,
+  state then the upper triangle (row-major) of the symmetrised covariance (a Share with 20
+  tracks must fit in 2 KiB)
+- grid (2-D array): ``[dtype, rows, cols, bytes]``, dtype ``"f2"``, ``"f4"`` or ``"f8"``,
+  little-endian, row-major
+- digests: the bytes of a lowercase hex digest (decoded back to that hex text)
 
 Precision on the wire (decoded arrays are always float64):
 
@@ -35,23 +54,25 @@ So ``decode(encode(m)) == m`` field by field, exactly except for the float32/flo
 Because a peer only ever sees the rounded tracks, an in-process harness that wants to be bit
 for bit identical with the mesh must pass Shares through ``decode(encode(share))`` too.
 
-Decoding is strict: anything unexpected raises :class:`DecodeError` (and nothing else):
-malformed msgpack, trailing bytes, wrong or missing version, unknown or unexpected kind,
-missing, extra or wrong-typed fields, wrong array sizes, NaN or inf anywhere, negative
-variances, covariances that violate ``|P_ij| <= sqrt(P_ii P_jj)``, oversized payloads
-(:data:`SIZE_CAPS`), invalid ids. :func:`encode` runs the same validation and raises
-:class:`EncodeError` instead of ever sending what a receiver would reject.
+Decoding
+--------
+Strict and total: :func:`decode` returns a message of :mod:`common.messages` or raises
+:class:`DecodeError`, nothing else. The size is checked before any unpacking (the expected
+kind's cap of :data:`SIZE_CAPS`, else :data:`MAX_PAYLOAD`, then the kind's cap). The schema
+states types, ranges, id patterns, tuple lengths and unknown fields; one post-check per kind
+(``_CHECKS``) states the rest: finite buffers of the right length, positive definite
+covariances (one Cholesky over all tracks), unique track ids, sorted unique rosters, link
+patterns (:func:`common.faults.parse_link`), ``map_step <= step``. What decode returns is the
+contract of the project brief: every float finite, ``0 <= step < 2**62``, valid ids, positive
+footprint sizes and variances, and so on; it is trusted by nodes and cores.
 
-Validation has two paths with one verdict. The *reference* path checks field by field and
-names the first problem. The *fast* path handles the per-step kinds (sense, share, cmd,
-truth) in their plain form -- exact msgpack types, values in range -- with a few comparisons
-per field and one finiteness test per float buffer; it accepts only what the reference
-accepts and builds the same message, and hands everything else (all invalid payloads, and
-valid oddities such as an integer ``t_s`` or a track whose last detection is after its step)
-to the reference. :func:`encode` checks an outgoing Share on the values as they are sent,
-the other kinds on their wire objects, the same two ways. Decoded arrays are writable
-float64 and own their data, except that a Share's track states and covariances are
-(disjoint) views into one array per message.
+:func:`encode` builds the wire Struct, packs it and runs the receiver's schema and post-check
+on the packed bytes, so it raises :class:`EncodeError` instead of ever sending what a receiver
+would reject (a footprint or detection of another sender or step, a non-PD covariance after
+rounding to float32, a digest that is not lowercase hex, too large for its kind, ...).
+
+Decoded arrays are writable float64 and own their data, except that a Share's track states
+and covariances are (disjoint) views into one state array and one covariance array per message.
 
 Recording file
 --------------
@@ -59,23 +80,23 @@ A stream of msgpack arrays ``[recv_time_s: float, key: str, payload: bytes]``
 (:class:`RecordWriter`, :func:`iter_records`); a truncated tail (killed run) is ignored.
 """
 
-from __future__ import annotations
-
 import dataclasses
 import math
-import operator
 import re
-import struct
+import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Annotated, Any, Iterator, Literal, Union
 
 import msgpack
+import msgspec
 import numpy as np
+from msgspec import Meta, Struct
 
+from common.config import CostWeights
 from common.faults import parse_link
-from common.keys import is_valid_id
+from common.keys import MAX_ID_LEN
 from common.messages import (SCHEMA_VERSION, Cmd, Detection, FaultChange, Footprint, Header,
                              LinkStats, MapSnapshot, MissionWeights, Sense, Share, TrackEstimate,
                              Truth)
@@ -106,26 +127,17 @@ SIZE_CAPS: dict[str, int] = {
 MAX_PAYLOAD = max(SIZE_CAPS.values())
 JSON_LIKE_CAP = 1 * MIB
 
-_HEADER_FIELDS = ("v", "kind", "sender", "step", "t_s")
 _MAX_INT = 2 ** 62
 _MAX_DIM = 1 << 20
-_DIGEST = re.compile(r"[0-9A-Fa-f]{1,128}")
-_LOWER_HEX = re.compile(r"[0-9a-f]{2,128}")
-_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]{0,63}")
-_TRIU = np.triu_indices(4)
-_F4 = np.dtype("<f4")
-_F8 = np.dtype("<f8")
-# index maps between a (4, 4) matrix flattened row-major and its 10 upper-triangle values
-_UPPER_OF = {(int(i), int(j)): k for k, (i, j) in enumerate(zip(*_TRIU))}
-_UPPER_IJ = _TRIU[0] * 4 + _TRIU[1]  # flat index of P_ij of each upper P_ij
-_UPPER_JI = _TRIU[1] * 4 + _TRIU[0]  # flat index of P_ji of each upper P_ij
-_UPPER_II = np.array([_UPPER_OF[int(i), int(i)] for i in _TRIU[0]])  # P_ii of each upper P_ij
-_UPPER_JJ = np.array([_UPPER_OF[int(j), int(j)] for j in _TRIU[1]])  # P_jj of each upper P_ij
-# upper index of each P_ij, shape (4, 4) (P symmetric)
-_SYM_FROM_UPPER = np.array([[_UPPER_OF[min(i, j), max(i, j)] for j in range(4)] for i in range(4)])
-_F16_MAX = float(np.finfo(np.float16).max)
-_INT_ONLY = {int}
+_MAX_F = sys.float_info.max
+_LOWER_HEX = re.compile(r"(?:[0-9a-f]{2}){1,64}")
 _DTYPES = {"f2": np.dtype("<f2"), "f4": np.dtype("<f4"), "f8": np.dtype("<f8")}
+_F4 = _DTYPES["f4"]
+_F16_MAX = float(np.finfo(np.float16).max)
+_TRIU = np.triu_indices(4)
+# a (4, 4) covariance from its 10 upper-triangle values (row-major): P_ij = upper[index[i, j]]
+_UPPER_OF = {(int(i), int(j)): k for k, (i, j) in enumerate(zip(*_TRIU))}
+_SYM_FROM_UPPER = np.array([[_UPPER_OF[min(i, j), max(i, j)] for j in range(4)] for i in range(4)])
 
 
 class DecodeError(ValueError):
@@ -149,830 +161,496 @@ def kind_of(msg: object) -> str:
                           f"({', '.join(c.__name__ for c in KINDS.values())})") from None
 
 
-# ---------------------------------------------------------------- encoding: Python -> wire objects
+# ---------------------------------------------------------------- the schema
 
-def _plain(v: Any) -> Any:
-    """numpy scalars as Python numbers (msgpack packs only the latter)."""
-    return v.item() if isinstance(v, np.generic) else v
+Finite = Annotated[float, Meta(ge=-_MAX_F, le=_MAX_F)]  # NaN fails every comparison
+NonNeg = Annotated[float, Meta(ge=0.0, le=_MAX_F)]
+Positive = Annotated[float, Meta(gt=0.0, le=_MAX_F)]
+Prob = Annotated[float, Meta(ge=0.0, le=1.0)]
+Count = Annotated[int, Meta(ge=0, lt=_MAX_INT)]
+MapStep = Annotated[int, Meta(ge=-1, lt=_MAX_INT)]  # -1: a map that holds no footprint yet
+Dim = Annotated[int, Meta(ge=1, le=_MAX_DIM)]
+# common.keys.is_valid_id as a schema (a test checks that the two agree)
+Id = Annotated[str, Meta(min_length=1, max_length=MAX_ID_LEN, pattern=r"^[A-Za-z0-9_.\-]+\Z")]
+Name = Annotated[str, Meta(pattern=r"^[A-Za-z_][A-Za-z0-9_]{0,63}\Z")]
+LinkPattern = Annotated[str, Meta(max_length=2 * MAX_ID_LEN + 1)]  # then parse_link
+Digest = Annotated[bytes, Meta(min_length=1, max_length=64)]
+WeightName = Literal[tuple(f.name for f in dataclasses.fields(CostWeights))]
+Vec2 = tuple[Finite, Finite]
+Vec4 = tuple[Finite, Finite, Finite, Finite]
 
 
-def _f8(a: Any, n: int) -> bytes:
-    return np.asarray(a, dtype=_F8).reshape(n).tobytes()
+class _Record(Struct, array_like=True, forbid_unknown_fields=True, frozen=True, gc=False):
+    """A positional sub-record."""
 
 
-def _grid_array(a: Any, dtype: str) -> list:
+class _FootprintW(_Record):
+    cx: Finite
+    cy: Finite
+    hx: Positive
+    hy: Positive
+    sigma_disc_m: Positive
+    sigma_lens: NonNeg
+
+
+class _DetectionW(_Record):
+    target_id: Count
+    x: Finite
+    y: Finite
+    variance_m2: Positive
+
+
+class _StatsW(_Record):
+    delivered: Count
+    dropped: Count
+    malformed: Count
+    late: Count
+
+
+class _TracksW(_Record):
+    ids: list[Count]
+    age: list[Count]    # header step - track step
+    since: list[Count]  # track step - last detection step
+    xp: bytes           # (n, 14) float32: state (4), covariance upper triangle (10)
+
+
+class _GridW(_Record):
+    dtype: Literal["f2", "f4", "f8"]
+    rows: Dim
+    cols: Dim
+    data: bytes
+
+
+class _MessageW(Struct, tag_field="kind", forbid_unknown_fields=True, frozen=True, gc=False):
+    """The header every message starts with."""
+
+    v: Literal[SCHEMA_VERSION]
+    sender: Id
+    step: Count
+    t_s: Finite
+
+
+class _SenseW(_MessageW, tag="sense"):
+    agent: Id
+    state: Vec4
+    fp: _FootprintW
+    det: list[_DetectionW]
+    roster: list[Id]
+    final: bool
+
+
+class _ShareW(_MessageW, tag="share"):
+    region: Id
+    state: Vec4
+    wp: Vec2
+    fp: _FootprintW
+    det: list[_DetectionW]
+    trk: _TracksW
+    mstep: MapStep
+    digest: Digest
+    summary: _GridW
+    ma: Finite
+    stats: _StatsW
+
+
+class _CmdW(_MessageW, tag="cmd"):
+    u: Vec2
+    wp: Vec2
+
+
+class _TruthW(_MessageW, tag="truth"):
+    agents: list[tuple[Id, Vec4]]
+    targets: list[tuple[Count, Vec4]]
+    fps: list[tuple[Id, _FootprintW]]
+    roster: list[Id]
+    silent: list[Id]
+    lost: list[Id]
+
+
+class _MissionWeightsW(_MessageW, tag="mission_weights"):
+    weights: dict[WeightName, NonNeg]
+
+
+class _FaultChangeW(_MessageW, tag="fault_change"):
+    loss: Union[Prob, None]
+    links: dict[LinkPattern, Prob]
+
+
+class _MapW(_MessageW, tag="map"):
+    region: Id
+    mstep: MapStep
+    digest: Digest
+    knowledge: _GridW
+    cost: dict[Name, _GridW]
+    wp: Vec2
+    stats: dict[Id, _StatsW]
+
+
+_WIRE: dict[str, type] = {
+    "sense": _SenseW, "share": _ShareW, "cmd": _CmdW, "truth": _TruthW,
+    "mission_weights": _MissionWeightsW, "fault_change": _FaultChangeW, "map": _MapW,
+}
+_KIND_OF_WIRE = {cls: kind for kind, cls in _WIRE.items()}
+# the union, not one decoder per kind: decoding a tagged Struct alone would accept a missing tag
+_DECODER = msgspec.msgpack.Decoder(Union[tuple(_WIRE.values())])
+
+
+def _enc_hook(obj: Any) -> Any:
+    """numpy scalars as Python numbers (anything else cannot be sent)."""
+    if isinstance(obj, np.generic):
+        return obj.item()
+    raise TypeError(f"cannot send a {type(obj).__name__}")
+
+
+_ENCODER = msgspec.msgpack.Encoder(enc_hook=_enc_hook)
+
+
+# ---------------------------------------------------------------- post-decode checks (one per kind)
+
+def _sorted_ids(ids: list[str], what: str) -> None:
+    if any(a >= b for a, b in zip(ids, ids[1:])):
+        raise DecodeError(f"{what}: ids not sorted and unique ({ids!r})")
+
+
+def _grid(g: _GridW, what: str, dtypes: tuple[str, ...]) -> np.ndarray:
+    """A grid as a finite float64 ``(rows, cols)`` array of its own."""
+    if g.dtype not in dtypes:
+        raise DecodeError(f"{what}: dtype {g.dtype!r} not one of {dtypes}")
+    dtype = _DTYPES[g.dtype]
+    if len(g.data) != g.rows * g.cols * dtype.itemsize:
+        raise DecodeError(f"{what}: {len(g.data)} bytes for {g.rows} x {g.cols} {g.dtype}")
+    arr = np.frombuffer(g.data, dtype).reshape(g.rows, g.cols).astype(np.float64)
+    # a float64 sum of float16/32 values cannot overflow: it is finite iff every value is
+    if not (math.isfinite(arr.sum()) if dtype.itemsize < 8 else np.isfinite(arr).all()):
+        raise DecodeError(f"{what}: contains NaN or inf")
+    return arr
+
+
+def _tracks(t: _TracksW, step: int) -> tuple[list, list, np.ndarray, np.ndarray]:
+    """Track steps, last detection steps, states ``(n, 4)`` and covariances ``(n, 4, 4)``."""
+    n = len(t.ids)
+    if len(t.age) != n or len(t.since) != n:
+        raise DecodeError(f"trk: {n} ids but {len(t.age)} ages and {len(t.since)} since")
+    if len(t.xp) != 56 * n:
+        raise DecodeError(f"trk.xp: {len(t.xp)} bytes for {n} tracks of 14 float32")
+    if n == 0:
+        return [], [], np.zeros((0, 4)), np.zeros((0, 4, 4))
+    if len(set(t.ids)) != n:
+        raise DecodeError(f"trk.ids: duplicate target id ({t.ids!r})")
+    steps = [step - a for a in t.age]
+    lasts = [s - d for s, d in zip(steps, t.since)]
+    if min(lasts) < 0:
+        raise DecodeError("trk: a track or last detection step < 0")
+    a = np.frombuffer(t.xp, _F4).astype(np.float64).reshape(n, 14)
+    if not math.isfinite(a.sum()):  # float32 values: as in _grid
+        raise DecodeError("trk.xp: contains NaN or inf")
+    cov = a[:, 4 + _SYM_FROM_UPPER]  # (n, 4, 4) from the upper triangles after the states
+    try:
+        np.linalg.cholesky(cov)
+    except np.linalg.LinAlgError:
+        raise DecodeError("trk.xp: a covariance is not positive definite") from None
+    return steps, lasts, a[:, :4], cov
+
+
+def _check_sense(w: _SenseW) -> None:
+    _sorted_ids(w.roster, "roster")
+
+
+def _check_share(w: _ShareW) -> tuple:
+    if w.mstep > w.step:
+        raise DecodeError(f"mstep: map step {w.mstep} after the message's step {w.step}")
+    return _tracks(w.trk, w.step), _grid(w.summary, "summary", ("f2", "f4"))
+
+
+def _check_nothing(w: Any) -> None:
+    """Kinds the schema states completely."""
+
+
+def _check_truth(w: _TruthW) -> None:
+    for what, pairs in (("agents", w.agents), ("targets", w.targets)):
+        if len({key for key, _ in pairs}) != len(pairs):
+            raise DecodeError(f"{what}: duplicate id")
+    for what in ("roster", "silent", "lost"):
+        _sorted_ids(getattr(w, what), what)
+
+
+def _check_fault_change(w: _FaultChangeW) -> None:
+    for pattern in w.links:
+        try:
+            parse_link(pattern)
+        except ValueError as e:
+            raise DecodeError(f"links: {e}") from None
+
+
+def _check_map(w: _MapW) -> tuple:
+    if w.mstep > w.step:
+        raise DecodeError(f"mstep: map step {w.mstep} after the message's step {w.step}")
+    knowledge = _grid(w.knowledge, "knowledge", ("f8",))
+    if (knowledge < 0.0).any():
+        raise DecodeError("knowledge: negative values")
+    cost = {}
+    for name, g in w.cost.items():
+        cost[name] = _grid(g, f"cost[{name!r}]", ("f4",))
+        if cost[name].shape != knowledge.shape:
+            raise DecodeError(f"cost[{name!r}]: shape {cost[name].shape}, knowledge {knowledge.shape}")
+    return knowledge, cost
+
+
+_CHECKS = {
+    "sense": _check_sense, "share": _check_share, "cmd": _check_nothing, "truth": _check_truth,
+    "mission_weights": _check_nothing, "fault_change": _check_fault_change, "map": _check_map,
+}
+
+
+# ---------------------------------------------------------------- wire Structs -> messages
+
+def _builder(cls: type) -> Any:
+    """A constructor of the frozen dataclass ``cls`` taking every field positionally.
+
+    The dataclass ``__init__`` sets each field through ``object.__setattr__``, several times
+    slower than filling the instance dict at once, which matters for the many small records of
+    a Share. Generated from the fields as ``dataclasses`` generates ``__init__``; same result as
+    ``cls(*values)``. ``cls`` itself when it has a ``__post_init__`` or slots.
+    """
+    if hasattr(cls, "__post_init__") or hasattr(cls, "__slots__"):
+        return cls
+    names = [f.name for f in dataclasses.fields(cls)]
+    args = ", ".join(names)
+    fields = ", ".join(f"{n!r}: {n}" for n in names)
+    namespace = {"new": object.__new__, "setattr_": object.__setattr__, "cls": cls}
+    exec(f"def build({args}):\n    obj = new(cls)\n    setattr_(obj, '__dict__', {{{fields}}})\n"
+         f"    return obj\n", namespace)
+    return namespace["build"]
+
+
+_Header, _Footprint, _Detection, _Track, _Stats = map(
+    _builder, (Header, Footprint, Detection, TrackEstimate, LinkStats))
+_Sense, _Share, _Cmd = map(_builder, (Sense, Share, Cmd))
+
+
+def _header(w: _MessageW) -> Header:
+    return _Header(w.sender, w.step, w.t_s, SCHEMA_VERSION)
+
+
+def _footprint(f: _FootprintW, sender: str, step: int) -> Footprint:
+    return _Footprint(sender, step, (f.cx, f.cy), (f.hx, f.hy), f.sigma_disc_m, f.sigma_lens)
+
+
+def _detections(det: list[_DetectionW], sender: str, step: int) -> tuple[Detection, ...]:
+    return tuple([_Detection(sender, step, d.target_id, (d.x, d.y), d.variance_m2) for d in det])
+
+
+def _stats(s: _StatsW) -> LinkStats:
+    return _Stats(s.delivered, s.dropped, s.malformed, s.late)
+
+
+def _sense_of(w: _SenseW, _: None) -> Sense:
+    return _Sense(_header(w), w.agent, np.array(w.state), _footprint(w.fp, w.agent, w.step),
+                  _detections(w.det, w.agent, w.step), tuple(w.roster), w.final)
+
+
+def _share_of(w: _ShareW, parts: tuple) -> Share:
+    (steps, lasts, states, cov), summary = parts
+    tracks = tuple(map(_Track, w.trk.ids, steps, states, cov, lasts))
+    return _Share(_header(w), w.region, np.array(w.state), np.array(w.wp),
+                  _footprint(w.fp, w.sender, w.step), _detections(w.det, w.sender, w.step), tracks,
+                  w.mstep, w.digest.hex(), summary, w.ma, _stats(w.stats))
+
+
+def _cmd_of(w: _CmdW, _: None) -> Cmd:
+    return _Cmd(_header(w), np.array(w.u), np.array(w.wp))
+
+
+def _truth_of(w: _TruthW, _: None) -> Truth:
+    return Truth(header=_header(w), agent_states={a: np.array(x) for a, x in w.agents},
+                 target_states={t: np.array(x) for t, x in w.targets},
+                 footprints=tuple(_footprint(f, a, w.step) for a, f in w.fps),
+                 roster=tuple(w.roster), silent=tuple(w.silent), lost=tuple(w.lost))
+
+
+def _weights_of(w: _MissionWeightsW, _: None) -> MissionWeights:
+    return MissionWeights(header=_header(w), weights=dict(w.weights))
+
+
+def _fault_change_of(w: _FaultChangeW, _: None) -> FaultChange:
+    return FaultChange(header=_header(w), loss=w.loss, links=dict(w.links))
+
+
+def _map_of(w: _MapW, parts: tuple) -> MapSnapshot:
+    knowledge, cost = parts
+    return MapSnapshot(header=_header(w), region=w.region, map_step=w.mstep, digest=w.digest.hex(),
+                       knowledge=knowledge, cost_terms=cost, waypoint_m=np.array(w.wp),
+                       link_stats={a: _stats(s) for a, s in w.stats.items()})
+
+
+_BUILD = {
+    "sense": _sense_of, "share": _share_of, "cmd": _cmd_of, "truth": _truth_of,
+    "mission_weights": _weights_of, "fault_change": _fault_change_of, "map": _map_of,
+}
+
+
+# ---------------------------------------------------------------- messages -> wire Structs
+
+def _vec(a: Any, n: int, what: str) -> list:
+    v = np.asarray(a, dtype=np.float64)
+    if v.size != n:
+        raise EncodeError(f"{what}: shape {v.shape}, expected ({n},)")
+    return v.reshape(n).tolist()
+
+
+def _grid_w(a: Any, dtype: str, what: str) -> _GridW:
     arr = np.asarray(a, dtype=np.float64)
     if arr.ndim != 2:
-        raise EncodeError(f"expected a 2-d array, got shape {arr.shape}")
-    return [dtype, int(arr.shape[0]), int(arr.shape[1]), arr.astype(_DTYPES[dtype], copy=False).tobytes()]
+        raise EncodeError(f"{what}: expected a 2-d array, got shape {arr.shape}")
+    return _GridW(dtype, arr.shape[0], arr.shape[1], arr.astype(_DTYPES[dtype]).tobytes())
 
 
-def _summary_dtype(a: Any) -> str:
+def _summary_w(a: Any) -> _GridW:
+    """float16 when every value fits (so they are finite too), else float32."""
     arr = np.asarray(a, dtype=np.float64)
-    finite = arr[np.isfinite(arr)]
-    return "f2" if finite.size == 0 or float(np.max(np.abs(finite))) <= _F16_MAX else "f4"
+    fits = bool((np.abs(arr) <= _F16_MAX).all())
+    return _grid_w(arr, "f2" if fits else "f4", "map_summary")
 
 
-def _enc_summary(a: Any) -> tuple[list, bool]:
-    """The map summary as a grid array (float16 when every value fits, else float32) and
-    whether every value fitted float16 (then all are finite too)."""
-    arr = np.asarray(a, dtype=np.float64)
-    fits = _all(np.abs(arr) <= _F16_MAX)
-    return _grid_array(arr, "f2" if fits else _summary_dtype(arr)), fits
+def _digest_w(digest: Any, what: str) -> bytes:
+    if not isinstance(digest, str) or _LOWER_HEX.fullmatch(digest) is None:
+        raise EncodeError(f"{what}: {digest!r} is not a lowercase hex digest of 1-64 bytes")
+    return bytes.fromhex(digest)
 
 
-def _enc_digest(digest: Any) -> Any:
-    """A lowercase even-length hex digest travels as its bytes (half the size), others as text."""
-    if isinstance(digest, str) and len(digest) % 2 == 0 and _LOWER_HEX.fullmatch(digest):
-        return bytes.fromhex(digest)
-    return digest
+def _footprint_w(fp: Footprint, sender: str, step: int, what: str) -> _FootprintW:
+    if fp.sender != sender or fp.step != step:
+        raise EncodeError(f"{what}: footprint of {fp.sender!r} at step {fp.step}, but the message "
+                          f"carries those of {sender!r} at step {step}")
+    (cx, cy), (hx, hy) = fp.center_m, fp.half_width_m
+    return _FootprintW(cx, cy, hx, hy, fp.sigma_disc_m, fp.sigma_lens)
 
 
-def _enc_footprint(fp: Footprint) -> list:
-    c, hw = fp.center_m, fp.half_width_m
-    return [fp.sender, int(fp.step), float(c[0]), float(c[1]), float(hw[0]), float(hw[1]),
-            float(fp.sigma_disc_m), float(fp.sigma_lens)]
+def _detections_w(det: tuple[Detection, ...], sender: str, step: int) -> list[_DetectionW]:
+    out = []
+    for d in det:
+        if d.sender != sender or d.step != step:
+            raise EncodeError(f"detections: a detection of {d.sender!r} at step {d.step}, but the "
+                              f"message carries those of {sender!r} at step {step}")
+        x, y = d.position_m
+        out.append(_DetectionW(d.target_id, x, y, d.variance_m2))
+    return out
 
 
-def _enc_detection(d: Detection) -> list:
-    p = d.position_m
-    return [d.sender, int(d.step), int(d.target_id), float(p[0]), float(p[1]), float(d.variance_m2)]
+def _stats_w(s: LinkStats) -> _StatsW:
+    return _StatsW(s.delivered, s.dropped, s.malformed, s.late)
 
 
-def _enc_stats(s: LinkStats) -> list:
-    return [int(s.delivered), int(s.dropped), int(s.malformed), int(s.late)]
-
-
-_TRACK_FIELDS = operator.attrgetter("target_id", "step", "last_detection_step", "state", "covariance")
-
-
-def _track_arrays(states: tuple, covariances: tuple) -> tuple[np.ndarray, np.ndarray]:
-    """States ``(n, 4)`` and covariances ``(n, 4, 4)`` of the tracks, float64.
-
-    Stacks them in one go; anything but plain ``(4,)`` / ``(4, 4)`` arrays goes track by
-    track, where each is reshaped (so a ``(4, 1)`` state still encodes, a wrong size fails).
-    """
-    n = len(states)
+def _track_arrays(tracks: tuple[TrackEstimate, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """States ``(n, 4)`` and covariances ``(n, 4, 4)`` of the tracks, float64: stacked in one
+    go, or track by track (reshaped, so a ``(4, 1)`` state still encodes) when that fails."""
+    n = len(tracks)
+    states = [t.state for t in tracks]
+    covariances = [t.covariance for t in tracks]
     try:
         return (np.array(states, dtype=np.float64).reshape(n, 4),
                 np.array(covariances, dtype=np.float64).reshape(n, 4, 4))
     except (TypeError, ValueError):
         pass
-    x = np.zeros((n, 4))
-    cov = np.zeros((n, 4, 4))
+    x = np.empty((n, 4))
+    cov = np.empty((n, 4, 4))
     for i, (s, c) in enumerate(zip(states, covariances)):
         x[i] = np.asarray(s, dtype=np.float64).reshape(4)
         cov[i] = np.asarray(c, dtype=np.float64).reshape(4, 4)
     return x, cov
 
 
-def _enc_tracks(tracks: tuple[TrackEstimate, ...], step: int) -> tuple[dict, list[int], list[int]]:
-    """The columnar wire form of the tracks, their steps and their last detection steps."""
-    n = len(tracks)
-    ids, steps, lasts, states, covariances = zip(*map(_TRACK_FIELDS, tracks)) if n else ((),) * 5
-    ids, steps, lasts = list(ids), list(steps), list(lasts)
-    if n and set(map(type, ids + steps + lasts)) != _INT_ONLY:
-        ids, steps, lasts = [int(v) for v in ids], [int(v) for v in steps], [int(v) for v in lasts]
-    x, cov = _track_arrays(states, covariances)
-    flat = cov.reshape(n, 16)
+def _tracks_w(tracks: tuple[TrackEstimate, ...], step: int) -> _TracksW:
+    x, cov = _track_arrays(tracks)
     # P_sym = (P + P^T) / 2, sent as its upper triangle
-    upper = 0.5 * (flat.take(_UPPER_IJ, 1) + flat.take(_UPPER_JI, 1))
-    # steps as small deltas: header step - track step, track step - last detection step
-    wire = {"id": ids, "step": [step - s for s in steps], "last": list(map(operator.sub, steps, lasts)),
-            "x": x.astype(_F4).tobytes(), "P": upper.astype(_F4).tobytes()}
-    return wire, steps, lasts
+    upper = 0.5 * (cov[:, _TRIU[0], _TRIU[1]] + cov[:, _TRIU[1], _TRIU[0]])
+    xp = np.concatenate([x, upper], axis=1).astype(_F4).tobytes()
+    return _TracksW([t.target_id for t in tracks], [step - t.step for t in tracks],
+                    [t.step - t.last_detection_step for t in tracks], xp)
 
 
-def _enc_body(msg: Any) -> dict:
-    if isinstance(msg, Sense):
-        return {"agent": msg.agent, "state": _f8(msg.state, 4), "fp": _enc_footprint(msg.footprint),
-                "det": [_enc_detection(d) for d in msg.detections], "roster": list(msg.roster),
-                "final": bool(msg.final)}
-    if isinstance(msg, Share):
-        return {"region": msg.region, "state": _f8(msg.state, 4), "wp": _f8(msg.waypoint_m, 2),
-                "fp": _enc_footprint(msg.footprint), "det": [_enc_detection(d) for d in msg.detections],
-                "trk": _enc_tracks(msg.tracks, int(msg.header.step))[0], "mstep": int(msg.map_step),
-                "digest": _enc_digest(msg.map_digest), "summary": _enc_summary(msg.map_summary)[0],
-                "ma": float(msg.mission_achievement), "stats": _enc_stats(msg.stats)}
-    if isinstance(msg, Cmd):
-        return {"u": _f8(msg.u_mps2, 2), "wp": _f8(msg.waypoint_m, 2)}
-    if isinstance(msg, Truth):
-        agents = list(msg.agent_states)
-        targets = list(msg.target_states)
-        return {"agents": [agents, b"".join(_f8(msg.agent_states[a], 4) for a in agents)],
-                "targets": [[int(t) for t in targets],
-                            b"".join(_f8(msg.target_states[t], 4) for t in targets)],
-                "fps": [_enc_footprint(fp) for fp in msg.footprints], "roster": list(msg.roster),
-                "silent": list(msg.silent), "lost": list(msg.lost)}
-    if isinstance(msg, MissionWeights):
-        return {"weights": {k: float(v) for k, v in msg.weights.items()}}
-    if isinstance(msg, FaultChange):
-        return {"loss": None if msg.loss is None else float(msg.loss),
-                "links": {k: float(v) for k, v in msg.links.items()}}
-    if isinstance(msg, MapSnapshot):
-        return {"region": msg.region, "mstep": int(msg.map_step), "digest": _enc_digest(msg.digest),
-                "knowledge": _grid_array(msg.knowledge, "f8"),
-                "cost": {k: _grid_array(v, "f4") for k, v in msg.cost_terms.items()},
-                "wp": _f8(msg.waypoint_m, 2),
-                "stats": {k: _enc_stats(v) for k, v in msg.link_stats.items()}}
-    raise EncodeError(f"cannot encode a {type(msg).__name__}")
+def _sense_w(m: Sense) -> _SenseW:
+    h = m.header
+    return _SenseW(h.version, h.sender, h.step, h.t_s, m.agent, _vec(m.state, 4, "state"),
+                   _footprint_w(m.footprint, m.agent, h.step, "footprint"),
+                   _detections_w(m.detections, m.agent, h.step), list(m.roster), m.final)
 
+
+def _share_w(m: Share) -> _ShareW:
+    h = m.header
+    return _ShareW(h.version, h.sender, h.step, h.t_s, m.region, _vec(m.state, 4, "state"),
+                   _vec(m.waypoint_m, 2, "waypoint_m"),
+                   _footprint_w(m.footprint, h.sender, h.step, "footprint"),
+                   _detections_w(m.detections, h.sender, h.step), _tracks_w(m.tracks, h.step),
+                   m.map_step, _digest_w(m.map_digest, "map_digest"), _summary_w(m.map_summary),
+                   m.mission_achievement, _stats_w(m.stats))
+
+
+def _cmd_w(m: Cmd) -> _CmdW:
+    h = m.header
+    return _CmdW(h.version, h.sender, h.step, h.t_s, _vec(m.u_mps2, 2, "u_mps2"),
+                 _vec(m.waypoint_m, 2, "waypoint_m"))
+
+
+def _truth_w(m: Truth) -> _TruthW:
+    h = m.header
+    return _TruthW(h.version, h.sender, h.step, h.t_s,
+                   [(a, _vec(x, 4, f"agent_states[{a!r}]")) for a, x in m.agent_states.items()],
+                   [(t, _vec(x, 4, f"target_states[{t!r}]")) for t, x in m.target_states.items()],
+                   [(fp.sender, _footprint_w(fp, fp.sender, h.step, "footprints")) for fp in m.footprints],
+                   list(m.roster), list(m.silent), list(m.lost))
+
+
+def _weights_w(m: MissionWeights) -> _MissionWeightsW:
+    h = m.header
+    return _MissionWeightsW(h.version, h.sender, h.step, h.t_s, dict(m.weights))
+
+
+def _fault_change_w(m: FaultChange) -> _FaultChangeW:
+    h = m.header
+    return _FaultChangeW(h.version, h.sender, h.step, h.t_s, m.loss, dict(m.links))
+
+
+def _map_w(m: MapSnapshot) -> _MapW:
+    h = m.header
+    return _MapW(h.version, h.sender, h.step, h.t_s, m.region, m.map_step, _digest_w(m.digest, "digest"),
+                 _grid_w(m.knowledge, "f8", "knowledge"),
+                 {k: _grid_w(v, "f4", f"cost_terms[{k!r}]") for k, v in m.cost_terms.items()},
+                 _vec(m.waypoint_m, 2, "waypoint_m"), {k: _stats_w(v) for k, v in m.link_stats.items()})
+
+
+_TO_WIRE = {
+    "sense": _sense_w, "share": _share_w, "cmd": _cmd_w, "truth": _truth_w,
+    "mission_weights": _weights_w, "fault_change": _fault_change_w, "map": _map_w,
+}
+
+
+# ---------------------------------------------------------------- encode / decode
 
 def encode(msg: Any) -> bytes:
     """The payload of one message (a dataclass of ``common.messages``).
 
-    Raises EncodeError (a ValueError) naming the field when the message would not decode:
-    invalid ids, NaN/inf, wrong shapes, negative variances, too large for its kind.
+    Raises EncodeError (a ValueError) naming the field when a receiver would reject the
+    payload: the receiver's schema and post-check run on the packed bytes.
     """
     kind = kind_of(msg)
-    h = msg.header
-    if not isinstance(h, Header):
-        raise EncodeError(f"cannot encode {kind}: header is a {type(h).__name__}, not a Header")
+    if not isinstance(msg.header, Header):
+        raise EncodeError(f"cannot encode {kind}: header is a {type(msg.header).__name__}, not a Header")
     try:
-        t_s = _plain(h.t_s)
-        wire = {"v": _plain(h.version), "kind": kind, "sender": h.sender, "step": _plain(h.step),
-                "t_s": float(t_s) if type(t_s) is int else t_s}
-        body = _share_body_checked(msg, wire) if kind == "share" else None
-        if body is None:
-            wire.update(_enc_body(msg))
-            # the receiver's checks on exactly these wire objects: the fast ones, else the reference
-            if not _fast_valid(wire, kind):
-                _check_wire_reference(wire, None, 0)
-        else:
-            wire.update(body)
-        payload = msgpack.packb(wire, use_bin_type=True)
-    except EncodeError:
-        raise
-    except DecodeError as e:
-        raise EncodeError(f"cannot encode {kind}: {e.reason}") from None
-    except Exception as e:  # noqa: BLE001 - reshape/convert failures of user objects
+        with np.errstate(over="ignore", invalid="ignore"):  # an overflow to float32/16 is caught below
+            payload = _ENCODER.encode(_TO_WIRE[kind](msg))
+    except EncodeError as e:
+        raise EncodeError(f"cannot encode {kind}: {e}") from None
+    except Exception as e:  # noqa: BLE001 - conversions of whatever the fields hold
         raise EncodeError(f"cannot encode {kind}: {type(e).__name__}: {e}") from None
     if len(payload) > SIZE_CAPS[kind]:
         raise EncodeError(f"cannot encode {kind}: {len(payload)} bytes exceed its cap of "
                           f"{SIZE_CAPS[kind]} bytes")
+    try:
+        _CHECKS[kind](_DECODER.decode(payload))
+    except (DecodeError, msgspec.DecodeError) as e:
+        raise EncodeError(f"cannot encode {kind}: a receiver would reject it: {e}") from None
     return payload
-
-
-# ---------------------------------------------------------------- decoding: wire objects -> Python
-
-def _fields(obj: Any, path: str, required: tuple[str, ...]) -> dict:
-    if not isinstance(obj, dict):
-        raise DecodeError(f"{path}: expected a map, got {type(obj).__name__}")
-    keys = set(obj)
-    missing = [k for k in required if k not in keys]
-    if missing:
-        raise DecodeError(f"{path}: missing field(s) {', '.join(missing)}")
-    extra = sorted(str(k) for k in keys - set(required))
-    if extra:
-        raise DecodeError(f"{path}: unexpected field(s) {', '.join(extra)}")
-    return obj
-
-
-def _int(v: Any, path: str, lo: int = -_MAX_INT, hi: int = _MAX_INT) -> int:
-    if isinstance(v, bool) or not isinstance(v, int):
-        raise DecodeError(f"{path}: expected an integer, got {type(v).__name__}")
-    if not lo <= v <= hi:
-        raise DecodeError(f"{path}: {v} outside [{lo}, {hi}]")
-    return v
-
-
-def _float(v: Any, path: str, nonneg: bool = False) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise DecodeError(f"{path}: expected a number, got {type(v).__name__}")
-    f = float(v)
-    if not math.isfinite(f):
-        raise DecodeError(f"{path}: not finite ({f})")
-    if nonneg and f < 0.0:
-        raise DecodeError(f"{path}: negative ({f})")
-    return f
-
-
-def _prob(v: Any, path: str) -> float:
-    f = _float(v, path, nonneg=True)
-    if f > 1.0:
-        raise DecodeError(f"{path}: probability {f} > 1")
-    return f
-
-
-def _id(v: Any, path: str) -> str:
-    if not is_valid_id(v):
-        raise DecodeError(f"{path}: invalid id {v!r}")
-    return v
-
-
-def _list(v: Any, path: str, n: int | None = None) -> list:
-    if not isinstance(v, list):
-        raise DecodeError(f"{path}: expected an array, got {type(v).__name__}")
-    if n is not None and len(v) != n:
-        raise DecodeError(f"{path}: expected {n} elements, got {len(v)}")
-    return v
-
-
-def _ids(v: Any, path: str) -> tuple[str, ...]:
-    return tuple(_id(x, f"{path}[{i}]") for i, x in enumerate(_list(v, path)))
-
-
-def _finite(arr: np.ndarray, path: str) -> np.ndarray:
-    if not np.all(np.isfinite(arr)):
-        raise DecodeError(f"{path}: contains NaN or inf")
-    return arr
-
-
-def _raw(v: Any, path: str, dtype: np.dtype, count: int) -> np.ndarray:
-    if not isinstance(v, bytes):
-        raise DecodeError(f"{path}: expected binary, got {type(v).__name__}")
-    if len(v) != count * dtype.itemsize:
-        raise DecodeError(f"{path}: {len(v)} bytes, expected {count} x {dtype.itemsize}")
-    return _finite(np.frombuffer(v, dtype=dtype).astype(np.float64), path)
-
-
-def _vec(v: Any, path: str, n: int) -> np.ndarray:
-    return _raw(v, path, _DTYPES["f8"], n)
-
-
-def _grid(v: Any, path: str, dtypes: tuple[str, ...], shape: tuple[int, int] | None = None) -> np.ndarray:
-    dt, rows, cols, data = _list(v, path, 4)
-    if dt not in dtypes:
-        raise DecodeError(f"{path}: dtype {dt!r} not one of {dtypes}")
-    rows = _int(rows, f"{path}.rows", 1, _MAX_DIM)
-    cols = _int(cols, f"{path}.cols", 1, _MAX_DIM)
-    if shape is not None and (rows, cols) != shape:
-        raise DecodeError(f"{path}: shape {(rows, cols)}, expected {shape}")
-    return _raw(data, path, _DTYPES[dt], rows * cols).reshape(rows, cols)
-
-
-def _digest(v: Any, path: str) -> str:
-    if isinstance(v, bytes) and 1 <= len(v) <= 64:
-        return v.hex()
-    if not isinstance(v, str) or _DIGEST.fullmatch(v) is None:
-        raise DecodeError(f"{path}: expected a hex digest of 1-128 digits, got {v!r}")
-    return v
-
-
-def _name(v: Any, path: str) -> str:
-    if not isinstance(v, str) or _NAME.fullmatch(v) is None:
-        raise DecodeError(f"{path}: invalid name {v!r}")
-    return v
-
-
-def _dec_footprint(v: Any, path: str) -> Footprint:
-    sender, step, cx, cy, hx, hy, sd, sl = _list(v, path, 8)
-    return Footprint(sender=_id(sender, f"{path}.sender"), step=_int(step, f"{path}.step", -1),
-                     center_m=(_float(cx, f"{path}.center_m"), _float(cy, f"{path}.center_m")),
-                     half_width_m=(_float(hx, f"{path}.half_width_m", True),
-                                   _float(hy, f"{path}.half_width_m", True)),
-                     sigma_disc_m=_float(sd, f"{path}.sigma_disc_m", True),
-                     sigma_lens=_float(sl, f"{path}.sigma_lens", True))
-
-
-def _dec_detection(v: Any, path: str) -> Detection:
-    sender, step, tid, x, y, var = _list(v, path, 6)
-    return Detection(sender=_id(sender, f"{path}.sender"), step=_int(step, f"{path}.step", -1),
-                     target_id=_int(tid, f"{path}.target_id", 0),
-                     position_m=(_float(x, f"{path}.position_m"), _float(y, f"{path}.position_m")),
-                     variance_m2=_float(var, f"{path}.variance_m2", True))
-
-
-def _dec_detections(v: Any, path: str) -> tuple[Detection, ...]:
-    return tuple(_dec_detection(d, f"{path}[{i}]") for i, d in enumerate(_list(v, path)))
-
-
-def _dec_stats(v: Any, path: str) -> LinkStats:
-    d, dr, m, late = _list(v, path, 4)
-    return LinkStats(delivered=_int(d, f"{path}.delivered", 0), dropped=_int(dr, f"{path}.dropped", 0),
-                     malformed=_int(m, f"{path}.malformed", 0), late=_int(late, f"{path}.late", 0))
-
-
-def _dec_tracks(v: Any, path: str, step: int) -> tuple[TrackEstimate, ...]:
-    t = _fields(v, path, ("id", "step", "last", "x", "P"))
-    ids = [_int(x, f"{path}.id[{i}]", 0) for i, x in enumerate(_list(t["id"], f"{path}.id"))]
-    n = len(ids)
-    steps = [_int(step - _int(x, f"{path}.step[{i}]"), f"{path}.step[{i}]", -1)
-             for i, x in enumerate(_list(t["step"], f"{path}.step", n))]
-    last = [_int(steps[i] - _int(x, f"{path}.last[{i}]"), f"{path}.last[{i}]", -1)
-            for i, x in enumerate(_list(t["last"], f"{path}.last", n))]
-    states = _raw(t["x"], f"{path}.x", _DTYPES["f4"], 4 * n).reshape(n, 4)
-    upper = _raw(t["P"], f"{path}.P", _DTYPES["f4"], 10 * n).reshape(n, 10)
-    cov = np.zeros((n, 4, 4))
-    cov[:, _TRIU[0], _TRIU[1]] = upper
-    cov[:, _TRIU[1], _TRIU[0]] = upper
-    diag = np.diagonal(cov, axis1=1, axis2=2)
-    if np.any(diag < 0.0):
-        raise DecodeError(f"{path}.P: negative variance")
-    # PSD needs |P_ij| <= sqrt(P_ii P_jj); slack for the float32 rounding
-    bound = np.sqrt(diag[:, :, None] * diag[:, None, :]) * (1.0 + 1e-5) + 1e-30
-    if np.any(np.abs(cov) > bound):
-        raise DecodeError(f"{path}.P: covariance not positive semidefinite (|P_ij| > sqrt(P_ii P_jj))")
-    return tuple(TrackEstimate(target_id=ids[i], step=steps[i], state=states[i].copy(),
-                               covariance=cov[i].copy(), last_detection_step=last[i]) for i in range(n))
-
-
-def _dec_body(kind: str, header: Header, w: dict) -> Any:
-    if kind == "sense":
-        return Sense(header=header, agent=_id(w["agent"], "agent"), state=_vec(w["state"], "state", 4),
-                     footprint=_dec_footprint(w["fp"], "footprint"),
-                     detections=_dec_detections(w["det"], "detections"), roster=_ids(w["roster"], "roster"),
-                     final=_bool(w["final"], "final"))
-    if kind == "share":
-        return Share(header=header, region=_id(w["region"], "region"), state=_vec(w["state"], "state", 4),
-                     waypoint_m=_vec(w["wp"], "waypoint_m", 2),
-                     footprint=_dec_footprint(w["fp"], "footprint"),
-                     detections=_dec_detections(w["det"], "detections"),
-                     tracks=_dec_tracks(w["trk"], "tracks", header.step),
-                     map_step=_int(w["mstep"], "map_step", -1), map_digest=_digest(w["digest"], "map_digest"),
-                     map_summary=_grid(w["summary"], "map_summary", ("f2", "f4")),
-                     mission_achievement=_float(w["ma"], "mission_achievement"),
-                     stats=_dec_stats(w["stats"], "stats"))
-    if kind == "cmd":
-        return Cmd(header=header, u_mps2=_vec(w["u"], "u_mps2", 2), waypoint_m=_vec(w["wp"], "waypoint_m", 2))
-    if kind == "truth":
-        a_ids, a_x = _list(w["agents"], "agent_states", 2)
-        a_ids = _ids(a_ids, "agent_states.ids")
-        a_x = _vec(a_x, "agent_states", 4 * len(a_ids)).reshape(-1, 4)
-        t_ids, t_x = _list(w["targets"], "target_states", 2)
-        t_ids = [_int(t, f"target_states.ids[{i}]", 0)
-                 for i, t in enumerate(_list(t_ids, "target_states.ids"))]
-        t_x = _vec(t_x, "target_states", 4 * len(t_ids)).reshape(-1, 4)
-        if len(set(a_ids)) != len(a_ids) or len(set(t_ids)) != len(t_ids):
-            raise DecodeError("truth: duplicate agent or target id")
-        return Truth(header=header, agent_states={a: a_x[i].copy() for i, a in enumerate(a_ids)},
-                     target_states={t: t_x[i].copy() for i, t in enumerate(t_ids)},
-                     footprints=tuple(_dec_footprint(f, f"footprints[{i}]")
-                                      for i, f in enumerate(_list(w["fps"], "footprints"))),
-                     roster=_ids(w["roster"], "roster"), silent=_ids(w["silent"], "silent"),
-                     lost=_ids(w["lost"], "lost"))
-    if kind == "mission_weights":
-        weights = _map_of(w["weights"], "weights")
-        return MissionWeights(header=header, weights={_name(k, "weights key"): _float(v, f"weights[{k}]")
-                                                      for k, v in weights.items()})
-    if kind == "fault_change":
-        links = {}
-        for k, v in _map_of(w["links"], "links").items():
-            try:
-                parse_link(k)
-            except ValueError as e:
-                raise DecodeError(f"links: {e}") from None
-            links[k] = _prob(v, f"links[{k}]")
-        loss = None if w["loss"] is None else _prob(w["loss"], "loss")
-        return FaultChange(header=header, loss=loss, links=links)
-    if kind == "map":
-        knowledge = _grid(w["knowledge"], "knowledge", ("f8",))
-        cost = {_name(k, "cost_terms key"): _grid(v, f"cost_terms[{k}]", ("f4",), knowledge.shape)
-                for k, v in _map_of(w["cost"], "cost_terms").items()}
-        return MapSnapshot(header=header, region=_id(w["region"], "region"),
-                           map_step=_int(w["mstep"], "map_step", -1),
-                           digest=_digest(w["digest"], "digest"), knowledge=knowledge, cost_terms=cost,
-                           waypoint_m=_vec(w["wp"], "waypoint_m", 2),
-                           link_stats={_id(k, "link_stats key"): _dec_stats(v, f"link_stats[{k}]")
-                                       for k, v in _map_of(w["stats"], "link_stats").items()})
-    raise DecodeError(f"unknown kind {kind!r}")
-
-
-def _bool(v: Any, path: str) -> bool:
-    if not isinstance(v, bool):
-        raise DecodeError(f"{path}: expected a boolean, got {type(v).__name__}")
-    return v
-
-
-def _map_of(v: Any, path: str) -> dict:
-    if not isinstance(v, dict):
-        raise DecodeError(f"{path}: expected a map, got {type(v).__name__}")
-    return v
-
-
-_BODY_FIELDS: dict[str, tuple[str, ...]] = {
-    "sense": ("agent", "state", "fp", "det", "roster", "final"),
-    "share": ("region", "state", "wp", "fp", "det", "trk", "mstep", "digest", "summary", "ma", "stats"),
-    "cmd": ("u", "wp"),
-    "truth": ("agents", "targets", "fps", "roster", "silent", "lost"),
-    "mission_weights": ("weights",),
-    "fault_change": ("loss", "links"),
-    "map": ("region", "mstep", "digest", "knowledge", "cost", "wp", "stats"),
-}
-
-def _check_wire_reference(obj: Any, expected_kind: str | None, size: int) -> Any:
-    """Validate one unpacked wire object and build its message, naming the first problem found."""
-    if not isinstance(obj, dict):
-        raise DecodeError(f"payload is a msgpack {type(obj).__name__}, not a map")
-    if "v" not in obj:
-        raise DecodeError("missing schema version 'v'")
-    if isinstance(obj["v"], bool) or obj["v"] != SCHEMA_VERSION:
-        raise DecodeError(f"schema version {obj['v']!r}, expected {SCHEMA_VERSION}")
-    kind = obj.get("kind")
-    if not isinstance(kind, str) or kind not in KINDS:
-        raise DecodeError(f"unknown kind {kind!r}")
-    if expected_kind is not None and kind != expected_kind:
-        raise DecodeError(f"kind {kind!r}, expected {expected_kind!r}")
-    if size > SIZE_CAPS[kind]:
-        raise DecodeError(f"{kind} payload of {size} bytes exceeds its cap of {SIZE_CAPS[kind]}")
-    w = _fields(obj, kind, _HEADER_FIELDS + _BODY_FIELDS[kind])
-    header = Header(sender=_id(w["sender"], "sender"), step=_int(w["step"], "step", -1),
-                    t_s=_float(w["t_s"], "t_s"), version=SCHEMA_VERSION)
-    return _dec_body(kind, header, w)
-
-# ---------------------------------------------------------------- fast path: the plain valid case
-#
-# The reference validator above formats a path for every element it looks at; here the messages
-# of the per-step hot loop (sense, share, cmd, truth) are checked with a few comparisons per
-# field and one finiteness test per float buffer. The fast path accepts a subset of what the
-# reference accepts (exact msgpack types: str, int, float, bytes, list) and builds the same
-# message; anything else -- every invalid payload, and valid oddities such as an integer t_s --
-# makes it give up, and the reference decides. So error texts come from one place and are only
-# ever formatted when raised.
-
-class _Fallback(Exception):
-    """The fast path cannot vouch for this wire object; the reference path decides."""
-
-
-_ID_CACHE: set[str] = set()
-_ID_CACHE_MAX = 4096
-_FAST_INT = _MAX_INT // 2  # fast-path range of the step arithmetic in tracks
-_SUMMARY_DTYPES = {"f2": _DTYPES["f2"], "f4": _DTYPES["f4"]}
-_VEC_UNPACK = {n: struct.Struct(f"<{n}d").unpack for n in (2, 4)}
-_TRACK_KEYS = frozenset(("id", "step", "last", "x", "P"))
-
-
-def _ok_id(v: Any) -> bool:
-    """True for a str that :func:`common.keys.is_valid_id` accepts (False also for str
-    subclasses). Ids repeat every step, so up to :data:`_ID_CACHE_MAX` valid ones are remembered."""
-    if type(v) is not str:
-        return False
-    if v in _ID_CACHE:
-        return True
-    if not is_valid_id(v):
-        return False
-    if len(_ID_CACHE) < _ID_CACHE_MAX:
-        _ID_CACHE.add(v)
-    return True
-
-
-def _ok_ids(v: Any) -> bool:
-    return type(v) is list and all(map(_ok_id, v))
-
-
-def _ok_int(v: Any, lo: int) -> bool:
-    return type(v) is int and lo <= v <= _MAX_INT
-
-
-def _ok_ints(v: Any, lo: int) -> bool:
-    """A list of plain ints (no bools), all in ``[lo, _MAX_INT]``."""
-    return type(v) is list and (not v or (set(map(type, v)) == _INT_ONLY
-                                          and lo <= min(v) and max(v) <= _MAX_INT))
-
-
-def _ok_float(v: Any) -> bool:
-    return type(v) is float and math.isfinite(v)
-
-
-def _ok_footprint(v: Any) -> bool:
-    if type(v) is not list or len(v) != 8:
-        return False
-    sender, step, cx, cy, hx, hy, sd, sl = v
-    # a sum of floats is finite only if every term is (an overflow merely means the long way)
-    return (type(step) is int and -1 <= step <= _MAX_INT
-            and type(cx) is type(cy) is type(hx) is type(hy) is type(sd) is type(sl) is float
-            and math.isfinite(cx + cy + hx + hy + sd + sl)
-            and hx >= 0.0 and hy >= 0.0 and sd >= 0.0 and sl >= 0.0 and _ok_id(sender))
-
-
-def _ok_detection(v: Any) -> bool:
-    if type(v) is not list or len(v) != 6:
-        return False
-    sender, step, tid, x, y, var = v
-    return (type(step) is int and type(tid) is int and -1 <= step <= _MAX_INT and 0 <= tid <= _MAX_INT
-            and type(x) is type(y) is type(var) is float and math.isfinite(x + y + var) and var >= 0.0
-            and _ok_id(sender))
-
-
-def _ok_stats(v: Any) -> bool:
-    if type(v) is not list or len(v) != 4:
-        return False
-    a, b, c, d = v
-    return type(a) is type(b) is type(c) is type(d) is int and min(v) >= 0 and max(v) <= _MAX_INT
-
-
-def _all(mask: np.ndarray) -> bool:
-    """``mask.all()`` of a boolean array from a ufunc, without a ufunc reduction (about 1 us
-    on the tiny arrays of a message): its bytes are 0 exactly where it is False."""
-    return 0 not in mask.tobytes()
-
-
-def _ok_vec(v: Any, n: int) -> bool:
-    """``n`` finite little-endian float64 (``n`` in :data:`_VEC_UNPACK`)."""
-    return type(v) is bytes and len(v) == 8 * n and math.isfinite(sum(_VEC_UNPACK[n](v)))
-
-
-def _fast_vec(v: Any, n: int) -> np.ndarray:
-    """``n`` finite little-endian float64 as a writable array of its own."""
-    if not _ok_vec(v, n):
-        raise _Fallback
-    return np.frombuffer(bytearray(v), _F8)
-
-
-def _fast_rows(v: Any, n: int) -> np.ndarray:
-    """``n`` rows of 4 finite little-endian float64, shape ``(n, 4)``."""
-    if type(v) is not bytes or len(v) != 32 * n:
-        raise _Fallback
-    flat = np.frombuffer(v, _F8).copy()
-    if not _all(np.isfinite(flat)):
-        raise _Fallback
-    return flat.reshape(n, 4)
-
-
-def _fast_digest(v: Any) -> str:
-    if type(v) is bytes and 1 <= len(v) <= 64:
-        return v.hex()
-    if type(v) is str and _DIGEST.fullmatch(v) is not None:
-        return v
-    raise _Fallback
-
-
-def _fast_grid(v: Any, dtypes: dict[str, np.dtype]) -> np.ndarray:
-    """``[dtype, rows, cols, bytes]`` as a finite float64 ``(rows, cols)`` array."""
-    if type(v) is not list or len(v) != 4:
-        raise _Fallback
-    dt, rows, cols, data = v
-    dtype = dtypes.get(dt) if type(dt) is str else None
-    if (dtype is None or type(rows) is not int or type(cols) is not int or not 1 <= rows <= _MAX_DIM
-            or not 1 <= cols <= _MAX_DIM or type(data) is not bytes
-            or len(data) != rows * cols * dtype.itemsize):
-        raise _Fallback
-    arr = np.frombuffer(data, dtype).astype(np.float64)
-    if not _all(np.isfinite(arr)):
-        raise _Fallback
-    return arr.reshape(rows, cols)
-
-
-def _track_ranges_ok(ids: list, dlast: list, steps: list, lasts: list, step: int) -> bool:
-    """The reference's integer ranges for ``n >= 1`` tracks of a message at ``step``, in few passes.
-
-    With 0 <= id, dl and -1 <= last <= step <= _FAST_INT (the tracker keeps last <= step; other
-    tracks take the long way) all of them hold: 0 <= id; -1 <= step, last <= _MAX_INT; and the
-    wire deltas d = header step - step and dl = step - last within +-_MAX_INT.
-    """
-    nonneg = ids + dlast
-    return (step <= _FAST_INT and min(nonneg) >= 0 and max(nonneg) <= _FAST_INT and max(steps) <= _FAST_INT
-            and min(lasts) >= -1)
-
-
-def _track_upper(a: np.ndarray, n: int) -> np.ndarray | None:
-    """The ``(n, 10)`` covariance upper triangles in ``a`` (float64 of the wire's float32: ``n``
-    states then ``n`` upper triangles) when every value is finite and every covariance passes
-    the reference's test, else None."""
-    upper = a[4 * n:].reshape(n, 10)
-    # P_ij^2 <= P_ii |P_jj| for all i <= j: the diagonal terms (i = j) fail for a negative
-    # variance, the others imply the reference's |P_ij| <= sqrt(P_ii P_jj) (1 + 1e-5)
-    bound = upper.take(_UPPER_II, 1) * np.abs(upper.take(_UPPER_JJ, 1))
-    return upper if _all(np.isfinite(a)) and _all(upper * upper <= bound) else None
-
-
-def _fast_tracks(t: Any, step: int) -> tuple[list, list, list, np.ndarray, np.ndarray]:
-    """Columnar tracks as ``(ids, steps, last_detection_steps, states (n, 4), upper (n, 10))``."""
-    if type(t) is not dict or t.keys() != _TRACK_KEYS:
-        raise _Fallback
-    ids, dsteps, dlast, xb, pb = t["id"], t["step"], t["last"], t["x"], t["P"]
-    if not (type(ids) is type(dsteps) is type(dlast) is list and type(xb) is type(pb) is bytes):
-        raise _Fallback
-    n = len(ids)
-    if len(dsteps) != n or len(dlast) != n or len(xb) != 16 * n or len(pb) != 40 * n:
-        raise _Fallback
-    if n == 0:
-        return [], [], [], np.zeros((0, 4)), np.zeros((0, 10))
-    if set(map(type, ids + dsteps + dlast)) != _INT_ONLY:
-        raise _Fallback
-    steps = [step - d for d in dsteps]
-    lasts = list(map(operator.sub, steps, dlast))
-    # states and covariance upper triangles of all tracks in one float64 buffer
-    a = np.frombuffer(xb + pb, _F4).astype(np.float64)
-    upper = _track_upper(a, n) if _track_ranges_ok(ids, dlast, steps, lasts, step) else None
-    if upper is None:
-        raise _Fallback
-    return ids, steps, lasts, a[:4 * n].reshape(n, 4), upper
-
-
-# Message objects straight from their field values: the frozen dataclasses' __init__ sets each
-# field through object.__setattr__, several times slower than filling the instance dict at once,
-# which matters for the many small records of a Share. The builders below write the layouts in
-# _RAW_LAYOUTS; should common.messages ever differ (fields, __post_init__, slots), the fast
-# decode path switches itself off.
-
-_new = object.__new__
-_setattr = object.__setattr__
-
-_RAW_LAYOUTS = {
-    Header: ("sender", "step", "t_s", "version"),
-    Footprint: ("sender", "step", "center_m", "half_width_m", "sigma_disc_m", "sigma_lens"),
-    Detection: ("sender", "step", "target_id", "position_m", "variance_m2"),
-    TrackEstimate: ("target_id", "step", "state", "covariance", "last_detection_step"),
-    LinkStats: ("delivered", "dropped", "malformed", "late"),
-    Share: ("header", "region", "state", "waypoint_m", "footprint", "detections", "tracks", "map_step",
-            "map_digest", "map_summary", "mission_achievement", "stats"),
-    Sense: ("header", "agent", "state", "footprint", "detections", "roster", "final"),
-    Cmd: ("header", "u_mps2", "waypoint_m"),
-}
-
-
-def _layout_is(cls: type, names: tuple[str, ...]) -> bool:
-    return (tuple(f.name for f in dataclasses.fields(cls)) == names and not hasattr(cls, "__post_init__")
-            and not hasattr(cls, "__slots__"))
-
-
-_RAW_BUILD = all(_layout_is(cls, names) for cls, names in _RAW_LAYOUTS.items())
-
-
-def _header_of(w: dict) -> Header:
-    obj = _new(Header)
-    _setattr(obj, "__dict__", {"sender": w["sender"], "step": w["step"], "t_s": w["t_s"],
-                               "version": SCHEMA_VERSION})
-    return obj
-
-
-def _footprint_of(v: list) -> Footprint:
-    sender, step, cx, cy, hx, hy, sd, sl = v
-    obj = _new(Footprint)
-    _setattr(obj, "__dict__", {"sender": sender, "step": step, "center_m": (cx, cy), "half_width_m": (hx, hy),
-                               "sigma_disc_m": sd, "sigma_lens": sl})
-    return obj
-
-
-def _detection_of(v: list) -> Detection:
-    sender, step, tid, x, y, var = v
-    obj = _new(Detection)
-    _setattr(obj, "__dict__", {"sender": sender, "step": step, "target_id": tid, "position_m": (x, y),
-                               "variance_m2": var})
-    return obj
-
-
-def _track_of(target_id: int, step: int, state: np.ndarray, covariance: np.ndarray,
-              last_detection_step: int) -> TrackEstimate:
-    obj = _new(TrackEstimate)
-    _setattr(obj, "__dict__", {"target_id": target_id, "step": step, "state": state, "covariance": covariance,
-                               "last_detection_step": last_detection_step})
-    return obj
-
-
-def _stats_of(v: list) -> LinkStats:
-    delivered, dropped, malformed, late = v
-    obj = _new(LinkStats)
-    _setattr(obj, "__dict__", {"delivered": delivered, "dropped": dropped, "malformed": malformed,
-                               "late": late})
-    return obj
-
-
-def _share_parts(w: dict, step: int) -> tuple:
-    det = w["det"]
-    if not (_ok_id(w["region"]) and _ok_footprint(w["fp"]) and type(det) is list
-            and all(map(_ok_detection, det)) and _ok_int(w["mstep"], -1) and _ok_float(w["ma"])
-            and _ok_stats(w["stats"])):
-        raise _Fallback
-    return (_fast_vec(w["state"], 4), _fast_vec(w["wp"], 2), _fast_tracks(w["trk"], step),
-            _fast_digest(w["digest"]), _fast_grid(w["summary"], _SUMMARY_DTYPES))
-
-
-def _build_share(header: Header, w: dict, parts: tuple) -> Share:
-    state, wp, (ids, steps, lasts, x, upper), digest, summary = parts
-    cov = upper.take(_SYM_FROM_UPPER, 1)  # (n, 4, 4)
-    obj = _new(Share)
-    _setattr(obj, "__dict__", {
-        "header": header, "region": w["region"], "state": state, "waypoint_m": wp,
-        "footprint": _footprint_of(w["fp"]), "detections": tuple(map(_detection_of, w["det"])),
-        "tracks": tuple(map(_track_of, ids, steps, x, cov, lasts)), "map_step": w["mstep"],
-        "map_digest": digest, "map_summary": summary, "mission_achievement": w["ma"],
-        "stats": _stats_of(w["stats"])})
-    return obj
-
-
-def _sense_parts(w: dict, step: int) -> np.ndarray:
-    det = w["det"]
-    if not (_ok_id(w["agent"]) and _ok_footprint(w["fp"]) and type(det) is list
-            and all(map(_ok_detection, det)) and _ok_ids(w["roster"]) and type(w["final"]) is bool):
-        raise _Fallback
-    return _fast_vec(w["state"], 4)
-
-
-def _build_sense(header: Header, w: dict, state: np.ndarray) -> Sense:
-    obj = _new(Sense)
-    _setattr(obj, "__dict__", {
-        "header": header, "agent": w["agent"], "state": state, "footprint": _footprint_of(w["fp"]),
-        "detections": tuple(map(_detection_of, w["det"])), "roster": tuple(w["roster"]), "final": w["final"]})
-    return obj
-
-
-def _cmd_parts(w: dict, step: int) -> tuple[np.ndarray, np.ndarray]:
-    return _fast_vec(w["u"], 2), _fast_vec(w["wp"], 2)
-
-
-def _build_cmd(header: Header, w: dict, parts: tuple[np.ndarray, np.ndarray]) -> Cmd:
-    obj = _new(Cmd)
-    _setattr(obj, "__dict__", {"header": header, "u_mps2": parts[0], "waypoint_m": parts[1]})
-    return obj
-
-
-def _truth_parts(w: dict, step: int) -> tuple[np.ndarray, np.ndarray]:
-    agents, targets, fps = w["agents"], w["targets"], w["fps"]
-    if not (type(agents) is list and len(agents) == 2 and type(targets) is list and len(targets) == 2
-            and _ok_ids(agents[0]) and _ok_ints(targets[0], 0) and type(fps) is list
-            and all(map(_ok_footprint, fps)) and _ok_ids(w["roster"]) and _ok_ids(w["silent"])
-            and _ok_ids(w["lost"])
-            and len(set(agents[0])) == len(agents[0]) and len(set(targets[0])) == len(targets[0])):
-        raise _Fallback
-    return _fast_rows(agents[1], len(agents[0])), _fast_rows(targets[1], len(targets[0]))
-
-
-def _build_truth(header: Header, w: dict, parts: tuple[np.ndarray, np.ndarray]) -> Truth:
-    return Truth(header=header, agent_states=dict(zip(w["agents"][0], parts[0])),
-                 target_states=dict(zip(w["targets"][0], parts[1])),
-                 footprints=tuple(map(_footprint_of, w["fps"])), roster=tuple(w["roster"]),
-                 silent=tuple(w["silent"]), lost=tuple(w["lost"]))
-
-
-# kind -> (check the body and parse its arrays, build the message from the wire and those)
-_FAST: dict[str, tuple[Any, Any]] = {
-    "share": (_share_parts, _build_share),
-    "sense": (_sense_parts, _build_sense),
-    "cmd": (_cmd_parts, _build_cmd),
-    "truth": (_truth_parts, _build_truth),
-}
-_KEYSETS = {kind: frozenset(_HEADER_FIELDS + _BODY_FIELDS[kind]) for kind in _FAST}
-
-
-def _fast_head(obj: Any, expected_kind: str | None, size: int) -> tuple[Any, Any] | None:
-    """The fast-path pair of a plain wire map of a hot kind with a plain valid header, else None."""
-    if type(obj) is not dict:
-        return None
-    kind = obj.get("kind")
-    fast = _FAST.get(kind) if type(kind) is str else None
-    if (fast is None or (expected_kind is not None and kind != expected_kind) or size > SIZE_CAPS[kind]
-            or obj.keys() != _KEYSETS[kind]):
-        return None
-    return fast if _fast_header_ok(obj) else None
-
-
-def _fast_header_ok(w: dict) -> bool:
-    v = w["v"]
-    return (type(v) is int and v == SCHEMA_VERSION and _ok_int(w["step"], -1) and _ok_float(w["t_s"])
-            and _ok_id(w["sender"]))
-
-
-def _decode_fast(obj: Any, expected_kind: str | None, size: int) -> Any:
-    """The message of a plain valid wire object of a hot kind, else None (never raises)."""
-    try:
-        fast = _fast_head(obj, expected_kind, size) if _RAW_BUILD else None
-        if fast is None:
-            return None
-        return fast[1](_header_of(obj), obj, fast[0](obj, obj["step"]))
-    except Exception:  # noqa: BLE001 - _Fallback, or any surprise: the reference path decides
-        return None
-
-
-def _fast_valid(wire: dict, kind: str) -> bool:
-    """True when an outgoing wire object passes the fast checks (False: ask the reference)."""
-    try:
-        fast = _fast_head(wire, kind, 0)
-        if fast is None:
-            return False
-        fast[0](wire, wire["step"])
-        return True
-    except Exception:  # noqa: BLE001 - as in _decode_fast
-        return False
-
-
-def _share_body_checked(msg: Share, wire: dict) -> dict | None:
-    """The wire body of a Share when it and the header already in ``wire`` pass the fast
-    checks, run on the values as they will be sent; None otherwise (encode then builds the
-    generic way and asks the reference, which names the problem)."""
-    try:
-        if not _fast_header_ok(wire):
-            return None
-        step = wire["step"]
-        fp = _enc_footprint(msg.footprint)
-        det = [_enc_detection(d) for d in msg.detections]
-        trk, steps, lasts = _enc_tracks(msg.tracks, step)
-        summary, fits = _enc_summary(msg.map_summary)
-        body = {"region": msg.region, "state": _f8(msg.state, 4), "wp": _f8(msg.waypoint_m, 2), "fp": fp,
-                "det": det, "trk": trk, "mstep": int(msg.map_step), "digest": _enc_digest(msg.map_digest),
-                "summary": summary, "ma": float(msg.mission_achievement), "stats": _enc_stats(msg.stats)}
-        n = len(steps)
-        ok = (_ok_id(body["region"]) and _ok_vec(body["state"], 4) and _ok_vec(body["wp"], 2)
-              and _ok_footprint(fp) and all(map(_ok_detection, det)) and _ok_int(body["mstep"], -1)
-              and _ok_float(body["ma"]) and _ok_stats(body["stats"])
-              and (n == 0 or (_track_ranges_ok(trk["id"], trk["last"], steps, lasts, step)
-                              and _track_upper(np.frombuffer(trk["x"] + trk["P"], _F4).astype(np.float64), n)
-                              is not None)))
-        if fits:  # float16 values that fitted are finite
-            ok = ok and 1 <= summary[1] <= _MAX_DIM and 1 <= summary[2] <= _MAX_DIM
-        else:
-            _fast_grid(summary, _SUMMARY_DTYPES)
-        _fast_digest(body["digest"])
-        return body if ok else None
-    except Exception:  # noqa: BLE001 - _Fallback, or a conversion failure the generic way will name
-        return None
-
-
-def _check_wire(obj: Any, expected_kind: str | None, size: int) -> Any:
-    """Validate one unpacked wire object and build its message: fast path, else the reference."""
-    msg = _decode_fast(obj, expected_kind, size)
-    return _check_wire_reference(obj, expected_kind, size) if msg is None else msg
 
 
 def decode(payload: bytes, expected_kind: str | None = None) -> Any:
@@ -982,23 +660,37 @@ def decode(payload: bytes, expected_kind: str | None = None) -> Any:
     applies that kind's size cap before unpacking.
     """
     try:
-        if expected_kind is not None and expected_kind not in KINDS:
+        if expected_kind is None:
+            cap = MAX_PAYLOAD
+        elif isinstance(expected_kind, str) and expected_kind in SIZE_CAPS:
+            cap = SIZE_CAPS[expected_kind]
+        else:
             raise DecodeError(f"expected_kind {expected_kind!r} is not one of {sorted(KINDS)}")
         if not isinstance(payload, (bytes, bytearray, memoryview)):
             raise DecodeError(f"payload is a {type(payload).__name__}, not bytes")
         size = len(payload)
-        cap = MAX_PAYLOAD if expected_kind is None else SIZE_CAPS[expected_kind]
         if size > cap:
             raise DecodeError(f"payload of {size} bytes exceeds the cap of {cap}")
-        try:
-            obj = msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=True)
-        except Exception as e:  # noqa: BLE001 - every unpack failure is a malformed payload
-            raise DecodeError(f"malformed msgpack: {type(e).__name__}: {e}") from None
-        return _check_wire(obj, expected_kind, size)
+        w = _DECODER.decode(payload)
+        kind = _KIND_OF_WIRE[type(w)]
+        if expected_kind is not None and kind != expected_kind:
+            raise DecodeError(f"kind {kind!r}, expected {expected_kind!r}")
+        if size > SIZE_CAPS[kind]:
+            raise DecodeError(f"{kind} payload of {size} bytes exceeds its cap of {SIZE_CAPS[kind]}")
+        return _BUILD[kind](w, _CHECKS[kind](w))
     except DecodeError:
         raise
+    except msgspec.DecodeError as e:  # and its ValidationError
+        raise DecodeError(f"invalid payload: {e}") from None
     except Exception as e:  # noqa: BLE001 - the contract: nothing but DecodeError escapes
         raise DecodeError(f"invalid payload: {type(e).__name__}: {e}") from None
+
+
+class _StepOnly(Struct):
+    step: int
+
+
+_STEP_DECODER = msgspec.msgpack.Decoder(_StepOnly)
 
 
 def peek_step(payload: bytes) -> int | None:
@@ -1007,9 +699,7 @@ def peek_step(payload: bytes) -> int | None:
     try:
         if not isinstance(payload, (bytes, bytearray, memoryview)) or len(payload) > MAX_PAYLOAD:
             return None
-        obj = msgpack.unpackb(payload, raw=False, strict_map_key=True)
-        step = obj.get("step") if isinstance(obj, dict) else None
-        return step if isinstance(step, int) and not isinstance(step, bool) else None
+        return _STEP_DECODER.decode(payload).step
     except Exception:  # noqa: BLE001
         return None
 

@@ -1,19 +1,30 @@
-"""Wire format and recording file (common/codec.py)."""
+"""Wire format and recording file (common/codec.py).
+
+The ``msgpack`` package is the oracle of the wire: every payload must read with a plain
+``msgpack.unpackb``, and payloads built by hand with ``msgpack.packb`` must decode.
+"""
 
 import dataclasses
+import math
 import struct
 import threading
 
 import msgpack
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from common import codec
 from common.codec import DecodeError, EncodeError, decode, encode
-from common.messages import (Cmd, Detection, FaultChange, Footprint, Header, LinkStats, MapSnapshot,
-                             MissionWeights, Sense, Share, TrackEstimate, Truth)
+from common.config import CostWeights
+from common.faults import parse_link
+from common.keys import is_valid_id
+from common.messages import (SCHEMA_VERSION, Cmd, Detection, FaultChange, Footprint, Header,
+                             LinkStats, MapSnapshot, MissionWeights, Sense, Share, TrackEstimate,
+                             Truth)
 
-DIGEST = "0123456789abcdef" * 4  # a sha256-length hex digest
+DIGEST = "0123456789abcdef" * 2  # as agent.knowledge.digest makes them: 32 lowercase hex digits
 
 
 def _cov(rng):
@@ -32,8 +43,8 @@ def _det(i, sender="uav_1", step=7):
 
 
 def _track(rng, i, step=7):
-    return TrackEstimate(target_id=i, step=step, state=rng.normal(size=4) * 100, covariance=_cov(rng),
-                         last_detection_step=step - i)
+    return TrackEstimate(target_id=i, step=step - i % 2, state=rng.normal(size=4) * 100, covariance=_cov(rng),
+                         last_detection_step=max(step - i, 0))
 
 
 def _share(n_tracks=3, n_det=2, step=7, summary_shape=(10, 16), digest=DIGEST, seed=0):
@@ -46,32 +57,58 @@ def _share(n_tracks=3, n_det=2, step=7, summary_shape=(10, 16), digest=DIGEST, s
                  mission_achievement=-0.125, stats=LinkStats(delivered=10, dropped=2, malformed=1, late=0))
 
 
+def _sense(**changes):
+    rng = np.random.default_rng(2)
+    s = Sense(header=Header(sender="world", step=7, t_s=7.0), agent="uav_1", state=rng.normal(size=4),
+              footprint=_fp(), detections=(_det(0), _det(4)), roster=("uav_0", "uav_1"), final=True)
+    return dataclasses.replace(s, **changes)
+
+
+def _truth():
+    rng = np.random.default_rng(3)
+    return Truth(header=Header(sender="world", step=7, t_s=7.0),
+                 agent_states={"uav_0": rng.normal(size=4), "uav_1": rng.normal(size=4)},
+                 target_states={0: rng.normal(size=4), 5: rng.normal(size=4)},
+                 footprints=(_fp("uav_0"), _fp("uav_1")), roster=("uav_0", "uav_1"), silent=("uav_1",),
+                 lost=("uav_2",))
+
+
+def _snapshot():
+    rng = np.random.default_rng(4)
+    return MapSnapshot(header=Header(sender="uav_1", step=7, t_s=7.0), region="main", map_step=7, digest=DIGEST,
+                       knowledge=rng.random((5, 8)), cost_terms={"exploration": rng.random((5, 8))},
+                       waypoint_m=np.array([1.0, 2.0]),
+                       link_stats={"uav_0": LinkStats(5, 1, 0, 2), "uav_2": LinkStats()})
+
+
+def _weights():
+    return MissionWeights(header=Header(sender="operator", step=3, t_s=3.0),
+                          weights={"target_attraction": 5.0, "region_exploration": 0.0})
+
+
+def _faults():
+    return FaultChange(header=Header(sender="launcher", step=0, t_s=0.0), loss=0.25,
+                       links={"uav_0>*": 1.0, "*>uav_2": 0.5})
+
+
 def _messages():
     rng = np.random.default_rng(1)
-    h = Header(sender="world", step=7, t_s=7.0)
     return [
-        Sense(header=h, agent="uav_1", state=rng.normal(size=4), footprint=_fp(),
-              detections=(_det(0), _det(4)), roster=("uav_0", "uav_1"), final=True),
-        Sense(header=h, agent="uav_1", state=rng.normal(size=4), footprint=_fp(), detections=(), roster=()),
+        _sense(),
+        _sense(detections=(), roster=(), final=False),
         _share(),
-        _share(n_tracks=0, n_det=0, summary_shape=(1, 1), digest="ABC"),
+        _share(n_tracks=0, n_det=0, summary_shape=(1, 1), digest="00", step=0),
         Cmd(header=Header(sender="uav_1", step=7, t_s=7.0), u_mps2=np.array([0.5, -1.0]),
             waypoint_m=np.array([100.0, 200.0])),
-        Truth(header=h, agent_states={"uav_0": rng.normal(size=4), "uav_1": rng.normal(size=4)},
-              target_states={0: rng.normal(size=4), 5: rng.normal(size=4)},
-              footprints=(_fp("uav_0"), _fp("uav_1")), roster=("uav_0", "uav_1"), silent=("uav_1",),
-              lost=("uav_2",)),
-        MissionWeights(header=Header(sender="operator", step=3, t_s=3.0),
-                       weights={"target_attraction": 5.0, "region_exploration": 0.5}),
-        FaultChange(header=Header(sender="launcher", step=-1, t_s=0.0), loss=0.25,
-                    links={"uav_0>*": 1.0, "*>uav_2": 0.5}),
+        _truth(),
+        Truth(header=Header(sender="world", step=0, t_s=0.0), agent_states={}, target_states={},
+              footprints=(), roster=(), silent=(), lost=()),
+        _weights(),
+        _faults(),
         FaultChange(header=Header(sender="launcher", step=4, t_s=4.0)),
-        MapSnapshot(header=Header(sender="uav_1", step=7, t_s=7.0), region="main", map_step=7, digest=DIGEST,
-                    knowledge=rng.random((5, 8)), cost_terms={"exploration": rng.random((5, 8))},
-                    waypoint_m=np.array([1.0, 2.0]),
-                    link_stats={"uav_0": LinkStats(5, 1, 0, 2), "uav_2": LinkStats()}),
+        _snapshot(),
         MapSnapshot(header=Header(sender="uav_1", step=0, t_s=0.0), region="main", map_step=-1, digest="00",
-                    knowledge=np.zeros((3, 2))),
+                    knowledge=np.zeros((3, 2)), waypoint_m=rng.normal(size=2)),
     ]
 
 
@@ -111,16 +148,146 @@ def assert_same(a, b, path="msg"):
         assert type(a) is type(b) and a == b, f"{path}: {a!r} != {b!r}"
 
 
+# ---------------------------------------------------------------- the decode contract, as a test oracle
+
+def _finite(x):
+    return isinstance(x, float) and math.isfinite(x)
+
+
+def _int_in(x, lo, hi=2 ** 62):
+    return type(x) is int and lo <= x < hi
+
+
+def _array(a, shape=None):
+    return (isinstance(a, np.ndarray) and a.dtype == np.float64 and (shape is None or a.shape == shape)
+            and bool(np.isfinite(a).all()))
+
+
+def _sorted_ids(ids):
+    return (type(ids) is tuple and all(map(is_valid_id, ids)) and list(ids) == sorted(set(ids)))
+
+
+def _footprint_ok(fp, sender, step):
+    return (type(fp) is Footprint and fp.sender == sender and fp.step == step
+            and all(map(_finite, fp.center_m + fp.half_width_m)) and min(fp.half_width_m) > 0
+            and _finite(fp.sigma_disc_m) and fp.sigma_disc_m > 0 and _finite(fp.sigma_lens) and fp.sigma_lens >= 0)
+
+
+def _detections_ok(dets, sender, step):
+    return type(dets) is tuple and all(
+        type(d) is Detection and d.sender == sender and d.step == step and _int_in(d.target_id, 0)
+        and all(map(_finite, d.position_m)) and _finite(d.variance_m2) and d.variance_m2 > 0 for d in dets)
+
+
+def _stats_ok(s):
+    return type(s) is LinkStats and all(_int_in(getattr(s, f.name), 0) for f in dataclasses.fields(s))
+
+
+def contract_violations(msg):
+    """The clauses of the decode contract (project brief) that ``msg`` breaks."""
+    bad = []
+
+    def need(ok, what):
+        if not ok:
+            bad.append(what)
+
+    h = msg.header
+    need(type(h) is Header and h.version == SCHEMA_VERSION and is_valid_id(h.sender)
+         and _int_in(h.step, 0) and _finite(h.t_s), "header")
+    if isinstance(msg, Sense):
+        need(is_valid_id(msg.agent) and _array(msg.state, (4,)), "sense fields")
+        need(_footprint_ok(msg.footprint, msg.agent, h.step), "sense footprint")
+        need(_detections_ok(msg.detections, msg.agent, h.step), "sense detections")
+        need(_sorted_ids(msg.roster) and type(msg.final) is bool, "sense roster/final")
+    elif isinstance(msg, Share):
+        need(is_valid_id(msg.region) and _array(msg.state, (4,)) and _array(msg.waypoint_m, (2,)), "share fields")
+        need(_footprint_ok(msg.footprint, h.sender, h.step), "share footprint")
+        need(_detections_ok(msg.detections, h.sender, h.step), "share detections")
+        ids = [t.target_id for t in msg.tracks]
+        need(len(set(ids)) == len(ids) and all(_int_in(i, 0) for i in ids), "track ids")
+        for t in msg.tracks:
+            need(type(t.step) is int and type(t.last_detection_step) is int
+                 and 0 <= t.last_detection_step <= t.step <= h.step, "track steps")
+            need(_array(t.state, (4,)) and _array(t.covariance, (4, 4)), "track arrays")
+            if _array(t.covariance, (4, 4)):
+                need(np.array_equal(t.covariance, t.covariance.T)
+                     and bool(np.all(np.linalg.eigvalsh(t.covariance) > 0)), "track covariance PD")
+        need(_int_in(msg.map_step, -1) and msg.map_step <= h.step, "map_step")
+        need(isinstance(msg.map_digest, str), "digest")
+        need(_array(msg.map_summary) and msg.map_summary.ndim == 2, "map_summary")
+        need(_finite(msg.mission_achievement) and _stats_ok(msg.stats), "share scalars")
+    elif isinstance(msg, Cmd):
+        need(_array(msg.u_mps2, (2,)) and _array(msg.waypoint_m, (2,)), "cmd arrays")
+    elif isinstance(msg, Truth):
+        need(all(is_valid_id(a) and _array(x, (4,)) for a, x in msg.agent_states.items()), "agent states")
+        need(all(_int_in(t, 0) and _array(x, (4,)) for t, x in msg.target_states.items()), "target states")
+        need(all(_footprint_ok(fp, fp.sender, h.step) and is_valid_id(fp.sender) for fp in msg.footprints),
+             "truth footprints")
+        need(all(_sorted_ids(ids) for ids in (msg.roster, msg.silent, msg.lost)), "truth ids")
+    elif isinstance(msg, MissionWeights):
+        names = {f.name for f in dataclasses.fields(CostWeights)}
+        need(all(k in names and _finite(v) and v >= 0 for k, v in msg.weights.items()), "weights")
+    elif isinstance(msg, FaultChange):
+        need(msg.loss is None or (_finite(msg.loss) and 0 <= msg.loss <= 1), "loss")
+        for k, v in msg.links.items():
+            try:
+                parse_link(k)
+            except ValueError:
+                bad.append("link pattern")
+            need(_finite(v) and 0 <= v <= 1, "link loss")
+    elif isinstance(msg, MapSnapshot):
+        need(is_valid_id(msg.region) and _int_in(msg.map_step, -1) and msg.map_step <= h.step, "map fields")
+        need(_array(msg.knowledge) and msg.knowledge.ndim == 2 and bool((msg.knowledge >= 0).all()), "knowledge")
+        need(all(_array(v, msg.knowledge.shape) for v in msg.cost_terms.values()), "cost terms")
+        need(_array(msg.waypoint_m, (2,)) and all(is_valid_id(a) and _stats_ok(s)
+                                                  for a, s in msg.link_stats.items()), "map rest")
+    else:
+        bad.append(f"not a message: {type(msg).__name__}")
+    return bad
+
+
+# ---------------------------------------------------------------- round trips
+
 @pytest.mark.parametrize("msg", _messages(), ids=lambda m: type(m).__name__)
 def test_round_trip_every_kind(msg):
     payload = encode(msg)
     out = decode(payload, codec.kind_of(msg))
     assert_same(_rounded(msg), out)
+    assert contract_violations(out) == []
     assert_same(out, decode(encode(out)))  # the rounded form is a fixed point
 
 
 def test_every_kind_is_covered():
     assert {codec.kind_of(m) for m in _messages()} == set(codec.KINDS)
+
+
+@pytest.mark.parametrize("msg", _messages(), ids=lambda m: type(m).__name__)
+def test_plain_msgpack_reads_every_message(msg):
+    wire = msgpack.unpackb(encode(msg), raw=False)
+    assert wire["kind"] == codec.kind_of(msg) and wire["v"] == SCHEMA_VERSION
+    assert wire["sender"] == msg.header.sender and wire["step"] == msg.header.step
+
+
+def test_hand_built_payloads_decode():
+    cmd = msgpack.packb({"kind": "cmd", "v": SCHEMA_VERSION, "sender": "uav_1", "step": 3, "t_s": 1.5,
+                         "u": [0.5, -1.0], "wp": [10, 20.0]})
+    out = decode(cmd, "cmd")
+    assert_same(Cmd(Header("uav_1", 3, 1.5), np.array([0.5, -1.0]), np.array([10.0, 20.0])), out)
+    upper = [2.0, 0.5, 0, 0, 3.0, 0, 0, 1.0, 0.25, 4.0]
+    share = {"kind": "share", "v": SCHEMA_VERSION, "sender": "uav_2", "step": 10, "t_s": 5.0,
+             "region": "main", "state": [1.0, 2.0, 3.0, 4.0], "wp": [0.0, 1.0],
+             "fp": [1.0, 2.0, 60.0, 45.0, 2.0, 0.0], "det": [[3, 5.0, 6.0, 4.0]],
+             "trk": [[3], [1], [2], np.array([1, 2, 3, 4] + upper, "<f4").tobytes()], "mstep": 9,
+             "digest": bytes.fromhex(DIGEST), "summary": ["f4", 1, 2, np.array([0.5, 1.5], "<f4").tobytes()],
+             "ma": -1.0, "stats": [1, 2, 3, 4]}
+    out = decode(msgpack.packb(share, use_bin_type=True), "share")
+    assert contract_violations(out) == []
+    assert out.footprint == Footprint("uav_2", 10, (1.0, 2.0), (60.0, 45.0), 2.0, 0.0)
+    assert out.detections == (Detection("uav_2", 10, 3, (5.0, 6.0), 4.0),)
+    (t,) = out.tracks
+    assert (t.target_id, t.step, t.last_detection_step) == (3, 9, 7)
+    assert t.covariance[0, 1] == t.covariance[1, 0] == 0.5 and t.covariance[2, 3] == 0.25
+    assert out.map_digest == DIGEST and out.stats == LinkStats(1, 2, 3, 4)
 
 
 def test_float64_fields_bit_exact_and_covariance_symmetric():
@@ -131,12 +298,13 @@ def test_float64_fields_bit_exact_and_covariance_symmetric():
     assert out.map_digest == s.map_digest
     for t in out.tracks:
         assert np.array_equal(t.covariance, t.covariance.T)
-    snap = _messages()[-2]
+    snap = _snapshot()
     assert decode(encode(snap)).knowledge.tobytes() == snap.knowledge.tobytes()
 
 
 def test_large_summary_falls_back_to_float32():
     s = dataclasses.replace(_share(), map_summary=np.full((2, 3), 1e6))
+    assert msgpack.unpackb(encode(s))["summary"][0] == "f4"
     assert np.array_equal(decode(encode(s)).map_summary, np.full((2, 3), 1e6))
 
 
@@ -145,6 +313,28 @@ def test_share_size_budget():
     size = len(encode(s))
     print(f"share with 20 tracks, 3 detections, 16x10 summary: {size} bytes")
     assert size <= 2048
+
+
+def test_decoded_arrays_are_writable_float64_and_independent():
+    payload = encode(_share(n_tracks=3))
+    out = decode(payload)
+    arrays = [out.state, out.waypoint_m, out.map_summary]
+    arrays += [a for t in out.tracks for a in (t.state, t.covariance)]
+    for a in arrays:
+        assert a.dtype == np.float64 and a.flags.writeable
+    for i, a in enumerate(arrays):
+        for b in arrays[i + 1:]:
+            assert not np.shares_memory(a, b)
+    before = out.tracks[1].state.copy()
+    out.tracks[0].state[:] = 0.0
+    out.tracks[0].covariance[:] = 0.0
+    assert np.array_equal(out.tracks[1].state, before)
+    assert_same(decode(payload), decode(payload))  # nothing shared with the payload either
+    truth = decode(encode(_truth()))
+    rows = list(truth.agent_states.values()) + list(truth.target_states.values())
+    assert all(r.flags.writeable and r.shape == (4,) for r in rows)
+    snap = decode(encode(_snapshot()))
+    assert snap.knowledge.flags.writeable and snap.knowledge.flags.owndata
 
 
 # ---------------------------------------------------------------- malformed payloads
@@ -165,8 +355,17 @@ def _reject(payload, expected_kind=None, match=None):
     return err.value
 
 
+def _xp(w):
+    """The (n, 14) float32 track rows of a Share's wire map, writable."""
+    return np.frombuffer(w["trk"][3], dtype="<f4").reshape(-1, 14).copy()
+
+
+def _with_xp(w, xp):
+    return {**w, "trk": [*w["trk"][:3], xp.astype("<f4").tobytes()]}
+
+
 @pytest.mark.parametrize("payload", [b"", b"\xc1", b"\x93\x01", b"garbage!", b"\xff" * 100, b"\x00",
-                                     _pack([1, 2, 3]), _pack("share"), _pack(None)])
+                                     _pack([1, 2, 3]), _pack("share"), _pack(None), _pack({})])
 def test_garbage_rejected(payload):
     _reject(payload)
 
@@ -183,40 +382,48 @@ def test_truncated_rejected():
 
 
 def test_trailing_bytes_rejected():
-    _reject(encode(_share()) + b"\x00")
+    _reject(encode(_share()) + b"\x00", match="trailing")
 
 
 def test_wrong_version_rejected():
     w = _wire(_share())
-    _reject(_pack({**w, "v": 2}), match="version")
-    _reject(_pack({**w, "v": True}), match="version")
-    _reject(_pack({k: v for k, v in w.items() if k != "v"}), match="version")
+    for v in (SCHEMA_VERSION - 1, SCHEMA_VERSION + 1, True, float(SCHEMA_VERSION), str(SCHEMA_VERSION)):
+        _reject(_pack({**w, "v": v}), match="`$.v`")
+    _reject(_pack({k: v for k, v in w.items() if k != "v"}), match="`v`")
+    with pytest.raises(EncodeError, match="v"):
+        encode(dataclasses.replace(_share(), header=Header("uav_1", 7, 7.0, version=1)))
 
 
 def test_wrong_kind_rejected():
     w = _wire(_share())
-    _reject(_pack({**w, "kind": "bogus"}), match="unknown kind")
+    _reject(_pack({**w, "kind": "bogus"}), match="kind")
+    _reject(_pack({k: v for k, v in w.items() if k != "kind"}), match="kind")
     _reject(encode(_share()), "cmd", match="expected 'cmd'")
     _reject(encode(_share()), "no_such_kind", match="expected_kind")
-    cmd = [m for m in _messages() if isinstance(m, Cmd)][0]
-    _reject(_pack({**_wire(cmd), "kind": "share"}), match="missing")
+    _reject(encode(_share()), ["share"], match="expected_kind")
+    _reject(_pack({**_wire(Cmd(Header("uav_1", 1, 1.0), np.zeros(2), np.zeros(2))), "kind": "share"}),
+            match="field")
 
 
 def test_nan_and_inf_rejected():
     w = _wire(_share())
     _reject(_pack({**w, "t_s": float("nan")}), match="t_s")
-    _reject(_pack({**w, "ma": float("inf")}), match="mission_achievement")
-    _reject(_pack({**w, "state": np.array([0, np.nan, 0, 0]).tobytes()}), match="state")
-    _reject(_pack({**w, "wp": np.array([np.inf, 0]).tobytes()}), match="waypoint_m")
+    _reject(_pack({**w, "ma": float("inf")}), match="ma")
+    _reject(_pack({**w, "state": [0.0, float("nan"), 0.0, 0.0]}), match="state")
+    _reject(_pack({**w, "wp": [float("-inf"), 0.0]}), match="wp")
     summary = list(w["summary"])
     summary[3] = np.full(160, np.inf, dtype="<f2").tobytes()
-    _reject(_pack({**w, "summary": summary}), match="map_summary")
+    _reject(_pack({**w, "summary": summary}), match="summary")
     fp = list(w["fp"])
-    fp[2] = float("nan")
-    _reject(_pack({**w, "fp": fp}), match="center_m")
-    trk = dict(w["trk"])
-    trk["x"] = np.full(12, np.nan, dtype="<f4").tobytes()
-    _reject(_pack({**w, "trk": trk}), match="tracks.x")
+    fp[0] = float("nan")
+    _reject(_pack({**w, "fp": fp}), match="fp")
+    xp = _xp(w)
+    xp[1, 2] = np.nan
+    _reject(_pack(_with_xp(w, xp)), match="trk")
+    snap = _wire(_snapshot())
+    knowledge = list(snap["knowledge"])
+    knowledge[3] = np.full(40, np.inf).tobytes()
+    _reject(_pack({**snap, "knowledge": knowledge}), match="knowledge")
 
 
 def test_nan_rejected_in_encode_too():
@@ -226,30 +433,28 @@ def test_nan_rejected_in_encode_too():
 
 def test_wrong_shapes_rejected():
     w = _wire(_share())
-    _reject(_pack({**w, "state": np.zeros(3).tobytes()}), match="state")
+    _reject(_pack({**w, "state": [0.0] * 3}), match="state")
     summary = list(w["summary"])
     summary[1] = 11
-    _reject(_pack({**w, "summary": summary}), match="map_summary")
-    trk = dict(w["trk"])
-    trk["P"] = trk["P"][:-4]
-    _reject(_pack({**w, "trk": trk}), match="tracks.P")
-    trk = dict(w["trk"])
-    trk["step"] = trk["step"][:-1]
-    _reject(_pack({**w, "trk": trk}), match="tracks.step")
-    _reject(_pack({**w, "fp": w["fp"][:-1]}), match="footprint")
-    snap = _wire(_messages()[-2])
+    _reject(_pack({**w, "summary": summary}), match="summary")
+    _reject(_pack({**w, "trk": [*w["trk"][:3], w["trk"][3][:-4]]}), match="trk")
+    _reject(_pack({**w, "trk": [w["trk"][0], w["trk"][1][:-1], *w["trk"][2:]]}), match="trk")
+    _reject(_pack({**w, "fp": w["fp"][:-1]}), match="fp")
+    _reject(_pack({**w, "fp": w["fp"] + [1.0]}), match="fp")  # array-like records take no extras
+    snap = _wire(_snapshot())
     cost = {"exploration": ["f4", 4, 8, np.zeros(32, dtype="<f4").tobytes()]}
-    _reject(_pack({**snap, "cost": cost}), match="cost_terms")
+    _reject(_pack({**snap, "cost": cost}), match="cost")
+    _reject(_pack({**snap, "knowledge": ["f4", 5, 8, np.zeros(40, dtype="<f4").tobytes()]}), match="dtype")
     with pytest.raises(EncodeError, match="cannot encode share"):
         encode(dataclasses.replace(_share(), state=np.zeros(3)))
 
 
 def test_missing_and_extra_fields_rejected():
     w = _wire(_share())
-    _reject(_pack({k: v for k, v in w.items() if k != "wp"}), match="missing field(s) wp")
-    _reject(_pack({k: v for k, v in w.items() if k != "sender"}), match="missing field(s) sender")
-    _reject(_pack({**w, "zz": 1}), match="unexpected field(s) zz")
-    _reject(_pack({**w, "trk": {**w["trk"], "extra": []}}), match="unexpected")
+    _reject(_pack({k: v for k, v in w.items() if k != "wp"}), match="missing required field `wp`")
+    _reject(_pack({k: v for k, v in w.items() if k != "sender"}), match="missing required field `sender`")
+    _reject(_pack({**w, "zz": 1}), match="unknown field `zz`")
+    _reject(_pack({**w, "trk": w["trk"] + [[]]}), match="trk")
 
 
 def test_wrong_types_rejected():
@@ -257,45 +462,118 @@ def test_wrong_types_rejected():
     _reject(_pack({**w, "step": "7"}), match="step")
     _reject(_pack({**w, "step": True}), match="step")
     _reject(_pack({**w, "step": 1.5}), match="step")
-    _reject(_pack({**w, "mstep": -2}), match="map_step")
-    _reject(_pack({**w, "state": [0.0, 0.0, 0.0, 0.0]}), match="state")
-    _reject(_pack({**w, "det": {}}), match="detections")
-    sense = [m for m in _messages() if isinstance(m, Sense)][0]
-    _reject(_pack({**_wire(sense), "final": 1}), match="final")
+    _reject(_pack({**w, "mstep": -2}), match="mstep")
+    _reject(_pack({**w, "state": np.zeros(4).tobytes()}), match="state")
+    _reject(_pack({**w, "det": {}}), match="det")
+    _reject(_pack({**w, "digest": DIGEST}), match="digest")  # the text, not the bytes
+    _reject(_pack({**_wire(_sense()), "final": 1}), match="final")
     _reject(_pack({**w, 5: 1}))  # non-string map key
 
 
-def test_negative_variances_rejected():
+def test_negative_variances_and_bad_covariances_rejected():
     w = _wire(_share())
     det = [list(d) for d in w["det"]]
-    det[0][5] = -1.0
-    _reject(_pack({**w, "det": det}), match="variance_m2")
-    fp = list(w["fp"])
-    fp[6] = -2.0
-    _reject(_pack({**w, "fp": fp}), match="sigma_disc_m")
-    upper = np.frombuffer(w["trk"]["P"], dtype="<f4").copy()
-    upper[0] = -1.0
-    _reject(_pack({**w, "trk": {**w["trk"], "P": upper.tobytes()}}), match="negative variance")
-    upper = np.frombuffer(w["trk"]["P"], dtype="<f4").copy()
-    upper[1] = 1e6  # |P_01| >> sqrt(P_00 P_11)
-    _reject(_pack({**w, "trk": {**w["trk"], "P": upper.tobytes()}}), match="semidefinite")
+    det[0][3] = -1.0
+    _reject(_pack({**w, "det": det}), match="det")
+    det[0][3] = 0.0
+    _reject(_pack({**w, "det": det}), match="det")
+    for i, value in ((4, -2.0), (4, 0.0), (2, 0.0), (5, -0.01)):  # sigma_disc_m, half width, sigma_lens
+        fp = list(w["fp"])
+        fp[i] = value
+        _reject(_pack({**w, "fp": fp}), match="fp")
+    xp = _xp(w)
+    xp[0, 4] = -1.0  # P_00
+    _reject(_pack(_with_xp(w, xp)), match="positive definite")
+    xp = _xp(w)
+    xp[0, 5] = 1e6  # |P_01| >> sqrt(P_00 P_11)
+    _reject(_pack(_with_xp(w, xp)), match="positive definite")
+    xp = _xp(w)
+    xp[1, 4:] = [1, 1, 0, 0, 1, 0, 0, 1, 0, 1]  # |P_01| = sqrt(P_00 P_11): singular, not definite
+    _reject(_pack(_with_xp(w, xp)), match="positive definite")
+    xp = _xp(w)
+    xp[2, 4:] = [1, 0.9, 0.9, 0, 1, -0.9, 0, 1, 0, 1]  # every |P_ij| < 1 but one eigenvalue < 0
+    _reject(_pack(_with_xp(w, xp)), match="positive definite")
 
 
-def test_invalid_ids_rejected():
+def test_step_relations_rejected():
     w = _wire(_share())
-    for bad in ("a/b", "*", "", "x y", "uav$"):
+    _reject(_pack({**w, "step": -1}), match="step")
+    _reject(_pack({**w, "step": 2 ** 62}), match="step")
+    _reject(_pack({**w, "mstep": w["step"] + 1}), match="mstep")
+    ids, age, since, xp = w["trk"]
+    _reject(_pack({**w, "trk": [ids, [w["step"] + 1] + age[1:], since, xp]}), match="step")  # track step < 0
+    _reject(_pack({**w, "trk": [ids, age, [-1] + since[1:], xp]}), match="trk")  # last detection after step
+    _reject(_pack({**w, "trk": [[ids[0]] * len(ids), age, since, xp]}), match="duplicate")
+    snap = _wire(_snapshot())
+    _reject(_pack({**snap, "mstep": snap["step"] + 1}), match="mstep")
+    sense = _wire(_sense())
+    _reject(_pack({**sense, "roster": ["uav_1", "uav_0"]}), match="roster")
+    _reject(_pack({**sense, "roster": ["uav_0", "uav_0"]}), match="roster")
+    truth = _wire(_truth())
+    _reject(_pack({**truth, "silent": ["uav_1", "uav_0"]}), match="silent")
+    _reject(_pack({**truth, "agents": [truth["agents"][0]] * 2}), match="duplicate")
+    _reject(_pack({**truth, "targets": [truth["targets"][0]] * 2}), match="duplicate")
+
+
+def test_encode_refuses_what_the_wire_cannot_carry():
+    s = _share()
+    other_step = dataclasses.replace(s.footprint, step=6)
+    with pytest.raises(EncodeError, match="footprint"):
+        encode(dataclasses.replace(s, footprint=other_step))
+    with pytest.raises(EncodeError, match="detection"):
+        encode(dataclasses.replace(s, detections=(_det(0, sender="uav_9"),)))
+    with pytest.raises(EncodeError, match="footprint"):
+        encode(_sense(footprint=_fp(sender="uav_0")))
+    with pytest.raises(EncodeError, match="digest"):
+        encode(dataclasses.replace(s, map_digest="ABC"))
+    t0 = s.tracks[0]
+    with pytest.raises(EncodeError):
+        encode(dataclasses.replace(s, tracks=(dataclasses.replace(t0, last_detection_step=t0.step + 1),)))
+    with pytest.raises(EncodeError):
+        encode(dataclasses.replace(s, tracks=(t0, t0)))  # duplicate target id
+    singular = np.zeros((4, 4))
+    with pytest.raises(EncodeError, match="positive definite"):
+        encode(dataclasses.replace(s, tracks=(dataclasses.replace(t0, covariance=singular),)))
+
+
+def test_invalid_ids_names_and_values_rejected():
+    w = _wire(_share())
+    for bad in ("a/b", "*", "", "x y", "uav$", "uav\n", "x" * 129):
         _reject(_pack({**w, "sender": bad}), match="sender")
     _reject(_pack({**w, "region": "**"}), match="region")
-    _reject(_pack({**w, "digest": "xyz"}), match="map_digest")
-    truth = [m for m in _messages() if isinstance(m, Truth)][0]
-    _reject(_pack({**_wire(truth), "roster": ["uav_0", "a/b"]}), match="roster")
-    fc = _wire(_messages()[7])
+    _reject(_pack({**_wire(_truth()), "roster": ["uav_0", "a/b"]}), match="roster")
+    fc = _wire(_faults())
     _reject(_pack({**fc, "links": {"a>b>c": 0.5}}), match="link pattern")
+    _reject(_pack({**fc, "links": {"a/b>*": 0.5}}), match="link pattern")
+    _reject(_pack({**fc, "links": {"a>b": 1.5}}), match="links")
     _reject(_pack({**fc, "loss": 1.5}), match="loss")
-    mw = _wire(_messages()[6])
-    _reject(_pack({**mw, "weights": {"bad name": 1.0}}), match="weights")
+    _reject(_pack({**fc, "loss": -0.0 - 1e-9}), match="loss")
+    mw = _wire(_weights())
+    _reject(_pack({**mw, "weights": {"no_such_weight": 1.0}}), match="weights")
+    _reject(_pack({**mw, "weights": {"target_attraction": -4.0}}), match="weights")
+    _reject(_pack({**mw, "weights": {"target_attraction": float("inf")}}), match="weights")
     with pytest.raises(EncodeError, match="sender"):
-        encode(dataclasses.replace(_share(), header=Header(sender="a/b", step=1, t_s=1.0)))
+        encode(Cmd(Header(sender="a/b", step=1, t_s=1.0), np.zeros(2), np.zeros(2)))
+    with pytest.raises(EncodeError, match="weights"):
+        encode(MissionWeights(Header("operator", 1, 0.0), {"no_such_weight": 1.0}))
+
+
+def test_decoded_weights_always_apply_to_cost_weights():
+    out = decode(encode(_weights()))
+    weights = dataclasses.replace(CostWeights(), **out.weights)
+    assert weights.target_attraction == 5.0
+
+
+@settings(max_examples=300, deadline=None, derandomize=True)
+@given(st.one_of(st.text(max_size=140), st.text(alphabet="ab_.-/*$ \n\t0Z", max_size=6)))
+def test_id_schema_agrees_with_is_valid_id(value):
+    w = _wire(_share())
+    try:
+        out = decode(_pack({**w, "region": value}))
+    except DecodeError:
+        assert not is_valid_id(value)
+    else:
+        assert is_valid_id(value) and out.region == value
 
 
 def test_huge_payload_rejected():
@@ -315,34 +593,158 @@ def test_encode_rejects_non_messages():
         encode(dataclasses.replace(_share(), header=("uav_1", 1, 1.0)))
 
 
-def test_fuzz_only_decode_error_escapes():
-    rng = np.random.default_rng(1234)
-    for _ in range(300):
-        junk = rng.integers(0, 256, size=int(rng.integers(0, 200)), dtype=np.uint8).tobytes()
-        with pytest.raises(DecodeError):
-            decode(junk)
-    valid = [encode(m) for m in _messages()]
-    accepted = 0
-    for _ in range(1500):
-        b = bytearray(valid[int(rng.integers(len(valid)))])
-        op = int(rng.integers(4))
-        i = int(rng.integers(len(b)))
-        if op == 0:
-            b[i] = int(rng.integers(256))
-        elif op == 1:
-            b[i] ^= 1 << int(rng.integers(8))
+@pytest.mark.filterwarnings("ignore:overflow encountered in cast")
+def test_encode_refuses_exactly_what_decode_would_reject():
+    base = _share(n_tracks=3, n_det=2)
+    t0 = base.tracks[0]
+    bad_cov = t0.covariance.copy()
+    bad_cov[0, 1] = bad_cov[1, 0] = 1e3 * np.sqrt(bad_cov[0, 0] * bad_cov[1, 1])
+
+    def track(**changes):
+        return dataclasses.replace(base, tracks=(dataclasses.replace(t0, **changes),))
+
+    rejected = {
+        "nan state": dataclasses.replace(base, state=np.array([0.0, np.nan, 0.0, 0.0])),
+        "inf waypoint": dataclasses.replace(base, waypoint_m=np.array([np.inf, 0.0])),
+        "bad region": dataclasses.replace(base, region="a b"),
+        "negative variance_m2": dataclasses.replace(
+            base, detections=(dataclasses.replace(base.detections[0], variance_m2=-1.0),)),
+        "negative target id": dataclasses.replace(
+            base, detections=(dataclasses.replace(base.detections[0], target_id=-3),)),
+        "map_step": dataclasses.replace(base, map_step=-5),
+        "map_step ahead": dataclasses.replace(base, map_step=base.header.step + 1),
+        "mission nan": dataclasses.replace(base, mission_achievement=float("nan")),
+        "stats": dataclasses.replace(base, stats=LinkStats(delivered=-1)),
+        "summary inf": dataclasses.replace(base, map_summary=np.full((10, 16), np.inf)),
+        "summary empty": dataclasses.replace(base, map_summary=np.zeros((0, 16))),
+        "summary huge": dataclasses.replace(base, map_summary=np.full((10, 16), 1e39)),
+        "track nan": track(state=np.full(4, np.nan)),
+        "track beyond float32": track(state=np.full(4, 1e39)),
+        "track cov": track(covariance=bad_cov),
+        "track id": track(target_id=-1),
+        "track ahead": track(step=base.header.step + 1),
+        "short state": track(state=t0.state[:3]),
+        "step as text": dataclasses.replace(base, map_step="6"),
+        "bad header step": dataclasses.replace(base, header=Header(sender="uav_1", step=-3, t_s=1.0)),
+    }
+    sent = {
+        "column state": track(state=t0.state.reshape(4, 1)),
+        "huge float64 state": dataclasses.replace(base, state=np.full(4, 1e308)),
+        "int t_s": dataclasses.replace(base, header=Header(sender="uav_1", step=7, t_s=7)),
+        "numpy scalars": dataclasses.replace(base, map_step=np.int64(6), mission_achievement=np.float32(0.5),
+                                             tracks=tuple(dataclasses.replace(t, target_id=np.int32(t.target_id),
+                                                                              step=np.int64(t.step))
+                                                          for t in base.tracks)),
+    }
+    for name, msg in rejected.items():
+        with pytest.raises(EncodeError):
+            encode(msg)
+    for name, msg in sent.items():
+        assert contract_violations(decode(encode(msg))) == [], name
+
+
+# ---------------------------------------------------------------- decode is total (property tests)
+
+_VALID = [encode(m) for m in _messages()] + [encode(_share(n_tracks=20, n_det=3))]
+_POOL = [None, True, False, 0, -1, 1, 7, 2 ** 61, 2 ** 62, 2 ** 63, -2 ** 62 - 1, 1.5, -0.0, float("nan"),
+         float("inf"), 1e308, "", "a/b", "uav_0", "f2", "f8", "*>uav_0", b"", b"\x00" * 4, [], {}, [1, 2],
+         [1.0, 2.0], [1.0, 2.0, 3.0, 4.0], {"target_attraction": 1.0}]
+
+
+def _check_total(payload):
+    """decode returns a message satisfying the contract, or raises DecodeError: nothing else."""
+    try:
+        out = decode(payload)
+    except DecodeError:
+        return None
+    assert contract_violations(out) == []
+    assert_same(out, decode(encode(out)))  # anything accepted is a valid message again
+    return out
+
+
+def _paths(node, path=()):
+    yield path
+    if isinstance(node, dict):
+        for k, v in node.items():
+            yield from _paths(v, path + (k,))
+    elif isinstance(node, list):
+        for i, v in enumerate(node):
+            yield from _paths(v, path + (i,))
+
+
+_SETTINGS = settings(max_examples=300, deadline=None, derandomize=True,
+                     suppress_health_check=[HealthCheck.too_slow])
+
+
+@_SETTINGS
+@given(st.binary(max_size=300))
+def test_decode_is_total_on_arbitrary_bytes(payload):
+    _check_total(payload)
+
+
+@_SETTINGS
+@given(st.sampled_from(_VALID), st.lists(st.tuples(st.integers(0, 3), st.integers(0, 2 ** 20),
+                                                   st.integers(0, 255)), min_size=1, max_size=4))
+def test_decode_is_total_on_byte_mutations(payload, ops):
+    b = bytearray(payload)
+    for op, pos, value in ops:
+        i = pos % max(len(b), 1)
+        if op == 0 and b:
+            b[i] = value
+        elif op == 1 and b:
+            b[i] ^= 1 << (value % 8)
         elif op == 2:
-            del b[i:i + int(rng.integers(1, 8))]
+            del b[i:]  # truncation
         else:
-            b[i:i] = rng.integers(0, 256, size=int(rng.integers(1, 8)), dtype=np.uint8).tobytes()
+            b[i:i] = bytes([value])
+    _check_total(bytes(b))
+
+
+@_SETTINGS
+@given(st.sampled_from(_VALID), st.data())
+def test_decode_is_total_on_field_mutations(payload, data):
+    wire = msgpack.unpackb(payload, raw=False)
+    paths = list(_paths(wire))[1:]
+    for _ in range(data.draw(st.integers(1, 3))):
+        path = data.draw(st.sampled_from(paths))
+        other = data.draw(st.sampled_from(paths))
+        parent = wire
         try:
-            out = decode(bytes(b))
-        except DecodeError:
-            continue
-        accepted += 1
-        assert type(out) in codec.KINDS.values()
-        decode(encode(out))  # anything accepted is a valid message again
-    assert accepted < 1500
+            for key in path[:-1]:
+                parent = parent[key]
+            source = wire
+            for key in other:
+                source = source[key]
+            key = path[-1]
+            old = parent[key]
+        except (KeyError, IndexError, TypeError):
+            continue  # an earlier mutation removed the path
+        if not isinstance(parent, (dict, list)):
+            continue  # or replaced a container by a scalar
+        op = data.draw(st.integers(0, 3))
+        if op == 0:
+            parent[key] = data.draw(st.sampled_from(_POOL))
+        elif op == 1:
+            parent[key] = msgpack.unpackb(msgpack.packb(source, use_bin_type=True), raw=False)  # field swap
+        elif op == 2:
+            del parent[key]
+        elif isinstance(old, bytes) and old:
+            i = data.draw(st.integers(0, len(old) - 1))
+            parent[key] = old[:i] + bytes([data.draw(st.integers(0, 255))]) + old[i + 1:]
+        else:
+            parent[key] = data.draw(st.sampled_from(_POOL))
+    _check_total(msgpack.packb(wire, use_bin_type=True))
+
+
+def test_mutated_payloads_are_mostly_rejected_and_some_accepted():
+    """The property tests above could pass vacuously: check that mutations do both."""
+    rng = np.random.default_rng(1234)
+    outcomes = set()
+    for _ in range(400):
+        b = bytearray(_VALID[int(rng.integers(len(_VALID)))])
+        b[int(rng.integers(len(b)))] = int(rng.integers(256))
+        outcomes.add(_check_total(bytes(b)) is None)
+    assert outcomes == {True, False}
 
 
 # ---------------------------------------------------------------- JSON-like payloads
@@ -424,260 +826,6 @@ def test_record_writer_rejects_bad_arguments(tmp_path):
 
 def test_peek_step():
     assert codec.peek_step(encode(_share(step=42))) == 42
-    assert codec.peek_step(_pack({"step": True})) is None
-    for junk in (b"", b"\xc1", _pack([1]), _pack({"step": "3"}), None):
+    assert codec.peek_step(_pack({"step": 5, "other": [1, {"x": b""}]})) == 5
+    for junk in (b"", b"\xc1", _pack([1]), _pack({"step": "3"}), _pack({"step": True}), None):
         assert codec.peek_step(junk) is None
-
-
-# ---------------------------------------------------------------- fast path against the reference
-
-def _hot():
-    """The test messages of the kinds with a fast path."""
-    return [m for m in _messages() if codec.kind_of(m) in codec._FAST]
-
-
-def _reference(obj):
-    """What the field-by-field reference validator makes of a wire object (None: rejected)."""
-    try:
-        return codec._check_wire_reference(obj, None, 0)
-    except DecodeError:
-        return None
-
-
-def _generic_payload(msg):
-    """The payload as the generic encoder builds it (the fused Share encoder must match it)."""
-    h = msg.header
-    t_s = codec._plain(h.t_s)
-    wire = {"v": codec._plain(h.version), "kind": codec.kind_of(msg), "sender": h.sender,
-            "step": codec._plain(h.step), "t_s": float(t_s) if type(t_s) is int else t_s}
-    wire.update(codec._enc_body(msg))
-    return msgpack.packb(wire, use_bin_type=True)
-
-
-def test_fast_builders_match_the_message_layouts():
-    assert codec._RAW_BUILD
-
-    @dataclasses.dataclass(frozen=True)
-    class Checked:
-        a: int
-
-        def __post_init__(self):
-            pass
-
-    assert not codec._layout_is(Checked, ("a",))
-    assert not codec._layout_is(Header, ("sender", "step", "t_s"))
-
-
-@pytest.mark.parametrize("msg", _hot(), ids=lambda m: type(m).__name__)
-def test_fast_path_takes_plain_messages_and_builds_what_the_reference_builds(msg):
-    fast = codec._decode_fast(_wire(msg), None, 0)
-    assert fast is not None
-    assert_same(_reference(_wire(msg)), fast)
-    assert codec._fast_valid(_wire(msg), codec.kind_of(msg))
-
-
-def test_fused_share_encoder_is_used_and_sends_the_generic_bytes():
-    for share in (_share(), _share(n_tracks=20, n_det=3, step=1234), _share(n_tracks=0, n_det=0, digest="ABC")):
-        h = share.header
-        head = {"v": h.version, "kind": "share", "sender": h.sender, "step": h.step, "t_s": float(h.t_s)}
-        assert codec._share_body_checked(share, head) is not None
-        assert encode(share) == _generic_payload(share)
-
-
-def _mutations(rng, obj, depth=0):
-    """Yield ``(path, copy)`` pairs of a wire object, each copy with one change at ``path``: a
-    value replaced, a byte of a binary set, a list element dropped or a map key renamed."""
-    pool = [None, True, False, 0, -1, -2, 1, 7, 2 ** 61, 2 ** 62, 2 ** 62 + 1, 2 ** 63, -2 ** 62 - 1, 1.5,
-            -0.0, float("nan"), float("inf"), -float("inf"), 1e308, -1e308, "", "a/b", "uav_0", "f2", "f8",
-            b"", b"\x00" * 4, [], {}, [1, 2], "0a"]
-    paths = []
-
-    def walk(node, path):
-        paths.append(path)
-        if isinstance(node, dict):
-            for k, v in node.items():
-                walk(v, path + (k,))
-        elif isinstance(node, list):
-            for i, v in enumerate(node):
-                walk(v, path + (i,))
-
-    walk(obj, ())
-    for _ in range(400):
-        path = paths[int(rng.integers(1, len(paths)))]
-        new = msgpack.unpackb(msgpack.packb(obj, use_bin_type=True), raw=False)
-        parent = new
-        for key in path[:-1]:
-            parent = parent[key]
-        key = path[-1]
-        old = parent[key]
-        op = int(rng.integers(4))
-        if isinstance(old, bytes) and old and op < 2:
-            b = bytearray(old)
-            i = int(rng.integers(len(b)))
-            b[i] = int(rng.choice([0x7f, 0xff, 0x80, 0x00, 0xfc, 0x7c, int(rng.integers(256))]))
-            parent[key] = bytes(b)
-        elif op == 2 and isinstance(parent, list):
-            del parent[key]
-        elif op == 2 and isinstance(parent, dict):
-            parent[key + "_x" if isinstance(key, str) else key] = parent.pop(key)
-        else:
-            parent[key] = pool[int(rng.integers(len(pool)))]
-        yield path, new
-
-
-def test_fast_path_never_accepts_what_the_reference_rejects():
-    rng = np.random.default_rng(7)
-    fast_accepted = rejected = 0
-    for msg in _hot():
-        for path, obj in _mutations(rng, _wire(msg)):
-            fast = codec._decode_fast(obj, None, 0)
-            ref = _reference(obj)
-            if ref is None:
-                rejected += 1
-            if fast is not None:
-                fast_accepted += 1
-                assert ref is not None, path
-                assert_same(ref, fast)
-            # and decode agrees with the reference whichever path it took
-            if ref is None:
-                with pytest.raises(DecodeError):
-                    decode(_pack(obj))
-            else:
-                assert_same(ref, decode(_pack(obj)))
-    assert fast_accepted > 100 and rejected > 500
-
-
-@pytest.mark.filterwarnings("ignore:overflow encountered in cast")
-def test_encode_rejects_exactly_what_the_reference_rejects():
-    base = _share(n_tracks=3, n_det=2)
-    t0 = base.tracks[0]
-    bad_cov = t0.covariance.copy()
-    bad_cov[0, 1] = bad_cov[1, 0] = 1e3 * np.sqrt(bad_cov[0, 0] * bad_cov[1, 1])
-    neg_var = t0.covariance.copy()
-    neg_var[2, 2] = -1.0
-    def track(**changes):
-        return dataclasses.replace(base, tracks=(dataclasses.replace(t0, **changes),))
-
-    variants = {
-        "nan state": dataclasses.replace(base, state=np.array([0.0, np.nan, 0.0, 0.0])),
-        "inf waypoint": dataclasses.replace(base, waypoint_m=np.array([np.inf, 0.0])),
-        "bad region": dataclasses.replace(base, region="a b"),
-        "bad det sender": dataclasses.replace(base, detections=(dataclasses.replace(base.detections[0],
-                                                                                    sender="*"),)),
-        "negative variance_m2": dataclasses.replace(base, detections=(dataclasses.replace(base.detections[0],
-                                                                                          variance_m2=-1.0),)),
-        "negative target id": dataclasses.replace(base, detections=(dataclasses.replace(base.detections[0],
-                                                                                        target_id=-3),)),
-        "fp step": dataclasses.replace(base, footprint=dataclasses.replace(base.footprint, step=-2)),
-        "map_step": dataclasses.replace(base, map_step=-5),
-        "mission nan": dataclasses.replace(base, mission_achievement=float("nan")),
-        "stats": dataclasses.replace(base, stats=LinkStats(delivered=-1)),
-        "digest": dataclasses.replace(base, map_digest="not hex"),
-        "summary inf": dataclasses.replace(base, map_summary=np.full((10, 16), np.inf)),
-        "summary empty": dataclasses.replace(base, map_summary=np.zeros((0, 16))),
-        "summary huge": dataclasses.replace(base, map_summary=np.full((10, 16), 1e39)),
-        "track nan": track(state=np.full(4, np.nan)),
-        "track cov": track(covariance=bad_cov),
-        "track var": track(covariance=neg_var),
-        "track id": track(target_id=-1),
-        "track last": track(last_detection_step=-2),
-        "track step": track(step=-2, last_detection_step=-2),
-        "last after step": track(last_detection_step=t0.step + 3),
-        "column state": track(state=t0.state.reshape(4, 1)),
-        "short state": track(state=t0.state[:3]),
-        "huge state": dataclasses.replace(base, state=np.full(4, 1e308)),
-        "int t_s": dataclasses.replace(base, header=Header(sender="uav_1", step=7, t_s=7)),
-        "numpy ints": dataclasses.replace(base, map_step=np.int64(6), tracks=tuple(
-            dataclasses.replace(t, target_id=np.int32(t.target_id), step=np.int64(t.step)) for t in base.tracks)),
-        "bad header step": dataclasses.replace(base, header=Header(sender="uav_1", step=-3, t_s=1.0)),
-    }
-    outcomes = set()
-    for name, msg in variants.items():
-        try:
-            generic = _generic_payload(msg)
-            ref = _reference(msgpack.unpackb(generic, raw=False))
-        except (EncodeError, ValueError):  # the generic builder fails: encode must refuse
-            ref = generic = None
-        if ref is None:
-            with pytest.raises(EncodeError):
-                encode(msg)
-            outcomes.add("rejected")
-        else:
-            assert encode(msg) == generic, name
-            outcomes.add("sent")
-    assert outcomes == {"rejected", "sent"}
-
-
-def _wire_with(msg, **changes):
-    w = _wire(msg)
-    w.update(changes)
-    return w
-
-
-def test_valid_oddities_take_the_reference_path_and_decode():
-    s = _share(n_tracks=2, n_det=1)
-    w = _wire(s)
-    upper = np.frombuffer(w["trk"]["P"], dtype="<f4").reshape(2, 10).copy()
-    # |P_01| a hair above sqrt(P_00 P_11): inside the reference's 1e-5 float32 slack only
-    upper[0] = [1.0, 1.0 + 2.0 ** -20, 0, 0, 1.0, 0, 0, 1.0, 0, 1.0]
-    oddities = {
-        "covariance at the slack": {**w, "trk": {**w["trk"], "P": upper.tobytes()}},
-        "last detection after step": {**w, "trk": {**w["trk"], "last": [-2, 1]}},
-        "integer t_s": {**w, "t_s": 7},
-        "float version": {**w, "v": 1.0},
-        "float sum overflows": {**w, "fp": [*w["fp"][:2], 1e308, 0.0, 1e308, 1.0, 2.0, 0.02]},
-    }
-    for name, obj in oddities.items():
-        assert codec._decode_fast(obj, None, 0) is None, name
-        ref = _reference(obj)
-        assert ref is not None, name
-        assert_same(ref, decode(_pack(obj)))
-    out = decode(_pack(oddities["last detection after step"]))
-    assert out.tracks[0].last_detection_step == out.tracks[0].step + 2
-
-
-def test_decoded_arrays_are_writable_float64_and_independent():
-    payload = encode(_share(n_tracks=3))
-    out = decode(payload)
-    arrays = [out.state, out.waypoint_m, out.map_summary]
-    arrays += [a for t in out.tracks for a in (t.state, t.covariance)]
-    for a in arrays:
-        assert a.dtype == np.float64 and a.flags.writeable
-    for i, a in enumerate(arrays):
-        for b in arrays[i + 1:]:
-            assert not np.shares_memory(a, b)
-    before = out.tracks[1].state.copy()
-    out.tracks[0].state[:] = 0.0
-    out.tracks[0].covariance[:] = 0.0
-    assert np.array_equal(out.tracks[1].state, before)
-    assert_same(decode(payload), decode(payload))  # nothing shared with the payload either
-    truth = decode(encode([m for m in _messages() if isinstance(m, Truth)][0]))
-    rows = list(truth.agent_states.values()) + list(truth.target_states.values())
-    assert all(r.flags.writeable and r.shape == (4,) for r in rows)
-
-
-def test_id_cache_holds_only_valid_ids_and_is_bounded(monkeypatch):
-    monkeypatch.setattr(codec, "_ID_CACHE", set())
-    w = _wire(_share())
-    _reject(_pack({**w, "sender": "a/b"}), match="sender")
-    assert "a/b" not in codec._ID_CACHE and "uav_1" in codec._ID_CACHE
-    monkeypatch.setattr(codec, "_ID_CACHE", set())
-    monkeypatch.setattr(codec, "_ID_CACHE_MAX", 0)
-    assert_same(_rounded(_share()), decode(_pack(w)))
-    assert codec._ID_CACHE == set()
-
-
-def test_combined_defects_the_fast_checks_must_catch():
-    w = _wire(_share(n_tracks=2))
-    upper = np.frombuffer(w["trk"]["P"], dtype="<f4").reshape(2, 10).copy()
-    upper[1] = [-1.0, 0, 0, 0, -2.0, 0, 0, -3.0, 0, -4.0]  # every variance negative: products stay >= 0
-    bad = {**w, "trk": {**w["trk"], "P": upper.tobytes()}}
-    assert codec._decode_fast(bad, None, 0) is None
-    _reject(_pack(bad), match="negative variance")
-    truth = _wire([m for m in _messages() if isinstance(m, Truth)][0])
-    ids, states = truth["agents"]
-    twice = {**truth, "agents": [[ids[0], ids[0]], states]}
-    assert codec._decode_fast(twice, None, 0) is None
-    _reject(_pack(twice), match="duplicate")
-    tids, tstates = truth["targets"]
-    _reject(_pack({**truth, "targets": [[tids[0], tids[0]], tstates]}), match="duplicate")
