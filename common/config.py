@@ -1,19 +1,32 @@
-"""Scenario files: TOML (stdlib ``tomllib``) into frozen dataclasses.
+"""Scenario files: TOML (stdlib ``tomllib``) into frozen dataclasses, the schema declared once.
 
-Every field has a default from the thesis (main.m, Environment.m, AgentController.m,
-scaled by main.m's factor x = 10); a file only states what it changes. Unknown
-tables or keys, wrong types and out-of-range values raise :class:`ScenarioError`,
-whose message names the file, the dotted field and the offending value, before
-anything starts.
+Each field of the dataclasses below carries its metadata once (:func:`_f`): unit, bounds or
+allowed values, a one-line description and where its default comes from -- the thesis with
+its section and file (``thesis 4.1, AgentController.m``) or ``ours`` with the reason. One
+generic reader (:func:`_read_table`) walks the dataclasses and the TOML data together; the
+rules that tie fields to each other follow it in :func:`parse_scenario`.
+:func:`scenario_to_dict` is the same walk backwards, and :func:`reference_markdown` writes
+the field reference ``docs/scenario.md`` from it::
+
+    python -m common.config --reference > docs/scenario.md
+
+A file states only what it changes. Unknown tables or keys (with a "did you mean" for a
+misspelt one), wrong types and out-of-range values raise :class:`ScenarioError`, whose
+message names the file, the dotted field (``[i]`` for the i-th of an array of tables) and
+the offending value, before anything starts.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
 import sys
 import tomllib
-from dataclasses import dataclass, field
+import types
+import typing
+from dataclasses import MISSING, dataclass, field
+from functools import lru_cache
 from pathlib import Path
 from typing import Any, Callable
 
@@ -21,25 +34,60 @@ import tomli_w
 
 from common.faults import check_probability, parse_link
 from common.grid import Grid
+from common.motion import WallMode
+
+WALLS = tuple(m.value for m in WallMode)
 
 
 class ScenarioError(ValueError):
     """A scenario file (or override) that cannot be run: names file, field and value."""
 
-    def __init__(self, source: str, field_path: str, problem: str, value: Any = None):
+    def __init__(self, source: str, field_path: str, problem: str, value: Any = None,
+                 hint: str | None = None):
         self.source, self.field_path, self.problem, self.value = source, field_path, problem, value
         shown = "" if value is None else f" (got {value!r})"
-        super().__init__(f"{source}: {field_path}: {problem}{shown}")
+        super().__init__(f"{source}: {field_path}: {problem}{shown}" + (f"; {hint}" if hint else ""))
+
+
+def did_you_mean(word: str, known: typing.Iterable[str]) -> str | None:
+    """``"did you mean 'x'?"`` for the closest of ``known`` to a misspelt ``word``, else None."""
+    close = difflib.get_close_matches(str(word), sorted(known), n=1)
+    return f"did you mean {close[0]!r}?" if close else None
+
+
+def _f(default: Any = MISSING, *, doc: str, src: str, unit: str = "", factory: Any = None,
+       **rules: Any) -> Any:
+    """A dataclass field with its schema metadata.
+
+    ``doc`` one line; ``src`` where the default comes from (``"thesis <section>, <file>"``
+    or ``"ours: <reason>"``). Rules: ``ge``/``gt``/``le`` bounds (of each element for lists),
+    ``choices``, ``min_len`` (points), ``table`` (the TOML table a top-level field lives in),
+    ``form`` (a TOML-side dataclass with ``build``/``unbuild``), ``default_doc`` (the
+    default in words when it is not a plain value).
+    """
+    meta = {"doc": doc, "src": src, "unit": unit, **rules}
+    if factory is not None:
+        return field(default_factory=factory, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+def _ours(reason: str) -> str:
+    return f"ours: {reason}"
 
 
 @dataclass(frozen=True)
 class RegionConfig:
-    """A rectangular region with its own grid (thesis 5.2, Fig. 5.5)."""
+    """A rectangular region with its own grid (thesis 3.1, 5.2). The first region is the
+    standard one: random targets start in it."""
 
-    name: str = "main"
-    center_m: tuple[float, float] = (0.0, 1000.0)
-    size_m: tuple[float, float] = (2400.0, 1500.0)
-    grid: tuple[int, int] = (160, 100)  # (nx, ny)
+    name: str = _f("main", doc="name the agents' `region` refers to", src=_ours("a label"))
+    center_m: tuple[float, float] = _f((0.0, 1000.0), unit="m", doc="centre (x, y)",
+                                       src="thesis A.1, main.m: RegionCenter = x*[0;100], x = 10")
+    size_m: tuple[float, float] = _f((2400.0, 1500.0), unit="m", gt=0.0, doc="extent (x, y)",
+                                     src="thesis A.1, main.m: RegionSize = x*150*[1.6;1], x = 10")
+    grid: tuple[int, int] = _f((160, 100), unit="cells", ge=2, doc="cells (nx, ny)",
+                               src="thesis 3.1: 160x100 'a good balance' (main.m's 20 m GridStep "
+                                   "would give 120x75)")
 
     def to_grid(self) -> Grid:
         return Grid.from_region(self.center_m, self.size_m, self.grid)
@@ -47,33 +95,91 @@ class RegionConfig:
 
 @dataclass(frozen=True)
 class NoFlyZone:
-    """A polygon the agents must not enter (rectangles are stored as 4 vertices)."""
+    """A polygon the agents must not enter (a file's rectangles are stored as 4 vertices)."""
 
     name: str
     vertices_m: tuple[tuple[float, float], ...]
 
 
 @dataclass(frozen=True)
-class CameraConfig:
-    """Downward camera (thesis 3.6): rectangular field of view and eq. 3.12 noise."""
+class NoFlyZoneInput:
+    """A no-fly zone as a file writes it: `kind = "rect"` with `center_m` and `size_m`, or
+    `kind = "polygon"` with `vertices_m` (3 or more corners). Agents never plan a waypoint
+    into one and the safety layer keeps setpoints out (thesis 4.2 names no-fly zones in the
+    base map; it builds none)."""
 
-    half_width_m: tuple[float, float] = (100.0, 75.0)
-    sigma_disc_m: float = 2.0
-    sigma_lens: float = 0.02  # metres of std per metre from the optical centre
+    kind: str = _f("rect", choices=("rect", "polygon"), doc="shape of the zone",
+                   src=_ours("the common case"))
+    name: str | None = _f(None, default_doc='"nfz_<i>"', doc="label in logs and plots",
+                          src=_ours("its index in the file"))
+    center_m: tuple[float, float] = _f((0.0, 0.0), unit="m", doc="rect only: centre (x, y)",
+                                       src=_ours("no zone in the thesis"))
+    size_m: tuple[float, float] = _f((1.0, 1.0), unit="m", gt=0.0, doc="rect only: extent (x, y)",
+                                     src=_ours("no zone in the thesis"))
+    vertices_m: tuple[tuple[float, float], ...] = _f(
+        (), unit="m", doc="polygon only: corners [[x, y], ...] in order",
+        src=_ours("no zone in the thesis"))
+
+    def build(self, index: int, raw: dict, fail: Callable[..., ScenarioError]) -> NoFlyZone:
+        """The zone as vertices; ``raw`` the table as the file states it, ``fail(key, problem, value)``."""
+        wrong = sorted(set(raw) & ({"vertices_m"} if self.kind == "rect" else {"center_m", "size_m"}))
+        if wrong:
+            raise fail(wrong[0], f"is not a field of a kind = {self.kind!r} zone", raw[wrong[0]])
+        name = self.name if self.name is not None else f"nfz_{index}"
+        if self.kind == "polygon":
+            if len(self.vertices_m) < 3:
+                raise fail("vertices_m", "needs at least 3 points", raw.get("vertices_m", []))
+            return NoFlyZone(name=name, vertices_m=self.vertices_m)
+        (cx, cy), (sx, sy) = self.center_m, self.size_m
+        return NoFlyZone(name=name, vertices_m=((cx - sx / 2, cy - sy / 2), (cx + sx / 2, cy - sy / 2),
+                                                (cx + sx / 2, cy + sy / 2), (cx - sx / 2, cy + sy / 2)))
+
+    @staticmethod
+    def unbuild(zone: NoFlyZone) -> dict:
+        """The TOML table of a zone (as a polygon) that :meth:`build` reads back equal."""
+        return {"kind": "polygon", "name": zone.name, "vertices_m": [list(p) for p in zone.vertices_m]}
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """Downward camera of every agent (thesis 3.6): a rectangular field of view around the
+    vehicle and the noise of eq. 3.12, `Var = sigma_disc^2 + sigma_lens^2 |r - r_center|^2`.
+    The Sensor class is not in the thesis's appendix: none of these values is the thesis's."""
+
+    half_width_m: tuple[float, float] = _f(
+        (100.0, 75.0), unit="m", gt=0.0, doc="half widths (x, y) of the field of view",
+        src=_ours("Sensor.m is not in the thesis (Environment.m scales its FieldOfView by x = 10)"))
+    sigma_disc_m: float = _f(2.0, unit="m", gt=0.0, doc="discretisation noise sigma_disc (eq. 3.12)",
+                             src=_ours("not in the thesis (Environment.m scales DiscretizationError by x)"))
+    sigma_lens: float = _f(0.02, unit="m/m", ge=0.0,
+                           doc="lens noise sigma_lens: std per metre from the optical centre (eq. 3.12)",
+                           src=_ours("not in the thesis"))
 
 
 @dataclass(frozen=True)
 class AgentsConfig:
-    """The team. ``max_speed_mps`` is cycled over agents (main.m: agent i gets (i+2)*10 m/s)."""
+    """The team: `count` agents with ids `uav_0`, `uav_1`, ... They start at rest, at random
+    (at least `run.near_miss_m` from every no-fly zone and from each other) or, with
+    `start = "list"`, at `start_positions_m`, one [x, y] per agent, inside the agents' region."""
 
-    count: int = 4
-    max_speed_mps: tuple[float, ...] = (30.0, 40.0, 50.0)
-    max_accel_mps2: float = 5.0
-    walls: str = "stop"
-    start: str = "random"  # "random" or "list"
-    start_positions_m: tuple[tuple[float, float], ...] = ()
-    region: str = "main"
-    camera: CameraConfig = field(default_factory=CameraConfig)
+    count: int = _f(4, ge=1, doc="team size", src=_ours("main.m asks for it at run time"))
+    max_speed_mps: tuple[float, ...] = _f(
+        (30.0, 40.0, 50.0), unit="m/s", gt=0.0, doc="speed bound (norm), cycled over the agents",
+        src="thesis A.1, main.m: agent i gets (i+2)*x m/s, x = 10; cycled (ours; main.m's 4th "
+            "agent would get 60)")
+    max_accel_mps2: float = _f(5.0, unit="m/s^2", gt=0.0, doc="input bound (norm, thesis 3.3.4)",
+                               src="thesis A.2, Environment.m addAgent: InputBounds = x*0.5")
+    walls: str = _f("stop", choices=WALLS, doc="at the region border (thesis 3.3.4)",
+                    src="thesis A.2, Environment.m addAgent: BounceOffWalls = false, StopAtWalls")
+    start: str = _f("random", choices=("random", "list"), doc="where the agents start",
+                    src="thesis A.3, MovingObject.m randomState (uniform); at rest and apart: ours")
+    start_positions_m: tuple[tuple[float, float], ...] = _f(
+        (), unit="m", doc='start = "list": one [x, y] per agent, in id order',
+        src=_ours("only used with start = \"list\""))
+    region: str = _f("main", default_doc="the first region's name",
+                     doc="name of the region the agents search",
+                     src="thesis A.2, Environment.m: agents use Environment.Region, the first")
+    camera: CameraConfig = _f(factory=CameraConfig, doc="the agents' camera", src="see [agents.camera]")
 
     def speed_of(self, index: int) -> float:
         return self.max_speed_mps[index % len(self.max_speed_mps)]
@@ -81,23 +187,35 @@ class AgentsConfig:
 
 @dataclass(frozen=True)
 class RouteConfig:
-    """A scripted target route: visit the waypoints in order at ``speed_mps``."""
+    """A scripted target route: the target starts on the first waypoint and visits them in
+    order at `speed_mps`, back to the first when `loop`, otherwise it stops on the last. The
+    thesis (3.4) mentions programmed routes without a format."""
 
-    waypoints_m: tuple[tuple[float, float], ...]
-    speed_mps: float = 8.0
-    loop: bool = True
+    waypoints_m: tuple[tuple[float, float], ...] = _f(unit="m", min_len=1, doc="[[x, y], ...]",
+                                                      src="required")
+    speed_mps: float = _f(8.0, unit="m/s", gt=0.0, doc="speed along the route",
+                          src=_ours("within the random targets' 5-15 m/s"))
+    loop: bool = _f(True, doc="return to the first waypoint after the last", src=_ours("patrols"))
 
 
 @dataclass(frozen=True)
 class TargetsConfig:
-    """Targets (thesis 3.4). Random: velocity random walk, bouncing off walls."""
+    """Targets (thesis 3.4), ids 0, 1, ... `mode = "random"`: a velocity random walk that
+    bounces off the walls. `mode = "scripted"`: target i follows the i-th `[[targets.routes]]`."""
 
-    count: int = 3
-    mode: str = "random"  # "random" or "scripted"
-    max_speed_mps: tuple[float, ...] = (5.0, 10.0, 15.0)
-    accel_sigma_mps2: float = 0.1
-    walls: str = "bounce"
-    routes: tuple[RouteConfig, ...] = ()
+    count: int = _f(3, ge=0, doc="number of targets", src=_ours("main.m asks for it at run time"))
+    mode: str = _f("random", choices=("random", "scripted"), doc="how the targets move",
+                   src="thesis 3.4, MovingObject.m randomState")
+    max_speed_mps: tuple[float, ...] = _f(
+        (5.0, 10.0, 15.0), unit="m/s", gt=0.0, doc="speed bound (norm), cycled over the targets",
+        src="thesis A.1, main.m: target i gets i/2*x m/s, x = 10; cycled (ours)")
+    accel_sigma_mps2: float = _f(
+        0.1, unit="m/s^2", ge=0.0, doc="white acceleration noise of the truth, applied as B a",
+        src="thesis A.2, Environment.m addTarget: Noise = x*0.01*dt on the velocity")
+    walls: str = _f("bounce", choices=WALLS, doc="at the region border (thesis 3.3.4)",
+                    src="thesis 3.4, MovingObject.m: BounceOffWalls = true")
+    routes: tuple[RouteConfig, ...] = _f((), doc='mode = "scripted": one route per target',
+                                         src=_ours("only used in scripted mode"))
 
     def speed_of(self, index: int) -> float:
         return self.max_speed_mps[index % len(self.max_speed_mps)]
@@ -105,111 +223,147 @@ class TargetsConfig:
 
 @dataclass(frozen=True)
 class KnowledgeConfig:
-    """Knowledge map dynamics (eq. 3.14/3.15)."""
+    """Knowledge map dynamics, `K_k = alpha_fading * blur(K_{k-1}) + sum of 1/Var` (thesis 3.7,
+    eq. 3.14/3.15). The thesis names both parameters but its RegionEstimator is not in the
+    appendix: their values are ours."""
 
-    alpha_fading: float = 0.99
-    blur_sigma_m: float = 5.0
+    alpha_fading: float = _f(0.99, ge=0.0, le=1.0, doc="fading factor per step (eq. 3.15)",
+                             src=_ours("not in the thesis; knowledge halves in about 70 steps"))
+    blur_sigma_m: float = _f(5.0, unit="m", ge=0.0, doc="std of the Gaussian blur kernel per step "
+                                                        "(eq. 3.14); 0 = no blur",
+                             src=_ours("not in the thesis; a third of a 15 m cell"))
 
 
 @dataclass(frozen=True)
 class TrackingConfig:
-    """Kalman filter settings (3.8)."""
+    """Kalman filter per target (thesis 3.8) and when a track counts as lost."""
 
-    accel_sigma_mps2: float = 0.3
-    init_velocity_sigma_mps: float = 10.0
-    drop_position_sigma_m: float = 150.0  # a track this uncertain is lost: deleted (thesis silent)
+    accel_sigma_mps2: float = _f(
+        0.3, unit="m/s^2", gt=0.0, doc="the filter's white acceleration noise (Q of eq. 3.17)",
+        src=_ours("3x the truth's 0.1 (thesis 3.8.1 adds the real model's noise): margin for "
+                  "the wall bounces and speed bound the linear model lacks"))
+    init_velocity_sigma_mps: float = _f(10.0, unit="m/s", gt=0.0,
+                                        doc="prior velocity std of a new track",
+                                        src=_ours("thesis silent; the targets' speeds are 5-15 m/s"))
+    drop_position_sigma_m: float = _f(150.0, unit="m", gt=0.0,
+                                      doc="a track whose position std grows past this is deleted",
+                                      src=_ours("thesis silent; ten grid cells"))
 
 
 @dataclass(frozen=True)
 class ControllerGains:
-    """Waypoint follower (eq. 4.1-4.7) and prediction horizon (4.3)."""
+    """Waypoint follower `u = K (r_wp - r - K_vel v) - K_grad grad J` (thesis 4.1, eq.
+    4.1-4.7) and the prediction horizon (4.3)."""
 
-    feedback_gain: float = 0.4
-    velocity_gain: float = 2.0
-    gradient_gain: float = 2000.0
-    horizon_s: float = 5.0
-    velocity_feedforward: bool = False
+    feedback_gain: float = _f(0.4, unit="1/s^2", ge=0.0, doc="K (eq. 4.1)",
+                              src="thesis 4.1 eq. 4.5, AgentController.m FeedbackGain")
+    velocity_gain: float = _f(2.0, unit="s", ge=0.0, doc="K_vel (eq. 4.1)",
+                              src="thesis 4.1 eq. 4.6, AgentController.m VelocityGain")
+    gradient_gain: float = _f(2000.0, ge=0.0, doc="K_grad on the local cost gradient (eq. 4.3)",
+                              src="thesis 4.1 eq. 4.7, AgentController.m CostGradientGain")
+    horizon_s: float = _f(5.0, unit="s", ge=0.0, doc="how far ahead moving objects are predicted",
+                          src="thesis 4.3 and 6.4, AgentController.m PredictTime")
+    velocity_feedforward: bool = _f(False, doc="follow the waypoint's velocity (eq. 4.2 instead of 4.1)",
+                                    src="thesis 4.1 eq. 4.1, AgentController.m defineAgentInput")
 
 
 @dataclass(frozen=True)
 class CostWeights:
-    """Cost-map weights, defaults from AgentController.m (appendix A.4)."""
+    """Cost-map weights alpha_i of eq. 4.14 (thesis 4.2); an operator can change them during
+    a run (4.4, `swarmtrack inject --weight`)."""
 
-    target_attraction: float = 4.0
-    region_exploration: float = 1.0
-    agent_repulsion: float = 1.0
-    waypoint_repulsion: float = 3.0
-    state_deviation: float = 3.0
-    base_multiplier: float = 3.0
+    target_attraction: float = _f(4.0, ge=0.0, doc="pull of the predicted targets (eq. 4.9)",
+                                  src="thesis A.4, AgentController.m TargetAttraction")
+    region_exploration: float = _f(1.0, ge=0.0, doc="cost of explored cells, K (eq. 4.8)",
+                                   src="thesis A.4, AgentController.m RegionExploration")
+    agent_repulsion: float = _f(1.0, ge=0.0, doc="push from the other agents (eq. 4.11)",
+                                src="thesis A.4, AgentController.m AgentRepulsion")
+    waypoint_repulsion: float = _f(3.0, ge=0.0, doc="push from the other agents' waypoints (eq. 4.12)",
+                                   src="thesis A.4, AgentController.m WaypointRepulsion")
+    state_deviation: float = _f(3.0, ge=0.0, doc="travel-time cost (eq. 4.13)",
+                                src="thesis A.4, AgentController.m StateDeviation")
+    base_multiplier: float = _f(3.0, ge=0.0, doc="base map: distance from the centre, no-fly zones",
+                                src="thesis A.4, AgentController.m BaseMultiplier")
 
 
 @dataclass(frozen=True)
 class CommChange:
-    """A scheduled change of the link faults: from ``step`` on (as ``swarmtrack inject`` does
-    during a run, but written in the scenario, so that sweeps repeat it).
+    """A scheduled change of the link faults from `step` on (as `swarmtrack inject` during a
+    run, but in the file, so that sweeps repeat it); changes are applied in step order and
+    need a `loss`, `links` or both."""
 
-    Attributes
-    ----------
-    step : int
-        First step at which the change holds (shares of ``step - 1`` on).
-    loss : float or None
-        New default loss of every link; None keeps it.
-    links : tuple of (pattern, loss)
-        Per-link overrides merged over the current ones; pattern ``"sender>receiver"``
-        with ``*`` on either side.
-    """
-
-    step: int
-    loss: float | None = None
-    links: tuple[tuple[str, float], ...] = ()
+    step: int = _f(ge=0, doc="first step at which the change holds (shares of step - 1 on)",
+                   src="required")
+    loss: float | None = _f(None, ge=0.0, le=1.0, default_doc="keep the current one",
+                            doc="new loss probability of every link", src=_ours("a change may touch links only"))
+    links: tuple[tuple[str, float], ...] = _f((), doc="per-link losses merged over the current ones",
+                                              src=_ours("none"))
 
 
 @dataclass(frozen=True)
 class CommConfig:
-    """Imperfect communication and lockstep waits.
+    """Imperfect communication (the thesis's is perfect) and the lockstep waits. `links`
+    maps `"sender>receiver"` patterns, an id or `*` on either side, to a loss probability:
+    `links = { "uav_0>*" = 1.0 }` means nothing uav_0 sends arrives."""
 
-    ``loss`` is every link's loss probability, ``links`` per-link overrides
-    (``(("uav_0>*", 1.0),)``: nothing uav_0 sends arrives), ``changes`` scheduled changes.
-    """
-
-    loss: float = 0.0
-    share_wait_s: float = 2.0
-    cmd_wait_s: float = 3.0
-    links: tuple[tuple[str, float], ...] = ()
-    changes: tuple[CommChange, ...] = ()
+    loss: float = _f(0.0, ge=0.0, le=1.0, doc="loss probability of every link",
+                     src=_ours("the thesis's communication is perfect"))
+    share_wait_s: float = _f(
+        30.0, unit="s", gt=0.0, doc="stall limit: the longest a lockstep step waits for a live "
+                                    "peer's share (a peer whose process is gone is not waited for; "
+                                    "a run that gives up is reported as not exact)",
+        src=_ours("long enough for a loaded 2-core machine; it only bounds a stall"))
+    cmd_wait_s: float = _f(
+        30.0, unit="s", gt=0.0, doc="stall limit: the longest the world waits for a live agent's cmd "
+                                    "(an agent whose process is gone is not waited for; a run that "
+                                    "gives up is reported as not exact)",
+        src=_ours("as share_wait_s"))
+    links: tuple[tuple[str, float], ...] = _f((), doc='per-link losses: { "sender>receiver" = loss }',
+                                              src=_ours("none"))
+    changes: tuple[CommChange, ...] = _f((), doc="scheduled changes ([[comm.changes]])", src=_ours("none"))
 
 
 @dataclass(frozen=True)
 class Crash:
     """A scheduled crash of one agent's process, carried out by the launcher: SIGKILL when the
-    run reaches ``step``, and with ``restart_step`` a new process for the agent then (it
-    rejoins with a peer's map; see ``swarmtrack run``'s README section on crashes).
-    """
+    run reaches `step`, and with `restart_step` a new process for the agent then, which
+    rejoins with a peer's knowledge map."""
 
-    agent: str
-    step: int
-    restart_step: int | None = None
+    agent: str = _f(doc="agent id, one of the team", src="required")
+    step: int = _f(ge=1, doc="step at which the process is killed, before the run's last",
+                   src="required")
+    restart_step: int | None = _f(None, default_doc="no restart",
+                                  doc="step at which a new process starts, after step and before "
+                                      "the run's last", src=_ours("a crash is for good unless stated"))
 
 
 @dataclass(frozen=True)
 class Scenario:
     """A whole run's configuration."""
 
-    name: str = "default"
-    dt_s: float = 1.0
-    steps: int = 200
-    seed: int = 1
-    near_miss_m: float = 30.0
-    regions: tuple[RegionConfig, ...] = (RegionConfig(),)
-    no_fly_zones: tuple[NoFlyZone, ...] = ()
-    agents: AgentsConfig = field(default_factory=AgentsConfig)
-    targets: TargetsConfig = field(default_factory=TargetsConfig)
-    knowledge: KnowledgeConfig = field(default_factory=KnowledgeConfig)
-    tracking: TrackingConfig = field(default_factory=TrackingConfig)
-    controller: ControllerGains = field(default_factory=ControllerGains)
-    weights: CostWeights = field(default_factory=CostWeights)
-    comm: CommConfig = field(default_factory=CommConfig)
-    crashes: tuple[Crash, ...] = ()
+    name: str = _f("default", table="run", doc="scenario name, the start of run folder names",
+                   src=_ours("a label"))
+    dt_s: float = _f(1.0, table="run", unit="s", gt=0.0, doc="time step",
+                     src="thesis 3.2, main.m TimeStepDuration")
+    steps: int = _f(200, table="run", ge=1, doc="number of steps of a run",
+                    src=_ours("a short study run (main.m's EndTime is 20000 s)"))
+    seed: int = _f(1, table="run", ge=0, doc="seed of every random stream of the run",
+                   src=_ours("the thesis draws from MATLAB's global generator"))
+    near_miss_m: float = _f(30.0, table="run", unit="m", ge=0.0,
+                            doc="agents closer than this count as a near miss; random starts keep it",
+                            src=_ours("thesis silent; two grid cells"))
+    regions: tuple[RegionConfig, ...] = _f((RegionConfig(),), default_doc="one region, the [[regions]] defaults",
+                                           doc="the regions ([[regions]])", src="thesis A.1, main.m")
+    no_fly_zones: tuple[NoFlyZone, ...] = _f((), form=NoFlyZoneInput, doc="zones the agents keep out of",
+                                             src=_ours("the thesis builds none"))
+    agents: AgentsConfig = _f(factory=AgentsConfig, doc="the team", src="see [agents]")
+    targets: TargetsConfig = _f(factory=TargetsConfig, doc="the targets", src="see [targets]")
+    knowledge: KnowledgeConfig = _f(factory=KnowledgeConfig, doc="knowledge map", src="see [knowledge]")
+    tracking: TrackingConfig = _f(factory=TrackingConfig, doc="target filters", src="see [tracking]")
+    controller: ControllerGains = _f(factory=ControllerGains, doc="controller gains", src="see [controller]")
+    weights: CostWeights = _f(factory=CostWeights, doc="cost-map weights", src="see [weights]")
+    comm: CommConfig = _f(factory=CommConfig, doc="communication faults and waits", src="see [comm]")
+    crashes: tuple[Crash, ...] = _f((), doc="scheduled process crashes ([[crashes]])", src=_ours("none"))
 
     def region(self, name: str | None = None) -> RegionConfig:
         """The region called ``name`` (default: the agents' region)."""
@@ -247,297 +401,271 @@ def agent_id(index: int) -> str:
     return f"uav_{index}"
 
 
-# --------------------------------------------------------------------------- parsing
+# --------------------------------------------------------------------------- the schema walk
 
 
-class _Table:
-    """A TOML table being read: tracks the dotted path and rejects unknown keys."""
+@lru_cache(maxsize=None)
+def _fields(cls: type) -> tuple[tuple[dataclasses.Field, Any], ...]:
+    """``(field, resolved type)`` of a schema dataclass, in declaration order."""
+    hints = typing.get_type_hints(cls)
+    return tuple((f, hints[f.name]) for f in dataclasses.fields(cls))
 
-    def __init__(self, source: str, path: str, data: Any):
+
+def _shape(tp: Any) -> tuple[str, Any]:
+    """What a type is in TOML: ``(kind, detail)``."""
+    args = typing.get_args(tp)
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        return "optional", next(a for a in args if a is not type(None))
+    if dataclasses.is_dataclass(tp):
+        return "table", tp
+    if typing.get_origin(tp) is tuple:
+        if len(args) == 2 and args[1] is Ellipsis:
+            el = args[0]
+            if dataclasses.is_dataclass(el):
+                return "tables", el
+            if el is float:
+                return "numbers", float
+            if typing.get_args(el) == (float, float):
+                return "points", float
+            if typing.get_args(el) == (str, float):
+                return "links", float
+        elif len(set(args)) == 1:
+            return "vector", args
+    if tp in (bool, int, float, str):
+        return "scalar", tp
+    raise TypeError(f"no TOML form for {tp!r}")
+
+
+def _join(path: str, key: str) -> str:
+    return f"{path}.{key}" if path else key
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _bound_problem(v: float, meta: dict, each: bool = False) -> str | None:
+    """Which bound of ``meta`` ``v`` breaks, in words, or None."""
+    for key, ok, op in (("gt", lambda b: v > b, ">"), ("ge", lambda b: v >= b, ">="),
+                        ("le", lambda b: v <= b, "<=")):
+        if key in meta and not ok(meta[key]):
+            if each and key == "gt" and meta[key] == 0:
+                return "must be positive"
+            return f"{'every element ' if each else ''}must be {op} {meta[key]}"
+    return None
+
+
+class _Walk:
+    """One reading of TOML data against the schema; every error names ``source``."""
+
+    def __init__(self, source: str):
+        self.source = source
+
+    def fail(self, path: str, problem: str, value: Any = None, hint: str | None = None) -> ScenarioError:
+        return ScenarioError(self.source, path, problem, value, hint)
+
+    def table(self, cls: type, data: Any, path: str) -> Any:
+        """Read a TOML table into ``cls``: unknown keys first (a typo explains the rest)."""
         if not isinstance(data, dict):
-            raise ScenarioError(source, path or "<top>", "must be a table", data)
-        self.source, self.path, self.data, self.used = source, path, data, set()
+            raise self.fail(path or "<top>", "must be a table", data)
+        groups: dict[str | None, dict[str, tuple[dataclasses.Field, Any]]] = {}
+        for f, tp in _fields(cls):
+            groups.setdefault(f.metadata.get("table"), {})[f.name] = (f, tp)
+        holders = {None: (data, path)}
+        for t in groups:
+            if t is not None:
+                sub = data.get(t, {})
+                if not isinstance(sub, dict):
+                    raise self.fail(_join(path, t), "must be a table", sub)
+                holders[t] = (sub, _join(path, t))
+        top_known = set(groups.get(None, {})) | {t for t in groups if t is not None}
+        for t, (holder, hpath) in holders.items():
+            known = top_known if t is None else set(groups[t])
+            hints = known | ({f"{g}.{k}" for g in groups if g is not None for k in groups[g]} if t is None else set())
+            for key in holder:
+                if key not in known:
+                    raise self.fail(_join(hpath, key), "unknown field", holder[key], did_you_mean(key, hints))
+        values = {}
+        for t, fields_of in groups.items():
+            holder, hpath = holders[t]
+            for name, (f, tp) in fields_of.items():
+                if name in holder:
+                    values[name] = self.value(tp, holder[name], _join(hpath, name), f.metadata)
+                elif f.default is MISSING and f.default_factory is MISSING:
+                    raise self.fail(_join(hpath, name), f"is required ({f.metadata['doc']})")
+        return cls(**values)
 
-    def _name(self, key: str) -> str:
-        return f"{self.path}.{key}" if self.path else key
+    def value(self, tp: Any, v: Any, path: str, meta: dict) -> Any:
+        kind, detail = _shape(tp)
+        if kind == "optional":
+            return self.value(detail, v, path, meta)
+        if kind == "table":
+            return self.table(detail, v, path)
+        if kind == "tables":
+            if not isinstance(v, list):
+                raise self.fail(path, "must be an array of tables ([[...]])", v)
+            form = meta.get("form")
+            if form is None:
+                return tuple(self.table(detail, e, f"{path}[{i}]") for i, e in enumerate(v))
+            out = []
+            for i, e in enumerate(v):
+                where = f"{path}[{i}]"
+                spec = self.table(form, e, where)
+                out.append(spec.build(i, e, lambda key, problem, value=None, _w=where:
+                                      self.fail(_join(_w, key), problem, value)))
+            return tuple(out)
+        if kind == "links":
+            return self.links(v, path)
+        if kind == "scalar":
+            return self.scalar(detail, v, path, meta)
+        if kind == "vector":
+            n, el = len(detail), detail[0]
+            ok = isinstance(v, list) and len(v) == n and all(
+                (isinstance(e, int) and not isinstance(e, bool)) if el is int else _is_number(e) for e in v)
+            if not ok:
+                raise self.fail(path, f"must be a list of {n} {'integers' if el is int else 'finite numbers'}", v)
+            out = tuple(el(e) for e in v)
+        elif kind == "numbers":
+            v = [v] if _is_number(v) else v
+            if not isinstance(v, list) or not v or not all(_is_number(e) for e in v):
+                raise self.fail(path, "must be a number or a non-empty list of numbers", v)
+            out = tuple(float(e) for e in v)
+        else:  # points
+            if not isinstance(v, list) or not all(
+                    isinstance(p, list) and len(p) == 2 and all(_is_number(e) for e in p) for p in v):
+                raise self.fail(path, "must be a list of [x, y] pairs of finite numbers", v)
+            if len(v) < meta.get("min_len", 0):
+                raise self.fail(path, f"needs at least {meta['min_len']} points", v)
+            return tuple((float(p[0]), float(p[1])) for p in v)
+        problems = [p for p in (_bound_problem(e, meta, each=True) for e in out) if p]
+        if problems:
+            raise self.fail(path, problems[0], v)
+        return out
 
-    def err(self, key: str, problem: str, value: Any = None) -> ScenarioError:
-        return ScenarioError(self.source, self._name(key), problem, value)
-
-    def has(self, key: str) -> bool:
-        return key in self.data
-
-    def raw(self, key: str, default: Any) -> Any:
-        self.used.add(key)
-        return self.data.get(key, default)
-
-    def number(self, key: str, default: float, lo: float | None = None, hi: float | None = None,
-               lo_open: bool = False) -> float:
-        v = self.raw(key, default)
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise self.err(key, "must be a number", v)
-        v = float(v)
-        if not math.isfinite(v):
-            raise self.err(key, "must be finite", v)
-        if lo is not None and (v < lo or (lo_open and v == lo)):
-            raise self.err(key, f"must be {'>' if lo_open else '>='} {lo}", v)
-        if hi is not None and v > hi:
-            raise self.err(key, f"must be <= {hi}", v)
+    def scalar(self, tp: type, v: Any, path: str, meta: dict) -> Any:
+        if tp is bool:
+            if not isinstance(v, bool):
+                raise self.fail(path, "must be true or false", v)
+            return v
+        if tp is str:
+            if not isinstance(v, str) or not v:
+                raise self.fail(path, "must be a non-empty string", v)
+            choices = meta.get("choices")
+            if choices is not None and v not in choices:
+                raise self.fail(path, f"must be one of {', '.join(choices)}", v, did_you_mean(v, choices))
+            return v
+        if tp is int and (isinstance(v, bool) or not isinstance(v, int)):
+            raise self.fail(path, "must be an integer", v)
+        if tp is float:
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise self.fail(path, "must be a number", v)
+            if not math.isfinite(v):
+                raise self.fail(path, "must be finite", v)
+            v = float(v)
+        problem = _bound_problem(v, meta)
+        if problem:
+            raise self.fail(path, problem, v)
         return v
 
-    def integer(self, key: str, default: int, lo: int | None = None) -> int:
-        v = self.raw(key, default)
-        if isinstance(v, bool) or not isinstance(v, int):
-            raise self.err(key, "must be an integer", v)
-        if lo is not None and v < lo:
-            raise self.err(key, f"must be >= {lo}", v)
-        return v
-
-    def boolean(self, key: str, default: bool) -> bool:
-        v = self.raw(key, default)
-        if not isinstance(v, bool):
-            raise self.err(key, "must be true or false", v)
-        return v
-
-    def string(self, key: str, default: str, choices: tuple[str, ...] | None = None) -> str:
-        v = self.raw(key, default)
-        if not isinstance(v, str) or not v:
-            raise self.err(key, "must be a non-empty string", v)
-        if choices is not None and v not in choices:
-            raise self.err(key, f"must be one of {', '.join(choices)}", v)
-        return v
-
-    def vector(self, key: str, default: tuple, n: int, positive: bool = False) -> tuple[float, ...]:
-        v = self.raw(key, default)
-        if not isinstance(v, (list, tuple)) or len(v) != n or any(
-                isinstance(e, bool) or not isinstance(e, (int, float)) or not math.isfinite(e) for e in v):
-            raise self.err(key, f"must be a list of {n} finite numbers", v)
-        if positive and any(e <= 0 for e in v):
-            raise self.err(key, "must be positive", v)
-        return tuple(float(e) for e in v)
-
-    def numbers(self, key: str, default: tuple, positive: bool = False) -> tuple[float, ...]:
-        """A number or a non-empty list of numbers."""
-        v = self.raw(key, default)
-        if isinstance(v, (int, float)) and not isinstance(v, bool):
-            v = [v]
-        if not isinstance(v, (list, tuple)) or not v or any(
-                isinstance(e, bool) or not isinstance(e, (int, float)) or not math.isfinite(e) for e in v):
-            raise self.err(key, "must be a number or a non-empty list of numbers", v)
-        if positive and any(e <= 0 for e in v):
-            raise self.err(key, "must be positive", v)
-        return tuple(float(e) for e in v)
-
-    def points(self, key: str, default: tuple, min_len: int = 0) -> tuple[tuple[float, float], ...]:
-        v = self.raw(key, default)
-        ok = isinstance(v, (list, tuple)) and all(
-            isinstance(p, (list, tuple)) and len(p) == 2 and all(
-                not isinstance(e, bool) and isinstance(e, (int, float)) and math.isfinite(e) for e in p)
-            for p in v)
-        if not ok:
-            raise self.err(key, "must be a list of [x, y] pairs of finite numbers", v)
-        if len(v) < min_len:
-            raise self.err(key, f"needs at least {min_len} points", v)
-        return tuple((float(p[0]), float(p[1])) for p in v)
-
-    def table(self, key: str) -> "_Table":
-        self.used.add(key)
-        return _Table(self.source, self._name(key), self.data.get(key, {}))
-
-    def tables(self, key: str) -> list["_Table"]:
-        self.used.add(key)
-        v = self.data.get(key, [])
-        if not isinstance(v, list):
-            raise self.err(key, "must be an array of tables ([[...]])", v)
-        return [_Table(self.source, f"{self._name(key)}[{i}]", e) for i, e in enumerate(v)]
-
-    def done(self) -> None:
-        extra = sorted(set(self.data) - self.used)
-        if extra:
-            raise self.err(extra[0], "unknown field", self.data[extra[0]])
+    def links(self, v: Any, path: str) -> tuple[tuple[str, float], ...]:
+        """``{ "sender>receiver" = loss, ... }`` as sorted pairs."""
+        if not isinstance(v, dict):
+            raise self.fail(path, 'must be a table of "sender>receiver" = loss (ids or * on either side)', v)
+        out = []
+        for pattern, loss in v.items():
+            try:
+                parse_link(pattern)
+            except ValueError as exc:
+                raise self.fail(path, str(exc), pattern) from None
+            try:
+                out.append((pattern, check_probability(loss, "a link's loss")))
+            except ValueError as exc:
+                raise self.fail(f"{path}.{pattern}", str(exc)) from None
+        return tuple(sorted(out))
 
 
-def _links(t: _Table) -> tuple[tuple[str, float], ...]:
-    """``links = { "sender>receiver" = loss, ... }`` as sorted pairs."""
-    v = t.raw("links", {})
-    if not isinstance(v, dict):
-        raise t.err("links", 'must be a table of "sender>receiver" = loss (ids or * on either side)', v)
-    out = []
-    for pattern, loss in v.items():
-        try:
-            parse_link(pattern)
-        except ValueError as exc:
-            raise t.err("links", str(exc), pattern) from None
-        try:
-            out.append((pattern, check_probability(loss, "a link's loss")))
-        except ValueError as exc:
-            raise t.err(f"links.{pattern}", str(exc)) from None
-    return tuple(sorted(out))
+def _to_toml(obj: Any) -> dict:
+    """The TOML table of a schema dataclass (the walk of :class:`_Walk` backwards)."""
+    out: dict[str, Any] = {}
+    for f, tp in _fields(type(obj)):
+        v = getattr(obj, f.name)
+        if v is None:
+            continue  # TOML has no null: an absent optional field reads back as None
+        kind, _ = _shape(tp)
+        if kind == "optional":
+            kind, _ = _shape(_shape(tp)[1])
+        if kind == "table":
+            v = _to_toml(v)
+        elif kind == "tables":
+            if not v:
+                continue
+            form = f.metadata.get("form")
+            v = [form.unbuild(e) if form else _to_toml(e) for e in v]
+        elif kind == "links":
+            v = dict(v)
+        elif isinstance(v, tuple):
+            v = [list(e) if isinstance(e, tuple) else e for e in v]
+        table = f.metadata.get("table")
+        (out.setdefault(table, {}) if table else out)[f.name] = v
+    return out
 
 
-def _walls(t: _Table, default: str) -> str:
-    return t.string("walls", default, ("bounce", "stop", "none"))
+# --------------------------------------------------------------------------- scenarios
 
 
 def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
-    """Build and validate a :class:`Scenario` from parsed TOML data."""
-    d = Scenario()
-    top = _Table(source, "", data)
+    """Build and validate a :class:`Scenario` from parsed TOML data.
 
-    run = top.table("run")
-    name = run.string("name", d.name)
-    dt_s = run.number("dt_s", d.dt_s, lo=0.0, lo_open=True)
-    steps = run.integer("steps", d.steps, lo=1)
-    seed = run.integer("seed", d.seed, lo=0)
-    near_miss_m = run.number("near_miss_m", d.near_miss_m, lo=0.0)
-    run.done()
-
-    regions = []
-    region_tables = top.tables("regions") if top.has("regions") else []
-    for rt in region_tables:
-        grid = rt.raw("grid", list(RegionConfig().grid))
-        if not (isinstance(grid, list) and len(grid) == 2 and all(
-                isinstance(g, int) and not isinstance(g, bool) and g >= 2 for g in grid)):
-            raise rt.err("grid", "must be [nx, ny], integers >= 2", grid)
-        regions.append(RegionConfig(name=rt.string("name", "main"),
-                                    center_m=rt.vector("center_m", RegionConfig().center_m, 2),
-                                    size_m=rt.vector("size_m", RegionConfig().size_m, 2, positive=True),
-                                    grid=(grid[0], grid[1])))
-        rt.done()
-    if not regions:
-        regions = [RegionConfig()]
-    names = [r.name for r in regions]
+    The schema walk checks every field on its own; the rules below tie fields together.
+    """
+    walk = _Walk(source)
+    sc = walk.table(Scenario, data, "")
+    if not sc.regions:
+        sc = dataclasses.replace(sc, regions=(RegionConfig(),))
+    names = [r.name for r in sc.regions]
     if len(set(names)) != len(names):
-        raise ScenarioError(source, "regions", "region names must be unique", names)
+        raise walk.fail("regions", "region names must be unique", names)
 
-    zones = []
-    for i, zt in enumerate(top.tables("no_fly_zones")):
-        kind = zt.string("kind", "rect", ("rect", "polygon"))
-        zname = zt.string("name", f"nfz_{i}")
-        if kind == "rect":
-            cx, cy = zt.vector("center_m", (0.0, 0.0), 2)
-            sx, sy = zt.vector("size_m", (1.0, 1.0), 2, positive=True)
-            verts = ((cx - sx / 2, cy - sy / 2), (cx + sx / 2, cy - sy / 2),
-                     (cx + sx / 2, cy + sy / 2), (cx - sx / 2, cy + sy / 2))
-        else:
-            verts = zt.points("vertices_m", (), min_len=3)
-        zt.done()
-        zones.append(NoFlyZone(name=zname, vertices_m=verts))
+    a = sc.agents
+    if "region" not in (data.get("agents") or {}):
+        a = dataclasses.replace(a, region=names[0])
+    if a.region not in names:
+        raise walk.fail("agents.region", f"names no region (have {', '.join(names)})", a.region,
+                        did_you_mean(a.region, names))
+    if a.start == "list":
+        if len(a.start_positions_m) < a.count:
+            raise walk.fail("agents.start_positions_m", f"needs one position per agent ({a.count})",
+                            [list(p) for p in a.start_positions_m])
+        x0, x1, y0, y1 = sc.region(a.region).to_grid().bounds_m
+        for i, (x, y) in enumerate(a.start_positions_m[:a.count]):
+            if not (x0 <= x <= x1 and y0 <= y <= y1):
+                raise walk.fail(f"agents.start_positions_m[{i}]",
+                                f"is outside region {a.region!r} (x {x0}..{x1}, y {y0}..{y1})", [x, y])
 
-    at = top.table("agents")
-    da = AgentsConfig()
-    ct = at.table("camera")
-    camera = CameraConfig(half_width_m=ct.vector("half_width_m", da.camera.half_width_m, 2, positive=True),
-                          sigma_disc_m=ct.number("sigma_disc_m", da.camera.sigma_disc_m, lo=0.0, lo_open=True),
-                          sigma_lens=ct.number("sigma_lens", da.camera.sigma_lens, lo=0.0))
-    ct.done()
-    agents = AgentsConfig(count=at.integer("count", da.count, lo=1),
-                          max_speed_mps=at.numbers("max_speed_mps", da.max_speed_mps, positive=True),
-                          max_accel_mps2=at.number("max_accel_mps2", da.max_accel_mps2, lo=0.0, lo_open=True),
-                          walls=_walls(at, da.walls),
-                          start=at.string("start", da.start, ("random", "list")),
-                          start_positions_m=at.points("start_positions_m", da.start_positions_m),
-                          region=at.string("region", regions[0].name),
-                          camera=camera)
-    if agents.region not in names:
-        raise at.err("region", f"names no region (have {', '.join(names)})", agents.region)
-    if agents.start == "list" and len(agents.start_positions_m) < agents.count:
-        raise at.err("start_positions_m", f"needs one position per agent ({agents.count})",
-                     list(agents.start_positions_m))
-    at.done()
+    t = sc.targets
+    if t.mode == "scripted" and len(t.routes) < t.count:
+        raise walk.fail("targets.routes", f"scripted mode needs one route per target ({t.count})", len(t.routes))
 
-    tt = top.table("targets")
-    dtg = TargetsConfig()
-    routes = []
-    for rt in tt.tables("routes"):
-        routes.append(RouteConfig(waypoints_m=rt.points("waypoints_m", (), min_len=1),
-                                  speed_mps=rt.number("speed_mps", 8.0, lo=0.0, lo_open=True),
-                                  loop=rt.boolean("loop", True)))
-        rt.done()
-    targets = TargetsConfig(count=tt.integer("count", dtg.count, lo=0),
-                            mode=tt.string("mode", dtg.mode, ("random", "scripted")),
-                            max_speed_mps=tt.numbers("max_speed_mps", dtg.max_speed_mps, positive=True),
-                            accel_sigma_mps2=tt.number("accel_sigma_mps2", dtg.accel_sigma_mps2, lo=0.0),
-                            walls=_walls(tt, dtg.walls),
-                            routes=tuple(routes))
-    if targets.mode == "scripted" and len(targets.routes) < targets.count:
-        raise tt.err("routes", f"scripted mode needs one route per target ({targets.count})", len(routes))
-    tt.done()
+    for i, ch in enumerate(sc.comm.changes):
+        if ch.loss is None and not ch.links:
+            raise walk.fail(f"comm.changes[{i}].loss", "a change needs a loss, links or both")
 
-    kt = top.table("knowledge")
-    knowledge = KnowledgeConfig(alpha_fading=kt.number("alpha_fading", 0.99, lo=0.0, hi=1.0),
-                                blur_sigma_m=kt.number("blur_sigma_m", 5.0, lo=0.0))
-    kt.done()
+    team = [agent_id(i) for i in range(a.count)]
+    for i, c in enumerate(sc.crashes):
+        where = f"crashes[{i}]"
+        if c.agent not in team:
+            raise walk.fail(f"{where}.agent", f"is not in the team ({', '.join(team)})", c.agent)
+        if c.step >= sc.steps:
+            raise walk.fail(f"{where}.step", f"must be before the run's last step ({sc.steps - 1})", c.step)
+        if c.restart_step is not None and c.restart_step <= c.step:
+            raise walk.fail(f"{where}.restart_step", f"must be >= {c.step + 1} (after the crash)", c.restart_step)
+        if c.restart_step is not None and c.restart_step >= sc.steps:
+            raise walk.fail(f"{where}.restart_step", f"must be before the run's last step ({sc.steps - 1})",
+                            c.restart_step)
 
-    trt = top.table("tracking")
-    tracking = TrackingConfig(
-        accel_sigma_mps2=trt.number("accel_sigma_mps2", TrackingConfig.accel_sigma_mps2, lo=0.0, lo_open=True),
-        init_velocity_sigma_mps=trt.number("init_velocity_sigma_mps",
-                                           TrackingConfig.init_velocity_sigma_mps, lo=0.0, lo_open=True),
-        drop_position_sigma_m=trt.number("drop_position_sigma_m", TrackingConfig.drop_position_sigma_m,
-                                         lo=0.0, lo_open=True))
-    trt.done()
-
-    gt = top.table("controller")
-    g0 = ControllerGains()
-    gains = ControllerGains(feedback_gain=gt.number("feedback_gain", g0.feedback_gain, lo=0.0),
-                            velocity_gain=gt.number("velocity_gain", g0.velocity_gain, lo=0.0),
-                            gradient_gain=gt.number("gradient_gain", g0.gradient_gain, lo=0.0),
-                            horizon_s=gt.number("horizon_s", g0.horizon_s, lo=0.0),
-                            velocity_feedforward=gt.boolean("velocity_feedforward", g0.velocity_feedforward))
-    gt.done()
-
-    wt = top.table("weights")
-    w0 = CostWeights()
-    weights = CostWeights(**{f.name: wt.number(f.name, getattr(w0, f.name), lo=0.0)
-                             for f in dataclasses.fields(CostWeights)})
-    wt.done()
-
-    cmt = top.table("comm")
-    c0 = CommConfig()
-    changes = []
-    for ct in cmt.tables("changes"):
-        if not ct.has("step"):
-            raise ct.err("step", "is required (the first step the change holds)")
-        step = ct.integer("step", 0, lo=0)
-        loss = ct.raw("loss", None)
-        if loss is not None:
-            loss = ct.number("loss", 0.0, lo=0.0, hi=1.0)
-        links = _links(ct)
-        if loss is None and not links:
-            raise ct.err("loss", "a change needs a loss, links or both", None)
-        ct.done()
-        changes.append(CommChange(step=step, loss=loss, links=links))
-    comm = CommConfig(loss=cmt.number("loss", c0.loss, lo=0.0, hi=1.0),
-                      share_wait_s=cmt.number("share_wait_s", c0.share_wait_s, lo=0.0, lo_open=True),
-                      cmd_wait_s=cmt.number("cmd_wait_s", c0.cmd_wait_s, lo=0.0, lo_open=True),
-                      links=_links(cmt), changes=tuple(sorted(changes, key=lambda c: c.step)))
-    cmt.done()
-
-    crashes = []
-    team = [agent_id(i) for i in range(agents.count)]
-    for ct in top.tables("crashes"):
-        who = ct.string("agent", "")
-        if who not in team:
-            raise ct.err("agent", f"is not in the team ({', '.join(team)})", who)
-        if not ct.has("step"):
-            raise ct.err("step", "is required (the step at which the process is killed)")
-        step = ct.integer("step", 1, lo=1)
-        if step >= steps:
-            raise ct.err("step", f"must be before the run's last step ({steps - 1})", step)
-        restart = ct.raw("restart_step", None)
-        if restart is not None:
-            restart = ct.integer("restart_step", 0, lo=step + 1)
-            if restart >= steps:
-                raise ct.err("restart_step", f"must be before the run's last step ({steps - 1})", restart)
-        ct.done()
-        crashes.append(Crash(agent=who, step=step, restart_step=restart))
-    top.done()
-
-    return Scenario(name=name, dt_s=dt_s, steps=steps, seed=seed, near_miss_m=near_miss_m,
-                    regions=tuple(regions), no_fly_zones=tuple(zones), agents=agents, targets=targets,
-                    knowledge=knowledge, tracking=tracking, controller=gains, weights=weights, comm=comm,
-                    crashes=tuple(sorted(crashes, key=lambda c: (c.step, c.agent))))
+    comm = dataclasses.replace(sc.comm, changes=tuple(sorted(sc.comm.changes, key=lambda c: c.step)))
+    return dataclasses.replace(sc, agents=a, comm=comm,
+                               crashes=tuple(sorted(sc.crashes, key=lambda c: (c.step, c.agent))))
 
 
 def exit_code_of(prog: str, body: Callable[[], int]) -> int:
@@ -566,50 +694,167 @@ def load_scenario(path: str | Path) -> Scenario:
 
 def scenario_to_dict(s: Scenario) -> dict:
     """The TOML data of a scenario; ``parse_scenario(scenario_to_dict(s)) == s``."""
-    def lists(v: Any) -> Any:
-        if isinstance(v, tuple):
-            return [lists(e) for e in v]
-        return v
-
-    out: dict[str, Any] = {
-        "run": {"name": s.name, "dt_s": s.dt_s, "steps": s.steps, "seed": s.seed,
-                "near_miss_m": s.near_miss_m},
-        "regions": [{"name": r.name, "center_m": lists(r.center_m), "size_m": lists(r.size_m),
-                     "grid": lists(r.grid)} for r in s.regions],
-        "no_fly_zones": [{"kind": "polygon", "name": z.name, "vertices_m": lists(z.vertices_m)}
-                         for z in s.no_fly_zones],
-    }
-    a = s.agents
-    out["agents"] = {"count": a.count, "max_speed_mps": lists(a.max_speed_mps),
-                     "max_accel_mps2": a.max_accel_mps2, "walls": a.walls, "start": a.start,
-                     "start_positions_m": lists(a.start_positions_m), "region": a.region,
-                     "camera": {k: lists(v) for k, v in dataclasses.asdict(a.camera).items()}}
-    t = s.targets
-    out["targets"] = {"count": t.count, "mode": t.mode, "max_speed_mps": lists(t.max_speed_mps),
-                      "accel_sigma_mps2": t.accel_sigma_mps2, "walls": t.walls,
-                      "routes": [{"waypoints_m": lists(r.waypoints_m), "speed_mps": r.speed_mps,
-                                  "loop": r.loop} for r in t.routes]}
-    for key, obj in (("knowledge", s.knowledge), ("tracking", s.tracking), ("controller", s.controller),
-                     ("weights", s.weights)):
-        out[key] = dataclasses.asdict(obj)
-    c = s.comm
-    out["comm"] = {"loss": c.loss, "share_wait_s": c.share_wait_s, "cmd_wait_s": c.cmd_wait_s,
-                   "links": dict(c.links),
-                   "changes": [{"step": ch.step, **({} if ch.loss is None else {"loss": ch.loss}),
-                                "links": dict(ch.links)} for ch in c.changes]}
-    if not out["comm"]["changes"]:
-        del out["comm"]["changes"]
-    if s.crashes:
-        out["crashes"] = [{"agent": c.agent, "step": c.step,
-                           **({} if c.restart_step is None else {"restart_step": c.restart_step})}
-                          for c in s.crashes]
-    if not out["no_fly_zones"]:
-        del out["no_fly_zones"]
-    if not out["targets"]["routes"]:
-        del out["targets"]["routes"]
-    return out
+    return _to_toml(s)
 
 
 def dump_scenario(s: Scenario, path: str | Path) -> None:
     """Write the resolved scenario as TOML that :func:`load_scenario` reads back equal."""
     Path(path).write_text(tomli_w.dumps(scenario_to_dict(s)), encoding="utf-8")
+
+
+# --------------------------------------------------------------------------- the reference
+
+_INTRO = """\
+# Scenario files
+
+<!-- Generated from the schema in common/config.py by
+     `python -m common.config --reference > docs/scenario.md`; do not edit by hand
+     (tests/test_config.py fails when this file and the schema differ). -->
+
+A scenario is a TOML file; every field has a default, so a file states only what it
+changes (an empty file is the default scenario). `swarmtrack run --scenario FILE` (or a
+built-in name from `experiments/scenarios/`) reads it; command-line options such as
+`--agents` and `--loss` override it, and the run folder's `scenario.toml` is the resolved
+result. A bad file stops the run before anything starts, with one line naming the file,
+the field (`comm.changes[1].loss`: `[i]` is the i-th of an array of tables) and the value,
+and a "did you mean" for a misspelt field:
+
+    default.toml: agents.cout: unknown field (got 4); did you mean 'count'?
+
+The column "default from" says where each default comes from: the thesis (A. Hackbarth,
+2009) with its section and MATLAB file (`x = 10` is main.m's scaling factor), or `ours`
+with the reason. `docs/internals.md` lists where the build departs from the thesis.
+
+Features beyond the plain tables, each shown below with an example: agents started at
+given positions (`start = "list"` with `start_positions_m`), scripted targets
+(`[[targets.routes]]`), the target filters (`[tracking]`), the cost weights (`[weights]`),
+per-link losses and scheduled changes (`[comm]` `links`, `[[comm.changes]]`), scheduled
+process crashes and restarts (`[[crashes]]`) and no-fly zones as rectangles or polygons
+(`[[no_fly_zones]]`).
+"""
+
+# Examples per table (each is a whole scenario file; the tests load every one of them).
+_EXAMPLES = {
+    "run": '[run]\nname = "study"\nsteps = 300\nseed = 7\n',
+    "regions": '[[regions]]\nname = "main"\ncenter_m = [0.0, 1000.0]\nsize_m = [2400.0, 1500.0]\n'
+               'grid = [160, 100]\n',
+    "no_fly_zones": '[[no_fly_zones]]\nname = "airfield"\nkind = "rect"\ncenter_m = [600.0, 1300.0]\n'
+                    'size_m = [240.0, 180.0]\n\n[[no_fly_zones]]\nkind = "polygon"\n'
+                    'vertices_m = [[-900.0, 400.0], [-700.0, 400.0], [-800.0, 600.0]]\n',
+    "agents": '[agents]\ncount = 2\nstart = "list"\nstart_positions_m = [[-500.0, 800.0], [500.0, 800.0]]\n',
+    "targets": '[targets]\ncount = 2\nmode = "scripted"\n\n[[targets.routes]]\n'
+               'waypoints_m = [[-800.0, 500.0], [800.0, 500.0]]\nspeed_mps = 10.0\n\n'
+               '[[targets.routes]]\nwaypoints_m = [[0.0, 400.0], [0.0, 1600.0], [600.0, 1600.0]]\n'
+               'loop = false\n',
+    "tracking": '[tracking]\naccel_sigma_mps2 = 0.1\ndrop_position_sigma_m = 300.0\n',
+    "weights": '[weights]\ntarget_attraction = 8.0\nregion_exploration = 0.5\n',
+    "comm": '[comm]\nloss = 0.1                          # every link\n'
+            'links = { "uav_0>*" = 1.0 }         # nothing uav_0 sends arrives\n\n'
+            '[[comm.changes]]                    # from step 100 on\nstep = 100\n'
+            'links = { "*>uav_2" = 1.0 }\n\n[[comm.changes]]\nstep = 150\nloss = 0.0\n',
+    "crashes": '[[crashes]]                         # SIGKILL uav_1\'s process at step 50\n'
+               'agent = "uav_1"\nstep = 50\nrestart_step = 80                   # and start a new one at 80\n',
+}
+
+
+def _type_text(tp: Any, meta: dict) -> str:
+    kind, detail = _shape(tp)
+    if kind == "optional":
+        return _type_text(detail, meta)
+    names = {bool: "boolean", int: "integer", float: "float", str: "string"}
+    return {"scalar": lambda: names.get(detail, "?"),
+            "vector": lambda: "[" + ", ".join(names[a] for a in detail) + "]",
+            "numbers": lambda: "float or [float, ...]",
+            "points": lambda: "[[x, y], ...]",
+            "links": lambda: 'table "sender>receiver" = float',
+            "table": lambda: "table", "tables": lambda: "array of tables"}[kind]()
+
+
+def _toml_text(v: Any, kind: str = "") -> str:
+    if kind == "links":
+        return "{ " + ", ".join(f'"{k}" = {x!r}' for k, x in v) + " }" if v else "{}"
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return f'"{v}"'
+    if isinstance(v, tuple):
+        return "[" + ", ".join(_toml_text(e) for e in v) + "]"
+    return repr(v)
+
+
+def _allowed_text(meta: dict) -> str:
+    if "choices" in meta:
+        return ", ".join(f"`{c}`" for c in meta["choices"])
+    parts = [f"{op} {meta[k]}" for k, op in (("gt", ">"), ("ge", ">="), ("le", "<=")) if k in meta]
+    if "min_len" in meta:
+        parts.append(f"at least {meta['min_len']} [x, y]")
+    return ", ".join(parts)
+
+
+def _sections(cls: type, path: str, array: bool) -> list[tuple[str, bool, type, list]]:
+    """``(toml path, is array of tables, class, [(key, field, type)])`` for ``cls`` and below."""
+    own: dict[str, list] = {}
+    below: list = []
+    for f, tp in _fields(cls):
+        kind, detail = _shape(tp)
+        if kind == "table":
+            below += _sections(detail, _join(path, f.name), False)
+        elif kind == "tables":
+            below += _sections(f.metadata.get("form") or detail, _join(path, f.name), True)
+        else:
+            own.setdefault(f.metadata.get("table") or "", []).append((f.name, f, tp))
+    out = [(_join(path, t) if t else path, array, cls, rows) for t, rows in own.items()]
+    return out + below
+
+
+def reference_markdown() -> str:
+    """The field reference of scenario files (``docs/scenario.md``), generated from the schema."""
+    lines = [_INTRO]
+    for path, array, cls, rows in _sections(Scenario, "", False):
+        lines.append(f"## `{'[[' if array else '['}{path}{']]' if array else ']'}`\n")
+        intro = "Top-level settings of the run." if cls is Scenario else " ".join(
+            (cls.__doc__ or "").split())
+        lines.append(intro + ("" if not array else " An array of tables: repeat the header once per entry.")
+                     + "\n")
+        lines.append("| field | type | unit | default | allowed | description | default from |")
+        lines.append("| --- | --- | --- | --- | --- | --- | --- |")
+        for key, f, tp in rows:
+            m = f.metadata
+            if "default_doc" in m:
+                default = m["default_doc"]
+            elif f.default is MISSING:
+                default = "(required)"
+            else:
+                default = f"`{_toml_text(f.default, _shape(tp)[0])}`"
+            cells = [f"`{key}`", _type_text(tp, m), m["unit"], default, _allowed_text(m), m["doc"], m["src"]]
+            lines.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")
+        if path in _EXAMPLES:
+            lines.append(f"\n```toml\n{_EXAMPLES[path]}```")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m common.config", allow_abbrev=False,
+                                description="Scenario files: check one, or print the field reference.")
+    p.add_argument("--reference", action="store_true", help="print docs/scenario.md (Markdown)")
+    p.add_argument("file", nargs="?", help="a scenario file to check")
+    args = p.parse_args(argv)
+    if args.reference:
+        sys.stdout.write(reference_markdown())
+        return 0
+    if not args.file:
+        p.error("give --reference or a scenario file")
+
+    def check() -> int:
+        sc = load_scenario(args.file)
+        print(f"{args.file}: ok ({sc.agents.count} agents, {sc.targets.count} targets, {sc.steps} steps)")
+        return 0
+
+    return exit_code_of("python -m common.config", check)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,16 +1,79 @@
-"""Scenario files: defaults, round trip, and errors that name file, field and value."""
+"""Scenario files: defaults, round trip, errors that name file, field and value, the
+generated reference docs/scenario.md, and the command line's refusal of bad input."""
 
 from __future__ import annotations
 
 import dataclasses
+import re
+import subprocess
+import sys
+import tomllib
+import typing
 from pathlib import Path
 
 import pytest
 
+from common import config
 from common.config import (CostWeights, Scenario, ScenarioError, dump_scenario, load_scenario,
-                           parse_scenario, scenario_to_dict)
+                           parse_scenario, reference_markdown, scenario_to_dict)
 
-DEFAULT = Path(__file__).resolve().parents[1] / "experiments" / "scenarios" / "default.toml"
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT = ROOT / "experiments" / "scenarios" / "default.toml"
+REFERENCE = ROOT / "docs" / "scenario.md"
+
+# Every TOML feature at once, away from its defaults.
+RICH = """
+[run]
+steps = 90
+[[regions]]
+name = "a"
+[[regions]]
+name = "b"
+center_m = [5, 6]
+grid = [20, 30]
+[[no_fly_zones]]
+kind = "polygon"
+vertices_m = [[0, 0], [10, 0], [5, 5]]
+[[no_fly_zones]]
+center_m = [100, 200]
+size_m = [10, 20]
+name = "z"
+[agents]
+count = 2
+region = "b"
+start = "list"
+start_positions_m = [[0, 0], [1, 1.5]]
+max_speed_mps = 12
+[agents.camera]
+sigma_lens = 0.0
+[targets]
+mode = "scripted"
+count = 1
+[[targets.routes]]
+waypoints_m = [[0, 0], [100, 100]]
+loop = false
+[tracking]
+accel_sigma_mps2 = 0.5
+[controller]
+velocity_feedforward = true
+[weights]
+target_attraction = 2
+[comm]
+links = { "uav_1>*" = 0.5, "*>uav_0" = 1 }
+[[comm.changes]]
+step = 40
+links = { "uav_0>uav_1" = 0.2 }
+[[comm.changes]]
+step = 10
+loss = 0.3
+[[crashes]]
+agent = "uav_1"
+step = 30
+restart_step = 50
+[[crashes]]
+agent = "uav_0"
+step = 20
+"""
 
 
 def test_default_scenario_is_the_thesis_region():
@@ -36,6 +99,28 @@ def test_round_trip_through_toml(tmp_path):
     assert back == sc
     assert back.agents.count == 7 and back.steps == 33 and back.comm.loss == 0.25 and back.seed == 9
     assert parse_scenario(scenario_to_dict(sc)) == sc
+
+
+def test_every_feature_reads_and_round_trips(tmp_path):
+    sc = parse_scenario(tomllib.loads(RICH))
+    assert [r.name for r in sc.regions] == ["a", "b"] and sc.region().grid == (20, 30)
+    assert sc.no_fly_zones[0].name == "nfz_0" and len(sc.no_fly_zones[0].vertices_m) == 3
+    assert sc.no_fly_zones[1].vertices_m == ((95.0, 190.0), (105.0, 190.0), (105.0, 210.0), (95.0, 210.0))
+    assert sc.agents.max_speed_mps == (12.0,) and sc.agents.start_positions_m == ((0.0, 0.0), (1.0, 1.5))
+    assert sc.targets.routes[0].loop is False and sc.targets.routes[0].speed_mps == 8.0
+    assert [c.step for c in sc.comm.changes] == [10, 40]
+    assert [(c.agent, c.step, c.restart_step) for c in sc.crashes] == [("uav_0", 20, None), ("uav_1", 30, 50)]
+    dump_scenario(sc, tmp_path / "rich.toml")
+    assert load_scenario(tmp_path / "rich.toml") == sc
+
+
+def test_agents_region_defaults_to_the_first_region():
+    sc = parse_scenario({"regions": [{"name": "field"}, {"name": "other"}]})
+    assert sc.agents.region == "field" and sc.region().name == "field"
+
+
+def test_lockstep_waits_are_stall_limits_of_30_s():
+    assert Scenario().comm.share_wait_s == 30.0 and Scenario().comm.cmd_wait_s == 30.0
 
 
 def test_link_overrides_and_scheduled_changes_round_trip(tmp_path):
@@ -83,6 +168,37 @@ def test_scenarios_are_frozen():
     ("[run]\nsteps = 50\n[[crashes]]\nagent = 'uav_1'\nstep = 50\n", "crashes[0].step", "50"),
     ("[[crashes]]\nagent = 'uav_1'\nstep = 20\nrestart_step = 20\n", "crashes[0].restart_step", "20"),
     ("[[crashes]]\nagent = 'uav_1'\nstep = 20\nwhen = 3\n", "crashes[0].when", "3"),
+    ("[[crashes]]\nstep = 20\n", "crashes[0].agent", "is required"),
+    ("[run]\nsteps = 2.5\n", "run.steps", "2.5"),
+    ("[run]\nseed = true\n", "run.seed", "True"),
+    ("[run]\ndt_s = nan\n", "run.dt_s", "nan"),
+    ("[controller]\nvelocity_feedforward = 1\n", "controller.velocity_feedforward", "1"),
+    ("[tracking]\naccel_sigma_mps2 = 0\n", "tracking.accel_sigma_mps2", "0"),
+    ("[knowledge]\nalpha_fading = 1.01\n", "knowledge.alpha_fading", "1.01"),
+    ("[agents]\nmax_speed_mps = []\n", "agents.max_speed_mps", "[]"),
+    ("[agents]\nmax_speed_mps = [30, -1]\n", "agents.max_speed_mps", "[30, -1]"),
+    ("[agents]\nwalls = 'wrap'\n", "agents.walls", "'wrap'"),
+    ("[agents]\nstart = 'list'\nstart_positions_m = [[1, 2, 3]]\n", "agents.start_positions_m", "[[1, 2, 3]]"),
+    ("[agents]\ncount = 2\nstart = 'list'\nstart_positions_m = [[0, 1000]]\n", "agents.start_positions_m",
+     "[[0.0, 1000.0]]"),
+    ("[agents]\ncount = 2\nstart = 'list'\nstart_positions_m = [[0, 1000], [5000, 1000]]\n",
+     "agents.start_positions_m[1]", "[5000.0, 1000.0]"),
+    ("agents = 3\n", "agents", "3"),
+    ("[agents]\ncamera = 1\n", "agents.camera", "1"),
+    ("[targets.routes]\nwaypoints_m = [[0, 0]]\n", "targets.routes", "{'waypoints_m': [[0, 0]]}"),
+    ("[[targets.routes]]\nspeed_mps = 3\n", "targets.routes[0].waypoints_m", "is required"),
+    ("[[targets.routes]]\nwaypoints_m = []\n", "targets.routes[0].waypoints_m", "at least 1"),
+    ("[[regions]]\nname = 'a'\n[[regions]]\nname = 'a'\n", "regions", "['a', 'a']"),
+    ("[[regions]]\nsize_m = [100, 0]\n", "regions[0].size_m", "[100, 0]"),
+    ("[[no_fly_zones]]\nkind = 'rect'\nvertices_m = [[0, 0], [1, 1], [1, 0]]\n", "no_fly_zones[0].vertices_m",
+     "is not a field of a kind = 'rect' zone"),
+    ("[[no_fly_zones]]\nkind = 'polygon'\ncenter_m = [0, 0]\nvertices_m = [[0, 0], [1, 1], [1, 0]]\n",
+     "no_fly_zones[0].center_m", "[0, 0]"),
+    ("[[no_fly_zones]]\nkind = 'circle'\n", "no_fly_zones[0].kind", "'circle'"),
+    ("[comm]\ncmd_wait_s = 0\n", "comm.cmd_wait_s", "0"),
+    ("[[comm.changes]]\nstep = 3\nloss = -0.5\n", "comm.changes[0].loss", "-0.5"),
+    ("[tracking]\nunknown_thing = 1\n", "tracking.unknown_thing", "1"),
+    ("[telemetry]\nrate = 1\n", "telemetry", "{'rate': 1}"),
 ])
 def test_bad_fields_name_file_field_and_value(tmp_path, text, field, value):
     path = tmp_path / "bad.toml"
@@ -108,3 +224,137 @@ def test_overrides_are_validated_like_a_file():
         Scenario().with_overrides(loss=2.0)
     with pytest.raises(ScenarioError, match="agents.count"):
         Scenario().with_overrides(agents=0)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[agents]\ncout = 4\n", "agents.cout: unknown field (got 4); did you mean 'count'?"),
+    ("[agent]\ncount = 4\n", "agent: unknown field (got {'count': 4}); did you mean 'agents'?"),
+    ("steps = 5\n", "steps: unknown field (got 5); did you mean 'run.steps'?"),
+    ("[[crashes]]\nagent = 'uav_1'\nstpe = 5\n", "crashes[0].stpe: unknown field (got 5); did you mean 'step'?"),
+    ("[comm]\nshare_wait = 5\n", "comm.share_wait: unknown field (got 5); did you mean 'share_wait_s'?"),
+    ("[targets]\nmode = 'scriptd'\n", "targets.mode: must be one of random, scripted (got 'scriptd'); "
+                                        "did you mean 'scripted'?"),
+    ("[[regions]]\nname = 'field'\n[agents]\nregion = 'feild'\n",
+     "agents.region: names no region (have field) (got 'feild'); did you mean 'field'?"),
+])
+def test_misspelt_names_get_a_did_you_mean(tmp_path, text, message):
+    path = tmp_path / "typo.toml"
+    path.write_text(text)
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(path)
+    assert str(info.value) == f"{path}: {message}"
+
+
+def test_a_field_far_from_every_known_one_gets_no_suggestion(tmp_path):
+    path = tmp_path / "far.toml"
+    path.write_text("[agents]\nzzzzzz = 4\n")
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(path)
+    assert "did you mean" not in str(info.value)
+
+
+def _schema_classes() -> list[type]:
+    """Every dataclass the scenario reader walks, from Scenario down."""
+    seen: list[type] = []
+
+    def visit(cls: type) -> None:
+        if cls in seen:
+            return
+        seen.append(cls)
+        for f in dataclasses.fields(cls):
+            for t in [typing.get_type_hints(cls)[f.name], *typing.get_args(typing.get_type_hints(cls)[f.name])]:
+                if dataclasses.is_dataclass(t):
+                    visit(t)
+            if f.metadata.get("form"):
+                visit(f.metadata["form"])
+    visit(Scenario)
+    return seen
+
+
+def test_every_field_states_its_description_and_where_its_default_comes_from():
+    classes = _schema_classes()
+    assert config.CommChange in classes and config.NoFlyZoneInput in classes and config.Crash in classes
+    for cls in classes:
+        if cls is config.NoFlyZone:
+            continue  # the in-memory form of NoFlyZoneInput
+        for f in dataclasses.fields(cls):
+            m = f.metadata
+            where = f"{cls.__name__}.{f.name}"
+            assert m.get("doc"), where
+            src = m.get("src", "")
+            assert re.match(r"(thesis \d|thesis A\.\d|ours: \w|required$|see \[)", src), (where, src)
+            assert (src == "required") == (f.default is dataclasses.MISSING and f.default_factory is
+                                           dataclasses.MISSING), where
+
+
+@pytest.mark.parametrize("field_name, cls", [("sigma_disc_m", config.CameraConfig), ("sigma_lens", config.CameraConfig),
+                                             ("half_width_m", config.CameraConfig),
+                                             ("alpha_fading", config.KnowledgeConfig),
+                                             ("blur_sigma_m", config.KnowledgeConfig),
+                                             ("accel_sigma_mps2", config.TrackingConfig)])
+def test_defaults_the_thesis_does_not_give_say_ours(field_name, cls):
+    f = next(f for f in dataclasses.fields(cls) if f.name == field_name)
+    assert f.metadata["src"].startswith("ours: ")
+
+
+def test_reference_is_up_to_date_with_the_schema():
+    assert REFERENCE.read_text(encoding="utf-8") == reference_markdown(), (
+        "docs/scenario.md is out of date: run `python -m common.config --reference > docs/scenario.md`")
+
+
+def test_reference_names_every_field_and_its_examples_load(tmp_path):
+    text = reference_markdown()
+    for cls in _schema_classes():
+        if cls is not config.NoFlyZone:
+            for f in dataclasses.fields(cls):
+                if not dataclasses.is_dataclass(typing.get_type_hints(cls)[f.name]) and f.name not in (
+                        "regions", "no_fly_zones", "changes", "routes", "crashes"):
+                    assert f"| `{f.name}` |" in text, f.name
+    for header in ('start = "list"', "[[targets.routes]]", "[tracking]", "[weights]", "[[comm.changes]]",
+                   "links = {", "[[crashes]]", 'kind = "rect"', 'kind = "polygon"'):
+        assert header in text, header
+    examples = re.findall(r"```toml\n(.*?)```", text, flags=re.S)
+    assert len(examples) >= 8
+    for i, example in enumerate(examples):
+        path = tmp_path / f"example_{i}.toml"
+        path.write_text(example)
+        load_scenario(path)
+
+
+def test_reference_command_prints_the_reference():
+    out = subprocess.run([sys.executable, "-m", "common.config", "--reference"], cwd=ROOT, capture_output=True,
+                         text=True, check=True).stdout
+    assert out == reference_markdown()
+
+
+def test_cli_options_cannot_be_abbreviated(capsys):
+    from experiments.cli import build_parser
+
+    with pytest.raises(SystemExit) as info:
+        build_parser().parse_args(["run", "--step", "5"])
+    assert info.value.code == 2 and "--step" in capsys.readouterr().err
+    assert build_parser().parse_args(["run", "--steps", "5"]).steps == 5
+
+
+def test_cli_refuses_a_misspelt_builtin_scenario_before_anything_starts(tmp_path, capsys):
+    from experiments.cli import main
+
+    out = tmp_path / "run"
+    assert main(["run", "--scenario", "defualt", "--steps", "5", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("swarmtrack: bad scenario: command line: --scenario: is neither "
+                                               "a file nor a built-in scenario (built-in: ")
+    assert "default" in err[0] and err[0].endswith("(got 'defualt'); did you mean 'default'?")
+    assert not out.exists()
+
+
+def test_cli_refuses_a_bad_file_before_anything_starts(tmp_path, capsys):
+    from experiments.cli import main
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[agents]\ncout = 4\n")
+    out = tmp_path / "run"
+    assert main(["run", "--scenario", str(bad), "--out", str(out)]) == 2
+    assert capsys.readouterr().err.strip() == (f"swarmtrack: bad scenario: {bad}: agents.cout: unknown field "
+                                               "(got 4); did you mean 'count'?")
+    assert not out.exists()
