@@ -91,7 +91,7 @@ from scipy.linalg import blas
 
 from common.config import ControllerGains, CostWeights, NoFlyZone
 from common.grid import Grid, points_in_polygon
-from common.motion import MotionLimits, WallMode, clamp_input, predict, process_noise, transition
+from common.motion import MotionLimits, WallMode, clamp_input, predict, propagation
 
 NFZ_COST = 10.0          # base map inside no-fly zones: ten times the largest distance cost
 REPULSION_CAP = 10.0     # min(10, 1/q) of getAgentRepulsionMap
@@ -192,7 +192,8 @@ class Plan:
 
 
 class Workspace:
-    """Scratch memory for :func:`plan` on one grid (reused between steps; results never alias it)."""
+    """Scratch memory for :func:`plan` on one grid, owned by the caller (the agent node keeps one
+    and passes it to every step; results never alias it, so it carries nothing between calls)."""
 
     def __init__(self, grid: Grid):
         self.grid = grid
@@ -209,30 +210,6 @@ class Workspace:
         return self.gx[:, :rank], self.gy[:, :rank]
 
 
-# --------------------------------------------------------------------------- validation
-
-
-def _vec(v, n: int, what: str) -> np.ndarray:
-    a = np.asarray(v, dtype=float)
-    if a.shape != (n,) or not np.all(np.isfinite(a)):
-        raise ValueError(f"{what} must be {n} finite numbers (got {v!r})")
-    return a
-
-
-def _half_width(v, what: str) -> np.ndarray:
-    a = _vec(v, 2, what)
-    if np.any(a <= 0):
-        raise ValueError(f"{what} must be positive (got {v!r})")
-    return a
-
-
-def _check_knowledge(grid: Grid, knowledge: np.ndarray) -> np.ndarray:
-    k = np.asarray(knowledge)
-    if k.shape != grid.shape:
-        raise ValueError(f"knowledge values have shape {k.shape}; the grid needs (ny, nx) = {grid.shape}")
-    return k
-
-
 # --------------------------------------------------------------------------- predictions (4.3)
 
 
@@ -244,20 +221,6 @@ def _steps(horizon_s: float, dt_s: float) -> int:
     return int(round(horizon_s / dt_s))
 
 
-@lru_cache(maxsize=64)
-def _prediction_matrices(dt_s: float, n: int, accel_sigma_mps2: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(F, F^n, Q_n)``: ``n`` steps of eq. 3.16/3.17, ``P_n = F^n P F^nT + Q_n``."""
-    f, _ = transition(dt_s)
-    q = process_noise(dt_s, accel_sigma_mps2)
-    fn, qn = np.eye(4), np.zeros((4, 4))
-    for _ in range(n):
-        # P = F P F^T + Q (3.17)
-        fn, qn = f @ fn, f @ qn @ f.T + q
-    for m in (f, fn, qn):
-        m.flags.writeable = False
-    return f, fn, qn
-
-
 def predict_states(states: np.ndarray, n: int, dt_s: float, walls: WallMode, bounds_m) -> np.ndarray:
     """States ``(m, 4)`` predicted ``n`` steps with zero input (MovingObject.predict); returns (m, 4).
 
@@ -265,7 +228,7 @@ def predict_states(states: np.ndarray, n: int, dt_s: float, walls: WallMode, bou
     a path that starts and ends inside never meets a wall. The others are redone step by
     step by ``common.motion.predict`` with the wall mode (no speed bound: nothing speeds up).
     """
-    _, fn, _ = _prediction_matrices(float(dt_s), n, 1.0)
+    fn, _ = propagation(dt_s, n, 0.0)
     s = np.asarray(states, dtype=float).reshape(-1, 4)
     # x_n = F^n x (3.10, u = 0)
     cur = s @ fn.T
@@ -295,30 +258,10 @@ class _Targets:
 
 def _predict_targets(targets: Sequence[Target], grid: Grid, horizon_s: float, dt_s: float,
                      accel_sigma_mps2: float) -> _Targets:
-    m = len(targets)
-    try:
-        # fast path: one conversion of all targets; any doubt goes to the checks one by one
-        states = np.array([ts for ts, _ in targets], dtype=float)
-        covs = np.array([tp for _, tp in targets], dtype=float)
-        ok = states.shape == (m, 4) and covs.shape == (m, 4, 4)
-    except (TypeError, ValueError):
-        ok = False
-    if not ok:
-        states = np.zeros((m, 4))
-        covs = np.zeros((m, 4, 4))
-        for i, tr in enumerate(targets):
-            try:
-                ts, tp = tr
-                states[i] = ts
-                covs[i] = tp
-            except (TypeError, ValueError) as exc:
-                raise ValueError(f"target {i} must be (state (4,), covariance (4, 4)): {exc}") from exc
-    if not (np.all(np.isfinite(states)) and np.all(np.isfinite(covs))):
-        raise ValueError("target states and covariances must be finite")
-    if not (math.isfinite(accel_sigma_mps2) and accel_sigma_mps2 >= 0):
-        raise ValueError(f"target_accel_sigma_mps2 must be finite and >= 0 (got {accel_sigma_mps2!r})")
+    states = np.array([ts for ts, _ in targets], dtype=float).reshape(-1, 4)
+    covs = np.array([tp for _, tp in targets], dtype=float).reshape(-1, 4, 4)
     n = _steps(horizon_s, dt_s)
-    _, fn, qn = _prediction_matrices(float(dt_s), n, float(accel_sigma_mps2))
+    fn, qn = propagation(dt_s, n, accel_sigma_mps2)
     xp = predict_states(states, n, dt_s, WallMode.BOUNCE, grid.bounds_m)
     # P_n = F^n P F^nT + Q_n (3.17 applied n times)
     p = fn @ covs @ fn.T + qn
@@ -346,8 +289,8 @@ def predict_own(state, last_u_mps2, horizon_s: float, dt_s: float, limits: Motio
     bound) on Python floats: equal to it up to rounding, about ten times faster than its
     per-step small numpy calls.
     """
-    x, y, vx, vy = _vec(state, 4, "own state").tolist()
-    ux, uy = _vec(last_u_mps2, 2, "last input").tolist()
+    x, y, vx, vy = np.asarray(state, dtype=float).tolist()
+    ux, uy = np.asarray(last_u_mps2, dtype=float).tolist()
     x_min, x_max, y_min, y_max = limits.bounds_m
     bounce, walls = limits.walls is WallMode.BOUNCE, limits.walls is not WallMode.NONE
     vmax = limits.max_speed_mps
@@ -380,7 +323,7 @@ def base_map(grid: Grid, center_m, no_fly_zones: Sequence[NoFlyZone] = ()) -> Ba
 
     Raises ValueError when the no-fly zones cover every cell (no waypoint possible).
     """
-    cx, cy = _vec(center_m, 2, "region centre")
+    cx, cy = (float(c) for c in center_m)
     x2 = (grid.x_centers_m - cx) ** 2
     y2 = (grid.y_centers_m - cy) ** 2
     top = float(x2.max() + y2.max())
@@ -443,7 +386,7 @@ def waypoint_repulsion(grid: Grid, waypoints_m: Sequence, half_widths_m: Sequenc
 
 def state_deviation(grid: Grid, predicted_m, max_speed_mps: float) -> np.ndarray:
     """``C_time = 1e-2 |r - r_pred|^2 / (2 v_max^2)`` (eq. 4.13, getStateDeviationMap), float64."""
-    px, py = _vec(predicted_m, 2, "predicted position")
+    px, py = (float(c) for c in predicted_m)
     x, y = grid.mesh()
     return STATE_DEVIATION_SCALE * ((x - px) ** 2 + (y - py) ** 2) / (2.0 * max_speed_mps ** 2)
 
@@ -460,7 +403,7 @@ def mission_achievement(knowledge: np.ndarray, targets: Sequence[Target], grid: 
     c_global : ndarray, shape (ny, nx), float64
     mean : float
     """
-    k = _check_knowledge(grid, knowledge)
+    k = np.asarray(knowledge)
     blobs = _predict_targets(targets, grid, horizon_s, dt_s, target_accel_sigma_mps2).blobs()
     c = exploration(k) + target_attraction(grid, blobs)
     return c, float(c.mean())
@@ -472,7 +415,7 @@ def mission_achievement_mean(knowledge: np.ndarray, targets: Sequence[Target], g
 
     ``mean C_targets = -sum a (sum_j gx_j)(sum_i gy_i) / (nx ny)`` exactly (separable).
     """
-    k = _check_knowledge(grid, knowledge)
+    k = np.asarray(knowledge)
     t = _predict_targets(targets, grid, horizon_s, dt_s, target_accel_sigma_mps2)
     return float(np.sum(k, dtype=np.float64)) / (grid.nx * grid.ny) + _targets_mean(grid, t)
 
@@ -534,7 +477,7 @@ def _repulsion_ratio(grid: Grid, positions: np.ndarray, half_widths: np.ndarray)
 def warm_up(grid: Grid, half_width_m) -> None:
     """Fit the agent-repulsion exponential sum for this grid and camera now (cached per
     process) rather than in the first :func:`plan` (tens of milliseconds)."""
-    hw = _half_width(half_width_m, "camera half width")
+    hw = np.asarray(half_width_m, dtype=float)
     _inverse_exp_sum(_repulsion_ratio(grid, np.array([grid.center_m]), hw[None, :]))
 
 
@@ -564,46 +507,16 @@ class _Inputs:
 
 def _prepare(grid: Grid, knowledge, own_state, own_limits: MotionLimits, peers, targets, gains: ControllerGains,
              dt_s: float, target_accel_sigma_mps2: float, last_u_mps2) -> _Inputs:
-    k = _check_knowledge(grid, knowledge)
-    state = _vec(own_state, 4, "own state")
-    if not (isinstance(dt_s, (int, float)) and math.isfinite(dt_s) and dt_s > 0):
-        raise ValueError(f"dt_s must be a positive finite number (got {dt_s!r})")
-    if not own_limits.max_speed_mps > 0:
-        raise ValueError(f"own max speed must be positive (got {own_limits.max_speed_mps!r})")
-    if not (math.isfinite(gains.horizon_s) and gains.horizon_s >= 0):
-        raise ValueError(f"controller horizon_s must be finite and >= 0 (got {gains.horizon_s!r})")
-    u_last = np.zeros(2) if last_u_mps2 is None else _vec(last_u_mps2, 2, "last input")
+    state = np.asarray(own_state, dtype=float)
+    u_last = np.zeros(2) if last_u_mps2 is None else last_u_mps2
     own_pred = predict_own(state, u_last, gains.horizon_s, dt_s, own_limits)[:2]
-    m = len(peers)
-    try:
-        # fast path: one conversion per array; any doubt goes to the checks one by one
-        ps = np.array([a for a, _, _ in peers], dtype=float)
-        pw = np.array([b for _, b, _ in peers], dtype=float)
-        ph = np.array([c for _, _, c in peers], dtype=float)
-        ok = ps.shape == (m, 4) and pw.shape == (m, 2) and ph.shape == (m, 2)
-    except (TypeError, ValueError):
-        ok = False
-    if not ok:
-        ps, pw, ph = np.zeros((m, 4)), np.zeros((m, 2)), np.zeros((m, 2))
-        for i, pr in enumerate(peers):
-            try:
-                ps[i], pw[i], ph[i] = pr
-            except (TypeError, ValueError) as exc:
-                raise ValueError(f"peer {i} must be (state (4,), waypoint (2,), half_width (2,)): {exc}") from exc
-    if not (np.all(np.isfinite(ps)) and np.all(np.isfinite(pw)) and np.all(np.isfinite(ph))):
-        raise ValueError("peer states, waypoints and half widths must be finite")
-    if np.any(ph <= 0):
-        raise ValueError("peer camera half widths must be positive")
+    ps = np.array([a for a, _, _ in peers], dtype=float).reshape(-1, 4)
+    pw = np.array([b for _, b, _ in peers], dtype=float).reshape(-1, 2)
+    ph = np.array([c for _, _, c in peers], dtype=float).reshape(-1, 2)
     peer_pos = predict_states(ps, _steps(gains.horizon_s, dt_s), dt_s, own_limits.walls, own_limits.bounds_m)[:, :2]
     tg = _predict_targets(targets, grid, gains.horizon_s, dt_s, target_accel_sigma_mps2)
-    return _Inputs(k=k, state=state, own_pred=own_pred, peer_pos=peer_pos, peer_wp=pw, peer_hw=ph, targets=tg)
-
-
-def plan_inputs_ok(state: np.ndarray, waypoint_m: np.ndarray, half_width_m: np.ndarray) -> None:
-    """Raise ValueError unless a peer's ``(state, waypoint, half_width)`` is usable by :func:`plan`."""
-    _vec(state, 4, "peer state")
-    _vec(waypoint_m, 2, "peer waypoint")
-    _half_width(half_width_m, "peer half width")
+    return _Inputs(k=np.asarray(knowledge), state=state, own_pred=own_pred, peer_pos=peer_pos, peer_wp=pw,
+                   peer_hw=ph, targets=tg)
 
 
 def _local_gradient(grid: Grid, cost: np.ndarray, pos: np.ndarray, radius_m: float) -> np.ndarray:

@@ -2,7 +2,15 @@
 
 The Zenoh node (``agent.node``) calls :func:`core_step` once per step ``k`` with the world's
 :class:`~common.messages.Sense` of step ``k`` and the peers' :class:`~common.messages.Share`
-messages it received, and publishes the :class:`StepOutput` as its ``Share`` and ``Cmd``.
+messages that the receive rules (``agent.receive``) delivered, and publishes the
+:class:`StepOutput` as its ``Share`` and ``Cmd``. Everything given to the core is trusted: the
+messages satisfy the decode contract of ``common.codec`` and the receive rules decided that
+they apply to this agent (the Sense is ours and after our step; shares are peers' of our
+team and region, own shares never reach the core). Nothing is re-validated here.
+
+The core holds no mutable state: the planner's scratch memory
+(:class:`agent.controller.Workspace`) is the caller's, passed to each :func:`core_step`
+(without one, each call allocates its own: same results).
 
 Order inside step ``k`` (with no loss every agent then holds a bit-identical knowledge map)
 -----------------------------------------------------------------------------------------
@@ -41,8 +49,6 @@ Shares of other steps
 
 from __future__ import annotations
 
-import dataclasses
-import math
 from dataclasses import dataclass, field, replace
 from typing import Mapping, Sequence
 
@@ -110,10 +116,8 @@ class AgentCore:
     peers : dict sender -> PeerRecord
     deferred : tuple of Share
         Early shares kept for later steps.
-    late_footprints, deferred_dropped, duplicate_footprints, rejected_shares : int
+    late_footprints, deferred_dropped, duplicate_footprints : int
         Counters (cumulative).
-    workspace : Workspace
-        The planner's scratch memory (holds no state between steps).
     """
 
     params: AgentParams
@@ -130,8 +134,6 @@ class AgentCore:
     late_footprints: int = 0
     deferred_dropped: int = 0
     duplicate_footprints: int = 0
-    rejected_shares: int = 0
-    workspace: Workspace | None = None
 
     @property
     def agent_id(self) -> str:
@@ -201,88 +203,54 @@ def new_core(agent_id: str, scenario: Scenario) -> AgentCore:
     base = controller.base_map(grid, p.region.center_m, scenario.no_fly_zones)
     controller.warm_up(grid, p.camera.half_width_m)
     return AgentCore(params=p, knowledge=kmap, tracks=TrackBank(), waypoint_m=np.array(grid.center_m),
-                     last_u_mps2=np.zeros(2), base=base, workspace=Workspace(grid))
+                     last_u_mps2=np.zeros(2), base=base)
+
+
+def new_workspace(core: AgentCore) -> Workspace:
+    """Scratch memory for :func:`core_step` of this core's grid (the caller owns and reuses it)."""
+    return Workspace(core.knowledge.grid)
 
 
 def with_weights(core: AgentCore, weights: Mapping[str, float]) -> AgentCore:
     """The core with some cost weights changed (mixed-initiative control, thesis 4.4).
 
-    ``weights`` maps :class:`~common.config.CostWeights` field names to finite values >= 0.
+    ``weights`` maps :class:`~common.config.CostWeights` field names to finite values >= 0 (the
+    decode contract of ``MissionWeights``).
     """
-    names = {f.name for f in dataclasses.fields(CostWeights)}
-    changes = {}
-    for name, value in weights.items():
-        if name not in names:
-            raise ValueError(f"unknown cost weight {name!r} (known: {', '.join(sorted(names))})")
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
-            raise ValueError(f"cost weight {name!r} must be a finite number >= 0 (got {value!r})")
-        changes[name] = float(value)
+    changes = {name: float(value) for name, value in weights.items()}
     return replace(core, params=replace(core.params, weights=replace(core.params.weights, **changes)))
 
 
-def with_recovered_map(core: AgentCore, region: str, values, map_step: int) -> AgentCore:
+def with_recovered_map(core: AgentCore, values, map_step: int) -> AgentCore:
     """The core of an agent that joins a run late (or restarts) holding a peer's consolidated
     knowledge map instead of an empty one (DESIGN: the ``map`` queryable, late join / recovery).
 
     With the map of step ``k - 1`` adopted before its first step ``k``, the agent consolidates
     the same footprints as its peers from then on: with no loss its map is bit-identical to
-    theirs. Only for a core that has not stepped yet.
+    theirs. ``agent.receive.map_usable`` decides first that the snapshot is of our region and
+    grid (its values are finite and non-negative by the decode contract).
 
     Parameters
     ----------
-    region : str
-        The region the map covers; must be the core's.
     values : array_like, shape (ny, nx)
-        Finite, non-negative knowledge (float32 on the grid, as the peer holds it).
+        Knowledge on the core's grid (float32 on the grid, as the peer holds it).
     map_step : int
-        Last step whose footprints the map holds (>= 0).
+        Last step whose footprints the map holds.
 
     Raises
     ------
     ValueError
-        When the core has stepped, or the region, shape, values or step do not fit.
+        When the core has stepped: only a new agent adopts a peer's map.
     """
     if core.step >= 0:
         raise ValueError(f"agent {core.agent_id!r} is at step {core.step}: only a new agent adopts a peer's map")
     km = core.knowledge
-    if region != km.region:
-        raise ValueError(f"peer map is of region {region!r}, agent {core.agent_id!r} is in {km.region!r}")
-    if isinstance(map_step, bool) or not isinstance(map_step, (int, np.integer)) or map_step < 0:
-        raise ValueError(f"peer map step must be an integer >= 0 (got {map_step!r})")
-    v = np.asarray(values, dtype=np.float64)
-    if v.shape != km.grid.shape or not np.all(np.isfinite(v)) or np.any(v < 0):
-        raise ValueError(f"peer map must be finite, non-negative and of shape {km.grid.shape} "
-                         f"(got shape {v.shape})")
-    return replace(core, knowledge=KnowledgeMap(region=region, grid=km.grid,
-                                                values=np.ascontiguousarray(v, dtype=knowledge.DTYPE),
+    return replace(core, knowledge=KnowledgeMap(region=km.region, grid=km.grid,
+                                                values=np.ascontiguousarray(values, dtype=knowledge.DTYPE),
                                                 step=int(map_step)))
 
 
 # --------------------------------------------------------------------------- the step
-
-
-def check_sense(core: AgentCore, sense: Sense) -> int:
-    """The step of ``sense`` if the core can take it; ValueError naming the problem otherwise
-    (another agent's, not after the core's step, own footprint or detections of another
-    step or sender, a state that is not 4 finite numbers)."""
-    k = sense.header.step
-    if isinstance(k, bool) or not isinstance(k, (int, np.integer)):
-        raise ValueError(f"sense step must be an integer (got {k!r})")
-    k = int(k)
-    if sense.agent != core.agent_id:
-        raise ValueError(f"sense for {sense.agent!r} given to agent {core.agent_id!r}")
-    if k <= core.step:
-        raise ValueError(f"agent {core.agent_id!r} is at step {core.step}; got sense of step {k}")
-    if sense.footprint.step != k or sense.footprint.sender != core.agent_id:
-        raise ValueError(f"own footprint {sense.footprint.order_key!r} does not belong to step {k} of "
-                         f"{core.agent_id!r}")
-    for d in sense.detections:
-        if d.step != k or d.sender != core.agent_id:
-            raise ValueError(f"own detection {d.key!r} does not belong to step {k} of {core.agent_id!r}")
-    s = np.asarray(sense.state, dtype=float)
-    if s.shape != (4,) or not np.all(np.isfinite(s)):
-        raise ValueError(f"own state must be 4 finite numbers (got {sense.state!r})")
-    return k
 
 
 def _consolidate(core: AgentCore, kmap: KnowledgeMap, footprints: list[Footprint], k: int, reference: bool
@@ -329,21 +297,22 @@ def _peer_list(core: AgentCore, peers: dict[str, PeerRecord], k: int) -> list[tu
     return [(states[n], peers[i].waypoint_m, peers[i].half_width_m) for n, i in enumerate(ids)]
 
 
-def core_step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], *, reference: bool = False
-              ) -> tuple[AgentCore, StepOutput]:
+def core_step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], workspace: Workspace | None = None, *,
+              reference: bool = False) -> tuple[AgentCore, StepOutput]:
     """One step ``k = sense.header.step`` of the agent (see the module docstring for the order).
-
-    A peer share whose content is invalid (a footprint, detection, track estimate, state,
-    waypoint or half width that the numeric core rejects) is dropped whole and counted in
-    ``AgentCore.rejected_shares``; invalid own sensing raises ValueError.
 
     Parameters
     ----------
     core : AgentCore
     sense : Sense
-        The world's sensing of step ``k`` for this agent.
+        The world's sensing of step ``k`` for this agent, ``k`` after ``core.step``
+        (``agent.receive.take_sense`` decides).
     peer_shares : sequence of Share
-        Whatever peers' shares arrived (normally those of step ``k - 1``); our own are ignored.
+        The peers' shares to apply (``agent.receive.consume``: normally those of step ``k - 1``,
+        sorted by ``(step, sender)``, never our own).
+    workspace : Workspace, optional
+        The planner's scratch memory for this grid (:func:`new_workspace`), owned by the caller
+        and reused between steps; None allocates one for this call. Results are the same.
     reference : bool
         Use the reference implementations (``advance_naive``, ``plan_naive``) instead of the
         fast paths (benchmarks and tests).
@@ -352,43 +321,13 @@ def core_step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], *, re
     -------
     (AgentCore, StepOutput)
     """
-    try:
-        return _step(core, sense, peer_shares, reference)
-    except ValueError:
-        good = [sh for sh in peer_shares if _share_ok(core, sh)]
-        if len(good) == len(peer_shares):
-            raise
-        new, out = _step(core, sense, good, reference)
-        return replace(new, rejected_shares=new.rejected_shares + len(peer_shares) - len(good)), out
-
-
-def _share_ok(core: AgentCore, sh: Share) -> bool:
-    """Whether the numeric core accepts every part of one peer share."""
-    try:
-        knowledge.footprint_gain(core.knowledge.grid, sh.footprint)
-        for d in sh.detections:
-            tracking.update(tracking.TrackBank(), [d], core.params.tracking, core.params.dt_s)
-        if sh.tracks:
-            tracking.fuse(tracking.TrackBank(step=max(e.step for e in sh.tracks)), sh.tracks, core.params.tracking,
-                          core.params.dt_s)
-        controller.plan_inputs_ok(np.asarray(sh.state, dtype=float), np.asarray(sh.waypoint_m, dtype=float),
-                                  np.asarray(sh.footprint.half_width_m, dtype=float))
-    except (ValueError, TypeError, AttributeError):
-        return False
-    return True
-
-
-def _step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], reference: bool
-          ) -> tuple[AgentCore, StepOutput]:
-    k = check_sense(core, sense)
+    k = int(sense.header.step)
     p = core.params
     roster = set(sense.roster)
-    # shares: ours are ignored, early ones wait for their step
+    # early shares wait for their step
     now: list[Share] = []
     deferred: list[Share] = []
     for sh in sorted(list(core.deferred) + list(peer_shares), key=lambda s: (s.header.step, s.header.sender)):
-        if sh.header.sender == core.agent_id:
-            continue
         (deferred if sh.header.step >= k else now).append(sh)
     dropped = core.deferred_dropped + max(0, len(deferred) - MAX_DEFERRED)
     deferred = deferred[:MAX_DEFERRED]
@@ -411,8 +350,7 @@ def _step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], reference
     for sh in now:
         rec = peers.get(sh.header.sender)
         if rec is None or sh.header.step > rec.step:
-            peers[sh.header.sender] = PeerRecord(int(sh.header.step), np.asarray(sh.state, dtype=float),
-                                                 np.asarray(sh.waypoint_m, dtype=float),
+            peers[sh.header.sender] = PeerRecord(int(sh.header.step), sh.state, sh.waypoint_m,
                                                  tuple(map(float, sh.footprint.half_width_m)))
     peers = {pid: r for pid, r in peers.items()
              if k - r.step <= PEER_MEMORY_STEPS and (not roster or pid in roster)}
@@ -426,7 +364,7 @@ def _step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], reference
     if reference:
         result = controller.plan_naive(*args, **kw)
     else:
-        result = controller.plan(*args, **kw, workspace=core.workspace)
+        result = controller.plan(*args, **kw, workspace=workspace)
     # mission achievement (4.2, eq. 4.10): mean C_global = mean K + mean C_targets
     achievement = float(np.sum(kmap.values, dtype=np.float64)) / kmap.values.size + result.targets_mean
 

@@ -49,7 +49,6 @@ between runs of :func:`advance` itself: identical inputs give identical bits.
 from __future__ import annotations
 
 import hashlib
-import math
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import Iterable, Sequence
@@ -124,22 +123,15 @@ def change_region(kmap: KnowledgeMap, region: RegionConfig) -> KnowledgeMap:
 # --------------------------------------------------------------------------- footprints
 
 
-def _check_footprint(fp: Footprint) -> tuple[float, float, float, float, float, float]:
-    """``(cx, cy, hx, hy, sigma_disc^2, sigma_lens^2)`` of a footprint, validated."""
-    try:
-        cx, cy = fp.center_m
-        hx, hy = fp.half_width_m
-        cx, cy, hx, hy = float(cx), float(cy), float(hx), float(hy)
-        sd, sl = float(fp.sigma_disc_m), float(fp.sigma_lens)
-    except (TypeError, ValueError, AttributeError) as exc:
-        raise ValueError(f"footprint {getattr(fp, 'order_key', fp)!r} is malformed: {exc}") from exc
-    # the sum is finite only when every field is
-    if not math.isfinite(cx + cy + hx + hy + sd + sl):
-        raise ValueError(f"footprint {fp.order_key!r} has a non-finite field")
-    if not (hx >= 0.0 and hy >= 0.0 and sd > 0.0 and sl >= 0.0):
-        raise ValueError(f"footprint {fp.order_key!r} needs half_width_m >= 0, sigma_disc_m > 0 and "
-                         f"sigma_lens >= 0 (got {fp.half_width_m!r}, {sd!r}, {sl!r})")
-    return cx, cy, hx, hy, sd * sd, sl * sl
+def _footprint_params(fp: Footprint) -> tuple[float, float, float, float, float, float]:
+    """``(cx, cy, hx, hy, sigma_disc^2, sigma_lens^2)`` of a footprint.
+
+    Footprints are trusted: they come from ``common.codec.decode`` (finite, ``half_width_m > 0``,
+    ``sigma_disc_m > 0``, ``sigma_lens >= 0``) or from the world's camera.
+    """
+    (cx, cy), (hx, hy) = fp.center_m, fp.half_width_m
+    sd, sl = float(fp.sigma_disc_m), float(fp.sigma_lens)
+    return float(cx), float(cy), float(hx), float(hy), sd * sd, sl * sl
 
 
 def _exact_span(centres: list[float], c: float, h: float, lo: int, hi: int) -> tuple[int, int]:
@@ -187,7 +179,7 @@ def footprint_gain(grid: Grid, fp: Footprint) -> tuple[slice, slice, np.ndarray]
     gain : ndarray, shape (rows, cols) extent, float64
         ``1 / (sigma_disc^2 + sigma_lens^2 |r - r_center|^2)`` at the cell centres.
     """
-    cx, cy, hx, hy, s2, l2 = _check_footprint(fp)
+    cx, cy, hx, hy, s2, l2 = _footprint_params(fp)
     rows, cols = _window_of(grid, cx, cy, hx, hy)
     dx = grid.x_centers_m[cols] - cx
     dy = grid.y_centers_m[rows] - cy
@@ -272,7 +264,7 @@ def _add_gains_vector(values: np.ndarray, grid: Grid, p: np.ndarray) -> None:
 def _add_gains(values: np.ndarray, grid: Grid, fps: Sequence[Footprint], vector: bool | None = None) -> None:
     if not fps:
         return
-    params = [_check_footprint(fp) for fp in fps]
+    params = [_footprint_params(fp) for fp in fps]
     p = np.array(params, dtype=np.float64)
     if vector is None:
         # padded cells the vectorised pass would evaluate
@@ -285,14 +277,6 @@ def _add_gains(values: np.ndarray, grid: Grid, fps: Sequence[Footprint], vector:
 
 
 # --------------------------------------------------------------------------- fading and blur
-
-
-def _check_cfg(cfg: KnowledgeConfig) -> None:
-    a, s = cfg.alpha_fading, cfg.blur_sigma_m
-    if not (isinstance(a, (int, float)) and 0.0 <= a <= 1.0):
-        raise ValueError(f"knowledge.alpha_fading must be in [0, 1] (got {a!r})")
-    if not (isinstance(s, (int, float)) and math.isfinite(s) and s >= 0.0):
-        raise ValueError(f"knowledge.blur_sigma_m must be finite and >= 0 (got {s!r})")
 
 
 @lru_cache(maxsize=32)
@@ -394,8 +378,6 @@ def _decay(values: np.ndarray, grid: Grid, cfg: KnowledgeConfig) -> np.ndarray:
 
 def _decays(kmap: KnowledgeMap, step: int) -> int:
     """How many fade-and-blur steps take ``kmap`` to ``step`` (0 for a new map)."""
-    if isinstance(step, bool) or not isinstance(step, (int, np.integer)):
-        raise ValueError(f"step must be an integer (got {step!r})")
     if kmap.step < 0:
         return 0
     if step <= kmap.step:
@@ -425,7 +407,6 @@ def advance(kmap: KnowledgeMap, footprints: Iterable[Footprint], cfg: KnowledgeC
     -------
     KnowledgeMap with float32 values of shape (ny, nx); ``kmap`` is not modified.
     """
-    _check_cfg(cfg)
     n = _decays(kmap, step)
     fps = _sorted_footprints(footprints, step)
     values = np.ascontiguousarray(kmap.values, dtype=DTYPE)
@@ -440,7 +421,6 @@ def advance(kmap: KnowledgeMap, footprints: Iterable[Footprint], cfg: KnowledgeC
 def advance_naive(kmap: KnowledgeMap, footprints: Iterable[Footprint], cfg: KnowledgeConfig,
                   step: int) -> KnowledgeMap:
     """Reference for :func:`advance`: the same step written the obvious way, float64, full grid."""
-    _check_cfg(cfg)
     n = _decays(kmap, step)
     fps = _sorted_footprints(footprints, step)
     grid = kmap.grid
@@ -453,7 +433,7 @@ def advance_naive(kmap: KnowledgeMap, footprints: Iterable[Footprint], cfg: Know
         k = cfg.alpha_fading * k
     x, y = grid.mesh()
     for fp in fps:
-        cx, cy, hx, hy, s2, l2 = _check_footprint(fp)
+        cx, cy, hx, hy, s2, l2 = _footprint_params(fp)
         inside = (np.abs(x - cx) <= hx) & (np.abs(y - cy) <= hy)
         # Var = sigma_disc^2 + sigma_lens^2 |r - r_c|^2 (3.12)
         var = s2 + l2 * ((x - cx) ** 2 + (y - cy) ** 2)

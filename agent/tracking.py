@@ -16,13 +16,17 @@ Filter equations::
     x = x + K y                              (3.21)
     P = (I - K H) P (I - K H)^T + K R K^T    (3.22, Joseph form)
 
-The update is filterpy's ``KalmanFilter.update`` (one filter per motion model and process,
-each target's ``x, P`` and ``R`` loaded in turn; its ``inv`` hook set to a closed-form 2x2
-inverse; not for concurrent use from several threads), which uses the
-Joseph form: it equals eq. 3.22 ``P = (I - K H) P`` for the optimal gain but stays symmetric
-positive definite under rounding. The prediction is filterpy's ``predict`` arithmetic
-(``x = F x``, ``P = F P F' + Q``) applied to all tracks at once (a test checks it against
-``KalmanFilter.predict``). ``P`` is symmetrised after each step.
+The update is the arithmetic of filterpy's ``KalmanFilter.update``, call for call, as a pure
+function of ``(x, P, z, R)`` (no filter object is kept; tests check it bit for bit against a
+fresh ``KalmanFilter``), with a closed-form 2x2 inverse of ``S``. It uses the Joseph form:
+equal to eq. 3.22 ``P = (I - K H) P`` for the optimal gain, but symmetric positive definite
+under rounding. The prediction ``n`` steps ahead is ``x = F^n x``, ``P = F^n P F^nT + Q_n``
+(``common.motion.predict_gaussian``, the one multi-step prediction), all tracks at once (a
+test checks it against ``KalmanFilter.predict`` repeated). ``P`` is symmetrised after each step.
+
+Inputs are trusted: detections and estimates come from ``common.codec.decode`` (finite,
+positive variances, symmetric positive definite covariances) and the configuration from
+``common.config``; nothing is re-validated here.
 
 A track is created on a target's first detection: ``x = [z, 0, 0]``,
 ``P = diag(R, R, v0^2, v0^2)`` with ``v0 = TrackingConfig.init_velocity_sigma_mps`` (the
@@ -56,24 +60,21 @@ minimiser is found exactly: with the generalised eigendecomposition ``Pa = W D W
 Newton iterations. A peer estimate our track dominates (``Pb - Pa`` positive semidefinite up
 to ``DOMINANCE_RTOL * trace``) has optimum ``w = 1`` (``P(w) >= Pa`` for every ``w``) and is
 skipped without computing -- the usual case with no message loss, since our track then
-holds a superset of the peer's measurements. All estimates are validated, predicted and
+holds a superset of the peer's measurements. All estimates are predicted and
 tested for dominance at once; only targets with a non-dominated estimate are fused one
 estimate at a time.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field, replace
-from functools import lru_cache
 from typing import Sequence
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 
 from common.config import TrackingConfig
 from common.messages import Detection, TrackEstimate
-from common.motion import bounce_off_walls, process_noise, transition
+from common.motion import bounce_off_walls, predict_gaussian
 
 # Applied detection keys are remembered for this many steps before the track's step
 # (older detections are out of sequence anyway, so forgetting them changes no result,
@@ -84,6 +85,7 @@ DOMINANCE_RTOL = 1e-9
 
 _H = np.hstack([np.eye(2), np.zeros((2, 2))])
 _EYE2 = np.eye(2)
+_EYE4 = np.eye(4)
 _NEWTON_ITERATIONS = 60
 
 
@@ -143,32 +145,6 @@ class TrackBank:
 # --------------------------------------------------------------------------- helpers
 
 
-def _check(cfg: TrackingConfig, dt_s: float) -> None:
-    if not (isinstance(dt_s, (int, float)) and math.isfinite(dt_s) and dt_s > 0):
-        raise ValueError(f"dt_s must be a positive finite number (got {dt_s!r})")
-    if not (cfg.accel_sigma_mps2 > 0 and math.isfinite(cfg.accel_sigma_mps2)):
-        raise ValueError(f"tracking.accel_sigma_mps2 must be positive (got {cfg.accel_sigma_mps2!r})")
-    if not (cfg.init_velocity_sigma_mps > 0 and math.isfinite(cfg.init_velocity_sigma_mps)):
-        raise ValueError("tracking.init_velocity_sigma_mps must be positive "
-                         f"(got {cfg.init_velocity_sigma_mps!r})")
-
-
-def _check_step(step, what: str) -> int:
-    if isinstance(step, bool) or not isinstance(step, (int, np.integer)):
-        raise ValueError(f"{what} must be an integer (got {step!r})")
-    return int(step)
-
-
-@lru_cache(maxsize=32)
-def _model(dt_s: float, accel_sigma_mps2: float) -> tuple[np.ndarray, np.ndarray]:
-    """``(F, Q)`` of eq. 3.10 and the white-acceleration noise, read-only."""
-    f, _ = transition(dt_s)
-    q = process_noise(dt_s, accel_sigma_mps2)
-    f.flags.writeable = False
-    q.flags.writeable = False
-    return f, q
-
-
 def _inv2(s: np.ndarray) -> np.ndarray:
     """Inverse of a 2x2 matrix in closed form (``S`` of eq. 3.19 is 2x2 and positive definite)."""
     # Python floats: the same IEEE arithmetic as numpy scalars, without their overhead
@@ -179,46 +155,22 @@ def _inv2(s: np.ndarray) -> np.ndarray:
     return np.array([[d, -b], [-c, a]]) / det
 
 
-def _new_filter(cfg: TrackingConfig, dt_s: float) -> KalmanFilter:
-    """The filter of this motion model; tracks are loaded into it one at a time.
-
-    ``kf.inv`` (filterpy's hook for the inverse of ``S``) is the closed-form 2x2 inverse,
-    several times faster than ``numpy.linalg.inv`` on a 2x2. One filter per model is kept
-    (:func:`_filter_of`): every update loads ``x``, ``P`` and ``R`` first, so nothing of one
-    update reaches the next.
-    """
-    return _filter_of(float(dt_s), float(cfg.accel_sigma_mps2))
-
-
-@lru_cache(maxsize=32)
-def _filter_of(dt_s: float, accel_sigma_mps2: float) -> KalmanFilter:
-    f, q = _model(dt_s, accel_sigma_mps2)
-    kf = KalmanFilter(dim_x=4, dim_z=2)
-    kf.F, kf.Q, kf.H = f.copy(), q.copy(), _H.copy()
-    kf.inv = _inv2
-    return kf
-
-
-def _predict_arrays(x: np.ndarray, p: np.ndarray, lags: np.ndarray, f: np.ndarray, q: np.ndarray
-                    ) -> tuple[np.ndarray, np.ndarray]:
+def _predict_batch(x: np.ndarray, p: np.ndarray, lags: np.ndarray, cfg: TrackingConfig, dt_s: float
+                   ) -> tuple[np.ndarray, np.ndarray]:
     """Eq. 3.16/3.17 applied ``lags[i]`` times to state ``i`` of ``x`` (m, 4), ``p`` (m, 4, 4).
 
-    The same arithmetic as filterpy's ``KalmanFilter.predict`` (``x = F x``, ``P = F P F' + Q``),
-    for all tracks at once; ``P`` is symmetrised afterwards.
+    ``x_n = F^n x``, ``P_n = F^n P F^nT + Q_n`` (``common.motion.predict_gaussian``), one batch
+    per distinct lag (usually one); ``P`` symmetrised. Returns new arrays (m, 4), (m, 4, 4).
     """
-    x, p = x.copy(), p.copy()
     lags = np.asarray(lags)
-    for _ in range(int(lags.max(initial=0))):
-        on = lags > 0
-        if on.all():
-            # x = F x (3.16, target input unknown: u = 0); P = F P F^T + Q (3.17)
-            x = x @ f.T
-            p = f @ p @ f.T + q
-        else:
-            x[on] = x[on] @ f.T
-            p[on] = f @ p[on] @ f.T + q
-        lags = lags - 1
-    return x, 0.5 * (p + np.swapaxes(p, -1, -2))
+    sigma = cfg.accel_sigma_mps2
+    if len(lags) and (lags == lags[0]).all():
+        return predict_gaussian(x, p, int(lags[0]), dt_s, sigma)
+    xo, po = np.empty_like(x, dtype=float), np.empty_like(p, dtype=float)
+    for n in np.unique(lags):
+        on = lags == n
+        xo[on], po[on] = predict_gaussian(x[on], p[on], int(n), dt_s, sigma)
+    return xo, po
 
 
 def _predict_tracks(tracks: dict, step: int, cfg: TrackingConfig, dt_s: float) -> dict:
@@ -226,36 +178,41 @@ def _predict_tracks(tracks: dict, step: int, cfg: TrackingConfig, dt_s: float) -
     behind = [t for t in tracks.values() if t.step < step]
     if not behind:
         return tracks
-    f, q = _model(float(dt_s), float(cfg.accel_sigma_mps2))
-    x, p = _predict_arrays(np.array([t.x for t in behind]), np.array([t.P for t in behind]),
-                           np.array([step - t.step for t in behind]), f, q)
+    x, p = _predict_batch(np.array([t.x for t in behind]), np.array([t.P for t in behind]),
+                          np.array([step - t.step for t in behind]), cfg, dt_s)
     out = dict(tracks)
     for i, t in enumerate(behind):
         out[t.target_id] = Track(t.target_id, x[i], p[i], step, t.last_detection_step, t.applied)
     return out
 
 
-def _check_detection(d: Detection) -> tuple[np.ndarray, float]:
-    try:
-        px, py = d.position_m
-        zx, zy, var = float(px), float(py), float(d.variance_m2)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"detection {getattr(d, 'key', d)!r} is malformed: {exc}") from exc
-    # math.isfinite on two floats: far cheaper than numpy on a 2-vector, per detection
-    if not (math.isfinite(zx) and math.isfinite(zy)):
-        raise ValueError(f"detection {d.key!r} has a non-finite position {d.position_m!r}")
-    if not (math.isfinite(var) and var > 0):
-        raise ValueError(f"detection {d.key!r} needs a positive finite variance_m2 (got {var!r})")
-    if isinstance(d.step, bool) or not isinstance(d.step, (int, np.integer)):
-        raise ValueError(f"detection {d.key!r}: step must be an integer")
-    return np.array((zx, zy)), var
+def _kf_update(x: np.ndarray, p: np.ndarray, z: np.ndarray, var: float) -> tuple[np.ndarray, np.ndarray]:
+    """One measurement update, the arithmetic of filterpy's ``KalmanFilter.update`` call for call
+    (``R = var I2``, ``H = [I2 0]``), with its ``inv`` the closed-form 2x2 inverse.
+
+    Returns new ``(x (4,), P (4, 4))``; the inputs are not modified.
+    """
+    r = _EYE2 * var
+    # y = z - H x (3.18)
+    y = z - np.dot(_H, x)
+    pht = np.dot(p, _H.T)
+    # S = H P H^T + R (3.19)
+    s = np.dot(_H, pht) + r
+    # K = P H^T S^-1 (3.20)
+    k = np.dot(pht, _inv2(s))
+    # x = x + K y (3.21)
+    x = x + np.dot(k, y)
+    # P = (I - K H) P (I - K H)^T + K R K^T (3.22, Joseph form)
+    i_kh = _EYE4 - np.dot(k, _H)
+    p = np.dot(np.dot(i_kh, p), i_kh.T) + np.dot(np.dot(k, r), k.T)
+    return x, p
 
 
 def new_track(d: Detection, cfg: TrackingConfig) -> Track:
     """The track a target's first detection creates: ``x = [z, 0, 0]``, ``P = diag(R, R, v0^2, v0^2)``."""
-    z, var = _check_detection(d)
+    var = float(d.variance_m2)
     v0 = cfg.init_velocity_sigma_mps
-    return Track(target_id=int(d.target_id), x=np.array([z[0], z[1], 0.0, 0.0]),
+    return Track(target_id=int(d.target_id), x=np.array([float(d.position_m[0]), float(d.position_m[1]), 0.0, 0.0]),
                  P=np.diag([var, var, v0 * v0, v0 * v0]), step=int(d.step),
                  last_detection_step=int(d.step), applied=frozenset([d.key]))
 
@@ -276,8 +233,6 @@ def predict_to(bank: TrackBank, step: int, cfg: TrackingConfig, dt_s: float,
 
     Raises ValueError when ``step`` is before the bank's step (filters do not run backwards).
     """
-    _check(cfg, dt_s)
-    step = _check_step(step, "step")
     if step < bank.step:
         raise ValueError(f"track bank is at step {bank.step}; cannot predict back to step {step}")
     if step == bank.step:
@@ -288,9 +243,8 @@ def predict_to(bank: TrackBank, step: int, cfg: TrackingConfig, dt_s: float,
     if behind:
         # the tracks behind, predicted all at once; wall and loss tests on the arrays (one
         # numpy call each, not a few per track)
-        f, q = _model(float(dt_s), float(cfg.accel_sigma_mps2))
-        x, p = _predict_arrays(np.array([t.x for t in behind]), np.array([t.P for t in behind]),
-                               np.array([step - t.step for t in behind]), f, q)
+        x, p = _predict_batch(np.array([t.x for t in behind]), np.array([t.P for t in behind]),
+                              np.array([step - t.step for t in behind]), cfg, dt_s)
         inside = np.ones(len(behind), dtype=bool)
         if bounds_m is not None:
             inside = ((bounds_m[0] <= x[:, 0]) & (x[:, 0] <= bounds_m[1])
@@ -336,15 +290,10 @@ def update(bank: TrackBank, detections: Sequence[Detection], cfg: TrackingConfig
     ``duplicates``; one older than its track is skipped and counted in ``out_of_sequence``
     (see the module docstring). A target's first detection creates its track.
     """
-    _check(cfg, dt_s)
     if not detections:
         return bank
-    checked = []
-    for d in detections:
-        z, var = _check_detection(d)
-        checked.append((int(d.step), str(d.sender), int(d.target_id), d.key, z, var, d))
-    checked.sort(key=lambda c: c[:3])
-    kf = _new_filter(cfg, dt_s)
+    checked = sorted(((d.step, d.sender, d.target_id, d.key, np.array(d.position_m, dtype=float),
+                       float(d.variance_m2), d) for d in detections), key=lambda c: c[:3])
     tracks = dict(bank.tracks)
     step, dup, oos = bank.step, bank.duplicates, bank.out_of_sequence
     for d_step, _, tid, key, z, var, d in checked:
@@ -361,16 +310,11 @@ def update(bank: TrackBank, detections: Sequence[Detection], cfg: TrackingConfig
         if d_step < t.step:
             oos += 1
             continue
-        # filterpy rebinds x and P (never writes into them), so the track's arrays are safe
-        # R = variance I2 (3.12) set on the filter and H passed: filterpy then skips its
-        # per-call conversions of a scalar R and of z (z is already the (2,) vector x needs)
-        kf.x, kf.P, kf.R = t.x, t.P, _EYE2 * var
-        # y = z - Hx (3.18); S = HPH' + R (3.19); K = PH'S^-1 (3.20); x = x + Ky (3.21);
-        # P = (I-KH)P(I-KH)' + KRK' (3.22, Joseph form)
-        kf.update(z, H=_H)
+        # eq. 3.18-3.22 with R = variance I2 (3.12)
+        x, p = _kf_update(t.x, t.P, z, var)
         lo = t.step - KEY_MEMORY_STEPS
         applied = frozenset([k for k in t.applied if k[1] >= lo] + [key])
-        tracks[tid] = Track(tid, kf.x, 0.5 * (kf.P + kf.P.T), t.step, max(t.last_detection_step, d_step), applied)
+        tracks[tid] = Track(tid, x, 0.5 * (p + p.T), t.step, max(t.last_detection_step, d_step), applied)
     return replace(bank, tracks=tracks, step=step, duplicates=dup, out_of_sequence=oos)
 
 
@@ -499,64 +443,11 @@ def _dominated(pa: np.ndarray, pb: np.ndarray) -> np.ndarray:
 
 
 def _estimate_arrays(estimates: Sequence[TrackEstimate]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Validated ``(state (m, 4), covariance (m, 4, 4), step (m,))`` of the estimates.
+    """``(state (m, 4), covariance (m, 4, 4), step (m,))`` of the estimates (trusted: decoded)."""
+    return (np.array([e.state for e in estimates], dtype=float).reshape(-1, 4),
+            np.array([e.covariance for e in estimates], dtype=float).reshape(-1, 4, 4),
+            np.array([e.step for e in estimates], dtype=np.int64))
 
-    Shapes, finiteness and symmetry are checked all at once (positive definiteness where a
-    covariance is used: adoption and CI); on a failure the first offending estimate is named.
-    """
-    def bad(problem: str):
-        for e in estimates:
-            try:
-                xs = np.asarray(e.state, dtype=float)
-                ps = np.asarray(e.covariance, dtype=float)
-                ok = (xs.shape == (4,) and ps.shape == (4, 4) and np.all(np.isfinite(xs))
-                      and np.all(np.isfinite(ps)) and not isinstance(e.step, bool)
-                      and isinstance(e.step, (int, np.integer)))
-                ok = ok and bool(_symmetric(ps[None])[0])
-            except (TypeError, ValueError):
-                ok = False
-            if not ok:
-                return ValueError(f"estimate of target {getattr(e, 'target_id', '?')!r}: {problem}")
-        return ValueError(f"track estimates: {problem}")
-
-    shape_problem = "state must be 4 numbers, covariance 4x4, step an integer"
-    try:
-        states = [e.state for e in estimates]
-        covs = [e.covariance for e in estimates]
-        if ({getattr(a, "shape", None) for a in states} != {(4,)}
-                or {getattr(a, "shape", None) for a in covs} != {(4, 4)}):
-            # not all arrays of the right shape: convert one by one (array_like allowed)
-            states = [np.asarray(a, dtype=float) for a in states]
-            covs = [np.asarray(a, dtype=float) for a in covs]
-            if any(a.shape != (4,) for a in states) or any(a.shape != (4, 4) for a in covs):
-                raise bad(shape_problem)
-        x = np.concatenate(states).astype(float, copy=False).reshape(-1, 4)
-        p = np.concatenate(covs).astype(float, copy=False).reshape(-1, 4, 4)
-        steps = np.array([e.step for e in estimates])
-    except (TypeError, ValueError) as exc:
-        if isinstance(exc, ValueError) and str(exc).startswith("estimate of target"):
-            raise
-        raise bad(shape_problem) from None
-    if steps.dtype.kind not in "iu":
-        raise bad(shape_problem)
-    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(p))):
-        raise bad("state and covariance must be finite")
-    if not np.all(_symmetric(p)):
-        raise bad("covariance is not symmetric")
-    return x, p, steps.astype(np.int64)
-
-
-def _symmetric(p: np.ndarray) -> np.ndarray:
-    """Per matrix: ``max |P - P'| <= 1e-9 max(1, max |P|)``."""
-    scale = np.maximum(1.0, np.abs(p).max(axis=(-2, -1), initial=0.0))
-    return np.abs(p - np.swapaxes(p, -1, -2)).max(axis=(-2, -1), initial=0.0) <= 1e-9 * scale
-
-
-def _check_pd(p: np.ndarray, tid: int) -> None:
-    try:
-        np.linalg.cholesky(p)
-    except np.linalg.LinAlgError:
-        raise ValueError(f"estimate of target {tid!r}: covariance is not positive definite") from None
 
 
 def fuse(bank: TrackBank, estimates: Sequence[TrackEstimate], cfg: TrackingConfig, dt_s: float) -> TrackBank:
@@ -566,10 +457,8 @@ def fuse(bank: TrackBank, estimates: Sequence[TrackEstimate], cfg: TrackingConfi
     passes them sorted by sender), fused into our track of its target; an estimate of a
     target we have no track for is adopted as our track. Estimates newer than the bank are
     skipped and counted in ``estimates_ahead``; so are estimates with no detection newer than
-    our track's (see the comment in the body). Raises ValueError naming the target of a
-    malformed estimate (shape, non-finite, not symmetric positive definite).
+    our track's (see the comment in the body).
     """
-    _check(cfg, dt_s)
     # an estimate whose newest detection is not newer than our track's brings no detection we
     # lack (exactly so with no loss; under loss a peer's older lost detections are not
     # recovered while we keep detecting the target ourselves): skip it before any arithmetic
@@ -584,8 +473,7 @@ def fuse(bank: TrackBank, estimates: Sequence[TrackEstimate], cfg: TrackingConfi
     if not now.any():
         return replace(bank, estimates_ahead=ahead)
     idx = np.flatnonzero(now)
-    f, q = _model(float(dt_s), float(cfg.accel_sigma_mps2))
-    xb, pb = _predict_arrays(xs[idx], ps[idx], bank.step - steps[idx], f, q)
+    xb, pb = _predict_batch(xs[idx], ps[idx], bank.step - steps[idx], cfg, dt_s)
     tids = np.array([e.target_id for e in estimates], dtype=np.int64)[idx]
     lasts = np.array([e.last_detection_step for e in estimates], dtype=np.int64)[idx]
     tracks = dict(bank.tracks)
@@ -614,13 +502,11 @@ def fuse(bank: TrackBank, estimates: Sequence[TrackEstimate], cfg: TrackingConfi
             if t is None:
                 if pb[n][0, 0] + pb[n][1, 1] > lost_m2:
                     continue  # a peer's lost track is not adopted (else it circulates for ever)
-                _check_pd(pb[n], tid)
                 t = Track(tid, xb[n].copy(), pb[n].copy(), bank.step, int(lasts[n]))
                 continue
             last = max(t.last_detection_step, int(lasts[n]))
             # a dominated estimate has CI optimum w = 1 (ours): P(w) >= Pa for every w
             if not _dominated(t.P[None], pb[n][None])[0]:
-                _check_pd(pb[n], tid)
                 x, p, _ = covariance_intersection_batch(t.x[None], t.P[None], xb[n][None], pb[n][None])
                 t = Track(tid, x[0], p[0], t.step, last, t.applied)
             elif last > t.last_detection_step:

@@ -191,3 +191,53 @@ def predict(state: np.ndarray, seconds: float, dt_s: float, limits: MotionLimits
             s = apply_limits(s, limits)
         uu = np.zeros(2)
     return s
+
+
+def propagation(dt_s: float, n: int, accel_sigma_mps2: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(F^n, Q_n)``: ``n`` steps of eq. 3.16/3.17 with zero input, read-only, cached.
+
+    ``x_n = F^n x`` and ``P_n = F^n P F^nT + Q_n`` with ``Q_n = F Q_{n-1} F^T + Q`` (``Q_0 = 0``).
+    The one multi-step prediction of the project: the controller, the tracker and the
+    metrics all use it.
+
+    Returns
+    -------
+    F_n : ndarray, shape (4, 4)
+    Q_n : ndarray, shape (4, 4)
+    """
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
+        raise ValueError(f"number of prediction steps must be an integer >= 0 (got {n!r})")
+    return _propagation(float(dt_s), int(n), float(accel_sigma_mps2))
+
+
+@lru_cache(maxsize=256)
+def _propagation(dt_s: float, n: int, accel_sigma_mps2: float) -> tuple[np.ndarray, np.ndarray]:
+    f, _ = _transition(dt_s, 1.0)
+    q = process_noise(dt_s, accel_sigma_mps2)
+    fn, qn = np.eye(4), np.zeros((4, 4))
+    for _ in range(n):
+        # F^n = F F^(n-1); Q_n = F Q_(n-1) F^T + Q (3.17 applied n times)
+        fn, qn = f @ fn, f @ qn @ f.T + q
+    fn.flags.writeable = qn.flags.writeable = False
+    return fn, qn
+
+
+def predict_gaussian(x: np.ndarray, p: np.ndarray, n: int, dt_s: float, accel_sigma_mps2: float
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and covariance ``n`` steps ahead with zero input (eq. 3.16/3.17), no walls.
+
+    Parameters
+    ----------
+    x : ndarray, shape (..., 4)
+    p : ndarray, shape (..., 4, 4)
+
+    Returns
+    -------
+    x_n : ndarray, shape (..., 4)
+    P_n : ndarray, shape (..., 4, 4), symmetrised
+    """
+    fn, qn = propagation(dt_s, n, accel_sigma_mps2)
+    # x_n = F^n x; P_n = F^n P F^nT + Q_n
+    xn = np.asarray(x, dtype=float) @ fn.T
+    pn = fn @ np.asarray(p, dtype=float) @ fn.T + qn
+    return xn, 0.5 * (pn + np.swapaxes(pn, -1, -2))

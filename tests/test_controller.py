@@ -277,25 +277,10 @@ def test_exponential_sum_meets_its_relative_error_bound():
 # --------------------------------------------------------------------------- errors
 
 
-def test_bad_input_is_named():
-    base = C.base_map(GRID, CENTER)
-    args = dict(target_accel_sigma_mps2=0.3)
-    with pytest.raises(ValueError, match=r"shape \(61, 97\)"):
-        C.plan(GRID, np.zeros((61, 97)), [0, 0, 0, 0], LIMITS, [], [], base, ZERO, GAINS, 1.0, **args)
+def test_a_base_map_of_another_grid_is_refused():
     with pytest.raises(ValueError, match="another grid"):
         C.plan(GRID, np.zeros(GRID.shape), [0, 0, 0, 0], LIMITS, [], [], C.base_map(Grid(0, 0, 1, 1, 4, 3), (2, 1)),
-               ZERO, GAINS, 1.0, **args)
-    with pytest.raises(ValueError, match="own state"):
-        C.plan(GRID, np.zeros(GRID.shape), [0, 0, 0], LIMITS, [], [], base, ZERO, GAINS, 1.0, **args)
-    with pytest.raises(ValueError, match="peer 0"):
-        C.plan(GRID, np.zeros(GRID.shape), [0, 0, 0, 0], LIMITS, [(np.zeros(4), np.zeros(2))], [], base, ZERO,
-               GAINS, 1.0, **args)
-    with pytest.raises(ValueError, match="half widths must be positive"):
-        C.plan(GRID, np.zeros(GRID.shape), [0, 0, 0, 0], LIMITS, [(np.zeros(4), np.zeros(2), (0.0, 1.0))], [],
-               base, ZERO, GAINS, 1.0, **args)
-    with pytest.raises(ValueError, match="target 0"):
-        C.plan(GRID, np.zeros(GRID.shape), [0, 0, 0, 0], LIMITS, [], [(np.zeros(4),)], base, ZERO, GAINS, 1.0,
-               **args)
+               ZERO, GAINS, 1.0, target_accel_sigma_mps2=0.3)
 
 
 def test_plan_reports_the_mission_achievement_of_its_targets():
@@ -354,16 +339,3 @@ def test_exponential_sum_columns_by_formula():
             arg = np.minimum(t[k] * ((xs - pos[p]) / half[p]) ** 2, 36.0)
             # float32: the argument (<= 36) rounds to a few ulps, so the value to ~36 * 4 eps
             np.testing.assert_allclose(buf[:, 2 + 3 * k + p], c[k] * np.exp(-arg), rtol=2e-5)
-
-
-def test_malformed_peer_or_target_is_named_after_the_fast_conversion():
-    state = np.array([0.0, 500.0, 0.0, 0.0])
-    base = C.base_map(GRID, CENTER)
-    good_peer = (np.array([10.0, 400.0, 1.0, 0.0]), np.array([0.0, 300.0]), (100.0, 75.0))
-    args = dict(target_accel_sigma_mps2=0.3)
-    with pytest.raises(ValueError, match="peer 1 must be"):
-        C.plan(GRID, np.zeros(GRID.shape, np.float32), state, LIMITS, [good_peer, (np.zeros(3), np.zeros(2), (1, 1))],
-               [], base, ZERO, GAINS, 0.5, **args)
-    with pytest.raises(ValueError, match="target 0 must be"):
-        C.plan(GRID, np.zeros(GRID.shape, np.float32), state, LIMITS, [good_peer],
-               [(np.zeros(4), np.eye(2))], base, ZERO, GAINS, 0.5, **args)

@@ -10,9 +10,9 @@ import pytest
 from agent import knowledge, tracking
 from agent.core import MAX_DEFERRED, core_step, cost_terms_of, new_core, with_weights
 from common.config import load_scenario
-from common.messages import Header, Sense, Share
+from common.messages import Cmd, Header, Sense, Share
 from common.rng import stream
-from world import camera, truth as W
+from world import camera, core as world_core, truth as W
 
 DEFAULT = Path(__file__).resolve().parents[1] / "experiments" / "scenarios" / "default.toml"
 
@@ -26,27 +26,28 @@ TRACKED_STEPS = 5
 
 
 def team_run(sc, steps, drop=lambda sender, receiver, step: False, reference=False):
-    """Lockstep in one process: every agent gets its peers' shares of k - 1 (unless dropped)."""
+    """Lockstep in one process: the world is world.core; every agent gets its peers' shares of
+    k - 1 (unless dropped)."""
     ids = sc.agent_ids()
-    tr = W.init_truth(sc, stream(sc.seed, "world", "init"))
-    rng = stream(sc.seed, "world", "truth")
-    cams = {a: stream(sc.seed, "world", "camera", a) for a in ids}
+    streams = world_core.world_streams(sc)
+    world = world_core.new_world(sc, streams.init)
     cores = {a: new_core(a, sc) for a in ids}
     shares: dict[str, Share] = {}
     for k in range(steps):
+        world, senses = world_core.sense(world, ids, streams.cameras)
         outs = {}
         for a in ids:
-            st = tr.agents[a]
-            fp, dets = camera.sense(a, k, st, sc.agents.camera, tr.targets, cams[a])
-            sense = Sense(Header("world", k, k * sc.dt_s), a, st.copy(), fp, dets, tuple(ids))
             got = [s for b, s in sorted(shares.items()) if b != a and not drop(b, a, k - 1)]
-            cores[a], outs[a] = core_step(cores[a], sense, got, reference=reference)
+            cores[a], outs[a] = core_step(cores[a], senses[a], got, reference=reference)
+        tr = world.truth
         shares = {a: Share(header=Header(a, k, k * sc.dt_s), region=o.region, state=tr.agents[a].copy(),
                            waypoint_m=o.waypoint_m, footprint=o.footprint, detections=o.detections, tracks=o.tracks,
                            map_step=o.map_step, map_digest=o.map_digest, map_summary=o.map_summary,
                            mission_achievement=o.mission_achievement) for a, o in outs.items()}
         yield k, tr, cores, outs
-        tr = W.advance_truth(tr, {a: outs[a].u_mps2 for a in ids}, sc, rng)
+        world, _ = world_core.receive_cmds(
+            world, [(a, Cmd(Header(a, k, k * sc.dt_s), o.u_mps2, o.waypoint_m)) for a, o in outs.items()])
+        world, _ = world_core.advance(world, ids, streams.truth)
 
 
 def single(seed, steps):
@@ -210,66 +211,46 @@ def test_weights_and_cost_terms():
     core, _ = core_step(core, step_inputs(sc, "uav_0", 0, np.array([0.0, 1000.0, 1.0, 0.0])), [])
     changed = with_weights(core, {"target_attraction": 0.5})
     assert changed.params.weights.target_attraction == 0.5 and core.params.weights.target_attraction == 4.0
-    with pytest.raises(ValueError, match="unknown cost weight"):
-        with_weights(core, {"target": 1.0})
-    with pytest.raises(ValueError, match=">= 0"):
-        with_weights(core, {"agent_repulsion": -1.0})
     terms = cost_terms_of(core)
     assert set(terms) == {"base", "region", "targets", "agents", "waypoints", "deviation", "local", "global"}
     assert all(v.shape == core.knowledge.grid.shape for v in terms.values())
 
 
-def test_bad_sense_is_rejected():
+def test_an_agent_outside_the_team_is_refused():
     sc = load_scenario(DEFAULT).with_overrides(agents=2, targets=0)
-    core = new_core("uav_0", sc)
-    with pytest.raises(ValueError, match="given to agent"):
-        core_step(core, step_inputs(sc, "uav_1", 0, np.zeros(4)), [])
-    core, _ = core_step(core, step_inputs(sc, "uav_0", 0, np.array([0.0, 1000.0, 0.0, 0.0])), [])
-    with pytest.raises(ValueError, match="at step 0"):
-        core_step(core, step_inputs(sc, "uav_0", 0, np.array([0.0, 1000.0, 0.0, 0.0])), [])
     with pytest.raises(ValueError, match="not in the scenario"):
         new_core("uav_9", sc)
 
 
-def test_an_invalid_peer_share_is_dropped_and_counted():
-    import dataclasses
+def test_the_workspace_is_the_callers_and_changes_no_result():
+    from agent.core import new_workspace
 
-    from common.messages import Detection
-    sc = load_scenario(DEFAULT).with_overrides(agents=3, targets=0)
-    s0, s1, s2 = (np.array([x, 1000.0, 0.0, 0.0]) for x in (0.0, 300.0, -300.0))
-    core = new_core("uav_0", sc)
-    core, _ = core_step(core, step_inputs(sc, "uav_0", 0, s0), [])
-    good = peer_share(sc, "uav_1", 0, s1)
-    bad = dataclasses.replace(peer_share(sc, "uav_2", 0, s2),
-                              detections=(Detection("uav_2", 0, 5, (0.0, 0.0), -1.0),))
-    with_bad, out_bad = core_step(core, step_inputs(sc, "uav_0", 1, s0), [good, bad])
-    without, out_ok = core_step(core, step_inputs(sc, "uav_0", 1, s0), [good])
-    assert with_bad.rejected_shares == 1 and without.rejected_shares == 0
-    assert out_bad.map_digest == out_ok.map_digest
-    np.testing.assert_array_equal(out_bad.u_mps2, out_ok.u_mps2)
-    with pytest.raises(ValueError, match="given to agent"):
-        core_step(core, step_inputs(sc, "uav_1", 1, s0), [good, bad])
+    sc = load_scenario(DEFAULT).with_overrides(agents=2, targets=1, seed=3)
+    s0, s1 = np.array([0.0, 1000.0, 1.0, 0.0]), np.array([300.0, 900.0, 0.0, 0.0])
+    ws = new_workspace(new_core("uav_0", sc))
+    a = b = new_core("uav_0", sc)
+    for k in range(4):
+        got = [peer_share(sc, "uav_1", k - 1, s1)] if k else []
+        a, out_a = core_step(a, step_inputs(sc, "uav_0", k, s0), got, ws)
+        b, out_b = core_step(b, step_inputs(sc, "uav_0", k, s0), got)
+        assert out_a.map_digest == out_b.map_digest
+        np.testing.assert_array_equal(out_a.u_mps2, out_b.u_mps2)
+        np.testing.assert_array_equal(out_a.waypoint_m, out_b.waypoint_m)
+        assert not np.shares_memory(out_a.u_mps2, ws.cost) and not np.shares_memory(out_a.waypoint_m, ws.cost)
+    assert not any(isinstance(v, type(ws)) for v in vars(a).values())
 
 
-def test_a_recovered_map_is_checked_and_taken_whole():
+def test_a_recovered_map_is_taken_whole_by_a_new_agent_only():
     from agent.core import with_recovered_map
 
     sc = load_scenario(DEFAULT).with_overrides(agents=2, targets=1, seed=3)
     fresh = new_core("uav_1", sc)
     shape = fresh.knowledge.grid.shape
     values = np.random.default_rng(0).random(shape).astype(np.float32)
-    core = with_recovered_map(fresh, fresh.knowledge.region, values.astype(np.float64), 41)
+    core = with_recovered_map(fresh, values.astype(np.float64), 41)
     assert core.knowledge.step == 41 and core.knowledge.values.dtype == np.float32
     assert knowledge.digest(core.knowledge) == knowledge.digest(
         knowledge.KnowledgeMap(core.knowledge.region, core.knowledge.grid, values, 41))
-    bad = [("elsewhere", values, 41, "region"),
-           (fresh.knowledge.region, values[:-1], 41, "shape"),
-           (fresh.knowledge.region, -values, 41, "non-negative"),
-           (fresh.knowledge.region, np.full(shape, np.nan), 41, "finite"),
-           (fresh.knowledge.region, values, -1, "step")]
-    for region, v, step, words in bad:
-        with pytest.raises(ValueError, match=words):
-            with_recovered_map(fresh, region, v, step)
     stepped = next(cores for k, tr, cores, outs in team_run(sc, 1))["uav_1"]
     with pytest.raises(ValueError, match="only a new agent"):
-        with_recovered_map(stepped, fresh.knowledge.region, values, 41)
+        with_recovered_map(stepped, values, 41)

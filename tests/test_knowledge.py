@@ -1,7 +1,5 @@
 """Knowledge map (thesis 3.7, eq. 3.13-3.15) against hand-computed values on non-square grids."""
 
-import math
-
 import numpy as np
 import pytest
 
@@ -239,10 +237,6 @@ def test_bad_advances_are_refused():
         kn.advance(m, [fp(step=3), fp(step=3, center=(1.0, 1.0))], cfg, 3)
     with pytest.raises(ValueError, match="after"):
         kn.advance(m, [fp(step=4)], cfg, 3)
-    with pytest.raises(ValueError, match="non-finite"):
-        kn.advance(m, [fp(step=3, center=(math.nan, 1.0))], cfg, 3)
-    with pytest.raises(ValueError, match="alpha_fading"):
-        kn.advance(m, [], KnowledgeConfig(alpha_fading=1.5), 3)
     with pytest.raises(ValueError, match="shape"):
         kn.KnowledgeMap("small", SMALL.to_grid(), np.zeros((7, 4)), 0)
 

@@ -98,6 +98,29 @@ def test_no_loss_gives_identical_maps(baseline):
     assert summary["map_divergence_final"] == 0.0
 
 
+def test_lockstep_stays_exact_while_both_cores_are_busy(tmp_path):
+    import subprocess
+    import sys
+
+    # two busy loops keep both cores saturated for the whole run; six agents share what is left
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
+    try:
+        summary, out = run_once(tmp_path, "load", scenario(agents=6, steps=30))
+    finally:
+        for hog in hogs:
+            os.kill(hog.pid, signal.SIGKILL)
+            hog.wait()
+    truth_key = keys.truth(out.name)
+    truths = [codec.decode(payload, expected_kind="truth")
+              for _, key, payload in codec.iter_records(out / "recording.bin") if key == truth_key]
+    assert [t.header.step for t in truths] == list(range(30))
+    for t in truths:
+        assert len(t.roster) == 6 and t.silent == () and t.lost == (), (t.header.step, t.roster, t.silent, t.lost)
+    digests = summary["map_digests"]
+    assert len(digests) == 6 and len(set(digests.values())) == 1, digests
+    assert summary["lost_agents"] == []
+
+
 def test_total_loss_applies_no_peer_footprint(tmp_path):
     summary, out = run_once(tmp_path, "loss1", scenario(loss=1.0))
     assert summary["messages"]["delivered"] == 0
@@ -228,26 +251,32 @@ def test_garbage_on_agent_keys_is_counted_and_changes_nothing(baseline, tmp_path
                 s.put(keys.share(ctx.run, agent), wrong_schema)
                 s.put(keys.cmd(ctx.run, agent), b"\xc1")
                 s.put(keys.sense(ctx.run, agent), wrong_schema)
-            # the operator's keys: garbage, and well-formed changes that no agent can apply
+            # the operator's keys: garbage, weights no agent can apply (forged: encode refuses
+            # them) and a well-formed change for a step every agent has begun
             s.put(keys.faults(ctx.run), b"\x00garbage\xff")
             s.put(keys.mission_weights(ctx.run), wrong_schema)
-            header = Header("operator", step + 1, 0.0)
-            s.put(keys.mission_weights(ctx.run), codec.encode(MissionWeights(header, {"no_such_weight": 1.0})))
-            s.put(keys.mission_weights(ctx.run), codec.encode(MissionWeights(header, {"target_attraction": -4.0})))
-            # a well-formed Sense far ahead whose footprint is of another step: it must neither
-            # crash uav_0 nor, as the newest, hide the real Sense of its step
-            forged = Sense(Header("world", step + 1000, 0.0), "uav_0", np.zeros(4),
-                           Footprint("uav_0", step + 999, (0.0, 0.0), (60.0, 45.0), 2.0, 0.02), (), ("uav_0",))
+            for weights in ({"no_such_weight": 1.0}, {"target_attraction": -4.0}):
+                s.put(keys.mission_weights(ctx.run), msgpack.packb(
+                    {"kind": "mission_weights", "v": codec.SCHEMA_VERSION, "sender": "operator",
+                     "step": step + 1, "t_s": 0.0, "weights": weights}))
+            s.put(keys.mission_weights(ctx.run),
+                  codec.encode(MissionWeights(Header("operator", 0, 0.0), {"target_attraction": 0.0})))
+            # a well-formed Sense far ahead, for another agent, on uav_0's key: it must neither
+            # steer uav_0 nor, as the newest, hide the real Sense of its step
+            forged = Sense(Header("world", step + 1000, 0.0), "uav_1", np.zeros(4),
+                           Footprint("uav_1", step + 1000, (0.0, 0.0), (60.0, 45.0), 2.0, 0.02), (), ("uav_1",))
             s.put(keys.sense(ctx.run, "uav_0"), codec.encode(forged))
             sent["n"] = 17
 
     summary, out = run_once(tmp_path, "garbage", scenario(), on_step=inject)
     base, _ = baseline
     assert summary["messages"]["malformed"] > 0
+    links = json.loads((out / "links.json").read_text())
     for a in ("uav_0", "uav_1", "uav_2"):
-        log = (out / "logs" / f"{a}.log").read_text()
-        assert log.count("MissionWeights from operator not applied") == 2, a
-    assert "dropped a Sense of step" in (out / "logs" / "uav_0.log").read_text()
+        # garbage, wrong schema, two forged weights, one change for a step already begun
+        assert links[a]["operator"]["malformed"] == 5, (a, links[a])
+        assert "operator message(s): malformed" in (out / "logs" / f"{a}.log").read_text(), a
+    assert links["uav_0"]["world"]["malformed"] >= 2  # the wrong-schema and the forged Sense
     for key in ("coverage_final", "targets_detected", "tracking_rmse_m", "map_digests",
                 "mission_achievement_mean", "ospa_mean"):
         assert summary[key] == base[key], key

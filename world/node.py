@@ -1,19 +1,24 @@
-"""The world process: ground truth, cameras, the clock in lockstep mode.
+"""The world process: the shell around ``world.core`` on a Zenoh session.
 
-Imperative shell around ``world.truth`` and ``world.camera``. Per step k (lockstep):
+Per step k: :func:`world.core.sense` fixes the roster and measures; the node publishes each
+roster agent's ``Sense`` (congestion control BLOCK), gathers the Cmds of step k through
+:func:`world.core.receive_cmds`, then :func:`world.core.advance` closes the step and the
+node publishes its ``Truth`` (BLOCK) for the recorder. Every rule (roster, coasting,
+rejoining, silent agents, which Cmds count) is in ``world.core``.
 
-1. publish each roster agent's ``Sense`` (own state, footprint, detections, roster);
-2. wait (bounded by ``comm.cmd_wait_s``) for every roster agent's ``Cmd`` of step k;
-   a silent agent gets a zero input and is logged;
-3. publish ``Truth`` of step k for the recorder, then advance the truth to k+1.
+Lockstep wait rule: the world waits for the Cmd of step k of every roster agent for as
+long as that agent's liveliness token is alive. An agent whose process is gone is not waited
+for (its token's DELETE arrives within milliseconds of a kill on one host; a frozen or
+partitioned process is noticed after the Zenoh lease, so lockstep runs on a loaded machine
+use a long one, e.g. ``--lease-ms 10000``). The only other bound is the stall limit
+``comm.cmd_wait_s``: when no awaited Cmd came and no awaited token went for that long, the
+world gives up on the rest, which are then ``silent`` in that step's Truth (zero input) and
+the run is not exact. The main thread sleeps on one event that the Cmd and liveliness
+callbacks (and a stop request) set; it never polls.
 
-In realtime mode step k starts at ``t0 + k * dt_s`` by the wall clock and the world
-uses whatever command arrived last from each agent (held), waiting for nobody.
+In realtime mode step k starts at ``t0 + k * dt_s`` by the wall clock and the world uses
+whatever Cmd arrived last from each agent (held), waiting for nobody.
 
-The roster is the set of scenario agents whose liveliness token is alive. A vehicle whose
-agent process goes (crash, kill) stays in the world and coasts with zero input, outside
-the roster; when a process with its id comes back (a restart), the vehicle rejoins the
-roster at the next step and the new process steers it from its own, empty, knowledge.
 Callbacks only enqueue; all logic runs on the main thread.
 """
 
@@ -26,17 +31,15 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import zenoh
 
 from common import codec, keys
 from common.config import Scenario, exit_code_of, load_scenario
 from common.lifecycle import add_lifecycle_arguments, stop_event
-from common.messages import Cmd, Header, Sense, Truth
-from common.rng import stream
-from common.session import Inbox, MeshConfig, add_mesh_arguments, mesh_config_from_args, open_session
-from world.camera import sense as camera_sense
-from world.truth import TruthState, advance_truth, init_truth
+from common.messages import Cmd
+from common.session import Inbox, add_mesh_arguments, mesh_config_from_args, open_session
+from world import core
+from world.core import WorldState
 
 log = logging.getLogger("swarmtrack.world")
 
@@ -55,22 +58,22 @@ class WorldNode:
     """One run's world over an open Zenoh session."""
 
     def __init__(self, session: zenoh.Session, scenario: Scenario, opts: WorldOptions, stop: threading.Event):
-        self.session, self.scenario, self.opts, self.stop = session, scenario, opts, stop
-        self.run = opts.run
+        self.scenario, self.opts, self.stop = scenario, opts, stop
         self.agent_ids = scenario.agent_ids()
-        self.cmd_inbox = Inbox(maxlen=4096)
-        self.alive_inbox = Inbox(maxlen=4096)
-        self.alive: set[str] = set()
-        self.latest_cmd: dict[str, np.ndarray] = {}
+        self.cmd_inbox = Inbox(maxlen=max(4096, 4 * len(self.agent_ids)))
         self.malformed = 0
         self.wake = threading.Event()
+        self._lock = threading.Lock()
+        self._alive: set[str] = set()
+        # a stop request (signal, parent gone) must end a wait on ``wake`` too
+        threading.Thread(target=lambda: (stop.wait(), self.wake.set()), name="stop-wake", daemon=True).start()
         block = zenoh.CongestionControl.BLOCK
-        self.sense_pubs = {a: session.declare_publisher(keys.sense(self.run, a), congestion_control=block)
+        self.sense_pubs = {a: session.declare_publisher(keys.sense(opts.run, a), congestion_control=block)
                            for a in self.agent_ids}
-        self.truth_pub = session.declare_publisher(keys.truth(self.run), congestion_control=block)
-        self.cmd_sub = session.declare_subscriber(keys.all_cmds(self.run), self._on_cmd)
+        self.truth_pub = session.declare_publisher(keys.truth(opts.run), congestion_control=block)
+        self.cmd_sub = session.declare_subscriber(keys.all_cmds(opts.run), self._on_cmd)
         self.alive_sub = session.liveliness().declare_subscriber(
-            keys.all_alive(self.run), self._on_alive, history=True)
+            keys.all_alive(opts.run), self._on_alive, history=True)
 
     # callbacks: enqueue only
     def _on_cmd(self, sample: zenoh.Sample) -> None:
@@ -78,25 +81,23 @@ class WorldNode:
         self.wake.set()
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
-        kind = b"+" if sample.kind == zenoh.SampleKind.PUT else b"-"
-        self.alive_inbox.put(str(sample.key_expr), kind, time.monotonic())
+        agent = keys.agent_of(str(sample.key_expr))
+        if agent is None:
+            return
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._alive.add(agent)
+            else:
+                self._alive.discard(agent)
         self.wake.set()
 
-    def _drain_alive(self) -> tuple[list[str], list[str]]:
-        joined, left = [], []
-        for key, kind, _ in self.alive_inbox.drain():
-            agent = keys.agent_of(key)
-            if agent not in self.agent_ids:
-                continue
-            if kind == b"+" and agent not in self.alive:
-                self.alive.add(agent)
-                joined.append(agent)
-            elif kind == b"-" and agent in self.alive:
-                self.alive.discard(agent)
-                left.append(agent)
-        return joined, left
+    def alive(self) -> frozenset[str]:
+        with self._lock:
+            return frozenset(self._alive)
 
-    def _drain_cmds(self, step: int, got: dict[str, np.ndarray]) -> None:
+    def _receive(self, state: WorldState) -> WorldState:
+        """Decode what the Cmd inbox holds and hand it to the core's receive rule."""
+        received = []
         for key, payload, _ in self.cmd_inbox.drain():
             try:
                 msg = codec.decode(payload, expected_kind="cmd")
@@ -104,38 +105,54 @@ class WorldNode:
                 self.malformed += 1
                 log.warning("dropped malformed cmd on %s: %s", key, exc)
                 continue
-            sender = keys.agent_of(key)
-            if sender != msg.header.sender or sender not in self.agent_ids:
-                self.malformed += 1
-                log.warning("dropped cmd on %s claiming sender %r", key, msg.header.sender)
-                continue
             assert isinstance(msg, Cmd)
-            self.latest_cmd[sender] = msg.u_mps2
-            if msg.header.step == step:
-                got[sender] = msg.u_mps2
+            received.append((keys.agent_of(key), msg))
+        state, refused = core.receive_cmds(state, received)
+        for sender, msg in refused:
+            log.warning("refused a cmd on the key of %r claiming sender %r", sender, msg.header.sender)
+        return state
 
     def wait_for_team(self) -> None:
         """Block until enough agents are alive (their subscriptions exist before their token)."""
         need = len(self.agent_ids) if self.opts.min_agents is None else self.opts.min_agents
         deadline = time.monotonic() + self.opts.start_timeout_s
-        while len(self.alive) < need:
+        while len(self.alive() & set(self.agent_ids)) < need:
             if self.stop.is_set():
                 raise SystemExit(0)
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"only {sorted(self.alive)} of {self.agent_ids} came alive "
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise RuntimeError(f"only {sorted(self.alive())} of {self.agent_ids} came alive "
                                    f"within {self.opts.start_timeout_s} s")
-            self.wake.wait(0.05)
             self.wake.clear()
-            self._drain_alive()
-        log.info("team alive: %s", sorted(self.alive))
+            if len(self.alive() & set(self.agent_ids)) < need:
+                self.wake.wait(remaining)
+        log.info("team alive: %s", sorted(self.alive() & set(self.agent_ids)))
+
+    def _wait_cmds(self, state: WorldState) -> WorldState:
+        """Lockstep: gather Cmds until no live roster agent is awaited or the wait stalls."""
+        limit_s = self.scenario.comm.cmd_wait_s
+        awaited = len(state.roster) + 1
+        progress_t = time.monotonic()
+        while True:
+            self.wake.clear()
+            state = self._receive(state)
+            waiting = core.waiting_for(state, self.alive())
+            if not waiting or self.stop.is_set():
+                return state
+            now = time.monotonic()
+            if len(waiting) < awaited:
+                awaited, progress_t = len(waiting), now
+            remaining = progress_t + limit_s - now
+            if remaining <= 0:
+                log.warning("step %d: no cmd from %s for %.1f s (stall limit comm.cmd_wait_s): zero input",
+                            state.step, list(waiting), limit_s)
+                return state
+            self.wake.wait(remaining)
 
     def run_steps(self) -> int:
         sc = self.scenario
-        rng_truth = stream(sc.seed, "world", "truth")
-        rng_init = stream(sc.seed, "world", "init")
-        truth: TruthState = init_truth(sc, rng_init)
-        cam_rngs = {a: stream(sc.seed, "world", "camera", a) for a in self.agent_ids}
-        camera = sc.agents.camera
+        streams = core.world_streams(sc)
+        state = core.new_world(sc, streams.init, realtime=self.opts.realtime)
         self.wait_for_team()
         t0 = time.monotonic()
         for k in range(sc.steps):
@@ -144,80 +161,30 @@ class WorldNode:
                 return 1
             if self.opts.realtime:
                 self._sleep_until(t0 + k * sc.dt_s)
-            joined, left = self._drain_alive()
-            for a in joined:
-                if k > 0:
-                    log.warning("step %d: agent %s joined the roster (liveliness token)", k, a)
-            roster = tuple(sorted(a for a in self.alive if a in truth.agents))
-            t_s = k * sc.dt_s
-            footprints = []
-            for a in roster:
-                state = truth.agents[a]
-                fp, dets = camera_sense(a, k, state, camera, truth.targets, cam_rngs[a])
-                footprints.append(fp)
-                msg = Sense(header=Header("world", k, t_s), agent=a, state=state.copy(), footprint=fp,
-                            detections=dets, roster=roster, final=(k == sc.steps - 1))
+            state, senses = core.sense(state, self.alive(), streams.cameras)
+            for a in state.joined:
+                log.warning("step %d: agent %s joined the roster (liveliness token)", k, a)
+            for a, msg in senses.items():
                 self.sense_pubs[a].put(codec.encode(msg))
-            got: dict[str, np.ndarray] = {}
-            if self.opts.realtime:
-                self._drain_cmds(k, got)
-                inputs = {a: self.latest_cmd.get(a, np.zeros(2)) for a in roster}
-                silent = tuple(a for a in roster if a not in self.latest_cmd)
-            else:
-                silent, more_left = self._wait_cmds(k, roster, got)
-                left = left + more_left
-                inputs = {a: got.get(a, np.zeros(2)) for a in roster}
-            if silent and not self.opts.realtime:
-                log.warning("step %d: no cmd from %s in %.1f s, zero input", k, list(silent), sc.comm.cmd_wait_s)
-            # every vehicle, in the roster or coasting without its agent process
-            truth_msg = Truth(header=Header("world", k, t_s),
-                              agent_states={a: s.copy() for a, s in truth.agents.items()},
-                              target_states={i: s.copy() for i, s in truth.targets.items()},
-                              footprints=tuple(footprints), roster=roster, silent=tuple(silent),
-                              lost=tuple(sorted(left)))
-            self.truth_pub.put(codec.encode(truth_msg))
-            for a in left:
-                log.warning("step %d: agent %s left the roster (liveliness token gone)", k, a)
-                # its vehicle coasts (zero input) until a process with its id comes back
-                inputs.pop(a, None)
-                self.latest_cmd.pop(a, None)
-            truth = advance_truth(truth, inputs, sc, rng_truth)
+            state = self._receive(state) if self.opts.realtime else self._wait_cmds(state)
+            state, truth = core.advance(state, self.alive(), streams.truth)
+            for a in truth.lost:
+                log.warning("step %d: agent %s left the roster (liveliness token gone); its vehicle coasts", k, a)
+            self.truth_pub.put(codec.encode(truth))
         wall = time.monotonic() - t0
-        log.info("done: %d steps in %.2f s (%.1f steps/s), %d malformed cmds", sc.steps, wall,
-                 sc.steps / max(wall, 1e-9), self.malformed)
+        log.info("done: %d steps in %.2f s (%.1f steps/s), %d malformed cmds, refused %s, %d ignored",
+                 sc.steps, wall, sc.steps / max(wall, 1e-9), self.malformed, dict(state.refused), state.ignored)
         return 0
 
-    def _wait_cmds(self, step: int, roster: tuple[str, ...], got: dict[str, np.ndarray]
-                   ) -> tuple[tuple[str, ...], list[str]]:
-        deadline = time.monotonic() + self.scenario.comm.cmd_wait_s
-        left: list[str] = []
-        waiting = set(roster)
-        while True:
-            self._drain_cmds(step, got)
-            _, gone = self._drain_alive()
-            left.extend(gone)
-            waiting -= set(gone)
-            if waiting <= set(got) or self.stop.is_set():
-                break
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                break
-            self.wake.wait(min(remaining, 0.1))
-            self.wake.clear()
-        silent = tuple(sorted(a for a in waiting if a not in got))
-        return silent, left
-
     def _sleep_until(self, t: float) -> None:
-        while not self.stop.is_set():
-            remaining = t - time.monotonic()
-            if remaining <= 0:
-                return
-            self.stop.wait(min(remaining, 0.05))
+        remaining = t - time.monotonic()
+        if remaining > 0:
+            self.stop.wait(remaining)
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="python -m world",
+        prog="python -m world", allow_abbrev=False,
         description="swarmtrack world process: truth, cameras and the lockstep clock.",
         epilog="example: python -m world --scenario runs/r1/scenario.toml --run r1 "
                "--connect tcp/127.0.0.1:7447")
@@ -241,10 +208,8 @@ def _main(args: argparse.Namespace) -> int:
     logging.basicConfig(level=args.log_level, format="%(asctime)s world %(levelname)s %(message)s")
     scenario = load_scenario(args.scenario)
     keys.run_prefix(args.run)
-    mesh: MeshConfig = mesh_config_from_args(args)
     opts = WorldOptions(run=args.run, realtime=args.realtime, start_timeout_s=args.start_timeout,
                         min_agents=args.min_agents)
     stop = stop_event(args.exit_with_parent)
-    with open_session(mesh) as session:
-        node = WorldNode(session, scenario, opts, stop)
-        return node.run_steps()
+    with open_session(mesh_config_from_args(args)) as session:
+        return WorldNode(session, scenario, opts, stop).run_steps()

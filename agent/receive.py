@@ -1,0 +1,341 @@
+"""The agent's receive rules: which messages a step takes, which it waits for, what it counts.
+
+Pure functions over a frozen :class:`ReceiveState` (no zenoh, codec, clock or threads). The
+decode contract of ``common.codec`` covers everything a message can be checked for on its
+own; the rules here are the checks that depend on the RECEIVER: whose Sense this is and
+whether its step is after ours, whether a share's key names its sender, whether the sender
+is in our team and the share of our region, which shares of a step the link fault model
+delivers, and when an operator's change applies. Every well-formed message a rule refuses
+is dropped and counted here, in one place.
+
+Counters (``common.messages.LinkStats``, per sender in ``ReceiveState.links`` and summed in
+``ReceiveState.total``; the same names and meaning as the agent's recordings always had)
+-----------------------------------------------------------------------------------------
+- ``delivered``: a peer's share of the consumed step that the fault model lets through
+  (handed to the core).
+- ``dropped``: a share the fault model drops (``common.faults.delivered`` is False for
+  ``(seed, sender, me, step)``). A roster peer of the consumed step whose share the fault
+  model drops counts as dropped whether or not its message had arrived: the decision is
+  the fault model's alone, so the counters do not depend on arrival times.
+- ``malformed``: failed decoding, or well-formed but not applicable: a share whose key's
+  sender is not its header's sender, from an id outside the scenario's team, of another
+  region, or beyond ``PENDING_PER_SENDER`` waiting shares of one sender; a Sense for another
+  agent, not from ``world``, or of a step not after the last one taken; an operator message
+  of the wrong kind or, in lockstep, of a step already begun (counted under ``"operator"``);
+  a peer's map snapshot of another region or grid.
+- ``late`` (lockstep only): an expected share (:attr:`ReceiveState.expected`) that was not
+  there when its step was consumed (counted once, at consumption), plus every share that
+  arrives after its step was consumed; no ``(step, sender)`` is counted twice (a share
+  counted late when it was missing, or counted dropped, is ignored when it turns up).
+  Counted keys are remembered for ``SETTLED_MEMORY_STEPS`` steps.
+
+Own shares (our own key) are ignored without counting. In realtime nobody waits and
+nothing is late: every stashed share up to the current step is consumed.
+
+Call order: what the node does, and what an in-process twin must do to get the same bytes
+----------------------------------------------------------------------------------------
+::
+
+    rs = new_state(me, scenario, realtime)          # once; core = agent.core.new_core(me, scenario)
+    ws = agent.core.new_workspace(core)             # the caller's scratch, reused every step
+    loop:
+        rs = stash(rs, [(key_sender, decode(share) or None), ...])   # any time, any batches
+        rs = stash_control(rs, [decode(ctl) or None, ...])           # any time
+        rs, sense = take_sense(rs, [decode(sense) or None, ...])     # None: nothing to do yet
+        rs, weights = begin_step(rs, sense)         # control due at k applied; expected peers set
+        for w in weights: core = agent.core.with_weights(core, w.weights)
+        # lockstep, k > 0: keep stashing until missing(rs) is empty (the node also stops
+        # waiting for peers whose process is gone, and after the stall limit)
+        rs, shares = consume(rs)                    # shares of k - 1 (lockstep) or <= k (realtime)
+        core, out = agent.core.core_step(core, sense, shares, ws)
+        publish Share(header=Header(me, k, sense.header.t_s), ..., stats=rs.total), then Cmd
+
+Step ``k`` is ``sense.header.step``. In lockstep with every peer alive the node waits until
+:func:`missing` is empty, so the shares given to the core and every counter are functions
+of the seed alone: a twin that stashes every peer's share of ``k - 1`` before ``consume``
+gets byte-identical messages.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Mapping, Sequence
+
+from common.config import Scenario
+from common.faults import LinkFaults, apply_change, delivered
+from common.messages import FaultChange, Header, LinkStats, MapSnapshot, MissionWeights, Sense, Share
+
+WORLD = "world"            # the only sender of Sense messages
+OPERATOR = "operator"      # counter key of operator / launcher control messages
+SCENARIO = "scenario"      # header sender of the scenario's scheduled link changes
+SETTLED_MEMORY_STEPS = 64  # counted (step, sender) keys are remembered this many steps
+PENDING_PER_SENDER = 8     # shares of one sender waiting for their step (normally 1 or 2)
+
+_FIELDS = ("delivered", "dropped", "malformed", "late")
+
+
+@dataclass(frozen=True, eq=False)
+class ReceiveState:
+    """Everything the receive rules remember between calls (immutable; every rule returns a new one).
+
+    Attributes
+    ----------
+    me : str
+    team : frozenset of str
+        The scenario's agent ids: shares from anyone else are malformed.
+    region : str
+        Our region: shares of another region are malformed.
+    seed : int
+        The run's seed (the link fault model's decisions).
+    realtime : bool
+    faults : LinkFaults
+        The fault model of our incoming links (operator changes applied).
+    step : int
+        Step begun last (:func:`begin_step`); -1 before the first.
+    roster : tuple of str
+        That step's roster.
+    candidates : frozenset of str
+        Peers in the roster of ``step - 1`` and ``step``: the fault model decides on their
+        shares of ``step - 1``.
+    expected : frozenset of str
+        The candidates whose share of ``step - 1`` the fault model delivers: lockstep waits for
+        them (empty in realtime).
+    consumed_step : int
+        Last step whose shares were consumed (lockstep); shares of it or older are late.
+    pending : mapping (step, sender) -> Share
+        Stashed shares not consumed yet.
+    settled : frozenset of (step, sender)
+        Keys already counted at or after consumption (not counted again).
+    control : tuple of MissionWeights or FaultChange
+        Control changes waiting for their step.
+    links : mapping sender -> LinkStats
+    total : LinkStats
+    """
+
+    me: str
+    team: frozenset
+    region: str
+    seed: int
+    realtime: bool
+    faults: LinkFaults
+    step: int = -1
+    roster: tuple = ()
+    candidates: frozenset = frozenset()
+    expected: frozenset = frozenset()
+    consumed_step: int = -1
+    pending: Mapping = field(default_factory=dict)
+    settled: frozenset = frozenset()
+    control: tuple = ()
+    links: Mapping = field(default_factory=dict)
+    total: LinkStats = LinkStats()
+
+
+def new_state(me: str, scenario: Scenario, realtime: bool) -> ReceiveState:
+    """The receive state of agent ``me`` before its first step.
+
+    The fault model starts from the scenario's ``[comm]`` loss and links; the scenario's
+    scheduled link changes wait in ``control`` as :class:`FaultChange` s from ``"scenario"``
+    at their steps, the path an operator's change takes.
+    """
+    changes = tuple(FaultChange(header=Header(SCENARIO, c.step, c.step * scenario.dt_s), loss=c.loss,
+                                links=dict(c.links)) for c in scenario.comm.changes)
+    return ReceiveState(me=me, team=frozenset(scenario.agent_ids()), region=scenario.region().name,
+                        seed=scenario.seed, realtime=realtime,
+                        faults=LinkFaults(loss=scenario.comm.loss, links=dict(scenario.comm.links)), control=changes)
+
+
+# --------------------------------------------------------------------------- counting
+
+
+def _counted(state: ReceiveState, events: Sequence[tuple[str, str]], **changes) -> ReceiveState:
+    """``state`` with each ``(sender, counter)`` of ``events`` added once, and ``changes`` applied."""
+    if not events:
+        return replace(state, **changes) if changes else state
+    links = dict(state.links)
+    total = {f: getattr(state.total, f) for f in _FIELDS}
+    per: dict[str, dict[str, int]] = {}
+    for sender, what in events:
+        if sender not in per:
+            old = links.get(sender, LinkStats())
+            per[sender] = {f: getattr(old, f) for f in _FIELDS}
+        per[sender][what] += 1
+        total[what] += 1
+    for sender, c in per.items():
+        links[sender] = LinkStats(**c)
+    return replace(state, links=links, total=LinkStats(**total), **changes)
+
+
+def count(state: ReceiveState, sender: str, what: str) -> ReceiveState:
+    """``state`` with one more ``what`` (a LinkStats field) for ``sender``."""
+    if what not in _FIELDS:
+        raise ValueError(f"unknown link counter {what!r} (known: {', '.join(_FIELDS)})")
+    return _counted(state, [(sender, what)])
+
+
+def link_stats(state: ReceiveState) -> dict[str, LinkStats]:
+    """Per-sender counters, sorted by sender (the MapSnapshot's ``link_stats``)."""
+    return {s: state.links[s] for s in sorted(state.links)}
+
+
+# --------------------------------------------------------------------------- Sense
+
+
+def sense_applies(state: ReceiveState, sense: Sense) -> bool:
+    """Whether a decoded Sense is for us, from the world, and of a step after the last begun."""
+    return sense.agent == state.me and sense.header.sender == WORLD and sense.header.step > state.step
+
+
+def take_sense(state: ReceiveState, senses: Sequence[Sense | None]) -> tuple[ReceiveState, Sense | None]:
+    """The newest applicable Sense of ``senses`` (None: failed decoding), or None.
+
+    Failed and inapplicable ones count as malformed from ``"world"``; older applicable ones in
+    the same batch are superseded (realtime skips steps), not counted.
+    """
+    events, best = [], None
+    for s in senses:
+        if s is None or not sense_applies(state, s):
+            events.append((WORLD, "malformed"))
+        elif best is None or s.header.step > best.header.step:
+            best = s
+    return _counted(state, events), best
+
+
+# --------------------------------------------------------------------------- control
+
+
+def stash_control(state: ReceiveState, messages: Sequence[MissionWeights | FaultChange | None]) -> ReceiveState:
+    """Keep operator/launcher changes for their step.
+
+    None (failed decoding), another kind, or in lockstep a step already begun (it would reach
+    agents at different steps) count as malformed under ``"operator"``.
+    """
+    events, keep = [], list(state.control)
+    for m in messages:
+        if not isinstance(m, (MissionWeights, FaultChange)) or (not state.realtime and m.header.step <= state.step):
+            events.append((OPERATOR, "malformed"))
+        else:
+            keep.append(m)
+    return _counted(state, events, control=tuple(keep))
+
+
+# --------------------------------------------------------------------------- the step
+
+
+def begin_step(state: ReceiveState, sense: Sense) -> tuple[ReceiveState, tuple[MissionWeights, ...]]:
+    """Begin step ``k = sense.header.step``: apply the control changes due, set the peers.
+
+    Changes whose header names a step ``<= k`` (realtime: all) apply now, sorted by
+    ``(step, sender)``: fault changes to ``faults`` (``common.faults.apply_change``), weight
+    changes are returned in that order for the caller to apply to the core. Then, with the new
+    fault model, ``candidates`` = peers in the rosters of ``k - 1`` and ``k`` (none when step
+    ``k - 1`` was not ours, e.g. after a late join) and ``expected`` = those whose share of
+    ``k - 1`` it delivers (lockstep only).
+    """
+    k = int(sense.header.step)
+    due, keep = [], []
+    for m in state.control:
+        (due if state.realtime or m.header.step <= k else keep).append(m)
+    faults, weights = state.faults, []
+    for m in sorted(due, key=lambda m: (m.header.step, m.header.sender)):
+        if isinstance(m, FaultChange):
+            faults = apply_change(faults, m)
+        else:
+            weights.append(m)
+    prev = state.roster if state.step == k - 1 else ()
+    candidates = frozenset(prev).intersection(sense.roster) - {state.me}
+    expected = frozenset() if state.realtime else frozenset(
+        p for p in candidates if delivered(faults, state.seed, p, state.me, k - 1))
+    return replace(state, step=k, roster=tuple(sense.roster), candidates=candidates, expected=expected,
+                   faults=faults, control=tuple(keep)), tuple(weights)
+
+
+def missing(state: ReceiveState) -> frozenset[str]:
+    """Expected peers whose share of ``step - 1`` is not stashed yet (what lockstep waits for)."""
+    k1 = state.step - 1
+    return frozenset(p for p in state.expected if (k1, p) not in state.pending)
+
+
+def stash(state: ReceiveState, arrivals: Sequence[tuple[str, Share | None]]) -> ReceiveState:
+    """Stash decoded shares until their step is consumed.
+
+    ``arrivals`` are ``(sender named by the key, Share or None when decoding failed)``. Our own
+    are ignored; failed, key/header sender mismatch, sender outside the team, another region
+    count as malformed; in lockstep a share of a consumed step is late (once per key). A
+    second share of one ``(step, sender)`` replaces the first. More than
+    ``PENDING_PER_SENDER`` waiting shares of one sender: the newest steps are malformed.
+    """
+    events: list[tuple[str, str]] = []
+    pending = dict(state.pending)
+    settled = set(state.settled)
+    for sender, msg in arrivals:
+        if sender == state.me:
+            continue
+        if (msg is None or msg.header.sender != sender or sender not in state.team
+                or msg.region != state.region):
+            events.append((sender, "malformed"))
+            continue
+        key = (int(msg.header.step), sender)
+        if not state.realtime and key[0] <= state.consumed_step:
+            if key not in settled:
+                events.append((sender, "late"))
+                settled.add(key)
+            continue
+        pending[key] = msg
+    per: dict[str, list] = {}
+    for key in sorted(pending):
+        per.setdefault(key[1], []).append(key)
+    for sender, ks in per.items():
+        for key in ks[PENDING_PER_SENDER:]:
+            del pending[key]
+            events.append((sender, "malformed"))
+    return _counted(state, events, pending=pending, settled=frozenset(settled))
+
+
+def consume(state: ReceiveState) -> tuple[ReceiveState, tuple[Share, ...]]:
+    """The shares the core takes at step ``state.step``, sorted by ``(step, sender)``, counted.
+
+    Lockstep: the stashed shares of ``step - 1`` that the fault model delivers (delivered;
+    the others dropped); older stashed ones are late; then each candidate peer without a
+    consumed share is late if expected, dropped if not. Realtime: every stashed share up to
+    ``step``, delivered or dropped by the fault model.
+    """
+    events: list[tuple[str, str]] = []
+    out: list[Share] = []
+    pending = dict(state.pending)
+    upto = state.step if state.realtime else state.step - 1
+    settled = set(state.settled)
+    for key in sorted(k for k in pending if k[0] <= upto):
+        step, sender = key
+        msg = pending.pop(key)
+        if not state.realtime and step < upto:
+            if key not in settled:
+                events.append((sender, "late"))
+        elif delivered(state.faults, state.seed, sender, state.me, step):
+            events.append((sender, "delivered"))
+            out.append(msg)
+        else:
+            events.append((sender, "dropped"))
+        settled.add(key)
+    if state.realtime:
+        return _counted(state, events, pending=pending), tuple(out)
+    for p in sorted(state.candidates):
+        if (upto, p) not in settled:
+            events.append((p, "late" if p in state.expected else "dropped"))
+            settled.add((upto, p))
+    lo = upto - SETTLED_MEMORY_STEPS
+    return _counted(state, events, pending=pending, consumed_step=max(state.consumed_step, upto),
+                    settled=frozenset(k for k in settled if k[0] > lo)), tuple(out)
+
+
+# --------------------------------------------------------------------------- a peer's map (late join)
+
+
+def map_usable(state: ReceiveState, snapshot: MapSnapshot, grid_shape: tuple[int, int]) -> bool:
+    """Whether a peer's map snapshot is of our region and grid (else the node counts it malformed)."""
+    return snapshot.region == state.region and tuple(snapshot.knowledge.shape) == tuple(grid_shape)
+
+
+def map_ready(state: ReceiveState, snapshot: MapSnapshot, k: int) -> bool:
+    """Whether a usable snapshot is the one to adopt before step ``k``: of step ``k - 1`` in
+    lockstep (a peer's map is there once it has done step ``k``), any in realtime."""
+    return state.realtime or snapshot.map_step == k - 1
