@@ -58,7 +58,7 @@ def bare_rounds_per_s(n: int, rounds: int, n_bytes: int) -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="swarmtrack bench swarm", description=__doc__)
+    p = argparse.ArgumentParser(prog="swarmtrack bench swarm", description=__doc__, allow_abbrev=False)
     p.add_argument("--n", default="4,8,20", help="team sizes")
     p.add_argument("--steps", type=int, default=300)
     p.add_argument("--rounds", type=int, default=1000)

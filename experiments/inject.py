@@ -140,7 +140,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="swarmtrack inject",
                                 description="Change a running team's link faults or cost weights over the mesh; "
                                             "every agent applies the change at the same step.",
-                                epilog="example: swarmtrack inject runs/r1 --loss 0.5 --link 'uav_0>*=1'")
+                                epilog="example: swarmtrack inject runs/r1 --loss 0.5 --link 'uav_0>*=1'",
+                                allow_abbrev=False)
     p.add_argument("run_dir", type=Path, help="the run's folder (its logs/launch.json names the mesh)")
     p.add_argument("--loss", type=float, default=None, help="new default loss probability of every link")
     p.add_argument("--link", action="append", default=[], metavar="SENDER>RECEIVER=P",

@@ -30,17 +30,33 @@ import numpy as np
 from common.config import Scenario, dump_scenario
 from common.mapquery import query_map
 from common.messages import MapSnapshot
-from common.session import MeshConfig, free_port, open_session
+from common.session import DEFAULT_LEASE_MS, MeshConfig, free_port, open_session
 from experiments.recorder import Recorder, load_records
 
 
 MAP_QUERY_TIMEOUT_S = 10.0  # an agent's map (and cost terms) at the end or at --cost-step
+# Lockstep runs use Zenoh's 10 s link lease (realtime keeps common.session's 1 s): a saturated
+# machine (N=100 on 2 cores) lets 1 s leases expire and drops live agents from the roster, and a
+# lockstep run needs no fast detection of a frozen process (a killed one is noticed in ms).
+LOCKSTEP_LEASE_MS = 10000
+# The world waits this long for the whole team to come alive: a process takes ~1 s of CPU to
+# start (imports, session), so N=100 on 2 cores needs ~100 s
+START_TIMEOUT_BASE_S = 30.0
+START_TIMEOUT_PER_PROCESS_S = 2.0
 ZENOH_RUNTIME_LEAN = ("(app: (worker_threads: 1), acc: (worker_threads: 1), rx: (worker_threads: 1), "
                       "net: (worker_threads: 1))")
 
 
 class RunFailed(RuntimeError):
     """A child process failed; the message names it and why."""
+
+
+class RunInexact(RunFailed):
+    """A ``strict`` run was not exact (its folder is written); the message names the reasons."""
+
+    def __init__(self, out_dir: Path, reasons: list[str]):
+        super().__init__(f"run in {out_dir} is not exact: " + "; ".join(reasons))
+        self.reasons = reasons
 
 
 @dataclass(frozen=True)
@@ -56,7 +72,8 @@ class RunOptions:
     animate_frames: int = 0
     cost_agent: str | None = None  # whose cost-map terms to keep for the panel plot (default: first)
     cost_step: int | None = None   # about when to take them (default: the end); the file states the step
-    start_timeout_s: float = 90.0
+    start_timeout_s: float | None = None  # default: START_TIMEOUT_BASE_S + PER_PROCESS_S * (agents + 1)
+    strict: bool = False                   # an inexact run raises RunInexact (after writing its folder)
     agent_args: tuple[str, ...] = ()
     extra_env: dict[str, str] = field(default_factory=dict)
     on_step: Callable[[int, "RunContext"], None] | None = None  # called as steps complete (tests, fault scripts)
@@ -241,6 +258,11 @@ def _launch(opts: RunOptions) -> dict:
     common_args = ["--run", opts.run, "--scenario", str(scenario_path), "--connect", endpoint, "--exit-with-parent"]
     if opts.realtime:
         common_args.append("--realtime")
+    else:
+        common_args += ["--lease-ms", str(LOCKSTEP_LEASE_MS)]
+    start_timeout_s = opts.start_timeout_s
+    if start_timeout_s is None:
+        start_timeout_s = START_TIMEOUT_BASE_S + START_TIMEOUT_PER_PROCESS_S * (sc.agents.count + 1)
     agents: dict[str, _Child] = {}   # each agent's current process
     retired: list[_Child] = []       # processes of agents that were restarted
     world: _Child | None = None
@@ -261,12 +283,13 @@ def _launch(opts: RunOptions) -> dict:
     at_step = [0]                    # steps done, as the step hook was told
     t_start = time.monotonic()
     bar = None
-    with open_session(MeshConfig(mode="router", listen=(endpoint,))) as router:
+    lease_ms = DEFAULT_LEASE_MS if opts.realtime else LOCKSTEP_LEASE_MS
+    with open_session(MeshConfig(mode="router", listen=(endpoint,), lease_ms=lease_ms)) as router:
         recorder = Recorder(router, opts.run, out / "recording.bin")
         try:
             for a in sc.agent_ids():
                 agents[a] = spawn_agent(a)
-            world = _spawn("world", "world", [*common_args, "--start-timeout", str(opts.start_timeout_s)],
+            world = _spawn("world", "world", [*common_args, "--start-timeout", str(start_timeout_s)],
                            out / "logs", env)
             pids = {name: c.proc.pid for name, c in every_child().items()}  # current ones, for the step hook
 
@@ -350,7 +373,7 @@ def _launch(opts: RunOptions) -> dict:
             wall_s = t_end - (t_first or t_start)
             recorder.write_timing({"wall_s": round(wall_s, 3), "steps_per_s": round(sc.steps / wall_s, 2),
                                    "launch_s": round(t_end - t_start, 3), "killed": lost,
-                                   "restarted": restarted, "cpu": cpu.figures or {}})
+                                   "restarted": restarted, "cpu": cpu.figures or {}, "realtime": opts.realtime})
         except KeyboardInterrupt:
             raise RunFailed("interrupted (Ctrl-C); all children ended") from None
         except Terminated:
@@ -366,6 +389,8 @@ def _launch(opts: RunOptions) -> dict:
     records, timing, undecodable = load_records(out / "recording.bin")
     summary = write_results(out, records, sc, timing, undecodable, plots=opts.plots,
                             animate_frames=opts.animate_frames)
+    if opts.strict and not summary.get("exact"):
+        raise RunInexact(out, summary.get("inexact_reasons") or ["unknown"])
     return summary
 
 

@@ -8,15 +8,22 @@ identical rows and summary, bit for bit. (The receive time is used only to choos
 two records of the same kind, sender and step with equal payload sizes, which a healthy
 recording never holds.)
 
+How it is built: one collection pass (:func:`collect`) reads the records once into a
+:class:`Timeline` (per-step truths and shares, true positions, every track estimate
+brought to its step, the team estimate); then each **reporter** of :data:`REPORTERS`, a
+small named function of the timeline, gives its per-step columns and summary fields (a
+:class:`Report`); :func:`analyse_records` combines them into one :class:`Analysis`, from
+which the summary, ``metrics.csv`` and the plots are all made.
+
 Choices, stated once:
 
 * **Team estimate.** For each target at step ``k`` the team estimate is, among all the
   track estimates in the agents' shares of step ``k``, the one with the smallest position
   covariance trace ``tr(P[:2, :2])`` (ties: latest ``last_detection_step``, then sender
   id). An estimate older than ``k`` is first brought to ``k`` with the motion model
-  (``x <- F^n x``, ``P <- F^n P F^n' + Q_n``, ``Q`` from ``scenario.tracking``), so the
-  smallest trace is also the freshest. OSPA, GOSPA and ``rmse_m`` compare the team
-  estimates with the true target positions of step ``k``.
+  (``common.motion.propagation``, ``Q`` from ``scenario.tracking``), so the smallest trace
+  is also the freshest. OSPA, GOSPA and ``rmse_m`` compare the team estimates with the
+  true target positions of step ``k``.
 * **NEES** is a filter-consistency check, so it is taken over *every* agent's estimates
   (each brought to step ``k``) that have a true target at ``k``:
   ``e' P^-1 e`` with ``e = x_hat - x_true`` (4 states). The summary's 95 % band for the
@@ -30,6 +37,10 @@ Choices, stated once:
   ``messages.sent`` counts the share and cmd records; ``bytes_per_agent_step`` their bytes.
 * **Summary totals**: ``near_misses`` and ``nfz_violations`` count (step, pair) and
   (step, agent) events; ``missed_deadlines`` sums ``Truth.silent`` over steps.
+* **Exactness**: a run is ``exact`` when nothing made it depend on timing: no agent was
+  waited for in vain (``Truth.silent``) or left the roster, no agent counted a late or
+  malformed peer share, no process was killed or restarted, and it ran in lockstep.
+  ``inexact_reasons`` names what and where (see :func:`report_exactness`).
 * Undefined values are NaN in rows (an empty CSV cell) and ``null`` in the summary.
 """
 
@@ -41,7 +52,7 @@ import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 from scipy.stats import chi2
@@ -49,7 +60,7 @@ from scipy.stats import chi2
 from common.config import Scenario
 from common.grid import Grid, points_in_polygon
 from common.messages import Cmd, FaultChange, MissionWeights, Sense, Share, Truth
-from common.motion import process_noise, transition
+from common.motion import propagation
 from experiments.ospa import DEFAULT_C_M, DEFAULT_P, gospa, ospa
 
 _EPS = 1e-12
@@ -63,72 +74,6 @@ def natural_key(name: str) -> tuple:
     return tuple(int(part) if i % 2 else part for i, part in enumerate(_NAT.split(str(name))))
 
 
-@dataclass(frozen=True)
-class StepRow:
-    """The metrics of one step (every field a CSV-friendly scalar but ``mission_achievement``)."""
-
-    step: int
-    t_s: float
-    coverage: float
-    mission_achievement_team: float
-    mission_achievement: dict[str, float]  # by agent id, NaN when that agent did not share
-    n_tracked: int
-    ospa: float
-    gospa: float
-    gospa_loc: float
-    gospa_missed: float
-    gospa_false: float
-    rmse_m: float
-    nees_mean: float
-    map_divergence: float
-    messages: int
-    bytes: int
-    near_misses: int
-    nfz_violations: int
-    silent: int
-    roster_size: int
-
-    def to_dict(self) -> dict[str, Any]:
-        """Flat row: ``mission_achievement_<id>`` columns right after the team's."""
-        out: dict[str, Any] = {"step": self.step, "t_s": self.t_s, "coverage": self.coverage,
-                               "mission_achievement_team": self.mission_achievement_team}
-        for a in sorted(self.mission_achievement, key=natural_key):
-            out[f"mission_achievement_{a}"] = self.mission_achievement[a]
-        for name in ("n_tracked", "ospa", "gospa", "gospa_loc", "gospa_missed", "gospa_false",
-                     "rmse_m", "nees_mean", "map_divergence", "messages", "bytes", "near_misses",
-                     "nfz_violations", "silent", "roster_size"):
-            out[name] = getattr(self, name)
-        return out
-
-
-@dataclass
-class Analysis:
-    """Everything computed from a recording; plots draw from the arrays.
-
-    Attributes
-    ----------
-    steps : ndarray, shape (S,)
-    agent_ids, target_ids : sorted ids
-    agent_pos_m : ndarray, shape (S, A, 2), true agent positions (NaN where absent)
-    target_pos_m : ndarray, shape (S, T, 2), true target positions (NaN where absent)
-    team_state : ndarray, shape (S, T, 4), team estimates (NaN where none)
-    team_cov : ndarray, shape (S, T, 4, 4)
-    seen : ndarray of bool, shape (ny, nx), cells ever inside a true footprint
-    """
-
-    grid: Grid
-    steps: np.ndarray
-    agent_ids: list[str]
-    target_ids: list[int]
-    agent_pos_m: np.ndarray
-    target_pos_m: np.ndarray
-    team_state: np.ndarray
-    team_cov: np.ndarray
-    seen: np.ndarray
-    rows: list[StepRow] = field(default_factory=list)
-    summary: dict[str, Any] = field(default_factory=dict)
-
-
 # --------------------------------------------------------------------------- collection
 
 
@@ -140,7 +85,7 @@ def _pick(old, new):
 
 
 @dataclass
-class _Collected:
+class _Counts:
     truths: dict[int, tuple] = field(default_factory=dict)              # step -> record
     shares: dict[int, dict[str, tuple]] = field(default_factory=dict)   # step -> sender -> record
     msg_count: dict[int, int] = field(default_factory=dict)
@@ -154,8 +99,8 @@ class _Collected:
     changes: list = field(default_factory=list)                         # operator's, in arrival order
 
 
-def _collect(records: Iterable[Sequence]) -> _Collected:
-    col = _Collected()
+def _count(records: Iterable[Sequence]) -> _Counts:
+    col = _Counts()
     for index, rec in enumerate(records):
         if not isinstance(rec, (tuple, list)) or len(rec) != 4:
             raise ValueError(f"record {index} must be (t_recv_s, key, message, n_bytes), got {rec!r:.80}")
@@ -198,6 +143,141 @@ def _collect(records: Iterable[Sequence]) -> _Collected:
     return col
 
 
+@dataclass
+class Timeline:
+    """A recording read once, in step order: what every reporter reads.
+
+    Attributes
+    ----------
+    steps : list of int, the recorded steps (S of them), ascending
+    truths : step -> Truth; shares : step -> sender -> Share (one each)
+    last_share : sender -> its share of the latest step
+    agent_ids, target_ids : sorted ids (A and T of them); a_index, t_index : id -> column
+    t_s : ndarray, shape (S,), the truth's sim time (``step * dt_s`` without a truth)
+    agent_pos_m : ndarray, shape (S, A, 2), true agent positions (NaN where absent)
+    target_state : ndarray, shape (S, T, 4), true target states (NaN where absent)
+    est_row, est_target : ndarray of int, shape (N,), step row and target column of every
+        track estimate in the shares (in step, sender, track order)
+    est_x, est_cov : ndarray, shapes (N, 4), (N, 4, 4), each estimate brought to its step
+    team_state, team_cov : ndarray, shapes (S, T, 4), (S, T, 4, 4), team estimates (NaN where none)
+    tracked : ndarray of bool, shape (S, T), some agent had an estimate of the target
+    """
+
+    scenario: Scenario
+    grid: Grid
+    timing: Mapping[str, Any] | None
+    c_m: float
+    p: float
+    counts: _Counts
+    steps: list[int]
+    truths: dict[int, Truth]
+    shares: dict[int, dict[str, Share]]
+    last_share: dict[str, Share]
+    agent_ids: list[str]
+    target_ids: list[int]
+    a_index: dict[str, int]
+    t_index: dict[int, int]
+    t_s: np.ndarray
+    agent_pos_m: np.ndarray
+    target_state: np.ndarray
+    est_row: np.ndarray
+    est_target: np.ndarray
+    est_x: np.ndarray
+    est_cov: np.ndarray
+    team_state: np.ndarray
+    team_cov: np.ndarray
+    tracked: np.ndarray
+
+    @property
+    def target_pos_m(self) -> np.ndarray:
+        """shape (S, T, 2)"""
+        return self.target_state[:, :, :2]
+
+
+def _to_step(state: np.ndarray, cov: np.ndarray, n: int, dt_s: float, accel_sigma_mps2: float
+             ) -> tuple[np.ndarray, np.ndarray]:
+    if n <= 0:
+        return state, cov
+    fn, qn = propagation(dt_s, n, accel_sigma_mps2)
+    # x_k = F^n x, P_k = F^n P F^n' + Q_n
+    return fn @ state, fn @ cov @ fn.T + qn
+
+
+def collect(records: Iterable[Sequence], scenario: Scenario, timing: Mapping[str, Any] | None = None,
+            c_m: float = DEFAULT_C_M, p: float = DEFAULT_P) -> Timeline:
+    """The collection pass: the records once, into a :class:`Timeline`."""
+    col = _count(records)
+    grid = scenario.region().to_grid()
+    dt_s, sigma = scenario.dt_s, scenario.tracking.accel_sigma_mps2
+    steps = sorted(set(col.truths) | set(col.shares))
+    truths = {k: col.truths[k][2] for k in col.truths}
+    shares = {k: {a: col.shares[k][a][2] for a in col.shares[k]} for k in col.shares}
+
+    agent_set = set(scenario.agent_ids())
+    target_set = set(scenario.target_ids())
+    for tr in truths.values():
+        agent_set.update(str(a) for a in tr.agent_states)
+        target_set.update(int(t) for t in tr.target_states)
+    for by in shares.values():
+        agent_set.update(by)
+        for sh in by.values():
+            target_set.update(int(e.target_id) for e in sh.tracks)
+    agent_ids = sorted(agent_set, key=natural_key)
+    target_ids = sorted(target_set)
+    a_index = {a: i for i, a in enumerate(agent_ids)}
+    t_index = {t: i for i, t in enumerate(target_ids)}
+    n_s, n_a, n_t = len(steps), len(agent_ids), len(target_ids)
+
+    t_s = np.zeros(n_s)
+    agent_pos = np.full((n_s, n_a, 2), np.nan)
+    target_state = np.full((n_s, n_t, 4), np.nan)
+    team_state = np.full((n_s, n_t, 4), np.nan)
+    team_cov = np.full((n_s, n_t, 4, 4), np.nan)
+    tracked = np.zeros((n_s, n_t), dtype=bool)
+    est_row: list[int] = []
+    est_target: list[int] = []
+    est_x: list[np.ndarray] = []
+    est_cov: list[np.ndarray] = []
+    for si, k in enumerate(steps):
+        tr = truths.get(k)
+        t_s[si] = float(tr.header.t_s) if tr is not None else k * dt_s
+        if tr is not None:
+            for a, s in tr.agent_states.items():
+                agent_pos[si, a_index[str(a)]] = np.asarray(s, dtype=float)[:2]
+            for t, s in tr.target_states.items():
+                target_state[si, t_index[int(t)]] = np.asarray(s, dtype=float)[:4]
+        best: dict[int, tuple] = {}
+        by = shares.get(k, {})
+        for a in sorted(by, key=natural_key):
+            for est in by[a].tracks:
+                tid = int(est.target_id)
+                x, cov = _to_step(np.asarray(est.state, dtype=float), np.asarray(est.covariance, dtype=float),
+                                  k - int(est.step), dt_s, sigma)
+                tracked[si, t_index[tid]] = True
+                key = (float(np.trace(cov[:2, :2])), -int(est.last_detection_step), natural_key(a))
+                if tid not in best or key < best[tid][0]:
+                    best[tid] = (key, x, cov)
+                est_row.append(si)
+                est_target.append(t_index[tid])
+                est_x.append(x)
+                est_cov.append(cov)
+        for tid, (_, x, cov) in best.items():
+            team_state[si, t_index[tid]] = x
+            team_cov[si, t_index[tid]] = cov
+
+    last_share: dict[str, Share] = {}
+    for k in sorted(shares):
+        for a, sh in shares[k].items():
+            last_share[a] = sh
+    return Timeline(scenario=scenario, grid=grid, timing=timing, c_m=float(c_m), p=float(p), counts=col,
+                    steps=steps, truths=truths, shares=shares, last_share=last_share, agent_ids=agent_ids,
+                    target_ids=target_ids, a_index=a_index, t_index=t_index, t_s=t_s, agent_pos_m=agent_pos,
+                    target_state=target_state, est_row=np.asarray(est_row, dtype=int),
+                    est_target=np.asarray(est_target, dtype=int), est_x=np.asarray(est_x).reshape(-1, 4),
+                    est_cov=np.asarray(est_cov).reshape(-1, 4, 4), team_state=team_state, team_cov=team_cov,
+                    tracked=tracked)
+
+
 # --------------------------------------------------------------------------- helpers
 
 
@@ -205,6 +285,10 @@ def _finite_mean(values) -> float:
     a = np.asarray(list(values), dtype=float)
     a = a[np.isfinite(a)]
     return float(a.mean()) if a.size else math.nan
+
+
+def _last(values: np.ndarray) -> float:
+    return float(values[-1]) if len(values) else math.nan
 
 
 def _json_value(v: Any) -> Any:
@@ -221,29 +305,6 @@ def _json_value(v: Any) -> Any:
         f = float(v)
         return f if math.isfinite(f) else None
     return v
-
-
-class _Propagator:
-    """``F^n`` and ``Q_n`` of the motion model for stale estimates, cached by ``n``."""
-
-    def __init__(self, dt_s: float, accel_sigma_mps2: float):
-        self.f, _ = transition(dt_s)
-        self.q = process_noise(dt_s, accel_sigma_mps2)
-        self.cache: dict[int, tuple[np.ndarray, np.ndarray]] = {0: (np.eye(4), np.zeros((4, 4)))}
-
-    def matrices(self, n: int) -> tuple[np.ndarray, np.ndarray]:
-        if n not in self.cache:
-            fp, qp = self.matrices(n - 1)
-            # x_n = F x_{n-1}: F^n = F F^{n-1}, Q_n = F Q_{n-1} F' + Q
-            self.cache[n] = (self.f @ fp, self.f @ qp @ self.f.T + self.q)
-        return self.cache[n]
-
-    def to_step(self, state: np.ndarray, cov: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-        if n <= 0:
-            return state, cov
-        fn, qn = self.matrices(n)
-        # x_k = F^n x, P_k = F^n P F^n' + Q_n
-        return fn @ state, fn @ cov @ fn.T + qn
 
 
 def _nees(err: np.ndarray, cov: np.ndarray) -> np.ndarray:
@@ -280,242 +341,397 @@ def _divergence(summaries: list[np.ndarray]) -> float:
     return float(np.mean(vals)) if vals else math.nan
 
 
-# --------------------------------------------------------------------------- analysis
+def _step_ranges(steps: Iterable[int]) -> str:
+    """``[4, 5, 6, 9]`` -> ``"4-6, 9"``."""
+    out: list[str] = []
+    run: list[int] = []
+    for s in sorted(set(int(s) for s in steps)):
+        if run and s == run[-1] + 1:
+            run.append(s)
+            continue
+        if run:
+            out.append(f"{run[0]}-{run[-1]}" if len(run) > 1 else str(run[0]))
+        run = [s]
+    if run:
+        out.append(f"{run[0]}-{run[-1]}" if len(run) > 1 else str(run[0]))
+    return ", ".join(out)
 
 
-def analyse_records(records: Iterable[Sequence], scenario: Scenario, c_m: float = DEFAULT_C_M,
-                    p: float = DEFAULT_P) -> Analysis:
-    """Rows, summary and trajectory arrays of a recording (see the module docstring)."""
-    col = _collect(records)
-    grid = scenario.region().to_grid()
-    dt_s = scenario.dt_s
-    prop = _Propagator(dt_s, scenario.tracking.accel_sigma_mps2)
+# --------------------------------------------------------------------------- reporters
 
-    steps = sorted(set(col.truths) | set(col.shares))
-    truths = {k: col.truths[k][2] for k in col.truths}
-    shares = {k: {a: col.shares[k][a][2] for a in col.shares[k]} for k in col.shares}
 
-    agent_set = set(scenario.agent_ids())
-    target_set = set(scenario.target_ids())
-    for tr in truths.values():
-        agent_set.update(str(a) for a in tr.agent_states)
-        target_set.update(int(t) for t in tr.target_states)
-    for by in shares.values():
-        agent_set.update(by)
-        for sh in by.values():
-            target_set.update(int(e.target_id) for e in sh.tracks)
-    agent_ids = sorted(agent_set, key=natural_key)
-    target_ids = sorted(target_set)
-    a_index = {a: i for i, a in enumerate(agent_ids)}
-    t_index = {t: i for i, t in enumerate(target_ids)}
-    n_s, n_a, n_t = len(steps), len(agent_ids), len(target_ids)
+@dataclass(frozen=True)
+class Report:
+    """What one reporter gives: per-step columns (each of length S, in CSV order), summary
+    fields, and arrays for the plots."""
 
-    agent_pos = np.full((n_s, n_a, 2), np.nan)
-    target_pos = np.full((n_s, n_t, 2), np.nan)
-    target_full = np.full((n_s, n_t, 4), np.nan)
-    team_state = np.full((n_s, n_t, 4), np.nan)
-    team_cov = np.full((n_s, n_t, 4, 4), np.nan)
-    tracked = np.zeros((n_s, n_t), dtype=bool)
-    seen = np.zeros(grid.shape, dtype=bool)
+    columns: dict[str, np.ndarray] = field(default_factory=dict)
+    summary: dict[str, Any] = field(default_factory=dict)
+    arrays: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+def report_run(tl: Timeline) -> Report:
+    """What was run: scenario, team, seed, loss."""
+    sc = tl.scenario
+    return Report(summary={"scenario": sc.name, "agents": sc.agents.count, "agent_ids": tl.agent_ids,
+                           "targets": sc.targets.count, "steps": len(tl.steps), "seed": sc.seed,
+                           "loss": sc.comm.loss})
+
+
+def report_coverage(tl: Timeline) -> Report:
+    """Fraction of the region's cells ever inside a true footprint (``arrays["seen"]``, (ny, nx))."""
+    seen = np.zeros(tl.grid.shape, dtype=bool)
     n_seen = 0
-    coverage = np.zeros(n_s)
-    t_s = np.zeros(n_s)
-    ma_agent = np.full((n_s, n_a), np.nan)
-    divergence = np.full(n_s, np.nan)
-    silent = np.zeros(n_s, dtype=int)
-    roster = np.zeros(n_s, dtype=int)
-    nees_err: list[np.ndarray] = []
-    nees_cov: list[np.ndarray] = []
-    nees_row: list[int] = []
-    lost: list[dict[str, Any]] = []
-    rejoined: list[dict[str, Any]] = []
-    gone: set[str] = set()   # lost and not back yet
-
-    for si, k in enumerate(steps):
-        tr = truths.get(k)
-        t_s[si] = float(tr.header.t_s) if tr is not None else k * dt_s
+    coverage = np.zeros(len(tl.steps))
+    for si, k in enumerate(tl.steps):
+        tr = tl.truths.get(k)
         if tr is not None:
-            for a, s in tr.agent_states.items():
-                agent_pos[si, a_index[str(a)]] = np.asarray(s, dtype=float)[:2]
-            for t, s in tr.target_states.items():
-                target_full[si, t_index[int(t)]] = np.asarray(s, dtype=float)[:4]
             for fp in sorted(tr.footprints, key=lambda f: (f.step, f.sender)):
                 (cx, cy), (hx, hy) = fp.center_m, fp.half_width_m
-                rows, cols = grid.window(cx - hx, cx + hx, cy - hy, cy + hy)
+                rows, cols = tl.grid.window(cx - hx, cx + hx, cy - hy, cy + hy)
                 sub = seen[rows, cols]
                 n_seen += int(sub.size - np.count_nonzero(sub))
                 seen[rows, cols] = True
-            silent[si] = len(tr.silent)
-            roster[si] = len(tr.roster)
-            # back first: an agent lost during step k was still in step k's roster
-            back = sorted(gone.intersection(map(str, tr.roster)), key=natural_key)
-            rejoined.extend({"agent": a, "step": k} for a in back)
-            gone.difference_update(back)
-            lost.extend({"agent": str(a), "step": k} for a in sorted(tr.lost, key=natural_key))
-            gone.update(str(a) for a in tr.lost)
         coverage[si] = n_seen / seen.size
+    return Report(columns={"coverage": coverage}, summary={"coverage_final": _last(coverage)},
+                  arrays={"seen": seen})
 
-        by = shares.get(k, {})
-        senders = sorted(by, key=natural_key)
-        best: dict[int, tuple] = {}
-        for a in senders:
-            sh = by[a]
-            ma_agent[si, a_index[a]] = float(sh.mission_achievement)
-            for est in sh.tracks:
-                tid = int(est.target_id)
-                x, cov = prop.to_step(np.asarray(est.state, dtype=float),
-                                      np.asarray(est.covariance, dtype=float), k - int(est.step))
-                tracked[si, t_index[tid]] = True
-                key = (float(np.trace(cov[:2, :2])), -int(est.last_detection_step), natural_key(a))
-                if tid not in best or key < best[tid][0]:
-                    best[tid] = (key, x, cov)
-                truth = target_full[si, t_index[tid]]
-                if np.all(np.isfinite(truth)):
-                    nees_err.append(x - truth)
-                    nees_cov.append(cov)
-                    nees_row.append(si)
-        for tid, (_, x, cov) in best.items():
-            team_state[si, t_index[tid]] = x
-            team_cov[si, t_index[tid]] = cov
-        divergence[si] = _divergence([np.asarray(by[a].map_summary, dtype=float) for a in senders])
 
-    target_pos[:] = target_full[:, :, :2]
+def report_mission(tl: Timeline) -> Report:
+    """Mission achievement (4.2): each agent's shared C_global and the team mean."""
+    ma = np.full((len(tl.steps), len(tl.agent_ids)), np.nan)
+    for si, k in enumerate(tl.steps):
+        for a, sh in tl.shares.get(k, {}).items():
+            ma[si, tl.a_index[a]] = float(sh.mission_achievement)
+    team = np.array([_finite_mean(row) for row in ma], dtype=float)
+    columns = {"mission_achievement_team": team}
+    columns.update({f"mission_achievement_{a}": ma[:, i] for i, a in enumerate(tl.agent_ids)})
+    return Report(columns=columns, summary={"mission_achievement_mean": _finite_mean(team)})
 
-    # near misses and no-fly zones, all steps at once (NaN positions never count)
-    iu = np.triu_indices(n_a, 1)
-    with np.errstate(invalid="ignore"):
-        sep = np.linalg.norm(agent_pos[:, :, None, :] - agent_pos[:, None, :, :], axis=-1)
-        near = (sep[:, iu[0], iu[1]] < scenario.near_miss_m).sum(axis=1) if n_a > 1 else np.zeros(n_s, int)
-    inside = np.zeros((n_s, n_a), dtype=bool)
-    for zone in scenario.no_fly_zones:
-        inside |= points_in_polygon(agent_pos[..., 0], agent_pos[..., 1], np.asarray(zone.vertices_m, float))
-    nfz = inside.sum(axis=1)
-    finite_sep = sep[:, iu[0], iu[1]][np.isfinite(sep[:, iu[0], iu[1]])] if n_a > 1 else np.zeros(0)
 
-    nees_vals = _nees(np.asarray(nees_err).reshape(-1, 4), np.asarray(nees_cov).reshape(-1, 4, 4))
-    nees_rows = np.asarray(nees_row, dtype=int)
-    nees_sum = np.bincount(nees_rows, weights=np.nan_to_num(nees_vals), minlength=n_s)
-    nees_cnt = np.bincount(nees_rows, weights=np.isfinite(nees_vals).astype(float), minlength=n_s)
+def report_detections(tl: Timeline) -> Report:
+    """Which targets were detected, and how long after the first step."""
+    first = tl.counts.first_detection
+    k0 = tl.steps[0] if tl.steps else 0
+    return Report(summary={
+        "targets_detected": sorted(first),
+        "time_to_first_detection_s": {str(t): ((first[t] - k0) * tl.scenario.dt_s if t in first else None)
+                                      for t in tl.target_ids}})
 
-    rows: list[StepRow] = []
+
+def report_tracking(tl: Timeline) -> Report:
+    """Team estimate against truth: tracked count, OSPA, GOSPA (and its parts), RMSE."""
+    n_s = len(tl.steps)
+    target_pos = tl.target_pos_m
     sq_err_all: list[np.ndarray] = []
+    rmse = np.full(n_s, np.nan)
     ospa_v, gospa_v = np.full(n_s, np.nan), np.full((n_s, 4), np.nan)
-    for si, k in enumerate(steps):
-        have_truth = k in truths
-        est_ok = np.all(np.isfinite(team_state[si, :, :2]), axis=1)
+    for si, k in enumerate(tl.steps):
+        est_ok = np.all(np.isfinite(tl.team_state[si, :, :2]), axis=1)
         true_ok = np.all(np.isfinite(target_pos[si]), axis=1)
         both = est_ok & true_ok
-        sq = np.sum((team_state[si, both, :2] - target_pos[si, both]) ** 2, axis=1)
+        sq = np.sum((tl.team_state[si, both, :2] - target_pos[si, both]) ** 2, axis=1)
         sq_err_all.append(sq)
-        if have_truth:
-            x_true, x_est = target_pos[si, true_ok], team_state[si, est_ok, :2]
-            ospa_v[si] = ospa(x_true, x_est, c_m, p)
-            g = gospa(x_true, x_est, c_m, p)
+        if sq.size:
+            rmse[si] = float(np.sqrt(sq.mean()))
+        if k in tl.truths:
+            x_true, x_est = target_pos[si, true_ok], tl.team_state[si, est_ok, :2]
+            ospa_v[si] = ospa(x_true, x_est, tl.c_m, tl.p)
+            g = gospa(x_true, x_est, tl.c_m, tl.p)
             gospa_v[si] = (g.distance, g.localisation, g.missed, g.false)
-        ma_row = {a: float(ma_agent[si, i]) for i, a in enumerate(agent_ids)}
-        rows.append(StepRow(
-            step=int(k), t_s=float(t_s[si]), coverage=float(coverage[si]),
-            mission_achievement_team=_finite_mean(ma_agent[si]),
-            mission_achievement=ma_row,
-            n_tracked=int(tracked[si].sum()),
-            ospa=float(ospa_v[si]), gospa=float(gospa_v[si, 0]), gospa_loc=float(gospa_v[si, 1]),
-            gospa_missed=float(gospa_v[si, 2]), gospa_false=float(gospa_v[si, 3]),
-            rmse_m=float(np.sqrt(sq.mean())) if sq.size else math.nan,
-            nees_mean=float(nees_sum[si] / nees_cnt[si]) if nees_cnt[si] else math.nan,
-            map_divergence=float(divergence[si]),
-            messages=int(col.msg_count.get(k, 0)), bytes=int(col.msg_bytes.get(k, 0)),
-            near_misses=int(near[si]), nfz_violations=int(nfz[si]),
-            silent=int(silent[si]), roster_size=int(roster[si])))
-
-    # summary
-    n_steps = len(steps)
-    agent_steps = int(roster.sum()) if truths else scenario.agents.count * n_steps
-    last_share: dict[str, Share] = {}
-    for k in sorted(shares):
-        for a, sh in shares[k].items():
-            last_share[a] = sh
-    link = {"delivered": 0, "dropped": 0, "malformed": 0, "late": 0}
-    for a in sorted(last_share, key=natural_key):
-        for name in link:
-            link[name] += int(getattr(last_share[a].stats, name))
     sq_all = np.concatenate(sq_err_all) if sq_err_all else np.zeros(0)
-    finite_nees = nees_vals[np.isfinite(nees_vals)]
-    n_nees = int(finite_nees.size)
-    band = ([float(chi2.ppf(0.025, NEES_DOF * n_nees) / n_nees),
-             float(chi2.ppf(0.975, NEES_DOF * n_nees) / n_nees)] if n_nees else None)
-    nees_mean = float(finite_nees.mean()) if n_nees else math.nan
-    k0 = steps[0] if steps else 0
+    columns = {"n_tracked": tl.tracked.sum(axis=1).astype(int), "ospa": ospa_v, "gospa": gospa_v[:, 0],
+               "gospa_loc": gospa_v[:, 1], "gospa_missed": gospa_v[:, 2], "gospa_false": gospa_v[:, 3],
+               "rmse_m": rmse}
+    return Report(columns=columns, summary={
+        "fraction_tracked": {str(t): (float(tl.tracked[:, tl.t_index[t]].mean()) if n_s else math.nan)
+                             for t in tl.target_ids},
+        "tracking_rmse_m": float(np.sqrt(sq_all.mean())) if sq_all.size else math.nan,
+        "ospa_mean": _finite_mean(ospa_v), "gospa_mean": _finite_mean(gospa_v[:, 0]),
+        "gospa_loc_mean": _finite_mean(gospa_v[:, 1]), "gospa_missed_mean": _finite_mean(gospa_v[:, 2]),
+        "gospa_false_mean": _finite_mean(gospa_v[:, 3]), "ospa_c_m": tl.c_m, "ospa_p": tl.p})
+
+
+def report_nees(tl: Timeline) -> Report:
+    """Filter consistency of every agent's estimates with a true target (module docstring)."""
+    n_s = len(tl.steps)
+    truth = tl.target_state[tl.est_row, tl.est_target] if len(tl.est_row) else np.zeros((0, 4))
+    ok = np.all(np.isfinite(truth), axis=1)
+    vals = _nees(tl.est_x[ok] - truth[ok], tl.est_cov[ok])
+    rows = tl.est_row[ok]
+    nees_sum = np.bincount(rows, weights=np.nan_to_num(vals), minlength=n_s)
+    nees_cnt = np.bincount(rows, weights=np.isfinite(vals).astype(float), minlength=n_s)
+    per_step = np.array([nees_sum[si] / nees_cnt[si] if nees_cnt[si] else math.nan for si in range(n_s)],
+                        dtype=float)
+    finite = vals[np.isfinite(vals)]
+    n = int(finite.size)
+    band = [float(chi2.ppf(0.025, NEES_DOF * n) / n), float(chi2.ppf(0.975, NEES_DOF * n) / n)] if n else None
+    mean = float(finite.mean()) if n else math.nan
+    return Report(columns={"nees_mean": per_step}, summary={
+        "nees_mean": mean, "nees_samples": n, "nees_dof": NEES_DOF, "nees_band_95": band,
+        "nees_inside_band": (bool(band[0] <= mean <= band[1]) if band else None)})
+
+
+def report_maps(tl: Timeline) -> Report:
+    """Map divergence between the agents' shared map summaries; each agent's last map digest."""
+    div = np.full(len(tl.steps), np.nan)
+    for si, k in enumerate(tl.steps):
+        by = tl.shares.get(k, {})
+        div[si] = _divergence([np.asarray(by[a].map_summary, dtype=float) for a in sorted(by, key=natural_key)])
+    return Report(columns={"map_divergence": div}, summary={
+        "map_divergence_mean": _finite_mean(div), "map_divergence_final": _last(div),
+        "map_digests": {a: str(tl.last_share[a].map_digest) for a in sorted(tl.last_share, key=natural_key)}})
+
+
+def _agent_steps(tl: Timeline) -> int:
+    if tl.truths:
+        return int(sum(len(tl.truths[k].roster) for k in tl.steps if k in tl.truths))
+    return tl.scenario.agents.count * len(tl.steps)
+
+
+def report_traffic(tl: Timeline) -> Report:
+    """Messages and bytes per step, per agent step, and the agents' link counters."""
+    col = tl.counts
+    link = {"delivered": 0, "dropped": 0, "malformed": 0, "late": 0}
+    for a in sorted(tl.last_share, key=natural_key):
+        for name in link:
+            link[name] += int(getattr(tl.last_share[a].stats, name))
+    agent_steps = _agent_steps(tl)
 
     def per_step(v: float) -> float:
         return v / agent_steps if agent_steps else math.nan
 
-    summary: dict[str, Any] = {
-        "scenario": scenario.name,
-        "agents": scenario.agents.count,
-        "agent_ids": agent_ids,
-        "targets": scenario.targets.count,
-        "steps": n_steps,
-        "seed": scenario.seed,
-        "loss": scenario.comm.loss,
-        "coverage_final": float(coverage[-1]) if n_steps else math.nan,
-        "mission_achievement_mean": _finite_mean(r.mission_achievement_team for r in rows),
-        "targets_detected": sorted(col.first_detection),
-        "time_to_first_detection_s": {
-            str(t): ((col.first_detection[t] - k0) * dt_s if t in col.first_detection else None)
-            for t in target_ids},
-        "fraction_tracked": {str(t): (float(tracked[:, t_index[t]].mean()) if n_steps else math.nan)
-                             for t in target_ids},
-        "tracking_rmse_m": float(np.sqrt(sq_all.mean())) if sq_all.size else math.nan,
-        "ospa_mean": _finite_mean(ospa_v),
-        "gospa_mean": _finite_mean(gospa_v[:, 0]),
-        "gospa_loc_mean": _finite_mean(gospa_v[:, 1]),
-        "gospa_missed_mean": _finite_mean(gospa_v[:, 2]),
-        "gospa_false_mean": _finite_mean(gospa_v[:, 3]),
-        "ospa_c_m": float(c_m),
-        "ospa_p": float(p),
-        "nees_mean": nees_mean,
-        "nees_samples": n_nees,
-        "nees_dof": NEES_DOF,
-        "nees_band_95": band,
-        "nees_inside_band": (bool(band[0] <= nees_mean <= band[1]) if band else None),
-        "map_divergence_mean": _finite_mean(divergence),
-        "map_divergence_final": float(divergence[-1]) if n_steps else math.nan,
-        "messages": {"sent": col.sent, **link},
-        "records": col.total,
-        "undecodable_records": col.undecodable,
-        "agent_steps": agent_steps,
-        "messages_per_agent_step": per_step(col.sent),
-        "bytes_per_agent_step": per_step(col.sent_bytes),
-        "share_bytes_per_agent_step": per_step(col.share_bytes),
-        "near_misses": int(near.sum()),
-        "min_separation_m": float(finite_sep.min()) if finite_sep.size else math.nan,
-        "nfz_violations": int(nfz.sum()),
-        "missed_deadlines": int(silent.sum()),
-        "lost_agents": lost,
-        "rejoined_agents": rejoined,
-        # fault and weight changes sent during the run, at the step they asked for (an agent
-        # that received one later applies it at its next step: see its log)
-        "operator_changes": col.changes,
-        "map_digests": {a: str(last_share[a].map_digest) for a in sorted(last_share, key=natural_key)},
-    }
-    return Analysis(grid=grid, steps=np.asarray(steps, dtype=int), agent_ids=agent_ids,
-                    target_ids=target_ids, agent_pos_m=agent_pos, target_pos_m=target_pos,
-                    team_state=team_state, team_cov=team_cov, seen=seen, rows=rows,
-                    summary=_json_value(summary))
+    return Report(columns={"messages": np.array([col.msg_count.get(k, 0) for k in tl.steps], dtype=int),
+                           "bytes": np.array([col.msg_bytes.get(k, 0) for k in tl.steps], dtype=int)},
+                  summary={"messages": {"sent": col.sent, **link}, "records": col.total,
+                           "undecodable_records": col.undecodable, "agent_steps": agent_steps,
+                           "messages_per_agent_step": per_step(col.sent),
+                           "bytes_per_agent_step": per_step(col.sent_bytes),
+                           "share_bytes_per_agent_step": per_step(col.share_bytes)})
 
 
-def compute_metrics(records: Iterable[Sequence], scenario: Scenario, c_m: float = DEFAULT_C_M,
-                    p: float = DEFAULT_P) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    """Per-step rows (flat dicts, see :class:`StepRow`) and the JSON-friendly run summary.
+def report_separation(tl: Timeline) -> Report:
+    """Near misses (pairs of true agent positions closer than ``near_miss_m``), least separation."""
+    pos = tl.agent_pos_m
+    n_s, n_a = pos.shape[:2]
+    if n_a < 2:
+        return Report(columns={"near_misses": np.zeros(n_s, dtype=int)},
+                      summary={"near_misses": 0, "min_separation_m": math.nan})
+    iu = np.triu_indices(n_a, 1)
+    with np.errstate(invalid="ignore"):
+        sep = np.linalg.norm(pos[:, :, None, :] - pos[:, None, :, :], axis=-1)[:, iu[0], iu[1]]
+        # NaN positions never count
+        near = (sep < tl.scenario.near_miss_m).sum(axis=1)
+    finite = sep[np.isfinite(sep)]
+    return Report(columns={"near_misses": near},
+                  summary={"near_misses": int(near.sum()),
+                           "min_separation_m": float(finite.min()) if finite.size else math.nan})
+
+
+def report_no_fly(tl: Timeline) -> Report:
+    """True agent positions inside a no-fly zone, per step."""
+    pos = tl.agent_pos_m
+    inside = np.zeros(pos.shape[:2], dtype=bool)
+    for zone in tl.scenario.no_fly_zones:
+        inside |= points_in_polygon(pos[..., 0], pos[..., 1], np.asarray(zone.vertices_m, float))
+    nfz = inside.sum(axis=1)
+    return Report(columns={"nfz_violations": nfz}, summary={"nfz_violations": int(nfz.sum())})
+
+
+def report_roster(tl: Timeline) -> Report:
+    """The world's roster per step: its size, the silent agents, who left and who came back."""
+    silent = np.zeros(len(tl.steps), dtype=int)
+    roster = np.zeros(len(tl.steps), dtype=int)
+    lost: list[dict[str, Any]] = []
+    rejoined: list[dict[str, Any]] = []
+    gone: set[str] = set()   # lost and not back yet
+    for si, k in enumerate(tl.steps):
+        tr = tl.truths.get(k)
+        if tr is None:
+            continue
+        silent[si] = len(tr.silent)
+        roster[si] = len(tr.roster)
+        # back first: an agent lost during step k was still in step k's roster
+        back = sorted(gone.intersection(map(str, tr.roster)), key=natural_key)
+        rejoined.extend({"agent": a, "step": k} for a in back)
+        gone.difference_update(back)
+        lost.extend({"agent": str(a), "step": k} for a in sorted(tr.lost, key=natural_key))
+        gone.update(str(a) for a in tr.lost)
+    return Report(columns={"silent": silent, "roster_size": roster},
+                  summary={"missed_deadlines": int(silent.sum()), "lost_agents": lost, "rejoined_agents": rejoined})
+
+
+def report_operator(tl: Timeline) -> Report:
+    """Fault and weight changes sent during the run, at the step they asked for (an agent
+    that received one later applies it at its next step: see its log)."""
+    return Report(summary={"operator_changes": tl.counts.changes})
+
+
+LAUNCHER_FIELDS = ("wall_s", "steps_per_s", "launch_s", "killed", "restarted", "cpu")
+
+
+def report_launcher(tl: Timeline) -> Report:
+    """The launcher's own figures (its timing record), when it was given."""
+    if tl.timing is None:
+        return Report()
+    defaults = {"killed": [], "restarted": [], "cpu": {}}
+    return Report(summary={name: tl.timing.get(name, defaults.get(name)) for name in LAUNCHER_FIELDS})
+
+
+def report_exactness(tl: Timeline) -> Report:
+    """``exact`` and ``inexact_reasons``: was this run the one its seed defines, or did timing
+    decide something? From the truths (silent and lost agents), each agent's last link
+    counters (``late`` and ``malformed`` peer shares), and the launcher's record (killed and
+    restarted processes, realtime mode; without a record: lockstep, nothing killed).
+
+    The silent and lost entries of an agent whose process was killed are left out: the
+    crash already makes the run inexact and is named as such. So are all silent entries of a
+    realtime run (nobody waits there, so "silent" only means no cmd had arrived yet).
+    """
+    timing = tl.timing or {}
+    killed = [d for d in timing.get("killed", []) if isinstance(d, Mapping)]
+    restarted = [d for d in timing.get("restarted", []) if isinstance(d, Mapping)]
+    crashed = {str(d.get("agent")) for d in killed}
+    reasons: list[str] = []
+    if timing.get("realtime"):
+        reasons.append("realtime mode: nobody waits")
+    if killed:
+        reasons.append("agent processes were killed on purpose (crash study): " + ", ".join(
+            f"{d.get('agent')} ({d.get('why', 'killed')}) at step {d.get('step')}" for d in killed))
+    if restarted:
+        reasons.append("agent processes were restarted: " + ", ".join(
+            f"{d.get('agent')} at step {d.get('step')}" for d in restarted))
+    silent: dict[str, list[int]] = {}
+    lost: list[tuple[str, int]] = []
+    for k in tl.steps:
+        tr = tl.truths.get(k)
+        if tr is None:
+            continue
+        for a in () if timing.get("realtime") else tr.silent:
+            if str(a) not in crashed:
+                silent.setdefault(str(a), []).append(k)
+        lost.extend((str(a), k) for a in tr.lost if str(a) not in crashed)
+    for a in sorted(silent, key=natural_key):
+        steps = silent[a]
+        reasons.append(f"world gave up waiting for {a}'s cmd at step{'s' if len(steps) > 1 else ''} "
+                       f"{_step_ranges(steps)}")
+    if lost:
+        reasons.append("agents left the roster: " + ", ".join(f"{a} at step {k}" for a, k in lost))
+    for a in sorted(tl.last_share, key=natural_key):
+        stats = tl.last_share[a].stats
+        if stats.late:
+            reasons.append(f"{a} missed {int(stats.late)} peer share{'s' if stats.late != 1 else ''} (late)")
+        if stats.malformed:
+            reasons.append(f"{a} dropped {int(stats.malformed)} malformed peer "
+                           f"message{'s' if stats.malformed != 1 else ''}")
+    return Report(summary={"exact": not reasons, "inexact_reasons": reasons})
+
+
+# the reporters, by name, in the order of their metrics.csv columns
+REPORTERS: dict[str, Callable[[Timeline], Report]] = {
+    "run": report_run,
+    "coverage": report_coverage,
+    "mission": report_mission,
+    "detections": report_detections,
+    "tracking": report_tracking,
+    "nees": report_nees,
+    "maps": report_maps,
+    "traffic": report_traffic,
+    "separation": report_separation,
+    "no_fly": report_no_fly,
+    "roster": report_roster,
+    "operator": report_operator,
+    "launcher": report_launcher,
+    "exactness": report_exactness,
+}
+
+
+# --------------------------------------------------------------------------- analysis
+
+
+@dataclass
+class Analysis:
+    """A recording's metrics, computed once: what the summary, the CSV and the plots are made of.
+
+    Attributes
+    ----------
+    steps : ndarray, shape (S,)
+    agent_ids, target_ids : sorted ids
+    agent_pos_m : ndarray, shape (S, A, 2), true agent positions (NaN where absent)
+    target_pos_m : ndarray, shape (S, T, 2), true target positions (NaN where absent)
+    team_state : ndarray, shape (S, T, 4), team estimates (NaN where none)
+    team_cov : ndarray, shape (S, T, 4, 4)
+    seen : ndarray of bool, shape (ny, nx), cells ever inside a true footprint
+    columns : name -> ndarray of shape (S,), the per-step table in CSV order (``step`` and
+        ``t_s`` first)
+    summary : the JSON-ready run summary
+    reports : reporter name -> its :class:`Report`
+    c_m, p : the OSPA/GOSPA cut-off and order used
+    """
+
+    grid: Grid
+    steps: np.ndarray
+    agent_ids: list[str]
+    target_ids: list[int]
+    agent_pos_m: np.ndarray
+    target_pos_m: np.ndarray
+    team_state: np.ndarray
+    team_cov: np.ndarray
+    seen: np.ndarray
+    columns: dict[str, np.ndarray]
+    summary: dict[str, Any]
+    reports: dict[str, Report]
+    c_m: float
+    p: float
+
+    def rows(self) -> list[dict[str, Any]]:
+        """The per-step table as flat dicts (Python scalars; NaN where undefined)."""
+        names = list(self.columns)
+        values = [np.asarray(self.columns[n]).tolist() for n in names]
+        return [dict(zip(names, row)) for row in zip(*values)]
+
+
+def analyse_records(records: Iterable[Sequence], scenario: Scenario, c_m: float = DEFAULT_C_M,
+                    p: float = DEFAULT_P, *, timing: Mapping[str, Any] | None = None,
+                    reporters: Mapping[str, Callable[[Timeline], Report]] = REPORTERS) -> Analysis:
+    """Collect the records once, run every reporter, combine (see the module docstring).
 
     Parameters
     ----------
     records : iterable of ``(t_recv_s, key, message, n_bytes)``
     scenario : the run's resolved scenario
     c_m, p : OSPA/GOSPA cut-off (m) and order, stated in the summary
+    timing : the launcher's timing record (``wall_s``, ``killed``, ``restarted``,
+        ``realtime``, ...), or None for records alone
     """
+    tl = collect(records, scenario, timing, c_m, p)
+    n_s = len(tl.steps)
+    columns: dict[str, np.ndarray] = {"step": np.asarray(tl.steps, dtype=int), "t_s": tl.t_s}
+    summary: dict[str, Any] = {}
+    reports: dict[str, Report] = {}
+    for name, reporter in reporters.items():
+        rep = reporter(tl)
+        for col, values in rep.columns.items():
+            if col in columns or len(values) != n_s:
+                raise ValueError(f"reporter {name!r}: column {col!r} is a duplicate or not one value per step")
+        for key in rep.summary:
+            if key in summary:
+                raise ValueError(f"reporter {name!r}: summary field {key!r} is already given by another reporter")
+        columns.update(rep.columns)
+        summary.update(rep.summary)
+        reports[name] = rep
+    seen = reports["coverage"].arrays["seen"] if "coverage" in reports else np.zeros(tl.grid.shape, dtype=bool)
+    return Analysis(grid=tl.grid, steps=columns["step"], agent_ids=tl.agent_ids, target_ids=tl.target_ids,
+                    agent_pos_m=tl.agent_pos_m, target_pos_m=tl.target_pos_m, team_state=tl.team_state,
+                    team_cov=tl.team_cov, seen=seen, columns=columns, summary=_json_value(summary),
+                    reports=reports, c_m=tl.c_m, p=tl.p)
+
+
+def compute_metrics(records: Iterable[Sequence], scenario: Scenario, c_m: float = DEFAULT_C_M,
+                    p: float = DEFAULT_P) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Per-step rows (flat dicts) and the JSON-friendly run summary of :func:`analyse_records`."""
     an = analyse_records(records, scenario, c_m, p)
-    return [r.to_dict() for r in an.rows], an.summary
+    return an.rows(), an.summary
 
 
 # --------------------------------------------------------------------------- output

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 from matplotlib.animation import PillowWriter
@@ -18,8 +18,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Ellipse, Polygon, Rectangle
 
 from common.config import Scenario
-from experiments.metrics import Analysis, analyse_records
-from experiments.ospa import DEFAULT_C_M, DEFAULT_P
+from experiments.metrics import Analysis
 
 DPI = 100
 FIGURE_SIZES_PX: dict[str, tuple[int, int]] = {  # (width, height)
@@ -182,16 +181,15 @@ def plot_mission(an: Analysis, path: Path) -> Path:
     fig = _figure("mission")
     ax1 = fig.add_subplot(2, 1, 1)
     ax2 = fig.add_subplot(2, 1, 2, sharex=ax1)
-    t = np.array([r.t_s for r in an.rows])
+    t = an.columns["t_s"]
     for a, color in zip(an.agent_ids, _colors(len(an.agent_ids))):
-        ax1.plot(t, [r.mission_achievement.get(a, math.nan) for r in an.rows], "-", color=color,
-                 linewidth=0.7, alpha=0.7, label=a)
-    ax1.plot(t, [r.mission_achievement_team for r in an.rows], "-k", linewidth=2.0, label="team mean")
+        ax1.plot(t, an.columns[f"mission_achievement_{a}"], "-", color=color, linewidth=0.7, alpha=0.7, label=a)
+    ax1.plot(t, an.columns["mission_achievement_team"], "-k", linewidth=2.0, label="team mean")
     ax1.set_ylabel("mean of C_global")
     ax1.set_title("mission achievement (thesis 4.2)")
     ax1.legend(loc="best", fontsize=7, ncol=3)
     ax1.grid(True, alpha=0.3)
-    ax2.plot(t, [r.coverage for r in an.rows], "-b", linewidth=1.5)
+    ax2.plot(t, an.columns["coverage"], "-b", linewidth=1.5)
     ax2.set_ylim(0.0, 1.0)
     ax2.set_ylabel("coverage (fraction of cells seen)")
     ax2.set_xlabel("t [s]")
@@ -200,13 +198,14 @@ def plot_mission(an: Analysis, path: Path) -> Path:
     return _save(fig, path)
 
 
-def plot_ospa(an: Analysis, path: Path, c_m: float, p: float) -> Path:
-    """OSPA and GOSPA of the team estimates over time."""
+def plot_ospa(an: Analysis, path: Path) -> Path:
+    """OSPA and GOSPA of the team estimates over time (with the analysis's cut-off and order)."""
+    c_m, p = an.c_m, an.p
     fig = _figure("ospa")
     ax = fig.add_subplot(1, 1, 1)
-    t = np.array([r.t_s for r in an.rows])
-    ax.plot(t, [r.ospa for r in an.rows], "-", label="OSPA")
-    ax.plot(t, [r.gospa for r in an.rows], "-", label="GOSPA (alpha = 2)")
+    t = an.columns["t_s"]
+    ax.plot(t, an.columns["ospa"], "-", label="OSPA")
+    ax.plot(t, an.columns["gospa"], "-", label="GOSPA (alpha = 2)")
     ax.axhline(c_m, color="grey", linestyle="--", linewidth=0.8, label=f"cut-off c = {c_m:g} m")
     ax.set_xlabel("t [s]")
     ax.set_ylabel("distance [m]")
@@ -268,7 +267,7 @@ def animate_run(an: Analysis, scenario: Scenario, path: Path, frames: int) -> Pa
                 tdots.set_data(an.target_pos_m[si, :, 0], an.target_pos_m[si, :, 1])
                 edots.set_data(an.team_state[si, :, 0], an.team_state[si, :, 1])
                 step = int(an.steps[si])
-                cov = an.rows[si].coverage
+                cov = an.columns["coverage"][si]
                 title.set_text(f"frame {f + 1}/{frames}  step {step}  coverage {cov:.2f}")
             else:
                 title.set_text(f"frame {f + 1}/{frames}  (no steps recorded)")
@@ -276,22 +275,20 @@ def animate_run(an: Analysis, scenario: Scenario, path: Path, frames: int) -> Pa
     return path
 
 
-def plot_run(run_dir: str | Path, records: Iterable[Sequence], scenario: Scenario,
+def plot_run(run_dir: str | Path, an: Analysis, scenario: Scenario,
              final_maps: dict[str, np.ndarray] | None = None, cost_terms: dict | None = None,
-             animate_frames: int = 0, *, cost_title: str = "", c_m: float = DEFAULT_C_M, p: float = DEFAULT_P,
-             analysis: Analysis | None = None) -> list[Path]:
+             animate_frames: int = 0, *, cost_title: str = "") -> list[Path]:
     """Write the run's figures into ``run_dir`` and return their paths.
 
-    Files: ``trajectories.png``, ``estimates.png``, ``mission.png``, ``ospa.png``, and
-    ``cost_map.png`` when ``cost_terms`` (name -> (ny, nx)) is given, ``animation.gif``
-    when ``animate_frames > 0``. Pass ``analysis`` to reuse an
-    :func:`experiments.metrics.analyse_records` result instead of recomputing it.
+    ``an`` is the run's :func:`experiments.metrics.analyse_records` result, the one its
+    summary was made from. Files: ``trajectories.png``, ``estimates.png``, ``mission.png``,
+    ``ospa.png``, and ``cost_map.png`` when ``cost_terms`` (name -> (ny, nx)) is given,
+    ``animation.gif`` when ``animate_frames > 0``.
     """
     if isinstance(animate_frames, bool) or not isinstance(animate_frames, int) or animate_frames < 0:
         raise ValueError(f"animate_frames must be an integer >= 0, got {animate_frames!r}")
     out = Path(run_dir)
     out.mkdir(parents=True, exist_ok=True)
-    an = analysis if analysis is not None else analyse_records(records, scenario, c_m, p)
     # check every map before drawing anything
     for agent, values in sorted((final_maps or {}).items()):
         _check_map(f"final_maps[{agent!r}]", values, an.grid.shape)
@@ -300,7 +297,7 @@ def plot_run(run_dir: str | Path, records: Iterable[Sequence], scenario: Scenari
     paths = [plot_trajectories(an, scenario, final_maps, out / "trajectories.png"),
              plot_estimates(an, scenario, out / "estimates.png"),
              plot_mission(an, out / "mission.png"),
-             plot_ospa(an, out / "ospa.png", c_m, p)]
+             plot_ospa(an, out / "ospa.png")]
     if cost_terms:
         paths.append(plot_cost_terms(cost_terms, an.grid.shape, an.grid.bounds_m, out / "cost_map.png",
                                      title=f"{scenario.name}: cost map terms (thesis Fig. 4.3){cost_title}"))

@@ -12,26 +12,20 @@ from pathlib import Path
 import numpy as np
 
 from common.config import Scenario, load_scenario
-from experiments.metrics import compute_metrics, write_metrics_csv, write_summary
+from experiments.metrics import Analysis, analyse_records, write_metrics_csv, write_summary
 from experiments.recorder import Record, load_records
 
 
-def summarise(run_dir: Path, records: list[Record], scenario: Scenario, timing: dict, undecodable: int
-              ) -> tuple[list[dict], dict]:
-    """Metrics rows and the summary, with the launcher's timing figures and the run folder's
-    per-link counters merged in."""
-    rows, summary = compute_metrics(records, scenario)
-    summary["wall_s"] = timing.get("wall_s")
-    summary["steps_per_s"] = timing.get("steps_per_s")
-    summary["launch_s"] = timing.get("launch_s")
-    summary["killed"] = timing.get("killed", [])
-    summary["restarted"] = timing.get("restarted", [])
-    summary["cpu"] = timing.get("cpu", {})
-    summary["recording_undecodable"] = undecodable
+def analyse_run(run_dir: Path, records: list[Record], scenario: Scenario, timing: dict, undecodable: int
+                ) -> Analysis:
+    """The run's analysis, computed once: the metrics of the records with the launcher's
+    timing figures, and the run folder's per-link counters merged into its summary."""
+    an = analyse_records(records, scenario, timing=timing)
+    an.summary["recording_undecodable"] = undecodable
     links = run_dir / "links.json"
     if links.exists():
-        summary["links"] = json.loads(links.read_text())
-    return rows, summary
+        an.summary["links"] = json.loads(links.read_text())
+    return an
 
 
 def _load_npz(path: Path) -> dict[str, np.ndarray] | None:
@@ -46,7 +40,7 @@ _PANEL_NAMES = {"region": "exploration", "deviation": "state_deviation", "local"
                 "global": "mission_achievement"}
 
 
-def draw(run_dir: Path, records: list[Record], scenario: Scenario, animate_frames: int = 0) -> list[Path]:
+def draw(run_dir: Path, analysis: Analysis, scenario: Scenario, animate_frames: int = 0) -> list[Path]:
     from experiments.plots import plot_run
 
     final_maps = _load_npz(run_dir / "final_maps.npz")
@@ -58,17 +52,18 @@ def draw(run_dir: Path, records: list[Record], scenario: Scenario, animate_frame
         agent = cost_files[0].stem.removeprefix("cost_terms_")
         cost_title = f", {agent}" + ("" if step is None else f" at step {int(step)}")
         cost_terms = {_PANEL_NAMES.get(k, k): v for k, v in cost_terms.items()}
-    return plot_run(run_dir, records, scenario, final_maps, cost_terms, cost_title=cost_title,
+    return plot_run(run_dir, analysis, scenario, final_maps, cost_terms, cost_title=cost_title,
                     animate_frames=animate_frames)
 
 
 def write_results(run_dir: Path, records: list[Record], scenario: Scenario, timing: dict, undecodable: int,
                   plots: bool = True, animate_frames: int = 0) -> dict:
-    rows, summary = summarise(run_dir, records, scenario, timing, undecodable)
-    write_metrics_csv(rows, run_dir / "metrics.csv")
-    write_summary(summary, run_dir / "summary.json")
+    """Write ``metrics.csv``, ``summary.json`` and the plots, all from one analysis."""
+    an = analyse_run(run_dir, records, scenario, timing, undecodable)
+    write_metrics_csv(an.rows(), run_dir / "metrics.csv")
+    write_summary(an.summary, run_dir / "summary.json")
     if plots:
-        draw(run_dir, records, scenario, animate_frames)
+        draw(run_dir, an, scenario, animate_frames)
     return json.loads((run_dir / "summary.json").read_text())
 
 
@@ -76,13 +71,13 @@ def replay(run_dir: Path, out_name: str = "summary_replay.json") -> dict:
     """Re-derive the summary from the recording alone; writes ``out_name`` beside it."""
     scenario = load_scenario(run_dir / "scenario.toml")
     records, timing, undecodable = load_records(run_dir / "recording.bin")
-    rows, summary = summarise(run_dir, records, scenario, timing, undecodable)
-    write_summary(summary, run_dir / out_name)
-    write_metrics_csv(rows, run_dir / "metrics_replay.csv")
+    an = analyse_run(run_dir, records, scenario, timing, undecodable)
+    write_summary(an.summary, run_dir / out_name)
+    write_metrics_csv(an.rows(), run_dir / "metrics_replay.csv")
     return json.loads((run_dir / out_name).read_text())
 
 
 def replot(run_dir: Path, animate_frames: int = 0) -> list[Path]:
     scenario = load_scenario(run_dir / "scenario.toml")
-    records, _, _ = load_records(run_dir / "recording.bin")
-    return draw(run_dir, records, scenario, animate_frames)
+    records, timing, undecodable = load_records(run_dir / "recording.bin")
+    return draw(run_dir, analyse_run(run_dir, records, scenario, timing, undecodable), scenario, animate_frames)

@@ -16,8 +16,17 @@ FORBIDDEN = {
     "experiments": {"agent", "world"},
 }
 PURE_CORE = ["common/motion.py", "common/grid.py", "common/rng.py", "agent/knowledge.py",
-             "agent/tracking.py", "agent/controller.py", "agent/core.py", "world/camera.py", "world/truth.py"]
+             "agent/tracking.py", "agent/controller.py", "agent/core.py", "agent/receive.py",
+             "world/camera.py", "world/truth.py", "world/core.py"]
 IMPURE = {"zenoh", "msgpack", "time", "threading", "asyncio", "datetime", "multiprocessing", "socket"}
+# The one exception to "experiments reaches agent and world as processes": lab modules that
+# drive the pure cores in-process (the core benchmark, the in-process twin) may import the
+# pure-core modules of agent and world, and nothing else of them (never the nodes).
+IN_PROCESS = {"experiments/bench_core.py", "experiments/twin.py"}
+IN_PROCESS_MAY_IMPORT = {"agent.core", "agent.receive", "agent.knowledge", "agent.tracking", "agent.controller",
+                         "world.core", "world.truth", "world.camera"}
+# what an onboard install of the agent must not need
+LAB = {"experiments", "matplotlib", "tqdm", "PIL", "pytest", "hypothesis"}
 
 
 def imported_modules(source: str) -> set[str]:
@@ -29,6 +38,24 @@ def imported_modules(source: str) -> set[str]:
         elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
             names.add(node.module.split(".")[0])
     return names
+
+
+def imported_targets(source: str, packages: set[str]) -> set[str]:
+    """Dotted modules of ``packages`` a source imports: ``import agent.core`` and
+    ``from agent.core import x`` give ``agent.core``; ``from agent import core`` gives
+    ``agent.core``; ``import agent`` gives ``agent``."""
+    out: set[str] = set()
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            out.update(a.name for a in node.names if a.name.split(".")[0] in packages)
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            if node.module.split(".")[0] not in packages:
+                continue
+            if node.module in packages:
+                out.update(f"{node.module}.{a.name}" for a in node.names)
+            else:
+                out.add(node.module)
+    return out
 
 
 def opens_zenoh_session(source: str) -> bool:
@@ -46,6 +73,8 @@ def sources(package: str) -> list[Path]:
 def test_checker_sees_imports_of_every_form():
     src = "import agent.core\nfrom world import camera\nfrom . import sibling\nimport numpy as np\n"
     assert imported_modules(src) == {"agent", "world", "numpy"}
+    src2 = src + "from agent.node import main\nimport world.node as wn\nfrom common import codec\n"
+    assert imported_targets(src2, {"agent", "world"}) == {"agent.core", "world.camera", "agent.node", "world.node"}
     assert opens_zenoh_session("import zenoh\ns = zenoh.open(c)\n")
     assert not opens_zenoh_session("import zenoh\nc = zenoh.Config()\n")
 
@@ -55,8 +84,28 @@ def test_package_imports_follow_the_layering(package):
     files = sources(package)
     assert files, f"no sources in {package}"
     for path in files:
+        rel = path.relative_to(ROOT).as_posix()
+        if rel in IN_PROCESS:
+            continue  # test_in_process_lab_modules_import_only_the_pure_cores
         bad = imported_modules(path.read_text()) & FORBIDDEN[package]
-        assert not bad, f"{path.relative_to(ROOT)} imports {sorted(bad)}"
+        assert not bad, f"{rel} imports {sorted(bad)}"
+
+
+def test_in_process_lab_modules_import_only_the_pure_cores():
+    present = [rel for rel in sorted(IN_PROCESS) if (ROOT / rel).exists()]
+    assert "experiments/bench_core.py" in present
+    for rel in present:
+        reached = imported_targets((ROOT / rel).read_text(), {"agent", "world"})
+        bad = {m for m in reached if m not in IN_PROCESS_MAY_IMPORT}
+        assert not bad, f"{rel} imports {sorted(bad)} (allowed of agent and world: {sorted(IN_PROCESS_MAY_IMPORT)})"
+        assert reached, f"{rel} is listed as driving the pure cores but imports none of them"
+
+
+def test_the_agent_package_needs_nothing_of_the_lab():
+    assert not (ROOT / "agent" / "bench.py").exists(), "benchmarks belong in experiments/"
+    for path in sources("agent"):
+        bad = imported_modules(path.read_text()) & LAB
+        assert not bad, f"{path.relative_to(ROOT)} imports {sorted(bad)}: an onboard install has no lab packages"
 
 
 @pytest.mark.parametrize("rel", PURE_CORE)

@@ -10,7 +10,8 @@ from scipy.stats import chi2
 from common.config import AgentsConfig, NoFlyZone, RegionConfig, Scenario, TargetsConfig
 from common.messages import Cmd, Detection, Footprint, Header, LinkStats, Sense, Share, TrackEstimate, Truth
 from experiments.bench_metrics import synthetic_records
-from experiments.metrics import analyse_records, compute_metrics, write_metrics_csv, write_summary
+from experiments.metrics import (REPORTERS, LAUNCHER_FIELDS, Report, analyse_records, compute_metrics,
+                                 write_metrics_csv, write_summary)
 
 # 5 x 3 cells of 1 m: x centres 0.5 .. 4.5, y centres 0.5 .. 2.5
 TINY = Scenario(
@@ -215,3 +216,65 @@ def test_csv_and_summary_files(tmp_path):
 def test_bad_record_is_named():
     with pytest.raises(ValueError, match="record 1"):
         compute_metrics([truth(0, {"uav_0": (0, 0)}), ("only", "three", None)], TINY)
+
+
+def test_a_clean_lockstep_run_is_exact():
+    agents = {"uav_0": (0.5, 2.5), "uav_1": (4.5, 2.5)}
+    recs = [truth(0, agents), share("uav_0", 0, stats=LinkStats(0, 0, 0, 0)), share("uav_1", 0),
+            truth(1, agents), share("uav_0", 1, stats=LinkStats(1, 3, 0, 0)), share("uav_1", 1)]
+    _, summary = compute_metrics(recs, TINY)  # dropped shares (simulated loss) keep a run exact
+    assert summary["exact"] is True and summary["inexact_reasons"] == []
+    timing = {"wall_s": 1.0, "killed": [], "restarted": [], "realtime": False}
+    assert analyse_records(recs, TINY, timing=timing).summary["exact"] is True
+
+
+def test_inexact_reasons_name_what_and_where():
+    agents = {"uav_0": (0.5, 2.5), "uav_1": (4.5, 2.5), "uav_2": (2.5, 2.5)}
+    scen = dataclasses.replace(TINY, agents=dataclasses.replace(TINY.agents, count=3))
+    recs = [truth(0, agents), truth(1, agents, silent=("uav_2",)), truth(2, agents, silent=("uav_2",)),
+            truth(3, agents), truth(4, agents, silent=("uav_2",)), truth(5, agents, lost=("uav_1",)),
+            share("uav_0", 5, stats=LinkStats(9, 0, 2, 3)), share("uav_2", 5, stats=LinkStats(9, 0, 0, 1))]
+    _, summary = compute_metrics(recs, scen)
+    assert summary["exact"] is False
+    assert summary["inexact_reasons"] == [
+        "world gave up waiting for uav_2's cmd at steps 1-2, 4",
+        "agents left the roster: uav_1 at step 5",
+        "uav_0 missed 3 peer shares (late)",
+        "uav_0 dropped 2 malformed peer messages",
+        "uav_2 missed 1 peer share (late)",
+    ]
+
+
+def test_a_crash_study_is_inexact_once_and_realtime_is_named():
+    agents = {"uav_0": (0.5, 2.5), "uav_1": (4.5, 2.5)}
+    recs = [truth(0, agents), truth(1, agents, silent=("uav_1",)), truth(2, agents, lost=("uav_1",))]
+    timing = {"killed": [{"agent": "uav_1", "step": 2, "why": "killed by SIGKILL"}],
+              "restarted": [{"agent": "uav_1", "step": 4, "pid": 1}]}
+    reasons = analyse_records(recs, TINY, timing=timing).summary["inexact_reasons"]
+    # the killed agent's silence and loss are the crash itself, not named again
+    assert reasons == ["agent processes were killed on purpose (crash study): uav_1 (killed by SIGKILL) at step 2",
+                       "agent processes were restarted: uav_1 at step 4"]
+    realtime = analyse_records(recs[:2], TINY, timing={"realtime": True}).summary  # silent: nobody waited
+    assert realtime["exact"] is False and realtime["inexact_reasons"] == ["realtime mode: nobody waits"]
+
+
+def test_reporters_give_the_columns_in_csv_order_and_timing_only_when_given():
+    agents = {"uav_0": (0.5, 2.5), "uav_1": (4.5, 2.5)}
+    recs = [truth(0, agents), share("uav_0", 0), truth(1, agents)]
+    an = analyse_records(recs, TINY)
+    expected = ["step", "t_s"] + [c for rep in an.reports.values() for c in rep.columns]
+    assert list(an.columns) == expected == list(an.rows()[0])
+    assert list(an.reports) == list(REPORTERS)
+    assert all(len(v) == 2 for v in an.columns.values())
+    assert not set(LAUNCHER_FIELDS) & set(an.summary)
+    timed = analyse_records(recs, TINY, timing={"wall_s": 2.5}).summary
+    assert timed["wall_s"] == 2.5 and timed["killed"] == [] and timed["cpu"] == {} and timed["launch_s"] is None
+
+
+def test_two_reporters_giving_one_field_is_an_error():
+    twice = dict(REPORTERS, again=lambda tl: Report(summary={"coverage_final": 0.0}))
+    with pytest.raises(ValueError, match="'again'.*coverage_final"):
+        analyse_records([], TINY, reporters=twice)
+    col = dict(REPORTERS, short=lambda tl: Report(columns={"extra": np.zeros(len(tl.steps) + 1)}))
+    with pytest.raises(ValueError, match="'short'.*extra"):
+        analyse_records([truth(0, {"uav_0": (0, 0)})], TINY, reporters=col)

@@ -4,6 +4,7 @@ from PIL import Image
 
 from common.config import AgentsConfig, NoFlyZone, RegionConfig, Scenario, TargetsConfig
 from experiments.bench_metrics import synthetic_records
+from experiments.metrics import analyse_records
 from experiments.plots import COST_TERM_ORDER, FIGURE_SIZES_PX, covariance_ellipse, plot_run
 
 # a non-square grid so that a transposed map fails the shape check
@@ -15,7 +16,8 @@ SCEN = Scenario(name="plots", steps=15,
 
 @pytest.fixture(scope="module")
 def records():
-    return synthetic_records(SCEN, seed=2, summary_blocks=(3, 4))
+    """The analysis of a synthetic recording (what plot_run draws from)."""
+    return analyse_records(synthetic_records(SCEN, seed=2, summary_blocks=(3, 4)), SCEN)
 
 
 def _size(path):
@@ -47,7 +49,7 @@ def test_without_maps_or_terms_and_empty_recording(tmp_path, records):
     paths = plot_run(tmp_path, records, SCEN)
     assert [p.name for p in paths] == ["trajectories.png", "estimates.png", "mission.png", "ospa.png"]
     assert _size(paths[0]) == FIGURE_SIZES_PX["trajectories"]
-    empty = plot_run(tmp_path / "empty", [], SCEN, animate_frames=2)
+    empty = plot_run(tmp_path / "empty", analyse_records([], SCEN), SCEN, animate_frames=2)
     assert [_size(p) for p in empty[:4]] == [FIGURE_SIZES_PX[p.stem] for p in empty[:4]]
 
 

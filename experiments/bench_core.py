@@ -1,0 +1,214 @@
+"""Benchmark of one agent step (``python -m experiments.bench_core``, ``swarmtrack bench core``):
+one JSON line per case.
+
+Cases: the default region (2400 m x 1500 m) on grids 160x100, 480x300 and 1600x1000, each with
+``n`` in {4, 20}: a team of ``n`` agents and ``n`` targets, every target placed in one agent's
+field of view so that every agent step applies ``n`` footprints (its own and ``n - 1``
+peers'), holds ``n`` tracks (own and peers' detections, ``n - 1`` peers' track estimates to
+fuse) and plans around ``n - 1`` other agents.
+
+The team runs a few warm-up steps in this process (synthetic straight-line motion, no
+world); then ``core_step`` of ``uav_0`` at the next step is timed repeatedly on the same
+inputs (the step is pure; the planner's scratch ``Workspace`` is made once and passed in, as
+the agent node does), the fast path and the reference path (``advance_naive`` +
+``plan_naive``, ``reference=True``). Figures are medians over the repetitions (``ms_p10`` and
+``ms_p90`` show the spread of the fast step); stage figures time the stages' calls alone on
+the same inputs. Other processes on the machine inflate the figures: a busy second core
+doubles them.
+
+BLAS threads: ``OPENBLAS_NUM_THREADS`` defaults to 1 here (set it to compare). Agents run one
+per core; with several processes on two cores a multi-threaded BLAS waits for descheduled
+threads and the planner's matrix product becomes erratic (0.7 ms -> 15-65 ms measured at
+160x100 under load), so agent processes should run with ``OPENBLAS_NUM_THREADS=1``.
+"""
+
+from __future__ import annotations
+
+import os
+
+# One agent per core: single-threaded BLAS unless the caller says otherwise. Must be set
+# before numpy loads OpenBLAS (``experiments/__init__`` and ``agent/__init__`` import nothing).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse
+import dataclasses
+import json
+import math
+import statistics
+import sys
+import time
+
+import numpy as np
+
+from agent import controller, knowledge, tracking
+from agent.core import PeerRecord, _peer_list, core_step, new_core, new_workspace
+from common.config import NoFlyZone, RegionConfig, Scenario
+from common.messages import Detection, Footprint, Header, Sense, Share
+
+GRIDS = ((160, 100), (480, 300), (1600, 1000))
+TEAMS = (4, 20)
+WARMUP_STEPS = 6
+AIRFIELD = NoFlyZone("airfield", ((480.0, 1210.0), (720.0, 1210.0), (720.0, 1390.0), (480.0, 1390.0)))
+
+
+def scenario_for(grid: tuple[int, int], n: int, seed: int = 1) -> Scenario:
+    """The default scenario (thesis defaults) with this grid, ``n`` agents and ``n`` targets."""
+    sc = Scenario(seed=seed, regions=(RegionConfig(grid=grid),), no_fly_zones=(AIRFIELD,))
+    return dataclasses.replace(sc, agents=dataclasses.replace(sc.agents, count=n),
+                               targets=dataclasses.replace(sc.targets, count=n))
+
+
+def _bounce(p: np.ndarray, v: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
+    for ax in (0, 1):
+        low, high = p[:, ax] < lo[ax], p[:, ax] > hi[ax]
+        p[low, ax] = 2 * lo[ax] - p[low, ax]
+        p[high, ax] = 2 * hi[ax] - p[high, ax]
+        v[low | high, ax] *= -1
+
+
+def build_case(grid: tuple[int, int], n: int, seed: int = 1):
+    """Warm the team up; return ``(core, sense, shares)`` of ``uav_0`` at the timed step."""
+    sc = scenario_for(grid, n, seed)
+    rng = np.random.default_rng(seed)
+    ids = sc.agent_ids()
+    x0, x1, y0, y1 = sc.region().to_grid().bounds_m
+    lo, hi = np.array([x0 + 150, y0 + 150]), np.array([x1 - 150, y1 - 150])
+    pos = rng.uniform(lo, hi, size=(n, 2))
+    vel = rng.normal(scale=10.0, size=(n, 2))
+    tpos = pos + rng.uniform(-30, 30, size=(n, 2))
+    cam = sc.agents.camera
+    cores = {a: new_core(a, sc) for a in ids}
+    workspace = new_workspace(cores[ids[0]])  # one grid for the whole team
+    shares: dict[str, Share] = {}
+    for k in range(WARMUP_STEPS + 1):
+        senses = {}
+        for i, a in enumerate(ids):
+            fp = Footprint(a, k, (float(pos[i, 0]), float(pos[i, 1])), cam.half_width_m, cam.sigma_disc_m,
+                           cam.sigma_lens)
+            dets = []
+            for t in range(n):
+                d = tpos[t] - pos[i]
+                if abs(d[0]) <= cam.half_width_m[0] and abs(d[1]) <= cam.half_width_m[1]:
+                    var = cam.sigma_disc_m ** 2 + cam.sigma_lens ** 2 * float(d @ d)
+                    z = tpos[t] + rng.normal(scale=math.sqrt(var), size=2)
+                    dets.append(Detection(a, k, t, (float(z[0]), float(z[1])), var))
+            state = np.array([*pos[i], *vel[i]])
+            senses[a] = Sense(Header("world", k, float(k)), a, state, fp, tuple(dets), tuple(ids))
+        if k == WARMUP_STEPS:
+            me = ids[0]
+            return cores[me], senses[me], [s for b, s in sorted(shares.items()) if b != me]
+        new_shares = {}
+        for a in ids:
+            got = [s for b, s in sorted(shares.items()) if b != a]
+            cores[a], out = core_step(cores[a], senses[a], got, workspace)
+            new_shares[a] = Share(Header(a, k, float(k)), out.region, senses[a].state, out.waypoint_m, out.footprint,
+                                  out.detections, out.tracks, out.map_step, out.map_digest, out.map_summary,
+                                  out.mission_achievement)
+        shares = new_shares
+        # synthetic motion: agents and targets drift together, bouncing inside the margin
+        pos += vel * sc.dt_s
+        tpos += vel * sc.dt_s + rng.normal(scale=0.5, size=(n, 2))
+        _bounce(pos, vel, lo, hi)
+        tpos = np.clip(tpos, lo - 100, hi + 100)
+    raise AssertionError("unreachable")
+
+
+def _times_ms(fn, reps: int) -> list[float]:
+    fn()  # warm caches (fits, allocations)
+    times = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        times.append(1e3 * (time.perf_counter() - t))
+    return times
+
+
+def _median_ms(fn, reps: int) -> float:
+    return statistics.median(_times_ms(fn, reps))
+
+
+def _stages(core, sense, shares, workspace, reps: int) -> dict[str, float]:
+    """Median milliseconds of each stage of the fast step, called alone on the same inputs."""
+    p = core.params
+    bounds_m = core.knowledge.grid.bounds_m
+    fps = [s.footprint for s in shares] + ([core.own_footprint] if core.own_footprint else [])
+    kmap = knowledge.advance(core.knowledge, fps, p.knowledge, sense.header.step - 1)
+
+    def track():
+        bank = tracking.update(core.tracks, [d for s in shares for d in s.detections], p.tracking, p.dt_s)
+        bank = tracking.predict_to(bank, sense.header.step, p.tracking, p.dt_s, bounds_m=bounds_m)
+        bank = tracking.update(bank, sense.detections, p.tracking, p.dt_s)
+        return tracking.fuse(bank, [e for s in shares for e in s.tracks], p.tracking, p.dt_s)
+
+    bank = track()
+    targets = [(t.x, t.P) for _, t in sorted(bank.tracks.items())]
+    peers = _peer_list(core, {s.header.sender: _record(s) for s in shares}, sense.header.step)
+
+    def plan():
+        return controller.plan(kmap.grid, kmap.values, sense.state, p.limits, peers, targets, core.base, p.weights,
+                               p.gains, p.dt_s, target_accel_sigma_mps2=p.tracking.accel_sigma_mps2,
+                               last_u_mps2=core.last_u_mps2, workspace=workspace)
+
+    def outputs():
+        # as core_step: mean K (the plan gives mean C_targets), digest, summary, estimates
+        mean_k = float(np.sum(kmap.values, dtype=np.float64)) / kmap.values.size
+        return mean_k, knowledge.digest(kmap), knowledge.summary(kmap), tracking.estimates(bank)
+
+    return {"knowledge_ms": _median_ms(lambda: knowledge.advance(core.knowledge, fps, p.knowledge,
+                                                                 sense.header.step - 1), reps),
+            "tracking_ms": _median_ms(track, reps), "plan_ms": _median_ms(plan, reps),
+            "outputs_ms": _median_ms(outputs, reps), "tracks": len(bank.tracks), "footprints": len(fps),
+            "peers": len(peers)}
+
+
+def _record(share: Share) -> PeerRecord:
+    return PeerRecord(step=share.header.step, state=np.asarray(share.state), waypoint_m=np.asarray(share.waypoint_m),
+                      half_width_m=tuple(share.footprint.half_width_m))
+
+
+def run_case(grid: tuple[int, int], n: int, reps_scale: float = 1.0, naive: bool = True) -> dict:
+    core, sense, shares = build_case(grid, n)
+    cells = grid[0] * grid[1]
+    reps = max(9, int(reps_scale * min(300, 3e6 / cells)))
+    workspace = new_workspace(core)
+    times = _times_ms(lambda: core_step(core, sense, shares, workspace), reps)
+    row = {"grid": f"{grid[0]}x{grid[1]}", "n": n, "cells": cells, "ms_per_agent_step": statistics.median(times),
+           "ms_p10": float(np.percentile(times, 10)), "ms_p90": float(np.percentile(times, 90)), "reps": reps}
+    if naive:
+        nreps = max(3, int(reps_scale * min(30, 2e5 / cells)))
+        row["naive_ms_per_agent_step"] = _median_ms(lambda: core_step(core, sense, shares, reference=True), nreps)
+        row["naive_reps"] = nreps
+        row["speedup"] = row["naive_ms_per_agent_step"] / row["ms_per_agent_step"]
+    row.update(_stages(core, sense, shares, workspace, reps))
+    row["blas_threads"] = os.environ.get("OPENBLAS_NUM_THREADS", "default")
+    return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}
+
+
+def _grid_arg(text: str) -> list[tuple[int, int]]:
+    out = []
+    for part in text.split(","):
+        nx, _, ny = part.partition("x")
+        try:
+            out.append((int(nx), int(ny)))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"grid {part!r} is not NXxNY, e.g. 160x100") from None
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m experiments.bench_core", description=__doc__.split("\n\n")[0],
+                                 allow_abbrev=False)
+    ap.add_argument("--grids", type=_grid_arg, default=list(GRIDS), help="e.g. 160x100,480x300")
+    ap.add_argument("--n", type=lambda s: [int(x) for x in s.split(",")], default=list(TEAMS),
+                    help="team sizes, e.g. 4,20")
+    ap.add_argument("--reps-scale", type=float, default=1.0, help="scale the number of repetitions")
+    ap.add_argument("--no-naive", action="store_true", help="skip the reference path")
+    args = ap.parse_args(argv)
+    for grid in args.grids:
+        for n in args.n:
+            print(json.dumps(run_case(grid, n, args.reps_scale, not args.no_naive)), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
