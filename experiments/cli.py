@@ -9,7 +9,7 @@ import sys
 import time
 from pathlib import Path
 
-from common.config import Scenario, exit_code_of, load_scenario
+from common.config import Scenario, ScenarioError, did_you_mean, exit_code_of, load_scenario
 
 BUILTIN_SCENARIOS = Path(__file__).parent / "scenarios"
 
@@ -24,8 +24,15 @@ EXAMPLES = {
 
 
 def _scenario_from_args(args: argparse.Namespace) -> Scenario:
+    """``--scenario`` (a file, else a built-in name) with the command-line overrides applied;
+    a missing file or unknown name is a :class:`ScenarioError` before anything starts."""
     path = Path(args.scenario) if args.scenario else BUILTIN_SCENARIOS / "default.toml"
-    if args.scenario and not path.exists() and (BUILTIN_SCENARIOS / f"{args.scenario}.toml").exists():
+    if args.scenario and not path.exists():
+        builtin = sorted(p.stem for p in BUILTIN_SCENARIOS.glob("*.toml"))
+        if args.scenario not in builtin:
+            raise ScenarioError("command line", "--scenario",
+                                f"is neither a file nor a built-in scenario (built-in: {', '.join(builtin)})",
+                                args.scenario, did_you_mean(args.scenario, builtin))
         path = BUILTIN_SCENARIOS / f"{args.scenario}.toml"
     sc = load_scenario(path)
     return sc.with_overrides(agents=args.agents, targets=args.targets, steps=args.steps, seed=args.seed,
@@ -37,7 +44,7 @@ def _run_name(sc: Scenario) -> str:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from experiments.launcher import RunFailed, RunOptions, launch
+    from experiments.launcher import RunFailed, RunInexact, RunOptions, launch
 
     sc = _scenario_from_args(args)
     run = args.run or _run_name(sc)
@@ -48,15 +55,28 @@ def cmd_run(args: argparse.Namespace) -> int:
         return 2
     opts = RunOptions(scenario=sc, run=run, out_dir=out, realtime=args.realtime,
                       progress=not args.no_progress, plots=not args.no_plots, animate_frames=args.animate,
-                      cost_step=args.cost_step, cost_agent=args.cost_agent)
+                      cost_step=args.cost_step, cost_agent=args.cost_agent, strict=args.strict)
     try:
-        summary = launch(opts)
+        if args.in_process:
+            from experiments.twin import TwinUnsupported, check_supported, run_in_process
+
+            try:
+                check_supported(opts)
+            except TwinUnsupported as exc:
+                print(f"swarmtrack run: {exc}", file=sys.stderr)
+                return 2
+            summary = run_in_process(opts)
+        else:
+            summary = launch(opts)
+    except RunInexact as exc:
+        print(f"swarmtrack run: --strict: {exc}", file=sys.stderr)
+        return 3
     except RunFailed as exc:
         print(f"swarmtrack run: {exc}", file=sys.stderr)
         return 1
     keys = ("agents", "targets", "steps", "seed", "loss", "wall_s", "steps_per_s", "coverage_final",
             "targets_detected", "tracking_rmse_m", "mission_achievement_mean", "ospa_mean",
-            "map_divergence_final")
+            "map_divergence_final", "exact")
     print(json.dumps({k: summary.get(k) for k in keys}))
     print(f"run folder: {out}")
     return 0
@@ -106,7 +126,7 @@ def cmd_inject(args: argparse.Namespace) -> int:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "core":
-        return subprocess.call([sys.executable, "-m", "agent.bench", *args.rest])
+        return subprocess.call([sys.executable, "-m", "experiments.bench_core", *args.rest])
     from experiments.bench_swarm import main as bench_swarm
 
     return bench_swarm(args.rest)
@@ -117,13 +137,13 @@ def build_parser() -> argparse.ArgumentParser:
         prog="swarmtrack",
         description="Decentralised multi-UAV search and tracking over an Eclipse Zenoh mesh.",
         epilog="examples:\n  " + "\n  ".join(EXAMPLES.values()),
-        formatter_class=argparse.RawDescriptionHelpFormatter)
+        formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False)
     sub = p.add_subparsers(dest="command", required=True)
 
     def add(name: str, help_text: str) -> argparse.ArgumentParser:
         return sub.add_parser(name, help=help_text, description=help_text,
                               epilog=f"example:\n  {EXAMPLES[name]}",
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+                              formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False)
 
     r = add("run", "Run a world and N agent processes over Zenoh; write a run folder.")
     r.add_argument("--scenario", help="scenario TOML file or built-in name (default: built-in 'default')")
@@ -133,6 +153,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, help="run seed")
     r.add_argument("--loss", type=float, help="inter-agent packet loss probability")
     r.add_argument("--realtime", action="store_true", help="wall-clock steps of dt; nobody waits")
+    r.add_argument("--in-process", action="store_true",
+                   help="lockstep only: step the world and every agent core in this one process (every "
+                        "message still through the codec); same run folder and results as the mesh run")
+    r.add_argument("--strict", action="store_true",
+                   help="exit with code 3 if the run is not exact (summary.json: exact, inexact_reasons); "
+                        "the run folder is still written")
     r.add_argument("--out", help="run folder (default runs/<run>)")
     r.add_argument("--overwrite", action="store_true", help="run even if the folder holds a finished run")
     r.add_argument("--run", help="run id (default: derived from scenario, team, seed and time)")

@@ -249,9 +249,11 @@ def _launch(opts: RunOptions) -> dict:
     env = dict(os.environ)
     env.update(opts.extra_env)
     env.setdefault("PYTHONUNBUFFERED", "1")
-    # N processes on few cores: BLAS thread pools would spin against each other
+    # one BLAS thread, always: N processes on few cores would spin against each other, and the
+    # planner's float32 product rounds differently when split over threads (a run would then
+    # depend on the user's environment and differ from the in-process twin)
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-        env.setdefault(var, "1")
+        env[var] = "1"
     # and so would Zenoh's default runtime pools (measured: 8-process all-to-all 253 -> 536 rounds/s)
     env.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME_LEAN)
     # --exit-with-parent: should this launcher be killed outright, its children stop by themselves

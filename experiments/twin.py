@@ -1,0 +1,305 @@
+"""The in-process twin of a lockstep run: the world and every agent core in one process.
+
+``swarmtrack run --in-process`` (or :func:`run_in_process`) steps ``world.core`` and one
+``agent.core`` + ``agent.receive`` state per UAV in this process, in exactly the call order
+the nodes follow (``world.core`` and ``agent.receive`` document it), and passes every message
+through ``common.codec.encode`` / ``decode``: the twin is the mesh without Zenoh. Every agent
+receives every peer's share payload, the world every cmd payload, and every scenario agent is
+alive throughout. It writes the run folder :func:`experiments.launcher.launch` writes, from
+the same sources: ``recording.bin`` holds every payload a mesh recorder records on the run's
+key space (senses, shares, cmds, truths, then the timing record, with ``"in_process": true``),
+the final maps, link counters and cost terms come from each agent's last map snapshot through
+``MapSnapshot`` encode/decode, and ``experiments.results.write_results`` derives the rest. A
+lockstep mesh run of the same scenario with every process alive gives the same
+``metrics.csv`` byte for byte and the same summary apart from the timing fields
+(tests/test_twin.py).
+
+BLAS threads: the planner's float32 matrix product rounds differently when OpenBLAS splits it
+over threads (measured here: with 12 agents on the small test grid, two BLAS threads already
+change the cmds of step 1), and the launcher starts its agents with ``OPENBLAS_NUM_THREADS=1``; the twin therefore
+runs the cores with every loaded BLAS limited to one thread (``threadpoolctl``).
+
+Receive times in the recording are deterministic: ``step * dt_s + n * 1e-6`` for the ``n``-th
+record of the step (the metrics never depend on them).
+
+Not supported, refused with :class:`TwinUnsupported` before anything is written: realtime mode
+(nothing is wall-clock in one process), scenarios with ``[[crashes]]`` (they need processes to
+kill), step hooks and agent arguments (they reach processes and the mesh).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from threadpoolctl import threadpool_limits
+
+from agent import receive
+from agent.core import AgentCore, core_step, cost_terms_of, new_core, new_workspace, with_weights
+from common import codec, keys
+from common.config import Scenario, dump_scenario, load_scenario
+from common.messages import Cmd, Header, MapSnapshot, Share
+from world import core as world
+
+RECV_TICK_S = 1e-6  # spacing of the recorded receive times within one step
+
+Record = Callable[[float, str, bytes], None]
+
+
+class TwinUnsupported(ValueError):
+    """What the run asks for needs processes or a wall clock; the message says what."""
+
+
+def check_supported(opts) -> None:
+    """Raise :class:`TwinUnsupported` for options or a scenario the twin cannot run exactly.
+
+    ``opts`` is an :class:`experiments.launcher.RunOptions`.
+    """
+    if opts.realtime:
+        raise TwinUnsupported("--in-process runs lockstep only: realtime mode needs a wall clock and processes "
+                              "(drop --realtime, or run without --in-process)")
+    if opts.scenario.crashes:
+        crashes = ", ".join(f"{c.agent} at step {c.step}" for c in opts.scenario.crashes)
+        raise TwinUnsupported(f"--in-process cannot carry out the scenario's [[crashes]] ({crashes}): a crash kills "
+                              "an agent process; run without --in-process")
+    if opts.on_step is not None:
+        raise TwinUnsupported("the in-process twin has no mesh session for a step hook (on_step)")
+    if opts.agent_args:
+        raise TwinUnsupported(f"the in-process twin starts no agent processes to pass {list(opts.agent_args)} to")
+
+
+@dataclass
+class _Agent:
+    """One UAV of the twin: what its node holds between steps."""
+
+    me: str
+    core: AgentCore
+    workspace: object
+    rs: receive.ReceiveState
+    inbox: list        # (key sender, share payload) arrived since the last drain
+    snapshot: MapSnapshot | None = None
+
+
+def _decode(payload: bytes, kind: str):
+    try:
+        return codec.decode(payload, expected_kind=kind)
+    except codec.DecodeError:
+        return None
+
+
+def _snapshot_payload(agent: _Agent, terms: bool) -> bytes:
+    """What the agent's ``map`` queryable replies (``agent.node``: the last step's snapshot,
+    with the current core's cost terms when asked)."""
+    snap = agent.snapshot
+    if terms:
+        snap = dataclasses.replace(snap, cost_terms=cost_terms_of(agent.core))
+    return codec.encode(snap)
+
+
+def _agent_step(a: _Agent, run: str, sense_payload: bytes, record: Record, t_s: Callable[[], float]
+                ) -> tuple[bytes, bytes]:
+    """One agent's step ``k`` as ``agent.node.AgentNode.loop`` does it; returns its share and cmd payloads."""
+    # shares that arrived since the last step (the node drains them while idle and while waiting)
+    if a.inbox:
+        a.rs = receive.stash(a.rs, [(s, _decode(p, "share")) for s, p in a.inbox])
+        a.inbox = []
+    a.rs, sense = receive.take_sense(a.rs, [_decode(sense_payload, "sense")])
+    if sense is None:
+        raise RuntimeError(f"twin: {a.me} refused the world's Sense (a bug: the twin's messages are well formed)")
+    k = sense.header.step
+    a.rs, weights = receive.begin_step(a.rs, sense)
+    for w in weights:
+        a.core = with_weights(a.core, w.weights)
+    if k > 0 and receive.missing(a.rs):
+        raise RuntimeError(f"twin: {a.me} lacks the shares of step {k - 1} of {sorted(receive.missing(a.rs))}")
+    a.rs, shares = receive.consume(a.rs)
+    a.core, out = core_step(a.core, sense, shares, a.workspace)
+    header = Header(a.me, k, sense.header.t_s)
+    share = Share(header=header, region=out.region, state=sense.state, waypoint_m=out.waypoint_m,
+                  footprint=out.footprint, detections=out.detections, tracks=out.tracks,
+                  map_step=out.map_step, map_digest=out.map_digest, map_summary=out.map_summary,
+                  mission_achievement=out.mission_achievement, stats=a.rs.total)
+    share_payload = codec.encode(share)
+    record(t_s(), keys.share(run, a.me), share_payload)
+    cmd_payload = codec.encode(Cmd(header=header, u_mps2=out.u_mps2, waypoint_m=out.waypoint_m))
+    record(t_s(), keys.cmd(run, a.me), cmd_payload)
+    km = a.core.knowledge
+    a.snapshot = MapSnapshot(header=header, region=km.region, map_step=km.step, digest=out.map_digest,
+                             knowledge=km.values, waypoint_m=out.waypoint_m, link_stats=receive.link_stats(a.rs))
+    return share_payload, cmd_payload
+
+
+def simulate(scenario: Scenario, run: str, record: Record, *, cost_agent: str | None = None,
+             cost_step: int | None = None, on_step: Callable[[int], None] | None = None
+             ) -> tuple[dict[str, bytes], bytes | None]:
+    """Step the world and the team through ``scenario.steps`` lockstep steps in this process
+    (every BLAS on one thread meanwhile, as in the launcher's agent processes).
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Read back from the run folder's ``scenario.toml`` (what the nodes load).
+    run : str
+        The run id (the keys of the records).
+    record : callable (recv_time_s, key, payload)
+        Called with every payload a mesh recorder would record, in publishing order.
+    cost_agent : str, optional
+        Whose map snapshot carries cost terms (default: the first agent; an id outside the
+        team: nobody's, as a map query to nobody gets no reply).
+    cost_step : int, optional
+        Take that agent's cost terms once ``cost_step`` truths are out (the launcher's
+        ``--cost-step`` query) instead of at the end.
+    on_step : callable (steps done), optional
+        Progress.
+
+    Returns
+    -------
+    (snapshots, early_terms)
+        ``snapshots``: each agent's final ``map`` reply payload (the cost agent's with its
+        terms unless ``early_terms``, the payload of the ``cost_step`` query, was taken).
+    """
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _simulate(scenario, run, record, cost_agent, cost_step, on_step)
+
+
+def _simulate(sc: Scenario, run: str, record: Record, cost_agent: str | None, cost_step: int | None,
+              on_step: Callable[[int], None] | None) -> tuple[dict[str, bytes], bytes | None]:
+    ids = sc.agent_ids()
+    cost_agent = cost_agent or ids[0]
+    alive = frozenset(ids)
+    team: dict[str, _Agent] = {}
+    for a in ids:
+        c = new_core(a, sc)
+        team[a] = _Agent(me=a, core=c, workspace=new_workspace(c), rs=receive.new_state(a, sc, False), inbox=[])
+    streams = world.world_streams(sc)
+    state = world.new_world(sc, streams.init)
+    early_terms = None
+    for k in range(sc.steps):
+        n = [0]
+
+        def t_s() -> float:
+            n[0] += 1
+            return k * sc.dt_s + n[0] * RECV_TICK_S
+
+        state, senses = world.sense(state, alive, streams.cameras)
+        sense_payloads = {}
+        for a, msg in senses.items():
+            sense_payloads[a] = codec.encode(msg)
+            record(t_s(), keys.sense(run, a), sense_payloads[a])
+        cmds = []
+        shares = []
+        for a in state.roster:
+            share_payload, cmd_payload = _agent_step(team[a], run, sense_payloads[a], record, t_s)
+            shares.append((a, share_payload))
+            cmds.append((keys.cmd(run, a), cmd_payload))
+        # the mesh: every peer gets every share; the world every cmd
+        for a, payload in shares:
+            for b in ids:
+                if b != a:
+                    team[b].inbox.append((a, payload))
+        received = [(keys.agent_of(key), msg) for key, p in cmds if (msg := _decode(p, "cmd")) is not None]
+        state, refused = world.receive_cmds(state, received)
+        if refused or world.waiting_for(state, alive):
+            raise RuntimeError(f"twin: step {k}: cmds refused {refused} or missing "
+                               f"{world.waiting_for(state, alive)} (a bug)")
+        state, truth = world.advance(state, alive, streams.truth)
+        record(t_s(), keys.truth(run), codec.encode(truth))
+        if cost_step is not None and early_terms is None and k + 1 >= cost_step and cost_agent in team:
+            early_terms = _snapshot_payload(team[cost_agent], terms=True)
+        if on_step is not None:
+            on_step(k + 1)
+    snapshots = {a: _snapshot_payload(team[a], terms=(a == cost_agent and early_terms is None))
+                 for a in ids if team[a].snapshot is not None}
+    return snapshots, early_terms
+
+
+def _write_maps(out: Path, snapshots: dict[str, bytes], early_terms: bytes | None, cost_agent: str) -> None:
+    """``final_maps.npz``, ``links.json``, ``cost_terms_<agent>.npz`` from the snapshot replies,
+    as ``experiments.launcher`` writes them from its map queries."""
+    from experiments.launcher import _save_cost_terms
+
+    if early_terms is not None:
+        snap = codec.decode(early_terms, expected_kind="map")
+        if snap.cost_terms:
+            _save_cost_terms(snap, out, cost_agent)
+    maps: dict[str, np.ndarray] = {}
+    links: dict[str, dict] = {}
+    for a, payload in snapshots.items():
+        snap = codec.decode(payload, expected_kind="map")
+        maps[a] = snap.knowledge
+        links[a] = {s: dataclasses.asdict(st) for s, st in snap.link_stats.items()}
+        if snap.cost_terms:
+            _save_cost_terms(snap, out, a)
+    if maps:
+        np.savez_compressed(out / "final_maps.npz", **maps)
+    (out / "links.json").write_text(json.dumps(links, indent=2, sort_keys=True))
+
+
+def run_in_process(opts) -> dict:
+    """Run ``opts`` (an :class:`experiments.launcher.RunOptions`) in this process and write its
+    run folder exactly as :func:`experiments.launcher.launch` does; returns the summary.
+
+    Raises
+    ------
+    TwinUnsupported
+        Realtime mode, scheduled crashes, a step hook or agent arguments (nothing is written).
+    experiments.launcher.RunInexact
+        ``opts.strict`` and the run is not exact (its folder is written).
+    """
+    from experiments.launcher import RunInexact
+    from experiments.recorder import TIMING_KEY_SUFFIX, load_records
+    from experiments.results import write_results
+
+    check_supported(opts)
+    t_start = time.monotonic()
+    out = opts.out_dir
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    scenario_path = out / "scenario.toml"
+    dump_scenario(opts.scenario, scenario_path)
+    sc = load_scenario(scenario_path)  # what the nodes would load
+    keys.run_prefix(opts.run)
+    cost_agent = opts.cost_agent or sc.agent_ids()[0]
+    bar = None
+    if opts.progress:
+        from tqdm import tqdm
+        bar = tqdm(total=sc.steps, desc=f"run {opts.run} (in-process)", unit="step", file=sys.stderr)
+    last_t = [0.0]
+    with codec.RecordWriter(out / "recording.bin") as writer:
+        def record(t: float, key: str, payload: bytes) -> None:
+            last_t[0] = t
+            writer.write(t, key, payload)
+
+        t_first = time.monotonic()
+        try:
+            snapshots, early = simulate(sc, opts.run, record, cost_agent=cost_agent, cost_step=opts.cost_step,
+                                        on_step=None if bar is None else (lambda _: bar.update(1)))
+        finally:
+            if bar is not None:
+                bar.close()
+        t_end = time.monotonic()
+        _write_maps(out, snapshots, early, cost_agent)
+        wall_s = t_end - t_first
+        timing = {"wall_s": round(wall_s, 3), "steps_per_s": round(sc.steps / max(wall_s, 1e-9), 2),
+                  "launch_s": round(t_end - t_start, 3), "killed": [], "restarted": [], "cpu": {},
+                  "realtime": False, "in_process": True}
+        writer.write(last_t[0] + RECV_TICK_S, f"{keys.run_prefix(opts.run)}/{TIMING_KEY_SUFFIX}",
+                     codec.pack_json_like(timing))
+    (out / "logs" / "twin.log").write_text(
+        f"in-process twin of run {opts.run}: {sc.agents.count} agents, {sc.steps} steps in {wall_s:.3f} s "
+        f"(pid {os.getpid()}); BLAS on one thread\n")
+    (out / "logs" / "launch.json").write_text(json.dumps(
+        {"run": opts.run, "in_process": True, "scenario": str(scenario_path), "dt_s": sc.dt_s}, indent=2))
+    records, timing_read, undecodable = load_records(out / "recording.bin")
+    summary = write_results(out, records, opts.scenario, timing_read, undecodable, plots=opts.plots,
+                            animate_frames=opts.animate_frames)
+    if opts.strict and not summary.get("exact"):
+        raise RunInexact(out, summary.get("inexact_reasons") or ["unknown"])
+    return summary
