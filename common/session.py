@@ -11,7 +11,13 @@ ZENOH-NOTES.md):
   already has and advertises the endpoints it listens on, so peers that connect to one router
   or peer find each other without multicast;
 - ``transport/link/tx/lease`` 1000 ms, so a frozen or partitioned process is noticed in about
-  a second (Zenoh: 10 s).
+  a second (Zenoh: 10 s);
+- shared memory OFF (Zenoh 1.10 turns it on, with a 16 MiB pool per session in ``/dev/shm``
+  for every message over 3 KiB): measured here it gave no speed on our message sizes (30
+  agents: 6.9 steps/s either way), cost every process 16 MiB of RAM, made every agent map
+  every peer's pool (1.4 GiB of shared RSS per agent with 100 agents and 100 targets) and
+  left the pools behind in ``/dev/shm`` when a process was killed. A ``config_file`` decides
+  for itself.
 
 A user's own Zenoh JSON5 file (``config_file``) is the base; only what the :class:`MeshConfig`
 states explicitly is inserted over it (non-empty ``connect``/``listen``, ``multicast_scouting``
@@ -176,6 +182,8 @@ def zenoh_config(mc: MeshConfig) -> zenoh.Config:
         _insert(conf, "scouting/multicast/enabled", False)
     if mc.lease_ms is not None:
         _insert(conf, "transport/link/tx/lease", mc.lease_ms)
+    if mc.config_file is None:
+        _insert(conf, "transport/shared_memory/enabled", False)  # see the module docstring
     if (mc.mode == "client" and not json.loads(conf.get_json("connect/endpoints"))
             and json.loads(conf.get_json("scouting/multicast/enabled")) is False):
         raise MeshConfigError("client mode needs a router to connect to: give --connect tcp/HOST:PORT "

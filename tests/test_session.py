@@ -107,6 +107,7 @@ def test_user_json5_file_is_the_base(tmp_path):
     assert _get(conf, "listen/endpoints") == [f"tcp/127.0.0.1:{port}"]
     assert _get(conf, "transport/link/tx/lease") == 3000
     assert _get(conf, "metadata") == {"name": "test-peer"}
+    assert _get(conf, "transport/shared_memory/enabled") is True  # the file's (Zenoh's default)
     # explicit options win over the file
     over = ms.zenoh_config(ms.mesh_config_from_args(_parse(
         ["--zenoh-config", str(path), "--lease-ms", "500", "--listen", "tcp/127.0.0.1:0"])))
@@ -176,6 +177,7 @@ def test_multicast_off_and_loopback_by_default():
         assert _get(conf, "mode") == mode
         assert _get(conf, "scouting/multicast/enabled") is False
         assert _get(conf, "transport/link/tx/lease") == 1000
+        assert _get(conf, "transport/shared_memory/enabled") is False
     assert _get(ms.zenoh_config(MeshConfig(mode="peer")), "listen/endpoints") == ["tcp/127.0.0.1:0"]
     assert _get(ms.zenoh_config(MeshConfig(mode="router")), "listen/endpoints") == ["tcp/127.0.0.1:7447"]
     assert _get(ms.zenoh_config(MeshConfig(mode="peer", multicast_scouting=True)),
