@@ -6,7 +6,6 @@
     swarmtrack/<run>/agent/<agent>/cmd       agent -> world
     swarmtrack/<run>/agent/<agent>/share     agent -> peers
     swarmtrack/<run>/agent/<agent>/map       queryable (map snapshot)
-    swarmtrack/<run>/agent/<agent>/stats     agent -> recorder (link counters)
     swarmtrack/<run>/alive/<agent>           liveliness token
     swarmtrack/<run>/mission/weights         operator -> agents
     swarmtrack/<run>/faults                  launcher/operator -> agents
@@ -70,11 +69,6 @@ def map_query(run: str, agent: str) -> str:
     return _agent_key(run, agent, "map")
 
 
-def stats(run: str, agent: str) -> str:
-    """``swarmtrack/<run>/agent/<agent>/stats``: one agent's link counters."""
-    return _agent_key(run, agent, "stats")
-
-
 def alive(run: str, agent: str) -> str:
     """``swarmtrack/<run>/alive/<agent>``: one agent process's liveliness token."""
     return f"{run_prefix(run)}/alive/{validate_id(agent, 'agent id')}"
@@ -105,16 +99,6 @@ def all_cmds(run: str) -> str:
     return f"{run_prefix(run)}/agent/*/cmd"
 
 
-def all_stats(run: str) -> str:
-    """``swarmtrack/<run>/agent/*/stats``."""
-    return f"{run_prefix(run)}/agent/*/stats"
-
-
-def all_senses(run: str) -> str:
-    """``swarmtrack/<run>/world/sense/*``."""
-    return f"{run_prefix(run)}/world/sense/*"
-
-
 def all_alive(run: str) -> str:
     """``swarmtrack/<run>/alive/*``."""
     return f"{run_prefix(run)}/alive/*"
@@ -125,11 +109,11 @@ def everything(run: str) -> str:
     return f"{run_prefix(run)}/**"
 
 
-_AGENT_LEAVES = frozenset({"share", "cmd", "map", "stats"})
+_AGENT_LEAVES = frozenset({"share", "cmd", "map"})
 
 
 def agent_of(key: object) -> str | None:
-    """The agent id in a concrete share/cmd/map/stats, alive or sense key, else None.
+    """The agent id in a concrete share/cmd/map, alive or sense key, else None.
 
     Any run is accepted; a wildcard or otherwise invalid agent chunk gives None.
     """

@@ -95,7 +95,7 @@ def median_us(fn: Callable[[], Any], batches: int, batch: int) -> float:
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], allow_abbrev=False)
     ap.add_argument("--batches", type=int, default=200, help="timed batches per case")
     ap.add_argument("--batch", type=int, default=50, help="calls per batch")
     args = ap.parse_args(argv)

@@ -82,7 +82,7 @@ def synthetic_records(scenario: Scenario, steps: int | None = None, seed: int = 
 def main(argv: list[str] | None = None) -> None:
     from experiments.metrics import compute_metrics
 
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], allow_abbrev=False)
     ap.add_argument("--agents", type=int, default=8)
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--targets", type=int, default=3)

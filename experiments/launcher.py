@@ -346,7 +346,7 @@ def _launch(opts: RunOptions) -> dict:
                     if opts.cost_step is not None and not terms_saved and steps_now >= opts.cost_step:
                         snap, _ = query_map(router, opts.run, cost_agent, MAP_QUERY_TIMEOUT_S, terms=True)
                         if snap is not None and snap.cost_terms:
-                            _save_cost_terms(snap, out, cost_agent)
+                            save_cost_terms(snap, out, cost_agent)
                             terms_saved = True
                 done_steps = steps_now
                 _carry_out_crashes(sc, crash_state, steps_now, agents, restart_agent)
@@ -423,7 +423,7 @@ def _await_final_shares(recorder: Recorder, last_step: int, expected: int, timeo
         time.sleep(0.02)
 
 
-def _save_cost_terms(snap: MapSnapshot, out: Path, agent: str) -> None:
+def save_cost_terms(snap: MapSnapshot, out: Path, agent: str) -> None:
     np.savez_compressed(out / f"cost_terms_{agent}.npz", _step=np.array(snap.map_step + 1), **snap.cost_terms)
 
 
@@ -431,16 +431,23 @@ def _collect_final_maps(router, opts: RunOptions, out: Path, terms_saved: bool) 
     """Ask every live agent for its knowledge map (and, unless saved during the run, one
     agent for its cost terms)."""
     cost_agent = opts.cost_agent or opts.scenario.agent_ids()[0]
-    maps: dict[str, np.ndarray] = {}
-    links: dict[str, dict] = {}
+    snapshots: dict[str, MapSnapshot] = {}
     for a in opts.scenario.agent_ids():
         snap, _ = query_map(router, opts.run, a, MAP_QUERY_TIMEOUT_S, terms=(a == cost_agent and not terms_saved))
-        if snap is None:
-            continue
-        maps[a] = snap.knowledge
-        links[a] = {s: dataclasses.asdict(st) for s, st in snap.link_stats.items()}
+        if snap is not None:
+            snapshots[a] = snap
+    write_map_files(out, snapshots)
+
+
+def write_map_files(out: Path, snapshots: dict[str, MapSnapshot]) -> None:
+    """``final_maps.npz``, ``links.json`` (per-sender link counters of each agent) and the
+    ``cost_terms_<agent>.npz`` of the snapshots that carry terms, from each agent's last
+    ``map`` reply (the launcher's queries, or the in-process twin's snapshots)."""
+    maps = {a: snap.knowledge for a, snap in snapshots.items()}
+    links = {a: {s: dataclasses.asdict(st) for s, st in snap.link_stats.items()} for a, snap in snapshots.items()}
+    for a, snap in snapshots.items():
         if snap.cost_terms:
-            _save_cost_terms(snap, out, a)
+            save_cost_terms(snap, out, a)
     if maps:
         np.savez_compressed(out / "final_maps.npz", **maps)
     (out / "links.json").write_text(json.dumps(links, indent=2, sort_keys=True))

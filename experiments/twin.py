@@ -38,7 +38,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-import numpy as np
 
 from threadpoolctl import threadpool_limits
 
@@ -224,23 +223,13 @@ def _simulate(sc: Scenario, run: str, record: Record, cost_agent: str | None, co
 def _write_maps(out: Path, snapshots: dict[str, bytes], early_terms: bytes | None, cost_agent: str) -> None:
     """``final_maps.npz``, ``links.json``, ``cost_terms_<agent>.npz`` from the snapshot replies,
     as ``experiments.launcher`` writes them from its map queries."""
-    from experiments.launcher import _save_cost_terms
+    from experiments.launcher import save_cost_terms, write_map_files
 
     if early_terms is not None:
         snap = codec.decode(early_terms, expected_kind="map")
         if snap.cost_terms:
-            _save_cost_terms(snap, out, cost_agent)
-    maps: dict[str, np.ndarray] = {}
-    links: dict[str, dict] = {}
-    for a, payload in snapshots.items():
-        snap = codec.decode(payload, expected_kind="map")
-        maps[a] = snap.knowledge
-        links[a] = {s: dataclasses.asdict(st) for s, st in snap.link_stats.items()}
-        if snap.cost_terms:
-            _save_cost_terms(snap, out, a)
-    if maps:
-        np.savez_compressed(out / "final_maps.npz", **maps)
-    (out / "links.json").write_text(json.dumps(links, indent=2, sort_keys=True))
+            save_cost_terms(snap, out, cost_agent)
+    write_map_files(out, {a: codec.decode(payload, expected_kind="map") for a, payload in snapshots.items()})
 
 
 def run_in_process(opts) -> dict:

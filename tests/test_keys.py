@@ -11,7 +11,6 @@ def test_keys_of_one_run_follow_design():
     assert keys.cmd("r1", "uav_0") == "swarmtrack/r1/agent/uav_0/cmd"
     assert keys.share("r1", "uav_0") == "swarmtrack/r1/agent/uav_0/share"
     assert keys.map_query("r1", "uav_0") == "swarmtrack/r1/agent/uav_0/map"
-    assert keys.stats("r1", "uav_0") == "swarmtrack/r1/agent/uav_0/stats"
     assert keys.alive("r1", "uav_0") == "swarmtrack/r1/alive/uav_0"
     assert keys.mission_weights("r1") == "swarmtrack/r1/mission/weights"
     assert keys.faults("r1") == "swarmtrack/r1/faults"
@@ -21,8 +20,6 @@ def test_keys_of_one_run_follow_design():
 def test_wildcards():
     assert keys.all_shares("r1") == "swarmtrack/r1/agent/*/share"
     assert keys.all_cmds("r1") == "swarmtrack/r1/agent/*/cmd"
-    assert keys.all_stats("r1") == "swarmtrack/r1/agent/*/stats"
-    assert keys.all_senses("r1") == "swarmtrack/r1/world/sense/*"
     assert keys.all_alive("r1") == "swarmtrack/r1/alive/*"
     assert keys.everything("r1") == "swarmtrack/r1/**"
 
@@ -45,7 +42,7 @@ def test_valid_ids_accepted(good):
 
 
 def test_agent_of_parses_agent_keys():
-    for make in (keys.share, keys.cmd, keys.map_query, keys.stats, keys.alive, keys.sense):
+    for make in (keys.share, keys.cmd, keys.map_query, keys.alive, keys.sense):
         assert keys.agent_of(make("run.7", "uav_3")) == "uav_3"
 
 

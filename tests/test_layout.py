@@ -18,7 +18,7 @@ FORBIDDEN = {
 PURE_CORE = ["common/motion.py", "common/grid.py", "common/rng.py", "agent/knowledge.py",
              "agent/tracking.py", "agent/controller.py", "agent/core.py", "agent/receive.py",
              "world/camera.py", "world/truth.py", "world/core.py"]
-IMPURE = {"zenoh", "msgpack", "time", "threading", "asyncio", "datetime", "multiprocessing", "socket"}
+IMPURE = {"zenoh", "msgpack", "msgspec", "time", "threading", "asyncio", "datetime", "multiprocessing", "socket"}
 # The one exception to "experiments reaches agent and world as processes": lab modules that
 # drive the pure cores in-process (the core benchmark, the in-process twin) may import the
 # pure-core modules of agent and world, and nothing else of them (never the nodes).
@@ -116,12 +116,30 @@ def test_numeric_core_is_pure(rel):
     assert not bad, f"{rel} imports {sorted(bad)}"
 
 
-def test_only_the_codec_imports_msgpack_and_only_the_session_module_opens_sessions():
+def test_only_the_codec_imports_msgpack_or_msgspec_and_only_the_session_module_opens_sessions():
     for package in PACKAGES:
         for path in sources(package):
             rel = path.relative_to(ROOT).as_posix()
             text = path.read_text()
             if rel != "common/codec.py":
-                assert "msgpack" not in imported_modules(text), rel
+                assert not {"msgpack", "msgspec"} & imported_modules(text), rel
             if rel != "common/session.py":
                 assert not opens_zenoh_session(text), rel
+
+
+def test_no_command_line_option_can_be_abbreviated():
+    """``--step`` must never be taken as ``--steps``: every parser sets ``allow_abbrev=False``
+    (sub-parsers too: ``add_parser`` passes it on only when given)."""
+    def no_abbrev(call: ast.Call) -> bool:
+        return any(k.arg == "allow_abbrev" and isinstance(k.value, ast.Constant) and k.value.value is False
+                   for k in call.keywords)
+
+    found = 0
+    for package in PACKAGES:
+        for path in sources(package):
+            for node in ast.walk(ast.parse(path.read_text())):
+                if (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)
+                        and node.func.attr in ("ArgumentParser", "add_parser")):
+                    found += 1
+                    assert no_abbrev(node), f"{path.relative_to(ROOT)}:{node.lineno} lets options be abbreviated"
+    assert found >= 8
