@@ -60,7 +60,7 @@ from agent.knowledge import KnowledgeMap
 from agent.tracking import TrackBank
 from common.config import (CameraConfig, ControllerGains, CostWeights, KnowledgeConfig, RegionConfig, Scenario,
                            TrackingConfig)
-from common.messages import Footprint, Sense, Share
+from common.messages import Footprint, Sense, Share, TrackTable
 from common.motion import MotionLimits, WallMode
 
 PEER_MEMORY_STEPS = 10   # forget a silent peer after this many steps
@@ -151,8 +151,8 @@ class StepOutput:
         Our footprint of step ``k``.
     detections : tuple of Detection
         Our detections of step ``k``.
-    tracks : tuple of TrackEstimate
-        Our track estimates at step ``k``.
+    tracks : TrackTable
+        Our track estimates at step ``k``, sorted by target id.
     waypoint_m, u_mps2 : ndarray, shape (2,)
     map_step : int
         Last step the consolidated map holds (``k - 1``).
@@ -165,7 +165,7 @@ class StepOutput:
     region: str
     footprint: Footprint
     detections: tuple
-    tracks: tuple
+    tracks: TrackTable
     waypoint_m: np.ndarray
     u_mps2: np.ndarray
     map_step: int
@@ -343,7 +343,7 @@ def core_step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], works
     bank = tracking.update(core.tracks, [d for sh in now for d in sh.detections], p.tracking, dt)
     bank = tracking.predict_to(bank, k, p.tracking, dt, bounds_m=core.knowledge.grid.bounds_m)
     bank = tracking.update(bank, sense.detections, p.tracking, dt)
-    bank = tracking.fuse(bank, [e for sh in now for e in sh.tracks], p.tracking, dt)
+    bank = tracking.fuse(bank, [sh.tracks for sh in now], p.tracking, dt)
 
     # 3. peers: newest record per peer, forget the silent and the gone
     peers = dict(core.peers)

@@ -47,8 +47,8 @@ bank: its track is created at the detection's step and predicted to the bank's s
 
 Track-to-track fusion
 ---------------------
-:func:`fuse` merges peers' :class:`~common.messages.TrackEstimate` s by covariance
-intersection (CI, Julier and Uhlmann 1997)::
+:func:`fuse` merges the estimates of peers' :class:`~common.messages.TrackTable` s by
+covariance intersection (CI, Julier and Uhlmann 1997)::
 
     P^-1 = w Pa^-1 + (1 - w) Pb^-1,   x = P (w Pa^-1 xa + (1 - w) Pb^-1 xb),   w in [0, 1]
 
@@ -73,7 +73,7 @@ from typing import Sequence
 import numpy as np
 
 from common.config import TrackingConfig
-from common.messages import Detection, TrackEstimate
+from common.messages import Detection, TrackTable
 from common.motion import bounce_off_walls, predict_gaussian
 
 # Applied detection keys are remembered for this many steps before the track's step
@@ -442,46 +442,55 @@ def _dominated(pa: np.ndarray, pb: np.ndarray) -> np.ndarray:
     return lam >= -tol
 
 
-def _estimate_arrays(estimates: Sequence[TrackEstimate]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(state (m, 4), covariance (m, 4, 4), step (m,))`` of the estimates (trusted: decoded)."""
-    return (np.array([e.state for e in estimates], dtype=float).reshape(-1, 4),
-            np.array([e.covariance for e in estimates], dtype=float).reshape(-1, 4, 4),
-            np.array([e.step for e in estimates], dtype=np.int64))
+def _rows_of(ours: np.ndarray, tids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For each id of ``tids`` (m,), its row in the sorted ids ``ours`` (k,) and whether it is
+    there: ``(rows (m,) int, known (m,) bool)``."""
+    rows = np.minimum(np.searchsorted(ours, tids), max(len(ours) - 1, 0))
+    known = (ours[rows] == tids) if len(ours) else np.zeros(len(tids), dtype=bool)
+    return rows, known
 
 
-
-def fuse(bank: TrackBank, estimates: Sequence[TrackEstimate], cfg: TrackingConfig, dt_s: float) -> TrackBank:
+def fuse(bank: TrackBank, tables: Sequence[TrackTable], cfg: TrackingConfig, dt_s: float) -> TrackBank:
     """Fuse peers' track estimates into ours by covariance intersection (never double counts).
 
-    Each estimate is predicted to the bank's step, then, in the order given (the agent core
-    passes them sorted by sender), fused into our track of its target; an estimate of a
-    target we have no track for is adopted as our track. Estimates newer than the bank are
-    skipped and counted in ``estimates_ahead``; so are estimates with no detection newer than
-    our track's (see the comment in the body).
+    The estimates of ``tables`` are taken in order (the agent core passes the tables sorted
+    by sender), table after table, row after row. Each estimate is predicted to the bank's
+    step, then fused into our track of its target; an estimate of a target we have no track
+    for is adopted as our track. Estimates newer than the bank are skipped and counted in
+    ``estimates_ahead``; so are estimates with no detection newer than our track's (see the
+    comment in the body).
     """
+    tables = [t for t in tables if len(t)]
+    if not tables:
+        return bank
+    tids = np.concatenate([t.target_ids for t in tables])
+    lasts = np.concatenate([t.last_detection_steps for t in tables])
+    tracks = bank.tracks
+    ours = np.array(sorted(tracks), dtype=np.int64)
+    rows, known = _rows_of(ours, tids)
     # an estimate whose newest detection is not newer than our track's brings no detection we
     # lack (exactly so with no loss; under loss a peer's older lost detections are not
     # recovered while we keep detecting the target ourselves): skip it before any arithmetic
-    tracks = bank.tracks
-    estimates = [e for e in estimates
-                 if e.target_id not in tracks or e.last_detection_step > tracks[e.target_id].last_detection_step]
-    if not estimates:
+    if known.any():
+        our_lasts = np.array([tracks[t].last_detection_step for t in ours.tolist()], dtype=np.int64)
+        keep = ~known | (lasts > our_lasts[rows])
+    else:
+        keep = np.ones(len(tids), dtype=bool)
+    if not keep.any():
         return bank
-    xs, ps, steps = _estimate_arrays(estimates)
+    steps = np.concatenate([t.steps for t in tables])[keep]
     now = steps <= bank.step
     ahead = bank.estimates_ahead + int((~now).sum())
     if not now.any():
         return replace(bank, estimates_ahead=ahead)
-    idx = np.flatnonzero(now)
-    xb, pb = _predict_batch(xs[idx], ps[idx], bank.step - steps[idx], cfg, dt_s)
-    tids = np.array([e.target_id for e in estimates], dtype=np.int64)[idx]
-    lasts = np.array([e.last_detection_step for e in estimates], dtype=np.int64)[idx]
+    idx = np.flatnonzero(keep)[now]
+    xs = np.concatenate([t.states for t in tables])
+    ps = np.concatenate([t.covariances for t in tables])
+    xb, pb = _predict_batch(xs[idx], ps[idx], bank.step - steps[now], cfg, dt_s)
+    tids, lasts, rows, known = tids[idx], lasts[idx], rows[idx], known[idx]
     tracks = dict(bank.tracks)
     lost_m2 = 2.0 * cfg.drop_position_sigma_m ** 2
     # quick pass: estimates our current tracks dominate change nothing (CI optimum w = 1)
-    ours = np.array(sorted(tracks), dtype=np.int64)
-    rows = np.minimum(np.searchsorted(ours, tids), max(len(ours) - 1, 0))
-    known = (ours[rows] == tids) if len(ours) else np.zeros(len(tids), dtype=bool)
     skip = np.zeros(len(tids), dtype=bool)
     if known.any():
         pa = np.array([tracks[int(t)].P for t in ours])
@@ -516,8 +525,12 @@ def fuse(bank: TrackBank, estimates: Sequence[TrackEstimate], cfg: TrackingConfi
     return replace(bank, tracks=tracks, estimates_ahead=ahead)
 
 
-def estimates(bank: TrackBank) -> tuple[TrackEstimate, ...]:
-    """The bank's tracks as shareable estimates, sorted by target id (copies)."""
-    return tuple(TrackEstimate(target_id=t.target_id, step=t.step, state=t.x.copy(), covariance=t.P.copy(),
-                               last_detection_step=t.last_detection_step)
-                 for _, t in sorted(bank.tracks.items()))
+def estimates(bank: TrackBank) -> TrackTable:
+    """The bank's tracks as a table of shareable estimates, sorted by target id (copies)."""
+    ts = [t for _, t in sorted(bank.tracks.items())]
+    n = len(ts)
+    return TrackTable(target_ids=np.array([t.target_id for t in ts], dtype=np.int64),
+                      steps=np.array([t.step for t in ts], dtype=np.int64),
+                      last_detection_steps=np.array([t.last_detection_step for t in ts], dtype=np.int64),
+                      states=np.array([t.x for t in ts], dtype=float).reshape(n, 4),
+                      covariances=np.array([t.P for t in ts], dtype=float).reshape(n, 4, 4))

@@ -71,8 +71,11 @@ on the packed bytes, so it raises :class:`EncodeError` instead of ever sending w
 would reject (a footprint or detection of another sender or step, a non-PD covariance after
 rounding to float32, a digest that is not lowercase hex, too large for its kind, ...).
 
-Decoded arrays are writable float64 and own their data, except that a Share's track states
-and covariances are (disjoint) views into one state array and one covariance array per message.
+A Share's tracks decode to a :class:`~common.messages.TrackTable` built straight from the wire
+columns, with no object per track (iterating the table makes ``TrackEstimate`` s on demand).
+Decoded arrays are writable float64 and own their data, except the table's: its states and
+covariances are (disjoint) views of one ``(n, 20)`` float64 array per message, its ids, steps
+and last detection steps rows of one ``(3, n)`` int64 array.
 
 Recording file
 --------------
@@ -98,8 +101,7 @@ from common.config import CostWeights
 from common.faults import parse_link
 from common.keys import MAX_ID_LEN
 from common.messages import (SCHEMA_VERSION, Cmd, Detection, FaultChange, Footprint, Header,
-                             LinkStats, MapSnapshot, MissionWeights, Sense, Share, TrackEstimate,
-                             Truth)
+                             LinkStats, MapSnapshot, MissionWeights, Sense, Share, TrackTable, Truth)
 
 KIB = 1024
 MIB = 1024 * KIB
@@ -138,6 +140,8 @@ _TRIU = np.triu_indices(4)
 # a (4, 4) covariance from its 10 upper-triangle values (row-major): P_ij = upper[index[i, j]]
 _UPPER_OF = {(int(i), int(j)): k for k, (i, j) in enumerate(zip(*_TRIU))}
 _SYM_FROM_UPPER = np.array([[_UPPER_OF[min(i, j), max(i, j)] for j in range(4)] for i in range(4)])
+# a track row [x (4), P upper (10)] -> [x (4), P row-major (16)]
+_ROW_FROM_WIRE = np.concatenate([np.arange(4), 4 + _SYM_FROM_UPPER.ravel()])
 
 
 class DecodeError(ValueError):
@@ -321,35 +325,39 @@ def _grid(g: _GridW, what: str, dtypes: tuple[str, ...]) -> np.ndarray:
         raise DecodeError(f"{what}: {len(g.data)} bytes for {g.rows} x {g.cols} {g.dtype}")
     arr = np.frombuffer(g.data, dtype).reshape(g.rows, g.cols).astype(np.float64)
     # a float64 sum of float16/32 values cannot overflow: it is finite iff every value is
-    if not (math.isfinite(arr.sum()) if dtype.itemsize < 8 else np.isfinite(arr).all()):
+    if not (math.isfinite(np.add.reduce(arr, None)) if dtype.itemsize < 8 else np.isfinite(arr).all()):
         raise DecodeError(f"{what}: contains NaN or inf")
     return arr
 
 
-def _tracks(t: _TracksW, step: int) -> tuple[list, list, np.ndarray, np.ndarray]:
-    """Track steps, last detection steps, states ``(n, 4)`` and covariances ``(n, 4, 4)``."""
+def _tracks(t: _TracksW, step: int) -> TrackTable:
+    """The tracks as a table, built from the wire arrays (no object per track): its states
+    and covariances are views of one ``(n, 20)`` float64 array of rows ``[x (4), P (16)]``."""
     n = len(t.ids)
     if len(t.age) != n or len(t.since) != n:
         raise DecodeError(f"trk: {n} ids but {len(t.age)} ages and {len(t.since)} since")
     if len(t.xp) != 56 * n:
         raise DecodeError(f"trk.xp: {len(t.xp)} bytes for {n} tracks of 14 float32")
     if n == 0:
-        return [], [], np.zeros((0, 4)), np.zeros((0, 4, 4))
+        return TrackTable.empty()
     if len(set(t.ids)) != n:
         raise DecodeError(f"trk.ids: duplicate target id ({t.ids!r})")
+    # track step = header step - age, last detection step = track step - since (all < 2**62)
     steps = [step - a for a in t.age]
     lasts = [s - d for s, d in zip(steps, t.since)]
     if min(lasts) < 0:
         raise DecodeError("trk: a track or last detection step < 0")
-    a = np.frombuffer(t.xp, _F4).astype(np.float64).reshape(n, 14)
-    if not math.isfinite(a.sum()):  # float32 values: as in _grid
+    columns = np.array((t.ids, steps, lasts), dtype=np.int64)
+    rows = np.frombuffer(t.xp, _F4).reshape(n, 14).take(_ROW_FROM_WIRE, axis=1).astype(np.float64)
+    # float32 values: as in _grid; every wire value is in a row
+    if not math.isfinite(np.add.reduce(rows, None)):
         raise DecodeError("trk.xp: contains NaN or inf")
-    cov = a[:, 4 + _SYM_FROM_UPPER]  # (n, 4, 4) from the upper triangles after the states
+    cov = rows[:, 4:].reshape(n, 4, 4)
     try:
         np.linalg.cholesky(cov)
     except np.linalg.LinAlgError:
         raise DecodeError("trk.xp: a covariance is not positive definite") from None
-    return steps, lasts, a[:, :4], cov
+    return _Table(columns[0], columns[1], columns[2], rows[:, :4], cov)
 
 
 def _check_sense(w: _SenseW) -> None:
@@ -423,8 +431,8 @@ def _builder(cls: type) -> Any:
     return namespace["build"]
 
 
-_Header, _Footprint, _Detection, _Track, _Stats = map(
-    _builder, (Header, Footprint, Detection, TrackEstimate, LinkStats))
+_Header, _Footprint, _Detection, _Table, _Stats = map(
+    _builder, (Header, Footprint, Detection, TrackTable, LinkStats))
 _Sense, _Share, _Cmd = map(_builder, (Sense, Share, Cmd))
 
 
@@ -450,8 +458,7 @@ def _sense_of(w: _SenseW, _: None) -> Sense:
 
 
 def _share_of(w: _ShareW, parts: tuple) -> Share:
-    (steps, lasts, states, cov), summary = parts
-    tracks = tuple(map(_Track, w.trk.ids, steps, states, cov, lasts))
+    tracks, summary = parts
     return _Share(_header(w), w.region, np.array(w.state), np.array(w.wp),
                   _footprint(w.fp, w.sender, w.step), _detections(w.det, w.sender, w.step), tracks,
                   w.mstep, w.digest.hex(), summary, w.ma, _stats(w.stats))
@@ -541,32 +548,23 @@ def _stats_w(s: LinkStats) -> _StatsW:
     return _StatsW(s.delivered, s.dropped, s.malformed, s.late)
 
 
-def _track_arrays(tracks: tuple[TrackEstimate, ...]) -> tuple[np.ndarray, np.ndarray]:
-    """States ``(n, 4)`` and covariances ``(n, 4, 4)`` of the tracks, float64: stacked in one
-    go, or track by track (reshaped, so a ``(4, 1)`` state still encodes) when that fails."""
-    n = len(tracks)
-    states = [t.state for t in tracks]
-    covariances = [t.covariance for t in tracks]
-    try:
-        return (np.array(states, dtype=np.float64).reshape(n, 4),
-                np.array(covariances, dtype=np.float64).reshape(n, 4, 4))
-    except (TypeError, ValueError):
-        pass
-    x = np.empty((n, 4))
-    cov = np.empty((n, 4, 4))
-    for i, (s, c) in enumerate(zip(states, covariances)):
-        x[i] = np.asarray(s, dtype=np.float64).reshape(4)
-        cov[i] = np.asarray(c, dtype=np.float64).reshape(4, 4)
-    return x, cov
-
-
-def _tracks_w(tracks: tuple[TrackEstimate, ...], step: int) -> _TracksW:
-    x, cov = _track_arrays(tracks)
+def _tracks_w(table: TrackTable, step: int) -> _TracksW:
+    if not isinstance(table, TrackTable):
+        raise EncodeError(f"tracks: a {type(table).__name__}, not a TrackTable (TrackTable.of(estimates))")
+    ids = np.asarray(table.target_ids)
+    steps = np.asarray(table.steps)
+    lasts = np.asarray(table.last_detection_steps)
+    n = len(ids)
+    if steps.shape != (n,) or lasts.shape != (n,):
+        raise EncodeError(f"tracks: {ids.shape} target ids, {steps.shape} steps and {lasts.shape} last "
+                          f"detection steps, expected ({n},) each")
+    x = np.asarray(table.states, dtype=np.float64).reshape(n, 4)
+    cov = np.asarray(table.covariances, dtype=np.float64).reshape(n, 4, 4)
     # P_sym = (P + P^T) / 2, sent as its upper triangle
     upper = 0.5 * (cov[:, _TRIU[0], _TRIU[1]] + cov[:, _TRIU[1], _TRIU[0]])
     xp = np.concatenate([x, upper], axis=1).astype(_F4).tobytes()
-    return _TracksW([t.target_id for t in tracks], [step - t.step for t in tracks],
-                    [t.step - t.last_detection_step for t in tracks], xp)
+    # non-integer ids or steps stay what they are and fail the receiver's schema
+    return _TracksW(ids.tolist(), (step - steps).tolist(), (steps - lasts).tolist(), xp)
 
 
 def _sense_w(m: Sense) -> _SenseW:

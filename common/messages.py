@@ -8,6 +8,7 @@ Positions are metres in the world frame, states are ``[x, y, vx, vy]``.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Iterable, Iterator
 
 import numpy as np
 
@@ -80,6 +81,67 @@ class TrackEstimate:
     last_detection_step: int
 
 
+@dataclass(frozen=True, eq=False)
+class TrackTable:
+    """One agent's track estimates column by column: estimate ``i`` is row ``i`` of every
+    array. A Share carries its tracks in this form, so that decoding and fusing them are a few
+    array operations rather than one object per track.
+
+    Attributes
+    ----------
+    target_ids : ndarray, shape (n,), int64
+    steps : ndarray, shape (n,), int64
+        Step each estimate refers to.
+    last_detection_steps : ndarray, shape (n,), int64
+    states : ndarray, shape (n, 4), float64
+    covariances : ndarray, shape (n, 4, 4), float64, each symmetric positive definite
+
+    Build one with :meth:`of` or :meth:`empty`; iterating yields :class:`TrackEstimate` s
+    (made on demand, their arrays views of the table's rows).
+    """
+
+    target_ids: np.ndarray
+    steps: np.ndarray
+    last_detection_steps: np.ndarray
+    states: np.ndarray
+    covariances: np.ndarray
+
+    @classmethod
+    def of(cls, estimates: Iterable[TrackEstimate]) -> TrackTable:
+        """The table of ``estimates``, in their order (arrays copied; a state of any shape
+        with 4 values and a covariance with 16 are taken)."""
+        es = list(estimates)
+        n = len(es)
+        states = np.empty((n, 4))
+        covariances = np.empty((n, 4, 4))
+        for i, e in enumerate(es):
+            states[i] = np.asarray(e.state, dtype=np.float64).reshape(4)
+            covariances[i] = np.asarray(e.covariance, dtype=np.float64).reshape(4, 4)
+        return cls(np.array([e.target_id for e in es], dtype=np.int64).reshape(n),
+                   np.array([e.step for e in es], dtype=np.int64).reshape(n),
+                   np.array([e.last_detection_step for e in es], dtype=np.int64).reshape(n),
+                   states, covariances)
+
+    @classmethod
+    def empty(cls) -> TrackTable:
+        """A table of no estimates."""
+        return cls.of(())
+
+    def __len__(self) -> int:
+        return len(self.target_ids)
+
+    def __iter__(self) -> Iterator[TrackEstimate]:
+        for i, (tid, step, last) in enumerate(zip(self.target_ids.tolist(), self.steps.tolist(),
+                                                  self.last_detection_steps.tolist())):
+            yield TrackEstimate(tid, step, self.states[i], self.covariances[i], last)
+
+    def equals(self, other: object) -> bool:
+        """Whether ``other`` is a table of the same estimates in the same order (exact values)."""
+        return isinstance(other, TrackTable) and all(
+            np.array_equal(getattr(self, name), getattr(other, name))
+            for name in ("target_ids", "steps", "last_detection_steps", "states", "covariances"))
+
+
 @dataclass(frozen=True)
 class Sense:
     """world -> agent, step k: own state measurement, footprint, detections, roster."""
@@ -111,6 +173,8 @@ class Share:
     ----------
     state : ndarray, shape (4,)
     waypoint_m : ndarray, shape (2,)
+    tracks : TrackTable
+        The sender's track estimates (an agent sends its tracks sorted by target id).
     map_summary : ndarray, shape (by, bx), float
         Block means of the consolidated knowledge map (for divergence metrics).
     """
@@ -121,7 +185,7 @@ class Share:
     waypoint_m: np.ndarray
     footprint: Footprint
     detections: tuple[Detection, ...]
-    tracks: tuple[TrackEstimate, ...]
+    tracks: TrackTable
     map_step: int          # last step whose footprints the consolidated map holds
     map_digest: str        # hex digest of the consolidated knowledge map
     map_summary: np.ndarray

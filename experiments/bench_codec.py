@@ -21,7 +21,7 @@ import numpy as np
 
 from common import codec
 from common.messages import (Cmd, Detection, Footprint, Header, LinkStats, MapSnapshot, Sense, Share,
-                             TrackEstimate, Truth)
+                             TrackEstimate, TrackTable, Truth)
 
 DIGEST = "5f3c9a0e" * 8  # sha256-length lowercase hex
 
@@ -37,13 +37,13 @@ def _detections(sender: str, step: int, n: int, rng: np.random.Generator) -> tup
                            variance_m2=float(rng.uniform(4.0, 9.0))) for i in range(n))
 
 
-def _tracks(step: int, n: int, rng: np.random.Generator) -> tuple[TrackEstimate, ...]:
+def _tracks(step: int, n: int, rng: np.random.Generator) -> TrackTable:
     out = []
     for i in range(n):
         a = rng.normal(size=(4, 4))
         out.append(TrackEstimate(target_id=i, step=step, state=rng.normal(size=4) * 100.0,
                                  covariance=a @ a.T + np.eye(4), last_detection_step=step - 1 - i))
-    return tuple(out)
+    return TrackTable.of(out)
 
 
 def share(n_tracks: int, n_det: int = 3, step: int = 1234, seed: int = 0) -> Share:

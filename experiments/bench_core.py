@@ -138,7 +138,7 @@ def _stages(core, sense, shares, workspace, reps: int) -> dict[str, float]:
         bank = tracking.update(core.tracks, [d for s in shares for d in s.detections], p.tracking, p.dt_s)
         bank = tracking.predict_to(bank, sense.header.step, p.tracking, p.dt_s, bounds_m=bounds_m)
         bank = tracking.update(bank, sense.detections, p.tracking, p.dt_s)
-        return tracking.fuse(bank, [e for s in shares for e in s.tracks], p.tracking, p.dt_s)
+        return tracking.fuse(bank, [s.tracks for s in shares], p.tracking, p.dt_s)
 
     bank = track()
     targets = [(t.x, t.P) for _, t in sorted(bank.tracks.items())]

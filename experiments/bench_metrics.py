@@ -14,7 +14,8 @@ import time
 import numpy as np
 
 from common.config import Scenario
-from common.messages import Cmd, Detection, Footprint, Header, LinkStats, Sense, Share, TrackEstimate, Truth
+from common.messages import (Cmd, Detection, Footprint, Header, LinkStats, Sense, Share, TrackEstimate,
+                             TrackTable, Truth)
 from common.rng import stream
 
 
@@ -63,7 +64,7 @@ def synthetic_records(scenario: Scenario, steps: int | None = None, seed: int = 
                 for j, t in enumerate(targets)
                 if abs(tpos[j, 0] - fp.center_m[0]) <= cam.half_width_m[0]
                 and abs(tpos[j, 1] - fp.center_m[1]) <= cam.half_width_m[1])
-            tracks = tuple(
+            tracks = TrackTable.of(
                 TrackEstimate(t, k, np.r_[tpos[j] + rng.normal(0.0, 5.0, 2), tvel[j] + rng.normal(0.0, 1.0, 2)],
                               np.diag([25.0, 25.0, 1.0, 1.0]) * (1.0 + 0.1 * i), max(k - i, 0))
                 for j, t in enumerate(targets))

@@ -221,7 +221,7 @@ def collect(records: Iterable[Sequence], scenario: Scenario, timing: Mapping[str
     for by in shares.values():
         agent_set.update(by)
         for sh in by.values():
-            target_set.update(int(e.target_id) for e in sh.tracks)
+            target_set.update(sh.tracks.target_ids.tolist())
     agent_ids = sorted(agent_set, key=natural_key)
     target_ids = sorted(target_set)
     a_index = {a: i for i, a in enumerate(agent_ids)}
@@ -249,12 +249,12 @@ def collect(records: Iterable[Sequence], scenario: Scenario, timing: Mapping[str
         best: dict[int, tuple] = {}
         by = shares.get(k, {})
         for a in sorted(by, key=natural_key):
-            for est in by[a].tracks:
-                tid = int(est.target_id)
-                x, cov = _to_step(np.asarray(est.state, dtype=float), np.asarray(est.covariance, dtype=float),
-                                  k - int(est.step), dt_s, sigma)
+            tab = by[a].tracks
+            for tid, step, last, state, p0 in zip(tab.target_ids.tolist(), tab.steps.tolist(),
+                                                  tab.last_detection_steps.tolist(), tab.states, tab.covariances):
+                x, cov = _to_step(state, p0, k - step, dt_s, sigma)
                 tracked[si, t_index[tid]] = True
-                key = (float(np.trace(cov[:2, :2])), -int(est.last_detection_step), natural_key(a))
+                key = (float(np.trace(cov[:2, :2])), -last, natural_key(a))
                 if tid not in best or key < best[tid][0]:
                     best[tid] = (key, x, cov)
                 est_row.append(si)

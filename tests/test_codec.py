@@ -22,7 +22,7 @@ from common.faults import parse_link
 from common.keys import is_valid_id
 from common.messages import (SCHEMA_VERSION, Cmd, Detection, FaultChange, Footprint, Header,
                              LinkStats, MapSnapshot, MissionWeights, Sense, Share, TrackEstimate,
-                             Truth)
+                             TrackTable, Truth)
 
 DIGEST = "0123456789abcdef" * 2  # as agent.knowledge.digest makes them: 32 lowercase hex digits
 
@@ -52,7 +52,7 @@ def _share(n_tracks=3, n_det=2, step=7, summary_shape=(10, 16), digest=DIGEST, s
     return Share(header=Header(sender="uav_1", step=step, t_s=step * 1.0), region="main",
                  state=rng.normal(size=4), waypoint_m=rng.normal(size=2),
                  footprint=_fp(step=step), detections=tuple(_det(i, step=step) for i in range(n_det)),
-                 tracks=tuple(_track(rng, i, step) for i in range(n_tracks)), map_step=step - 1,
+                 tracks=TrackTable.of(_track(rng, i, step) for i in range(n_tracks)), map_step=step - 1,
                  map_digest=digest, map_summary=rng.random(summary_shape) * 20,
                  mission_achievement=-0.125, stats=LinkStats(delivered=10, dropped=2, malformed=1, late=0))
 
@@ -115,10 +115,10 @@ def _messages():
 def _rounded(msg):
     """What a message becomes on the wire: float32 tracks, float16 summary, symmetric covariance."""
     if isinstance(msg, Share):
-        tracks = tuple(dataclasses.replace(
-            t, state=t.state.astype(np.float32).astype(np.float64),
-            covariance=(0.5 * (t.covariance + t.covariance.T)).astype(np.float32).astype(np.float64))
-            for t in msg.tracks)
+        t = msg.tracks
+        tracks = dataclasses.replace(
+            t, states=t.states.astype(np.float32).astype(np.float64),
+            covariances=(0.5 * (t.covariances + t.covariances.transpose(0, 2, 1))).astype(np.float32).astype(np.float64))
         return dataclasses.replace(msg, tracks=tracks,
                                    map_summary=msg.map_summary.astype(np.float16).astype(np.float64))
     if isinstance(msg, MapSnapshot):
@@ -128,13 +128,13 @@ def _rounded(msg):
 
 
 def assert_same(a, b, path="msg"):
-    """Field-by-field exact equality, numpy arrays must come back as float64."""
+    """Field-by-field exact equality; numpy arrays must come back as float64 (int64 for integers)."""
     if dataclasses.is_dataclass(a):
         assert type(a) is type(b), path
         for f in dataclasses.fields(a):
             assert_same(getattr(a, f.name), getattr(b, f.name), f"{path}.{f.name}")
     elif isinstance(a, np.ndarray):
-        assert isinstance(b, np.ndarray) and b.dtype == np.float64, path
+        assert isinstance(b, np.ndarray) and b.dtype == (np.int64 if a.dtype.kind in "iu" else np.float64), path
         assert a.shape == b.shape and np.array_equal(a, b), path
     elif isinstance(a, (tuple, list)):
         assert type(a) is type(b) and len(a) == len(b), path
@@ -203,15 +203,21 @@ def contract_violations(msg):
         need(is_valid_id(msg.region) and _array(msg.state, (4,)) and _array(msg.waypoint_m, (2,)), "share fields")
         need(_footprint_ok(msg.footprint, h.sender, h.step), "share footprint")
         need(_detections_ok(msg.detections, h.sender, h.step), "share detections")
-        ids = [t.target_id for t in msg.tracks]
-        need(len(set(ids)) == len(ids) and all(_int_in(i, 0) for i in ids), "track ids")
-        for t in msg.tracks:
-            need(type(t.step) is int and type(t.last_detection_step) is int
-                 and 0 <= t.last_detection_step <= t.step <= h.step, "track steps")
-            need(_array(t.state, (4,)) and _array(t.covariance, (4, 4)), "track arrays")
-            if _array(t.covariance, (4, 4)):
-                need(np.array_equal(t.covariance, t.covariance.T)
-                     and bool(np.all(np.linalg.eigvalsh(t.covariance) > 0)), "track covariance PD")
+        t = msg.tracks
+        need(type(t) is TrackTable, "tracks type")
+        columns = (t.target_ids, t.steps, t.last_detection_steps)
+        n = len(t.target_ids) if isinstance(t.target_ids, np.ndarray) else -1
+        if not all(isinstance(c, np.ndarray) and c.dtype == np.int64 and c.shape == (n,) for c in columns):
+            bad.append("track columns")
+        else:
+            ids = t.target_ids.tolist()
+            need(len(set(ids)) == n and all(i >= 0 for i in ids), "track ids")
+            need(all(0 <= last <= step <= h.step for step, last in zip(t.steps.tolist(), t.last_detection_steps.tolist())),
+                 "track steps")
+            need(_array(t.states, (n, 4)) and _array(t.covariances, (n, 4, 4)), "track arrays")
+            if _array(t.covariances, (n, 4, 4)):
+                need(np.array_equal(t.covariances, t.covariances.transpose(0, 2, 1))
+                     and bool(np.all(np.linalg.eigvalsh(t.covariances) > 0)), "track covariance PD")
         need(_int_in(msg.map_step, -1) and msg.map_step <= h.step, "map_step")
         need(isinstance(msg.map_digest, str), "digest")
         need(_array(msg.map_summary) and msg.map_summary.ndim == 2, "map_summary")
@@ -255,6 +261,65 @@ def test_round_trip_every_kind(msg):
     assert_same(_rounded(msg), out)
     assert contract_violations(out) == []
     assert_same(out, decode(encode(out)))  # the rounded form is a fixed point
+
+
+def test_track_table_of_estimates_and_back():
+    rng = np.random.default_rng(5)
+    estimates = [_track(rng, i, step=9) for i in (4, 0, 7)]
+    table = TrackTable.of(estimates)
+    assert len(table) == 3 and table.target_ids.tolist() == [4, 0, 7]
+    assert table.states.shape == (3, 4) and table.covariances.shape == (3, 4, 4)
+    assert {c.dtype for c in (table.target_ids, table.steps, table.last_detection_steps)} == {np.dtype(np.int64)}
+    back = list(table)
+    for e, b in zip(estimates, back):
+        assert type(b) is TrackEstimate and type(b.target_id) is type(b.step) is type(b.last_detection_step) is int
+        assert (b.target_id, b.step, b.last_detection_step) == (e.target_id, e.step, e.last_detection_step)
+        assert np.array_equal(b.state, e.state) and np.array_equal(b.covariance, e.covariance)
+    assert table.equals(TrackTable.of(back)) and not table.equals(TrackTable.of(back[:2]))
+    assert not table.equals(TrackTable.of(back[::-1])) and not table.equals(tuple(back))
+    estimates[0].state[0] += 1.0  # the table holds copies
+    assert table.states[0, 0] != estimates[0].state[0]
+    empty = TrackTable.empty()
+    assert len(empty) == 0 and list(empty) == [] and empty.states.shape == (0, 4)
+    assert empty.covariances.shape == (0, 4, 4) and empty.target_ids.dtype == np.int64
+
+
+def test_decoded_tracks_equal_the_rounded_table():
+    s = _share(n_tracks=20, n_det=3)
+    out = decode(encode(s)).tracks
+    assert out.equals(_rounded(s).tracks)
+    assert decode(encode(dataclasses.replace(s, tracks=out))).tracks.equals(out)
+
+
+def test_covariances_accepted_exactly_when_cholesky_succeeds():
+    """decode's positive definiteness test says what np.linalg.cholesky says, matrix by matrix:
+    definite, semi-definite (singular), indefinite, tiny and huge scales, after float32 rounding."""
+    rng = np.random.default_rng(11)
+    w = _wire(_share(n_tracks=1))
+    accepted = rejected = 0
+    for _ in range(400):
+        q, _ = np.linalg.qr(rng.normal(size=(4, 4)))
+        eig = rng.choice([1.0, 0.1, 1e-3, 1e-7], size=4)
+        if rng.random() < 0.5:  # one eigenvalue zero, barely or clearly negative
+            eig[rng.integers(4)] = rng.choice([0.0, -1e-9, -1e-3, -1.0])
+        eig *= 10.0 ** rng.integers(-6, 7)
+        p = (q * eig) @ q.T
+        upper = (0.5 * (p + p.T))[np.triu_indices(4)].astype(np.float32)
+        xp = np.concatenate([np.zeros(4, np.float32), upper])
+        sym = upper.astype(np.float64)[codec._SYM_FROM_UPPER]
+        try:
+            np.linalg.cholesky(sym)
+            definite = True
+        except np.linalg.LinAlgError:
+            definite = False
+        payload = _pack(_with_xp(w, xp[None]))
+        if definite:
+            accepted += 1
+            assert np.array_equal(next(iter(decode(payload).tracks)).covariance, sym)
+        else:
+            rejected += 1
+            _reject(payload, match="positive definite")
+    assert accepted > 50 and rejected > 50
 
 
 def test_every_kind_is_covered():
@@ -318,17 +383,24 @@ def test_share_size_budget():
 def test_decoded_arrays_are_writable_float64_and_independent():
     payload = encode(_share(n_tracks=3))
     out = decode(payload)
-    arrays = [out.state, out.waypoint_m, out.map_summary]
-    arrays += [a for t in out.tracks for a in (t.state, t.covariance)]
+    tab = out.tracks
+    arrays = [out.state, out.waypoint_m, out.map_summary, tab.states, tab.covariances]
+    arrays += [a for t in tab for a in (t.state, t.covariance)]
     for a in arrays:
         assert a.dtype == np.float64 and a.flags.writeable
-    for i, a in enumerate(arrays):
-        for b in arrays[i + 1:]:
+    for i, a in enumerate(arrays[:5]):
+        for b in arrays[i + 1:5]:
             assert not np.shares_memory(a, b)
-    before = out.tracks[1].state.copy()
-    out.tracks[0].state[:] = 0.0
-    out.tracks[0].covariance[:] = 0.0
-    assert np.array_equal(out.tracks[1].state, before)
+    estimates = list(tab)
+    for i, a in enumerate(estimates):
+        for b in estimates[i + 1:]:
+            assert not np.shares_memory(a.state, b.state) and not np.shares_memory(a.covariance, b.covariance)
+    columns = (tab.target_ids, tab.steps, tab.last_detection_steps)
+    assert all(c.dtype == np.int64 and c.flags.writeable for c in columns)
+    before = tab.states[1].copy()
+    tab.states[0] = 0.0
+    tab.covariances[0] = 0.0
+    assert np.array_equal(tab.states[1], before)
     assert_same(decode(payload), decode(payload))  # nothing shared with the payload either
     truth = decode(encode(_truth()))
     rows = list(truth.agent_states.values()) + list(truth.target_states.values())
@@ -526,14 +598,16 @@ def test_encode_refuses_what_the_wire_cannot_carry():
         encode(_sense(footprint=_fp(sender="uav_0")))
     with pytest.raises(EncodeError, match="digest"):
         encode(dataclasses.replace(s, map_digest="ABC"))
-    t0 = s.tracks[0]
+    t0 = next(iter(s.tracks))
     with pytest.raises(EncodeError):
-        encode(dataclasses.replace(s, tracks=(dataclasses.replace(t0, last_detection_step=t0.step + 1),)))
+        encode(dataclasses.replace(s, tracks=TrackTable.of([dataclasses.replace(t0, last_detection_step=t0.step + 1)])))
     with pytest.raises(EncodeError):
-        encode(dataclasses.replace(s, tracks=(t0, t0)))  # duplicate target id
+        encode(dataclasses.replace(s, tracks=TrackTable.of([t0, t0])))  # duplicate target id
     singular = np.zeros((4, 4))
     with pytest.raises(EncodeError, match="positive definite"):
-        encode(dataclasses.replace(s, tracks=(dataclasses.replace(t0, covariance=singular),)))
+        encode(dataclasses.replace(s, tracks=TrackTable.of([dataclasses.replace(t0, covariance=singular)])))
+    with pytest.raises(EncodeError, match="TrackTable"):
+        encode(dataclasses.replace(s, tracks=tuple(s.tracks)))
 
 
 def test_invalid_ids_names_and_values_rejected():
@@ -596,12 +670,15 @@ def test_encode_rejects_non_messages():
 @pytest.mark.filterwarnings("ignore:overflow encountered in cast")
 def test_encode_refuses_exactly_what_decode_would_reject():
     base = _share(n_tracks=3, n_det=2)
-    t0 = base.tracks[0]
+    t0 = next(iter(base.tracks))
     bad_cov = t0.covariance.copy()
     bad_cov[0, 1] = bad_cov[1, 0] = 1e3 * np.sqrt(bad_cov[0, 0] * bad_cov[1, 1])
 
     def track(**changes):
-        return dataclasses.replace(base, tracks=(dataclasses.replace(t0, **changes),))
+        return dataclasses.replace(base, tracks=TrackTable.of([dataclasses.replace(t0, **changes)]))
+
+    def table(**changes):
+        return dataclasses.replace(base, tracks=dataclasses.replace(base.tracks, **changes))
 
     rejected = {
         "nan state": dataclasses.replace(base, state=np.array([0.0, np.nan, 0.0, 0.0])),
@@ -623,7 +700,11 @@ def test_encode_refuses_exactly_what_decode_would_reject():
         "track cov": track(covariance=bad_cov),
         "track id": track(target_id=-1),
         "track ahead": track(step=base.header.step + 1),
-        "short state": track(state=t0.state[:3]),
+        "short states": table(states=base.tracks.states[:, :3]),
+        "fewer states": table(states=base.tracks.states[:2]),
+        "fewer steps": table(steps=base.tracks.steps[:2]),
+        "float ids": table(target_ids=base.tracks.target_ids + 0.5),
+        "tracks as estimates": dataclasses.replace(base, tracks=tuple(base.tracks)),
         "step as text": dataclasses.replace(base, map_step="6"),
         "bad header step": dataclasses.replace(base, header=Header(sender="uav_1", step=-3, t_s=1.0)),
     }
@@ -631,10 +712,11 @@ def test_encode_refuses_exactly_what_decode_would_reject():
         "column state": track(state=t0.state.reshape(4, 1)),
         "huge float64 state": dataclasses.replace(base, state=np.full(4, 1e308)),
         "int t_s": dataclasses.replace(base, header=Header(sender="uav_1", step=7, t_s=7)),
-        "numpy scalars": dataclasses.replace(base, map_step=np.int64(6), mission_achievement=np.float32(0.5),
-                                             tracks=tuple(dataclasses.replace(t, target_id=np.int32(t.target_id),
-                                                                              step=np.int64(t.step))
-                                                          for t in base.tracks)),
+        "numpy scalars": dataclasses.replace(base, map_step=np.int64(6), mission_achievement=np.float32(0.5)),
+        "int32 and float32 tables": table(target_ids=base.tracks.target_ids.astype(np.int32),
+                                          steps=base.tracks.steps.astype(np.int32),
+                                          states=base.tracks.states.astype(np.float32)),
+        "column states": table(states=base.tracks.states[:, :, None]),
     }
     for name, msg in rejected.items():
         with pytest.raises(EncodeError):

@@ -136,7 +136,7 @@ def test_estimates_from_a_peer_recover_a_track_without_its_detections():
     t1 = core1.tracks.tracks[0]
     assert t1.step == 2 and t1.last_detection_step == 1 and not t1.applied
     # the peer's step-1 estimate dominates the adopted step-0 one: CI takes it (w = 0), predicted to 2
-    e = outs0[1].tracks[0]
+    (e,) = outs0[1].tracks
     ref = tracking.predict_to(tracking.TrackBank({0: tracking.Track(0, e.state, e.covariance, 1, 1)}, step=1), 2,
                               sc.tracking, sc.dt_s).tracks[0]
     np.testing.assert_allclose(t1.x, ref.x, rtol=1e-9)

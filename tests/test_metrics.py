@@ -8,7 +8,8 @@ import pytest
 from scipy.stats import chi2
 
 from common.config import AgentsConfig, NoFlyZone, RegionConfig, Scenario, TargetsConfig
-from common.messages import Cmd, Detection, Footprint, Header, LinkStats, Sense, Share, TrackEstimate, Truth
+from common.messages import (Cmd, Detection, Footprint, Header, LinkStats, Sense, Share, TrackEstimate,
+                             TrackTable, Truth)
 from experiments.bench_metrics import synthetic_records
 from experiments.metrics import (REPORTERS, LAUNCHER_FIELDS, Report, analyse_records, compute_metrics,
                                  write_metrics_csv, write_summary)
@@ -37,7 +38,7 @@ def share(agent, k, tracks=(), summary=None, ma=0.0, stats=LinkStats(), detectio
     summ = np.ones((2, 3)) if summary is None else np.asarray(summary, float)
     f = fp(agent, k, (0.5, 0.5), (0.1, 0.1))
     msg = Share(Header(agent, k, float(k)), "main", np.zeros(4), np.zeros(2), f, tuple(detections),
-                tuple(tracks), k, digest, summ, float(ma), stats)
+                TrackTable.of(tracks), k, digest, summ, float(ma), stats)
     return (0.1 * k + 0.01, f"swarmtrack/t/agent/{agent}/share", msg, n_bytes)
 
 

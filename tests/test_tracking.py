@@ -11,7 +11,7 @@ from scipy.stats import chi2
 
 from agent import tracking as T
 from common.config import TrackingConfig
-from common.messages import Detection, TrackEstimate
+from common.messages import Detection, TrackEstimate, TrackTable
 
 CFG = TrackingConfig(accel_sigma_mps2=0.3, init_velocity_sigma_mps=10.0)
 
@@ -225,7 +225,7 @@ def estimate(tid, step, x, p, last=None):
 def test_fuse_adopts_a_peer_track_predicted_to_our_step():
     bank = T.TrackBank(step=5)
     e = estimate(3, 4, [1.0, 2.0, 1.0, 0.0], np.diag([4.0, 4.0, 1.0, 1.0]))
-    out = T.fuse(bank, [e], CFG, 1.0)
+    out = T.fuse(bank, [TrackTable.of([e])], CFG, 1.0)
     ref = T.predict_to(T.TrackBank(tracks={3: T.Track(3, e.state, e.covariance, 4, 4)}, step=4), 5, CFG, 1.0)
     t = out.tracks[3]
     assert t.step == 5 and t.last_detection_step == 4
@@ -238,7 +238,7 @@ def test_fuse_with_a_dominated_estimate_keeps_our_track():
     ours = bank.tracks[0]
     worse = estimate(0, 0, ours.x + 1.0, ours.P * 2.0, last=0)
     same = estimate(0, 0, ours.x, ours.P, last=0)
-    out = T.fuse(bank, [worse, same], CFG, 1.0)
+    out = T.fuse(bank, [TrackTable.of([worse]), TrackTable.of([same])], CFG, 1.0)
     np.testing.assert_array_equal(out.tracks[0].x, ours.x)
     np.testing.assert_array_equal(out.tracks[0].P, ours.P)
 
@@ -247,7 +247,7 @@ def test_fuse_with_a_better_estimate_shrinks_our_covariance_consistently():
     bank = T.predict_to(T.update(T.TrackBank(), [det(0, 0, 0.0, 0.0)], CFG, 1.0), 10, CFG, 1.0)
     ours = bank.tracks[0]
     better = estimate(0, 10, [3.0, 0.0, 0.0, 0.0], np.diag([1.0, 1.0, 1.0, 1.0]), last=9)
-    out = T.fuse(bank, [better], CFG, 1.0)
+    out = T.fuse(bank, [TrackTable.of([better])], CFG, 1.0)
     t = out.tracks[0]
     x, p, _ = T.covariance_intersection(ours.x, ours.P, better.state, better.covariance)
     np.testing.assert_allclose(t.P, p)
@@ -257,16 +257,22 @@ def test_fuse_with_a_better_estimate_shrinks_our_covariance_consistently():
 
 def test_fuse_skips_estimates_from_after_the_bank():
     bank = T.TrackBank(step=2)
-    out = T.fuse(bank, [estimate(0, 3, np.zeros(4), np.eye(4))], CFG, 1.0)
+    out = T.fuse(bank, [TrackTable.of([estimate(0, 3, np.zeros(4), np.eye(4))])], CFG, 1.0)
     assert out.estimates_ahead == 1 and not out.tracks
 
 
 def test_estimates_are_copies_sorted_by_target():
     bank = T.update(T.TrackBank(), [det(0, 5, 0.0, 0.0), det(0, 2, 1.0, 1.0)], CFG, 1.0)
     es = T.estimates(bank)
-    assert [e.target_id for e in es] == [2, 5]
-    es[0].state[0] = 99.0
-    assert bank.tracks[2].x[0] == 1.0
+    assert type(es) is TrackTable and es.target_ids.tolist() == [2, 5] and es.steps.tolist() == [0, 0]
+    assert es.last_detection_steps.tolist() == [0, 0]
+    np.testing.assert_array_equal(es.states[0], bank.tracks[2].x)
+    np.testing.assert_array_equal(es.covariances[1], bank.tracks[5].P)
+    es.states[0, 0] = 99.0
+    es.covariances[0, 0, 0] = 99.0
+    assert bank.tracks[2].x[0] == 1.0 and bank.tracks[2].P[0, 0] == 4.0
+    empty = T.estimates(T.TrackBank())
+    assert len(empty) == 0 and empty.states.shape == (0, 4) and empty.covariances.shape == (0, 4, 4)
 
 
 def test_bank_prediction_is_filterpys_predict():
@@ -302,10 +308,94 @@ def test_dominance_test_matches_eigenvalues():
     assert 0 < expect[:150].sum() < 150 and 0 < expect[150:].sum() < 150
 
 
-def test_fuse_accepts_array_likes():
+def test_fuse_of_a_table_made_of_array_likes():
     bank = T.TrackBank(step=1)
-    out = T.fuse(bank, [TrackEstimate(4, 1, [1.0, 2.0, 0.0, 0.0], np.eye(4).tolist(), 1)], CFG, 1.0)
+    out = T.fuse(bank, [TrackTable.of([TrackEstimate(4, 1, [1.0, 2.0, 0.0, 0.0], np.eye(4).tolist(), 1)])], CFG, 1.0)
     np.testing.assert_array_equal(out.tracks[4].x, [1.0, 2.0, 0.0, 0.0])
+
+
+def test_fuse_of_no_tables_or_empty_ones_changes_nothing():
+    bank = T.update(T.TrackBank(), [det(0, 0, 0.0, 0.0)], CFG, 1.0)
+    assert T.fuse(bank, [], CFG, 1.0) is bank
+    assert T.fuse(bank, [TrackTable.empty(), TrackTable.empty()], CFG, 1.0) is bank
+
+
+def _fuse_one_by_one(bank, estimates, cfg, dt_s):
+    """fuse as a plain loop over the estimates in order (the reference of the table version).
+
+    The estimates used are predicted in one batch, as fuse does: a stacked matrix product
+    rounds differently in the last bit from one of a single matrix."""
+    ahead = bank.estimates_ahead
+    lost_m2 = 2.0 * cfg.drop_position_sigma_m ** 2
+    used = []
+    for e in estimates:
+        before = bank.tracks.get(e.target_id)
+        if before is not None and e.last_detection_step <= before.last_detection_step:
+            continue  # brings no detection we lack (judged against the bank as it came in)
+        if e.step > bank.step:
+            ahead += 1
+            continue
+        used.append(e)
+    if not used:
+        return dataclasses.replace(bank, estimates_ahead=ahead)
+    xs, ps = T._predict_batch(np.array([e.state for e in used]), np.array([e.covariance for e in used]),
+                              np.array([bank.step - e.step for e in used]), cfg, dt_s)
+    tracks = dict(bank.tracks)
+    for e, xb, pb in zip(used, xs, ps):
+        t = tracks.get(e.target_id)
+        if t is None:
+            if pb[0, 0] + pb[1, 1] <= lost_m2:
+                tracks[e.target_id] = T.Track(e.target_id, xb, pb, bank.step, e.last_detection_step)
+            continue
+        last = max(t.last_detection_step, e.last_detection_step)
+        if not T._dominated(t.P[None], pb[None])[0]:
+            x, p, _ = T.covariance_intersection(t.x, t.P, xb, pb)
+            tracks[e.target_id] = T.Track(t.target_id, x, p, t.step, last, t.applied)
+        elif last > t.last_detection_step:
+            tracks[e.target_id] = T.Track(t.target_id, t.x, t.P, t.step, last, t.applied)
+    return dataclasses.replace(bank, tracks=tracks, estimates_ahead=ahead)
+
+
+def test_fuse_of_tables_is_the_estimate_by_estimate_fusion_bit_for_bit():
+    rng = np.random.default_rng(21)
+    kinds = {"ci": 0, "dominated": 0, "adopted": 0, "ahead": 0, "stale": 0}
+    for trial in range(40):
+        step = 10
+        dets = [det(int(rng.integers(3, 11)), tid, *rng.uniform(0, 100, 2)) for tid in range(4)]
+        bank = T.predict_to(T.update(T.TrackBank(), dets, CFG, 1.0), step, CFG, 1.0)
+        tables = []
+        for peer in range(int(rng.integers(1, 4))):
+            es = []
+            for tid in rng.permutation(7)[:int(rng.integers(0, 6))].tolist():
+                est_step = int(rng.integers(7, 12))
+                ours = bank.tracks.get(tid)
+                if ours is not None and rng.random() < 0.5:  # near ours: often dominated
+                    x, p = ours.x + rng.normal(0, 0.5, 4), ours.P * rng.uniform(0.5, 2.0)
+                else:
+                    x, p = rng.normal(0, 50, 4), random_spd(rng, scale=rng.uniform(0.5, 200))
+                es.append(estimate(tid, est_step, x, p, last=est_step - int(rng.integers(0, 4))))
+            tables.append(TrackTable.of(es))
+        flat = [e for t in tables for e in t]
+        out = T.fuse(bank, tables, CFG, 1.0)
+        ref = _fuse_one_by_one(bank, flat, CFG, 1.0)
+        assert out.estimates_ahead == ref.estimates_ahead and sorted(out.tracks) == sorted(ref.tracks)
+        for tid, t in ref.tracks.items():
+            o = out.tracks[tid]
+            assert (o.step, o.last_detection_step, o.applied) == (t.step, t.last_detection_step, t.applied)
+            assert o.x.tobytes() == t.x.tobytes() and o.P.tobytes() == t.P.tobytes(), (trial, tid)
+        for e in flat:
+            ours = bank.tracks.get(e.target_id)
+            if ours is not None and e.last_detection_step <= ours.last_detection_step:
+                kinds["stale"] += 1
+            elif e.step > step:
+                kinds["ahead"] += 1
+            elif ours is None:
+                kinds["adopted"] += 1
+            elif out.tracks[e.target_id].P.tobytes() == ours.P.tobytes():
+                kinds["dominated"] += 1
+            else:
+                kinds["ci"] += 1
+    assert min(kinds.values()) >= 5, kinds
 
 
 # --------------------------------------------------------------------------- walls and deletion
@@ -345,7 +435,7 @@ def test_a_peers_lost_track_is_not_adopted():
     cfg = dataclasses.replace(CFG, drop_position_sigma_m=20.0)
     lost = estimate(5, 3, [0.0, 0.0, 0.0, 0.0], np.diag([900.0, 900.0, 1.0, 1.0]))
     fresh = estimate(6, 3, [0.0, 0.0, 0.0, 0.0], np.diag([9.0, 9.0, 1.0, 1.0]))
-    bank = T.fuse(T.TrackBank(step=3), [lost, fresh], cfg, 1.0)
+    bank = T.fuse(T.TrackBank(step=3), [TrackTable.of([lost, fresh])], cfg, 1.0)
     assert 5 not in bank.tracks and 6 in bank.tracks
 
 
