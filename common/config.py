@@ -30,10 +30,11 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any, Callable
 
+import numpy as np
 import tomli_w
 
 from common.faults import check_probability, parse_link
-from common.grid import Grid
+from common.grid import Grid, points_in_polygon, zone_clearance_m
 from common.motion import WallMode
 
 WALLS = tuple(m.value for m in WallMode)
@@ -95,7 +96,8 @@ class RegionConfig:
 
 @dataclass(frozen=True)
 class NoFlyZone:
-    """A polygon the agents must not enter (a file's rectangles are stored as 4 vertices)."""
+    """A polygon the agents must not enter (a file's rectangles are stored as 4 vertices);
+    targets are not bound by zones."""
 
     name: str
     vertices_m: tuple[tuple[float, float], ...]
@@ -104,7 +106,8 @@ class NoFlyZone:
 @dataclass(frozen=True)
 class NoFlyZoneInput:
     """A no-fly zone as a file writes it: `kind = "rect"` with `center_m` and `size_m`, or
-    `kind = "polygon"` with `vertices_m` (3 or more corners). Agents never plan a waypoint
+    `kind = "polygon"` with `vertices_m` (3 or more distinct corners, not all on one line;
+    the inside is decided by the even-odd rule). Agents never plan a waypoint
     into one and the safety layer keeps setpoints out (thesis 4.2 names no-fly zones in the
     base map; it builds none)."""
 
@@ -127,8 +130,14 @@ class NoFlyZoneInput:
             raise fail(wrong[0], f"is not a field of a kind = {self.kind!r} zone", raw[wrong[0]])
         name = self.name if self.name is not None else f"nfz_{index}"
         if self.kind == "polygon":
-            if len(self.vertices_m) < 3:
-                raise fail("vertices_m", "needs at least 3 points", raw.get("vertices_m", []))
+            shown = raw.get("vertices_m", [])
+            if len(set(self.vertices_m)) < 3:
+                raise fail("vertices_m", "needs at least 3 distinct points", shown)
+            corners = np.asarray(self.vertices_m, dtype=float)
+            # zero area <=> every corner on one line <=> the centred corners have rank < 2
+            sv = np.linalg.svd(corners - corners.mean(axis=0), compute_uv=False)
+            if sv[1] <= 1e-9 * sv[0]:
+                raise fail("vertices_m", "has zero area (its points lie on one line)", shown)
             return NoFlyZone(name=name, vertices_m=self.vertices_m)
         (cx, cy), (sx, sy) = self.center_m, self.size_m
         return NoFlyZone(name=name, vertices_m=((cx - sx / 2, cy - sy / 2), (cx + sx / 2, cy - sy / 2),
@@ -159,8 +168,12 @@ class CameraConfig:
 @dataclass(frozen=True)
 class AgentsConfig:
     """The team: `count` agents with ids `uav_0`, `uav_1`, ... They start at rest, at random
-    (at least `run.near_miss_m` from every no-fly zone and from each other) or, with
-    `start = "list"`, at `start_positions_m`, one [x, y] per agent, inside the agents' region."""
+    (at least `safety.separation_m` from every no-fly zone and from each other) or, with
+    `start = "list"`, at `start_positions_m`, one [x, y] per agent, inside the agents' region
+    and outside every no-fly zone unless `allow_start_in_zone = true`. Random starts need
+    room: a square lattice of spacing `safety.separation_m` over the region must hold
+    `count` points that far from every zone (the world falls back to such points when
+    random draws do not find room), else the scenario is refused before anything starts."""
 
     count: int = _f(4, ge=1, doc="team size", src=_ours("main.m asks for it at run time"))
     max_speed_mps: tuple[float, ...] = _f(
@@ -176,6 +189,9 @@ class AgentsConfig:
     start_positions_m: tuple[tuple[float, float], ...] = _f(
         (), unit="m", doc='start = "list": one [x, y] per agent, in id order',
         src=_ours("only used with start = \"list\""))
+    allow_start_in_zone: bool = _f(False, doc='start = "list": a start inside a no-fly zone is '
+                                              'meant (an error otherwise)',
+                                   src=_ours("a start inside a zone is almost always a mistake"))
     region: str = _f("main", default_doc="the first region's name",
                      doc="name of the region the agents search",
                      src="thesis A.2, Environment.m: agents use Environment.Region, the first")
@@ -188,7 +204,8 @@ class AgentsConfig:
 @dataclass(frozen=True)
 class RouteConfig:
     """A scripted target route: the target starts on the first waypoint and visits them in
-    order at `speed_mps`, back to the first when `loop`, otherwise it stops on the last. The
+    order at `speed_mps`, back to the first when `loop`, otherwise it stops on the last.
+    Waypoints may lie inside no-fly zones (the zones bind the agents, not the targets). The
     thesis (3.4) mentions programmed routes without a format."""
 
     waypoints_m: tuple[tuple[float, float], ...] = _f(unit="m", min_len=1, doc="[[x, y], ...]",
@@ -287,6 +304,18 @@ class CostWeights:
 
 
 @dataclass(frozen=True)
+class SafetyConfig:
+    """How close the agents may come to each other. `separation_m` is the one near-miss
+    distance: two agents closer than it are a near miss (summary `near_misses`) and random
+    starts keep it from each other and from the no-fly zones. `run.near_miss_m`, its old
+    name, is still read (give one of the two)."""
+
+    separation_m: float = _f(30.0, unit="m", ge=0.0,
+                             doc="the near-miss distance between agents; random starts keep it",
+                             src=_ours("DESIGN's near-miss distance (thesis silent; two grid cells)"))
+
+
+@dataclass(frozen=True)
 class CommChange:
     """A scheduled change of the link faults from `step` on (as `swarmtrack inject` during a
     run, but in the file, so that sweeps repeat it); changes are applied in step order and
@@ -349,14 +378,12 @@ class Scenario:
                     src=_ours("a short study run (main.m's EndTime is 20000 s)"))
     seed: int = _f(1, table="run", ge=0, doc="seed of every random stream of the run",
                    src=_ours("the thesis draws from MATLAB's global generator"))
-    near_miss_m: float = _f(30.0, table="run", unit="m", ge=0.0,
-                            doc="agents closer than this count as a near miss; random starts keep it",
-                            src=_ours("thesis silent; two grid cells"))
     regions: tuple[RegionConfig, ...] = _f((RegionConfig(),), default_doc="one region, the [[regions]] defaults",
                                            doc="the regions ([[regions]])", src="thesis A.1, main.m")
     no_fly_zones: tuple[NoFlyZone, ...] = _f((), form=NoFlyZoneInput, doc="zones the agents keep out of",
                                              src=_ours("the thesis builds none"))
     agents: AgentsConfig = _f(factory=AgentsConfig, doc="the team", src="see [agents]")
+    safety: SafetyConfig = _f(factory=SafetyConfig, doc="separation between agents", src="see [safety]")
     targets: TargetsConfig = _f(factory=TargetsConfig, doc="the targets", src="see [targets]")
     knowledge: KnowledgeConfig = _f(factory=KnowledgeConfig, doc="knowledge map", src="see [knowledge]")
     tracking: TrackingConfig = _f(factory=TrackingConfig, doc="target filters", src="see [tracking]")
@@ -379,9 +406,9 @@ class Scenario:
     def target_ids(self) -> list[int]:
         return list(range(self.targets.count))
 
-    def with_overrides(self, **changes: Any) -> "Scenario":
+    def with_overrides(self, source: str = "command line", **changes: Any) -> "Scenario":
         """Apply command-line overrides (``agents``, ``targets``, ``steps``, ``seed``, ``loss``),
-        validating the result like a file."""
+        validating the result like a file; errors name ``source``."""
         s = self
         if changes.get("agents") is not None:
             s = dataclasses.replace(s, agents=dataclasses.replace(s.agents, count=changes["agents"]))
@@ -393,7 +420,7 @@ class Scenario:
             s = dataclasses.replace(s, seed=changes["seed"])
         if changes.get("loss") is not None:
             s = dataclasses.replace(s, comm=dataclasses.replace(s.comm, loss=changes["loss"]))
-        return parse_scenario(scenario_to_dict(s), source="command line")
+        return parse_scenario(scenario_to_dict(s), source=source)
 
 
 def agent_id(index: int) -> str:
@@ -610,6 +637,87 @@ def _to_toml(obj: Any) -> dict:
     return out
 
 
+# --------------------------------------------------------------------------- space
+
+# the start lattice has at most about this many points (a finer one only costs time)
+_LATTICE_POINTS = 2 ** 16
+
+
+def start_lattice_m(scenario: "Scenario") -> np.ndarray:
+    """The points random starts fall back to, shape (N, 2).
+
+    A square lattice centred on the agents' region, of spacing ``safety.separation_m``
+    (coarser when that would give more than about 65 000 points), keeping the points at
+    least ``separation_m`` from every no-fly zone: any of them are far enough apart, so
+    the team fits when ``N >= agents.count``.
+    """
+    grid = scenario.region().to_grid()
+    x0, x1, y0, y1 = grid.bounds_m
+    width, height = x1 - x0, y1 - y0
+    margin = scenario.safety.separation_m
+    spacing = max(margin, math.sqrt(width * height / _LATTICE_POINTS))
+    axes = []
+    for lo, hi, extent in ((x0, x1, width), (y0, y1, height)):
+        m = int(math.floor(extent / spacing + 1e-9)) + 1
+        axes.append(np.clip((lo + hi) / 2 + (np.arange(m) - (m - 1) / 2) * spacing, lo, hi))
+    xs, ys = (g.ravel() for g in np.meshgrid(*axes))
+    keep = np.ones(xs.shape, dtype=bool)
+    for zone in scenario.no_fly_zones:
+        keep &= zone_clearance_m(xs, ys, zone.vertices_m) >= margin
+    return np.column_stack([xs[keep], ys[keep]])
+
+
+def start_room_problem(scenario: "Scenario") -> str | None:
+    """Why the team cannot start at random (field ``agents.count``), or None when it can."""
+    room = len(start_lattice_m(scenario))
+    if room >= scenario.agents.count:
+        return None
+    return (f"{scenario.agents.count} agents do not fit at random starts in region {scenario.agents.region!r} "
+            f"at least safety.separation_m = {scenario.safety.separation_m:g} m from each other and from the "
+            f"no-fly zones (room for {room}); make the region larger, the team or the separation smaller, "
+            'or give start = "list"')
+
+
+def _check_space(sc: "Scenario", walk: "_Walk") -> None:
+    """The rules about space: zones that leave the agents no cell, starts in zones, room."""
+    a = sc.agents
+    grid = sc.region(a.region).to_grid()
+    xs, ys = grid.mesh()
+    covered = np.zeros(grid.shape, dtype=bool)
+    for zone in sc.no_fly_zones:
+        covered |= points_in_polygon(xs, ys, np.asarray(zone.vertices_m, dtype=float))
+    if covered.all():
+        raise walk.fail("no_fly_zones", f"cover every cell of region {a.region!r} ({grid.nx}x{grid.ny} cells): "
+                                        "the agents have nowhere to fly", [z.name for z in sc.no_fly_zones])
+    if a.start == "list" and not a.allow_start_in_zone:
+        for i, (x, y) in enumerate(a.start_positions_m[:a.count]):
+            for zone in sc.no_fly_zones:
+                if points_in_polygon(np.array([x]), np.array([y]), np.asarray(zone.vertices_m, dtype=float))[0]:
+                    raise walk.fail(f"agents.start_positions_m[{i}]",
+                                    f"is inside no-fly zone {zone.name!r}", [x, y],
+                                    "set agents.allow_start_in_zone = true to start there on purpose")
+    if a.start == "random":
+        problem = start_room_problem(sc)
+        if problem:
+            raise walk.fail("agents.count", problem, a.count)
+
+
+def _old_names(data: dict, walk: "_Walk") -> dict:
+    """``data`` with ``run.near_miss_m`` (the old name of ``safety.separation_m``) moved there."""
+    run = data.get("run")
+    if not isinstance(run, dict) or "near_miss_m" not in run:
+        return data
+    safety = data.get("safety", {})
+    if isinstance(safety, dict) and "separation_m" in safety:
+        raise walk.fail("run.near_miss_m", "is the old name of safety.separation_m: give only one",
+                        run["near_miss_m"])
+    meta = next(f.metadata for f, _ in _fields(SafetyConfig) if f.name == "separation_m")
+    value = walk.scalar(float, run["near_miss_m"], "run.near_miss_m", meta)
+    moved = {**data, "run": {k: v for k, v in run.items() if k != "near_miss_m"}}
+    moved["safety"] = {**(safety if isinstance(safety, dict) else {}), "separation_m": value}
+    return moved
+
+
 # --------------------------------------------------------------------------- scenarios
 
 
@@ -619,7 +727,7 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     The schema walk checks every field on its own; the rules below tie fields together.
     """
     walk = _Walk(source)
-    sc = walk.table(Scenario, data, "")
+    sc = walk.table(Scenario, _old_names(data, walk) if isinstance(data, dict) else data, "")
     if not sc.regions:
         sc = dataclasses.replace(sc, regions=(RegionConfig(),))
     names = [r.name for r in sc.regions]
@@ -662,6 +770,8 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         if c.restart_step is not None and c.restart_step >= sc.steps:
             raise walk.fail(f"{where}.restart_step", f"must be before the run's last step ({sc.steps - 1})",
                             c.restart_step)
+
+    _check_space(dataclasses.replace(sc, agents=a), walk)
 
     comm = dataclasses.replace(sc.comm, changes=tuple(sorted(sc.comm.changes, key=lambda c: c.step)))
     return dataclasses.replace(sc, agents=a, comm=comm,
@@ -731,6 +841,15 @@ given positions (`start = "list"` with `start_positions_m`), scripted targets
 per-link losses and scheduled changes (`[comm]` `links`, `[[comm.changes]]`), scheduled
 process crashes and restarts (`[[crashes]]`) and no-fly zones as rectangles or polygons
 (`[[no_fly_zones]]`).
+
+Space is checked before anything starts, too: a zone polygon needs 3 distinct corners not
+all on one line; the zones must leave at least one cell of the agents' region free; a
+listed start must lie inside the region and outside every zone (unless
+`agents.allow_start_in_zone = true`); random starts need room for the team at
+`safety.separation_m` (see `[agents]`). Scripted target routes may cross zones: zones bind
+the agents only.
+
+    lab.toml: agents.start_positions_m[1]: is inside no-fly zone 'airfield' (got [600.0, 1300.0]); set agents.allow_start_in_zone = true to start there on purpose
 """
 
 # Examples per table (each is a whole scenario file; the tests load every one of them).
@@ -742,6 +861,7 @@ _EXAMPLES = {
                     'size_m = [240.0, 180.0]\n\n[[no_fly_zones]]\nkind = "polygon"\n'
                     'vertices_m = [[-900.0, 400.0], [-700.0, 400.0], [-800.0, 600.0]]\n',
     "agents": '[agents]\ncount = 2\nstart = "list"\nstart_positions_m = [[-500.0, 800.0], [500.0, 800.0]]\n',
+    "safety": '[safety]\nseparation_m = 50.0\n',
     "targets": '[targets]\ncount = 2\nmode = "scripted"\n\n[[targets.routes]]\n'
                'waypoints_m = [[-800.0, 500.0], [800.0, 500.0]]\nspeed_mps = 10.0\n\n'
                '[[targets.routes]]\nwaypoints_m = [[0.0, 400.0], [0.0, 1600.0], [600.0, 1600.0]]\n'

@@ -130,3 +130,26 @@ def points_in_polygon(x: np.ndarray, y: np.ndarray, vertices_m: np.ndarray) -> n
             x_cross = xa + (y - ya) * (xb - xa) / (yb - ya)
         inside ^= crosses & (x < x_cross)
     return inside
+
+
+def zone_clearance_m(x: np.ndarray, y: np.ndarray, vertices_m: np.ndarray) -> np.ndarray:
+    """Distance from points to a polygon's boundary, negative inside (even-odd rule).
+
+    Parameters
+    ----------
+    x, y : ndarray, any equal shapes
+    vertices_m : array-like, shape (k, 2), the polygon's corners in order
+
+    Returns
+    -------
+    ndarray, the shape of ``x``
+    """
+    x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    a = np.asarray(vertices_m, dtype=float)
+    ab = np.roll(a, -1, axis=0) - a
+    px, py = x.reshape(-1, 1), y.reshape(-1, 1)
+    # foot of the perpendicular on each edge, clipped to the edge: t in [0, 1]
+    t = np.clip(((px - a[:, 0]) * ab[:, 0] + (py - a[:, 1]) * ab[:, 1]) / np.maximum((ab ** 2).sum(1), 1e-300),
+                0.0, 1.0)
+    d = np.min(np.hypot(a[:, 0] + t * ab[:, 0] - px, a[:, 1] + t * ab[:, 1] - py), axis=1).reshape(x.shape)
+    return np.where(points_in_polygon(x, y, a), -d, d)

@@ -3,6 +3,12 @@
 Figures use no pyplot state: each is a ``matplotlib.figure.Figure`` on its own
 ``FigureCanvasAgg``, saved at a fixed size (:data:`FIGURE_SIZES_PX`, ``DPI`` dots per
 inch, never ``bbox_inches="tight"``) so that the pixel size of every file is known.
+
+Maps (trajectories, estimates, the animation) keep the region's aspect: the map's axes
+sit centred in a fixed box of the figure (:data:`MAP_BOX`) and shrink to the region's
+shape, so a tall or a wide region keeps its proportions and its title stays centred over
+it; the colour bar hugs the map, and the legend goes in a column right of the box
+(:data:`LEGEND_X`), outside the map, so that it never hides a zone or a target.
 """
 
 from __future__ import annotations
@@ -41,6 +47,14 @@ COST_TERM_TITLES = {
 }
 
 
+# left, bottom, width, height (figure fractions) of the box a map is centred in; with no
+# legend the map may use the whole width
+MAP_BOX = (0.07, 0.08, 0.62, 0.82)
+MAP_BOX_WIDE = (0.08, 0.08, 0.84, 0.82)
+# the legend's left edge (figure fraction), right of the map box and its colour bar
+LEGEND_X = 0.80
+
+
 def _figure(name: str) -> Figure:
     w, h = FIGURE_SIZES_PX[name]
     fig = Figure(figsize=(w / DPI, h / DPI), dpi=DPI)
@@ -68,9 +82,31 @@ def _frame_region(ax, an: Analysis, scenario: Scenario) -> None:
     pad_x, pad_y = 0.03 * (x1 - x0), 0.03 * (y1 - y0)
     ax.set_xlim(x0 - pad_x, x1 + pad_x)
     ax.set_ylim(y0 - pad_y, y1 + pad_y)
-    ax.set_aspect("equal")
+    ax.set_aspect("equal", adjustable="box")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
+
+
+def _map_axes(fig: Figure, legend_column: bool = True):
+    """An axes for a map, centred in its box (see :data:`MAP_BOX`)."""
+    ax = fig.add_axes(MAP_BOX if legend_column else MAP_BOX_WIDE)
+    ax.set_anchor("C")
+    return ax
+
+
+def _colorbar_beside(fig: Figure, ax, im, label: str) -> None:
+    """A colour bar as tall as the map, just right of it (after the map took its aspect)."""
+    ax.apply_aspect()
+    pos = ax.get_position()
+    fig.colorbar(im, cax=fig.add_axes((pos.x1 + 0.012, pos.y0, 0.015, pos.height)), label=label)
+
+
+def _legend_outside(fig: Figure, ax) -> None:
+    """The map's legend in the column right of the map box (see :data:`LEGEND_X`)."""
+    handles, labels = ax.get_legend_handles_labels()
+    if handles:
+        fig.legend(handles, labels, loc="upper left", bbox_to_anchor=(LEGEND_X, MAP_BOX[1] + MAP_BOX[3]),
+                   fontsize=7, ncol=max(1, math.ceil(len(handles) / 25)), borderaxespad=0.0)
 
 
 def _check_map(name: str, values: Any, shape: tuple[int, int]) -> np.ndarray:
@@ -102,17 +138,19 @@ def _colors(n: int):
 def plot_trajectories(an: Analysis, scenario: Scenario, final_maps: dict[str, np.ndarray] | None,
                       path: Path) -> Path:
     """Agent and target paths over the final knowledge map (or coverage), with no-fly zones."""
+    return _save(trajectories_figure(an, scenario, final_maps), path)
+
+
+def trajectories_figure(an: Analysis, scenario: Scenario, final_maps: dict[str, np.ndarray] | None) -> Figure:
+    """The figure of :func:`plot_trajectories`."""
     fig = _figure("trajectories")
-    ax = fig.add_subplot(1, 1, 1)
+    ax = _map_axes(fig)
     im, label = _background(ax, an, final_maps)
-    fig.colorbar(im, ax=ax, label=label, shrink=0.8)
-    drawn = 0
     for i, (a, color) in enumerate(zip(an.agent_ids, _colors(len(an.agent_ids)))):
         xy = an.agent_pos_m[:, i]
         ok = np.all(np.isfinite(xy), axis=1)
         if not ok.any():
             continue
-        drawn += 1
         ax.plot(xy[:, 0], xy[:, 1], "-", color=color, linewidth=1.2, label=a)
         first, last = xy[ok][0], xy[ok][-1]
         ax.plot(*first, "o", color=color, markersize=5)
@@ -126,10 +164,10 @@ def plot_trajectories(an: Analysis, scenario: Scenario, final_maps: dict[str, np
         ax.plot(*xy[ok][-1], "X", color="orange", markersize=8, markeredgecolor="k")
         ax.annotate(f"T{t}", xy[ok][-1], textcoords="offset points", xytext=(5, 5), fontsize=8)
     _frame_region(ax, an, scenario)
+    _colorbar_beside(fig, ax, im, label)
     ax.set_title(f"{scenario.name}: trajectories ({len(an.steps)} steps; o start, ^ end, X target)")
-    if drawn:
-        ax.legend(loc="upper right", fontsize=7, ncol=2)
-    return _save(fig, path)
+    _legend_outside(fig, ax)
+    return fig
 
 
 def covariance_ellipse(mean_xy: Sequence[float], cov_xy: np.ndarray, n_sigma: float = 2.0,
@@ -151,8 +189,13 @@ def _sample_steps(n: int, k: int) -> np.ndarray:
 
 def plot_estimates(an: Analysis, scenario: Scenario, path: Path, samples: int = 12) -> Path:
     """True target paths and team estimates with 2-sigma position ellipses at sampled steps."""
+    return _save(estimates_figure(an, scenario, samples), path)
+
+
+def estimates_figure(an: Analysis, scenario: Scenario, samples: int = 12) -> Figure:
+    """The figure of :func:`plot_estimates`."""
     fig = _figure("estimates")
-    ax = fig.add_subplot(1, 1, 1)
+    ax = _map_axes(fig)
     colors = _colors(max(len(an.target_ids), 1))
     chosen = _sample_steps(len(an.steps), samples)
     for j, t in enumerate(an.target_ids):
@@ -171,9 +214,8 @@ def plot_estimates(an: Analysis, scenario: Scenario, path: Path, samples: int = 
             ax.plot(*an.team_state[si, j, :2], "+", color=color, markersize=6)
     _frame_region(ax, an, scenario)
     ax.set_title("team estimates (+, dotted) with 2-sigma ellipses; truth solid")
-    if an.target_ids:
-        ax.legend(loc="upper right", fontsize=7)
-    return _save(fig, path)
+    _legend_outside(fig, ax)
+    return fig
 
 
 def plot_mission(an: Analysis, path: Path) -> Path:
@@ -248,7 +290,7 @@ def animate_run(an: Analysis, scenario: Scenario, path: Path, frames: int) -> Pa
     n = len(an.steps)
     picks = np.round(np.linspace(0, max(n - 1, 0), frames)).astype(int)
     fig = _figure("animation")
-    ax = fig.add_subplot(1, 1, 1)
+    ax = _map_axes(fig, legend_column=False)
     _frame_region(ax, an, scenario)
     agent_colors = _colors(len(an.agent_ids))
     trails = [ax.plot([], [], "-", color=c, linewidth=1.0)[0] for c in agent_colors]

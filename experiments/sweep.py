@@ -39,7 +39,7 @@ from experiments.metrics import write_rows_csv
 
 DEFAULT_METRICS = ("coverage_final", "mission_achievement_mean", "tracking_rmse_m", "ospa_mean",
                    "gospa_mean", "nees_mean", "map_divergence_mean", "messages_per_agent_step",
-                   "bytes_per_agent_step", "near_misses", "nfz_violations", "missed_deadlines")
+                   "bytes_per_agent_step", "near_misses", "nfz_steps", "missed_deadlines")
 
 
 class SweepError(ScenarioError):

@@ -11,6 +11,7 @@ import tomllib
 import typing
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from common import config
@@ -43,6 +44,7 @@ count = 2
 region = "b"
 start = "list"
 start_positions_m = [[0, 0], [1, 1.5]]
+allow_start_in_zone = true
 max_speed_mps = 12
 [agents.camera]
 sigma_lens = 0.0
@@ -199,6 +201,28 @@ def test_scenarios_are_frozen():
     ("[[comm.changes]]\nstep = 3\nloss = -0.5\n", "comm.changes[0].loss", "-0.5"),
     ("[tracking]\nunknown_thing = 1\n", "tracking.unknown_thing", "1"),
     ("[telemetry]\nrate = 1\n", "telemetry", "{'rate': 1}"),
+    # space: degenerate zones, zones that leave no cell, starts in zones, no room for random starts
+    ("[[no_fly_zones]]\nkind = 'polygon'\nvertices_m = [[0, 0], [9, 9], [0, 0]]\n", "no_fly_zones[0].vertices_m",
+     "needs at least 3 distinct points (got [[0, 0], [9, 9], [0, 0]])"),
+    ("[[no_fly_zones]]\nkind = 'polygon'\nvertices_m = [[0, 0], [1, 2], [3, 6], [2, 4]]\n",
+     "no_fly_zones[0].vertices_m", "has zero area (its points lie on one line) (got [[0, 0], [1, 2], [3, 6], [2, 4]])"),
+    ("[[no_fly_zones]]\ncenter_m = [0, 1000]\nsize_m = [2400, 1500]\n", "no_fly_zones",
+     "cover every cell of region 'main' (160x100 cells): the agents have nowhere to fly (got ['nfz_0'])"),
+    ("[[no_fly_zones]]\nname = 'west'\ncenter_m = [-600, 1000]\nsize_m = [1300, 1600]\n[[no_fly_zones]]\n"
+     "kind = 'polygon'\nvertices_m = [[-50, 200], [1300, 200], [1300, 1800], [-50, 1800]]\n", "no_fly_zones",
+     "(got ['west', 'nfz_1'])"),
+    ("[[no_fly_zones]]\nname = 'airfield'\ncenter_m = [600, 1300]\nsize_m = [240, 180]\n[agents]\ncount = 2\n"
+     "start = 'list'\nstart_positions_m = [[0, 1000], [600, 1300]]\n", "agents.start_positions_m[1]",
+     "is inside no-fly zone 'airfield' (got [600.0, 1300.0]); set agents.allow_start_in_zone = true"),
+    ("[[regions]]\ncenter_m = [0, 0]\nsize_m = [200, 200]\ngrid = [20, 20]\n[agents]\ncount = 200\n", "agents.count",
+     "200 agents do not fit at random starts in region 'main' at least safety.separation_m = 30 m from each other "
+     "and from the no-fly zones (room for 49)"),
+    ("[[regions]]\nsize_m = [200, 200]\n[[no_fly_zones]]\ncenter_m = [0, 1000]\nsize_m = [100, 100]\n"
+     "[agents]\ncount = 25\n", "agents.count", "(room for 24)"),
+    ("[safety]\nseparation_m = -1\n", "safety.separation_m", "-1"),
+    ("[run]\nnear_miss_m = -1\n", "run.near_miss_m", "must be >= 0.0 (got -1.0)"),
+    ("[run]\nnear_miss_m = 20\n[safety]\nseparation_m = 20\n", "run.near_miss_m",
+     "is the old name of safety.separation_m: give only one (got 20)"),
 ])
 def test_bad_fields_name_file_field_and_value(tmp_path, text, field, value):
     path = tmp_path / "bad.toml"
@@ -208,6 +232,53 @@ def test_bad_fields_name_file_field_and_value(tmp_path, text, field, value):
     msg = str(info.value)
     assert str(path) in msg and field in msg and value in msg, msg
     assert info.value.field_path == field
+
+
+def _load_text(tmp_path, text):
+    path = tmp_path / "space.toml"
+    path.write_text(text)
+    return load_scenario(path)
+
+
+def test_what_space_allows(tmp_path):
+    zone = "[[no_fly_zones]]\nname = 'airfield'\ncenter_m = [600, 1300]\nsize_m = [240, 180]\n"
+    # a start inside a zone, said to be meant
+    sc = _load_text(tmp_path, zone + "[agents]\ncount = 1\nstart = 'list'\nstart_positions_m = [[600, 1300]]\n"
+                                     "allow_start_in_zone = true\n")
+    assert sc.agents.allow_start_in_zone and sc.agents.start_positions_m == ((600.0, 1300.0),)
+    # a scripted target may fly through a zone, and start in one
+    sc = _load_text(tmp_path, zone + "[targets]\ncount = 1\nmode = 'scripted'\n[[targets.routes]]\n"
+                                     "waypoints_m = [[600, 1300], [-600, 1300]]\n")
+    assert sc.targets.routes[0].waypoints_m[0] == (600.0, 1300.0)
+    # zones may cover all but one cell, and overlap; a zone's repeated corner is fine
+    _load_text(tmp_path, "[[regions]]\ncenter_m = [0, 0]\nsize_m = [40, 40]\ngrid = [4, 4]\n[[no_fly_zones]]\n"
+                         "kind = 'polygon'\nvertices_m = [[-20, -20], [20, -20], [20, 10], [10, 10], [10, 10], "
+                         "[10, 20], [-20, 20]]\n[[no_fly_zones]]\ncenter_m = [0, 0]\nsize_m = [10, 10]\n"
+                         "[agents]\ncount = 1\nstart = 'list'\nstart_positions_m = [[15, 15]]\n[safety]\n"
+                         "separation_m = 0\n")
+    # the old name of the separation is read, and written back under its new one
+    old = _load_text(tmp_path, "[run]\nnear_miss_m = 12.5\n")
+    assert old.safety.separation_m == 12.5
+    assert scenario_to_dict(old)["safety"] == {"separation_m": 12.5} and "near_miss_m" not in scenario_to_dict(old)["run"]
+    assert parse_scenario(scenario_to_dict(old)) == old
+
+
+@pytest.mark.parametrize("count", [1, 24, 49])
+def test_the_room_check_admits_exactly_the_teams_the_world_can_place(count):
+    from common.rng import stream
+    from world.truth import init_agents
+
+    # 200 m x 200 m at 30 m: a 7 x 7 lattice; random draws alone place fewer than 49
+    data = {"regions": [{"center_m": [0, 0], "size_m": [200, 200], "grid": [20, 20]}], "agents": {"count": count}}
+    assert len(config.start_lattice_m(parse_scenario(data))) == 49
+    for seed in range(3):
+        sc = parse_scenario({**data, "run": {"seed": seed}})
+        pos = np.array([s[:2] for s in init_agents(sc, stream(seed, "world", "agents")).values()])
+        assert len(pos) == count and (np.abs(pos) <= 100).all()
+        gaps = np.hypot(*(pos[:, None] - pos[None]).transpose(2, 0, 1))[np.triu_indices(count, 1)]
+        assert (gaps >= 30.0).all()
+    with pytest.raises(ScenarioError, match="room for 49"):
+        parse_scenario({**data, "agents": {"count": 50}})
 
 
 def test_invalid_toml_and_missing_file_name_the_file(tmp_path):
@@ -357,4 +428,39 @@ def test_cli_refuses_a_bad_file_before_anything_starts(tmp_path, capsys):
     assert main(["run", "--scenario", str(bad), "--out", str(out)]) == 2
     assert capsys.readouterr().err.strip() == (f"swarmtrack: bad scenario: {bad}: agents.cout: unknown field "
                                                "(got 4); did you mean 'count'?")
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("text, extra, message", [
+    ("[[no_fly_zones]]\nname = 'airfield'\ncenter_m = [600, 1300]\nsize_m = [240, 180]\n[agents]\ncount = 2\n"
+     "start = 'list'\nstart_positions_m = [[0, 1000], [600, 1300]]\n", [],
+     "{file}: agents.start_positions_m[1]: is inside no-fly zone 'airfield' (got [600.0, 1300.0]); "
+     "set agents.allow_start_in_zone = true to start there on purpose"),
+    ("[agents]\ncount = 1\nstart = 'list'\nstart_positions_m = [[5000, 1000]]\n", [],
+     "{file}: agents.start_positions_m[0]: is outside region 'main' (x -1200.0..1200.0, y 250.0..1750.0) "
+     "(got [5000.0, 1000.0])"),
+    ("[[no_fly_zones]]\ncenter_m = [0, 1000]\nsize_m = [2500, 1600]\n", [],
+     "{file}: no_fly_zones: cover every cell of region 'main' (160x100 cells): the agents have nowhere to fly "
+     "(got ['nfz_0'])"),
+    ("[[no_fly_zones]]\nkind = 'polygon'\nvertices_m = [[0, 0], [100, 0], [300, 0]]\n", [],
+     "{file}: no_fly_zones[0].vertices_m: has zero area (its points lie on one line) "
+     "(got [[0, 0], [100, 0], [300, 0]])"),
+    ("[[regions]]\ncenter_m = [0, 0]\nsize_m = [200, 200]\ngrid = [20, 20]\n", ["--agents", "200"],
+     "{file} with the command-line options: agents.count: 200 agents do not fit at random starts in region 'main' "
+     "at least safety.separation_m = 30 m from each other and from the no-fly zones (room for 49); make the "
+     "region larger, the team or the separation smaller, or give start = \"list\" (got 200)"),
+])
+def test_cli_refuses_bad_space_before_anything_starts(tmp_path, capsys, monkeypatch, text, extra, message):
+    import experiments.launcher
+    from experiments.cli import main
+
+    def no_launch(*args, **kwargs):
+        raise AssertionError("the launcher was reached")
+
+    monkeypatch.setattr(experiments.launcher, "launch", no_launch)
+    bad = tmp_path / "space.toml"
+    bad.write_text(text)
+    out = tmp_path / "run"
+    assert main(["run", "--scenario", str(bad), "--out", str(out), *extra]) == 2
+    assert capsys.readouterr().err.strip() == "swarmtrack: bad scenario: " + message.format(file=bad)
     assert not out.exists()

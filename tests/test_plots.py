@@ -5,7 +5,8 @@ from PIL import Image
 from common.config import AgentsConfig, NoFlyZone, RegionConfig, Scenario, TargetsConfig
 from experiments.bench_metrics import synthetic_records
 from experiments.metrics import analyse_records
-from experiments.plots import COST_TERM_ORDER, FIGURE_SIZES_PX, covariance_ellipse, plot_run
+from experiments.plots import (COST_TERM_ORDER, FIGURE_SIZES_PX, MAP_BOX, covariance_ellipse, estimates_figure,
+                               plot_run, trajectories_figure)
 
 # a non-square grid so that a transposed map fails the shape check
 SCEN = Scenario(name="plots", steps=15,
@@ -81,3 +82,49 @@ def test_two_sigma_ellipse_axes():
     rot = covariance_ellipse((0.0, 0.0), np.array([[4.0, 0.0], [0.0, 9.0]]), 2.0)
     assert (rot.width, rot.height) == pytest.approx((12.0, 8.0))
     assert rot.angle % 180.0 == pytest.approx(90.0)
+
+
+def _region_scenario(size_m, grid):
+    """SCEN on another region, with a zone and the agents' paths in it."""
+    w, h = size_m
+    zone = NoFlyZone("zone", ((-0.1 * w, -0.1 * h), (0.1 * w, -0.1 * h), (0.1 * w, 0.1 * h), (-0.1 * w, 0.1 * h)))
+    return Scenario(name="shape", steps=12, regions=(RegionConfig(name="main", center_m=(0.0, 0.0), size_m=size_m,
+                                                                  grid=grid),),
+                    agents=AgentsConfig(count=12), targets=TargetsConfig(count=2), no_fly_zones=(zone,))
+
+
+def _extent(fig, artist):
+    return artist.get_window_extent(fig.canvas.get_renderer())
+
+
+@pytest.mark.parametrize("size_m, grid", [((300.0, 2400.0), (6, 48)),     # tall: 1 : 8
+                                          ((4000.0, 250.0), (80, 5))])    # wide: 16 : 1
+def test_tall_and_wide_regions_keep_their_aspect_a_centred_title_and_the_legend_off_the_map(size_m, grid):
+    sc = _region_scenario(size_m, grid)
+    an = analyse_records(synthetic_records(sc, seed=3, summary_blocks=(1, 2)), sc)
+    # legend entries: the agents on the trajectories, the targets on the estimates
+    for fig, entries in ((trajectories_figure(an, sc, None), 12), (estimates_figure(an, sc), 2)):
+        fig.canvas.draw()
+        ax = fig.axes[0]
+        (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+        box = _extent(fig, ax)
+        # one metre is as long on x as on y: the box has the data's shape
+        assert ax.get_aspect() == 1.0
+        assert box.height / box.width == pytest.approx((y1 - y0) / (x1 - x0), rel=0.01)
+        # the map fills its box along its long side, centred
+        fw, fh = fig.bbox.width, fig.bbox.height
+        bl, bb, bw, bh = MAP_BOX
+        along = (box.height, bh * fh) if size_m[1] > size_m[0] else (box.width, bw * fw)
+        assert along[0] == pytest.approx(along[1], rel=0.01)
+        assert (box.x0 + box.x1) / 2 == pytest.approx((bl + bw / 2) * fw, abs=1.0)
+        assert (box.y0 + box.y1) / 2 == pytest.approx((bb + bh / 2) * fh, abs=1.0)
+        title = _extent(fig, ax.title)
+        assert ax.title.get_text() and (title.x0 + title.x1) / 2 == pytest.approx((box.x0 + box.x1) / 2, abs=1.0)
+        assert title.x0 >= 0 and title.x1 <= fw and title.y0 >= box.y1 and title.y1 <= fh
+        # the legend is the figure's, outside the map (and its colour bar), inside the figure
+        assert ax.get_legend() is None and len(fig.legends) == 1
+        legend = _extent(fig, fig.legends[0])
+        for other in fig.axes:
+            assert not legend.overlaps(_extent(fig, other))
+        assert legend.x0 >= box.x1 and legend.x1 <= fw and legend.y0 >= 0 and legend.y1 <= fh
+        assert len(fig.legends[0].get_texts()) == entries

@@ -121,10 +121,10 @@ def test_random_agents_start_at_rest_inside_and_clear_of_zones():
             assert inside(st, s) and st[2] == 0.0 and st[3] == 0.0
         verts = np.array(ZONE.vertices_m)
         assert not points_in_polygon(pts[:, 0], pts[:, 1], verts).any()
-        # at least near_miss_m from the zone's edges (rectangle: distance to its box)
+        # at least safety.separation_m from the zone's edges (rectangle: distance to its box)
         dx = np.maximum(np.maximum(-100.0 - pts[:, 0], pts[:, 0] - 300.0), 0)
         dy = np.maximum(np.maximum(150.0 - pts[:, 1], pts[:, 1] - 350.0), 0)
-        assert (np.hypot(dx, dy) >= s.near_miss_m).all()
+        assert (np.hypot(dx, dy) >= s.safety.separation_m).all()
 
 
 def test_agents_start_at_listed_positions():

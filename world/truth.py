@@ -11,7 +11,8 @@ Everything moves with the one point-mass model of :mod:`common.motion` (eq. 3.10
   polyline at ``speed_mps`` (the closing leg back to the first waypoint when ``loop``;
   otherwise they stop on the last one). They ignore walls and speed bounds.
 - Agents (thesis 3.5) start at rest, at ``agents.start_positions_m`` or at uniform positions
-  in the agents' region at least ``near_miss_m`` from every no-fly zone and from each other.
+  in the agents' region at least ``safety.separation_m`` from every no-fly zone and from each
+  other (when uniform draws find no room, at random points of the scenario's start lattice).
   Each step they take their commanded acceleration (clamped to ``max_accel_mps2``), then the
   walls (default stop) and the speed bound ``agents.speed_of(i)``. Agents have no process
   noise (the thesis sets ``agent.Noise = 0``).
@@ -31,8 +32,8 @@ from typing import Mapping
 
 import numpy as np
 
-from common.config import Scenario
-from common.grid import points_in_polygon
+from common.config import Scenario, ScenarioError, start_lattice_m, start_room_problem
+from common.grid import zone_clearance_m
 from common.motion import MotionLimits, WallMode, step as motion_step, transition
 
 _MAX_PLACEMENT_TRIES = 10_000
@@ -180,22 +181,16 @@ def step_targets(targets: Mapping[int, np.ndarray], route_progress_m: Mapping[in
 # --------------------------------------------------------------------------- agents
 
 
-def _zone_clearance_m(x: float, y: float, vertices: np.ndarray) -> float:
-    """Distance from a point to a polygon's boundary, negative inside."""
-    a, b = vertices, np.roll(vertices, -1, axis=0)
-    ab = b - a
-    t = np.clip(((x - a[:, 0]) * ab[:, 0] + (y - a[:, 1]) * ab[:, 1]) / np.maximum((ab ** 2).sum(1), 1e-300), 0, 1)
-    d = float(np.min(np.hypot(a[:, 0] + t * ab[:, 0] - x, a[:, 1] + t * ab[:, 1] - y)))
-    inside = bool(points_in_polygon(np.array([x]), np.array([y]), vertices)[0])
-    return -d if inside else d
-
-
 def init_agents(scenario: Scenario, rng: np.random.Generator) -> dict[str, np.ndarray]:
     """Initial agent states, at rest.
 
     ``agents.start == "list"``: the given positions (each must lie in the agents' region).
-    ``"random"``: uniform in the agents' region, redrawn until at least ``near_miss_m`` from
-    every no-fly zone and from the agents already placed.
+    ``"random"``: uniform in the agents' region, redrawn until at least ``safety.separation_m``
+    from every no-fly zone and from the agents already placed. When an agent finds no room in
+    ``_MAX_PLACEMENT_TRIES`` draws, the whole team is placed instead at distinct random points
+    of :func:`common.config.start_lattice_m`, which the scenario check makes sure are enough
+    (a :class:`~common.config.ScenarioError` on ``agents.count`` for a scenario that was never
+    checked).
 
     Returns
     -------
@@ -214,19 +209,28 @@ def init_agents(scenario: Scenario, rng: np.random.Generator) -> dict[str, np.nd
                                  f"{a.region!r} {(x0, x1, y0, y1)}")
             out[aid] = np.array([x, y, 0.0, 0.0])
         return out
-    margin = scenario.near_miss_m
+    margin = scenario.safety.separation_m
     zones = [np.asarray(z.vertices_m, dtype=float) for z in scenario.no_fly_zones]
     for aid in ids:
         for _ in range(_MAX_PLACEMENT_TRIES):
             x, y = rng.uniform(x0, x1), rng.uniform(y0, y1)
-            if all(_zone_clearance_m(x, y, z) >= margin for z in zones) and all(
+            if all(float(zone_clearance_m(x, y, z)) >= margin for z in zones) and all(
                     math.hypot(x - s[0], y - s[1]) >= margin for s in out.values()):
                 out[aid] = np.array([x, y, 0.0, 0.0])
                 break
         else:
-            raise ValueError(f"cannot place {aid} in region {a.region!r} at least {margin} m from the "
-                             f"no-fly zones and other agents after {_MAX_PLACEMENT_TRIES} tries")
+            return _lattice_starts(scenario, rng)
     return out
+
+
+def _lattice_starts(scenario: Scenario, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """The team at distinct random points of the start lattice (shape (N, 2)), at rest."""
+    problem = start_room_problem(scenario)
+    if problem:
+        raise ScenarioError("scenario", "agents.count", problem, scenario.agents.count)
+    points = start_lattice_m(scenario)
+    picks = rng.permutation(len(points))[:scenario.agents.count]
+    return {aid: np.array([points[p, 0], points[p, 1], 0.0, 0.0]) for aid, p in zip(scenario.agent_ids(), picks)}
 
 
 def step_agents(agents: Mapping[str, np.ndarray], inputs: Mapping[str, np.ndarray],
