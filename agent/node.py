@@ -21,8 +21,19 @@ after which it gives up and logs. A peer whose token has gone away (seen alive, 
 not waited for; its missing share counts as late. With every process alive the shares an
 agent steps with are therefore the same in every run at any N, and so are the maps. The wait
 blocks: shares arrive through a callback subscriber that appends each payload to a bounded
-queue of its sender (one sender's flood cannot evict another's share) and sets an event;
-the main loop sleeps on that event (re-checking liveliness every ``LIVELINESS_CHECK_S``).
+queue of its sender and sets an event; the main loop sleeps on that event (re-checking
+liveliness every ``LIVELINESS_CHECK_S``).
+
+Edges: every subscription checks a payload's size against its kind's cap
+(``codec.SIZE_CAPS``) from its length before it is copied, and queues it in one bounded
+queue per (kind, sender) (``common.session.SenderQueues``): shares by their key's sender
+when the header claims it too, Senses and operator changes by the header's claimed sender
+(the world, the operator), and one queue for anything else (``common.edges.key_sender``,
+``claimed_sender``), so one sender's flood -- or garbage on its key -- cannot evict another's
+message. What is dropped there (oversized, evicted), fails decoding (malformed)
+or a receive rule refuses (refused) is counted per kind and sender (``common.edges``) and
+published on ``keys.edges(run, me)`` after the final step (and at exit if it changed since),
+for the run's summary. The link counters of ``agent.receive`` count as they always did.
 
 In realtime mode nobody waits: each new ``Sense`` triggers a step with whatever shares
 arrived. Zenoh callbacks only enqueue bytes; decoding and the receive rules run on the main
@@ -41,7 +52,6 @@ import dataclasses
 import logging
 import threading
 import time
-from collections import deque
 from pathlib import Path
 
 import zenoh
@@ -50,46 +60,23 @@ from agent import receive
 from agent.core import AgentCore, core_step, cost_terms_of, new_core, new_workspace, with_recovered_map, with_weights
 from common import codec, keys
 from common.config import Scenario, exit_code_of, load_scenario
+from common.edges import EdgeCounters, claimed_sender, key_sender, pack_edges
 from common.lifecycle import add_lifecycle_arguments, stop_event
 from common.mapquery import query_map
 from common.messages import Cmd, Header, MapSnapshot, Sense, Share
-from common.session import (Inbox, LivelinessWatcher, MeshConfig, add_mesh_arguments, mesh_config_from_args,
-                            open_session)
+from common.session import (LivelinessWatcher, MeshConfig, SenderQueues, add_mesh_arguments,
+                            mesh_config_from_args, open_session, subscribe_edge)
 
 log = logging.getLogger("swarmtrack.agent")
 
 FINAL_LINGER_S = 30.0       # default: after the run's final step, serve map queries this long, then exit
 SHARE_QUEUE_PER_SENDER = 64  # payloads of one sender held between two drains (a step drains them all)
+QUEUE_PER_SENDER = 64        # Senses, and operator changes of one kind, of one claimed sender
 LIVELINESS_CHECK_S = 0.05   # while waiting for a share: how often to look whether its sender is gone
 PEER_MAP_TIMEOUT_S = 0.5    # one map query to a peer when joining late
-OTHERS = "?"                # queue of shares on keys that name no team member
+CONTROL_KINDS = ("mission_weights", "fault_change")
 
 
-class ShareQueues:
-    """Bounded per-sender queues of share payloads, filled by a Zenoh callback, drained by the loop.
-
-    One ``deque(maxlen=SHARE_QUEUE_PER_SENDER)`` per team member (keys naming anyone else share
-    one queue, so made-up ids cannot grow memory); a full queue drops its sender's oldest.
-    ``event`` is set on every arrival.
-    """
-
-    def __init__(self, team: frozenset[str]):
-        self.queues = {s: deque(maxlen=SHARE_QUEUE_PER_SENDER) for s in (*sorted(team), OTHERS)}
-        self.event = threading.Event()
-
-    def put(self, sample: zenoh.Sample) -> None:
-        key = str(sample.key_expr)
-        sender = keys.agent_of(key) or OTHERS
-        # deque.append is atomic: no lock between this callback thread and the main loop
-        self.queues.get(sender, self.queues[OTHERS]).append((sender, sample.payload.to_bytes()))
-        self.event.set()
-
-    def drain(self) -> list[tuple[str, bytes]]:
-        out = []
-        for q in self.queues.values():
-            while q:
-                out.append(q.popleft())
-        return out
 
 
 class AgentNode:
@@ -104,30 +91,40 @@ class AgentNode:
         self.rs = receive.new_state(agent_id, scenario, realtime)
         self.snapshot: MapSnapshot | None = None
         self.wake = threading.Event()
-        self.sense_inbox = Inbox(maxlen=64)
-        self.control_inbox = Inbox(maxlen=256)
-        self.shares = ShareQueues(self.rs.team)
+        self.edges = EdgeCounters()
+        self.edges_sent: dict | None = None
+        self.sense_inbox = SenderQueues(QUEUE_PER_SENDER, self.edges, (receive.WORLD,), self.wake)
+        self.control_inbox = SenderQueues(QUEUE_PER_SENDER, self.edges, (receive.OPERATOR,), self.wake)
+        self.shares = SenderQueues(SHARE_QUEUE_PER_SENDER, self.edges, self.rs.team)
         self.seen_alive: set[str] = set()
         block = zenoh.CongestionControl.BLOCK
         self.share_pub = session.declare_publisher(keys.share(run, agent_id), congestion_control=block)
         self.cmd_pub = session.declare_publisher(keys.cmd(run, agent_id), congestion_control=block)
+        self.edges_pub = session.declare_publisher(keys.edges(run, agent_id), congestion_control=block)
+        control_kind = {keys.mission_weights(run): "mission_weights", keys.faults(run): "fault_change"}
         self.alive = LivelinessWatcher(session, keys.all_alive(run))
+        caps = codec.SIZE_CAPS
         self.subs = [
             # own shares would only loop back locally
-            session.declare_subscriber(keys.all_shares(run), self.shares.put, allowed_origin=zenoh.Locality.REMOTE),
-            session.declare_subscriber(keys.sense(run, agent_id), self._enqueue(self.sense_inbox)),
-            session.declare_subscriber(keys.mission_weights(run), self._enqueue(self.control_inbox)),
-            session.declare_subscriber(keys.faults(run), self._enqueue(self.control_inbox)),
+            subscribe_edge(session, keys.all_shares(run), self.shares, "share", caps["share"], key_sender,
+                           allowed_origin=zenoh.Locality.REMOTE),
+            subscribe_edge(session, keys.sense(run, agent_id), self.sense_inbox, "sense", caps["sense"],
+                           claimed_sender),
+            *(subscribe_edge(session, key, self.control_inbox, kind, caps[kind], claimed_sender)
+              for key, kind in control_kind.items()),
         ]
         self.queryable = session.declare_queryable(keys.map_query(run, agent_id), self._on_map_query)
         # declared last: whoever sees the token can rely on our subscriptions existing
         self.token = session.liveliness().declare_token(keys.alive(run, agent_id))
 
-    def _enqueue(self, inbox: Inbox):
-        def callback(sample: zenoh.Sample) -> None:
-            inbox.put(str(sample.key_expr), sample.payload.to_bytes(), time.monotonic())
-            self.wake.set()
-        return callback
+    def publish_edges(self) -> None:
+        """Publish the edge counters (``common.edges``) unless they are the ones sent last."""
+        counts = self.edges.snapshot()
+        if counts != self.edges_sent:
+            self.edges_pub.put(pack_edges(self.me, counts))
+            self.edges_sent = counts
+            if counts:
+                log.info("edges: dropped %d message(s): %s", self.edges.total(), counts)
 
     def _on_map_query(self, query: zenoh.Query) -> None:
         snap = self.snapshot
@@ -140,25 +137,38 @@ class AgentNode:
 
     # ------------------------------------------------------------------ receive path: decode, then the rules
 
-    @staticmethod
-    def _decode(payload: bytes, kind: str | None = None):
+    def _decode(self, payload: bytes, kind: str, sender: str):
+        """The message, or None (counted malformed for ``(kind, sender)``)."""
         try:
             return codec.decode(payload, expected_kind=kind)
         except codec.DecodeError as exc:
-            log.debug("malformed %s: %s", kind or "message", exc)
+            self.edges.add(kind, sender, "malformed")
+            log.debug("malformed %s from %s: %s", kind, sender, exc)
             return None
 
     def _drain_shares(self) -> None:
-        arrivals = [(sender, self._decode(payload, "share")) for sender, payload in self.shares.drain()]
+        arrivals = []
+        for kind, queue, key, payload in self.shares.drain():
+            msg = self._decode(payload, kind, queue)
+            sender = keys.agent_of(key) or queue  # the rules (and link counters) go by the key
+            # our own never come back (remote only): one on our key is someone else's
+            if msg is not None and (sender == self.me or receive.share_refused(self.rs, sender, msg)):
+                self.edges.add(kind, queue, "refused")
+            arrivals.append((sender, msg))
         if arrivals:
             self.rs = receive.stash(self.rs, arrivals)
 
     def _drain_control(self) -> None:
         items = self.control_inbox.drain()
         if items:
-            kinds = {keys.mission_weights(self.run): "mission_weights", keys.faults(self.run): "fault_change"}
             before = self.rs.links.get(receive.OPERATOR)
-            self.rs = receive.stash_control(self.rs, [self._decode(p, kinds.get(k)) for k, p, _ in items])
+            msgs = []
+            for kind, sender, _, payload in items:
+                msg = self._decode(payload, kind, sender)
+                if msg is not None and not receive.control_applies(self.rs, msg):
+                    self.edges.add(kind, sender, "refused")
+                msgs.append(msg)
+            self.rs = receive.stash_control(self.rs, msgs)
             after = self.rs.links.get(receive.OPERATOR)
             if after is not None and after != before:
                 log.warning("step %d: dropped %d operator message(s): malformed, or for a step already begun",
@@ -169,7 +179,13 @@ class AgentNode:
         if not items:
             return None
         before = self.rs.links.get(receive.WORLD)
-        self.rs, sense = receive.take_sense(self.rs, [self._decode(p, "sense") for _, p, _ in items])
+        senses = []
+        for kind, sender, _, payload in items:
+            msg = self._decode(payload, kind, sender)
+            if msg is not None and not receive.sense_applies(self.rs, msg):
+                self.edges.add(kind, sender, "refused")
+            senses.append(msg)
+        self.rs, sense = receive.take_sense(self.rs, senses)
         after = self.rs.links.get(receive.WORLD)
         if after is not None and after != before:
             log.warning("step %d: dropped %d Sense message(s): malformed, or not for this agent after its step",
@@ -255,8 +271,9 @@ class AgentNode:
             self.snapshot = MapSnapshot(header=header, region=km.region, map_step=km.step, digest=out.map_digest,
                                         knowledge=km.values, waypoint_m=out.waypoint_m,
                                         link_stats=receive.link_stats(self.rs))
-            if sense.final:
+            if sense.final:  # only an accepted Sense: from the world, at the run's last step
                 done_by = time.monotonic() + self.linger_s
+                self.publish_edges()
             t4, c4 = clock(), cpu_clock()
             for name, dt, dc in (("wait", t1 - t0, c1 - c0), ("receive", t2 - t1, c2 - c1), ("core", t3 - t2, c3 - c2),
                                  ("publish", t4 - t3, c4 - c3)):
@@ -264,6 +281,7 @@ class AgentNode:
                 cpu_spent[name] += dc
             steps += 1
         if steps:
+            self.publish_edges()
             log.info("%d steps; ms per step (wall/cpu): %s; links %s", steps,
                      ", ".join(f"{n} {1e3 * spent[n] / steps:.3f}/{1e3 * cpu_spent[n] / steps:.3f}" for n in spent),
                      self.rs.total)
@@ -281,13 +299,14 @@ class AgentNode:
         shape = self.core.knowledge.grid.shape
         while peers and not self.stop.is_set() and time.monotonic() < deadline:
             for p in peers:
-                snap, malformed = query_map(self.session, self.run, p, PEER_MAP_TIMEOUT_S)
+                snap, malformed = query_map(self.session, self.run, p, PEER_MAP_TIMEOUT_S, counters=self.edges)
                 for _ in range(malformed):
                     self.rs = receive.count(self.rs, p, "malformed")
                 if snap is None:
                     continue
                 if not receive.map_usable(self.rs, snap, shape):
                     self.rs = receive.count(self.rs, p, "malformed")
+                    self.edges.add("map", p, "refused")
                     log.warning("step %d: map of %s not usable (region %r, shape %s)", k, p, snap.region,
                                 snap.knowledge.shape)
                     continue

@@ -20,7 +20,8 @@ Counters (``common.messages.LinkStats``, per sender in ``ReceiveState.links`` an
 - ``malformed``: failed decoding, or well-formed but not applicable: a share whose key's
   sender is not its header's sender, from an id outside the scenario's team, of another
   region, or beyond ``PENDING_PER_SENDER`` waiting shares of one sender; a Sense for another
-  agent, not from ``world``, or of a step not after the last one taken; an operator message
+  agent, not from ``world``, of a step not after the last one taken or after the run's last,
+  or whose ``final`` flag is not exactly that of the run's last step; an operator message
   of the wrong kind or, in lockstep, of a step already begun (counted under ``"operator"``);
   a peer's map snapshot of another region or grid.
 - ``late`` (lockstep only): an expected share (:attr:`ReceiveState.expected`) that was not
@@ -90,6 +91,9 @@ class ReceiveState:
     realtime : bool
     faults : LinkFaults
         The fault model of our incoming links (operator changes applied).
+    last_step : int or None
+        The run's final step (``scenario.steps - 1``): the only step whose Sense is ``final``,
+        and no Sense is after it (None: not checked).
     step : int
         Step begun last (:func:`begin_step`); -1 before the first.
     roster : tuple of str
@@ -118,6 +122,7 @@ class ReceiveState:
     seed: int
     realtime: bool
     faults: LinkFaults
+    last_step: int | None = None
     step: int = -1
     roster: tuple = ()
     candidates: frozenset = frozenset()
@@ -140,7 +145,7 @@ def new_state(me: str, scenario: Scenario, realtime: bool) -> ReceiveState:
     changes = tuple(FaultChange(header=Header(SCENARIO, c.step, c.step * scenario.dt_s), loss=c.loss,
                                 links=dict(c.links)) for c in scenario.comm.changes)
     return ReceiveState(me=me, team=frozenset(scenario.agent_ids()), region=scenario.region().name,
-                        seed=scenario.seed, realtime=realtime,
+                        seed=scenario.seed, realtime=realtime, last_step=scenario.steps - 1,
                         faults=LinkFaults(loss=scenario.comm.loss, links=dict(scenario.comm.links)), control=changes)
 
 
@@ -181,8 +186,13 @@ def link_stats(state: ReceiveState) -> dict[str, LinkStats]:
 
 
 def sense_applies(state: ReceiveState, sense: Sense) -> bool:
-    """Whether a decoded Sense is for us, from the world, and of a step after the last begun."""
-    return sense.agent == state.me and sense.header.sender == WORLD and sense.header.step > state.step
+    """Whether a decoded Sense is for us, from the world, of a step after the last begun and not
+    after the run's last, and ``final`` exactly at the run's last step (the end-of-run signal is
+    the world's, and only at the end the scenario states)."""
+    k = sense.header.step
+    if state.last_step is not None and (k > state.last_step or sense.final != (k == state.last_step)):
+        return False
+    return sense.agent == state.me and sense.header.sender == WORLD and k > state.step
 
 
 def take_sense(state: ReceiveState, senses: Sequence[Sense | None]) -> tuple[ReceiveState, Sense | None]:
@@ -203,6 +213,12 @@ def take_sense(state: ReceiveState, senses: Sequence[Sense | None]) -> tuple[Rec
 # --------------------------------------------------------------------------- control
 
 
+def control_applies(state: ReceiveState, m: object) -> bool:
+    """Whether a decoded operator message is a change we keep (not, in lockstep, for a step
+    already begun)."""
+    return isinstance(m, (MissionWeights, FaultChange)) and (state.realtime or m.header.step > state.step)
+
+
 def stash_control(state: ReceiveState, messages: Sequence[MissionWeights | FaultChange | None]) -> ReceiveState:
     """Keep operator/launcher changes for their step.
 
@@ -211,7 +227,7 @@ def stash_control(state: ReceiveState, messages: Sequence[MissionWeights | Fault
     """
     events, keep = [], list(state.control)
     for m in messages:
-        if not isinstance(m, (MissionWeights, FaultChange)) or (not state.realtime and m.header.step <= state.step):
+        if not control_applies(state, m):
             events.append((OPERATOR, "malformed"))
         else:
             keep.append(m)
@@ -255,6 +271,12 @@ def missing(state: ReceiveState) -> frozenset[str]:
     return frozenset(p for p in state.expected if (k1, p) not in state.pending)
 
 
+def share_refused(state: ReceiveState, sender: str, msg: Share) -> bool:
+    """Whether a decoded share on the key of ``sender`` is refused: its header names another
+    sender, the sender is outside the team, or the share is of another region."""
+    return msg.header.sender != sender or sender not in state.team or msg.region != state.region
+
+
 def stash(state: ReceiveState, arrivals: Sequence[tuple[str, Share | None]]) -> ReceiveState:
     """Stash decoded shares until their step is consumed.
 
@@ -270,8 +292,7 @@ def stash(state: ReceiveState, arrivals: Sequence[tuple[str, Share | None]]) -> 
     for sender, msg in arrivals:
         if sender == state.me:
             continue
-        if (msg is None or msg.header.sender != sender or sender not in state.team
-                or msg.region != state.region):
+        if msg is None or share_refused(state, sender, msg):
             events.append((sender, "malformed"))
             continue
         key = (int(msg.header.step), sender)

@@ -128,6 +128,10 @@ SIZE_CAPS: dict[str, int] = {
 }
 MAX_PAYLOAD = max(SIZE_CAPS.values())
 JSON_LIKE_CAP = 1 * MIB
+# a recording holds payloads up to this size (a Truth's cap; a recorder skips and counts larger
+# ones) and keys up to RECORD_KEY_CAP characters: iter_records reads whatever RecordWriter wrote
+RECORD_PAYLOAD_CAP = 8 * MIB
+RECORD_KEY_CAP = 4 * KIB
 
 _MAX_INT = 2 ** 62
 _MAX_DIM = 1 << 20
@@ -702,6 +706,29 @@ def peek_step(payload: bytes) -> int | None:
         return None
 
 
+class _SenderOnly(Struct):
+    sender: str
+
+
+_SENDER_DECODER = msgspec.msgpack.Decoder(_SenderOnly)
+
+
+def peek_sender(payload: bytes) -> str | None:
+    """The header sender of a payload without validating the rest (to queue it by sender in a
+    callback); None when the payload is not a map with a valid id as ``sender`` (never raises).
+    Call it only on payloads within their kind's cap."""
+    try:
+        if not isinstance(payload, (bytes, bytearray, memoryview)) or len(payload) > MAX_PAYLOAD:
+            return None
+        sender = _SENDER_DECODER.decode(payload).sender
+        return sender if _ID_RE.fullmatch(sender) is not None and len(sender) <= MAX_ID_LEN else None
+    except Exception:  # noqa: BLE001
+        return None
+
+
+_ID_RE = re.compile(r"[A-Za-z0-9_.\-]+")
+
+
 # ---------------------------------------------------------------- small dict payloads
 
 def _json_like(obj: Any, path: str, depth: int = 0) -> None:
@@ -758,7 +785,9 @@ class RecordError(ValueError):
 
 
 class RecordWriter:
-    """Append ``[recv_time_s, key, payload]`` records to a recording file.
+    """Append ``[recv_time_s, key, payload]`` records to a recording file (payloads up to
+    :data:`RECORD_PAYLOAD_CAP` bytes, keys up to :data:`RECORD_KEY_CAP` characters: what
+    :func:`iter_records` reads back).
 
     Thread-safe (Zenoh callbacks of different subscribers run on different threads). Data are
     flushed to the OS at least every ``flush_interval_s`` while writes arrive, and on
@@ -784,6 +813,9 @@ class RecordWriter:
             raise ValueError(f"key must be a str (got {type(key).__name__})")
         if not isinstance(payload, (bytes, bytearray, memoryview)):
             raise ValueError(f"payload must be bytes (got {type(payload).__name__})")
+        if len(payload) > RECORD_PAYLOAD_CAP or len(key) > RECORD_KEY_CAP:
+            raise ValueError(f"record on {key[:80]!r}: {len(payload)} bytes (cap {RECORD_PAYLOAD_CAP}), "
+                             f"key of {len(key)} characters (cap {RECORD_KEY_CAP})")
         record = msgpack.packb([float(recv_time_s), key, bytes(payload)], use_bin_type=True)
         with self._lock:
             if self._file is None:
@@ -822,7 +854,7 @@ def iter_records(path: str | Path) -> Iterator[tuple[float, str, bytes]]:
     """
     with open(path, "rb") as f:
         unpacker = msgpack.Unpacker(f, raw=False, strict_map_key=True, use_list=True,
-                                    max_buffer_size=MAX_PAYLOAD + MIB)
+                                    max_buffer_size=RECORD_PAYLOAD_CAP + 4 * RECORD_KEY_CAP + 64)
         index = 0
         while True:
             try:

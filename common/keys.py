@@ -10,6 +10,7 @@
     swarmtrack/<run>/mission/weights         operator -> agents
     swarmtrack/<run>/faults                  launcher/operator -> agents
     swarmtrack/<run>/world/truth             world -> recorder only
+    swarmtrack/<run>/edges/<node>            node -> recorder: its edge counters (common.edges)
 
 Run and agent ids are one key chunk each: non-empty, at most :data:`MAX_ID_LEN` characters of
 ``[A-Za-z0-9_.-]``, so no ``/``, no Zenoh wildcard (``*``), no ``$``, ``?`` or ``#``.
@@ -89,6 +90,11 @@ def truth(run: str) -> str:
     return f"{run_prefix(run)}/world/truth"
 
 
+def edges(run: str, node: str) -> str:
+    """``swarmtrack/<run>/edges/<node>``: one node's edge counters (``common.edges``)."""
+    return f"{run_prefix(run)}/edges/{validate_id(node, 'node id')}"
+
+
 def all_shares(run: str) -> str:
     """``swarmtrack/<run>/agent/*/share``."""
     return f"{run_prefix(run)}/agent/*/share"
@@ -142,3 +148,28 @@ def run_of(key: object) -> str | None:
     if len(parts) < 3 or parts[0] != ROOT or not is_valid_id(parts[1]):
         return None
     return parts[1]
+
+
+def node_of_edges(key: object) -> str | None:
+    """The node id of a concrete ``swarmtrack/<run>/edges/<node>`` key, else None."""
+    if not isinstance(key, str):
+        return None
+    parts = key.split("/")
+    if len(parts) != 4 or parts[0] != ROOT or not is_valid_id(parts[1]) or parts[2] != "edges":
+        return None
+    return parts[3] if is_valid_id(parts[3]) else None
+
+
+def kind_of_key(key: object) -> str:
+    """What a key of the key space carries, by its shape alone: the codec kind (``sense``,
+    ``share``, ``cmd``, ``map``, ``truth``, ``mission_weights``, ``fault_change``), ``edges``,
+    or ``other`` (an unused key, or not under a run)."""
+    if run_of(key) is None:
+        return "other"
+    rest = key.split("/")[2:]
+    if agent_of(key) is not None and rest[0] in ("agent", "world"):
+        return "sense" if rest[0] == "world" else rest[2]
+    if node_of_edges(key) is not None:
+        return "edges"
+    return {("world", "truth"): "truth", ("mission", "weights"): "mission_weights",
+            ("faults",): "fault_change"}.get(tuple(rest), "other")

@@ -38,7 +38,9 @@ dropped, until ``undeclare()`` or the session closes.
 
 Callbacks: each callback subscriber runs on its own thread, and a slow callback (or a full
 ``FifoChannel``) stalls the session's receiving. Callbacks therefore only enqueue into an
-:class:`Inbox` (:func:`subscribe_into`); the node drains it once per step on its main thread.
+:class:`Inbox` (:func:`subscribe_into`) or, for the nodes' edges, into :class:`SenderQueues`
+(:func:`subscribe_edge`: size checked from the payload's length before it is copied, one
+bounded queue per kind and sender); the node drains it once per step on its main thread.
 """
 
 from __future__ import annotations
@@ -52,9 +54,11 @@ import time
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Collection, Mapping
 
 import zenoh
+
+from common.edges import UNKNOWN, EdgeCounters
 
 MODES = ("peer", "client", "router")
 PEER_DEFAULT_LISTEN = "tcp/127.0.0.1:0"
@@ -344,6 +348,84 @@ def subscribe_into(session: zenoh.Session, key_expr: str, inbox: Inbox,
             inbox.put(str(sample.key_expr), sample.payload.to_bytes(), clock())
 
     return session.declare_subscriber(key_expr, on_sample)
+
+
+class SenderQueues:
+    """Bounded queues per ``(kind, sender)`` between Zenoh callbacks and a node's main loop, so
+    that a flood from one sender can never evict another sender's message.
+
+    Senders outside ``senders`` share the queue of :data:`common.edges.UNKNOWN` (made-up ids
+    cannot grow memory). A full queue drops its OLDEST payload (the newest are the useful
+    ones), counted ``evicted`` in ``counters``. ``event`` is set on every arrival.
+    """
+
+    def __init__(self, per_queue: int, counters: EdgeCounters, senders: Collection[str] = (),
+                 event: threading.Event | None = None):
+        if isinstance(per_queue, bool) or not isinstance(per_queue, int) or per_queue < 1:
+            raise ValueError(f"per_queue must be a positive integer (got {per_queue!r})")
+        self.per_queue = per_queue
+        self.counters = counters
+        self.senders = frozenset(senders)
+        self.event = event if event is not None else threading.Event()
+        self._lock = threading.Lock()
+        self._queues: dict[tuple[str, str], deque[tuple[str, bytes]]] = {}
+
+    def bucket(self, sender: str | None) -> str:
+        """The queue's sender for a claimed ``sender`` (None: cannot tell)."""
+        return sender if sender in self.senders else UNKNOWN
+
+    def put(self, kind: str, sender: str | None, key: str, payload: bytes) -> None:
+        """Queue ``payload`` (that came on ``key``) for ``(kind, bucket(sender))``."""
+        who = self.bucket(sender)
+        with self._lock:
+            q = self._queues.get((kind, who))
+            if q is None:
+                q = self._queues[(kind, who)] = deque()
+            if len(q) >= self.per_queue:
+                q.popleft()
+                self.counters.add(kind, who, "evicted")
+            q.append((key, payload))
+        self.event.set()
+
+    def drain(self) -> list[tuple[str, str, str, bytes]]:
+        """Every queued ``(kind, sender, key, payload)``, by kind and sender, oldest first per queue."""
+        with self._lock:
+            out = [(kind, who, key, p) for (kind, who), q in sorted(self._queues.items()) for key, p in q]
+            for q in self._queues.values():
+                q.clear()
+        return out
+
+    def __len__(self) -> int:
+        with self._lock:
+            return sum(len(q) for q in self._queues.values())
+
+
+def subscribe_edge(session: zenoh.Session, key_expr: str, queues: SenderQueues, kind: str | Callable[[str], str],
+                   cap_bytes: int | Mapping[str, int], sender_of: Callable[[str, bytes | None], str | None],
+                   **options: Any) -> zenoh.Subscriber:
+    """A subscriber that checks each PUT sample's size before copying it, then queues it by sender.
+
+    ``kind`` is the kind of every sample (or a function of its key), ``cap_bytes`` its size cap
+    (or one per kind); ``sender_of(key, payload)`` names the sender, first with ``payload=None``
+    (for a payload over its cap, counted ``oversized``: from the key alone), then with the
+    bytes. DELETE samples are skipped; ``options`` go to ``declare_subscriber``.
+    """
+    put_kind = zenoh.SampleKind.PUT
+    counters = queues.counters
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        if sample.kind != put_kind:
+            return
+        key = str(sample.key_expr)
+        k = kind(key) if callable(kind) else kind
+        cap = cap_bytes[k] if isinstance(cap_bytes, Mapping) else cap_bytes
+        if len(sample.payload) > cap:  # ZBytes knows its length: nothing is copied
+            counters.add(k, queues.bucket(sender_of(key, None)), "oversized")
+            return
+        payload = sample.payload.to_bytes()
+        queues.put(k, sender_of(key, payload), key, payload)
+
+    return session.declare_subscriber(key_expr, on_sample, **options)
 
 
 class LivelinessWatcher:

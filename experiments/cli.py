@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import json
+import re
 import subprocess
 import sys
 import time
@@ -12,6 +14,8 @@ from pathlib import Path
 from common.config import Scenario, ScenarioError, did_you_mean, exit_code_of, load_scenario
 
 BUILTIN_SCENARIOS = Path(__file__).parent / "scenarios"
+# commands of the lab: they need the ``lab`` extra (plots, progress bars, the twin's thread limit)
+LAB_COMMANDS = {"run", "replay", "plot", "sweep", ("bench", "swarm")}
 
 EXAMPLES = {
     "run": "swarmtrack run --agents 6 --targets 4 --steps 300 --loss 0.2 --seed 7 --out runs/study1",
@@ -35,8 +39,8 @@ def _scenario_from_args(args: argparse.Namespace) -> Scenario:
                                 args.scenario, did_you_mean(args.scenario, builtin))
         path = BUILTIN_SCENARIOS / f"{args.scenario}.toml"
     sc = load_scenario(path)
-    return sc.with_overrides(agents=args.agents, targets=args.targets, steps=args.steps, seed=args.seed,
-                             loss=args.loss)
+    return sc.with_overrides(f"{path} with the command-line options", agents=args.agents, targets=args.targets,
+                             steps=args.steps, seed=args.seed, loss=args.loss)
 
 
 def _run_name(sc: Scenario) -> str:
@@ -132,6 +136,29 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return bench_swarm(args.rest)
 
 
+def missing_extra(extra: str) -> list[str]:
+    """The distributions of swarmtrack's optional ``extra`` that are not installed, from the
+    installed package's metadata (``[]`` when swarmtrack itself is not installed: nothing to say)."""
+    try:
+        requires = importlib.metadata.requires("swarmtrack") or []
+    except importlib.metadata.PackageNotFoundError:
+        return []
+    missing = []
+    for req in requires:
+        name, _, marker = req.partition(";")
+        if re.search(rf"""extra\s*==\s*["']{re.escape(extra)}["']""", marker):
+            dist = re.match(r"[A-Za-z0-9._-]+", name.strip()).group(0)
+            try:
+                importlib.metadata.distribution(dist)
+            except importlib.metadata.PackageNotFoundError:
+                missing.append(dist)
+    return missing
+
+
+def _needs_lab(args: argparse.Namespace) -> bool:
+    return args.command in LAB_COMMANDS or (args.command, getattr(args, "what", None)) in LAB_COMMANDS
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="swarmtrack",
@@ -204,4 +231,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if _needs_lab(args) and (missing := missing_extra("lab")):
+        print(f"swarmtrack {args.command}: needs the lab extra (not installed: {', '.join(missing)}): "
+              "pip install 'swarmtrack[lab]'", file=sys.stderr)
+        return 2
     return exit_code_of("swarmtrack", lambda: args.func(args))

@@ -28,6 +28,7 @@ from typing import Callable, Iterator
 import numpy as np
 
 from common.config import Scenario, dump_scenario
+from common.edges import EdgeCounters
 from common.mapquery import query_map
 from common.messages import MapSnapshot
 from common.session import DEFAULT_LEASE_MS, MeshConfig, free_port, open_session
@@ -344,7 +345,8 @@ def _launch(opts: RunOptions) -> dict:
                     if opts.on_step is not None:
                         opts.on_step(steps_now, ctx)
                     if opts.cost_step is not None and not terms_saved and steps_now >= opts.cost_step:
-                        snap, _ = query_map(router, opts.run, cost_agent, MAP_QUERY_TIMEOUT_S, terms=True)
+                        snap, _ = query_map(router, opts.run, cost_agent, MAP_QUERY_TIMEOUT_S, terms=True,
+                                            counters=recorder.edges)
                         if snap is not None and snap.cost_terms:
                             save_cost_terms(snap, out, cost_agent)
                             terms_saved = True
@@ -371,7 +373,7 @@ def _launch(opts: RunOptions) -> dict:
             # a lost agent sends no last share: wait only for the agents still running
             running = sum(c.proc.poll() is None for c in agents.values())
             _await_final_shares(recorder, sc.steps - 1, running, timeout_s=3.0)
-            _collect_final_maps(router, opts, out, terms_saved)
+            _collect_final_maps(router, opts, out, terms_saved, recorder.edges)
             wall_s = t_end - (t_first or t_start)
             recorder.write_timing({"wall_s": round(wall_s, 3), "steps_per_s": round(sc.steps / wall_s, 2),
                                    "launch_s": round(t_end - t_start, 3), "killed": lost,
@@ -427,13 +429,14 @@ def save_cost_terms(snap: MapSnapshot, out: Path, agent: str) -> None:
     np.savez_compressed(out / f"cost_terms_{agent}.npz", _step=np.array(snap.map_step + 1), **snap.cost_terms)
 
 
-def _collect_final_maps(router, opts: RunOptions, out: Path, terms_saved: bool) -> None:
+def _collect_final_maps(router, opts: RunOptions, out: Path, terms_saved: bool, counters: EdgeCounters) -> None:
     """Ask every live agent for its knowledge map (and, unless saved during the run, one
-    agent for its cost terms)."""
+    agent for its cost terms); bad replies are counted in ``counters``."""
     cost_agent = opts.cost_agent or opts.scenario.agent_ids()[0]
     snapshots: dict[str, MapSnapshot] = {}
     for a in opts.scenario.agent_ids():
-        snap, _ = query_map(router, opts.run, a, MAP_QUERY_TIMEOUT_S, terms=(a == cost_agent and not terms_saved))
+        snap, _ = query_map(router, opts.run, a, MAP_QUERY_TIMEOUT_S, terms=(a == cost_agent and not terms_saved),
+                            counters=counters)
         if snap is not None:
             snapshots[a] = snap
     write_map_files(out, snapshots)

@@ -35,8 +35,16 @@ Choices, stated once:
 * **Per agent step**: traffic rates divide by the live agent-steps (sum of the roster
   sizes over the recorded truth steps; ``agents * steps`` when no truth was recorded).
   ``messages.sent`` counts the share and cmd records; ``bytes_per_agent_step`` their bytes.
-* **Summary totals**: ``near_misses`` and ``nfz_violations`` count (step, pair) and
-  (step, agent) events; ``missed_deadlines`` sums ``Truth.silent`` over steps.
+* **Separation** (true positions): ``near_misses`` counts (step, pair) events closer than
+  ``safety.separation_m`` (stated as ``separation_m``); ``min_separation_m`` is the least
+  distance between two agents over the run, ``min_separation_pair`` and
+  ``min_separation_step`` where it was first seen (pairs in id order); the per-step column
+  ``min_separation_m`` is NaN at a step with fewer than two agents. How often a safety
+  layer changed an agent's input is not reported yet (the Cmd does not say).
+* **No-fly zones** (true positions, even-odd rule): ``nfz_steps`` counts (step, agent)
+  events inside a zone, ``nfz_steps_by_agent`` the same per agent; the per-step column
+  ``nfz_agents`` is the number of agents inside a zone.
+* **Summary totals**: ``missed_deadlines`` sums ``Truth.silent`` over steps.
 * **Exactness**: a run is ``exact`` when nothing made it depend on timing: no agent was
   waited for in vain (``Truth.silent``) or left the roster, no agent counted a late or
   malformed peer share, no process was killed or restarted, and it ran in lockstep.
@@ -58,6 +66,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from common.config import Scenario
+from common.edges import NodeEdges
 from common.grid import Grid, points_in_polygon
 from common.messages import Cmd, FaultChange, MissionWeights, Sense, Share, Truth
 from common.motion import propagation
@@ -97,6 +106,7 @@ class _Counts:
     undecodable: int = 0
     total: int = 0
     changes: list = field(default_factory=list)                         # operator's, in arrival order
+    edges: dict[str, NodeEdges] = field(default_factory=dict)            # node -> its fullest edges record
 
 
 def _count(records: Iterable[Sequence]) -> _Counts:
@@ -106,6 +116,12 @@ def _count(records: Iterable[Sequence]) -> _Counts:
             raise ValueError(f"record {index} must be (t_recv_s, key, message, n_bytes), got {rec!r:.80}")
         t_recv, _key, msg, n_bytes = rec
         rec = (float(t_recv), str(_key), msg, int(n_bytes))
+        if isinstance(msg, NodeEdges):  # counters only: cumulative, so the fullest is the last sent
+            old = col.edges.get(msg.node)
+            if old is None or (msg.total(), json.dumps(msg.edges, sort_keys=True)) > (
+                    old.total(), json.dumps(old.edges, sort_keys=True)):
+                col.edges[msg.node] = msg
+            continue
         col.total += 1
         if msg is None:
             col.undecodable += 1
@@ -511,31 +527,50 @@ def report_traffic(tl: Timeline) -> Report:
 
 
 def report_separation(tl: Timeline) -> Report:
-    """Near misses (pairs of true agent positions closer than ``near_miss_m``), least separation."""
+    """Separation of the true agent positions (module docstring): per step the least distance
+    between two agents and the pairs closer than ``safety.separation_m``; over the run the
+    least distance, its pair and step, and the near-miss total."""
     pos = tl.agent_pos_m
     n_s, n_a = pos.shape[:2]
+    limit_m = tl.scenario.safety.separation_m
+    least = np.full(n_s, np.nan)
+    near = np.zeros(n_s, dtype=int)
+    summary: dict[str, Any] = {"separation_m": limit_m, "near_misses": 0, "min_separation_m": math.nan,
+                               "min_separation_pair": None, "min_separation_step": None}
     if n_a < 2:
-        return Report(columns={"near_misses": np.zeros(n_s, dtype=int)},
-                      summary={"near_misses": 0, "min_separation_m": math.nan})
-    iu = np.triu_indices(n_a, 1)
-    with np.errstate(invalid="ignore"):
-        sep = np.linalg.norm(pos[:, :, None, :] - pos[:, None, :, :], axis=-1)[:, iu[0], iu[1]]
-        # NaN positions never count
-        near = (sep < tl.scenario.near_miss_m).sum(axis=1)
-    finite = sep[np.isfinite(sep)]
-    return Report(columns={"near_misses": near},
-                  summary={"near_misses": int(near.sum()),
-                           "min_separation_m": float(finite.min()) if finite.size else math.nan})
+        return Report(columns={"near_misses": near, "min_separation_m": least}, summary=summary)
+    ia, ib = np.triu_indices(n_a, 1)
+    best = (math.inf, -1, -1)   # (distance, step row, pair)
+    for si in range(n_s):
+        # d_ab = |r_a - r_b| over the pairs a < b; an absent agent (NaN) is in no pair
+        d = np.hypot(*(pos[si, ia] - pos[si, ib]).T)
+        ok = np.isfinite(d)
+        if not ok.any():
+            continue
+        near[si] = int((d[ok] < limit_m).sum())
+        pair = int(np.flatnonzero(ok)[np.argmin(d[ok])])
+        least[si] = d[pair]
+        if least[si] < best[0]:
+            best = (float(least[si]), si, pair)
+    summary["near_misses"] = int(near.sum())
+    if best[1] >= 0:
+        summary.update(min_separation_m=best[0], min_separation_step=int(tl.steps[best[1]]),
+                       min_separation_pair=[tl.agent_ids[ia[best[2]]], tl.agent_ids[ib[best[2]]]])
+    return Report(columns={"near_misses": near, "min_separation_m": least}, summary=summary)
 
 
 def report_no_fly(tl: Timeline) -> Report:
-    """True agent positions inside a no-fly zone, per step."""
+    """True agent positions inside a no-fly zone: per step the number of agents inside, over
+    the run the agent-steps inside, in total and per agent."""
     pos = tl.agent_pos_m
     inside = np.zeros(pos.shape[:2], dtype=bool)
     for zone in tl.scenario.no_fly_zones:
+        # NaN (absent) positions are inside no polygon
         inside |= points_in_polygon(pos[..., 0], pos[..., 1], np.asarray(zone.vertices_m, float))
-    nfz = inside.sum(axis=1)
-    return Report(columns={"nfz_violations": nfz}, summary={"nfz_violations": int(nfz.sum())})
+    per_agent = inside.sum(axis=0)
+    return Report(columns={"nfz_agents": inside.sum(axis=1)},
+                  summary={"nfz_steps": int(per_agent.sum()),
+                           "nfz_steps_by_agent": {a: int(per_agent[tl.a_index[a]]) for a in tl.agent_ids}})
 
 
 def report_roster(tl: Timeline) -> Report:
@@ -565,6 +600,17 @@ def report_operator(tl: Timeline) -> Report:
     """Fault and weight changes sent during the run, at the step they asked for (an agent
     that received one later applies it at its next step: see its log)."""
     return Report(summary={"operator_changes": tl.counts.changes})
+
+
+def report_edges(tl: Timeline) -> Report:
+    """What each node's edges dropped (``common.edges``): ``edges`` = ``{node: {kind: {sender:
+    {oversized, evicted, malformed, refused}}}}`` (non-zero counters of the nodes that dropped
+    anything: the agents, the world, the recorder, and ``recording``, what the reader refused)
+    and ``edges_dropped``, their sum. A node's counters are those of its last record (a killed
+    process leaves none; a restarted one's record replaces its first process's)."""
+    edges = {n: tl.counts.edges[n] for n in sorted(tl.counts.edges, key=natural_key)}
+    return Report(summary={"edges": {n: e.edges for n, e in edges.items() if e.edges},
+                           "edges_dropped": sum(e.total() for e in edges.values())})
 
 
 LAUNCHER_FIELDS = ("wall_s", "steps_per_s", "launch_s", "killed", "restarted", "cpu")
@@ -641,6 +687,7 @@ REPORTERS: dict[str, Callable[[Timeline], Report]] = {
     "no_fly": report_no_fly,
     "roster": report_roster,
     "operator": report_operator,
+    "edges": report_edges,
     "launcher": report_launcher,
     "exactness": report_exactness,
 }

@@ -4,6 +4,17 @@ The recorder rides on the launcher's router session (one hop less than a client)
 callback only appends ``[recv_time_s, key, payload]`` to the recording file and bumps
 counters used for the progress bar; decoding happens later, off the hot path, in
 :func:`load_records`.
+
+Edges: a payload over ``codec.RECORD_PAYLOAD_CAP`` is skipped from its length (never
+copied) and counted per key kind and key node (``common.edges``, in :attr:`Recorder.edges`,
+which the launcher's map queries count into too); nothing a publisher sends can make the
+recorder fail or write what :func:`load_records` cannot read.
+
+The launcher's own records (its timing figures, the recorder's counters) are written with
+keys under :data:`LAUNCHER_PREFIX`, outside every run's key space: a mesh sample always has a
+key under ``swarmtrack/<run>/``, so nobody on the mesh can forge them (a sample on
+``swarmtrack/<run>/launcher/timing`` is recorded as the unknown message it is). They are
+validated on reading like any message; a bad one is counted, never fatal.
 """
 
 from __future__ import annotations
@@ -11,14 +22,24 @@ from __future__ import annotations
 import threading
 import time
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import zenoh
 
 from common import codec, keys
-from common.messages import Share, Truth
+from common.edges import UNKNOWN, EdgeCounters, NodeEdges, pack_edges, unpack_edges
+from common.messages import Cmd, Sense, Share
 
-TIMING_KEY_SUFFIX = "launcher/timing"
+LAUNCHER_PREFIX = "launcher/"             # keys of the launcher's own records (no mesh key starts so)
+TIMING_KEY = LAUNCHER_PREFIX + "timing"
+RECORDER_KEY = LAUNCHER_PREFIX + "recorder"
+TIMING_KEY_SUFFIX = "launcher/timing"     # what a record's key ends with, theirs or forged
+RECORDER_NODE = "launcher"   # the recorder's counters (and the launcher's map queries') in the summary's edges
+READER_NODE = "recording"    # what load_records refused
+# the timing record's fields and their types (launcher.py and twin.py write them)
+TIMING_FIELDS: dict[str, tuple[type, ...]] = {
+    "wall_s": (int, float), "steps_per_s": (int, float), "launch_s": (int, float), "killed": (list,),
+    "restarted": (list,), "cpu": (dict,), "realtime": (bool,), "in_process": (bool,)}
 
 
 class Record(NamedTuple):
@@ -28,6 +49,13 @@ class Record(NamedTuple):
     key: str
     message: object
     n_bytes: int
+
+
+def write_launcher_record(writer: codec.RecordWriter, t_recv_s: float, key: str, payload: bytes) -> None:
+    """Write one of the launcher's own records (``key`` one of ``TIMING_KEY``, ``RECORDER_KEY``)."""
+    if not key.startswith(LAUNCHER_PREFIX):
+        raise ValueError(f"{key!r} is not a launcher record key ({LAUNCHER_PREFIX}...)")
+    writer.write(t_recv_s, key, payload)
 
 
 class Recorder:
@@ -44,12 +72,16 @@ class Recorder:
         self.shares_by_step: dict[int, int] = {}
         self.truth_prefix = keys.truth(run)
         self.share_suffix = "/share"
+        self.edges = EdgeCounters()
         self.sub = session.declare_subscriber(keys.everything(run), self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         if sample.kind != zenoh.SampleKind.PUT:
             return
         key = str(sample.key_expr)
+        if len(sample.payload) > codec.RECORD_PAYLOAD_CAP or len(key) > codec.RECORD_KEY_CAP:
+            self.edges.add(keys.kind_of_key(key), _key_node(key), "oversized")
+            return
         payload = sample.payload.to_bytes()
         self.writer.write(time.monotonic() - self.t0, key, payload)
         if key == self.truth_prefix:
@@ -63,12 +95,44 @@ class Recorder:
 
     def write_timing(self, timing: dict) -> None:
         """Append the launcher's wall-clock figures so a replay reproduces the summary whole."""
-        key = f"{keys.run_prefix(self.run)}/{TIMING_KEY_SUFFIX}"
-        self.writer.write(time.monotonic() - self.t0, key, codec.pack_json_like(timing))
+        write_launcher_record(self.writer, time.monotonic() - self.t0, TIMING_KEY, codec.pack_json_like(timing))
 
     def close(self) -> None:
         self.sub.undeclare()
+        counts = self.edges.snapshot()
+        if counts:
+            write_launcher_record(self.writer, time.monotonic() - self.t0, RECORDER_KEY,
+                                  pack_edges(RECORDER_NODE, counts))
         self.writer.__exit__(None, None, None)
+
+
+def _key_node(key: str) -> str:
+    node = keys.agent_of(key) or keys.node_of_edges(key)
+    return node if node is not None else UNKNOWN
+
+
+def _on_its_key(key: str, kind: str, msg: object) -> bool:
+    """Whether a decoded message is of its key's kind, and a share's, cmd's or Sense's key
+    names its agent (the recorder's receive rule)."""
+    if codec.kind_of(msg) != kind:
+        return False
+    if isinstance(msg, (Share, Cmd)):
+        return keys.agent_of(key) == msg.header.sender
+    if isinstance(msg, Sense):
+        return keys.agent_of(key) == msg.agent
+    return True
+
+
+def check_timing(obj: Any) -> dict:
+    """The launcher's timing record if ``obj`` is one (known fields of the right types), else
+    raise ``codec.DecodeError``."""
+    if not isinstance(obj, dict):
+        raise codec.DecodeError("timing record: not a map")
+    for name, value in obj.items():
+        types = TIMING_FIELDS.get(name)
+        if types is None or isinstance(value, bool) != (bool in types) or not isinstance(value, types):
+            raise codec.DecodeError(f"timing record: field {name!r} = {value!r:.80}")
+    return obj
 
 
 def load_records(path: Path) -> tuple[list[Record], dict, int]:
@@ -77,29 +141,50 @@ def load_records(path: Path) -> tuple[list[Record], dict, int]:
     Returns
     -------
     records : list of Record
-        Every message that decodes, in file order.
+        Every message that decodes, in file order, and every node's edge counters
+        (:class:`common.edges.NodeEdges`: the nodes' records, the recorder's (node
+        :data:`RECORDER_NODE`), and one of what this reader refused, node :data:`READER_NODE`).
     timing : dict
-        The launcher's timing record (empty if the run was cut short).
+        The launcher's timing record (empty if the run was cut short or it is bad).
     undecodable : int
-        Recorded payloads that failed strict decoding (garbage someone published).
+        Recorded payloads that failed strict decoding (garbage someone published), or whose
+        message is not of its key's kind or not of the agent its key names.
     """
     records: list[Record] = []
     timing: dict = {}
     bad = 0
+    refused = EdgeCounters()
     for t, key, payload in codec.iter_records(path):
-        if key.endswith(TIMING_KEY_SUFFIX):
-            timing = codec.unpack_json_like(payload)
+        if key.startswith(LAUNCHER_PREFIX):
+            try:
+                if key == TIMING_KEY:
+                    timing = check_timing(codec.unpack_json_like(payload))
+                elif key == RECORDER_KEY:
+                    records.append(Record(t, key, unpack_edges(payload, RECORDER_NODE), len(payload)))
+                else:
+                    raise codec.DecodeError(f"unknown launcher record {key!r}")
+            except codec.DecodeError:
+                refused.add("launcher", "launcher", "malformed")
+            continue
+        kind = keys.kind_of_key(key)
+        if kind == "edges":
+            try:
+                records.append(Record(t, key, unpack_edges(payload, keys.node_of_edges(key)), len(payload)))
+            except codec.DecodeError:
+                refused.add(kind, _key_node(key), "malformed")
             continue
         try:
             msg = codec.decode(payload)
         except codec.DecodeError:
             bad += 1
+            refused.add(kind, _key_node(key), "malformed")
             continue
-        if isinstance(msg, Share) and keys.agent_of(key) != msg.header.sender:
+        if not _on_its_key(key, kind, msg):
             bad += 1
-            continue
-        if isinstance(msg, Truth) and key != keys.truth(keys.run_of(key) or ""):
-            bad += 1
+            refused.add(kind, _key_node(key), "refused")
             continue
         records.append(Record(t, key, msg, len(payload)))
+    counts = refused.snapshot()
+    if counts:
+        records.append(Record(0.0, READER_NODE, NodeEdges(READER_NODE, counts), 0))
     return records, timing, bad

@@ -45,6 +45,7 @@ from agent import receive
 from agent.core import AgentCore, core_step, cost_terms_of, new_core, new_workspace, with_weights
 from common import codec, keys
 from common.config import Scenario, dump_scenario, load_scenario
+from common.edges import pack_edges
 from common.messages import Cmd, Header, MapSnapshot, Share
 from world import core as world
 
@@ -130,6 +131,8 @@ def _agent_step(a: _Agent, run: str, sense_payload: bytes, record: Record, t_s: 
     record(t_s(), keys.share(run, a.me), share_payload)
     cmd_payload = codec.encode(Cmd(header=header, u_mps2=out.u_mps2, waypoint_m=out.waypoint_m))
     record(t_s(), keys.cmd(run, a.me), cmd_payload)
+    if sense.final:  # as the node: its edge counters after the final step (nothing dropped here)
+        record(t_s(), keys.edges(run, a.me), pack_edges(a.me, {}))
     km = a.core.knowledge
     a.snapshot = MapSnapshot(header=header, region=km.region, map_step=km.step, digest=out.map_digest,
                              knowledge=km.values, waypoint_m=out.waypoint_m, link_stats=receive.link_stats(a.rs))
@@ -211,6 +214,8 @@ def _simulate(sc: Scenario, run: str, record: Record, cost_agent: str | None, co
                                f"{world.waiting_for(state, alive)} (a bug)")
         state, truth = world.advance(state, alive, streams.truth)
         record(t_s(), keys.truth(run), codec.encode(truth))
+        if k == sc.steps - 1:
+            record(t_s(), keys.edges(run, world.WORLD_SENDER), pack_edges(world.WORLD_SENDER, {}))
         if cost_step is not None and early_terms is None and k + 1 >= cost_step and cost_agent in team:
             early_terms = _snapshot_payload(team[cost_agent], terms=True)
         if on_step is not None:
@@ -244,7 +249,7 @@ def run_in_process(opts) -> dict:
         ``opts.strict`` and the run is not exact (its folder is written).
     """
     from experiments.launcher import RunInexact
-    from experiments.recorder import TIMING_KEY_SUFFIX, load_records
+    from experiments.recorder import TIMING_KEY, load_records, write_launcher_record
     from experiments.results import write_results
 
     check_supported(opts)
@@ -279,8 +284,7 @@ def run_in_process(opts) -> dict:
         timing = {"wall_s": round(wall_s, 3), "steps_per_s": round(sc.steps / max(wall_s, 1e-9), 2),
                   "launch_s": round(t_end - t_start, 3), "killed": [], "restarted": [], "cpu": {},
                   "realtime": False, "in_process": True}
-        writer.write(last_t[0] + RECV_TICK_S, f"{keys.run_prefix(opts.run)}/{TIMING_KEY_SUFFIX}",
-                     codec.pack_json_like(timing))
+        write_launcher_record(writer, last_t[0] + RECV_TICK_S, TIMING_KEY, codec.pack_json_like(timing))
     (out / "logs" / "twin.log").write_text(
         f"in-process twin of run {opts.run}: {sc.agents.count} agents, {sc.steps} steps in {wall_s:.3f} s "
         f"(pid {os.getpid()}); BLAS on one thread\n")

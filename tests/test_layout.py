@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import ast
+import importlib.metadata
+import re
+import sys
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -26,7 +30,7 @@ IN_PROCESS = {"experiments/bench_core.py", "experiments/twin.py"}
 IN_PROCESS_MAY_IMPORT = {"agent.core", "agent.receive", "agent.knowledge", "agent.tracking", "agent.controller",
                          "world.core", "world.truth", "world.camera"}
 # what an onboard install of the agent must not need
-LAB = {"experiments", "matplotlib", "tqdm", "PIL", "pytest", "hypothesis"}
+LAB = {"experiments", "matplotlib", "tqdm", "threadpoolctl", "PIL", "filterpy", "pytest", "hypothesis"}
 
 
 def imported_modules(source: str) -> set[str]:
@@ -106,6 +110,73 @@ def test_the_agent_package_needs_nothing_of_the_lab():
     for path in sources("agent"):
         bad = imported_modules(path.read_text()) & LAB
         assert not bad, f"{path.relative_to(ROOT)} imports {sorted(bad)}: an onboard install has no lab packages"
+
+
+def test_the_world_package_needs_nothing_of_the_lab():
+    for path in sources("world"):
+        bad = imported_modules(path.read_text()) & LAB
+        assert not bad, f"{path.relative_to(ROOT)} imports {sorted(bad)}: an onboard install has no lab packages"
+
+
+def reached_from(entry: str) -> set[str]:
+    """Files of ours (``common``, ``agent``, ``world``) that ``entry`` imports, directly or not,
+    counting imports inside functions too."""
+    ours = {"common", "agent", "world"}
+    seen: set[str] = set()
+    todo = [entry]
+    while todo:
+        rel = todo.pop()
+        if rel in seen:
+            continue
+        seen.add(rel)
+        for module in imported_targets((ROOT / rel).read_text(), ours):
+            parts = module.split(".")
+            for candidate in ("/".join(parts) + ".py", "/".join(parts) + "/__init__.py",
+                              "/".join(parts[:-1]) + ".py", "/".join(parts[:-1]) + "/__init__.py"):
+                if candidate and (ROOT / candidate).is_file():
+                    todo.append(candidate)
+                    break
+            else:
+                raise AssertionError(f"{rel} imports {module}, which is no file of ours")
+    return seen
+
+
+def _dist_name(name: str) -> str:
+    return re.sub(r"[-_.]+", "-", name).lower()
+
+
+def third_party_of(entry: str) -> set[str]:
+    """Top-level modules beyond the standard library and ours that ``entry`` reaches."""
+    found: set[str] = set()
+    for rel in reached_from(entry):
+        found |= imported_modules((ROOT / rel).read_text()) - set(sys.stdlib_module_names) - set(PACKAGES)
+    return found
+
+
+def distributions_of(modules: set[str]) -> set[str]:
+    by_module = importlib.metadata.packages_distributions()
+    return {_dist_name(d) for module in modules for d in by_module.get(module, [module])}
+
+
+RUNTIME = {_dist_name(re.match(r"[A-Za-z0-9._-]+", r).group(0))
+           for r in tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]}
+
+
+@pytest.mark.parametrize("entry", ["agent/__main__.py", "world/__main__.py"])
+def test_what_the_agent_and_the_world_import_is_in_the_runtime_dependencies(entry):
+    """``pip install swarmtrack`` (no extras) installs ``[project] dependencies``: what
+    ``python -m agent`` and ``python -m world`` import beyond the standard library and ours
+    must be among them, and nothing of the lab."""
+    assert f"{entry.split('/')[0]}/node.py" in reached_from(entry)
+    third = third_party_of(entry)
+    assert "zenoh" in third and not third & LAB, f"{entry} reaches {sorted(third & LAB)}"
+    undeclared = {m for m in third if not distributions_of({m}) & RUNTIME}
+    assert not undeclared, f"{entry} imports {sorted(undeclared)}, not in pyproject's dependencies {sorted(RUNTIME)}"
+
+
+def test_the_runtime_dependencies_are_no_more_than_the_agent_and_the_world_import():
+    imported = distributions_of(third_party_of("agent/__main__.py") | third_party_of("world/__main__.py"))
+    assert RUNTIME <= imported, f"declared but imported by neither: {sorted(RUNTIME - imported)}"
 
 
 @pytest.mark.parametrize("rel", PURE_CORE)

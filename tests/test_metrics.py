@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from common.config import AgentsConfig, NoFlyZone, RegionConfig, Scenario, TargetsConfig
+from common.config import AgentsConfig, NoFlyZone, RegionConfig, SafetyConfig, Scenario, TargetsConfig
 from common.messages import (Cmd, Detection, Footprint, Header, LinkStats, Sense, Share, TrackEstimate,
                              TrackTable, Truth)
 from experiments.bench_metrics import synthetic_records
@@ -17,7 +17,7 @@ from experiments.metrics import (REPORTERS, LAUNCHER_FIELDS, Report, analyse_rec
 # 5 x 3 cells of 1 m: x centres 0.5 .. 4.5, y centres 0.5 .. 2.5
 TINY = Scenario(
     regions=(RegionConfig(name="main", center_m=(2.5, 1.5), size_m=(5.0, 3.0), grid=(5, 3)),),
-    agents=AgentsConfig(count=2), targets=TargetsConfig(count=1), near_miss_m=1.0,
+    agents=AgentsConfig(count=2), targets=TargetsConfig(count=1), safety=SafetyConfig(separation_m=1.0),
     no_fly_zones=(NoFlyZone("zone", ((3.0, 0.0), (5.0, 0.0), (5.0, 1.0), (3.0, 1.0))),))
 
 
@@ -143,9 +143,50 @@ def test_near_misses_and_no_fly_violations():
             truth(3, {"uav_0": (4.0, 1.5), "uav_1": (1.0, 1.0)})]      # just outside the zone
     rows, summary = compute_metrics(recs, TINY)
     assert [r["near_misses"] for r in rows] == [1, 0, 1, 0]
-    assert [r["nfz_violations"] for r in rows] == [0, 0, 2, 0]
-    assert summary["near_misses"] == 2 and summary["nfz_violations"] == 2
+    assert [r["nfz_agents"] for r in rows] == [0, 0, 2, 0]
+    assert [r["min_separation_m"] for r in rows] == pytest.approx([0.5, 1.5, 0.5, math.hypot(3.0, 0.5)])
+    assert summary["near_misses"] == 2 and summary["nfz_steps"] == 2
+    assert summary["nfz_steps_by_agent"] == {"uav_0": 1, "uav_1": 1}
+    assert summary["separation_m"] == 1.0
+    # two steps share the least distance: the first is reported
     assert summary["min_separation_m"] == pytest.approx(0.5)
+    assert (summary["min_separation_step"], summary["min_separation_pair"]) == (0, ["uav_0", "uav_1"])
+    assert "nfz_violations" not in summary and "nfz_violations" not in rows[0]
+
+
+def test_least_separation_names_its_pair_and_step_and_skips_absent_agents():
+    sc = dataclasses.replace(TINY, agents=AgentsConfig(count=3))
+    recs = [truth(0, {"uav_0": (0.5, 0.5), "uav_1": (2.5, 0.5), "uav_2": (4.5, 2.5)}),
+            truth(1, {"uav_0": (0.5, 0.5), "uav_2": (0.5, 1.2)}),                      # uav_1 absent
+            truth(2, {"uav_0": (0.5, 0.5)}),                                           # one agent: no pair
+            truth(3, {"uav_0": (4.5, 0.5), "uav_1": (3.5, 0.5), "uav_2": (4.5, 0.9)})]  # 3 in the zone
+    an = analyse_records(recs, sc)
+    col = an.columns["min_separation_m"]
+    assert col[:2] == pytest.approx([2.0, 0.7]) and math.isnan(col[2]) and col[3] == pytest.approx(0.4)
+    assert an.columns["near_misses"].tolist() == [0, 1, 0, 1]
+    assert an.columns["nfz_agents"].tolist() == [0, 0, 0, 3]
+    s = an.summary
+    assert s["min_separation_m"] == pytest.approx(0.4)
+    assert (s["min_separation_step"], s["min_separation_pair"]) == (3, ["uav_0", "uav_2"])
+    assert s["near_misses"] == 2
+    assert s["nfz_steps"] == 3 and s["nfz_steps_by_agent"] == {"uav_0": 1, "uav_1": 1, "uav_2": 1}
+    # the per-step column is an empty cell where there is no pair
+    assert an.rows()[2]["min_separation_m"] != an.rows()[2]["min_separation_m"]
+
+
+def test_one_agent_has_no_separation(tmp_path):
+    sc = dataclasses.replace(TINY, agents=AgentsConfig(count=1))
+    recs = [truth(k, {"uav_0": (0.5 + k, 0.5)}) for k in range(5)]   # steps 3, 4 inside the zone
+    an = analyse_records(recs, sc)
+    assert np.isnan(an.columns["min_separation_m"]).all() and an.columns["near_misses"].tolist() == [0] * 5
+    s = an.summary
+    assert s["min_separation_m"] is None and s["min_separation_pair"] is None and s["min_separation_step"] is None
+    assert s["nfz_steps"] == 2 and s["nfz_steps_by_agent"] == {"uav_0": 2}
+    lines = write_metrics_csv(an.rows(), tmp_path / "m.csv").read_text().splitlines()
+    at = lines[0].split(",").index("min_separation_m")
+    assert all(line.split(",")[at] == "" for line in lines[1:])
+    summary = json.loads(write_summary(s, tmp_path / "s.json").read_text())
+    assert summary["min_separation_m"] is None and summary["nfz_steps_by_agent"] == {"uav_0": 2}
 
 
 def test_mission_achievement_messages_stats_and_detections():

@@ -22,9 +22,10 @@ import pytest
 
 from common import codec, keys
 from common.config import Crash, load_scenario
+from common.edges import unpack_edges
 from experiments.cli import main as swarmtrack
 from experiments.launcher import RunOptions, launch
-from experiments.recorder import TIMING_KEY_SUFFIX
+from experiments.recorder import TIMING_KEY, TIMING_KEY_SUFFIX
 from experiments.twin import TwinUnsupported, run_in_process
 
 SMALL = Path(__file__).resolve().parent / "data" / "small.toml"
@@ -134,12 +135,16 @@ def test_the_twin_is_reproducible_seeded_and_decodable(tmp_path):
     kinds = Counter()
     timing = None
     for _, key, payload in codec.iter_records(out_a / "recording.bin"):
-        assert keys.run_of(key) == out_a.name
-        if key.endswith(TIMING_KEY_SUFFIX):
+        if key == TIMING_KEY:  # the launcher's own record, outside the run's key space
             timing = codec.unpack_json_like(payload)
             continue
+        assert keys.run_of(key) == out_a.name
+        if keys.kind_of_key(key) == "edges":  # each node's (empty) edge counters after the last step
+            assert unpack_edges(payload, keys.node_of_edges(key)).edges == {}
+            kinds["edges"] += 1
+            continue
         kinds[codec.kind_of(codec.decode(payload))] += 1
-    assert kinds == {"sense": 60, "share": 60, "cmd": 60, "truth": 20}
+    assert kinds == {"sense": 60, "share": 60, "cmd": 60, "truth": 20, "edges": 4}
     assert timing["in_process"] is True and timing["realtime"] is False and timing["wall_s"] > 0
     assert first["recording_undecodable"] == 0 and first["exact"] is True
     assert first["messages"]["dropped"] > 0

@@ -20,6 +20,13 @@ In realtime mode step k starts at ``t0 + k * dt_s`` by the wall clock and the wo
 whatever Cmd arrived last from each agent (held), waiting for nobody.
 
 Callbacks only enqueue; all logic runs on the main thread.
+
+Edges: a Cmd's size is checked against ``codec.SIZE_CAPS["cmd"]`` from its length before it
+is copied; Cmds queue in one bounded queue per key sender whose header claims it too
+(``common.session.SenderQueues``, ``common.edges.key_sender``: the scenario's agents, and one
+queue for anything else), so no flood, not even garbage on its own key, evicts an agent's Cmd. Oversized, evicted, malformed and refused (``world.core.receive_cmds``) Cmds are counted
+per sender (``common.edges``) and published on ``keys.edges(run, "world")`` after the last
+step, for the run's summary.
 """
 
 from __future__ import annotations
@@ -35,13 +42,16 @@ import zenoh
 
 from common import codec, keys
 from common.config import Scenario, exit_code_of, load_scenario
+from common.edges import EdgeCounters, key_sender, pack_edges
 from common.lifecycle import add_lifecycle_arguments, stop_event
 from common.messages import Cmd
-from common.session import Inbox, add_mesh_arguments, mesh_config_from_args, open_session
+from common.session import SenderQueues, add_mesh_arguments, mesh_config_from_args, open_session, subscribe_edge
 from world import core
 from world.core import WorldState
 
 log = logging.getLogger("swarmtrack.world")
+
+CMD_QUEUE_PER_SENDER = 64  # Cmds of one key sender held between two drains (lockstep: one per step)
 
 
 @dataclass(frozen=True)
@@ -60,9 +70,10 @@ class WorldNode:
     def __init__(self, session: zenoh.Session, scenario: Scenario, opts: WorldOptions, stop: threading.Event):
         self.scenario, self.opts, self.stop = scenario, opts, stop
         self.agent_ids = scenario.agent_ids()
-        self.cmd_inbox = Inbox(maxlen=max(4096, 4 * len(self.agent_ids)))
-        self.malformed = 0
         self.wake = threading.Event()
+        self.edges = EdgeCounters()
+        self.cmd_inbox = SenderQueues(CMD_QUEUE_PER_SENDER, self.edges, self.agent_ids, self.wake)
+        self.malformed = 0
         self._lock = threading.Lock()
         self._alive: set[str] = set()
         # a stop request (signal, parent gone) must end a wait on ``wake`` too
@@ -71,15 +82,13 @@ class WorldNode:
         self.sense_pubs = {a: session.declare_publisher(keys.sense(opts.run, a), congestion_control=block)
                            for a in self.agent_ids}
         self.truth_pub = session.declare_publisher(keys.truth(opts.run), congestion_control=block)
-        self.cmd_sub = session.declare_subscriber(keys.all_cmds(opts.run), self._on_cmd)
+        self.edges_pub = session.declare_publisher(keys.edges(opts.run, core.WORLD_SENDER), congestion_control=block)
+        self.cmd_sub = subscribe_edge(session, keys.all_cmds(opts.run), self.cmd_inbox, "cmd", codec.SIZE_CAPS["cmd"],
+                                      key_sender)
         self.alive_sub = session.liveliness().declare_subscriber(
             keys.all_alive(opts.run), self._on_alive, history=True)
 
     # callbacks: enqueue only
-    def _on_cmd(self, sample: zenoh.Sample) -> None:
-        self.cmd_inbox.put(str(sample.key_expr), sample.payload.to_bytes(), time.monotonic())
-        self.wake.set()
-
     def _on_alive(self, sample: zenoh.Sample) -> None:
         agent = keys.agent_of(str(sample.key_expr))
         if agent is None:
@@ -98,19 +107,29 @@ class WorldNode:
     def _receive(self, state: WorldState) -> WorldState:
         """Decode what the Cmd inbox holds and hand it to the core's receive rule."""
         received = []
-        for key, payload, _ in self.cmd_inbox.drain():
+        queue_of = {}
+        for kind, queue, key, payload in self.cmd_inbox.drain():
             try:
-                msg = codec.decode(payload, expected_kind="cmd")
+                msg = codec.decode(payload, expected_kind=kind)
             except codec.DecodeError as exc:
                 self.malformed += 1
+                self.edges.add(kind, queue, "malformed")
                 log.warning("dropped malformed cmd on %s: %s", key, exc)
                 continue
             assert isinstance(msg, Cmd)
-            received.append((keys.agent_of(key), msg))
+            queue_of[id(msg)] = queue
+            received.append((keys.agent_of(key), msg))  # the core's rule goes by the key
         state, refused = core.receive_cmds(state, received)
         for sender, msg in refused:
+            self.edges.add("cmd", queue_of[id(msg)], "refused")
             log.warning("refused a cmd on the key of %r claiming sender %r", sender, msg.header.sender)
         return state
+
+    def publish_edges(self) -> None:
+        counts = self.edges.snapshot()
+        self.edges_pub.put(pack_edges(core.WORLD_SENDER, counts))
+        if counts:
+            log.info("edges: dropped %d message(s): %s", self.edges.total(), counts)
 
     def wait_for_team(self) -> None:
         """Block until enough agents are alive (their subscriptions exist before their token)."""
@@ -171,6 +190,7 @@ class WorldNode:
             for a in truth.lost:
                 log.warning("step %d: agent %s left the roster (liveliness token gone); its vehicle coasts", k, a)
             self.truth_pub.put(codec.encode(truth))
+        self.publish_edges()
         wall = time.monotonic() - t0
         log.info("done: %d steps in %.2f s (%.1f steps/s), %d malformed cmds, refused %s, %d ignored",
                  sc.steps, wall, sc.steps / max(wall, 1e-9), self.malformed, dict(state.refused), state.ignored)
