@@ -332,7 +332,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m agent",
         description="swarmtrack agent process: one UAV's knowledge map, target filters and controller.",
         epilog="example: python -m agent --id uav_3 --run r1 --scenario runs/r1/scenario.toml "
-               "--connect tcp/127.0.0.1:7447",
+               "--connect tcp/127.0.0.1:7447; python -m agent --print-systemd-unit [options] prints a "
+               "systemd unit that runs the agent with those options",
         allow_abbrev=False)
     p.add_argument("--id", required=True, dest="agent_id", help="agent id, e.g. uav_3")
     p.add_argument("--run", required=True, help="run id (key prefix swarmtrack/<run>/...)")

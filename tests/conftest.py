@@ -13,6 +13,8 @@ from typing import Callable, Iterable
 
 import pytest
 
+from common.session import MeshConfig, open_session
+
 # a recording this large holds several steps of a small run: the run is under way
 STARTED_BYTES = 20000
 
@@ -68,3 +70,26 @@ def processes():
         yield procs
     finally:
         procs.end()
+
+
+def run_world_and_agent(python: str | Path, common: list[str], endpoint: str, linger_s: float,
+                        agent_timeout_s: float, cwd: Path | None = None
+                        ) -> tuple[subprocess.Popen, str, subprocess.Popen, str]:
+    """A world and one agent (``uav_0``) started by hand with ``python``, as a user would,
+    over a router this process opens on ``endpoint``: both ended (by PID) when this returns.
+    Returns ``(world, world_log, agent, agent_log)``; nobody sends SIGTERM: the agent ends
+    by itself about ``linger_s`` after the run's final step."""
+    with open_session(MeshConfig(mode="router", listen=(endpoint,))):
+        agent = subprocess.Popen([str(python), "-m", "agent", "--id", "uav_0", "--linger-s", str(linger_s), *common],
+                                 cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        world = subprocess.Popen([str(python), "-m", "world", *common], cwd=cwd, stdout=subprocess.PIPE,
+                                 stderr=subprocess.STDOUT, text=True)
+        try:
+            world_log, _ = world.communicate(timeout=60)
+            agent_log, _ = agent.communicate(timeout=agent_timeout_s)
+        finally:
+            for proc in (agent, world):
+                if proc.poll() is None:
+                    proc.kill()
+                    proc.wait()
+    return world, world_log, agent, agent_log

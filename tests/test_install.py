@@ -102,7 +102,8 @@ def lab_free_venv(tmp_path_factory) -> Path:
 @pytest.mark.install
 def test_a_lab_free_install_runs_the_agent_and_the_world(lab_free_venv, tmp_path):
     from common.config import dump_scenario, load_scenario
-    from common.session import MeshConfig, free_port, open_session
+    from common.session import free_port
+    from conftest import run_world_and_agent
 
     python = lab_free_venv / "bin" / "python"
     listed = _run([sys.executable, "-m", "pip", "--python", python, "list", "--format=freeze"]).stdout
@@ -119,19 +120,8 @@ def test_a_lab_free_install_runs_the_agent_and_the_world(lab_free_venv, tmp_path
     dump_scenario(load_scenario(SMALL).with_overrides(agents=1, targets=1, steps=5, seed=3), path)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     common = ["--run", f"t-install-{uuid.uuid4().hex[:8]}", "--scenario", str(path), "--connect", endpoint]
-    with open_session(MeshConfig(mode="router", listen=(endpoint,))):
-        agent = subprocess.Popen([str(python), "-m", "agent", "--id", "uav_0", "--linger-s", "0", *common],
-                                 cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        world = subprocess.Popen([str(python), "-m", "world", *common], cwd=tmp_path,
-                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        try:
-            world_log, _ = world.communicate(timeout=60)
-            agent_log, _ = agent.communicate(timeout=30)
-        finally:
-            for proc in (agent, world):
-                if proc.poll() is None:
-                    proc.kill()
-                    proc.wait()
+    world, world_log, agent, agent_log = run_world_and_agent(python, common, endpoint, linger_s=0,
+                                                             agent_timeout_s=30, cwd=tmp_path)
     assert world.returncode == 0 and "done: 5 steps" in world_log, world_log
     assert agent.returncode == 0 and "run over" in agent_log, agent_log
     where = _run([python, "-c", "import agent, world; print(agent.__file__); print(world.__file__)"], cwd=tmp_path)

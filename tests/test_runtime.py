@@ -338,31 +338,19 @@ def test_children_stop_by_themselves_when_the_launcher_is_killed_outright(tmp_pa
 
 
 def test_a_world_and_an_agent_started_by_hand_run_and_both_end_by_themselves(tmp_path):
-    import subprocess
     import sys
 
     from common.config import dump_scenario
-    from common.session import MeshConfig, free_port, open_session
+    from common.session import free_port
+    from conftest import run_world_and_agent
 
     path = tmp_path / "one.toml"
     dump_scenario(scenario(agents=1, targets=1, steps=20), path)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     run = f"t-hand-{uuid.uuid4().hex[:8]}"
     common = ["--run", run, "--scenario", str(path), "--connect", endpoint]
-    with open_session(MeshConfig(mode="router", listen=(endpoint,))):
-        agent = subprocess.Popen([sys.executable, "-m", "agent", "--id", "uav_0", "--linger-s", "1", *common],
-                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        world = subprocess.Popen([sys.executable, "-m", "world", *common], stdout=subprocess.PIPE,
-                                 stderr=subprocess.STDOUT, text=True)
-        try:
-            world_log, _ = world.communicate(timeout=60)
-            # nobody sends SIGTERM: the agent ends about --linger-s after the final step
-            agent_log, _ = agent.communicate(timeout=20)
-        finally:
-            for proc in (agent, world):
-                if proc.poll() is None:
-                    proc.kill()
-                    proc.wait()
+    world, world_log, agent, agent_log = run_world_and_agent(sys.executable, common, endpoint, linger_s=1,
+                                                             agent_timeout_s=20)
     assert world.returncode == 0 and "done: 20 steps" in world_log, world_log
     assert agent.returncode == 0 and "run over" in agent_log and "20 steps" in agent_log, agent_log
 
