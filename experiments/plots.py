@@ -102,10 +102,12 @@ def _colorbar_beside(fig: Figure, ax, im, label: str) -> None:
 
 
 def _legend_outside(fig: Figure, ax) -> None:
-    """The map's legend in the column right of the map box (see :data:`LEGEND_X`)."""
+    """The map's legend in the column right of the map box (see :data:`LEGEND_X`), its top level
+    with the map's (a wide region's map sits low in its box)."""
     handles, labels = ax.get_legend_handles_labels()
     if handles:
-        fig.legend(handles, labels, loc="upper left", bbox_to_anchor=(LEGEND_X, MAP_BOX[1] + MAP_BOX[3]),
+        ax.apply_aspect()
+        fig.legend(handles, labels, loc="upper left", bbox_to_anchor=(LEGEND_X, ax.get_position().y1),
                    fontsize=7, ncol=max(1, math.ceil(len(handles) / 25)), borderaxespad=0.0)
 
 
