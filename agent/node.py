@@ -158,38 +158,37 @@ class AgentNode:
         if arrivals:
             self.rs = receive.stash(self.rs, arrivals)
 
+    def _decode_inbox(self, items: list, applies) -> list:
+        """Decode a drained inbox of one sender kind; a decoded message ``applies`` refuses is
+        counted at the edge as refused (the receive rule counts it in the link stats too)."""
+        msgs = []
+        for kind, sender, _, payload in items:
+            msg = self._decode(payload, kind, sender)
+            if msg is not None and not applies(self.rs, msg):
+                self.edges.add(kind, sender, "refused")
+            msgs.append(msg)
+        return msgs
+
+    def _log_dropped(self, sender: str, before, what: str) -> None:
+        after = self.rs.links.get(sender)
+        if after is not None and after != before:
+            log.warning("step %d: dropped %d %s", self.rs.step,
+                        after.malformed - (before.malformed if before else 0), what)
+
     def _drain_control(self) -> None:
         items = self.control_inbox.drain()
         if items:
             before = self.rs.links.get(receive.OPERATOR)
-            msgs = []
-            for kind, sender, _, payload in items:
-                msg = self._decode(payload, kind, sender)
-                if msg is not None and not receive.control_applies(self.rs, msg):
-                    self.edges.add(kind, sender, "refused")
-                msgs.append(msg)
-            self.rs = receive.stash_control(self.rs, msgs)
-            after = self.rs.links.get(receive.OPERATOR)
-            if after is not None and after != before:
-                log.warning("step %d: dropped %d operator message(s): malformed, or for a step already begun",
-                            self.rs.step, after.malformed - (before.malformed if before else 0))
+            self.rs = receive.stash_control(self.rs, self._decode_inbox(items, receive.control_applies))
+            self._log_dropped(receive.OPERATOR, before, "operator message(s): malformed, or for a step already begun")
 
     def _next_sense(self) -> Sense | None:
         items = self.sense_inbox.drain()
         if not items:
             return None
         before = self.rs.links.get(receive.WORLD)
-        senses = []
-        for kind, sender, _, payload in items:
-            msg = self._decode(payload, kind, sender)
-            if msg is not None and not receive.sense_applies(self.rs, msg):
-                self.edges.add(kind, sender, "refused")
-            senses.append(msg)
-        self.rs, sense = receive.take_sense(self.rs, senses)
-        after = self.rs.links.get(receive.WORLD)
-        if after is not None and after != before:
-            log.warning("step %d: dropped %d Sense message(s): malformed, or not for this agent after its step",
-                        self.rs.step, after.malformed - (before.malformed if before else 0))
+        self.rs, sense = receive.take_sense(self.rs, self._decode_inbox(items, receive.sense_applies))
+        self._log_dropped(receive.WORLD, before, "Sense message(s): malformed, or not for this agent after its step")
         return sense
 
     def _gone(self, peers: frozenset[str]) -> frozenset[str]:
