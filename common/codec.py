@@ -62,9 +62,25 @@ kind's cap of :data:`SIZE_CAPS`, else :data:`MAX_PAYLOAD`, then the kind's cap).
 states types, ranges, id patterns, tuple lengths and unknown fields; one post-check per kind
 (``_CHECKS``) states the rest: finite buffers of the right length, positive definite
 covariances (one Cholesky over all tracks), unique track ids, sorted unique rosters, link
-patterns (:func:`common.faults.parse_link`), ``map_step <= step``. What decode returns is the
-contract of the project brief: every float finite, ``0 <= step < 2**62``, valid ids, positive
-footprint sizes and variances, and so on; it is trusted by nodes and cores.
+patterns (:func:`common.faults.parse_link`), ``map_step <= step``.
+
+What decode returns is TRUSTED by nodes and cores (nothing validates it again). The contract:
+
+- every float finite; states ``(4,)``, inputs and waypoints ``(2,)``, covariances ``(4, 4)``,
+  float64; header version ``SCHEMA_VERSION``, sender a valid id, ``0 <= step < 2**62``;
+- footprints: half widths and ``sigma_disc_m`` > 0, ``sigma_lens >= 0``; detections: variance
+  > 0, target id >= 0; a Sense's or Share's footprint and detections are its own (the
+  message's sender or agent, and its step); rosters, silent and lost lists sorted and unique;
+- a Share's tracks: unique target ids >= 0, ``0 <= last_detection_step <= step <= header
+  step``, symmetric positive definite covariances; ``map_step <= header step``; the map
+  summary 2-D and finite; link counters >= 0;
+- weights: names of ``common.config.CostWeights`` fields, values >= 0; fault changes: loss
+  None or in [0, 1], valid link patterns, link losses in [0, 1];
+- map snapshots: knowledge 2-D, finite, >= 0; cost terms of the knowledge's shape.
+
+Checks that depend on the receiver (the Sense is mine and after my step, the share is of my
+region and team, the key names the header's sender) are receive rules: ``agent.receive``,
+``world.core``.
 
 :func:`encode` builds the wire Struct, packs it and runs the receiver's schema and post-check
 on the packed bytes, so it raises :class:`EncodeError` instead of ever sending what a receiver

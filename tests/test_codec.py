@@ -184,7 +184,7 @@ def _stats_ok(s):
 
 
 def contract_violations(msg):
-    """The clauses of the decode contract (project brief) that ``msg`` breaks."""
+    """The clauses of the decode contract (``common.codec``'s docstring) that ``msg`` breaks."""
     bad = []
 
     def need(ok, what):
