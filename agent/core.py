@@ -60,7 +60,7 @@ from agent.knowledge import KnowledgeMap
 from agent.tracking import TrackBank
 from common.config import (CameraConfig, ControllerGains, CostWeights, KnowledgeConfig, RegionConfig, Scenario,
                            TrackingConfig)
-from common.messages import Footprint, Sense, Share, TrackTable
+from common.messages import Cmd, Footprint, Header, LinkStats, Sense, Share, TrackTable
 from common.motion import MotionLimits, WallMode
 
 PEER_MEMORY_STEPS = 10   # forget a silent peer after this many steps
@@ -377,6 +377,20 @@ def core_step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], works
                   late_footprints=core.late_footprints + late, deferred_dropped=dropped,
                   duplicate_footprints=core.duplicate_footprints + dup)
     return new, out
+
+
+def share_of(out: StepOutput, header: Header, state: np.ndarray, stats: LinkStats = LinkStats()) -> Share:
+    """The ``Share`` an agent publishes for a step: what :func:`core_step` output, our sensed
+    ``state`` (shape (4,)) and our receive path's cumulative ``stats``."""
+    return Share(header=header, region=out.region, state=state, waypoint_m=out.waypoint_m,
+                 footprint=out.footprint, detections=out.detections, tracks=out.tracks, map_step=out.map_step,
+                 map_digest=out.map_digest, map_summary=out.map_summary,
+                 mission_achievement=out.mission_achievement, stats=stats)
+
+
+def cmd_of(out: StepOutput, header: Header) -> Cmd:
+    """The ``Cmd`` an agent sends the world for a step: the input and waypoint of its plan."""
+    return Cmd(header=header, u_mps2=out.u_mps2, waypoint_m=out.waypoint_m)
 
 
 def cost_terms_of(core: AgentCore) -> dict[str, np.ndarray]:

@@ -57,13 +57,14 @@ from pathlib import Path
 import zenoh
 
 from agent import receive
-from agent.core import AgentCore, core_step, cost_terms_of, new_core, new_workspace, with_recovered_map, with_weights
+from agent.core import (AgentCore, cmd_of, core_step, cost_terms_of, new_core, new_workspace, share_of,
+                        with_recovered_map, with_weights)
 from common import codec, keys
 from common.config import Scenario, exit_code_of, load_scenario
 from common.edges import EdgeCounters, claimed_sender, key_sender, pack_edges
 from common.lifecycle import add_lifecycle_arguments, stop_event
 from common.mapquery import query_map
-from common.messages import Cmd, Header, MapSnapshot, Sense, Share
+from common.messages import Header, MapSnapshot, Sense
 from common.session import (LivelinessWatcher, MeshConfig, SenderQueues, add_mesh_arguments,
                             mesh_config_from_args, open_session, subscribe_edge)
 
@@ -260,12 +261,8 @@ class AgentNode:
             self.core, out = core_step(self.core, sense, shares, self.workspace)
             t3, c3 = clock(), cpu_clock()
             header = Header(self.me, k, sense.header.t_s)
-            share = Share(header=header, region=out.region, state=sense.state, waypoint_m=out.waypoint_m,
-                          footprint=out.footprint, detections=out.detections, tracks=out.tracks,
-                          map_step=out.map_step, map_digest=out.map_digest, map_summary=out.map_summary,
-                          mission_achievement=out.mission_achievement, stats=self.rs.total)
-            self.share_pub.put(codec.encode(share))
-            self.cmd_pub.put(codec.encode(Cmd(header=header, u_mps2=out.u_mps2, waypoint_m=out.waypoint_m)))
+            self.share_pub.put(codec.encode(share_of(out, header, sense.state, self.rs.total)))
+            self.cmd_pub.put(codec.encode(cmd_of(out, header)))
             km = self.core.knowledge
             self.snapshot = MapSnapshot(header=header, region=km.region, map_step=km.step, digest=out.map_digest,
                                         knowledge=km.values, waypoint_m=out.waypoint_m,

@@ -42,11 +42,11 @@ from typing import Callable
 from threadpoolctl import threadpool_limits
 
 from agent import receive
-from agent.core import AgentCore, core_step, cost_terms_of, new_core, new_workspace, with_weights
+from agent.core import AgentCore, cmd_of, core_step, cost_terms_of, new_core, new_workspace, share_of, with_weights
 from common import codec, keys
 from common.config import Scenario, dump_scenario, load_scenario
 from common.edges import pack_edges
-from common.messages import Cmd, Header, MapSnapshot, Share
+from common.messages import Header, MapSnapshot
 from world import core as world
 
 RECV_TICK_S = 1e-6  # spacing of the recorded receive times within one step
@@ -123,13 +123,9 @@ def _agent_step(a: _Agent, run: str, sense_payload: bytes, record: Record, t_s: 
     a.rs, shares = receive.consume(a.rs)
     a.core, out = core_step(a.core, sense, shares, a.workspace)
     header = Header(a.me, k, sense.header.t_s)
-    share = Share(header=header, region=out.region, state=sense.state, waypoint_m=out.waypoint_m,
-                  footprint=out.footprint, detections=out.detections, tracks=out.tracks,
-                  map_step=out.map_step, map_digest=out.map_digest, map_summary=out.map_summary,
-                  mission_achievement=out.mission_achievement, stats=a.rs.total)
-    share_payload = codec.encode(share)
+    share_payload = codec.encode(share_of(out, header, sense.state, a.rs.total))
     record(t_s(), keys.share(run, a.me), share_payload)
-    cmd_payload = codec.encode(Cmd(header=header, u_mps2=out.u_mps2, waypoint_m=out.waypoint_m))
+    cmd_payload = codec.encode(cmd_of(out, header))
     record(t_s(), keys.cmd(run, a.me), cmd_payload)
     if sense.final:  # as the node: its edge counters after the final step (nothing dropped here)
         record(t_s(), keys.edges(run, a.me), pack_edges(a.me, {}))

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from agent import knowledge, tracking
-from agent.core import MAX_DEFERRED, core_step, cost_terms_of, new_core, with_weights
+from agent.core import MAX_DEFERRED, cmd_of, core_step, cost_terms_of, new_core, share_of, with_weights
 from common.config import load_scenario
-from common.messages import Cmd, Header, Sense, Share
+from common.messages import Header, Sense, Share
 from common.rng import stream
 from world import camera, core as world_core, truth as W
 
@@ -40,13 +40,10 @@ def team_run(sc, steps, drop=lambda sender, receiver, step: False, reference=Fal
             got = [s for b, s in sorted(shares.items()) if b != a and not drop(b, a, k - 1)]
             cores[a], outs[a] = core_step(cores[a], senses[a], got, reference=reference)
         tr = world.truth
-        shares = {a: Share(header=Header(a, k, k * sc.dt_s), region=o.region, state=tr.agents[a].copy(),
-                           waypoint_m=o.waypoint_m, footprint=o.footprint, detections=o.detections, tracks=o.tracks,
-                           map_step=o.map_step, map_digest=o.map_digest, map_summary=o.map_summary,
-                           mission_achievement=o.mission_achievement) for a, o in outs.items()}
+        shares = {a: share_of(o, Header(a, k, k * sc.dt_s), tr.agents[a].copy()) for a, o in outs.items()}
         yield k, tr, cores, outs
         world, _ = world_core.receive_cmds(
-            world, [(a, Cmd(Header(a, k, k * sc.dt_s), o.u_mps2, o.waypoint_m)) for a, o in outs.items()])
+            world, [(a, cmd_of(o, Header(a, k, k * sc.dt_s))) for a, o in outs.items()])
         world, _ = world_core.advance(world, ids, streams.truth)
 
 
