@@ -38,9 +38,9 @@ dropped, until ``undeclare()`` or the session closes.
 
 Callbacks: each callback subscriber runs on its own thread, and a slow callback (or a full
 ``FifoChannel``) stalls the session's receiving. Callbacks therefore only enqueue into an
-:class:`Inbox` (:func:`subscribe_into`) or, for the nodes' edges, into :class:`SenderQueues`
-(:func:`subscribe_edge`: size checked from the payload's length before it is copied, one
-bounded queue per kind and sender); the node drains it once per step on its main thread.
+:class:`SenderQueues` (:func:`subscribe_edge`: size checked from the payload's length before
+it is copied, one bounded queue per kind and sender); the node drains it once per step on its
+main thread.
 """
 
 from __future__ import annotations
@@ -292,62 +292,6 @@ def wait_for_liveliness(session: zenoh.Session, key_expr: str, expected: set[str
         if set(expected) <= seen or time.monotonic() + poll_s >= deadline:
             return seen
         time.sleep(poll_s)
-
-
-class Inbox:
-    """A thread-safe bounded queue between Zenoh callbacks and a node's main loop.
-
-    The callback only calls ``put(key, payload, recv_time_s)``; the main loop calls
-    :meth:`drain` once per tick (and :meth:`wait` to sleep until something arrives). When full,
-    the OLDEST item is dropped (the newest data are the useful ones) and counted in ``dropped``.
-    """
-
-    def __init__(self, maxlen: int):
-        if isinstance(maxlen, bool) or not isinstance(maxlen, int) or maxlen < 1:
-            raise ValueError(f"Inbox maxlen must be a positive integer (got {maxlen!r})")
-        self.maxlen = maxlen
-        self._items: deque[tuple[str, bytes, float]] = deque()
-        self._cond = threading.Condition()
-        self.received = 0
-        self.dropped = 0
-
-    def put(self, key: str, payload: bytes, recv_time_s: float) -> None:
-        with self._cond:
-            if len(self._items) >= self.maxlen:
-                self._items.popleft()
-                self.dropped += 1
-            self._items.append((key, payload, recv_time_s))
-            self.received += 1
-            self._cond.notify_all()
-
-    def drain(self) -> list[tuple[str, bytes, float]]:
-        """Everything queued, oldest first, and empty the queue."""
-        with self._cond:
-            items = list(self._items)
-            self._items.clear()
-            return items
-
-    def wait(self, timeout_s: float) -> bool:
-        """Block until the queue is non-empty or ``timeout_s`` passed; True if non-empty."""
-        with self._cond:
-            return self._cond.wait_for(lambda: len(self._items) > 0, timeout=max(0.0, float(timeout_s)))
-
-    def __len__(self) -> int:
-        with self._cond:
-            return len(self._items)
-
-
-def subscribe_into(session: zenoh.Session, key_expr: str, inbox: Inbox,
-                   clock: Callable[[], float] = time.time) -> zenoh.Subscriber:
-    """A subscriber whose callback puts ``(key, payload bytes, clock())`` of each PUT sample into
-    ``inbox`` (DELETE samples are skipped). Undeclared when the session closes."""
-    put_kind = zenoh.SampleKind.PUT
-
-    def on_sample(sample: zenoh.Sample) -> None:
-        if sample.kind == put_kind:
-            inbox.put(str(sample.key_expr), sample.payload.to_bytes(), clock())
-
-    return session.declare_subscriber(key_expr, on_sample)
 
 
 class SenderQueues:

@@ -11,7 +11,8 @@ import pytest
 
 from common import keys
 from common import session as ms
-from common.session import Inbox, MeshConfig, MeshConfigError, MeshOpenError
+from common.edges import EdgeCounters
+from common.session import MeshConfig, MeshConfigError, MeshOpenError, SenderQueues
 
 
 def _run_id():
@@ -28,12 +29,21 @@ def _get(conf, key):
     return json.loads(conf.get_json(key))
 
 
+def _queues(session, key_expr, per_queue):
+    """Everything on ``key_expr`` into one bounded queue (kind "any", sender unknown)."""
+    queues = SenderQueues(per_queue, EdgeCounters())
+    ms.subscribe_edge(session, key_expr, queues, "any", 1 << 20, lambda key, payload: None)
+    return queues
+
+
 def _drain_until(inbox, n, timeout_s=10.0):
-    """Items drained until ``n`` arrived or ``timeout_s`` passed (a bound, not an assertion)."""
+    """``(key, payload)`` drained until ``n`` arrived or ``timeout_s`` passed (a bound, not an
+    assertion)."""
     items, deadline = [], time.monotonic() + timeout_s
     while len(items) < n and time.monotonic() < deadline:
-        inbox.wait(deadline - time.monotonic())
-        items.extend(inbox.drain())
+        inbox.event.wait(max(0.0, deadline - time.monotonic()))
+        inbox.event.clear()
+        items.extend((key, payload) for _, _, key, payload in inbox.drain())
     return items
 
 
@@ -41,8 +51,7 @@ def test_two_clients_exchange_through_router_with_block():
     run, port = _run_id(), ms.free_port()
     router, client = _router_and_client(port)
     with ms.open_session(router), ms.open_session(client) as a, ms.open_session(client) as b:
-        inbox = Inbox(1000)
-        ms.subscribe_into(b, keys.all_shares(run), inbox)
+        inbox = _queues(b, keys.all_shares(run), 1000)
         token = b.liveliness().declare_token(keys.alive(run, "b"))  # dropping it would undeclare it
         assert ms.wait_for_liveliness(a, keys.all_alive(run), {"b"}, 10.0) == {"b"}
         pub = ms.declare_publisher(a, keys.share(run, "a"), block=True)
@@ -50,10 +59,9 @@ def test_two_clients_exchange_through_router_with_block():
         for payload in sent:
             pub.put(payload)
         items = _drain_until(inbox, len(sent))
-    assert [p for _, p, _ in items] == sent
-    assert {k for k, _, _ in items} == {keys.share(run, "a")}
-    assert all(isinstance(t, float) for _, _, t in items)
-    assert inbox.dropped == 0
+    assert [p for _, p in items] == sent
+    assert {k for k, _ in items} == {keys.share(run, "a")}
+    assert not inbox.counters.snapshot()  # nothing evicted
 
 
 def test_liveliness_token_put_and_delete_seen():
@@ -117,12 +125,11 @@ def test_user_json5_file_is_the_base(tmp_path):
     run = _run_id()
     client = MeshConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",))
     with ms.open_session(mc) as peer, ms.open_session(client) as c:
-        inbox = Inbox(10)
-        ms.subscribe_into(peer, keys.faults(run), inbox)
+        inbox = _queues(peer, keys.faults(run), 10)
         token = peer.liveliness().declare_token(keys.alive(run, "peer"))
         assert ms.wait_for_liveliness(c, keys.all_alive(run), {"peer"}, 10.0) == {"peer"}
         ms.declare_publisher(c, keys.faults(run)).put(b"x")
-        assert [p for _, p, _ in _drain_until(inbox, 1)] == [b"x"]
+        assert [p for _, p in _drain_until(inbox, 1)] == [b"x"]
         token.undeclare()
 
 
@@ -206,36 +213,25 @@ def test_free_port_is_bindable_loopback():
         s.bind(("127.0.0.1", port))
 
 
-def test_inbox_bounded_drops_oldest_and_counts():
-    inbox = Inbox(3)
-    for i in range(5):
-        inbox.put(f"k{i}", bytes([i]), float(i))
-    assert len(inbox) == 3 and inbox.dropped == 2 and inbox.received == 5
-    assert inbox.drain() == [("k2", b"\x02", 2.0), ("k3", b"\x03", 3.0), ("k4", b"\x04", 4.0)]
-    assert inbox.drain() == [] and not inbox.wait(0.0)
-    with pytest.raises(ValueError, match="maxlen"):
-        Inbox(0)
-
-
-def test_inbox_from_many_threads():
-    inbox = Inbox(100000)
+def test_sender_queues_from_many_threads_lose_nothing_and_keep_each_senders_order():
+    queues = SenderQueues(100000, EdgeCounters(), senders=[f"t{t}" for t in range(4)])
 
     def work(t):
         for i in range(2000):
-            inbox.put(f"t{t}", b"", float(i))
+            queues.put("any", f"t{t}", f"k{t}", bytes(str(i), "ascii"))
 
     threads = [threading.Thread(target=work, args=(t,)) for t in range(4)]
     for th in threads:
         th.start()
     got = []
     while any(th.is_alive() for th in threads):
-        got.extend(inbox.drain())
+        got.extend(queues.drain())
     for th in threads:
         th.join()
-    got.extend(inbox.drain())
-    assert len(got) == 8000 and inbox.dropped == 0
+    got.extend(queues.drain())
+    assert len(got) == 8000 and not queues.counters.snapshot()
     for t in range(4):
-        assert [x for k, _, x in got if k == f"t{t}"] == [float(i) for i in range(2000)]
+        assert [int(p) for _, who, _, p in got if who == f"t{t}"] == list(range(2000))
 
 
 def _parse(argv):
