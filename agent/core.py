@@ -54,7 +54,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from agent import controller, knowledge, tracking
+from agent import controller, knowledge, safety, tracking
 from agent.controller import BaseMap, Workspace
 from agent.knowledge import KnowledgeMap
 from agent.tracking import TrackBank
@@ -81,16 +81,24 @@ class AgentParams:
     tracking: TrackingConfig
     gains: ControllerGains
     weights: CostWeights
+    separation_m: float = 30.0
+    peer_max_speed_mps: tuple[tuple[str, float], ...] = ()
+
+    def peer_limits(self, peer_id: str) -> MotionLimits:
+        """A peer's motion bounds (its speed from the scenario; input, walls, region as ours)."""
+        speed = dict(self.peer_max_speed_mps).get(peer_id, self.limits.max_speed_mps)
+        return replace(self.limits, max_speed_mps=speed)
 
 
 @dataclass(frozen=True)
 class PeerRecord:
-    """The newest share of one peer: its state and waypoint at ``step``, its camera half widths."""
+    """The newest share of one peer: its state, input and waypoint at ``step``, its camera half widths."""
 
     step: int
     state: np.ndarray
     waypoint_m: np.ndarray
     half_width_m: tuple[float, float]
+    u_mps2: np.ndarray = field(default_factory=lambda: np.zeros(2))
 
 
 @dataclass(frozen=True, eq=False)
@@ -109,6 +117,8 @@ class AgentCore:
         Own state at ``step`` (as sensed).
     base : BaseMap
         The region's base map (computed once).
+    safety : SafetyGeometry or None
+        The region's zones and border for the safety layer (computed once; None: no layer).
     step : int
         Last step computed; -1 before the first.
     own_footprint : Footprint or None
@@ -118,6 +128,9 @@ class AgentCore:
         Early shares kept for later steps.
     late_footprints, deferred_dropped, duplicate_footprints : int
         Counters (cumulative).
+    first_step : int
+        The agent's first step (-1 before it): a roster peer never heard from holds it for
+        ``agent.safety.UNHEARD_HOLD_STEPS`` steps from there.
     """
 
     params: AgentParams
@@ -126,6 +139,7 @@ class AgentCore:
     waypoint_m: np.ndarray
     last_u_mps2: np.ndarray
     base: BaseMap
+    safety: safety.SafetyGeometry | None = None
     state: np.ndarray = field(default_factory=lambda: np.zeros(4))
     step: int = -1
     own_footprint: Footprint | None = None
@@ -134,6 +148,7 @@ class AgentCore:
     late_footprints: int = 0
     deferred_dropped: int = 0
     duplicate_footprints: int = 0
+    first_step: int = -1
 
     @property
     def agent_id(self) -> str:
@@ -154,6 +169,11 @@ class StepOutput:
     tracks : TrackTable
         Our track estimates at step ``k``, sorted by target id.
     waypoint_m, u_mps2 : ndarray, shape (2,)
+        The waypoint, and the input after the safety layer.
+    u_nominal_mps2 : ndarray, shape (2,)
+        The cost-map controller's input before the safety layer.
+    safety_flags : int
+        :class:`~common.messages.SafetyFlags` of the step (0: the layer left the input alone).
     map_step : int
         Last step the consolidated map holds (``k - 1``).
     map_digest : str
@@ -172,6 +192,8 @@ class StepOutput:
     map_digest: str
     map_summary: np.ndarray
     mission_achievement: float
+    u_nominal_mps2: np.ndarray | None = None
+    safety_flags: int = 0
 
 
 # --------------------------------------------------------------------------- construction
@@ -190,9 +212,11 @@ def params_of(agent_id: str, scenario: Scenario) -> AgentParams:
     region = scenario.region(a.region)
     limits = MotionLimits(max_speed_mps=a.speed_of(_agent_index(scenario, agent_id)), max_accel_mps2=a.max_accel_mps2,
                           walls=WallMode(a.walls), bounds_m=region.to_grid().bounds_m)
+    speeds = tuple((aid, a.speed_of(i)) for i, aid in enumerate(scenario.agent_ids()) if aid != agent_id)
     return AgentParams(agent_id=agent_id, dt_s=scenario.dt_s, region=region, limits=limits, camera=a.camera,
                        knowledge=scenario.knowledge, tracking=scenario.tracking, gains=scenario.controller,
-                       weights=scenario.weights)
+                       weights=scenario.weights, separation_m=scenario.safety.separation_m,
+                       peer_max_speed_mps=speeds)
 
 
 def new_core(agent_id: str, scenario: Scenario) -> AgentCore:
@@ -202,8 +226,9 @@ def new_core(agent_id: str, scenario: Scenario) -> AgentCore:
     grid = kmap.grid
     base = controller.base_map(grid, p.region.center_m, scenario.no_fly_zones)
     controller.warm_up(grid, p.camera.half_width_m)
+    geom = safety.geometry([z.vertices_m for z in scenario.no_fly_zones], grid.bounds_m)
     return AgentCore(params=p, knowledge=kmap, tracks=TrackBank(), waypoint_m=np.array(grid.center_m),
-                     last_u_mps2=np.zeros(2), base=base)
+                     last_u_mps2=np.zeros(2), base=base, safety=geom)
 
 
 def new_workspace(core: AgentCore) -> Workspace:
@@ -351,7 +376,7 @@ def core_step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], works
         rec = peers.get(sh.header.sender)
         if rec is None or sh.header.step > rec.step:
             peers[sh.header.sender] = PeerRecord(int(sh.header.step), sh.state, sh.waypoint_m,
-                                                 tuple(map(float, sh.footprint.half_width_m)))
+                                                 tuple(map(float, sh.footprint.half_width_m)), sh.u_mps2)
     peers = {pid: r for pid, r in peers.items()
              if k - r.step <= PEER_MEMORY_STEPS and (not roster or pid in roster)}
 
@@ -368,15 +393,57 @@ def core_step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], works
     # mission achievement (4.2, eq. 4.10): mean C_global = mean K + mean C_targets
     achievement = float(np.sum(kmap.values, dtype=np.float64)) / kmap.values.size + result.targets_mean
 
+    # 5. the safety layer between the controller's input and the command
+    first = k if core.first_step < 0 else core.first_step
+    safe = _safe_input(core, result.u_mps2, state, peers, roster, k, first)
     out = StepOutput(region=kmap.region, footprint=sense.footprint, detections=tuple(sense.detections),
-                     tracks=tracking.estimates(bank), waypoint_m=result.waypoint_m, u_mps2=result.u_mps2,
+                     tracks=tracking.estimates(bank), waypoint_m=result.waypoint_m, u_mps2=safe.u_mps2,
                      map_step=kmap.step, map_digest=knowledge.digest(kmap),
-                     map_summary=knowledge.summary(kmap, SUMMARY_BLOCKS), mission_achievement=achievement)
-    new = replace(core, knowledge=kmap, tracks=bank, waypoint_m=result.waypoint_m, last_u_mps2=result.u_mps2,
+                     map_summary=knowledge.summary(kmap, SUMMARY_BLOCKS), mission_achievement=achievement,
+                     u_nominal_mps2=result.u_mps2, safety_flags=safe.flags)
+    new = replace(core, knowledge=kmap, tracks=bank, waypoint_m=result.waypoint_m, last_u_mps2=safe.u_mps2,
                   state=state, step=k, own_footprint=sense.footprint, peers=peers, deferred=tuple(deferred),
                   late_footprints=core.late_footprints + late, deferred_dropped=dropped,
-                  duplicate_footprints=core.duplicate_footprints + dup)
+                  duplicate_footprints=core.duplicate_footprints + dup, first_step=first)
     return new, out
+
+
+def peer_contingencies(core: AgentCore, peers: Mapping[str, PeerRecord], k: int) -> list[safety.PeerContingency]:
+    """What the safety layer knows of each remembered peer at step ``k``, sorted by id.
+
+    A record of step ``s`` holds the peer's state and commanded input, so its state of step
+    ``s + 1`` is known exactly: eq. 3.10 and the peer's speed bound, as ``common.motion.step``
+    moves it inside the region (the layer keeps every vehicle off the walls), batched over
+    the peers. From then on it may have gone ``v_max (k - s - 1) dt`` anywhere.
+    """
+    if not peers:
+        return []
+    p = core.params
+    dt = p.dt_s
+    ids = sorted(peers)
+    x = np.array([peers[i].state for i in ids], dtype=float)
+    u = np.array([peers[i].u_mps2 for i in ids], dtype=float)
+    speeds = dict(p.peer_max_speed_mps)
+    vmax = np.array([speeds.get(i, p.limits.max_speed_mps) for i in ids])
+    # x_{s+1} = F x_s + B u_s (3.10), then the speed bound
+    nxt = np.concatenate([x[:, :2] + x[:, 2:] * dt + u * (dt * dt / 2.0), x[:, 2:] + u * dt], axis=1)
+    speed = np.hypot(nxt[:, 2], nxt[:, 3])
+    over = speed > vmax
+    nxt[over, 2:] *= (vmax[over] / speed[over])[:, None]
+    ages = np.array([k - peers[i].step - 1 for i in ids])
+    grown = vmax * np.maximum(ages, 0) * dt
+    return [safety.PeerContingency(i, nxt[n], float(grown[n])) for n, i in enumerate(ids)]
+
+
+def _safe_input(core: AgentCore, u_nominal: np.ndarray, state: np.ndarray, peers: Mapping[str, PeerRecord],
+                roster: set, k: int, first: int) -> safety.SafeInput:
+    if core.safety is None:
+        return safety.SafeInput(u_nominal)
+    p = core.params
+    unheard = any(a != p.agent_id and a not in peers for a in roster)
+    hold = unheard and k - first < safety.UNHEARD_HOLD_STEPS
+    return safety.filter_input(u_nominal, state, p.agent_id, peer_contingencies(core, peers, k), core.safety,
+                               p.limits, p.dt_s, p.separation_m, hold=hold)
 
 
 def share_of(out: StepOutput, header: Header, state: np.ndarray, stats: LinkStats = LinkStats()) -> Share:
@@ -385,12 +452,15 @@ def share_of(out: StepOutput, header: Header, state: np.ndarray, stats: LinkStat
     return Share(header=header, region=out.region, state=state, waypoint_m=out.waypoint_m,
                  footprint=out.footprint, detections=out.detections, tracks=out.tracks, map_step=out.map_step,
                  map_digest=out.map_digest, map_summary=out.map_summary,
-                 mission_achievement=out.mission_achievement, stats=stats)
+                 mission_achievement=out.mission_achievement, stats=stats, u_mps2=out.u_mps2)
 
 
 def cmd_of(out: StepOutput, header: Header) -> Cmd:
-    """The ``Cmd`` an agent sends the world for a step: the input and waypoint of its plan."""
-    return Cmd(header=header, u_mps2=out.u_mps2, waypoint_m=out.waypoint_m)
+    """The ``Cmd`` an agent sends the world for a step: the input (after the safety layer), the
+    waypoint of its plan, and what the layer did (the controller's input when it changed it)."""
+    nominal = out.u_nominal_mps2 if out.safety_flags else None
+    return Cmd(header=header, u_mps2=out.u_mps2, waypoint_m=out.waypoint_m, u_nominal_mps2=nominal,
+               safety=int(out.safety_flags))
 
 
 def cost_terms_of(core: AgentCore) -> dict[str, np.ndarray]:

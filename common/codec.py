@@ -13,8 +13,9 @@ Kinds (:data:`KINDS`) and their bodies (wire key: meaning)::
     sense            agent: id, state: [4], fp: footprint, det: [detection], roster: [id], final: bool
     share            region: id, state: [4], wp: [2], fp: footprint, det: [detection], trk: tracks,
                      mstep: map_step, digest: bin, summary: grid, ma: mission_achievement,
-                     stats: link stats
-    cmd              u: [2] (u_mps2), wp: [2] (waypoint_m)
+                     stats: link stats, u: [2] (the step's commanded input)
+    cmd              u: [2] (u_mps2), wp: [2] (waypoint_m), un: [2] or nil (u_nominal_mps2),
+                     safe: int in [0, 15] (common.messages.SafetyFlags)
     truth            agents: [[id, [4]]], targets: [[target id, [4]]], fps: [[id, footprint]],
                      roster, silent, lost: [id]
     mission_weights  weights: {name of a common.config.CostWeights field: float >= 0}
@@ -116,8 +117,8 @@ from msgspec import Meta, Struct
 from common.config import CostWeights
 from common.faults import parse_link
 from common.keys import MAX_ID_LEN
-from common.messages import (SCHEMA_VERSION, Cmd, Detection, FaultChange, Footprint, Header,
-                             LinkStats, MapSnapshot, MissionWeights, Sense, Share, TrackTable, Truth)
+from common.messages import (SCHEMA_VERSION, Cmd, Detection, FaultChange, Footprint, Header, LinkStats,
+                             MapSnapshot, MissionWeights, SafetyFlags, Sense, Share, TrackTable, Truth)
 
 KIB = 1024
 MIB = 1024 * KIB
@@ -275,11 +276,14 @@ class _ShareW(_MessageW, tag="share"):
     summary: _GridW
     ma: Finite
     stats: _StatsW
+    u: Vec2
 
 
 class _CmdW(_MessageW, tag="cmd"):
     u: Vec2
     wp: Vec2
+    un: Union[Vec2, None]
+    safe: Annotated[int, Meta(ge=0, le=sum(f.value for f in SafetyFlags))]
 
 
 class _TruthW(_MessageW, tag="truth"):
@@ -481,11 +485,11 @@ def _share_of(w: _ShareW, parts: tuple) -> Share:
     tracks, summary = parts
     return _Share(_header(w), w.region, np.array(w.state), np.array(w.wp),
                   _footprint(w.fp, w.sender, w.step), _detections(w.det, w.sender, w.step), tracks,
-                  w.mstep, w.digest.hex(), summary, w.ma, _stats(w.stats))
+                  w.mstep, w.digest.hex(), summary, w.ma, _stats(w.stats), np.array(w.u))
 
 
 def _cmd_of(w: _CmdW, _: None) -> Cmd:
-    return _Cmd(_header(w), np.array(w.u), np.array(w.wp))
+    return _Cmd(_header(w), np.array(w.u), np.array(w.wp), None if w.un is None else np.array(w.un), w.safe)
 
 
 def _truth_of(w: _TruthW, _: None) -> Truth:
@@ -601,13 +605,14 @@ def _share_w(m: Share) -> _ShareW:
                    _footprint_w(m.footprint, h.sender, h.step, "footprint"),
                    _detections_w(m.detections, h.sender, h.step), _tracks_w(m.tracks, h.step),
                    m.map_step, _digest_w(m.map_digest, "map_digest"), _summary_w(m.map_summary),
-                   m.mission_achievement, _stats_w(m.stats))
+                   m.mission_achievement, _stats_w(m.stats), _vec(m.u_mps2, 2, "u_mps2"))
 
 
 def _cmd_w(m: Cmd) -> _CmdW:
     h = m.header
+    nominal = None if m.u_nominal_mps2 is None else _vec(m.u_nominal_mps2, 2, "u_nominal_mps2")
     return _CmdW(h.version, h.sender, h.step, h.t_s, _vec(m.u_mps2, 2, "u_mps2"),
-                 _vec(m.waypoint_m, 2, "waypoint_m"))
+                 _vec(m.waypoint_m, 2, "waypoint_m"), nominal, int(m.safety))
 
 
 def _truth_w(m: Truth) -> _TruthW:

@@ -306,12 +306,14 @@ class CostWeights:
 @dataclass(frozen=True)
 class SafetyConfig:
     """How close the agents may come to each other. `separation_m` is the one near-miss
-    distance: two agents closer than it are a near miss (summary `near_misses`) and random
-    starts keep it from each other and from the no-fly zones. `run.near_miss_m`, its old
-    name, is still read (give one of the two)."""
+    distance: the agents' safety layer (`agent/safety.py`) keeps every pair at least this far
+    apart, two agents closer than it are a near miss (summary `near_misses`), random starts
+    keep it from each other and from the no-fly zones, and listed starts must keep it from
+    each other. `run.near_miss_m`, its old name, is still read (give one of the two)."""
 
     separation_m: float = _f(30.0, unit="m", ge=0.0,
-                             doc="the near-miss distance between agents; random starts keep it",
+                             doc="the near-miss distance between agents: the safety layer keeps agents this "
+                                 "far apart and starts keep it",
                              src=_ours("DESIGN's near-miss distance (thesis silent; two grid cells)"))
 
 
@@ -696,6 +698,17 @@ def _check_space(sc: "Scenario", walk: "_Walk") -> None:
                     raise walk.fail(f"agents.start_positions_m[{i}]",
                                     f"is inside no-fly zone {zone.name!r}", [x, y],
                                     "set agents.allow_start_in_zone = true to start there on purpose")
+    if a.start == "list":
+        starts = np.asarray(a.start_positions_m[:a.count], dtype=float).reshape(-1, 2)
+        for i in range(len(starts)):
+            for j in range(i):
+                gap = float(np.hypot(*(starts[i] - starts[j])))
+                if gap < sc.safety.separation_m:
+                    raise walk.fail(f"agents.start_positions_m[{i}]",
+                                    f"is {gap:g} m from agents.start_positions_m[{j}], closer than "
+                                    f"safety.separation_m = {sc.safety.separation_m:g} m (the safety layer "
+                                    "keeps agents that far apart from the start on)", [float(c) for c in starts[i]],
+                                    "move the starts apart or lower safety.separation_m")
     if a.start == "random":
         problem = start_room_problem(sc)
         if problem:

@@ -8,11 +8,12 @@ Positions are metres in the world frame, states are ``[x, y, vx, vy]``.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from enum import IntFlag
 from typing import Iterable, Iterator
 
 import numpy as np
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 
 @dataclass(frozen=True)
@@ -173,6 +174,9 @@ class Share:
     ----------
     state : ndarray, shape (4,)
     waypoint_m : ndarray, shape (2,)
+    u_mps2 : ndarray, shape (2,)
+        The input this agent commanded at this step (its Cmd's), so that a peer knows the
+        sender's state of the next step exactly (the safety layer's separating lines).
     tracks : TrackTable
         The sender's track estimates (an agent sends its tracks sorted by target id).
     map_summary : ndarray, shape (by, bx), float
@@ -191,15 +195,39 @@ class Share:
     map_summary: np.ndarray
     mission_achievement: float  # mean of this agent's C_global (thesis 4.2)
     stats: LinkStats = field(default_factory=LinkStats)
+    u_mps2: np.ndarray = field(default_factory=lambda: np.zeros(2))  # the input sent with this step's Cmd
+
+
+class SafetyFlags(IntFlag):
+    """What the agent's safety layer (``agent.safety``) did to a step's input (a ``Cmd``'s ``safety``)."""
+
+    NONE = 0
+    ZONE = 1         # a no-fly zone or the region's border changed the input
+    SEPARATION = 2   # a peer's separating line changed the input
+    ESCAPE = 4       # the vehicle was inside a zone (or beyond the border): fastest way out
+    RELAXED = 8      # no input met every constraint: some margin was relaxed (best effort)
 
 
 @dataclass(frozen=True)
 class Cmd:
-    """agent -> world, step k: control input (acceleration) and chosen waypoint."""
+    """agent -> world, step k: control input (acceleration) and chosen waypoint.
+
+    Attributes
+    ----------
+    u_mps2 : ndarray, shape (2,)
+        The input to apply (after the safety layer).
+    waypoint_m : ndarray, shape (2,)
+    u_nominal_mps2 : ndarray, shape (2,), or None
+        The cost-map controller's input before the safety layer; None when it is ``u_mps2``.
+    safety : int
+        :class:`SafetyFlags` of this step (0: the layer left the input alone).
+    """
 
     header: Header
-    u_mps2: np.ndarray       # shape (2,)
-    waypoint_m: np.ndarray   # shape (2,)
+    u_mps2: np.ndarray
+    waypoint_m: np.ndarray
+    u_nominal_mps2: np.ndarray | None = None
+    safety: int = 0
 
 
 @dataclass(frozen=True)

@@ -40,8 +40,8 @@ import time
 
 import numpy as np
 
-from agent import controller, knowledge, tracking
-from agent.core import PeerRecord, _peer_list, core_step, new_core, new_workspace
+from agent import controller, knowledge, safety, tracking
+from agent.core import PeerRecord, _peer_list, core_step, new_core, new_workspace, peer_contingencies
 from common.config import NoFlyZone, RegionConfig, Scenario
 from common.messages import Detection, Footprint, Header, Sense, Share
 
@@ -142,12 +142,21 @@ def _stages(core, sense, shares, workspace, reps: int) -> dict[str, float]:
 
     bank = track()
     targets = [(t.x, t.P) for _, t in sorted(bank.tracks.items())]
-    peers = _peer_list(core, {s.header.sender: _record(s) for s in shares}, sense.header.step)
+    records = {s.header.sender: _record(s) for s in shares}
+    peers = _peer_list(core, records, sense.header.step)
 
     def plan():
         return controller.plan(kmap.grid, kmap.values, sense.state, p.limits, peers, targets, core.base, p.weights,
                                p.gains, p.dt_s, target_accel_sigma_mps2=p.tracking.accel_sigma_mps2,
                                last_u_mps2=core.last_u_mps2, workspace=workspace)
+
+    u_nominal = plan().u_mps2
+
+    def safe():
+        # as core_step's step 5: the peers' contingencies, then the layer on the plan's input
+        contingencies = peer_contingencies(core, records, sense.header.step)
+        return safety.filter_input(u_nominal, sense.state, p.agent_id, contingencies, core.safety, p.limits,
+                                   p.dt_s, p.separation_m)
 
     def outputs():
         # as core_step: mean K (the plan gives mean C_targets), digest, summary, estimates
@@ -157,13 +166,14 @@ def _stages(core, sense, shares, workspace, reps: int) -> dict[str, float]:
     return {"knowledge_ms": _median_ms(lambda: knowledge.advance(core.knowledge, fps, p.knowledge,
                                                                  sense.header.step - 1), reps),
             "tracking_ms": _median_ms(track, reps), "plan_ms": _median_ms(plan, reps),
+            "safety_ms": _median_ms(safe, reps), "safety_flags": safe().flags,
             "outputs_ms": _median_ms(outputs, reps), "tracks": len(bank.tracks), "footprints": len(fps),
             "peers": len(peers)}
 
 
 def _record(share: Share) -> PeerRecord:
     return PeerRecord(step=share.header.step, state=np.asarray(share.state), waypoint_m=np.asarray(share.waypoint_m),
-                      half_width_m=tuple(share.footprint.half_width_m))
+                      half_width_m=tuple(share.footprint.half_width_m), u_mps2=np.asarray(share.u_mps2))
 
 
 def run_case(grid: tuple[int, int], n: int, reps_scale: float = 1.0, naive: bool = True) -> dict:

@@ -39,8 +39,12 @@ Choices, stated once:
   ``safety.separation_m`` (stated as ``separation_m``); ``min_separation_m`` is the least
   distance between two agents over the run, ``min_separation_pair`` and
   ``min_separation_step`` where it was first seen (pairs in id order); the per-step column
-  ``min_separation_m`` is NaN at a step with fewer than two agents. How often a safety
-  layer changed an agent's input is not reported yet (the Cmd does not say).
+  ``min_separation_m`` is NaN at a step with fewer than two agents.
+* **Safety layer** (the agents' Cmds): ``safety_interventions`` counts the (step, agent)
+  commands whose input the layer changed, ``safety_interventions_by_agent`` per agent and
+  ``safety_interventions_by_kind`` per flag of ``common.messages.SafetyFlags`` (``zone``,
+  ``separation``, ``escape``, ``relaxed``; a command may carry several); the per-step column
+  ``safety_interventions`` is the number of agents whose input was changed.
 * **No-fly zones** (true positions, even-odd rule): ``nfz_steps`` counts (step, agent)
   events inside a zone, ``nfz_steps_by_agent`` the same per agent; the per-step column
   ``nfz_agents`` is the number of agents inside a zone.
@@ -68,7 +72,7 @@ from scipy.stats import chi2
 from common.config import Scenario
 from common.edges import NodeEdges
 from common.grid import Grid, points_in_polygon
-from common.messages import Cmd, FaultChange, MissionWeights, Sense, Share, Truth
+from common.messages import Cmd, FaultChange, MissionWeights, SafetyFlags, Sense, Share, Truth
 from common.motion import propagation
 from experiments.ospa import DEFAULT_C_M, DEFAULT_P, gospa, ospa
 
@@ -97,6 +101,7 @@ def _pick(old, new):
 class _Counts:
     truths: dict[int, tuple] = field(default_factory=dict)              # step -> record
     shares: dict[int, dict[str, tuple]] = field(default_factory=dict)   # step -> sender -> record
+    cmds: dict[int, dict[str, tuple]] = field(default_factory=dict)     # step -> sender -> record
     msg_count: dict[int, int] = field(default_factory=dict)
     msg_bytes: dict[int, int] = field(default_factory=dict)
     first_detection: dict[int, int] = field(default_factory=dict)       # target -> step
@@ -142,6 +147,9 @@ def _count(records: Iterable[Sequence]) -> _Counts:
             col.sent_bytes += rec[3]
             col.share_bytes += rec[3]
         elif isinstance(msg, Cmd):
+            k, sender = int(msg.header.step), str(msg.header.sender)
+            by = col.cmds.setdefault(k, {})
+            by[sender] = _pick(by.get(sender), rec)
             col.sent += 1
             col.sent_bytes += rec[3]
         elif isinstance(msg, FaultChange):
@@ -673,6 +681,27 @@ def report_exactness(tl: Timeline) -> Report:
     return Report(summary={"exact": not reasons, "inexact_reasons": reasons})
 
 
+def report_safety(tl: Timeline) -> Report:
+    """How often the agents' safety layer changed their input, from their Cmds' flags."""
+    kinds = [f for f in SafetyFlags if f.value]
+    per_step = np.zeros(len(tl.steps), dtype=int)
+    by_agent = {a: 0 for a in tl.agent_ids}
+    by_kind = {f.name.lower(): 0 for f in kinds}
+    for si, k in enumerate(tl.steps):
+        for sender, rec in tl.counts.cmds.get(k, {}).items():
+            flags = int(rec[2].safety)
+            if not flags:
+                continue
+            per_step[si] += 1
+            by_agent[sender] = by_agent.get(sender, 0) + 1
+            for f in kinds:
+                by_kind[f.name.lower()] += bool(flags & f.value)
+    return Report(columns={"safety_interventions": per_step},
+                  summary={"safety_interventions": int(per_step.sum()),
+                           "safety_interventions_by_agent": {a: by_agent[a] for a in sorted(by_agent, key=natural_key)},
+                           "safety_interventions_by_kind": by_kind})
+
+
 # the reporters, by name, in the order of their metrics.csv columns
 REPORTERS: dict[str, Callable[[Timeline], Report]] = {
     "run": report_run,
@@ -685,6 +714,7 @@ REPORTERS: dict[str, Callable[[Timeline], Report]] = {
     "traffic": report_traffic,
     "separation": report_separation,
     "no_fly": report_no_fly,
+    "safety": report_safety,
     "roster": report_roster,
     "operator": report_operator,
     "edges": report_edges,

@@ -21,7 +21,7 @@ from common.config import CostWeights
 from common.faults import parse_link
 from common.keys import is_valid_id
 from common.messages import (SCHEMA_VERSION, Cmd, Detection, FaultChange, Footprint, Header,
-                             LinkStats, MapSnapshot, MissionWeights, Sense, Share, TrackEstimate,
+                             LinkStats, MapSnapshot, MissionWeights, SafetyFlags, Sense, Share, TrackEstimate,
                              TrackTable, Truth)
 
 DIGEST = "0123456789abcdef" * 2  # as agent.knowledge.digest makes them: 32 lowercase hex digits
@@ -335,17 +335,19 @@ def test_plain_msgpack_reads_every_message(msg):
 
 def test_hand_built_payloads_decode():
     cmd = msgpack.packb({"kind": "cmd", "v": SCHEMA_VERSION, "sender": "uav_1", "step": 3, "t_s": 1.5,
-                         "u": [0.5, -1.0], "wp": [10, 20.0]})
+                         "u": [0.5, -1.0], "wp": [10, 20.0], "un": [4.0, -2.0], "safe": 3})
     out = decode(cmd, "cmd")
-    assert_same(Cmd(Header("uav_1", 3, 1.5), np.array([0.5, -1.0]), np.array([10.0, 20.0])), out)
+    assert_same(Cmd(Header("uav_1", 3, 1.5), np.array([0.5, -1.0]), np.array([10.0, 20.0]), np.array([4.0, -2.0]),
+                    int(SafetyFlags.ZONE | SafetyFlags.SEPARATION)), out)
     upper = [2.0, 0.5, 0, 0, 3.0, 0, 0, 1.0, 0.25, 4.0]
     share = {"kind": "share", "v": SCHEMA_VERSION, "sender": "uav_2", "step": 10, "t_s": 5.0,
              "region": "main", "state": [1.0, 2.0, 3.0, 4.0], "wp": [0.0, 1.0],
              "fp": [1.0, 2.0, 60.0, 45.0, 2.0, 0.0], "det": [[3, 5.0, 6.0, 4.0]],
              "trk": [[3], [1], [2], np.array([1, 2, 3, 4] + upper, "<f4").tobytes()], "mstep": 9,
              "digest": bytes.fromhex(DIGEST), "summary": ["f4", 1, 2, np.array([0.5, 1.5], "<f4").tobytes()],
-             "ma": -1.0, "stats": [1, 2, 3, 4]}
+             "ma": -1.0, "stats": [1, 2, 3, 4], "u": [0.0, -5.0]}
     out = decode(msgpack.packb(share, use_bin_type=True), "share")
+    assert out.u_mps2.tolist() == [0.0, -5.0]
     assert contract_violations(out) == []
     assert out.footprint == Footprint("uav_2", 10, (1.0, 2.0), (60.0, 45.0), 2.0, 0.0)
     assert out.detections == (Detection("uav_2", 10, 3, (5.0, 6.0), 4.0),)

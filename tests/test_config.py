@@ -43,7 +43,7 @@ name = "z"
 count = 2
 region = "b"
 start = "list"
-start_positions_m = [[0, 0], [1, 1.5]]
+start_positions_m = [[0, 0], [40, 1.5]]
 allow_start_in_zone = true
 max_speed_mps = 12
 [agents.camera]
@@ -108,7 +108,7 @@ def test_every_feature_reads_and_round_trips(tmp_path):
     assert [r.name for r in sc.regions] == ["a", "b"] and sc.region().grid == (20, 30)
     assert sc.no_fly_zones[0].name == "nfz_0" and len(sc.no_fly_zones[0].vertices_m) == 3
     assert sc.no_fly_zones[1].vertices_m == ((95.0, 190.0), (105.0, 190.0), (105.0, 210.0), (95.0, 210.0))
-    assert sc.agents.max_speed_mps == (12.0,) and sc.agents.start_positions_m == ((0.0, 0.0), (1.0, 1.5))
+    assert sc.agents.max_speed_mps == (12.0,) and sc.agents.start_positions_m == ((0.0, 0.0), (40.0, 1.5))
     assert sc.targets.routes[0].loop is False and sc.targets.routes[0].speed_mps == 8.0
     assert [c.step for c in sc.comm.changes] == [10, 40]
     assert [(c.agent, c.step, c.restart_step) for c in sc.crashes] == [("uav_0", 20, None), ("uav_1", 30, 50)]
@@ -214,6 +214,10 @@ def test_scenarios_are_frozen():
     ("[[no_fly_zones]]\nname = 'airfield'\ncenter_m = [600, 1300]\nsize_m = [240, 180]\n[agents]\ncount = 2\n"
      "start = 'list'\nstart_positions_m = [[0, 1000], [600, 1300]]\n", "agents.start_positions_m[1]",
      "is inside no-fly zone 'airfield' (got [600.0, 1300.0]); set agents.allow_start_in_zone = true"),
+    ("[agents]\ncount = 3\nstart = 'list'\nstart_positions_m = [[0, 1000], [300, 1000], [10, 1020]]\n",
+     "agents.start_positions_m[2]", "is 22.3607 m from agents.start_positions_m[0], closer than safety.separation_m "
+     "= 30 m (the safety layer keeps agents that far apart from the start on) (got [10.0, 1020.0]); move the "
+     "starts apart or lower safety.separation_m"),
     ("[[regions]]\ncenter_m = [0, 0]\nsize_m = [200, 200]\ngrid = [20, 20]\n[agents]\ncount = 200\n", "agents.count",
      "200 agents do not fit at random starts in region 'main' at least safety.separation_m = 30 m from each other "
      "and from the no-fly zones (room for 49)"),

@@ -1,0 +1,565 @@
+"""Safety layer: between the cost-map controller's input and what the agent commands.
+
+It guarantees, within the motion model of thesis 3.3 (``common.motion``: exact double
+integrator per step, input bound ``a``, speed bound, step ``dt``), that the vehicle
+
+- never enters a no-fly zone nor leaves the region, and
+- never comes closer than ``safety.separation_m`` (``d``) to a peer,
+
+whatever the controller asks for. Where no constraint binds, the controller's input passes
+unchanged (bit for bit), so the thesis's controller is what flies in open space.
+
+Method: braking-distance admissibility (the *dynamic window* of Fox, Burgard & Thrun, IEEE
+RAM 4(1), 1997) with pairwise separating lines (the idea of buffered Voronoi cells, Zhou et
+al., IEEE RA-L 2(2), 2017, applied to braking trajectories instead of positions). Chosen over
+a CBF-QP because zones are arbitrary (concave) polygons, for which the admissible inputs are
+not convex: a barrier QP would need a convex inner approximation per step, while admissibility
+is an exact test of a few segments; chosen over ORCA because ORCA's guarantee is for velocity-
+controlled (single-integrator) agents, ours are acceleration-controlled.
+
+The contingency
+---------------
+From a state ``(p, v)``, full braking ``u_b = -v/|v| min(a, |v|/dt)`` moves the vehicle along
+the straight *braking segment* ``[p, p + v/|v| L(|v|)]`` with
+``L(s) = s^2 / (2 a) + a dt^2 / 8`` (the continuous braking distance plus the most the last,
+partial, step can add), and after one braking step the new braking segment is a part of the
+old one. So a state whose braking segment is clear stays clear under braking: the set of
+such states is invariant, and full braking is always an admissible input.
+
+Each step the layer forms the *polyline* of a candidate input ``u``: the arc of this step to
+``p' = p + v dt + u dt^2/2`` (exact), then the braking segment from ``(p', v')``. A candidate is
+admissible when its polyline
+
+1. keeps ``margin_m = a dt^2 / 8 + ZONE_MARGIN_M`` from every zone edge (the arc bulges at
+   most ``|u| dt^2 / 8`` from its chord) and stays that far inside the region, and
+2. stays on this agent's side of every peer's separating line, ``d / 2`` from it.
+
+The input is the admissible candidate nearest to the controller's (the controller's own when
+admissible; else the nearest of a polar set of inputs, refined once around the best), so
+full braking is the fallback the search always has.
+
+Separating lines (the guarantee between peers)
+----------------------------------------------
+A peer's share of step ``k - 1`` carries its state and its commanded input, so at step ``k``
+both agents know both states of step ``k`` exactly, and both compute the same line: the
+perpendicular bisector of the closest points of the two braking segments (computed in the
+order of the two ids, so that both get the same numbers). Each keeps its polyline ``d / 2``
+on its side. Induction: if both braking segments of step ``k`` are ``d`` apart (true at rest
+at starts ``d`` apart), the bisector is ``d / 2`` from each (closest-point property of convex
+sets), braking is admissible for both, and the polylines each chooses keep the two vehicles
+``>= d`` apart over the whole step and make the next braking segments ``d`` apart again. So
+with every share delivered (lockstep), separation holds at all times, not only at samples.
+
+Peers heard from late (loss, realtime): the newest share of step ``s < k - 1`` gives the
+peer's state at ``s + 1`` exactly and nothing after; it is treated as that braking segment
+grown by ``v_max (k - s - 1) dt`` (the farthest it can have gone since), and the bisector is
+taken to that grown set. That keeps the agent clear of where the peer can be, but the peer,
+not knowing which line we use, no longer mirrors it: with loss the guarantee is the one the
+tests state, not the lockstep one. A peer of the roster never heard from makes the agent
+hold (brake) for its first ``UNHEARD_HOLD_STEPS`` steps.
+
+When no candidate meets every requirement (the invariant was broken: a start inside a zone,
+starts closer than ``d``, a grown peer set over us) the layer relaxes, never fails:
+
+- inside a zone or beyond the border (``ESCAPE``): full acceleration towards the nearest
+  point outside, the zone's nearest edge pushed out by the margin (the shortest way out),
+  keeping the peer lines; once out, the invariant holds and the vehicle does not re-enter;
+- a peer line that braking itself cannot meet is moved to where braking gets (``RELAXED``):
+  the agent comes no closer to that line than braking would;
+- zones that braking cannot clear: the candidate with most clearance (``RELAXED``).
+
+Everything here is pure: arrays in, a :class:`SafeInput` out.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from common.grid import points_in_polygon
+from common.messages import SafetyFlags
+from common.motion import MotionLimits
+
+ZONE_MARGIN_M = 1.0         # clearance kept from zone edges and the border, beyond the arc's bulge
+UNHEARD_HOLD_STEPS = 10     # brake while a roster peer was never heard from, for at most this many steps
+_ANGLES = 32                # directions of the polar candidate set
+_FRACTIONS = (1.0, 0.75, 0.5, 0.25)   # input magnitudes of the polar set, of max_accel_mps2
+_TOL_M = 1e-6               # rounding slack of the geometric tests
+
+
+# --------------------------------------------------------------------------- data
+
+
+@dataclass(frozen=True, eq=False)
+class SafetyGeometry:
+    """The static part: zone edges and the region, built once per agent.
+
+    Attributes
+    ----------
+    zones : tuple of ndarray, each shape (k, 2)
+        Zone corners in order.
+    edge_a, edge_b : ndarray, shape (E, 2)
+        Every zone edge ``[a, b]``.
+    bounds_m : tuple
+        ``(x_min, x_max, y_min, y_max)`` of the region.
+    boxes : tuple of (x_min, x_max, y_min, y_max)
+        Each zone's bounding box (Python floats: the usual step meets no zone, and a box test
+        on floats says so without numpy calls).
+    """
+
+    zones: tuple
+    edge_a: np.ndarray
+    edge_b: np.ndarray
+    bounds_m: tuple
+    boxes: tuple = ()
+
+
+@dataclass(frozen=True, eq=False)
+class PeerContingency:
+    """What the layer uses of one peer at step ``k``.
+
+    Attributes
+    ----------
+    agent_id : str
+    state : ndarray, shape (4,)
+        The peer's state at step ``s + 1`` (from its share of step ``s``: state and input).
+    grown_m : float
+        ``v_max (k - s - 1) dt``: how far it can have gone since (0 for a share of ``k - 1``).
+    """
+
+    agent_id: str
+    state: np.ndarray
+    grown_m: float = 0.0
+
+
+@dataclass(frozen=True, eq=False)
+class SafeInput:
+    """The layer's result.
+
+    Attributes
+    ----------
+    u_mps2 : ndarray, shape (2,)
+        The input to command (the controller's own, the same object, when no constraint bound).
+    flags : int
+        :class:`~common.messages.SafetyFlags`.
+    """
+
+    u_mps2: np.ndarray
+    flags: int = 0
+
+    @property
+    def changed(self) -> bool:
+        return self.flags != 0
+
+
+def geometry(zones_vertices_m: Sequence, bounds_m) -> SafetyGeometry:
+    """:class:`SafetyGeometry` of a region's zones (each ``(k, 2)`` corners, any orientation)."""
+    zones = tuple(np.asarray(z, dtype=float).reshape(-1, 2) for z in zones_vertices_m)
+    if zones:
+        a = np.concatenate(zones)
+        b = np.concatenate([np.roll(z, -1, axis=0) for z in zones])
+    else:
+        a = b = np.zeros((0, 2))
+    boxes = tuple((float(z[:, 0].min()), float(z[:, 0].max()), float(z[:, 1].min()), float(z[:, 1].max()))
+                  for z in zones)
+    return SafetyGeometry(zones=zones, edge_a=a, edge_b=b, bounds_m=tuple(map(float, bounds_m)), boxes=boxes)
+
+
+def _box_hits(geom: SafetyGeometry, x_lo: float, x_hi: float, y_lo: float, y_hi: float) -> list[int]:
+    """Zones whose bounding box meets the box ``[x_lo, x_hi] x [y_lo, y_hi]``."""
+    return [i for i, (a, b, c, d) in enumerate(geom.boxes) if a <= x_hi and x_lo <= b and c <= y_hi and y_lo <= d]
+
+
+def margin_m(limits: MotionLimits, dt_s: float) -> float:
+    """Clearance kept from zones and the border: the arc's largest bulge plus ``ZONE_MARGIN_M``."""
+    return limits.max_accel_mps2 * dt_s ** 2 / 8.0 + ZONE_MARGIN_M
+
+
+# --------------------------------------------------------------------------- kinematics
+
+
+def braking_input(state, limits: MotionLimits, dt_s: float) -> np.ndarray:
+    """``u_b = -v/|v| min(a, |v|/dt)``, shape (2,)."""
+    v = np.asarray(state, dtype=float)[2:4]
+    s = math.hypot(v[0], v[1])
+    if s == 0.0:
+        return np.zeros(2)
+    return -v * (min(limits.max_accel_mps2, s / dt_s) / s)
+
+
+def braking_segment(states: np.ndarray, max_accel_mps2: float, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Start and end of the braking segments of states ``(..., 4)``: two arrays ``(..., 2)``.
+
+    End ``p + v/|v| (|v|^2 / 2a + a dt^2 / 8)``; the start itself at rest.
+    """
+    s = np.asarray(states, dtype=float)
+    p, v = s[..., :2], s[..., 2:4]
+    speed = np.hypot(v[..., 0], v[..., 1])
+    # L(|v|) = |v|^2 / 2a + a dt^2 / 8, along v
+    length = speed ** 2 / (2.0 * max_accel_mps2) + max_accel_mps2 * dt_s ** 2 / 8.0
+    scale = np.divide(length, speed, out=np.zeros_like(speed), where=speed > 0.0)
+    return p, p + v * scale[..., None]
+
+
+def _next_states(state: np.ndarray, u: np.ndarray, limits: MotionLimits, dt_s: float) -> np.ndarray:
+    """States one step after ``state`` (4,) under inputs ``u`` (m, 2), as ``common.motion.step``
+    computes them inside the region (eq. 3.10, then the speed bound); shape (m, 4)."""
+    p, v = state[:2], state[2:4]
+    # p' = p + v dt + u dt^2 / 2;  v' = v + u dt  (3.10)
+    pn = p + v * dt_s + u * (dt_s ** 2 / 2.0)
+    vn = v + u * dt_s
+    speed = np.hypot(vn[:, 0], vn[:, 1])
+    over = speed > limits.max_speed_mps
+    vn[over] *= (limits.max_speed_mps / speed[over])[:, None]
+    return np.concatenate([pn, vn], axis=1)
+
+
+# --------------------------------------------------------------------------- geometry
+
+
+def _point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Distance from points ``p`` to segments ``[a, b]``, broadcast over leading axes (..., 2)."""
+    ab = b - a
+    den = np.maximum((ab * ab).sum(-1), 1e-300)
+    t = np.clip(((p - a) * ab).sum(-1) / den, 0.0, 1.0)
+    d = a + t[..., None] * ab - p
+    return np.hypot(d[..., 0], d[..., 1])
+
+
+def _cross(o: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return (a[..., 0] - o[..., 0]) * (b[..., 1] - o[..., 1]) - (a[..., 1] - o[..., 1]) * (b[..., 0] - o[..., 0])
+
+
+def segment_distance(p0: np.ndarray, p1: np.ndarray, q0: np.ndarray, q1: np.ndarray) -> np.ndarray:
+    """Distance between segments ``[p0, p1]`` and ``[q0, q1]``, broadcast (..., 2); 0 where they meet."""
+    d = np.minimum(np.minimum(_point_segment_distance(p0, q0, q1), _point_segment_distance(p1, q0, q1)),
+                   np.minimum(_point_segment_distance(q0, p0, p1), _point_segment_distance(q1, p0, p1)))
+    # proper crossing: each segment's ends on both sides of the other
+    c1, c2 = _cross(p0, p1, q0), _cross(p0, p1, q1)
+    c3, c4 = _cross(q0, q1, p0), _cross(q0, q1, p1)
+    crossing = (c1 * c2 < 0.0) & (c3 * c4 < 0.0)
+    return np.where(crossing, 0.0, d)
+
+
+def _unit(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """``x`` clipped to ``[lo, hi]`` (np.clip's wrapper costs more than the work on small arrays)."""
+    return np.minimum(np.maximum(x, lo), hi)
+
+
+def closest_points(a0, a1, b0, b1) -> tuple[np.ndarray, np.ndarray]:
+    """Closest points of segments ``[a0, a1]`` and ``[b0, b1]``, batched over leading axes (..., 2).
+
+    Ericson, *Real-Time Collision Detection* (2005), 5.1.9, with both parameters clamped;
+    either segment may be a point.
+    """
+    a0, a1, b0, b1 = (np.asarray(x, dtype=float) for x in (a0, a1, b0, b1))
+    d1, d2, r = a1 - a0, b1 - b0, a0 - b0
+    aa, ee = (d1 * d1).sum(-1), (d2 * d2).sum(-1)
+    b, c, f = (d1 * d2).sum(-1), (d1 * r).sum(-1), (d2 * r).sum(-1)
+    tiny = 1e-18
+    a_pt, b_pt = aa <= tiny, ee <= tiny
+    with np.errstate(divide="ignore", invalid="ignore"):
+        den = aa * ee - b * b
+        s = np.where(den > tiny * aa * ee, _unit((b * f - c * ee) / den, 0.0, 1.0), 0.0)
+        s = np.where(b_pt, _unit(-c / aa, 0.0, 1.0), s)
+        t = np.where(b_pt, 0.0, (b * s + f) / ee)
+        s = np.where(t < 0.0, _unit(-c / aa, 0.0, 1.0), np.where(t > 1.0, _unit((b - c) / aa, 0.0, 1.0), s))
+        t = _unit(t, 0.0, 1.0)
+        t = np.where(a_pt, np.where(b_pt, 0.0, _unit(f / ee, 0.0, 1.0)), t)
+    s = np.where(a_pt, 0.0, s)
+    return a0 + s[..., None] * d1, b0 + t[..., None] * d2
+
+
+def separating_lines(own_segment, peer_starts: np.ndarray, peer_ends: np.ndarray, own_id: str,
+                     peer_ids: Sequence[str], grown_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The lines between our braking segment and each peer's (grown by ``grown_m``).
+
+    Each pair is computed in the order of the two ids (so both agents of a pair get the same
+    numbers), then oriented for us.
+
+    Parameters
+    ----------
+    own_segment : (start (2,), end (2,))
+    peer_starts, peer_ends : ndarray, shape (P, 2)
+    grown_m : ndarray, shape (P,)
+
+    Returns
+    -------
+    normals : ndarray, shape (P, 2)
+        Unit normals pointing from us to each peer.
+    offsets : ndarray, shape (P,)
+        Line ``P``: ``normals[P] . x = offsets[P]``, halfway across the gap.
+    gaps_m : ndarray, shape (P,)
+        Distance between our segment and each peer's grown set (negative when they overlap).
+    """
+    n_p = len(peer_starts)
+    first = np.array([own_id < pid for pid in peer_ids], dtype=bool)[:, None]
+    o0, o1 = np.broadcast_to(own_segment[0], (n_p, 2)), np.broadcast_to(own_segment[1], (n_p, 2))
+    a0, a1 = np.where(first, o0, peer_starts), np.where(first, o1, peer_ends)
+    b0, b1 = np.where(first, peer_starts, o0), np.where(first, peer_ends, o1)
+    ca, cb = closest_points(a0, a1, b0, b1)
+    diff = cb - ca
+    dist = np.hypot(diff[:, 0], diff[:, 1])
+    # touching segments: the line of the starts, else a fixed direction
+    dp = b0 - a0
+    dp_norm = np.hypot(dp[:, 0], dp[:, 1])
+    fallback = np.where((dp_norm > 1e-9)[:, None], dp / np.maximum(dp_norm, 1e-300)[:, None], [1.0, 0.0])
+    n = np.where((dist > 1e-9)[:, None], diff / np.maximum(dist, 1e-300)[:, None], fallback)
+    n = np.where(first, n, -n)
+    own_near, peer_near = np.where(first, ca, cb), np.where(first, cb, ca)
+    # the grown set's nearest point moves towards us by grown_m; bisect the gap that is left
+    mid = 0.5 * (own_near + peer_near - n * grown_m[:, None])
+    return n, (n * mid).sum(1), dist - grown_m
+
+
+# --------------------------------------------------------------------------- the layer
+
+
+def _polar_candidates(a: float) -> np.ndarray:
+    ang = np.arange(_ANGLES) * (2.0 * math.pi / _ANGLES)
+    ring = np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    return np.concatenate([ring * (f * a) for f in _FRACTIONS])
+
+
+def _polylines(state: np.ndarray, u: np.ndarray, limits: MotionLimits, dt_s: float):
+    """``p'`` (m, 2) and the braking-segment end ``stop'`` (m, 2) of each candidate input."""
+    nxt = _next_states(state, u, limits, dt_s)
+    _, stop = braking_segment(nxt, limits.max_accel_mps2, dt_s)
+    return nxt[:, :2], stop
+
+
+def _line_excess(state: np.ndarray, u: np.ndarray, p1: np.ndarray, stop: np.ndarray, normals: np.ndarray,
+                 dt_s: float) -> np.ndarray:
+    """``max over the polyline of n . x`` per line and candidate, shape (P, m), the arc's exact.
+
+    ``n . p(t) = n.p + (n.v) t + (n.u) t^2 / 2`` on the arc (concave when ``n.u < 0``, with
+    its vertex maybe inside the step); the braking segment is straight.
+    """
+    p, v = state[:2], state[2:4]
+    np_, nv = normals @ p, normals @ v              # (P,)
+    nu = normals @ u.T                              # (P, m)
+    ends = np.maximum(np.maximum(np_[:, None], normals @ p1.T), normals @ stop.T)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(nu < 0.0, -nv[:, None] / nu, -1.0)
+    inside = (t > 0.0) & (t < dt_s)
+    vertex = np_[:, None] + nv[:, None] * t + 0.5 * nu * t * t
+    return np.where(inside, np.maximum(ends, vertex), ends)
+
+
+def _zone_clearance(geom: SafetyGeometry, p: np.ndarray, p1: np.ndarray, stop: np.ndarray, reach_m: float,
+                    margin: float) -> np.ndarray:
+    """Least distance from each candidate's polyline ``[p, p1, stop]`` to any zone edge, (m,).
+
+    Only edges within ``reach_m`` of ``p`` can be met; inf when none is, or when no zone's
+    box comes within ``margin`` of the polylines' box (clearance beyond the margin never counts).
+    """
+    m = len(p1)
+    lo = np.minimum(np.minimum(p1.min(0), stop.min(0)), p) - margin
+    hi = np.maximum(np.maximum(p1.max(0), stop.max(0)), p) + margin
+    if not _box_hits(geom, lo[0], hi[0], lo[1], hi[1]):
+        return np.full(m, np.inf)
+    near = _point_segment_distance(p[None, :], geom.edge_a, geom.edge_b) <= reach_m
+    if not near.any():
+        return np.full(m, np.inf)
+    ea, eb = geom.edge_a[near][None, :, :], geom.edge_b[near][None, :, :]
+    first = segment_distance(np.broadcast_to(p, p1.shape)[:, None, :], p1[:, None, :], ea, eb)
+    second = segment_distance(p1[:, None, :], stop[:, None, :], ea, eb)
+    return np.minimum(first.min(axis=1), second.min(axis=1))
+
+
+def _border_clearance(geom: SafetyGeometry, p1: np.ndarray, stop: np.ndarray) -> np.ndarray:
+    """Least distance of ``p1`` and ``stop`` (m, 2) inside the border, negative outside (m,).
+
+    The region is convex: a polyline whose corners are inside stays inside.
+    """
+    x0, x1, y0, y1 = geom.bounds_m
+    pts = np.stack([p1, stop], axis=1)
+    d = np.minimum(np.minimum(pts[..., 0] - x0, x1 - pts[..., 0]), np.minimum(pts[..., 1] - y0, y1 - pts[..., 1]))
+    return d.min(axis=1)
+
+
+def _inside_zone(geom: SafetyGeometry, p: np.ndarray) -> int | None:
+    """Index of the first zone that ``p`` is inside of, else None."""
+    x, y = float(p[0]), float(p[1])
+    for i in _box_hits(geom, x, x, y, y):
+        z = geom.zones[i]
+        if points_in_polygon(np.array([p[0]]), np.array([p[1]]), z)[0]:
+            return i
+    return None
+
+
+def _escape_input(geom: SafetyGeometry, zone: int | None, state: np.ndarray, limits: MotionLimits,
+                  margin: float) -> np.ndarray:
+    """Full acceleration towards the nearest point outside (zone edge or border pushed ``margin`` out)."""
+    p = state[:2]
+    if zone is not None:
+        z = geom.zones[zone]
+        a, b = z, np.roll(z, -1, axis=0)
+        ab = b - a
+        t = np.clip(((p - a) * ab).sum(1) / np.maximum((ab * ab).sum(1), 1e-300), 0.0, 1.0)
+        foot = a + t[:, None] * ab
+        dist = np.hypot(*(foot - p).T)
+        i = int(np.argmin(dist))
+        out = foot[i] - p
+        norm = math.hypot(out[0], out[1])
+        if norm <= 1e-9:
+            # on the edge: out along the edge's normal, away from the zone's inside
+            e = ab[i] / max(math.hypot(*ab[i]), 1e-300)
+            out = np.array([e[1], -e[0]])
+            probe = p + out * margin
+            if points_in_polygon(np.array([probe[0]]), np.array([probe[1]]), z)[0]:
+                out = -out
+            norm = 1.0
+        goal = foot[i] + out / norm * (margin + ZONE_MARGIN_M)
+    else:
+        x0, x1, y0, y1 = geom.bounds_m
+        inner = margin + ZONE_MARGIN_M
+        goal = np.array([min(max(p[0], x0 + inner), x1 - inner), min(max(p[1], y0 + inner), y1 - inner)])
+    direction = goal - p
+    norm = math.hypot(direction[0], direction[1])
+    return direction * (limits.max_accel_mps2 / norm) if norm > 0.0 else np.zeros(2)
+
+
+def _clear_of_zones_fast(geom: SafetyGeometry, state: np.ndarray, u: np.ndarray, limits: MotionLimits,
+                        dt_s: float, margin: float) -> tuple[bool, tuple]:
+    """Whether the polyline of ``u`` is clear of the border and of every zone's box, on Python
+    floats (the usual step: about 10 us instead of the array path's 150); and that polyline
+    ``(p1, stop)``. False only means the array path must decide."""
+    x, y, vx, vy = (float(c) for c in state)
+    ux, uy = float(u[0]), float(u[1])
+    h = dt_s * dt_s / 2.0
+    # p' = p + v dt + u dt^2/2, v' = v + u dt, then the speed bound (3.10)
+    x1, y1, vx1, vy1 = x + vx * dt_s + ux * h, y + vy * dt_s + uy * h, vx + ux * dt_s, vy + uy * dt_s
+    speed = math.hypot(vx1, vy1)
+    if speed > limits.max_speed_mps:
+        vx1, vy1 = vx1 * (limits.max_speed_mps / speed), vy1 * (limits.max_speed_mps / speed)
+        speed = limits.max_speed_mps
+    a = limits.max_accel_mps2
+    scale = (speed * speed / (2.0 * a) + a * dt_s * dt_s / 8.0) / speed if speed > 0.0 else 0.0
+    xs, ys = x1 + vx1 * scale, y1 + vy1 * scale
+    polyline = ((x1, y1), (xs, ys))
+    x0, xe, y0, ye = geom.bounds_m
+    lo_x, hi_x, lo_y, hi_y = min(x, x1, xs), max(x, x1, xs), min(y, y1, ys), max(y, y1, ys)
+    if lo_x < x0 + margin or hi_x > xe - margin or lo_y < y0 + margin or hi_y > ye - margin:
+        return False, polyline
+    return not _box_hits(geom, lo_x - margin, hi_x + margin, lo_y - margin, hi_y + margin), polyline
+
+
+def filter_input(u_nominal_mps2: np.ndarray, state, own_id: str, peers: Sequence[PeerContingency],
+                 geom: SafetyGeometry, limits: MotionLimits, dt_s: float, separation_m: float, *,
+                 hold: bool = False) -> SafeInput:
+    """The input to command this step (see the module docstring).
+
+    Parameters
+    ----------
+    u_nominal_mps2 : ndarray, shape (2,)
+        The controller's input (norm at most ``limits.max_accel_mps2``).
+    state : ndarray, shape (4,)
+        Own state at this step.
+    own_id : str
+    peers : sequence of PeerContingency
+        Every remembered peer (their max speeds already in ``grown_m``).
+    geom : SafetyGeometry
+    limits : MotionLimits
+        Own bounds (input, speed, region).
+    dt_s, separation_m : float
+    hold : bool
+        Brake (a roster peer was never heard from).
+    """
+    state = np.asarray(state, dtype=float)
+    a = limits.max_accel_mps2
+    margin = margin_m(limits, dt_s)
+    p = state[:2]
+    brake = braking_input(state, limits, dt_s)
+    if hold:
+        return SafeInput(brake, int(SafetyFlags.SEPARATION)) if np.any(brake != u_nominal_mps2) \
+            else SafeInput(u_nominal_mps2)
+
+    # the usual step: nothing near, no peer (the polyline's box inside the border, off every zone's box)
+    fast, (p1_nom, stop_nom) = _clear_of_zones_fast(geom, state, u_nominal_mps2, limits, dt_s, margin)
+    if fast and not peers:
+        return SafeInput(u_nominal_mps2)
+    flags = SafetyFlags.NONE
+    zone = _inside_zone(geom, p)
+    x0, x1, y0, y1 = geom.bounds_m
+    outside = not (x0 + margin - _TOL_M <= p[0] <= x1 - margin + _TOL_M
+                   and y0 + margin - _TOL_M <= p[1] <= y1 - margin + _TOL_M)
+    escape = zone is not None or outside
+    target = u_nominal_mps2
+    if escape:
+        target = _escape_input(geom, zone, state, limits, margin)
+        flags |= SafetyFlags.ESCAPE
+
+    own_seg = braking_segment(state, a, dt_s)
+    if peers:
+        starts, ends = braking_segment(np.array([pc.state for pc in peers]), a, dt_s)
+        normals, offsets, _ = separating_lines(own_seg, starts, ends, own_id, [pc.agent_id for pc in peers],
+                                               np.array([pc.grown_m for pc in peers]))
+        need = offsets - separation_m / 2.0
+    else:
+        normals, need = np.zeros((0, 2)), np.zeros(0)
+    if fast:
+        u_nom = np.asarray(u_nominal_mps2, dtype=float)[None, :]
+        if np.all(_line_excess(state, u_nom, np.array([p1_nom]), np.array([stop_nom]), normals, dt_s)[:, 0]
+                  <= need + _TOL_M):
+            return SafeInput(u_nominal_mps2)
+    # the farthest a polyline of this step reaches: the step's travel plus the longest braking
+    reach = (math.hypot(state[2], state[3]) * dt_s + a * dt_s ** 2
+             + limits.max_speed_mps ** 2 / (2.0 * a) + a * dt_s ** 2 / 8.0 + margin)
+
+    def admissible(u: np.ndarray):
+        """Per candidate: meets every (relaxed) peer line; its zone and border clearance."""
+        p1, stop = _polylines(state, u, limits, dt_s)
+        zone_d = np.full(len(u), np.inf)
+        if not escape:
+            zone_d = np.minimum(_zone_clearance(geom, p, p1, stop, reach, margin), _border_clearance(geom, p1, stop))
+        return _line_excess(state, u, p1, stop, normals, dt_s), zone_d
+
+    # first the target and braking alone (the usual case ends here), then a polar set
+    cands = np.stack([np.asarray(target, dtype=float), brake])
+    excess, zone_d = admissible(cands)
+    # a peer line braking cannot meet (candidate 1) moves to where braking gets
+    brake_excess = excess[:, 1]
+    relaxed = bool(np.any(brake_excess > need + _TOL_M))
+    need = np.maximum(need, brake_excess)
+    lines_ok = np.all(excess <= need[:, None] + _TOL_M, axis=0)
+    zone_need = margin - _TOL_M
+    if not escape and not np.any(lines_ok & (zone_d >= zone_need)):
+        # braking does not clear the zones either: most clearance wins
+        relaxed = True
+        zone_need = float(zone_d[lines_ok].max()) - _TOL_M
+    ok = lines_ok & (zone_d >= zone_need)
+    if relaxed:
+        flags |= SafetyFlags.RELAXED
+    if ok[0]:
+        if flags == SafetyFlags.NONE:
+            return SafeInput(u_nominal_mps2)
+        return SafeInput(np.array(target, dtype=float), int(flags))
+
+    if not escape and zone_d[0] < zone_need:
+        flags |= SafetyFlags.ZONE
+    if not lines_ok[0]:
+        flags |= SafetyFlags.SEPARATION
+    polar = _polar_candidates(a)
+    p_excess, p_zone = admissible(polar)
+    cands = np.concatenate([cands, polar])
+    excess, zone_d = np.concatenate([excess, p_excess], axis=1), np.concatenate([zone_d, p_zone])
+    ok = np.all(excess <= need[:, None] + _TOL_M, axis=0) & (zone_d >= zone_need)
+    dist = np.hypot(*(cands - target).T)
+    dist[~ok] = np.inf
+    best = cands[int(np.argmin(dist))]
+    # refine once: a ring of half the polar set's spacing around the best, clipped to the bound
+    ang = np.arange(16) * (2.0 * math.pi / 16)
+    fine = best + (0.5 * a * _FRACTIONS[-1]) * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    norms = np.hypot(*fine.T)
+    fine[norms > a] *= (a / norms[norms > a])[:, None]
+    f_excess, f_zone = admissible(fine)
+    f_ok = np.all(f_excess <= need[:, None] + _TOL_M, axis=0) & (f_zone >= zone_need)
+    f_dist = np.hypot(*(fine - target).T)
+    f_dist[~f_ok] = np.inf
+    if f_dist.min() < dist.min():
+        best = fine[int(np.argmin(f_dist))]
+    return SafeInput(np.array(best, dtype=float), int(flags))
