@@ -89,6 +89,7 @@ from typing import Sequence
 import numpy as np
 from scipy.linalg import blas
 
+from agent.route import RouteMap, next_point
 from common.config import ControllerGains, CostWeights, NoFlyZone
 from common.grid import Grid, points_in_polygon
 from common.motion import MotionLimits, WallMode, clamp_input, predict, propagation
@@ -180,6 +181,8 @@ class Plan:
     targets_mean : float
         Mean over the grid of ``C_targets`` as this plan predicted the targets, so that
         ``mean(K) + targets_mean`` is the mission achievement (eq. 4.10).
+    steer_m : ndarray, shape (2,) or None
+        What the waypoint follower steered at: the waypoint, or the route's next corner.
     """
 
     waypoint_m: np.ndarray
@@ -189,6 +192,7 @@ class Plan:
     gradient: np.ndarray = field(default_factory=lambda: np.zeros(2))
     waypoint_velocity_mps: np.ndarray = field(default_factory=lambda: np.zeros(2))
     targets_mean: float = 0.0
+    steer_m: np.ndarray | None = None
 
 
 class Workspace:
@@ -594,18 +598,23 @@ def _check_base(grid: Grid, base: BaseMap) -> None:
 
 
 def _finish(grid: Grid, cost: np.ndarray, base: BaseMap, inp: _Inputs, own_limits: MotionLimits,
-            gains: ControllerGains, dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+            gains: ControllerGains, dt_s: float, route: RouteMap | None
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     wp = _cell_centre(grid, _argmin_eligible(cost, base.eligible))
     grad = _local_gradient(grid, cost, inp.own_pred, own_limits.max_speed_mps * dt_s)
     v_wp = _waypoint_velocity(wp, inp.targets, gains)
-    u = _input(inp.state, wp, v_wp, grad, gains, own_limits.max_accel_mps2)
-    return wp, u, grad, v_wp
+    # the follower steers at the route's next corner while a zone stands between us and the waypoint
+    steer = wp if route is None else next_point(route, inp.state[:2], wp)
+    if steer is not wp and np.any(steer != wp):
+        v_wp = np.zeros(2)
+    u = _input(inp.state, steer, v_wp, grad, gains, own_limits.max_accel_mps2)
+    return wp, u, grad, v_wp, steer
 
 
 def plan_naive(grid: Grid, knowledge: np.ndarray, own_state, own_limits: MotionLimits, peers: Sequence[Peer],
                targets: Sequence[Target], base: BaseMap, weights: CostWeights, gains: ControllerGains,
                dt_s: float, *, target_accel_sigma_mps2: float, last_u_mps2=None, want_cost_map: bool = False,
-               want_terms: bool = False) -> Plan:
+               want_terms: bool = False, route: RouteMap | None = None) -> Plan:
     """Reference planner: every term over the full grid in float64, summed (eq. 4.14).
 
     Same parameters as :func:`plan` (no workspace).
@@ -615,10 +624,10 @@ def plan_naive(grid: Grid, knowledge: np.ndarray, own_state, own_limits: MotionL
                    last_u_mps2)
     terms = _terms(grid, base, inp, own_limits.max_speed_mps)
     cost = _weighted(terms, weights)
-    wp, u, grad, v_wp = _finish(grid, cost, base, inp, own_limits, gains, dt_s)
+    wp, u, grad, v_wp, steer = _finish(grid, cost, base, inp, own_limits, gains, dt_s, route)
     return Plan(waypoint_m=wp, u_mps2=u, cost_map=cost if want_cost_map else None,
                 terms=terms if want_terms else None, gradient=grad, waypoint_velocity_mps=v_wp,
-                targets_mean=_targets_mean(grid, inp.targets))
+                targets_mean=_targets_mean(grid, inp.targets), steer_m=steer)
 
 
 def _gauss_cols(centres: np.ndarray, means: np.ndarray, sigmas: np.ndarray) -> np.ndarray:
@@ -800,7 +809,7 @@ def _repulsion_fix(grid: Grid, inp: _Inputs, ex: np.ndarray, ey: np.ndarray, n_m
 def plan(grid: Grid, knowledge: np.ndarray, own_state, own_limits: MotionLimits, peers: Sequence[Peer],
          targets: Sequence[Target], base: BaseMap, weights: CostWeights, gains: ControllerGains, dt_s: float,
          *, target_accel_sigma_mps2: float, last_u_mps2=None, want_cost_map: bool = False,
-         want_terms: bool = False, workspace: Workspace | None = None) -> Plan:
+         want_terms: bool = False, workspace: Workspace | None = None, route: RouteMap | None = None) -> Plan:
     """Waypoint and input of one agent (fast path; equal to :func:`plan_naive` within ``fast_tolerance``).
 
     Parameters
@@ -830,6 +839,11 @@ def plan(grid: Grid, knowledge: np.ndarray, own_state, own_limits: MotionLimits,
         functions: for plots, not the hot path).
     workspace : Workspace, optional
         Scratch memory for this grid, reused between calls.
+    route : RouteMap, optional
+        The zones' visibility graph (``agent.route``): the waypoint follower steers at the
+        first corner of the shortest path around the zones instead of straight at the
+        waypoint (thesis 4.3, end: a route "with maze theory"); none, or a free line of
+        sight, steers at the waypoint itself.
     """
     _check_base(grid, base)
     inp = _prepare(grid, knowledge, own_state, own_limits, peers, targets, gains, dt_s, target_accel_sigma_mps2,
@@ -838,7 +852,8 @@ def plan(grid: Grid, knowledge: np.ndarray, own_state, own_limits: MotionLimits,
         workspace = Workspace(grid)
     _fast_cost(grid, base, weights, inp, own_limits.max_speed_mps, workspace)
     cost = workspace.cost
-    wp, u, grad, v_wp = _finish(grid, cost, base, inp, own_limits, gains, dt_s)
+    wp, u, grad, v_wp, steer = _finish(grid, cost, base, inp, own_limits, gains, dt_s, route)
     terms = _terms(grid, base, inp, own_limits.max_speed_mps) if want_terms else None
     return Plan(waypoint_m=wp, u_mps2=u, cost_map=cost.astype(np.float64) if want_cost_map else None,
-                terms=terms, gradient=grad, waypoint_velocity_mps=v_wp, targets_mean=_targets_mean(grid, inp.targets))
+                terms=terms, gradient=grad, waypoint_velocity_mps=v_wp, targets_mean=_targets_mean(grid, inp.targets),
+                steer_m=steer)

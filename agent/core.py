@@ -54,7 +54,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from agent import controller, knowledge, safety, tracking
+from agent import controller, knowledge, route, safety, tracking
 from agent.controller import BaseMap, Workspace
 from agent.knowledge import KnowledgeMap
 from agent.tracking import TrackBank
@@ -119,6 +119,9 @@ class AgentCore:
         The region's base map (computed once).
     safety : SafetyGeometry or None
         The region's zones and border for the safety layer (computed once; None: no layer).
+    route : RouteMap or None
+        The zones' visibility graph the waypoint follower steers by (computed once; None:
+        straight at the waypoint, the thesis's follower).
     step : int
         Last step computed; -1 before the first.
     own_footprint : Footprint or None
@@ -140,6 +143,7 @@ class AgentCore:
     last_u_mps2: np.ndarray
     base: BaseMap
     safety: safety.SafetyGeometry | None = None
+    route: route.RouteMap | None = None
     state: np.ndarray = field(default_factory=lambda: np.zeros(4))
     step: int = -1
     own_footprint: Footprint | None = None
@@ -226,9 +230,14 @@ def new_core(agent_id: str, scenario: Scenario) -> AgentCore:
     grid = kmap.grid
     base = controller.base_map(grid, p.region.center_m, scenario.no_fly_zones)
     controller.warm_up(grid, p.camera.half_width_m)
-    geom = safety.geometry([z.vertices_m for z in scenario.no_fly_zones], grid.bounds_m)
+    zones = [z.vertices_m for z in scenario.no_fly_zones]
+    geom = safety.geometry(zones, grid.bounds_m)
+    # corners pushed out by the separation (the issue's "inflated by the separation"), at
+    # least the layer's margin so that corners never sit where the layer refuses to fly
+    clearance = max(p.separation_m, safety.margin_m(p.limits, p.dt_s) + safety.ZONE_MARGIN_M)
+    routes = route.route_map(zones, grid.bounds_m, clearance) if zones else None
     return AgentCore(params=p, knowledge=kmap, tracks=TrackBank(), waypoint_m=np.array(grid.center_m),
-                     last_u_mps2=np.zeros(2), base=base, safety=geom)
+                     last_u_mps2=np.zeros(2), base=base, safety=geom, route=routes)
 
 
 def new_workspace(core: AgentCore) -> Workspace:
@@ -385,7 +394,7 @@ def core_step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], works
     targets = [(t.x, t.P) for _, t in sorted(bank.tracks.items())]
     args = (kmap.grid, kmap.values, state, p.limits, _peer_list(core, peers, k), targets, core.base, p.weights,
             p.gains, dt)
-    kw = dict(target_accel_sigma_mps2=p.tracking.accel_sigma_mps2, last_u_mps2=core.last_u_mps2)
+    kw = dict(target_accel_sigma_mps2=p.tracking.accel_sigma_mps2, last_u_mps2=core.last_u_mps2, route=core.route)
     if reference:
         result = controller.plan_naive(*args, **kw)
     else:
@@ -408,7 +417,7 @@ def core_step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], works
     return new, out
 
 
-def peer_contingencies(core: AgentCore, peers: Mapping[str, PeerRecord], k: int) -> list[safety.PeerContingency]:
+def peer_contingencies(core: AgentCore, peers: Mapping[str, PeerRecord], k: int) -> safety.PeerSet:
     """What the safety layer knows of each remembered peer at step ``k``, sorted by id.
 
     A record of step ``s`` holds the peer's state and commanded input, so its state of step
@@ -417,7 +426,7 @@ def peer_contingencies(core: AgentCore, peers: Mapping[str, PeerRecord], k: int)
     the peers. From then on it may have gone ``v_max (k - s - 1) dt`` anywhere.
     """
     if not peers:
-        return []
+        return safety.PeerSet((), np.zeros((0, 4)), np.zeros(0))
     p = core.params
     dt = p.dt_s
     ids = sorted(peers)
@@ -432,7 +441,7 @@ def peer_contingencies(core: AgentCore, peers: Mapping[str, PeerRecord], k: int)
     nxt[over, 2:] *= (vmax[over] / speed[over])[:, None]
     ages = np.array([k - peers[i].step - 1 for i in ids])
     grown = vmax * np.maximum(ages, 0) * dt
-    return [safety.PeerContingency(i, nxt[n], float(grown[n])) for n, i in enumerate(ids)]
+    return safety.PeerSet(tuple(ids), nxt, grown)
 
 
 def _safe_input(core: AgentCore, u_nominal: np.ndarray, state: np.ndarray, peers: Mapping[str, PeerRecord],

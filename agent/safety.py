@@ -85,8 +85,8 @@ from common.motion import MotionLimits
 
 ZONE_MARGIN_M = 1.0         # clearance kept from zone edges and the border, beyond the arc's bulge
 UNHEARD_HOLD_STEPS = 10     # brake while a roster peer was never heard from, for at most this many steps
-_ANGLES = 32                # directions of the polar candidate set
-_FRACTIONS = (1.0, 0.75, 0.5, 0.25)   # input magnitudes of the polar set, of max_accel_mps2
+_ANGLES = 24                # directions of the polar candidate set
+_FRACTIONS = (1.0, 0.6, 0.3)   # input magnitudes of the polar set, of max_accel_mps2
 _TOL_M = 1e-6               # rounding slack of the geometric tests
 
 
@@ -133,6 +133,37 @@ class PeerContingency:
     agent_id: str
     state: np.ndarray
     grown_m: float = 0.0
+
+
+@dataclass(frozen=True, eq=False)
+class PeerSet:
+    """Every remembered peer at once, as arrays (what :func:`filter_input` works on).
+
+    Attributes
+    ----------
+    agent_ids : tuple of str, P of them
+    states : ndarray, shape (P, 4)
+    grown_m : ndarray, shape (P,)
+    """
+
+    agent_ids: tuple
+    states: np.ndarray
+    grown_m: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.agent_ids)
+
+    def __iter__(self):
+        for i, pid in enumerate(self.agent_ids):
+            yield PeerContingency(pid, self.states[i], float(self.grown_m[i]))
+
+
+def peer_set(peers: Sequence[PeerContingency]) -> PeerSet:
+    """The peers as one :class:`PeerSet`."""
+    if isinstance(peers, PeerSet):
+        return peers
+    return PeerSet(tuple(pc.agent_id for pc in peers), np.array([pc.state for pc in peers], dtype=float).reshape(-1, 4),
+                   np.array([pc.grown_m for pc in peers], dtype=float))
 
 
 @dataclass(frozen=True, eq=False)
@@ -222,55 +253,78 @@ def _next_states(state: np.ndarray, u: np.ndarray, limits: MotionLimits, dt_s: f
 
 def _point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Distance from points ``p`` to segments ``[a, b]``, broadcast over leading axes (..., 2)."""
-    ab = b - a
-    den = np.maximum((ab * ab).sum(-1), 1e-300)
-    t = np.clip(((p - a) * ab).sum(-1) / den, 0.0, 1.0)
-    d = a + t[..., None] * ab - p
-    return np.hypot(d[..., 0], d[..., 1])
+    return np.sqrt(_point_segment_d2(p[..., 0], p[..., 1], a[..., 0], a[..., 1], b[..., 0] - a[..., 0],
+                                     b[..., 1] - a[..., 1]))
 
 
-def _cross(o: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return (a[..., 0] - o[..., 0]) * (b[..., 1] - o[..., 1]) - (a[..., 1] - o[..., 1]) * (b[..., 0] - o[..., 0])
+def _point_segment_d2(px, py, ax, ay, dx, dy) -> np.ndarray:
+    """Squared distance from points ``(px, py)`` to segments ``a + t d``, ``t`` in [0, 1] (broadcast)."""
+    len2 = dx * dx + dy * dy
+    t = np.minimum(np.maximum(((px - ax) * dx + (py - ay) * dy) / np.maximum(len2, 1e-300), 0.0), 1.0)
+    ex, ey = ax + t * dx - px, ay + t * dy - py
+    return ex * ex + ey * ey
 
 
 def segment_distance(p0: np.ndarray, p1: np.ndarray, q0: np.ndarray, q1: np.ndarray) -> np.ndarray:
-    """Distance between segments ``[p0, p1]`` and ``[q0, q1]``, broadcast (..., 2); 0 where they meet."""
-    d = np.minimum(np.minimum(_point_segment_distance(p0, q0, q1), _point_segment_distance(p1, q0, q1)),
-                   np.minimum(_point_segment_distance(q0, p0, p1), _point_segment_distance(q1, p0, p1)))
-    # proper crossing: each segment's ends on both sides of the other
-    c1, c2 = _cross(p0, p1, q0), _cross(p0, p1, q1)
-    c3, c4 = _cross(q0, q1, p0), _cross(q0, q1, p1)
-    crossing = (c1 * c2 < 0.0) & (c3 * c4 < 0.0)
-    return np.where(crossing, 0.0, d)
+    """Distance between segments ``[p0, p1]`` and ``[q0, q1]``, broadcast (..., 2); 0 where they meet.
+
+    The least of the four end-to-segment distances, or 0 for a proper crossing (each
+    segment's ends strictly on both sides of the other's line); on x and y arrays apart
+    (several times faster than reducing over a last axis of 2).
+    """
+    ax, ay, bx, by = p0[..., 0], p0[..., 1], p1[..., 0], p1[..., 1]
+    cx, cy, ex, ey = q0[..., 0], q0[..., 1], q1[..., 0], q1[..., 1]
+    ux, uy, vx, vy = bx - ax, by - ay, ex - cx, ey - cy
+    d2 = np.minimum(np.minimum(_point_segment_d2(ax, ay, cx, cy, vx, vy), _point_segment_d2(bx, by, cx, cy, vx, vy)),
+                    np.minimum(_point_segment_d2(cx, cy, ax, ay, ux, uy), _point_segment_d2(ex, ey, ax, ay, ux, uy)))
+    # the sides of q's ends relative to p's line, and of p's ends relative to q's line
+    s1 = ux * (cy - ay) - uy * (cx - ax)
+    s2 = ux * (ey - ay) - uy * (ex - ax)
+    s3 = vx * (ay - cy) - vy * (ax - cx)
+    s4 = vx * (by - cy) - vy * (bx - cx)
+    crossing = (s1 * s2 < 0.0) & (s3 * s4 < 0.0)
+    return np.where(crossing, 0.0, np.sqrt(d2))
 
 
-def _unit(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    """``x`` clipped to ``[lo, hi]`` (np.clip's wrapper costs more than the work on small arrays)."""
-    return np.minimum(np.maximum(x, lo), hi)
+def _closest_pair(ax: float, ay: float, ax1: float, ay1: float, bx: float, by: float, bx1: float, by1: float
+                  ) -> tuple[float, float, float, float]:
+    """Closest points of two segments on Python floats (Ericson, *Real-Time Collision
+    Detection*, 2005, 5.1.9, both parameters clamped; either segment may be a point)."""
+    d1x, d1y, d2x, d2y, rx, ry = ax1 - ax, ay1 - ay, bx1 - bx, by1 - by, ax - bx, ay - by
+    aa, ee, f = d1x * d1x + d1y * d1y, d2x * d2x + d2y * d2y, d2x * rx + d2y * ry
+    tiny = 1e-18
+    if aa <= tiny and ee <= tiny:
+        s = t = 0.0
+    elif aa <= tiny:
+        s, t = 0.0, min(max(f / ee, 0.0), 1.0)
+    else:
+        c = d1x * rx + d1y * ry
+        if ee <= tiny:
+            s, t = min(max(-c / aa, 0.0), 1.0), 0.0
+        else:
+            b = d1x * d2x + d1y * d2y
+            den = aa * ee - b * b
+            s = min(max((b * f - c * ee) / den, 0.0), 1.0) if den > tiny * aa * ee else 0.0
+            t = (b * s + f) / ee
+            if t < 0.0:
+                s, t = min(max(-c / aa, 0.0), 1.0), 0.0
+            elif t > 1.0:
+                s, t = min(max((b - c) / aa, 0.0), 1.0), 1.0
+    return ax + s * d1x, ay + s * d1y, bx + t * d2x, by + t * d2y
 
 
 def closest_points(a0, a1, b0, b1) -> tuple[np.ndarray, np.ndarray]:
     """Closest points of segments ``[a0, a1]`` and ``[b0, b1]``, batched over leading axes (..., 2).
 
     Ericson, *Real-Time Collision Detection* (2005), 5.1.9, with both parameters clamped;
-    either segment may be a point.
+    either segment may be a point. One pair at a time on floats: a team has a few dozen
+    pairs, for which numpy's per-call cost exceeds the arithmetic tenfold.
     """
-    a0, a1, b0, b1 = (np.asarray(x, dtype=float) for x in (a0, a1, b0, b1))
-    d1, d2, r = a1 - a0, b1 - b0, a0 - b0
-    aa, ee = (d1 * d1).sum(-1), (d2 * d2).sum(-1)
-    b, c, f = (d1 * d2).sum(-1), (d1 * r).sum(-1), (d2 * r).sum(-1)
-    tiny = 1e-18
-    a_pt, b_pt = aa <= tiny, ee <= tiny
-    with np.errstate(divide="ignore", invalid="ignore"):
-        den = aa * ee - b * b
-        s = np.where(den > tiny * aa * ee, _unit((b * f - c * ee) / den, 0.0, 1.0), 0.0)
-        s = np.where(b_pt, _unit(-c / aa, 0.0, 1.0), s)
-        t = np.where(b_pt, 0.0, (b * s + f) / ee)
-        s = np.where(t < 0.0, _unit(-c / aa, 0.0, 1.0), np.where(t > 1.0, _unit((b - c) / aa, 0.0, 1.0), s))
-        t = _unit(t, 0.0, 1.0)
-        t = np.where(a_pt, np.where(b_pt, 0.0, _unit(f / ee, 0.0, 1.0)), t)
-    s = np.where(a_pt, 0.0, s)
-    return a0 + s[..., None] * d1, b0 + t[..., None] * d2
+    arrays = np.broadcast_arrays(*(np.asarray(x, dtype=float) for x in (a0, a1, b0, b1)))
+    shape = arrays[0].shape
+    flat = [x.reshape(-1, 2).tolist() for x in arrays]
+    pts = np.array([_closest_pair(*p, *q, *r, *w) for p, q, r, w in zip(*flat)], dtype=float).reshape(-1, 4)
+    return pts[:, :2].reshape(shape), pts[:, 2:].reshape(shape)
 
 
 def separating_lines(own_segment, peer_starts: np.ndarray, peer_ends: np.ndarray, own_id: str,
@@ -295,24 +349,35 @@ def separating_lines(own_segment, peer_starts: np.ndarray, peer_ends: np.ndarray
     gaps_m : ndarray, shape (P,)
         Distance between our segment and each peer's grown set (negative when they overlap).
     """
-    n_p = len(peer_starts)
-    first = np.array([own_id < pid for pid in peer_ids], dtype=bool)[:, None]
-    o0, o1 = np.broadcast_to(own_segment[0], (n_p, 2)), np.broadcast_to(own_segment[1], (n_p, 2))
-    a0, a1 = np.where(first, o0, peer_starts), np.where(first, o1, peer_ends)
-    b0, b1 = np.where(first, peer_starts, o0), np.where(first, peer_ends, o1)
-    ca, cb = closest_points(a0, a1, b0, b1)
-    diff = cb - ca
-    dist = np.hypot(diff[:, 0], diff[:, 1])
-    # touching segments: the line of the starts, else a fixed direction
-    dp = b0 - a0
-    dp_norm = np.hypot(dp[:, 0], dp[:, 1])
-    fallback = np.where((dp_norm > 1e-9)[:, None], dp / np.maximum(dp_norm, 1e-300)[:, None], [1.0, 0.0])
-    n = np.where((dist > 1e-9)[:, None], diff / np.maximum(dist, 1e-300)[:, None], fallback)
-    n = np.where(first, n, -n)
-    own_near, peer_near = np.where(first, ca, cb), np.where(first, cb, ca)
-    # the grown set's nearest point moves towards us by grown_m; bisect the gap that is left
-    mid = 0.5 * (own_near + peer_near - n * grown_m[:, None])
-    return n, (n * mid).sum(1), dist - grown_m
+    o0x, o0y = float(own_segment[0][0]), float(own_segment[0][1])
+    o1x, o1y = float(own_segment[1][0]), float(own_segment[1][1])
+    out = []
+    for (s0x, s0y), (s1x, s1y), pid, grown in zip(np.asarray(peer_starts).tolist(), np.asarray(peer_ends).tolist(),
+                                                 peer_ids, np.asarray(grown_m, dtype=float).tolist()):
+        first = own_id < pid
+        if first:
+            ax, ay, bx, by = _closest_pair(o0x, o0y, o1x, o1y, s0x, s0y, s1x, s1y)
+            dpx, dpy = s0x - o0x, s0y - o0y
+        else:
+            ax, ay, bx, by = _closest_pair(s0x, s0y, s1x, s1y, o0x, o0y, o1x, o1y)
+            dpx, dpy = o0x - s0x, o0y - s0y
+        dx, dy = bx - ax, by - ay
+        dist = math.hypot(dx, dy)
+        if dist > 1e-9:
+            nx, ny = dx / dist, dy / dist
+        else:
+            # touching segments: the line of the starts, else a fixed direction
+            norm = math.hypot(dpx, dpy)
+            nx, ny = (dpx / norm, dpy / norm) if norm > 1e-9 else (1.0, 0.0)
+        if first:
+            own_x, own_y, peer_x, peer_y = ax, ay, bx, by
+        else:
+            nx, ny, own_x, own_y, peer_x, peer_y = -nx, -ny, bx, by, ax, ay
+        # the grown set's nearest point moves towards us by grown; bisect the gap that is left
+        mx, my = 0.5 * (own_x + peer_x - nx * grown), 0.5 * (own_y + peer_y - ny * grown)
+        out.append((nx, ny, nx * mx + ny * my, dist - grown))
+    res = np.array(out, dtype=float).reshape(-1, 4)
+    return res[:, :2], res[:, 2], res[:, 3]
 
 
 # --------------------------------------------------------------------------- the layer
@@ -365,9 +430,11 @@ def _zone_clearance(geom: SafetyGeometry, p: np.ndarray, p1: np.ndarray, stop: n
     if not near.any():
         return np.full(m, np.inf)
     ea, eb = geom.edge_a[near][None, :, :], geom.edge_b[near][None, :, :]
-    first = segment_distance(np.broadcast_to(p, p1.shape)[:, None, :], p1[:, None, :], ea, eb)
-    second = segment_distance(p1[:, None, :], stop[:, None, :], ea, eb)
-    return np.minimum(first.min(axis=1), second.min(axis=1))
+    # the arc's chord and the braking segment of every candidate, stacked: (2m, 1, 2)
+    starts = np.concatenate([np.broadcast_to(p, p1.shape), p1])[:, None, :]
+    ends = np.concatenate([p1, stop])[:, None, :]
+    d = segment_distance(starts, ends, ea, eb).min(axis=1)
+    return np.minimum(d[:m], d[m:])
 
 
 def _border_clearance(geom: SafetyGeometry, p1: np.ndarray, stop: np.ndarray) -> np.ndarray:
@@ -448,7 +515,7 @@ def _clear_of_zones_fast(geom: SafetyGeometry, state: np.ndarray, u: np.ndarray,
     return not _box_hits(geom, lo_x - margin, hi_x + margin, lo_y - margin, hi_y + margin), polyline
 
 
-def filter_input(u_nominal_mps2: np.ndarray, state, own_id: str, peers: Sequence[PeerContingency],
+def filter_input(u_nominal_mps2: np.ndarray, state, own_id: str, peers: PeerSet | Sequence[PeerContingency],
                  geom: SafetyGeometry, limits: MotionLimits, dt_s: float, separation_m: float, *,
                  hold: bool = False) -> SafeInput:
     """The input to command this step (see the module docstring).
@@ -460,7 +527,7 @@ def filter_input(u_nominal_mps2: np.ndarray, state, own_id: str, peers: Sequence
     state : ndarray, shape (4,)
         Own state at this step.
     own_id : str
-    peers : sequence of PeerContingency
+    peers : PeerSet or sequence of PeerContingency
         Every remembered peer (their max speeds already in ``grown_m``).
     geom : SafetyGeometry
     limits : MotionLimits
@@ -474,41 +541,57 @@ def filter_input(u_nominal_mps2: np.ndarray, state, own_id: str, peers: Sequence
     margin = margin_m(limits, dt_s)
     p = state[:2]
     brake = braking_input(state, limits, dt_s)
-    if hold:
-        return SafeInput(brake, int(SafetyFlags.SEPARATION)) if np.any(brake != u_nominal_mps2) \
-            else SafeInput(u_nominal_mps2)
-
     # the usual step: nothing near, no peer (the polyline's box inside the border, off every zone's box)
     fast, (p1_nom, stop_nom) = _clear_of_zones_fast(geom, state, u_nominal_mps2, limits, dt_s, margin)
-    if fast and not peers:
+    if fast and not len(peers) and not hold:
         return SafeInput(u_nominal_mps2)
     flags = SafetyFlags.NONE
-    zone = _inside_zone(geom, p)
+    zone = None if fast else _inside_zone(geom, p)
     x0, x1, y0, y1 = geom.bounds_m
     outside = not (x0 + margin - _TOL_M <= p[0] <= x1 - margin + _TOL_M
                    and y0 + margin - _TOL_M <= p[1] <= y1 - margin + _TOL_M)
     escape = zone is not None or outside
+    if hold and not escape:
+        # leaving a zone comes first; otherwise wait for the unheard peer braking
+        return SafeInput(brake, int(SafetyFlags.SEPARATION)) if np.any(brake != u_nominal_mps2) \
+            else SafeInput(u_nominal_mps2)
     target = u_nominal_mps2
     if escape:
         target = _escape_input(geom, zone, state, limits, margin)
         flags |= SafetyFlags.ESCAPE
 
-    own_seg = braking_segment(state, a, dt_s)
-    if peers:
-        starts, ends = braking_segment(np.array([pc.state for pc in peers]), a, dt_s)
-        normals, offsets, _ = separating_lines(own_seg, starts, ends, own_id, [pc.agent_id for pc in peers],
-                                               np.array([pc.grown_m for pc in peers]))
-        need = offsets - separation_m / 2.0
-    else:
-        normals, need = np.zeros((0, 2)), np.zeros(0)
-    if fast:
-        u_nom = np.asarray(u_nominal_mps2, dtype=float)[None, :]
-        if np.all(_line_excess(state, u_nom, np.array([p1_nom]), np.array([stop_nom]), normals, dt_s)[:, 0]
-                  <= need + _TOL_M):
-            return SafeInput(u_nominal_mps2)
     # the farthest a polyline of this step reaches: the step's travel plus the longest braking
     reach = (math.hypot(state[2], state[3]) * dt_s + a * dt_s ** 2
              + limits.max_speed_mps ** 2 / (2.0 * a) + a * dt_s ** 2 / 8.0 + margin)
+    normals, need = np.zeros((0, 2)), np.zeros(0)
+    if len(peers):
+        peers = peer_set(peers)
+        # our braking segment and the peers' in one call
+        starts, ends = braking_segment(np.concatenate([state[None, :], peers.states]), a, dt_s)
+        # a line is at least half the gap from us: a peer whose gap (bounded below by the
+        # segments' midpoints and half lengths) exceeds d + 2 R cannot bind a polyline within R
+        mid, half = 0.5 * (starts + ends), 0.5 * np.hypot(*(ends - starts).T)
+        gap_lb = np.hypot(*(mid[1:] - mid[0]).T) - half[0] - half[1:] - peers.grown_m
+        if fast:
+            r_nom = max(math.hypot(p1_nom[0] - p[0], p1_nom[1] - p[1]),
+                        math.hypot(stop_nom[0] - p[0], stop_nom[1] - p[1])) + a * dt_s ** 2 / 8.0
+            near = np.flatnonzero(gap_lb < separation_m + 2.0 * r_nom + _TOL_M)
+            if len(near):
+                n_near, off_near, _ = separating_lines((starts[0], ends[0]), starts[1 + near], ends[1 + near],
+                                                       own_id, [peers.agent_ids[i] for i in near],
+                                                       peers.grown_m[near])
+                u_nom = np.asarray(u_nominal_mps2, dtype=float)[None, :]
+                ok = np.all(_line_excess(state, u_nom, np.array([p1_nom]), np.array([stop_nom]), n_near, dt_s)[:, 0]
+                            <= off_near - separation_m / 2.0 + _TOL_M)
+            if not len(near) or ok:
+                return SafeInput(u_nominal_mps2)
+        near = np.flatnonzero(gap_lb < separation_m + 2.0 * reach + _TOL_M)
+        if len(near):
+            normals, offsets, _ = separating_lines((starts[0], ends[0]), starts[1 + near], ends[1 + near], own_id,
+                                                   [peers.agent_ids[i] for i in near], peers.grown_m[near])
+            need = offsets - separation_m / 2.0
+    elif fast:
+        return SafeInput(u_nominal_mps2)
 
     def admissible(u: np.ndarray):
         """Per candidate: meets every (relaxed) peer line; its zone and border clearance."""

@@ -13,7 +13,10 @@ inputs (the step is pure; the planner's scratch ``Workspace`` is made once and p
 the agent node does), the fast path and the reference path (``advance_naive`` +
 ``plan_naive``, ``reference=True``). Figures are medians over the repetitions (``ms_p10`` and
 ``ms_p90`` show the spread of the fast step); stage figures time the stages' calls alone on
-the same inputs. Other processes on the machine inflate the figures: a busy second core
+the same inputs (``plan_ms`` includes the route's ``next_point``, ``route_ms`` is that call
+alone; ``safety_ms`` is the safety layer on the plan's input, ``safety_binding_ms`` the layer
+where it must change the input: 100 m short of the airfield at 30 m/s, pushed into it). Other
+processes on the machine inflate the figures: a busy second core
 doubles them.
 
 BLAS threads: ``OPENBLAS_NUM_THREADS`` defaults to 1 here (set it to compare). Agents run one
@@ -40,7 +43,7 @@ import time
 
 import numpy as np
 
-from agent import controller, knowledge, safety, tracking
+from agent import controller, knowledge, route, safety, tracking
 from agent.core import PeerRecord, _peer_list, core_step, new_core, new_workspace, peer_contingencies
 from common.config import NoFlyZone, RegionConfig, Scenario
 from common.messages import Detection, Footprint, Header, Sense, Share
@@ -148,15 +151,28 @@ def _stages(core, sense, shares, workspace, reps: int) -> dict[str, float]:
     def plan():
         return controller.plan(kmap.grid, kmap.values, sense.state, p.limits, peers, targets, core.base, p.weights,
                                p.gains, p.dt_s, target_accel_sigma_mps2=p.tracking.accel_sigma_mps2,
-                               last_u_mps2=core.last_u_mps2, workspace=workspace)
+                               last_u_mps2=core.last_u_mps2, workspace=workspace, route=core.route)
 
-    u_nominal = plan().u_mps2
+    planned = plan()
+    u_nominal = planned.u_mps2
+
+    def steer():
+        # the follower's point: the route's next corner, or the waypoint in line of sight
+        return route.next_point(core.route, sense.state[:2], planned.waypoint_m)
 
     def safe():
         # as core_step's step 5: the peers' contingencies, then the layer on the plan's input
         contingencies = peer_contingencies(core, records, sense.header.step)
         return safety.filter_input(u_nominal, sense.state, p.agent_id, contingencies, core.safety, p.limits,
                                    p.dt_s, p.separation_m)
+
+    # the same layer where it binds: 100 m short of the airfield's west edge at 30 m/s, pushed east
+    pushed = np.array([AIRFIELD.vertices_m[0][0] - 100.0, 1300.0, 30.0, 0.0])
+
+    def safe_binding():
+        contingencies = peer_contingencies(core, records, sense.header.step)
+        return safety.filter_input(np.array([p.limits.max_accel_mps2, 0.0]), pushed, p.agent_id, contingencies,
+                                   core.safety, p.limits, p.dt_s, p.separation_m)
 
     def outputs():
         # as core_step: mean K (the plan gives mean C_targets), digest, summary, estimates
@@ -166,7 +182,9 @@ def _stages(core, sense, shares, workspace, reps: int) -> dict[str, float]:
     return {"knowledge_ms": _median_ms(lambda: knowledge.advance(core.knowledge, fps, p.knowledge,
                                                                  sense.header.step - 1), reps),
             "tracking_ms": _median_ms(track, reps), "plan_ms": _median_ms(plan, reps),
+            "route_ms": _median_ms(steer, reps) if core.route is not None else 0.0,
             "safety_ms": _median_ms(safe, reps), "safety_flags": safe().flags,
+            "safety_binding_ms": _median_ms(safe_binding, reps), "safety_binding_flags": safe_binding().flags,
             "outputs_ms": _median_ms(outputs, reps), "tracks": len(bank.tracks), "footprints": len(fps),
             "peers": len(peers)}
 

@@ -20,7 +20,7 @@ FORBIDDEN = {
     "experiments": {"agent", "world"},
 }
 PURE_CORE = ["common/motion.py", "common/grid.py", "common/rng.py", "agent/knowledge.py",
-             "agent/tracking.py", "agent/controller.py", "agent/safety.py", "agent/core.py",
+             "agent/tracking.py", "agent/controller.py", "agent/route.py", "agent/safety.py", "agent/core.py",
              "agent/receive.py", "world/camera.py", "world/truth.py", "world/core.py"]
 IMPURE = {"zenoh", "msgpack", "msgspec", "time", "threading", "asyncio", "datetime", "multiprocessing", "socket"}
 # The one exception to "experiments reaches agent and world as processes": lab modules that
@@ -28,7 +28,7 @@ IMPURE = {"zenoh", "msgpack", "msgspec", "time", "threading", "asyncio", "dateti
 # pure-core modules of agent and world, and nothing else of them (never the nodes).
 IN_PROCESS = {"experiments/bench_core.py", "experiments/twin.py"}
 IN_PROCESS_MAY_IMPORT = {"agent.core", "agent.receive", "agent.knowledge", "agent.tracking", "agent.controller",
-                         "agent.safety", "world.core", "world.truth", "world.camera"}
+                         "agent.route", "agent.safety", "world.core", "world.truth", "world.camera"}
 # what an onboard install of the agent must not need
 LAB = {"experiments", "matplotlib", "tqdm", "threadpoolctl", "PIL", "filterpy", "pytest", "hypothesis"}
 
