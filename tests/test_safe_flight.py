@@ -452,3 +452,40 @@ def test_an_agent_reaches_a_waypoint_behind_a_u_shaped_zone(theta):
             break
     assert watch.steps_inside == 0
     assert reached is not None, "the agent did not get round the U"
+
+
+TEAM_REACH_STEPS = 150   # measured: 4 and 6 agents at 8 angles, the last one behind the U at steps 29-100
+BEHIND_M = 200.0         # "behind the U": this far past its centre, its back wall ends at 150 m
+
+
+@settings(max_examples=3, phases=(Phase.explicit, Phase.generate), **FAST)
+@given(st.floats(0.0, 2 * math.pi), st.integers(4, 6))
+def test_every_agent_of_a_team_gets_behind_a_u_shaped_zone(theta, count):
+    """A team of 4-6 agents spread across the front of a U's opening, every agent holding a map
+    explored everywhere but behind the U (and no fading, so it stays so): each cost-map
+    waypoint lies behind the U, the straight way leads into the pocket for the middle agents
+    and through the walls for the others. Every agent must get behind the U within
+    ``TEAM_REACH_STEPS`` steps, none entering the zone, none closer than the separation."""
+    c, s = math.cos(theta), math.sin(theta)
+    ahead, side = np.array([c, s]), np.array([-s, c])
+    starts = [-400.0 * ahead + side * 70.0 * (i - (count - 1) / 2) for i in range(count)]
+    sc = scenario([{"kind": "polygon", "vertices_m": u_shape(0.0, 0.0, 300.0, 60.0, theta)}], count, starts=starts)
+    sc = dataclasses.replace(sc, knowledge=dataclasses.replace(sc.knowledge, alpha_fading=1.0))
+    cores = {}
+    for a in sc.agent_ids():
+        core = new_core(a, sc)
+        x, y = np.meshgrid(core.knowledge.grid.x_centers_m, core.knowledge.grid.y_centers_m)
+        cores[a] = with_recovered_map(core, np.where(x * c + y * s >= BEHIND_M, 0.0, 50.0), -1)
+    watch = Watch(sc)
+    reached: dict[str, int] = {}
+    for k, states, _, _, outs in fly(sc, TEAM_REACH_STEPS, cores=cores):
+        watch.step(states, outs)
+        if k == 0:
+            assert all(o.waypoint_m @ ahead >= BEHIND_M for o in outs.values())
+        reached.update({a: k for a, x in states.items() if a not in reached and x[:2] @ ahead >= BEHIND_M})
+        if len(reached) == count:
+            break
+    assert watch.steps_inside == 0
+    assert watch.min_separation_m >= sc.safety.separation_m - SLACK_M
+    assert sorted(reached) == sc.agent_ids(), f"not behind the U within {TEAM_REACH_STEPS} steps: " \
+                                              f"{sorted(set(sc.agent_ids()) - set(reached))}"
