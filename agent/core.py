@@ -33,18 +33,26 @@ multi-threaded BLAS then waits for descheduled threads: measured 0.7 ms -> 15-65
 Shares of other steps
 ---------------------
 - A share of step ``k - 1`` is the normal case.
-- Late shares (step ``< k - 1``, e.g. delayed): their footprints are applied only when that
-  step is not consolidated yet (possible only after this agent missed steps); otherwise
-  they are skipped and counted in ``AgentCore.late_footprints``. Their detections go to the
-  filter, which skips those older than its tracks (counted in the track bank); their track
-  estimates are fused (predicted to ``k``) -- this is how lost or late detections still
-  reach the tracks. Their state and waypoint update the peer's record if they are newer.
+- Late shares (step ``< k - 1``, e.g. delayed) and earlier footprints a share carries again
+  (``Share.extra_footprints``: retransmitted or repaired): a footprint of a step the map
+  already holds goes in exactly, as if on time (``agent.knowledge.add_late``), once
+  (``AgentCore.held`` remembers whose footprint of each of the last ``HELD_WINDOW_STEPS`` steps
+  the map holds); older ones are skipped and counted in ``AgentCore.late_footprints``. Their
+  detections go to the filter, which skips those older than its tracks (counted in the
+  track bank); their track estimates are fused (predicted to ``k``) -- this is how lost or
+  late detections still reach the tracks. Their state and waypoint update the peer's record
+  if they are newer.
 - Early shares (step ``>= k``, a peer running ahead in realtime mode) are kept whole and
   processed at the step where they are ``k - 1`` (at most ``MAX_DEFERRED`` of them; more are
   dropped and counted in ``deferred_dropped``).
 - A peer not heard from this step keeps its last record (predicted from its age) for
   ``PEER_MEMORY_STEPS`` steps, or until it leaves the roster.
 - A duplicate footprint (same ``(step, sender)``) is applied once.
+- ``comm.retransmit_steps = R``: each share carries our own footprints of the last ``R``
+  steps, so a burst shorter than ``R`` loses nothing. ``comm.repair``: each share also says
+  which footprints of the window the map holds (``Share.held``) and carries, for the peers
+  whose last share showed them lacking, the footprints we hold (anti-entropy, pushed in the
+  share: see :func:`_repair_outputs`). With no loss neither changes a bit of any map.
 """
 
 from __future__ import annotations
@@ -60,10 +68,12 @@ from agent.knowledge import KnowledgeMap
 from agent.tracking import TrackBank
 from common.config import (CameraConfig, ControllerGains, CostWeights, KnowledgeConfig, RegionConfig, Scenario,
                            TrackingConfig)
-from common.messages import Cmd, Footprint, Header, LinkStats, Sense, Share, TrackTable
+from common.messages import HELD_WINDOW_STEPS, Cmd, Footprint, Header, LinkStats, Sense, Share, TrackTable
 from common.motion import MotionLimits, WallMode
 
 PEER_MEMORY_STEPS = 10   # forget a silent peer after this many steps
+ALL_SENDERS = None       # a held entry meaning "every footprint of that step" (an adopted map)
+MAX_REPAIR_FOOTPRINTS = 64  # peers' footprints a share carries for peers that lack them
 MAX_DEFERRED = 64        # early shares kept for later steps
 SUMMARY_BLOCKS = (16, 10)
 
@@ -83,6 +93,8 @@ class AgentParams:
     weights: CostWeights
     separation_m: float = 30.0
     peer_max_speed_mps: tuple[tuple[str, float], ...] = ()
+    retransmit_steps: int = 0
+    repair: bool = False
 
     def peer_limits(self, peer_id: str) -> MotionLimits:
         """A peer's motion bounds (its speed from the scenario; input, walls, region as ours)."""
@@ -129,8 +141,16 @@ class AgentCore:
     peers : dict sender -> PeerRecord
     deferred : tuple of Share
         Early shares kept for later steps.
-    late_footprints, deferred_dropped, duplicate_footprints : int
-        Counters (cumulative).
+    late_footprints, deferred_dropped, duplicate_footprints, repaired_footprints : int
+        Counters (cumulative): footprints too old to add (before the held window), early
+        shares beyond ``MAX_DEFERRED``, footprints the map already held, footprints added late.
+    held : dict step -> frozenset of sender ids (or ``ALL_SENDERS``)
+        Whose footprint of each of the last ``HELD_WINDOW_STEPS`` steps the map holds, so a
+        footprint that comes again (retransmitted, repaired, duplicated) is added once.
+    footprint_log : dict step -> dict sender -> Footprint
+        The footprints the map holds of the last ``HELD_WINDOW_STEPS`` steps, kept when a
+        share may carry them again (``comm.retransmit_steps`` > 0: our own; ``comm.repair``:
+        everyone's).
     first_step : int
         The agent's first step (-1 before it): a roster peer never heard from holds it for
         ``agent.safety.UNHEARD_HOLD_STEPS`` steps from there.
@@ -153,6 +173,9 @@ class AgentCore:
     deferred_dropped: int = 0
     duplicate_footprints: int = 0
     first_step: int = -1
+    held: dict = field(default_factory=dict)
+    repaired_footprints: int = 0
+    footprint_log: dict = field(default_factory=dict)
 
     @property
     def agent_id(self) -> str:
@@ -178,6 +201,10 @@ class StepOutput:
         The cost-map controller's input before the safety layer.
     safety_flags : int
         :class:`~common.messages.SafetyFlags` of the step (0: the layer left the input alone).
+    extra_footprints : tuple of Footprint
+        Earlier footprints the share carries again (``Share.extra_footprints``).
+    held : tuple of (sender, mask)
+        What the map holds, for peers that repair (``Share.held``; empty without ``comm.repair``).
     map_step : int
         Last step the consolidated map holds (``k - 1``).
     map_digest : str
@@ -198,6 +225,8 @@ class StepOutput:
     mission_achievement: float
     u_nominal_mps2: np.ndarray | None = None
     safety_flags: int = 0
+    extra_footprints: tuple = ()
+    held: tuple = ()
 
 
 # --------------------------------------------------------------------------- construction
@@ -220,7 +249,8 @@ def params_of(agent_id: str, scenario: Scenario) -> AgentParams:
     return AgentParams(agent_id=agent_id, dt_s=scenario.dt_s, region=region, limits=limits, camera=a.camera,
                        knowledge=scenario.knowledge, tracking=scenario.tracking, gains=scenario.controller,
                        weights=scenario.weights, separation_m=scenario.safety.separation_m,
-                       peer_max_speed_mps=speeds)
+                       peer_max_speed_mps=speeds, retransmit_steps=scenario.comm.retransmit_steps,
+                       repair=scenario.comm.repair)
 
 
 def new_core(agent_id: str, scenario: Scenario) -> AgentCore:
@@ -279,26 +309,45 @@ def with_recovered_map(core: AgentCore, values, map_step: int) -> AgentCore:
     if core.step >= 0:
         raise ValueError(f"agent {core.agent_id!r} is at step {core.step}: only a new agent adopts a peer's map")
     km = core.knowledge
+    # the adopted map holds every footprint of its steps: none may be added again
+    held = {s: ALL_SENDERS for s in range(int(map_step) - HELD_WINDOW_STEPS + 1, int(map_step) + 1) if s >= 0}
     return replace(core, knowledge=KnowledgeMap(region=km.region, grid=km.grid,
                                                 values=np.ascontiguousarray(values, dtype=knowledge.DTYPE),
-                                                step=int(map_step)))
+                                                step=int(map_step)), held=held)
 
 
 # --------------------------------------------------------------------------- the step
 
 
 def _consolidate(core: AgentCore, kmap: KnowledgeMap, footprints: list[Footprint], k: int, reference: bool
-                 ) -> tuple[KnowledgeMap, int, int]:
-    """Advance the map to ``k - 1`` with the footprints of the steps it does not hold yet."""
-    late = dup = 0
+                 ) -> tuple[KnowledgeMap, dict, list[Footprint], int, int, int]:
+    """Advance the map to ``k - 1`` with the footprints of the steps it does not hold yet, and
+    add those of steps it holds but never had, exactly (``knowledge.add_late``).
+
+    Returns the map, the new held record (step -> senders whose footprint of that step the
+    map holds, the last ``HELD_WINDOW_STEPS`` steps), the footprints it applied, and the counts
+    of footprints skipped as too old, duplicates, and added late.
+    """
+    held = core.held
+    too_old = dup = 0
     by_key: dict[tuple[int, str], Footprint] = {}
+    late: dict[tuple[int, str], Footprint] = {}
+    oldest = k - HELD_WINDOW_STEPS
     for fp in footprints:
-        if fp.step <= kmap.step:
-            late += 1
-        elif fp.order_key in by_key:
-            dup += 1
+        key = fp.order_key
+        if fp.step > kmap.step:
+            if key in by_key:
+                dup += 1
+            else:
+                by_key[key] = fp
+        elif fp.step < oldest:
+            too_old += 1
         else:
-            by_key[fp.order_key] = fp
+            have = held.get(fp.step, frozenset())
+            if have is ALL_SENDERS or fp.sender in have or key in late:
+                dup += 1
+            else:
+                late[key] = fp
     advance = knowledge.advance_naive if reference else knowledge.advance
     cfg = core.params.knowledge
     steps = sorted({key[0] for key in by_key})
@@ -306,7 +355,13 @@ def _consolidate(core: AgentCore, kmap: KnowledgeMap, footprints: list[Footprint
         kmap = advance(kmap, [fp for key, fp in sorted(by_key.items()) if key[0] == s], cfg, s)
     if k - 1 > kmap.step:
         kmap = advance(kmap, [], cfg, k - 1)
-    return kmap, late, dup
+    if late:
+        kmap = knowledge.add_late(kmap, late.values(), cfg)
+    new_held = {s: senders for s, senders in held.items() if s >= oldest}
+    for s, sender in list(by_key) + list(late):
+        if new_held.get(s, frozenset()) is not ALL_SENDERS:
+            new_held[s] = new_held.get(s, frozenset()) | {sender}
+    return kmap, new_held, list(by_key.values()) + list(late.values()), too_old, dup, len(late)
 
 
 def _peer_list(core: AgentCore, peers: dict[str, PeerRecord], k: int) -> list[tuple]:
@@ -370,7 +425,10 @@ def core_step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], works
     footprints = [sh.footprint for sh in now]
     if core.own_footprint is not None:
         footprints.append(core.own_footprint)
-    kmap, late, dup = _consolidate(core, core.knowledge, footprints, k, reference)
+    footprints.extend(fp for sh in now for fp in sh.extra_footprints)
+    kmap, held, applied, late, dup, repaired = _consolidate(core, core.knowledge, footprints, k, reference)
+    log = _footprint_log(core, applied, k)
+    extra, held_masks = _repair_outputs(core, log, held, now, k)
 
     # 2. tracking: peers' detections (k - 1), predict to k, own detections (k), fuse estimates
     dt = p.dt_s
@@ -409,12 +467,73 @@ def core_step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], works
                      tracks=tracking.estimates(bank), waypoint_m=result.waypoint_m, u_mps2=safe.u_mps2,
                      map_step=kmap.step, map_digest=knowledge.digest(kmap),
                      map_summary=knowledge.summary(kmap, SUMMARY_BLOCKS), mission_achievement=achievement,
-                     u_nominal_mps2=result.u_mps2, safety_flags=safe.flags)
+                     u_nominal_mps2=result.u_mps2, safety_flags=safe.flags, extra_footprints=extra,
+                     held=held_masks)
     new = replace(core, knowledge=kmap, tracks=bank, waypoint_m=result.waypoint_m, last_u_mps2=safe.u_mps2,
                   state=state, step=k, own_footprint=sense.footprint, peers=peers, deferred=tuple(deferred),
                   late_footprints=core.late_footprints + late, deferred_dropped=dropped,
-                  duplicate_footprints=core.duplicate_footprints + dup, first_step=first)
+                  duplicate_footprints=core.duplicate_footprints + dup, first_step=first, held=held,
+                  repaired_footprints=core.repaired_footprints + repaired, footprint_log=log)
     return new, out
+
+
+def _footprint_log(core: AgentCore, applied: Sequence[Footprint], k: int) -> dict:
+    """The footprint log after step ``k``'s consolidation: every applied footprint with
+    ``comm.repair``, our own with ``comm.retransmit_steps``, none otherwise."""
+    p = core.params
+    if not p.repair and p.retransmit_steps <= 0:
+        return {}
+    oldest = k - HELD_WINDOW_STEPS
+    log = {s: by for s, by in core.footprint_log.items() if s >= oldest}
+    for fp in applied:
+        if p.repair or fp.sender == p.agent_id:
+            if fp.step not in log or log[fp.step] is core.footprint_log.get(fp.step):
+                log[fp.step] = dict(log.get(fp.step, {}))
+            log[fp.step][fp.sender] = fp
+    return log
+
+
+def _repair_outputs(core: AgentCore, log: dict, held: dict, now: Sequence[Share], k: int
+                    ) -> tuple[tuple[Footprint, ...], tuple[tuple[str, int], ...]]:
+    """What this step's share carries again, and its held masks.
+
+    - Retransmission: our own footprints of steps ``k - retransmit_steps .. k - 1``.
+    - Repair (anti-entropy): each peer's share of ``k - 1`` says, per team member, which
+      footprints of the window its map holds; we carry the ones we hold and it lacks (oldest
+      first, at most ``MAX_REPAIR_FOOTPRINTS``, only of steps it can still take). Pushing them
+      in the share instead of fetching them from a queryable keeps lockstep deterministic
+      (they travel, and are lost, exactly as shares are) and costs no round trip.
+    """
+    p = core.params
+    me = p.agent_id
+    extra: dict[tuple[int, str], Footprint] = {}
+    for s in range(max(0, k - p.retransmit_steps), k):
+        fp = log.get(s, {}).get(me)
+        if fp is not None:
+            extra[fp.order_key] = fp
+    masks: tuple[tuple[str, int], ...] = ()
+    if p.repair:
+        team = sorted({me, *dict(p.peer_max_speed_mps)})
+        base = k - HELD_WINDOW_STEPS
+        bits = {a: 0 for a in team}
+        for s, senders in held.items():
+            if base <= s < k:
+                for a in (team if senders is ALL_SENDERS else senders):
+                    if a in bits:
+                        bits[a] |= 1 << (s - base)
+        masks = tuple((a, bits[a]) for a in team)
+        wanted: dict[tuple[int, str], Footprint] = {}
+        for sh in now:
+            peer_base = sh.header.step - HELD_WINDOW_STEPS
+            theirs = dict(sh.held)
+            # steps the peer held a mask for, that it can still take when our share arrives
+            for s in range(max(peer_base, k - HELD_WINDOW_STEPS + 1), sh.header.step):
+                for sender, fp in log.get(s, {}).items():
+                    if sender != sh.header.sender and not (theirs.get(sender, 0) >> (s - peer_base)) & 1:
+                        wanted.setdefault(fp.order_key, fp)
+        for key in sorted(wanted)[:MAX_REPAIR_FOOTPRINTS]:
+            extra.setdefault(key, wanted[key])
+    return tuple(extra[key] for key in sorted(extra)), masks
 
 
 def peer_contingencies(core: AgentCore, peers: Mapping[str, PeerRecord], k: int) -> safety.PeerSet:
@@ -461,7 +580,8 @@ def share_of(out: StepOutput, header: Header, state: np.ndarray, stats: LinkStat
     return Share(header=header, region=out.region, state=state, waypoint_m=out.waypoint_m,
                  footprint=out.footprint, detections=out.detections, tracks=out.tracks, map_step=out.map_step,
                  map_digest=out.map_digest, map_summary=out.map_summary,
-                 mission_achievement=out.mission_achievement, stats=stats, u_mps2=out.u_mps2)
+                 mission_achievement=out.mission_achievement, stats=stats, u_mps2=out.u_mps2,
+                 extra_footprints=out.extra_footprints, held=out.held)
 
 
 def cmd_of(out: StepOutput, header: Header) -> Cmd:

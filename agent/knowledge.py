@@ -293,8 +293,8 @@ def _kernel(sigma_cells: float) -> np.ndarray:
 
 
 @lru_cache(maxsize=4)
-def _dct_transfer(grid: Grid, sigma_m: float, alpha: float) -> np.ndarray:
-    """``alpha * Hy Hx^T``: the DCT-II eigenvalues of reflect-mode blur with fading.
+def _dct_transfer64(grid: Grid, sigma_m: float, alpha: float) -> np.ndarray:
+    """``alpha * Hy Hx^T`` in float64: the DCT-II eigenvalues of reflect-mode blur with fading.
 
     For a symmetric kernel ``w`` on ``n`` samples, ``H_k = sum_m w_m cos(pi k m / n)``.
     """
@@ -305,6 +305,14 @@ def _dct_transfer(grid: Grid, sigma_m: float, alpha: float) -> np.ndarray:
     hy = transfer(_kernel(sigma_m / grid.dy_m), grid.ny)
     hx = transfer(_kernel(sigma_m / grid.dx_m), grid.nx)
     h = alpha * hy[:, None] * hx[None, :]
+    h.flags.writeable = False
+    return h
+
+
+@lru_cache(maxsize=4)
+def _dct_transfer(grid: Grid, sigma_m: float, alpha: float) -> np.ndarray:
+    """:func:`_dct_transfer64` as float32, for the per-step decay."""
+    h = np.array(_dct_transfer64(grid, sigma_m, alpha))
     # eigenvalues below 1e-12 change K by less than float32 resolution; 0 avoids subnormals
     h[np.abs(h) < 1e-12] = 0.0
     h = h.astype(DTYPE)
@@ -416,6 +424,61 @@ def advance(kmap: KnowledgeMap, footprints: Iterable[Footprint], cfg: KnowledgeC
         values = _decay(values, kmap.grid, cfg)
     _add_gains(values, kmap.grid, fps)
     return KnowledgeMap(region=kmap.region, grid=kmap.grid, values=values, step=int(step))
+
+
+def add_late(kmap: KnowledgeMap, footprints: Iterable[Footprint], cfg: KnowledgeConfig) -> KnowledgeMap:
+    """The map with footprints of steps it already holds added exactly, as if on time.
+
+    The map is linear in its footprints, ``K_m = sum_j alpha^(m-j) B^(m-j) F_j`` (eq. 3.15
+    unrolled, ``B`` the reflect-mode blur, ``F_j`` a step's gains), and the DCT-II
+    diagonalises ``B`` (see :func:`_decay`), so a footprint of step ``j <= m`` that arrives
+    late adds ``alpha^(m-j) B^(m-j) F_j = IDCT(DCT(F_j) (alpha Hy Hx^T)^(m-j))`` exactly for
+    any ``m - j``. Footprints of one age are summed first, so the cost is one DCT per distinct
+    age and one inverse DCT. The result agrees with a map that had them on time to within
+    float32 rounding (about 1e-7 of its maximum; tests use ``KNOWLEDGE_RTOL``), not bit for bit.
+
+    Parameters
+    ----------
+    kmap : KnowledgeMap
+    footprints : iterable of Footprint
+        Each of a step ``<= kmap.step``, none the map already holds (the caller keeps track),
+        no two with the same (step, sender).
+    cfg : KnowledgeConfig
+
+    Returns
+    -------
+    KnowledgeMap at the same step, float32 values (float64 for a float64 map).
+    """
+    fps = _sorted_footprints(footprints, kmap.step)
+    if not fps:
+        return kmap
+    grid = kmap.grid
+    alpha, sigma_m = float(cfg.alpha_fading), float(cfg.blur_sigma_m)
+    by_age: dict[int, list[Footprint]] = {}
+    for fp in fps:
+        by_age.setdefault(kmap.step - int(fp.step), []).append(fp)
+    late = np.zeros(grid.shape, dtype=np.float64)
+    spectrum = None
+    for age, group in sorted(by_age.items()):
+        gains = np.zeros(grid.shape, dtype=DTYPE)
+        _add_gains(gains, grid, group)
+        if age == 0:
+            late += gains
+        elif sigma_m == 0.0:
+            # alpha^n F (no blur)
+            late += alpha ** age * gains.astype(np.float64)
+        else:
+            # DCT(alpha^n B^n F) = DCT(F) (alpha Hy Hx^T)^n
+            part = scipy.fft.dctn(gains.astype(np.float64), type=2, norm="ortho") * _dct_transfer64(
+                grid, sigma_m, alpha) ** age
+            spectrum = part if spectrum is None else spectrum + part
+    if spectrum is not None:
+        late += scipy.fft.idctn(spectrum, type=2, norm="ortho", overwrite_x=True)
+    # the DCT's rounding leaves tiny negatives: no footprint takes knowledge away
+    late[late < FLUSH_BELOW] = 0.0
+    dtype = np.float64 if np.asarray(kmap.values).dtype == np.float64 else DTYPE  # the reference path's maps
+    values = (np.asarray(kmap.values, dtype=np.float64) + late).astype(dtype)
+    return KnowledgeMap(region=kmap.region, grid=grid, values=values, step=kmap.step)
 
 
 def advance_naive(kmap: KnowledgeMap, footprints: Iterable[Footprint], cfg: KnowledgeConfig,

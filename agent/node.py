@@ -60,13 +60,13 @@ from agent import receive
 from agent.core import (AgentCore, cmd_of, core_step, cost_terms_of, new_core, new_workspace, share_of,
                         with_recovered_map, with_weights)
 from common import codec, keys
-from common.config import Scenario, exit_code_of, load_scenario
+from common.config import Scenario, load_scenario
 from common.edges import EdgeCounters, claimed_sender, key_sender, pack_edges
 from common.lifecycle import add_lifecycle_arguments, stop_event
 from common.mapquery import query_map
 from common.messages import Header, MapSnapshot, Sense
-from common.session import (LivelinessWatcher, MeshConfig, SenderQueues, add_mesh_arguments,
-                            mesh_config_from_args, open_session, subscribe_edge)
+from common.session import (LivelinessWatcher, MeshConfig, MeshConfigError, SenderQueues, add_mesh_arguments,
+                            mesh_config_from_args, node_exit_code, open_session, subscribe_edge)
 
 log = logging.getLogger("swarmtrack.agent")
 
@@ -155,9 +155,9 @@ class AgentNode:
             # our own never come back (remote only): one on our key is someone else's
             if msg is not None and (sender == self.me or receive.share_refused(self.rs, sender, msg)):
                 self.edges.add(kind, queue, "refused")
-            arrivals.append((sender, msg))
+            arrivals.append((sender, msg, len(payload)))  # the size: the bandwidth model
         if arrivals:
-            self.rs = receive.stash(self.rs, arrivals)
+            self.rs = receive.stash(self.rs, arrivals, time.monotonic())
 
     def _decode_inbox(self, items: list, applies) -> list:
         """Decode a drained inbox of one sender kind; a decoded message ``applies`` refuses is
@@ -256,7 +256,7 @@ class AgentNode:
                 self._wait_shares()
             t1, c1 = clock(), cpu_clock()
             self._drain_shares()
-            self.rs, shares = receive.consume(self.rs)
+            self.rs, shares = receive.consume(self.rs, time.monotonic())
             t2, c2 = clock(), cpu_clock()
             self.core, out = core_step(self.core, sense, shares, self.workspace)
             t3, c3 = clock(), cpu_clock()
@@ -281,6 +281,8 @@ class AgentNode:
             log.info("%d steps; ms per step (wall/cpu): %s; links %s", steps,
                      ", ".join(f"{n} {1e3 * spent[n] / steps:.3f}/{1e3 * cpu_spent[n] / steps:.3f}" for n in spent),
                      self.rs.total)
+            if self.rs.delayed_total:
+                log.info("%d share(s) delayed by the link model", self.rs.delayed_total)
         return 0
 
     def _recover_map(self, k: int, roster: tuple[str, ...]) -> None:
@@ -346,7 +348,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    return exit_code_of("python -m agent", lambda: _main(args))
+    return node_exit_code("python -m agent", lambda: _main(args))
 
 
 def _main(args: argparse.Namespace) -> int:
@@ -360,6 +362,13 @@ def _main(args: argparse.Namespace) -> int:
         raise SystemExit(f"--linger-s must be a number of seconds >= 0 (got {args.linger_s!r})")
     if args.agent_id not in scenario.agent_ids():
         raise SystemExit(f"agent id {args.agent_id!r} is not in the scenario's team {scenario.agent_ids()}")
+    # the access rules know an agent by its certificate's name: it must be its id
+    if args.tls_dir is not None and args.tls_name is None:
+        args.tls_name = args.agent_id
+    if args.tls_name is not None and args.tls_name != args.agent_id:
+        raise MeshConfigError(f"--tls-name {args.tls_name!r} is not this agent's id {args.agent_id!r}: the router "
+                              "would drop everything it sends (give the agent its own certificate, or leave "
+                              "--tls-name out: it defaults to --id)")
     stop = stop_event(args.exit_with_parent)
     mesh: MeshConfig = mesh_config_from_args(args)
     with open_session(mesh) as session:

@@ -12,11 +12,13 @@ Counters (``common.messages.LinkStats``, per sender in ``ReceiveState.links`` an
 ``ReceiveState.total``; the same names and meaning as the agent's recordings always had)
 -----------------------------------------------------------------------------------------
 - ``delivered``: a peer's share of the consumed step that the fault model lets through
-  (handed to the core).
-- ``dropped``: a share the fault model drops (``common.faults.delivered`` is False for
-  ``(seed, sender, me, step)``). A roster peer of the consumed step whose share the fault
-  model drops counts as dropped whether or not its message had arrived: the decision is
-  the fault model's alone, so the counters do not depend on arrival times.
+  (handed to the core; a delayed one when its delay is over).
+- ``dropped``: a share the fault model drops (:func:`fate`: partition, Bernoulli loss,
+  Gilbert-Elliott, range, bandwidth; ``common.faults``). A roster peer of the consumed step
+  whose share a content-free model (partition, loss, Gilbert-Elliott) drops counts as dropped
+  whether or not its message had arrived: the decision is the fault model's alone, so the
+  counters do not depend on arrival times. The range and bandwidth models need the share
+  (its position, its encoded size): lockstep waits for it and decides when it is consumed.
 - ``malformed``: failed decoding, or well-formed but not applicable: a share whose key's
   sender is not its header's sender, from an id outside the scenario's team, of another
   region, or beyond ``PENDING_PER_SENDER`` waiting shares of one sender; a Sense for another
@@ -33,6 +35,13 @@ Counters (``common.messages.LinkStats``, per sender in ``ReceiveState.links`` an
 Own shares (our own key) are ignored without counting. In realtime nobody waits and
 nothing is late: every stashed share up to the current step is consumed.
 
+Delay (``[comm.delay]``): a share the fault model delivers with a delay of ``d > 0`` steps is
+held (:attr:`ReceiveState.held`, counted once in :attr:`ReceiveState.delayed`, not in the
+link counters: the share is not lost) and handed to the core, counted delivered, at the
+step ``d`` after the one that consumed it -- in lockstep a share of step j at step j + 1 + d,
+where the core's late-share path takes it. In realtime it is held also until the node's
+clock (``now_s`` of :func:`stash` and :func:`consume`) is ``wall_s`` past its arrival.
+
 Call order: what the node does, and what an in-process twin must do to get the same bytes
 ----------------------------------------------------------------------------------------
 ::
@@ -40,14 +49,15 @@ Call order: what the node does, and what an in-process twin must do to get the s
     rs = new_state(me, scenario, realtime)          # once; core = agent.core.new_core(me, scenario)
     ws = agent.core.new_workspace(core)             # the caller's scratch, reused every step
     loop:
-        rs = stash(rs, [(key_sender, decode(share) or None), ...])   # any time, any batches
+        rs = stash(rs, [(key_sender, decode(share) or None, len(payload)), ...], now_s)  # any time
         rs = stash_control(rs, [decode(ctl) or None, ...])           # any time
         rs, sense = take_sense(rs, [decode(sense) or None, ...])     # None: nothing to do yet
         rs, weights = begin_step(rs, sense)         # control due at k applied; expected peers set
         for w in weights: core = agent.core.with_weights(core, w.weights)
         # lockstep, k > 0: keep stashing until missing(rs) is empty (the node also stops
         # waiting for peers whose process is gone, and after the stall limit)
-        rs, shares = consume(rs)                    # shares of k - 1 (lockstep) or <= k (realtime)
+        rs, shares = consume(rs, now_s)             # shares of k - 1 (lockstep) or <= k (realtime),
+                                                    # and delayed ones due now
         core, out = agent.core.core_step(core, sense, shares, ws)
         publish Share(header=Header(me, k, sense.header.t_s), ..., stats=rs.total), then Cmd
 
@@ -59,11 +69,13 @@ gets byte-identical messages.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 from typing import Mapping, Sequence
 
 from common.config import Scenario
-from common.faults import LinkFaults, apply_change, delivered
+from common.faults import (LinkFaults, LinkParams, Partition, apply_change, burst_lost, burst_state, delay_of,
+                           delivered, in_range, params_of, partitioned, within_bandwidth)
 from common.messages import FaultChange, Header, LinkStats, MapSnapshot, MissionWeights, Sense, Share
 
 WORLD = "world"            # the only sender of Sense messages
@@ -114,6 +126,17 @@ class ReceiveState:
         Control changes waiting for their step.
     links : mapping sender -> LinkStats
     total : LinkStats
+    positions : mapping step -> (x, y)
+        Our own positions of recent steps (from the Senses begun): the range model.
+    burst : mapping sender -> (step, bad)
+        The newest Gilbert-Elliott state computed of each incoming link (the memo that
+        makes a step O(1)); ``burst_recent`` holds recent ``(step, sender) -> bad``.
+    meta : mapping (step, sender) -> (payload bytes or None, arrival time or None)
+        Of the pending shares: the bandwidth model and the realtime wall-clock delay.
+    held : mapping (step, sender) -> (release step, release time or None, Share)
+        Delivered shares waiting out their delay.
+    delayed : mapping sender -> int
+        Shares held for a delay (cumulative); ``delayed_total`` their sum.
     """
 
     me: str
@@ -133,20 +156,107 @@ class ReceiveState:
     control: tuple = ()
     links: Mapping = field(default_factory=dict)
     total: LinkStats = LinkStats()
+    positions: Mapping = field(default_factory=dict)
+    burst: Mapping = field(default_factory=dict)
+    burst_recent: Mapping = field(default_factory=dict)
+    meta: Mapping = field(default_factory=dict)
+    held: Mapping = field(default_factory=dict)
+    delayed: Mapping = field(default_factory=dict)
+    delayed_total: int = 0
 
 
 def new_state(me: str, scenario: Scenario, realtime: bool) -> ReceiveState:
     """The receive state of agent ``me`` before its first step.
 
-    The fault model starts from the scenario's ``[comm]`` loss and links; the scenario's
-    scheduled link changes wait in ``control`` as :class:`FaultChange` s from ``"scenario"``
-    at their steps, the path an operator's change takes.
+    The fault model starts from the scenario's ``[comm]``: loss and links, the link models of
+    every link and per link, the partitions; the scenario's scheduled link changes wait in
+    ``control`` as :class:`FaultChange` s from ``"scenario"`` at their steps, the path an
+    operator's change takes.
     """
+    comm = scenario.comm
     changes = tuple(FaultChange(header=Header(SCENARIO, c.step, c.step * scenario.dt_s), loss=c.loss,
-                                links=dict(c.links)) for c in scenario.comm.changes)
+                                links=dict(c.links), params=c.params(), link_params=c.link_params())
+                    for c in comm.changes)
+    faults = LinkFaults(loss=comm.loss, links=dict(comm.links), params=LinkParams(**comm.params()),
+                        link_params=comm.link_params(),
+                        partitions=tuple(Partition(p.groups, p.from_step, p.to_step) for p in comm.partitions))
     return ReceiveState(me=me, team=frozenset(scenario.agent_ids()), region=scenario.region().name,
                         seed=scenario.seed, realtime=realtime, last_step=scenario.steps - 1,
-                        faults=LinkFaults(loss=scenario.comm.loss, links=dict(scenario.comm.links)), control=changes)
+                        faults=faults, control=changes)
+
+
+# --------------------------------------------------------------------------- the fault model
+
+
+class _Chains:
+    """The Gilbert-Elliott memo of one rule call (copied from the state, written back)."""
+
+    def __init__(self, state: ReceiveState):
+        self.state, self.memo, self.recent = state, dict(state.burst), dict(state.burst_recent)
+
+    def bad(self, p: LinkParams, sender: str, step: int) -> bool:
+        """The chain state of ``sender -> me`` at ``step`` (advanced from the memo when it can)."""
+        key = (step, sender)
+        if key in self.recent:
+            return self.recent[key]
+        st = self.state
+        last = self.memo.get(sender)
+        if last is not None and last[0] <= step:
+            m, bad = last
+            for j in range(m + 1, step + 1):
+                bad = burst_state(st.seed, sender, st.me, j, p, (j - 1, bad))
+                self.recent[(j, sender)] = bad
+            self.memo[sender] = (step, bad)
+            return bad
+        bad = burst_state(st.seed, sender, st.me, step, p)
+        if last is None:
+            self.memo[sender] = (step, bad)
+        self.recent[key] = bad
+        return bad
+
+    def changes(self, upto: int) -> dict:
+        lo = upto - SETTLED_MEMORY_STEPS
+        return {"burst": self.memo, "burst_recent": {k: v for k, v in self.recent.items() if k[0] > lo}}
+
+
+def passes(state: ReceiveState, faults: LinkFaults, sender: str, step: int, chains: _Chains) -> bool:
+    """Whether the models that need no content (partition, Bernoulli loss, Gilbert-Elliott)
+    deliver ``sender``'s share of ``step`` to us."""
+    if partitioned(faults, sender, state.me, step) or not delivered(faults, state.seed, sender, state.me, step):
+        return False
+    p = params_of(faults, sender, state.me)
+    return not (p.burst_on and burst_lost(state.seed, sender, state.me, step, p, chains.bad(p, sender, step)))
+
+
+def own_position(state: ReceiveState, step: int) -> tuple[float, float] | None:
+    """Our position at ``step`` (else the newest before it, else the newest we have)."""
+    pos = state.positions
+    if step in pos:
+        return pos[step]
+    before = [j for j in pos if j <= step]
+    return pos[max(before)] if before else (pos[max(pos)] if pos else None)
+
+
+def fate(state: ReceiveState, sender: str, msg: Share, nbytes: int | None, chains: _Chains) -> int | None:
+    """What the fault model does with a share: None (dropped) or its delay in steps (0: now).
+
+    Passes when :func:`passes` does, the range model receives it (distance between our
+    position at its step and the position it carries) and its payload fits the link's
+    byte budget (size unknown: it fits).
+    """
+    step = int(msg.header.step)
+    if not passes(state, state.faults, sender, step, chains):
+        return None
+    p = params_of(state.faults, sender, state.me)
+    if p.range_d50_m > 0.0:
+        mine = own_position(state, step)
+        if mine is not None:
+            d = math.hypot(float(msg.state[0]) - mine[0], float(msg.state[1]) - mine[1])
+            if not in_range(state.seed, sender, state.me, step, p, d):
+                return None
+    if nbytes is not None and not within_bandwidth(p, nbytes):
+        return None
+    return delay_of(state.seed, sender, state.me, step, p)
 
 
 # --------------------------------------------------------------------------- counting
@@ -245,7 +355,9 @@ def begin_step(state: ReceiveState, sense: Sense) -> tuple[ReceiveState, tuple[M
     changes are returned in that order for the caller to apply to the core. Then, with the new
     fault model, ``candidates`` = peers in the rosters of ``k - 1`` and ``k`` (none when step
     ``k - 1`` was not ours, e.g. after a late join) and ``expected`` = those whose share of
-    ``k - 1`` it delivers (lockstep only).
+    ``k - 1`` the models that need no content deliver (:func:`passes`; lockstep only). Our
+    position of step ``k`` is remembered (the range model) and every candidate's
+    Gilbert-Elliott chain is advanced to ``k - 1`` with the fault model of step ``k``.
     """
     k = int(sense.header.step)
     due, keep = [], []
@@ -259,10 +371,15 @@ def begin_step(state: ReceiveState, sense: Sense) -> tuple[ReceiveState, tuple[M
             weights.append(m)
     prev = state.roster if state.step == k - 1 else ()
     candidates = frozenset(prev).intersection(sense.roster) - {state.me}
-    expected = frozenset() if state.realtime else frozenset(
-        p for p in candidates if delivered(faults, state.seed, p, state.me, k - 1))
+    positions = {j: xy for j, xy in state.positions.items() if j > k - SETTLED_MEMORY_STEPS}
+    positions[k] = (float(sense.state[0]), float(sense.state[1]))
+    state = replace(state, faults=faults, positions=positions)
+    chains = _Chains(state)
+    # every chain of the candidates advanced to k - 1 now, with the parameters of step k
+    decided = {p: passes(state, faults, p, k - 1, chains) for p in sorted(candidates)}
+    expected = frozenset() if state.realtime else frozenset(p for p, ok in decided.items() if ok)
     return replace(state, step=k, roster=tuple(sense.roster), candidates=candidates, expected=expected,
-                   faults=faults, control=tuple(keep)), tuple(weights)
+                   control=tuple(keep), **chains.changes(k - 1)), tuple(weights)
 
 
 def missing(state: ReceiveState) -> frozenset[str]:
@@ -277,10 +394,12 @@ def share_refused(state: ReceiveState, sender: str, msg: Share) -> bool:
     return msg.header.sender != sender or sender not in state.team or msg.region != state.region
 
 
-def stash(state: ReceiveState, arrivals: Sequence[tuple[str, Share | None]]) -> ReceiveState:
+def stash(state: ReceiveState, arrivals: Sequence[tuple], now_s: float | None = None) -> ReceiveState:
     """Stash decoded shares until their step is consumed.
 
-    ``arrivals`` are ``(sender named by the key, Share or None when decoding failed)``. Our own
+    ``arrivals`` are ``(sender named by the key, Share or None when decoding failed)``, or
+    with a third element, the payload's size in bytes (the bandwidth model; without it a
+    share fits any budget); ``now_s`` the node's clock (the realtime wall-clock delay). Our own
     are ignored; failed, key/header sender mismatch, sender outside the team, another region
     count as malformed; in lockstep a share of a consumed step is late (once per key). A
     second share of one ``(step, sender)`` replaces the first. More than
@@ -288,8 +407,9 @@ def stash(state: ReceiveState, arrivals: Sequence[tuple[str, Share | None]]) -> 
     """
     events: list[tuple[str, str]] = []
     pending = dict(state.pending)
+    meta = dict(state.meta)
     settled = set(state.settled)
-    for sender, msg in arrivals:
+    for sender, msg, *size in arrivals:
         if sender == state.me:
             continue
         if msg is None or share_refused(state, sender, msg):
@@ -302,6 +422,7 @@ def stash(state: ReceiveState, arrivals: Sequence[tuple[str, Share | None]]) -> 
                 settled.add(key)
             continue
         pending[key] = msg
+        meta[key] = (int(size[0]) if size and size[0] is not None else None, now_s)
     per: dict[str, list] = {}
     for key in sorted(pending):
         per.setdefault(key[1], []).append(key)
@@ -309,43 +430,72 @@ def stash(state: ReceiveState, arrivals: Sequence[tuple[str, Share | None]]) -> 
         for key in ks[PENDING_PER_SENDER:]:
             del pending[key]
             events.append((sender, "malformed"))
-    return _counted(state, events, pending=pending, settled=frozenset(settled))
+    meta = {key: m for key, m in meta.items() if key in pending}
+    return _counted(state, events, pending=pending, meta=meta, settled=frozenset(settled))
 
 
-def consume(state: ReceiveState) -> tuple[ReceiveState, tuple[Share, ...]]:
+def consume(state: ReceiveState, now_s: float | None = None) -> tuple[ReceiveState, tuple[Share, ...]]:
     """The shares the core takes at step ``state.step``, sorted by ``(step, sender)``, counted.
 
-    Lockstep: the stashed shares of ``step - 1`` that the fault model delivers (delivered;
-    the others dropped); older stashed ones are late; then each candidate peer without a
-    consumed share is late if expected, dropped if not. Realtime: every stashed share up to
-    ``step``, delivered or dropped by the fault model.
+    Lockstep: the stashed shares of ``step - 1`` that the fault model (:func:`fate`) delivers
+    (delivered; the others dropped; a delayed one held and counted delayed); older stashed
+    ones are late; then each candidate peer without a consumed share is late if expected,
+    dropped if not. Realtime: every stashed share up to ``step``, delivered, held or dropped
+    by the fault model. Both: held shares whose delay is over (release step reached and, in
+    realtime, ``now_s`` past the release time) are delivered with them.
     """
     events: list[tuple[str, str]] = []
     out: list[Share] = []
     pending = dict(state.pending)
+    held = dict(state.held)
+    delayed = dict(state.delayed)
+    n_delayed = state.delayed_total
     upto = state.step if state.realtime else state.step - 1
     settled = set(state.settled)
+    chains = _Chains(state)
     for key in sorted(k for k in pending if k[0] <= upto):
         step, sender = key
         msg = pending.pop(key)
         if not state.realtime and step < upto:
             if key not in settled:
                 events.append((sender, "late"))
-        elif delivered(state.faults, state.seed, sender, state.me, step):
-            events.append((sender, "delivered"))
-            out.append(msg)
-        else:
+            settled.add(key)
+            continue
+        nbytes, arrived_s = state.meta.get(key, (None, None))
+        d = fate(state, sender, msg, nbytes, chains)
+        if d is None:
             events.append((sender, "dropped"))
+        else:
+            wall_s = params_of(state.faults, sender, state.me).delay_wall_s if state.realtime else 0.0
+            release_s = None
+            if wall_s > 0.0 and (arrived_s is not None or now_s is not None):
+                release_s = (arrived_s if arrived_s is not None else now_s) + wall_s
+            if d > 0 or release_s is not None:
+                held[key] = (state.step + d, release_s, msg)
+                delayed[sender] = delayed.get(sender, 0) + 1
+                n_delayed += 1
+            else:
+                events.append((sender, "delivered"))
+                out.append(msg)
         settled.add(key)
+    for key in sorted(held):
+        release_step, release_s, msg = held[key]
+        if release_step <= state.step and (release_s is None or (now_s is not None and now_s >= release_s)):
+            del held[key]
+            events.append((key[1], "delivered"))
+            out.append(msg)
+    out.sort(key=lambda m: (int(m.header.step), m.header.sender))
+    common = dict(held=held, delayed=delayed, delayed_total=n_delayed,
+                  meta={k: m for k, m in state.meta.items() if k in pending}, **chains.changes(upto))
     if state.realtime:
-        return _counted(state, events, pending=pending), tuple(out)
+        return _counted(state, events, pending=pending, **common), tuple(out)
     for p in sorted(state.candidates):
         if (upto, p) not in settled:
             events.append((p, "late" if p in state.expected else "dropped"))
             settled.add((upto, p))
     lo = upto - SETTLED_MEMORY_STEPS
     return _counted(state, events, pending=pending, consumed_step=max(state.consumed_step, upto),
-                    settled=frozenset(k for k in settled if k[0] > lo)), tuple(out)
+                    settled=frozenset(k for k in settled if k[0] > lo), **common), tuple(out)
 
 
 # --------------------------------------------------------------------------- a peer's map (late join)

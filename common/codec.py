@@ -13,13 +13,17 @@ Kinds (:data:`KINDS`) and their bodies (wire key: meaning)::
     sense            agent: id, state: [4], fp: footprint, det: [detection], roster: [id], final: bool
     share            region: id, state: [4], wp: [2], fp: footprint, det: [detection], trk: tracks,
                      mstep: map_step, digest: bin, summary: grid, ma: mission_achievement,
-                     stats: link stats, u: [2] (the step's commanded input)
+                     stats: link stats, u: [2] (the step's commanded input),
+                     xfp: [[sender, step, footprint]] (earlier footprints: late, not lost),
+                     held: [[sender, mask]] (footprints held, bit i = step - 62 + i)
     cmd              u: [2] (u_mps2), wp: [2] (waypoint_m), un: [2] or nil (u_nominal_mps2),
                      safe: int in [0, 15] (common.messages.SafetyFlags)
     truth            agents: [[id, [4]]], targets: [[target id, [4]]], fps: [[id, footprint]],
                      roster, silent, lost: [id]
     mission_weights  weights: {name of a common.config.CostWeights field: float >= 0}
-    fault_change     loss: float in [0, 1] or nil, links: {"sender>receiver": float in [0, 1]}
+    fault_change     loss: float in [0, 1] or nil, links: {"sender>receiver": float in [0, 1]},
+                     optional: params: {name: float} (common.faults.LinkParams), lp: {"sender>receiver":
+                     {name: float}}, part: [[id]] or nil (partition groups)
     map              region: id, mstep: map_step, digest: bin, knowledge: grid, cost: {name: grid},
                      wp: [2], stats: {id: link stats}
 
@@ -76,7 +80,9 @@ What decode returns is TRUSTED by nodes and cores (nothing validates it again). 
   step``, symmetric positive definite covariances; ``map_step <= header step``; the map
   summary 2-D and finite; link counters >= 0;
 - weights: names of ``common.config.CostWeights`` fields, values >= 0; fault changes: loss
-  None or in [0, 1], valid link patterns, link losses in [0, 1];
+  None or in [0, 1], valid link patterns, link losses in [0, 1], link-model parameters valid
+  (``common.faults.check_params``: probabilities in [0, 1], integral step and byte counts),
+  partition groups of valid ids, none in two groups;
 - map snapshots: knowledge 2-D, finite, >= 0; cost terms of the knowledge's shape.
 
 Checks that depend on the receiver (the Sense is mine and after my step, the share is of my
@@ -115,10 +121,10 @@ import numpy as np
 from msgspec import Meta, Struct
 
 from common.config import CostWeights
-from common.faults import parse_link
+from common.faults import PARAM_NAMES, Partition, check_params, parse_link
 from common.keys import MAX_ID_LEN
-from common.messages import (SCHEMA_VERSION, Cmd, Detection, FaultChange, Footprint, Header, LinkStats,
-                             MapSnapshot, MissionWeights, SafetyFlags, Sense, Share, TrackTable, Truth)
+from common.messages import (HELD_WINDOW_STEPS, SCHEMA_VERSION, Cmd, Detection, FaultChange, Footprint, Header,
+                             LinkStats, MapSnapshot, MissionWeights, SafetyFlags, Sense, Share, TrackTable, Truth)
 
 KIB = 1024
 MIB = 1024 * KIB
@@ -158,6 +164,8 @@ _DTYPES = {"f2": np.dtype("<f2"), "f4": np.dtype("<f4"), "f8": np.dtype("<f8")}
 _F4 = _DTYPES["f4"]
 _F16_MAX = float(np.finfo(np.float16).max)
 _TRIU = np.triu_indices(4)
+_EYE4 = np.eye(4)
+_PD_MARGIN = 1e-9   # least eigenvalue accepted, relative to the mean one
 # a (4, 4) covariance from its 10 upper-triangle values (row-major): P_ij = upper[index[i, j]]
 _UPPER_OF = {(int(i), int(j)): k for k, (i, j) in enumerate(zip(*_TRIU))}
 _SYM_FROM_UPPER = np.array([[_UPPER_OF[min(i, j), max(i, j)] for j in range(4)] for i in range(4)])
@@ -201,6 +209,7 @@ Name = Annotated[str, Meta(pattern=r"^[A-Za-z_][A-Za-z0-9_]{0,63}\Z")]
 LinkPattern = Annotated[str, Meta(max_length=2 * MAX_ID_LEN + 1)]  # then parse_link
 Digest = Annotated[bytes, Meta(min_length=1, max_length=64)]
 WeightName = Literal[tuple(f.name for f in dataclasses.fields(CostWeights))]
+ParamName = Literal[PARAM_NAMES]
 Vec2 = tuple[Finite, Finite]
 Vec4 = tuple[Finite, Finite, Finite, Finite]
 
@@ -264,6 +273,17 @@ class _SenseW(_MessageW, tag="sense"):
     final: bool
 
 
+class _LateFootprintW(_Record):
+    sender: Id
+    step: Count
+    fp: _FootprintW
+
+
+class _HeldW(_Record):
+    sender: Id
+    mask: Annotated[int, Meta(ge=0, lt=2 ** HELD_WINDOW_STEPS)]
+
+
 class _ShareW(_MessageW, tag="share"):
     region: Id
     state: Vec4
@@ -277,6 +297,8 @@ class _ShareW(_MessageW, tag="share"):
     ma: Finite
     stats: _StatsW
     u: Vec2
+    xfp: list[_LateFootprintW]
+    held: list[_HeldW]
 
 
 class _CmdW(_MessageW, tag="cmd"):
@@ -299,9 +321,13 @@ class _MissionWeightsW(_MessageW, tag="mission_weights"):
     weights: dict[WeightName, NonNeg]
 
 
-class _FaultChangeW(_MessageW, tag="fault_change"):
+class _FaultChangeW(_MessageW, tag="fault_change", omit_defaults=True):
     loss: Union[Prob, None]
     links: dict[LinkPattern, Prob]
+    # the link models beyond Bernoulli loss (common.faults.LinkParams); absent: unchanged
+    params: dict[ParamName, NonNeg] = {}
+    lp: dict[LinkPattern, dict[ParamName, NonNeg]] = {}
+    part: Union[list[list[Id]], None] = None
 
 
 class _MapW(_MessageW, tag="map"):
@@ -377,8 +403,12 @@ def _tracks(t: _TracksW, step: int) -> TrackTable:
     if not math.isfinite(np.add.reduce(rows, None)):
         raise DecodeError("trk.xp: contains NaN or inf")
     cov = rows[:, 4:].reshape(n, 4, 4)
+    # PD with a margin: a Cholesky of P - 1e-9 (tr P / 4) I, so that a matrix at the edge of
+    # singular (which passes a plain Cholesky, then shows an eigenvalue <= 0 to whoever
+    # inverts it: seen with mutated payloads) is refused; 3x cheaper than eigenvalues
+    margin = _PD_MARGIN * np.trace(cov, axis1=1, axis2=2) / 4.0
     try:
-        np.linalg.cholesky(cov)
+        np.linalg.cholesky(cov - margin[:, None, None] * _EYE4)
     except np.linalg.LinAlgError:
         raise DecodeError("trk.xp: a covariance is not positive definite") from None
     return _Table(columns[0], columns[1], columns[2], rows[:, :4], cov)
@@ -391,6 +421,14 @@ def _check_sense(w: _SenseW) -> None:
 def _check_share(w: _ShareW) -> tuple:
     if w.mstep > w.step:
         raise DecodeError(f"mstep: map step {w.mstep} after the message's step {w.step}")
+    keys = [(f.step, f.sender) for f in w.xfp]
+    if len(set(keys)) != len(keys):
+        raise DecodeError("xfp: two footprints of one (step, sender)")
+    for f in w.xfp:
+        if not w.step - HELD_WINDOW_STEPS <= f.step < w.step:
+            raise DecodeError(f"xfp: a footprint of step {f.step} in a share of step {w.step} (the window is "
+                              f"the {HELD_WINDOW_STEPS} steps before it)")
+    _sorted_ids([h.sender for h in w.held], "held")
     return _tracks(w.trk, w.step), _grid(w.summary, "summary", ("f2", "f4"))
 
 
@@ -412,6 +450,15 @@ def _check_fault_change(w: _FaultChangeW) -> None:
             parse_link(pattern)
         except ValueError as e:
             raise DecodeError(f"links: {e}") from None
+    try:
+        check_params(w.params)
+        for pattern, values in w.lp.items():
+            parse_link(pattern)
+            check_params(values)
+        if w.part is not None:
+            Partition(groups=tuple(tuple(g) for g in w.part), from_step=0)
+    except ValueError as e:
+        raise DecodeError(f"link models: {e}") from None
 
 
 def _check_map(w: _MapW) -> tuple:
@@ -485,7 +532,9 @@ def _share_of(w: _ShareW, parts: tuple) -> Share:
     tracks, summary = parts
     return _Share(_header(w), w.region, np.array(w.state), np.array(w.wp),
                   _footprint(w.fp, w.sender, w.step), _detections(w.det, w.sender, w.step), tracks,
-                  w.mstep, w.digest.hex(), summary, w.ma, _stats(w.stats), np.array(w.u))
+                  w.mstep, w.digest.hex(), summary, w.ma, _stats(w.stats), np.array(w.u),
+                  tuple([_footprint(f.fp, f.sender, f.step) for f in w.xfp]),
+                  tuple([(h.sender, h.mask) for h in w.held]))
 
 
 def _cmd_of(w: _CmdW, _: None) -> Cmd:
@@ -504,7 +553,9 @@ def _weights_of(w: _MissionWeightsW, _: None) -> MissionWeights:
 
 
 def _fault_change_of(w: _FaultChangeW, _: None) -> FaultChange:
-    return FaultChange(header=_header(w), loss=w.loss, links=dict(w.links))
+    return FaultChange(header=_header(w), loss=w.loss, links=dict(w.links), params=check_params(w.params),
+                       link_params={p: check_params(v) for p, v in w.lp.items()},
+                       partition=None if w.part is None else tuple(tuple(g) for g in w.part))
 
 
 def _map_of(w: _MapW, parts: tuple) -> MapSnapshot:
@@ -605,7 +656,10 @@ def _share_w(m: Share) -> _ShareW:
                    _footprint_w(m.footprint, h.sender, h.step, "footprint"),
                    _detections_w(m.detections, h.sender, h.step), _tracks_w(m.tracks, h.step),
                    m.map_step, _digest_w(m.map_digest, "map_digest"), _summary_w(m.map_summary),
-                   m.mission_achievement, _stats_w(m.stats), _vec(m.u_mps2, 2, "u_mps2"))
+                   m.mission_achievement, _stats_w(m.stats), _vec(m.u_mps2, 2, "u_mps2"),
+                   [_LateFootprintW(f.sender, f.step, _footprint_w(f, f.sender, f.step, "extra_footprints"))
+                    for f in m.extra_footprints],
+                   [_HeldW(sender, int(mask)) for sender, mask in m.held])
 
 
 def _cmd_w(m: Cmd) -> _CmdW:
@@ -631,7 +685,9 @@ def _weights_w(m: MissionWeights) -> _MissionWeightsW:
 
 def _fault_change_w(m: FaultChange) -> _FaultChangeW:
     h = m.header
-    return _FaultChangeW(h.version, h.sender, h.step, h.t_s, m.loss, dict(m.links))
+    return _FaultChangeW(h.version, h.sender, h.step, h.t_s, m.loss, dict(m.links), dict(m.params),
+                         {p: dict(v) for p, v in m.link_params.items()},
+                         None if m.partition is None else [list(g) for g in m.partition])
 
 
 def _map_w(m: MapSnapshot) -> _MapW:

@@ -33,8 +33,9 @@ from typing import Any, Callable
 import numpy as np
 import tomli_w
 
-from common.faults import check_probability, parse_link
+from common.faults import ModelError, check_probability, model_params, parse_link
 from common.grid import Grid, points_in_polygon, zone_clearance_m
+from common.messages import HELD_WINDOW_STEPS
 from common.motion import WallMode
 
 WALLS = tuple(m.value for m in WallMode)
@@ -318,10 +319,139 @@ class SafetyConfig:
 
 
 @dataclass(frozen=True)
+class BurstConfig:
+    """Gilbert-Elliott dropout (two-state Markov, Zhou et al., J. Commun. 7(6), 2012), per
+    directed link, on top of `loss`: give `mean_loss` with `burst_steps` (a Gilbert chain
+    that loses every share in the bad state; `burst_steps = 1 / (1 - mean_loss)` is
+    independent loss, and `mean_loss` can be at most `burst_steps / (1 + burst_steps)`), or
+    any of the four probabilities. Off by default. `common/faults.py` states the draws."""
+
+    mean_loss: float | None = _f(None, ge=0.0, le=1.0, default_doc="none (the probabilities)",
+                                 doc="stationary share of lost shares, with burst_steps",
+                                 src=_ours("bursty loss is off unless asked for"))
+    burst_steps: float | None = _f(None, unit="steps", ge=1.0, default_doc="none (the probabilities)",
+                                   doc="mean length of a run of lost shares, with mean_loss",
+                                   src=_ours("bursty loss is off unless asked for"))
+    p_gb: float | None = _f(None, ge=0.0, le=1.0, default_doc="`0.0`", doc="P(good -> bad) per step",
+                            src=_ours("0: never bad, the model is off"))
+    p_bg: float | None = _f(None, ge=0.0, le=1.0, default_doc="`1.0`", doc="P(bad -> good) per step",
+                            src=_ours("the Gilbert model"))
+    loss_good: float | None = _f(None, ge=0.0, le=1.0, default_doc="`0.0`",
+                                 doc="loss probability in the good state", src=_ours("the Gilbert model"))
+    loss_bad: float | None = _f(None, ge=0.0, le=1.0, default_doc="`1.0`",
+                                doc="loss probability in the bad state", src=_ours("the Gilbert model"))
+
+    def params(self) -> dict:
+        """The ``common.faults.LinkParams`` fields of this model (ModelError when inconsistent)."""
+        return model_params("burst", {k: v for k, v in dataclasses.asdict(self).items() if v is not None})
+
+
+@dataclass(frozen=True)
+class DelayConfig:
+    """Delay of a delivered share. Lockstep: a share of step k, normally used at step k + 1,
+    is used at step k + 1 + d with d = `steps` plus a uniform integer in [0, `jitter_steps`]
+    drawn per share (the agents' late-share path; counted per agent as delayed).
+    Realtime: held `steps` of the receiver's steps and at least `wall_s` seconds after it
+    arrived (lockstep ignores `wall_s`: its time is the step)."""
+
+    steps: int = _f(0, unit="steps", ge=0, doc="fixed delay", src=_ours("no delay unless asked for"))
+    jitter_steps: int = _f(0, unit="steps", ge=0, doc="plus a uniform random integer in [0, jitter_steps]",
+                           src=_ours("no delay unless asked for"))
+    wall_s: float = _f(0.0, unit="s", ge=0.0, doc="realtime only: hold a share this long after it arrived",
+                       src=_ours("no delay unless asked for"))
+
+    def params(self) -> dict:
+        return model_params("delay", dataclasses.asdict(self))
+
+
+@dataclass(frozen=True)
+class RangeConfig:
+    """Range-dependent reception `P = 1 / (1 + exp((d - d50_m) / width_m))`, nothing beyond
+    `cutoff_m`; `d` is the distance between the receiver's own position at the share's step
+    and the position the sender shared. Off while `d50_m = 0`."""
+
+    d50_m: float = _f(0.0, unit="m", ge=0.0, doc="distance of 50 % reception (0: off)",
+                      src=_ours("the thesis's radio reaches everywhere"))
+    width_m: float = _f(0.0, unit="m", ge=0.0, doc="width w of the fall-off (0: a step at d50_m)",
+                        src=_ours("off with d50_m"))
+    cutoff_m: float = _f(0.0, unit="m", ge=0.0, doc="no reception beyond this distance (0: none)",
+                         src=_ours("off with d50_m"))
+
+    def params(self) -> dict:
+        return model_params("range", dataclasses.asdict(self))
+
+
+@dataclass(frozen=True)
+class BandwidthConfig:
+    """A byte budget per directed link and step: a share whose encoded payload is larger is
+    dropped whole (an agent sends one share per step; nothing is cut from it)."""
+
+    bytes_per_step: int = _f(0, unit="bytes", ge=0, doc="budget per link and step (0: none)",
+                             src=_ours("the thesis's links have no limit"))
+
+    def params(self) -> dict:
+        return model_params("bandwidth", dataclasses.asdict(self))
+
+
+_MODEL_TABLES = ("burst", "delay", "range", "bandwidth")
+
+
+def _models_given(obj: Any) -> dict:
+    """The LinkParams fields of the model tables ``obj`` states (its non-None ones)."""
+    out: dict = {}
+    for name in _MODEL_TABLES:
+        table = getattr(obj, name)
+        if table is not None:
+            out.update(table.params())
+    return out
+
+
+@dataclass(frozen=True)
+class CommOverride:
+    """Link models of the links matching `link` (an id or `*` on either side; the most
+    specific pattern wins, model by model): each table stated replaces that model on
+    those links (its unstated fields at their defaults)."""
+
+    link: str = _f(doc='"sender>receiver"', src="required")
+    burst: BurstConfig | None = _f(None, default_doc="the links' default", doc="Gilbert-Elliott, as [comm.burst]",
+                                   src=_ours("none"))
+    delay: DelayConfig | None = _f(None, default_doc="the links' default", doc="delay, as [comm.delay]",
+                                   src=_ours("none"))
+    range: RangeConfig | None = _f(None, default_doc="the links' default", doc="range, as [comm.range]",
+                                   src=_ours("none"))
+    bandwidth: BandwidthConfig | None = _f(None, default_doc="the links' default",
+                                           doc="bandwidth, as [comm.bandwidth]", src=_ours("none"))
+
+    def params(self) -> dict:
+        return _models_given(self)
+
+
+def _link_params(overrides: tuple[CommOverride, ...]) -> dict:
+    """``pattern -> LinkParams fields`` of overrides (a later entry of one pattern wins)."""
+    out: dict = {}
+    for o in overrides:
+        out[o.link] = {**out.get(o.link, {}), **o.params()}
+    return out
+
+
+@dataclass(frozen=True)
+class PartitionConfig:
+    """Groups of agents that cannot hear each other (agents in no group form one more
+    group), from `from_step` until it heals at `to_step`: the shares of steps
+    `from_step <= step < to_step` between two groups are lost."""
+
+    groups: tuple[tuple[str, ...], ...] = _f(doc="[[agent ids], ...]", src="required")
+    from_step: int = _f(0, unit="step", ge=0, doc="first step whose shares are cut", src=_ours("from the start"))
+    to_step: int | None = _f(None, unit="step", ge=0, default_doc="never heals",
+                             doc="first step whose shares pass again", src=_ours("a partition holds unless healed"))
+
+
+@dataclass(frozen=True)
 class CommChange:
     """A scheduled change of the link faults from `step` on (as `swarmtrack inject` during a
     run, but in the file, so that sweeps repeat it); changes are applied in step order and
-    need a `loss`, `links` or both."""
+    need a `loss`, `links`, a model table or `overrides`. A model table replaces that model
+    on every link that has no per-link override of it."""
 
     step: int = _f(ge=0, doc="first step at which the change holds (shares of step - 1 on)",
                    src="required")
@@ -329,13 +459,33 @@ class CommChange:
                             doc="new loss probability of every link", src=_ours("a change may touch links only"))
     links: tuple[tuple[str, float], ...] = _f((), doc="per-link losses merged over the current ones",
                                               src=_ours("none"))
+    burst: BurstConfig | None = _f(None, default_doc="keep the current one", doc="Gilbert-Elliott of every link",
+                                   src=_ours("none"))
+    delay: DelayConfig | None = _f(None, default_doc="keep the current one", doc="delay of every link",
+                                   src=_ours("none"))
+    range: RangeConfig | None = _f(None, default_doc="keep the current one", doc="range model of every link",
+                                   src=_ours("none"))
+    bandwidth: BandwidthConfig | None = _f(None, default_doc="keep the current one",
+                                           doc="bandwidth of every link", src=_ours("none"))
+    overrides: tuple[CommOverride, ...] = _f((), doc="per-link models merged over the current ones "
+                                                     "([[comm.changes.overrides]])", src=_ours("none"))
+
+    def params(self) -> dict:
+        return _models_given(self)
+
+    def link_params(self) -> dict:
+        return _link_params(self.overrides)
 
 
 @dataclass(frozen=True)
 class CommConfig:
     """Imperfect communication (the thesis's is perfect) and the lockstep waits. `links`
     maps `"sender>receiver"` patterns, an id or `*` on either side, to a loss probability:
-    `links = { "uav_0>*" = 1.0 }` means nothing uav_0 sends arrives."""
+    `links = { "uav_0>*" = 1.0 }` means nothing uav_0 sends arrives. Beyond that independent
+    (Bernoulli) loss, the link models `[comm.burst]`, `[comm.delay]`, `[comm.range]` and
+    `[comm.bandwidth]` hold for every link, `[[comm.overrides]]` per link, and
+    `[[comm.partitions]]` split the team; all are decided in the receiver's path from the
+    run's seed (`common/faults.py`), so lockstep runs stay reproducible."""
 
     loss: float = _f(0.0, ge=0.0, le=1.0, doc="loss probability of every link",
                      src=_ours("the thesis's communication is perfect"))
@@ -352,6 +502,29 @@ class CommConfig:
     links: tuple[tuple[str, float], ...] = _f((), doc='per-link losses: { "sender>receiver" = loss }',
                                               src=_ours("none"))
     changes: tuple[CommChange, ...] = _f((), doc="scheduled changes ([[comm.changes]])", src=_ours("none"))
+    burst: BurstConfig = _f(factory=BurstConfig, doc="Gilbert-Elliott dropout of every link", src="see [comm.burst]")
+    delay: DelayConfig = _f(factory=DelayConfig, doc="delay of every link", src="see [comm.delay]")
+    range: RangeConfig = _f(factory=RangeConfig, doc="range model of every link", src="see [comm.range]")
+    bandwidth: BandwidthConfig = _f(factory=BandwidthConfig, doc="byte budget of every link",
+                                    src="see [comm.bandwidth]")
+    overrides: tuple[CommOverride, ...] = _f((), doc="per-link models ([[comm.overrides]])", src=_ours("none"))
+    partitions: tuple[PartitionConfig, ...] = _f((), doc="scheduled partitions ([[comm.partitions]])",
+                                                 src=_ours("none"))
+    retransmit_steps: int = _f(0, ge=0, le=HELD_WINDOW_STEPS - 1, unit="steps",
+                               doc="each share carries its sender's own footprints of this many steps "
+                                   "before it, so a loss burst shorter than that loses no footprint",
+                               src=_ours("the thesis's links lose nothing; 0 keeps shares as small as before"))
+    repair: bool = _f(False, doc="anti-entropy: shares say which footprints of the last 62 steps their sender's "
+                                 "map holds and carry those a peer was seen to lack, so maps that missed "
+                                 "footprints (a healed partition, a long burst) become equal again",
+                      src=_ours("off, so studies of loss without repair stay as they were"))
+
+    def params(self) -> dict:
+        """The ``common.faults.LinkParams`` fields of every link."""
+        return _models_given(self)
+
+    def link_params(self) -> dict:
+        return _link_params(self.overrides)
 
 
 @dataclass(frozen=True)
@@ -458,6 +631,8 @@ def _shape(tp: Any) -> tuple[str, Any]:
                 return "points", float
             if typing.get_args(el) == (str, float):
                 return "links", float
+            if typing.get_origin(el) is tuple and typing.get_args(el) == (str, Ellipsis):
+                return "groups", str
         elif len(set(args)) == 1:
             return "vector", args
     if tp in (bool, int, float, str):
@@ -545,6 +720,11 @@ class _Walk:
             return tuple(out)
         if kind == "links":
             return self.links(v, path)
+        if kind == "groups":
+            if not isinstance(v, list) or not v or not all(
+                    isinstance(g, list) and g and all(isinstance(a, str) and a for a in g) for g in v):
+                raise self.fail(path, "must be a non-empty list of non-empty lists of agent ids", v)
+            return tuple(tuple(g) for g in v)
         if kind == "scalar":
             return self.scalar(detail, v, path, meta)
         if kind == "vector":
@@ -715,6 +895,48 @@ def _check_space(sc: "Scenario", walk: "_Walk") -> None:
             raise walk.fail("agents.count", problem, a.count)
 
 
+def _check_comm(c: CommConfig, team: list[str], walk: "_Walk") -> None:
+    """The rules of ``[comm]`` across fields: consistent link models (``common.faults``),
+    link patterns, changes that change something, partitions of team members."""
+    def models(obj: Any, where: str, call: Callable[[], Any]) -> None:
+        try:
+            call()
+        except ModelError as exc:
+            table, _, key = exc.field.partition(".")
+            raw = getattr(getattr(obj, table, None), key, None) if key else None
+            raise walk.fail(_join(where, exc.field), exc.problem, raw) from None
+
+    models(c, "comm", c.params)
+    for where, overrides in [("comm.overrides", c.overrides)] + [
+            (f"comm.changes[{i}].overrides", ch.overrides) for i, ch in enumerate(c.changes)]:
+        for j, o in enumerate(overrides):
+            try:
+                parse_link(o.link)
+            except ValueError as exc:
+                raise walk.fail(f"{where}[{j}].link", str(exc)) from None
+            if not o.params():
+                raise walk.fail(f"{where}[{j}]", "an override needs at least one model table "
+                                "(burst, delay, range, bandwidth)", o.link)
+            models(o, f"{where}[{j}]", o.params)
+    for i, ch in enumerate(c.changes):
+        models(ch, f"comm.changes[{i}]", ch.params)
+        if ch.loss is None and not ch.links and not ch.params() and not ch.overrides:
+            raise walk.fail(f"comm.changes[{i}].loss", "a change needs a loss, links or both (or a model table, or overrides)")
+    for i, part in enumerate(c.partitions):
+        where = f"comm.partitions[{i}]"
+        seen: set[str] = set()
+        for g in part.groups:
+            for who in g:
+                if who not in team:
+                    raise walk.fail(f"{where}.groups", f"{who!r} is not in the team ({', '.join(team)})",
+                                    [list(x) for x in part.groups], did_you_mean(who, team))
+                if who in seen:
+                    raise walk.fail(f"{where}.groups", f"{who!r} is in two groups", [list(x) for x in part.groups])
+                seen.add(who)
+        if part.to_step is not None and part.to_step <= part.from_step:
+            raise walk.fail(f"{where}.to_step", f"must be after from_step ({part.from_step})", part.to_step)
+
+
 def _old_names(data: dict, walk: "_Walk") -> dict:
     """``data`` with ``run.near_miss_m`` (the old name of ``safety.separation_m``) moved there."""
     run = data.get("run")
@@ -767,11 +989,9 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     if t.mode == "scripted" and len(t.routes) < t.count:
         raise walk.fail("targets.routes", f"scripted mode needs one route per target ({t.count})", len(t.routes))
 
-    for i, ch in enumerate(sc.comm.changes):
-        if ch.loss is None and not ch.links:
-            raise walk.fail(f"comm.changes[{i}].loss", "a change needs a loss, links or both")
-
     team = [agent_id(i) for i in range(a.count)]
+    _check_comm(sc.comm, team, walk)
+
     for i, c in enumerate(sc.crashes):
         where = f"crashes[{i}]"
         if c.agent not in team:
@@ -851,7 +1071,8 @@ with the reason. `docs/internals.md` lists where the build departs from the thes
 Features beyond the plain tables, each shown below with an example: agents started at
 given positions (`start = "list"` with `start_positions_m`), scripted targets
 (`[[targets.routes]]`), the target filters (`[tracking]`), the cost weights (`[weights]`),
-per-link losses and scheduled changes (`[comm]` `links`, `[[comm.changes]]`), scheduled
+per-link losses and scheduled changes (`[comm]` `links`, `[[comm.changes]]`), link models
+(bursty loss, delay, range, bandwidth, partitions: `[comm.burst]` and below), scheduled
 process crashes and restarts (`[[crashes]]`) and no-fly zones as rectangles or polygons
 (`[[no_fly_zones]]`).
 
@@ -884,7 +1105,15 @@ _EXAMPLES = {
     "comm": '[comm]\nloss = 0.1                          # every link\n'
             'links = { "uav_0>*" = 1.0 }         # nothing uav_0 sends arrives\n\n'
             '[[comm.changes]]                    # from step 100 on\nstep = 100\n'
-            'links = { "*>uav_2" = 1.0 }\n\n[[comm.changes]]\nstep = 150\nloss = 0.0\n',
+            'links = { "*>uav_2" = 1.0 }\n\n[[comm.changes]]\nstep = 150\nloss = 0.0\n'
+            'delay = { steps = 2 }                # and every share from then on 2 steps late\n',
+    "comm.burst": '[comm.burst]                        # Gilbert-Elliott: 20 % lost, in bursts of 5 steps\n'
+                  'mean_loss = 0.2\nburst_steps = 5.0\n',
+    "comm.range": '[comm.range]\nd50_m = 800.0\nwidth_m = 100.0\ncutoff_m = 1200.0\n',
+    "comm.overrides": '[[comm.overrides]]                  # uav_0 hears everyone late\nlink = "*>uav_0"\n'
+                      'delay = { steps = 3, jitter_steps = 2 }\nbandwidth = { bytes_per_step = 20000 }\n',
+    "comm.partitions": '[[comm.partitions]]                 # two halves from step 40, healed at 80\n'
+                       'groups = [["uav_0", "uav_1"], ["uav_2", "uav_3"]]\nfrom_step = 40\nto_step = 80\n',
     "crashes": '[[crashes]]                         # SIGKILL uav_1\'s process at step 50\n'
                'agent = "uav_1"\nstep = 50\nrestart_step = 80                   # and start a new one at 80\n',
 }
@@ -900,6 +1129,7 @@ def _type_text(tp: Any, meta: dict) -> str:
             "numbers": lambda: "float or [float, ...]",
             "points": lambda: "[[x, y], ...]",
             "links": lambda: 'table "sender>receiver" = float',
+            "groups": lambda: "[[string, ...], ...]",
             "table": lambda: "table", "tables": lambda: "array of tables"}[kind]()
 
 

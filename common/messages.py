@@ -14,6 +14,7 @@ from typing import Iterable, Iterator
 import numpy as np
 
 SCHEMA_VERSION = 3
+HELD_WINDOW_STEPS = 62   # steps a share's held masks and extra footprints cover (a mask fits an int64)
 
 
 @dataclass(frozen=True)
@@ -177,6 +178,13 @@ class Share:
     u_mps2 : ndarray, shape (2,)
         The input this agent commanded at this step (its Cmd's), so that a peer knows the
         sender's state of the next step exactly (the safety layer's separating lines).
+    extra_footprints : tuple of Footprint
+        Footprints of earlier steps (``step - HELD_WINDOW_STEPS <= s < step``), the sender's
+        own (``comm.retransmit_steps``) and, with ``comm.repair``, any peer's that a peer was
+        seen to lack: late but not lost.
+    held : tuple of (sender, mask)
+        With ``comm.repair``: per team member, bit ``i`` of ``mask`` set when the sender's map
+        holds that member's footprint of step ``step - HELD_WINDOW_STEPS + i``.
     tracks : TrackTable
         The sender's track estimates (an agent sends its tracks sorted by target id).
     map_summary : ndarray, shape (by, bx), float
@@ -196,6 +204,8 @@ class Share:
     mission_achievement: float  # mean of this agent's C_global (thesis 4.2)
     stats: LinkStats = field(default_factory=LinkStats)
     u_mps2: np.ndarray = field(default_factory=lambda: np.zeros(2))  # the input sent with this step's Cmd
+    extra_footprints: tuple[Footprint, ...] = ()   # earlier footprints, any sender's (repair)
+    held: tuple[tuple[str, int], ...] = ()         # (sender, mask) of the footprints the sender holds
 
 
 class SafetyFlags(IntFlag):
@@ -264,11 +274,17 @@ class FaultChange:
     """launcher/operator -> agents: fault model change during a run.
 
     ``links`` maps ``"sender>receiver"`` (``*`` allowed on either side) to a loss probability.
+    ``params`` sets fields of ``common.faults.LinkParams`` (the other link models) for every
+    link, ``link_params`` per link pattern; ``partition`` (None: unchanged) is the groups of
+    agents that cannot hear each other from this change on, ``[]`` heals.
     """
 
     header: Header
     loss: float | None = None
     links: dict[str, float] = field(default_factory=dict)
+    params: dict[str, float] = field(default_factory=dict)
+    link_params: dict[str, dict[str, float]] = field(default_factory=dict)
+    partition: tuple[tuple[str, ...], ...] | None = None
 
 
 @dataclass(frozen=True)

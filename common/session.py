@@ -24,6 +24,14 @@ states explicitly is inserted over it (non-empty ``connect``/``listen``, ``multi
 when true, ``lease_ms`` when not None, and ``mode``). The loopback defaults above fill in only
 what the file leaves unset.
 
+Secure profile (``MeshConfig.tls``, ``--tls-dir DIR --tls-name NAME``): mutual TLS with a fleet
+CA (ZENOH-NOTES.md, "Security"). Every endpoint must then be ``tls/`` (or ``quic/``): a plain
+``tcp``/``udp`` one is refused, and a secure peer or router with no listen endpoint listens on
+``tls/127.0.0.1:0`` / ``tls/127.0.0.1:7447``, never on Zenoh's plain default. Keys are given as
+FILES, never inline (Zenoh logs inline keys when a connection fails); a key file that the group
+or others may read is refused before anything opens. ``MeshConfig.access_control`` is Zenoh's
+``access_control`` object, carried by the router (``common.access``).
+
 Shutdown: always open sessions in a ``with open_session(mc) as session:`` block (or call
 ``session.close()`` in a ``finally``). A session left open with a Python-callback subscriber
 keeps the interpreter from exiting at the end of the program -- the process hangs instead of
@@ -49,6 +57,7 @@ import argparse
 import json
 import re
 import socket
+import sys
 import threading
 import time
 from collections import deque
@@ -59,6 +68,7 @@ from typing import Any, Callable, Collection, Mapping
 import zenoh
 
 from common.edges import UNKNOWN, EdgeCounters
+from common.keys import is_valid_id
 
 MODES = ("peer", "client", "router")
 PEER_DEFAULT_LISTEN = "tcp/127.0.0.1:0"
@@ -68,6 +78,9 @@ DEFAULT_LEASE_MS = 1000
 _ENDPOINT = re.compile(r"(?P<proto>[a-z][a-z0-9-]*)/(?P<addr>[^?#]+)(?P<meta>\?[^#]*)?(?P<cfg>#.*)?")
 _IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
 _OTHER_PROTOCOLS = ("unixsock-stream", "unixpipe", "serial", "vsock")
+_SECURE_PROTOCOLS = ("tls", "quic")
+PEER_SECURE_LISTEN = "tls/127.0.0.1:0"
+ROUTER_SECURE_LISTEN = "tls/127.0.0.1:7447"
 _HOST_PORT = re.compile(r"(?P<host>\[[0-9A-Fa-f:.%a-zA-Z]+\]|[A-Za-z0-9_.\-]+):(?P<port>[0-9]{1,5})")
 
 
@@ -109,6 +122,41 @@ def validate_endpoint(endpoint: object, where: str = "endpoint") -> str:
 
 
 @dataclass(frozen=True)
+class TlsFiles:
+    """One node's mutual-TLS files: the fleet CA's certificate, the node's certificate (its
+    common name is the node's name in the access rules) and the node's private key, all PEM."""
+
+    ca_pem: str
+    cert_pem: str
+    key_pem: str
+
+
+def tls_files_in(directory: str | Path, name: str) -> TlsFiles:
+    """The files of node ``name`` in a fleet directory: ``ca.pem``, ``<name>.pem``, ``<name>.key``."""
+    d = Path(directory)
+    return TlsFiles(str(d / "ca.pem"), str(d / f"{name}.pem"), str(d / f"{name}.key"))
+
+
+def _check_tls_files(tls: TlsFiles) -> None:
+    """Raise MeshConfigError naming the file if one is missing or unreadable, or the key is
+    readable by its group or others (as ssh does: a key others can read is no secret)."""
+    for what, path in (("CA certificate", tls.ca_pem), ("certificate", tls.cert_pem), ("private key", tls.key_pem)):
+        p = Path(path)
+        if not p.is_file():
+            raise MeshConfigError(f"TLS {what} {path!r} does not exist (with --tls-dir DIR --tls-name NAME: "
+                                  "DIR/ca.pem, DIR/NAME.pem, DIR/NAME.key; swarmtrack certs issue DIR NAME)")
+        try:
+            with open(p, "rb"):
+                pass
+        except OSError as e:
+            raise MeshConfigError(f"TLS {what} {path!r} cannot be read: {e.strerror or e}") from None
+    mode = Path(tls.key_pem).stat().st_mode & 0o777
+    if mode & 0o077:
+        raise MeshConfigError(f"TLS private key {tls.key_pem!r} is readable by others (mode {mode:o}): "
+                              f"chmod 600 {tls.key_pem}")
+
+
+@dataclass(frozen=True)
 class MeshConfig:
     """How a process joins the mesh.
 
@@ -122,6 +170,10 @@ class MeshConfig:
         A user's Zenoh JSON5 file used as the base configuration.
     lease_ms : int or None
         ``transport/link/tx/lease``; None keeps the file's (or Zenoh's 10 s) value.
+    tls : TlsFiles or None
+        Mutual TLS with these files (the secure profile); every endpoint must be ``tls/``.
+    access_control : dict or None
+        Zenoh's ``access_control`` object (a router's rules, ``common.access``).
     """
 
     mode: str = "client"
@@ -130,6 +182,8 @@ class MeshConfig:
     multicast_scouting: bool = False
     config_file: str | None = None
     lease_ms: int | None = DEFAULT_LEASE_MS
+    tls: TlsFiles | None = None
+    access_control: dict | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -148,6 +202,28 @@ class MeshConfig:
         lease = self.lease_ms
         if lease is not None and (isinstance(lease, bool) or not isinstance(lease, int) or lease <= 0):
             raise MeshConfigError(f"lease_ms must be a positive integer or None (got {self.lease_ms!r})")
+        if self.tls is not None and not isinstance(self.tls, TlsFiles):
+            raise MeshConfigError(f"tls must be a TlsFiles (got {self.tls!r})")
+        if self.access_control is not None and not isinstance(self.access_control, dict):
+            raise MeshConfigError(f"access_control must be a dict (got {self.access_control!r})")
+        if self.tls is not None:
+            for name in ("connect", "listen"):
+                for endpoint in getattr(self, name):
+                    _require_secure(endpoint, name)
+
+
+def _require_secure(endpoint: str, where: str) -> None:
+    proto = endpoint.split("/", 1)[0]
+    if proto not in _SECURE_PROTOCOLS:
+        raise MeshConfigError(f"endpoint {endpoint!r} in {where} is plain {proto}: with TLS every endpoint "
+                              f"must be tls/HOST:PORT (or quic/)")
+
+
+def _endpoints(value: Any, mode: str) -> list[str]:
+    """The endpoints of a ``listen``/``connect`` value for ``mode`` (a list, or one list per mode)."""
+    if isinstance(value, dict):
+        value = value.get(mode)
+    return [e for e in value or () if isinstance(e, str)]
 
 
 def _load_file(path: str) -> zenoh.Config:
@@ -176,10 +252,15 @@ def zenoh_config(mc: MeshConfig) -> zenoh.Config:
     if mc.listen:
         _insert(conf, "listen/endpoints", list(mc.listen))
     elif conf.get_json("listen/endpoints") == unset_listen:
+        secure = mc.tls is not None
         if mc.mode == "peer":
-            _insert(conf, "listen/endpoints", [PEER_DEFAULT_LISTEN])
+            _insert(conf, "listen/endpoints", [PEER_SECURE_LISTEN if secure else PEER_DEFAULT_LISTEN])
         elif mc.mode == "router":
-            _insert(conf, "listen/endpoints", [ROUTER_DEFAULT_LISTEN])
+            _insert(conf, "listen/endpoints", [ROUTER_SECURE_LISTEN if secure else ROUTER_DEFAULT_LISTEN])
+    if mc.tls is not None:
+        _insert_tls(conf, mc)
+    if mc.access_control is not None:
+        _insert(conf, "access_control", mc.access_control)
     if mc.multicast_scouting:
         _insert(conf, "scouting/multicast/enabled", True)
     elif json.loads(conf.get_json("scouting/multicast/enabled")) is None:
@@ -195,25 +276,64 @@ def zenoh_config(mc: MeshConfig) -> zenoh.Config:
     return conf
 
 
+def _insert_tls(conf: zenoh.Config, mc: MeshConfig) -> None:
+    """The mTLS settings of ZENOH-NOTES.md "Security", after checking the files; every
+    endpoint of the result (a ``config_file``'s too) must be secure."""
+    tls = mc.tls
+    _check_tls_files(tls)
+    settings: dict[str, Any] = {"root_ca_certificate": tls.ca_pem, "enable_mtls": True,
+                                "verify_name_on_connect": True, "close_link_on_expiration": True,
+                                # a node certificate carries both EKUs: one pair serves listening and connecting
+                                "connect_private_key": tls.key_pem, "connect_certificate": tls.cert_pem}
+    if mc.mode != "client":
+        settings.update(listen_private_key=tls.key_pem, listen_certificate=tls.cert_pem)
+    for key, value in settings.items():
+        _insert(conf, f"transport/link/tls/{key}", value)
+    for name in ("connect", "listen"):
+        for endpoint in _endpoints(json.loads(conf.get_json(f"{name}/endpoints")), mc.mode):
+            _require_secure(endpoint, f"{name}/endpoints" + (f" of {mc.config_file}" if mc.config_file else ""))
+
+
+def _init_zenoh_log() -> None:
+    """Zenoh's own log, only if ``RUST_LOG`` asks for it: a refused TLS link says why only there."""
+    try:
+        zenoh.try_init_log_from_env()
+    except Exception:  # noqa: BLE001 - already set up by the program: keep its choice
+        pass
+
+
+def _tls_hint(mc: MeshConfig) -> str:
+    """What to check when a secure session failed to open (Zenoh only says "Unable to connect";
+    the reason is in its log, ``RUST_LOG=warn``)."""
+    tls = mc.tls
+    return (f"; with TLS check that the router listens on tls/ at that address, that {tls.cert_pem} is "
+            f"signed by the CA the router trusts (this node trusts {tls.ca_pem}), is not expired and is "
+            f"the certificate of {tls.key_pem}, and that the router's certificate names the host in --connect "
+            "(set RUST_LOG=warn to see Zenoh's reason)")
+
+
 def open_session(mc: MeshConfig) -> zenoh.Session:
     """Open a Zenoh session for ``mc``; use as ``with open_session(mc) as session:``.
 
     Raises MeshConfigError for a bad configuration, MeshOpenError when Zenoh cannot open it.
     """
     conf = zenoh_config(mc)
+    if mc.tls is not None:
+        _init_zenoh_log()
     try:
         return zenoh.open(conf)
     except Exception as e:  # noqa: BLE001
         where = f"connect={list(mc.connect)} listen={list(mc.listen)}"
         if mc.config_file:
             where += f" config_file={mc.config_file!r}"
-        raise MeshOpenError(f"could not open a Zenoh {mc.mode} session ({where}): {e}") from None
+        hint = _tls_hint(mc) if mc.tls is not None else ""
+        raise MeshOpenError(f"could not open a Zenoh {mc.mode} session ({where}): {e}{hint}") from None
 
 
 # ---------------------------------------------------------------- command line
 
 def add_mesh_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add ``--mode --connect --listen --zenoh-config --multicast-scouting --lease-ms``."""
+    """Add ``--mode --connect --listen --zenoh-config --multicast-scouting --lease-ms --tls-dir --tls-name``."""
     g = parser.add_argument_group("Zenoh mesh")
     g.add_argument("--mode", choices=MODES, default=None,
                    help="Zenoh mode (default: the --zenoh-config file's, else client)")
@@ -227,6 +347,11 @@ def add_mesh_arguments(parser: argparse.ArgumentParser) -> None:
                    help="enable UDP multicast discovery (leaves loopback; off by default)")
     g.add_argument("--lease-ms", type=int, default=None, metavar="MS",
                    help=f"link lease (default {DEFAULT_LEASE_MS}; with --zenoh-config: the file's)")
+    g.add_argument("--tls-dir", default=None, metavar="DIR",
+                   help="mutual TLS with the fleet files DIR/ca.pem, DIR/NAME.pem, DIR/NAME.key "
+                        "(swarmtrack certs); every endpoint must then be tls/HOST:PORT")
+    g.add_argument("--tls-name", default=None, metavar="NAME",
+                   help="this node's certificate name in --tls-dir (e.g. uav_3, world)")
 
 
 def mesh_config_from_args(ns: argparse.Namespace) -> MeshConfig:
@@ -247,9 +372,33 @@ def mesh_config_from_args(ns: argparse.Namespace) -> MeshConfig:
     lease_ms = ns.lease_ms
     if lease_ms is None and config_file is None:
         lease_ms = DEFAULT_LEASE_MS
+    tls_dir, tls_name = getattr(ns, "tls_dir", None), getattr(ns, "tls_name", None)
+    if (tls_dir is None) != (tls_name is None):
+        raise MeshConfigError("--tls-dir and --tls-name go together (the fleet directory and this node's name)")
+    tls = None
+    if tls_dir is not None:
+        if not is_valid_id(tls_name):
+            raise MeshConfigError(f"--tls-name {tls_name!r}: expected a node name such as uav_3 or world")
+        tls = tls_files_in(tls_dir, tls_name)
     return MeshConfig(mode=mode, connect=tuple(ns.connect or ()), listen=tuple(ns.listen or ()),
                       multicast_scouting=bool(ns.multicast_scouting), config_file=config_file,
-                      lease_ms=lease_ms)
+                      lease_ms=lease_ms, tls=tls)
+
+
+def node_exit_code(prog: str, body: Callable[[], int]) -> int:
+    """A node's ``main``: ``body()``, with a bad scenario (``common.config.exit_code_of``: exit
+    2) and a mesh that cannot be configured (exit 2) or opened (exit 1: a refused
+    certificate, no router) said in one line on stderr instead of a traceback."""
+    from common.config import exit_code_of
+
+    try:
+        return exit_code_of(prog, body)
+    except MeshConfigError as exc:
+        print(f"{prog}: bad mesh configuration: {exc}", file=sys.stderr)
+        return 2
+    except MeshOpenError as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return 1
 
 
 # ---------------------------------------------------------------- helpers

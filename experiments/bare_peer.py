@@ -16,7 +16,7 @@ import time
 import zenoh
 
 from common import keys
-from common.session import MeshConfig, open_session
+from common.session import MeshConfig, open_session, tls_files_in
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -27,6 +27,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--bytes", type=int, required=True)
     p.add_argument("--run", required=True)
     p.add_argument("--connect", required=True)
+    p.add_argument("--tls-dir", default=None, help="mutual TLS with this fleet directory's files for --id")
     args = p.parse_args(argv)
     prefix = keys.run_prefix(args.run)
     counts: dict[int, int] = {}
@@ -46,7 +47,8 @@ def main(argv: list[str] | None = None) -> int:
             cond.notify()
 
     pad = b"\0" * max(0, args.bytes - 4)
-    with open_session(MeshConfig(mode="client", connect=(args.connect,))) as s:
+    tls = None if args.tls_dir is None else tls_files_in(args.tls_dir, args.id)
+    with open_session(MeshConfig(mode="client", connect=(args.connect,), tls=tls)) as s:
         sub = s.declare_subscriber(f"{prefix}/bare/*/msg", on_msg)
         pub = s.declare_publisher(f"{prefix}/bare/{args.id}/msg", congestion_control=zenoh.CongestionControl.BLOCK)
         live_sub = s.liveliness().declare_subscriber(f"{prefix}/alive/*", on_alive, history=True)

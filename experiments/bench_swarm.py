@@ -10,6 +10,11 @@ CPU milliseconds per step of one agent process, of the world, of the launcher (r
 recorder), their total, how many cores were busy, and ``cpu_bound_steps_per_s``: the rate
 at which the machine's cores would be saturated by that total -- the ceiling for this
 code on this machine, however well the processes were scheduled.
+
+With ``--secure`` each N is measured twice, plain then secure (``RunOptions.secure``: mutual
+TLS and the router's access rules; the bare exchange over mutual TLS too, certificates in a
+temporary directory), one line each with ``"secure"`` false/true: the cost of TLS per step is
+the difference of their ``total_ms_per_step`` (and of ``1 / steps_per_s``).
 """
 
 from __future__ import annotations
@@ -21,25 +26,30 @@ import subprocess
 import sys
 import tempfile
 import time
+from contextlib import nullcontext
 from pathlib import Path
 
 from common.config import load_scenario
-from common.session import MeshConfig, free_port, open_session
+from common.session import MeshConfig, free_port, open_session, tls_files_in
 from experiments.launcher import ZENOH_RUNTIME_LEAN, RunOptions, launch
 
 DEFAULT = Path(__file__).parent / "scenarios" / "default.toml"
 
 
-def bare_rounds_per_s(n: int, rounds: int, n_bytes: int) -> float:
-    """All-to-all rounds per second of n processes through one Python router."""
+def bare_rounds_per_s(n: int, rounds: int, n_bytes: int, tls_dir: Path | None = None) -> float:
+    """All-to-all rounds per second of n processes through one Python router (over mutual TLS
+    with the certificates ``p0``.. and ``router`` of ``tls_dir`` if given)."""
     port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = f"{'tcp' if tls_dir is None else 'tls'}/127.0.0.1:{port}"
     run = f"bare{port}"
-    with open_session(MeshConfig(mode="router", listen=(endpoint,))):
+    router = MeshConfig(mode="router", listen=(endpoint,),
+                        tls=None if tls_dir is None else tls_files_in(tls_dir, "router"))
+    with open_session(router):
         env = dict(os.environ, ZENOH_RUNTIME=os.environ.get("ZENOH_RUNTIME", ZENOH_RUNTIME_LEAN))
+        tls_args = [] if tls_dir is None else ["--tls-dir", str(tls_dir)]
         procs = [subprocess.Popen([sys.executable, "-m", "experiments.bare_peer", "--id", f"p{i}", "--n", str(n),
                                    "--rounds", str(rounds), "--bytes", str(n_bytes), "--run", run,
-                                   "--connect", endpoint], stdout=subprocess.PIPE, text=True, env=env)
+                                   "--connect", endpoint, *tls_args], stdout=subprocess.PIPE, text=True, env=env)
                  for i in range(n)]
         try:
             outs = [p.communicate(timeout=300)[0] for p in procs]
@@ -62,24 +72,42 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--n", default="4,8,20", help="team sizes")
     p.add_argument("--steps", type=int, default=300)
     p.add_argument("--rounds", type=int, default=1000)
+    p.add_argument("--secure", action="store_true",
+                   help="for each N, a plain and a secure (mutual TLS, access rules) line")
     args = p.parse_args(argv)
     base = load_scenario(DEFAULT)
     for n in [int(x) for x in args.n.split(",")]:
-        sc = base.with_overrides(agents=n, targets=n, steps=args.steps, seed=1)
-        with tempfile.TemporaryDirectory() as tmp:
-            run = f"bench-n{n}-{int(time.time())}"
-            summary = launch(RunOptions(scenario=sc, run=run, out_dir=Path(tmp) / run, progress=False,
-                                        plots=False))
-        share_bytes = summary["share_bytes_per_agent_step"]
-        bare = bare_rounds_per_s(n, args.rounds, int(round(share_bytes)))
-        steps_per_s = summary["steps_per_s"]
-        line = {"n": n, "grid": "160x100", "steps": args.steps, "steps_per_s": steps_per_s,
-                "bare_rounds_per_s": round(bare, 1), "ratio": round(steps_per_s / bare, 3),
-                "share_bytes_per_agent_step": round(share_bytes, 1)}
-        cpu = summary.get("cpu") or {}
-        if cpu:
-            line.update({k: cpu[k] for k in ("agent_ms_per_step", "world_ms_per_step", "launcher_ms_per_step",
-                                             "total_ms_per_step", "cores_busy")})
-            line["cpu_bound_steps_per_s"] = round(1e3 * cpu["cores"] / cpu["total_ms_per_step"], 1)
-        print(json.dumps(line), flush=True)
+        for secure in ((False, True) if args.secure else (False,)):
+            print(json.dumps(bench_line(base, n, args.steps, args.rounds, secure, args.secure)), flush=True)
     return 0
+
+
+def bench_line(base, n: int, steps: int, rounds: int, secure: bool, say_secure: bool) -> dict:
+    """One JSON line: a lockstep run of ``n`` agents and the bare exchange at its share size."""
+    sc = base.with_overrides(agents=n, targets=n, steps=steps, seed=1)
+    with tempfile.TemporaryDirectory() as tmp:
+        run = f"bench-n{n}-{int(time.time())}"
+        summary = launch(RunOptions(scenario=sc, run=run, out_dir=Path(tmp) / run, progress=False,
+                                    plots=False, secure=secure))
+    share_bytes = summary["share_bytes_per_agent_step"]
+    with (tempfile.TemporaryDirectory(prefix="swarmtrack-certs-") if secure else nullcontext()) as certs:
+        tls_dir = None
+        if certs is not None:
+            from experiments.certs import init_ca, issue
+
+            tls_dir = Path(certs) / "fleet"
+            init_ca(tls_dir)
+            issue(tls_dir, [*(f"p{i}" for i in range(n)), "router"])
+        bare = bare_rounds_per_s(n, rounds, int(round(share_bytes)), tls_dir)
+    steps_per_s = summary["steps_per_s"]
+    line = {"n": n, "grid": "160x100", "steps": steps}
+    if say_secure:
+        line["secure"] = secure
+    line.update({"steps_per_s": steps_per_s, "bare_rounds_per_s": round(bare, 1),
+                 "ratio": round(steps_per_s / bare, 3), "share_bytes_per_agent_step": round(share_bytes, 1)})
+    cpu = summary.get("cpu") or {}
+    if cpu:
+        line.update({k: cpu[k] for k in ("agent_ms_per_step", "world_ms_per_step", "launcher_ms_per_step",
+                                         "total_ms_per_step", "cores_busy")})
+        line["cpu_bound_steps_per_s"] = round(1e3 * cpu["cores"] / cpu["total_ms_per_step"], 1)
+    return line

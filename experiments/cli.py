@@ -15,7 +15,7 @@ from common.config import Scenario, ScenarioError, did_you_mean, exit_code_of, l
 
 BUILTIN_SCENARIOS = Path(__file__).parent / "scenarios"
 # commands of the lab: they need the ``lab`` extra (plots, progress bars, the twin's thread limit)
-LAB_COMMANDS = {"run", "replay", "plot", "sweep", ("bench", "swarm")}
+LAB_COMMANDS = {"run", "replay", "plot", "sweep", "study", "certs", ("bench", "swarm")}
 
 EXAMPLES = {
     "run": "swarmtrack run --agents 6 --targets 4 --steps 300 --loss 0.2 --seed 7 --out runs/study1",
@@ -23,7 +23,9 @@ EXAMPLES = {
     "replay": "swarmtrack replay runs/study1",
     "plot": "swarmtrack plot runs/study1 --animate 40",
     "sweep": "swarmtrack sweep --agents 2,4,8 --loss 0,0.2,0.5 --seeds 5 --jobs 2 --out runs/sweep1",
+    "study": "swarmtrack study links --out runs/links",
     "bench": "swarmtrack bench core   |   swarmtrack bench swarm",
+    "certs": "swarmtrack certs init fleet/   then   swarmtrack certs issue fleet/ uav_0 uav_1 world operator router",
 }
 
 
@@ -57,9 +59,14 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"swarmtrack run: {out} holds a finished run ({out / 'summary.json'}); choose another --out "
               "or pass --overwrite", file=sys.stderr)
         return 2
+    secure = args.secure or args.certs is not None
+    if secure and args.in_process:
+        print("swarmtrack run: --secure is a property of the mesh; --in-process has none", file=sys.stderr)
+        return 2
     opts = RunOptions(scenario=sc, run=run, out_dir=out, realtime=args.realtime,
                       progress=not args.no_progress, plots=not args.no_plots, animate_frames=args.animate,
-                      cost_step=args.cost_step, cost_agent=args.cost_agent, strict=args.strict)
+                      cost_step=args.cost_step, cost_agent=args.cost_agent, strict=args.strict, secure=secure,
+                      certs_dir=Path(args.certs) if args.certs is not None else None)
     try:
         if args.in_process:
             from experiments.twin import TwinUnsupported, check_supported, run_in_process
@@ -122,6 +129,12 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return sweep_main(args)
 
 
+def cmd_study(args: argparse.Namespace) -> int:
+    from experiments.study import study_main
+
+    return study_main(args)
+
+
 def cmd_inject(args: argparse.Namespace) -> int:
     from experiments.inject import main as inject
 
@@ -134,6 +147,38 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from experiments.bench_swarm import main as bench_swarm
 
     return bench_swarm(args.rest)
+
+
+def cmd_certs(args: argparse.Namespace) -> int:
+    from experiments.certs import CertError, check_tls_files, init_ca, issue, tls_files
+
+    if args.action == "acl":
+        # the router's access rules for a run of this scenario's team, as a Zenoh JSON5 file
+        from common.access import access_control
+
+        sc = _scenario_from_args(args)
+        print(json.dumps({"access_control": access_control(args.run, sc.agent_ids())}, indent=1))
+        return 0
+    d = Path(args.dir)
+    try:
+        if args.action == "init":
+            init_ca(d, days=args.days, overwrite=args.overwrite)
+            written = [d / "ca.pem", d / "ca.key"]
+        elif args.action == "issue":
+            written = issue(d, args.names, days=args.days, hosts=args.host, overwrite=args.overwrite)
+        else:
+            bad = 0
+            for name in args.names:
+                problems = check_tls_files(tls_files(d, name), name=name)
+                bad += bool(problems)
+                print(f"{name}: " + ("ok" if not problems else "; ".join(problems)))
+            return 1 if bad else 0
+    except CertError as exc:
+        print(f"swarmtrack certs {args.action}: {exc}", file=sys.stderr)
+        return 2
+    for path in written:  # paths only: never key material
+        print(path)
+    return 0
 
 
 def missing_extra(extra: str) -> list[str]:
@@ -186,6 +231,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--strict", action="store_true",
                    help="exit with code 3 if the run is not exact (summary.json: exact, inexact_reasons); "
                         "the run folder is still written")
+    r.add_argument("--secure", action="store_true",
+                   help="every link mutual TLS with a certificate per node, and the router carries the "
+                        "roster's access rules (certificates made for the run in a temporary directory)")
+    r.add_argument("--certs", metavar="DIR",
+                   help="with --secure (implied): the fleet directory of `swarmtrack certs init`; "
+                        "missing node certificates are issued there")
     r.add_argument("--out", help="run folder (default runs/<run>)")
     r.add_argument("--overwrite", action="store_true", help="run even if the folder holds a finished run")
     r.add_argument("--run", help="run id (default: derived from scenario, team, seed and time)")
@@ -218,6 +269,15 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--out", default="runs/sweep", help="sweep folder")
     sw.set_defaults(func=cmd_sweep)
 
+    st = add("study", "Run a built-in study (a sweep with its figure), e.g. 'links': loss models and repair.")
+    st.add_argument("name", help="built-in study (experiments/studies/NAME.toml), e.g. links")
+    st.add_argument("--out", default=None, help="study folder (default runs/study_NAME)")
+    st.add_argument("--seeds", type=int, default=None, help="seeds per point (default: the study's)")
+    st.add_argument("--steps", type=int, default=None, help="steps per run (default: the study's)")
+    st.add_argument("--loss", type=_floats, default=None, help="mean losses (default: the study's)")
+    st.add_argument("--jobs", type=int, default=None, help="runs in parallel (default: the study's)")
+    st.set_defaults(func=cmd_study)
+
     inj = add("inject", "Change a running team's link faults or cost weights (swarmtrack inject RUN_DIR -h).")
     inj.add_argument("rest", nargs=argparse.REMAINDER, help="RUN_DIR and options (see swarmtrack inject RUN_DIR -h)")
     inj.set_defaults(func=cmd_inject)
@@ -226,6 +286,37 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("what", choices=("core", "swarm"))
     b.add_argument("rest", nargs=argparse.REMAINDER, help="options passed to the benchmark")
     b.set_defaults(func=cmd_bench)
+
+    c = add("certs", "The fleet's TLS certificates for --secure runs and onboard use: a CA, then a "
+                     "certificate and key per node (keys mode 0600; only file paths are printed).")
+    cs = c.add_subparsers(dest="action", required=True)
+    ci = cs.add_parser("init", help="create the fleet CA (DIR/ca.pem, DIR/ca.key; DIR mode 0700)",
+                       allow_abbrev=False)
+    ci.add_argument("dir", metavar="DIR")
+    ci.add_argument("--days", type=int, default=365, help="validity in days (default 365)")
+    ci.add_argument("--overwrite", action="store_true",
+                    help="replace an existing CA (every certificate it signed stops working)")
+    cis = cs.add_parser("issue", help="issue DIR/NAME.pem and DIR/NAME.key per node, signed by DIR's CA",
+                        allow_abbrev=False)
+    cis.add_argument("dir", metavar="DIR")
+    cis.add_argument("names", nargs="+", metavar="NAME",
+                     help="node names: agent ids, world, operator, recorder, launcher, router")
+    cis.add_argument("--days", type=int, default=365, help="validity in days (default 365)")
+    cis.add_argument("--host", action="append", default=[], metavar="HOST",
+                     help="another IP address or DNS name the node is reached by (a router on another "
+                          "host; 127.0.0.1 and localhost are always in); repeatable")
+    cis.add_argument("--overwrite", action="store_true", help="replace existing files of these names")
+    cc = cs.add_parser("check", help="say what is wrong with nodes' files (missing, mode, expired, other CA, "
+                                     "name); exit 1 if anything is", allow_abbrev=False)
+    cc.add_argument("dir", metavar="DIR")
+    cc.add_argument("names", nargs="+", metavar="NAME")
+    ca = cs.add_parser("acl", help="print the router's access rules for a run of a scenario's team (a Zenoh "
+                                   "JSON5 file for --zenoh-config)", allow_abbrev=False)
+    ca.add_argument("--run", required=True, help="run id (the key prefix swarmtrack/<run>/...)")
+    ca.add_argument("--scenario", help="scenario TOML file or built-in name (default: built-in 'default')")
+    ca.add_argument("--agents", type=int, default=None, help="team size override")
+    ca.set_defaults(targets=None, steps=None, seed=None, loss=None)
+    c.set_defaults(func=cmd_certs)
     return p
 
 

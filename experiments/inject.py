@@ -7,6 +7,11 @@ every agent applies at the same step (``--at-step``, default: the current step p
 :func:`lead_steps` -- half a second of the run's observed pace, at least two steps -- so
 that the message reaches every agent before any of them gets there; in lockstep the run
 then stays reproducible given that step). Prints one JSON line per message sent.
+
+A secure run (``swarmtrack run --secure``; its endpoint is ``tls/``) needs the operator's
+certificate: ``--tls-dir DIR`` (default: the run's fleet directory named in ``launch.json``,
+while the run lasts) and ``--tls-name`` (default ``operator``, the name the access rules let
+put weights and faults).
 """
 
 from __future__ import annotations
@@ -23,9 +28,9 @@ import zenoh
 
 from common import codec, keys
 from common.config import CostWeights
-from common.faults import check_probability, parse_link
+from common.faults import MODELS, Partition, check_probability, model_params, parse_link
 from common.messages import FaultChange, Header, MissionWeights
-from common.session import MeshConfig, open_session
+from common.session import MeshConfig, MeshConfigError, MeshOpenError, open_session, tls_files_in
 
 LEAD_STEPS = 2          # default: apply at least this many steps after the current one
 LEAD_S = 0.5            # ... and at least this much run time ahead, at the run's observed pace
@@ -40,6 +45,17 @@ class InjectError(RuntimeError):
 
 def read_launch(run_dir: Path) -> tuple[str, str, float]:
     """``(run id, router endpoint, dt_s)`` from ``run_dir/logs/launch.json``."""
+    info = _launch_info(run_dir)
+    return info["run"], info["endpoint"], float(info["dt_s"])
+
+
+def launch_tls_dir(run_dir: Path) -> Path | None:
+    """The fleet directory a secure run's ``launch.json`` names (None: not a secure run)."""
+    tls_dir = _launch_info(run_dir).get("tls_dir")
+    return Path(tls_dir) if isinstance(tls_dir, str) else None
+
+
+def _launch_info(run_dir: Path) -> dict:
     path = run_dir / "logs" / "launch.json"
     try:
         info = json.loads(path.read_text())
@@ -52,7 +68,7 @@ def read_launch(run_dir: Path) -> tuple[str, str, float]:
                            else (None, None, None))
     if not isinstance(run, str) or not isinstance(endpoint, str) or not isinstance(dt_s, (int, float)):
         raise InjectError(f"{path}: needs fields 'run', 'endpoint' (strings) and 'dt_s' (a number); got {info!r}")
-    return run, endpoint, float(dt_s)
+    return info
 
 
 def parse_links(items: list[str]) -> dict[str, float]:
@@ -69,6 +85,72 @@ def parse_links(items: list[str]) -> dict[str, float]:
             raise InjectError(f"--link {item!r}: {exc}") from None
         links[pattern] = p
     return links
+
+
+def _model_fields(item: str, text: str, option: str) -> tuple[str, str, float]:
+    """``"delay.steps=2"`` -> ``("delay", "steps", 2.0)``; InjectError naming ``option`` and ``item``."""
+    name, sep, value = text.partition("=")
+    model, dot, key = name.partition(".")
+    if not (sep and dot and model and key):
+        raise InjectError(f"{option} {item!r}: expected MODEL.FIELD=VALUE (models: {', '.join(MODELS)})")
+    try:
+        return model, key, float(value)
+    except ValueError:
+        raise InjectError(f"{option} {item!r}: {value!r} is not a number") from None
+
+
+def _params_of(given: dict[str, dict[str, float]], option: str) -> dict[str, float]:
+    out: dict[str, float] = {}
+    for model, fields in given.items():
+        try:
+            out.update(model_params(model, fields))
+        except ValueError as exc:
+            raise InjectError(f"{option}: {exc}") from None
+    return out
+
+
+def parse_models(items: list[str]) -> dict[str, float]:
+    """``["burst.mean_loss=0.3", "burst.burst_steps=5", "delay.steps=2"]`` -> the
+    ``common.faults.LinkParams`` fields of every link; each model named replaces that model
+    (its fields not given at their defaults), as a ``[comm.<model>]`` table does."""
+    given: dict[str, dict[str, float]] = {}
+    for item in items:
+        model, key, value = _model_fields(item, item, "--model")
+        given.setdefault(model, {})[key] = value
+    return _params_of(given, "--model")
+
+
+def parse_link_models(items: list[str]) -> dict[str, dict[str, float]]:
+    """``["uav_0>*:delay.steps=2"]`` -> ``{"uav_0>*": {delay fields}}`` (as ``--model``, per link)."""
+    given: dict[str, dict[str, dict[str, float]]] = {}
+    for item in items:
+        pattern, sep, rest = item.partition(":")
+        try:
+            if not sep:
+                raise ValueError("expected SENDER>RECEIVER:MODEL.FIELD=VALUE")
+            parse_link(pattern)
+        except ValueError as exc:
+            raise InjectError(f"--link-model {item!r}: {exc}") from None
+        model, key, value = _model_fields(item, rest, "--link-model")
+        given.setdefault(pattern, {}).setdefault(model, {})[key] = value
+    return {pattern: _params_of(models, f"--link-model {pattern!r}") for pattern, models in given.items()}
+
+
+def parse_partition(groups: list[str], heal: bool) -> tuple[tuple[str, ...], ...] | None:
+    """``--partition uav_0,uav_1 --partition uav_2`` -> the groups; ``--heal`` -> ``()``;
+    neither -> None (unchanged)."""
+    if heal and groups:
+        raise InjectError("give --partition or --heal, not both")
+    if heal:
+        return ()
+    if not groups:
+        return None
+    parts = tuple(tuple(a for a in g.split(",") if a) for g in groups)
+    try:
+        Partition(groups=parts, from_step=0)
+    except ValueError as exc:
+        raise InjectError(f"--partition {' '.join(groups)!r}: {exc}") from None
+    return parts
 
 
 def parse_weights(items: list[str]) -> dict[str, float]:
@@ -146,8 +228,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--loss", type=float, default=None, help="new default loss probability of every link")
     p.add_argument("--link", action="append", default=[], metavar="SENDER>RECEIVER=P",
                    help="loss of matching links ('*' on either side); repeatable")
+    p.add_argument("--model", action="append", default=[], metavar="MODEL.FIELD=VALUE",
+                   help="a link model of every link, as the scenario's [comm.MODEL] tables (burst, delay, range, "
+                        "bandwidth; e.g. burst.mean_loss=0.3 with burst.burst_steps=5, delay.steps=2); repeatable")
+    p.add_argument("--link-model", action="append", default=[], metavar="SENDER>RECEIVER:MODEL.FIELD=VALUE",
+                   help="a link model of matching links ('*' on either side); repeatable")
+    p.add_argument("--partition", action="append", default=[], metavar="ID,ID,...",
+                   help="one group of agents that cannot hear the others (agents in no group form one more); "
+                        "repeatable; replaces the partition in effect")
+    p.add_argument("--heal", action="store_true", help="end the partition in effect")
     p.add_argument("--weight", action="append", default=[], metavar="NAME=VALUE",
                    help="a cost weight (e.g. target_attraction=2); repeatable")
+    p.add_argument("--tls-dir", type=Path, default=None, metavar="DIR",
+                   help="a secure run: the fleet directory with ca.pem and NAME.pem/NAME.key "
+                        "(default: the run's own, named in its launch.json)")
+    p.add_argument("--tls-name", default="operator", metavar="NAME",
+                   help="whose certificate to use in --tls-dir (default: operator)")
     p.add_argument("--at-step", type=int, default=None,
                    help=f"step to apply at (default: now + {LEAD_S} s of the run's pace, at least {LEAD_STEPS} steps)")
     return p
@@ -157,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return _main(args)
-    except InjectError as exc:
+    except (InjectError, MeshConfigError, MeshOpenError) as exc:
         print(f"swarmtrack inject: {exc}", file=sys.stderr)
         return 2
 
@@ -169,19 +265,35 @@ def _main(args: argparse.Namespace) -> int:
         except ValueError as exc:
             raise InjectError(str(exc)) from None
     links, weights = parse_links(args.link), parse_weights(args.weight)
-    if args.loss is None and not links and not weights:
-        raise InjectError("nothing to inject: give --loss, --link or --weight")
+    params, link_params = parse_models(args.model), parse_link_models(args.link_model)
+    partition = parse_partition(args.partition, args.heal)
+    faults = args.loss is not None or links or params or link_params or partition is not None
+    if not faults and not weights:
+        raise InjectError("nothing to inject: give --loss, --link, --model, --link-model, --partition, --heal "
+                          "or --weight")
     run, endpoint, dt_s = read_launch(args.run_dir)
-    with open_session(MeshConfig(mode="client", connect=(endpoint,))) as session:
+    mesh = MeshConfig(mode="client", connect=(endpoint,))
+    if endpoint.startswith("tls/"):
+        tls_dir = args.tls_dir or launch_tls_dir(args.run_dir)
+        if tls_dir is None or not tls_dir.is_dir():
+            raise InjectError(f"run {run!r} is secure ({endpoint}): give --tls-dir DIR holding ca.pem, "
+                              f"{args.tls_name}.pem and {args.tls_name}.key" + ("" if tls_dir is None else
+                                                                                f" ({tls_dir} is gone)"))
+        mesh = MeshConfig(mode="client", connect=(endpoint,), tls=tls_files_in(tls_dir, args.tls_name))
+    with open_session(mesh) as session:
         if args.at_step is not None:
             step = args.at_step
         else:
             now, pace = current_step(session, run, STEP_WAIT_S)
             step = now + lead_steps(pace)
         header = Header("operator", step, step * dt_s)
-        if args.loss is not None or links:
-            _publish(session, keys.faults(run), codec.encode(FaultChange(header=header, loss=args.loss, links=links)))
-            print(json.dumps({"sent": "fault_change", "run": run, "step": step, "loss": args.loss, "links": links}))
+        if faults:
+            change = FaultChange(header=header, loss=args.loss, links=links, params=params, link_params=link_params,
+                                 partition=partition)
+            _publish(session, keys.faults(run), codec.encode(change))
+            print(json.dumps({"sent": "fault_change", "run": run, "step": step, "loss": args.loss, "links": links,
+                              "params": params, "link_params": link_params,
+                              "partition": None if partition is None else [list(g) for g in partition]}))
         if weights:
             _publish(session, keys.mission_weights(run), codec.encode(MissionWeights(header=header, weights=weights)))
             print(json.dumps({"sent": "mission_weights", "run": run, "step": step, "weights": weights}))

@@ -8,6 +8,13 @@ Ctrl-C or SIGTERM (a batch system or a sweep stopping it), or when a child fails
 agent killed by a signal is a fault under study (the world drops it from the roster and
 the run goes on); an agent or world that exits with an error ends the run with a message
 naming it and the tail of its log.
+
+With ``secure`` (``swarmtrack run --secure``) every link is mutual TLS (``tls/127.0.0.1:PORT``)
+with a certificate per node, and the router carries the access rules of the roster
+(``common.access``): a fleet CA and certificates are made for the run in a fresh 0700
+temporary directory outside the run folder (removed when the run ends), or taken from
+``certs_dir`` (missing node certificates are issued there). No key ever enters the run folder:
+``logs/launch.json`` names the directory, not its contents.
 """
 
 from __future__ import annotations
@@ -15,9 +22,11 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from contextlib import contextmanager
@@ -31,7 +40,7 @@ from common.config import Scenario, dump_scenario
 from common.edges import EdgeCounters
 from common.mapquery import query_map
 from common.messages import MapSnapshot
-from common.session import DEFAULT_LEASE_MS, MeshConfig, free_port, open_session
+from common.session import DEFAULT_LEASE_MS, MeshConfig, free_port, open_session, tls_files_in
 from experiments.recorder import Recorder, load_records
 
 
@@ -78,6 +87,8 @@ class RunOptions:
     agent_args: tuple[str, ...] = ()
     extra_env: dict[str, str] = field(default_factory=dict)
     on_step: Callable[[int, "RunContext"], None] | None = None  # called as steps complete (tests, fault scripts)
+    secure: bool = False           # mutual TLS and the roster's access rules (module docstring)
+    certs_dir: Path | None = None  # with secure: the fleet's directory (default: a temporary one)
 
 
 @dataclass(frozen=True)
@@ -85,13 +96,15 @@ class RunContext:
     """What a step hook may use: the router session, the run id, the children's current PIDs
     and ``restart_agent(agent_id) -> pid``, which starts a new process for an agent whose
     process is gone (same arguments; its log is ``<agent>.restart<n>.log``). The launcher
-    owns the new process as its other children: it ends it with the run."""
+    owns the new process as its other children: it ends it with the run. ``tls_dir`` is the
+    fleet's directory of a secure run (None otherwise)."""
 
     session: object
     run: str
     endpoint: str
     pids: dict[str, int]
     restart_agent: Callable[[str], int]
+    tls_dir: Path | None = None
 
 
 @dataclass
@@ -227,17 +240,67 @@ def signals_held() -> Iterator[None]:
             signal.signal(sig, handler)
 
 
+@contextmanager
+def fleet(opts: RunOptions) -> Iterator[Path | None]:
+    """The directory of the run's certificates while the block runs (None unless ``secure``):
+    ``opts.certs_dir`` with every missing node certificate issued (and a CA made there if it
+    has none), or a new 0700 temporary directory, removed afterwards."""
+    if not opts.secure:
+        yield None
+        return
+    from experiments.certs import CertError, fleet_names, init_ca, issue
+
+    try:
+        names = fleet_names(opts.scenario.agent_ids())
+        if opts.certs_dir is not None:
+            d = _complete_fleet(Path(opts.certs_dir), names, init_ca, issue)
+    except CertError as exc:
+        raise RunFailed(f"--secure: {exc}") from None
+    if opts.certs_dir is not None:
+        yield d
+        return
+    parent = Path(tempfile.mkdtemp(prefix="swarmtrack-certs-"))  # mode 0700
+    try:
+        d = parent / "fleet"
+        init_ca(d)
+        issue(d, names)
+        yield d
+    finally:
+        shutil.rmtree(parent, ignore_errors=True)
+
+
+def _complete_fleet(d: Path, names: list[str], init_ca: Callable, issue: Callable) -> Path:
+    """``d`` with a certificate and key for each of ``names``: the missing ones issued by the CA
+    in ``d`` (made if ``d`` holds none); raises RunFailed naming what cannot be done."""
+    has_ca, has_ca_key = (d / "ca.pem").is_file(), (d / "ca.key").is_file()
+    if not has_ca and not has_ca_key:
+        init_ca(d)
+    elif not has_ca:
+        raise RunFailed(f"--certs {d}: {d / 'ca.key'} without {d / 'ca.pem'}")
+    missing = [n for n in names if not (d / f"{n}.pem").is_file() and not (d / f"{n}.key").is_file()]
+    half = [n for n in names if (d / f"{n}.pem").is_file() != (d / f"{n}.key").is_file()]
+    if half:
+        raise RunFailed(f"--certs {d}: certificate or key missing for {', '.join(half)} (each node needs "
+                        "NAME.pem and NAME.key; remove the other to have both issued again)")
+    if missing:
+        if not (d / "ca.key").is_file():
+            raise RunFailed(f"--certs {d}: no certificate for {', '.join(missing)} and no ca.key to issue them "
+                            f"(swarmtrack certs issue {d} {' '.join(missing)} where the CA key is)")
+        issue(d, missing)
+    return d
+
+
 def launch(opts: RunOptions) -> dict:
     """Run one scenario end to end and write its run folder; returns the summary.
 
     Raises RunFailed when a child fails or the launcher is interrupted (Ctrl-C, or SIGTERM
     when called from the main thread); every child has ended by then.
     """
-    with sigterm_raises():
-        return _launch(opts)
+    with sigterm_raises(), fleet(opts) as tls_dir:
+        return _launch(opts, tls_dir)
 
 
-def _launch(opts: RunOptions) -> dict:
+def _launch(opts: RunOptions, tls_dir: Path | None) -> dict:
     from experiments.results import write_results  # late: keeps `swarmtrack --help` fast
 
     sc = opts.scenario
@@ -246,7 +309,7 @@ def _launch(opts: RunOptions) -> dict:
     scenario_path = out / "scenario.toml"
     dump_scenario(sc, scenario_path)
     port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = f"{'tcp' if tls_dir is None else 'tls'}/127.0.0.1:{port}"
     env = dict(os.environ)
     env.update(opts.extra_env)
     env.setdefault("PYTHONUNBUFFERED", "1")
@@ -277,8 +340,12 @@ def _launch(opts: RunOptions) -> dict:
         named.update({f"{c.name}#{n}": c for n, c in enumerate(retired)})
         return named
 
+    def tls_args(name: str) -> list[str]:
+        return [] if tls_dir is None else ["--tls-dir", str(tls_dir), "--tls-name", name]
+
     def spawn_agent(a: str, log_name: str | None = None) -> _Child:
-        return _spawn(a, "agent", ["--id", a, *common_args, *opts.agent_args], out / "logs", env, log_name=log_name)
+        return _spawn(a, "agent", ["--id", a, *common_args, *tls_args(a), *opts.agent_args], out / "logs", env,
+                      log_name=log_name)
 
     lost: list[dict] = []
     restarted: list[dict] = []
@@ -287,13 +354,19 @@ def _launch(opts: RunOptions) -> dict:
     t_start = time.monotonic()
     bar = None
     lease_ms = DEFAULT_LEASE_MS if opts.realtime else LOCKSTEP_LEASE_MS
-    with open_session(MeshConfig(mode="router", listen=(endpoint,), lease_ms=lease_ms)) as router:
+    router_mesh = MeshConfig(mode="router", listen=(endpoint,), lease_ms=lease_ms)
+    if tls_dir is not None:
+        from common.access import access_control
+
+        router_mesh = dataclasses.replace(router_mesh, tls=tls_files_in(tls_dir, "router"),
+                                          access_control=access_control(opts.run, sc.agent_ids()))
+    with open_session(router_mesh) as router:
         recorder = Recorder(router, opts.run, out / "recording.bin")
         try:
             for a in sc.agent_ids():
                 agents[a] = spawn_agent(a)
-            world = _spawn("world", "world", [*common_args, "--start-timeout", str(start_timeout_s)],
-                           out / "logs", env)
+            world = _spawn("world", "world", [*common_args, *tls_args("world"), "--start-timeout",
+                                              str(start_timeout_s)], out / "logs", env)
             pids = {name: c.proc.pid for name, c in every_child().items()}  # current ones, for the step hook
 
             def write_pids() -> None:
@@ -320,9 +393,11 @@ def _launch(opts: RunOptions) -> dict:
             # (a restarted agent, an extra tool): the router endpoint and every command line
             launch_info = {"run": opts.run, "endpoint": endpoint, "scenario": str(scenario_path), "dt_s": sc.dt_s,
                            "commands": {name: c.proc.args for name, c in every_child().items()}}
+            if tls_dir is not None:  # the directory only (a temporary one is gone after the run)
+                launch_info["tls_dir"] = str(tls_dir)
             (out / "logs" / "launch.json").write_text(json.dumps(launch_info, indent=2))
             ctx = RunContext(session=router, run=opts.run, endpoint=endpoint, pids=pids,
-                             restart_agent=restart_agent)
+                             restart_agent=restart_agent, tls_dir=tls_dir)
             cpu = _CpuWindow(sc.steps, pids)
             crash_state = ["pending"] * len(sc.crashes)
             if opts.progress:

@@ -153,8 +153,16 @@ def _count(records: Iterable[Sequence]) -> _Counts:
             col.sent += 1
             col.sent_bytes += rec[3]
         elif isinstance(msg, FaultChange):
-            col.changes.append({"step": int(msg.header.step), "sender": str(msg.header.sender), "kind": "faults",
-                                "loss": msg.loss, "links": dict(sorted(msg.links.items()))})
+            change = {"step": int(msg.header.step), "sender": str(msg.header.sender), "kind": "faults",
+                      "loss": msg.loss, "links": dict(sorted(msg.links.items()))}
+            # the other link models' fields, when the change touched them
+            if msg.params:
+                change["params"] = dict(sorted(msg.params.items()))
+            if msg.link_params:
+                change["link_params"] = {k: dict(sorted(v.items())) for k, v in sorted(msg.link_params.items())}
+            if msg.partition is not None:
+                change["partition"] = [list(g) for g in msg.partition]
+            col.changes.append(change)
         elif isinstance(msg, MissionWeights):
             col.changes.append({"step": int(msg.header.step), "sender": str(msg.header.sender), "kind": "weights",
                                 "weights": dict(sorted(msg.weights.items()))})
@@ -434,13 +442,17 @@ def report_mission(tl: Timeline) -> Report:
 
 
 def report_detections(tl: Timeline) -> Report:
-    """Which targets were detected, and how long after the first step."""
+    """Which targets were detected, and how long after the first step; their mean over the
+    targets (``time_to_first_detection_mean_s``) counts a target never detected as the whole
+    run's duration (a censored time, so that a study's mean never improves by missing one)."""
     first = tl.counts.first_detection
     k0 = tl.steps[0] if tl.steps else 0
+    times = {str(t): ((first[t] - k0) * tl.scenario.dt_s if t in first else None) for t in tl.target_ids}
+    duration_s = len(tl.steps) * tl.scenario.dt_s
+    censored = [duration_s if v is None else v for v in times.values()]
     return Report(summary={
-        "targets_detected": sorted(first),
-        "time_to_first_detection_s": {str(t): ((first[t] - k0) * tl.scenario.dt_s if t in first else None)
-                                      for t in tl.target_ids}})
+        "targets_detected": sorted(first), "time_to_first_detection_s": times,
+        "time_to_first_detection_mean_s": float(np.mean(censored)) if censored else math.nan})
 
 
 def report_tracking(tl: Timeline) -> Report:

@@ -1,16 +1,22 @@
-"""``swarmtrack sweep``: the grid of full decentralised runs, each a ``swarmtrack run`` process."""
+"""``swarmtrack sweep``: the grid of full decentralised runs, each a ``swarmtrack run`` process;
+``swarmtrack study NAME``: a built-in sweep (``experiments/studies/NAME.toml``) and its figure."""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import signal
 import subprocess
 import sys
 import threading
 from pathlib import Path
 
+from common.config import dump_scenario
 from experiments.launcher import Terminated, signals_held, sigterm_raises
-from experiments.sweep import RunCell, SweepSpec, load_sweep, run_sweep, summarise_sweep, sweep_from_values
+from experiments.sweep import (RunCell, SweepSpec, aggregate, load_sweep, plot_study, run_sweep, summarise_sweep,
+                               sweep_from_values, write_sweep_csv)
+
+STUDIES = Path(__file__).resolve().parent / "studies"
 
 # a launcher told to stop ends its children within its own grace time (5 s + 5 s)
 LAUNCHER_STOP_WAIT_S = 30.0
@@ -31,16 +37,27 @@ class CellRunner:
 
     def __call__(self, cell: RunCell) -> Path:
         cmd = [sys.executable, "-m", "experiments", "run", "--no-progress", "--no-plots",
-               "--agents", str(cell.agents), "--loss", repr(cell.loss), "--seed", str(cell.seed),
                "--out", str(cell.run_dir), "--run", cell.name]
-        if cell.scenario is not None:
-            cmd += ["--scenario", str(cell.scenario)]
-        if cell.steps is not None:
-            cmd += ["--steps", str(cell.steps)]
+        if cell.variant.fields:
+            # the cell's whole scenario (checked when the sweep was read) as a file of its own:
+            # command-line overrides would undo what the variant sets (e.g. comm.loss)
+            scenario = cell.run_dir / "cell.toml"
+            cmd += ["--scenario", str(scenario)]
+        else:
+            scenario = None
+            cmd += ["--agents", str(cell.agents), "--loss", repr(cell.loss), "--seed", str(cell.seed)]
+            if cell.scenario is not None:
+                cmd += ["--scenario", str(cell.scenario)]
+            if cell.steps is not None:
+                cmd += ["--steps", str(cell.steps)]
+        if cell.in_process:
+            cmd += ["--in-process"]
         with self._lock:
             if self._stopped:
                 raise RuntimeError(f"run {cell.name} not started: the sweep was interrupted")
             cell.run_dir.mkdir(parents=True, exist_ok=True)
+            if scenario is not None:
+                dump_scenario(cell.resolve(), scenario)
             with open(cell.run_dir / "launcher.log", "wb") as log:
                 proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
             self._running.add(proc)
@@ -104,5 +121,49 @@ def sweep_main(args: argparse.Namespace) -> int:
         print(p)
     if failed:
         print(f"swarmtrack sweep: {len(failed)} run(s) failed: {', '.join(failed)}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def builtin_studies() -> list[str]:
+    """The names of the built-in studies (``experiments/studies/*.toml``)."""
+    return sorted(p.stem for p in STUDIES.glob("*.toml"))
+
+
+def study_main(args: argparse.Namespace) -> int:
+    """Run a built-in study (resumable, as a sweep) and write ``study_<name>.csv`` (mean and
+    95 % CI per loss and variant) and ``study_<name>.png`` (a panel per metric)."""
+    names = builtin_studies()
+    if args.name not in names:
+        print(f"swarmtrack study: no built-in study {args.name!r} (built-in: {', '.join(names)})", file=sys.stderr)
+        return 2
+    spec = load_sweep(STUDIES / f"{args.name}.toml")
+    changes: dict = {}
+    if args.seeds is not None:
+        changes["seeds"] = tuple(range(1, args.seeds + 1))
+    if args.steps is not None:
+        changes["steps"] = args.steps
+    if args.loss is not None:
+        changes["loss"] = tuple(sorted(args.loss))
+    if args.jobs is not None:
+        changes["jobs"] = args.jobs
+    spec = dataclasses.replace(spec, **changes)
+    out = Path(args.out or f"runs/study_{args.name}")
+    try:
+        with sigterm_raises():
+            rows = run_sweep(spec, out, CellRunner())
+    except (KeyboardInterrupt, Terminated):
+        print(f"swarmtrack study: interrupted; finished runs kept in {out} (run it again to resume)", file=sys.stderr)
+        return 1
+    agg = aggregate(rows, spec.metrics)
+    paths = [write_sweep_csv(rows, out / "sweep.csv"), write_sweep_csv(agg, out / f"study_{args.name}.csv"),
+             plot_study(agg, out / f"study_{args.name}.png", spec.metrics,
+                        f"{args.name}: {len(spec.seeds)} seeds per point, {spec.agents[0]} agents, "
+                        f"{spec.steps} steps (mean, 95 % CI)")]
+    for p in paths:
+        print(p)
+    failed = [r["run"] for r in rows if r.get("status") == "failed"]
+    if failed:
+        print(f"swarmtrack study: {len(failed)} run(s) failed: {', '.join(failed)}", file=sys.stderr)
         return 1
     return 0

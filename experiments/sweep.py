@@ -17,16 +17,26 @@ Sweep TOML file (paths relative to the file's folder)::
     steps = 300                          # optional override
     jobs = 2                             # optional, runs at once
     metrics = ["coverage_final"]         # optional, summary fields to aggregate
+    in_process = true                    # optional: each cell as `swarmtrack run --in-process`
+
+    [[sweep.variants]]                   # optional: more axes, each a named set of scenario
+    name = "ge_b5_repair"                # fields merged over the cell's scenario ("{loss}": the
+    comm = { loss = 0.0, burst = { mean_loss = "{loss}", burst_steps = 5 }, repair = true }  # cell's loss)
+
+Cells are every (agents, loss, variant, seed); without variants there is one, ``base``, that
+changes nothing. A variant's fields are checked like a scenario file's, before any run.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
+import re
 import threading
 import tomllib
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
@@ -34,7 +44,7 @@ import numpy as np
 from scipy.stats import t as student_t
 from tqdm import tqdm
 
-from common.config import Scenario, ScenarioError, load_scenario
+from common.config import Scenario, ScenarioError, load_scenario, parse_scenario, scenario_to_dict
 from experiments.metrics import write_rows_csv
 
 DEFAULT_METRICS = ("coverage_final", "mission_achievement_mean", "tracking_rmse_m", "ospa_mean",
@@ -44,6 +54,25 @@ DEFAULT_METRICS = ("coverage_final", "mission_achievement_mean", "tracking_rmse_
 
 class SweepError(ScenarioError):
     """A sweep definition that cannot run: names the source, the field and the value."""
+
+
+BASE_VARIANT = "base"
+
+
+@dataclass(frozen=True)
+class Variant:
+    """A named set of scenario fields merged over a sweep's base scenario.
+
+    Attributes
+    ----------
+    name : str
+        A plain name (letters, digits, ``_``, ``-``, ``.``): in run names and plot legends.
+    fields : dict
+        Tables and values as a scenario file writes them (``{"comm": {"repair": True}}``).
+    """
+
+    name: str = BASE_VARIANT
+    fields: dict = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -68,6 +97,8 @@ class SweepSpec:
     steps: int | None = None
     jobs: int = 1
     metrics: tuple[str, ...] = DEFAULT_METRICS
+    variants: tuple[Variant, ...] = (Variant(),)
+    in_process: bool = False
 
 
 @dataclass(frozen=True)
@@ -81,15 +112,55 @@ class RunCell:
     scenario: Path | None
     steps: int | None
     run_dir: Path
+    variant: Variant = Variant()
+    in_process: bool = False
 
     def overrides(self) -> dict[str, Any]:
         """Keyword arguments of :meth:`common.config.Scenario.with_overrides`."""
         return {"agents": self.agents, "loss": self.loss, "seed": self.seed, "steps": self.steps}
 
     def resolve(self) -> Scenario:
-        """The cell's scenario: the base file (or the default) with the cell's overrides."""
-        base = load_scenario(self.scenario) if self.scenario is not None else Scenario()
-        return base.with_overrides(**self.overrides())
+        """The cell's scenario: the base file (or the default) with the cell's overrides (team
+        size, loss, seed, steps), then the variant's fields merged over it (``"{loss}"`` in
+        them standing for the cell's loss)."""
+        return with_variant(base_scenario(self.scenario).with_overrides(**self.overrides()), self.variant,
+                            loss=self.loss)
+
+
+def base_scenario(path: Path | None) -> Scenario:
+    """A sweep's base scenario: its file, else the built-in default (as ``swarmtrack run`` reads it)."""
+    from experiments.cli import BUILTIN_SCENARIOS
+
+    return load_scenario(path if path is not None else BUILTIN_SCENARIOS / "default.toml")
+
+
+def _merged(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for key, value in over.items():
+        out[key] = _merged(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
+    return out
+
+
+LOSS_PLACEHOLDER = "{loss}"
+
+
+def _substituted(fields: Any, loss: float) -> Any:
+    if isinstance(fields, dict):
+        return {k: _substituted(v, loss) for k, v in fields.items()}
+    if isinstance(fields, list):
+        return [_substituted(v, loss) for v in fields]
+    return float(loss) if fields == LOSS_PLACEHOLDER else fields
+
+
+def with_variant(base: Scenario, variant: Variant, source: str | None = None, loss: float | None = None) -> Scenario:
+    """``base`` with the variant's fields merged over it, ``"{loss}"`` replaced by ``loss``
+    (e.g. ``comm = { loss = 0.0, burst = { mean_loss = "{loss}", burst_steps = 5 } }``: the
+    sweep's loss axis as a Gilbert-Elliott mean loss), checked as a scenario file is (a bad
+    field raises ScenarioError naming ``source`` -- default ``variant <name>`` -- and the field)."""
+    if not variant.fields:
+        return base
+    fields = _substituted(variant.fields, base.comm.loss if loss is None else loss)
+    return parse_scenario(_merged(scenario_to_dict(base), fields), source or f"variant {variant.name!r}")
 
 
 # --------------------------------------------------------------------------- building
@@ -176,7 +247,34 @@ def sweep_from_values(agents: Any, loss: Any, seeds: Any, scenario: str | Path |
                      metrics=metric_names)
 
 
-_SWEEP_KEYS = ("scenario", "agents", "loss", "seeds", "steps", "jobs", "metrics")
+_SWEEP_KEYS = ("scenario", "agents", "loss", "seeds", "steps", "jobs", "metrics", "variants", "in_process")
+_VARIANT_NAME = re.compile(r"[A-Za-z0-9_.\-]{1,64}")
+
+
+def _variants(source: str, v: Any, base: Scenario, losses: Sequence[float]) -> tuple[Variant, ...]:
+    if not isinstance(v, list) or not v or not all(isinstance(e, dict) for e in v):
+        raise SweepError(source, "sweep.variants", "must be a non-empty array of tables ([[sweep.variants]])", v)
+    out = []
+    for i, table in enumerate(v):
+        name = table.get("name")
+        if not isinstance(name, str) or not _VARIANT_NAME.fullmatch(name):
+            raise SweepError(source, f"sweep.variants[{i}].name",
+                             "is required: letters, digits, '_', '-' or '.', at most 64", name)
+        fields = {key: value for key, value in table.items() if key != "name"}
+        variant = Variant(name, fields)
+        for loss in losses:
+            try:
+                with_variant(base.with_overrides(loss=loss), variant, f"{source}: sweep.variants[{i}] ({name!r})",
+                             loss=loss)
+            except ScenarioError as exc:
+                at = f" (at loss {_loss_text(loss)})" if LOSS_PLACEHOLDER in repr(fields) else ""
+                raise SweepError(source, f"sweep.variants[{i}].{exc.field_path}", exc.problem + at,
+                                 exc.value) from None
+        out.append(variant)
+    names = [x.name for x in out]
+    if len(set(names)) != len(names):
+        raise SweepError(source, "sweep.variants", "names must be unique", names)
+    return tuple(out)
 
 
 def load_sweep(path: str | Path) -> SweepSpec:
@@ -215,13 +313,21 @@ def load_sweep(path: str | Path) -> SweepSpec:
             raise SweepError(src, "sweep.scenario", "names no readable file", scenario)
         scenario = scen_path
     try:
-        return sweep_from_values(table["agents"], table["loss"], table["seeds"], scenario,
+        spec = sweep_from_values(table["agents"], table["loss"], table["seeds"], scenario,
                                  table.get("steps"), table.get("jobs", 1), table.get("metrics"),
                                  source=src)
     except SweepError as exc:
         if exc.field_path.startswith("sweep."):
             raise
         raise SweepError(src, f"sweep.{exc.field_path}", exc.problem, exc.value) from None
+    in_process = table.get("in_process", False)
+    if not isinstance(in_process, bool):
+        raise SweepError(src, "sweep.in_process", "must be true or false", in_process)
+    extra = {"in_process": in_process}
+    if "variants" in table:
+        base = base_scenario(scenario)
+        extra["variants"] = _variants(src, table["variants"], base, spec.loss)
+    return dataclasses.replace(spec, **extra)
 
 
 def _loss_text(loss: float) -> str:
@@ -230,17 +336,21 @@ def _loss_text(loss: float) -> str:
     return text[:-2] if text.endswith(".0") else text
 
 
-def run_name(agents: int, loss: float, seed: int) -> str:
-    """Stable run folder name of a sweep cell, e.g. ``n4_loss0.2_s3``."""
-    return f"n{agents}_loss{_loss_text(loss)}_s{seed}"
+def run_name(agents: int, loss: float, seed: int, variant: str = BASE_VARIANT) -> str:
+    """Stable run folder name of a sweep cell, e.g. ``n4_loss0.2_s3`` (``n4_loss0.2_ge_b5_s3``
+    for a variant other than ``base``)."""
+    middle = "" if variant == BASE_VARIANT else f"_{variant}"
+    return f"n{agents}_loss{_loss_text(loss)}{middle}_s{seed}"
 
 
 def cells(spec: SweepSpec, out_dir: str | Path | None = None) -> list[RunCell]:
-    """The runs of a sweep, ordered by (agents, loss, seed); ``run_dir = out_dir / name``."""
+    """The runs of a sweep, ordered by (agents, loss, variant, seed); ``run_dir = out_dir / name``."""
     base = Path(out_dir) if out_dir is not None else Path(".")
-    return [RunCell(name=run_name(n, loss, s), agents=n, loss=loss, seed=s, scenario=spec.scenario,
-                    steps=spec.steps, run_dir=base / run_name(n, loss, s))
-            for n in sorted(spec.agents) for loss in sorted(spec.loss) for s in sorted(spec.seeds)]
+    return [RunCell(name=run_name(n, loss, s, v.name), agents=n, loss=loss, seed=s, scenario=spec.scenario,
+                    steps=spec.steps, run_dir=base / run_name(n, loss, s, v.name), variant=v,
+                    in_process=spec.in_process)
+            for n in sorted(spec.agents) for loss in sorted(spec.loss) for v in spec.variants
+            for s in sorted(spec.seeds)]
 
 
 # --------------------------------------------------------------------------- running
@@ -260,11 +370,11 @@ def flatten_summary(summary: dict[str, Any], prefix: str = "") -> dict[str, Any]
 
 
 def _row(cell: RunCell, status: str, summary: dict[str, Any] | None, error: str = "") -> dict[str, Any]:
-    row: dict[str, Any] = {"run": cell.name, "agents": cell.agents, "loss": cell.loss, "seed": cell.seed,
-                           "status": status, "error": error}
+    row: dict[str, Any] = {"run": cell.name, "agents": cell.agents, "loss": cell.loss, "variant": cell.variant.name,
+                           "seed": cell.seed, "status": status, "error": error}
     if summary is not None:
         for key, v in flatten_summary(summary).items():
-            if key not in ("agents", "loss", "seed"):
+            if key not in ("agents", "loss", "seed", "variant"):
                 row[key] = v
     return row
 
@@ -365,21 +475,25 @@ def mean_ci95(values: Iterable[float]) -> tuple[float, float, int]:
 
 
 def aggregate(rows: Sequence[dict[str, Any]], metrics: Sequence[str] = DEFAULT_METRICS) -> list[dict[str, Any]]:
-    """Mean and 95 % CI of each metric per (agents, loss), over the finished runs' rows.
+    """Mean and 95 % CI of each metric per (agents, loss, variant), over the finished runs' rows.
 
-    Each output row: ``agents``, ``loss``, ``runs`` (finished runs in the cell), and per metric
-    ``<m>_mean``, ``<m>_ci95`` (half-width; NaN for a single run), ``<m>_n`` (finite values).
-    Rows with ``status == "failed"`` are left out. Sorted by (agents, loss).
+    Each output row: ``agents``, ``loss``, ``variant``, ``runs`` (finished runs in the cell), and
+    per metric ``<m>_mean``, ``<m>_ci95`` (half-width; NaN for a single run), ``<m>_n`` (finite
+    values). Rows with ``status == "failed"`` are left out. Sorted by (agents, variant, loss),
+    variants in order of first appearance.
     """
-    groups: dict[tuple[int, float], list[dict[str, Any]]] = {}
+    groups: dict[tuple[int, float, str], list[dict[str, Any]]] = {}
+    order: dict[str, int] = {}
     for r in rows:
         if r.get("status") == "failed":
             continue
-        groups.setdefault((int(r["agents"]), float(r["loss"])), []).append(r)
+        variant = str(r.get("variant", BASE_VARIANT))
+        order.setdefault(variant, len(order))
+        groups.setdefault((int(r["agents"]), float(r["loss"]), variant), []).append(r)
     out = []
-    for (n, loss) in sorted(groups):
-        members = sorted(groups[(n, loss)], key=lambda r: (r.get("seed", 0), r.get("run", "")))
-        row: dict[str, Any] = {"agents": n, "loss": loss, "runs": len(members)}
+    for (n, loss, variant) in sorted(groups, key=lambda g: (g[0], order[g[2]], g[1])):
+        members = sorted(groups[(n, loss, variant)], key=lambda r: (r.get("seed", 0), r.get("run", "")))
+        row: dict[str, Any] = {"agents": n, "loss": loss, "variant": variant, "runs": len(members)}
         for m in metrics:
             vals = [r.get(m) for r in members]
             vals = [v for v in vals if isinstance(v, (int, float)) and not isinstance(v, bool)]
@@ -397,7 +511,7 @@ def write_sweep_csv(rows: Sequence[dict[str, Any]], path: str | Path) -> Path:
 def plot_sweep(aggregate_rows: Sequence[dict[str, Any]], out_dir: str | Path,
                metrics: Sequence[str] | None = None) -> list[Path]:
     """One PNG per metric (``sweep_<metric>.png``, 800 x 500 px): metric vs loss, one line
-    per team size, 95 % CI error bars."""
+    per team size and variant, 95 % CI error bars."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -406,19 +520,25 @@ def plot_sweep(aggregate_rows: Sequence[dict[str, Any]], out_dir: str | Path,
     if metrics is None:
         metrics = [k[:-5] for k in (aggregate_rows[0] if aggregate_rows else {}) if k.endswith("_mean")]
     sizes = sorted({int(r["agents"]) for r in aggregate_rows})
+    variants = list(dict.fromkeys(str(r.get("variant", BASE_VARIANT)) for r in aggregate_rows))
+    lines = [(n, v) for n in sizes for v in variants]
     paths = []
     for m in metrics:
         fig = Figure(figsize=(8, 5), dpi=100)
         FigureCanvasAgg(fig)
         ax = fig.add_subplot(1, 1, 1)
-        for n in sizes:
+        for n, variant in lines:
             pts = sorted((float(r["loss"]), r.get(f"{m}_mean", math.nan), r.get(f"{m}_ci95", math.nan))
-                         for r in aggregate_rows if int(r["agents"]) == n)
+                         for r in aggregate_rows
+                         if int(r["agents"]) == n and str(r.get("variant", BASE_VARIANT)) == variant)
+            if not pts:
+                continue
             x = np.array([q[0] for q in pts])
             y = np.array([math.nan if q[1] is None else q[1] for q in pts], dtype=float)
             e = np.array([math.nan if q[2] is None else q[2] for q in pts], dtype=float)
-            ax.errorbar(x, y, yerr=np.where(np.isfinite(e), e, 0.0), marker="o", capsize=3,
-                        label=f"{n} agents")
+            label = f"{n} agents" if variants == [BASE_VARIANT] else (
+                variant if len(sizes) == 1 else f"{n} agents, {variant}")
+            ax.errorbar(x, y, yerr=np.where(np.isfinite(e), e, 0.0), marker="o", capsize=3, label=label)
         ax.set_xlabel("message loss probability")
         ax.set_ylabel(m)
         ax.set_title(f"{m} vs loss (mean, 95 % CI)")
@@ -429,6 +549,47 @@ def plot_sweep(aggregate_rows: Sequence[dict[str, Any]], out_dir: str | Path,
         fig.savefig(path, dpi=100, format="png")
         paths.append(path)
     return paths
+
+
+def plot_study(aggregate_rows: Sequence[dict[str, Any]], path: str | Path, metrics: Sequence[str],
+               title: str) -> Path:
+    """One figure of a study (1200 x 900 px): a panel per metric (at most four, 2 x 2), each
+    metric vs loss with one line per variant (and team size), 95 % CI bands."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(12, 9), dpi=100)
+    FigureCanvasAgg(fig)
+    variants = list(dict.fromkeys(str(r.get("variant", BASE_VARIANT)) for r in aggregate_rows))
+    sizes = sorted({int(r["agents"]) for r in aggregate_rows})
+    for i, m in enumerate(list(metrics)[:4]):
+        ax = fig.add_subplot(2, 2, i + 1)
+        for n in sizes:
+            for j, variant in enumerate(variants):
+                pts = sorted((float(r["loss"]), r.get(f"{m}_mean"), r.get(f"{m}_ci95")) for r in aggregate_rows
+                             if int(r["agents"]) == n and str(r.get("variant", BASE_VARIANT)) == variant)
+                x = np.array([q[0] for q in pts])
+                y = np.array([math.nan if q[1] is None else q[1] for q in pts], dtype=float)
+                e = np.array([math.nan if q[2] is None else q[2] for q in pts], dtype=float)
+                # repaired variants dashed, the same colour as their unrepaired twin
+                style = "--" if "repair" in variant else "-"
+                colour = f"C{variants.index(variant.replace('_repair', '')) % 10}" \
+                    if variant.replace("_repair", "") in variants else f"C{j % 10}"
+                label = variant if len(sizes) == 1 else f"{n} agents, {variant}"
+                ax.plot(x, y, style, marker="o", markersize=3, color=colour, label=label)
+                ok = np.isfinite(e)
+                ax.fill_between(x[ok], (y - e)[ok], (y + e)[ok], color=colour, alpha=0.12, linewidth=0)
+        ax.set_xlabel("mean loss probability")
+        ax.set_ylabel(m)
+        ax.grid(True, alpha=0.3)
+        if i == 0:
+            ax.legend(loc="best", fontsize=7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100, format="png")
+    return out
 
 
 def summarise_sweep(rows: Sequence[dict[str, Any]], out_dir: str | Path,

@@ -109,7 +109,7 @@ def _agent_step(a: _Agent, run: str, sense_payload: bytes, record: Record, t_s: 
     """One agent's step ``k`` as ``agent.node.AgentNode.loop`` does it; returns its share and cmd payloads."""
     # shares that arrived since the last step (the node drains them while idle and while waiting)
     if a.inbox:
-        a.rs = receive.stash(a.rs, [(s, _decode(p, "share")) for s, p in a.inbox])
+        a.rs = receive.stash(a.rs, [(s, _decode(p, "share"), len(p)) for s, p in a.inbox])
         a.inbox = []
     a.rs, sense = receive.take_sense(a.rs, [_decode(sense_payload, "sense")])
     if sense is None:
@@ -136,8 +136,8 @@ def _agent_step(a: _Agent, run: str, sense_payload: bytes, record: Record, t_s: 
 
 
 def simulate(scenario: Scenario, run: str, record: Record, *, cost_agent: str | None = None,
-             cost_step: int | None = None, on_step: Callable[[int], None] | None = None
-             ) -> tuple[dict[str, bytes], bytes | None]:
+             cost_step: int | None = None, on_step: Callable[[int], None] | None = None,
+             team_out: dict | None = None) -> tuple[dict[str, bytes], bytes | None]:
     """Step the world and the team through ``scenario.steps`` lockstep steps in this process
     (every BLAS on one thread meanwhile, as in the launcher's agent processes).
 
@@ -157,6 +157,9 @@ def simulate(scenario: Scenario, run: str, record: Record, *, cost_agent: str | 
         ``--cost-step`` query) instead of at the end.
     on_step : callable (steps done), optional
         Progress.
+    team_out : dict, optional
+        Filled with each agent's final ``(agent.receive.ReceiveState, agent.core.AgentCore)``
+        (what the nodes log at their end: delayed shares, late footprints).
 
     Returns
     -------
@@ -165,11 +168,11 @@ def simulate(scenario: Scenario, run: str, record: Record, *, cost_agent: str | 
         terms unless ``early_terms``, the payload of the ``cost_step`` query, was taken).
     """
     with threadpool_limits(limits=1, user_api="blas"):
-        return _simulate(scenario, run, record, cost_agent, cost_step, on_step)
+        return _simulate(scenario, run, record, cost_agent, cost_step, on_step, team_out)
 
 
 def _simulate(sc: Scenario, run: str, record: Record, cost_agent: str | None, cost_step: int | None,
-              on_step: Callable[[int], None] | None) -> tuple[dict[str, bytes], bytes | None]:
+              on_step: Callable[[int], None] | None, team_out: dict | None) -> tuple[dict[str, bytes], bytes | None]:
     ids = sc.agent_ids()
     cost_agent = cost_agent or ids[0]
     alive = frozenset(ids)
@@ -218,6 +221,8 @@ def _simulate(sc: Scenario, run: str, record: Record, cost_agent: str | None, co
             on_step(k + 1)
     snapshots = {a: _snapshot_payload(team[a], terms=(a == cost_agent and early_terms is None))
                  for a in ids if team[a].snapshot is not None}
+    if team_out is not None:
+        team_out.update({a: (team[a].rs, team[a].core) for a in ids})
     return snapshots, early_terms
 
 
@@ -268,9 +273,10 @@ def run_in_process(opts) -> dict:
             writer.write(t, key, payload)
 
         t_first = time.monotonic()
+        agents: dict = {}
         try:
             snapshots, early = simulate(sc, opts.run, record, cost_agent=cost_agent, cost_step=opts.cost_step,
-                                        on_step=None if bar is None else (lambda _: bar.update(1)))
+                                        on_step=None if bar is None else (lambda _: bar.update(1)), team_out=agents)
         finally:
             if bar is not None:
                 bar.close()
@@ -283,7 +289,10 @@ def run_in_process(opts) -> dict:
         write_launcher_record(writer, last_t[0] + RECV_TICK_S, TIMING_KEY, codec.pack_json_like(timing))
     (out / "logs" / "twin.log").write_text(
         f"in-process twin of run {opts.run}: {sc.agents.count} agents, {sc.steps} steps in {wall_s:.3f} s "
-        f"(pid {os.getpid()}); BLAS on one thread\n")
+        f"(pid {os.getpid()}); BLAS on one thread; shares delayed by the link model: "
+        f"{sum(rs.delayed_total for rs, _ in agents.values())}; late footprints added "
+        f"{sum(core.repaired_footprints for _, core in agents.values())}, too old "
+        f"{sum(core.late_footprints for _, core in agents.values())}\n")
     (out / "logs" / "launch.json").write_text(json.dumps(
         {"run": opts.run, "in_process": True, "scenario": str(scenario_path), "dt_s": sc.dt_s}, indent=2))
     records, timing_read, undecodable = load_records(out / "recording.bin")

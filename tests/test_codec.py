@@ -292,8 +292,9 @@ def test_decoded_tracks_equal_the_rounded_table():
 
 
 def test_covariances_accepted_exactly_when_cholesky_succeeds():
-    """decode's positive definiteness test says what np.linalg.cholesky says, matrix by matrix:
-    definite, semi-definite (singular), indefinite, tiny and huge scales, after float32 rounding."""
+    """decode's positive definiteness test says what np.linalg.cholesky of ``P - 1e-9 (tr P / 4) I``
+    says, matrix by matrix: definite, semi-definite (singular), indefinite, tiny and huge
+    scales, after float32 rounding; and what it accepts has eigenvalues > 0."""
     rng = np.random.default_rng(11)
     w = _wire(_share(n_tracks=1))
     accepted = rejected = 0
@@ -308,7 +309,7 @@ def test_covariances_accepted_exactly_when_cholesky_succeeds():
         xp = np.concatenate([np.zeros(4, np.float32), upper])
         sym = upper.astype(np.float64)[codec._SYM_FROM_UPPER]
         try:
-            np.linalg.cholesky(sym)
+            np.linalg.cholesky(sym - 1e-9 * np.trace(sym) / 4.0 * np.eye(4))
             definite = True
         except np.linalg.LinAlgError:
             definite = False
@@ -316,6 +317,7 @@ def test_covariances_accepted_exactly_when_cholesky_succeeds():
         if definite:
             accepted += 1
             assert np.array_equal(next(iter(decode(payload).tracks)).covariance, sym)
+            assert np.linalg.eigvalsh(sym).min() > 0
         else:
             rejected += 1
             _reject(payload, match="positive definite")
@@ -345,9 +347,12 @@ def test_hand_built_payloads_decode():
              "fp": [1.0, 2.0, 60.0, 45.0, 2.0, 0.0], "det": [[3, 5.0, 6.0, 4.0]],
              "trk": [[3], [1], [2], np.array([1, 2, 3, 4] + upper, "<f4").tobytes()], "mstep": 9,
              "digest": bytes.fromhex(DIGEST), "summary": ["f4", 1, 2, np.array([0.5, 1.5], "<f4").tobytes()],
-             "ma": -1.0, "stats": [1, 2, 3, 4], "u": [0.0, -5.0]}
+             "ma": -1.0, "stats": [1, 2, 3, 4], "u": [0.0, -5.0],
+             "xfp": [["uav_0", 8, [5.0, 6.0, 60.0, 45.0, 2.0, 0.02]]], "held": [["uav_0", 5], ["uav_2", 7]]}
     out = decode(msgpack.packb(share, use_bin_type=True), "share")
     assert out.u_mps2.tolist() == [0.0, -5.0]
+    assert out.extra_footprints == (Footprint("uav_0", 8, (5.0, 6.0), (60.0, 45.0), 2.0, 0.02),)
+    assert out.held == (("uav_0", 5), ("uav_2", 7))
     assert contract_violations(out) == []
     assert out.footprint == Footprint("uav_2", 10, (1.0, 2.0), (60.0, 45.0), 2.0, 0.0)
     assert out.detections == (Detection("uav_2", 10, 3, (5.0, 6.0), 4.0),)

@@ -383,7 +383,7 @@ def test_reference_names_every_field_and_its_examples_load(tmp_path):
         if cls is not config.NoFlyZone:
             for f in dataclasses.fields(cls):
                 if not dataclasses.is_dataclass(typing.get_type_hints(cls)[f.name]) and f.name not in (
-                        "regions", "no_fly_zones", "changes", "routes", "crashes"):
+                        "regions", "no_fly_zones", "changes", "routes", "crashes", "overrides", "partitions"):
                     assert f"| `{f.name}` |" in text, f.name
     for header in ('start = "list"', "[[targets.routes]]", "[tracking]", "[weights]", "[[comm.changes]]",
                    "links = {", "[[crashes]]", 'kind = "rect"', 'kind = "polygon"'):

@@ -25,13 +25,13 @@ ERROR_TRACKED_M = 30.0
 TRACKED_STEPS = 5
 
 
-def team_run(sc, steps, drop=lambda sender, receiver, step: False, reference=False):
+def team_run(sc, steps, drop=lambda sender, receiver, step: False, reference=False, make_core=None):
     """Lockstep in one process: the world is world.core; every agent gets its peers' shares of
-    k - 1 (unless dropped)."""
+    k - 1 (unless dropped); ``make_core(agent_id, scenario)`` builds the cores (default new_core)."""
     ids = sc.agent_ids()
     streams = world_core.world_streams(sc)
     world = world_core.new_world(sc, streams.init)
-    cores = {a: new_core(a, sc) for a in ids}
+    cores = {a: (make_core or new_core)(a, sc) for a in ids}
     shares: dict[str, Share] = {}
     for k in range(steps):
         world, senses = world_core.sense(world, ids, streams.cameras)
@@ -152,32 +152,38 @@ def peer_share(sc, sender, step, state):
                  np.zeros((10, 16)), 0.0)
 
 
-def test_late_footprints_are_skipped_and_early_shares_wait_for_their_step():
+def test_late_footprints_go_in_once_exactly_and_early_shares_wait_for_their_step():
     sc = load_scenario(DEFAULT).with_overrides(agents=2, targets=0)
     core = new_core("uav_0", sc)
     s0 = np.array([0.0, 1000.0, 0.0, 0.0])
     s1 = np.array([300.0, 900.0, 0.0, 0.0])
     core, _ = core_step(core, step_inputs(sc, "uav_0", 0, s0), [])
     core, _ = core_step(core, step_inputs(sc, "uav_0", 1, s0), [peer_share(sc, "uav_1", 0, s1)])
-    core, _ = core_step(core, step_inputs(sc, "uav_0", 2, s0), [peer_share(sc, "uav_1", 1, s1)])
-    # a late share of step 0 (already consolidated) and an early one of step 3
+    core, _ = core_step(core, step_inputs(sc, "uav_0", 2, s0), [])
+    # step 1's share was lost; at step 3 it comes late, with step 0's again and an early one of step 3
     early = peer_share(sc, "uav_1", 3, s1)
-    core, out = core_step(core, step_inputs(sc, "uav_0", 3, s0), [peer_share(sc, "uav_1", 0, s1), early])
-    assert core.late_footprints == 1 and core.deferred == (early,)
-    assert out.map_step == 2
+    core, out = core_step(core, step_inputs(sc, "uav_0", 3, s0),
+                          [peer_share(sc, "uav_1", 0, s1), peer_share(sc, "uav_1", 1, s1), early])
+    assert core.duplicate_footprints == 1 and core.repaired_footprints == 1 and core.late_footprints == 0
+    assert core.deferred == (early,) and out.map_step == 2
     core, out = core_step(core, step_inputs(sc, "uav_0", 4, s0), [])
     assert core.deferred == () and core.peers["uav_1"].step == 3
-    # the early footprint went in at its step: same map as a team that got it on time
+    # the late footprint went in as if on time, the early one at its step: the map of a team
+    # that got uav_1's footprints of steps 0, 1 and 3 on time (within float32 rounding)
     ref = new_core("uav_0", sc)
     for k in range(5):
-        got = [peer_share(sc, "uav_1", k - 1, s1)] if k >= 1 else []
-        ref, ref_out = core_step(ref, step_inputs(sc, "uav_0", k, s0), got)
-    # ref also applied uav_1's footprint of step 2, which the other core never got
-    ref2 = new_core("uav_0", sc)
-    for k in range(5):
         got = [peer_share(sc, "uav_1", k - 1, s1)] if k in (1, 2, 4) else []
-        ref2, ref2_out = core_step(ref2, step_inputs(sc, "uav_0", k, s0), got)
-    assert out.map_digest == ref2_out.map_digest != ref_out.map_digest
+        ref, ref_out = core_step(ref, step_inputs(sc, "uav_0", k, s0), got)
+    assert out.map_digest != ref_out.map_digest
+    scale = float(ref.knowledge.values.max())
+    np.testing.assert_allclose(core.knowledge.values, ref.knowledge.values, rtol=0,
+                               atol=knowledge.KNOWLEDGE_RTOL * scale)
+    # without the late one it would differ by far more
+    miss = new_core("uav_0", sc)
+    for k in range(5):
+        got = [peer_share(sc, "uav_1", k - 1, s1)] if k in (1, 4) else []
+        miss, _ = core_step(miss, step_inputs(sc, "uav_0", k, s0), got)
+    assert np.abs(miss.knowledge.values - ref.knowledge.values).max() > 100 * knowledge.KNOWLEDGE_RTOL * scale
     assert MAX_DEFERRED >= 1
 
 

@@ -29,7 +29,8 @@ ROOT = Path(__file__).resolve().parents[1]
 SMALL = ROOT / "tests" / "data" / "small.toml"
 SOURCES = ("pyproject.toml", "README.md", "common", "agent", "world", "experiments")
 # top-level modules of the lab extra (and of the tests): none may load on the agent's or world's path
-LAB_MODULES = {"matplotlib", "tqdm", "threadpoolctl", "PIL", "filterpy", "pytest", "hypothesis", "experiments"}
+LAB_MODULES = {"matplotlib", "tqdm", "threadpoolctl", "cryptography", "PIL", "filterpy", "pytest", "hypothesis",
+               "experiments"}
 
 
 def _requirement_name(req: str) -> str:
@@ -168,7 +169,7 @@ def test_the_lab_extra_is_declared_and_installed_here():
 
     requires = importlib.metadata.requires("swarmtrack") or []
     lab = {_requirement_name(r) for r in requires if re.search(r"""extra\s*==\s*["']lab["']""", r)}
-    assert lab == {"matplotlib", "tqdm", "threadpoolctl"}
+    assert lab == {"matplotlib", "tqdm", "threadpoolctl", "cryptography"}
     assert cli.missing_extra("lab") == [] and cli.missing_extra("no-such-extra") == []
 
 

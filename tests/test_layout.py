@@ -30,7 +30,7 @@ IN_PROCESS = {"experiments/bench_core.py", "experiments/twin.py"}
 IN_PROCESS_MAY_IMPORT = {"agent.core", "agent.receive", "agent.knowledge", "agent.tracking", "agent.controller",
                          "agent.route", "agent.safety", "world.core", "world.truth", "world.camera"}
 # what an onboard install of the agent must not need
-LAB = {"experiments", "matplotlib", "tqdm", "threadpoolctl", "PIL", "filterpy", "pytest", "hypothesis"}
+LAB = {"experiments", "matplotlib", "tqdm", "threadpoolctl", "cryptography", "PIL", "filterpy", "pytest", "hypothesis"}
 
 
 def imported_modules(source: str) -> set[str]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +13,8 @@ from agent import receive as R
 from agent.core import core_step, new_core, new_workspace, with_weights
 from common import codec
 from common.config import CommChange, load_scenario
-from common.faults import LinkFaults, delivered
+from common.faults import (LinkFaults, LinkParams, Partition, burst_lost, burst_params, burst_state, delay_of,
+                           delivered, in_range, params_of)
 from common.messages import FaultChange, Footprint, Header, LinkStats, MapSnapshot, MissionWeights, Sense, Share
 
 DEFAULT = Path(__file__).resolve().parents[1] / "experiments" / "scenarios" / "default.toml"
@@ -324,3 +326,197 @@ def test_the_documented_call_order_is_deterministic_whatever_the_arrival_order()
         assert R.link_stats(rss[a]) == R.link_stats(rss2[a])
         t = rss[a].total
         assert t.delivered + t.dropped == 7 * 3 and t.late == t.malformed == 0
+
+
+# --------------------------------------------------------------------------- the link models in the rules (issue 11)
+
+
+def with_faults(sc, me, realtime=False, **kw):
+    return dataclasses.replace(R.new_state(me, sc, realtime=realtime), faults=LinkFaults(**kw))
+
+
+def placed_share(sc, sender, k, xy):
+    s = share(sc, sender, k)
+    return dataclasses.replace(s, state=np.array([xy[0], xy[1], 0.0, 0.0]))
+
+
+def placed_sense(sc, agent, k, xy, roster=None):
+    return dataclasses.replace(sense(sc, agent, k, roster), state=np.array([xy[0], xy[1], 0.0, 0.0]))
+
+
+def rules_step(rs, sc, k, arrivals, xy=(0.0, 1000.0), now_s=None):
+    rs = R.stash(rs, arrivals, now_s)
+    rs, s = R.take_sense(rs, [placed_sense(sc, rs.me, k, xy)])
+    rs, _ = R.begin_step(rs, s)
+    rs, out = R.consume(rs, now_s)
+    return rs, out
+
+
+def test_delay_in_lockstep_hands_a_share_of_step_j_to_the_core_at_j_plus_1_plus_d():
+    sc = scenario(agents=3)
+    for d in (0, 1, 2, 5):
+        rs = with_faults(sc, "uav_0", params=LinkParams(delay_steps=d))
+        got = {}
+        for k in range(20):
+            rs, out = rules_step(rs, sc, k, [(p, share(sc, p, k - 1)) for p in ("uav_1", "uav_2")] if k else [])
+            for m in out:
+                got[(m.header.step, m.header.sender)] = k
+        # every share of steps 0..18 used exactly at step j + 1 + d, none lost, none late
+        assert got == {(j, p): j + 1 + d for j in range(19 - d) for p in ("uav_1", "uav_2")}
+        assert rs.total == LinkStats(delivered=2 * (19 - d))
+        assert rs.delayed_total == (2 * 19 if d else 0) and rs.delayed == ({"uav_1": 19, "uav_2": 19} if d else {})
+        assert len(rs.held) == 2 * d
+
+
+def test_jittered_delay_per_share_is_the_models_draw():
+    sc = scenario(agents=2)
+    p = LinkParams(delay_steps=1, delay_jitter_steps=3)
+    rs = with_faults(sc, "uav_0", params=p)
+    got = {}
+    for k in range(40):
+        rs, out = rules_step(rs, sc, k, [("uav_1", share(sc, "uav_1", k - 1))] if k else [])
+        got.update({m.header.step: k for m in out})
+    want = {j: j + 1 + delay_of(sc.seed, "uav_1", "uav_0", j, p) for j in range(39)}
+    assert got == {j: k for j, k in want.items() if k < 40}
+    assert len(set(want.values())) > 1 and {k - j - 1 for j, k in want.items()} <= {1, 2, 3, 4}
+
+
+def test_gilbert_elliott_in_the_rules_is_the_pure_chain_and_not_waited_for():
+    sc = scenario(agents=3, seed=4)
+    p = LinkParams(**burst_params(0.3, 4.0))
+    rs = with_faults(sc, "uav_0", params=p)
+    for k in range(60):
+        rs = R.stash(rs, [(q, share(sc, q, k - 1)) for q in ("uav_1", "uav_2")] if k else [])
+        rs, s = R.take_sense(rs, [sense(sc, "uav_0", k)])
+        rs, _ = R.begin_step(rs, s)
+        want = {q for q in ("uav_1", "uav_2") if k and not burst_lost(
+            sc.seed, q, "uav_0", k - 1, p, burst_state(sc.seed, q, "uav_0", k - 1, p))}
+        assert rs.expected == want
+        rs, out = R.consume(rs)
+        assert {m.header.sender for m in out} == want
+    assert rs.burst["uav_1"][0] == 58  # the memo: one step of the chain per step
+    assert 0 < rs.total.dropped < rs.total.delivered
+
+
+def test_range_in_the_rules_uses_the_positions_the_two_shared():
+    sc = scenario(agents=2, seed=8)
+    p = LinkParams(range_d50_m=500.0, range_width_m=150.0, range_cutoff_m=800.0)
+    rs = with_faults(sc, "uav_0", params=p)
+    got, want, far = [], [], []
+    for k in range(150):
+        me = (0.0, 10.0 * k)                  # our position at step k
+        peer_xy = (6.0 * k, 10.0 * (k - 1))  # the peer's at k - 1
+        rs, out = rules_step(rs, sc, k, [("uav_1", placed_share(sc, "uav_1", k - 1, peer_xy))] if k else [], xy=me)
+        if k:
+            # the distance at the share's step: our position of step k - 1
+            d = math.hypot(peer_xy[0] - 0.0, peer_xy[1] - 10.0 * (k - 1))
+            want.append(in_range(sc.seed, "uav_1", "uav_0", k - 1, p, d))
+            got.append(bool(out))
+            if d > 800.0:
+                far.append(bool(out))
+    assert got == want and any(got) and not all(got)
+    assert far and not any(far)  # beyond the cut-off: nothing
+    assert rs.expected == {"uav_1"}  # the range model needs the share: lockstep waits for it
+
+
+def test_bandwidth_in_the_rules_drops_a_share_over_the_budget():
+    sc = scenario(agents=3)
+    rs = with_faults(sc, "uav_0", params=LinkParams(bandwidth_bytes_per_step=1000))
+    rs, _ = rules_step(rs, sc, 0, [])
+    rs, out = rules_step(rs, sc, 1, [("uav_1", share(sc, "uav_1", 0), 1000), ("uav_2", share(sc, "uav_2", 0), 1001)])
+    assert [m.header.sender for m in out] == ["uav_1"]
+    assert rs.links["uav_2"] == LinkStats(dropped=1) and rs.links["uav_1"] == LinkStats(delivered=1)
+
+
+def test_partitions_drop_exactly_the_cross_group_links_in_their_window():
+    sc = scenario(agents=4)
+    part = Partition((("uav_0", "uav_1"), ("uav_2", "uav_3")), from_step=5, to_step=10)
+    ids = sc.agent_ids()
+    for me in ids:
+        rs = with_faults(sc, me, partitions=(part,))
+        got = set()
+        for k in range(15):
+            rs, out = rules_step(rs, sc, k, [(p, share(sc, p, k - 1)) for p in ids if p != me] if k else [])
+            got |= {(m.header.step, m.header.sender) for m in out}
+        cut = {(j, p) for j in range(5, 10) for p in ids if (p in ("uav_0", "uav_1")) != (me in ("uav_0", "uav_1"))}
+        assert got == {(j, p) for j in range(14) for p in ids if p != me} - cut
+        assert rs.total.dropped == len(cut) == 10
+
+
+LIVE_CHANGES = {
+    "burst": dict(params={"burst_p_gb": 1.0, "burst_p_bg": 0.0}),   # bad from the change on, for good
+    "range": dict(params={"range_d50_m": 1.0}),                     # nobody in range
+    "bandwidth": dict(params={"bandwidth_bytes_per_step": 10}),
+    "partition": dict(partition=(("uav_0",), ("uav_1",), ("uav_2",), ("uav_3",))),
+    "delay": dict(params={"delay_steps": 3}),
+    "per_link": dict(link_params={"*>*": {"delay_steps": 3}}),
+}
+
+
+@pytest.mark.parametrize("model", sorted(LIVE_CHANGES))
+def test_a_live_change_of_each_model_takes_effect_at_its_step_on_every_agent(model):
+    sc = scenario(agents=4)
+    ids = sc.agent_ids()
+    change = FaultChange(Header("operator", 6, 6.0), **LIVE_CHANGES[model])
+    for me in ids:
+        rs = R.new_state(me, sc, realtime=False)
+        used = {}
+        for k in range(12):
+            if k == 2:  # the operator's change arrives early, for step 6
+                rs = R.stash_control(rs, [change])
+            arrivals = [(p, placed_share(sc, p, k - 1, (500.0, 500.0)), 2000) for p in ids if p != me] if k else []
+            rs, out = rules_step(rs, sc, k, arrivals)
+            used.update({(m.header.step, m.header.sender): k for m in out})
+        # up to the shares of step 4 (used at step 5) nothing changed; from step 6 on (the shares of
+        # step 5) the new model holds: lost, or 3 steps late
+        for j in range(11):
+            for p in ids:
+                if p == me:
+                    continue
+                if j < 5:
+                    assert used.get((j, p)) == j + 1, (me, j, p)
+                elif model in ("delay", "per_link"):
+                    assert used.get((j, p), 99) == j + 4 or j + 4 >= 12, (me, j, p, used.get((j, p)))
+                else:
+                    assert (j, p) not in used, (me, j, p)
+
+
+def test_realtime_wall_clock_delay_holds_until_the_time():
+    sc = scenario(agents=2)
+    rs = with_faults(sc, "uav_0", realtime=True, params=LinkParams(delay_wall_s=0.5))
+    rs = R.stash(rs, [("uav_1", share(sc, "uav_1", 3))], now_s=100.0)
+    rs, s = R.take_sense(rs, [sense(sc, "uav_0", 4)])
+    rs, _ = R.begin_step(rs, s)
+    rs, out = R.consume(rs, now_s=100.2)
+    assert out == () and rs.delayed_total == 1 and rs.total.delivered == 0
+    rs, s = R.take_sense(rs, [sense(sc, "uav_0", 5)])
+    rs, _ = R.begin_step(rs, s)
+    rs, out = R.consume(rs, now_s=100.5)
+    assert [m.header.step for m in out] == [3] and rs.total.delivered == 1 and rs.total.late == 0
+
+
+def test_scenario_models_reach_the_rules():
+    sc = load_scenario(DEFAULT)
+    from common.config import parse_scenario, scenario_to_dict
+    data = scenario_to_dict(sc)
+    data["comm"].update({"delay": {"steps": 2}, "burst": {"mean_loss": 0.1, "burst_steps": 2.0},
+                         "overrides": [{"link": "uav_0>*", "range": {"d50_m": 300.0}}],
+                         "partitions": [{"groups": [["uav_0"]], "from_step": 3, "to_step": 7}],
+                         "changes": [{"step": 9, "bandwidth": {"bytes_per_step": 500}}]})
+    sc = parse_scenario(data)
+    rs = R.new_state("uav_1", sc, realtime=False)
+    assert rs.faults.params.delay_steps == 2 and rs.faults.params.burst_p_bg == 0.5
+    assert params_of(rs.faults, "uav_0", "uav_1").range_d50_m == 300.0
+    assert rs.faults.partitions == (Partition((("uav_0",),), 3, 7),)
+    assert [c.params for c in rs.control] == [{"bandwidth_bytes_per_step": 500}]
+
+
+def test_with_every_new_model_off_decisions_are_bernoulli_exactly():
+    sc = scenario(agents=4, loss=0.35, seed=21)
+    rs = R.new_state("uav_0", sc, realtime=False)
+    assert rs.faults.params == LinkParams() and rs.faults.partitions == () and not rs.faults.link_params
+    for k in range(30):
+        rs, out = rules_step(rs, sc, k, [(p, share(sc, p, k - 1), 10 ** 6) for p in sc.agent_ids()[1:]] if k else [])
+        assert {m.header.sender for m in out} == {p for p in sc.agent_ids()[1:] if k and delivered(
+            rs.faults, sc.seed, p, "uav_0", k - 1)}
+    assert rs.delayed_total == 0 and rs.burst == {}

@@ -128,6 +128,26 @@ def test_sweep_runs_the_grid_resumes_and_aggregates(tmp_path):
     assert list(out.glob("sweep_*.png"))
 
 
+def test_the_built_in_links_study_runs_its_variants_and_draws_its_figure(tmp_path):
+    """``swarmtrack study links`` cut down to 1 seed, 2 losses, 8 steps: every variant at every
+    loss runs in-process; with no loss every variant is the same run (repair and bursts change
+    nothing then), at 0.4 the burst models differ from Bernoulli."""
+    out = tmp_path / "links"
+    proc = swarmtrack("study", "links", "--seeds", "1", "--steps", "8", "--loss", "0,0.4", "--jobs", "2",
+                      "--out", str(out), timeout_s=600)
+    assert proc.returncode == 0, proc.stderr + proc.stdout
+    agg = rows_of(out / "study_links.csv")
+    variants = ["bernoulli", "bernoulli_repair", "ge_b5", "ge_b5_repair", "ge_b20", "ge_b20_repair"]
+    assert [r["variant"] for r in agg if r["loss"] == "0.0"] == variants and len(agg) == 12
+    assert len({r["coverage_final_mean"] for r in agg if r["loss"] == "0.0"}) == 1
+    lossy = {r["variant"]: r["coverage_final_mean"] for r in agg if r["loss"] == "0.4"}
+    assert lossy["ge_b20"] != lossy["bernoulli"]
+    with Image.open(out / "study_links.png") as im:
+        assert im.size == (1200, 900)
+    bad = swarmtrack("study", "linkz", "--out", str(tmp_path / "none"))
+    assert bad.returncode == 2 and "built-in: links" in bad.stderr and not (tmp_path / "none").exists()
+
+
 @pytest.mark.parametrize("how,jobs", [("ctrl-c", 1), ("sigterm", 1), ("ctrl-c", 2), ("sigterm", 2)])
 def test_interrupting_a_sweep_ends_its_runs_and_starts_no_more(tmp_path, how, jobs, processes):
     import os
@@ -152,7 +172,23 @@ def test_interrupting_a_sweep_ends_its_runs_and_starts_no_more(tmp_path, how, jo
     assert len(pids) == 3 * jobs, pids
     assert len([d for d in out.iterdir() if d.is_dir()]) == jobs
     for who, pid in pids.items():
-        assert not Path(f"/proc/{pid}").exists(), f"{who} (pid {pid}) still running"
+        assert _ends_within(pid, 15.0), f"{who} (pid {pid}) still running"
+
+
+def _ends_within(pid: int, timeout_s: float) -> bool:
+    """Whether process ``pid`` is gone (or a zombie nobody reaped yet) within ``timeout_s``: a
+    loaded machine may take a moment after the launcher returned (bounded wait, no sleep-and-hope)."""
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+        except (FileNotFoundError, ProcessLookupError, IndexError):
+            return True
+        if state in ("Z", "X") or time.monotonic() > deadline:
+            return state in ("Z", "X")
+        time.sleep(0.05)
 
 
 def test_inject_changes_a_running_teams_faults_and_weights_at_one_step(tmp_path, processes):
@@ -162,7 +198,7 @@ def test_inject_changes_a_running_teams_faults_and_weights_at_one_step(tmp_path,
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     processes.wait_started(run, lambda: [out / "recording.bin"])
     processes.children_of([out])
-    proc = swarmtrack("inject", str(out), "--loss", "1", "--link", "uav_0>uav_1=0",
+    proc = swarmtrack("inject", str(out), "--loss", "1", "--link", "uav_0>uav_1=0", "--model", "delay.steps=1",
                       "--weight", "target_attraction=2", timeout_s=60)
     assert proc.returncode == 0, proc.stderr
     sent = [json.loads(line) for line in proc.stdout.splitlines()]
@@ -176,7 +212,10 @@ def test_inject_changes_a_running_teams_faults_and_weights_at_one_step(tmp_path,
     for a in ("uav_0", "uav_1", "uav_2"):
         log = (out / "logs" / f"{a}.log").read_text()
         assert f"step {step}: fault model now LinkFaults(loss=1.0" in log
+        assert "params=LinkParams(" in log and "delay_steps=1," in log
         assert f"step {step}: new weights {{'target_attraction': 2.0}}" in log
+    # the one open link's shares came a step late from then on (delayed, not lost nor late)
+    assert "share(s) delayed by the link model" in (out / "logs" / "uav_1.log").read_text()
     links = json.loads((out / "links.json").read_text())   # receiver -> sender -> counters
     assert links["uav_1"]["uav_0"]["dropped"] == 0          # kept open by the link override
     assert links["uav_1"]["uav_2"]["dropped"] > 0 and links["uav_2"]["uav_0"]["dropped"] > 0
@@ -189,6 +228,10 @@ def test_inject_changes_a_running_teams_faults_and_weights_at_one_step(tmp_path,
     (["--weight", "target_attraction=-1"], ["--weight", "target_attraction=-1"]),
     (["--weight", "target_atraction=2"], ["unknown cost weight", "target_atraction", "target_attraction"]),
     ([], ["nothing to inject"]),
+    (["--model", "delay.steps=1.5"], ["--model", "delay.steps", "integer", "1.5"]),
+    (["--model", "burst.mean_loss=0.9", "--model", "burst.burst_steps=2"], ["burst.mean_loss", "0.9"]),
+    (["--link-model", "uav_0>*:range.far_m=3"], ["range.far_m", "d50_m"]),
+    (["--partition", "uav_0", "--heal"], ["--partition or --heal"]),
 ])
 def test_inject_names_bad_input_and_sends_nothing(tmp_path, args, words):
     proc = swarmtrack("inject", str(tmp_path), *args)

@@ -104,7 +104,7 @@ def test_csv_and_plots(tmp_path):
     agg = aggregate(rows, ["coverage_final", "messages.sent"])
     csv_path = write_sweep_csv(agg, tmp_path / "aggregate.csv")
     header = csv_path.read_text().splitlines()[0].split(",")
-    assert header[:3] == ["agents", "loss", "runs"] and "coverage_final_ci95" in header
+    assert header[:4] == ["agents", "loss", "variant", "runs"] and "coverage_final_ci95" in header
     paths = plot_sweep(agg, tmp_path / "plots", ["coverage_final", "messages.sent"])
     assert [p.name for p in paths] == ["sweep_coverage_final.png", "sweep_messages_sent.png"]
     for p in paths:
@@ -164,3 +164,52 @@ def test_cli_values():
         sweep_from_values("2", "x", 1)
     with pytest.raises(SweepError, match="missing.toml"):
         sweep_from_values([2], [0.0], 1, scenario="missing.toml")
+
+
+VARIANTS = """
+[sweep]
+agents = [3]
+loss = [0.1]
+seeds = 2
+in_process = true
+
+[[sweep.variants]]
+name = "plain"
+
+[[sweep.variants]]
+name = "slow"
+agents = { max_speed_mps = [20.0] }
+safety = { separation_m = 45.0 }
+"""
+
+
+def test_variants_are_named_cells_checked_before_any_run(tmp_path):
+    path = tmp_path / "sweep.toml"
+    path.write_text(VARIANTS)
+    spec = load_sweep(path)
+    assert spec.in_process and [v.name for v in spec.variants] == ["plain", "slow"]
+    cs = cells(spec, tmp_path)
+    assert [c.name for c in cs] == ["n3_loss0.1_plain_s1", "n3_loss0.1_plain_s2", "n3_loss0.1_slow_s1",
+                                    "n3_loss0.1_slow_s2"]
+    slow = cs[2].resolve()
+    assert slow.agents.max_speed_mps == (20.0,) and slow.safety.separation_m == 45.0 and slow.agents.count == 3
+    assert cs[0].resolve().agents.max_speed_mps == (30.0, 40.0, 50.0)
+    rows = run_sweep(spec, tmp_path / "out", FakeRunner(), progress=False)
+    agg = aggregate(rows, ["coverage_final"])
+    assert [(r["variant"], r["runs"]) for r in agg] == [("plain", 2), ("slow", 2)]
+    assert len(plot_sweep(agg, tmp_path / "plots", ["coverage_final"])) == 1
+
+
+@pytest.mark.parametrize("variant, field, value", [
+    ('name = "x"\nagents = { max_speed_mps = [-1.0] }\n', "sweep.variants[0].agents.max_speed_mps", "-1.0"),
+    ('name = "x"\ncomm = { lost = 0.5 }\n', "sweep.variants[0].comm.lost", "0.5"),
+    ('agents = { count = 2 }\n', "sweep.variants[0].name", "is required"),
+    ('name = "a b"\n', "sweep.variants[0].name", "'a b'"),
+])
+def test_a_bad_variant_names_its_field_and_value(tmp_path, variant, field, value):
+    path = tmp_path / "sweep.toml"
+    path.write_text("[sweep]\nagents = [2]\nloss = [0]\nseeds = 1\n[[sweep.variants]]\n" + variant)
+    with pytest.raises(SweepError) as info:
+        load_sweep(path)
+    msg = str(info.value)
+    assert str(path) in msg and field in msg and value in msg, msg

@@ -41,11 +41,12 @@ from pathlib import Path
 import zenoh
 
 from common import codec, keys
-from common.config import Scenario, exit_code_of, load_scenario
+from common.config import Scenario, load_scenario
 from common.edges import EdgeCounters, key_sender, pack_edges
 from common.lifecycle import add_lifecycle_arguments, stop_event
 from common.messages import Cmd
-from common.session import SenderQueues, add_mesh_arguments, mesh_config_from_args, open_session, subscribe_edge
+from common.session import (SenderQueues, add_mesh_arguments, mesh_config_from_args, node_exit_code, open_session,
+                            subscribe_edge)
 from world import core
 from world.core import WorldState
 
@@ -221,7 +222,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    return exit_code_of("python -m world", lambda: _main(args))
+    return node_exit_code("python -m world", lambda: _main(args))
 
 
 def _main(args: argparse.Namespace) -> int:
