@@ -4,7 +4,10 @@ The unit runs ``python -m agent`` with the options given, and with a placeholder
 ``--id``, ``--run``, ``--scenario`` and ``--connect`` left out (``--connect`` only when none of
 it, ``--listen`` and ``--zenoh-config`` is given), so that a unit printed with no options is a
 template to edit: every placeholder is in angle brackets (``<AGENT_ID>``) and the agent refuses
-to start until it is replaced (not a valid id, no such file, not an endpoint). The options are
+to start until it is replaced (not a valid id, no such file, not an endpoint). The secure
+profile is the default onboard: without ``--tls-dir`` or a ``--zenoh-config`` of the user's own
+the unit adds ``--tls-dir /etc/swarmtrack/tls`` (the vehicle's ``ca.pem``, ``<id>.pem`` and
+``<id>.key``; ``--tls-name`` is the agent's id) and the placeholder endpoint is ``tls/``. The options are
 parsed by the agent's own parser first, so a misspelt option is an error here, not at boot.
 
 What the unit does, and why:
@@ -38,10 +41,13 @@ PLACEHOLDERS = {
     "--id": "<AGENT_ID>",
     "--run": "<RUN>",
     "--scenario": "<SCENARIO_TOML>",
-    "--connect": "<ROUTER_ENDPOINT>",
+    "--connect": "tls/<ROUTER_HOST>:7447",
 }
 # given any of these, the mesh is decided without a --connect placeholder
 MESH_WITHOUT_CONNECT = ("--listen", "--zenoh-config")
+# onboard the mesh is secure unless a Zenoh file of the user's own says how: the vehicle's
+# certificate, key and the fleet's CA (``swarmtrack certs issue``) are looked for here
+DEFAULT_TLS_DIR = "/etc/swarmtrack/tls"
 RESTART_SEC = 2
 STOP_TIMEOUT_S = 10
 
@@ -95,6 +101,8 @@ def agent_argv(options: Sequence[str]) -> list[str]:
         if _given(out, option) or (option == "--connect" and any(_given(out, o) for o in MESH_WITHOUT_CONNECT)):
             continue
         out += [option, placeholder]
+    if not _given(out, "--tls-dir") and not _given(out, "--zenoh-config"):
+        out += ["--tls-dir", DEFAULT_TLS_DIR]
     return out
 
 

@@ -3,21 +3,40 @@
 A run's launcher starts the world and the agents in sessions of their own (so that a
 terminal's Ctrl-C reaches the launcher, which then ends them by PID). If the launcher
 itself is killed outright (SIGKILL, a crash), nobody ends them: with ``--exit-with-parent``
-a node notices that it was re-parented and stops as on SIGTERM. Off by default: a node
-started by hand or by a service manager keeps running whatever happens to its starter.
+a node stops as on SIGTERM when its parent ends. Off by default: a node started by hand or
+by a service manager keeps running whatever happens to its starter.
+
+How the node learns it: on Linux the kernel sends it SIGTERM when its parent ends
+(``prctl(PR_SET_PDEATHSIG, SIGTERM)``: no thread, no wake-ups). Where that call is
+unavailable a daemon thread polls ``os.getppid()`` every ``PARENT_POLL_S``. Either way the
+parent may have died before the node got there (the node re-parented already): the node
+then compares ``os.getppid()`` once with the parent it was started by, which the starter
+names in ``PARENT_PID_ENV`` (the launcher does; without it the parent at the call is taken,
+and a parent gone before then goes unnoticed).
+
+PR_SET_PDEATHSIG fires when the parent THREAD that forked the node ends, not only the
+parent process. The launcher starts every child (and every restarted agent) from the thread
+that runs ``experiments.launcher.launch`` -- the main thread of a ``swarmtrack run`` process,
+also in a sweep, whose worker threads start whole launcher processes, not nodes -- and that
+thread ends the children before ``launch`` returns, so no node outlives its starting thread
+while the launcher lives.
 """
 
 from __future__ import annotations
 
 import argparse
+import ctypes
 import logging
 import os
 import signal
+import sys
 import threading
 
 log = logging.getLogger("swarmtrack.lifecycle")
 
 PARENT_POLL_S = 0.5
+PARENT_PID_ENV = "SWARMTRACK_PARENT_PID"  # set by a starter to its own PID (closes the start-up race)
+PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 
 
 def add_lifecycle_arguments(parser: argparse.ArgumentParser) -> None:
@@ -26,20 +45,58 @@ def add_lifecycle_arguments(parser: argparse.ArgumentParser) -> None:
                         help="stop when the process that started this one ends (the launcher passes it)")
 
 
+def parent_death_signal(sig: int) -> bool:
+    """Ask the kernel to send ``sig`` to this process when its parent (thread) ends; False
+    where that is unavailable (not Linux, no libc, or the call failed)."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        prctl = libc.prctl
+    except (OSError, AttributeError):
+        return False
+    prctl.restype = ctypes.c_int
+    prctl.argtypes = [ctypes.c_int, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong]
+    if prctl(PR_SET_PDEATHSIG, sig, 0, 0, 0) != 0:
+        log.warning("prctl(PR_SET_PDEATHSIG) failed: %s", os.strerror(ctypes.get_errno()))
+        return False
+    return True
+
+
+def _starter_pid() -> int:
+    """The PID of the process that started this one: ``PARENT_PID_ENV`` if set to a PID, else
+    the current parent."""
+    given = os.environ.get(PARENT_PID_ENV, "")
+    return int(given) if given.isdigit() and int(given) > 0 else os.getppid()
+
+
 def stop_event(exit_with_parent: bool) -> threading.Event:
     """An event set by SIGTERM and SIGINT and, with ``exit_with_parent``, when this process's
-    parent ends (polled every ``PARENT_POLL_S`` on a daemon thread). Call from the main thread."""
+    parent ends (module docstring: the kernel's parent-death signal, or a daemon thread
+    ``parent-watch`` polling every ``PARENT_POLL_S`` where that is unavailable). Returned
+    already set if the parent ended before the call. Call from the main thread."""
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    if exit_with_parent:
-        parent = os.getppid()
+    if not exit_with_parent:
+        return stop
+    parent = _starter_pid()
+    kernel = parent_death_signal(signal.SIGTERM)
+    # after the call: a parent that ended before it sent no signal and will send none
+    if os.getppid() != parent:
+        log.warning("parent process %d ended before this one was ready: stopping", parent)
+        stop.set()
+        return stop
+    if kernel:
+        log.info("stops when its parent (pid %d) ends: PR_SET_PDEATHSIG", parent)
+        return stop
+    log.info("stops when its parent (pid %d) ends: polled every %.1f s", parent, PARENT_POLL_S)
 
-        def watch() -> None:
-            while not stop.wait(PARENT_POLL_S):
-                if os.getppid() != parent:
-                    log.warning("parent process %d ended: stopping", parent)
-                    stop.set()
+    def watch() -> None:
+        while not stop.wait(PARENT_POLL_S):
+            if os.getppid() != parent:
+                log.warning("parent process %d ended: stopping", parent)
+                stop.set()
 
-        threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
     return stop

@@ -11,6 +11,16 @@ recorder), their total, how many cores were busy, and ``cpu_bound_steps_per_s``:
 at which the machine's cores would be saturated by that total -- the ceiling for this
 code on this machine, however well the processes were scheduled.
 
+Each line also says whether the run was ``exact`` (``summary.json``'s ``exact``: nothing made
+it depend on timing) with ``map_digests`` (how many different final knowledge maps the agents
+hold: 1 when all agree) and ``agents_lost`` (agents that left the roster or answered no final
+map query), ``launch_s`` (seconds from the launcher's start to the first step: the processes'
+start-up; the run record's ``launch_s`` minus ``wall_s``) and the agent processes' resident
+memory at the end of the steady window (``agent_rss_mib``: median over the agents,
+``agent_rss_max_mib``, and ``agent_anon_mib``: the private anonymous part, what one more agent
+costs; from ``/proc/<pid>/status``, ``summary.json``'s ``cpu``).
+``--steps`` takes one count for every N or one per N (``--n 50,100 --steps 40,20``).
+
 With ``--secure`` each N is measured twice, plain then secure (``RunOptions.secure``: mutual
 TLS and the router's access rules; the bare exchange over mutual TLS too, certificates in a
 temporary directory), one line each with ``"secure"`` false/true: the cost of TLS per step is
@@ -70,15 +80,24 @@ def bare_rounds_per_s(n: int, rounds: int, n_bytes: int, tls_dir: Path | None = 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="swarmtrack bench swarm", description=__doc__, allow_abbrev=False)
     p.add_argument("--n", default="4,8,20", help="team sizes")
-    p.add_argument("--steps", type=int, default=300)
+    p.add_argument("--steps", default="300", help="steps per run: one count, or one per team size")
     p.add_argument("--rounds", type=int, default=1000)
     p.add_argument("--secure", action="store_true",
                    help="for each N, a plain and a secure (mutual TLS, access rules) line")
     args = p.parse_args(argv)
+    try:
+        ns = [int(x) for x in args.n.split(",")]
+        steps = [int(x) for x in args.steps.split(",")]
+    except ValueError:
+        p.error(f"--n and --steps take comma-separated integers (got --n {args.n!r} --steps {args.steps!r})")
+    if len(steps) == 1:
+        steps *= len(ns)
+    if len(steps) != len(ns) or min(ns) < 1 or min(steps) < 10:
+        p.error(f"--steps: one count >= 10, or one per team size of --n (got --n {args.n} --steps {args.steps})")
     base = load_scenario(DEFAULT)
-    for n in [int(x) for x in args.n.split(",")]:
+    for n, n_steps in zip(ns, steps):
         for secure in ((False, True) if args.secure else (False,)):
-            print(json.dumps(bench_line(base, n, args.steps, args.rounds, secure, args.secure)), flush=True)
+            print(json.dumps(bench_line(base, n, n_steps, args.rounds, secure, args.secure)), flush=True)
     return 0
 
 
@@ -103,11 +122,18 @@ def bench_line(base, n: int, steps: int, rounds: int, secure: bool, say_secure: 
     line = {"n": n, "grid": "160x100", "steps": steps}
     if say_secure:
         line["secure"] = secure
-    line.update({"steps_per_s": steps_per_s, "bare_rounds_per_s": round(bare, 1),
+    digests = summary.get("map_digests") or {}
+    line.update({"steps_per_s": steps_per_s, "exact": summary.get("exact"),
+                 "map_digests": len(set(digests.values())),
+                 "agents_lost": len({d["agent"] for d in summary.get("lost_agents") or []}
+                                    | (set(sc.agent_ids()) - set(digests))),
+                 "launch_s": round(summary["launch_s"] - summary["wall_s"], 2),
+                 "bare_rounds_per_s": round(bare, 1),
                  "ratio": round(steps_per_s / bare, 3), "share_bytes_per_agent_step": round(share_bytes, 1)})
     cpu = summary.get("cpu") or {}
     if cpu:
         line.update({k: cpu[k] for k in ("agent_ms_per_step", "world_ms_per_step", "launcher_ms_per_step",
                                          "total_ms_per_step", "cores_busy")})
         line["cpu_bound_steps_per_s"] = round(1e3 * cpu["cores"] / cpu["total_ms_per_step"], 1)
+        line.update({k: cpu[k] for k in ("agent_rss_mib", "agent_rss_max_mib", "agent_anon_mib") if k in cpu})
     return line

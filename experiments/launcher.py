@@ -38,6 +38,7 @@ import numpy as np
 
 from common.config import Scenario, dump_scenario
 from common.edges import EdgeCounters
+from common.lifecycle import PARENT_PID_ENV
 from common.mapquery import query_map
 from common.messages import MapSnapshot
 from common.session import DEFAULT_LEASE_MS, MeshConfig, free_port, open_session, tls_files_in
@@ -157,10 +158,30 @@ def _cpu_s(pid: int) -> float | None:
         return None
 
 
+def _memory_mib(pid: int) -> dict[str, float]:
+    """``VmRSS`` (resident memory) and ``RssAnon`` (its private, anonymous part) of a live
+    process in MiB, from ``/proc/<pid>/status``; what is unknown is left out."""
+    found = {}
+    try:
+        with open(f"/proc/{pid}/status", "rb") as f:
+            for line in f:
+                name, _, value = line.partition(b":")
+                if name in (b"VmRSS", b"RssAnon"):
+                    found[name.decode()] = int(value.split()[0]) / 1024  # kB
+    except (OSError, ValueError, IndexError):
+        pass
+    return found
+
+
 class _CpuWindow:
     """CPU used per step by each role, over a steady window of the run (10 % to 90 % of its
     steps: process start-up and shutdown left out), from ``/proc``: the cost that sets how
-    many steps per second a machine's cores can carry."""
+    many steps per second a machine's cores can carry. At the window's end it also reads
+    each process's resident memory (``VmRSS``), in MiB: ``agent_rss_mib`` (median over the
+    agent processes), ``agent_rss_max_mib``, ``world_rss_mib``, ``launcher_rss_mib`` (router
+    and recorder), and ``agent_anon_mib``, the median agent's private anonymous part
+    (``RssAnon``: what one more agent costs; the rest of its RSS is mostly shared libraries,
+    held once for all processes)."""
 
     def __init__(self, steps: int, pids: dict[str, int]):
         self.lo, self.hi = max(1, steps // 10), max(2, (9 * steps) // 10)
@@ -191,6 +212,16 @@ class _CpuWindow:
                 "cores_busy": round(sum(used.values()) / wall, 3),
                 "cores": os.cpu_count(),
             }
+            mem = {k: _memory_mib(pid) for k, pid in self.pids.items()}
+            agent_rss = [m["VmRSS"] for k, m in mem.items() if k not in ("world", "launcher") and "VmRSS" in m]
+            agent_anon = [m["RssAnon"] for k, m in mem.items() if k not in ("world", "launcher") and "RssAnon" in m]
+            if agent_rss:
+                self.figures.update({"agent_rss_mib": round(float(np.median(agent_rss)), 1),
+                                     "agent_rss_max_mib": round(max(agent_rss), 1)})
+            if agent_anon:
+                self.figures["agent_anon_mib"] = round(float(np.median(agent_anon)), 1)
+            self.figures.update({f"{k}_rss_mib": round(mem[k]["VmRSS"], 1) for k in ("world", "launcher")
+                                 if "VmRSS" in mem[k]})
 
 
 def _describe_exit(code: int) -> str:
@@ -321,6 +352,8 @@ def _launch(opts: RunOptions, tls_dir: Path | None) -> dict:
     # and so would Zenoh's default runtime pools (measured: 8-process all-to-all 253 -> 536 rounds/s)
     env.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME_LEAN)
     # --exit-with-parent: should this launcher be killed outright, its children stop by themselves
+    # (common.lifecycle; the PID lets a child that starts after this launcher died notice it)
+    env[PARENT_PID_ENV] = str(os.getpid())
     common_args = ["--run", opts.run, "--scenario", str(scenario_path), "--connect", endpoint, "--exit-with-parent"]
     if opts.realtime:
         common_args.append("--realtime")

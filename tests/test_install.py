@@ -187,7 +187,8 @@ def test_the_printed_unit_runs_this_interpreter_with_placeholders_for_what_is_mi
     assert lines["Restart"] == "on-failure" and lines["KillSignal"] == "SIGTERM"
     assert lines["User"] not in ("root", "0") and lines["StandardOutput"] == "journal"
     assert lines["ExecStart"] == (f"{sys.executable} -m agent --id <AGENT_ID> --run <RUN> "
-                                  "--scenario <SCENARIO_TOML> --connect <ROUTER_ENDPOINT>")
+                                  "--scenario <SCENARIO_TOML> --connect tls/<ROUTER_HOST>:7447 "
+                                  "--tls-dir /etc/swarmtrack/tls")
 
 
 def test_the_unit_takes_the_options_given_and_quotes_them_for_systemd():
@@ -198,7 +199,10 @@ def test_the_unit_takes_the_options_given_and_quotes_them_for_systemd():
     assert exec_start == (f'ExecStart={sys.executable} -m agent --id uav_3 --realtime '
                           '--scenario "/etc/swarm track/50%%.toml" --zenoh-config /etc/z.json5 --run <RUN>')
     assert service._exec_quote("$HOME") == "$$HOME" and service._exec_quote('a"b') == '"a\\"b"'
-    assert service.agent_argv(["--listen", "tcp/0.0.0.0:7447"])[-2:] == ["--scenario", "<SCENARIO_TOML>"]
+    assert service.agent_argv(["--listen", "tls/0.0.0.0:7447"])[-4:] == ["--scenario", "<SCENARIO_TOML>",
+                                                                         "--tls-dir", "/etc/swarmtrack/tls"]
+    # a Zenoh file of the user's own decides the mesh, TLS included
+    assert "--tls-dir" not in service.agent_argv(["--zenoh-config", "/etc/z.json5"])
 
 
 def test_a_misspelt_option_is_refused_before_a_unit_is_printed():

@@ -81,6 +81,12 @@ def test_the_summary_says_what_cpu_each_role_used(baseline):
     # 3 agents + world + launcher
     assert cpu["total_ms_per_step"] == pytest.approx(3 * parts[0] + parts[1] + parts[2], abs=0.01)
     assert 0 < cpu["cores_busy"] <= cpu["cores"]
+    # resident memory at the window's end, MiB: every process holds at least an interpreter and
+    # numpy (> 20 MiB), none a whole machine's worth; the median agent is no larger than the largest
+    for role in ("agent_rss_mib", "agent_rss_max_mib", "world_rss_mib", "launcher_rss_mib"):
+        assert 20 < cpu[role] < 4096, role
+    assert cpu["agent_rss_mib"] <= cpu["agent_rss_max_mib"]
+    assert 0 < cpu["agent_anon_mib"] < cpu["agent_rss_max_mib"]
 
 
 def test_same_seed_gives_the_same_run(baseline, tmp_path):
@@ -319,6 +325,7 @@ def test_interrupting_the_launcher_ends_every_child(tmp_path, sig, processes):
 
 def test_children_stop_by_themselves_when_the_launcher_is_killed_outright(tmp_path, processes):
     import subprocess
+    import sys
     import time
 
     out = tmp_path / "orphaned"
@@ -327,9 +334,13 @@ def test_children_stop_by_themselves_when_the_launcher_is_killed_outright(tmp_pa
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     processes.wait_started(proc, lambda: [out / "recording.bin"])
     pids = processes.children_of([out])
+    # on Linux the kernel tells each child (PR_SET_PDEATHSIG), no thread polls for it
+    if sys.platform.startswith("linux"):
+        for name in ("world", "uav_0", "uav_1", "uav_2"):
+            assert "ends: PR_SET_PDEATHSIG" in (out / "logs" / f"{name}.log").read_text(), name
     proc.kill()  # SIGKILL: the launcher cannot end anybody
     proc.wait()
-    # each child polls its parent every 0.5 s, then stops as on SIGTERM
+    # each child gets SIGTERM from the kernel (or polls its parent every 0.5 s), then stops as on SIGTERM
     deadline = time.monotonic() + 15
     while any(Path(f"/proc/{pid}").exists() for pid in pids.values()) and time.monotonic() < deadline:
         time.sleep(0.1)

@@ -1,0 +1,121 @@
+"""``common.lifecycle``: a node started with ``--exit-with-parent`` stops when its parent ends.
+
+Each test builds a small process tree (a parent that starts a stand-in node, which calls
+``stop_event(True)`` as the nodes do) so that the test process itself never gets a parent-death
+signal or stray handlers; every wait is bounded.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from common.lifecycle import PARENT_PID_ENV
+
+# the stand-in node: argv[1] "kernel" or "poll" (prctl made unavailable), argv[2] the file it
+# writes once its stop event is set; prints its threads and whether the event was set at once
+NODE = """
+import json, sys, threading
+from pathlib import Path
+import common.lifecycle as lc
+if sys.argv[1] == "poll":
+    lc.parent_death_signal = lambda sig: False
+stop = lc.stop_event(True)
+print(json.dumps({"threads": sorted(t.name for t in threading.enumerate()), "set": stop.is_set()}), flush=True)
+stop.wait(60)
+Path(sys.argv[2]).write_text("stopped" if stop.is_set() else "timed out")
+"""
+
+# the parent: starts the node from its main thread, says the node's PID, then sleeps until killed
+PARENT = """
+import subprocess, sys, time
+node = subprocess.Popen([sys.executable, "-c", sys.argv[1], *sys.argv[2:4]], stdout=open(sys.argv[4], "w"))
+print(node.pid, flush=True)
+time.sleep(120)
+"""
+
+
+def _wait_for(predicate, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.05)
+    return True
+
+
+def _gone(pid: int) -> bool:
+    """Ended (no such process, or a zombie nobody has reaped yet)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
+    except (OSError, IndexError):
+        return True
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="reads /proc")
+@pytest.mark.parametrize("how", ["kernel", "poll"])
+def test_a_node_stops_as_on_sigterm_when_its_parent_is_killed(tmp_path, how):
+    if how == "kernel" and not sys.platform.startswith("linux"):
+        pytest.skip("PR_SET_PDEATHSIG is Linux only")
+    ready, stopped = tmp_path / "ready.json", tmp_path / "stopped"
+    env = {k: v for k, v in os.environ.items() if k != PARENT_PID_ENV}
+    parent = subprocess.Popen([sys.executable, "-c", PARENT, NODE, how, str(stopped), str(ready)],
+                              stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        node_pid = int(parent.stdout.readline())
+        assert _wait_for(lambda: ready.exists() and ready.read_text().endswith("\n"), 60), "node not ready"
+        said = json.loads(ready.read_text())
+        assert said["set"] is False
+        # the kernel's signal needs no thread; only the fallback polls
+        assert ("parent-watch" in said["threads"]) == (how == "poll"), said["threads"]
+    finally:
+        parent.kill()
+        parent.wait()
+    assert _wait_for(lambda: stopped.exists(), 15), "the node did not notice its parent's end"
+    assert stopped.read_text() == "stopped"
+    assert _wait_for(lambda: _gone(node_pid), 15)
+
+
+def test_a_node_whose_starter_ended_before_it_was_ready_stops_at_once(tmp_path):
+    # the starter's PID (here one that is not the node's parent: as if the starter had died and
+    # the node been re-parented before it called stop_event)
+    stopped = tmp_path / "stopped"
+    env = dict(os.environ, **{PARENT_PID_ENV: str(os.getppid())})
+    out = subprocess.run([sys.executable, "-c", NODE, "kernel", str(stopped)], capture_output=True, text=True,
+                         env=env, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["set"] is True
+    assert "ended before this one was ready" in out.stderr
+    assert stopped.read_text() == "stopped"
+
+
+def test_without_exit_with_parent_nothing_watches_the_parent():
+    code = ("import json, threading, common.lifecycle as lc; s = lc.stop_event(False); "
+            "print(json.dumps([s.is_set(), [t.name for t in threading.enumerate()]]))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                         env=dict(os.environ, **{PARENT_PID_ENV: "1"}))
+    assert json.loads(out.stdout) == [False, ["MainThread"]]
+
+
+def test_sigterm_sets_the_stop_event():
+    code = ("import os, signal, common.lifecycle as lc; s = lc.stop_event(False); "
+            "os.kill(os.getpid(), signal.SIGTERM); print(s.wait(10))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.stdout.strip() == "True", out.stderr
+
+
+def test_the_parent_death_signal_is_set_on_linux():
+    if not sys.platform.startswith("linux"):
+        pytest.skip("Linux only")
+    # PR_GET_PDEATHSIG (2) reads back what PR_SET_PDEATHSIG set
+    code = ("import ctypes, signal, common.lifecycle as lc; assert lc.parent_death_signal(signal.SIGTERM); "
+            "v = ctypes.c_int(); ctypes.CDLL(None).prctl(2, ctypes.byref(v), 0, 0, 0); print(v.value)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.stdout.strip() == str(int(signal.SIGTERM)), out.stderr
