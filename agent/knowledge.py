@@ -54,8 +54,6 @@ from functools import lru_cache
 from typing import Iterable, Sequence
 
 import numpy as np
-import scipy.fft
-from scipy import ndimage
 
 from common.config import KnowledgeConfig, RegionConfig
 from common.grid import Grid
@@ -368,6 +366,7 @@ def _decay(values: np.ndarray, grid: Grid, cfg: KnowledgeConfig) -> np.ndarray:
         out = np.multiply(values, DTYPE(alpha), dtype=DTYPE)
     elif len(wx) + len(wy) >= _DCT_MIN_TAPS:
         # alpha * blur(K) = IDCT(DCT(K) * alpha Hy Hx^T): exact for reflect-mode blur
+        import scipy.fft
         c = scipy.fft.dctn(values, type=2, norm="ortho")
         c *= _dct_transfer(grid, sigma_m, alpha)
         out = np.ascontiguousarray(scipy.fft.idctn(c, type=2, norm="ortho", overwrite_x=True))
@@ -375,6 +374,7 @@ def _decay(values: np.ndarray, grid: Grid, cfg: KnowledgeConfig) -> np.ndarray:
         # alpha * blur(K) = (alpha w_x) along x, then w_y along y (3.14, separable)
         out = _blur_shift_add(values, (wx * alpha).astype(DTYPE), wy.astype(DTYPE))
     else:
+        from scipy import ndimage
         tmp = np.empty(grid.shape, dtype=DTYPE)
         out = np.empty(grid.shape, dtype=DTYPE)
         # alpha * blur(K) = (alpha w_x) along x, then w_y along y (3.14, separable)
@@ -457,6 +457,7 @@ def add_late(kmap: KnowledgeMap, footprints: Iterable[Footprint], cfg: Knowledge
     by_age: dict[int, list[Footprint]] = {}
     for fp in fps:
         by_age.setdefault(kmap.step - int(fp.step), []).append(fp)
+    import scipy.fft
     late = np.zeros(grid.shape, dtype=np.float64)
     spectrum = None
     for age, group in sorted(by_age.items()):
@@ -487,6 +488,7 @@ def advance_naive(kmap: KnowledgeMap, footprints: Iterable[Footprint], cfg: Know
     n = _decays(kmap, step)
     fps = _sorted_footprints(footprints, step)
     grid = kmap.grid
+    from scipy import ndimage
     k = np.array(kmap.values, dtype=np.float64)
     sigma_cells = (cfg.blur_sigma_m / grid.dy_m, cfg.blur_sigma_m / grid.dx_m)  # (rows=y, cols=x)
     for _ in range(n):

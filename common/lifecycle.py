@@ -35,6 +35,7 @@ import threading
 log = logging.getLogger("swarmtrack.lifecycle")
 
 PARENT_POLL_S = 0.5
+STOP_GRACE_S = 5.0    # asked to stop, a process still running this much later exits at once
 PARENT_PID_ENV = "SWARMTRACK_PARENT_PID"  # set by a starter to its own PID (closes the start-up race)
 PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 
@@ -70,6 +71,27 @@ def _starter_pid() -> int:
     return int(given) if given.isdigit() and int(given) > 0 else os.getppid()
 
 
+def _asked_to_stop(stop: threading.Event) -> None:
+    """Set ``stop`` and, the first time, start the grace timer: a node finishes its step and
+    closes its session, but Zenoh's close can hang when the router went away at the same
+    moment (seen: a launcher killed outright, its nodes told at once by the kernel, one of
+    them still closing 15 s later, until its link lease ran out). After ``STOP_GRACE_S`` the
+    process exits at once (code 0: it was asked to stop) instead of outliving its run."""
+    if stop.is_set():
+        return
+    stop.set()
+    timer = threading.Timer(STOP_GRACE_S, _exit_now)
+    timer.daemon = True
+    timer.name = "stop-grace"
+    timer.start()
+
+
+def _exit_now() -> None:
+    log.warning("still running %.0f s after it was asked to stop (a hung Zenoh close): exiting now", STOP_GRACE_S)
+    logging.shutdown()
+    os._exit(0)
+
+
 def stop_event(exit_with_parent: bool) -> threading.Event:
     """An event set by SIGTERM and SIGINT and, with ``exit_with_parent``, when this process's
     parent ends (module docstring: the kernel's parent-death signal, or a daemon thread
@@ -77,7 +99,7 @@ def stop_event(exit_with_parent: bool) -> threading.Event:
     already set if the parent ended before the call. Call from the main thread."""
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+        signal.signal(sig, lambda *_: _asked_to_stop(stop))
     if not exit_with_parent:
         return stop
     parent = _starter_pid()
@@ -85,7 +107,7 @@ def stop_event(exit_with_parent: bool) -> threading.Event:
     # after the call: a parent that ended before it sent no signal and will send none
     if os.getppid() != parent:
         log.warning("parent process %d ended before this one was ready: stopping", parent)
-        stop.set()
+        _asked_to_stop(stop)
         return stop
     if kernel:
         log.info("stops when its parent (pid %d) ends: PR_SET_PDEATHSIG", parent)
@@ -96,7 +118,7 @@ def stop_event(exit_with_parent: bool) -> threading.Event:
         while not stop.wait(PARENT_POLL_S):
             if os.getppid() != parent:
                 log.warning("parent process %d ended: stopping", parent)
-                stop.set()
+                _asked_to_stop(stop)
 
     threading.Thread(target=watch, name="parent-watch", daemon=True).start()
     return stop

@@ -15,7 +15,7 @@ Each line also says whether the run was ``exact`` (``summary.json``'s ``exact``:
 it depend on timing) with ``map_digests`` (how many different final knowledge maps the agents
 hold: 1 when all agree) and ``agents_lost`` (agents that left the roster or answered no final
 map query), ``launch_s`` (seconds from the launcher's start to the first step: the processes'
-start-up; the run record's ``launch_s`` minus ``wall_s``) and the agent processes' resident
+start-up, the run record's ``launch_s``) and the agent processes' resident
 memory at the end of the steady window (``agent_rss_mib``: median over the agents,
 ``agent_rss_max_mib``, and ``agent_anon_mib``: the private anonymous part, what one more agent
 costs; from ``/proc/<pid>/status``, ``summary.json``'s ``cpu``).
@@ -127,7 +127,7 @@ def bench_line(base, n: int, steps: int, rounds: int, secure: bool, say_secure: 
                  "map_digests": len(set(digests.values())),
                  "agents_lost": len({d["agent"] for d in summary.get("lost_agents") or []}
                                     | (set(sc.agent_ids()) - set(digests))),
-                 "launch_s": round(summary["launch_s"] - summary["wall_s"], 2),
+                 "launch_s": round(summary["launch_s"], 2),
                  "bare_rounds_per_s": round(bare, 1),
                  "ratio": round(steps_per_s / bare, 3), "share_bytes_per_agent_step": round(share_bytes, 1)})
     cpu = summary.get("cpu") or {}

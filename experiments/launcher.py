@@ -484,7 +484,7 @@ def _launch(opts: RunOptions, tls_dir: Path | None) -> dict:
             _collect_final_maps(router, opts, out, terms_saved, recorder.edges)
             wall_s = t_end - (t_first or t_start)
             recorder.write_timing({"wall_s": round(wall_s, 3), "steps_per_s": round(sc.steps / wall_s, 2),
-                                   "launch_s": round(t_end - t_start, 3), "killed": lost,
+                                   "launch_s": round((t_first or t_end) - t_start, 3), "killed": lost,
                                    "restarted": restarted, "cpu": cpu.figures or {}, "realtime": opts.realtime})
         except KeyboardInterrupt:
             raise RunFailed("interrupted (Ctrl-C); all children ended") from None

@@ -284,7 +284,7 @@ def run_in_process(opts) -> dict:
         _write_maps(out, snapshots, early, cost_agent)
         wall_s = t_end - t_first
         timing = {"wall_s": round(wall_s, 3), "steps_per_s": round(sc.steps / max(wall_s, 1e-9), 2),
-                  "launch_s": round(t_end - t_start, 3), "killed": [], "restarted": [], "cpu": {},
+                  "launch_s": round(t_first - t_start, 3), "killed": [], "restarted": [], "cpu": {},
                   "realtime": False, "in_process": True}
         write_launcher_record(writer, last_t[0] + RECV_TICK_S, TIMING_KEY, codec.pack_json_like(timing))
     (out / "logs" / "twin.log").write_text(

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from common.lifecycle import PARENT_PID_ENV
+from common.lifecycle import PARENT_PID_ENV, STOP_GRACE_S
 
 # the stand-in node: argv[1] "kernel" or "poll" (prctl made unavailable), argv[2] the file it
 # writes once its stop event is set; prints its threads and whether the event was set at once
@@ -119,3 +119,15 @@ def test_the_parent_death_signal_is_set_on_linux():
             "v = ctypes.c_int(); ctypes.CDLL(None).prctl(2, ctypes.byref(v), 0, 0, 0); print(v.value)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.stdout.strip() == str(int(signal.SIGTERM)), out.stderr
+
+
+def test_a_node_whose_shutdown_hangs_exits_after_the_grace():
+    """Asked to stop, a node whose close never returns (here: a long sleep after the stop)
+    ends by itself STOP_GRACE_S later, with code 0 and a warning, instead of outliving its run."""
+    code = ("import logging, os, signal, time, common.lifecycle as lc; logging.basicConfig(); "
+            "s = lc.stop_event(False); os.kill(os.getpid(), signal.SIGTERM); s.wait(10); time.sleep(60)")
+    t0 = time.monotonic()
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    took = time.monotonic() - t0
+    assert out.returncode == 0 and "exiting now" in out.stderr, out.stderr
+    assert STOP_GRACE_S <= took < STOP_GRACE_S + 20
