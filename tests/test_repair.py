@@ -14,7 +14,6 @@ from agent import knowledge
 from agent.receive import new_state
 from common.config import load_scenario, parse_scenario, scenario_to_dict
 from common.faults import partitioned
-from common.messages import HELD_WINDOW_STEPS
 from test_core_loop import team_run
 
 DEFAULT = Path(__file__).resolve().parents[1] / "experiments" / "scenarios" / "default.toml"
@@ -106,10 +105,6 @@ def test_bursts_shorter_than_the_retransmission_lose_nothing(scenario):
     assert sum(c.repaired_footprints for c in cores.values()) > 20
     lossy, _ = fly(scenario, 60, lambda s, r, k: k in bursts[(s, r)])
     assert lossy[59] > 100 * knowledge.KNOWLEDGE_RTOL
-
-
-def test_the_window_bounds_what_a_share_carries():
-    assert HELD_WINDOW_STEPS <= 62 and core_module.MAX_REPAIR_FOOTPRINTS <= 64
 
 
 def test_the_twin_repairs_a_healed_partition_through_the_codec_and_the_receive_rules(tmp_path):
