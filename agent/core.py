@@ -24,7 +24,11 @@ Order inside step ``k`` (with no loss every agent then holds a bit-identical kno
 3. Planning (thesis 4.1-4.3) on the consolidated map, with the peers' last known states
    (predicted to step ``k``, then ``horizon_s`` ahead by the controller) and waypoints.
    The mission achievement shared is the mean of ``C_global = K + C_targets`` (eq. 4.10)
-   over the consolidated map and the tracks as the plan predicted them.
+   over the consolidated map and the tracks as the plan predicted them. The waypoint
+   follower steers around the zones (``agent.route``) when one stands in the way.
+4. Safety (``agent.safety``): the plan's input passes the safety layer, against the zones,
+   the border and each remembered peer's braking segment (its state of step ``k`` from its
+   share of ``k - 1``: state and commanded input); the ``Cmd`` carries what the layer did.
 
 Performance note: the planner's one large operation is a float32 BLAS matrix product; run
 agent processes with ``OPENBLAS_NUM_THREADS=1`` (several agents share the cores, and a
