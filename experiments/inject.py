@@ -27,7 +27,7 @@ from pathlib import Path
 import zenoh
 
 from common import codec, keys
-from common.config import CostWeights
+from common.config import CostWeights, ScenarioError, load_scenario
 from common.faults import MODELS, Partition, check_probability, model_params, parse_link
 from common.messages import FaultChange, Header, MissionWeights
 from common.session import MeshConfig, MeshConfigError, MeshOpenError, open_session, tls_files_in
@@ -69,6 +69,19 @@ def _launch_info(run_dir: Path) -> dict:
     if not isinstance(run, str) or not isinstance(endpoint, str) or not isinstance(dt_s, (int, float)):
         raise InjectError(f"{path}: needs fields 'run', 'endpoint' (strings) and 'dt_s' (a number); got {info!r}")
     return info
+
+
+def _check_team(run_dir: Path, partition: tuple[tuple[str, ...], ...]) -> None:
+    """Every id of a partition is one of the run's team (its folder's resolved scenario.toml):
+    an unknown id would form a group nobody is in."""
+    path = run_dir / "scenario.toml"
+    try:
+        team = load_scenario(path).agent_ids()
+    except (OSError, ScenarioError) as exc:
+        raise InjectError(f"{path}: cannot read the run's team to check --partition: {exc}") from None
+    unknown = sorted({a for group in partition for a in group} - set(team))
+    if unknown:
+        raise InjectError(f"--partition: {', '.join(map(repr, unknown))} not in the run's team ({', '.join(team)})")
 
 
 def parse_links(items: list[str]) -> dict[str, float]:
@@ -272,6 +285,8 @@ def _main(args: argparse.Namespace) -> int:
         raise InjectError("nothing to inject: give --loss, --link, --model, --link-model, --partition, --heal "
                           "or --weight")
     run, endpoint, dt_s = read_launch(args.run_dir)
+    if partition:
+        _check_team(args.run_dir, partition)
     mesh = MeshConfig(mode="client", connect=(endpoint,))
     if endpoint.startswith("tls/"):
         tls_dir = args.tls_dir or launch_tls_dir(args.run_dir)

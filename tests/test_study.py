@@ -238,6 +238,16 @@ def test_inject_names_bad_input_and_sends_nothing(tmp_path, args, words):
     assert proc.returncode == 2 and all(w in proc.stderr for w in words), proc.stderr
 
 
+def test_inject_refuses_a_partition_of_ids_outside_the_team(tmp_path):
+    from common.config import dump_scenario
+
+    (tmp_path / "logs").mkdir()
+    (tmp_path / "logs" / "launch.json").write_text(json.dumps({"run": "r1", "endpoint": "tcp/127.0.0.1:9", "dt_s": 1.0}))
+    dump_scenario(load_scenario(SMALL), tmp_path / "scenario.toml")
+    proc = swarmtrack("inject", str(tmp_path), "--partition", "uav_0,uav_9", "--partition", "uav_1")
+    assert proc.returncode == 2 and "'uav_9' not in the run's team (uav_0, uav_1, uav_2)" in proc.stderr, proc.stderr
+
+
 def test_inject_into_a_folder_that_is_not_a_run_says_so(tmp_path):
     proc = swarmtrack("inject", str(tmp_path), "--loss", "0.5")
     assert proc.returncode == 2 and "launch.json" in proc.stderr and str(tmp_path) in proc.stderr
