@@ -100,11 +100,6 @@ class AgentParams:
     retransmit_steps: int = 0
     repair: bool = False
 
-    def peer_limits(self, peer_id: str) -> MotionLimits:
-        """A peer's motion bounds (its speed from the scenario; input, walls, region as ours)."""
-        speed = dict(self.peer_max_speed_mps).get(peer_id, self.limits.max_speed_mps)
-        return replace(self.limits, max_speed_mps=speed)
-
 
 @dataclass(frozen=True)
 class PeerRecord:
