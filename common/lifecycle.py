@@ -92,14 +92,41 @@ def _exit_now() -> None:
     os._exit(0)
 
 
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+
+def _take_stop_signals(stop: threading.Event) -> None:
+    """SIGTERM and SIGINT stop the node even when its main thread is stuck in a call into
+    Zenoh: a Python signal handler runs only when the main thread returns to Python (seen: a
+    node killed as its router died, blocked in a put and never told), so the two signals are
+    blocked in every thread (threads started later, Zenoh's, inherit the mask) and taken by
+    one thread, ``stop-signals``, waiting in ``sigwait`` (no wake-ups). Where ``sigwait`` is
+    unavailable, plain handlers."""
+    if not hasattr(signal, "sigwait") or threading.current_thread() is not threading.main_thread():
+        for sig in STOP_SIGNALS:
+            signal.signal(sig, lambda *_: _asked_to_stop(stop))
+        return
+    signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+
+    def take() -> None:
+        while True:
+            sig = signal.sigwait(STOP_SIGNALS)
+            log.info("%s: stopping", signal.Signals(sig).name)
+            _asked_to_stop(stop)
+
+    threading.Thread(target=take, name="stop-signals", daemon=True).start()
+
+
 def stop_event(exit_with_parent: bool) -> threading.Event:
-    """An event set by SIGTERM and SIGINT and, with ``exit_with_parent``, when this process's
-    parent ends (module docstring: the kernel's parent-death signal, or a daemon thread
-    ``parent-watch`` polling every ``PARENT_POLL_S`` where that is unavailable). Returned
-    already set if the parent ended before the call. Call from the main thread."""
+    """An event set by SIGTERM and SIGINT (taken by the thread ``stop-signals``: see
+    :func:`_take_stop_signals`) and, with ``exit_with_parent``, when this process's parent ends
+    (module docstring: the kernel's parent-death signal, or a daemon thread ``parent-watch``
+    polling every ``PARENT_POLL_S`` where that is unavailable). Returned already set if the
+    parent ended before the call. Call from the main thread of a node process, before any
+    other thread starts (it blocks the two signals there, and children it would start later
+    would inherit that)."""
     stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: _asked_to_stop(stop))
+    _take_stop_signals(stop)
     if not exit_with_parent:
         return stop
     parent = _starter_pid()

@@ -101,7 +101,8 @@ def test_without_exit_with_parent_nothing_watches_the_parent():
             "print(json.dumps([s.is_set(), [t.name for t in threading.enumerate()]]))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
                          env=dict(os.environ, **{PARENT_PID_ENV: "1"}))
-    assert json.loads(out.stdout) == [False, ["MainThread"]]
+    # the signals' own thread, and no parent-watch
+    assert json.loads(out.stdout) == [False, ["MainThread", "stop-signals"]]
 
 
 def test_sigterm_sets_the_stop_event():

@@ -171,23 +171,30 @@ def test_tls_options_of_the_nodes_command_lines(tmp_path):
                                                 "--tls-name", "uav_3"]))
 
 
-def test_an_agent_takes_its_own_certificate_and_says_in_one_line_what_fails(tmp_path, capsys):
+def test_an_agent_takes_its_own_certificate_and_says_in_one_line_what_fails(tmp_path):
     """``--tls-name`` defaults to ``--id`` and may not differ from it (the router would drop
     everything the agent sends); a refused configuration exits 2, a mesh that cannot be
-    opened exits 1, each with one line on stderr and no traceback."""
-    from agent.node import main as agent_main
+    opened exits 1, each with one line on stderr and no traceback. (The agent runs as its own
+    process: a node blocks SIGTERM/SIGINT in its main thread for its signal thread.)"""
+    import subprocess
+    import sys
+
+    def agent(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "agent", *args], capture_output=True, text=True, timeout=60,
+                              stdin=subprocess.DEVNULL)
 
     fleet = _fleet(tmp_path / "fleet", ["uav_0", "uav_1"])
     common = ["--run", _run_id("tls-name"), "--scenario", str(SMALL), "--connect", f"tls/127.0.0.1:{ms.free_port()}",
               "--tls-dir", str(fleet)]
-    assert agent_main(["--id", "uav_0", *common, "--tls-name", "uav_1"]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--tls-name 'uav_1' is not this agent's id 'uav_0'" in err[0]
+    out = agent("--id", "uav_0", *common, "--tls-name", "uav_1")
+    err = out.stderr.strip().splitlines()
+    assert out.returncode == 2 and len(err) == 1 and "--tls-name 'uav_1' is not this agent's id 'uav_0'" in err[0]
     # its own name by default: the files are found, the open fails (no router there)
-    assert agent_main(["--id", "uav_0", *common]) == 1
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("python -m agent: could not open a Zenoh client session")
-    assert str(fleet / "uav_0.pem") in err[0] and "Traceback" not in err[0]
+    out = agent("--id", "uav_0", *common)
+    err = [line for line in out.stderr.strip().splitlines() if " INFO " not in line]
+    assert out.returncode == 1 and len(err) == 1, out.stderr
+    assert err[0].startswith("python -m agent: could not open a Zenoh client session")
+    assert str(fleet / "uav_0.pem") in err[0] and "Traceback" not in out.stderr
 
 
 # ---------------------------------------------------------------- runs
