@@ -15,11 +15,15 @@ Kinds (:data:`KINDS`) and their bodies (wire key: meaning)::
                      mstep: map_step, digest: bin, summary: grid, ma: mission_achievement,
                      stats: link stats, u: [2] (the step's commanded input),
                      xfp: [[sender, step, footprint]] (earlier footprints: late, not lost),
-                     held: [[sender, mask]] (footprints held, bit i = step - 62 + i)
+                     held: [[sender, mask]] (footprints held, bit i = step - 62 + i),
+                     nis: [float >= 0] (optional, default [])
     cmd              u: [2] (u_mps2), wp: [2] (waypoint_m), un: [2] or nil (u_nominal_mps2),
                      safe: int in [0, 15] (common.messages.SafetyFlags)
     truth            agents: [[id, [4]]], targets: [[target id, [4]]], fps: [[id, footprint]],
-                     roster, silent, lost: [id]
+                     roster, silent, lost: [id], dtruth: [[id, [target id or -1]]] (optional,
+                     default []: the true target of each detection, -1 a false alarm)
+    detections       frame: "map" | "camera", det: [[x, y, variance_m2, target id or -1]]
+                     (at most 256; common.messages.DetectionReport)
     mission_weights  weights: {name of a common.config.CostWeights field: float >= 0}
     fault_change     loss: float in [0, 1] or nil, links: {"sender>receiver": float in [0, 1]},
                      optional: params: {name: float} (common.faults.LinkParams), lp: {"sender>receiver":
@@ -33,7 +37,8 @@ Sub-records are positional arrays (msgspec ``array_like``) to stay small:
 - footprint: ``[cx, cy, hx, hy, sigma_disc_m, sigma_lens]``; its sender and step are not sent
   but are the message's: ``agent`` and ``step`` for a Sense, ``sender`` and ``step`` for a
   Share, the paired id and ``step`` in a Truth
-- detection: ``[target_id, x, y, variance_m2]``; sender and step likewise the message's
+- detection: ``[target_id, x, y, variance_m2, index]`` (``target_id`` -1: no identity);
+  sender and step likewise the message's
 - link stats: ``[delivered, dropped, malformed, late]``
 - tracks (columnar): ``[ids, age, since, xp]``: ``age`` = header step - track step and
   ``since`` = track step - last detection step (small ints >= 0, so the track relations hold
@@ -74,8 +79,13 @@ What decode returns is TRUSTED by nodes and cores (nothing validates it again). 
 - every float finite; states ``(4,)``, inputs and waypoints ``(2,)``, covariances ``(4, 4)``,
   float64; header version ``SCHEMA_VERSION``, sender a valid id, ``0 <= step < 2**62``;
 - footprints: half widths and ``sigma_disc_m`` > 0, ``sigma_lens >= 0``; detections: variance
-  > 0, target id >= 0; a Sense's or Share's footprint and detections are its own (the
-  message's sender or agent, and its step); rosters, silent and lost lists sorted and unique;
+  > 0, target id >= -1 (-1: unknown), index >= 0, keys (``Detection.key``: the target id, or
+  without one the index) unique within the message; a Sense's or
+  Share's footprint and detections are its own (the message's sender or agent, and its step);
+  rosters, silent and lost lists sorted and unique; a Share's NIS values finite >= 0;
+- a Truth's detection truth: unique valid agent ids, target ids >= -1;
+- a DetectionReport: frame ``"map"`` or ``"camera"``, at most 256 detections, positions
+  ``(m, 2)``, variances ``(m,)`` finite > 0, target ids ``(m,)`` int64 >= -1;
 - a Share's tracks: unique target ids >= 0, ``0 <= last_detection_step <= step <= header
   step``, symmetric positive definite covariances; ``map_step <= header step``; the map
   summary 2-D and finite; link counters >= 0;
@@ -123,7 +133,8 @@ from msgspec import Meta, Struct
 from common.config import CostWeights
 from common.faults import PARAM_NAMES, Partition, check_params, parse_link
 from common.keys import MAX_ID_LEN
-from common.messages import (HELD_WINDOW_STEPS, SCHEMA_VERSION, Cmd, Detection, FaultChange, Footprint, Header,
+from common.messages import (DETECTION_FRAMES, HELD_WINDOW_STEPS, MAX_REPORT_DETECTIONS, SCHEMA_VERSION,
+                             UNKNOWN_TARGET, Cmd, Detection, DetectionReport, FaultChange, Footprint, Header,
                              LinkStats, MapSnapshot, MissionWeights, SafetyFlags, Sense, Share, TrackTable, Truth)
 
 KIB = 1024
@@ -137,6 +148,7 @@ KINDS: dict[str, type] = {
     "mission_weights": MissionWeights,
     "fault_change": FaultChange,
     "map": MapSnapshot,
+    "detections": DetectionReport,
 }
 _KIND_OF_TYPE = {cls: kind for kind, cls in KINDS.items()}
 
@@ -148,6 +160,7 @@ SIZE_CAPS: dict[str, int] = {
     "mission_weights": 16 * KIB,
     "fault_change": 64 * KIB,
     "map": 64 * MIB,
+    "detections": 16 * KIB,
 }
 MAX_PAYLOAD = max(SIZE_CAPS.values())
 JSON_LIKE_CAP = 1 * MIB
@@ -202,6 +215,7 @@ Positive = Annotated[float, Meta(gt=0.0, le=_MAX_F)]
 Prob = Annotated[float, Meta(ge=0.0, le=1.0)]
 Count = Annotated[int, Meta(ge=0, lt=_MAX_INT)]
 MapStep = Annotated[int, Meta(ge=-1, lt=_MAX_INT)]  # -1: a map that holds no footprint yet
+TargetId = Annotated[int, Meta(ge=UNKNOWN_TARGET, lt=_MAX_INT)]  # -1: no identity (or a false alarm)
 Dim = Annotated[int, Meta(ge=1, le=_MAX_DIM)]
 # common.keys.is_valid_id as a schema (a test checks that the two agree)
 Id = Annotated[str, Meta(min_length=1, max_length=MAX_ID_LEN, pattern=r"^[A-Za-z0-9_.\-]+\Z")]
@@ -228,10 +242,18 @@ class _FootprintW(_Record):
 
 
 class _DetectionW(_Record):
-    target_id: Count
+    target_id: TargetId
     x: Finite
     y: Finite
     variance_m2: Positive
+    index: Count
+
+
+class _ReportDetectionW(_Record):
+    x: Finite
+    y: Finite
+    variance_m2: Positive
+    target_id: TargetId
 
 
 class _StatsW(_Record):
@@ -299,6 +321,7 @@ class _ShareW(_MessageW, tag="share"):
     u: Vec2
     xfp: list[_LateFootprintW]
     held: list[_HeldW]
+    nis: list[NonNeg] = []
 
 
 class _CmdW(_MessageW, tag="cmd"):
@@ -315,6 +338,7 @@ class _TruthW(_MessageW, tag="truth"):
     roster: list[Id]
     silent: list[Id]
     lost: list[Id]
+    dtruth: list[tuple[Id, list[TargetId]]] = []
 
 
 class _MissionWeightsW(_MessageW, tag="mission_weights"):
@@ -330,6 +354,11 @@ class _FaultChangeW(_MessageW, tag="fault_change", omit_defaults=True):
     part: Union[list[list[Id]], None] = None
 
 
+class _DetectionReportW(_MessageW, tag="detections"):
+    frame: Literal[DETECTION_FRAMES]
+    det: Annotated[list[_ReportDetectionW], Meta(max_length=MAX_REPORT_DETECTIONS)]
+
+
 class _MapW(_MessageW, tag="map"):
     region: Id
     mstep: MapStep
@@ -343,6 +372,7 @@ class _MapW(_MessageW, tag="map"):
 _WIRE: dict[str, type] = {
     "sense": _SenseW, "share": _ShareW, "cmd": _CmdW, "truth": _TruthW,
     "mission_weights": _MissionWeightsW, "fault_change": _FaultChangeW, "map": _MapW,
+    "detections": _DetectionReportW,
 }
 _KIND_OF_WIRE = {cls: kind for kind, cls in _WIRE.items()}
 # the union, not one decoder per kind: decoding a tagged Struct alone would accept a missing tag
@@ -414,8 +444,18 @@ def _tracks(t: _TracksW, step: int) -> TrackTable:
     return _Table(columns[0], columns[1], columns[2], rows[:, :4], cov)
 
 
+def _unique_indices(det: list[_DetectionW]) -> None:
+    """Detection keys unique: target ids among the identified, indices among the others
+    (``Detection.key``), so that every detection of a message is applied once."""
+    keys = [d.target_id if d.target_id >= 0 else -1 - d.index for d in det]
+    if len(set(keys)) != len(keys):
+        raise DecodeError(f"det: two detections of one target id or, without identity, one index "
+                          f"({[(d.target_id, d.index) for d in det]!r})")
+
+
 def _check_sense(w: _SenseW) -> None:
     _sorted_ids(w.roster, "roster")
+    _unique_indices(w.det)
 
 
 def _check_share(w: _ShareW) -> tuple:
@@ -429,6 +469,7 @@ def _check_share(w: _ShareW) -> tuple:
             raise DecodeError(f"xfp: a footprint of step {f.step} in a share of step {w.step} (the window is "
                               f"the {HELD_WINDOW_STEPS} steps before it)")
     _sorted_ids([h.sender for h in w.held], "held")
+    _unique_indices(w.det)
     return _tracks(w.trk, w.step), _grid(w.summary, "summary", ("f2", "f4"))
 
 
@@ -442,6 +483,8 @@ def _check_truth(w: _TruthW) -> None:
             raise DecodeError(f"{what}: duplicate id")
     for what in ("roster", "silent", "lost"):
         _sorted_ids(getattr(w, what), what)
+    if len({a for a, _ in w.dtruth}) != len(w.dtruth):
+        raise DecodeError("dtruth: duplicate agent id")
 
 
 def _check_fault_change(w: _FaultChangeW) -> None:
@@ -478,6 +521,7 @@ def _check_map(w: _MapW) -> tuple:
 _CHECKS = {
     "sense": _check_sense, "share": _check_share, "cmd": _check_nothing, "truth": _check_truth,
     "mission_weights": _check_nothing, "fault_change": _check_fault_change, "map": _check_map,
+    "detections": _check_nothing,
 }
 
 
@@ -516,7 +560,7 @@ def _footprint(f: _FootprintW, sender: str, step: int) -> Footprint:
 
 
 def _detections(det: list[_DetectionW], sender: str, step: int) -> tuple[Detection, ...]:
-    return tuple([_Detection(sender, step, d.target_id, (d.x, d.y), d.variance_m2) for d in det])
+    return tuple([_Detection(sender, step, d.target_id, (d.x, d.y), d.variance_m2, d.index) for d in det])
 
 
 def _stats(s: _StatsW) -> LinkStats:
@@ -534,7 +578,7 @@ def _share_of(w: _ShareW, parts: tuple) -> Share:
                   _footprint(w.fp, w.sender, w.step), _detections(w.det, w.sender, w.step), tracks,
                   w.mstep, w.digest.hex(), summary, w.ma, _stats(w.stats), np.array(w.u),
                   tuple([_footprint(f.fp, f.sender, f.step) for f in w.xfp]),
-                  tuple([(h.sender, h.mask) for h in w.held]))
+                  tuple([(h.sender, h.mask) for h in w.held]), tuple(w.nis))
 
 
 def _cmd_of(w: _CmdW, _: None) -> Cmd:
@@ -545,7 +589,16 @@ def _truth_of(w: _TruthW, _: None) -> Truth:
     return Truth(header=_header(w), agent_states={a: np.array(x) for a, x in w.agents},
                  target_states={t: np.array(x) for t, x in w.targets},
                  footprints=tuple(_footprint(f, a, w.step) for a, f in w.fps),
-                 roster=tuple(w.roster), silent=tuple(w.silent), lost=tuple(w.lost))
+                 roster=tuple(w.roster), silent=tuple(w.silent), lost=tuple(w.lost),
+                 detection_truth={a: tuple(ids) for a, ids in w.dtruth})
+
+
+def _report_of(w: _DetectionReportW, _: None) -> DetectionReport:
+    m = len(w.det)
+    return DetectionReport(header=_header(w), frame=w.frame,
+                           positions_m=np.array([(d.x, d.y) for d in w.det], dtype=np.float64).reshape(m, 2),
+                           variances_m2=np.array([d.variance_m2 for d in w.det], dtype=np.float64).reshape(m),
+                           target_ids=np.array([d.target_id for d in w.det], dtype=np.int64).reshape(m))
 
 
 def _weights_of(w: _MissionWeightsW, _: None) -> MissionWeights:
@@ -568,6 +621,7 @@ def _map_of(w: _MapW, parts: tuple) -> MapSnapshot:
 _BUILD = {
     "sense": _sense_of, "share": _share_of, "cmd": _cmd_of, "truth": _truth_of,
     "mission_weights": _weights_of, "fault_change": _fault_change_of, "map": _map_of,
+    "detections": _report_of,
 }
 
 
@@ -615,7 +669,7 @@ def _detections_w(det: tuple[Detection, ...], sender: str, step: int) -> list[_D
             raise EncodeError(f"detections: a detection of {d.sender!r} at step {d.step}, but the "
                               f"message carries those of {sender!r} at step {step}")
         x, y = d.position_m
-        out.append(_DetectionW(d.target_id, x, y, d.variance_m2))
+        out.append(_DetectionW(d.target_id, x, y, d.variance_m2, d.index))
     return out
 
 
@@ -659,7 +713,7 @@ def _share_w(m: Share) -> _ShareW:
                    m.mission_achievement, _stats_w(m.stats), _vec(m.u_mps2, 2, "u_mps2"),
                    [_LateFootprintW(f.sender, f.step, _footprint_w(f, f.sender, f.step, "extra_footprints"))
                     for f in m.extra_footprints],
-                   [_HeldW(sender, int(mask)) for sender, mask in m.held])
+                   [_HeldW(sender, int(mask)) for sender, mask in m.held], [float(v) for v in m.nis])
 
 
 def _cmd_w(m: Cmd) -> _CmdW:
@@ -675,7 +729,24 @@ def _truth_w(m: Truth) -> _TruthW:
                    [(a, _vec(x, 4, f"agent_states[{a!r}]")) for a, x in m.agent_states.items()],
                    [(t, _vec(x, 4, f"target_states[{t!r}]")) for t, x in m.target_states.items()],
                    [(fp.sender, _footprint_w(fp, fp.sender, h.step, "footprints")) for fp in m.footprints],
-                   list(m.roster), list(m.silent), list(m.lost))
+                   list(m.roster), list(m.silent), list(m.lost),
+                   [(a, [int(t) for t in ids]) for a, ids in m.detection_truth.items()])
+
+
+def _report_w(m: DetectionReport) -> _DetectionReportW:
+    h = m.header
+    ids = np.asarray(m.target_ids)
+    if ids.dtype.kind not in "iu":
+        raise EncodeError(f"target_ids: dtype {ids.dtype}, expected integers")
+    m_ = ids.size
+    pos = np.asarray(m.positions_m, dtype=np.float64)
+    var = np.asarray(m.variances_m2, dtype=np.float64)
+    if pos.shape != (m_, 2) or var.shape != (m_,) or ids.shape != (m_,):
+        raise EncodeError(f"positions_m {pos.shape}, variances_m2 {var.shape}, target_ids {ids.shape}: "
+                          f"expected (m, 2), (m,), (m,)")
+    return _DetectionReportW(h.version, h.sender, h.step, h.t_s, m.frame,
+                             [_ReportDetectionW(x, y, v, t) for (x, y), v, t in
+                              zip(pos.tolist(), var.tolist(), ids.tolist())])
 
 
 def _weights_w(m: MissionWeights) -> _MissionWeightsW:
@@ -701,6 +772,7 @@ def _map_w(m: MapSnapshot) -> _MapW:
 _TO_WIRE = {
     "sense": _sense_w, "share": _share_w, "cmd": _cmd_w, "truth": _truth_w,
     "mission_weights": _weights_w, "fault_change": _fault_change_w, "map": _map_w,
+    "detections": _report_w,
 }
 
 

@@ -164,6 +164,39 @@ class CameraConfig:
     sigma_lens: float = _f(0.02, unit="m/m", ge=0.0,
                            doc="lens noise sigma_lens: std per metre from the optical centre (eq. 3.12)",
                            src=_ours("not in the thesis"))
+    identities: bool = _f(True, doc="detections carry the true target id (false: -1, the agents associate "
+                                    "them; false alarms never carry one)",
+                          src="thesis 3.6: image processing is perfect and gives the identity")
+    detection_probability: float = _f(
+        1.0, gt=0.0, le=1.0, doc="probability of detecting a target in view, at the footprint's centre",
+        src="thesis 3.6: every target in view is detected")
+    detection_probability_edge: float | None = _f(
+        None, ge=0.0, le=1.0, default_doc="the centre's value",
+        doc="probability at the footprint's edge, linear in the normalised distance "
+            "max(abs(dx) / hx, abs(dy) / hy) from the centre's value",
+        src=_ours("no fall-off unless asked for"))
+    false_alarms_per_footprint: float = _f(
+        0.0, ge=0.0, le=50.0, doc="Poisson mean of false alarms per footprint and step, placed uniformly in it "
+                                  "(variance eq. 3.12 at their position, target id -1)",
+        src="thesis 3.6: no false alarms (at most 50 keeps a Sense and a Share within their size caps)")
+
+    def detection_probability_at(self, normalised_distance: np.ndarray | float) -> np.ndarray | float:
+        """P_D at a normalised distance ``max(|dx|/hx, |dy|/hy)`` in [0, 1] from the centre."""
+        edge = self.detection_probability if self.detection_probability_edge is None \
+            else self.detection_probability_edge
+        # P_D(s) = P_D,centre + (P_D,edge - P_D,centre) s
+        return self.detection_probability + (edge - self.detection_probability) * normalised_distance
+
+    @property
+    def ideal(self) -> bool:
+        """The thesis's camera: identities, every target in view detected, no false alarms."""
+        return (self.identities and self.detection_probability == 1.0 and self.false_alarms_per_footprint == 0.0
+                and self.detection_probability_edge in (None, 1.0))
+
+    @property
+    def area_m2(self) -> float:
+        """Area of the footprint rectangle, ``4 hx hy``."""
+        return 4.0 * self.half_width_m[0] * self.half_width_m[1]
 
 
 @dataclass(frozen=True)
@@ -211,21 +244,38 @@ class RouteConfig:
 
     waypoints_m: tuple[tuple[float, float], ...] = _f(unit="m", min_len=1, doc="[[x, y], ...]",
                                                       src="required")
-    speed_mps: float = _f(8.0, unit="m/s", gt=0.0, doc="speed along the route",
+    speed_mps: float = _f(8.0, unit="m/s", ge=0.0, doc="speed along the route (0: the target stays on the "
+                                                         "first waypoint)",
                           src=_ours("within the random targets' 5-15 m/s"))
     loop: bool = _f(True, doc="return to the first waypoint after the last", src=_ours("patrols"))
 
 
 @dataclass(frozen=True)
+class TargetSchedule:
+    """When one target exists (the thesis's framework adds and deletes objects while it
+    runs): from `appear_step` until before `leave_step`. A target that is not present is in
+    no Truth and never detected; it moves all the same (its path does not depend on the
+    schedule). A target without an entry is present for the whole run."""
+
+    target: int = _f(ge=0, doc="target id (0 .. targets.count - 1), at most one entry each", src="required")
+    appear_step: int = _f(0, unit="step", ge=0, doc="first step at which the target is present",
+                          src=_ours("present from the start"))
+    leave_step: int | None = _f(None, unit="step", ge=1, default_doc="never leaves",
+                                doc="first step at which it is gone (after appear_step)",
+                                src=_ours("present to the end"))
+
+
+@dataclass(frozen=True)
 class TargetsConfig:
     """Targets (thesis 3.4), ids 0, 1, ... `mode = "random"`: a velocity random walk that
-    bounces off the walls. `mode = "scripted"`: target i follows the i-th `[[targets.routes]]`."""
+    bounces off the walls. `mode = "scripted"`: target i follows the i-th `[[targets.routes]]`.
+    A speed bound of 0 (random) or a route speed of 0 (scripted) makes a static target."""
 
     count: int = _f(3, ge=0, doc="number of targets", src=_ours("main.m asks for it at run time"))
     mode: str = _f("random", choices=("random", "scripted"), doc="how the targets move",
                    src="thesis 3.4, MovingObject.m randomState")
     max_speed_mps: tuple[float, ...] = _f(
-        (5.0, 10.0, 15.0), unit="m/s", gt=0.0, doc="speed bound (norm), cycled over the targets",
+        (5.0, 10.0, 15.0), unit="m/s", ge=0.0, doc="speed bound (norm), cycled over the targets (0: static)",
         src="thesis A.1, main.m: target i gets i/2*x m/s, x = 10; cycled (ours)")
     accel_sigma_mps2: float = _f(
         0.1, unit="m/s^2", ge=0.0, doc="white acceleration noise of the truth, applied as B a",
@@ -234,9 +284,23 @@ class TargetsConfig:
                     src="thesis 3.4, MovingObject.m: BounceOffWalls = true")
     routes: tuple[RouteConfig, ...] = _f((), doc='mode = "scripted": one route per target',
                                          src=_ours("only used in scripted mode"))
+    schedule: tuple[TargetSchedule, ...] = _f((), doc="when targets appear and leave ([[targets.schedule]])",
+                                              src=_ours("every target present for the whole run"))
 
     def speed_of(self, index: int) -> float:
         return self.max_speed_mps[index % len(self.max_speed_mps)]
+
+    def window(self, target_id: int) -> tuple[int, int | None]:
+        """``(appear_step, leave_step)`` of a target (``leave_step`` None: never leaves)."""
+        for entry in self.schedule:
+            if entry.target == target_id:
+                return entry.appear_step, entry.leave_step
+        return 0, None
+
+    def is_present(self, target_id: int, step: int) -> bool:
+        """Whether the target exists at ``step``: ``appear_step <= step < leave_step``."""
+        appear, leave = self.window(target_id)
+        return appear <= step and (leave is None or step < leave)
 
 
 @dataclass(frozen=True)
@@ -266,6 +330,40 @@ class TrackingConfig:
     drop_position_sigma_m: float = _f(150.0, unit="m", gt=0.0,
                                       doc="a track whose position std grows past this is deleted",
                                       src=_ours("thesis silent; ten grid cells"))
+    associator: str = _f("gnn", choices=("gnn", "jpda"),
+                         doc="without camera identities: global nearest neighbour or joint probabilistic "
+                             "data association",
+                         src=_ours("GNN, the simpler (thesis 6.4 leaves data association open)"))
+    gate_probability: float = _f(0.99, gt=0.0, lt=1.0,
+                                 doc="chi-square gate on the innovation: probability a true detection passes",
+                                 src=_ours("the usual 99 % gate (Stone Soup, Bar-Shalom)"))
+    confirm_m: int = _f(3, ge=1, doc="a tentative track is confirmed after confirm_m hits in confirm_n steps",
+                        src=_ours("the usual 3 of 5"))
+    confirm_n: int = _f(5, ge=1, doc="window of the M-of-N confirmation (>= confirm_m)", src=_ours("3 of 5"))
+    delete_misses: int = _f(4, unit="steps", ge=1,
+                            doc="a track is deleted after this many consecutive steps predicted inside the "
+                                "agent's own footprint without an associated detection",
+                            src=_ours("a few frames: with P_D 0.9, 4 misses in a row have P 1e-4"))
+    nis_window: int = _f(10, unit="steps", ge=1, doc="steps of the moving NIS average per track",
+                         src=_ours("Bar-Shalom's sliding-window test"))
+    nis_band_probability: float = _f(0.99, gt=0.0, lt=1.0,
+                                     doc="two-sided chi-square band of the NIS average; outside it the track "
+                                         "gets nis_action",
+                                     src=_ours("a 99 % band: few false alarms of the monitor"))
+    nis_action: str = _f("reinit", choices=("reinit", "delete"),
+                         doc="what happens to a track whose NIS average leaves its band",
+                         src=_ours("re-initialise: keep the target, drop the wrong covariance"))
+    filter: str = _f("kf", choices=("kf", "imm"),
+                     doc="Kalman filter (thesis 3.8), or an IMM of two constant-velocity models",
+                     src="thesis 3.8: one Kalman filter per target")
+    imm_accel_sigma_mps2: tuple[float, float] = _f(
+        (0.1, 3.0), unit="m/s^2", gt=0.0, doc="IMM: process noise of the low and the high model [low, high]",
+        src=_ours("low: the truth's 0.1; high: manoeuvres of a few m/s^2"))
+    imm_switch_probability: float = _f(0.05, ge=0.0, le=1.0, doc="IMM: probability per step of switching model",
+                                       src=_ours("a manoeuvre every ~20 steps"))
+    clutter_density_per_m2: float | None = _f(
+        None, unit="1/m^2", ge=0.0, default_doc="camera false alarms / footprint area",
+        doc="JPDA: false-alarm density", src=_ours("the camera's own clutter model"))
 
 
 @dataclass(frozen=True)
@@ -651,7 +749,7 @@ def _is_number(v: Any) -> bool:
 def _bound_problem(v: float, meta: dict, each: bool = False) -> str | None:
     """Which bound of ``meta`` ``v`` breaks, in words, or None."""
     for key, ok, op in (("gt", lambda b: v > b, ">"), ("ge", lambda b: v >= b, ">="),
-                        ("le", lambda b: v <= b, "<=")):
+                        ("lt", lambda b: v < b, "<"), ("le", lambda b: v <= b, "<=")):
         if key in meta and not ok(meta[key]):
             if each and key == "gt" and meta[key] == 0:
                 return "must be positive"
@@ -988,6 +1086,25 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     t = sc.targets
     if t.mode == "scripted" and len(t.routes) < t.count:
         raise walk.fail("targets.routes", f"scripted mode needs one route per target ({t.count})", len(t.routes))
+    scheduled: set[int] = set()
+    for i, entry in enumerate(t.schedule):
+        where = f"targets.schedule[{i}]"
+        if entry.target >= t.count:
+            raise walk.fail(f"{where}.target", f"is not a target id (0 .. {t.count - 1}: targets.count = {t.count})",
+                            entry.target)
+        if entry.target in scheduled:
+            raise walk.fail(f"{where}.target", "has two schedule entries", entry.target)
+        scheduled.add(entry.target)
+        if entry.leave_step is not None and entry.leave_step <= entry.appear_step:
+            raise walk.fail(f"{where}.leave_step", f"must be after appear_step ({entry.appear_step})",
+                            entry.leave_step)
+
+    tr = sc.tracking
+    if tr.confirm_m > tr.confirm_n:
+        raise walk.fail("tracking.confirm_m", f"must be <= confirm_n ({tr.confirm_n})", tr.confirm_m)
+    low, high = tr.imm_accel_sigma_mps2
+    if not low < high:
+        raise walk.fail("tracking.imm_accel_sigma_mps2", "must be [low, high] with low < high", [low, high])
 
     team = [agent_id(i) for i in range(a.count)]
     _check_comm(sc.comm, team, walk)
@@ -1069,8 +1186,11 @@ The column "default from" says where each default comes from: the thesis (A. Hac
 with the reason. `docs/internals.md` lists where the build departs from the thesis.
 
 Features beyond the plain tables, each shown below with an example: agents started at
-given positions (`start = "list"` with `start_positions_m`), scripted targets
-(`[[targets.routes]]`), the target filters (`[tracking]`), the cost weights (`[weights]`),
+given positions (`start = "list"` with `start_positions_m`), a camera without target
+identities, with missed detections and false alarms (`[agents.camera]`), scripted targets
+(`[[targets.routes]]`), static targets and targets that appear and leave
+(`[[targets.schedule]]`), the target filters and the association of detections without
+identities (`[tracking]`), the cost weights (`[weights]`),
 per-link losses and scheduled changes (`[comm]` `links`, `[[comm.changes]]`), link models
 (bursty loss, delay, range, bandwidth, partitions: `[comm.burst]` and below), scheduled
 process crashes and restarts (`[[crashes]]`) and no-fly zones as rectangles or polygons
@@ -1095,12 +1215,20 @@ _EXAMPLES = {
                     'size_m = [240.0, 180.0]\n\n[[no_fly_zones]]\nkind = "polygon"\n'
                     'vertices_m = [[-900.0, 400.0], [-700.0, 400.0], [-800.0, 600.0]]\n',
     "agents": '[agents]\ncount = 2\nstart = "list"\nstart_positions_m = [[-500.0, 800.0], [500.0, 800.0]]\n',
+    "agents.camera": '[agents.camera]                     # a real detector: no ids, misses and false alarms\n'
+                     'identities = false\ndetection_probability = 0.9\ndetection_probability_edge = 0.7\n'
+                     'false_alarms_per_footprint = 1.0\n',
     "safety": '[safety]\nseparation_m = 50.0\n',
     "targets": '[targets]\ncount = 2\nmode = "scripted"\n\n[[targets.routes]]\n'
                'waypoints_m = [[-800.0, 500.0], [800.0, 500.0]]\nspeed_mps = 10.0\n\n'
                '[[targets.routes]]\nwaypoints_m = [[0.0, 400.0], [0.0, 1600.0], [600.0, 1600.0]]\n'
                'loop = false\n',
-    "tracking": '[tracking]\naccel_sigma_mps2 = 0.1\ndrop_position_sigma_m = 300.0\n',
+    "targets.schedule": '[targets]\ncount = 3\nmax_speed_mps = [0.0, 10.0]         # target 0 and 2 static\n\n'
+                        '[[targets.schedule]]                # target 1 from step 40 to step 149\n'
+                        'target = 1\nappear_step = 40\nleave_step = 150\n',
+    "tracking": '[tracking]\naccel_sigma_mps2 = 0.1\ndrop_position_sigma_m = 300.0\n'
+                'associator = "jpda"                 # used when agents.camera.identities = false\n'
+                'filter = "imm"\nimm_accel_sigma_mps2 = [0.1, 3.0]\n',
     "weights": '[weights]\ntarget_attraction = 8.0\nregion_exploration = 0.5\n',
     "comm": '[comm]\nloss = 0.1                          # every link\n'
             'links = { "uav_0>*" = 1.0 }         # nothing uav_0 sends arrives\n\n'
@@ -1148,7 +1276,7 @@ def _toml_text(v: Any, kind: str = "") -> str:
 def _allowed_text(meta: dict) -> str:
     if "choices" in meta:
         return ", ".join(f"`{c}`" for c in meta["choices"])
-    parts = [f"{op} {meta[k]}" for k, op in (("gt", ">"), ("ge", ">="), ("le", "<=")) if k in meta]
+    parts = [f"{op} {meta[k]}" for k, op in (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<=")) if k in meta]
     if "min_len" in meta:
         parts.append(f"at least {meta['min_len']} [x, y]")
     return ", ".join(parts)

@@ -6,6 +6,7 @@
     swarmtrack/<run>/agent/<agent>/cmd       agent -> world
     swarmtrack/<run>/agent/<agent>/share     agent -> peers
     swarmtrack/<run>/agent/<agent>/map       queryable (map snapshot)
+    swarmtrack/<run>/agent/<agent>/detections  onboard detector -> its agent (DetectionReport)
     swarmtrack/<run>/alive/<agent>           liveliness token
     swarmtrack/<run>/mission/weights         operator -> agents
     swarmtrack/<run>/faults                  launcher/operator -> agents
@@ -70,6 +71,11 @@ def map_query(run: str, agent: str) -> str:
     return _agent_key(run, agent, "map")
 
 
+def detections(run: str, agent_id: str) -> str:
+    """``swarmtrack/<run>/agent/<agent>/detections``: an onboard detector's reports to its agent."""
+    return _agent_key(run, agent_id, "detections")
+
+
 def alive(run: str, agent: str) -> str:
     """``swarmtrack/<run>/alive/<agent>``: one agent process's liveliness token."""
     return f"{run_prefix(run)}/alive/{validate_id(agent, 'agent id')}"
@@ -115,11 +121,11 @@ def everything(run: str) -> str:
     return f"{run_prefix(run)}/**"
 
 
-_AGENT_LEAVES = frozenset({"share", "cmd", "map"})
+_AGENT_LEAVES = frozenset({"share", "cmd", "map", "detections"})
 
 
 def agent_of(key: object) -> str | None:
-    """The agent id in a concrete share/cmd/map, alive or sense key, else None.
+    """The agent id in a concrete share/cmd/map/detections, alive or sense key, else None.
 
     Any run is accepted; a wildcard or otherwise invalid agent chunk gives None.
     """
@@ -162,7 +168,8 @@ def node_of_edges(key: object) -> str | None:
 
 def kind_of_key(key: object) -> str:
     """What a key of the key space carries, by its shape alone: the codec kind (``sense``,
-    ``share``, ``cmd``, ``map``, ``truth``, ``mission_weights``, ``fault_change``), ``edges``,
+    ``share``, ``cmd``, ``map``, ``detections``, ``truth``, ``mission_weights``,
+    ``fault_change``), ``edges``,
     or ``other`` (an unused key, or not under a run)."""
     if run_of(key) is None:
         return "other"

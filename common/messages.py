@@ -13,7 +13,10 @@ from typing import Iterable, Iterator
 
 import numpy as np
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
+UNKNOWN_TARGET = -1        # a detection's target_id when the camera gives no identity (and every false alarm's)
+DETECTION_FRAMES = ("map", "camera")   # DetectionReport.frame
+MAX_REPORT_DETECTIONS = 256            # detections in one DetectionReport
 HELD_WINDOW_STEPS = 62   # steps a share's held masks and extra footprints cover (a mask fits an int64)
 
 
@@ -52,18 +55,26 @@ class Footprint:
 
 @dataclass(frozen=True)
 class Detection:
-    """A camera's noisy position measurement of one identified target."""
+    """A camera's noisy position measurement of one target.
+
+    ``target_id`` is the target's id when the camera gives identities, else
+    :data:`UNKNOWN_TARGET` (-1; a false alarm's always is). ``index`` is the detection's
+    position in its sender's list of that step (0, 1, ...), so that a detection without
+    identity still has a name.
+    """
 
     sender: str
     step: int
     target_id: int
     position_m: tuple[float, float]
-    variance_m2: float  # isotropic, eq. 3.12 at the target's true position
+    variance_m2: float  # isotropic, eq. 3.12 at the detected position
+    index: int = 0
 
     @property
     def key(self) -> tuple[str, int, int]:
-        """Unique id of a measurement, so that each one is applied once."""
-        return (self.sender, self.step, self.target_id)
+        """Unique id of a measurement, so that each one is applied once: the target id when
+        known, else ``-1 - index`` (negative, so never a target id)."""
+        return (self.sender, self.step, self.target_id if self.target_id >= 0 else -1 - self.index)
 
 
 @dataclass(frozen=True)
@@ -186,9 +197,14 @@ class Share:
         With ``comm.repair``: per team member, bit ``i`` of ``mask`` set when the sender's map
         holds that member's footprint of step ``step - HELD_WINDOW_STEPS + i``.
     tracks : TrackTable
-        The sender's track estimates (an agent sends its tracks sorted by target id).
+        The sender's track estimates (an agent sends its tracks sorted by target id). Without
+        camera identities: only the sender's confirmed tracks, their ``target_ids`` the
+        sender's own track ids ((sender, track id) names a track).
     map_summary : ndarray, shape (by, bx), float
         Block means of the consolidated knowledge map (for divergence metrics).
+    nis : tuple of float
+        Normalised innovation squared of each own detection the sender's filters applied at
+        this step (the metrics' NIS band), each >= 0.
     """
 
     header: Header
@@ -206,6 +222,7 @@ class Share:
     u_mps2: np.ndarray = field(default_factory=lambda: np.zeros(2))  # the input sent with this step's Cmd
     extra_footprints: tuple[Footprint, ...] = ()   # earlier footprints, any sender's (repair)
     held: tuple[tuple[str, int], ...] = ()         # (sender, mask) of the footprints the sender holds
+    nis: tuple[float, ...] = ()                    # NIS of the own detections applied this step
 
 
 class SafetyFlags(IntFlag):
@@ -250,6 +267,10 @@ class Truth:
         Every vehicle in the world: the roster's and those coasting while their agent
         process is gone.
     target_states : dict target id -> ndarray shape (4,)
+        The targets present at this step (``[[targets.schedule]]``) only.
+    detection_truth : dict agent id -> tuple of int
+        Per agent, for each of its detections of this step in index order, the true target
+        id, or :data:`UNKNOWN_TARGET` (-1) for a false alarm (recorder and metrics only).
     """
 
     header: Header
@@ -259,6 +280,34 @@ class Truth:
     roster: tuple[str, ...]
     silent: tuple[str, ...]  # roster agents whose cmd did not arrive in time at this step
     lost: tuple[str, ...]    # agents that left the roster at this step
+    detection_truth: dict[str, tuple[int, ...]] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, eq=False)
+class DetectionReport:
+    """onboard detector -> its agent (``common.keys.detections``): one frame's detections.
+
+    ``header.sender`` is the agent the detector belongs to, ``header.step`` the detector's
+    frame counter, ``header.t_s`` the time of exposure (the vehicle clock's seconds).
+
+    Attributes
+    ----------
+    frame : str
+        ``"map"`` (scenario x/y, metres) or ``"camera"`` (offset from the camera centre,
+        metres, scenario axes).
+    positions_m : ndarray, shape (m, 2), float64
+    variances_m2 : ndarray, shape (m,), float64, each > 0 (isotropic)
+    target_ids : ndarray, shape (m,), int64, each >= -1 (:data:`UNKNOWN_TARGET`: unknown)
+    """
+
+    header: Header
+    frame: str
+    positions_m: np.ndarray
+    variances_m2: np.ndarray
+    target_ids: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.variances_m2)
 
 
 @dataclass(frozen=True)

@@ -20,9 +20,9 @@ from common.codec import DecodeError, EncodeError, decode, encode
 from common.config import CostWeights
 from common.faults import parse_link
 from common.keys import is_valid_id
-from common.messages import (SCHEMA_VERSION, Cmd, Detection, FaultChange, Footprint, Header,
-                             LinkStats, MapSnapshot, MissionWeights, SafetyFlags, Sense, Share, TrackEstimate,
-                             TrackTable, Truth)
+from common.messages import (SCHEMA_VERSION, UNKNOWN_TARGET, Cmd, Detection, DetectionReport, FaultChange,
+                             Footprint, Header, LinkStats, MapSnapshot, MissionWeights, SafetyFlags, Sense, Share,
+                             TrackEstimate, TrackTable, Truth)
 
 DIGEST = "0123456789abcdef" * 2  # as agent.knowledge.digest makes them: 32 lowercase hex digits
 
@@ -37,9 +37,16 @@ def _fp(sender="uav_1", step=7):
                      sigma_disc_m=2.0, sigma_lens=0.02)
 
 
-def _det(i, sender="uav_1", step=7):
-    return Detection(sender=sender, step=step, target_id=i, position_m=(1.0 + i, -2.5 * i),
-                     variance_m2=4.0 + i)
+def _det(i, sender="uav_1", step=7, target_id=None):
+    return Detection(sender=sender, step=step, target_id=i if target_id is None else target_id,
+                     position_m=(1.0 + i, -2.5 * i), variance_m2=4.0 + i, index=i)
+
+
+def _report(m=3, frame="camera"):
+    rng = np.random.default_rng(6)
+    return DetectionReport(header=Header(sender="uav_1", step=12, t_s=3.25), frame=frame,
+                           positions_m=rng.normal(size=(m, 2)) * 50, variances_m2=rng.random(m) + 1.0,
+                           target_ids=np.array([UNKNOWN_TARGET, 4, UNKNOWN_TARGET, 0, 1][:m], dtype=np.int64))
 
 
 def _track(rng, i, step=7):
@@ -70,7 +77,7 @@ def _truth():
                  agent_states={"uav_0": rng.normal(size=4), "uav_1": rng.normal(size=4)},
                  target_states={0: rng.normal(size=4), 5: rng.normal(size=4)},
                  footprints=(_fp("uav_0"), _fp("uav_1")), roster=("uav_0", "uav_1"), silent=("uav_1",),
-                 lost=("uav_2",))
+                 lost=("uav_2",), detection_truth={"uav_1": (5, UNKNOWN_TARGET), "uav_0": ()})
 
 
 def _snapshot():
@@ -98,6 +105,8 @@ def _messages():
         _sense(detections=(), roster=(), final=False),
         _share(),
         _share(n_tracks=0, n_det=0, summary_shape=(1, 1), digest="00", step=0),
+        dataclasses.replace(_share(), detections=tuple(_det(i, target_id=UNKNOWN_TARGET) for i in range(3)),
+                            nis=(0.5, 3.25, 0.0)),
         Cmd(header=Header(sender="uav_1", step=7, t_s=7.0), u_mps2=np.array([0.5, -1.0]),
             waypoint_m=np.array([100.0, 200.0])),
         _truth(),
@@ -109,6 +118,8 @@ def _messages():
         _snapshot(),
         MapSnapshot(header=Header(sender="uav_1", step=0, t_s=0.0), region="main", map_step=-1, digest="00",
                     knowledge=np.zeros((3, 2)), waypoint_m=rng.normal(size=2)),
+        _report(),
+        _report(m=0, frame="map"),
     ]
 
 
@@ -174,9 +185,10 @@ def _footprint_ok(fp, sender, step):
 
 
 def _detections_ok(dets, sender, step):
-    return type(dets) is tuple and all(
-        type(d) is Detection and d.sender == sender and d.step == step and _int_in(d.target_id, 0)
-        and all(map(_finite, d.position_m)) and _finite(d.variance_m2) and d.variance_m2 > 0 for d in dets)
+    return type(dets) is tuple and len({d.key for d in dets}) == len(dets) and all(
+        type(d) is Detection and d.sender == sender and d.step == step and _int_in(d.target_id, -1)
+        and _int_in(d.index, 0) and all(map(_finite, d.position_m)) and _finite(d.variance_m2)
+        and d.variance_m2 > 0 for d in dets)
 
 
 def _stats_ok(s):
@@ -222,6 +234,7 @@ def contract_violations(msg):
         need(isinstance(msg.map_digest, str), "digest")
         need(_array(msg.map_summary) and msg.map_summary.ndim == 2, "map_summary")
         need(_finite(msg.mission_achievement) and _stats_ok(msg.stats), "share scalars")
+        need(type(msg.nis) is tuple and all(_finite(v) and v >= 0 for v in msg.nis), "share nis")
     elif isinstance(msg, Cmd):
         need(_array(msg.u_mps2, (2,)) and _array(msg.waypoint_m, (2,)), "cmd arrays")
     elif isinstance(msg, Truth):
@@ -230,6 +243,15 @@ def contract_violations(msg):
         need(all(_footprint_ok(fp, fp.sender, h.step) and is_valid_id(fp.sender) for fp in msg.footprints),
              "truth footprints")
         need(all(_sorted_ids(ids) for ids in (msg.roster, msg.silent, msg.lost)), "truth ids")
+        need(all(is_valid_id(a) and type(ids) is tuple and all(_int_in(t, -1) for t in ids)
+                 for a, ids in msg.detection_truth.items()), "detection truth")
+    elif isinstance(msg, DetectionReport):
+        m = len(msg.variances_m2) if isinstance(msg.variances_m2, np.ndarray) else -1
+        need(msg.frame in ("map", "camera") and 0 <= m <= 256, "report frame/size")
+        need(_array(msg.positions_m, (m, 2)) and _array(msg.variances_m2, (m,))
+             and bool((msg.variances_m2 > 0).all()), "report arrays")
+        need(isinstance(msg.target_ids, np.ndarray) and msg.target_ids.dtype == np.int64
+             and msg.target_ids.shape == (m,) and bool((msg.target_ids >= -1).all()), "report ids")
     elif isinstance(msg, MissionWeights):
         names = {f.name for f in dataclasses.fields(CostWeights)}
         need(all(k in names and _finite(v) and v >= 0 for k, v in msg.weights.items()), "weights")
@@ -344,7 +366,7 @@ def test_hand_built_payloads_decode():
     upper = [2.0, 0.5, 0, 0, 3.0, 0, 0, 1.0, 0.25, 4.0]
     share = {"kind": "share", "v": SCHEMA_VERSION, "sender": "uav_2", "step": 10, "t_s": 5.0,
              "region": "main", "state": [1.0, 2.0, 3.0, 4.0], "wp": [0.0, 1.0],
-             "fp": [1.0, 2.0, 60.0, 45.0, 2.0, 0.0], "det": [[3, 5.0, 6.0, 4.0]],
+             "fp": [1.0, 2.0, 60.0, 45.0, 2.0, 0.0], "det": [[3, 5.0, 6.0, 4.0, 0], [-1, 7.0, 8.0, 9.0, 1]],
              "trk": [[3], [1], [2], np.array([1, 2, 3, 4] + upper, "<f4").tobytes()], "mstep": 9,
              "digest": bytes.fromhex(DIGEST), "summary": ["f4", 1, 2, np.array([0.5, 1.5], "<f4").tobytes()],
              "ma": -1.0, "stats": [1, 2, 3, 4], "u": [0.0, -5.0],
@@ -355,7 +377,10 @@ def test_hand_built_payloads_decode():
     assert out.held == (("uav_0", 5), ("uav_2", 7))
     assert contract_violations(out) == []
     assert out.footprint == Footprint("uav_2", 10, (1.0, 2.0), (60.0, 45.0), 2.0, 0.0)
-    assert out.detections == (Detection("uav_2", 10, 3, (5.0, 6.0), 4.0),)
+    assert out.detections == (Detection("uav_2", 10, 3, (5.0, 6.0), 4.0),
+                              Detection("uav_2", 10, UNKNOWN_TARGET, (7.0, 8.0), 9.0, index=1))
+    assert [d.key for d in out.detections] == [("uav_2", 10, 3), ("uav_2", 10, -2)]
+    assert out.nis == ()  # optional on the wire
     (t,) = out.tracks
     assert (t.target_id, t.step, t.last_detection_step) == (3, 9, 7)
     assert t.covariance[0, 1] == t.covariance[1, 0] == 0.5 and t.covariance[2, 3] == 0.25
@@ -918,3 +943,73 @@ def test_peek_step():
     assert codec.peek_step(_pack({"step": 5, "other": [1, {"x": b""}]})) == 5
     for junk in (b"", b"\xc1", _pack([1]), _pack({"step": "3"}), _pack({"step": True}), None):
         assert codec.peek_step(junk) is None
+
+
+# ---------------------------------------------------------------- schema 4: detections without identity
+
+def test_detection_key_names_a_detection_without_identity_by_its_index():
+    assert _det(3).key == ("uav_1", 7, 3)  # identity mode: unchanged
+    assert _det(0, target_id=UNKNOWN_TARGET).key == ("uav_1", 7, -1)
+    assert _det(2, target_id=UNKNOWN_TARGET).key == ("uav_1", 7, -3)
+    assert Detection("uav_1", 7, 5, (0.0, 0.0), 1.0).index == 0
+
+
+def test_detection_rules_of_schema_4():
+    w = _wire(_sense())
+    assert [d[4] for d in w["det"]] == [0, 4]  # the index is on the wire
+    for bad, match in (([[-2, 1.0, 2.0, 4.0, 0]], "det"), ([[0, 1.0, 2.0, 4.0, -1]], "det"),
+                       ([[-1, 1.0, 2.0, 4.0, 1], [-1, 3.0, 2.0, 4.0, 1]], "index"),
+                       ([[2, 1.0, 2.0, 4.0, 0], [2, 3.0, 2.0, 4.0, 1]], "target id"),
+                       ([[2, 1.0, 2.0, 4.0]], "det")):
+        _reject(_pack({**w, "det": bad}), match=match)
+        _reject(_pack({**_wire(_share()), "det": bad}), match=match)
+    # identified detections may share an index (hand-built ones all have 0); the keys differ
+    out = decode(_pack({**w, "det": [[2, 1.0, 2.0, 4.0, 0], [3, 1.0, 2.0, 4.0, 0], [-1, 0.0, 0.0, 1.0, 0]]}))
+    assert [d.key[2] for d in out.detections] == [2, 3, -1]
+    with pytest.raises(EncodeError, match="index"):
+        encode(_sense(detections=(_det(0, target_id=-1), dataclasses.replace(_det(1, target_id=-1), index=0))))
+
+
+def test_share_nis_and_truth_detection_truth_rules():
+    w = _wire(dataclasses.replace(_share(), nis=(1.0, 2.5)))
+    assert w["nis"] == [1.0, 2.5]
+    for bad in ([-0.5], [float("nan")], [float("inf")], ["1"], 1.0):
+        _reject(_pack({**w, "nis": bad}), match="nis")
+    t = _wire(_truth())
+    assert decode(_pack({k: v for k, v in t.items() if k != "dtruth"})).detection_truth == {}
+    _reject(_pack({**t, "dtruth": [["uav_1", [0]], ["uav_1", [1]]]}), match="duplicate")
+    _reject(_pack({**t, "dtruth": [["uav_1", [-2]]]}), match="dtruth")
+    _reject(_pack({**t, "dtruth": [["a/b", [0]]]}), match="dtruth")
+    assert decode(encode(_truth())).detection_truth == {"uav_1": (5, -1), "uav_0": ()}
+
+
+def test_detection_report_round_trip_and_rules():
+    msg = _report(m=5)
+    out = decode(encode(msg), "detections")
+    assert_same(msg, out)
+    assert out.target_ids.tolist() == [-1, 4, -1, 0, 1] and len(out) == 5
+    assert out.positions_m.flags.writeable and not np.shares_memory(out.positions_m, out.variances_m2)
+    w = _wire(msg)
+    assert w["frame"] == "camera" and w["det"][0][3] == -1
+    for bad, match in (({"frame": "world"}, "frame"), ({"frame": None}, "frame"),
+                       ({"det": [[0.0, 0.0, 0.0, 1]]}, "det"), ({"det": [[0.0, 0.0, -1.0, 1]]}, "det"),
+                       ({"det": [[0.0, 0.0, 1.0, -2]]}, "det"), ({"det": [[float("nan"), 0.0, 1.0, 0]]}, "det"),
+                       ({"det": [[0.0, 0.0, 1.0]]}, "det"), ({"det": [[0.0, 0.0, 1.0, 0, 5]]}, "det"),
+                       ({"det": [[0.0, 0.0, 1.0, 0.5]]}, "det"), ({"det": [[0.0, 0.0, 1.0, 0]] * 257}, "<= 256"),
+                       ({"extra": 1}, "extra")):
+        _reject(_pack({**w, **bad}), match=match)
+    assert len(decode(_pack({**w, "det": [[1.0, 2.0, 3.0, 0]] * 256})).variances_m2) == 256
+    _reject(encode(msg), "share", match="expected 'share'")
+    _reject(b"\x00" * (codec.SIZE_CAPS["detections"] + 1), "detections", match="cap")
+    assert len(encode(_report(m=5))) < 400
+    with pytest.raises(EncodeError, match="expected"):
+        encode(dataclasses.replace(msg, variances_m2=msg.variances_m2[:4]))
+    with pytest.raises(EncodeError, match="integers"):
+        encode(dataclasses.replace(msg, target_ids=msg.target_ids.astype(float)))
+    with pytest.raises(EncodeError):
+        encode(dataclasses.replace(msg, frame="world"))
+    with pytest.raises(EncodeError):
+        encode(dataclasses.replace(msg, variances_m2=np.zeros(5)))
+    big = DetectionReport(Header("uav_1", 1, 0.0), "map", np.zeros((256, 2)) + 1e300, np.full(256, 1e300),
+                          np.arange(256, dtype=np.int64))
+    assert len(encode(big)) <= codec.SIZE_CAPS["detections"]  # the largest valid report fits its cap

@@ -383,9 +383,10 @@ def test_reference_names_every_field_and_its_examples_load(tmp_path):
         if cls is not config.NoFlyZone:
             for f in dataclasses.fields(cls):
                 if not dataclasses.is_dataclass(typing.get_type_hints(cls)[f.name]) and f.name not in (
-                        "regions", "no_fly_zones", "changes", "routes", "crashes", "overrides", "partitions"):
+                        "regions", "no_fly_zones", "changes", "routes", "crashes", "overrides", "partitions",
+                        "schedule"):
                     assert f"| `{f.name}` |" in text, f.name
-    for header in ('start = "list"', "[[targets.routes]]", "[tracking]", "[weights]", "[[comm.changes]]",
+    for header in ('start = "list"', "[[targets.routes]]", "[[targets.schedule]]", "[agents.camera]", "[tracking]", "[weights]", "[[comm.changes]]",
                    "links = {", "[[crashes]]", 'kind = "rect"', 'kind = "polygon"'):
         assert header in text, header
     examples = re.findall(r"```toml\n(.*?)```", text, flags=re.S)
@@ -468,3 +469,80 @@ def test_cli_refuses_bad_space_before_anything_starts(tmp_path, capsys, monkeypa
     assert main(["run", "--scenario", str(bad), "--out", str(out), *extra]) == 2
     assert capsys.readouterr().err.strip() == "swarmtrack: bad scenario: " + message.format(file=bad)
     assert not out.exists()
+
+
+# ---------------------------------------------------------------- a realistic camera, static and scheduled targets
+
+@pytest.mark.parametrize("text, field, value", [
+    ("[agents.camera]\ndetection_probability = 0\n", "agents.camera.detection_probability", "must be > 0.0 (got 0.0)"),
+    ("[agents.camera]\ndetection_probability = 1.2\n", "agents.camera.detection_probability", "1.2"),
+    ("[agents.camera]\ndetection_probability_edge = -0.1\n", "agents.camera.detection_probability_edge", "-0.1"),
+    ("[agents.camera]\nfalse_alarms_per_footprint = -1\n", "agents.camera.false_alarms_per_footprint", "-1"),
+    ("[agents.camera]\nfalse_alarms_per_footprint = 51\n", "agents.camera.false_alarms_per_footprint", "51"),
+    ("[agents.camera]\nidentities = 'no'\n", "agents.camera.identities", "'no'"),
+    ("[targets]\nmax_speed_mps = [-1]\n", "targets.max_speed_mps", "[-1]"),
+    ("[[targets.routes]]\nwaypoints_m = [[0, 0]]\nspeed_mps = -2\n", "targets.routes[0].speed_mps", "-2"),
+    ("[targets]\ncount = 2\n[[targets.schedule]]\ntarget = 2\n", "targets.schedule[0].target",
+     "is not a target id (0 .. 1: targets.count = 2) (got 2)"),
+    ("[[targets.schedule]]\ntarget = 1\nappear_step = 50\nleave_step = 50\n", "targets.schedule[0].leave_step",
+     "must be after appear_step (50) (got 50)"),
+    ("[[targets.schedule]]\ntarget = 1\n[[targets.schedule]]\ntarget = 1\nappear_step = 3\n",
+     "targets.schedule[1].target", "has two schedule entries (got 1)"),
+    ("[[targets.schedule]]\nappear_step = 3\n", "targets.schedule[0].target", "is required"),
+    ("[[targets.schedule]]\ntarget = 0\nappear_step = -3\n", "targets.schedule[0].appear_step", "-3"),
+    ("[[targets.schedule]]\ntarget = 0\nleave = 3\n", "targets.schedule[0].leave", "did you mean 'leave_step'?"),
+    ("[tracking]\nconfirm_m = 6\n", "tracking.confirm_m", "must be <= confirm_n (5) (got 6)"),
+    ("[tracking]\nconfirm_n = 0\n", "tracking.confirm_n", "0"),
+    ("[tracking]\nimm_accel_sigma_mps2 = [3.0, 0.1]\n", "tracking.imm_accel_sigma_mps2",
+     "must be [low, high] with low < high (got [3.0, 0.1])"),
+    ("[tracking]\nimm_accel_sigma_mps2 = [0.0, 1.0]\n", "tracking.imm_accel_sigma_mps2", "must be positive"),
+    ("[tracking]\nimm_accel_sigma_mps2 = [1.0]\n", "tracking.imm_accel_sigma_mps2", "[1.0]"),
+    ("[tracking]\ngate_probability = 1.0\n", "tracking.gate_probability", "must be < 1.0 (got 1.0)"),
+    ("[tracking]\nnis_band_probability = 0\n", "tracking.nis_band_probability", "0"),
+    ("[tracking]\nassociator = 'mht'\n", "tracking.associator", "'mht'"),
+    ("[tracking]\nfilter = 'ukf'\n", "tracking.filter", "'ukf'"),
+    ("[tracking]\nnis_action = 'keep'\n", "tracking.nis_action", "'keep'"),
+    ("[tracking]\ndelete_misses = 0\n", "tracking.delete_misses", "0"),
+    ("[tracking]\nimm_switch_probability = 1.5\n", "tracking.imm_switch_probability", "1.5"),
+    ("[tracking]\nclutter_density_per_m2 = -1e-6\n", "tracking.clutter_density_per_m2", "-1e-06"),
+])
+def test_bad_camera_target_and_tracker_fields_name_file_field_and_value(tmp_path, text, field, value):
+    test_bad_fields_name_file_field_and_value(tmp_path, text, field, value)
+
+
+def test_new_fields_default_to_the_thesis_camera_and_round_trip(tmp_path):
+    sc = parse_scenario({})
+    cam, tr = sc.agents.camera, sc.tracking
+    assert (cam.identities, cam.detection_probability, cam.detection_probability_edge,
+            cam.false_alarms_per_footprint) == (True, 1.0, None, 0.0) and cam.ideal
+    assert (tr.associator, tr.gate_probability, tr.confirm_m, tr.confirm_n, tr.delete_misses, tr.nis_window,
+            tr.nis_band_probability, tr.nis_action, tr.filter, tr.imm_accel_sigma_mps2,
+            tr.imm_switch_probability, tr.clutter_density_per_m2) == (
+        "gnn", 0.99, 3, 5, 4, 10, 0.99, "reinit", "kf", (0.1, 3.0), 0.05, None)
+    assert sc.targets.accel_sigma_mps2 == 0.1 and sc.targets.schedule == ()
+    text = ("[agents.camera]\nidentities = false\ndetection_probability = 0.9\ndetection_probability_edge = 0.7\n"
+            "false_alarms_per_footprint = 1\n[targets]\ncount = 3\nmax_speed_mps = [0, 10]\n"
+            "[[targets.schedule]]\ntarget = 2\nleave_step = 150\n[[targets.schedule]]\ntarget = 1\n"
+            "appear_step = 40\n[tracking]\nassociator = 'jpda'\nfilter = 'imm'\nclutter_density_per_m2 = 1e-5\n")
+    rich = _load_text(tmp_path, text)
+    cam = rich.agents.camera
+    assert not cam.identities and not cam.ideal and cam.false_alarms_per_footprint == 1.0
+    assert cam.detection_probability_at(0.0) == 0.9 and cam.detection_probability_at(1.0) == pytest.approx(0.7)
+    assert cam.detection_probability_at(0.5) == pytest.approx(0.8) and cam.area_m2 == 4 * 100.0 * 75.0
+    assert parse_scenario({}).agents.camera.detection_probability_at(1.0) == 1.0
+    t = rich.targets
+    assert t.window(0) == (0, None) and t.window(1) == (40, None) and t.window(2) == (0, 150)
+    assert [t.is_present(1, k) for k in (0, 39, 40, 500)] == [False, False, True, True]
+    assert [t.is_present(2, k) for k in (0, 149, 150)] == [True, True, False]
+    assert t.speed_of(0) == 0.0 and t.speed_of(2) == 0.0
+    path = tmp_path / "back.toml"
+    dump_scenario(rich, path)
+    assert load_scenario(path) == rich
+    with pytest.raises(ScenarioError, match="targets.schedule"):
+        rich.with_overrides(targets=2)  # the schedule names target 2
+
+
+def test_static_route_and_zero_speed_bounds_are_accepted(tmp_path):
+    sc = _load_text(tmp_path, "[targets]\nmode = 'scripted'\ncount = 1\n[[targets.routes]]\n"
+                              "waypoints_m = [[0, 1000], [100, 1000]]\nspeed_mps = 0\n")
+    assert sc.targets.routes[0].speed_mps == 0.0

@@ -68,3 +68,11 @@ def test_run_of():
     assert keys.run_of(keys.truth("abc")) == "abc"
     assert keys.run_of("swarmtrack/a*b/faults") is None
     assert keys.run_of("nope/abc/faults") is None
+
+
+def test_detections_key():
+    key = keys.detections("r1", "uav_2")
+    assert key == "swarmtrack/r1/agent/uav_2/detections"
+    assert keys.agent_of(key) == "uav_2" and keys.kind_of_key(key) == "detections"
+    with pytest.raises(ValueError, match="invalid agent id"):
+        keys.detections("r1", "uav_*")

@@ -42,6 +42,10 @@ Rules
 Randomness: as the world always drew it, ``common.rng.stream(seed, "world", "init")`` places
 targets and agents, ``("world", "truth")`` drives the target noise, and
 ``("world", "camera", agent)`` each camera's noise (drawn only while the agent is in the roster).
+
+Targets: the cameras see and the Truth reports only the targets present at the step
+(``targets.schedule``, :func:`world.truth.present_targets`); the Truth's ``detection_truth``
+says, per roster agent, which target (or -1, a false alarm) each detection of its Sense is.
 """
 
 from __future__ import annotations
@@ -54,8 +58,8 @@ import numpy as np
 from common.config import Scenario
 from common.messages import Cmd, Footprint, Header, Sense, Truth
 from common.rng import stream
-from world.camera import sense as camera_sense
-from world.truth import TruthState, advance_truth, init_truth
+from world.camera import sense_with_truth as camera_sense
+from world.truth import TruthState, advance_truth, init_truth, present_targets
 
 WORLD_SENDER = "world"
 NO_AGENT = ""  # refusal counter for a key that carries no valid agent id
@@ -93,6 +97,9 @@ class WorldState:
         Roster agents of the last :func:`sense` not in the roster before it (empty at step 0).
     footprints : tuple of Footprint
         The roster's footprints of the last :func:`sense`, in roster order.
+    detection_truth : dict agent id -> tuple of int
+        Per roster agent of the last :func:`sense`: the true target id of each of its
+        detections in index order, -1 for a false alarm.
     inputs : dict agent id -> ndarray, shape (2,), m/s^2
         Lockstep: accepted inputs of the current step; realtime: last accepted input per agent.
     leaving : tuple of str
@@ -112,6 +119,7 @@ class WorldState:
     roster: tuple[str, ...] = ()
     joined: tuple[str, ...] = ()
     footprints: tuple[Footprint, ...] = ()
+    detection_truth: Mapping[str, tuple[int, ...]] = field(default_factory=dict)
     inputs: Mapping[str, np.ndarray] = field(default_factory=dict)
     leaving: tuple[str, ...] = ()
     refused: Mapping[str, int] = field(default_factory=dict)
@@ -164,14 +172,16 @@ def sense(state: WorldState, alive: Collection[str], cameras: Mapping[str, np.ra
     header = Header(WORLD_SENDER, k, k * sc.dt_s)
     senses: dict[str, Sense] = {}
     footprints = []
+    detection_truth = {}
+    targets = present_targets(truth.targets, k, sc)
     for a in roster:
-        fp, dets = camera_sense(a, k, truth.agents[a], sc.agents.camera, truth.targets, cameras[a])
+        fp, dets, detection_truth[a] = camera_sense(a, k, truth.agents[a], sc.agents.camera, targets, cameras[a])
         footprints.append(fp)
         senses[a] = Sense(header=header, agent=a, state=truth.agents[a].copy(), footprint=fp, detections=dets,
                           roster=roster, final=(k == sc.steps - 1))
     joined = tuple(a for a in roster if a not in state.roster) if k > 0 else ()
     return replace(state, sensed=True, alive=now, roster=roster, joined=joined, footprints=tuple(footprints),
-                   leaving=tuple(sorted(state.alive - now))), senses
+                   detection_truth=detection_truth, leaving=tuple(sorted(state.alive - now))), senses
 
 
 def receive_cmds(state: WorldState, received: Iterable[tuple[str | None, Cmd]]
@@ -238,8 +248,9 @@ def advance(state: WorldState, alive: Collection[str], rng: np.random.Generator)
     # every vehicle, in the roster or coasting without its agent process
     msg = Truth(header=Header(WORLD_SENDER, k, k * sc.dt_s),
                 agent_states={a: s.copy() for a, s in truth.agents.items()},
-                target_states={i: s.copy() for i, s in truth.targets.items()},
-                footprints=state.footprints, roster=state.roster, silent=silent, lost=lost)
+                target_states={i: s.copy() for i, s in present_targets(truth.targets, k, sc).items()},
+                footprints=state.footprints, roster=state.roster, silent=silent, lost=lost,
+                detection_truth=dict(state.detection_truth))
     held = {a: u for a, u in state.inputs.items() if a not in lost} if state.realtime else {}
     return replace(state, truth=advance_truth(truth, inputs, sc, rng), sensed=False, alive=now,
-                   footprints=(), inputs=held, leaving=()), msg
+                   footprints=(), detection_truth={}, inputs=held, leaving=()), msg

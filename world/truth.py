@@ -6,10 +6,16 @@ Everything moves with the one point-mass model of :mod:`common.motion` (eq. 3.10
   scenario's first region, as the thesis's ``Environment.Region``) with a velocity uniform
   over the disc of radius ``targets.speed_of(i)``. Each step they get no input and a white
   acceleration ``a ~ N(0, accel_sigma^2 I2)`` applied as ``w = B a`` with the ``B`` of eq. 3.10,
-  then the walls (default bounce) and the speed bound.
+  then the walls (default bounce) and the speed bound. A target whose speed bound is 0 is
+  static: it starts at rest and stays put (it still draws its noise, so that the other
+  targets' paths do not depend on it).
 - Scripted targets follow ``routes[i]``: they start on its first waypoint and travel the
   polyline at ``speed_mps`` (the closing leg back to the first waypoint when ``loop``;
-  otherwise they stop on the last one). They ignore walls and speed bounds.
+  otherwise they stop on the last one). They ignore walls and speed bounds. A route speed of
+  0 keeps the target on its first waypoint.
+- Scheduled targets (``[[targets.schedule]]``) move all the time like the others, but exist
+  only from ``appear_step`` until before ``leave_step``: :func:`present_targets` is what the
+  cameras see and the Truth reports.
 - Agents (thesis 3.5) start at rest, at ``agents.start_positions_m`` or at uniform positions
   in the agents' region at least ``safety.separation_m`` from every no-fly zone and from each
   other (when uniform draws find no room, at random points of the scenario's start lattice).
@@ -174,8 +180,29 @@ def step_targets(targets: Mapping[int, np.ndarray], route_progress_m: Mapping[in
             raise KeyError(f"target {tid} has no state")
         # w = B a, a ~ N(0, sigma^2 I2) (white acceleration through eq. 3.10)
         w = b @ (rng.standard_normal(2) * t.accel_sigma_mps2)
+        if t.speed_of(i) == 0.0:
+            new_targets[tid] = np.array(targets[tid], dtype=float)  # static: its noise drawn, not applied
+            continue
         new_targets[tid] = motion_step(targets[tid], zero, scenario.dt_s, target_limits(scenario, i), noise=w)
     return new_targets, new_progress
+
+
+def present_targets(targets: Mapping[int, np.ndarray], step: int, scenario: Scenario) -> dict[int, np.ndarray]:
+    """The targets that exist at ``step`` (``targets.schedule``), in the order of ``targets``.
+
+    Parameters
+    ----------
+    targets : dict target id -> ndarray, shape (4,)
+        Every target's state (``TruthState.targets``).
+
+    Returns
+    -------
+    dict target id -> ndarray, shape (4,) (the same arrays, not copies)
+    """
+    t = scenario.targets
+    if not t.schedule:
+        return dict(targets)
+    return {tid: x for tid, x in targets.items() if t.is_present(tid, step)}
 
 
 # --------------------------------------------------------------------------- agents
