@@ -20,9 +20,12 @@ The update is the arithmetic of filterpy's ``KalmanFilter.update``, call for cal
 function of ``(x, P, z, R)`` (no filter object is kept; tests check it bit for bit against a
 fresh ``KalmanFilter``), with a closed-form 2x2 inverse of ``S``. It uses the Joseph form:
 equal to eq. 3.22 ``P = (I - K H) P`` for the optimal gain, but symmetric positive definite
-under rounding. The prediction ``n`` steps ahead is ``x = F^n x``, ``P = F^n P F^nT + Q_n``
-(``common.motion.predict_gaussian``, the one multi-step prediction), all tracks at once (a
-test checks it against ``KalmanFilter.predict`` repeated). ``P`` is symmetrised after each step.
+under rounding. The prediction ``n`` steps ahead is ``x = F^n x``, ``P = F^n P F^nT + Q_n``,
+reflected at the region's walls step by step as the truth moves (``x' = b(x)``,
+``P' = J P J^T``): ``common.motion.predict_reflected``, the one multi-step prediction, used
+by :func:`predict_to`, the catch-up inside :func:`update`, :func:`fuse` and the metrics; all
+tracks at once (a test checks it against ``KalmanFilter.predict`` repeated). ``P`` is
+symmetrised after each free flight.
 
 Inputs are trusted: detections and estimates come from ``common.codec.decode`` (finite,
 positive variances, symmetric positive definite covariances) and the configuration from
@@ -74,7 +77,7 @@ import numpy as np
 
 from common.config import TrackingConfig
 from common.messages import Detection, TrackTable
-from common.motion import bounce_off_walls, predict_gaussian
+from common.motion import predict_reflected
 
 # Applied detection keys are remembered for this many steps before the track's step
 # (older detections are out of sequence anyway, so forgetting them changes no result,
@@ -132,6 +135,9 @@ class TrackBank:
         Peer estimates skipped by :func:`fuse` because they were newer than the bank.
     lost : int
         Tracks deleted by :func:`predict_to` as too uncertain (cumulative).
+    nis : tuple of float
+        Normalised innovation squared ``y' S^-1 y`` (2 dof) of each detection the latest
+        :func:`update` applied, in the order applied (what a Share's ``nis`` reports).
     """
 
     tracks: dict = field(default_factory=dict)
@@ -140,6 +146,7 @@ class TrackBank:
     out_of_sequence: int = 0
     estimates_ahead: int = 0
     lost: int = 0
+    nis: tuple = ()
 
 
 # --------------------------------------------------------------------------- helpers
@@ -155,42 +162,35 @@ def _inv2(s: np.ndarray) -> np.ndarray:
     return np.array([[d, -b], [-c, a]]) / det
 
 
-def _predict_batch(x: np.ndarray, p: np.ndarray, lags: np.ndarray, cfg: TrackingConfig, dt_s: float
-                   ) -> tuple[np.ndarray, np.ndarray]:
-    """Eq. 3.16/3.17 applied ``lags[i]`` times to state ``i`` of ``x`` (m, 4), ``p`` (m, 4, 4).
-
-    ``x_n = F^n x``, ``P_n = F^n P F^nT + Q_n`` (``common.motion.predict_gaussian``), one batch
-    per distinct lag (usually one); ``P`` symmetrised. Returns new arrays (m, 4), (m, 4, 4).
-    """
-    lags = np.asarray(lags)
-    sigma = cfg.accel_sigma_mps2
-    if len(lags) and (lags == lags[0]).all():
-        return predict_gaussian(x, p, int(lags[0]), dt_s, sigma)
-    xo, po = np.empty_like(x, dtype=float), np.empty_like(p, dtype=float)
-    for n in np.unique(lags):
-        on = lags == n
-        xo[on], po[on] = predict_gaussian(x[on], p[on], int(n), dt_s, sigma)
-    return xo, po
+def _predict_batch(x: np.ndarray, p: np.ndarray, lags: np.ndarray, cfg: TrackingConfig, dt_s: float,
+                   bounds_m: tuple[float, float, float, float] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. 3.16/3.17 applied ``lags[i]`` times to state ``i`` of ``x`` (m, 4), ``p`` (m, 4, 4),
+    bouncing off the walls of ``bounds_m`` step by step as the targets do
+    (``common.motion.predict_reflected``, the one prediction). Returns new arrays."""
+    return predict_reflected(x, p, np.asarray(lags), dt_s, cfg.accel_sigma_mps2, bounds_m)
 
 
-def _predict_tracks(tracks: dict, step: int, cfg: TrackingConfig, dt_s: float) -> dict:
+def _predict_tracks(tracks: dict, step: int, cfg: TrackingConfig, dt_s: float,
+                    bounds_m: tuple[float, float, float, float] | None = None) -> dict:
     """The tracks behind ``step`` predicted to it (all at once), the others unchanged."""
     behind = [t for t in tracks.values() if t.step < step]
     if not behind:
         return tracks
     x, p = _predict_batch(np.array([t.x for t in behind]), np.array([t.P for t in behind]),
-                          np.array([step - t.step for t in behind]), cfg, dt_s)
+                          np.array([step - t.step for t in behind]), cfg, dt_s, bounds_m)
     out = dict(tracks)
     for i, t in enumerate(behind):
         out[t.target_id] = Track(t.target_id, x[i], p[i], step, t.last_detection_step, t.applied)
     return out
 
 
-def _kf_update(x: np.ndarray, p: np.ndarray, z: np.ndarray, var: float) -> tuple[np.ndarray, np.ndarray]:
+def _kf_update(x: np.ndarray, p: np.ndarray, z: np.ndarray, var: float
+               ) -> tuple[np.ndarray, np.ndarray, float]:
     """One measurement update, the arithmetic of filterpy's ``KalmanFilter.update`` call for call
     (``R = var I2``, ``H = [I2 0]``), with its ``inv`` the closed-form 2x2 inverse.
 
-    Returns new ``(x (4,), P (4, 4))``; the inputs are not modified.
+    Returns new ``(x (4,), P (4, 4))`` and the innovation's NIS ``y' S^-1 y``; the inputs are
+    not modified.
     """
     r = _EYE2 * var
     # y = z - H x (3.18)
@@ -199,13 +199,15 @@ def _kf_update(x: np.ndarray, p: np.ndarray, z: np.ndarray, var: float) -> tuple
     # S = H P H^T + R (3.19)
     s = np.dot(_H, pht) + r
     # K = P H^T S^-1 (3.20)
-    k = np.dot(pht, _inv2(s))
+    s_inv = _inv2(s)
+    k = np.dot(pht, s_inv)
     # x = x + K y (3.21)
     x = x + np.dot(k, y)
     # P = (I - K H) P (I - K H)^T + K R K^T (3.22, Joseph form)
     i_kh = _EYE4 - np.dot(k, _H)
     p = np.dot(np.dot(i_kh, p), i_kh.T) + np.dot(np.dot(k, r), k.T)
-    return x, p
+    # NIS = y' S^-1 y
+    return x, p, float(y @ s_inv @ y)
 
 
 def new_track(d: Detection, cfg: TrackingConfig) -> Track:
@@ -224,12 +226,13 @@ def predict_to(bank: TrackBank, step: int, cfg: TrackingConfig, dt_s: float,
                bounds_m: tuple[float, float, float, float] | None = None) -> TrackBank:
     """All tracks predicted to ``step`` (eq. 3.16/3.17 applied ``step - track.step`` times).
 
-    With ``bounds_m = (x_min, x_max, y_min, y_max)`` the predicted means bounce off the
-    region's walls as the targets do (3.8.1: "the same model as for the target is used";
-    the covariance, a linear model's, is left as it is). A track whose position standard
-    deviation ``sqrt((P_xx + P_yy) / 2)`` exceeds ``cfg.drop_position_sigma_m`` is lost and
-    deleted: its ever wider Gaussian would otherwise pull every agent towards a place the
-    target has long left (thesis silent; counted in ``TrackBank.lost``).
+    With ``bounds_m = (x_min, x_max, y_min, y_max)`` the predictions bounce off the region's
+    walls step by step as the targets do (3.8.1: "the same model as for the target is used";
+    ``common.motion.predict_reflected``: the mean reflected, ``P' = J P J^T``). A track whose
+    position standard deviation ``sqrt((P_xx + P_yy) / 2)`` exceeds
+    ``cfg.drop_position_sigma_m`` is lost and deleted: its ever wider Gaussian would otherwise
+    pull every agent towards a place the target has long left (thesis silent; counted in
+    ``TrackBank.lost``).
 
     Raises ValueError when ``step`` is before the bank's step (filters do not run backwards).
     """
@@ -241,68 +244,47 @@ def predict_to(bank: TrackBank, step: int, cfg: TrackingConfig, dt_s: float,
     behind = [t for t in bank.tracks.values() if t.step < step]
     tracks = dict(bank.tracks)
     if behind:
-        # the tracks behind, predicted all at once; wall and loss tests on the arrays (one
-        # numpy call each, not a few per track)
+        # the tracks behind, predicted all at once; the loss test on the arrays (one numpy
+        # call, not a few per track)
         x, p = _predict_batch(np.array([t.x for t in behind]), np.array([t.P for t in behind]),
-                              np.array([step - t.step for t in behind]), cfg, dt_s)
-        inside = np.ones(len(behind), dtype=bool)
-        if bounds_m is not None:
-            inside = ((bounds_m[0] <= x[:, 0]) & (x[:, 0] <= bounds_m[1])
-                      & (bounds_m[2] <= x[:, 1]) & (x[:, 1] <= bounds_m[3]))
-        # a bounce (P' = J P J^T, J = diag(+-1)) leaves the diagonal of P as it is
+                              np.array([step - t.step for t in behind]), cfg, dt_s, bounds_m)
         gone = ~(p[:, 0, 0] + p[:, 1, 1] <= limit_m2)
         for i, t in enumerate(behind):
             if gone[i]:
                 del tracks[t.target_id]
                 continue
-            nt = Track(t.target_id, x[i], p[i], step, t.last_detection_step, t.applied)
-            tracks[t.target_id] = nt if inside[i] else _bounce(nt, bounds_m)
-    # tracks already at the step (none while the bank's invariant holds) one by one
+            tracks[t.target_id] = Track(t.target_id, x[i], p[i], step, t.last_detection_step, t.applied)
+    # tracks already at the step (none while the bank's invariant holds): the loss test only
     for t in bank.tracks.values():
-        if t.step >= step:
-            if bounds_m is not None:
-                t = tracks[t.target_id] = _bounce(t, bounds_m)
-            if not t.P[0, 0] + t.P[1, 1] <= limit_m2:
-                del tracks[t.target_id]
+        if t.step >= step and not t.P[0, 0] + t.P[1, 1] <= limit_m2:
+            del tracks[t.target_id]
     return replace(bank, tracks=tracks, step=step, lost=bank.lost + len(bank.tracks) - len(tracks))
 
 
-def _bounce(t: Track, bounds_m: tuple[float, float, float, float]) -> Track:
-    """The track reflected back inside the walls (BounceOffWalls, 3.3.4).
-
-    A reflection on one axis is the affine map ``x' = 2 wall - x, v' = -v`` with Jacobian
-    ``J = diag(...-1 on that axis's position and velocity...)``, so ``P' = J P J^T``.
-    """
-    x = t.x
-    if bounds_m[0] <= x[0] <= bounds_m[1] and bounds_m[2] <= x[1] <= bounds_m[3]:
-        return t
-    x, j = bounce_off_walls(x, bounds_m)
-    # P' = J P J^T with J diagonal
-    p = t.P * np.outer(j, j)
-    return Track(t.target_id, x, p, t.step, t.last_detection_step, t.applied)
-
-
-def update(bank: TrackBank, detections: Sequence[Detection], cfg: TrackingConfig, dt_s: float) -> TrackBank:
+def update(bank: TrackBank, detections: Sequence[Detection], cfg: TrackingConfig, dt_s: float,
+           bounds_m: tuple[float, float, float, float] | None = None) -> TrackBank:
     """Apply detections (own or peers', this step or earlier ones), each key at most once.
 
     Detections are applied in ``(step, sender, target_id)`` order. One of a step after the
-    bank's predicts the bank there first; one already applied is skipped and counted in
+    bank's predicts the bank there first (bouncing off the walls of ``bounds_m`` as
+    :func:`predict_to`, without its loss test); one already applied is skipped and counted in
     ``duplicates``; one older than its track is skipped and counted in ``out_of_sequence``
     (see the module docstring). A target's first detection creates its track.
     """
     if not detections:
-        return bank
+        return replace(bank, nis=()) if bank.nis else bank
     checked = sorted(((d.step, d.sender, d.target_id, d.key, np.array(d.position_m, dtype=float),
                        float(d.variance_m2), d) for d in detections), key=lambda c: c[:3])
     tracks = dict(bank.tracks)
     step, dup, oos = bank.step, bank.duplicates, bank.out_of_sequence
+    nis: list[float] = []
     for d_step, _, tid, key, z, var, d in checked:
         if d_step > step:
             step = d_step
-            tracks = _predict_tracks(tracks, step, cfg, dt_s)
+            tracks = _predict_tracks(tracks, step, cfg, dt_s, bounds_m)
         t = tracks.get(tid)
         if t is None:
-            tracks[tid] = _predict_tracks({tid: new_track(d, cfg)}, step, cfg, dt_s)[tid]
+            tracks[tid] = _predict_tracks({tid: new_track(d, cfg)}, step, cfg, dt_s, bounds_m)[tid]
             continue
         if key in t.applied:
             dup += 1
@@ -311,11 +293,12 @@ def update(bank: TrackBank, detections: Sequence[Detection], cfg: TrackingConfig
             oos += 1
             continue
         # eq. 3.18-3.22 with R = variance I2 (3.12)
-        x, p = _kf_update(t.x, t.P, z, var)
+        x, p, e = _kf_update(t.x, t.P, z, var)
+        nis.append(e)
         lo = t.step - KEY_MEMORY_STEPS
         applied = frozenset([k for k in t.applied if k[1] >= lo] + [key])
         tracks[tid] = Track(tid, x, 0.5 * (p + p.T), t.step, max(t.last_detection_step, d_step), applied)
-    return replace(bank, tracks=tracks, step=step, duplicates=dup, out_of_sequence=oos)
+    return replace(bank, tracks=tracks, step=step, duplicates=dup, out_of_sequence=oos, nis=tuple(nis))
 
 
 # --------------------------------------------------------------------------- covariance intersection
@@ -450,12 +433,13 @@ def _rows_of(ours: np.ndarray, tids: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return rows, known
 
 
-def fuse(bank: TrackBank, tables: Sequence[TrackTable], cfg: TrackingConfig, dt_s: float) -> TrackBank:
+def fuse(bank: TrackBank, tables: Sequence[TrackTable], cfg: TrackingConfig, dt_s: float,
+         bounds_m: tuple[float, float, float, float] | None = None) -> TrackBank:
     """Fuse peers' track estimates into ours by covariance intersection (never double counts).
 
     The estimates of ``tables`` are taken in order (the agent core passes the tables sorted
     by sender), table after table, row after row. Each estimate is predicted to the bank's
-    step, then fused into our track of its target; an estimate of a target we have no track
+    step (bouncing off the walls of ``bounds_m`` as :func:`predict_to`), then fused into our track of its target; an estimate of a target we have no track
     for is adopted as our track. Estimates newer than the bank are skipped and counted in
     ``estimates_ahead``; so are estimates with no detection newer than our track's (see the
     comment in the body).
@@ -486,7 +470,7 @@ def fuse(bank: TrackBank, tables: Sequence[TrackTable], cfg: TrackingConfig, dt_
     idx = np.flatnonzero(keep)[now]
     xs = np.concatenate([t.states for t in tables])
     ps = np.concatenate([t.covariances for t in tables])
-    xb, pb = _predict_batch(xs[idx], ps[idx], bank.step - steps[now], cfg, dt_s)
+    xb, pb = _predict_batch(xs[idx], ps[idx], bank.step - steps[now], cfg, dt_s, bounds_m)
     tids, lasts, rows, known = tids[idx], lasts[idx], rows[idx], known[idx]
     tracks = dict(bank.tracks)
     lost_m2 = 2.0 * cfg.drop_position_sigma_m ** 2

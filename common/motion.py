@@ -111,14 +111,36 @@ def bounce_off_walls(state: np.ndarray, bounds_m: tuple[float, float, float, flo
         Diagonal of the map's Jacobian: -1 on the position and velocity of each reflected
         axis, else 1 (a filter's covariance becomes ``J P J^T``).
     """
-    s = np.array(state, dtype=float)
-    j = np.ones(4)
+    s, j = bounce_off_walls_batch(np.asarray(state, dtype=float)[None], bounds_m)
+    return s[0], j[0]
+
+
+def bounce_off_walls_batch(states: np.ndarray, bounds_m: tuple[float, float, float, float]
+                           ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`bounce_off_walls` of ``m`` states at once.
+
+    Parameters
+    ----------
+    states : ndarray, shape (m, 4)
+
+    Returns
+    -------
+    new_states : ndarray, shape (m, 4), a new array
+    jacobian : ndarray, shape (m, 4), diagonals of the maps' Jacobians (+-1)
+    """
+    s = np.array(states, dtype=float).reshape(-1, 4)
+    j = np.ones_like(s)
     for pos, vel, lo, hi in ((0, 2, bounds_m[0], bounds_m[1]), (1, 3, bounds_m[2], bounds_m[3])):
-        if s[pos] < lo or s[pos] > hi:
-            # reflect the overshoot so the object stays inside and moves back in
-            s[pos] = min(max(2 * lo - s[pos] if s[pos] < lo else 2 * hi - s[pos], lo), hi)
-            s[vel] = -s[vel]
-            j[pos] = j[vel] = -1.0
+        below, above = s[:, pos] < lo, s[:, pos] > hi
+        out = below | above
+        if not out.any():
+            continue
+        # reflect the overshoot so the object stays inside and moves back in:
+        # x' = 2 wall - x (clamped inside), v' = -v on the crossed axis
+        s[out, pos] = np.minimum(np.maximum(np.where(below[out], 2 * lo - s[out, pos], 2 * hi - s[out, pos]),
+                                            lo), hi)
+        s[out, vel] = -s[out, vel]
+        j[out, pos] = j[out, vel] = -1.0
     return s, j
 
 
@@ -197,8 +219,8 @@ def propagation(dt_s: float, n: int, accel_sigma_mps2: float) -> tuple[np.ndarra
     """``(F^n, Q_n)``: ``n`` steps of eq. 3.16/3.17 with zero input, read-only, cached.
 
     ``x_n = F^n x`` and ``P_n = F^n P F^nT + Q_n`` with ``Q_n = F Q_{n-1} F^T + Q`` (``Q_0 = 0``).
-    The one multi-step prediction of the project: the controller, the tracker and the
-    metrics all use it.
+    The one multi-step prediction of the project: the controller uses it directly, the
+    tracker and the metrics through :func:`predict_reflected`.
 
     Returns
     -------
@@ -241,3 +263,114 @@ def predict_gaussian(x: np.ndarray, p: np.ndarray, n: int, dt_s: float, accel_si
     xn = np.asarray(x, dtype=float) @ fn.T
     pn = fn @ np.asarray(p, dtype=float) @ fn.T + qn
     return xn, 0.5 * (pn + np.swapaxes(pn, -1, -2))
+
+
+def _predict_lags(x: np.ndarray, p: np.ndarray, lags: np.ndarray, dt_s: float, accel_sigma_mps2: float
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`predict_gaussian` of row ``i`` over ``lags[i]`` steps, one call per distinct lag;
+    a row of lag 0 is returned as it is (copied). Shapes (m, 4), (m, 4, 4), (m,)."""
+    if len(lags) and (lags == lags[0]).all():
+        if lags[0] == 0:
+            return x.copy(), p.copy()
+        return predict_gaussian(x, p, int(lags[0]), dt_s, accel_sigma_mps2)
+    xo, po = x.copy(), p.copy()
+    for n in np.unique(lags).tolist():
+        if n:
+            on = lags == n
+            xo[on], po[on] = predict_gaussian(x[on], p[on], n, dt_s, accel_sigma_mps2)
+    return xo, po
+
+
+# steps of a track's free flight tested for a wall crossing per numpy pass
+_WALL_CHUNK_STEPS = 64
+
+
+def _first_wall_step(x: np.ndarray, lags: np.ndarray, dt_s: float,
+                     bounds_m: tuple[float, float, float, float]) -> np.ndarray:
+    """First step ``j`` in ``1 .. lags[i]`` whose free-flight position ``r + j dt v`` of row ``i``
+    is outside the bounds (where the truth, stepping one step at a time, bounces), 0 if none.
+
+    Parameters
+    ----------
+    x : ndarray, shape (m, 4); lags : ndarray of int, shape (m,)
+
+    Returns
+    -------
+    ndarray of int, shape (m,)
+    """
+    first = np.zeros(len(x), dtype=np.int64)
+    open_rows = np.flatnonzero(lags > 0)
+    start = 1
+    while open_rows.size:
+        stop = min(start + _WALL_CHUNK_STEPS, int(lags[open_rows].max()) + 1)
+        j = np.arange(start, stop)
+        t = j * float(dt_s)
+        xr = x[open_rows]
+        # r_j = r + j dt v (F^j x, zero input)
+        px = xr[:, 0, None] + t[None, :] * xr[:, 2, None]
+        py = xr[:, 1, None] + t[None, :] * xr[:, 3, None]
+        out = ((px < bounds_m[0]) | (px > bounds_m[1]) | (py < bounds_m[2]) | (py > bounds_m[3]))
+        out &= j[None, :] <= lags[open_rows, None]
+        hit = out.any(axis=1)
+        first[open_rows[hit]] = j[np.argmax(out[hit], axis=1)]
+        open_rows = open_rows[~hit & (lags[open_rows] >= stop)]
+        start = stop
+    return first
+
+
+def predict_reflected(x: np.ndarray, p: np.ndarray, n, dt_s: float, accel_sigma_mps2: float,
+                      bounds_m: tuple[float, float, float, float] | None = None
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Means and covariances ``n`` steps ahead, bouncing off the walls step by step as the truth.
+
+    The truth (``world.truth``, :func:`step`) moves one step, then reflects whatever is
+    outside the bounds (:func:`bounce_off_walls`). This prediction does the same with the
+    Gaussian: free flight (eq. 3.16/3.17) up to the first step ``j`` whose position is
+    outside, there ``x' = b(x)``, ``P' = J P J^T`` (``J`` the reflection's Jacobian, diagonal
+    +-1), then on for the remaining ``n - j`` steps, and so on. The pieces of free flight are
+    :func:`predict_gaussian` over several steps at once, exact since
+    ``F^a F^b = F^(a+b)`` and ``Q_(a+b) = F^b Q_a F^bT + Q_b``; so a row that meets no wall
+    gets exactly (bit for bit) ``predict_gaussian(x, P, n)``, and a row of ``n = 0`` comes
+    back unchanged. The truth's speed bound is not applied (the filter does not know the
+    target's), nor its process noise. Without ``bounds_m`` this is :func:`predict_gaussian`
+    per row.
+
+    Parameters
+    ----------
+    x : ndarray, shape (m, 4)
+    p : ndarray, shape (m, 4, 4)
+    n : int or ndarray of int, shape (m,)
+        Steps ahead of each row, >= 0.
+    bounds_m : ``(x_min, x_max, y_min, y_max)`` or None
+
+    Returns
+    -------
+    x_n : ndarray, shape (m, 4)
+    P_n : ndarray, shape (m, 4, 4), symmetric
+    """
+    x = np.asarray(x, dtype=float).reshape(-1, 4)
+    p = np.asarray(p, dtype=float).reshape(-1, 4, 4)
+    lags = np.broadcast_to(np.asarray(n), (len(x),)).astype(np.int64)
+    if lags.size and lags.min() < 0:
+        raise ValueError(f"number of prediction steps must be >= 0 (got {int(lags.min())})")
+    # free flight of every row in one pass: the result of the rows that meet no wall
+    xo, po = _predict_lags(x, p, lags, dt_s, accel_sigma_mps2)
+    if bounds_m is None:
+        return xo, po
+    j = _first_wall_step(x, lags, dt_s, bounds_m)
+    rows = np.flatnonzero(j)
+    cur_x, cur_p, rem, j = x[rows], p[rows], lags[rows], j[rows]
+    while rows.size:
+        xj, pj = _predict_lags(cur_x, cur_p, j, dt_s, accel_sigma_mps2)
+        cur_x, jac = bounce_off_walls_batch(xj, bounds_m)
+        # P' = J P J^T with J diagonal
+        cur_p = pj * (jac[:, :, None] * jac[:, None, :])
+        rem = rem - j
+        j = _first_wall_step(cur_x, rem, dt_s, bounds_m)
+        free = j == 0
+        if free.any():
+            xo[rows[free]], po[rows[free]] = _predict_lags(cur_x[free], cur_p[free], rem[free], dt_s,
+                                                           accel_sigma_mps2)
+        keep = ~free
+        rows, cur_x, cur_p, rem, j = rows[keep], cur_x[keep], cur_p[keep], rem[keep], j[keep]
+    return xo, po

@@ -24,11 +24,38 @@ Choices, stated once:
   (``common.motion.propagation``, ``Q`` from ``scenario.tracking``), so the smallest trace
   is also the freshest. OSPA, GOSPA and ``rmse_m`` compare the team estimates with the
   true target positions of step ``k``.
+  An estimate's prediction is the agents' own (``common.motion.predict_reflected``: the
+  targets' walls step by step). With camera identities a track's target id is the true
+  target's; without (``agents.camera.identities = false``) a track id is its agent's own, and
+  a track is some target's estimate only through the assignment below: the team estimate of
+  a target is then the smallest-trace track assigned to it.
+* **Assignment.** At each step with a truth, each agent's share is compared with the
+  targets present then: the GOSPA assignment (alpha = 2, cut-off ``c``, order ``p``; fields
+  ``gospa_c_m``, ``gospa_p``, ``gospa_alpha``) pairs tracks and targets closer than ``c``.
+  From it: ``false_tracks`` per step, the agents' tracks assigned to no target (summed over
+  agents); ``missed_targets``, the present targets no agent's share holds a track assigned
+  to; ``gospa_agent_mean``, the mean over agents of each one's GOSPA; the time to the first
+  track of a target (``time_to_first_track_s``), from its first step in the truth to the first
+  step some share holds a track assigned to it (never
+  tracked counts the rest of the run in the mean; without identities a share holds
+  confirmed tracks only).
+* **Identity switches.** Per agent, the track id assigned to each target at each step it
+  shared. A switch is counted at step ``k`` for (agent, target) when the target is assigned
+  at ``k`` and at the agent's previous assessed step, to different track ids. A step where the
+  target is assigned to none of the agent's tracks breaks the chain (a lost and re-made
+  track is a fragmentation, not a switch). ``identity_switches`` per step over the agents,
+  in total and ``identity_switches_by_agent``.
 * **NEES** is a filter-consistency check, so it is taken over *every* agent's estimates
-  (each brought to step ``k``) that have a true target at ``k``:
+  (each brought to step ``k``) that have a true target at ``k`` (with identities, its id's,
+  however far; without, its assigned one's):
   ``e' P^-1 e`` with ``e = x_hat - x_true`` (4 states). The summary's 95 % band for the
   mean of ``N`` samples is ``chi2.ppf([0.025, 0.975], 4 N) / N`` (samples treated as
   independent, as in Bar-Shalom's consistency tests).
+* **NIS** likewise from the agents' ``Share.nis`` (each own detection their filters
+  applied, 2 dof): ``nis_mean``, its band ``chi2.ppf([0.025, 0.975], 2 N) / N``.
+* **Cameras** (the truth's ``detection_truth``): ``detection_probability_measured`` = the
+  detections of real targets (distinct per footprint) over the present targets inside the
+  footprints' rectangles; ``false_alarms`` (per step and total), ``false_alarms_per_footprint``.
 * **Map divergence** at a step: mean over pairs of agents that shared that step of
   ``mean|S_a - S_b| / max(mean S_a, mean S_b, eps)`` of their map summaries; NaN with
   fewer than two agents (pairs of different summary shapes are skipped).
@@ -73,11 +100,13 @@ from common.config import Scenario
 from common.edges import NodeEdges
 from common.grid import Grid, points_in_polygon
 from common.messages import Cmd, FaultChange, MissionWeights, SafetyFlags, Sense, Share, Truth
-from common.motion import propagation
-from experiments.ospa import DEFAULT_C_M, DEFAULT_P, gospa, ospa
+from common.motion import predict_reflected
+from experiments.ospa import DEFAULT_C_M, DEFAULT_P, gospa, gospa_assignment, ospa
 
 _EPS = 1e-12
 NEES_DOF = 4
+NIS_DOF = 2
+GOSPA_ALPHA = 2
 
 _NAT = re.compile(r"(\d+)")
 
@@ -188,9 +217,17 @@ class Timeline:
     t_s : ndarray, shape (S,), the truth's sim time (``step * dt_s`` without a truth)
     agent_pos_m : ndarray, shape (S, A, 2), true agent positions (NaN where absent)
     target_state : ndarray, shape (S, T, 4), true target states (NaN where absent)
+    identities : whether the cameras gave target identities (``agents.camera.identities``)
     est_row, est_target : ndarray of int, shape (N,), step row and target column of every
-        track estimate in the shares (in step, sender, track order)
+        track estimate in the shares (in step, sender, track order); the column is the track's
+        target id's with identities, else its assigned target's, -1 for none
+    est_agent, est_track : ndarray of int, shape (N,), the estimate's agent column and track id
+    est_assigned : ndarray of int, shape (N,), the true target id the estimate's share was
+        assigned to at its step (GOSPA assignment within ``c``), -1 for none
     est_x, est_cov : ndarray, shapes (N, 4), (N, 4, 4), each estimate brought to its step
+    agent_gospa : ndarray, shape (S, A, 4), each agent's GOSPA (distance, localisation,
+        missed, false) of its share's tracks against the truth (NaN without either)
+    agent_counts : ndarray of int, shape (S, A, 3), the (assigned, missed, false) counts of it
     team_state, team_cov : ndarray, shapes (S, T, 4), (S, T, 4, 4), team estimates (NaN where none)
     tracked : ndarray of bool, shape (S, T), some agent had an estimate of the target
     """
@@ -212,10 +249,16 @@ class Timeline:
     t_s: np.ndarray
     agent_pos_m: np.ndarray
     target_state: np.ndarray
+    identities: bool
     est_row: np.ndarray
     est_target: np.ndarray
+    est_agent: np.ndarray
+    est_track: np.ndarray
+    est_assigned: np.ndarray
     est_x: np.ndarray
     est_cov: np.ndarray
+    agent_gospa: np.ndarray
+    agent_counts: np.ndarray
     team_state: np.ndarray
     team_cov: np.ndarray
     tracked: np.ndarray
@@ -226,13 +269,16 @@ class Timeline:
         return self.target_state[:, :, :2]
 
 
-def _to_step(state: np.ndarray, cov: np.ndarray, n: int, dt_s: float, accel_sigma_mps2: float
-             ) -> tuple[np.ndarray, np.ndarray]:
-    if n <= 0:
-        return state, cov
-    fn, qn = propagation(dt_s, n, accel_sigma_mps2)
-    # x_k = F^n x, P_k = F^n P F^n' + Q_n
-    return fn @ state, fn @ cov @ fn.T + qn
+def _identities(scenario: Scenario) -> bool:
+    camera = getattr(scenario.agents, "camera", None)
+    return bool(getattr(camera, "identities", True))
+
+
+def _target_bounds(scenario: Scenario) -> tuple[float, float, float, float] | None:
+    """The walls the targets bounce off (``world.truth.target_limits``), None without bounce."""
+    if str(scenario.targets.walls) != "bounce":
+        return None
+    return scenario.regions[0].to_grid().bounds_m
 
 
 def collect(records: Iterable[Sequence], scenario: Scenario, timing: Mapping[str, Any] | None = None,
@@ -241,6 +287,8 @@ def collect(records: Iterable[Sequence], scenario: Scenario, timing: Mapping[str
     col = _count(records)
     grid = scenario.region().to_grid()
     dt_s, sigma = scenario.dt_s, scenario.tracking.accel_sigma_mps2
+    bounds = _target_bounds(scenario)
+    identities = _identities(scenario)
     steps = sorted(set(col.truths) | set(col.shares))
     truths = {k: col.truths[k][2] for k in col.truths}
     shares = {k: {a: col.shares[k][a][2] for a in col.shares[k]} for k in col.shares}
@@ -252,8 +300,9 @@ def collect(records: Iterable[Sequence], scenario: Scenario, timing: Mapping[str
         target_set.update(int(t) for t in tr.target_states)
     for by in shares.values():
         agent_set.update(by)
-        for sh in by.values():
-            target_set.update(sh.tracks.target_ids.tolist())
+        if identities:  # else track ids are the agents' own, no target's
+            for sh in by.values():
+                target_set.update(sh.tracks.target_ids.tolist())
     agent_ids = sorted(agent_set, key=natural_key)
     target_ids = sorted(target_set)
     a_index = {a: i for i, a in enumerate(agent_ids)}
@@ -266,48 +315,71 @@ def collect(records: Iterable[Sequence], scenario: Scenario, timing: Mapping[str
     team_state = np.full((n_s, n_t, 4), np.nan)
     team_cov = np.full((n_s, n_t, 4, 4), np.nan)
     tracked = np.zeros((n_s, n_t), dtype=bool)
-    est_row: list[int] = []
-    est_target: list[int] = []
-    est_x: list[np.ndarray] = []
-    est_cov: list[np.ndarray] = []
+    agent_gospa = np.full((n_s, n_a, 4), np.nan)
+    agent_counts = np.zeros((n_s, n_a, 3), dtype=int)
+    est: dict[str, list] = {name: [] for name in ("row", "target", "agent", "track", "assigned", "x", "cov")}
     for si, k in enumerate(steps):
         tr = truths.get(k)
         t_s[si] = float(tr.header.t_s) if tr is not None else k * dt_s
+        present: list[int] = []
         if tr is not None:
             for a, s in tr.agent_states.items():
                 agent_pos[si, a_index[str(a)]] = np.asarray(s, dtype=float)[:2]
             for t, s in tr.target_states.items():
                 target_state[si, t_index[int(t)]] = np.asarray(s, dtype=float)[:4]
+            present = sorted(int(t) for t in tr.target_states)
+        true_pos = target_state[si, [t_index[t] for t in present], :2] if present else np.zeros((0, 2))
         best: dict[int, tuple] = {}
         by = shares.get(k, {})
         for a in sorted(by, key=natural_key):
             tab = by[a].tracks
-            for tid, step, last, state, p0 in zip(tab.target_ids.tolist(), tab.steps.tolist(),
-                                                  tab.last_detection_steps.tolist(), tab.states, tab.covariances):
-                x, cov = _to_step(state, p0, k - step, dt_s, sigma)
-                tracked[si, t_index[tid]] = True
-                key = (float(np.trace(cov[:2, :2])), -last, natural_key(a))
-                if tid not in best or key < best[tid][0]:
-                    best[tid] = (key, x, cov)
-                est_row.append(si)
-                est_target.append(t_index[tid])
-                est_x.append(x)
-                est_cov.append(cov)
-        for tid, (_, x, cov) in best.items():
-            team_state[si, t_index[tid]] = x
-            team_cov[si, t_index[tid]] = cov
+            ai = a_index[a]
+            n_rows = len(tab.target_ids)
+            assigned = np.full(n_rows, -1, dtype=np.int64)
+            if n_rows:
+                # every estimate brought to the share's step by the agents' own prediction
+                xs, covs = predict_reflected(tab.states, tab.covariances, k - tab.steps, dt_s, sigma, bounds)
+            else:
+                xs, covs = np.zeros((0, 4)), np.zeros((0, 4, 4))
+            if tr is not None:
+                g, pairs = gospa_assignment(true_pos, xs[:, :2], c_m, p)
+                agent_gospa[si, ai] = (g.distance, g.localisation, g.missed, g.false)
+                agent_counts[si, ai] = (g.n_assigned, g.n_missed, g.n_false)
+                assigned[pairs[:, 1]] = np.asarray(present, dtype=np.int64)[pairs[:, 0]]
+            for r, (tid, last) in enumerate(zip(tab.target_ids.tolist(), tab.last_detection_steps.tolist())):
+                x, cov = xs[r], covs[r]
+                if identities:
+                    ti = t_index[tid]
+                else:
+                    ti = t_index[int(assigned[r])] if assigned[r] >= 0 else -1
+                if ti >= 0:
+                    tracked[si, ti] = True
+                    key = (float(np.trace(cov[:2, :2])), -last, natural_key(a))
+                    if ti not in best or key < best[ti][0]:
+                        best[ti] = (key, x, cov)
+                for name, v in (("row", si), ("target", ti), ("agent", ai), ("track", tid),
+                                ("assigned", int(assigned[r])), ("x", x), ("cov", cov)):
+                    est[name].append(v)
+        for ti, (_, x, cov) in best.items():
+            team_state[si, ti] = x
+            team_cov[si, ti] = cov
 
     last_share: dict[str, Share] = {}
     for k in sorted(shares):
         for a, sh in shares[k].items():
             last_share[a] = sh
+
+    def ints(name: str) -> np.ndarray:
+        return np.asarray(est[name], dtype=int)
+
     return Timeline(scenario=scenario, grid=grid, timing=timing, c_m=float(c_m), p=float(p), counts=col,
                     steps=steps, truths=truths, shares=shares, last_share=last_share, agent_ids=agent_ids,
                     target_ids=target_ids, a_index=a_index, t_index=t_index, t_s=t_s, agent_pos_m=agent_pos,
-                    target_state=target_state, est_row=np.asarray(est_row, dtype=int),
-                    est_target=np.asarray(est_target, dtype=int), est_x=np.asarray(est_x).reshape(-1, 4),
-                    est_cov=np.asarray(est_cov).reshape(-1, 4, 4), team_state=team_state, team_cov=team_cov,
-                    tracked=tracked)
+                    target_state=target_state, identities=identities, est_row=ints("row"),
+                    est_target=ints("target"), est_agent=ints("agent"), est_track=ints("track"),
+                    est_assigned=ints("assigned"), est_x=np.asarray(est["x"]).reshape(-1, 4),
+                    est_cov=np.asarray(est["cov"]).reshape(-1, 4, 4), agent_gospa=agent_gospa,
+                    agent_counts=agent_counts, team_state=team_state, team_cov=team_cov, tracked=tracked)
 
 
 # --------------------------------------------------------------------------- helpers
@@ -485,27 +557,163 @@ def report_tracking(tl: Timeline) -> Report:
         "tracking_rmse_m": float(np.sqrt(sq_all.mean())) if sq_all.size else math.nan,
         "ospa_mean": _finite_mean(ospa_v), "gospa_mean": _finite_mean(gospa_v[:, 0]),
         "gospa_loc_mean": _finite_mean(gospa_v[:, 1]), "gospa_missed_mean": _finite_mean(gospa_v[:, 2]),
-        "gospa_false_mean": _finite_mean(gospa_v[:, 3]), "ospa_c_m": tl.c_m, "ospa_p": tl.p})
+        "gospa_false_mean": _finite_mean(gospa_v[:, 3]), "ospa_c_m": tl.c_m, "ospa_p": tl.p,
+        "gospa_c_m": tl.c_m, "gospa_p": tl.p, "gospa_alpha": GOSPA_ALPHA})
 
 
 def report_nees(tl: Timeline) -> Report:
     """Filter consistency of every agent's estimates with a true target (module docstring)."""
     n_s = len(tl.steps)
-    truth = tl.target_state[tl.est_row, tl.est_target] if len(tl.est_row) else np.zeros((0, 4))
+    of = tl.est_target >= 0
+    truth = tl.target_state[tl.est_row[of], tl.est_target[of]] if of.any() else np.zeros((0, 4))
     ok = np.all(np.isfinite(truth), axis=1)
-    vals = _nees(tl.est_x[ok] - truth[ok], tl.est_cov[ok])
-    rows = tl.est_row[ok]
+    vals = _nees(tl.est_x[of][ok] - truth[ok], tl.est_cov[of][ok])
+    rows = tl.est_row[of][ok]
     nees_sum = np.bincount(rows, weights=np.nan_to_num(vals), minlength=n_s)
     nees_cnt = np.bincount(rows, weights=np.isfinite(vals).astype(float), minlength=n_s)
     per_step = np.array([nees_sum[si] / nees_cnt[si] if nees_cnt[si] else math.nan for si in range(n_s)],
                         dtype=float)
     finite = vals[np.isfinite(vals)]
     n = int(finite.size)
-    band = [float(chi2.ppf(0.025, NEES_DOF * n) / n), float(chi2.ppf(0.975, NEES_DOF * n) / n)] if n else None
+    band = _band(n, NEES_DOF)
     mean = float(finite.mean()) if n else math.nan
     return Report(columns={"nees_mean": per_step}, summary={
         "nees_mean": mean, "nees_samples": n, "nees_dof": NEES_DOF, "nees_band_95": band,
         "nees_inside_band": (bool(band[0] <= mean <= band[1]) if band else None)})
+
+
+def _band(n: int, dof: int) -> list[float] | None:
+    """The 95 % band of the mean of ``n`` chi-square samples of ``dof`` degrees of freedom:
+    ``chi2.ppf([0.025, 0.975], dof n) / n`` (samples treated as independent)."""
+    return [float(chi2.ppf(0.025, dof * n) / n), float(chi2.ppf(0.975, dof * n) / n)] if n else None
+
+
+def report_nis(tl: Timeline) -> Report:
+    """Filter consistency from the agents' own innovations: the NIS of every own detection
+    their filters applied (``Share.nis``, 2 dof), per step the mean over the agents' values,
+    over the run the mean and its 95 % band (as NEES's)."""
+    n_s = len(tl.steps)
+    per_step = np.full(n_s, np.nan)
+    samples: list[float] = []
+    for si, k in enumerate(tl.steps):
+        vals = [float(v) for a in sorted(tl.shares.get(k, {}), key=natural_key)
+                for v in getattr(tl.shares[k][a], "nis", ())]
+        vals = [v for v in vals if math.isfinite(v)]
+        if vals:
+            per_step[si] = float(np.mean(vals))
+        samples.extend(vals)
+    n = len(samples)
+    band = _band(n, NIS_DOF)
+    mean = float(np.mean(samples)) if n else math.nan
+    return Report(columns={"nis_mean": per_step}, summary={
+        "nis_mean": mean, "nis_samples": n, "nis_dof": NIS_DOF, "nis_band_95": band,
+        "nis_inside_band": (bool(band[0] <= mean <= band[1]) if band else None)})
+
+
+def _switches(tl: Timeline) -> tuple[np.ndarray, dict[str, int]]:
+    """Track-identity switches (module docstring): per step over the agents, and per agent."""
+    n_s = len(tl.steps)
+    per_step = np.zeros(n_s, dtype=int)
+    by_agent = {a: 0 for a in tl.agent_ids}
+    # per agent: target id -> the track id assigned to it at the agent's previous assessed step
+    prev: dict[int, dict[int, int]] = {}
+    starts: dict[tuple[int, int], list[int]] = {}   # (step row, agent column) -> estimate rows
+    for i, (si, ai) in enumerate(zip(tl.est_row.tolist(), tl.est_agent.tolist())):
+        starts.setdefault((si, ai), []).append(i)
+    for si, k in enumerate(tl.steps):
+        if k not in tl.truths:
+            continue
+        for a in sorted(tl.shares.get(k, {}), key=natural_key):
+            ai = tl.a_index[a]
+            cur = {int(tl.est_assigned[i]): int(tl.est_track[i]) for i in starts.get((si, ai), ())
+                   if tl.est_assigned[i] >= 0}
+            before = prev.get(ai, {})
+            n = sum(1 for t, track in cur.items() if t in before and before[t] != track)
+            per_step[si] += n
+            by_agent[a] = by_agent.get(a, 0) + n
+            prev[ai] = cur
+    return per_step, {a: by_agent[a] for a in sorted(by_agent, key=natural_key)}
+
+
+def report_assignment(tl: Timeline) -> Report:
+    """Each agent's tracks against the truth through the GOSPA assignment within ``c``
+    (module docstring): false tracks, missed targets, identity switches, each agent's GOSPA
+    and the time to the first track of each target."""
+    n_s = len(tl.steps)
+    assessed = np.array([k in tl.truths for k in tl.steps], dtype=bool)
+    false_tracks = tl.agent_counts[:, :, 2].sum(axis=1)
+    # a target is missed at a step when no agent's share holds a track assigned to it
+    held = np.zeros((n_s, len(tl.target_ids)), dtype=bool)
+    hit = tl.est_assigned >= 0
+    held[tl.est_row[hit], [tl.t_index[int(t)] for t in tl.est_assigned[hit]]] = True
+    present = np.all(np.isfinite(tl.target_state[:, :, :2]), axis=2)
+    missed = (present & ~held).sum(axis=1)
+    switches, by_agent = _switches(tl)
+    agent_mean = np.array([_finite_mean(row) for row in tl.agent_gospa[:, :, 0]], dtype=float)
+    # time to the first track: from the target's first step in the truth to the first step an
+    # agent's share holds a track assigned to it; never tracked counts the rest of the run
+    dt_s = tl.scenario.dt_s
+    first_track: dict[str, float | None] = {}
+    censored: list[float] = []
+    end = tl.steps[-1] + 1 if tl.steps else 0
+    for t in tl.target_ids:
+        ti = tl.t_index[t]
+        seen = np.flatnonzero(present[:, ti])
+        if not seen.size:
+            continue
+        k0 = tl.steps[int(seen[0])]
+        got = np.flatnonzero(held[:, ti])
+        first_track[str(t)] = (tl.steps[int(got[0])] - k0) * dt_s if got.size else None
+        censored.append(first_track[str(t)] if got.size else (end - k0) * dt_s)
+    false_col = np.where(assessed, false_tracks, 0)
+    return Report(columns={"false_tracks": false_col, "missed_targets": np.where(assessed, missed, 0),
+                           "identity_switches": switches, "gospa_agent_mean": agent_mean}, summary={
+        "false_tracks_mean": float(false_col[assessed].mean()) if assessed.any() else math.nan,
+        "missed_targets_mean": float(missed[assessed].mean()) if assessed.any() else math.nan,
+        "identity_switches": int(switches.sum()), "identity_switches_by_agent": by_agent,
+        "gospa_agent_mean": _finite_mean(agent_mean),
+        "time_to_first_track_s": first_track,
+        "time_to_first_track_mean_s": float(np.mean(censored)) if censored else math.nan})
+
+
+def _in_footprint(pos: np.ndarray, fp) -> np.ndarray:
+    """Which of the points (n, 2) lie in the footprint's rectangle (edges included)."""
+    (cx, cy), (hx, hy) = fp.center_m, fp.half_width_m
+    return (np.abs(pos[:, 0] - cx) <= hx) & (np.abs(pos[:, 1] - cy) <= hy)
+
+
+def report_camera(tl: Timeline) -> Report:
+    """What the cameras did, from the truth's ``detection_truth``: the measured probability of
+    detection (detections of real targets over the targets inside the footprints, summed
+    over agents and steps) and the false alarms, per step and per footprint. Null without
+    ``detection_truth`` in the recording."""
+    n_s = len(tl.steps)
+    false_alarms = np.full(n_s, np.nan)
+    in_view = hits = footprints = 0
+    any_truth = False
+    for si, k in enumerate(tl.steps):
+        tr = tl.truths.get(k)
+        truth_of = getattr(tr, "detection_truth", None) if tr is not None else None
+        if not truth_of:
+            continue
+        any_truth = True
+        false_alarms[si] = 0
+        pos = np.array([np.asarray(s, dtype=float)[:2] for _, s in sorted(tr.target_states.items())]).reshape(-1, 2)
+        for fp in tr.footprints:
+            footprints += 1
+            in_view += int(_in_footprint(pos, fp).sum())
+            ids = truth_of.get(fp.sender, ())
+            hits += len({int(t) for t in ids if int(t) >= 0})
+            false_alarms[si] += sum(1 for t in ids if int(t) < 0)
+    if not any_truth:
+        return Report(columns={"false_alarms": false_alarms}, summary={
+            "detection_probability_measured": None, "targets_in_view": None, "detections_of_targets": None,
+            "false_alarms": None, "false_alarms_per_footprint": None})
+    total = int(np.nansum(false_alarms))
+    return Report(columns={"false_alarms": false_alarms}, summary={
+        "detection_probability_measured": hits / in_view if in_view else math.nan,
+        "targets_in_view": in_view, "detections_of_targets": hits, "false_alarms": total,
+        "false_alarms_per_footprint": total / footprints if footprints else math.nan})
 
 
 def report_maps(tl: Timeline) -> Report:
@@ -722,6 +930,9 @@ REPORTERS: dict[str, Callable[[Timeline], Report]] = {
     "detections": report_detections,
     "tracking": report_tracking,
     "nees": report_nees,
+    "nis": report_nis,
+    "assignment": report_assignment,
+    "camera": report_camera,
     "maps": report_maps,
     "traffic": report_traffic,
     "separation": report_separation,

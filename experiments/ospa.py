@@ -118,20 +118,30 @@ def gospa(truth, estimates, c_m: float = DEFAULT_C_M, p: float = DEFAULT_P) -> G
     missed plus one false point (``c^p``), so such pairs are reported as missed and false;
     the distance is the same either way.
     """
+    return gospa_assignment(truth, estimates, c_m, p)[0]
+
+
+def gospa_assignment(truth, estimates, c_m: float = DEFAULT_C_M, p: float = DEFAULT_P
+                     ) -> tuple[GospaResult, np.ndarray]:
+    """:func:`gospa` and its optimal assignment: the pairs ``(truth row, estimate row)`` closer
+    than ``c`` (shape (n_assigned, 2), int, by truth row). Every other truth point is missed,
+    every other estimate false."""
     c_m, p = _check(c_m, p)
     x, y = _points("truth", truth), _points("estimates", estimates)
     m, n = len(x), len(y)
     half = c_m ** p / 2.0
     n_assigned, loc = 0, 0.0
+    pairs = np.zeros((0, 2), dtype=np.int64)
     if m and n:
         d, cost = _cut_cost(x, y, c_m, p)
         rows, cols = linear_sum_assignment(cost)
         close = d[rows, cols] < c_m
         n_assigned = int(close.sum())
         loc = float(cost[rows, cols][close].sum())
+        pairs = np.column_stack([rows[close], cols[close]]).astype(np.int64)
     n_missed, n_false = m - n_assigned, n - n_assigned
     # GOSPA^p = sum_assigned d^p + c^p/alpha (|X| + |Y| - 2 |assigned|), alpha = 2
     missed, false = half * n_missed, half * n_false
     return GospaResult(distance=(loc + missed + false) ** (1.0 / p), localisation=loc,
                        missed=missed, false=false, n_assigned=n_assigned, n_missed=n_missed,
-                       n_false=n_false, c_m=c_m, p=p)
+                       n_false=n_false, c_m=c_m, p=p), pairs

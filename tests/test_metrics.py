@@ -320,3 +320,111 @@ def test_two_reporters_giving_one_field_is_an_error():
     col = dict(REPORTERS, short=lambda tl: Report(columns={"extra": np.zeros(len(tl.steps) + 1)}))
     with pytest.raises(ValueError, match="'short'.*extra"):
         analyse_records([truth(0, {"uav_0": (0, 0)})], TINY, reporters=col)
+
+
+# --------------------------------------------------------------------------- assignment, switches, consistency
+
+from common.config import CameraConfig  # noqa: E402
+
+BLIND = dataclasses.replace(TINY, agents=dataclasses.replace(TINY.agents, camera=CameraConfig(identities=False)),
+                            targets=TargetsConfig(count=2))
+FAR = {"uav_0": (0.5, 2.5), "uav_1": (4.5, 2.5)}
+
+
+def test_identity_switches_false_tracks_missed_and_first_track_by_hand():
+    # no identities: track ids are uav_0's own; c = 1 m
+    t0, t1 = [1.0, 1.0, 0.0, 0.0], [4.0, 1.0, 0.0, 0.0]
+    recs = []
+    tracks = {0: [], 1: [est(5, 1, t0)], 2: [est(5, 2, t0)], 3: [est(6, 3, t0), est(9, 3, [2.5, 2.5, 0, 0])],
+              4: [], 5: [est(7, 5, t0), est(8, 5, t1)], 6: [est(8, 6, t0), est(7, 6, t1)]}
+    for k, tr in tracks.items():
+        recs.append(truth(k, FAR, {0: t0, 1: t1}))
+        recs.append(share("uav_0", k, tr))
+    rows, summary = compute_metrics(recs, BLIND, c_m=1.0)
+    by = {r["step"]: r for r in rows}
+    # 5 -> 5 same; 5 -> 6 a switch at 3; gap at 4 (no switch at 5); 7/8 -> 8/7 two switches at 6
+    assert [by[k]["identity_switches"] for k in range(7)] == [0, 0, 0, 1, 0, 0, 2]
+    assert summary["identity_switches"] == 3 and summary["identity_switches_by_agent"] == {"uav_0": 3, "uav_1": 0}
+    assert [by[k]["false_tracks"] for k in range(7)] == [0, 0, 0, 1, 0, 0, 0]
+    assert [by[k]["missed_targets"] for k in range(7)] == [2, 1, 1, 1, 2, 0, 0]
+    assert summary["time_to_first_track_s"] == {"0": 1.0, "1": 5.0}
+    assert summary["time_to_first_track_mean_s"] == pytest.approx(3.0)
+    assert summary["gospa_c_m"] == 1.0 and summary["gospa_p"] == 2.0 and summary["gospa_alpha"] == 2
+    # the team estimate of a target is the track assigned to it, whatever its id
+    assert by[6]["rmse_m"] == 0.0 and by[6]["n_tracked"] == 2
+    # with identities the same shares: ids 5-9 are not the targets', so they are no team estimate,
+    # but the assignment still finds the same tracks
+    rows_id, summary_id = compute_metrics(recs, dataclasses.replace(BLIND, agents=TINY.agents), c_m=1.0)
+    assert summary_id["identity_switches"] == 3
+    assert {r["step"]: r["n_tracked"] for r in rows_id}[6] == 2  # ids 7 and 8 tracked as themselves
+
+
+def test_a_never_tracked_target_counts_the_rest_of_the_run():
+    recs = [truth(k, FAR, {0: [1.0, 1.0, 0.0, 0.0]} if k < 2 else {0: [1.0, 1.0, 0.0, 0.0], 1: [4.0, 1.0, 0, 0]})
+            for k in range(4)]
+    recs += [share("uav_0", k, [est(3, k, [1.0, 1.0, 0.0, 0.0])]) for k in range(4)]
+    _, summary = compute_metrics(recs, BLIND)
+    # target 1 appears at step 2 and is never tracked: 2 steps to the end of the run
+    assert summary["time_to_first_track_s"] == {"0": 0.0, "1": None}
+    assert summary["time_to_first_track_mean_s"] == pytest.approx(1.0)
+
+
+def _consistency_records(scale, n_steps=60, seed=0):
+    """Per step two targets, each agent's estimate = truth + e, e ~ N(0, P) with P = scale * C."""
+    rng = np.random.default_rng(seed)
+    c = np.array([[4.0, 0.0, 1.0, 0.0], [0.0, 2.0, 0.0, 0.5], [1.0, 0.0, 1.0, 0.0], [0.0, 0.5, 0.0, 0.5]])
+    recs = []
+    for k in range(n_steps):
+        tgt = {0: np.array([1.0, 1.0, 0.1, 0.0]), 1: np.array([4.0, 2.0, 0.0, 0.1])}
+        recs.append(truth(k, FAR, tgt))
+        for a in FAR:
+            recs.append(share(a, k, [est(t, k, s + rng.multivariate_normal(np.zeros(4), c), scale * c)
+                                     for t, s in tgt.items()]))
+    return recs
+
+
+def test_nees_band_holds_a_consistent_set_and_rejects_a_scaled_one():
+    _, ok = compute_metrics(_consistency_records(1.0), TINY)
+    assert ok["nees_samples"] == 240 and ok["nees_inside_band"] is True
+    assert ok["nees_band_95"][0] < 4.0 < ok["nees_band_95"][1]
+    _, over = compute_metrics(_consistency_records(0.25), TINY)  # claims 4x less variance than it has
+    assert over["nees_inside_band"] is False and over["nees_mean"] > over["nees_band_95"][1]
+    _, under = compute_metrics(_consistency_records(4.0), TINY)
+    assert under["nees_inside_band"] is False and under["nees_mean"] < under["nees_band_95"][0]
+
+
+def test_nis_band_from_the_shares():
+    rng = np.random.default_rng(2)
+
+    def recs(scale):
+        out = []
+        for k in range(50):
+            out.append(truth(k, FAR))
+            for a in FAR:
+                t, key, msg, n = share(a, k)
+                out.append((t, key, dataclasses.replace(msg, nis=tuple(scale * rng.chisquare(2, 3))), n))
+        return out
+
+    rows, ok = compute_metrics(recs(1.0), TINY)
+    assert ok["nis_samples"] == 300 and ok["nis_dof"] == 2 and ok["nis_inside_band"] is True
+    lo, hi = chi2.ppf(0.025, 600) / 300, chi2.ppf(0.975, 600) / 300
+    assert ok["nis_band_95"] == [pytest.approx(lo), pytest.approx(hi)]
+    assert all(np.isfinite(r["nis_mean"]) for r in rows)
+    _, bad = compute_metrics(recs(3.0), TINY)
+    assert bad["nis_inside_band"] is False
+    _, none = compute_metrics([truth(0, FAR), share("uav_0", 0)], TINY)
+    assert none["nis_samples"] == 0 and none["nis_band_95"] is None and none["nis_inside_band"] is None
+
+
+def test_camera_figures_from_the_detection_truth():
+    fps = [fp("uav_0", 0, (1.0, 1.0), (1.0, 1.0)), fp("uav_1", 0, (4.0, 1.0), (1.0, 1.0))]
+    t, key, msg, n = truth(0, FAR, {0: [1.0, 1.0, 0, 0], 1: [1.5, 1.5, 0, 0], 2: [4.0, 1.0, 0, 0]}, fps=fps)
+    # uav_0 sees targets 0 and 1 and detects 0 plus two false alarms; uav_1 sees 2, detects it
+    msg = dataclasses.replace(msg, detection_truth={"uav_0": (-1, 0, -1), "uav_1": (2,)})
+    rows, summary = compute_metrics([(t, key, msg, n)], TINY)
+    assert summary["targets_in_view"] == 3 and summary["detections_of_targets"] == 2
+    assert summary["detection_probability_measured"] == pytest.approx(2 / 3)
+    assert summary["false_alarms"] == 2 and summary["false_alarms_per_footprint"] == pytest.approx(1.0)
+    assert rows[0]["false_alarms"] == 2
+    _, plain = compute_metrics([truth(0, FAR)], TINY)
+    assert plain["detection_probability_measured"] is None and plain["false_alarms"] is None

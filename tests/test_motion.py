@@ -3,8 +3,13 @@
 import math
 
 import numpy as np
-from common.motion import (MotionLimits, WallMode, apply_limits, clamp_input, predict, process_noise,
-                           step, transition)
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from common.motion import (MotionLimits, WallMode, apply_limits, bounce_off_walls, bounce_off_walls_batch,
+                           clamp_input, predict, predict_gaussian, predict_reflected, process_noise, step,
+                           transition)
 
 BOUNDS = (0.0, 10.0, -5.0, 25.0)  # non-square: x in [0, 10], y in [-5, 25]
 
@@ -105,3 +110,126 @@ def test_predict_with_limits_bounces():
     got = predict(np.array([8.0, 0.0, 1.0, 0.0]), 4.0, 1.0, limits=limits())
     np.testing.assert_allclose(got, [8.0, 0.0, -1.0, 0.0])
     np.testing.assert_allclose(predict(np.array([8.0, 0.0, 1.0, 0.0]), 4.0, 1.0), [12.0, 0.0, 1.0, 0.0])
+
+
+# --------------------------------------------------------------------------- the one prediction
+
+
+def random_spd(rng, scale=1.0):
+    a = rng.normal(size=(4, 4))
+    return scale * (a @ a.T + 0.05 * np.eye(4))
+
+
+def stepwise(x, p, n, dt_s, sigma, bounds):
+    """The reference: one step of eq. 3.16/3.17 at a time, then the truth's bounce (P' = J P J^T)."""
+    for _ in range(n):
+        xs, ps = predict_gaussian(x[None], p[None], 1, dt_s, sigma)
+        x, j = bounce_off_walls(xs[0], bounds)
+        p = ps[0] * np.outer(j, j)
+    return x, p
+
+
+def test_batched_bounce_equals_the_truths_bounce_row_by_row():
+    rng = np.random.default_rng(3)
+    states = np.column_stack([rng.uniform(-12, 22, 200), rng.uniform(-20, 40, 200), rng.normal(0, 5, (200, 2))])
+    got, jac = bounce_off_walls_batch(states, BOUNDS)
+    for row, g, j in zip(states, got, jac):
+        want, wj = bounce_off_walls(row, BOUNDS)
+        np.testing.assert_array_equal(g, want)
+        np.testing.assert_array_equal(j, wj)
+    assert (jac == -1).any() and (jac == 1).all(axis=1).any()
+
+
+def test_two_walls_in_one_prediction_hand_values():
+    # x in [0, 10] from 5 at 4 m/s for 5 s: 9, 13 -> 7 (vx -4), 3, -1 -> 1 (vx 4), 5
+    x = np.array([[5.0, 0.0, 4.0, 0.0]])
+    p = np.diag([1.0, 1.0, 0.25, 0.25])[None]
+    got, cov = predict_reflected(x, p, 5, 1.0, 0.0, BOUNDS)
+    np.testing.assert_allclose(got[0], [5.0, 0.0, 4.0, 0.0])
+    # two reflections of the x axis: J J = I, so P is the free flight's
+    _, free = predict_gaussian(x, p, 5, 1.0, 0.0)
+    np.testing.assert_allclose(cov, free)
+    # one reflection after the free flight (the old way) would end at 25 -> clamped to 0, vx -4
+    once, _ = bounce_off_walls(x[0] + [20.0, 0.0, 0.0, 0.0], BOUNDS)
+    np.testing.assert_allclose(once, [0.0, 0.0, -4.0, 0.0])
+
+
+def test_one_wall_reflects_the_covariance_with_the_jacobian():
+    x = np.array([[9.0, 3.0, 2.0, 1.0]])
+    rng = np.random.default_rng(4)
+    p = random_spd(rng)[None]
+    got, cov = predict_reflected(x, p, 3, 1.0, 0.3, BOUNDS)
+    free_x, free_p = predict_gaussian(x, p, 3, 1.0, 0.3)
+    # 9 + 6 = 15 reflected to 5 with vx inverted: x' = 2 wall - x, v' = -v, P' = J P J^T
+    j = np.diag([-1.0, 1.0, -1.0, 1.0])
+    np.testing.assert_allclose(got[0], [5.0, free_x[0, 1], -2.0, 1.0])
+    np.testing.assert_allclose(cov[0], j @ free_p[0] @ j.T, rtol=1e-12, atol=1e-12)
+    assert np.all(np.linalg.eigvalsh(cov[0]) > 0)
+
+
+def test_away_from_the_walls_it_is_the_wall_free_prediction_bit_for_bit():
+    rng = np.random.default_rng(7)
+    m = 60
+    wide = (-1e4, 1e4, -1e4, 1e4)
+    x = np.column_stack([rng.uniform(-50, 50, (m, 2)), rng.normal(0, 3, (m, 2))])
+    p = np.array([random_spd(rng, 5.0) for _ in range(m)])
+    for n in (0, 1, 2, 7):
+        got = predict_reflected(x, p, n, 0.5, 0.3, wide)
+        want = predict_gaussian(x, p, n, 0.5, 0.3) if n else (x, p)
+        np.testing.assert_array_equal(got[0], want[0])
+        np.testing.assert_array_equal(got[1], want[1])
+    # mixed lags: the wall-free prediction of each lag's rows
+    lags = rng.integers(0, 4, m)
+    gx, gp = predict_reflected(x, p, lags, 0.5, 0.3, wide)
+    for n in range(4):
+        on = lags == n
+        want = predict_gaussian(x[on], p[on], n, 0.5, 0.3) if n else (x[on], p[on])
+        np.testing.assert_array_equal(gx[on], want[0])
+        np.testing.assert_array_equal(gp[on], want[1])
+    # rows that meet no wall are untouched by the rows that do, in the same batch
+    tight = (-40.0, 40.0, -40.0, 40.0)
+    bx, bp = predict_reflected(x, p, 7, 0.5, 0.3, tight)
+    fx, fp = predict_gaussian(x, p, 7, 0.5, 0.3)
+    t = 0.5 * np.arange(1, 8)
+    path = x[:, None, :2] + t[None, :, None] * x[:, None, 2:]
+    clear = np.all((path >= -40.0) & (path <= 40.0), axis=(1, 2))
+    assert clear.any() and not clear.all()
+    np.testing.assert_array_equal(bx[clear], fx[clear])
+    np.testing.assert_array_equal(bp[clear], fp[clear])
+    assert np.all((bx[:, :2] >= -40.0) & (bx[:, :2] <= 40.0))
+
+
+def test_negative_steps_are_refused():
+    with pytest.raises(ValueError, match=">= 0"):
+        predict_reflected(np.zeros((2, 4)), np.stack([np.eye(4)] * 2), np.array([1, -1]), 1.0, 0.1, BOUNDS)
+
+
+_coord = st.floats(-30.0, 40.0, allow_nan=False)
+_speed = st.floats(-25.0, 25.0, allow_nan=False)
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(rows=st.lists(st.tuples(_coord, _coord, _speed, _speed, st.integers(0, 40)), min_size=1, max_size=6),
+       dt_s=st.sampled_from([0.1, 0.5, 1.0, 2.0]), seed=st.integers(0, 2 ** 16))
+def test_prediction_moves_as_the_truth_with_zero_noise(rows, dt_s, seed):
+    """Zero noise and no speed bound: the predicted mean is the truth's state after n steps of
+    world.truth's motion (move, then bounce), and P the step-by-step reflected covariance."""
+    lim = MotionLimits(max_speed_mps=1e9, max_accel_mps2=0.0, walls=WallMode.BOUNCE, bounds_m=BOUNDS)
+    rng = np.random.default_rng(seed)
+    x = np.array([r[:4] for r in rows], dtype=float)
+    lags = np.array([r[4] for r in rows])
+    p = np.array([random_spd(rng) for _ in rows])
+    got_x, got_p = predict_reflected(x, p, lags, dt_s, 0.2, BOUNDS)
+    for i, n in enumerate(lags.tolist()):
+        s = x[i]
+        for _ in range(n):
+            s = step(s, np.zeros(2), dt_s, lim)
+            # a position within rounding of a wall may bounce or not: not this case's subject
+            if min(abs(s[0] - BOUNDS[0]), abs(s[0] - BOUNDS[1]), abs(s[1] - BOUNDS[2]), abs(s[1] - BOUNDS[3])) < 1e-6:
+                break
+        else:
+            np.testing.assert_allclose(got_x[i], s, rtol=1e-9, atol=1e-9)
+            _, want_p = stepwise(x[i], p[i], n, dt_s, 0.2, BOUNDS)
+            np.testing.assert_allclose(got_p[i], want_p, rtol=1e-9, atol=1e-9)
+            if n:
+                assert BOUNDS[0] <= got_x[i, 0] <= BOUNDS[1] and BOUNDS[2] <= got_x[i, 1] <= BOUNDS[3]

@@ -101,3 +101,21 @@ def test_bad_input_is_named():
         gospa([[0.0, 0.0]], [[1.0, 1.0]], p=0.5)
     with pytest.raises(ValueError, match="non-finite"):
         gospa([[np.nan, 0.0]], [[1.0, 1.0]])
+
+
+def test_gospa_closed_forms_and_its_assignment():
+    from experiments.ospa import gospa_assignment
+    c, p = 10.0, 2.0
+    # one target, one track at d < c: localisation d^p, nothing missed or false
+    g, pairs = gospa_assignment([[0.0, 0.0]], [[3.0, 4.0]], c, p)
+    assert (g.distance, g.localisation, g.missed, g.false) == pytest.approx((5.0, 25.0, 0.0, 0.0))
+    assert pairs.tolist() == [[0, 0]]
+    # at d >= c: one missed and one false, c^p / 2 each; no pair
+    g, pairs = gospa_assignment([[0.0, 0.0]], [[30.0, 40.0]], c, p)
+    assert (g.localisation, g.missed, g.false) == pytest.approx((0.0, 50.0, 50.0))
+    assert g.distance == pytest.approx(10.0) and pairs.shape == (0, 2)
+    # two targets, three tracks (one far): sum of d^p + c^p / 2 per missed and false point
+    g, pairs = gospa_assignment([[0.0, 0.0], [100.0, 0.0]], [[101.0, 0.0], [0.0, 2.0], [50.0, 50.0]], c, 1.0)
+    assert (g.localisation, g.missed, g.false, g.n_false) == pytest.approx((3.0, 0.0, 5.0, 1))
+    assert sorted(pairs.tolist()) == [[0, 1], [1, 0]]
+    assert gospa([[0.0, 0.0]], [[3.0, 4.0]], c, p) == gospa_assignment([[0.0, 0.0]], [[3.0, 4.0]], c, p)[0]

@@ -12,6 +12,7 @@ from scipy.stats import chi2
 from agent import tracking as T
 from common.config import TrackingConfig
 from common.messages import Detection, TrackEstimate, TrackTable
+from common.motion import predict_gaussian, predict_reflected
 
 CFG = TrackingConfig(accel_sigma_mps2=0.3, init_velocity_sigma_mps=10.0)
 
@@ -480,15 +481,46 @@ def test_predict_to_with_walls_and_loss_equals_track_by_track():
         tracks[tid] = T.Track(tid, np.array([x, 25.0 + tid, vx, -0.5]), p + 10 * np.eye(4), 4, 4)
     bank = T.TrackBank(tracks=tracks, step=4, lost=2)
     out = T.predict_to(bank, 6, CFG, 0.5, bounds_m=bounds)
-    ref = T._predict_tracks(tracks, 6, CFG, 0.5)
-    ref = {tid: T._bounce(t, bounds) for tid, t in ref.items()}
+    # track by track: the one prediction on that row alone, then the loss test
+    ref = {tid: predict_reflected(t.x[None], t.P[None], 2, 0.5, CFG.accel_sigma_mps2, bounds)
+           for tid, t in tracks.items()}
     limit = 2.0 * CFG.drop_position_sigma_m ** 2
-    ref = {tid: t for tid, t in ref.items() if t.P[0, 0] + t.P[1, 1] <= limit}
+    ref = {tid: (x[0], p[0]) for tid, (x, p) in ref.items() if p[0, 0, 0] + p[0, 1, 1] <= limit}
     assert list(out.tracks) == list(ref) == [0, 1, 2]
     assert out.lost == 3 and out.step == 6
     for tid in ref:
-        np.testing.assert_array_equal(out.tracks[tid].x, ref[tid].x)
-        np.testing.assert_array_equal(out.tracks[tid].P, ref[tid].P)
+        np.testing.assert_array_equal(out.tracks[tid].x, ref[tid][0])
+        np.testing.assert_array_equal(out.tracks[tid].P, ref[tid][1])
         assert out.tracks[tid].step == 6
     assert out.tracks[1].x[0] <= 100.0 and out.tracks[1].x[2] < 0  # bounced off x_max
     assert out.tracks[2].x[0] >= 0.0 and out.tracks[2].x[2] > 0    # bounced off x_min
+
+
+def test_the_catch_up_inside_an_update_and_fusion_bounce_as_predict_to():
+    bounds = (0.0, 100.0, 0.0, 80.0)
+    p0 = np.diag([4.0, 4.0, 1.0, 1.0])
+    bank = T.TrackBank(tracks={0: T.Track(0, np.array([95.0, 50.0, 10.0, 1.0]), p0, 0, 0)}, step=0)
+    want = T.predict_to(bank, 1, CFG, 1.0, bounds_m=bounds).tracks[0]
+    # 95 + 10 = 105: reflected to 95, vx inverted
+    np.testing.assert_allclose(want.x, [95.0, 51.0, -10.0, 1.0])
+    # a detection of step 1 of another target predicts the bank there first
+    caught = T.update(bank, [det(1, 5, 10.0, 10.0)], CFG, 1.0, bounds_m=bounds).tracks[0]
+    np.testing.assert_array_equal(caught.x, want.x)
+    np.testing.assert_array_equal(caught.P, want.P)
+    assert T.update(bank, [det(1, 5, 10.0, 10.0)], CFG, 1.0).tracks[0].x[0] == pytest.approx(105.0)
+    # a peer's estimate of step 0 adopted by a bank at step 1 is predicted the same way
+    table = TrackTable.of([TrackEstimate(0, 0, np.array([95.0, 50.0, 10.0, 1.0]), p0, 0)])
+    adopted = T.fuse(T.TrackBank(step=1), [table], CFG, 1.0, bounds_m=bounds).tracks[0]
+    np.testing.assert_array_equal(adopted.x, want.x)
+    np.testing.assert_array_equal(adopted.P, want.P)
+
+
+def test_update_reports_the_nis_of_the_detections_it_applied():
+    p0 = np.diag([4.0, 4.0, 1.0, 1.0])
+    bank = T.TrackBank(tracks={0: T.Track(0, np.zeros(4), p0, 0, 0), 1: T.Track(1, np.zeros(4), p0, 0, 0)}, step=0)
+    # y = (2, 2), S = P_pos + R = 8 I: NIS = y' S^-1 y = 8 / 8; y = (0, 4): 16 / 8
+    out = T.update(bank, [det(0, 1, 0.0, 4.0), det(0, 0, 2.0, 2.0), det(0, 7, 1.0, 1.0)], CFG, 1.0)
+    assert out.nis == pytest.approx((1.0, 2.0))  # in (step, sender, id) order; a new track has none
+    # a repeat is skipped and reports nothing; no detections clear the last update's values
+    assert T.update(out, [det(0, 0, 2.0, 2.0)], CFG, 1.0).nis == ()
+    assert T.update(out, [], CFG, 1.0).nis == ()
