@@ -13,8 +13,15 @@ Cost terms (each a pure function over the grid, arrays of shape ``(ny, nx)``)
   narrower Gaussian falls between cell centres and its attraction flickers or vanishes;
   with the floor the nearest cell centre sees at least ``exp(-1/4)`` of the peak), peak
   ``a_t = sqrt(|sigma_state|)`` with ``sigma_state`` the 4 standard deviations of the
-  predicted state. The covariance is predicted with the tracking filter's process noise;
-  the position with walls that bounce (targets stay in the region).
+  predicted state (eq. 4.9 as printed, ``amplitude_rule="norm"``, today's default) or
+  ``sqrt(mean sigma_state)`` (the text above eq. 4.9, ``"mean"``; 0.5-0.71 of the norm's value).
+  Optional gate (:func:`target_amplitude`): a target whose predicted position sigmas are at
+  most ``s_0 = tracked_sigma_fraction x`` the own camera half widths is tracked well enough
+  and does not attract; the pull ramps up to full at ``2 s_0`` with the position sigmas
+  capped at ``s_0`` inside the amplitude, so a lost target attracts no more than one just
+  tracked well enough (off by default: fraction 0). The covariance is predicted with the
+  tracking filter's process noise; the position with walls that bounce (targets stay in
+  the region).
 - :func:`agent_repulsion` ``C_agents = sum_a min(10, 1 / ((dx/hx)^2 + (dy/hy)^2))`` (eq. 4.11,
   the cap from getAgentRepulsionMap) at every other agent's position predicted
   ``horizon_s`` ahead (with zero input), ``(hx, hy)`` that agent's camera half widths.
@@ -104,6 +111,9 @@ _COST_RTOL = 2e-6        # float32 rounding of the assembled map, relative to ma
 _SCATTER_MAX_CELLS = 50_000  # repulsion corrections up to this size go in one scatter-add
 _EXP_ARG_CAP = 36.0      # exp(-36) = 2.3e-16: smallest factor in the fast path's product
 _EXP_ARG_CAP64 = 700.0   # exp(-700) = 9.9e-305: smallest float64 Gaussian factor (normal)
+AMPLITUDE_RULES = ("norm", "mean")
+AMPLITUDE_RULE = "norm"  # eq. 4.9 as printed; "mean" follows the text (see target_amplitude)
+TRACKED_SIGMA_FRACTION = 0.0  # s_0 = this x camera half widths; 0: no gate (1/3 measured, see target_amplitude)
 
 Peer = tuple  # (state (4,), waypoint (2,), half_width (2,))
 Target = tuple  # (state (4,), covariance (4, 4))
@@ -260,8 +270,79 @@ class _Targets:
                 for i in range(len(self.amplitude))]
 
 
+def _check_rule(rule: str) -> str:
+    if rule not in AMPLITUDE_RULES:
+        raise ValueError(f"amplitude_rule must be one of {', '.join(AMPLITUDE_RULES)} (got {rule!r})")
+    return rule
+
+
+def target_amplitude(sd: np.ndarray, *, amplitude_rule: str = AMPLITUDE_RULE, tracked_sigma_m=None) -> np.ndarray:
+    """Peak ``a`` of each target's Gaussian (eq. 4.9) from its predicted standard deviations.
+
+    Parameters
+    ----------
+    sd : ndarray, shape (m, 4)
+        Standard deviations of the predicted state ``(x, y, vx, vy)`` (m, m/s).
+    amplitude_rule : {"norm", "mean"}
+        ``"norm"``: ``sqrt(|sigma_state|)`` (eq. 4.9 as printed); ``"mean"``:
+        ``sqrt(mean sigma_state)`` (the text above it: "derived from the mean value of the
+        standard deviation of the full state estimate").
+    tracked_sigma_m : ndarray, shape (2,), optional
+        Position standard deviations ``s_0`` (per axis) of a target tracked well enough;
+        None: no gate (every target attracts with the full amplitude).
+
+    Returns
+    -------
+    ndarray, shape (m,)
+        Without the gate the rule's value. With it ``a = g A(sigma')``, the gate
+        ``g = clip(r - 1, 0, 1)``, ``r = max(sigma_x / s_0x, sigma_y / s_0y)``, and ``sigma'``
+        the standard deviations with the position ones capped at ``s_0``: zero while the
+        target is tracked well enough (``r <= 1``), full from ``r = 2`` on, linear between;
+        continuous, non-decreasing in every standard deviation, and never above the
+        rule's value at ``s_0``.
+
+    Notes
+    -----
+    Why the gate (issue 12, item 5): eq. 4.9's amplitude only shrinks like ``sqrt(sigma)``,
+    so a target just seen still pulls with ``w a ~ 4.5-6.8`` (the horizon's process noise
+    alone gives it ``sigma ~ 2 m``), more than the contrast of unexplored space
+    (``w_r K``, a few units), and a target unseen for a minute pulls with ``~20-40``: with
+    static targets the team circles the first ones found. ``s_0 = hw / 3`` (fraction 1/3)
+    puts 3 sigma of the position inside the footprint of an agent over the prediction, so
+    the target is found again when an agent returns; the cap keeps a lost target from
+    pulling harder than one just tracked well enough.
+    """
+    sd = np.asarray(sd, dtype=float).reshape(-1, 4)
+    rule = _check_rule(amplitude_rule)
+    if tracked_sigma_m is None:
+        return _thesis_amplitude(sd, rule)
+    s0 = np.asarray(tracked_sigma_m, dtype=float).reshape(2)
+    # g = clip(max(sigma / s_0) - 1, 0, 1)
+    gate = np.clip(np.max(sd[:, :2] / s0, axis=1) - 1.0, 0.0, 1.0)
+    # the amplitude of eq. 4.9 with the position sigmas capped at s_0
+    capped = np.concatenate([np.minimum(sd[:, :2], s0), sd[:, 2:]], axis=1)
+    return gate * _thesis_amplitude(capped, rule)
+
+
+def _thesis_amplitude(sd: np.ndarray, rule: str) -> np.ndarray:
+    if rule == "mean":
+        # a = sqrt(mean sigma_state) (4.2 text)
+        return np.sqrt(sd.mean(axis=1))
+    # a = sqrt(|sigma_state|) (4.9)
+    return np.sqrt(np.linalg.norm(sd, axis=1))
+
+
+def tracked_sigma(camera_half_width_m, fraction: float = TRACKED_SIGMA_FRACTION):
+    """``s_0 = fraction * (hx, hy)``: the position standard deviations below which a target counts
+    as tracked well enough (shape (2,)), or None (no gate) without a camera or with ``fraction = 0``."""
+    if camera_half_width_m is None or fraction <= 0.0:
+        return None
+    return fraction * np.asarray(camera_half_width_m, dtype=float).reshape(2)
+
+
 def _predict_targets(targets: Sequence[Target], grid: Grid, horizon_s: float, dt_s: float,
-                     accel_sigma_mps2: float) -> _Targets:
+                     accel_sigma_mps2: float, amplitude_rule: str = AMPLITUDE_RULE,
+                     tracked_sigma_m=None) -> _Targets:
     states = np.array([ts for ts, _ in targets], dtype=float).reshape(-1, 4)
     covs = np.array([tp for _, tp in targets], dtype=float).reshape(-1, 4, 4)
     n = _steps(horizon_s, dt_s)
@@ -271,19 +352,21 @@ def _predict_targets(targets: Sequence[Target], grid: Grid, horizon_s: float, dt
     p = fn @ covs @ fn.T + qn
     sd = np.sqrt(np.maximum(np.diagonal(p, axis1=1, axis2=2), 0.0))
     sigma = np.maximum(sd[:, :2], np.array([grid.dx_m, grid.dy_m]))
-    # a = sqrt(|sigma_state|) (4.9)
-    amp = np.sqrt(np.linalg.norm(sd, axis=1))
+    amp = target_amplitude(sd, amplitude_rule=amplitude_rule, tracked_sigma_m=tracked_sigma_m)
     return _Targets(position_m=xp[:, :2], sigma_m=sigma, amplitude=amp, velocity_mps=xp[:, 2:])
 
 
 def predict_target(state, covariance, grid: Grid, horizon_s: float, dt_s: float,
-                   accel_sigma_mps2: float) -> TargetBlob:
+                   accel_sigma_mps2: float, *, amplitude_rule: str = AMPLITUDE_RULE,
+                   tracked_sigma_m=None) -> TargetBlob:
     """A target estimate predicted ``horizon_s`` ahead, as the cost map's Gaussian (eq. 4.9).
 
     Position: the motion model with walls that bounce; covariance:
-    ``P = F P F^T + Q`` repeated (the filter's prediction, eq. 3.17).
+    ``P = F P F^T + Q`` repeated (the filter's prediction, eq. 3.17); amplitude:
+    :func:`target_amplitude` of the predicted standard deviations.
     """
-    return _predict_targets([(state, covariance)], grid, horizon_s, dt_s, accel_sigma_mps2).blobs()[0]
+    return _predict_targets([(state, covariance)], grid, horizon_s, dt_s, accel_sigma_mps2, amplitude_rule,
+                            tracked_sigma_m).blobs()[0]
 
 
 def predict_own(state, last_u_mps2, horizon_s: float, dt_s: float, limits: MotionLimits) -> np.ndarray:
@@ -396,11 +479,13 @@ def state_deviation(grid: Grid, predicted_m, max_speed_mps: float) -> np.ndarray
 
 
 def mission_achievement(knowledge: np.ndarray, targets: Sequence[Target], grid: Grid, horizon_s: float,
-                        dt_s: float, target_accel_sigma_mps2: float) -> tuple[np.ndarray, float]:
+                        dt_s: float, target_accel_sigma_mps2: float, *, amplitude_rule: str = AMPLITUDE_RULE,
+                        tracked_sigma_m=None) -> tuple[np.ndarray, float]:
     """``C_global = C_region + C_targets`` (eq. 4.10) and its mean over the grid.
 
     ``targets`` are ``(state, covariance)`` estimates, predicted ``horizon_s`` ahead as in
-    the cost map, so ``C_global`` is the sum of the two agent-invariant cost terms.
+    the cost map, so ``C_global`` is the sum of the two agent-invariant cost terms;
+    ``amplitude_rule`` and ``tracked_sigma_m`` as in :func:`target_amplitude`.
 
     Returns
     -------
@@ -408,19 +493,21 @@ def mission_achievement(knowledge: np.ndarray, targets: Sequence[Target], grid: 
     mean : float
     """
     k = np.asarray(knowledge)
-    blobs = _predict_targets(targets, grid, horizon_s, dt_s, target_accel_sigma_mps2).blobs()
+    blobs = _predict_targets(targets, grid, horizon_s, dt_s, target_accel_sigma_mps2, amplitude_rule,
+                             tracked_sigma_m).blobs()
     c = exploration(k) + target_attraction(grid, blobs)
     return c, float(c.mean())
 
 
 def mission_achievement_mean(knowledge: np.ndarray, targets: Sequence[Target], grid: Grid, horizon_s: float,
-                             dt_s: float, target_accel_sigma_mps2: float) -> float:
+                             dt_s: float, target_accel_sigma_mps2: float, *, amplitude_rule: str = AMPLITUDE_RULE,
+                             tracked_sigma_m=None) -> float:
     """The mean of :func:`mission_achievement`'s map without forming it.
 
     ``mean C_targets = -sum a (sum_j gx_j)(sum_i gy_i) / (nx ny)`` exactly (separable).
     """
     k = np.asarray(knowledge)
-    t = _predict_targets(targets, grid, horizon_s, dt_s, target_accel_sigma_mps2)
+    t = _predict_targets(targets, grid, horizon_s, dt_s, target_accel_sigma_mps2, amplitude_rule, tracked_sigma_m)
     return float(np.sum(k, dtype=np.float64)) / (grid.nx * grid.ny) + _targets_mean(grid, t)
 
 
@@ -509,8 +596,23 @@ class _Inputs:
     targets: _Targets
 
 
+def _attraction_rule(gains: ControllerGains, camera_half_width_m, amplitude_rule: str | None,
+                     tracked_sigma_fraction: float | None) -> tuple[str, object]:
+    """The amplitude rule and ``s_0`` of :func:`target_amplitude` for one plan.
+
+    The rule: ``amplitude_rule``, else ``gains.target_amplitude``, else :data:`AMPLITUDE_RULE`;
+    ``s_0``: :func:`tracked_sigma` of the own camera with ``tracked_sigma_fraction``, else
+    ``gains.tracked_sigma_fraction``, else :data:`TRACKED_SIGMA_FRACTION`.
+    """
+    rule = amplitude_rule if amplitude_rule is not None else getattr(gains, "target_amplitude", AMPLITUDE_RULE)
+    fraction = tracked_sigma_fraction if tracked_sigma_fraction is not None else \
+        float(getattr(gains, "tracked_sigma_fraction", TRACKED_SIGMA_FRACTION))
+    return _check_rule(rule), tracked_sigma(camera_half_width_m, fraction)
+
+
 def _prepare(grid: Grid, knowledge, own_state, own_limits: MotionLimits, peers, targets, gains: ControllerGains,
-             dt_s: float, target_accel_sigma_mps2: float, last_u_mps2) -> _Inputs:
+             dt_s: float, target_accel_sigma_mps2: float, last_u_mps2, camera_half_width_m=None,
+             amplitude_rule: str | None = None, tracked_sigma_fraction: float | None = None) -> _Inputs:
     state = np.asarray(own_state, dtype=float)
     u_last = np.zeros(2) if last_u_mps2 is None else last_u_mps2
     own_pred = predict_own(state, u_last, gains.horizon_s, dt_s, own_limits)[:2]
@@ -518,7 +620,8 @@ def _prepare(grid: Grid, knowledge, own_state, own_limits: MotionLimits, peers, 
     pw = np.array([b for _, b, _ in peers], dtype=float).reshape(-1, 2)
     ph = np.array([c for _, _, c in peers], dtype=float).reshape(-1, 2)
     peer_pos = predict_states(ps, _steps(gains.horizon_s, dt_s), dt_s, own_limits.walls, own_limits.bounds_m)[:, :2]
-    tg = _predict_targets(targets, grid, gains.horizon_s, dt_s, target_accel_sigma_mps2)
+    rule, s0 = _attraction_rule(gains, camera_half_width_m, amplitude_rule, tracked_sigma_fraction)
+    tg = _predict_targets(targets, grid, gains.horizon_s, dt_s, target_accel_sigma_mps2, rule, s0)
     return _Inputs(k=np.asarray(knowledge), state=state, own_pred=own_pred, peer_pos=peer_pos, peer_wp=pw,
                    peer_hw=ph, targets=tg)
 
@@ -614,14 +717,15 @@ def _finish(grid: Grid, cost: np.ndarray, base: BaseMap, inp: _Inputs, own_limit
 def plan_naive(grid: Grid, knowledge: np.ndarray, own_state, own_limits: MotionLimits, peers: Sequence[Peer],
                targets: Sequence[Target], base: BaseMap, weights: CostWeights, gains: ControllerGains,
                dt_s: float, *, target_accel_sigma_mps2: float, last_u_mps2=None, want_cost_map: bool = False,
-               want_terms: bool = False, route: RouteMap | None = None) -> Plan:
+               want_terms: bool = False, route: RouteMap | None = None, camera_half_width_m=None,
+               amplitude_rule: str | None = None, tracked_sigma_fraction: float | None = None) -> Plan:
     """Reference planner: every term over the full grid in float64, summed (eq. 4.14).
 
     Same parameters as :func:`plan` (no workspace).
     """
     _check_base(grid, base)
     inp = _prepare(grid, knowledge, own_state, own_limits, peers, targets, gains, dt_s, target_accel_sigma_mps2,
-                   last_u_mps2)
+                   last_u_mps2, camera_half_width_m, amplitude_rule, tracked_sigma_fraction)
     terms = _terms(grid, base, inp, own_limits.max_speed_mps)
     cost = _weighted(terms, weights)
     wp, u, grad, v_wp, steer = _finish(grid, cost, base, inp, own_limits, gains, dt_s, route)
@@ -809,7 +913,9 @@ def _repulsion_fix(grid: Grid, inp: _Inputs, ex: np.ndarray, ey: np.ndarray, n_m
 def plan(grid: Grid, knowledge: np.ndarray, own_state, own_limits: MotionLimits, peers: Sequence[Peer],
          targets: Sequence[Target], base: BaseMap, weights: CostWeights, gains: ControllerGains, dt_s: float,
          *, target_accel_sigma_mps2: float, last_u_mps2=None, want_cost_map: bool = False,
-         want_terms: bool = False, workspace: Workspace | None = None, route: RouteMap | None = None) -> Plan:
+         want_terms: bool = False, workspace: Workspace | None = None, route: RouteMap | None = None,
+         camera_half_width_m=None, amplitude_rule: str | None = None,
+         tracked_sigma_fraction: float | None = None) -> Plan:
     """Waypoint and input of one agent (fast path; equal to :func:`plan_naive` within ``fast_tolerance``).
 
     Parameters
@@ -844,10 +950,21 @@ def plan(grid: Grid, knowledge: np.ndarray, own_state, own_limits: MotionLimits,
         first corner of the shortest path around the zones instead of straight at the
         waypoint (thesis 4.3, end: a route "with maze theory"); none, or a free line of
         sight, steers at the waypoint itself.
+    camera_half_width_m : ndarray, shape (2,), optional
+        The own camera's half widths ``(hx, hy)``: a target whose predicted position standard
+        deviations are at most ``tracked_sigma_fraction`` of them (both axes) is tracked
+        well enough and does not attract (:func:`target_amplitude`); None: every target
+        attracts with the full amplitude (the rule before this gate).
+    amplitude_rule : {"norm", "mean"}, optional
+        Eq. 4.9's amplitude (:func:`target_amplitude`); None: ``gains.target_amplitude`` if
+        the config has it, else :data:`AMPLITUDE_RULE`.
+    tracked_sigma_fraction : float, optional
+        ``s_0 / (hx, hy)`` of the gate; None: ``gains.tracked_sigma_fraction`` if the config
+        has it, else :data:`TRACKED_SIGMA_FRACTION` (0: no gate).
     """
     _check_base(grid, base)
     inp = _prepare(grid, knowledge, own_state, own_limits, peers, targets, gains, dt_s, target_accel_sigma_mps2,
-                   last_u_mps2)
+                   last_u_mps2, camera_half_width_m, amplitude_rule, tracked_sigma_fraction)
     if workspace is None or workspace.grid != grid:
         workspace = Workspace(grid)
     _fast_cost(grid, base, weights, inp, own_limits.max_speed_mps, workspace)
