@@ -39,6 +39,12 @@ In realtime mode nobody waits: each new ``Sense`` triggers a step with whatever 
 arrived. Zenoh callbacks only enqueue bytes; decoding and the receive rules run on the main
 thread, so a malformed message is dropped and counted and never reaches the core.
 
+Onboard (``--vehicle mavlink``, ``agent.vehicle``): no world; the node is realtime, and each
+step's Sense is built from the vehicle port (``agent.mavlink``) and the detector port
+(``agent.vehicle.DetectorSensor``) when its wall-clock time begins; the core, the receive
+rules and the shares are the same; the input goes to the vehicle (geofenced again each time
+it is sent) and, for the recorder, in a ``Cmd``.
+
 The node stops on SIGTERM/SIGINT, with ``--exit-with-parent`` when its starter ends, and
 by itself ``--linger-s`` (default ``FINAL_LINGER_S``) after the run's final step (it
 answers map queries until then), so that a process started by hand does not outlive its
@@ -57,6 +63,8 @@ from pathlib import Path
 import zenoh
 
 from agent import receive
+from agent.mavlink import POSITION_SOURCES, SETPOINT_KINDS, MavlinkConfig
+from agent.vehicle import REPORT_QUEUE, SENSORS, VEHICLES, DetectorSensor, OnboardConfig, OnboardPorts, StampedQueues
 from agent.core import (AgentCore, cmd_of, core_step, cost_terms_of, new_core, new_workspace, share_of,
                         with_recovered_map, with_weights)
 from common import codec, keys
@@ -84,8 +92,10 @@ class AgentNode:
     """The agent's mesh endpoints and its per-step loop."""
 
     def __init__(self, session: zenoh.Session, scenario: Scenario, agent_id: str, run: str,
-                 realtime: bool, stop: threading.Event, linger_s: float = FINAL_LINGER_S):
+                 realtime: bool, stop: threading.Event, linger_s: float = FINAL_LINGER_S,
+                 onboard: OnboardConfig | None = None):
         self.session, self.scenario, self.me, self.run = session, scenario, agent_id, run
+        realtime = realtime or onboard is not None  # no world: nobody to wait for
         self.realtime, self.stop, self.linger_s = realtime, stop, linger_s
         self.core: AgentCore = new_core(agent_id, scenario)
         self.workspace = new_workspace(self.core)
@@ -96,8 +106,10 @@ class AgentNode:
         self.edges_sent: dict | None = None
         self.sense_inbox = SenderQueues(QUEUE_PER_SENDER, self.edges, (receive.WORLD,), self.wake)
         self.control_inbox = SenderQueues(QUEUE_PER_SENDER, self.edges, (receive.OPERATOR,), self.wake)
-        self.shares = SenderQueues(SHARE_QUEUE_PER_SENDER, self.edges, self.rs.team)
+        share_queues = SenderQueues if onboard is None else StampedQueues
+        self.shares = share_queues(SHARE_QUEUE_PER_SENDER, self.edges, self.rs.team)
         self.seen_alive: set[str] = set()
+        self.started_s = time.monotonic()
         block = zenoh.CongestionControl.BLOCK
         self.share_pub = session.declare_publisher(keys.share(run, agent_id), congestion_control=block)
         self.cmd_pub = session.declare_publisher(keys.cmd(run, agent_id), congestion_control=block)
@@ -105,18 +117,43 @@ class AgentNode:
         control_kind = {keys.mission_weights(run): "mission_weights", keys.faults(run): "fault_change"}
         self.alive = LivelinessWatcher(session, keys.all_alive(run))
         caps = codec.SIZE_CAPS
+        if onboard is None:
+            sensing = subscribe_edge(session, keys.sense(run, agent_id), self.sense_inbox, "sense", caps["sense"],
+                                     claimed_sender)
+        else:
+            # the detector's reports instead of the world's Senses
+            self.reports = StampedQueues(REPORT_QUEUE, self.edges, (agent_id,), self.wake)
+            sensing = subscribe_edge(session, keys.detections(run, agent_id), self.reports, "detections",
+                                     caps["detections"], claimed_sender)
         self.subs = [
             # own shares would only loop back locally
             subscribe_edge(session, keys.all_shares(run), self.shares, "share", caps["share"], key_sender,
                            allowed_origin=zenoh.Locality.REMOTE),
-            subscribe_edge(session, keys.sense(run, agent_id), self.sense_inbox, "sense", caps["sense"],
-                           claimed_sender),
+            sensing,
             *(subscribe_edge(session, key, self.control_inbox, kind, caps[kind], claimed_sender)
               for key, kind in control_kind.items()),
         ]
+        self.ports = None if onboard is None else self._onboard_ports(onboard)
+        if self.ports is not None:
+            self.ports.start()
         self.queryable = session.declare_queryable(keys.map_query(run, agent_id), self._on_map_query)
         # declared last: whoever sees the token can rely on our subscriptions existing
         self.token = session.liveliness().declare_token(keys.alive(run, agent_id))
+
+    def _onboard_ports(self, onboard: OnboardConfig) -> OnboardPorts:
+        from agent.mavlink import MavlinkVehicle  # pymavlink: only in this mode
+
+        p = self.core.params
+        vehicle = MavlinkVehicle(onboard.mavlink, self.core.safety, p.limits, p.dt_s, mesh=self._mesh_status)
+        sensor = DetectorSensor(self.me, p.camera, self.edges, self.reports)
+        return OnboardPorts(self.me, p.dt_s, self.scenario.steps - 1, self.rs.team, vehicle, sensor,
+                            onboard.start_unix_s)
+
+    def _mesh_status(self) -> tuple[float | None, bool]:
+        """When the mesh was last heard (a peer's share, a detector report), and whether
+        anything on it is expected: the MAVLink watchdog's (called from its thread)."""
+        heard = [t for t in (self.shares.last_s, self.reports.last_s) if t is not None]
+        return (max(heard) if heard else None), self.ports.mesh_expected
 
     def publish_edges(self) -> None:
         """Publish the edge counters (``common.edges``) unless they are the ones sent last."""
@@ -184,6 +221,8 @@ class AgentNode:
             self._log_dropped(receive.OPERATOR, before, "operator message(s): malformed, or for a step already begun")
 
     def _next_sense(self) -> Sense | None:
+        if self.ports is not None:
+            return self.ports.next_sense(self.rs, self.alive.alive())
         items = self.sense_inbox.drain()
         if not items:
             return None
@@ -235,7 +274,7 @@ class AgentNode:
                 if done_by is not None and time.monotonic() > done_by:
                     log.info("run over (final step done %.1f s ago): exiting", self.linger_s)
                     break
-                self.wake.wait(0.2)
+                self.wake.wait(0.2 if self.ports is None else self.ports.wait_s(self.rs.step))
                 self.wake.clear()
                 self._drain_shares()
                 spent["idle"] += clock() - ti
@@ -263,6 +302,10 @@ class AgentNode:
             header = Header(self.me, k, sense.header.t_s)
             self.share_pub.put(codec.encode(share_of(out, header, sense.state, self.rs.total)))
             self.cmd_pub.put(codec.encode(cmd_of(out, header)))
+            if self.ports is not None:
+                self.ports.command(out.u_mps2, k)
+                if not steps:
+                    log.info("step %d: first step, %.2f s after the node started", k, time.monotonic() - self.started_s)
             km = self.core.knowledge
             self.snapshot = MapSnapshot(header=header, region=km.region, map_step=km.step, digest=out.map_digest,
                                         knowledge=km.values, waypoint_m=out.waypoint_m,
@@ -318,6 +361,8 @@ class AgentNode:
         log.warning("step %d: joined late and found no peer map of step %d: starting from an empty map", k, k - 1)
 
     def close(self) -> None:
+        if self.ports is not None:
+            self.ports.close()
         self.token.undeclare()
         for sub in self.subs:
             sub.undeclare()
@@ -341,6 +386,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--linger-s", type=float, default=FINAL_LINGER_S,
                    help="after the run's final step, answer map queries this long, then exit")
     p.add_argument("--log-level", default="INFO")
+    g = p.add_argument_group("onboard: a vehicle through its autopilot (agent.vehicle, agent.mavlink)")
+    g.add_argument("--vehicle", choices=VEHICLES, default="world",
+                   help="vehicle port: the simulated world over the mesh (default) or MAVLink (realtime, no world)")
+    g.add_argument("--sensor", choices=SENSORS, default=None,
+                   help="sensor port: the world's Sense (with --vehicle world) or the onboard detector's "
+                        "DetectionReports on swarmtrack/<run>/agent/<id>/detections (default with --vehicle mavlink)")
+    g.add_argument("--mavlink", default=None, metavar="URL",
+                   help="pymavlink connection: udpout:HOST:PORT, udpin:HOST:PORT, tcp:HOST:PORT or a serial "
+                        "device such as /dev/ttyACM0")
+    g.add_argument("--mavlink-baud", type=int, default=57600, help="serial baud rate")
+    g.add_argument("--mavlink-timeout-s", type=float, default=1.0,
+                   help="stop sending setpoints when the vehicle's state, the mesh or the agent's loop is "
+                        "silent this long (the autopilot's failsafe takes over); resume when fresh")
+    g.add_argument("--setpoint", choices=SETPOINT_KINDS, default="accel",
+                   help="SET_POSITION_TARGET_LOCAL_NED as acceleration (type mask 3135) or velocity (3527)")
+    g.add_argument("--setpoint-hz", type=float, default=10.0, help="rate at which the setpoint is (re)sent")
+    g.add_argument("--origin-m", type=float, nargs=2, default=(0.0, 0.0), metavar=("X", "Y"),
+                   help="scenario coordinates of the NED origin (x east, y north)")
+    g.add_argument("--position", choices=POSITION_SOURCES, default="local",
+                   help="own state from LOCAL_POSITION_NED or from GLOBAL_POSITION_INT and --home-deg")
+    g.add_argument("--home-deg", type=float, nargs=2, default=None, metavar=("LAT", "LON"),
+                   help="home (at --origin-m) for --position global, in degrees")
+    g.add_argument("--arm", action="store_true", help="arm the vehicle (off: the pilot's decision)")
+    g.add_argument("--set-mode", action="store_true",
+                   help="switch the vehicle to OFFBOARD (PX4) / GUIDED (ArduPilot) (off: the pilot's decision)")
+    g.add_argument("--mavlink-system-id", type=int, default=1, help="our MAVLink system id")
+    g.add_argument("--mavlink-component-id", type=int, default=191, help="our MAVLink component id")
+    g.add_argument("--epoch-s", type=float, default=None,
+                   help="wall-clock time of step 0 (give a team and its stand-ins the same; default: now)")
     add_mesh_arguments(p)
     add_lifecycle_arguments(p)
     return p
@@ -349,6 +423,30 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     return node_exit_code("python -m agent", lambda: _main(args))
+
+
+def onboard_config(args: argparse.Namespace) -> OnboardConfig | None:
+    """The onboard ports the options ask for (None: the world), or SystemExit naming the option."""
+    sensor = args.sensor or ("world" if args.vehicle == "world" else "detector")
+    if args.vehicle == "world":
+        if sensor != "world":
+            raise SystemExit("--sensor detector needs a vehicle port: add --vehicle mavlink --mavlink URL")
+        if args.mavlink is not None:
+            raise SystemExit("--mavlink is for --vehicle mavlink (the default vehicle is the simulated world)")
+        return None
+    if sensor != "detector":
+        raise SystemExit("--vehicle mavlink has no world: its sensor is the onboard detector (--sensor detector)")
+    if args.mavlink is None or args.mavlink.startswith("<"):
+        raise SystemExit("--vehicle mavlink needs --mavlink URL (e.g. udpout:127.0.0.1:14540 or /dev/ttyACM0)")
+    try:
+        cfg = MavlinkConfig(url=args.mavlink, baud=args.mavlink_baud, timeout_s=args.mavlink_timeout_s,
+                            setpoint=args.setpoint, setpoint_hz=args.setpoint_hz, origin_m=tuple(args.origin_m),
+                            position=args.position, home_deg=tuple(args.home_deg) if args.home_deg else None,
+                            arm=args.arm, set_mode=args.set_mode, system_id=args.mavlink_system_id,
+                            component_id=args.mavlink_component_id)
+        return OnboardConfig(mavlink=cfg, sensor=sensor, start_unix_s=args.epoch_s)
+    except ValueError as exc:
+        raise SystemExit(f"python -m agent: {exc}") from None
 
 
 def _main(args: argparse.Namespace) -> int:
@@ -369,10 +467,12 @@ def _main(args: argparse.Namespace) -> int:
         raise MeshConfigError(f"--tls-name {args.tls_name!r} is not this agent's id {args.agent_id!r}: the router "
                               "would drop everything it sends (give the agent its own certificate, or leave "
                               "--tls-name out: it defaults to --id)")
+    onboard = onboard_config(args)
     stop = stop_event(args.exit_with_parent)
     mesh: MeshConfig = mesh_config_from_args(args)
     with open_session(mesh) as session:
-        node = AgentNode(session, scenario, args.agent_id, args.run, args.realtime, stop, linger_s=args.linger_s)
+        node = AgentNode(session, scenario, args.agent_id, args.run, args.realtime, stop, linger_s=args.linger_s,
+                         onboard=onboard)
         try:
             return node.loop()
         finally:

@@ -73,10 +73,12 @@ import math
 from dataclasses import dataclass, field, replace
 from typing import Mapping, Sequence
 
+import numpy as np
+
 from common.config import Scenario
 from common.faults import (LinkFaults, LinkParams, Partition, apply_change, burst_lost, burst_state, delay_of,
                            delivered, in_range, params_of, partitioned, within_bandwidth)
-from common.messages import FaultChange, Header, LinkStats, MapSnapshot, MissionWeights, Sense, Share
+from common.messages import DetectionReport, FaultChange, Header, LinkStats, MapSnapshot, MissionWeights, Sense, Share
 
 WORLD = "world"            # the only sender of Sense messages
 OPERATOR = "operator"      # counter key of operator / launcher control messages
@@ -496,6 +498,26 @@ def consume(state: ReceiveState, now_s: float | None = None) -> tuple[ReceiveSta
     lo = upto - SETTLED_MEMORY_STEPS
     return _counted(state, events, pending=pending, consumed_step=max(state.consumed_step, upto),
                     settled=frozenset(k for k in settled if k[0] > lo), **common), tuple(out)
+
+
+# --------------------------------------------------------------------------- the onboard detector
+
+
+OUT_OF_FRAME_SIGMAS = 3.0  # a detection this many of its std beyond the footprint's edge is out of frame
+
+
+def report_applies(state: ReceiveState, report: DetectionReport) -> bool:
+    """Whether a decoded ``DetectionReport`` is from our own detector (its header names us)."""
+    return report.header.sender == state.me
+
+
+def in_frame(positions_m: np.ndarray, variances_m2: np.ndarray, center_m, half_width_m) -> np.ndarray:
+    """Which map-frame detections (positions (m, 2), variances (m,)) lie in the footprint at
+    ``center_m`` with ``half_width_m``, widened by ``OUT_OF_FRAME_SIGMAS`` of each one's noise
+    (a target in view can be measured just outside it); bool (m,). The others are dropped."""
+    slack = OUT_OF_FRAME_SIGMAS * np.sqrt(variances_m2)
+    off = np.abs(positions_m - np.asarray(center_m, dtype=float))
+    return (off[:, 0] <= half_width_m[0] + slack) & (off[:, 1] <= half_width_m[1] + slack)
 
 
 # --------------------------------------------------------------------------- a peer's map (late join)

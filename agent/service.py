@@ -21,6 +21,9 @@ What the unit does, and why:
 - Logs go to stdout/stderr, unbuffered, which systemd hands to the journal
   (``journalctl -u swarmtrack-agent``).
 - ``OPENBLAS_NUM_THREADS=1``: one BLAS thread, as the launcher gives every agent.
+- ``--vehicle mavlink`` (the onboard agent flying its autopilot) without ``--mavlink``: the
+  placeholder ``<MAVLINK_URL>`` (e.g. ``/dev/ttyACM0`` or ``udpin:0.0.0.0:14540``); a serial port
+  needs the account in its group (``usermod -aG dialout swarmtrack``).
 
 ``docs/swarmtrack-agent.service`` is :func:`systemd_unit` with no options and
 :data:`DEFAULT_PYTHON` (a test checks they agree); printed here, the unit names the interpreter
@@ -48,6 +51,8 @@ MESH_WITHOUT_CONNECT = ("--listen", "--zenoh-config")
 # onboard the mesh is secure unless a Zenoh file of the user's own says how: the vehicle's
 # certificate, key and the fleet's CA (``swarmtrack certs issue``) are looked for here
 DEFAULT_TLS_DIR = "/etc/swarmtrack/tls"
+# --vehicle mavlink without --mavlink: the autopilot's link to fill in (the agent refuses to start with it)
+MAVLINK_PLACEHOLDER = "<MAVLINK_URL>"
 RESTART_SEC = 2
 STOP_TIMEOUT_S = 10
 
@@ -103,7 +108,15 @@ def agent_argv(options: Sequence[str]) -> list[str]:
         out += [option, placeholder]
     if not _given(out, "--tls-dir") and not _given(out, "--zenoh-config"):
         out += ["--tls-dir", DEFAULT_TLS_DIR]
+    if _vehicle_port(out) and not _given(out, "--mavlink"):
+        out += ["--mavlink", MAVLINK_PLACEHOLDER]
     return out
+
+
+def _vehicle_port(argv: Sequence[str]) -> bool:
+    """Whether ``argv`` asks for ``--vehicle mavlink``."""
+    return any(a == "--vehicle=mavlink" or (a == "--vehicle" and i + 1 < len(argv) and argv[i + 1] == "mavlink")
+               for i, a in enumerate(argv))
 
 
 def _exec_quote(arg: str) -> str:

@@ -26,7 +26,8 @@ IMPURE = {"zenoh", "msgpack", "msgspec", "time", "threading", "asyncio", "dateti
 # The one exception to "experiments reaches agent and world as processes": lab modules that
 # drive the pure cores in-process (the core benchmark, the in-process twin) may import the
 # pure-core modules of agent and world, and nothing else of them (never the nodes).
-IN_PROCESS = {"experiments/bench_core.py", "experiments/twin.py"}
+# the vehicle stand-in simulates its targets and camera with the world's pure functions, as the twin does
+IN_PROCESS = {"experiments/bench_core.py", "experiments/twin.py", "experiments/sim_vehicle.py"}
 IN_PROCESS_MAY_IMPORT = {"agent.core", "agent.receive", "agent.knowledge", "agent.tracking", "agent.controller",
                          "agent.route", "agent.safety", "world.core", "world.truth", "world.camera"}
 # what an onboard install of the agent must not need
