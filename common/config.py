@@ -381,6 +381,15 @@ class ControllerGains:
                           src="thesis 4.3 and 6.4, AgentController.m PredictTime")
     velocity_feedforward: bool = _f(False, doc="follow the waypoint's velocity (eq. 4.2 instead of 4.1)",
                                     src="thesis 4.1 eq. 4.1, AgentController.m defineAgentInput")
+    target_amplitude: str = _f("norm", choices=("norm", "mean"),
+                               doc="amplitude of eq. 4.9: \"norm\" = sqrt(|sigma_state|) as printed, "
+                                   "\"mean\" = sqrt(mean sigma_state) as the text says",
+                               src="thesis 4.2 eq. 4.9 and the text above it")
+    tracked_sigma_fraction: float = _f(0.0, ge=0.0,
+                                       doc="a target whose predicted position sigmas are at most this fraction of "
+                                           "the own camera's half widths is tracked well enough and does not "
+                                           "attract (0: no gate; 1/3: 3 sigma inside the footprint)",
+                                       src=_ours("issue 12: the team otherwise circles the targets it knows"))
 
 
 @dataclass(frozen=True)
