@@ -71,15 +71,19 @@ def _starter_pid() -> int:
     return int(given) if given.isdigit() and int(given) > 0 else os.getppid()
 
 
+_STOP_LOCK = threading.Lock()
+
+
 def _asked_to_stop(stop: threading.Event) -> None:
     """Set ``stop`` and, the first time, start the grace timer: a node finishes its step and
     closes its session, but Zenoh's close can hang when the router went away at the same
     moment (seen: a launcher killed outright, its nodes told at once by the kernel, one of
     them still closing 15 s later, until its link lease ran out). After ``STOP_GRACE_S`` the
     process exits at once (code 0: it was asked to stop) instead of outliving its run."""
-    if stop.is_set():
-        return
-    stop.set()
+    with _STOP_LOCK:
+        if stop.is_set():
+            return
+        stop.set()
     timer = threading.Timer(STOP_GRACE_S, _exit_now)
     timer.daemon = True
     timer.name = "stop-grace"
@@ -98,21 +102,30 @@ STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
 def _take_stop_signals(stop: threading.Event) -> None:
     """SIGTERM and SIGINT stop the node even when its main thread is stuck in a call into
     Zenoh: a Python signal handler runs only when the main thread returns to Python (seen: a
-    node killed as its router died, blocked in a put and never told), so the two signals are
-    blocked in every thread (threads started later, Zenoh's, inherit the mask) and taken by
-    one thread, ``stop-signals``, waiting in ``sigwait`` (no wake-ups). Where ``sigwait`` is
-    unavailable, plain handlers."""
-    if not hasattr(signal, "sigwait") or threading.current_thread() is not threading.main_thread():
-        for sig in STOP_SIGNALS:
-            signal.signal(sig, lambda *_: _asked_to_stop(stop))
+    node killed as its router died, blocked in a put and never told). So the two signals are
+    blocked in the main thread (threads started later, Zenoh's, inherit the mask) and one
+    thread, ``stop-signals``, takes them: it alone unblocks them and waits on the signal
+    wake-up pipe (no wake-ups). Python's handlers are installed too, so a signal that the
+    kernel gives to a thread started before this call (OpenBLAS starts its threads at the
+    numpy import) runs Python's C-level handler, which writes the same pipe, instead of the
+    default action (seen: a stand-in started by hand without ``OPENBLAS_NUM_THREADS=1`` died
+    on SIGTERM with code 143). Off the main thread, plain handlers only."""
+    for sig in STOP_SIGNALS:
+        signal.signal(sig, lambda *_: _asked_to_stop(stop))
+    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
         return
+    read_fd, write_fd = os.pipe()
+    os.set_blocking(write_fd, False)
+    signal.set_wakeup_fd(write_fd, warn_on_full_buffer=False)
     signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
 
     def take() -> None:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
         while True:
-            sig = signal.sigwait(STOP_SIGNALS)
-            log.info("%s: stopping", signal.Signals(sig).name)
-            _asked_to_stop(stop)
+            for number in os.read(read_fd, 64):
+                if number in STOP_SIGNALS:
+                    log.info("%s: stopping", signal.Signals(number).name)
+                    _asked_to_stop(stop)
 
     threading.Thread(target=take, name="stop-signals", daemon=True).start()
 

@@ -132,3 +132,22 @@ def test_a_node_whose_shutdown_hangs_exits_after_the_grace():
     took = time.monotonic() - t0
     assert out.returncode == 0 and "exiting now" in out.stderr, out.stderr
     assert STOP_GRACE_S <= took < STOP_GRACE_S + 20
+
+
+def test_sigterm_from_outside_stops_a_node_with_threads_older_than_its_stop_event():
+    """A thread started before ``stop_event`` (OpenBLAS starts its own at the numpy import)
+    does not block the stop signals, so the kernel may give SIGTERM to it: the node must still
+    stop cleanly (code 0, its event set), not die of the signal's default action (code -15)."""
+    code = ("import threading, time, common.lifecycle as lc; "
+            "[threading.Thread(target=time.sleep, args=(30,), daemon=True).start() for _ in range(3)]; "
+            "s = lc.stop_event(False); print('ready', flush=True); print(s.wait(20), flush=True)")
+    node = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert node.stdout.readline().strip() == "ready"
+        node.send_signal(signal.SIGTERM)
+        out, err = node.communicate(timeout=30)
+    finally:
+        if node.poll() is None:
+            node.kill()
+            node.wait(10)
+    assert node.returncode == 0 and out.strip() == "True", (node.returncode, out, err)
