@@ -1,4 +1,4 @@
-"""The ``swarmtrack`` command line: run, inject, replay, plot, sweep, bench."""
+"""The ``swarmtrack`` command line: run, inject, replay, plot, sweep, bench, certs, sim-vehicle."""
 
 from __future__ import annotations
 
@@ -26,6 +26,8 @@ EXAMPLES = {
     "study": "swarmtrack study links --out runs/links",
     "bench": "swarmtrack bench core   |   swarmtrack bench swarm",
     "certs": "swarmtrack certs init fleet/   then   swarmtrack certs issue fleet/ uav_0 uav_1 world operator router",
+    "sim-vehicle": "swarmtrack sim-vehicle --id uav_0 --mavlink udpin:127.0.0.1:14540 --scenario runs/r1/scenario.toml "
+                   "--run r1 --connect tcp/127.0.0.1:7447",
 }
 
 
@@ -63,7 +65,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     if secure and args.in_process:
         print("swarmtrack run: --secure is a property of the mesh; --in-process has none", file=sys.stderr)
         return 2
-    opts = RunOptions(scenario=sc, run=run, out_dir=out, realtime=args.realtime,
+    if args.vehicles == "mavlink" and (args.in_process or secure):
+        print(f"swarmtrack run: --vehicles mavlink runs stand-in vehicles as processes on a plain loopback mesh; "
+              f"leave out {'--in-process' if args.in_process else '--secure'}", file=sys.stderr)
+        return 2
+    opts = RunOptions(scenario=sc, run=run, out_dir=out, realtime=args.realtime or args.vehicles == "mavlink",
+                      vehicles=args.vehicles,
                       progress=not args.no_progress, plots=not args.no_plots, animate_frames=args.animate,
                       cost_step=args.cost_step, cost_agent=args.cost_agent, strict=args.strict, secure=secure,
                       certs_dir=Path(args.certs) if args.certs is not None else None)
@@ -91,6 +98,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     print(json.dumps({k: summary.get(k) for k in keys}))
     print(f"run folder: {out}")
     return 0
+
+
+def cmd_sim_vehicle(args: argparse.Namespace) -> int:
+    from experiments.sim_vehicle import main as sim_vehicle
+
+    return sim_vehicle(args.rest)
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
@@ -237,6 +250,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--certs", metavar="DIR",
                    help="with --secure (implied): the fleet directory of `swarmtrack certs init`; "
                         "missing node certificates are issued there")
+    r.add_argument("--vehicles", choices=("world", "mavlink"), default="world",
+                   help="world (default): the world process simulates every vehicle and camera; mavlink: no "
+                        "world, each agent flies a stand-in vehicle (swarmtrack sim-vehicle) over MAVLink and "
+                        "sees through its simulated detector, in realtime (implies --realtime)")
     r.add_argument("--out", help="run folder (default runs/<run>)")
     r.add_argument("--overwrite", action="store_true", help="run even if the folder holds a finished run")
     r.add_argument("--run", help="run id (default: derived from scenario, team, seed and time)")
@@ -282,6 +299,11 @@ def build_parser() -> argparse.ArgumentParser:
     inj.add_argument("rest", nargs=argparse.REMAINDER, help="RUN_DIR and options (see swarmtrack inject RUN_DIR -h)")
     inj.set_defaults(func=cmd_inject)
 
+    sv = add("sim-vehicle", "A stand-in vehicle for an agent's MAVLink port: a point-mass autopilot on UDP with its "
+                            "own targets and a simulated detector (swarmtrack sim-vehicle -h).")
+    sv.add_argument("rest", nargs=argparse.REMAINDER, help="options (see swarmtrack sim-vehicle -h)")
+    sv.set_defaults(func=cmd_sim_vehicle)
+
     b = add("bench", "Benchmarks that print JSON lines: 'core' (numeric core) or 'swarm' (runtime).")
     b.add_argument("what", choices=("core", "swarm"))
     b.add_argument("rest", nargs=argparse.REMAINDER, help="options passed to the benchmark")
@@ -321,6 +343,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["sim-vehicle"]:  # its own parser, -h included
+        from experiments.sim_vehicle import main as sim_vehicle
+
+        return sim_vehicle(argv[1:])
     args = build_parser().parse_args(argv)
     if _needs_lab(args) and (missing := missing_extra("lab")):
         print(f"swarmtrack {args.command}: needs the lab extra (not installed: {', '.join(missing)}): "

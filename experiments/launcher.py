@@ -15,6 +15,12 @@ with a certificate per node, and the router carries the access rules of the rost
 temporary directory outside the run folder (removed when the run ends), or taken from
 ``certs_dir`` (missing node certificates are issued there). No key ever enters the run folder:
 ``logs/launch.json`` names the directory, not its contents.
+
+With ``vehicles="mavlink"`` (``swarmtrack run --vehicles mavlink``) there is no world: each
+agent flies a stand-in vehicle (``swarmtrack sim-vehicle``, :mod:`experiments.sim_vehicle`) through
+its MAVLink port and sees through the stand-in's simulated detector, in realtime with the
+scenario's ``dt_s`` (:func:`launch_onboard`). Ground truth comes from the stand-ins' Truths,
+merged per step when the recording is read (:func:`experiments.recorder.merge_stand_in_truths`).
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ import json
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -54,6 +61,12 @@ LOCKSTEP_LEASE_MS = 10000
 # start (imports, session), so N=100 on 2 cores needs ~100 s
 START_TIMEOUT_BASE_S = 30.0
 START_TIMEOUT_PER_PROCESS_S = 2.0
+# --vehicles mavlink: step 0 of every stand-in this long after the launch (each process takes
+# ~1 s of CPU to start; a stand-in that starts later steps the missed steps silently)
+ONBOARD_START_BASE_S = 3.0
+ONBOARD_START_PER_PROCESS_S = 1.0
+ONBOARD_END_GRACE_S = 5.0      # after the last step's time: the run is over even if a Truth is missing
+VEHICLES = ("world", "mavlink")
 ZENOH_RUNTIME_LEAN = ("(app: (worker_threads: 1), acc: (worker_threads: 1), rx: (worker_threads: 1), "
                       "net: (worker_threads: 1))")
 
@@ -90,6 +103,7 @@ class RunOptions:
     on_step: Callable[[int, "RunContext"], None] | None = None  # called as steps complete (tests, fault scripts)
     secure: bool = False           # mutual TLS and the roster's access rules (module docstring)
     certs_dir: Path | None = None  # with secure: the fleet's directory (default: a temporary one)
+    vehicles: str = "world"        # "mavlink": stand-in vehicles over MAVLink, no world (module docstring)
 
 
 @dataclass(frozen=True)
@@ -183,9 +197,12 @@ class _CpuWindow:
     (``RssAnon``: what one more agent costs; the rest of its RSS is mostly shared libraries,
     held once for all processes)."""
 
-    def __init__(self, steps: int, pids: dict[str, int]):
+    def __init__(self, steps: int, pids: dict[str, int], vehicles: tuple[str, ...] = ()):
         self.lo, self.hi = max(1, steps // 10), max(2, (9 * steps) // 10)
         self.pids = dict(pids, launcher=os.getpid())
+        # --vehicles mavlink: the stand-ins' processes, summed as ``vehicles_ms_per_step`` (the
+        # world's place; there is none)
+        self.vehicles = frozenset(vehicles)
         self.first: tuple[int, float, dict] | None = None
         self.figures: dict | None = None
 
@@ -199,29 +216,36 @@ class _CpuWindow:
             s0, t0, c0 = self.first
             c1, n, wall = self._sample(), step - s0, time.monotonic() - t0
             used = {k: c1[k] - c0[k] for k in c0 if c0[k] is not None and c1[k] is not None}
-            agents = [v for k, v in used.items() if k not in ("world", "launcher")]
-            if n <= 0 or wall <= 0 or "world" not in used or "launcher" not in used or not agents:
+            if self.vehicles:
+                used["vehicles"] = sum(used.pop(k) for k in list(used) if k in self.vehicles)
+            support = "vehicles" if self.vehicles else "world"
+            agents = [v for k, v in used.items() if k not in (support, "launcher")]
+            if n <= 0 or wall <= 0 or support not in used or "launcher" not in used or not agents:
                 self.figures = {}
                 return
             self.figures = {
                 "window_steps": n,
                 "agent_ms_per_step": round(1e3 * sum(agents) / len(agents) / n, 3),
-                "world_ms_per_step": round(1e3 * used["world"] / n, 3),
+                f"{support}_ms_per_step": round(1e3 * used[support] / n, 3),
                 "launcher_ms_per_step": round(1e3 * used["launcher"] / n, 3),  # router + recorder
                 "total_ms_per_step": round(1e3 * sum(used.values()) / n, 3),
                 "cores_busy": round(sum(used.values()) / wall, 3),
                 "cores": os.cpu_count(),
             }
             mem = {k: _memory_mib(pid) for k, pid in self.pids.items()}
-            agent_rss = [m["VmRSS"] for k, m in mem.items() if k not in ("world", "launcher") and "VmRSS" in m]
-            agent_anon = [m["RssAnon"] for k, m in mem.items() if k not in ("world", "launcher") and "RssAnon" in m]
+            not_agents = {"world", "launcher"} | self.vehicles
+            agent_rss = [m["VmRSS"] for k, m in mem.items() if k not in not_agents and "VmRSS" in m]
+            agent_anon = [m["RssAnon"] for k, m in mem.items() if k not in not_agents and "RssAnon" in m]
             if agent_rss:
                 self.figures.update({"agent_rss_mib": round(float(np.median(agent_rss)), 1),
                                      "agent_rss_max_mib": round(max(agent_rss), 1)})
             if agent_anon:
                 self.figures["agent_anon_mib"] = round(float(np.median(agent_anon)), 1)
             self.figures.update({f"{k}_rss_mib": round(mem[k]["VmRSS"], 1) for k in ("world", "launcher")
-                                 if "VmRSS" in mem[k]})
+                                 if "VmRSS" in mem.get(k, {})})
+            vehicle_rss = [mem[k]["VmRSS"] for k in self.vehicles if "VmRSS" in mem.get(k, {})]
+            if vehicle_rss:
+                self.figures["vehicle_rss_mib"] = round(float(np.median(vehicle_rss)), 1)
 
 
 def _describe_exit(code: int) -> str:
@@ -327,20 +351,23 @@ def launch(opts: RunOptions) -> dict:
     Raises RunFailed when a child fails or the launcher is interrupted (Ctrl-C, or SIGTERM
     when called from the main thread); every child has ended by then.
     """
+    if opts.vehicles not in VEHICLES:
+        raise RunFailed(f"vehicles {opts.vehicles!r}: expected one of {', '.join(VEHICLES)}")
+    if opts.vehicles == "mavlink":
+        if opts.secure:
+            raise RunFailed("--vehicles mavlink runs on a plain loopback mesh (the access rules know no "
+                            "stand-in vehicles): leave out --secure")
+        if opts.scenario.crashes:
+            raise RunFailed("--vehicles mavlink does not carry out the scenario's [[crashes]] (no restarts without "
+                            "a world); remove them, or kill a process by its PID from logs/pids.json")
+        with sigterm_raises():
+            return launch_onboard(opts)
     with sigterm_raises(), fleet(opts) as tls_dir:
         return _launch(opts, tls_dir)
 
 
-def _launch(opts: RunOptions, tls_dir: Path | None) -> dict:
-    from experiments.results import write_results  # late: keeps `swarmtrack --help` fast
-
-    sc = opts.scenario
-    out = opts.out_dir
-    (out / "logs").mkdir(parents=True, exist_ok=True)
-    scenario_path = out / "scenario.toml"
-    dump_scenario(sc, scenario_path)
-    port = free_port()
-    endpoint = f"{'tcp' if tls_dir is None else 'tls'}/127.0.0.1:{port}"
+def _child_env(opts: RunOptions) -> dict[str, str]:
+    """The environment of every child process (see the comments)."""
     env = dict(os.environ)
     env.update(opts.extra_env)
     env.setdefault("PYTHONUNBUFFERED", "1")
@@ -354,6 +381,20 @@ def _launch(opts: RunOptions, tls_dir: Path | None) -> dict:
     # --exit-with-parent: should this launcher be killed outright, its children stop by themselves
     # (common.lifecycle; the PID lets a child that starts after this launcher died notice it)
     env[PARENT_PID_ENV] = str(os.getpid())
+    return env
+
+
+def _launch(opts: RunOptions, tls_dir: Path | None) -> dict:
+    from experiments.results import write_results  # late: keeps `swarmtrack --help` fast
+
+    sc = opts.scenario
+    out = opts.out_dir
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    scenario_path = out / "scenario.toml"
+    dump_scenario(sc, scenario_path)
+    port = free_port()
+    endpoint = f"{'tcp' if tls_dir is None else 'tls'}/127.0.0.1:{port}"
+    env = _child_env(opts)
     common_args = ["--run", opts.run, "--scenario", str(scenario_path), "--connect", endpoint, "--exit-with-parent"]
     if opts.realtime:
         common_args.append("--realtime")
@@ -504,6 +545,136 @@ def _launch(opts: RunOptions, tls_dir: Path | None) -> dict:
     if opts.strict and not summary.get("exact"):
         raise RunInexact(out, summary.get("inexact_reasons") or ["unknown"])
     return summary
+
+
+def free_udp_port() -> int:
+    """A UDP port on 127.0.0.1 that was free a moment ago (a stand-in vehicle's MAVLink port)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def onboard_agent_args(mavlink_url: str, epoch_s: float) -> list[str]:
+    """The flags of an agent flying a vehicle through MAVLink and seeing through the onboard
+    detector's reports, its step 0 at ``epoch_s`` as its stand-in's (agent/node.py)."""
+    return ["--realtime", "--vehicle", "mavlink", "--mavlink", mavlink_url, "--sensor", "detector",
+            "--epoch-s", repr(epoch_s)]
+
+
+def launch_onboard(opts: RunOptions) -> dict:
+    """``--vehicles mavlink``: the router and recorder, one stand-in vehicle per agent (each on its
+    own free UDP port of 127.0.0.1, step 0 at one wall-clock epoch for all), one agent per
+    stand-in in MAVLink mode, realtime. The run is over when every stand-in still running has
+    sent its Truth of the last step (or ``ONBOARD_END_GRACE_S`` after that step's time); then
+    every child gets SIGTERM (SIGKILL after a grace) and the run folder is written from the
+    recording. A child killed by a signal is a loss under study (``timing.killed``); one that
+    exits with an error ends the run, naming it and the tail of its log."""
+    from experiments.results import write_results  # late: keeps `swarmtrack --help` fast
+
+    sc = opts.scenario
+    out = opts.out_dir
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    scenario_path = out / "scenario.toml"
+    dump_scenario(sc, scenario_path)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    env = _child_env(opts)
+    mesh_args = ["--run", opts.run, "--scenario", str(scenario_path), "--connect", endpoint, "--exit-with-parent"]
+    ids = sc.agent_ids()
+    ports = {a: free_udp_port() for a in ids}
+    epoch_s = time.time() + ONBOARD_START_BASE_S + ONBOARD_START_PER_PROCESS_S * 2 * len(ids)
+    end_by_s = epoch_s + sc.steps * sc.dt_s + ONBOARD_END_GRACE_S
+    vehicles: dict[str, _Child] = {}
+    agents: dict[str, _Child] = {}
+    lost: list[dict] = []
+    noted: set[int] = set()
+    bar = None
+
+    def every_child() -> dict[str, _Child]:
+        return {**{c.name: c for c in vehicles.values()}, **agents}
+
+    t_start = time.monotonic()
+    router_mesh = MeshConfig(mode="router", listen=(endpoint,), lease_ms=DEFAULT_LEASE_MS)
+    with open_session(router_mesh) as router:
+        recorder = Recorder(router, opts.run, out / "recording.bin")
+        try:
+            for a in ids:
+                vehicles[a] = _spawn(f"sim_{a}", "experiments.sim_vehicle",
+                                     ["--id", a, "--mavlink", f"udpin:127.0.0.1:{ports[a]}", *mesh_args,
+                                      "--epoch-s", repr(epoch_s)], out / "logs", env)
+            for a in ids:
+                agents[a] = _spawn(a, "agent", ["--id", a, *mesh_args, *onboard_agent_args(
+                    f"udpout:127.0.0.1:{ports[a]}", epoch_s), *opts.agent_args], out / "logs", env)
+            pids = {name: c.proc.pid for name, c in every_child().items()}
+            (out / "logs" / "pids.json").write_text(json.dumps(pids, indent=2))
+            (out / "logs" / "launch.json").write_text(json.dumps(
+                {"run": opts.run, "endpoint": endpoint, "scenario": str(scenario_path), "dt_s": sc.dt_s,
+                 "vehicles": "mavlink", "epoch_s": epoch_s, "mavlink_ports": ports,
+                 "commands": {name: c.proc.args for name, c in every_child().items()}}, indent=2))
+            ctx = RunContext(session=router, run=opts.run, endpoint=endpoint, pids=pids,
+                             restart_agent=_no_restart)
+            cpu = _CpuWindow(sc.steps, pids, vehicles=tuple(c.name for c in vehicles.values()))
+            if opts.progress:
+                from tqdm import tqdm
+                bar = tqdm(total=sc.steps, desc=f"run {opts.run}", unit="step", file=sys.stderr)
+            t_first = None
+            done_steps = 0
+            while True:
+                with recorder.lock:
+                    steps_now = recorder.truth_steps
+                    last_truths = recorder.truths_by_step.get(sc.steps - 1, 0)
+                if steps_now and t_first is None:
+                    t_first = time.monotonic()
+                if steps_now > done_steps:
+                    cpu.at(steps_now)
+                    if bar is not None:
+                        bar.update(steps_now - done_steps)
+                    if opts.on_step is not None:
+                        opts.on_step(steps_now, ctx)
+                done_steps = steps_now
+                for c in every_child().values():
+                    rc = c.proc.poll()
+                    if rc is None or rc == 0 or id(c) in noted:
+                        continue
+                    if rc < 0:
+                        noted.add(id(c))
+                        lost.append({"agent": c.name, "step": steps_now, "why": _describe_exit(rc)})
+                        continue
+                    raise RunFailed(f"{c.name} {_describe_exit(rc)} at step {steps_now}; log {c.log_path}:\n"
+                                    f"{c.tail()}")
+                flying = sum(c.proc.poll() is None for c in vehicles.values())
+                if (flying and last_truths >= flying) or not flying or time.time() > end_by_s:
+                    break
+                time.sleep(0.02)
+            t_end = time.monotonic()
+            running = sum(c.proc.poll() is None for c in agents.values())
+            _await_final_shares(recorder, sc.steps - 1, running, timeout_s=3.0)
+            _collect_final_maps(router, opts, out, False, recorder.edges)
+            wall_s = t_end - (t_first or t_start)
+            recorder.write_timing({"wall_s": round(wall_s, 3), "steps_per_s": round(done_steps / max(wall_s, 1e-9), 2),
+                                   "launch_s": round((t_first or t_end) - t_start, 3), "killed": lost,
+                                   "restarted": [], "cpu": cpu.figures or {}, "realtime": True})
+        except KeyboardInterrupt:
+            raise RunFailed("interrupted (Ctrl-C); all children ended") from None
+        except Terminated:
+            raise RunFailed("interrupted (SIGTERM); all children ended") from None
+        finally:
+            with signals_held():
+                if bar is not None:
+                    bar.close()
+                _end(list(every_child().values()))
+                recorder.close()
+                exits = {name: c.proc.returncode for name, c in every_child().items()}
+                (out / "logs" / "exits.json").write_text(json.dumps(exits, indent=2))
+    records, timing, undecodable = load_records(out / "recording.bin")
+    summary = write_results(out, records, sc, timing, undecodable, plots=opts.plots,
+                            animate_frames=opts.animate_frames)
+    if opts.strict and not summary.get("exact"):
+        raise RunInexact(out, summary.get("inexact_reasons") or ["unknown"])
+    return summary
+
+
+def _no_restart(agent_id: str) -> int:
+    raise ValueError(f"cannot restart {agent_id!r}: --vehicles mavlink runs have no restarts")
 
 
 def _carry_out_crashes(sc: Scenario, state: list[str], step: int, agents: dict[str, _Child],

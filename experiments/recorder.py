@@ -15,6 +15,12 @@ keys under :data:`LAUNCHER_PREFIX`, outside every run's key space: a mesh sample
 key under ``swarmtrack/<run>/``, so nobody on the mesh can forge them (a sample on
 ``swarmtrack/<run>/launcher/timing`` is recorded as the unknown message it is). They are
 validated on reading like any message; a bad one is counted, never fatal.
+
+Runs without a world (``swarmtrack run --vehicles mavlink``): each stand-in vehicle
+(``experiments.sim_vehicle``) publishes a ``Truth`` of its own vehicle and the targets per step,
+from sender ``sim_<agent>``. :func:`load_records` merges the stand-ins' Truths of one step into
+one (:func:`merge_stand_in_truths`), so the metrics, plots and ``swarmtrack replay`` read one
+Truth per step as from a world. The recording keeps every stand-in's Truth as it came.
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ import zenoh
 
 from common import codec, keys
 from common.edges import UNKNOWN, EdgeCounters, NodeEdges, pack_edges, unpack_edges
-from common.messages import Cmd, Sense, Share
+from common.messages import Cmd, Header, Sense, Share, Truth
 
 LAUNCHER_PREFIX = "launcher/"             # keys of the launcher's own records (no mesh key starts so)
 TIMING_KEY = LAUNCHER_PREFIX + "timing"
@@ -36,6 +42,8 @@ RECORDER_KEY = LAUNCHER_PREFIX + "recorder"
 TIMING_KEY_SUFFIX = "launcher/timing"     # what a record's key ends with, theirs or forged
 RECORDER_NODE = "launcher"   # the recorder's counters (and the launcher's map queries') in the summary's edges
 READER_NODE = "recording"    # what load_records refused
+STAND_IN_PREFIX = "sim_"     # a stand-in vehicle's Truth sender (experiments.sim_vehicle.SIM_PREFIX)
+MERGED_SENDER = "sim"        # the sender of a step's merged stand-in Truth
 # the timing record's fields and their types (launcher.py and twin.py write them)
 TIMING_FIELDS: dict[str, tuple[type, ...]] = {
     "wall_s": (int, float), "steps_per_s": (int, float), "launch_s": (int, float), "killed": (list,),
@@ -68,7 +76,8 @@ class Recorder:
         self.writer.__enter__()
         self.t0 = time.monotonic()
         self.lock = threading.Lock()
-        self.truth_steps = 0
+        self.truth_steps = 0             # distinct steps with a Truth (a world sends one per step)
+        self.truths_by_step: dict[int, int] = {}  # Truths per step (stand-ins: one each)
         self.shares_by_step: dict[int, int] = {}
         self.truth_prefix = keys.truth(run)
         self.share_suffix = "/share"
@@ -85,8 +94,11 @@ class Recorder:
         payload = sample.payload.to_bytes()
         self.writer.write(time.monotonic() - self.t0, key, payload)
         if key == self.truth_prefix:
+            step = codec.peek_step(payload)
             with self.lock:
-                self.truth_steps += 1
+                if step is not None:
+                    self.truths_by_step[step] = self.truths_by_step.get(step, 0) + 1
+                self.truth_steps = len(self.truths_by_step)
         elif key.endswith(self.share_suffix):
             step = codec.peek_step(payload)
             if step is not None:
@@ -187,4 +199,43 @@ def load_records(path: Path) -> tuple[list[Record], dict, int]:
     counts = refused.snapshot()
     if counts:
         records.append(Record(0.0, READER_NODE, NodeEdges(READER_NODE, counts), 0))
-    return records, timing, bad
+    return merge_stand_in_truths(records), timing, bad
+
+
+def merge_stand_in_truths(records: list[Record]) -> list[Record]:
+    """``records`` with the stand-in vehicles' Truths (sender ``sim_<agent>``) of each step
+    replaced by one Truth of that step, in the place of the group's last record.
+
+    The merged Truth (sender :data:`MERGED_SENDER`, the step's ``t_s``) holds every stand-in's
+    vehicle, footprints, roster, silent, lost and detection truth (sorted by agent); the targets
+    are the lowest stand-in id's (every stand-in of a run steps the same targets from the
+    run's seed). Its record's receive time is the group's latest, its size the sum. A world's
+    Truths and every other record pass unchanged.
+    """
+    groups: dict[int, list[int]] = {}
+    for i, rec in enumerate(records):
+        msg = rec.message
+        if isinstance(msg, Truth) and msg.header.sender.startswith(STAND_IN_PREFIX):
+            groups.setdefault(int(msg.header.step), []).append(i)
+    if not groups:
+        return records
+    merged_at: dict[int, Record] = {}
+    for step, idx in groups.items():
+        parts = sorted((records[i].message for i in idx), key=lambda t: t.header.sender)
+        agent_states: dict = {}
+        detection_truth: dict = {}
+        for t in parts:
+            agent_states.update(t.agent_states)
+            detection_truth.update(t.detection_truth)
+        first = parts[0]
+        fields = dict(header=Header(MERGED_SENDER, step, first.header.t_s),
+                      agent_states=dict(sorted(agent_states.items())), target_states=dict(first.target_states),
+                      footprints=tuple(sorted((f for t in parts for f in t.footprints), key=lambda f: f.sender)),
+                      roster=tuple(sorted({a for t in parts for a in t.roster})),
+                      silent=tuple(sorted({a for t in parts for a in t.silent})),
+                      lost=tuple(sorted({a for t in parts for a in t.lost})),
+                      detection_truth=dict(sorted(detection_truth.items())))
+        merged_at[idx[-1]] = Record(max(records[i].t_recv_s for i in idx), records[idx[-1]].key, Truth(**fields),
+                                    sum(records[i].n_bytes for i in idx))
+    dropped = {i for idx in groups.values() for i in idx[:-1]}
+    return [merged_at.get(i, rec) for i, rec in enumerate(records) if i not in dropped]
