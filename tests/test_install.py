@@ -14,6 +14,7 @@ import email
 import importlib.metadata
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import sysconfig
@@ -229,3 +230,60 @@ def test_ci_runs_the_readmes_test_command_verbatim():
     assert "'.[lab,test]'" in command
     assert command in (ROOT / ".ci" / "run").read_text()
     assert "pip install -q -e '.[lab]'" in readme
+
+
+@pytest.mark.install
+def test_a_lab_free_install_flies_the_stand_in_over_mavlink(lab_free_venv, tmp_path):
+    """The onboard path of the installed package alone: ``swarmtrack sim-vehicle`` and an agent
+    in MAVLink mode (pymavlink, the detector port) fly 8 realtime steps together; the venv has no
+    matplotlib or tqdm, so any import of the lab on that path would end a process with an error."""
+    import dataclasses
+    import time
+
+    from common.config import dump_scenario, load_scenario
+    from common.session import free_port
+    from experiments.launcher import free_udp_port
+
+    python = lab_free_venv / "bin" / "python"
+    helped = _run([lab_free_venv / "bin" / "swarmtrack", "sim-vehicle", "--help"], cwd=tmp_path)
+    assert helped.returncode == 0 and "--mavlink" in helped.stdout, helped.stderr
+    sc = load_scenario(SMALL).with_overrides(agents=1, targets=1, steps=8, seed=3)
+    path = tmp_path / "onboard.toml"
+    dump_scenario(dataclasses.replace(sc, dt_s=0.5), path)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    mesh = ["--run", f"t-onboard-{uuid.uuid4().hex[:8]}", "--scenario", str(path), "--connect", endpoint]
+    port = free_udp_port()
+    epoch = repr(time.time() + 6.0)
+    procs = []
+    logs = {name: tmp_path / f"{name}.log" for name in ("router", "vehicle", "agent")}
+
+    def start(name, cmd, cwd):
+        with open(logs[name], "wb") as log:
+            procs.append(subprocess.Popen([str(c) for c in cmd], stdout=log, stderr=subprocess.STDOUT, cwd=cwd))
+        return procs[-1]
+
+    try:
+        start("router", [sys.executable, "-m", "tests.netns_router", "--listen", endpoint], ROOT)
+        vehicle = start("vehicle", [lab_free_venv / "bin" / "swarmtrack", "sim-vehicle", "--id", "uav_0", "--mavlink",
+                                    f"udpin:127.0.0.1:{port}", *mesh, "--epoch-s", epoch, "--linger-s", "1"],
+                        tmp_path)
+        agent = start("agent", [python, "-m", "agent", "--id", "uav_0", *mesh, "--realtime", "--vehicle", "mavlink",
+                                "--mavlink", f"udpout:127.0.0.1:{port}", "--sensor", "detector", "--epoch-s", epoch,
+                                "--linger-s", "1"], tmp_path)
+        for p in (vehicle, agent):
+            p.wait(timeout=60)
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in procs:
+            try:
+                p.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(timeout=5)
+    agent_log, vehicle_log = logs["agent"].read_text(), logs["vehicle"].read_text()
+    assert agent.returncode == 0 and re.search(r"\b8 steps; ms per step", agent_log), agent_log[-2000:]
+    assert vehicle.returncode == 0, vehicle_log[-2000:]
+    applied = re.search(r"setpoints applied \{([^}]*)\}", vehicle_log)
+    assert applied and sum(int(v) for v in re.findall(r": (\d+)", applied.group(1))) > 0, vehicle_log[-2000:]
