@@ -20,7 +20,9 @@ Order inside step ``k`` (with no loss every agent then holds a bit-identical kno
    ``(step, sender)`` (:func:`agent.knowledge.advance`).
 2. Tracking (thesis 3.8): the peers' detections of ``k - 1``, then ``predict_to(k)``, then our
    own detections of ``k``, then covariance intersection of the peers' track estimates
-   (sorted by sender).
+   (sorted by sender). With ``camera.identities = false`` the detections carry no target id
+   and ``agent.tracker`` does the same in the same order, associating detections to its own
+   tracks and peers' tracks to its own; only its confirmed tracks are shared and planned on.
 3. Planning (thesis 4.1-4.3) on the consolidated map, with the peers' last known states
    (predicted to step ``k``, then ``horizon_s`` ahead by the controller) and waypoints.
    The mission achievement shared is the mean of ``C_global = K + C_targets`` (eq. 4.10)
@@ -66,9 +68,10 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from agent import controller, knowledge, route, safety, tracking
+from agent import controller, knowledge, route, safety, tracker, tracking
 from agent.controller import BaseMap, Workspace
 from agent.knowledge import KnowledgeMap
+from agent.tracker import TrackerState
 from agent.tracking import TrackBank
 from common.config import (CameraConfig, ControllerGains, CostWeights, KnowledgeConfig, RegionConfig, Scenario,
                            TrackingConfig)
@@ -122,6 +125,9 @@ class AgentCore:
     knowledge : KnowledgeMap
         The consolidated map: every footprint up to step ``step - 1``.
     tracks : TrackBank
+        The identity-known filters (``camera.identities``; empty otherwise).
+    tracker : TrackerState
+        The tracker without identities (``camera.identities = false``; empty otherwise).
     waypoint_m, last_u_mps2 : ndarray, shape (2,)
         Last plan's waypoint and input.
     state : ndarray, shape (4,)
@@ -175,6 +181,7 @@ class AgentCore:
     held: dict = field(default_factory=dict)
     repaired_footprints: int = 0
     footprint_log: dict = field(default_factory=dict)
+    tracker: TrackerState = field(default_factory=TrackerState)
 
     @property
     def agent_id(self) -> str:
@@ -193,7 +200,8 @@ class StepOutput:
     detections : tuple of Detection
         Our detections of step ``k``.
     tracks : TrackTable
-        Our track estimates at step ``k``, sorted by target id.
+        Our track estimates at step ``k``, sorted by target id (without identities: our
+        confirmed tracks, by our track id).
     waypoint_m, u_mps2 : ndarray, shape (2,)
         The waypoint, and the input after the safety layer.
     u_nominal_mps2 : ndarray, shape (2,)
@@ -204,6 +212,9 @@ class StepOutput:
         Earlier footprints the share carries again (``Share.extra_footprints``).
     held : tuple of (sender, mask)
         What the map holds, for peers that repair (``Share.held``; empty without ``comm.repair``).
+    nis : tuple of float
+        The normalised innovation squared ``y^T S^-1 y`` of each own detection of step ``k``
+        the filters applied (``Share.nis``, for the metrics' NIS band).
     map_step : int
         Last step the consolidated map holds (``k - 1``).
     map_digest : str
@@ -226,6 +237,7 @@ class StepOutput:
     safety_flags: int = 0
     extra_footprints: tuple = ()
     held: tuple = ()
+    nis: tuple = ()
 
 
 # --------------------------------------------------------------------------- construction
@@ -431,10 +443,24 @@ def core_step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], works
 
     # 2. tracking: peers' detections (k - 1), predict to k, own detections (k), fuse estimates
     dt = p.dt_s
-    bank = tracking.update(core.tracks, [d for sh in now for d in sh.detections], p.tracking, dt)
-    bank = tracking.predict_to(bank, k, p.tracking, dt, bounds_m=core.knowledge.grid.bounds_m)
-    bank = tracking.update(bank, sense.detections, p.tracking, dt)
-    bank = tracking.fuse(bank, [sh.tracks for sh in now], p.tracking, dt)
+    bounds = core.knowledge.grid.bounds_m
+    bank, trk = core.tracks, core.tracker
+    if p.camera.identities:
+        # identities known: one filter per target id (agent.tracking)
+        bank = tracking.update(bank, [d for sh in now for d in sh.detections], p.tracking, dt, bounds_m=bounds)
+        bank = tracking.predict_to(bank, k, p.tracking, dt, bounds_m=bounds)
+        bank = tracking.update(bank, sense.detections, p.tracking, dt, bounds_m=bounds)
+        nis = bank.nis
+        bank = tracking.fuse(bank, [sh.tracks for sh in now], p.tracking, dt, bounds_m=bounds)
+        targets = [(t.x, t.P) for _, t in sorted(bank.tracks.items())]
+        table = tracking.estimates(bank)
+    else:
+        # no identities: association, M-of-N, track-to-track association (agent.tracker)
+        trk, nis = tracker.step(trk, k, sense.footprint, sense.detections,
+                                [(sh.footprint, sh.detections) for sh in now],
+                                [(sh.header.sender, sh.tracks) for sh in now], p.tracking, p.camera, dt, bounds)
+        targets = tracker.targets(trk)
+        table = tracker.estimates(trk)
 
     # 3. peers: newest record per peer, forget the silent and the gone
     peers = dict(core.peers)
@@ -448,7 +474,6 @@ def core_step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], works
 
     # 4. plan on the consolidated map
     state = np.asarray(sense.state, dtype=float)
-    targets = [(t.x, t.P) for _, t in sorted(bank.tracks.items())]
     args = (kmap.grid, kmap.values, state, p.limits, _peer_list(core, peers, k), targets, core.base, p.weights,
             p.gains, dt)
     kw = dict(target_accel_sigma_mps2=p.tracking.accel_sigma_mps2, last_u_mps2=core.last_u_mps2, route=core.route)
@@ -463,13 +488,14 @@ def core_step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], works
     first = k if core.first_step < 0 else core.first_step
     safe = _safe_input(core, result.u_mps2, state, peers, roster, k, first)
     out = StepOutput(region=kmap.region, footprint=sense.footprint, detections=tuple(sense.detections),
-                     tracks=tracking.estimates(bank), waypoint_m=result.waypoint_m, u_mps2=safe.u_mps2,
+                     tracks=table, waypoint_m=result.waypoint_m, u_mps2=safe.u_mps2,
                      map_step=kmap.step, map_digest=knowledge.digest(kmap),
                      map_summary=knowledge.summary(kmap, SUMMARY_BLOCKS), mission_achievement=achievement,
                      u_nominal_mps2=result.u_mps2, safety_flags=safe.flags, extra_footprints=extra,
-                     held=held_masks)
-    new = replace(core, knowledge=kmap, tracks=bank, waypoint_m=result.waypoint_m, last_u_mps2=safe.u_mps2,
-                  state=state, step=k, own_footprint=sense.footprint, peers=peers, deferred=tuple(deferred),
+                     held=held_masks, nis=nis)
+    new = replace(core, knowledge=kmap, tracks=bank, tracker=trk, waypoint_m=result.waypoint_m,
+                  last_u_mps2=safe.u_mps2, state=state, step=k, own_footprint=sense.footprint, peers=peers,
+                  deferred=tuple(deferred),
                   late_footprints=core.late_footprints + late, deferred_dropped=dropped,
                   duplicate_footprints=core.duplicate_footprints + dup, first_step=first, held=held,
                   repaired_footprints=core.repaired_footprints + repaired, footprint_log=log)
@@ -580,7 +606,7 @@ def share_of(out: StepOutput, header: Header, state: np.ndarray, stats: LinkStat
                  footprint=out.footprint, detections=out.detections, tracks=out.tracks, map_step=out.map_step,
                  map_digest=out.map_digest, map_summary=out.map_summary,
                  mission_achievement=out.mission_achievement, stats=stats, u_mps2=out.u_mps2,
-                 extra_footprints=out.extra_footprints, held=out.held)
+                 extra_footprints=out.extra_footprints, held=out.held, nis=out.nis)
 
 
 def cmd_of(out: StepOutput, header: Header) -> Cmd:
@@ -603,7 +629,10 @@ def cost_terms_of(core: AgentCore) -> dict[str, np.ndarray]:
     grid = core.knowledge.grid
     state = core.state if core.step >= 0 else np.array([*grid.center_m, 0.0, 0.0])
     k = max(core.step, 0)
-    targets = [(t.x, t.P) for _, t in sorted(core.tracks.tracks.items())]
+    if p.camera.identities:
+        targets = [(t.x, t.P) for _, t in sorted(core.tracks.tracks.items())]
+    else:
+        targets = tracker.targets(core.tracker)
     res = controller.plan_naive(grid, core.knowledge.values, state, p.limits, _peer_list(core, core.peers, k),
                                 targets, core.base, p.weights, p.gains, p.dt_s,
                                 target_accel_sigma_mps2=p.tracking.accel_sigma_mps2, last_u_mps2=core.last_u_mps2,

@@ -20,7 +20,8 @@ FORBIDDEN = {
     "experiments": {"agent", "world"},
 }
 PURE_CORE = ["common/motion.py", "common/grid.py", "common/rng.py", "agent/knowledge.py",
-             "agent/tracking.py", "agent/controller.py", "agent/route.py", "agent/safety.py", "agent/core.py",
+             "agent/tracking.py", "agent/association.py", "agent/tracker.py", "agent/controller.py",
+             "agent/route.py", "agent/safety.py", "agent/core.py",
              "agent/receive.py", "world/camera.py", "world/truth.py", "world/core.py"]
 IMPURE = {"zenoh", "msgpack", "msgspec", "time", "threading", "asyncio", "datetime", "multiprocessing", "socket"}
 # The one exception to "experiments reaches agent and world as processes": lab modules that
