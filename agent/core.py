@@ -476,7 +476,8 @@ def core_step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], works
     state = np.asarray(sense.state, dtype=float)
     args = (kmap.grid, kmap.values, state, p.limits, _peer_list(core, peers, k), targets, core.base, p.weights,
             p.gains, dt)
-    kw = dict(target_accel_sigma_mps2=p.tracking.accel_sigma_mps2, last_u_mps2=core.last_u_mps2, route=core.route)
+    kw = dict(target_accel_sigma_mps2=p.tracking.accel_sigma_mps2, last_u_mps2=core.last_u_mps2, route=core.route,
+              camera_half_width_m=p.camera.half_width_m)
     if reference:
         result = controller.plan_naive(*args, **kw)
     else:
@@ -636,7 +637,7 @@ def cost_terms_of(core: AgentCore) -> dict[str, np.ndarray]:
     res = controller.plan_naive(grid, core.knowledge.values, state, p.limits, _peer_list(core, core.peers, k),
                                 targets, core.base, p.weights, p.gains, p.dt_s,
                                 target_accel_sigma_mps2=p.tracking.accel_sigma_mps2, last_u_mps2=core.last_u_mps2,
-                                want_cost_map=True, want_terms=True)
+                                camera_half_width_m=p.camera.half_width_m, want_cost_map=True, want_terms=True)
     terms = dict(res.terms)
     terms["local"] = res.cost_map
     terms["global"] = terms["region"] + terms["targets"]

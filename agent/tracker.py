@@ -10,8 +10,10 @@ One :func:`step` at step ``k`` (the agent core's order)
 1. Each peer's scan of ``k - 1`` (its footprint and detections, from its share), sorted by
    ``(step, sender)``, at the tracks' step: gate, associate (GNN or JPDA), update.
 2. Predict every track to ``k``; our own scan of ``k`` the same way.
-3. Bookkeeping once per step: M-of-N confirmation of tentative tracks (a tentative track
-   that has not made it ``confirm_n`` steps after its birth is deleted); deletion after
+3. Bookkeeping once per step: M-of-N confirmation of tentative tracks, over the last
+   ``confirm_n`` steps at which a footprint covered the track's predicted position (a
+   tentative track whose window is full without ``confirm_m`` hits, or with no detection for
+   ``confirm_n`` steps, is deleted); deletion after
    ``delete_misses`` consecutive steps whose predicted position lay inside a footprint of
    the step (ours of ``k`` or a peer's of ``k - 1``) without an associated detection; the
    covariance bound ``drop_position_sigma_m``; the NIS monitor.
@@ -456,11 +458,14 @@ def _bookkeeping(tracks: dict, log: _StepLog, k: int, cfg: TrackingConfig, dt_s:
     for tid, t in tracks.items():
         hit = tid in log.hit
         if not t.confirmed:
-            hits = t.hits + (hit,)
+            # the window holds the steps a camera could have seen the track: a target crossing
+            # two footprints a few steps apart is judged on its looks, not on the steps between
+            looked = hit or tid in log.looked
+            hits = t.hits + (hit,) if looked else t.hits
             if sum(hits[-cfg.confirm_n:]) >= cfg.confirm_m:
                 t = replace(t, confirmed=True, hits=())
                 c["confirmed"] += 1
-            elif len(hits) >= cfg.confirm_n:
+            elif len(hits) >= cfg.confirm_n or k - t.last_detection_step >= cfg.confirm_n:
                 c["deleted_tentative"] += 1
                 continue
             else:

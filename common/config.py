@@ -337,9 +337,11 @@ class TrackingConfig:
     gate_probability: float = _f(0.99, gt=0.0, lt=1.0,
                                  doc="chi-square gate on the innovation: probability a true detection passes",
                                  src=_ours("the usual 99 % gate (Stone Soup, Bar-Shalom)"))
-    confirm_m: int = _f(3, ge=1, doc="a tentative track is confirmed after confirm_m hits in confirm_n steps",
-                        src=_ours("the usual 3 of 5"))
-    confirm_n: int = _f(5, ge=1, doc="window of the M-of-N confirmation (>= confirm_m)", src=_ours("3 of 5"))
+    confirm_m: int = _f(4, ge=1, doc="a tentative track is confirmed after confirm_m hits in its last confirm_n "
+                                     "looks (steps at which a footprint covered it)",
+                        src=_ours("measured on `clutter` (1 false alarm per footprint), 3 seeds: 4 of 6 keeps "
+                                  "0.4-1.2 false tracks in the team, 3 of 5 keeps 6-7"))
+    confirm_n: int = _f(6, ge=1, doc="window of the M-of-N confirmation (>= confirm_m)", src=_ours("4 of 6"))
     delete_misses: int = _f(4, unit="steps", ge=1,
                             doc="a track is deleted after this many consecutive steps predicted inside the "
                                 "agent's own footprint without an associated detection",
