@@ -112,7 +112,7 @@ _SCATTER_MAX_CELLS = 50_000  # repulsion corrections up to this size go in one s
 _EXP_ARG_CAP = 36.0      # exp(-36) = 2.3e-16: smallest factor in the fast path's product
 _EXP_ARG_CAP64 = 700.0   # exp(-700) = 9.9e-305: smallest float64 Gaussian factor (normal)
 AMPLITUDE_RULES = ("norm", "mean")
-AMPLITUDE_RULE = "norm"  # eq. 4.9 as printed; "mean" follows the text (see target_amplitude)
+AMPLITUDE_RULE = "mean"  # eq. 4.9 as the text says; "norm" is the formula as printed (see target_amplitude)
 TRACKED_SIGMA_FRACTION = 0.0  # s_0 = this x camera half widths; 0: no gate (1/3 measured, see target_amplitude)
 
 Peer = tuple  # (state (4,), waypoint (2,), half_width (2,))

@@ -321,9 +321,9 @@ class TrackingConfig:
     """Kalman filter per target (thesis 3.8) and when a track counts as lost."""
 
     accel_sigma_mps2: float = _f(
-        0.3, unit="m/s^2", gt=0.0, doc="the filter's white acceleration noise (Q of eq. 3.17)",
-        src=_ours("3x the truth's 0.1 (thesis 3.8.1 adds the real model's noise): margin for "
-                  "the wall bounces and speed bound the linear model lacks"))
+        0.1, unit="m/s^2", gt=0.0, doc="the filter's white acceleration noise (Q of eq. 3.17)",
+        src="thesis 6.2 (perfect modelling: the estimated target's model is the true target's) and 3.8.1: "
+            "the truth's 0.1 (`targets.accel_sigma_mps2`); a mismatched filter is a scenario choice")
     init_velocity_sigma_mps: float = _f(10.0, unit="m/s", gt=0.0,
                                         doc="prior velocity std of a new track",
                                         src=_ours("thesis silent; the targets' speeds are 5-15 m/s"))
@@ -383,7 +383,7 @@ class ControllerGains:
                           src="thesis 4.3 and 6.4, AgentController.m PredictTime")
     velocity_feedforward: bool = _f(False, doc="follow the waypoint's velocity (eq. 4.2 instead of 4.1)",
                                     src="thesis 4.1 eq. 4.1, AgentController.m defineAgentInput")
-    target_amplitude: str = _f("norm", choices=("norm", "mean"),
+    target_amplitude: str = _f("mean", choices=("norm", "mean"),
                                doc="amplitude of eq. 4.9: \"norm\" = sqrt(|sigma_state|) as printed, "
                                    "\"mean\" = sqrt(mean sigma_state) as the text says",
                                src="thesis 4.2 eq. 4.9 and the text above it")

@@ -27,7 +27,7 @@ def test_mean_rule_by_hand_for_one_target():
     # P = F^5 P F^5T: P_xx = 1 + 25 * 0.25, P_yy = 4 + 25 * 0.25
     sd = np.sqrt([7.25, 10.25, 0.25, 0.25])
     assert b.amplitude == pytest.approx(math.sqrt(sd.mean()), rel=1e-12)
-    norm = C.predict_target([0.0, 500.0, 2.0, -1.0], p, GRID, 5.0, 1.0, 0.0)
+    norm = C.predict_target([0.0, 500.0, 2.0, -1.0], p, GRID, 5.0, 1.0, 0.0, amplitude_rule="norm")
     assert norm.amplitude == pytest.approx(math.sqrt(np.linalg.norm(sd)), rel=1e-12)
     # the mean's sqrt over the norm's: between sqrt(1/4) and sqrt(1/2)
     assert 0.5 <= b.amplitude / norm.amplitude <= math.sqrt(0.5)

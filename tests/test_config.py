@@ -365,8 +365,7 @@ def test_every_field_states_its_description_and_where_its_default_comes_from():
 @pytest.mark.parametrize("field_name, cls", [("sigma_disc_m", config.CameraConfig), ("sigma_lens", config.CameraConfig),
                                              ("half_width_m", config.CameraConfig),
                                              ("alpha_fading", config.KnowledgeConfig),
-                                             ("blur_sigma_m", config.KnowledgeConfig),
-                                             ("accel_sigma_mps2", config.TrackingConfig)])
+                                             ("blur_sigma_m", config.KnowledgeConfig)])
 def test_defaults_the_thesis_does_not_give_say_ours(field_name, cls):
     f = next(f for f in dataclasses.fields(cls) if f.name == field_name)
     assert f.metadata["src"].startswith("ours: ")
@@ -491,7 +490,7 @@ def test_cli_refuses_bad_space_before_anything_starts(tmp_path, capsys, monkeypa
     ("[[targets.schedule]]\nappear_step = 3\n", "targets.schedule[0].target", "is required"),
     ("[[targets.schedule]]\ntarget = 0\nappear_step = -3\n", "targets.schedule[0].appear_step", "-3"),
     ("[[targets.schedule]]\ntarget = 0\nleave = 3\n", "targets.schedule[0].leave", "did you mean 'leave_step'?"),
-    ("[tracking]\nconfirm_m = 6\n", "tracking.confirm_m", "must be <= confirm_n (5) (got 6)"),
+    ("[tracking]\nconfirm_m = 7\n", "tracking.confirm_m", "must be <= confirm_n (6) (got 7)"),
     ("[tracking]\nconfirm_n = 0\n", "tracking.confirm_n", "0"),
     ("[tracking]\nimm_accel_sigma_mps2 = [3.0, 0.1]\n", "tracking.imm_accel_sigma_mps2",
      "must be [low, high] with low < high (got [3.0, 0.1])"),
@@ -518,7 +517,7 @@ def test_new_fields_default_to_the_thesis_camera_and_round_trip(tmp_path):
     assert (tr.associator, tr.gate_probability, tr.confirm_m, tr.confirm_n, tr.delete_misses, tr.nis_window,
             tr.nis_band_probability, tr.nis_action, tr.filter, tr.imm_accel_sigma_mps2,
             tr.imm_switch_probability, tr.clutter_density_per_m2) == (
-        "gnn", 0.99, 3, 5, 4, 10, 0.99, "reinit", "kf", (0.1, 3.0), 0.05, None)
+        "gnn", 0.99, 4, 6, 4, 10, 0.99, "reinit", "kf", (0.1, 3.0), 0.05, None)
     assert sc.targets.accel_sigma_mps2 == 0.1 and sc.targets.schedule == ()
     text = ("[agents.camera]\nidentities = false\ndetection_probability = 0.9\ndetection_probability_edge = 0.7\n"
             "false_alarms_per_footprint = 1\n[targets]\ncount = 3\nmax_speed_mps = [0, 10]\n"

@@ -75,7 +75,8 @@ def test_predicted_target_blob_by_hand():
     # P_xx = 1 + 25 * 0.25 = 7.25 (< one cell: floored at dx = 20), P_yy = 4 + 6.25
     np.testing.assert_allclose(b.sigma_m, [20.0, 25.0])
     sd = np.sqrt([7.25, 10.25, 0.25, 0.25])
-    assert b.amplitude == pytest.approx(math.sqrt(np.linalg.norm(sd)))
+    # eq. 4.9 with the mean of the standard deviations, as the thesis's text says (the default)
+    assert b.amplitude == pytest.approx(math.sqrt(sd.mean()))
     wide = C.predict_target([0.0, 500.0, 0.0, 0.0], np.diag([900.0, 1600.0, 1, 1]), GRID, 0.0, 1.0, 0.3)
     np.testing.assert_allclose(wide.sigma_m, [30.0, 40.0])
 
@@ -244,8 +245,9 @@ def random_case(rng, grid, n_peers, n_targets, zones=()):
     return (grid, k, rs(), limits, peers, targets, base, CostWeights(), GAINS, 1.0)
 
 
-@pytest.mark.parametrize("shape", [(97, 61), (61, 97), (160, 100), (333, 211)])
+@pytest.mark.parametrize("shape", [(97, 61), (61, 97), (160, 100), (333, 211), (800, 500)])
 def test_fast_plan_equals_naive_plan_within_the_stated_tolerance(shape):
+    # (800, 500) is past C._FAR_MIN_CELLS: the wide repulsion terms go through the far field
     grid = Grid.from_region((0.0, 1000.0), (2400.0, 1500.0), shape)
     zone = NoFlyZone("airfield", ((480.0, 1210.0), (720.0, 1210.0), (720.0, 1390.0), (480.0, 1390.0)))
     rng = np.random.default_rng(shape[0])
