@@ -67,13 +67,18 @@ error at most ``REPULSION_RTOL`` for ``q >= 1``), which is separable too, becaus
 (``|dx| <= hx``, ``|dy| <= hy``, the only cells where ``q`` can be below 1) the exact capped
 value replaces it. The whole cost map is then ``C = w_region K + GX GY^T``, one float32
 BLAS matrix product with ``2 + targets + agents (1 + m)`` columns (``m`` about 12), plus the
-small exact corrections; no far field is truncated. Exponent arguments are capped at
-``_EXP_ARG_CAP`` (factors below 2.3e-16 of their peak are raised to it) so no float32
-product is subnormal, which would slow BLAS tenfold. Per cell the fast map agrees with the
-float64 reference within :func:`fast_tolerance` (float32 rounding, ``2e-6`` of ``max |C|``,
-plus ``REPULSION_RTOL`` per agent); the waypoint is a minimiser of the reference map to
-twice that, and the gradient agrees to the tolerance over the cell size (tests check all
-three on non-square grids). :func:`mission_achievement_mean` uses the exact separable sums
+small exact corrections; no far field is truncated. On grids of ``_FAR_MIN_CELLS`` cells or
+more the sum's wide terms (Gaussians of at least 1/12 of the span) of all agents together are
+one block of ``_FAR_DEGREE + 1 = 41`` columns, interpolated on Chebyshev points per axis
+(:func:`_far_field`, within ``FARFIELD_ATOL``): at 1600 x 1000 with 19 peers the product has
+about 180 columns instead of 269. Smaller grids (the default 160 x 100) keep every column.
+Exponent arguments are capped at ``_EXP_ARG_CAP`` (factors below 2.3e-16 of their peak are
+raised to it) so no float32 product is subnormal, which would slow BLAS tenfold. Per cell the
+fast map agrees with the float64 reference within :func:`fast_tolerance` (float32 rounding,
+``2e-6`` of ``max |C|``, plus ``REPULSION_RTOL`` and ``FARFIELD_ATOL`` per agent); the
+waypoint is a minimiser of the reference map to twice that, and the gradient agrees to the
+tolerance over the cell size (tests check all three on non-square grids, one past
+``_FAR_MIN_CELLS``). :func:`mission_achievement_mean` uses the exact separable sums
 of the Gaussians instead of the map.
 
 Values the thesis leaves open (chosen here): ``NFZ_COST = 10`` (a no-fly cell costs ten
@@ -111,6 +116,11 @@ _COST_RTOL = 2e-6        # float32 rounding of the assembled map, relative to ma
 _SCATTER_MAX_CELLS = 50_000  # repulsion corrections up to this size go in one scatter-add
 _EXP_ARG_CAP = 36.0      # exp(-36) = 2.3e-16: smallest factor in the fast path's product
 _EXP_ARG_CAP64 = 700.0   # exp(-700) = 9.9e-305: smallest float64 Gaussian factor (normal)
+_FAR_MIN_CELLS = 250_000  # grids from this size merge the wide repulsion terms (see _far_field)
+_FAR_DEGREE = 40          # Chebyshev interpolation degree of the merged wide terms
+_FAR_SPAN_SIGMAS = 12.0   # a term is wide when the grid's span is at most this many of its sigmas
+FARFIELD_ATOL = 1e-7      # bound on the merged terms' interpolation error per agent, unit weight
+_EXP_CAP64 = float(np.exp(np.full(1, -_EXP_ARG_CAP64))[0])  # by the same vector exp as the others
 AMPLITUDE_RULES = ("norm", "mean")
 AMPLITUDE_RULE = "mean"  # eq. 4.9 as the text says; "norm" is the formula as printed (see target_amplitude)
 TRACKED_SIGMA_FRACTION = 0.0  # s_0 = this x camera half widths; 0: no gate (1/3 measured, see target_amplitude)
@@ -567,9 +577,13 @@ def _repulsion_ratio(grid: Grid, positions: np.ndarray, half_widths: np.ndarray)
 
 def warm_up(grid: Grid, half_width_m) -> None:
     """Fit the agent-repulsion exponential sum for this grid and camera now (cached per
-    process) rather than in the first :func:`plan` (tens of milliseconds)."""
+    process) rather than in the first :func:`plan` (tens of milliseconds), and on large grids
+    build the far field's interpolation bases."""
     hw = np.asarray(half_width_m, dtype=float)
     _inverse_exp_sum(_repulsion_ratio(grid, np.array([grid.center_m]), hw[None, :]))
+    if grid.nx * grid.ny >= _FAR_MIN_CELLS:
+        _chebyshev_basis(grid, 0)
+        _chebyshev_basis(grid, 1)
 
 
 def fast_tolerance(weights: CostWeights, n_peers: int, cost_scale: float) -> float:
@@ -577,9 +591,11 @@ def fast_tolerance(weights: CostWeights, n_peers: int, cost_scale: float) -> flo
 
     ``cost_scale`` is ``max |C_local|``. Float32 assembly rounds to about ``_COST_RTOL`` of it;
     the exponential sum errs by at most ``REPULSION_RTOL / q <= REPULSION_RTOL`` per agent
-    outside the agents' rectangles (exact inside).
+    outside the agents' rectangles (exact inside), and on large grids its wide terms, merged
+    by interpolation (:func:`_far_field`), by at most ``FARFIELD_ATOL`` more.
     """
-    return _COST_RTOL * cost_scale + weights.agent_repulsion * n_peers * REPULSION_RTOL * 1.01 + 1e-6
+    return (_COST_RTOL * cost_scale + weights.agent_repulsion * n_peers * (REPULSION_RTOL * 1.01 + FARFIELD_ATOL)
+            + 1e-6)
 
 
 # --------------------------------------------------------------------------- planning
@@ -738,8 +754,11 @@ def _gauss_cols(centres: np.ndarray, means: np.ndarray, sigmas: np.ndarray) -> n
     """``exp(-(c - mu)^2 / 2 sigma^2)``, shape (len(centres), len(means)), float64."""
     z = (centres[:, None] - means[None, :]) / sigmas[None, :]
     # exp(-700) is still normal in float64: no slow underflow for far-away cells; the cap
-    # stays clear of exp's range edge (near -708 numpy's vector exp takes a ~15x slower path)
-    return np.exp(-np.minimum(0.5 * z * z, _EXP_ARG_CAP64))
+    # stays clear of exp's range edge (near -708 numpy's vector exp takes a ~15x slower path).
+    # Capped entries get the constant and exp runs only on the others: the same values as
+    # exp(-min(z^2 / 2, 700)), half the time on a fine grid where most cells are far.
+    arg = np.multiply(-0.5 * z, z, out=z)
+    return np.exp(arg, out=np.full(arg.shape, _EXP_CAP64), where=arg > -_EXP_ARG_CAP64)
 
 
 def _exp_neg32(arg: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
@@ -775,43 +794,121 @@ def _fast_cost(grid: Grid, base: BaseMap, weights: CostWeights, inp: _Inputs, vm
         s_x.append(inp.peer_hw[:, 0])
         s_y.append(inp.peer_hw[:, 1])
         amp.append(np.full(n_p, w.waypoint_repulsion))
-    n_m = 0
+    n_m = n_w = 0
     if repel:
         t, c, _ = _inverse_exp_sum(_repulsion_ratio(grid, inp.peer_pos, inp.peer_hw))
         tq, cq = t / _Q_NEAR, w.agent_repulsion * c / _Q_NEAR
         n_m = len(t)
+        n_w = _wide_terms(grid, tq, inp.peer_hw)
+        if n_w:
+            # narrow terms first, the wide ones last: the product below skips those columns
+            tq, cq = tq[::-1], cq[::-1]
     mu_x, mu_y = np.concatenate(mu_x), np.concatenate(mu_y)
     inv_x, inv_y = 1.0 / (math.sqrt(2.0) * np.concatenate(s_x)), 1.0 / (math.sqrt(2.0) * np.concatenate(s_y))
     amp = np.concatenate(amp)
-    first = 2 + len(amp)
+    # columns: the merged far field (n_far), base and travel (2), Gaussians, the exponential sum
+    n_far = _FAR_DEGREE + 1 if n_w else 0
+    first = n_far + 2 + len(amp)
     rank = first + n_p * n_m
     out = ws.cost
-    gx, gy = ws.factors(rank)
+    gx_all, gy_all = ws.factors(rank)
+    gx, gy = gx_all[:, n_far:], gy_all[:, n_far:]
     # base and travel terms: f(x) + g(y) = [f, 1] . [1, g]  (createBaseMap, 4.13)
     dev = w.state_deviation * STATE_DEVIATION_SCALE / (2.0 * vmax * vmax)
     gx[:, 0] = w.base_multiplier * base.x_part + dev * (xs - inp.own_pred[0]) ** 2
     gy[:, 0] = 1.0
     gx[:, 1] = 1.0
     gy[:, 1] = w.base_multiplier * base.y_part + dev * (ys - inp.own_pred[1]) ** 2
-    if first > 2:
+    g0 = first - n_far
+    if g0 > 2:
         # targets (4.9), waypoints (4.12): a exp(-((x - mu) / (sqrt2 s))^2)
-        _gaussian_columns(xs, mu_x, inv_x, amp, gx[:, 2:first])
-        _gaussian_columns(ys, mu_y, inv_y, None, gy[:, 2:first])
+        _gaussian_columns(xs, mu_x, inv_x, amp, gx[:, 2:g0])
+        _gaussian_columns(ys, mu_y, inv_y, None, gy[:, 2:g0])
     if repel:
         # 1/q ~= sum_m c_m exp(-t_m (dx/hx)^2) exp(-t_m (dy/hy)^2)  (4.11, exponential sum)
-        _exp_sum_columns(xs, inp.peer_pos[:, 0], inp.peer_hw[:, 0], tq, cq, gx[:, first:])
-        _exp_sum_columns(ys, inp.peer_pos[:, 1], inp.peer_hw[:, 1], tq, None, gy[:, first:])
+        _exp_sum_columns(xs, inp.peer_pos[:, 0], inp.peer_hw[:, 0], tq, cq, gx[:, g0:])
+        _exp_sum_columns(ys, inp.peer_pos[:, 1], inp.peer_hw[:, 1], tq, None, gy[:, g0:])
+    if n_w:
+        # the wide terms of every agent as one interpolated block of n_far columns
+        _far_field(grid, inp.peer_pos, inp.peer_hw, tq[-n_w:], cq[-n_w:], gx_all[:, :n_far], gy_all[:, :n_far])
     # C = w_r K  (4.8, 4.14)
     np.multiply(inp.k, np.float32(w.region_exploration), out=out, casting="unsafe")
     # C += GX GY^T; out.T is the Fortran-order (nx, ny) view of the C-order map
-    res = blas.sgemm(1.0, gx, gy, beta=1.0, c=out.T, overwrite_c=True, trans_b=True)
+    used = rank - n_w * n_p
+    res = blas.sgemm(1.0, gx_all[:, :used], gy_all[:, :used], beta=1.0, c=out.T, overwrite_c=True, trans_b=True)
     if not np.shares_memory(res, out):
         out[...] = res.T
     if len(base.nfz_flat):
         flat = out.reshape(-1)
         flat[base.nfz_flat] += (w.base_multiplier * base.nfz_extra).astype(np.float32)
     if repel:
-        _repulsion_fix(grid, inp, gx[:, first:], gy[:, first:], n_m, w.agent_repulsion, out)
+        _repulsion_fix(grid, inp, gx[:, g0:], gy[:, g0:], n_m, w.agent_repulsion, out)
+
+
+def _wide_terms(grid: Grid, t: np.ndarray, half_widths: np.ndarray) -> int:
+    """How many terms of the exponential sum (``t`` ascending) :func:`_far_field` merges: on grids
+    of ``_FAR_MIN_CELLS`` or more, those whose Gaussians (``sigma = h / sqrt(2 t)``, every agent's
+    ``h``) are at least ``1 / _FAR_SPAN_SIGMAS`` of the grid's span on both axes; 0 when merging
+    them would not save columns."""
+    if grid.nx * grid.ny < _FAR_MIN_CELLS:
+        return 0
+    xs, ys = grid.x_centers_m, grid.y_centers_m
+    span = np.array([xs[-1] - xs[0], ys[-1] - ys[0]])
+    sigma_min = half_widths.min(axis=0)[None, :] / np.sqrt(2.0 * t)[:, None]   # (m, 2)
+    wide = int(np.all(span <= _FAR_SPAN_SIGMAS * sigma_min, axis=1).sum())
+    # wide terms come first (t ascending); merging pays when they fill more columns than the basis
+    return wide if wide * len(half_widths) > _FAR_DEGREE + 1 else 0
+
+
+@lru_cache(maxsize=8)
+def _chebyshev_basis(grid: Grid, axis: int) -> tuple[np.ndarray, np.ndarray]:
+    """Chebyshev points (first kind) of degree ``_FAR_DEGREE`` on the span of the grid's cell
+    centres along ``axis`` (0: x, 1: y), and the Lagrange basis at the centres (barycentric
+    form), shape ``(n, _FAR_DEGREE + 1)``."""
+    c = grid.x_centers_m if axis == 0 else grid.y_centers_m
+    lo, hi = c[0], c[-1]
+    k = np.arange(_FAR_DEGREE + 1)
+    theta = np.pi * (k + 0.5) / (_FAR_DEGREE + 1)
+    nodes = 0.5 * (lo + hi) + 0.5 * (hi - lo) * np.cos(theta)
+    weights = (-1.0) ** k * np.sin(theta)
+    diff = c[:, None] - nodes[None, :]
+    exact = diff == 0.0
+    with np.errstate(divide="ignore"):
+        basis = np.where(exact.any(axis=1, keepdims=True), exact.astype(float), weights / diff)
+    basis /= basis.sum(axis=1, keepdims=True)
+    nodes.flags.writeable = basis.flags.writeable = False
+    return nodes, basis
+
+
+def _far_field(grid: Grid, pos: np.ndarray, half: np.ndarray, t: np.ndarray, c: np.ndarray,
+               out_x: np.ndarray, out_y: np.ndarray) -> None:
+    """The wide terms of every agent's exponential sum as ``out_x out_y^T``, ``_FAR_DEGREE + 1`` columns.
+
+    ``sum_{m, p} c_m exp(-t_m (dx_p/hx_p)^2) exp(-t_m (dy_p/hy_p)^2)`` is, per axis, interpolated
+    at the Chebyshev points (``Lx``, ``Ly`` the Lagrange bases at the cell centres):
+    ``Lx (Ex Ey^T) Ly^T`` with ``Ex``, ``Ey`` the factors at the points, so ``out_x = Lx M``,
+    ``M = Ex Ey^T`` (float64), and ``out_y = Ly``. Gaussians no narrower than
+    ``1 / _FAR_SPAN_SIGMAS`` of the span interpolate to ``1e-8`` of their peak at this degree
+    (a test checks it); ``FARFIELD_ATOL`` bounds the sum's error per agent.
+
+    Parameters
+    ----------
+    pos, half : ndarray, shape (p, 2)
+        Agents' predicted positions and camera half widths.
+    t, c : ndarray, shape (m,)
+        The wide terms' exponents and weights.
+    out_x : ndarray, shape (nx, _FAR_DEGREE + 1)
+    out_y : ndarray, shape (ny, _FAR_DEGREE + 1)
+    """
+    nodes_x, lx = _chebyshev_basis(grid, 0)
+    nodes_y, ly = _chebyshev_basis(grid, 1)
+    ax = ((nodes_x[:, None] - pos[None, :, 0]) / half[None, :, 0]) ** 2      # (k, p)
+    ay = ((nodes_y[:, None] - pos[None, :, 1]) / half[None, :, 1]) ** 2
+    # factors at the points, one column per (term, agent)
+    ex = (c[None, :, None] * np.exp(-t[None, :, None] * ax[:, None, :])).reshape(len(nodes_x), -1)
+    ey = np.exp(-t[None, :, None] * ay[:, None, :]).reshape(len(nodes_y), -1)
+    out_x[...] = lx @ (ex @ ey.T)
+    out_y[...] = ly
 
 
 def _gaussian_columns(centres: np.ndarray, mu: np.ndarray, inv: np.ndarray, amp: np.ndarray | None,

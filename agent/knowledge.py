@@ -380,8 +380,23 @@ def _decay(values: np.ndarray, grid: Grid, cfg: KnowledgeConfig) -> np.ndarray:
         # alpha * blur(K) = (alpha w_x) along x, then w_y along y (3.14, separable)
         ndimage.correlate1d(values, wx * alpha, axis=1, output=tmp, mode="reflect")
         ndimage.correlate1d(tmp, wy, axis=0, output=out, mode="reflect")
-    out[out < FLUSH_BELOW] = 0.0
+    _flush(out)
     return out
+
+
+_FLUSH_BITS = int(np.array(FLUSH_BELOW, dtype=DTYPE).view(np.int32))
+
+
+def _flush(out: np.ndarray) -> None:
+    """``out[out < FLUSH_BELOW] = 0`` in place (float32, C-contiguous), bit for bit, without the
+    masked store (4x slower on a 1600 x 1000 map where a third of the cells are below).
+
+    On the float32 bit patterns read as int32 the order of non-negative floats is that of the
+    integers and every negative float (``-0.0`` too) is a negative integer, so ``x < FLUSH_BELOW``
+    is ``bits(x) < bits(FLUSH_BELOW)``; multiplying those bits by 0 stores ``+0.0``.
+    """
+    bits = out.view(np.int32)
+    np.multiply(bits, bits >= _FLUSH_BITS, out=bits)
 
 
 def _decays(kmap: KnowledgeMap, step: int) -> int:
@@ -544,7 +559,12 @@ def summary(kmap: KnowledgeMap, blocks: tuple[int, int] = (16, 10)) -> np.ndarra
                          f"(nx, ny) = ({nx}, {ny})")
     ex = (np.arange(bx + 1) * nx) // bx
     ey = (np.arange(by + 1) * ny) // by
-    # accumulate in float64 without first copying the whole float32 map
-    rows = np.add.reduceat(kmap.values, ey[:-1], axis=0, dtype=np.float64)
+    # accumulate in float64 without first copying the whole float32 map; a reduce per band
+    # of rows is 4x faster than one reduceat over the map (the sums agree to float64 rounding,
+    # far below the float16 the summary travels as)
+    values = np.asarray(kmap.values)
+    rows = np.empty((by, nx))
+    for b in range(by):
+        np.add.reduce(values[ey[b]:ey[b + 1]], axis=0, dtype=np.float64, out=rows[b])
     sums = np.add.reduceat(rows, ex[:-1], axis=1)
     return sums / (np.diff(ey)[:, None] * np.diff(ex)[None, :])

@@ -20,8 +20,11 @@ The update is the arithmetic of filterpy's ``KalmanFilter.update``, call for cal
 function of ``(x, P, z, R)`` (no filter object is kept; tests check it bit for bit against a
 fresh ``KalmanFilter``), with a closed-form 2x2 inverse of ``S``. It uses the Joseph form:
 equal to eq. 3.22 ``P = (I - K H) P`` for the optimal gain, but symmetric positive definite
-under rounding. The prediction ``n`` steps ahead is ``x = F^n x``, ``P = F^n P F^nT + Q_n``,
-reflected at the region's walls step by step as the truth moves (``x' = b(x)``,
+under rounding. :func:`update` applies the detections of one step to all targets at once
+(:func:`_kf_update_batch`, bit for bit the per-detection update; :func:`update_naive` is the
+one-at-a-time reference the tests compare it with). The prediction ``n`` steps ahead is
+``x = F^n x``, ``P = F^n P F^nT + Q_n``, reflected at the region's walls step by step as the
+truth moves (``x' = b(x)``,
 ``P' = J P J^T``): ``common.motion.predict_reflected``, the one multi-step prediction, used
 by :func:`predict_to`, the catch-up inside :func:`update`, :func:`fuse` and the metrics; all
 tracks at once (a test checks it against ``KalmanFilter.predict`` repeated). ``P`` is
@@ -90,6 +93,7 @@ _H = np.hstack([np.eye(2), np.zeros((2, 2))])
 _EYE2 = np.eye(2)
 _EYE4 = np.eye(4)
 _NEWTON_ITERATIONS = 60
+_BATCH_MIN = 3  # fewer updates than this go one by one (the batch's fixed cost is ~2 updates)
 
 
 @dataclass(frozen=True, eq=False)
@@ -210,6 +214,57 @@ def _kf_update(x: np.ndarray, p: np.ndarray, z: np.ndarray, var: float
     return x, p, float(y @ s_inv @ y)
 
 
+def _kf_update_batch(x: np.ndarray, p: np.ndarray, z: np.ndarray, var: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_kf_update` of ``m`` independent tracks at once (one detection each).
+
+    The same operations row by row: the products by ``H`` are exact selections
+    (``H x = x[:2]``, ``P H^T = P[:, :2]``, ``K H = [K 0]``), the 2x2 inverse the same closed
+    form, and the remaining products ``np.matmul`` of contiguous stacks, which numpy hands to
+    the BLAS matrix by matrix as ``np.dot`` does: the results are bit for bit those of
+    :func:`_kf_update` (a test checks it).
+
+    Parameters
+    ----------
+    x : ndarray, shape (m, 4)
+    p : ndarray, shape (m, 4, 4)
+    z : ndarray, shape (m, 2)
+    var : ndarray, shape (m,)
+
+    Returns
+    -------
+    x : ndarray, shape (m, 4)
+    P : ndarray, shape (m, 4, 4)
+        Not symmetrised (as :func:`_kf_update`).
+    nis : ndarray, shape (m,)
+    """
+    m = len(x)
+    r = _EYE2 * var[:, None, None]
+    # y = z - H x (3.18)
+    y = z - x[:, :2]
+    pht = np.ascontiguousarray(p[:, :, :2])
+    # S = H P H^T + R (3.19)
+    s = p[:, :2, :2] + r
+    a, b, c, d = s[:, 0, 0], s[:, 0, 1], s[:, 1, 0], s[:, 1, 1]
+    det = a * d - b * c
+    if not np.all(det > 0.0):
+        raise ValueError(f"innovation covariance S is not positive definite (det {det.min()!r})")
+    s_inv = np.empty((m, 2, 2))
+    s_inv[:, 0, 0], s_inv[:, 0, 1], s_inv[:, 1, 0], s_inv[:, 1, 1] = d, -b, -c, a
+    s_inv /= det[:, None, None]
+    # K = P H^T S^-1 (3.20)
+    k = pht @ s_inv
+    # x = x + K y (3.21)
+    x = x + (k @ y[:, :, None])[:, :, 0]
+    # P = (I - K H) P (I - K H)^T + K R K^T (3.22, Joseph form)
+    i_kh = np.repeat(_EYE4[None], m, axis=0)
+    i_kh[:, :, :2] -= k
+    p = (i_kh @ p) @ np.swapaxes(i_kh, -1, -2) + (k @ r) @ np.swapaxes(k, -1, -2)
+    # NIS = y' S^-1 y
+    nis = ((y[:, None, :] @ s_inv) @ y[:, :, None])[:, 0, 0]
+    return x, p, nis
+
+
 def new_track(d: Detection, cfg: TrackingConfig) -> Track:
     """The track a target's first detection creates: ``x = [z, 0, 0]``, ``P = diag(R, R, v0^2, v0^2)``."""
     var = float(d.variance_m2)
@@ -270,7 +325,82 @@ def update(bank: TrackBank, detections: Sequence[Detection], cfg: TrackingConfig
     :func:`predict_to`, without its loss test); one already applied is skipped and counted in
     ``duplicates``; one older than its track is skipped and counted in ``out_of_sequence``
     (see the module docstring). A target's first detection creates its track.
+
+    Tracks of different targets are independent, so the detections of one step are applied
+    in rounds: round ``r`` holds each target's ``r``-th detection of the step, and its
+    updates run as one batch (:func:`_kf_update_batch`, bit for bit the per-detection
+    update); each target still sees its detections in order, and ``nis`` keeps the applied
+    order. :func:`update_naive` is the one-at-a-time reference.
     """
+    if not detections:
+        return replace(bank, nis=()) if bank.nis else bank
+    checked = sorted(((d.step, d.sender, d.target_id, d.key, d) for d in detections), key=lambda c: c[:3])
+    tracks = dict(bank.tracks)
+    step, dup, oos = bank.step, bank.duplicates, bank.out_of_sequence
+    nis: list[tuple[int, float]] = []
+    start = 0
+    while start < len(checked):
+        d_step = checked[start][0]
+        end = start
+        while end < len(checked) and checked[end][0] == d_step:
+            end += 1
+        if d_step > step:
+            step = d_step
+            tracks = _predict_tracks(tracks, step, cfg, dt_s, bounds_m)
+        # round r: the r-th detection of each target in this step, in applied order
+        rounds: list[list[int]] = []
+        seen: dict[int, int] = {}
+        for i in range(start, end):
+            r = seen.get(checked[i][2], 0)
+            seen[checked[i][2]] = r + 1
+            if r == len(rounds):
+                rounds.append([])
+            rounds[r].append(i)
+        for members in rounds:
+            batch = []
+            for i in members:
+                _, _, tid, key, d = checked[i]
+                t = tracks.get(tid)
+                if t is None:
+                    tracks[tid] = _predict_tracks({tid: new_track(d, cfg)}, step, cfg, dt_s, bounds_m)[tid]
+                elif key in t.applied:
+                    dup += 1
+                elif d_step < t.step:
+                    oos += 1
+                else:
+                    batch.append((i, t, d))
+            if not batch:
+                continue
+            if len(batch) < _BATCH_MIN:
+                # eq. 3.18-3.22 with R = variance I2 (3.12), one detection at a time
+                done = [_kf_update(t.x, t.P, np.array(d.position_m, dtype=float), float(d.variance_m2))
+                        for _, t, d in batch]
+                xs = [u[0] for u in done]
+                ps = [0.5 * (u[1] + u[1].T) for u in done]
+                es = [u[2] for u in done]
+            else:
+                # eq. 3.18-3.22 with R = variance I2 (3.12), one batch
+                xs, ps, es = _kf_update_batch(np.array([t.x for _, t, _ in batch]),
+                                              np.array([t.P for _, t, _ in batch]),
+                                              np.array([d.position_m for _, _, d in batch], dtype=float),
+                                              np.array([d.variance_m2 for _, _, d in batch], dtype=float))
+                ps = 0.5 * (ps + np.swapaxes(ps, -1, -2))
+                es = es.tolist()
+            for n, (i, t, d) in enumerate(batch):
+                key, tid = checked[i][3], checked[i][2]
+                nis.append((i, es[n]))
+                lo = t.step - KEY_MEMORY_STEPS
+                applied = frozenset([k for k in t.applied if k[1] >= lo] + [key])
+                tracks[tid] = Track(tid, xs[n], ps[n], t.step, max(t.last_detection_step, d_step), applied)
+        start = end
+    nis.sort()
+    return replace(bank, tracks=tracks, step=step, duplicates=dup, out_of_sequence=oos,
+                   nis=tuple(e for _, e in nis))
+
+
+def update_naive(bank: TrackBank, detections: Sequence[Detection], cfg: TrackingConfig, dt_s: float,
+                 bounds_m: tuple[float, float, float, float] | None = None) -> TrackBank:
+    """Reference for :func:`update`: the detections one at a time through :func:`_kf_update`."""
     if not detections:
         return replace(bank, nis=()) if bank.nis else bank
     checked = sorted(((d.step, d.sender, d.target_id, d.key, np.array(d.position_m, dtype=float),

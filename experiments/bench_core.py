@@ -12,7 +12,8 @@ world); then ``core_step`` of ``uav_0`` at the next step is timed repeatedly on 
 inputs (the step is pure; the planner's scratch ``Workspace`` is made once and passed in, as
 the agent node does), the fast path and the reference path (``advance_naive`` +
 ``plan_naive``, ``reference=True``). Figures are medians over the repetitions (``ms_p10`` and
-``ms_p90`` show the spread of the fast step); stage figures time the stages' calls alone on
+``ms_p90`` show the spread of the fast step, ``ms_min`` its fastest repetition: the figure
+least inflated by other processes on a busy machine); stage figures time the stages' calls alone on
 the same inputs (``plan_ms`` includes the route's ``next_point``, ``route_ms`` is that call
 alone; ``safety_ms`` is the safety layer on the plan's input, ``safety_binding_ms`` the layer
 where it must change the input: 100 m short of the airfield at 30 m/s, pushed into it). Other
@@ -201,7 +202,8 @@ def run_case(grid: tuple[int, int], n: int, reps_scale: float = 1.0, naive: bool
     workspace = new_workspace(core)
     times = _times_ms(lambda: core_step(core, sense, shares, workspace), reps)
     row = {"grid": f"{grid[0]}x{grid[1]}", "n": n, "cells": cells, "ms_per_agent_step": statistics.median(times),
-           "ms_p10": float(np.percentile(times, 10)), "ms_p90": float(np.percentile(times, 90)), "reps": reps}
+           "ms_p10": float(np.percentile(times, 10)), "ms_p90": float(np.percentile(times, 90)),
+           "ms_min": min(times), "reps": reps}
     if naive:
         nreps = max(3, int(reps_scale * min(30, 2e5 / cells)))
         row["naive_ms_per_agent_step"] = _median_ms(lambda: core_step(core, sense, shares, reference=True), nreps)

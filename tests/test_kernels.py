@@ -1,0 +1,200 @@
+"""Batched fast paths against the per-item reference code they replace on the hot path.
+
+The filters' measurement update batched over targets (``agent.tracking``): the same
+arithmetic per row, so the results are compared bit for bit with the one-at-a-time
+reference (and with filterpy's ``KalmanFilter.update``, the reference filter).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from agent import tracking as T
+from common.config import TrackingConfig
+from common.messages import Detection
+
+CFG = TrackingConfig(accel_sigma_mps2=0.3, init_velocity_sigma_mps=10.0)
+BOUNDS = (0.0, 400.0, 0.0, 300.0)
+
+
+def _spd(rng, m):
+    a = rng.normal(size=(m, 4, 4))
+    p = a @ np.swapaxes(a, -1, -2) * rng.uniform(0.1, 100.0, size=(m, 1, 1)) + np.eye(4)
+    return 0.5 * (p + np.swapaxes(p, -1, -2))
+
+
+def _bank_equal(a: T.TrackBank, b: T.TrackBank) -> None:
+    assert sorted(a.tracks) == sorted(b.tracks)
+    for tid in a.tracks:
+        ta, tb = a.tracks[tid], b.tracks[tid]
+        np.testing.assert_array_equal(ta.x, tb.x)
+        np.testing.assert_array_equal(ta.P, tb.P)
+        assert (ta.step, ta.last_detection_step, ta.applied) == (tb.step, tb.last_detection_step, tb.applied)
+    assert (a.step, a.duplicates, a.out_of_sequence, a.lost, a.nis) == (b.step, b.duplicates, b.out_of_sequence,
+                                                                         b.lost, b.nis)
+
+
+def test_batched_kalman_update_is_the_single_update_bit_for_bit():
+    rng = np.random.default_rng(3)
+    for m in (1, 2, 3, 7, 20):
+        x, p = rng.normal(scale=100.0, size=(m, 4)), _spd(rng, m)
+        z, var = rng.normal(scale=100.0, size=(m, 2)), rng.uniform(0.5, 50.0, size=m)
+        xb, pb, nb = T._kf_update_batch(x, p, z, var)
+        for i in range(m):
+            xr, pr, nr = T._kf_update(x[i], p[i], z[i], float(var[i]))
+            np.testing.assert_array_equal(xb[i], xr)
+            np.testing.assert_array_equal(pb[i], pr)
+            assert nb[i] == nr
+
+
+def test_batched_kalman_update_is_filterpys_update_bit_for_bit():
+    from filterpy.kalman import KalmanFilter
+
+    rng = np.random.default_rng(4)
+    x, p = rng.normal(size=(5, 4)), _spd(rng, 5)
+    z, var = rng.normal(size=(5, 2)), rng.uniform(1.0, 9.0, size=5)
+    xb, pb, _ = T._kf_update_batch(x, p, z, var)
+    for i in range(5):
+        kf = KalmanFilter(dim_x=4, dim_z=2)
+        kf.H = np.hstack([np.eye(2), np.zeros((2, 2))])
+        kf.inv = T._inv2
+        kf.x, kf.P = x[i].copy(), p[i].copy()
+        kf.update(z[i], R=float(var[i]))
+        np.testing.assert_array_equal(xb[i], kf.x)
+        np.testing.assert_array_equal(pb[i], kf.P)
+
+
+def test_batched_update_rejects_a_singular_innovation_covariance():
+    p = np.zeros((3, 4, 4))
+    try:
+        T._kf_update_batch(np.zeros((3, 4)), p, np.zeros((3, 2)), np.array([1.0, 0.0, 1.0]))
+    except ValueError as exc:
+        assert "positive definite" in str(exc)
+    else:
+        raise AssertionError("a zero S was accepted")
+
+
+_det = st.tuples(st.integers(0, 3), st.integers(0, 5), st.integers(0, 7),
+                 st.floats(0.0, 400.0), st.floats(0.0, 300.0), st.floats(0.5, 40.0))
+
+
+@settings(max_examples=60, deadline=None)
+@given(first=st.lists(_det, max_size=30), second=st.lists(_det, max_size=30))
+def test_update_in_rounds_equals_the_one_at_a_time_reference(first, second):
+    # several senders and steps, repeats (duplicates), new targets, later steps that predict
+    # the bank first, and a second batch with older steps (out of sequence)
+    def dets(rows, step0):
+        return [Detection(f"uav_{s}", step0 + k, tid, (x, y), var) for k, s, tid, x, y, var in rows]
+
+    fast = T.update(T.TrackBank(), dets(first, 2), CFG, 0.5, bounds_m=BOUNDS)
+    ref = T.update_naive(T.TrackBank(), dets(first, 2), CFG, 0.5, bounds_m=BOUNDS)
+    _bank_equal(fast, ref)
+    fast = T.update(T.predict_to(fast, 6, CFG, 0.5, bounds_m=BOUNDS), dets(second, 4), CFG, 0.5, bounds_m=BOUNDS)
+    ref = T.update_naive(T.predict_to(ref, 6, CFG, 0.5, bounds_m=BOUNDS), dets(second, 4), CFG, 0.5,
+                         bounds_m=BOUNDS)
+    _bank_equal(fast, ref)
+
+
+def test_update_of_many_targets_applies_each_detection_once_in_order():
+    rng = np.random.default_rng(5)
+    dets = [Detection(f"uav_{s}", 3, tid, tuple(rng.uniform(0, 300, 2)), 4.0) for s in range(3) for tid in range(6)]
+    bank = T.update(T.TrackBank(), dets[:6], CFG, 0.5)
+    fast = T.update(bank, dets + dets[:4], CFG, 0.5)
+    ref = T.update_naive(bank, dets + dets[:4], CFG, 0.5)
+    _bank_equal(fast, ref)
+    # 6 first detections made the tracks; the repeats of them and the 4 extra copies are duplicates
+    assert fast.duplicates == 10 and len(fast.nis) == 12
+
+
+# --------------------------------------------------------------------------- knowledge map
+
+
+def test_flush_is_the_masked_store_bit_for_bit():
+    from agent import knowledge as K
+
+    rng = np.random.default_rng(6)
+    v = (rng.normal(size=(37, 53)) * np.logspace(-45, 2, 37)[:, None]).astype(np.float32)
+    v[0, :4] = [np.float32(-0.0), np.float32(K.FLUSH_BELOW), np.nextafter(np.float32(K.FLUSH_BELOW), 0),
+                np.float32(np.inf)]
+    v[1, :3] = [1e-40, -1e-40, np.finfo(np.float32).tiny]  # subnormals and the smallest normal
+    ref = v.copy()
+    ref[ref < K.FLUSH_BELOW] = 0.0
+    K._flush(v)
+    np.testing.assert_array_equal(v.view(np.int32), ref.view(np.int32))  # +0.0, never -0.0
+    assert (v >= 0).all()
+
+
+def test_summary_is_the_block_means_of_the_map():
+    from agent import knowledge as K
+    from common.config import RegionConfig
+
+    rng = np.random.default_rng(7)
+    for grid, blocks in (((160, 100), (16, 10)), ((53, 37), (5, 4)), ((16, 10), (16, 10))):
+        kmap = K.new_map(RegionConfig(grid=grid))
+        kmap = K.KnowledgeMap(kmap.region, kmap.grid, rng.random(kmap.grid.shape).astype(np.float32), 0)
+        s = K.summary(kmap, blocks)
+        ny, nx = kmap.grid.shape
+        ex, ey = (np.arange(blocks[0] + 1) * nx) // blocks[0], (np.arange(blocks[1] + 1) * ny) // blocks[1]
+        ref = np.array([[kmap.values[ey[i]:ey[i + 1], ex[j]:ex[j + 1]].astype(np.float64).mean()
+                         for j in range(blocks[0])] for i in range(blocks[1])])
+        assert s.shape == ref.shape
+        np.testing.assert_allclose(s, ref, rtol=1e-13)
+
+
+# --------------------------------------------------------------------------- planner
+
+
+def test_gaussian_columns_are_the_capped_exponential_bit_for_bit():
+    from agent import controller as C
+
+    rng = np.random.default_rng(8)
+    centres = np.linspace(0.0, 2400.0, 1600)
+    means = np.concatenate([rng.uniform(-100.0, 2500.0, 30), [centres[3]]])
+    sigmas = np.concatenate([rng.uniform(1.5, 300.0, 30), [1.5]])
+    # the capped formula it replaces: exp(-min(z^2 / 2, 700))
+    z = (centres[:, None] - means[None, :]) / sigmas[None, :]
+    ref = np.exp(-np.minimum(0.5 * z * z, C._EXP_ARG_CAP64))
+    got = C._gauss_cols(centres, means, sigmas)
+    np.testing.assert_array_equal(got, ref)
+    assert (got > 0).all() and got.max() == 1.0
+
+
+def test_far_field_is_the_wide_terms_sum_to_its_stated_error():
+    from agent import controller as C
+    from common.grid import Grid
+
+    grid = Grid.from_region((0.0, 1000.0), (2400.0, 1500.0), (800, 500))
+    rng = np.random.default_rng(9)
+    # agents inside, on the edge and just outside; cameras as small as the criterion admits
+    pos = np.vstack([rng.uniform((0, 1000), (2400, 2500), size=(9, 2)), [[0.0, 1000.0], [2500.0, 900.0]]])
+    hw = rng.uniform((50.0, 40.0), (150.0, 120.0), size=(len(pos), 2))
+    t, c, _ = C._inverse_exp_sum(C._repulsion_ratio(grid, pos, hw))
+    n_w = C._wide_terms(grid, t, hw)
+    assert n_w >= 4
+    sigma = hw.min(axis=0) / np.sqrt(2.0 * t[n_w - 1])
+    assert (np.array([2400.0, 1500.0]) <= C._FAR_SPAN_SIGMAS * sigma + grid.dx_m).all()
+    k = C._FAR_DEGREE + 1
+    out_x, out_y = np.empty((grid.nx, k)), np.empty((grid.ny, k))
+    C._far_field(grid, pos, hw, t[:n_w], c[:n_w], out_x, out_y)
+    xs, ys = grid.x_centers_m, grid.y_centers_m
+    exact = np.zeros(grid.shape)
+    for (px, py), (hx, hy) in zip(pos, hw):
+        for m in range(n_w):
+            exact += c[m] * np.outer(np.exp(-t[m] * ((ys - py) / hy) ** 2), np.exp(-t[m] * ((xs - px) / hx) ** 2))
+    assert np.abs(out_y @ out_x.T - exact).max() <= C.FARFIELD_ATOL * len(pos)
+
+
+def test_far_field_is_off_on_small_grids_and_for_few_agents():
+    from agent import controller as C
+    from common.grid import Grid
+
+    small = Grid.from_region((0.0, 1000.0), (2400.0, 1500.0), (160, 100))
+    big = Grid.from_region((0.0, 1000.0), (2400.0, 1500.0), (800, 500))
+    hw = np.full((19, 2), 100.0)
+    t, _, _ = C._inverse_exp_sum(10)
+    assert C._wide_terms(small, t, hw) == 0
+    assert C._wide_terms(big, t, hw) > 0
+    # one agent's wide terms fill fewer columns than the basis: not merged
+    assert C._wide_terms(big, t, hw[:1]) == 0
