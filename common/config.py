@@ -387,11 +387,13 @@ class ControllerGains:
                                doc="amplitude of eq. 4.9: \"norm\" = sqrt(|sigma_state|) as printed, "
                                    "\"mean\" = sqrt(mean sigma_state) as the text says",
                                src="thesis 4.2 eq. 4.9 and the text above it")
-    tracked_sigma_fraction: float = _f(0.0, ge=0.0,
+    tracked_sigma_fraction: float = _f(1.0 / 3.0, ge=0.0,
                                        doc="a target whose predicted position sigmas are at most this fraction of "
                                            "the own camera's half widths is tracked well enough and does not "
                                            "attract (0: no gate; 1/3: 3 sigma inside the footprint)",
-                                       src=_ours("issue 12: the team otherwise circles the targets it knows"))
+                                       src=_ours("the team otherwise circles the targets it knows: four static "
+                                                 "targets in 1200 x 800 m, 3 agents, 200 steps, seeds 1-4: all four "
+                                                 "found on 4 of 4 seeds with 1/3, on 1 of 4 with 0"))
 
 
 @dataclass(frozen=True)

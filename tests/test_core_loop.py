@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 from pathlib import Path
 
 import numpy as np
@@ -49,6 +51,9 @@ def team_run(sc, steps, drop=lambda sender, receiver, step: False, reference=Fal
 
 def single(seed, steps):
     sc = load_scenario(DEFAULT).with_overrides(agents=1, targets=1, seed=seed)
+    # the thesis's follower: a target attracts however well it is tracked (with the
+    # tracked-well-enough gate a lone agent leaves a target it knows to search)
+    sc = dataclasses.replace(sc, controller=dataclasses.replace(sc.controller, tracked_sigma_fraction=0.0))
     rows = []
     for k, tr, cores, outs in team_run(sc, steps):
         t = cores["uav_0"].tracks.tracks.get(0)

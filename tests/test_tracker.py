@@ -404,10 +404,10 @@ def no_id_scenario(seed, pd=0.9, false_alarms=0.5):
 
 # measured (seed 7, 160 steps): Pd 1 without false alarms no step of any agent with two
 # confirmed tracks near one target (loss 0 and 0.3); Pd 0.9 with 0.5 false alarms per
-# footprint 4 of 629 (loss 0) and 0 of 780 (loss 0.3), transients of a track a false alarm
-# pulled away before it is deleted
+# footprint, with the tracked-well-enough gate (agents leave and come back to targets),
+# 13 of 495 (loss 0), transients of a track a false alarm pulled away before it is deleted
 @pytest.mark.parametrize("loss, pd, false_alarms, allowed", [(0.0, 1.0, 0.0, 0.0), (0.3, 1.0, 0.0, 0.0),
-                                                             (0.0, 0.9, 0.5, 0.01), (0.3, 0.9, 0.5, 0.01)])
+                                                             (0.0, 0.9, 0.5, 0.03), (0.3, 0.9, 0.5, 0.03)])
 def test_three_agents_have_no_duplicated_tracks_of_one_target(loss, pd, false_alarms, allowed):
     sc = no_id_scenario(7, pd, false_alarms)
     gate_m = 25.0
@@ -431,6 +431,8 @@ def test_three_agents_have_no_duplicated_tracks_of_one_target(loss, pd, false_al
 def test_the_core_without_identities_shares_and_plans_on_confirmed_tracks_only():
     from agent.core import cost_terms_of
     sc = no_id_scenario(7, pd=1.0, false_alarms=0.0).with_overrides(agents=1)
+    # every confirmed track attracts (no tracked-well-enough gate), tentative ones never
+    sc = dataclasses.replace(sc, controller=dataclasses.replace(sc.controller, tracked_sigma_fraction=0.0))
     saw_tentative_only = saw_confirmed = False
     for k, tr, cores, outs in team_picture(sc, 120, 0.0, seed=1):
         core, out = cores["uav_0"], outs["uav_0"]
