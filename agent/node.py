@@ -21,8 +21,10 @@ after which it gives up and logs. A peer whose token has gone away (seen alive, 
 not waited for; its missing share counts as late. With every process alive the shares an
 agent steps with are therefore the same in every run at any N, and so are the maps. The wait
 blocks: shares arrive through a callback subscriber that appends each payload to a bounded
-queue of its sender and sets an event; the main loop sleeps on that event (re-checking
-liveliness every ``LIVELINESS_CHECK_S``).
+queue of its sender; the main loop sleeps on one event, set once every awaited peer has a
+share queued (``SenderQueues.wake_when``), when a liveliness token comes or goes, or when the
+node is asked to stop -- one wake-up per step instead of one per share, and no polling. The
+shares are then decoded together, on the main thread.
 
 Edges: every subscription checks a payload's size against its kind's cap
 (``codec.SIZE_CAPS``) from its length before it is copied, and queues it in one bounded
@@ -56,6 +58,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
+import resource
 import threading
 import time
 from pathlib import Path
@@ -81,11 +84,19 @@ log = logging.getLogger("swarmtrack.agent")
 FINAL_LINGER_S = 30.0       # default: after the run's final step, serve map queries this long, then exit
 SHARE_QUEUE_PER_SENDER = 64  # payloads of one sender held between two drains (a step drains them all)
 QUEUE_PER_SENDER = 64        # Senses, and operator changes of one kind, of one claimed sender
-LIVELINESS_CHECK_S = 0.05   # while waiting for a share: how often to look whether its sender is gone
 PEER_MAP_TIMEOUT_S = 0.5    # one map query to a peer when joining late
 CONTROL_KINDS = ("mission_weights", "fault_change")
 
 
+
+
+def _sleeps() -> int | None:
+    """How often the calling thread has slept so far (voluntary context switches: waits for
+    an event, and for the GIL while a callback thread holds it; None where unknown), for the log."""
+    try:
+        return resource.getrusage(resource.RUSAGE_THREAD).ru_nvcsw
+    except (AttributeError, OSError):
+        return None
 
 
 class AgentNode:
@@ -115,7 +126,10 @@ class AgentNode:
         self.cmd_pub = session.declare_publisher(keys.cmd(run, agent_id), congestion_control=block)
         self.edges_pub = session.declare_publisher(keys.edges(run, agent_id), congestion_control=block)
         control_kind = {keys.mission_weights(run): "mission_weights", keys.faults(run): "fault_change"}
-        self.alive = LivelinessWatcher(session, keys.all_alive(run))
+        # a peer's token going away ends a wait for its share: same event as the shares
+        self.alive = LivelinessWatcher(session, keys.all_alive(run), event=self.shares.event)
+        # a stop request (signal, parent gone) must end either wait too (no timed polling)
+        threading.Thread(target=self._wake_on_stop, name="stop-wake", daemon=True).start()
         caps = codec.SIZE_CAPS
         if onboard is None:
             sensing = subscribe_edge(session, keys.sense(run, agent_id), self.sense_inbox, "sense", caps["sense"],
@@ -139,6 +153,11 @@ class AgentNode:
         self.queryable = session.declare_queryable(keys.map_query(run, agent_id), self._on_map_query)
         # declared last: whoever sees the token can rely on our subscriptions existing
         self.token = session.liveliness().declare_token(keys.alive(run, agent_id))
+
+    def _wake_on_stop(self) -> None:
+        self.stop.wait()
+        self.wake.set()
+        self.shares.event.set()
 
     def _onboard_ports(self, onboard: OnboardConfig) -> OnboardPorts:
         from agent.mavlink import MavlinkVehicle  # pymavlink: only in this mode
@@ -250,13 +269,16 @@ class AgentNode:
             if waiting:
                 waiting -= self._gone(waiting)
             if not waiting:
-                return
+                break
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 log.warning("step %d: no share from %s within the stall limit of %.1f s", self.rs.step,
                             sorted(waiting), stall_s)
-                return
-            ev.wait(min(remaining, LIVELINESS_CHECK_S))
+                break
+            # arrivals since the drain count: nothing is missed between the drain and the wait
+            self.shares.wake_when(waiting)
+            ev.wait(remaining)
+        self.shares.wake_when(None)
 
     # ------------------------------------------------------------------ loop
 
@@ -265,6 +287,7 @@ class AgentNode:
         spent = dict.fromkeys(("idle", "wait", "receive", "core", "publish"), 0.0)
         cpu_spent = dict.fromkeys(spent, 0.0)
         steps = 0
+        switches = [None, None]  # the main thread's sleeps (wake-ups) at the first and the last step
         done_by = None  # after the final step: when to exit unless told earlier
         while not self.stop.is_set():
             ti, ci = clock(), cpu_clock()
@@ -274,7 +297,11 @@ class AgentNode:
                 if done_by is not None and time.monotonic() > done_by:
                     log.info("run over (final step done %.1f s ago): exiting", self.linger_s)
                     break
-                self.wake.wait(0.2 if self.ports is None else self.ports.wait_s(self.rs.step))
+                if self.ports is not None:
+                    timeout_s = self.ports.wait_s(self.rs.step)
+                else:  # woken by a Sense, an operator change or a stop request; else the linger's end
+                    timeout_s = None if done_by is None else max(0.0, done_by - time.monotonic())
+                self.wake.wait(timeout_s)
                 self.wake.clear()
                 self._drain_shares()
                 spent["idle"] += clock() - ti
@@ -314,6 +341,7 @@ class AgentNode:
                 done_by = time.monotonic() + self.linger_s
                 self.publish_edges()
             t4, c4 = clock(), cpu_clock()
+            switches[steps == 0] = _sleeps()
             for name, dt, dc in (("wait", t1 - t0, c1 - c0), ("receive", t2 - t1, c2 - c1), ("core", t3 - t2, c3 - c2),
                                  ("publish", t4 - t3, c4 - c3)):
                 spent[name] += dt
@@ -326,6 +354,9 @@ class AgentNode:
                      self.rs.total)
             if self.rs.delayed_total:
                 log.info("%d share(s) delayed by the link model", self.rs.delayed_total)
+            if steps > 1 and None not in switches:
+                log.info("main thread slept %.1f times per step (voluntary context switches: waits for "
+                         "messages and for the GIL)", (switches[0] - switches[1]) / (steps - 1))
         return 0
 
     def _recover_map(self, k: int, roster: tuple[str, ...]) -> None:
@@ -368,6 +399,26 @@ class AgentNode:
             sub.undeclare()
         self.alive.close()
         self.queryable.undeclare()
+
+
+# what the core imports on first use, in a step (agent.association: scipy.stats for a chi-square
+# band, scipy.optimize for the assignment; agent.knowledge: scipy.fft, scipy.ndimage); measured:
+# scipy.stats alone is ~25 MiB of private memory and a stall of ~0.3 s in the step that needs it
+STEP_IMPORTS = ("scipy.stats", "scipy.optimize", "scipy.fft", "scipy.ndimage")
+
+
+def warm_up(scenario_path: str | Path) -> None:
+    """Build what every agent of this scenario builds alike when it starts -- the core's
+    per-process caches (``agent.core.new_core``: e.g. the controller's repulsion fit, tens of
+    milliseconds) and the modules its steps import on first use (``STEP_IMPORTS``) -- so that
+    agents forked afterwards (``experiments.forkserver``) share them instead of each building
+    them again. Opens no session and starts no thread."""
+    import importlib
+
+    for name in STEP_IMPORTS:
+        importlib.import_module(name)
+    scenario = load_scenario(Path(scenario_path))
+    new_workspace(new_core(scenario.agent_ids()[0], scenario))
 
 
 def build_parser() -> argparse.ArgumentParser:

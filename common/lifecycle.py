@@ -19,7 +19,10 @@ parent process. The launcher starts every child (and every restarted agent) from
 that runs ``experiments.launcher.launch`` -- the main thread of a ``swarmtrack run`` process,
 also in a sweep, whose worker threads start whole launcher processes, not nodes -- and that
 thread ends the children before ``launch`` returns, so no node outlives its starting thread
-while the launcher lives.
+while the launcher lives. With the launcher's fork server (``experiments.forkserver``) a node's
+parent is the server, a single-threaded process that the launcher started the same way: the
+server takes the parent-death signal relative to the launcher and names itself in
+``PARENT_PID_ENV`` for its children, so the chain launcher -> server -> node ends as one.
 """
 
 from __future__ import annotations

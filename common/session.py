@@ -449,7 +449,9 @@ class SenderQueues:
 
     Senders outside ``senders`` share the queue of :data:`common.edges.UNKNOWN` (made-up ids
     cannot grow memory). A full queue drops its OLDEST payload (the newest are the useful
-    ones), counted ``evicted`` in ``counters``. ``event`` is set on every arrival.
+    ones), counted ``evicted`` in ``counters``. ``event`` is set on every arrival, unless
+    :meth:`wake_when` names the senders a waiter needs: then only once each of them has
+    had an arrival (one wake-up per lockstep step instead of one per message).
     """
 
     def __init__(self, per_queue: int, counters: EdgeCounters, senders: Collection[str] = (),
@@ -462,6 +464,22 @@ class SenderQueues:
         self.event = event if event is not None else threading.Event()
         self._lock = threading.Lock()
         self._queues: dict[tuple[str, str], deque[tuple[str, bytes]]] = {}
+        self._awaited: set[str] | None = None
+
+    def wake_when(self, senders: Collection[str] | None) -> None:
+        """Set ``event`` only once every one of ``senders`` has a payload queued (any kind;
+        those already queued count; an empty collection sets it at once); None: on every
+        arrival again. The waiter re-checks what it drained: a payload that turns out not to
+        be the awaited one (malformed, refused) only means it waits again."""
+        with self._lock:
+            if senders is None:
+                self._awaited = None
+                return
+            queued = {who for (_, who), q in self._queues.items() if q}
+            self._awaited = {self.bucket(s) for s in senders} - queued
+            done = not self._awaited
+        if done:
+            self.event.set()
 
     def bucket(self, sender: str | None) -> str:
         """The queue's sender for a claimed ``sender`` (None: cannot tell)."""
@@ -478,6 +496,11 @@ class SenderQueues:
                 q.popleft()
                 self.counters.add(kind, who, "evicted")
             q.append((key, payload))
+            awaited = self._awaited
+            if awaited is not None:
+                awaited.discard(who)
+                if awaited:
+                    return
         self.event.set()
 
     def drain(self) -> list[tuple[str, str, str, bytes]]:
@@ -528,15 +551,19 @@ class LivelinessWatcher:
     ``alive()`` the current set; ``events()`` drains ``(id, is_alive, recv_time_s)`` transitions
     (a token declared while the history query is in flight is reported twice by Zenoh; the
     duplicate is dropped here);
-    ``wait_for(expected, timeout_s)`` blocks until all of ``expected`` are alive. Use as a
+    ``wait_for(expected, timeout_s)`` blocks until all of ``expected`` are alive; ``event``, if
+    given, is set on every transition too (a node waiting on one event for messages and
+    departures alike). Use as a
     context manager or call :meth:`close` (before the session closes, or let the session do it).
     """
 
-    def __init__(self, session: zenoh.Session, key_expr: str, clock: Callable[[], float] = time.time):
+    def __init__(self, session: zenoh.Session, key_expr: str, clock: Callable[[], float] = time.time,
+                 event: threading.Event | None = None):
         self._cond = threading.Condition()
         self._alive: set[str] = set()
         self._events: list[tuple[str, bool, float]] = []
         self._clock = clock
+        self._event = event  # also set on every transition: a waiter on it needs no polling
         self._sub = session.liveliness().declare_subscriber(key_expr, self._on_sample, history=True)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -552,6 +579,8 @@ class LivelinessWatcher:
                 self._alive.discard(who)
             self._events.append((who, is_alive, self._clock()))
             self._cond.notify_all()
+        if self._event is not None:
+            self._event.set()
 
     def alive(self) -> frozenset[str]:
         with self._cond:

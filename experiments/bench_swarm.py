@@ -17,8 +17,9 @@ hold: 1 when all agree) and ``agents_lost`` (agents that left the roster or answ
 map query), ``launch_s`` (seconds from the launcher's start to the first step: the processes'
 start-up, the run record's ``launch_s``) and the agent processes' resident
 memory at the end of the steady window (``agent_rss_mib``: median over the agents,
-``agent_rss_max_mib``, and ``agent_anon_mib``: the private anonymous part, what one more agent
-costs; from ``/proc/<pid>/status``, ``summary.json``'s ``cpu``).
+``agent_rss_max_mib``, ``agent_anon_mib``: the private anonymous part, what one more agent
+costs, from ``/proc/<pid>/status``; and ``agent_pss_mib``, the proportional set size from
+``/proc/<pid>/smaps_rollup``: shared pages split among the processes using them; ``summary.json``'s ``cpu``).
 ``--steps`` takes one count for every N or one per N (``--n 50,100 --steps 40,20``).
 
 With ``--secure`` each N is measured twice, plain then secure (``RunOptions.secure``: mutual
@@ -135,5 +136,6 @@ def bench_line(base, n: int, steps: int, rounds: int, secure: bool, say_secure: 
         line.update({k: cpu[k] for k in ("agent_ms_per_step", "world_ms_per_step", "launcher_ms_per_step",
                                          "total_ms_per_step", "cores_busy")})
         line["cpu_bound_steps_per_s"] = round(1e3 * cpu["cores"] / cpu["total_ms_per_step"], 1)
-        line.update({k: cpu[k] for k in ("agent_rss_mib", "agent_rss_max_mib", "agent_anon_mib") if k in cpu})
+        line.update({k: cpu[k] for k in ("agent_rss_mib", "agent_rss_max_mib", "agent_anon_mib", "agent_pss_mib")
+                     if k in cpu})
     return line

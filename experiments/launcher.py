@@ -4,7 +4,12 @@ Opens a Zenoh router (a Python session in router mode on a free loopback port; m
 here, 20 clients through one router ran about twice the all-to-all rounds of a 20-peer
 mesh), records the run's key space on it, starts one OS process per agent and the world
 as clients, shows progress, and ends every child it started, by PID: at the end, on
-Ctrl-C or SIGTERM (a batch system or a sweep stopping it), or when a child fails. An
+Ctrl-C or SIGTERM (a batch system or a sweep stopping it), or when a child fails. The world
+and the agents are forked by a pre-imported fork server (``experiments.forkserver``, started
+before anything else; ``RunOptions.fork``): each is still its own process with its own PID,
+ended by that PID, and stops when the launcher dies (the server ends with its starter, its
+children with it); the imports (~0.5 s of CPU per process) are paid once instead of N + 1
+times. Without ``fork`` (or where the server cannot start) each is a new program. An
 agent killed by a signal is a fault under study (the world drops it from the roster and
 the run goes on); an agent or world that exits with an error ends the run with a message
 naming it and the tail of its log.
@@ -49,6 +54,7 @@ from common.lifecycle import PARENT_PID_ENV
 from common.mapquery import query_map
 from common.messages import MapSnapshot
 from common.session import DEFAULT_LEASE_MS, MeshConfig, free_port, open_session, tls_files_in
+from experiments.forkserver import ForkedProcess, ForkServer, ForkServerError
 from experiments.recorder import Recorder, load_records
 
 
@@ -104,6 +110,7 @@ class RunOptions:
     secure: bool = False           # mutual TLS and the roster's access rules (module docstring)
     certs_dir: Path | None = None  # with secure: the fleet's directory (default: a temporary one)
     vehicles: str = "world"        # "mavlink": stand-in vehicles over MAVLink, no world (module docstring)
+    fork: bool = True              # start the world and agents from a pre-imported fork server (module docstring)
 
 
 @dataclass(frozen=True)
@@ -125,7 +132,7 @@ class RunContext:
 @dataclass
 class _Child:
     name: str
-    proc: subprocess.Popen
+    proc: "subprocess.Popen | ForkedProcess"
     log_path: Path
 
     def tail(self, n: int = 15) -> str:
@@ -137,8 +144,12 @@ class _Child:
 
 
 def _spawn(name: str, module: str, args: list[str], log_dir: Path, env: dict[str, str],
-           log_name: str | None = None) -> _Child:
+           log_name: str | None = None, server: ForkServer | None = None) -> _Child:
+    """Start ``python -m module args`` logging to ``<log_name or name>.log``: forked by
+    ``server`` if given (imports already done), else as a new program."""
     log_path = log_dir / f"{log_name or name}.log"
+    if server is not None:
+        return _Child(name, server.spawn(module, args, log_path, env), log_path)
     log_file = open(log_path, "wb")
     proc = subprocess.Popen([sys.executable, "-m", module, *args], stdout=log_file, stderr=subprocess.STDOUT,
                             stdin=subprocess.DEVNULL, env=env, start_new_session=True)
@@ -174,7 +185,9 @@ def _cpu_s(pid: int) -> float | None:
 
 def _memory_mib(pid: int) -> dict[str, float]:
     """``VmRSS`` (resident memory) and ``RssAnon`` (its private, anonymous part) of a live
-    process in MiB, from ``/proc/<pid>/status``; what is unknown is left out."""
+    process in MiB, from ``/proc/<pid>/status``, and ``Pss`` (``/proc/<pid>/smaps_rollup``:
+    each shared page divided by the number of processes mapping it, so the processes' Pss
+    add up to the machine's memory they use); what is unknown is left out."""
     found = {}
     try:
         with open(f"/proc/{pid}/status", "rb") as f:
@@ -182,6 +195,15 @@ def _memory_mib(pid: int) -> dict[str, float]:
                 name, _, value = line.partition(b":")
                 if name in (b"VmRSS", b"RssAnon"):
                     found[name.decode()] = int(value.split()[0]) / 1024  # kB
+    except (OSError, ValueError, IndexError):
+        pass
+    try:  # the proportional share: shared pages divided among the processes that map them
+        with open(f"/proc/{pid}/smaps_rollup", "rb") as f:
+            for line in f:
+                name, _, value = line.partition(b":")
+                if name == b"Pss":
+                    found["Pss"] = int(value.split()[0]) / 1024
+                    break
     except (OSError, ValueError, IndexError):
         pass
     return found
@@ -195,7 +217,9 @@ class _CpuWindow:
     agent processes), ``agent_rss_max_mib``, ``world_rss_mib``, ``launcher_rss_mib`` (router
     and recorder), and ``agent_anon_mib``, the median agent's private anonymous part
     (``RssAnon``: what one more agent costs; the rest of its RSS is mostly shared libraries,
-    held once for all processes)."""
+    held once for all processes) and ``agent_pss_mib``, the median agent's proportional set
+    size (shared pages split among their users: with the fork server the imported modules'
+    pages are shared by every agent)."""
 
     def __init__(self, steps: int, pids: dict[str, int], vehicles: tuple[str, ...] = ()):
         self.lo, self.hi = max(1, steps // 10), max(2, (9 * steps) // 10)
@@ -241,6 +265,9 @@ class _CpuWindow:
                                      "agent_rss_max_mib": round(max(agent_rss), 1)})
             if agent_anon:
                 self.figures["agent_anon_mib"] = round(float(np.median(agent_anon)), 1)
+            agent_pss = [m["Pss"] for k, m in mem.items() if k not in not_agents and "Pss" in m]
+            if agent_pss:
+                self.figures["agent_pss_mib"] = round(float(np.median(agent_pss)), 1)
             self.figures.update({f"{k}_rss_mib": round(mem[k]["VmRSS"], 1) for k in ("world", "launcher")
                                  if "VmRSS" in mem.get(k, {})})
             vehicle_rss = [mem[k]["VmRSS"] for k in self.vehicles if "VmRSS" in mem.get(k, {})]
@@ -384,6 +411,29 @@ def _child_env(opts: RunOptions) -> dict[str, str]:
     return env
 
 
+FORK_PRELOAD = ("agent.node", "world.node")  # what the fork server imports for its children
+
+
+@contextmanager
+def fork_server(wanted: bool, env: dict[str, str], log_dir: Path,
+                calls: list[tuple[str, str]] = ()) -> Iterator[ForkServer | None]:
+    """A fork server with the nodes' modules imported (``experiments.forkserver``) while the
+    block runs, or None: not ``wanted``, no ``os.fork`` here, or it failed to start (said on
+    stderr; the children are then started as new programs). Closed afterwards: it ends any
+    child still running (the caller ends its children before)."""
+    server = None
+    if wanted and hasattr(os, "fork") and sys.platform.startswith("linux"):
+        try:
+            server = ForkServer(list(FORK_PRELOAD), env, log_dir / "forkserver.log", calls=calls)
+        except (ForkServerError, OSError) as exc:
+            print(f"swarmtrack: no fork server ({exc}): starting each process as a new program", file=sys.stderr)
+    try:
+        yield server
+    finally:
+        if server is not None:
+            server.close()
+
+
 def _launch(opts: RunOptions, tls_dir: Path | None) -> dict:
     from experiments.results import write_results  # late: keeps `swarmtrack --help` fast
 
@@ -419,7 +469,7 @@ def _launch(opts: RunOptions, tls_dir: Path | None) -> dict:
 
     def spawn_agent(a: str, log_name: str | None = None) -> _Child:
         return _spawn(a, "agent", ["--id", a, *common_args, *tls_args(a), *opts.agent_args], out / "logs", env,
-                      log_name=log_name)
+                      log_name=log_name, server=server)
 
     lost: list[dict] = []
     restarted: list[dict] = []
@@ -434,13 +484,15 @@ def _launch(opts: RunOptions, tls_dir: Path | None) -> dict:
 
         router_mesh = dataclasses.replace(router_mesh, tls=tls_files_in(tls_dir, "router"),
                                           access_control=access_control(opts.run, sc.agent_ids()))
-    with open_session(router_mesh) as router:
+    # the caches every agent of this scenario would build alike (agent.node.warm_up), built once
+    warm = [("agent.node:warm_up", str(scenario_path))]
+    with fork_server(opts.fork, env, out / "logs", warm) as server, open_session(router_mesh) as router:
         recorder = Recorder(router, opts.run, out / "recording.bin")
         try:
             for a in sc.agent_ids():
                 agents[a] = spawn_agent(a)
             world = _spawn("world", "world", [*common_args, *tls_args("world"), "--start-timeout",
-                                              str(start_timeout_s)], out / "logs", env)
+                                              str(start_timeout_s)], out / "logs", env, server=server)
             pids = {name: c.proc.pid for name, c in every_child().items()}  # current ones, for the step hook
 
             def write_pids() -> None:
@@ -469,6 +521,8 @@ def _launch(opts: RunOptions, tls_dir: Path | None) -> dict:
                            "commands": {name: c.proc.args for name, c in every_child().items()}}
             if tls_dir is not None:  # the directory only (a temporary one is gone after the run)
                 launch_info["tls_dir"] = str(tls_dir)
+            if server is not None:  # the children's parent (each child's own PID is in pids.json)
+                launch_info["forkserver"] = {"pid": server.proc.pid, "import_s": server.info.get("import_s")}
             (out / "logs" / "launch.json").write_text(json.dumps(launch_info, indent=2))
             ctx = RunContext(session=router, run=opts.run, endpoint=endpoint, pids=pids,
                              restart_agent=restart_agent, tls_dir=tls_dir)

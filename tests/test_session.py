@@ -238,3 +238,40 @@ def _parse(argv):
     parser = argparse.ArgumentParser()
     ms.add_mesh_arguments(parser)
     return parser.parse_args(argv)
+
+
+def test_wake_when_sets_the_event_once_every_awaited_sender_has_a_payload():
+    q = SenderQueues(8, EdgeCounters(), senders=("a", "b", "c"))
+    q.put("share", "c", "k/c", b"early")  # queued before the wait began: counts
+    q.event.clear()
+    q.wake_when({"a", "b", "c"})
+    assert not q.event.is_set()
+    q.put("share", "a", "k/a", b"1")
+    q.put("share", "zz", "k/zz", b"unknown sender")  # not awaited, wakes nobody
+    q.put("share", "a", "k/a", b"2")
+    assert not q.event.is_set()
+    q.put("share", "b", "k/b", b"3")
+    assert q.event.is_set()
+    assert sorted(p for _, _, _, p in q.drain()) == sorted([b"1", b"2", b"3", b"early", b"unknown sender"])
+    # back to every arrival
+    q.event.clear()
+    q.wake_when(None)
+    q.put("share", "zz", "k/zz", b"x")
+    assert q.event.is_set()
+    # nothing awaited: set at once
+    q.event.clear()
+    q.wake_when(())
+    assert q.event.is_set()
+
+
+def test_a_liveliness_watcher_sets_its_event_when_a_token_comes_and_goes():
+    run, port = _run_id(), ms.free_port()
+    router, client = _router_and_client(port)
+    ev = threading.Event()
+    with ms.open_session(router), ms.open_session(client) as a, ms.open_session(client) as b:
+        with ms.LivelinessWatcher(a, keys.all_alive(run), event=ev) as watcher:
+            token = b.liveliness().declare_token(keys.alive(run, "b"))
+            assert ev.wait(10.0) and watcher.wait_for({"b"}, 10.0) == {"b"}
+            ev.clear()
+            token.undeclare()
+            assert ev.wait(10.0) and watcher.wait_gone("b", 10.0)

@@ -14,7 +14,9 @@ use a long one, e.g. ``--lease-ms 10000``). The only other bound is the stall li
 ``comm.cmd_wait_s``: when no awaited Cmd came and no awaited token went for that long, the
 world gives up on the rest, which are then ``silent`` in that step's Truth (zero input) and
 the run is not exact. The main thread sleeps on one event that the Cmd and liveliness
-callbacks (and a stop request) set; it never polls.
+callbacks (and a stop request) set; it never polls. The Cmd callback sets it only once every
+awaited agent has a Cmd queued (``SenderQueues.wake_when``): one wake-up per step, not one per
+agent.
 
 In realtime mode step k starts at ``t0 + k * dt_s`` by the wall clock and the world uses
 whatever Cmd arrived last from each agent (held), waiting for nobody.
@@ -158,6 +160,7 @@ class WorldNode:
             state = self._receive(state)
             waiting = core.waiting_for(state, self.alive())
             if not waiting or self.stop.is_set():
+                self.cmd_inbox.wake_when(None)
                 return state
             now = time.monotonic()
             if len(waiting) < awaited:
@@ -166,7 +169,10 @@ class WorldNode:
             if remaining <= 0:
                 log.warning("step %d: no cmd from %s for %.1f s (stall limit comm.cmd_wait_s): zero input",
                             state.step, list(waiting), limit_s)
+                self.cmd_inbox.wake_when(None)
                 return state
+            # one wake-up when every awaited Cmd is queued (or a token comes or goes, or stop)
+            self.cmd_inbox.wake_when(waiting)
             self.wake.wait(remaining)
 
     def run_steps(self) -> int:

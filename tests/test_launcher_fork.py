@@ -1,0 +1,52 @@
+"""The launcher's fork server (``RunOptions.fork``): the same run, byte for byte, as with
+processes started as new programs; every child its own PID, a child of the server, ended."""
+
+from __future__ import annotations
+
+import json
+import sys
+import uuid
+from pathlib import Path
+
+import pytest
+
+from common.config import load_scenario
+from experiments.launcher import RunOptions, launch
+
+SMALL = Path(__file__).resolve().parent / "data" / "small.toml"
+
+pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="fork server: Linux only")
+
+
+def _run(tmp: Path, fork: bool) -> Path:
+    sc = load_scenario(SMALL).with_overrides(agents=3, targets=2, steps=25, seed=13)
+    run = f"t-fork{int(fork)}-{uuid.uuid4().hex[:8]}"
+    out = tmp / run
+    launch(RunOptions(scenario=sc, run=run, out_dir=out, progress=False, plots=False, fork=fork))
+    return out
+
+
+def _ppid(log: Path) -> int:
+    """The parent a node took its parent-death signal from (its log's lifecycle line)."""
+    for line in log.read_text().splitlines():
+        if "stops when its parent (pid " in line:
+            return int(line.split("stops when its parent (pid ", 1)[1].split(")", 1)[0])
+    raise AssertionError(f"no lifecycle line in {log}")
+
+
+def test_a_lockstep_run_through_the_fork_server_is_the_run_without_it(tmp_path):
+    forked, spawned = _run(tmp_path, True), _run(tmp_path, False)
+    assert (forked / "metrics.csv").read_bytes() == (spawned / "metrics.csv").read_bytes()
+    assert json.loads((forked / "summary.json").read_text())["exact"] is True
+    info = json.loads((forked / "logs" / "launch.json").read_text())
+    server = info["forkserver"]["pid"]
+    assert "forkserver" not in json.loads((spawned / "logs" / "launch.json").read_text())
+    pids = json.loads((forked / "logs" / "pids.json").read_text())
+    assert set(pids) == {"uav_0", "uav_1", "uav_2", "world"} and len(set(pids.values())) == 4
+    for who, pid in pids.items():
+        assert pid != server and _ppid(forked / "logs" / f"{who}.log") == server, who
+        assert not Path(f"/proc/{pid}").exists(), f"{who} (pid {pid}) still running"
+        # the command line a user would type to start it again by hand
+        assert info["commands"][who][1:3] == ["-m", "world" if who == "world" else "agent"]
+    assert not Path(f"/proc/{server}").exists()
+    assert json.loads((forked / "logs" / "exits.json").read_text()) == dict.fromkeys(pids, 0)
