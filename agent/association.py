@@ -44,20 +44,52 @@ JPDA_MAX_DETECTIONS = 8    # ... or with more detections (events grow combinator
 _UNGATED_MARGIN = 1.0e6
 
 
+def _chi2_cdf_even(x: float, dof: int) -> float:
+    """The chi-square CDF for an even ``dof`` in closed form:
+    ``F(x) = 1 - exp(-x / 2) sum_{i < dof / 2} (x / 2)^i / i!`` (Erlang)."""
+    half = 0.5 * x
+    term = total = 1.0
+    for i in range(1, dof // 2):
+        term *= half / i
+        total += term
+    return 1.0 - math.exp(-half) * total
+
+
+def _chi2_ppf(probability: float, dof: int) -> float:
+    """``chi2.ppf(probability, dof)``: for even ``dof`` (every gate and band here: 2, 4 and
+    ``2 nis_window``) by bisection on the closed-form CDF, to the last bits (a step does not
+    import ``scipy.stats``: 25 MiB per agent process, and a stall at first use); odd ``dof``
+    through scipy."""
+    if dof % 2:
+        from scipy.stats import chi2
+        return float(chi2.ppf(probability, dof))
+    lo, hi = 0.0, max(1.0, 2.0 * dof)
+    while _chi2_cdf_even(hi, dof) < probability:
+        hi *= 2.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if mid in (lo, hi):
+            break
+        if _chi2_cdf_even(mid, dof) < probability:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
 @lru_cache(maxsize=64)
 def gate_threshold(probability: float, dof: int = 2) -> float:
     """The chi-square quantile ``chi2.ppf(probability, dof)`` a gated ``d2`` stays below.
 
-    ``dof = 2`` in closed form ``-2 ln(1 - p)``; other ``dof`` through scipy, imported on
-    first use (agent start-up does not pay for ``scipy.stats``).
+    ``dof = 2`` in closed form ``-2 ln(1 - p)``; other even ``dof`` by the closed-form CDF
+    (:func:`_chi2_ppf`).
     """
     if not 0.0 < probability < 1.0:
         raise ValueError(f"gate probability must be in (0, 1) (got {probability!r})")
     if dof == 2:
         # chi2 cdf with 2 dof is 1 - exp(-x / 2)
         return -2.0 * math.log1p(-probability)
-    from scipy.stats import chi2
-    return float(chi2.ppf(probability, dof))
+    return _chi2_ppf(probability, dof)
 
 
 @lru_cache(maxsize=64)
@@ -65,8 +97,7 @@ def chi2_band(probability: float, dof: int) -> tuple[float, float]:
     """Two-sided ``probability`` band ``(chi2.ppf((1 - p) / 2, dof), chi2.ppf((1 + p) / 2, dof))``."""
     if not 0.0 < probability < 1.0:
         raise ValueError(f"band probability must be in (0, 1) (got {probability!r})")
-    from scipy.stats import chi2
-    return float(chi2.ppf(0.5 * (1.0 - probability), dof)), float(chi2.ppf(0.5 * (1.0 + probability), dof))
+    return _chi2_ppf(0.5 * (1.0 - probability), dof), _chi2_ppf(0.5 * (1.0 + probability), dof)
 
 
 @dataclass(frozen=True, eq=False)

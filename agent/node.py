@@ -404,7 +404,7 @@ class AgentNode:
 # what the core imports on first use, in a step (agent.association: scipy.stats for a chi-square
 # band, scipy.optimize for the assignment; agent.knowledge: scipy.fft, scipy.ndimage); measured:
 # scipy.stats alone is ~25 MiB of private memory and a stall of ~0.3 s in the step that needs it
-STEP_IMPORTS = ("scipy.stats", "scipy.optimize", "scipy.fft", "scipy.ndimage")
+STEP_IMPORTS = ("scipy.optimize", "scipy.fft", "scipy.ndimage")
 
 
 def warm_up(scenario_path: str | Path) -> None:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import itertools
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -26,6 +28,21 @@ def test_gate_threshold_is_the_chi_square_quantile():
 def test_chi2_band_is_two_sided():
     lo, hi = A.chi2_band(0.95, 20)
     assert chi2.cdf(lo, 20) == pytest.approx(0.025) and chi2.cdf(hi, 20) == pytest.approx(0.975)
+
+
+@SETTINGS
+@given(st.floats(1e-4, 1 - 1e-4), st.integers(1, 60))
+def test_the_closed_form_quantile_is_scipys_for_every_even_dof(p, half_dof):
+    assert A._chi2_ppf(p, 2 * half_dof) == pytest.approx(chi2.ppf(p, 2 * half_dof), rel=1e-10)
+
+
+def test_gates_and_bands_do_not_import_scipy_stats():
+    """A step's gates and NIS bands (even dof) come from the closed form: an agent process does
+    not load scipy.stats (about 25 MiB) in the middle of a step."""
+    code = ("import sys; from agent import association as A; A.gate_threshold(0.99, 4); "
+            "A.chi2_band(0.99, 20); A.gate_threshold(0.95, 2); print('scipy.stats' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.stdout.strip() == "False", out.stderr
 
 
 @SETTINGS
