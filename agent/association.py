@@ -44,23 +44,31 @@ JPDA_MAX_DETECTIONS = 8    # ... or with more detections (events grow combinator
 _UNGATED_MARGIN = 1.0e6
 
 
+# past this many degrees of freedom the quantile comes from scipy (the closed form's sum
+# has dof / 2 terms per evaluation; the agent's gates and bands use 2, 4 and 2 nis_window)
+CLOSED_FORM_MAX_DOF = 400
+
+
 def _chi2_cdf_even(x: float, dof: int) -> float:
     """The chi-square CDF for an even ``dof`` in closed form:
-    ``F(x) = 1 - exp(-x / 2) sum_{i < dof / 2} (x / 2)^i / i!`` (Erlang)."""
+    ``F(x) = 1 - exp(-x / 2) sum_{i < dof / 2} (x / 2)^i / i!`` (Erlang), the sum's terms in
+    logarithms (``(x / 2)^i / i!`` overflows for large ``x``)."""
     half = 0.5 * x
-    term = total = 1.0
-    for i in range(1, dof // 2):
-        term *= half / i
-        total += term
-    return 1.0 - math.exp(-half) * total
+    if half == 0.0:
+        return 0.0
+    log_half = math.log(half)
+    logs = [i * log_half - math.lgamma(i + 1) for i in range(dof // 2)]
+    top = max(logs)
+    log_sum = top + math.log(math.fsum(math.exp(v - top) for v in logs))
+    return -math.expm1(log_sum - half)
 
 
 def _chi2_ppf(probability: float, dof: int) -> float:
-    """``chi2.ppf(probability, dof)``: for even ``dof`` (every gate and band here: 2, 4 and
-    ``2 nis_window``) by bisection on the closed-form CDF, to the last bits (a step does not
-    import ``scipy.stats``: 25 MiB per agent process, and a stall at first use); odd ``dof``
-    through scipy."""
-    if dof % 2:
+    """``chi2.ppf(probability, dof)``: for even ``dof`` up to ``CLOSED_FORM_MAX_DOF`` (every
+    gate and band of a step: 2, 4 and ``2 nis_window``) by bisection on the closed-form CDF
+    (a step does not import ``scipy.stats``: 25 MiB per agent process, and a stall at first
+    use); odd or larger ``dof`` through scipy."""
+    if dof % 2 or dof > CLOSED_FORM_MAX_DOF:
         from scipy.stats import chi2
         return float(chi2.ppf(probability, dof))
     lo, hi = 0.0, max(1.0, 2.0 * dof)

@@ -60,14 +60,15 @@ Inputs are trusted (``common.codec.decode`` and ``common.config``); nothing is r
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field, replace
 from typing import Sequence
 
 import numpy as np
 
 from agent import association
-from agent.tracking import _dominated, _kf_update, covariance_intersection_batch
+# the IMM pieces live with the identity-known filters, which use them too (_switch_matrix: tests)
+from agent.tracking import (Modes, _dominated, _gauss_likelihood, _kf_update, _switch_matrix, _with_estimate,  # noqa: F401
+                            covariance_intersection_batch, imm_combine, imm_predict, imm_update, new_modes, prior)
 from common.config import CameraConfig, TrackingConfig
 from common.messages import Detection, Footprint, TrackTable
 from common.motion import predict_reflected
@@ -75,15 +76,6 @@ from common.motion import predict_reflected
 SCAN_MEMORY_STEPS = 4   # scans (sender, step) remembered so that a repeated one is applied once
 T2T_DOF = 4             # track-to-track gating on the whole state [x, y, vx, vy]
 _FLOOR = 1e-12          # floor of the detection probability and the clutter density (logs)
-
-
-@dataclass(frozen=True, eq=False)
-class Modes:
-    """An IMM track's models: probabilities ``mu`` (r,), means ``x`` (r, 4), covariances ``P`` (r, 4, 4)."""
-
-    mu: np.ndarray
-    x: np.ndarray
-    P: np.ndarray
 
 
 @dataclass(frozen=True, eq=False)
@@ -178,67 +170,6 @@ class TrackerState:
 # --------------------------------------------------------------------------- filters
 
 
-def _switch_matrix(probability: float, r: int = 2) -> np.ndarray:
-    """Markov mode transition matrix ``M[i, j] = P(j at k | i at k-1)``, symmetric switching."""
-    m = np.full((r, r), probability / (r - 1))
-    np.fill_diagonal(m, 1.0 - probability)
-    return m
-
-
-def imm_combine(modes: Modes) -> tuple[np.ndarray, np.ndarray]:
-    """Combined estimate ``x = sum mu_i x_i``, ``P = sum mu_i (P_i + (x_i - x)(x_i - x)^T)``."""
-    x = modes.mu @ modes.x
-    d = modes.x - x
-    p = np.einsum("i,ijk->jk", modes.mu, modes.P + d[:, :, None] * d[:, None, :])
-    return x, 0.5 * (p + p.T)
-
-
-def imm_predict(modes: Modes, n: int, dt_s: float, sigmas: Sequence[float], switch_probability: float,
-                bounds_m=None) -> Modes:
-    """``n`` IMM prediction steps (filterpy ``IMMEstimator.predict``: mix, then each model).
-
-    Mixing: ``cbar = mu M``, ``omega_ij = M_ij mu_i / cbar_j``, ``x0_j = sum_i omega_ij x_i``,
-    ``P0_j = sum_i omega_ij (P_i + (x_i - x0_j)(x_i - x0_j)^T)``; then each model one step
-    of eq. 3.16/3.17 with its own noise; ``mu`` becomes ``cbar``.
-    """
-    mat = _switch_matrix(switch_probability, len(sigmas))
-    mu, xs, ps = modes.mu, modes.x, modes.P
-    for _ in range(n):
-        cbar = mu @ mat
-        omega = mat * mu[:, None] / cbar[None, :]
-        x0 = omega.T @ xs
-        d = xs[:, None, :] - x0[None, :, :]                       # (i, j, 4)
-        p0 = np.einsum("ij,iab->jab", omega, ps) + np.einsum("ij,ija,ijb->jab", omega, d, d)
-        out_x, out_p = np.empty_like(xs), np.empty_like(ps)
-        for j, sigma in enumerate(sigmas):
-            xj, pj = predict_reflected(x0[j][None], p0[j][None], 1, dt_s, float(sigma), bounds_m)
-            out_x[j], out_p[j] = xj[0], pj[0]
-        mu, xs, ps = cbar, out_x, out_p
-    return Modes(mu, xs, ps)
-
-
-def _gauss_likelihood(y: np.ndarray, s: np.ndarray) -> float:
-    """``N(y; 0, S)`` for a 2-vector ``y``."""
-    det = s[0, 0] * s[1, 1] - s[0, 1] * s[1, 0]
-    d2 = (s[1, 1] * y[0] ** 2 - (s[0, 1] + s[1, 0]) * y[0] * y[1] + s[0, 0] * y[1] ** 2) / det
-    return math.exp(-0.5 * d2) / (2.0 * math.pi * math.sqrt(det))
-
-
-def imm_update(modes: Modes, z: np.ndarray, var: float) -> Modes:
-    """One measurement: each model's Kalman update, ``mu_i ~ mu_i N(y_i; 0, S_i)`` (filterpy's
-    ``IMMEstimator.update``)."""
-    xs, ps, lik = np.empty_like(modes.x), np.empty_like(modes.P), np.empty(len(modes.mu))
-    for i in range(len(modes.mu)):
-        # y = z - H x, S = H P H^T + R (3.18/3.19)
-        lik[i] = _gauss_likelihood(z - modes.x[i, :2], modes.P[i, :2, :2] + var * np.eye(2))
-        xi, pi, _ = _kf_update(modes.x[i], modes.P[i], z, var)
-        xs[i], ps[i] = xi, 0.5 * (pi + pi.T)
-    mu = modes.mu * lik
-    total = mu.sum()
-    mu = mu / total if total > 0.0 else modes.mu
-    return Modes(mu, xs, ps)
-
-
 def _mixture(x: np.ndarray, p: np.ndarray, w0: float, xs: list, ps: list, ws: list) -> tuple[np.ndarray, np.ndarray]:
     """Moments of ``w0 N(x, P) + sum_j w_j N(x_j, P_j)`` (the PDA update's Gaussian)."""
     wt = np.array([w0, *ws])
@@ -285,24 +216,9 @@ def _pda_imm(modes: Modes, zs: np.ndarray, vs: np.ndarray, beta: np.ndarray, bet
 def _born(track_id: int, step: int, z: np.ndarray, var: float, cfg: TrackingConfig, confirmed: bool = False,
           hits: tuple = ()) -> Track:
     """A track started at a detection: ``x = [z, 0, 0]``, ``P = diag(R, R, v0^2, v0^2)``."""
-    v0 = cfg.init_velocity_sigma_mps
-    x = np.array([float(z[0]), float(z[1]), 0.0, 0.0])
-    p = np.diag([var, var, v0 * v0, v0 * v0])
-    modes = None
-    if cfg.filter == "imm":
-        r = len(cfg.imm_accel_sigma_mps2)
-        modes = Modes(np.full(r, 1.0 / r), np.repeat(x[None], r, axis=0), np.repeat(p[None], r, axis=0))
+    x, p = prior(z, var, cfg)
     return Track(track_id, x, p, step, step, confirmed=confirmed, hits=hits,
-                 last_z=(step, float(z[0]), float(z[1]), float(var)), modes=modes)
-
-
-def _with_estimate(t: Track, x: np.ndarray, p: np.ndarray, **changes) -> Track:
-    """The track with a new estimate (an IMM track's models all set to it, ``mu`` kept)."""
-    modes = t.modes
-    if modes is not None:
-        r = len(modes.mu)
-        modes = Modes(modes.mu, np.repeat(x[None], r, axis=0), np.repeat(p[None], r, axis=0))
-    return replace(t, x=x, P=p, modes=modes, **changes)
+                 last_z=(step, float(z[0]), float(z[1]), float(var)), modes=new_modes(x, p, cfg))
 
 
 def _predict_tracks(tracks: dict, step: int, cfg: TrackingConfig, dt_s: float, bounds_m) -> dict:
@@ -479,7 +395,7 @@ def _bookkeeping(tracks: dict, log: _StepLog, k: int, cfg: TrackingConfig, dt_s:
             continue
         nis = t.nis[-cfg.nis_window:] if cfg.nis_window > 0 else ()
         t = replace(t, misses=misses, nis=nis, scans=frozenset(sc for sc in t.scans if sc[1] > k - SCAN_MEMORY_STEPS))
-        if band is not None and tid in log.new_nis and len(nis) == cfg.nis_window:
+        if band is not None and cfg.nis_action != "none" and tid in log.new_nis and len(nis) == cfg.nis_window:
             # a consistent filter's NIS are chi2(2) and independent: their sum over the window
             # is chi2(2 window), the moving average's band times the window
             total = float(sum(nis))

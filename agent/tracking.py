@@ -51,6 +51,30 @@ through covariance intersection of its track estimates (:func:`fuse`), which is
 consistent whatever the correlation. A new target's first detection may be older than the
 bank: its track is created at the detection's step and predicted to the bank's step.
 
+NIS monitor and IMM (issue 12 item 3)
+-------------------------------------
+With ``nis_action`` "reinit" or "delete" each track keeps the NIS of its last ``nis_window``
+detection updates (own and peers') since its (re)initialisation; after an :func:`update`,
+a track whose window is full and sums past the upper end of the two-sided
+``nis_band_probability`` band of chi2(2 window) (``agent.association.chi2_band``, as
+``agent.tracker``) is re-initialised at its newest detection (``x = [z, 0, 0]``, ``P`` as a
+new track, predicted to the bank's step) or deleted; counted in ``TrackBank.reinitialised``,
+``nis_deleted``. A deleted track is not re-adopted from a peer's estimate without a detection
+newer than its own (``TrackBank.deleted_at``): the peers' tracks of the target are as wrong,
+and adopting them undid every deletion (measured). Only the upper side acts (below the band the filter is pessimistic, not
+wrong). ``nis_action = "none"`` turns it off: the bank is then bit for bit the one before
+the monitor existed (the monitor never changes a number until it fires).
+
+With ``filter = "imm"`` each track carries two constant-velocity models (white
+accelerations ``imm_accel_sigma_mps2``, symmetric switch probability) and their
+probabilities: predicted by :func:`imm_predict`, updated by :func:`imm_update` (filterpy's
+``IMMEstimator``, which tests compare), ``x``, ``P`` the combined estimate
+(:func:`imm_combine`); an IMM track's NIS is that of the combined prediction. Fusion is
+covariance intersection on the combined estimate, then both models set to it
+(probabilities kept), as ``agent.tracker`` does; peers' estimates are predicted with the
+KF's ``accel_sigma_mps2``; a re-initialised or adopted track starts with equal
+probabilities. These IMM pieces are shared with ``agent.tracker``, which imports them.
+
 Track-to-track fusion
 ---------------------
 :func:`fuse` merges the estimates of peers' :class:`~common.messages.TrackTable` s by
@@ -73,11 +97,13 @@ estimate at a time.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 from typing import Sequence
 
 import numpy as np
 
+from agent import association
 from common.config import TrackingConfig
 from common.messages import Detection, TrackTable
 from common.motion import predict_reflected
@@ -97,6 +123,15 @@ _BATCH_MIN = 3  # fewer updates than this go one by one (the batch's fixed cost 
 
 
 @dataclass(frozen=True, eq=False)
+class Modes:
+    """An IMM track's models: probabilities ``mu`` (r,), means ``x`` (r, 4), covariances ``P`` (r, 4, 4)."""
+
+    mu: np.ndarray
+    x: np.ndarray
+    P: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
 class Track:
     """One target's filter state.
 
@@ -113,6 +148,14 @@ class Track:
         Step of the newest measurement (own, a peer's, or inside a fused estimate).
     applied : frozenset of (sender, step, target_id)
         Keys of the detections applied in the last ``KEY_MEMORY_STEPS`` steps.
+    nis : tuple of float
+        With the NIS monitor on: the NIS of the last ``nis_window`` detections applied since
+        the track's (re)initialisation; else empty.
+    last_z : tuple (step, x, y, variance)
+        With the NIS monitor on: the newest detection applied (where a re-initialisation
+        starts); else empty.
+    modes : Modes or None
+        IMM models (``filter = "imm"``); ``x``, ``P`` are then their combined estimate.
     """
 
     target_id: int
@@ -121,6 +164,9 @@ class Track:
     step: int
     last_detection_step: int
     applied: frozenset = frozenset()
+    nis: tuple = ()
+    last_z: tuple = ()
+    modes: Modes | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -142,6 +188,12 @@ class TrackBank:
     nis : tuple of float
         Normalised innovation squared ``y' S^-1 y`` (2 dof) of each detection the latest
         :func:`update` applied, in the order applied (what a Share's ``nis`` reports).
+    reinitialised, nis_deleted : int
+        Tracks the NIS monitor re-initialised or deleted (cumulative).
+    deleted_at : dict target id -> int
+        The newest detection step of each track the monitor deleted: :func:`fuse` adopts no
+        peer estimate of that target without a newer detection (else the peers' equally wrong
+        tracks bring it straight back).
     """
 
     tracks: dict = field(default_factory=dict)
@@ -151,6 +203,9 @@ class TrackBank:
     estimates_ahead: int = 0
     lost: int = 0
     nis: tuple = ()
+    reinitialised: int = 0
+    nis_deleted: int = 0
+    deleted_at: dict = field(default_factory=dict)
 
 
 # --------------------------------------------------------------------------- helpers
@@ -166,6 +221,91 @@ def _inv2(s: np.ndarray) -> np.ndarray:
     return np.array([[d, -b], [-c, a]]) / det
 
 
+# --------------------------------------------------------------------------- IMM
+
+
+def _switch_matrix(probability: float, r: int = 2) -> np.ndarray:
+    """Markov mode transition matrix ``M[i, j] = P(j at k | i at k-1)``, symmetric switching."""
+    m = np.full((r, r), probability / (r - 1))
+    np.fill_diagonal(m, 1.0 - probability)
+    return m
+
+
+def imm_combine(modes: Modes) -> tuple[np.ndarray, np.ndarray]:
+    """Combined estimate ``x = sum mu_i x_i``, ``P = sum mu_i (P_i + (x_i - x)(x_i - x)^T)``."""
+    x = modes.mu @ modes.x
+    d = modes.x - x
+    p = np.einsum("i,ijk->jk", modes.mu, modes.P + d[:, :, None] * d[:, None, :])
+    return x, 0.5 * (p + p.T)
+
+
+def imm_predict(modes: Modes, n: int, dt_s: float, sigmas: Sequence[float], switch_probability: float,
+                bounds_m=None) -> Modes:
+    """``n`` IMM prediction steps (filterpy ``IMMEstimator.predict``: mix, then each model).
+
+    Mixing: ``cbar = mu M``, ``omega_ij = M_ij mu_i / cbar_j``, ``x0_j = sum_i omega_ij x_i``,
+    ``P0_j = sum_i omega_ij (P_i + (x_i - x0_j)(x_i - x0_j)^T)``; then each model one step
+    of eq. 3.16/3.17 with its own noise; ``mu`` becomes ``cbar``.
+    """
+    mat = _switch_matrix(switch_probability, len(sigmas))
+    mu, xs, ps = modes.mu, modes.x, modes.P
+    for _ in range(n):
+        cbar = mu @ mat
+        omega = mat * mu[:, None] / cbar[None, :]
+        x0 = omega.T @ xs
+        d = xs[:, None, :] - x0[None, :, :]                       # (i, j, 4)
+        p0 = np.einsum("ij,iab->jab", omega, ps) + np.einsum("ij,ija,ijb->jab", omega, d, d)
+        out_x, out_p = np.empty_like(xs), np.empty_like(ps)
+        for j, sigma in enumerate(sigmas):
+            xj, pj = predict_reflected(x0[j][None], p0[j][None], 1, dt_s, float(sigma), bounds_m)
+            out_x[j], out_p[j] = xj[0], pj[0]
+        mu, xs, ps = cbar, out_x, out_p
+    return Modes(mu, xs, ps)
+
+
+def _gauss_likelihood(y: np.ndarray, s: np.ndarray) -> float:
+    """``N(y; 0, S)`` for a 2-vector ``y``."""
+    det = s[0, 0] * s[1, 1] - s[0, 1] * s[1, 0]
+    d2 = (s[1, 1] * y[0] ** 2 - (s[0, 1] + s[1, 0]) * y[0] * y[1] + s[0, 0] * y[1] ** 2) / det
+    return math.exp(-0.5 * d2) / (2.0 * math.pi * math.sqrt(det))
+
+
+def imm_update(modes: Modes, z: np.ndarray, var: float) -> Modes:
+    """One measurement: each model's Kalman update, ``mu_i ~ mu_i N(y_i; 0, S_i)`` (filterpy's
+    ``IMMEstimator.update``)."""
+    xs, ps, lik = np.empty_like(modes.x), np.empty_like(modes.P), np.empty(len(modes.mu))
+    for i in range(len(modes.mu)):
+        # y = z - H x, S = H P H^T + R (3.18/3.19)
+        lik[i] = _gauss_likelihood(z - modes.x[i, :2], modes.P[i, :2, :2] + var * np.eye(2))
+        xi, pi, _ = _kf_update(modes.x[i], modes.P[i], z, var)
+        xs[i], ps[i] = xi, 0.5 * (pi + pi.T)
+    mu = modes.mu * lik
+    total = mu.sum()
+    mu = mu / total if total > 0.0 else modes.mu
+    return Modes(mu, xs, ps)
+
+
+def new_modes(x: np.ndarray, p: np.ndarray, cfg: TrackingConfig) -> Modes | None:
+    """A fresh IMM track's models, all at ``(x, P)`` with equal probabilities (None with ``filter = "kf"``)."""
+    if cfg.filter != "imm":
+        return None
+    r = len(cfg.imm_accel_sigma_mps2)
+    return Modes(np.full(r, 1.0 / r), np.repeat(x[None], r, axis=0), np.repeat(p[None], r, axis=0))
+
+
+def _with_estimate(t, x: np.ndarray, p: np.ndarray, **changes):
+    """The track (of this module or ``agent.tracker``) with a new estimate (an IMM track's models all set
+    to it, ``mu`` kept)."""
+    modes = t.modes
+    if modes is not None:
+        r = len(modes.mu)
+        modes = Modes(modes.mu, np.repeat(x[None], r, axis=0), np.repeat(p[None], r, axis=0))
+    return replace(t, x=x, P=p, modes=modes, **changes)
+
+
+# --------------------------------------------------------------------------- prediction
+
+
 def _predict_batch(x: np.ndarray, p: np.ndarray, lags: np.ndarray, cfg: TrackingConfig, dt_s: float,
                    bounds_m: tuple[float, float, float, float] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Eq. 3.16/3.17 applied ``lags[i]`` times to state ``i`` of ``x`` (m, 4), ``p`` (m, 4, 4),
@@ -174,17 +314,47 @@ def _predict_batch(x: np.ndarray, p: np.ndarray, lags: np.ndarray, cfg: Tracking
     return predict_reflected(x, p, np.asarray(lags), dt_s, cfg.accel_sigma_mps2, bounds_m)
 
 
+def _predict_many(ts: list, step: int, cfg: TrackingConfig, dt_s: float,
+                  bounds_m: tuple[float, float, float, float] | None = None
+                  ) -> tuple[np.ndarray, np.ndarray, list]:
+    """Tracks ``ts`` (all behind ``step``) predicted to it: the KF tracks all at once, each IMM
+    track through :func:`imm_predict` (its combined estimate).
+
+    Returns ``x`` (m, 4), ``P`` (m, 4, 4) and each track's new ``Modes`` (None for a KF track).
+    """
+    kf = [i for i, t in enumerate(ts) if t.modes is None]
+    modes: list = [None] * len(ts)
+    if len(kf) == len(ts):
+        x, p = _predict_batch(np.array([t.x for t in ts]), np.array([t.P for t in ts]),
+                              np.array([step - t.step for t in ts]), cfg, dt_s, bounds_m)
+        return x, p, modes
+    x, p = np.empty((len(ts), 4)), np.empty((len(ts), 4, 4))
+    if kf:
+        x[kf], p[kf] = _predict_batch(np.array([ts[i].x for i in kf]), np.array([ts[i].P for i in kf]),
+                                      np.array([step - ts[i].step for i in kf]), cfg, dt_s, bounds_m)
+    for i, t in enumerate(ts):
+        if t.modes is not None:
+            modes[i] = imm_predict(t.modes, step - t.step, dt_s, cfg.imm_accel_sigma_mps2, cfg.imm_switch_probability,
+                                   bounds_m)
+            x[i], p[i] = imm_combine(modes[i])
+    return x, p, modes
+
+
+def _moved(t: Track, x: np.ndarray, p: np.ndarray, step: int, modes: Modes | None) -> Track:
+    """Track ``t`` with its prediction to ``step``."""
+    return Track(t.target_id, x, p, step, t.last_detection_step, t.applied, t.nis, t.last_z, modes)
+
+
 def _predict_tracks(tracks: dict, step: int, cfg: TrackingConfig, dt_s: float,
                     bounds_m: tuple[float, float, float, float] | None = None) -> dict:
     """The tracks behind ``step`` predicted to it (all at once), the others unchanged."""
     behind = [t for t in tracks.values() if t.step < step]
     if not behind:
         return tracks
-    x, p = _predict_batch(np.array([t.x for t in behind]), np.array([t.P for t in behind]),
-                          np.array([step - t.step for t in behind]), cfg, dt_s, bounds_m)
+    x, p, modes = _predict_many(behind, step, cfg, dt_s, bounds_m)
     out = dict(tracks)
     for i, t in enumerate(behind):
-        out[t.target_id] = Track(t.target_id, x[i], p[i], step, t.last_detection_step, t.applied)
+        out[t.target_id] = _moved(t, x[i], p[i], step, modes[i])
     return out
 
 
@@ -265,13 +435,85 @@ def _kf_update_batch(x: np.ndarray, p: np.ndarray, z: np.ndarray, var: np.ndarra
     return x, p, nis
 
 
-def new_track(d: Detection, cfg: TrackingConfig) -> Track:
-    """The track a target's first detection creates: ``x = [z, 0, 0]``, ``P = diag(R, R, v0^2, v0^2)``."""
-    var = float(d.variance_m2)
+def prior(z_m, var_m2: float, cfg: TrackingConfig) -> tuple[np.ndarray, np.ndarray]:
+    """A track started at detection ``z_m`` (2,): ``x = [z, 0, 0]`` (4,), ``P = diag(R, R, v0^2, v0^2)`` (4, 4)."""
     v0 = cfg.init_velocity_sigma_mps
-    return Track(target_id=int(d.target_id), x=np.array([float(d.position_m[0]), float(d.position_m[1]), 0.0, 0.0]),
-                 P=np.diag([var, var, v0 * v0, v0 * v0]), step=int(d.step),
-                 last_detection_step=int(d.step), applied=frozenset([d.key]))
+    return (np.array([float(z_m[0]), float(z_m[1]), 0.0, 0.0]),
+            np.diag([float(var_m2), float(var_m2), v0 * v0, v0 * v0]))
+
+
+def monitor_on(cfg: TrackingConfig) -> bool:
+    """Whether the NIS monitor acts in identity mode (``nis_action`` "reinit" or "delete", not "none")."""
+    return cfg.nis_action != "none" and cfg.nis_window > 0
+
+
+def _last_z(d: Detection) -> tuple:
+    return (int(d.step), float(d.position_m[0]), float(d.position_m[1]), float(d.variance_m2))
+
+
+def new_track(d: Detection, cfg: TrackingConfig) -> Track:
+    """The track a target's first detection creates: :func:`prior` (IMM: both models at it)."""
+    x, p = prior(d.position_m, d.variance_m2, cfg)
+    return Track(target_id=int(d.target_id), x=x, P=p, step=int(d.step), last_detection_step=int(d.step),
+                 applied=frozenset([d.key]), last_z=_last_z(d) if monitor_on(cfg) else (), modes=new_modes(x, p, cfg))
+
+
+def _took(t: Track, x: np.ndarray, p: np.ndarray, modes: Modes | None, d: Detection, applied: frozenset, nis: float,
+          cfg: TrackingConfig) -> Track:
+    """Track ``t`` after it took detection ``d``: new estimate; with the monitor on, the NIS
+    appended to its window and ``d`` the point a re-initialisation starts from."""
+    last = max(t.last_detection_step, int(d.step))
+    if not monitor_on(cfg):
+        return Track(t.target_id, x, p, t.step, last, applied, modes=modes)
+    return Track(t.target_id, x, p, t.step, last, applied, (t.nis + (nis,))[-cfg.nis_window:], _last_z(d), modes)
+
+
+def _imm_took(t: Track, d: Detection) -> tuple[np.ndarray, np.ndarray, float, Modes]:
+    """An IMM track's update by detection ``d`` (:func:`imm_update`): combined ``x``, ``P``, the
+    NIS of the combined prediction ``y' S^-1 y`` (``y = z - H x``, ``S = H P H^T + R``), the models."""
+    z, var = np.array(d.position_m, dtype=float), float(d.variance_m2)
+    # y = z - H x, S = H P H^T + R (3.18/3.19) on the combined estimate
+    y = z - t.x[:2]
+    nis = float(y @ _inv2(t.P[:2, :2] + var * _EYE2) @ y)
+    modes = imm_update(t.modes, z, var)
+    x, p = imm_combine(modes)
+    return x, p, nis, modes
+
+
+def _monitor(tracks: dict, touched: set, step: int, cfg: TrackingConfig, dt_s: float,
+             bounds_m: tuple[float, float, float, float] | None) -> tuple[dict, int, int]:
+    """The NIS monitor on the tracks ``touched`` (that took a detection): a track whose last
+    ``nis_window`` NIS sum past the upper end of their band is re-initialised at its newest
+    detection (:func:`prior`, predicted to ``step``; IMM: equal probabilities) or, with
+    ``nis_action = "delete"``, deleted.
+
+    A consistent filter's NIS are chi2(2) and independent, so their sum over the window is
+    chi2(2 window): the moving average's band times the window. Only the upper side acts
+    (as ``agent.tracker``: below the band the filter is pessimistic, not wrong).
+
+    Returns the tracks (the dict modified in place), the count re-initialised and the deleted
+    tracks' newest detection steps by target id.
+    """
+    if not touched or not monitor_on(cfg):
+        return tracks, 0, {}
+    reinit, deleted = 0, {}
+    for tid in sorted(touched):
+        t = tracks.get(tid)
+        if t is None or len(t.nis) < cfg.nis_window:
+            continue
+        # the band only once a window is full (scipy.stats is imported on first use)
+        if not sum(t.nis) > association.chi2_band(cfg.nis_band_probability, 2 * cfg.nis_window)[1]:
+            continue
+        if cfg.nis_action == "delete":
+            deleted[tid] = t.last_detection_step
+            del tracks[tid]
+            continue
+        z_step, zx, zy, var = t.last_z
+        x, p = prior((zx, zy), var, cfg)
+        fresh = Track(tid, x, p, z_step, t.last_detection_step, t.applied, (), t.last_z, new_modes(x, p, cfg))
+        tracks[tid] = _predict_tracks({tid: fresh}, step, cfg, dt_s, bounds_m)[tid]
+        reinit += 1
+    return tracks, reinit, deleted
 
 
 # --------------------------------------------------------------------------- predict / update
@@ -301,14 +543,13 @@ def predict_to(bank: TrackBank, step: int, cfg: TrackingConfig, dt_s: float,
     if behind:
         # the tracks behind, predicted all at once; the loss test on the arrays (one numpy
         # call, not a few per track)
-        x, p = _predict_batch(np.array([t.x for t in behind]), np.array([t.P for t in behind]),
-                              np.array([step - t.step for t in behind]), cfg, dt_s, bounds_m)
+        x, p, modes = _predict_many(behind, step, cfg, dt_s, bounds_m)
         gone = ~(p[:, 0, 0] + p[:, 1, 1] <= limit_m2)
         for i, t in enumerate(behind):
             if gone[i]:
                 del tracks[t.target_id]
                 continue
-            tracks[t.target_id] = Track(t.target_id, x[i], p[i], step, t.last_detection_step, t.applied)
+            tracks[t.target_id] = _moved(t, x[i], p[i], step, modes[i])
     # tracks already at the step (none while the bank's invariant holds): the loss test only
     for t in bank.tracks.values():
         if t.step >= step and not t.P[0, 0] + t.P[1, 1] <= limit_m2:
@@ -330,7 +571,9 @@ def update(bank: TrackBank, detections: Sequence[Detection], cfg: TrackingConfig
     in rounds: round ``r`` holds each target's ``r``-th detection of the step, and its
     updates run as one batch (:func:`_kf_update_batch`, bit for bit the per-detection
     update); each target still sees its detections in order, and ``nis`` keeps the applied
-    order. :func:`update_naive` is the one-at-a-time reference.
+    order. :func:`update_naive` is the one-at-a-time reference. IMM tracks are updated one
+    by one (:func:`imm_update`). Then the NIS monitor (:func:`_monitor`) judges the tracks
+    that took a detection.
     """
     if not detections:
         return replace(bank, nis=()) if bank.nis else bank
@@ -338,6 +581,7 @@ def update(bank: TrackBank, detections: Sequence[Detection], cfg: TrackingConfig
     tracks = dict(bank.tracks)
     step, dup, oos = bank.step, bank.duplicates, bank.out_of_sequence
     nis: list[tuple[int, float]] = []
+    touched: set = set()
     start = 0
     while start < len(checked):
         d_step = checked[start][0]
@@ -371,14 +615,16 @@ def update(bank: TrackBank, detections: Sequence[Detection], cfg: TrackingConfig
                     batch.append((i, t, d))
             if not batch:
                 continue
-            if len(batch) < _BATCH_MIN:
+            imm = [b for b in batch if b[1].modes is not None]
+            if imm:
+                batch = [b for b in batch if b[1].modes is None]
+            done = []   # (i, track, detection, x, P, nis, modes)
+            if 0 < len(batch) < _BATCH_MIN:
                 # eq. 3.18-3.22 with R = variance I2 (3.12), one detection at a time
-                done = [_kf_update(t.x, t.P, np.array(d.position_m, dtype=float), float(d.variance_m2))
-                        for _, t, d in batch]
-                xs = [u[0] for u in done]
-                ps = [0.5 * (u[1] + u[1].T) for u in done]
-                es = [u[2] for u in done]
-            else:
+                for i, t, d in batch:
+                    x, p, e = _kf_update(t.x, t.P, np.array(d.position_m, dtype=float), float(d.variance_m2))
+                    done.append((i, t, d, x, 0.5 * (p + p.T), e, None))
+            elif batch:
                 # eq. 3.18-3.22 with R = variance I2 (3.12), one batch
                 xs, ps, es = _kf_update_batch(np.array([t.x for _, t, _ in batch]),
                                               np.array([t.P for _, t, _ in batch]),
@@ -386,21 +632,28 @@ def update(bank: TrackBank, detections: Sequence[Detection], cfg: TrackingConfig
                                               np.array([d.variance_m2 for _, _, d in batch], dtype=float))
                 ps = 0.5 * (ps + np.swapaxes(ps, -1, -2))
                 es = es.tolist()
-            for n, (i, t, d) in enumerate(batch):
+                done.extend((i, t, d, xs[n], ps[n], es[n], None) for n, (i, t, d) in enumerate(batch))
+            done.extend((i, t, d) + _imm_took(t, d) for i, t, d in imm)
+            for i, t, d, x, p, e, modes in done:
                 key, tid = checked[i][3], checked[i][2]
-                nis.append((i, es[n]))
+                nis.append((i, e))
+                touched.add(tid)
                 lo = t.step - KEY_MEMORY_STEPS
                 applied = frozenset([k for k in t.applied if k[1] >= lo] + [key])
-                tracks[tid] = Track(tid, xs[n], ps[n], t.step, max(t.last_detection_step, d_step), applied)
+                tracks[tid] = _took(t, x, p, modes, d, applied, e, cfg)
         start = end
     nis.sort()
+    tracks, reinit, deleted = _monitor(tracks, touched, step, cfg, dt_s, bounds_m)
     return replace(bank, tracks=tracks, step=step, duplicates=dup, out_of_sequence=oos,
-                   nis=tuple(e for _, e in nis))
+                   nis=tuple(e for _, e in nis), reinitialised=bank.reinitialised + reinit,
+                   nis_deleted=bank.nis_deleted + len(deleted),
+                   deleted_at={**bank.deleted_at, **deleted} if deleted else bank.deleted_at)
 
 
 def update_naive(bank: TrackBank, detections: Sequence[Detection], cfg: TrackingConfig, dt_s: float,
                  bounds_m: tuple[float, float, float, float] | None = None) -> TrackBank:
-    """Reference for :func:`update`: the detections one at a time through :func:`_kf_update`."""
+    """Reference for :func:`update`: the detections one at a time through :func:`_kf_update`
+    (IMM tracks :func:`imm_update`), then the same NIS monitor."""
     if not detections:
         return replace(bank, nis=()) if bank.nis else bank
     checked = sorted(((d.step, d.sender, d.target_id, d.key, np.array(d.position_m, dtype=float),
@@ -408,6 +661,7 @@ def update_naive(bank: TrackBank, detections: Sequence[Detection], cfg: Tracking
     tracks = dict(bank.tracks)
     step, dup, oos = bank.step, bank.duplicates, bank.out_of_sequence
     nis: list[float] = []
+    touched: set = set()
     for d_step, _, tid, key, z, var, d in checked:
         if d_step > step:
             step = d_step
@@ -422,13 +676,21 @@ def update_naive(bank: TrackBank, detections: Sequence[Detection], cfg: Tracking
         if d_step < t.step:
             oos += 1
             continue
-        # eq. 3.18-3.22 with R = variance I2 (3.12)
-        x, p, e = _kf_update(t.x, t.P, z, var)
+        if t.modes is None:
+            # eq. 3.18-3.22 with R = variance I2 (3.12)
+            x, p, e = _kf_update(t.x, t.P, z, var)
+            p, modes = 0.5 * (p + p.T), None
+        else:
+            x, p, e, modes = _imm_took(t, d)
         nis.append(e)
+        touched.add(tid)
         lo = t.step - KEY_MEMORY_STEPS
         applied = frozenset([k for k in t.applied if k[1] >= lo] + [key])
-        tracks[tid] = Track(tid, x, 0.5 * (p + p.T), t.step, max(t.last_detection_step, d_step), applied)
-    return replace(bank, tracks=tracks, step=step, duplicates=dup, out_of_sequence=oos, nis=tuple(nis))
+        tracks[tid] = _took(t, x, p, modes, d, applied, e, cfg)
+    tracks, reinit, deleted = _monitor(tracks, touched, step, cfg, dt_s, bounds_m)
+    return replace(bank, tracks=tracks, step=step, duplicates=dup, out_of_sequence=oos, nis=tuple(nis),
+                   reinitialised=bank.reinitialised + reinit, nis_deleted=bank.nis_deleted + len(deleted),
+                   deleted_at={**bank.deleted_at, **deleted} if deleted else bank.deleted_at)
 
 
 # --------------------------------------------------------------------------- covariance intersection
@@ -570,7 +832,8 @@ def fuse(bank: TrackBank, tables: Sequence[TrackTable], cfg: TrackingConfig, dt_
     The estimates of ``tables`` are taken in order (the agent core passes the tables sorted
     by sender), table after table, row after row. Each estimate is predicted to the bank's
     step (bouncing off the walls of ``bounds_m`` as :func:`predict_to`), then fused into our track of its target; an estimate of a target we have no track
-    for is adopted as our track. Estimates newer than the bank are skipped and counted in
+    for is adopted as our track (not one the NIS monitor deleted, without a newer detection:
+    ``TrackBank.deleted_at``). Estimates newer than the bank are skipped and counted in
     ``estimates_ahead``; so are estimates with no detection newer than our track's (see the
     comment in the body).
     """
@@ -619,21 +882,25 @@ def fuse(bank: TrackBank, tables: Sequence[TrackTable], cfg: TrackingConfig, dt_
         t = tracks.get(tid)
         if t is not None and all_skip[g]:
             if newest[g] > t.last_detection_step:
-                tracks[tid] = Track(tid, t.x, t.P, t.step, int(newest[g]), t.applied)
+                tracks[tid] = replace(t, last_detection_step=int(newest[g]))
             continue
         for n in order[starts[g]:ends[g]].tolist():
             if t is None:
                 if pb[n][0, 0] + pb[n][1, 1] > lost_m2:
                     continue  # a peer's lost track is not adopted (else it circulates for ever)
-                t = Track(tid, xb[n].copy(), pb[n].copy(), bank.step, int(lasts[n]))
+                if lasts[n] <= bank.deleted_at.get(tid, -1):
+                    continue  # nor one the NIS monitor deleted here, without a newer detection
+                x, p = xb[n].copy(), pb[n].copy()
+                t = Track(tid, x, p, bank.step, int(lasts[n]), modes=new_modes(x, p, cfg))
                 continue
             last = max(t.last_detection_step, int(lasts[n]))
             # a dominated estimate has CI optimum w = 1 (ours): P(w) >= Pa for every w
             if not _dominated(t.P[None], pb[n][None])[0]:
                 x, p, _ = covariance_intersection_batch(t.x[None], t.P[None], xb[n][None], pb[n][None])
-                t = Track(tid, x[0], p[0], t.step, last, t.applied)
+                # IMM: CI on the combined estimate, then both models set to it
+                t = _with_estimate(t, x[0], p[0], last_detection_step=last)
             elif last > t.last_detection_step:
-                t = Track(tid, t.x, t.P, t.step, last, t.applied)
+                t = replace(t, last_detection_step=last)
         if t is not None:
             tracks[tid] = t
     return replace(bank, tracks=tracks, estimates_ahead=ahead)

@@ -352,9 +352,11 @@ class TrackingConfig:
                                      doc="two-sided chi-square band of the NIS average; outside it the track "
                                          "gets nis_action",
                                      src=_ours("a 99 % band: few false alarms of the monitor"))
-    nis_action: str = _f("reinit", choices=("reinit", "delete"),
-                         doc="what happens to a track whose NIS average leaves its band",
-                         src=_ours("re-initialise: keep the target, drop the wrong covariance"))
+    nis_action: str = _f("reinit", choices=("reinit", "delete", "none"),
+                         doc="what happens to a track whose NIS average leaves its band (with and without "
+                             "identities); \"none\": no monitor",
+                         src=_ours("re-initialise: keep the target, drop the wrong covariance; with identities "
+                                   "it never fires on `default` (bit for bit), GOSPA -3..6 % with 60 m/s targets"))
     filter: str = _f("kf", choices=("kf", "imm"),
                      doc="Kalman filter (thesis 3.8), or an IMM of two constant-velocity models",
                      src="thesis 3.8: one Kalman filter per target")

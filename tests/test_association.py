@@ -31,8 +31,8 @@ def test_chi2_band_is_two_sided():
 
 
 @SETTINGS
-@given(st.floats(1e-4, 1 - 1e-4), st.integers(1, 60))
-def test_the_closed_form_quantile_is_scipys_for_every_even_dof(p, half_dof):
+@given(st.floats(1e-4, 1 - 1e-4), st.integers(1, 3000))
+def test_the_quantile_is_scipys_for_every_even_dof(p, half_dof):
     assert A._chi2_ppf(p, 2 * half_dof) == pytest.approx(chi2.ppf(p, 2 * half_dof), rel=1e-10)
 
 

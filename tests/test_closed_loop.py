@@ -41,6 +41,7 @@ FIRST_LANDING_DIGESTS = {0.0: "6bf8d2c247bdd4e2ab2bde115348dd96740aaf1306d4a691d
 FIRST_LANDING_SETTINGS = """
 [tracking]
 accel_sigma_mps2 = 0.3
+nis_action = "none"
 [controller]
 target_amplitude = "norm"
 tracked_sigma_fraction = 0.0
