@@ -155,3 +155,35 @@ def test_a_real_camera_stays_within_a_stated_factor_of_the_ideal_one(tmp_path):
         assert real["false_alarms"] > 100 and best["false_alarms"] == 0
         assert real["gospa_mean"] <= GOSPA_FACTOR * best["gospa_mean"], (seed, real["gospa_mean"], best["gospa_mean"])
         assert real["false_tracks_mean"] < 2.0, real["false_tracks_mean"]
+
+
+FAST_TARGETS = """
+[agents]
+max_speed_mps = [30.0]
+[targets]
+count = 3
+mode = "scripted"
+[[targets.routes]]
+waypoints_m = [[-800.0, 500.0], [800.0, 500.0], [800.0, 1500.0], [-800.0, 1500.0]]
+speed_mps = 60.0
+[[targets.routes]]
+waypoints_m = [[-400.0, 700.0], [400.0, 700.0], [400.0, 1300.0], [-400.0, 1300.0]]
+speed_mps = 60.0
+[[targets.routes]]
+waypoints_m = [[0.0, 400.0], [1000.0, 1000.0], [0.0, 1600.0], [-1000.0, 1000.0]]
+speed_mps = 60.0
+"""
+
+
+def test_targets_at_twice_the_agents_speed_keep_a_bounded_gospa_with_the_imm(tmp_path):
+    """Measured (200 steps, seeds 1-3): the Kalman filter of the truth's noise NEES 30,000-65,000,
+    GOSPA 144-149; the IMM (filter = "imm") NEES 37-182, GOSPA 116-122."""
+    kf = scenario_with(DEFAULT, FAST_TARGETS, "fast.toml")
+    imm = dataclasses.replace(kf, tracking=dataclasses.replace(kf.tracking, filter="imm"))
+    for seed in (1, 2):
+        s_kf, _ = twin_run(tmp_path, f"fast-kf-{seed}", kf.with_overrides(seed=seed))
+        s_imm, _ = twin_run(tmp_path, f"fast-imm-{seed}", imm.with_overrides(seed=seed))
+        assert s_kf["nees_mean"] > 5000.0, s_kf["nees_mean"]          # the mismatch is real
+        assert s_imm["nees_mean"] < 500.0, s_imm["nees_mean"]
+        assert s_imm["gospa_mean"] <= 130.0 and s_imm["gospa_mean"] < 0.9 * s_kf["gospa_mean"], (
+            s_imm["gospa_mean"], s_kf["gospa_mean"])
