@@ -435,8 +435,6 @@ def fork_server(wanted: bool, env: dict[str, str], log_dir: Path,
 
 
 def _launch(opts: RunOptions, tls_dir: Path | None) -> dict:
-    from experiments.results import write_results  # late: keeps `swarmtrack --help` fast
-
     sc = opts.scenario
     out = opts.out_dir
     (out / "logs").mkdir(parents=True, exist_ok=True)
@@ -586,15 +584,28 @@ def _launch(opts: RunOptions, tls_dir: Path | None) -> dict:
         except Terminated:
             raise RunFailed("interrupted (SIGTERM); all children ended") from None
         finally:
-            with signals_held():
-                if bar is not None:
-                    bar.close()
-                _end(list(every_child().values()))
-                recorder.close()
-                exits = {name: c.proc.returncode for name, c in every_child().items()}
-                (out / "logs" / "exits.json").write_text(json.dumps(exits, indent=2))
+            _close_run(bar, every_child(), recorder, out)
+    return _results(opts)
+
+
+def _close_run(bar, children: dict, recorder: Recorder, out: Path) -> None:
+    """End every child (by PID), close the progress bar and the recording, write the exit codes."""
+    with signals_held():
+        if bar is not None:
+            bar.close()
+        _end(list(children.values()))
+        recorder.close()
+        exits = {name: c.proc.returncode for name, c in children.items()}
+        (out / "logs" / "exits.json").write_text(json.dumps(exits, indent=2))
+
+
+def _results(opts: RunOptions) -> dict:
+    """The run folder's results from its recording; with ``strict`` an inexact run raises."""
+    from experiments.results import write_results  # late: keeps `swarmtrack --help` fast
+
+    out = opts.out_dir
     records, timing, undecodable = load_records(out / "recording.bin")
-    summary = write_results(out, records, sc, timing, undecodable, plots=opts.plots,
+    summary = write_results(out, records, opts.scenario, timing, undecodable, plots=opts.plots,
                             animate_frames=opts.animate_frames)
     if opts.strict and not summary.get("exact"):
         raise RunInexact(out, summary.get("inexact_reasons") or ["unknown"])
@@ -623,8 +634,6 @@ def launch_onboard(opts: RunOptions) -> dict:
     every child gets SIGTERM (SIGKILL after a grace) and the run folder is written from the
     recording. A child killed by a signal is a loss under study (``timing.killed``); one that
     exits with an error ends the run, naming it and the tail of its log."""
-    from experiments.results import write_results  # late: keeps `swarmtrack --help` fast
-
     sc = opts.scenario
     out = opts.out_dir
     (out / "logs").mkdir(parents=True, exist_ok=True)
@@ -712,19 +721,8 @@ def launch_onboard(opts: RunOptions) -> dict:
         except Terminated:
             raise RunFailed("interrupted (SIGTERM); all children ended") from None
         finally:
-            with signals_held():
-                if bar is not None:
-                    bar.close()
-                _end(list(every_child().values()))
-                recorder.close()
-                exits = {name: c.proc.returncode for name, c in every_child().items()}
-                (out / "logs" / "exits.json").write_text(json.dumps(exits, indent=2))
-    records, timing, undecodable = load_records(out / "recording.bin")
-    summary = write_results(out, records, sc, timing, undecodable, plots=opts.plots,
-                            animate_frames=opts.animate_frames)
-    if opts.strict and not summary.get("exact"):
-        raise RunInexact(out, summary.get("inexact_reasons") or ["unknown"])
-    return summary
+            _close_run(bar, every_child(), recorder, out)
+    return _results(opts)
 
 
 def _no_restart(agent_id: str) -> int:

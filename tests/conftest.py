@@ -93,3 +93,21 @@ def run_world_and_agent(python: str | Path, common: list[str], endpoint: str, li
                     proc.kill()
                     proc.wait()
     return world, world_log, agent, agent_log
+
+
+def wait_for(predicate: Callable[[], bool], timeout_s: float) -> bool:
+    """Poll ``predicate`` every 50 ms until it holds (True) or ``timeout_s`` passes (False)."""
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.05)
+    return True
+
+
+def pid_gone(pid: int) -> bool:
+    """Ended (no such process, or a zombie nobody has reaped yet)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
+    except (OSError, IndexError):
+        return True

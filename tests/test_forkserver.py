@@ -12,11 +12,11 @@ import os
 import signal
 import subprocess
 import sys
-import time
 import uuid
 from pathlib import Path
 
 import pytest
+from conftest import pid_gone, wait_for
 
 from common.lifecycle import PARENT_PID_ENV
 from experiments.forkserver import ForkServer, ForkServerError
@@ -40,24 +40,8 @@ open(sys.argv[1], "w").write("stopped" if stop.is_set() else "timed out")
 """
 
 
-def _wait_for(predicate, timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.05)
-    return True
-
-
-def _gone(pid: int) -> bool:
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
-    except (OSError, IndexError):
-        return True
-
-
 def _said(log: Path) -> dict:
-    assert _wait_for(lambda: log.exists() and log.read_text().strip().startswith("{"), 30), log.read_text()
+    assert wait_for(lambda: log.exists() and log.read_text().strip().startswith("{"), 30), log.read_text()
     return json.loads(log.read_text().splitlines()[0])
 
 
@@ -105,7 +89,7 @@ def test_children_are_processes_of_their_own_ended_by_pid(tmp_path, node_module)
     finally:
         server.close()
     # closing the server ends what is left
-    assert _wait_for(lambda: _gone(kids[2].pid), 15)
+    assert wait_for(lambda: pid_gone(kids[2].pid), 15)
     assert (tmp_path / "stopped2").read_text() == "stopped"
     assert server.proc.returncode == 0
 
@@ -154,10 +138,10 @@ def test_children_stop_when_the_launcher_or_the_server_is_killed_outright(tmp_pa
         said = _said(tmp_path / "node.log")
         assert said["pid"] == pids["node"] and said["ppid"] == pids["server"]
         os.kill(pids[victim] if victim == "server" else launcher.pid, signal.SIGKILL)
-        assert _wait_for(lambda: (tmp_path / "stopped").exists(), 20), "the node did not notice"
+        assert wait_for(lambda: (tmp_path / "stopped").exists(), 20), "the node did not notice"
         assert (tmp_path / "stopped").read_text() == "stopped"
-        assert _wait_for(lambda: _gone(pids["node"]), 15)
-        assert _wait_for(lambda: _gone(pids["server"]), 15)
+        assert wait_for(lambda: pid_gone(pids["node"]), 15)
+        assert wait_for(lambda: pid_gone(pids["server"]), 15)
     finally:
         for pid in (*pids.values(), launcher.pid):
             try:

@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import pid_gone, wait_for
 
 from common.lifecycle import PARENT_PID_ENV, STOP_GRACE_S
 
@@ -42,23 +43,6 @@ time.sleep(120)
 """
 
 
-def _wait_for(predicate, timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.05)
-    return True
-
-
-def _gone(pid: int) -> bool:
-    """Ended (no such process, or a zombie nobody has reaped yet)."""
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
-    except (OSError, IndexError):
-        return True
-
-
 @pytest.mark.skipif(not Path("/proc").is_dir(), reason="reads /proc")
 @pytest.mark.parametrize("how", ["kernel", "poll"])
 def test_a_node_stops_as_on_sigterm_when_its_parent_is_killed(tmp_path, how):
@@ -70,7 +54,7 @@ def test_a_node_stops_as_on_sigterm_when_its_parent_is_killed(tmp_path, how):
                               stdout=subprocess.PIPE, text=True, env=env)
     try:
         node_pid = int(parent.stdout.readline())
-        assert _wait_for(lambda: ready.exists() and ready.read_text().endswith("\n"), 60), "node not ready"
+        assert wait_for(lambda: ready.exists() and ready.read_text().endswith("\n"), 60), "node not ready"
         said = json.loads(ready.read_text())
         assert said["set"] is False
         # the kernel's signal needs no thread; only the fallback polls
@@ -78,9 +62,9 @@ def test_a_node_stops_as_on_sigterm_when_its_parent_is_killed(tmp_path, how):
     finally:
         parent.kill()
         parent.wait()
-    assert _wait_for(lambda: stopped.exists(), 15), "the node did not notice its parent's end"
+    assert wait_for(lambda: stopped.exists(), 15), "the node did not notice its parent's end"
     assert stopped.read_text() == "stopped"
-    assert _wait_for(lambda: _gone(node_pid), 15)
+    assert wait_for(lambda: pid_gone(node_pid), 15)
 
 
 def test_a_node_whose_starter_ended_before_it_was_ready_stops_at_once(tmp_path):
