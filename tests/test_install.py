@@ -242,6 +242,7 @@ def test_a_lab_free_install_flies_the_stand_in_over_mavlink(lab_free_venv, tmp_p
 
     from common.config import dump_scenario, load_scenario
     from common.session import free_port
+    from conftest import wait_for
     from experiments.launcher import free_udp_port
 
     python = lab_free_venv / "bin" / "python"
@@ -263,15 +264,21 @@ def test_a_lab_free_install_flies_the_stand_in_over_mavlink(lab_free_venv, tmp_p
         return procs[-1]
 
     try:
-        start("router", [sys.executable, "-m", "tests.netns_router", "--listen", endpoint], ROOT)
+        router = start("router", [sys.executable, "-m", "tests.netns_router", "--listen", endpoint], ROOT)
+        # the others connect as clients: the router must listen first
+        assert wait_for(lambda: "router listening on" in logs["router"].read_text() or router.poll() is not None, 30)
+        assert router.poll() is None, logs["router"].read_text()
         vehicle = start("vehicle", [lab_free_venv / "bin" / "swarmtrack", "sim-vehicle", "--id", "uav_0", "--mavlink",
                                     f"udpin:127.0.0.1:{port}", *mesh, "--epoch-s", epoch, "--linger-s", "1"],
                         tmp_path)
         agent = start("agent", [python, "-m", "agent", "--id", "uav_0", *mesh, "--realtime", "--vehicle", "mavlink",
                                 "--mavlink", f"udpout:127.0.0.1:{port}", "--sensor", "detector", "--epoch-s", epoch,
                                 "--linger-s", "1"], tmp_path)
-        for p in (vehicle, agent):
-            p.wait(timeout=60)
+        # bounded: the run is 8 steps of 0.5 s from the epoch, 6 s ahead; a vehicle that ends early
+        # (an error) leaves the agent without state, so stop waiting for it then
+        assert wait_for(lambda: vehicle.poll() is not None, 60), "the stand-in did not end"
+        assert vehicle.returncode == 0, logs["vehicle"].read_text()[-2000:]
+        agent.wait(timeout=30)
     finally:
         for p in procs:
             if p.poll() is None:
