@@ -195,12 +195,16 @@ def _count(records: Iterable[Sequence]) -> _Counts:
         elif isinstance(msg, MissionWeights):
             col.changes.append({"step": int(msg.header.step), "sender": str(msg.header.sender), "kind": "weights",
                                 "weights": dict(sorted(msg.weights.items()))})
+        # a detection without identity (or a false alarm) is some target's only by the truth's
+        # detection_truth; with identities both say the same
+        seen = []
         if isinstance(msg, (Share, Sense)):
-            for det in msg.detections:
-                tid = int(det.target_id)
-                s = int(det.step)
-                if tid not in col.first_detection or s < col.first_detection[tid]:
-                    col.first_detection[tid] = s
+            seen = [(int(d.target_id), int(d.step)) for d in msg.detections]
+        elif isinstance(msg, Truth):
+            seen = [(int(t), int(msg.header.step)) for ids in msg.detection_truth.values() for t in ids]
+        for tid, s in seen:
+            if tid >= 0 and (tid not in col.first_detection or s < col.first_detection[tid]):
+                col.first_detection[tid] = s
     return col
 
 

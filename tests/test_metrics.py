@@ -428,3 +428,18 @@ def test_camera_figures_from_the_detection_truth():
     assert rows[0]["false_alarms"] == 2
     _, plain = compute_metrics([truth(0, FAR)], TINY)
     assert plain["detection_probability_measured"] is None and plain["false_alarms"] is None
+
+
+def test_detections_without_identity_count_for_the_target_the_truth_names():
+    """``targets_detected`` and the time to first detection read whose detection it was from the
+    truth's ``detection_truth`` (-1: a false alarm), since a detection without identity says none."""
+    fps = [fp("uav_0", 0, (1.0, 1.0), (1.0, 1.0))]
+    states = {0: [1.0, 1.0, 0, 0], 1: [9.0, 9.0, 0, 0]}
+    t, key, msg, n = truth(0, FAR, states, fps=fps)
+    t1, key1, msg1, n1 = truth(1, FAR, states, fps=fps)
+    records = [(t, key, dataclasses.replace(msg, detection_truth={"uav_0": (-1,)}), n),
+               (t1, key1, dataclasses.replace(msg1, detection_truth={"uav_0": (-1, 0)}), n1)]
+    _, summary = compute_metrics(records, TINY)
+    assert summary["targets_detected"] == [0]
+    assert summary["time_to_first_detection_s"]["0"] == pytest.approx(1.0 * TINY.dt_s)
+    assert summary["time_to_first_detection_s"]["1"] is None
