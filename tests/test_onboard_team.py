@@ -11,7 +11,9 @@ machine: first detections at steps 12 and 15, every estimate within 4.4 m.
 
 from __future__ import annotations
 
+import ast
 import json
+import re
 import signal
 import subprocess
 from pathlib import Path
@@ -129,6 +131,16 @@ def test_three_agents_with_stand_in_vehicles_find_and_track_the_targets(processe
     steps = sorted(t.header.step for t in truths)
     assert steps == sorted(set(steps)) and len(steps) >= 38
     assert all(set(t.agent_states) == {"uav_0", "uav_1", "uav_2"} for t in truths)
+
+    # the adapter against the stand-ins: every setpoint an acceleration one (type mask 3135),
+    # none ignored (mask, frame, mode), sent at least at half the 10 Hz asked for over the flight
+    for a in ("uav_0", "uav_1", "uav_2"):
+        log = (out / "logs" / f"sim_{a}.log").read_text()
+        said = re.search(r"setpoints applied (\{[^}]*\}), ignored (\{[^}]*\})", log)
+        assert said, log[-2000:]
+        applied, ignored = ast.literal_eval(said.group(1)), ast.literal_eval(said.group(2))
+        assert ignored == {} and applied["velocity"] == applied["position"] == 0, (applied, ignored)
+        assert applied["acceleration"] >= 5.0 * 40 * 0.5, applied   # 5 Hz over 40 steps of 0.5 s
 
     tracking = _tracking(out)
     assert set(tracking) == {0, 1}, f"targets detected: {sorted(tracking)}"
