@@ -58,7 +58,7 @@ import numpy as np
 from common.config import Scenario
 from common.messages import Cmd, Footprint, Header, Sense, Truth
 from common.rng import stream
-from world.camera import sense_with_truth as camera_sense
+from world.camera import sense_team
 from world.truth import TruthState, advance_truth, init_truth, present_targets
 
 WORLD_SENDER = "world"
@@ -174,11 +174,13 @@ def sense(state: WorldState, alive: Collection[str], cameras: Mapping[str, np.ra
     footprints = []
     detection_truth = {}
     targets = present_targets(truth.targets, k, sc)
+    final = k == sc.steps - 1
+    seen = sense_team(roster, k, truth.agents, sc.agents.camera, targets, cameras)
     for a in roster:
-        fp, dets, detection_truth[a] = camera_sense(a, k, truth.agents[a], sc.agents.camera, targets, cameras[a])
+        fp, dets, detection_truth[a] = seen[a]
         footprints.append(fp)
         senses[a] = Sense(header=header, agent=a, state=truth.agents[a].copy(), footprint=fp, detections=dets,
-                          roster=roster, final=(k == sc.steps - 1))
+                          roster=roster, final=final)
     joined = tuple(a for a in roster if a not in state.roster) if k > 0 else ()
     return replace(state, sensed=True, alive=now, roster=roster, joined=joined, footprints=tuple(footprints),
                    detection_truth=detection_truth, leaving=tuple(sorted(state.alive - now))), senses

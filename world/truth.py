@@ -34,13 +34,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from functools import lru_cache
 from typing import Mapping
 
 import numpy as np
 
-from common.config import Scenario, ScenarioError, start_lattice_m, start_room_problem
+from common.config import RouteConfig, Scenario, ScenarioError, start_lattice_m, start_room_problem
 from common.grid import zone_clearance_m
-from common.motion import MotionLimits, WallMode, step as motion_step, transition
+from common.motion import MotionLimits, WallMode, bounce_off_walls_batch, transition
 
 _MAX_PLACEMENT_TRIES = 10_000
 
@@ -96,12 +97,20 @@ def _agent_index(scenario: Scenario, agent_id: str) -> int:
 
 def _route_points(scenario: Scenario, index: int) -> tuple[np.ndarray, np.ndarray, bool, float]:
     """Route polyline vertices (closed when looping), cumulative lengths, loop flag, speed."""
-    route = scenario.targets.routes[index]
+    return _route_geometry(scenario.targets.routes[index])
+
+
+@lru_cache(maxsize=1024)
+def _route_geometry(route: RouteConfig) -> tuple[np.ndarray, np.ndarray, bool, float]:
+    """:func:`_route_points` of one route, built once (every scripted target, every step);
+    the arrays read-only."""
     pts = np.asarray(route.waypoints_m, dtype=float).reshape(-1, 2)
     if route.loop and len(pts) > 1:
         pts = np.vstack([pts, pts[:1]])
     seg = np.hypot(*np.diff(pts, axis=0).T) if len(pts) > 1 else np.zeros(0)
-    return pts, np.concatenate([[0.0], np.cumsum(seg)]), route.loop, float(route.speed_mps)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    pts.flags.writeable = cum.flags.writeable = False
+    return pts, cum, route.loop, float(route.speed_mps)
 
 
 def _route_state(scenario: Scenario, index: int, progress_m: float) -> tuple[np.ndarray, float]:
@@ -173,18 +182,82 @@ def step_targets(targets: Mapping[int, np.ndarray], route_progress_m: Mapping[in
             dist = route_progress_m[tid] + t.routes[i].speed_mps * scenario.dt_s
             new_targets[tid], new_progress[tid] = _route_state(scenario, i, dist)
         return new_targets, new_progress
-    _, b = transition(scenario.dt_s)
-    zero = np.zeros(2)
-    for i, tid in enumerate(ids):
+    for tid in ids:
         if tid not in targets:
             raise KeyError(f"target {tid} has no state")
-        # w = B a, a ~ N(0, sigma^2 I2) (white acceleration through eq. 3.10)
-        w = b @ (rng.standard_normal(2) * t.accel_sigma_mps2)
-        if t.speed_of(i) == 0.0:
-            new_targets[tid] = np.array(targets[tid], dtype=float)  # static: its noise drawn, not applied
-            continue
-        new_targets[tid] = motion_step(targets[tid], zero, scenario.dt_s, target_limits(scenario, i), noise=w)
-    return new_targets, new_progress
+    n = len(ids)
+    if n == 0:
+        return new_targets, new_progress
+    x = np.array([targets[tid] for tid in ids], dtype=float)
+    if x.shape != (n, 4):
+        raise ValueError(f"target states: each must have shape (4,) [x, y, vx, vy], got {x.shape[1:]}")
+    # a ~ N(0, sigma^2 I2) per target, drawn as n draws of two in increasing id
+    a = rng.standard_normal((n, 2)) * t.accel_sigma_mps2
+    # x_k = F x_{k-1} + B a (eq. 3.10; no input), then the walls and the speed bound
+    nxt = _free_step(x, a, scenario.dt_s)
+    max_speed_mps = _cycled(t.max_speed_mps, n)
+    nxt = _apply_limits(nxt, max_speed_mps, WallMode(t.walls), scenario.regions[0].to_grid().bounds_m)
+    static = max_speed_mps == 0.0
+    nxt[static] = x[static]  # static: its noise drawn, not applied
+    return dict(zip(ids, nxt)), new_progress
+
+
+def _cycled(values: tuple[float, ...], n: int) -> np.ndarray:
+    """``values[i % len(values)]`` for ``i`` in ``0 .. n - 1`` (``speed_of``), shape (n,)."""
+    return np.asarray(values, dtype=float)[np.arange(n) % len(values)]
+
+
+def _free_step(x: np.ndarray, u: np.ndarray, dt_s: float) -> np.ndarray:
+    """``F x + B u`` of eq. 3.10 for every row, bit for bit :func:`common.motion.step`'s
+    ``f @ x + b @ u`` (a batched ``@`` is not: BLAS fuses its multiply-adds): each product
+    from the non-zero entries of ``F`` and ``B`` alone, ``B u`` plus 0.0 (a matrix product
+    sums from +0, so its exact zeros are +0, and so is then a zero sum).
+
+    Parameters
+    ----------
+    x : ndarray, shape (m, 4)
+    u : ndarray, shape (m, 2)
+
+    Returns
+    -------
+    ndarray, shape (m, 4), a new array
+    """
+    f, b = transition(dt_s)
+    out = np.empty_like(x)
+    # F x: r + dt v, v; B u: dt^2/2 u, dt u
+    out[:, :2] = x[:, :2] + f[0, 2] * x[:, 2:]
+    out[:, 2:] = x[:, 2:]
+    out[:, :2] += b[0, 0] * u + 0.0
+    out[:, 2:] += b[2, 0] * u + 0.0
+    return out
+
+
+def _apply_limits(s: np.ndarray, max_speed_mps: np.ndarray, walls: WallMode,
+                  bounds_m: tuple[float, float, float, float]) -> np.ndarray:
+    """:func:`common.motion.apply_limits` of every row (walls, then each row's speed bound).
+
+    Parameters
+    ----------
+    s : ndarray, shape (m, 4), changed in place unless the walls bounce
+    max_speed_mps : ndarray, shape (m,)
+
+    Returns
+    -------
+    ndarray, shape (m, 4)
+    """
+    if walls is WallMode.BOUNCE:
+        s, _ = bounce_off_walls_batch(s, bounds_m)
+    elif walls is WallMode.STOP:
+        for pos, vel, lo, hi in ((0, 2, bounds_m[0], bounds_m[1]), (1, 3, bounds_m[2], bounds_m[3])):
+            out = (s[:, pos] < lo) | (s[:, pos] > hi)
+            if out.any():
+                s[out, pos] = np.minimum(np.maximum(s[out, pos], lo), hi)
+                s[out, vel] = 0.0
+    speed = np.hypot(s[:, 2], s[:, 3])
+    fast = speed > max_speed_mps
+    if fast.any():
+        s[fast, 2:] *= (max_speed_mps[fast] / speed[fast])[:, None]
+    return s
 
 
 def present_targets(targets: Mapping[int, np.ndarray], step: int, scenario: Scenario) -> dict[int, np.ndarray]:
@@ -202,7 +275,14 @@ def present_targets(targets: Mapping[int, np.ndarray], step: int, scenario: Scen
     t = scenario.targets
     if not t.schedule:
         return dict(targets)
-    return {tid: x for tid, x in targets.items() if t.is_present(tid, step)}
+    # TargetsConfig.window of every target (its first entry), the schedule read once
+    window = {e.target: (e.appear_step, e.leave_step) for e in reversed(t.schedule)}
+    out = {}
+    for tid, x in targets.items():
+        appear, leave = window.get(tid, (0, None))
+        if appear <= step and (leave is None or step < leave):
+            out[tid] = x
+    return out
 
 
 # --------------------------------------------------------------------------- agents
@@ -273,13 +353,53 @@ def step_agents(agents: Mapping[str, np.ndarray], inputs: Mapping[str, np.ndarra
     unknown = sorted(set(inputs) - set(agents))
     if unknown:
         raise KeyError(f"inputs for agents that are not live: {', '.join(map(str, unknown))}")
-    out: dict[str, np.ndarray] = {}
-    for aid in agents:
-        u = np.asarray(inputs.get(aid, np.zeros(2)), dtype=float)
-        if u.shape != (2,) or not np.all(np.isfinite(u)):
-            raise ValueError(f"input of {aid}: must be 2 finite numbers [ax, ay], got {u.tolist()}")
-        out[aid] = motion_step(agents[aid], u, scenario.dt_s, agent_limits(scenario, aid))
-    return out
+    a = scenario.agents
+    ids = list(agents)
+    index = {aid: i for i, aid in enumerate(scenario.agent_ids())}
+    for aid in ids:
+        if aid not in index:
+            _agent_index(scenario, aid)  # raises, naming the scenario's agents
+    n = len(ids)
+    if n == 0:
+        return {}
+    u = _inputs_of(ids, inputs)
+    max_accel_mps2 = a.max_accel_mps2
+    # the input clamped to |u| <= max_accel (common.motion.clamp_input)
+    if max_accel_mps2 <= 0.0:
+        u = np.zeros((n, 2))
+    else:
+        norm = np.hypot(u[:, 0], u[:, 1])
+        big = norm > max_accel_mps2
+        if big.any():
+            u[big] = u[big] * (max_accel_mps2 / norm[big])[:, None]
+    x = np.array([agents[aid] for aid in ids], dtype=float)
+    if x.shape != (n, 4):
+        raise ValueError(f"agent states: each must have shape (4,) [x, y, vx, vy], got {x.shape[1:]}")
+    # x_k = F x_{k-1} + B u_{k-1} (eq. 3.10), then the walls and the speed bound
+    speeds = _cycled(a.max_speed_mps, len(index))[[index[aid] for aid in ids]]
+    nxt = _apply_limits(_free_step(x, u, scenario.dt_s), speeds, WallMode(a.walls),
+                        scenario.region(a.region).to_grid().bounds_m)
+    return dict(zip(ids, nxt))
+
+
+def _inputs_of(ids: list[str], inputs: Mapping[str, np.ndarray]) -> np.ndarray:
+    """The agents' inputs as a new array, shape (n, 2) (zero when missing); a ValueError
+    naming the agent whose input is not 2 finite numbers."""
+    zero = np.zeros(2)
+    if not ids:
+        return np.zeros((0, 2))
+    try:
+        # stacking gives shape (n, 2) only when every input has shape (2,)
+        u = np.array([inputs.get(aid, zero) for aid in ids], dtype=float)
+        if u.shape == (len(ids), 2) and np.isfinite(u).all():
+            return u
+    except (TypeError, ValueError):
+        pass
+    for aid in ids:
+        v = np.asarray(inputs.get(aid, zero), dtype=float)
+        if v.shape != (2,) or not np.all(np.isfinite(v)):
+            raise ValueError(f"input of {aid}: must be 2 finite numbers [ax, ay], got {v.tolist()}")
+    raise AssertionError("unreachable: every input is valid")
 
 
 # --------------------------------------------------------------------------- whole world
