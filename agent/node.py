@@ -57,6 +57,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import logging
 import resource
 import threading
@@ -86,6 +87,8 @@ SHARE_QUEUE_PER_SENDER = 64  # payloads of one sender held between two drains (a
 QUEUE_PER_SENDER = 64        # Senses, and operator changes of one kind, of one claimed sender
 PEER_MAP_TIMEOUT_S = 0.5    # one map query to a peer when joining late
 CONTROL_KINDS = ("mission_weights", "fault_change")
+# the agent a share key names: the same few keys every step (bounded: made-up ids are many)
+_agent_of = functools.lru_cache(maxsize=1024)(keys.agent_of)
 
 
 
@@ -194,36 +197,43 @@ class AgentNode:
 
     # ------------------------------------------------------------------ receive path: decode, then the rules
 
-    def _decode(self, payload: bytes, kind: str, sender: str):
-        """The message, or None (counted malformed for ``(kind, sender)``)."""
-        try:
-            return codec.decode(payload, expected_kind=kind)
-        except codec.DecodeError as exc:
-            self.edges.add(kind, sender, "malformed")
-            log.debug("malformed %s from %s: %s", kind, sender, exc)
-            return None
+    def _decoded(self, items: list) -> list:
+        """The message of each drained ``(kind, sender, key, payload)``, or None (counted
+        malformed for ``(kind, sender)``); the items of one kind decoded together
+        (``codec.decode_many``: one batch of checks for a step's shares)."""
+        by_kind: dict[str, list[int]] = {}
+        for i, item in enumerate(items):
+            by_kind.setdefault(item[0], []).append(i)
+        msgs: list = [None] * len(items)
+        for kind, at in by_kind.items():
+            for i, msg in zip(at, codec.decode_many([items[i][3] for i in at], expected_kind=kind)):
+                if isinstance(msg, codec.DecodeError):
+                    self.edges.add(kind, items[i][1], "malformed")
+                    log.debug("malformed %s from %s: %s", kind, items[i][1], msg)
+                else:
+                    msgs[i] = msg
+        return msgs
 
     def _drain_shares(self) -> None:
+        items = self.shares.drain()
+        if not items:
+            return
         arrivals = []
-        for kind, queue, key, payload in self.shares.drain():
-            msg = self._decode(payload, kind, queue)
-            sender = keys.agent_of(key) or queue  # the rules (and link counters) go by the key
+        for (kind, queue, key, payload), msg in zip(items, self._decoded(items)):
+            sender = _agent_of(key) or queue  # the rules (and link counters) go by the key
             # our own never come back (remote only): one on our key is someone else's
             if msg is not None and (sender == self.me or receive.share_refused(self.rs, sender, msg)):
                 self.edges.add(kind, queue, "refused")
             arrivals.append((sender, msg, len(payload)))  # the size: the bandwidth model
-        if arrivals:
-            self.rs = receive.stash(self.rs, arrivals, time.monotonic())
+        self.rs = receive.stash(self.rs, arrivals, time.monotonic())
 
     def _decode_inbox(self, items: list, applies) -> list:
         """Decode a drained inbox of one sender kind; a decoded message ``applies`` refuses is
         counted at the edge as refused (the receive rule counts it in the link stats too)."""
-        msgs = []
-        for kind, sender, _, payload in items:
-            msg = self._decode(payload, kind, sender)
+        msgs = self._decoded(items)
+        for (kind, sender, _, _), msg in zip(items, msgs):
             if msg is not None and not applies(self.rs, msg):
                 self.edges.add(kind, sender, "refused")
-            msgs.append(msg)
         return msgs
 
     def _log_dropped(self, sender: str, before, what: str) -> None:

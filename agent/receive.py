@@ -70,7 +70,7 @@ gets byte-identical messages.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields
 from typing import Mapping, Sequence
 
 import numpy as np
@@ -87,6 +87,7 @@ SETTLED_MEMORY_STEPS = 64  # counted (step, sender) keys are remembered this man
 PENDING_PER_SENDER = 8     # shares of one sender waiting for their step (normally 1 or 2)
 
 _FIELDS = ("delivered", "dropped", "malformed", "late")
+_INDEX = {f: i for i, f in enumerate(_FIELDS)}
 
 
 @dataclass(frozen=True, eq=False)
@@ -118,12 +119,16 @@ class ReceiveState:
     expected : frozenset of str
         The candidates whose share of ``step - 1`` the fault model delivers: lockstep waits for
         them (empty in realtime).
+    decided : tuple
+        ``(step - 1, faults, {candidate: passes})``: :func:`begin_step`'s decisions of
+        :func:`passes`, which :func:`fate` does not take again (``()`` before the first step).
     consumed_step : int
         Last step whose shares were consumed (lockstep); shares of it or older are late.
     pending : mapping (step, sender) -> Share
         Stashed shares not consumed yet.
-    settled : frozenset of (step, sender)
-        Keys already counted at or after consumption (not counted again).
+    settled : mapping step -> frozenset of sender
+        Keys ``(step, sender)`` already counted at or after consumption (not counted again),
+        by step (forgetting the old ones is one pass over steps, not keys).
     control : tuple of MissionWeights or FaultChange
         Control changes waiting for their step.
     links : mapping sender -> LinkStats
@@ -152,9 +157,10 @@ class ReceiveState:
     roster: tuple = ()
     candidates: frozenset = frozenset()
     expected: frozenset = frozenset()
+    decided: tuple = ()
     consumed_step: int = -1
     pending: Mapping = field(default_factory=dict)
-    settled: frozenset = frozenset()
+    settled: Mapping = field(default_factory=dict)
     control: tuple = ()
     links: Mapping = field(default_factory=dict)
     total: LinkStats = LinkStats()
@@ -165,6 +171,22 @@ class ReceiveState:
     held: Mapping = field(default_factory=dict)
     delayed: Mapping = field(default_factory=dict)
     delayed_total: int = 0
+
+
+_STATE_FIELDS = frozenset(f.name for f in fields(ReceiveState))
+
+
+def _replace(state: ReceiveState, **changes) -> ReceiveState:
+    """``dataclasses.replace(state, **changes)``: the same new state (ReceiveState has no
+    ``__post_init__`` and every field is an ``__init__`` one), from a copy of the instance dict
+    instead of the frozen ``__init__`` (several calls per step)."""
+    if not _STATE_FIELDS.issuperset(changes):
+        raise TypeError(f"ReceiveState has no field(s) {sorted(set(changes) - _STATE_FIELDS)}")
+    new = object.__new__(ReceiveState)
+    values = dict(state.__dict__)
+    values.update(changes)
+    object.__setattr__(new, "__dict__", values)
+    return new
 
 
 def new_state(me: str, scenario: Scenario, realtime: bool) -> ReceiveState:
@@ -221,10 +243,35 @@ class _Chains:
         return {"burst": self.memo, "burst_recent": {k: v for k, v in self.recent.items() if k[0] > lo}}
 
 
+class _Settled:
+    """The settled keys of one rule call: the state's (step -> frozenset of senders) and those added."""
+
+    def __init__(self, settled: Mapping):
+        self.old, self.new = settled, {}
+
+    def __contains__(self, key: tuple) -> bool:
+        step, sender = key
+        return sender in self.new.get(step, ()) or sender in self.old.get(step, ())
+
+    def add(self, key: tuple) -> None:
+        self.new.setdefault(key[0], set()).add(key[1])
+
+    def merged(self, lo: int | None = None) -> Mapping:
+        """The state's keys and those added, of steps after ``lo`` (None: all)."""
+        if not self.new and lo is None:
+            return self.old
+        out = {j: s for j, s in self.old.items() if lo is None or j > lo}
+        for j, s in self.new.items():
+            if lo is None or j > lo:
+                out[j] = out[j] | s if j in out else frozenset(s)
+        return out
+
+
 def passes(state: ReceiveState, faults: LinkFaults, sender: str, step: int, chains: _Chains) -> bool:
     """Whether the models that need no content (partition, Bernoulli loss, Gilbert-Elliott)
     deliver ``sender``'s share of ``step`` to us."""
-    if partitioned(faults, sender, state.me, step) or not delivered(faults, state.seed, sender, state.me, step):
+    if ((faults.partitions and partitioned(faults, sender, state.me, step))
+            or not delivered(faults, state.seed, sender, state.me, step)):
         return False
     p = params_of(faults, sender, state.me)
     return not (p.burst_on and burst_lost(state.seed, sender, state.me, step, p, chains.bad(p, sender, step)))
@@ -247,7 +294,11 @@ def fate(state: ReceiveState, sender: str, msg: Share, nbytes: int | None, chain
     byte budget (size unknown: it fits).
     """
     step = int(msg.header.step)
-    if not passes(state, state.faults, sender, step, chains):
+    memo = state.decided  # begin_step's, when of this step and these faults
+    if memo and memo[0] == step and memo[1] is state.faults and sender in memo[2]:
+        if not memo[2][sender]:
+            return None
+    elif not passes(state, state.faults, sender, step, chains):
         return None
     p = params_of(state.faults, sender, state.me)
     if p.range_d50_m > 0.0:
@@ -264,22 +315,35 @@ def fate(state: ReceiveState, sender: str, msg: Share, nbytes: int | None, chain
 # --------------------------------------------------------------------------- counting
 
 
+def _link_stats(delivered: int, dropped: int, malformed: int, late: int) -> LinkStats:
+    """``LinkStats(delivered, dropped, malformed, late)``, its instance dict filled at once
+    instead of four frozen-dataclass ``__setattr__`` s (one per sender and step)."""
+    s = object.__new__(LinkStats)
+    object.__setattr__(s, "__dict__", {"delivered": delivered, "dropped": dropped, "malformed": malformed,
+                                       "late": late})
+    return s
+
+
 def _counted(state: ReceiveState, events: Sequence[tuple[str, str]], **changes) -> ReceiveState:
     """``state`` with each ``(sender, counter)`` of ``events`` added once, and ``changes`` applied."""
     if not events:
-        return replace(state, **changes) if changes else state
+        return _replace(state, **changes) if changes else state
     links = dict(state.links)
-    total = {f: getattr(state.total, f) for f in _FIELDS}
-    per: dict[str, dict[str, int]] = {}
+    per: dict[str, list[int]] = {}
+    added = [0, 0, 0, 0]
     for sender, what in events:
-        if sender not in per:
-            old = links.get(sender, LinkStats())
-            per[sender] = {f: getattr(old, f) for f in _FIELDS}
-        per[sender][what] += 1
-        total[what] += 1
+        c = per.get(sender)
+        if c is None:
+            old = links.get(sender)
+            c = per[sender] = [0, 0, 0, 0] if old is None else [old.delivered, old.dropped, old.malformed, old.late]
+        i = _INDEX[what]
+        c[i] += 1
+        added[i] += 1
     for sender, c in per.items():
-        links[sender] = LinkStats(**c)
-    return replace(state, links=links, total=LinkStats(**total), **changes)
+        links[sender] = _link_stats(*c)
+    t = state.total
+    total = _link_stats(t.delivered + added[0], t.dropped + added[1], t.malformed + added[2], t.late + added[3])
+    return _replace(state, links=links, total=total, **changes)
 
 
 def count(state: ReceiveState, sender: str, what: str) -> ReceiveState:
@@ -375,13 +439,13 @@ def begin_step(state: ReceiveState, sense: Sense) -> tuple[ReceiveState, tuple[M
     candidates = frozenset(prev).intersection(sense.roster) - {state.me}
     positions = {j: xy for j, xy in state.positions.items() if j > k - SETTLED_MEMORY_STEPS}
     positions[k] = (float(sense.state[0]), float(sense.state[1]))
-    state = replace(state, faults=faults, positions=positions)
+    state = _replace(state, faults=faults, positions=positions)
     chains = _Chains(state)
     # every chain of the candidates advanced to k - 1 now, with the parameters of step k
     decided = {p: passes(state, faults, p, k - 1, chains) for p in sorted(candidates)}
     expected = frozenset() if state.realtime else frozenset(p for p, ok in decided.items() if ok)
-    return replace(state, step=k, roster=tuple(sense.roster), candidates=candidates, expected=expected,
-                   control=tuple(keep), **chains.changes(k - 1)), tuple(weights)
+    return _replace(state, step=k, roster=tuple(sense.roster), candidates=candidates, expected=expected,
+                   decided=(k - 1, faults, decided), control=tuple(keep), **chains.changes(k - 1)), tuple(weights)
 
 
 def missing(state: ReceiveState) -> frozenset[str]:
@@ -410,30 +474,40 @@ def stash(state: ReceiveState, arrivals: Sequence[tuple], now_s: float | None = 
     events: list[tuple[str, str]] = []
     pending = dict(state.pending)
     meta = dict(state.meta)
-    settled = set(state.settled)
-    for sender, msg, *size in arrivals:
-        if sender == state.me:
+    settled = _Settled(state.settled)
+    me, team, region = state.me, state.team, state.region
+    consumed = -math.inf if state.realtime else state.consumed_step
+    for arrival in arrivals:
+        sender, msg = arrival[0], arrival[1]
+        if sender == me:
             continue
-        if msg is None or share_refused(state, sender, msg):
+        # share_refused, inlined
+        if msg is None or msg.header.sender != sender or sender not in team or msg.region != region:
             events.append((sender, "malformed"))
             continue
         key = (int(msg.header.step), sender)
-        if not state.realtime and key[0] <= state.consumed_step:
+        if key[0] <= consumed:
             if key not in settled:
                 events.append((sender, "late"))
                 settled.add(key)
             continue
         pending[key] = msg
-        meta[key] = (int(size[0]) if size and size[0] is not None else None, now_s)
-    per: dict[str, list] = {}
-    for key in sorted(pending):
-        per.setdefault(key[1], []).append(key)
-    for sender, ks in per.items():
-        for key in ks[PENDING_PER_SENDER:]:
-            del pending[key]
-            events.append((sender, "malformed"))
+        nbytes = arrival[2] if len(arrival) > 2 else None
+        meta[key] = (None if nbytes is None else int(nbytes), now_s)
+    waiting: dict[str, int] = {}
+    for _, sender in pending:
+        waiting[sender] = waiting.get(sender, 0) + 1
+    if max(waiting.values(), default=0) > PENDING_PER_SENDER:
+        per: dict[str, list] = {}
+        for key in sorted(pending):
+            if waiting[key[1]] > PENDING_PER_SENDER:
+                per.setdefault(key[1], []).append(key)
+        for sender, ks in per.items():
+            for key in ks[PENDING_PER_SENDER:]:
+                del pending[key]
+                events.append((sender, "malformed"))
     meta = {key: m for key, m in meta.items() if key in pending}
-    return _counted(state, events, pending=pending, meta=meta, settled=frozenset(settled))
+    return _counted(state, events, pending=pending, meta=meta, settled=settled.merged())
 
 
 def consume(state: ReceiveState, now_s: float | None = None) -> tuple[ReceiveState, tuple[Share, ...]]:
@@ -452,23 +526,25 @@ def consume(state: ReceiveState, now_s: float | None = None) -> tuple[ReceiveSta
     held = dict(state.held)
     delayed = dict(state.delayed)
     n_delayed = state.delayed_total
-    upto = state.step if state.realtime else state.step - 1
-    settled = set(state.settled)
+    realtime = state.realtime
+    upto = state.step if realtime else state.step - 1
+    settled = _Settled(state.settled)
     chains = _Chains(state)
+    meta = state.meta
     for key in sorted(k for k in pending if k[0] <= upto):
         step, sender = key
         msg = pending.pop(key)
-        if not state.realtime and step < upto:
+        if not realtime and step < upto:
             if key not in settled:
                 events.append((sender, "late"))
             settled.add(key)
             continue
-        nbytes, arrived_s = state.meta.get(key, (None, None))
+        nbytes, arrived_s = meta.get(key, (None, None))
         d = fate(state, sender, msg, nbytes, chains)
         if d is None:
             events.append((sender, "dropped"))
         else:
-            wall_s = params_of(state.faults, sender, state.me).delay_wall_s if state.realtime else 0.0
+            wall_s = params_of(state.faults, sender, state.me).delay_wall_s if realtime else 0.0
             release_s = None
             if wall_s > 0.0 and (arrived_s is not None or now_s is not None):
                 release_s = (arrived_s if arrived_s is not None else now_s) + wall_s
@@ -480,24 +556,26 @@ def consume(state: ReceiveState, now_s: float | None = None) -> tuple[ReceiveSta
                 events.append((sender, "delivered"))
                 out.append(msg)
         settled.add(key)
+    released = False
     for key in sorted(held):
         release_step, release_s, msg = held[key]
         if release_step <= state.step and (release_s is None or (now_s is not None and now_s >= release_s)):
             del held[key]
             events.append((key[1], "delivered"))
             out.append(msg)
-    out.sort(key=lambda m: (int(m.header.step), m.header.sender))
+            released = True
+    if released:  # else out is in the order of the pending keys, (step, sender) already
+        out.sort(key=lambda m: (int(m.header.step), m.header.sender))
     common = dict(held=held, delayed=delayed, delayed_total=n_delayed,
-                  meta={k: m for k, m in state.meta.items() if k in pending}, **chains.changes(upto))
-    if state.realtime:
+                  meta={k: m for k, m in meta.items() if k in pending}, **chains.changes(upto))
+    if realtime:
         return _counted(state, events, pending=pending, **common), tuple(out)
     for p in sorted(state.candidates):
         if (upto, p) not in settled:
             events.append((p, "late" if p in state.expected else "dropped"))
             settled.add((upto, p))
-    lo = upto - SETTLED_MEMORY_STEPS
     return _counted(state, events, pending=pending, consumed_step=max(state.consumed_step, upto),
-                    settled=frozenset(k for k in settled if k[0] > lo), **common), tuple(out)
+                    settled=settled.merged(upto - SETTLED_MEMORY_STEPS), **common), tuple(out)
 
 
 # --------------------------------------------------------------------------- the onboard detector

@@ -74,6 +74,11 @@ states types, ranges, id patterns, tuple lengths and unknown fields; one post-ch
 covariances (one Cholesky over all tracks), unique track ids, sorted unique rosters, link
 patterns (:func:`common.faults.parse_link`), ``map_step <= step``.
 
+:func:`decode_many` decodes a batch (a node's drained shares of one step) to exactly what
+:func:`decode` gives for each payload, message or DecodeError, returned in a list: the Shares'
+value checks (finite track rows and summaries, positive definite covariances, track steps
+>= 0) run once over the batch, and a payload that fails any check takes decode's path alone.
+
 What decode returns is TRUSTED by nodes and cores (nothing validates it again). The contract:
 
 - every float finite; states ``(4,)``, inputs and waypoints ``(2,)``, covariances ``(4, 4)``,
@@ -123,7 +128,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Annotated, Any, Iterator, Literal, Union
+from typing import Annotated, Any, Iterator, Literal, Sequence, Union
 
 import msgpack
 import msgspec
@@ -391,9 +396,17 @@ _ENCODER = msgspec.msgpack.Encoder(enc_hook=_enc_hook)
 
 # ---------------------------------------------------------------- post-decode checks (one per kind)
 
-def _sorted_ids(ids: list[str], what: str) -> None:
+def _unsorted(ids: list[str], what: str) -> str | None:
+    """Why ``ids`` are refused (not sorted and unique), or None."""
     if any(a >= b for a, b in zip(ids, ids[1:])):
-        raise DecodeError(f"{what}: ids not sorted and unique ({ids!r})")
+        return f"{what}: ids not sorted and unique ({ids!r})"
+    return None
+
+
+def _sorted_ids(ids: list[str], what: str) -> None:
+    why = _unsorted(ids, what)
+    if why is not None:
+        raise DecodeError(why)
 
 
 def _grid(g: _GridW, what: str, dtypes: tuple[str, ...]) -> np.ndarray:
@@ -410,29 +423,24 @@ def _grid(g: _GridW, what: str, dtypes: tuple[str, ...]) -> np.ndarray:
     return arr
 
 
-def _tracks(t: _TracksW, step: int) -> TrackTable:
-    """The tracks as a table, built from the wire arrays (no object per track): its states
-    and covariances are views of one ``(n, 20)`` float64 array of rows ``[x (4), P (16)]``."""
-    n = len(t.ids)
-    if len(t.age) != n or len(t.since) != n:
-        raise DecodeError(f"trk: {n} ids but {len(t.age)} ages and {len(t.since)} since")
-    if len(t.xp) != 56 * n:
-        raise DecodeError(f"trk.xp: {len(t.xp)} bytes for {n} tracks of 14 float32")
-    if n == 0:
-        return TrackTable.empty()
-    if len(set(t.ids)) != n:
-        raise DecodeError(f"trk.ids: duplicate target id ({t.ids!r})")
-    # track step = header step - age, last detection step = track step - since (all < 2**62)
-    steps = [step - a for a in t.age]
-    lasts = [s - d for s, d in zip(steps, t.since)]
-    if min(lasts) < 0:
-        raise DecodeError("trk: a track or last detection step < 0")
-    columns = np.array((t.ids, steps, lasts), dtype=np.int64)
-    rows = np.frombuffer(t.xp, _F4).reshape(n, 14).take(_ROW_FROM_WIRE, axis=1).astype(np.float64)
+def _empty_table() -> TrackTable:
+    """A table of no estimates (what ``TrackTable.empty()`` gives, without its per-row path)."""
+    return _Table(np.empty(0, np.int64), np.empty(0, np.int64), np.empty(0, np.int64), np.empty((0, 4)),
+                  np.empty((0, 4, 4)))
+
+
+def _track_rows(xp: bytes, n: int) -> np.ndarray:
+    """Wire rows ``(n, 14)`` float32 as float64 rows ``[x (4), P row-major (16)]``, shape (n, 20)."""
+    return np.frombuffer(xp, _F4).reshape(n, 14).take(_ROW_FROM_WIRE, axis=1).astype(np.float64)
+
+
+def _rows_valid(rows: np.ndarray) -> str | None:
+    """Why track rows ``(n, 20)`` (n >= 1) are refused, or None: a value not finite, or a
+    covariance not positive definite with a margin (one Cholesky over every row)."""
     # float32 values: as in _grid; every wire value is in a row
     if not math.isfinite(np.add.reduce(rows, None)):
-        raise DecodeError("trk.xp: contains NaN or inf")
-    cov = rows[:, 4:].reshape(n, 4, 4)
+        return "trk.xp: contains NaN or inf"
+    cov = rows[:, 4:].reshape(-1, 4, 4)
     # PD with a margin: a Cholesky of P - 1e-9 (tr P / 4) I, so that a matrix at the edge of
     # singular (which passes a plain Cholesky, then shows an eigenvalue <= 0 to whoever
     # inverts it: seen with mutated payloads) is refused; 3x cheaper than eigenvalues
@@ -440,36 +448,93 @@ def _tracks(t: _TracksW, step: int) -> TrackTable:
     try:
         np.linalg.cholesky(cov - margin[:, None, None] * _EYE4)
     except np.linalg.LinAlgError:
-        raise DecodeError("trk.xp: a covariance is not positive definite") from None
-    return _Table(columns[0], columns[1], columns[2], rows[:, :4], cov)
+        return "trk.xp: a covariance is not positive definite"
+    return None
 
 
-def _unique_indices(det: list[_DetectionW]) -> None:
-    """Detection keys unique: target ids among the identified, indices among the others
-    (``Detection.key``), so that every detection of a message is applied once."""
+def _track_shape(t: _TracksW) -> str | None:
+    """Why wire tracks are refused for their lengths or ids (the checks before any value), or None."""
+    n = len(t.ids)
+    if len(t.age) != n or len(t.since) != n:
+        return f"trk: {n} ids but {len(t.age)} ages and {len(t.since)} since"
+    if len(t.xp) != 56 * n:
+        return f"trk.xp: {len(t.xp)} bytes for {n} tracks of 14 float32"
+    if n > 1 and len(set(t.ids)) != n:
+        return f"trk.ids: duplicate target id ({t.ids!r})"
+    return None
+
+
+def _table(columns: np.ndarray, rows: np.ndarray) -> TrackTable:
+    """The table of int64 columns ``(3, n)`` (ids, steps, last detection steps) and float64
+    rows ``(n, 20)``, both its own: states and covariances are views of the rows."""
+    return _Table(columns[0], columns[1], columns[2], rows[:, :4], rows[:, 4:].reshape(-1, 4, 4))
+
+
+def _tracks(t: _TracksW, step: int) -> TrackTable:
+    """The tracks (:func:`_track_shape` passed) as a table, built from the wire arrays (no
+    object per track): its states and covariances are views of one ``(n, 20)`` float64 array
+    of rows ``[x (4), P (16)]``."""
+    n = len(t.ids)
+    if n == 0:
+        return _empty_table()
+    # track step = header step - age, last detection step = track step - since (all < 2**62)
+    steps = [step - a for a in t.age]
+    lasts = [s - d for s, d in zip(steps, t.since)]
+    if min(lasts) < 0:
+        raise DecodeError("trk: a track or last detection step < 0")
+    columns = np.array((t.ids, steps, lasts), dtype=np.int64)
+    rows = _track_rows(t.xp, n)
+    why = _rows_valid(rows)
+    if why is not None:
+        raise DecodeError(why)
+    return _table(columns, rows)
+
+
+def _duplicate_keys(det: list[_DetectionW]) -> str | None:
+    """Why detections are refused (two of one key), or None: keys unique, target ids among the
+    identified, indices among the others (``Detection.key``), so that every detection of a
+    message is applied once."""
+    if len(det) < 2:
+        return None
     keys = [d.target_id if d.target_id >= 0 else -1 - d.index for d in det]
     if len(set(keys)) != len(keys):
-        raise DecodeError(f"det: two detections of one target id or, without identity, one index "
-                          f"({[(d.target_id, d.index) for d in det]!r})")
+        return (f"det: two detections of one target id or, without identity, one index "
+                f"({[(d.target_id, d.index) for d in det]!r})")
+    return None
 
 
 def _check_sense(w: _SenseW) -> None:
     _sorted_ids(w.roster, "roster")
-    _unique_indices(w.det)
+    why = _duplicate_keys(w.det)
+    if why is not None:
+        raise DecodeError(why)
+
+
+def _share_refusal(w: _ShareW) -> str | None:
+    """Why a share is refused for anything but its values (track steps, track rows, the
+    summary), or None."""
+    step = w.step
+    if w.mstep > step:
+        return f"mstep: map step {w.mstep} after the message's step {step}"
+    xfp = w.xfp
+    if xfp:
+        if len({(f.step, f.sender) for f in xfp}) != len(xfp):
+            return "xfp: two footprints of one (step, sender)"
+        for f in xfp:
+            if not step - HELD_WINDOW_STEPS <= f.step < step:
+                return (f"xfp: a footprint of step {f.step} in a share of step {step} (the window is "
+                        f"the {HELD_WINDOW_STEPS} steps before it)")
+    held = w.held
+    why = _unsorted([h.sender for h in held], "held") if len(held) > 1 else None
+    if why is None:
+        why = _duplicate_keys(w.det)
+    return why if why is not None else _track_shape(w.trk)
 
 
 def _check_share(w: _ShareW) -> tuple:
-    if w.mstep > w.step:
-        raise DecodeError(f"mstep: map step {w.mstep} after the message's step {w.step}")
-    keys = [(f.step, f.sender) for f in w.xfp]
-    if len(set(keys)) != len(keys):
-        raise DecodeError("xfp: two footprints of one (step, sender)")
-    for f in w.xfp:
-        if not w.step - HELD_WINDOW_STEPS <= f.step < w.step:
-            raise DecodeError(f"xfp: a footprint of step {f.step} in a share of step {w.step} (the window is "
-                              f"the {HELD_WINDOW_STEPS} steps before it)")
-    _sorted_ids([h.sender for h in w.held], "held")
-    _unique_indices(w.det)
+    why = _share_refusal(w)
+    if why is not None:
+        raise DecodeError(why)
     return _tracks(w.trk, w.step), _grid(w.summary, "summary", ("f2", "f4"))
 
 
@@ -574,11 +639,14 @@ def _sense_of(w: _SenseW, _: None) -> Sense:
 
 def _share_of(w: _ShareW, parts: tuple) -> Share:
     tracks, summary = parts
-    return _Share(_header(w), w.region, np.array(w.state), np.array(w.wp),
-                  _footprint(w.fp, w.sender, w.step), _detections(w.det, w.sender, w.step), tracks,
-                  w.mstep, w.digest.hex(), summary, w.ma, _stats(w.stats), np.array(w.u),
-                  tuple([_footprint(f.fp, f.sender, f.step) for f in w.xfp]),
-                  tuple([(h.sender, h.mask) for h in w.held]), tuple(w.nis))
+    sender, step, f, s = w.sender, w.step, w.fp, w.stats
+    # the helpers above inlined, and nothing built for empty parts: one call per peer and step
+    return _Share(_Header(sender, step, w.t_s, SCHEMA_VERSION), w.region, np.array(w.state), np.array(w.wp),
+                  _Footprint(sender, step, (f.cx, f.cy), (f.hx, f.hy), f.sigma_disc_m, f.sigma_lens),
+                  _detections(w.det, sender, step) if w.det else (), tracks, w.mstep, w.digest.hex(), summary,
+                  w.ma, _Stats(s.delivered, s.dropped, s.malformed, s.late), np.array(w.u),
+                  tuple([_footprint(x.fp, x.sender, x.step) for x in w.xfp]) if w.xfp else (),
+                  tuple([(h.sender, h.mask) for h in w.held]) if w.held else (), tuple(w.nis))
 
 
 def _cmd_of(w: _CmdW, _: None) -> Cmd:
@@ -822,19 +890,144 @@ def decode(payload: bytes, expected_kind: str | None = None) -> Any:
         size = len(payload)
         if size > cap:
             raise DecodeError(f"payload of {size} bytes exceeds the cap of {cap}")
-        w = _DECODER.decode(payload)
-        kind = _KIND_OF_WIRE[type(w)]
-        if expected_kind is not None and kind != expected_kind:
-            raise DecodeError(f"kind {kind!r}, expected {expected_kind!r}")
-        if size > SIZE_CAPS[kind]:
-            raise DecodeError(f"{kind} payload of {size} bytes exceeds its cap of {SIZE_CAPS[kind]}")
-        return _BUILD[kind](w, _CHECKS[kind](w))
+        return _message_of(_DECODER.decode(payload), size, expected_kind)
     except DecodeError:
         raise
-    except msgspec.DecodeError as e:  # and its ValidationError
-        raise DecodeError(f"invalid payload: {e}") from None
     except Exception as e:  # noqa: BLE001 - the contract: nothing but DecodeError escapes
-        raise DecodeError(f"invalid payload: {type(e).__name__}: {e}") from None
+        raise _decode_error(e) from None
+
+
+def _message_of(w: _MessageW, size: int, expected_kind: str | None) -> Any:
+    """The message of an unpacked payload of ``size`` bytes (decode after the unpacking)."""
+    kind = _KIND_OF_WIRE[type(w)]
+    if expected_kind is not None and kind != expected_kind:
+        raise DecodeError(f"kind {kind!r}, expected {expected_kind!r}")
+    if size > SIZE_CAPS[kind]:
+        raise DecodeError(f"{kind} payload of {size} bytes exceeds its cap of {SIZE_CAPS[kind]}")
+    return _BUILD[kind](w, _CHECKS[kind](w))
+
+
+def _decode_error(e: Exception) -> DecodeError:
+    """What :func:`decode` raises for an exception ``e`` of its unpacking or checks."""
+    if isinstance(e, DecodeError):
+        return e
+    if isinstance(e, msgspec.DecodeError):  # and its ValidationError
+        return DecodeError(f"invalid payload: {e}")
+    return DecodeError(f"invalid payload: {type(e).__name__}: {e}")
+
+
+def _decoded(payload: Any, expected_kind: str | None) -> Any:
+    """``decode(payload, expected_kind)``, or the DecodeError it raises."""
+    try:
+        return decode(payload, expected_kind)
+    except DecodeError as e:
+        return e
+
+
+def decode_many(payloads: Sequence[bytes], expected_kind: str | None = None) -> list:
+    """For each payload, what :func:`decode` gives: the message, or the DecodeError it raises
+    (returned, not raised; nothing else escapes).
+
+    The same messages and errors as ``[decode(p, expected_kind) for p in payloads]``, but the
+    Shares' float checks (finite track rows and summaries, positive definite covariances) run
+    once over the whole batch: one Cholesky for every track. A Share whose rows fail them, or
+    that fails any other check, takes :func:`decode`'s own path, alone (a batch that fails is
+    bisected to find whose rows fail): one malformed payload changes nothing for the others.
+    A Share's table owns its arrays as with :func:`decode` (copied out of the batch's).
+    """
+    if not (expected_kind is None or (isinstance(expected_kind, str) and expected_kind == "share")):
+        return [_decoded(p, expected_kind) for p in payloads]
+    out: list = [None] * len(payloads)
+    cap = SIZE_CAPS["share"]
+    batch = []  # (index, wire share)
+    for i, payload in enumerate(payloads):
+        # a Share within its cap that passes every check but those of its values is batched;
+        # anything else goes decode's way (which also says why)
+        w = None
+        if isinstance(payload, (bytes, bytearray, memoryview)) and len(payload) <= cap:
+            try:
+                w = _DECODER.decode(payload)
+            except Exception:  # noqa: BLE001 - decode says why
+                pass
+        if type(w) is _ShareW:
+            g = w.summary
+            if (g.dtype != "f8" and len(g.data) == g.rows * g.cols * _DTYPES[g.dtype].itemsize
+                    and _share_refusal(w) is None):
+                batch.append((i, w))
+                continue
+        out[i] = _decoded(payload, expected_kind)
+    if batch:
+        tables = _batch_tables([w for _, w in batch])
+        for (i, w), table in zip(batch, tables):
+            if table is None:
+                out[i] = _decoded(payloads[i], expected_kind)
+            else:
+                g = w.summary
+                summary = np.frombuffer(g.data, _DTYPES[g.dtype]).reshape(g.rows, g.cols).astype(np.float64)
+                out[i] = _share_of(w, (table, summary))
+    return out
+
+
+# the exponent bits of a float16 / float32: all set in NaN and inf only
+_NONFINITE_BITS = {"f2": (np.dtype("<u2"), 0x7C00), "f4": (np.dtype("<u4"), 0x7F800000)}
+
+
+def _nonfinite(data: bytes, dtype: str) -> bool:
+    """Whether little-endian float16 / float32 ``data`` hold a NaN or inf."""
+    bits, exponent = _NONFINITE_BITS[dtype]
+    return bool((np.frombuffer(data, bits) & exponent == exponent).any())
+
+
+def _batch_tables(shares: list) -> list:
+    """The track tables of wire shares that passed :func:`_share_refusal`, with their values
+    checked over all of them at once (None for a share whose values :func:`decode` refuses:
+    a track step < 0, track rows not finite or not positive definite, a summary not finite)."""
+    bad = set()
+    for dtype in ("f2", "f4"):
+        members = [j for j, w in enumerate(shares) if w.summary.dtype == dtype]
+        if members and _nonfinite(b"".join([shares[j].summary.data for j in members]), dtype):
+            bad.update(j for j in members if _nonfinite(shares[j].summary.data, dtype))
+    tables: list = [None] * len(shares)
+    with_tracks, ids, age, since, xp, steps, start = [], [], [], [], [], [], [0]
+    for j, w in enumerate(shares):
+        t = w.trk
+        if not t.ids:
+            if j not in bad:
+                tables[j] = _empty_table()
+            continue
+        with_tracks.append(j)
+        ids += t.ids
+        age += t.age
+        since += t.since
+        xp.append(t.xp)
+        steps.append(w.step)
+        start.append(start[-1] + len(t.ids))
+    if not with_tracks:
+        return tables
+    columns = np.array((ids, age, since), dtype=np.int64)
+    # track step = header step - age, last detection step = track step - since (all < 2**62)
+    np.subtract(np.repeat(np.array(steps, dtype=np.int64), np.diff(start)), columns[1], out=columns[1])
+    np.subtract(columns[1], columns[2], out=columns[2])
+    negative = np.flatnonzero(columns[2] < 0)
+    if negative.size:
+        bad.update(with_tracks[m] for m in np.searchsorted(start, negative, side="right") - 1)
+    rows = _track_rows(b"".join(xp), start[-1])
+
+    def failing(lo: int, hi: int) -> list:
+        """Of ``with_tracks[lo:hi]``, those whose rows fail (bisecting a failing range)."""
+        if _rows_valid(rows[start[lo]:start[hi]]) is None:
+            return []
+        if hi - lo == 1:
+            return [with_tracks[lo]]
+        mid = (lo + hi) // 2
+        return failing(lo, mid) + failing(mid, hi)
+
+    bad.update(failing(0, len(with_tracks)))
+    for m, j in enumerate(with_tracks):
+        if j not in bad:
+            a, b = start[m], start[m + 1]
+            tables[j] = _table(columns[:, a:b].copy(), rows[a:b].copy())
+    return tables
 
 
 class _StepOnly(Struct):

@@ -1,11 +1,15 @@
 """Benchmark of :mod:`common.codec`: encode and decode time per message kind.
 
-``python -m experiments.bench_codec [--batches 200] [--batch 50]`` prints one JSON line per case
-``{"case", "kind", "bytes", "encode_us", "decode_us"}`` with the median time of one call
+``python -m experiments.bench_codec [--batches 200] [--batch 50] [--peers 19]`` prints one JSON line
+per case ``{"case", "kind", "bytes", "encode_us", "decode_us"}`` with the median time of one call
 (median over ``batches`` batches of ``batch`` calls each; the garbage collector is off while
 timing, as in :mod:`timeit`). Cases mirror one lockstep step of a swarm run: Shares with 3 and
-20 tracks (decoded 7 times per agent and step), a Sense with 3 detections, a Cmd, a Truth of
-8 agents, and a default-grid MapSnapshot.
+20 tracks, a Sense with 3 detections, a Cmd, a Truth of 8 agents, and a default-grid MapSnapshot.
+
+Then what an agent does with its peers' shares of one step, ``--peers`` Shares (one per peer)
+with 0, 4 and 20 tracks each: ``{"case": "peers_<n_tracks>", "peers", "bytes", "decode_us",
+"decode_many_us"}``, the time per share of decoding them one by one (:func:`common.codec.decode`)
+and as one batch (:func:`common.codec.decode_many`, as ``agent.node`` does).
 """
 
 from __future__ import annotations
@@ -46,12 +50,12 @@ def _tracks(step: int, n: int, rng: np.random.Generator) -> TrackTable:
     return TrackTable.of(out)
 
 
-def share(n_tracks: int, n_det: int = 3, step: int = 1234, seed: int = 0) -> Share:
+def share(n_tracks: int, n_det: int = 3, step: int = 1234, seed: int = 0, sender: str = "uav_3") -> Share:
     """A Share like an agent's: ``n_tracks`` tracks, ``n_det`` detections, a 10 x 16 summary."""
     rng = np.random.default_rng(seed)
-    return Share(header=Header("uav_3", step, step * 0.5), region="main", state=rng.normal(size=4),
-                 waypoint_m=rng.uniform(0, 1000, 2), footprint=_footprint("uav_3", step, rng),
-                 detections=_detections("uav_3", step, n_det, rng), tracks=_tracks(step, n_tracks, rng),
+    return Share(header=Header(sender, step, step * 0.5), region="main", state=rng.normal(size=4),
+                 waypoint_m=rng.uniform(0, 1000, 2), footprint=_footprint(sender, step, rng),
+                 detections=_detections(sender, step, n_det, rng), tracks=_tracks(step, n_tracks, rng),
                  map_step=step - 1, map_digest=DIGEST, map_summary=rng.random((10, 16)) * 0.4,
                  mission_achievement=-0.37, stats=LinkStats(delivered=8000, dropped=12, malformed=0, late=3))
 
@@ -98,9 +102,10 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], allow_abbrev=False)
     ap.add_argument("--batches", type=int, default=200, help="timed batches per case")
     ap.add_argument("--batch", type=int, default=50, help="calls per batch")
+    ap.add_argument("--peers", type=int, default=19, help="peers' shares decoded per step")
     args = ap.parse_args(argv)
-    if args.batches < 1 or args.batch < 1:
-        ap.error("--batches and --batch must be >= 1")
+    if args.batches < 1 or args.batch < 1 or args.peers < 1:
+        ap.error("--batches, --batch and --peers must be >= 1")
     for name, msg in cases().items():
         kind = codec.kind_of(msg)
         payload = codec.encode(msg)
@@ -109,6 +114,15 @@ def main(argv: list[str] | None = None) -> None:
         dec = median_us(lambda: codec.decode(payload, kind), args.batches, reps)
         print(json.dumps({"case": name, "kind": kind, "bytes": len(payload), "encode_us": round(enc, 2),
                           "decode_us": round(dec, 2)}), flush=True)
+    reps = max(1, args.batch // args.peers)
+    for n_tracks in (0, 4, 20):
+        payloads = [codec.encode(share(n_tracks, n_det=i % 3, seed=i, sender=f"uav_{i}")) for i in range(args.peers)]
+        one = median_us(lambda: [codec.decode(p, "share") for p in payloads], args.batches, reps)
+        many = median_us(lambda: codec.decode_many(payloads, "share"), args.batches, reps)
+        print(json.dumps({"case": f"peers_{n_tracks}", "peers": args.peers,
+                          "bytes": round(sum(map(len, payloads)) / args.peers),
+                          "decode_us": round(one / args.peers, 2), "decode_many_us": round(many / args.peers, 2)}),
+              flush=True)
 
 
 if __name__ == "__main__":

@@ -520,3 +520,45 @@ def test_with_every_new_model_off_decisions_are_bernoulli_exactly():
         assert {m.header.sender for m in out} == {p for p in sc.agent_ids()[1:] if k and delivered(
             rs.faults, sc.seed, p, "uav_0", k - 1)}
     assert rs.delayed_total == 0 and rs.burst == {}
+
+
+@pytest.mark.parametrize("model", ["loss", "burst", "partition", "delay", "range"])
+def test_consume_takes_begin_steps_decisions_as_a_fresh_decision_would(model):
+    """fate reuses begin_step's decisions of the content-free models (``ReceiveState.decided``):
+    the same fate as deciding again, for every candidate and step, under each model."""
+    sc = scenario(agents=5, seed=3)
+    kw = {"loss": dict(loss=0.4), "burst": dict(params=LinkParams(**burst_params(0.3, 3.0))),
+          "partition": dict(partitions=(Partition((("uav_0", "uav_1"), ("uav_2", "uav_3", "uav_4")), 4, 9),)),
+          "delay": dict(params=LinkParams(delay_steps=1, delay_jitter_steps=2)),
+          "range": dict(params=LinkParams(range_d50_m=150.0, range_width_m=40.0))}[model]
+    rs = with_faults(sc, "uav_0", **kw)
+    fates = set()
+    for k in range(30):
+        rs = R.stash(rs, [(p, placed_share(sc, p, k - 1, (100.0 * i, 1000.0))) for i, p in
+                          enumerate(sc.agent_ids()) if p != "uav_0"] if k else [])
+        rs, s = R.take_sense(rs, [placed_sense(sc, "uav_0", k, (0.0, 1000.0))])
+        rs, _ = R.begin_step(rs, s)
+        assert rs.decided[0] == k - 1 and set(rs.decided[2]) == rs.candidates
+        fresh = dataclasses.replace(rs, decided=())
+        for (j, p), msg in sorted(rs.pending.items()):
+            got = R.fate(rs, p, msg, None, R._Chains(rs))
+            assert got == R.fate(fresh, p, msg, None, R._Chains(fresh)), (k, p)
+            fates.add(got)
+        rs, _ = R.consume(rs)
+    assert len(fates) > 1 and (model == "delay") != (None in fates)  # the model decided both ways
+
+
+def test_settled_keys_are_forgotten_after_the_memory_and_a_share_that_late_counts_late_again():
+    sc = scenario(agents=2)
+    rs = R.new_state("uav_0", sc, realtime=False)
+    for k in range(R.SETTLED_MEMORY_STEPS + 5):
+        rs, _, _ = step(rs, sc, k)
+    assert min(rs.settled) > rs.consumed_step - R.SETTLED_MEMORY_STEPS
+    assert all(isinstance(s, frozenset) for s in rs.settled.values())
+    late = rs.total.late
+    remembered, forgotten = rs.consumed_step - 1, rs.consumed_step - R.SETTLED_MEMORY_STEPS
+    rs = R.stash(rs, [("uav_1", share(sc, "uav_1", remembered))] * 2)
+    assert rs.total.late == late  # delivered at its step: settled, not counted again
+    rs = R.stash(rs, [("uav_1", share(sc, "uav_1", forgotten))] * 2)
+    assert rs.total.late == late + 1  # forgotten: late once more, then settled again
+    assert (forgotten, "uav_1") not in rs.pending
