@@ -7,7 +7,8 @@ the same kind of router. Prints one JSON line per N.
 Besides the speed, each line carries the run's CPU figures (``summary.json``'s ``cpu``,
 measured by the launcher from ``/proc`` over the steady 10-90 % window of the run):
 CPU milliseconds per step of one agent process, of the world, of the launcher (router and
-recorder), their total, how many cores were busy, and ``cpu_bound_steps_per_s``: the rate
+recorder; ``launcher_threads_ms_per_step`` splits it by thread: Zenoh's ``tx``/``rx``/``acc``
+pools routing the messages, ``python`` the recorder's callback thread, ``loop`` the run loop), their total, how many cores were busy, and ``cpu_bound_steps_per_s``: the rate
 at which the machine's cores would be saturated by that total -- the ceiling for this
 code on this machine, however well the processes were scheduled.
 
@@ -136,6 +137,6 @@ def bench_line(base, n: int, steps: int, rounds: int, secure: bool, say_secure: 
         line.update({k: cpu[k] for k in ("agent_ms_per_step", "world_ms_per_step", "launcher_ms_per_step",
                                          "total_ms_per_step", "cores_busy")})
         line["cpu_bound_steps_per_s"] = round(1e3 * cpu["cores"] / cpu["total_ms_per_step"], 1)
-        line.update({k: cpu[k] for k in ("agent_rss_mib", "agent_rss_max_mib", "agent_anon_mib", "agent_pss_mib")
-                     if k in cpu})
+        line.update({k: cpu[k] for k in ("agent_rss_mib", "agent_rss_max_mib", "agent_anon_mib", "agent_pss_mib",
+                                         "launcher_threads_ms_per_step") if k in cpu})
     return line

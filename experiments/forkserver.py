@@ -313,6 +313,7 @@ class ForkServer:
         self._write_lock = threading.Lock()
         self._closed = False
         self._ready: dict | None = None
+        self._exit_events: list[threading.Event] = []
         self._reader = threading.Thread(target=self._read, name="forkserver-reader", daemon=True)
         self._reader.start()
         with self._cond:
@@ -333,12 +334,24 @@ class ForkServer:
                     self._ready = msg
                 elif "exit" in msg:
                     self._exits[int(msg["exit"])] = int(msg["code"])
+                    for event in self._exit_events:
+                        event.set()
                 elif "id" in msg:
                     self._replies[msg["id"]] = msg
                 self._cond.notify_all()
         with self._cond:
             self._closed = True
             self._cond.notify_all()
+            for event in self._exit_events:  # every child's exit code may now be "unknown"
+                event.set()
+
+    def wake_on_exit(self, event: threading.Event) -> None:
+        """Set ``event`` whenever a child's exit is reported, and when the server is gone (so a
+        caller can wait on the event instead of polling its children)."""
+        with self._cond:
+            self._exit_events.append(event)
+            if self._closed:
+                event.set()
 
     def spawn(self, module: str, args: list[str], log_path: Path, env: dict[str, str],
               timeout_s: float = 30.0) -> ForkedProcess:

@@ -73,6 +73,10 @@ ONBOARD_START_BASE_S = 3.0
 ONBOARD_START_PER_PROCESS_S = 1.0
 ONBOARD_END_GRACE_S = 5.0      # after the last step's time: the run is over even if a Truth is missing
 VEHICLES = ("world", "mavlink")
+POLL_S = 0.02          # the run loop's period when some child is a new program (only polling sees it end)
+# with every child forked by the server, the run loop wakes on each step's Truth and each child's
+# exit (experiments.forkserver); this timeout is only a safety net
+FORKED_WAIT_S = 0.5
 ZENOH_RUNTIME_LEAN = ("(app: (worker_threads: 1), acc: (worker_threads: 1), rx: (worker_threads: 1), "
                       "net: (worker_threads: 1))")
 
@@ -183,6 +187,38 @@ def _cpu_s(pid: int) -> float | None:
         return None
 
 
+def _thread_cpu_s() -> dict[str, float]:
+    """CPU seconds used so far by this process's threads (``/proc/self/task/*/schedstat``),
+    grouped: Zenoh's pools by name without the number (``tx``, ``rx``, ``acc``, ``net``, ...),
+    ``loop`` (the calling thread: the run loop) and ``python`` (the other Python threads: the
+    recorder's callback thread, the fork server's reader); empty where ``/proc`` is missing."""
+    loop = str(threading.get_native_id())
+    found: dict[str, float] = {}
+    try:
+        tids = os.listdir("/proc/self/task")
+        with open("/proc/self/comm", "rb") as f:
+            own = f.read().decode(errors="replace").strip()  # what threads not named otherwise are called
+    except OSError:
+        return found
+    for tid in tids:
+        try:
+            with open(f"/proc/self/task/{tid}/comm", "rb") as f:
+                comm = f.read().decode(errors="replace").strip()
+            with open(f"/proc/self/task/{tid}/schedstat", "rb") as f:
+                ns = int(f.read().split()[0])
+        except (OSError, ValueError, IndexError):
+            continue  # a thread that ended meanwhile
+        pool, _, number = comm.rpartition("-")
+        if tid == loop:
+            name = "loop"
+        elif comm == own:
+            name = "python"
+        else:
+            name = pool if pool and number.isdigit() else comm
+        found[name] = found.get(name, 0.0) + ns / 1e9
+    return found
+
+
 def _memory_mib(pid: int) -> dict[str, float]:
     """``VmRSS`` (resident memory) and ``RssAnon`` (its private, anonymous part) of a live
     process in MiB, from ``/proc/<pid>/status``, and ``Pss`` (``/proc/<pid>/smaps_rollup``:
@@ -219,7 +255,8 @@ class _CpuWindow:
     (``RssAnon``: what one more agent costs; the rest of its RSS is mostly shared libraries,
     held once for all processes) and ``agent_pss_mib``, the median agent's proportional set
     size (shared pages split among their users: with the fork server the imported modules'
-    pages are shared by every agent)."""
+    pages are shared by every agent). ``launcher_threads_ms_per_step`` splits the launcher's
+    CPU by thread (:func:`_thread_cpu_s`)."""
 
     def __init__(self, steps: int, pids: dict[str, int], vehicles: tuple[str, ...] = ()):
         self.lo, self.hi = max(1, steps // 10), max(2, (9 * steps) // 10)
@@ -228,6 +265,7 @@ class _CpuWindow:
         # world's place; there is none)
         self.vehicles = frozenset(vehicles)
         self.first: tuple[int, float, dict] | None = None
+        self.threads0: dict[str, float] = {}
         self.figures: dict | None = None
 
     def _sample(self) -> dict[str, float | None]:
@@ -236,9 +274,11 @@ class _CpuWindow:
     def at(self, step: int) -> None:
         if self.first is None and step >= self.lo:
             self.first = (step, time.monotonic(), self._sample())
+            self.threads0 = _thread_cpu_s()
         elif self.first is not None and self.figures is None and step >= self.hi:
             s0, t0, c0 = self.first
             c1, n, wall = self._sample(), step - s0, time.monotonic() - t0
+            threads = _thread_cpu_s()
             used = {k: c1[k] - c0[k] for k in c0 if c0[k] is not None and c1[k] is not None}
             if self.vehicles:
                 used["vehicles"] = sum(used.pop(k) for k in list(used) if k in self.vehicles)
@@ -256,6 +296,10 @@ class _CpuWindow:
                 "cores_busy": round(sum(used.values()) / wall, 3),
                 "cores": os.cpu_count(),
             }
+            # which of the launcher's threads use it (Zenoh's routing, the recorder, the run loop)
+            split = {k: round(1e3 * (v - self.threads0.get(k, 0.0)) / n, 3) for k, v in threads.items()}
+            if split:
+                self.figures["launcher_threads_ms_per_step"] = dict(sorted(split.items(), key=lambda kv: -kv[1]))
             mem = {k: _memory_mib(pid) for k, pid in self.pids.items()}
             not_agents = {"world", "launcher"} | self.vehicles
             agent_rss = [m["VmRSS"] for k, m in mem.items() if k not in not_agents and "VmRSS" in m]
@@ -533,7 +577,15 @@ def _launch(opts: RunOptions, tls_dir: Path | None) -> dict:
             done_steps = 0
             terms_saved = False
             cost_agent = opts.cost_agent or sc.agent_ids()[0]
+            # the loop wakes on each step's Truth and, with the fork server, on each child's exit;
+            # a child started as a new program can only be polled
+            wake = recorder.progress
+            if server is not None:
+                server.wake_on_exit(wake)
+            wait_s = FORKED_WAIT_S if server is not None else POLL_S
             while True:
+                wake.wait(wait_s)
+                wake.clear()
                 code = world.proc.poll()
                 steps_now = recorder.truth_steps
                 if steps_now and t_first is None:
@@ -569,7 +621,6 @@ def _launch(opts: RunOptions, tls_dir: Path | None) -> dict:
                         raise RunFailed(f"world {_describe_exit(code)} at step {steps_now}; "
                                         f"log {world.log_path}:\n{world.tail()}")
                     break
-                time.sleep(0.02)
             t_end = time.monotonic()
             # a lost agent sends no last share: wait only for the agents still running
             running = sum(c.proc.poll() is None for c in agents.values())

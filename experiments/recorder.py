@@ -2,7 +2,8 @@
 
 The recorder rides on the launcher's router session (one hop less than a client). Its
 callback only appends ``[recv_time_s, key, payload]`` to the recording file and bumps
-counters used for the progress bar; decoding happens later, off the hot path, in
+counters used for the progress bar (and sets :attr:`Recorder.progress` on each Truth, which
+the launcher's run loop waits on); decoding happens later, off the hot path, in
 :func:`load_records`.
 
 Edges: a payload over ``codec.RECORD_PAYLOAD_CAP`` is skipped from its length (never
@@ -44,6 +45,9 @@ RECORDER_NODE = "launcher"   # the recorder's counters (and the launcher's map q
 READER_NODE = "recording"    # what load_records refused
 STAND_IN_PREFIX = "sim_"     # a stand-in vehicle's Truth sender (experiments.sim_vehicle.SIM_PREFIX)
 MERGED_SENDER = "sim"        # the sender of a step's merged stand-in Truth
+_PUT = zenoh.SampleKind.PUT
+_PAYLOAD_CAP = codec.RECORD_PAYLOAD_CAP
+_KEY_CAP = codec.RECORD_KEY_CAP
 # the timing record's fields and their types (launcher.py and twin.py write them)
 TIMING_FIELDS: dict[str, tuple[type, ...]] = {
     "wall_s": (int, float), "steps_per_s": (int, float), "launch_s": (int, float), "killed": (list,),
@@ -82,16 +86,21 @@ class Recorder:
         self.truth_prefix = keys.truth(run)
         self.share_suffix = "/share"
         self.edges = EdgeCounters()
+        # set on every Truth: the launcher waits on it instead of polling (one wake-up per step)
+        self.progress = threading.Event()
         self.sub = session.declare_subscriber(keys.everything(run), self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        if sample.kind != zenoh.SampleKind.PUT:
+        # once per message of the run (~3 N per step): each attribute of a Sample crosses into
+        # Zenoh's Rust side, so each is read once
+        if sample.kind != _PUT:
             return
         key = str(sample.key_expr)
-        if len(sample.payload) > codec.RECORD_PAYLOAD_CAP or len(key) > codec.RECORD_KEY_CAP:
+        zbytes = sample.payload
+        if len(zbytes) > _PAYLOAD_CAP or len(key) > _KEY_CAP:
             self.edges.add(keys.kind_of_key(key), _key_node(key), "oversized")
             return
-        payload = sample.payload.to_bytes()
+        payload = zbytes.to_bytes()
         self.writer.write(time.monotonic() - self.t0, key, payload)
         if key == self.truth_prefix:
             step = codec.peek_step(payload)
@@ -99,6 +108,7 @@ class Recorder:
                 if step is not None:
                     self.truths_by_step[step] = self.truths_by_step.get(step, 0) + 1
                 self.truth_steps = len(self.truths_by_step)
+            self.progress.set()
         elif key.endswith(self.share_suffix):
             step = codec.peek_step(payload)
             if step is not None:

@@ -12,6 +12,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import uuid
 from pathlib import Path
 
@@ -104,6 +105,27 @@ def test_a_childs_exit_code_and_a_bad_module_are_reported(tmp_path, node_module)
         assert "No module named" in (tmp_path / "b.log").read_text()
     finally:
         server.close()
+
+
+def test_an_exit_event_is_set_by_each_childs_exit_and_by_the_servers_end(tmp_path, node_module):
+    """The launcher's run loop waits on this event instead of polling its children."""
+    name, env = node_module
+    server = ForkServer([], env, tmp_path / "server.log")
+    woke = threading.Event()
+    try:
+        server.wake_on_exit(woke)
+        kid = server.spawn(name, [str(tmp_path / "stopped")], tmp_path / "node.log", env)
+        _said(tmp_path / "node.log")
+        assert not woke.wait(0.5) and kid.poll() is None  # a live child sets nothing
+        kid.kill()
+        assert woke.wait(20) and kid.wait(timeout=20) == -signal.SIGKILL
+        woke.clear()
+    finally:
+        server.close()
+    assert woke.is_set()  # the server is gone: whatever a waiter polls next may have changed
+    late = threading.Event()
+    server.wake_on_exit(late)
+    assert late.is_set()
 
 
 def test_a_server_that_cannot_import_its_preload_fails_to_start(tmp_path, node_module):

@@ -37,7 +37,12 @@ def _ppid(log: Path) -> int:
 def test_a_lockstep_run_through_the_fork_server_is_the_run_without_it(tmp_path):
     forked, spawned = _run(tmp_path, True), _run(tmp_path, False)
     assert (forked / "metrics.csv").read_bytes() == (spawned / "metrics.csv").read_bytes()
-    assert json.loads((forked / "summary.json").read_text())["exact"] is True
+    summary = json.loads((forked / "summary.json").read_text())
+    assert summary["exact"] is True
+    # the launcher's CPU split by thread: Zenoh's pools (numbers dropped), the run loop, Python's threads
+    threads = summary["cpu"]["launcher_threads_ms_per_step"]
+    assert "loop" in threads and "rx" in threads and min(threads.values()) >= 0, threads
+    assert not any(name.rsplit("-", 1)[-1].isdigit() for name in threads), threads
     info = json.loads((forked / "logs" / "launch.json").read_text())
     server = info["forkserver"]["pid"]
     assert "forkserver" not in json.loads((spawned / "logs" / "launch.json").read_text())
