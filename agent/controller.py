@@ -258,6 +258,11 @@ def predict_states(states: np.ndarray, n: int, dt_s: float, walls: WallMode, bou
     cur = s @ fn.T
     if walls is not WallMode.NONE:
         x_min, x_max, y_min, y_max = bounds_m
+        # the usual case first: every start and end inside (a NaN fails it and takes the rows' test)
+        lo = np.minimum(cur[:, :2], s[:, :2]).min(axis=0, initial=np.inf).tolist()
+        hi = np.maximum(cur[:, :2], s[:, :2]).max(axis=0, initial=-np.inf).tolist()
+        if lo[0] >= x_min and lo[1] >= y_min and hi[0] <= x_max and hi[1] <= y_max:
+            return cur
         lo, hi = (x_min, y_min), (x_max, y_max)
         # outside at the start or the end, either axis (both axes in one comparison)
         out = ((cur[:, :2] < lo) | (cur[:, :2] > hi) | (s[:, :2] < lo) | (s[:, :2] > hi)).any(axis=1)
@@ -338,8 +343,8 @@ def _thesis_amplitude(sd: np.ndarray, rule: str) -> np.ndarray:
     if rule == "mean":
         # a = sqrt(mean sigma_state) (4.2 text)
         return np.sqrt(sd.mean(axis=1))
-    # a = sqrt(|sigma_state|) (4.9)
-    return np.sqrt(np.linalg.norm(sd, axis=1))
+    # a = sqrt(|sigma_state|) (4.9); |s| = sqrt(sum s^2), np.linalg.norm's arithmetic without its wrapper
+    return np.sqrt(np.sqrt(np.add.reduce(sd * sd, axis=1)))
 
 
 def tracked_sigma(camera_half_width_m, fraction: float = TRACKED_SIGMA_FRACTION):
@@ -782,6 +787,7 @@ def _fast_cost(grid: Grid, base: BaseMap, weights: CostWeights, inp: _Inputs, vm
     each peer's exponential sum (``exp(-t (dx/hx)^2)`` is a Gaussian of ``s = hx / sqrt(2 t)``).
     """
     xs, ys = grid.x_centers_m, grid.y_centers_m
+    xs32, ys32 = _centres32(grid)
     w = weights
     tg = inp.targets
     n_p = len(inp.peer_pos)
@@ -822,12 +828,15 @@ def _fast_cost(grid: Grid, base: BaseMap, weights: CostWeights, inp: _Inputs, vm
     g0 = first - n_far
     if g0 > 2:
         # targets (4.9), waypoints (4.12): a exp(-((x - mu) / (sqrt2 s))^2)
-        _gaussian_columns(xs, mu_x, inv_x, amp, gx[:, 2:g0])
-        _gaussian_columns(ys, mu_y, inv_y, None, gy[:, 2:g0])
+        _gaussian_columns(xs32, mu_x, inv_x, amp, gx[:, 2:g0])
+        _gaussian_columns(ys32, mu_y, inv_y, None, gy[:, 2:g0])
     if repel:
         # 1/q ~= sum_m c_m exp(-t_m (dx/hx)^2) exp(-t_m (dy/hy)^2)  (4.11, exponential sum)
-        _exp_sum_columns(xs, inp.peer_pos[:, 0], inp.peer_hw[:, 0], tq, cq, gx[:, g0:])
-        _exp_sum_columns(ys, inp.peer_pos[:, 1], inp.peer_hw[:, 1], tq, None, gy[:, g0:])
+        # only the terms the product holds: the wide ones (last) are merged below, and the
+        # correction evaluates them on its rectangles alone
+        n_in = n_m - n_w
+        _exp_sum_columns(xs32, inp.peer_pos[:, 0], inp.peer_hw[:, 0], tq[:n_in], cq[:n_in], gx[:, g0:g0 + n_in * n_p])
+        _exp_sum_columns(ys32, inp.peer_pos[:, 1], inp.peer_hw[:, 1], tq[:n_in], None, gy[:, g0:g0 + n_in * n_p])
     if n_w:
         # the wide terms of every agent as one interpolated block of n_far columns
         _far_field(grid, inp.peer_pos, inp.peer_hw, tq[-n_w:], cq[-n_w:], gx_all[:, :n_far], gy_all[:, :n_far])
@@ -842,7 +851,8 @@ def _fast_cost(grid: Grid, base: BaseMap, weights: CostWeights, inp: _Inputs, vm
         flat = out.reshape(-1)
         flat[base.nfz_flat] += (w.base_multiplier * base.nfz_extra).astype(np.float32)
     if repel:
-        _repulsion_fix(grid, inp, gx[:, g0:], gy[:, g0:], n_m, w.agent_repulsion, out)
+        _repulsion_fix(grid, inp, gx[:, g0:], gy[:, g0:], n_m - n_w, w.agent_repulsion, out, tq[n_m - n_w:],
+                       cq[n_m - n_w:])
 
 
 def _wide_terms(grid: Grid, t: np.ndarray, half_widths: np.ndarray) -> int:
@@ -911,6 +921,14 @@ def _far_field(grid: Grid, pos: np.ndarray, half: np.ndarray, t: np.ndarray, c: 
     out_y[...] = ly
 
 
+@lru_cache(maxsize=16)
+def _centres32(grid: Grid) -> tuple[np.ndarray, np.ndarray]:
+    """The grid's cell centres along x and y as float32 (read-only), for the float32 factors."""
+    xs, ys = grid.x_centers_m.astype(np.float32), grid.y_centers_m.astype(np.float32)
+    xs.flags.writeable = ys.flags.writeable = False
+    return xs, ys
+
+
 def _gaussian_columns(centres: np.ndarray, mu: np.ndarray, inv: np.ndarray, amp: np.ndarray | None,
                       out: np.ndarray) -> None:
     """``out[i, c] = amp[c] exp(-((centres[i] - mu[c]) inv[c])^2)`` in float32 (``out`` (n, r)).
@@ -919,7 +937,7 @@ def _gaussian_columns(centres: np.ndarray, mu: np.ndarray, inv: np.ndarray, amp:
     numpy's broadcasting is several times faster with one scalar per contiguous row.
     """
     o = out.T
-    np.subtract(centres.astype(np.float32)[None, :], mu.astype(np.float32)[:, None], out=o)
+    np.subtract(centres.astype(np.float32, copy=False)[None, :], mu.astype(np.float32)[:, None], out=o)
     np.multiply(o, inv.astype(np.float32)[:, None], out=o)
     np.square(o, out=o)
     _exp_neg32(o, out=o)
@@ -938,7 +956,7 @@ def _exp_sum_columns(centres: np.ndarray, pos: np.ndarray, half: np.ndarray, t: 
     :func:`_gaussian_columns`.
     """
     n, n_p, n_m = len(centres), len(pos), len(t)
-    d = np.subtract(centres.astype(np.float32)[None, :], pos.astype(np.float32)[:, None])
+    d = np.subtract(centres.astype(np.float32, copy=False)[None, :], pos.astype(np.float32)[:, None])
     d /= half.astype(np.float32)[:, None]
     d *= d
     # out.T is C-ordered (m p_n, n) when out is a Fortran-ordered block (Workspace.factors)
@@ -971,12 +989,32 @@ def _origin_cell(grid: Grid) -> tuple[np.ndarray, np.ndarray]:
     return origin, cell
 
 
+def _exp_sum_at(centres32: np.ndarray, idx: np.ndarray, pos: np.ndarray, half: np.ndarray, t: np.ndarray,
+                amp: np.ndarray | None) -> np.ndarray:
+    """``out[p, w, k]``: :func:`_exp_sum_columns`' value of agent ``p``'s term ``k`` at cell
+    ``idx[p, w]``, by the same float32 operations element by element (so bit for bit the
+    column's entry), for the cells of the correction's rectangles only. ``idx`` (p, W); returns
+    (p, W, len(t)), C order."""
+    d = np.subtract(centres32[idx], pos.astype(np.float32)[:, None])
+    d /= half.astype(np.float32)[:, None]
+    d *= d
+    blk = np.multiply(d[:, :, None], (-t).astype(np.float32)[None, None, :])
+    np.maximum(blk, np.float32(-_EXP_ARG_CAP), out=blk)
+    np.exp(blk, out=blk)
+    if amp is not None:
+        np.multiply(blk, amp.astype(np.float32)[None, None, :], out=blk)
+    return blk
+
+
 def _repulsion_fix(grid: Grid, inp: _Inputs, ex: np.ndarray, ey: np.ndarray, n_m: int, weight: float,
-                   out: np.ndarray) -> None:
+                   out: np.ndarray, wide_t: np.ndarray | None = None, wide_c: np.ndarray | None = None) -> None:
     """Inside each agent's camera rectangle replace the exponential sum by the exact ``w min(10, 1/q)``.
 
-    ``ex`` (nx, m p), ``ey`` (ny, m p): the sum's columns of ``GX``, ``GY``, term-major (weights in ``ex``),
-    read back so that the correction cancels exactly what the product added.
+    ``ex`` (nx, m p), ``ey`` (ny, m p): the sum's ``n_m`` terms in the columns of ``GX``, ``GY``,
+    term-major (weights in ``ex``), read back so that the correction cancels exactly what the
+    product added; ``wide_t``, ``wide_c``: the terms merged by :func:`_far_field` (not in the
+    columns), evaluated on the rectangles by :func:`_exp_sum_at`, the same values the columns
+    would hold, so the sum subtracted is that of every term as before the merge.
     """
     i0, i1, j0, j1 = _windows(grid, inp.peer_pos, inp.peer_hw * math.sqrt(_Q_NEAR))
     hb, wb = i1 - i0, j1 - j0
@@ -995,6 +1033,13 @@ def _repulsion_fix(grid: Grid, inp: _Inputs, ex: np.ndarray, ey: np.ndarray, n_m
     cols = np.arange(n_m)[None, None, :] * n_p + np.arange(n_p)[:, None, None]   # (p, 1, m), term-major
     ey_b = ey[ii[:, :, None], cols]                                               # (p, H, m)
     ex_b = ex[jj[:, :, None], cols]                                               # (p, W, m)
+    if wide_t is not None and len(wide_t):
+        # the merged wide terms, not in the columns: evaluated here, after the others (term order)
+        xs32, ys32 = _centres32(grid)
+        ey_b = np.concatenate([ey_b, _exp_sum_at(ys32, ii, inp.peer_pos[:, 1], inp.peer_hw[:, 1], wide_t, None)],
+                              axis=2)
+        ex_b = np.concatenate([ex_b, _exp_sum_at(xs32, jj, inp.peer_pos[:, 0], inp.peer_hw[:, 0], wide_t, wide_c)],
+                              axis=2)
     fix -= ey_b @ np.swapaxes(ex_b, 1, 2)
     if fix.size <= _SCATTER_MAX_CELLS:
         # one scatter-add for all rectangles (they may overlap: added in agent order)

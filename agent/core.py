@@ -467,8 +467,10 @@ def core_step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], works
     for sh in now:
         rec = peers.get(sh.header.sender)
         if rec is None or sh.header.step > rec.step:
-            peers[sh.header.sender] = PeerRecord(int(sh.header.step), sh.state, sh.waypoint_m,
-                                                 tuple(map(float, sh.footprint.half_width_m)), sh.u_mps2)
+            hx, hy = sh.footprint.half_width_m
+            peers[sh.header.sender] = tracking.build(PeerRecord, step=int(sh.header.step), state=sh.state,
+                                                     waypoint_m=sh.waypoint_m, half_width_m=(float(hx), float(hy)),
+                                                     u_mps2=sh.u_mps2)
     peers = {pid: r for pid, r in peers.items()
              if k - r.step <= PEER_MEMORY_STEPS and (not roster or pid in roster)}
 
@@ -494,12 +496,12 @@ def core_step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], works
                      map_summary=knowledge.summary(kmap, SUMMARY_BLOCKS), mission_achievement=achievement,
                      u_nominal_mps2=result.u_mps2, safety_flags=safe.flags, extra_footprints=extra,
                      held=held_masks, nis=nis)
-    new = replace(core, knowledge=kmap, tracks=bank, tracker=trk, waypoint_m=result.waypoint_m,
-                  last_u_mps2=safe.u_mps2, state=state, step=k, own_footprint=sense.footprint, peers=peers,
-                  deferred=tuple(deferred),
-                  late_footprints=core.late_footprints + late, deferred_dropped=dropped,
-                  duplicate_footprints=core.duplicate_footprints + dup, first_step=first, held=held,
-                  repaired_footprints=core.repaired_footprints + repaired, footprint_log=log)
+    new = tracking.evolve(core, knowledge=kmap, tracks=bank, tracker=trk, waypoint_m=result.waypoint_m,
+                          last_u_mps2=safe.u_mps2, state=state, step=k, own_footprint=sense.footprint, peers=peers,
+                          deferred=tuple(deferred),
+                          late_footprints=core.late_footprints + late, deferred_dropped=dropped,
+                          duplicate_footprints=core.duplicate_footprints + dup, first_step=first, held=held,
+                          repaired_footprints=core.repaired_footprints + repaired, footprint_log=log)
     return new, out
 
 

@@ -563,8 +563,12 @@ def summary(kmap: KnowledgeMap, blocks: tuple[int, int] = (16, 10)) -> np.ndarra
     # of rows is 4x faster than one reduceat over the map (the sums agree to float64 rounding,
     # far below the float16 the summary travels as)
     values = np.asarray(kmap.values)
-    rows = np.empty((by, nx))
-    for b in range(by):
-        np.add.reduce(values[ey[b]:ey[b + 1]], axis=0, dtype=np.float64, out=rows[b])
+    if ny % by == 0 and values.flags.c_contiguous:
+        # bands of equal height: one reduce over the middle axis, the same sequential sums
+        rows = np.add.reduce(values.reshape(by, ny // by, nx), axis=1, dtype=np.float64)
+    else:
+        rows = np.empty((by, nx))
+        for b in range(by):
+            np.add.reduce(values[ey[b]:ey[b + 1]], axis=0, dtype=np.float64, out=rows[b])
     sums = np.add.reduceat(rows, ex[:-1], axis=1)
     return sums / (np.diff(ey)[:, None] * np.diff(ex)[None, :])

@@ -98,7 +98,8 @@ estimate at a time.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
+from functools import lru_cache
 from typing import Sequence
 
 import numpy as np
@@ -167,6 +168,46 @@ class Track:
     nis: tuple = ()
     last_z: tuple = ()
     modes: Modes | None = None
+
+
+_NEW = object.__new__
+
+
+@lru_cache(maxsize=None)
+def _field_names(cls: type) -> frozenset:
+    return frozenset(f.name for f in fields(cls))
+
+
+def evolve(obj, **changes):
+    """``dataclasses.replace(obj, **changes)`` for the hot paths' frozen dataclasses that have no
+    ``__post_init__`` (``Track``, ``TrackBank``, ``agent.core.AgentCore``): the instance's dict
+    copied and updated at once instead of ``__init__``'s ``object.__setattr__`` per field, about
+    three times faster. Unknown field names raise TypeError as ``replace`` does."""
+    if not changes.keys() <= _field_names(type(obj)):
+        raise TypeError(f"{type(obj).__name__} has no field(s) {sorted(set(changes) - _field_names(type(obj)))}")
+    new = _NEW(type(obj))
+    d = new.__dict__
+    d.update(obj.__dict__)
+    d.update(changes)
+    return new
+
+
+def build(cls: type, **values):
+    """``cls(**values)`` for such a frozen dataclass with every field given (a step builds ~60
+    ``Track`` and one ``agent.core.PeerRecord`` per peer): the instance's dict filled at once,
+    about three times faster than ``__init__``. The same object (a test checks it)."""
+    if values.keys() != _field_names(cls):
+        raise TypeError(f"{cls.__name__} needs exactly the fields {sorted(_field_names(cls))}")
+    new = _NEW(cls)
+    new.__dict__.update(values)
+    return new
+
+
+def _track(target_id: int, x: np.ndarray, p: np.ndarray, step: int, last_detection_step: int,
+           applied: frozenset = frozenset(), nis: tuple = (), last_z: tuple = (), modes: Modes | None = None) -> Track:
+    """``Track(...)`` by :func:`build` (positional, with the defaults)."""
+    return build(Track, target_id=target_id, x=x, P=p, step=step, last_detection_step=last_detection_step,
+                 applied=applied, nis=nis, last_z=last_z, modes=modes)
 
 
 @dataclass(frozen=True, eq=False)
@@ -342,7 +383,7 @@ def _predict_many(ts: list, step: int, cfg: TrackingConfig, dt_s: float,
 
 def _moved(t: Track, x: np.ndarray, p: np.ndarray, step: int, modes: Modes | None) -> Track:
     """Track ``t`` with its prediction to ``step``."""
-    return Track(t.target_id, x, p, step, t.last_detection_step, t.applied, t.nis, t.last_z, modes)
+    return _track(t.target_id, x, p, step, t.last_detection_step, t.applied, t.nis, t.last_z, modes)
 
 
 def _predict_tracks(tracks: dict, step: int, cfg: TrackingConfig, dt_s: float,
@@ -464,8 +505,8 @@ def _took(t: Track, x: np.ndarray, p: np.ndarray, modes: Modes | None, d: Detect
     appended to its window and ``d`` the point a re-initialisation starts from."""
     last = max(t.last_detection_step, int(d.step))
     if not monitor_on(cfg):
-        return Track(t.target_id, x, p, t.step, last, applied, modes=modes)
-    return Track(t.target_id, x, p, t.step, last, applied, (t.nis + (nis,))[-cfg.nis_window:], _last_z(d), modes)
+        return _track(t.target_id, x, p, t.step, last, applied, modes=modes)
+    return _track(t.target_id, x, p, t.step, last, applied, (t.nis + (nis,))[-cfg.nis_window:], _last_z(d), modes)
 
 
 def _imm_took(t: Track, d: Detection) -> tuple[np.ndarray, np.ndarray, float, Modes]:
@@ -554,7 +595,7 @@ def predict_to(bank: TrackBank, step: int, cfg: TrackingConfig, dt_s: float,
     for t in bank.tracks.values():
         if t.step >= step and not t.P[0, 0] + t.P[1, 1] <= limit_m2:
             del tracks[t.target_id]
-    return replace(bank, tracks=tracks, step=step, lost=bank.lost + len(bank.tracks) - len(tracks))
+    return evolve(bank, tracks=tracks, step=step, lost=bank.lost + len(bank.tracks) - len(tracks))
 
 
 def update(bank: TrackBank, detections: Sequence[Detection], cfg: TrackingConfig, dt_s: float,
@@ -644,10 +685,10 @@ def update(bank: TrackBank, detections: Sequence[Detection], cfg: TrackingConfig
         start = end
     nis.sort()
     tracks, reinit, deleted = _monitor(tracks, touched, step, cfg, dt_s, bounds_m)
-    return replace(bank, tracks=tracks, step=step, duplicates=dup, out_of_sequence=oos,
-                   nis=tuple(e for _, e in nis), reinitialised=bank.reinitialised + reinit,
-                   nis_deleted=bank.nis_deleted + len(deleted),
-                   deleted_at={**bank.deleted_at, **deleted} if deleted else bank.deleted_at)
+    return evolve(bank, tracks=tracks, step=step, duplicates=dup, out_of_sequence=oos,
+                  nis=tuple(e for _, e in nis), reinitialised=bank.reinitialised + reinit,
+                  nis_deleted=bank.nis_deleted + len(deleted),
+                  deleted_at={**bank.deleted_at, **deleted} if deleted else bank.deleted_at)
 
 
 def update_naive(bank: TrackBank, detections: Sequence[Detection], cfg: TrackingConfig, dt_s: float,
@@ -882,7 +923,7 @@ def fuse(bank: TrackBank, tables: Sequence[TrackTable], cfg: TrackingConfig, dt_
         t = tracks.get(tid)
         if t is not None and all_skip[g]:
             if newest[g] > t.last_detection_step:
-                tracks[tid] = replace(t, last_detection_step=int(newest[g]))
+                tracks[tid] = evolve(t, last_detection_step=int(newest[g]))
             continue
         for n in order[starts[g]:ends[g]].tolist():
             if t is None:
@@ -900,10 +941,10 @@ def fuse(bank: TrackBank, tables: Sequence[TrackTable], cfg: TrackingConfig, dt_
                 # IMM: CI on the combined estimate, then both models set to it
                 t = _with_estimate(t, x[0], p[0], last_detection_step=last)
             elif last > t.last_detection_step:
-                t = replace(t, last_detection_step=last)
+                t = evolve(t, last_detection_step=last)
         if t is not None:
             tracks[tid] = t
-    return replace(bank, tracks=tracks, estimates_ahead=ahead)
+    return evolve(bank, tracks=tracks, estimates_ahead=ahead)
 
 
 def estimates(bank: TrackBank) -> TrackTable:

@@ -13,8 +13,9 @@ inputs (the step is pure; the planner's scratch ``Workspace`` is made once and p
 the agent node does), the fast path and the reference path (``advance_naive`` +
 ``plan_naive``, ``reference=True``). Figures are medians over the repetitions (``ms_p10`` and
 ``ms_p90`` show the spread of the fast step, ``ms_min`` its fastest repetition: the figure
-least inflated by other processes on a busy machine); stage figures time the stages' calls alone on
-the same inputs (``plan_ms`` includes the route's ``next_point``, ``route_ms`` is that call
+least inflated by other processes on a busy machine; ``--clock cpu`` times this thread's CPU
+time instead of the wall clock, which waiting for a core does not inflate); stage figures time
+the stages' calls alone on the same inputs (``plan_ms`` includes the route's ``next_point``, ``route_ms`` is that call
 alone; ``safety_ms`` is the safety layer on the plan's input, ``safety_binding_ms`` the layer
 where it must change the input: 100 m short of the airfield at 30 m/s, pushed into it). Other
 processes on the machine inflate the figures: a busy second core
@@ -117,21 +118,24 @@ def build_case(grid: tuple[int, int], n: int, seed: int = 1):
     raise AssertionError("unreachable")
 
 
-def _times_ms(fn, reps: int) -> list[float]:
+CLOCKS = {"wall": time.perf_counter, "cpu": time.thread_time}
+
+
+def _times_ms(fn, reps: int, clock=time.perf_counter) -> list[float]:
     fn()  # warm caches (fits, allocations)
     times = []
     for _ in range(reps):
-        t = time.perf_counter()
+        t = clock()
         fn()
-        times.append(1e3 * (time.perf_counter() - t))
+        times.append(1e3 * (clock() - t))
     return times
 
 
-def _median_ms(fn, reps: int) -> float:
-    return statistics.median(_times_ms(fn, reps))
+def _median_ms(fn, reps: int, clock=time.perf_counter) -> float:
+    return statistics.median(_times_ms(fn, reps, clock))
 
 
-def _stages(core, sense, shares, workspace, reps: int) -> dict[str, float]:
+def _stages(core, sense, shares, workspace, reps: int, clock=time.perf_counter) -> dict[str, float]:
     """Median milliseconds of each stage of the fast step, called alone on the same inputs."""
     p = core.params
     bounds_m = core.knowledge.grid.bounds_m
@@ -180,13 +184,15 @@ def _stages(core, sense, shares, workspace, reps: int) -> dict[str, float]:
         mean_k = float(np.sum(kmap.values, dtype=np.float64)) / kmap.values.size
         return mean_k, knowledge.digest(kmap), knowledge.summary(kmap), tracking.estimates(bank)
 
-    return {"knowledge_ms": _median_ms(lambda: knowledge.advance(core.knowledge, fps, p.knowledge,
-                                                                 sense.header.step - 1), reps),
-            "tracking_ms": _median_ms(track, reps), "plan_ms": _median_ms(plan, reps),
-            "route_ms": _median_ms(steer, reps) if core.route is not None else 0.0,
-            "safety_ms": _median_ms(safe, reps), "safety_flags": safe().flags,
-            "safety_binding_ms": _median_ms(safe_binding, reps), "safety_binding_flags": safe_binding().flags,
-            "outputs_ms": _median_ms(outputs, reps), "tracks": len(bank.tracks), "footprints": len(fps),
+    def median(fn):
+        return _median_ms(fn, reps, clock)
+
+    return {"knowledge_ms": median(lambda: knowledge.advance(core.knowledge, fps, p.knowledge, sense.header.step - 1)),
+            "tracking_ms": median(track), "plan_ms": median(plan),
+            "route_ms": median(steer) if core.route is not None else 0.0,
+            "safety_ms": median(safe), "safety_flags": safe().flags,
+            "safety_binding_ms": median(safe_binding), "safety_binding_flags": safe_binding().flags,
+            "outputs_ms": median(outputs), "tracks": len(bank.tracks), "footprints": len(fps),
             "peers": len(peers)}
 
 
@@ -195,22 +201,24 @@ def _record(share: Share) -> PeerRecord:
                       half_width_m=tuple(share.footprint.half_width_m), u_mps2=np.asarray(share.u_mps2))
 
 
-def run_case(grid: tuple[int, int], n: int, reps_scale: float = 1.0, naive: bool = True) -> dict:
+def run_case(grid: tuple[int, int], n: int, reps_scale: float = 1.0, naive: bool = True, clock: str = "wall") -> dict:
     core, sense, shares = build_case(grid, n)
     cells = grid[0] * grid[1]
     reps = max(9, int(reps_scale * min(300, 3e6 / cells)))
     workspace = new_workspace(core)
-    times = _times_ms(lambda: core_step(core, sense, shares, workspace), reps)
+    tick = CLOCKS[clock]
+    times = _times_ms(lambda: core_step(core, sense, shares, workspace), reps, tick)
     row = {"grid": f"{grid[0]}x{grid[1]}", "n": n, "cells": cells, "ms_per_agent_step": statistics.median(times),
            "ms_p10": float(np.percentile(times, 10)), "ms_p90": float(np.percentile(times, 90)),
            "ms_min": min(times), "reps": reps}
     if naive:
         nreps = max(3, int(reps_scale * min(30, 2e5 / cells)))
-        row["naive_ms_per_agent_step"] = _median_ms(lambda: core_step(core, sense, shares, reference=True), nreps)
+        row["naive_ms_per_agent_step"] = _median_ms(lambda: core_step(core, sense, shares, reference=True), nreps, tick)
         row["naive_reps"] = nreps
         row["speedup"] = row["naive_ms_per_agent_step"] / row["ms_per_agent_step"]
-    row.update(_stages(core, sense, shares, workspace, reps))
+    row.update(_stages(core, sense, shares, workspace, reps, tick))
     row["blas_threads"] = os.environ.get("OPENBLAS_NUM_THREADS", "default")
+    row["clock"] = clock
     return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}
 
 
@@ -233,10 +241,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="team sizes, e.g. 4,20")
     ap.add_argument("--reps-scale", type=float, default=1.0, help="scale the number of repetitions")
     ap.add_argument("--no-naive", action="store_true", help="skip the reference path")
+    ap.add_argument("--clock", choices=sorted(CLOCKS), default="wall",
+                    help="wall: perf_counter; cpu: this thread's CPU time (a loaded machine inflates it less)")
     args = ap.parse_args(argv)
     for grid in args.grids:
         for n in args.n:
-            print(json.dumps(run_case(grid, n, args.reps_scale, not args.no_naive)), flush=True)
+            print(json.dumps(run_case(grid, n, args.reps_scale, not args.no_naive, args.clock)), flush=True)
     return 0
 
 

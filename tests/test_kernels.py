@@ -143,6 +143,23 @@ def test_summary_is_the_block_means_of_the_map():
         np.testing.assert_allclose(s, ref, rtol=1e-13)
 
 
+
+def test_summary_of_equal_bands_in_one_reduce_is_the_band_loop_bit_for_bit():
+    from agent import knowledge as K
+    from common.config import RegionConfig
+
+    rng = np.random.default_rng(9)
+    for grid, blocks in (((160, 100), (16, 10)), ((48, 30), (5, 6)), ((16, 10), (16, 10))):
+        kmap = K.new_map(RegionConfig(grid=grid))
+        v = (rng.random(kmap.grid.shape) ** 6 * 1e3).astype(np.float32)
+        fast = K.summary(K.KnowledgeMap(kmap.region, kmap.grid, v, 0), blocks)
+        # a non-contiguous view of the same values takes the band-by-band loop
+        strided = np.zeros((v.shape[0], 2 * v.shape[1]), dtype=np.float32)[:, ::2]
+        strided[...] = v
+        assert kmap.grid.shape[0] % blocks[1] == 0 and not strided.flags.c_contiguous
+        loop = K.summary(K.KnowledgeMap(kmap.region, kmap.grid, strided, 0), blocks)
+        np.testing.assert_array_equal(fast, loop)
+
 # --------------------------------------------------------------------------- planner
 
 
@@ -160,6 +177,23 @@ def test_gaussian_columns_are_the_capped_exponential_bit_for_bit():
     np.testing.assert_array_equal(got, ref)
     assert (got > 0).all() and got.max() == 1.0
 
+
+def test_exp_sum_at_cells_is_the_columns_entry_bit_for_bit():
+    from agent import controller as C
+
+    rng = np.random.default_rng(11)
+    centres = np.linspace(0.75, 2399.25, 1600)
+    xs32 = centres.astype(np.float32)
+    pos, half = rng.uniform(-50.0, 2450.0, 7), rng.uniform(20.0, 80.0, 7)
+    t, c = np.geomspace(1e-6, 3.0, 9), rng.uniform(0.1, 2.0, 9)
+    full = np.empty((len(centres), len(t) * len(pos)), dtype=np.float32, order="F")
+    C._exp_sum_columns(centres, pos, half, t, c, full)
+    idx = np.minimum(rng.integers(0, len(centres), size=(len(pos), 40)), len(centres) - 1)
+    got = C._exp_sum_at(xs32, idx, pos, half, t, c)
+    ref = full[idx[:, :, None], np.arange(len(t))[None, None, :] * len(pos) + np.arange(len(pos))[:, None, None]]
+    assert got.shape == (len(pos), 40, len(t))
+    np.testing.assert_array_equal(got.view(np.int32), ref.view(np.int32))
+    np.testing.assert_array_equal(C._exp_sum_at(xs32, idx, pos, half, t, None) * c.astype(np.float32), got)
 
 def test_far_field_is_the_wide_terms_sum_to_its_stated_error():
     from agent import controller as C
@@ -198,3 +232,55 @@ def test_far_field_is_off_on_small_grids_and_for_few_agents():
     assert C._wide_terms(big, t, hw) > 0
     # one agent's wide terms fill fewer columns than the basis: not merged
     assert C._wide_terms(big, t, hw[:1]) == 0
+
+
+def test_predict_states_all_inside_shortcut_is_the_per_row_wall_test():
+    from agent import controller as C
+    from common.motion import WallMode
+
+    rng = np.random.default_rng(10)
+    bounds = (0.0, 400.0, 0.0, 300.0)
+    fn, _ = C.propagation(1.0, 12, 0.0)
+    for walls in (WallMode.BOUNCE, WallMode.STOP):
+        inside = np.column_stack([rng.uniform(50, 350, 8), rng.uniform(50, 250, 8), rng.normal(0, 1, (8, 2))])
+        got = C.predict_states(inside, 12, 1.0, walls, bounds)
+        np.testing.assert_array_equal(got, inside @ fn.T)  # nothing meets a wall: F^n x
+        # one row that ends outside, one that starts outside: redone step by step
+        mixed = inside.copy()
+        mixed[2] = [390.0, 150.0, 5.0, 0.0]
+        mixed[5] = [-5.0, 100.0, 1.0, 0.0]
+        got, free = C.predict_states(mixed, 12, 1.0, walls, bounds), mixed @ fn.T
+        for i in range(len(mixed)):
+            ref = C.predict(mixed[i], 12.0, 1.0, C._free_limits(walls, bounds)) if i in (2, 5) else free[i]
+            np.testing.assert_array_equal(got[i], ref)
+        assert bounds[0] <= got[2, 0] <= bounds[1]
+    assert C.predict_states(np.zeros((0, 4)), 12, 1.0, WallMode.BOUNCE, bounds).shape == (0, 4)
+
+
+# --------------------------------------------------------------------------- records
+
+
+def test_quick_constructors_build_the_dataclasses_own_objects():
+    import dataclasses
+
+    import pytest
+
+    from agent import core
+
+    x, p = np.arange(4.0), np.eye(4)
+    args = (3, x, p, 7, 6, frozenset({("a", 6, 3)}), (1.5,), (6, 1.0, 2.0, 4.0), None)
+    fast, ref = T._track(*args), T.Track(*args)
+    assert type(fast) is T.Track and vars(fast) == vars(ref)
+    assert vars(T._track(*args[:5])) == vars(T.Track(*args[:5]))   # the defaults
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        fast.step = 8
+    bank = T.TrackBank(tracks={3: ref}, step=7, duplicates=2)
+    moved = T.evolve(bank, step=8, lost=1)
+    assert vars(moved) == vars(dataclasses.replace(bank, step=8, lost=1)) and bank.step == 7
+    with pytest.raises(TypeError, match="no field"):
+        T.evolve(bank, stepp=8)
+    wp, u = x[:2], np.zeros(2)
+    rec = T.build(core.PeerRecord, step=4, state=x, waypoint_m=wp, half_width_m=(50.0, 40.0), u_mps2=u)
+    assert type(rec) is core.PeerRecord and vars(rec) == vars(core.PeerRecord(4, x, wp, (50.0, 40.0), u))
+    with pytest.raises(TypeError, match="exactly the fields"):
+        T.build(core.PeerRecord, step=4, state=x, waypoint_m=wp, half_width_m=(50.0, 40.0))
