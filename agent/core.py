@@ -77,6 +77,7 @@ from common.config import (CameraConfig, ControllerGains, CostWeights, Knowledge
                            TrackingConfig)
 from common.messages import HELD_WINDOW_STEPS, Cmd, Footprint, Header, LinkStats, Sense, Share, TrackTable
 from common.motion import MotionLimits, WallMode
+from common.records import build, evolve
 
 PEER_MEMORY_STEPS = 10   # forget a silent peer after this many steps
 ALL_SENDERS = None       # a held entry meaning "every footprint of that step" (an adopted map)
@@ -468,7 +469,7 @@ def core_step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], works
         rec = peers.get(sh.header.sender)
         if rec is None or sh.header.step > rec.step:
             hx, hy = sh.footprint.half_width_m
-            peers[sh.header.sender] = tracking.build(PeerRecord, step=int(sh.header.step), state=sh.state,
+            peers[sh.header.sender] = build(PeerRecord, step=int(sh.header.step), state=sh.state,
                                                      waypoint_m=sh.waypoint_m, half_width_m=(float(hx), float(hy)),
                                                      u_mps2=sh.u_mps2)
     peers = {pid: r for pid, r in peers.items()
@@ -496,7 +497,7 @@ def core_step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], works
                      map_summary=knowledge.summary(kmap, SUMMARY_BLOCKS), mission_achievement=achievement,
                      u_nominal_mps2=result.u_mps2, safety_flags=safe.flags, extra_footprints=extra,
                      held=held_masks, nis=nis)
-    new = tracking.evolve(core, knowledge=kmap, tracks=bank, tracker=trk, waypoint_m=result.waypoint_m,
+    new = evolve(core, knowledge=kmap, tracks=bank, tracker=trk, waypoint_m=result.waypoint_m,
                           last_u_mps2=safe.u_mps2, state=state, step=k, own_footprint=sense.footprint, peers=peers,
                           deferred=tuple(deferred),
                           late_footprints=core.late_footprints + late, deferred_dropped=dropped,

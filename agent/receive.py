@@ -70,7 +70,7 @@ gets byte-identical messages.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Mapping, Sequence
 
 import numpy as np
@@ -79,6 +79,7 @@ from common.config import Scenario
 from common.faults import (LinkFaults, LinkParams, Partition, apply_change, burst_lost, burst_state, delay_of,
                            delivered, in_range, params_of, partitioned, within_bandwidth)
 from common.messages import DetectionReport, FaultChange, Header, LinkStats, MapSnapshot, MissionWeights, Sense, Share
+from common.records import build, evolve
 
 WORLD = "world"            # the only sender of Sense messages
 OPERATOR = "operator"      # counter key of operator / launcher control messages
@@ -171,22 +172,6 @@ class ReceiveState:
     held: Mapping = field(default_factory=dict)
     delayed: Mapping = field(default_factory=dict)
     delayed_total: int = 0
-
-
-_STATE_FIELDS = frozenset(f.name for f in fields(ReceiveState))
-
-
-def _replace(state: ReceiveState, **changes) -> ReceiveState:
-    """``dataclasses.replace(state, **changes)``: the same new state (ReceiveState has no
-    ``__post_init__`` and every field is an ``__init__`` one), from a copy of the instance dict
-    instead of the frozen ``__init__`` (several calls per step)."""
-    if not _STATE_FIELDS.issuperset(changes):
-        raise TypeError(f"ReceiveState has no field(s) {sorted(set(changes) - _STATE_FIELDS)}")
-    new = object.__new__(ReceiveState)
-    values = dict(state.__dict__)
-    values.update(changes)
-    object.__setattr__(new, "__dict__", values)
-    return new
 
 
 def new_state(me: str, scenario: Scenario, realtime: bool) -> ReceiveState:
@@ -315,19 +300,10 @@ def fate(state: ReceiveState, sender: str, msg: Share, nbytes: int | None, chain
 # --------------------------------------------------------------------------- counting
 
 
-def _link_stats(delivered: int, dropped: int, malformed: int, late: int) -> LinkStats:
-    """``LinkStats(delivered, dropped, malformed, late)``, its instance dict filled at once
-    instead of four frozen-dataclass ``__setattr__`` s (one per sender and step)."""
-    s = object.__new__(LinkStats)
-    object.__setattr__(s, "__dict__", {"delivered": delivered, "dropped": dropped, "malformed": malformed,
-                                       "late": late})
-    return s
-
-
 def _counted(state: ReceiveState, events: Sequence[tuple[str, str]], **changes) -> ReceiveState:
     """``state`` with each ``(sender, counter)`` of ``events`` added once, and ``changes`` applied."""
     if not events:
-        return _replace(state, **changes) if changes else state
+        return evolve(state, **changes) if changes else state
     links = dict(state.links)
     per: dict[str, list[int]] = {}
     added = [0, 0, 0, 0]
@@ -340,10 +316,11 @@ def _counted(state: ReceiveState, events: Sequence[tuple[str, str]], **changes) 
         c[i] += 1
         added[i] += 1
     for sender, c in per.items():
-        links[sender] = _link_stats(*c)
+        links[sender] = build(LinkStats, delivered=c[0], dropped=c[1], malformed=c[2], late=c[3])
     t = state.total
-    total = _link_stats(t.delivered + added[0], t.dropped + added[1], t.malformed + added[2], t.late + added[3])
-    return _replace(state, links=links, total=total, **changes)
+    total = build(LinkStats, delivered=t.delivered + added[0], dropped=t.dropped + added[1],
+                  malformed=t.malformed + added[2], late=t.late + added[3])
+    return evolve(state, links=links, total=total, **changes)
 
 
 def count(state: ReceiveState, sender: str, what: str) -> ReceiveState:
@@ -439,12 +416,12 @@ def begin_step(state: ReceiveState, sense: Sense) -> tuple[ReceiveState, tuple[M
     candidates = frozenset(prev).intersection(sense.roster) - {state.me}
     positions = {j: xy for j, xy in state.positions.items() if j > k - SETTLED_MEMORY_STEPS}
     positions[k] = (float(sense.state[0]), float(sense.state[1]))
-    state = _replace(state, faults=faults, positions=positions)
+    state = evolve(state, faults=faults, positions=positions)
     chains = _Chains(state)
     # every chain of the candidates advanced to k - 1 now, with the parameters of step k
     decided = {p: passes(state, faults, p, k - 1, chains) for p in sorted(candidates)}
     expected = frozenset() if state.realtime else frozenset(p for p, ok in decided.items() if ok)
-    return _replace(state, step=k, roster=tuple(sense.roster), candidates=candidates, expected=expected,
+    return evolve(state, step=k, roster=tuple(sense.roster), candidates=candidates, expected=expected,
                    decided=(k - 1, faults, decided), control=tuple(keep), **chains.changes(k - 1)), tuple(weights)
 
 

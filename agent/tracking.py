@@ -98,8 +98,7 @@ estimate at a time.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields, replace
-from functools import lru_cache
+from dataclasses import dataclass, field, replace
 from typing import Sequence
 
 import numpy as np
@@ -108,6 +107,7 @@ from agent import association
 from common.config import TrackingConfig
 from common.messages import Detection, TrackTable
 from common.motion import predict_reflected
+from common.records import build, evolve
 
 # Applied detection keys are remembered for this many steps before the track's step
 # (older detections are out of sequence anyway, so forgetting them changes no result,
@@ -168,39 +168,6 @@ class Track:
     nis: tuple = ()
     last_z: tuple = ()
     modes: Modes | None = None
-
-
-_NEW = object.__new__
-
-
-@lru_cache(maxsize=None)
-def _field_names(cls: type) -> frozenset:
-    return frozenset(f.name for f in fields(cls))
-
-
-def evolve(obj, **changes):
-    """``dataclasses.replace(obj, **changes)`` for the hot paths' frozen dataclasses that have no
-    ``__post_init__`` (``Track``, ``TrackBank``, ``agent.core.AgentCore``): the instance's dict
-    copied and updated at once instead of ``__init__``'s ``object.__setattr__`` per field, about
-    three times faster. Unknown field names raise TypeError as ``replace`` does."""
-    if not changes.keys() <= _field_names(type(obj)):
-        raise TypeError(f"{type(obj).__name__} has no field(s) {sorted(set(changes) - _field_names(type(obj)))}")
-    new = _NEW(type(obj))
-    d = new.__dict__
-    d.update(obj.__dict__)
-    d.update(changes)
-    return new
-
-
-def build(cls: type, **values):
-    """``cls(**values)`` for such a frozen dataclass with every field given (a step builds ~60
-    ``Track`` and one ``agent.core.PeerRecord`` per peer): the instance's dict filled at once,
-    about three times faster than ``__init__``. The same object (a test checks it)."""
-    if values.keys() != _field_names(cls):
-        raise TypeError(f"{cls.__name__} needs exactly the fields {sorted(_field_names(cls))}")
-    new = _NEW(cls)
-    new.__dict__.update(values)
-    return new
 
 
 def _track(target_id: int, x: np.ndarray, p: np.ndarray, step: int, last_detection_step: int,

@@ -7,6 +7,8 @@ reference (and with filterpy's ``KalmanFilter.update``, the reference filter).
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -265,7 +267,10 @@ def test_quick_constructors_build_the_dataclasses_own_objects():
 
     import pytest
 
-    from agent import core
+    from agent import core, receive
+    from common.messages import LinkStats
+    from common.config import load_scenario
+    from common.records import build, evolve
 
     x, p = np.arange(4.0), np.eye(4)
     args = (3, x, p, 7, 6, frozenset({("a", 6, 3)}), (1.5,), (6, 1.0, 2.0, 4.0), None)
@@ -275,12 +280,17 @@ def test_quick_constructors_build_the_dataclasses_own_objects():
     with pytest.raises(dataclasses.FrozenInstanceError):
         fast.step = 8
     bank = T.TrackBank(tracks={3: ref}, step=7, duplicates=2)
-    moved = T.evolve(bank, step=8, lost=1)
+    moved = evolve(bank, step=8, lost=1)
     assert vars(moved) == vars(dataclasses.replace(bank, step=8, lost=1)) and bank.step == 7
     with pytest.raises(TypeError, match="no field"):
-        T.evolve(bank, stepp=8)
+        evolve(bank, stepp=8)
     wp, u = x[:2], np.zeros(2)
-    rec = T.build(core.PeerRecord, step=4, state=x, waypoint_m=wp, half_width_m=(50.0, 40.0), u_mps2=u)
+    rec = build(core.PeerRecord, step=4, state=x, waypoint_m=wp, half_width_m=(50.0, 40.0), u_mps2=u)
     assert type(rec) is core.PeerRecord and vars(rec) == vars(core.PeerRecord(4, x, wp, (50.0, 40.0), u))
     with pytest.raises(TypeError, match="exactly the fields"):
-        T.build(core.PeerRecord, step=4, state=x, waypoint_m=wp, half_width_m=(50.0, 40.0))
+        build(core.PeerRecord, step=4, state=x, waypoint_m=wp, half_width_m=(50.0, 40.0))
+    stats = build(LinkStats, delivered=3, dropped=1, malformed=0, late=2)
+    assert type(stats) is LinkStats and stats == LinkStats(3, 1, 0, 2)
+    default = Path(__file__).resolve().parents[1] / "experiments" / "scenarios" / "default.toml"
+    rs = receive.new_state("uav_0", load_scenario(default), realtime=False)
+    assert vars(evolve(rs, step=5, total=stats)) == vars(dataclasses.replace(rs, step=5, total=stats))
