@@ -18,6 +18,12 @@ from common.session import MeshConfig, open_session
 # a recording this large holds several steps of a small run: the run is under way
 STARTED_BYTES = 20000
 
+# A shell's background job (``pytest &`` in a script) starts with SIGINT ignored, and an ignored
+# signal stays ignored across exec: the processes of the Ctrl-C tests would never see theirs.
+# A handled one is reset to the default at exec, so every child starts as from a terminal.
+if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+
 
 class Processes:
     """What a test started: its ``swarmtrack`` commands and the PIDs of their children."""

@@ -397,7 +397,8 @@ def test_the_agent_flies_the_autopilot_with_acceleration_setpoints_and_stops_on_
             # link loss: no vehicle state -> setpoints stop within the timeout
             ap.quiet.set()
             lost_at = time.monotonic()
-            time.sleep(3.0)
+            # until a second passes with no setpoint (10 periods), bounded: never if they go on
+            _wait(lambda: time.monotonic() - ap.setpoints[-1][0] >= 1.0, 10)
             late = [t for t, _ in ap.setpoints if t > lost_at + 1.0 + 0.5]
             assert not late, f"{len(late)} setpoints after the link was lost for more than the timeout"
             n_before = len(ap.setpoints)
@@ -408,7 +409,7 @@ def test_the_agent_flies_the_autopilot_with_acceleration_setpoints_and_stops_on_
             # the mesh goes silent (the detector, the only thing expected on it): the same
             det.quiet.set()
             lost_at = time.monotonic()
-            time.sleep(3.0)
+            _wait(lambda: time.monotonic() - ap.setpoints[-1][0] >= 1.0, 10)
             assert not [t for t, _ in ap.setpoints if t > lost_at + 1.0 + 0.5 + 0.5]  # timeout + dt + slack
             n_before = len(ap.setpoints)
             det.quiet.clear()

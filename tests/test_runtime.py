@@ -200,8 +200,9 @@ def test_a_killed_and_restarted_agent_rejoins_and_steers_its_vehicle_again(tmp_p
                 events["new_pid"] = ctx.restart_agent("uav_1")
                 events["restarted"] = step
 
-    # long enough for the new process to start (about 1 s) and steer for a while
-    steps = 1200
+    # long enough for the new process to start (forked by the fork server: some 20 steps seen
+    # on a loaded machine, 280 allowed) and steer for 100 steps
+    steps = 400
     summary, out = run_once(tmp_path, "restart", scenario(steps=steps), on_step=kill_then_restart)
     assert summary["steps"] == steps
     assert [x["agent"] for x in summary["lost_agents"]] == ["uav_1"]
@@ -233,13 +234,14 @@ def test_a_scenario_crash_schedule_kills_and_restarts_an_agent(tmp_path):
 
     from common.config import Crash
 
-    sc = dataclasses.replace(scenario(steps=1200), crashes=(Crash("uav_2", step=15, restart_step=300),))
+    # the new process rejoins some 20 steps after its start (fork server): 260 steps to spare
+    sc = dataclasses.replace(scenario(steps=300), crashes=(Crash("uav_2", step=15, restart_step=40),))
     summary, out = run_once(tmp_path, "crashes", sc)
     assert [(x["agent"], x["why"]) for x in summary["killed"]] == [("uav_2", "killed by SIGKILL")]
     assert [x["agent"] for x in summary["lost_agents"]] == ["uav_2"] and 15 <= summary["lost_agents"][0]["step"]
-    assert [x["agent"] for x in summary["restarted"]] == ["uav_2"] and summary["restarted"][0]["step"] >= 300
+    assert [x["agent"] for x in summary["restarted"]] == ["uav_2"] and summary["restarted"][0]["step"] >= 40
     back = summary["rejoined_agents"]
-    assert [x["agent"] for x in back] == ["uav_2"] and back[0]["step"] > 300
+    assert [x["agent"] for x in back] == ["uav_2"] and back[0]["step"] > 40
     assert len(set(summary["map_digests"].values())) == 1
 
 
@@ -369,13 +371,13 @@ def test_a_world_and_an_agent_started_by_hand_run_and_both_end_by_themselves(tmp
 def test_realtime_paces_steps_by_the_wall_clock(tmp_path):
     import dataclasses
 
-    sc = dataclasses.replace(scenario(steps=30), dt_s=0.1)
+    sc = dataclasses.replace(scenario(steps=30), dt_s=0.05)
     run = f"t-rt-{uuid.uuid4().hex[:8]}"
     summary = launch(RunOptions(scenario=sc, run=run, out_dir=tmp_path / run, progress=False, plots=False,
                                 realtime=True))
     assert summary["steps"] == 30
-    # 30 steps of 0.1 s cannot take less than 29 intervals of wall time
-    assert summary["wall_s"] >= 2.8
+    # 30 steps of 0.05 s cannot take less than 29 intervals of wall time
+    assert summary["wall_s"] >= 29 * 0.05 - 0.05
     assert summary["coverage_final"] > 0.0
 
 
@@ -392,8 +394,9 @@ def test_in_realtime_a_restarted_agent_rejoins_with_a_peers_map(tmp_path):
         elif "killed" in events and "restarted" not in events and not Path(f"/proc/{events['old_pid']}").exists():
             events["restarted"] = ctx.restart_agent("uav_2")
 
-    # 0.1 s steps: the new process (about 1 s to start) joins with some 3 s to go
-    sc = dataclasses.replace(scenario(steps=60), dt_s=0.1)
+    # 0.05 s steps: the new process (forked by the fork server, a fraction of a second to join
+    # on a loaded machine) has some 3.5 s to join
+    sc = dataclasses.replace(scenario(steps=80), dt_s=0.05)
     run = f"t-rtrestart-{uuid.uuid4().hex[:8]}"
     out = tmp_path / run
     summary = launch(RunOptions(scenario=sc, run=run, out_dir=out, progress=False, plots=False, realtime=True,

@@ -86,6 +86,15 @@ class Client:
                     self.acks.append(msg)
                 msg = self.conn.recv_match(blocking=False)
 
+    def pump_until(self, done, timeout_s: float, send=None, what: str = "the condition") -> None:
+        """Receive (and ``send``) in 0.1 s slices until ``done()``; fails after ``timeout_s``:
+        a slow-starting or starved stand-in gets time, a broken one still fails."""
+        end = time.monotonic() + timeout_s
+        while not done():
+            if time.monotonic() > end:
+                raise AssertionError(f"{what} not met within {timeout_s} s")
+            self.pump(0.1, send)
+
     def state(self) -> np.ndarray:
         """The last reported state in the scenario frame (x east, y north)."""
         m = self.lpn[-1]
@@ -156,8 +165,10 @@ def px4(mesh, tmp_path_factory):
     proc, port, log = _start(tmp, "sv", mesh[0])
     client = Client(port)
     try:
-        client.pump(3.0)
-        assert client.lpn, f"no LOCAL_POSITION_NED within 3 s; log:\n{log.read_text()}"
+        try:
+            client.pump_until(lambda: client.lpn, 30.0, what="a LOCAL_POSITION_NED")
+        except AssertionError as e:
+            raise AssertionError(f"{e}; log:\n{log.read_text()}") from None
         yield client, proc, log
     finally:
         client.close()
@@ -206,7 +217,7 @@ def test_acceleration_setpoints_accelerate_as_the_point_mass(px4):
     client.until_at_rest()
     before = len(client.lpn)
     # NED afx = 1 (north), afy = 0.5 (east): scenario u = (0.5, 1.0)
-    client.pump(2.0, _setpoint(sv.MASK_ACCELERATION, acc=(1.0, 0.5)))
+    client.pump_until(lambda: len(client.lpn) >= before + 20, 20.0, _setpoint(sv.MASK_ACCELERATION, acc=(1.0, 0.5)))
     inside = client.lpn[before + 5:-1]  # well after the first setpoint and before the last
     acc, _ = _rates(inside)
     assert len(acc) >= 8
@@ -217,12 +228,13 @@ def test_velocity_setpoints_then_braking_after_half_a_second(px4):
     client, _, _ = px4
     client.until_at_rest()
     # NED vx = 3 (north), vy = -2 (east): reached in |v| / a_max = 0.72 s
-    client.pump(2.0, _setpoint(sv.MASK_VELOCITY, vel=(3.0, -2.0)))
+    client.pump_until(lambda: np.allclose(client.state()[2:], [-2.0, 3.0], atol=TOL, rtol=0.0), 20.0,
+                      _setpoint(sv.MASK_VELOCITY, vel=(3.0, -2.0)), what="the asked velocity")
     v = client.state()[2:]
     np.testing.assert_allclose(v, [-2.0, 3.0], atol=TOL)
     t_last_seen = client.lpn[-1].time_boot_ms / 1000   # the last setpoint went out after this sample
     n = len(client.lpn)
-    client.pump(2.0)
+    client.until_at_rest()
     after = client.lpn[n:]
     moving = [m for m in after if abs(m.vx - 3.0) < TOL and abs(m.vy + 2.0) < TOL]
     braking = [m for m in after if abs(m.vx - 3.0) >= TOL or abs(m.vy + 2.0) >= TOL]
@@ -242,7 +254,8 @@ def test_position_setpoints_reach_the_point_without_overshoot(px4):
     x0, y0 = client.state()[:2]
     goal = (x0 - 4.0, y0 + 6.0)             # scenario (x east, y north)
     before = len(client.lpn)
-    client.pump(6.0, _setpoint(sv.MASK_POSITION, pos=(goal[1], goal[0])))   # NED (north, east)
+    client.pump_until(lambda: (np.hypot(*(client.state()[:2] - goal)) < 0.05 and np.hypot(*client.state()[2:]) < 0.05),
+                      30.0, _setpoint(sv.MASK_POSITION, pos=(goal[1], goal[0])), what="the goal")  # NED (north, east)
     s = client.state()
     assert s[:2] == pytest.approx(goal, abs=0.05)
     assert np.hypot(*s[2:]) < 0.05
@@ -256,7 +269,8 @@ def test_position_setpoints_reach_the_point_without_overshoot(px4):
 def test_unknown_masks_and_frames_are_ignored_and_counted(px4):
     client, _, _ = px4
     client.until_at_rest()
-    client.pump(1.2)                          # a heartbeat's counters
+    client.named.clear()
+    client.pump_until(lambda: "sp_ignored" in client.named, 10.0, what="a heartbeat's counters")
     ignored0, applied0 = client.named["sp_ignored"], client.named["sp_applied"]
     x0 = client.state()
     sent = [0]
@@ -267,7 +281,8 @@ def test_unknown_masks_and_frames_are_ignored_and_counted(px4):
         sent[0] += 2
 
     client.pump(1.0, bad)
-    client.pump(1.2)
+    client.pump_until(lambda: client.named["sp_ignored"] - ignored0 >= sent[0], 10.0, what="every bad setpoint counted")
+    client.pump(1.2)                          # and no more than were sent
     assert client.named["sp_ignored"] - ignored0 == sent[0]
     assert client.named["sp_applied"] == applied0
     np.testing.assert_array_equal(client.state(), x0)   # did not move
@@ -275,8 +290,8 @@ def test_unknown_masks_and_frames_are_ignored_and_counted(px4):
 
 def test_detection_reports_and_truths_follow_the_worlds_targets(px4, mesh, tmp_path):
     client, _, _ = px4
-    client.pump(1.5)
     _, got, _ = mesh
+    client.pump_until(lambda: min(len(got["detections"]), len(got["truth"])) >= 5, 15.0, what="5 reports and truths")
     reports = [m for m in got["detections"] if isinstance(m, DetectionReport)]
     truths = [m for m in got["truth"] if isinstance(m, Truth)]
     assert len(reports) >= 5 and len(truths) >= 5
@@ -307,24 +322,29 @@ def test_ardupilot_heartbeat_and_require_arm(mesh, tmp_path):
                              "--frame", "camera")
     client = Client(port)
     try:
-        client.pump(3.0)
-        assert client.heartbeats, f"no heartbeat; log:\n{log.read_text()}"
+        try:
+            client.pump_until(lambda: client.heartbeats and client.lpn and "sp_ignored" in client.named, 30.0,
+                              what="a heartbeat, a position and the counters")
+        except AssertionError as e:
+            raise AssertionError(f"{e}; log:\n{log.read_text()}") from None
         hb = client.heartbeats[-1]
         assert hb.autopilot == mavutil.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA and hb.custom_mode == 4  # GUIDED
         assert not hb.base_mode & 128                                                          # disarmed
         x0 = client.state()
         client.pump(1.0, _setpoint(sv.MASK_VELOCITY, vel=(2.0, 0.0)))
         np.testing.assert_array_equal(client.state(), x0)     # disarmed: setpoints ignored
-        client.pump(1.2)
+        client.pump_until(lambda: client.named["sp_ignored"] > 0, 10.0, what="the ignored setpoints counted")
         assert client.named["sp_ignored"] > 0 and client.named["sp_applied"] == 0
         client.conn.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
         client.conn.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0, 10)
-        client.pump(1.2)
+        client.pump_until(lambda: len(client.acks) >= 2 and client.heartbeats[-1].base_mode & 128, 10.0,
+                          what="both acks and an armed heartbeat")
         results = {a.command: a.result for a in client.acks}
         assert results[mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM] == mavutil.mavlink.MAV_RESULT_ACCEPTED
         assert results[mavutil.mavlink.MAV_CMD_NAV_TAKEOFF] == mavutil.mavlink.MAV_RESULT_UNSUPPORTED
         assert client.heartbeats[-1].base_mode & 128
-        client.pump(1.5, _setpoint(sv.MASK_VELOCITY, vel=(2.0, 0.0)))
+        client.pump_until(lambda: np.allclose(client.state()[2:], [0.0, 2.0], atol=TOL, rtol=0.0), 15.0,
+                          _setpoint(sv.MASK_VELOCITY, vel=(2.0, 0.0)), what="the asked velocity")
         np.testing.assert_allclose(client.state()[2:], [0.0, 2.0], atol=TOL)  # north 2 m/s: scenario vy
         # --frame camera: offsets from the footprint's centre, inside the half widths
         sc = load_scenario(_scenario(tmp_path))

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import json
+import shutil
 import subprocess
 import sys
 import uuid
@@ -90,11 +91,13 @@ def test_a_finished_run_folder_is_not_overwritten_unless_asked(finished_run):
     assert (finished_run / "summary.json").read_bytes() == before
 
 
-def test_overwrite_runs_again_in_a_finished_folder(tmp_path):
+def test_overwrite_runs_again_in_a_finished_folder(finished_run, tmp_path):
+    # a copy of the module's finished run (40 steps), so that the other tests keep theirs
     out = tmp_path / "again"
-    args = ("run", "--scenario", str(SMALL), "--no-progress", "--no-plots", "--out", str(out))
-    assert swarmtrack(*args, "--steps", "5").returncode == 0
-    proc = swarmtrack(*args, "--steps", "7", "--overwrite")
+    shutil.copytree(finished_run, out)
+    assert json.loads((out / "summary.json").read_text())["steps"] == 40
+    proc = swarmtrack("run", "--scenario", str(SMALL), "--no-progress", "--no-plots", "--out", str(out),
+                      "--steps", "7", "--overwrite")
     assert proc.returncode == 0, proc.stderr
     assert json.loads((out / "summary.json").read_text())["steps"] == 7
 
@@ -110,17 +113,25 @@ def test_bad_scenario_stops_before_anything_starts(tmp_path):
 
 
 def test_sweep_runs_the_grid_resumes_and_aggregates(tmp_path):
+    """A real 2 losses x 2 seeds grid (every axis the runs get from the command line: the
+    scenario has 3 agents, the cells 2); the many-cell grid, resume and statistics are
+    test_sweep.py's, on a stand-in runner."""
     out = tmp_path / "sweep"
-    args = ("sweep", "--scenario", str(SMALL), "--agents", "2,3", "--loss", "0,0.5", "--seeds", "2",
-            "--steps", "15", "--jobs", "2", "--out", str(out))
+    args = ("sweep", "--scenario", str(SMALL), "--agents", "2", "--loss", "0,0.5", "--seeds", "2",
+            "--steps", "10", "--jobs", "2", "--out", str(out))
     proc = swarmtrack(*args, timeout_s=600)
     assert proc.returncode == 0, proc.stderr + proc.stdout
     runs = rows_of(out / "sweep.csv")
-    assert len(runs) == 8 and {r["status"] for r in runs} == {"ok"}
+    assert len(runs) == 4 and {r["status"] for r in runs} == {"ok"}
+    for r in runs:
+        summary = json.loads((out / r["run"] / "summary.json").read_text())
+        assert summary["agents"] == 2 and summary["steps"] == 10, r["run"]
+        assert load_scenario(out / r["run"] / "scenario.toml").comm.loss == float(r["loss"]), r["run"]
+    assert sorted({r["seed"] for r in runs}) == ["1", "2"]
     agg = rows_of(out / "aggregate.csv")
-    assert len(agg) == 4
+    assert [(r["agents"], r["loss"], r["runs"]) for r in agg] == [("2", "0.0", "2"), ("2", "0.5", "2")]
     mtimes = {p: p.stat().st_mtime for p in out.glob("*/summary.json")}
-    assert len(mtimes) == 8
+    assert len(mtimes) == 4
     again = swarmtrack(*args, timeout_s=600)
     assert again.returncode == 0, again.stderr
     assert {r["status"] for r in rows_of(out / "sweep.csv")} == {"skipped"}
@@ -193,7 +204,8 @@ def _ends_within(pid: int, timeout_s: float) -> bool:
 
 def test_inject_changes_a_running_teams_faults_and_weights_at_one_step(tmp_path, processes):
     out = tmp_path / "inj"
-    run = processes.swarmtrack("run", "--scenario", str(SMALL), "--steps", "1500", "--no-progress", "--no-plots",
+    # the change lands some 80 steps in (seen on a loaded machine): 400 leave 300 to spare
+    run = processes.swarmtrack("run", "--scenario", str(SMALL), "--steps", "400", "--no-progress", "--no-plots",
                                "--out", str(out), "--run", f"inj-{uuid.uuid4().hex[:8]}",
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     processes.wait_started(run, lambda: [out / "recording.bin"])
