@@ -67,10 +67,11 @@ def _chi2_ppf(probability: float, dof: int) -> float:
     """``chi2.ppf(probability, dof)``: for even ``dof`` up to ``CLOSED_FORM_MAX_DOF`` (every
     gate and band of a step: 2, 4 and ``2 nis_window``) by bisection on the closed-form CDF
     (a step does not import ``scipy.stats``: 25 MiB per agent process, and a stall at first
-    use); odd or larger ``dof`` through scipy."""
+    use); odd or larger ``dof`` through ``scipy.special``."""
     if dof % 2 or dof > CLOSED_FORM_MAX_DOF:
-        from scipy.stats import chi2
-        return float(chi2.ppf(probability, dof))
+        from scipy.special import gammaincinv
+        # chi2.ppf(p, k) = 2 gammaincinv(k / 2, p), as scipy.stats computes it
+        return float(2.0 * gammaincinv(0.5 * dof, probability))
     lo, hi = 0.0, max(1.0, 2.0 * dof)
     while _chi2_cdf_even(hi, dof) < probability:
         hi *= 2.0

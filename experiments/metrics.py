@@ -94,7 +94,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import gammaincinv
 
 from common.config import Scenario
 from common.edges import NodeEdges
@@ -588,8 +588,12 @@ def report_nees(tl: Timeline) -> Report:
 
 def _band(n: int, dof: int) -> list[float] | None:
     """The 95 % band of the mean of ``n`` chi-square samples of ``dof`` degrees of freedom:
-    ``chi2.ppf([0.025, 0.975], dof n) / n`` (samples treated as independent)."""
-    return [float(chi2.ppf(0.025, dof * n) / n), float(chi2.ppf(0.975, dof * n) / n)] if n else None
+    ``chi2.ppf([0.025, 0.975], dof n) / n`` (samples treated as independent), computed as
+    scipy.stats computes it, ``chi2.ppf(p, k) = 2 gammaincinv(k / 2, p)``, without importing
+    scipy.stats (0.6 s of every run's summary)."""
+    if not n:
+        return None
+    return [float(2.0 * gammaincinv(0.5 * dof * n, 0.025) / n), float(2.0 * gammaincinv(0.5 * dof * n, 0.975) / n)]
 
 
 def report_nis(tl: Timeline) -> Report:

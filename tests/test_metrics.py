@@ -443,3 +443,22 @@ def test_detections_without_identity_count_for_the_target_the_truth_names():
     assert summary["targets_detected"] == [0]
     assert summary["time_to_first_detection_s"]["0"] == pytest.approx(1.0 * TINY.dt_s)
     assert summary["time_to_first_detection_s"]["1"] is None
+
+
+def test_the_bands_are_scipy_stats_quantiles_to_the_bit_without_importing_it():
+    """``_band`` computes ``chi2.ppf`` as scipy.stats does (``2 gammaincinv(k / 2, p)``), so the
+    summaries are what they were with scipy.stats; and the run's analysis never imports it."""
+    import subprocess
+    import sys
+
+    from experiments.metrics import _band
+
+    rng = np.random.default_rng(7)
+    for n, dof in [(1, 2), (1, 4), (3, 2), *((int(n), int(d)) for n, d in zip(rng.integers(1, 50000, 200),
+                                                                                rng.integers(1, 9, 200)))]:
+        assert _band(n, dof) == [float(chi2.ppf(0.025, dof * n) / n), float(chi2.ppf(0.975, dof * n) / n)]
+    assert _band(0, 4) is None
+    code = ("import sys, experiments.metrics, experiments.launcher, experiments.plots; "
+            "print('scipy.stats' in sys.modules)")
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          check=True).stdout.strip() == "False"
