@@ -107,7 +107,10 @@ region and team, the key names the header's sender) are receive rules: ``agent.r
 :func:`encode` builds the wire Struct, packs it and runs the receiver's schema and post-check
 on the packed bytes, so it raises :class:`EncodeError` instead of ever sending what a receiver
 would reject (a footprint or detection of another sender or step, a non-PD covariance after
-rounding to float32, a digest that is not lowercase hex, too large for its kind, ...).
+rounding to float32, a digest that is not lowercase hex, too large for its kind, ...). It decides
+as that full decode (``_encode_checked``, tested against it) but cheaper: an id list it found
+valid before (the roster of every Sense of a step) is a lookup of its packed bytes, and a Share's
+tracks and summary are checked on the arrays it packed.
 
 A Share's tracks decode to a :class:`~common.messages.TrackTable` built straight from the wire
 columns, with no object per track (iterating the table makes ``TrackEstimate`` s on demand).
@@ -703,17 +706,23 @@ def _vec(a: Any, n: int, what: str) -> list:
 
 
 def _grid_w(a: Any, dtype: str, what: str) -> _GridW:
+    return _grid_parts(a, dtype, what)[0]
+
+
+def _grid_parts(a: Any, dtype: str, what: str) -> tuple[_GridW, np.ndarray]:
+    """The wire grid of ``a`` and the ``(rows, cols)`` array of ``dtype`` it carries."""
     arr = np.asarray(a, dtype=np.float64)
     if arr.ndim != 2:
         raise EncodeError(f"{what}: expected a 2-d array, got shape {arr.shape}")
-    return _GridW(dtype, arr.shape[0], arr.shape[1], arr.astype(_DTYPES[dtype]).tobytes())
+    sent = arr.astype(_DTYPES[dtype])
+    return _GridW(dtype, arr.shape[0], arr.shape[1], sent.tobytes()), sent
 
 
-def _summary_w(a: Any) -> _GridW:
+def _summary_parts(a: Any) -> tuple[_GridW, np.ndarray]:
     """float16 when every value fits (so they are finite too), else float32."""
     arr = np.asarray(a, dtype=np.float64)
     fits = bool((np.abs(arr) <= _F16_MAX).all())
-    return _grid_w(arr, "f2" if fits else "f4", "map_summary")
+    return _grid_parts(arr, "f2" if fits else "f4", "map_summary")
 
 
 def _digest_w(digest: Any, what: str) -> bytes:
@@ -745,7 +754,8 @@ def _stats_w(s: LinkStats) -> _StatsW:
     return _StatsW(s.delivered, s.dropped, s.malformed, s.late)
 
 
-def _tracks_w(table: TrackTable, step: int) -> _TracksW:
+def _tracks_parts(table: TrackTable, step: int) -> tuple[_TracksW, np.ndarray]:
+    """The wire tracks and the ``(n, 14)`` float32 rows they carry."""
     if not isinstance(table, TrackTable):
         raise EncodeError(f"tracks: a {type(table).__name__}, not a TrackTable (TrackTable.of(estimates))")
     ids = np.asarray(table.target_ids)
@@ -759,9 +769,9 @@ def _tracks_w(table: TrackTable, step: int) -> _TracksW:
     cov = np.asarray(table.covariances, dtype=np.float64).reshape(n, 4, 4)
     # P_sym = (P + P^T) / 2, sent as its upper triangle
     upper = 0.5 * (cov[:, _TRIU[0], _TRIU[1]] + cov[:, _TRIU[1], _TRIU[0]])
-    xp = np.concatenate([x, upper], axis=1).astype(_F4).tobytes()
+    xp = np.concatenate([x, upper], axis=1).astype(_F4)
     # non-integer ids or steps stay what they are and fail the receiver's schema
-    return _TracksW(ids.tolist(), (step - steps).tolist(), (steps - lasts).tolist(), xp)
+    return _TracksW(ids.tolist(), (step - steps).tolist(), (steps - lasts).tolist(), xp.tobytes()), xp
 
 
 def _sense_w(m: Sense) -> _SenseW:
@@ -772,16 +782,25 @@ def _sense_w(m: Sense) -> _SenseW:
 
 
 def _share_w(m: Share) -> _ShareW:
+    return _share_parts(m)[0]
+
+
+def _share_parts(m: Share) -> tuple[_ShareW, tuple[np.ndarray, np.ndarray]]:
+    """The wire share and the arrays it carries: track rows ``(n, 14)`` float32 and the summary
+    (float16 or float32), for encode to check without unpacking them again."""
     h = m.header
-    return _ShareW(h.version, h.sender, h.step, h.t_s, m.region, _vec(m.state, 4, "state"),
-                   _vec(m.waypoint_m, 2, "waypoint_m"),
-                   _footprint_w(m.footprint, h.sender, h.step, "footprint"),
-                   _detections_w(m.detections, h.sender, h.step), _tracks_w(m.tracks, h.step),
-                   m.map_step, _digest_w(m.map_digest, "map_digest"), _summary_w(m.map_summary),
-                   m.mission_achievement, _stats_w(m.stats), _vec(m.u_mps2, 2, "u_mps2"),
-                   [_LateFootprintW(f.sender, f.step, _footprint_w(f, f.sender, f.step, "extra_footprints"))
-                    for f in m.extra_footprints],
-                   [_HeldW(sender, int(mask)) for sender, mask in m.held], [float(v) for v in m.nis])
+    tracks, rows = _tracks_parts(m.tracks, h.step)
+    summary, sent_summary = _summary_parts(m.map_summary)
+    w = _ShareW(h.version, h.sender, h.step, h.t_s, m.region, _vec(m.state, 4, "state"),
+                _vec(m.waypoint_m, 2, "waypoint_m"),
+                _footprint_w(m.footprint, h.sender, h.step, "footprint"),
+                _detections_w(m.detections, h.sender, h.step), tracks,
+                m.map_step, _digest_w(m.map_digest, "map_digest"), summary,
+                m.mission_achievement, _stats_w(m.stats), _vec(m.u_mps2, 2, "u_mps2"),
+                [_LateFootprintW(f.sender, f.step, _footprint_w(f, f.sender, f.step, "extra_footprints"))
+                 for f in m.extra_footprints],
+                [_HeldW(sender, int(mask)) for sender, mask in m.held], [float(v) for v in m.nis])
+    return w, (rows, sent_summary)
 
 
 def _cmd_w(m: Cmd) -> _CmdW:
@@ -844,20 +863,141 @@ _TO_WIRE = {
 }
 
 
+# ---------------------------------------------------------------- encode-time checks
+
+# The wire Structs with their id lists left packed (msgspec.Raw), so that encode checks an id
+# list it has checked before (the roster the world sends to every agent, each step) by a lookup
+# of its bytes: the schema and post-check of a field are a function of its bytes alone.
+class _SenseSentW(_SenseW, tag="sense"):
+    roster: msgspec.Raw
+
+
+class _TruthSentW(_TruthW, tag="truth"):
+    roster: msgspec.Raw
+    silent: msgspec.Raw
+    lost: msgspec.Raw
+
+
+_SENSE_SENT = msgspec.msgpack.Decoder(_SenseSentW)
+_TRUTH_SENT = msgspec.msgpack.Decoder(_TruthSentW)
+_ID_LIST = msgspec.msgpack.Decoder(list[Id])
+_ID_LISTS_CAP = 64
+_id_lists_seen: dict[bytes, None] = {}  # packed id lists found valid (cleared when full)
+
+
+def _sent_ids(raw: msgspec.Raw, what: str) -> None:
+    """Check a packed id list as a receiver does (``list[Id]``, then sorted and unique)."""
+    key = bytes(raw)
+    if key in _id_lists_seen:
+        return
+    try:
+        ids = _ID_LIST.decode(key)
+    except msgspec.DecodeError as e:
+        raise DecodeError(f"{what}: {e}") from None
+    _sorted_ids(ids, what)
+    if len(_id_lists_seen) >= _ID_LISTS_CAP:
+        _id_lists_seen.clear()
+    _id_lists_seen[key] = None
+
+
+def _sent_sense(payload: bytes, _: None) -> None:
+    w = _SENSE_SENT.decode(payload)
+    _sent_ids(w.roster, "roster")
+    why = _duplicate_keys(w.det)
+    if why is not None:
+        raise DecodeError(why)
+
+
+def _sent_share(payload: bytes, parts: tuple[np.ndarray, np.ndarray]) -> None:
+    """:func:`_check_share` of a payload :func:`_share_parts` made, on the arrays it packed
+    (``parts``: the same values decode unpacks), without building the table: the same decisions."""
+    w = _DECODER.decode(payload)
+    why = _share_refusal(w)
+    rows, summary = parts
+    t = w.trk
+    if why is None and t.ids:
+        step = w.step
+        # the last detection step, header step - age - since, of every track >= 0 (as _tracks)
+        if any(step - a - d < 0 for a, d in zip(t.age, t.since)):
+            why = "trk: a track or last detection step < 0"
+        else:
+            # _track_rows of the bytes of these float32 rows
+            why = _rows_valid(rows.take(_ROW_FROM_WIRE, axis=1).astype(np.float64))
+    # the summary's dtype and size are _summary_parts' own; its values finite as in _grid
+    if why is None and not np.isfinite(summary).all():
+        why = "summary: contains NaN or inf"
+    if why is not None:
+        raise DecodeError(why)
+
+
+def _sent_truth(payload: bytes, _: None) -> None:
+    w = _TRUTH_SENT.decode(payload)
+    for what, pairs in (("agents", w.agents), ("targets", w.targets)):
+        if len({key for key, _ in pairs}) != len(pairs):
+            raise DecodeError(f"{what}: duplicate id")
+    for what in ("roster", "silent", "lost"):
+        _sent_ids(getattr(w, what), what)
+    if len({a for a, _ in w.dtruth}) != len(w.dtruth):
+        raise DecodeError("dtruth: duplicate agent id")
+
+
+def _sent_by_decoding(kind: str) -> Any:
+    """The check of a kind whose post-check costs little next to its schema: decode's own."""
+    check = _CHECKS[kind]
+    return lambda payload, _: check(_DECODER.decode(payload))
+
+
+# per kind, what encode runs on a packed payload: raises DecodeError or msgspec.DecodeError
+# exactly when decode would refuse it
+_SENT_CHECKS = {kind: _sent_by_decoding(kind) for kind in _WIRE}
+_SENT_CHECKS.update(sense=_sent_sense, share=_sent_share, truth=_sent_truth)
+_SENT_PARTS = {"share": _share_parts}
+
+
 # ---------------------------------------------------------------- encode / decode
 
 def encode(msg: Any) -> bytes:
     """The payload of one message (a dataclass of ``common.messages``).
 
     Raises EncodeError (a ValueError) naming the field when a receiver would reject the
-    payload: the receiver's schema and post-check run on the packed bytes.
+    payload: the receiver's schema runs on the packed bytes, then the kind's post-check
+    (:data:`_SENT_CHECKS`: what :data:`_CHECKS` decides, without building the message).
     """
     kind = kind_of(msg)
+    payload, parts = _packed(kind, msg, _SENT_PARTS.get(kind))
+    try:
+        _SENT_CHECKS[kind](payload, parts)
+    except (DecodeError, msgspec.DecodeError) as e:
+        raise EncodeError(f"cannot encode {kind}: a receiver would reject it: {e}") from None
+    return payload
+
+
+def _encode_checked(msg: Any) -> bytes:
+    """:func:`encode` by the receiver's own path: the full schema and post-check
+    (:data:`_CHECKS`) on the packed bytes. The reference :func:`encode` is tested against
+    (same payloads, EncodeError in the same cases)."""
+    kind = kind_of(msg)
+    payload, _ = _packed(kind, msg)
+    try:
+        _CHECKS[kind](_DECODER.decode(payload))
+    except (DecodeError, msgspec.DecodeError) as e:
+        raise EncodeError(f"cannot encode {kind}: a receiver would reject it: {e}") from None
+    return payload
+
+
+def _packed(kind: str, msg: Any, to_parts: Any = None) -> tuple[bytes, Any]:
+    """The packed wire Struct of ``msg`` of ``kind``, within its kind's cap (not yet checked),
+    and what ``to_parts`` (a function of the message: the wire Struct and arrays it carries)
+    gives besides the Struct (None without it)."""
     if not isinstance(msg.header, Header):
         raise EncodeError(f"cannot encode {kind}: header is a {type(msg.header).__name__}, not a Header")
     try:
         with np.errstate(over="ignore", invalid="ignore"):  # an overflow to float32/16 is caught below
-            payload = _ENCODER.encode(_TO_WIRE[kind](msg))
+            if to_parts is None:
+                wire, parts = _TO_WIRE[kind](msg), None
+            else:
+                wire, parts = to_parts(msg)
+            payload = _ENCODER.encode(wire)
     except EncodeError as e:
         raise EncodeError(f"cannot encode {kind}: {e}") from None
     except Exception as e:  # noqa: BLE001 - conversions of whatever the fields hold
@@ -865,11 +1005,7 @@ def encode(msg: Any) -> bytes:
     if len(payload) > SIZE_CAPS[kind]:
         raise EncodeError(f"cannot encode {kind}: {len(payload)} bytes exceed its cap of "
                           f"{SIZE_CAPS[kind]} bytes")
-    try:
-        _CHECKS[kind](_DECODER.decode(payload))
-    except (DecodeError, msgspec.DecodeError) as e:
-        raise EncodeError(f"cannot encode {kind}: a receiver would reject it: {e}") from None
-    return payload
+    return payload, parts
 
 
 def decode(payload: bytes, expected_kind: str | None = None) -> Any:

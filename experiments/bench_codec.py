@@ -6,6 +6,11 @@ per case ``{"case", "kind", "bytes", "encode_us", "decode_us"}`` with the median
 timing, as in :mod:`timeit`). Cases mirror one lockstep step of a swarm run: Shares with 3 and
 20 tracks, a Sense with 3 detections, a Cmd, a Truth of 8 agents, and a default-grid MapSnapshot.
 
+Then ``{"case": "encode_<...>", "kind", "bytes", "encode_us", "checked_us", "pack_us"}``: a Sense
+with a 20- and 100-id roster, a Truth of 100 agents, Shares with 0/4/20 tracks and 19 held masks;
+``checked_us`` is the reference encode (the receiver's whole decode of the packed bytes), ``pack_us``
+the conversion and packing alone.
+
 Then what an agent does with its peers' shares of one step, ``--peers`` Shares (one per peer)
 with 0, 4 and 20 tracks each: ``{"case": "peers_<n_tracks>", "peers", "bytes", "decode_us",
 "decode_many_us"}``, the time per share of decoding them one by one (:func:`common.codec.decode`)
@@ -15,6 +20,7 @@ and as one batch (:func:`common.codec.decode_many`, as ``agent.node`` does).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import gc
 import json
 import statistics
@@ -80,6 +86,34 @@ def cases(agents: int = 8) -> dict[str, Any]:
             "map_100x160": snap}
 
 
+def _ids(n: int) -> tuple[str, ...]:
+    return tuple(sorted(f"uav_{i}" for i in range(n)))
+
+
+def roster_sense(n: int, step: int = 1234) -> Sense:
+    """A Sense of a run of ``n`` agents (its roster of ``n`` ids, 3 detections)."""
+    rng = np.random.default_rng(1)
+    return Sense(header=Header("world", step, step * 0.5), agent="uav_3", state=rng.normal(size=4),
+                 footprint=_footprint("uav_3", step, rng), detections=_detections("uav_3", step, 3, rng),
+                 roster=_ids(n))
+
+
+def truth(n: int, step: int = 1234) -> Truth:
+    """A Truth of ``n`` agents (a footprint and two detections each) and 20 targets."""
+    rng = np.random.default_rng(1)
+    ids = _ids(n)
+    return Truth(header=Header("world", step, step * 0.5), agent_states={a: rng.normal(size=4) for a in ids},
+                 target_states={t: rng.normal(size=4) for t in range(20)},
+                 footprints=tuple(_footprint(a, step, rng) for a in ids), roster=ids, silent=(), lost=(),
+                 detection_truth={a: (1, -1) for a in ids})
+
+
+def held_share(n_tracks: int) -> Share:
+    """An agent's Share in a run of 20 agents with repair: held masks of its 19 peers."""
+    s = share(n_tracks)
+    return dataclasses.replace(s, held=tuple((a, (1 << 62) - 1) for a in _ids(20) if a != "uav_3"), nis=(0.5, 1.0))
+
+
 def median_us(fn: Callable[[], Any], batches: int, batch: int) -> float:
     """Median wall time of one ``fn()`` call in microseconds."""
     fn()
@@ -114,6 +148,18 @@ def main(argv: list[str] | None = None) -> None:
         dec = median_us(lambda: codec.decode(payload, kind), args.batches, reps)
         print(json.dumps({"case": name, "kind": kind, "bytes": len(payload), "encode_us": round(enc, 2),
                           "decode_us": round(dec, 2)}), flush=True)
+    # what the world and an agent encode each step: a Sense with the N-id roster, a Truth of N
+    # agents, Shares with 0/4/20 tracks and 19 held masks; "checked_us" is the receiver's whole
+    # decode on the packed bytes (codec._encode_checked, the reference), "pack_us" the bare packing
+    for name, msg in (("sense_roster_20", roster_sense(20)), ("sense_roster_100", roster_sense(100)),
+                      ("truth_100", truth(100)), *((f"share_{n}_held_19", held_share(n)) for n in (0, 4, 20))):
+        kind = codec.kind_of(msg)
+        enc = median_us(lambda: codec.encode(msg), args.batches, args.batch)
+        ref = median_us(lambda: codec._encode_checked(msg), args.batches, args.batch)
+        pack = median_us(lambda: codec._packed(kind, msg), args.batches, args.batch)
+        print(json.dumps({"case": f"encode_{name}", "kind": kind, "bytes": len(codec.encode(msg)),
+                          "encode_us": round(enc, 2), "checked_us": round(ref, 2), "pack_us": round(pack, 2)}),
+              flush=True)
     reps = max(1, args.batch // args.peers)
     for n_tracks in (0, 4, 20):
         payloads = [codec.encode(share(n_tracks, n_det=i % 3, seed=i, sender=f"uav_{i}")) for i in range(args.peers)]

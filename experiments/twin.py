@@ -109,7 +109,9 @@ def _agent_step(a: _Agent, run: str, sense_payload: bytes, record: Record, t_s: 
     """One agent's step ``k`` as ``agent.node.AgentNode.loop`` does it; returns its share and cmd payloads."""
     # shares that arrived since the last step (the node drains them while idle and while waiting)
     if a.inbox:
-        a.rs = receive.stash(a.rs, [(s, _decode(p, "share"), len(p)) for s, p in a.inbox])
+        msgs = codec.decode_many([p for _, p in a.inbox], expected_kind="share")  # as agent.node: one batch
+        a.rs = receive.stash(a.rs, [(s, None if isinstance(m, codec.DecodeError) else m, len(p))
+                                    for (s, p), m in zip(a.inbox, msgs)])
         a.inbox = []
     a.rs, sense = receive.take_sense(a.rs, [_decode(sense_payload, "sense")])
     if sense is None:
