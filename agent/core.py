@@ -362,17 +362,22 @@ def _consolidate(core: AgentCore, kmap: KnowledgeMap, footprints: list[Footprint
                 late[key] = fp
     advance = knowledge.advance_naive if reference else knowledge.advance
     cfg = core.params.knowledge
-    steps = sorted({key[0] for key in by_key})
-    for s in steps:
-        kmap = advance(kmap, [fp for key, fp in sorted(by_key.items()) if key[0] == s], cfg, s)
+    ordered = sorted(by_key.items())
+    for s in sorted({key[0] for key in by_key}):
+        kmap = advance(kmap, [fp for key, fp in ordered if key[0] == s], cfg, s)
     if k - 1 > kmap.step:
         kmap = advance(kmap, [], cfg, k - 1)
     if late:
         kmap = knowledge.add_late(kmap, late.values(), cfg)
     new_held = {s: senders for s, senders in held.items() if s >= oldest}
+    # the senders added per step, in first-seen order, then one union per step (not one per footprint)
+    added: dict[int, list[str]] = {}
     for s, sender in list(by_key) + list(late):
-        if new_held.get(s, frozenset()) is not ALL_SENDERS:
-            new_held[s] = new_held.get(s, frozenset()) | {sender}
+        added.setdefault(s, []).append(sender)
+    for s, senders in added.items():
+        have = new_held.get(s, frozenset())
+        if have is not ALL_SENDERS:
+            new_held[s] = have.union(senders)
     return kmap, new_held, list(by_key.values()) + list(late.values()), too_old, dup, len(late)
 
 
@@ -578,8 +583,9 @@ def peer_contingencies(core: AgentCore, peers: Mapping[str, PeerRecord], k: int)
     p = core.params
     dt = p.dt_s
     ids = sorted(peers)
-    x = np.array([peers[i].state for i in ids], dtype=float)
-    u = np.array([peers[i].u_mps2 for i in ids], dtype=float)
+    recs = [peers[i] for i in ids]
+    x = np.array([r.state for r in recs], dtype=float)
+    u = np.array([r.u_mps2 for r in recs], dtype=float)
     speeds = dict(p.peer_max_speed_mps)
     vmax = np.array([speeds.get(i, p.limits.max_speed_mps) for i in ids])
     # x_{s+1} = F x_s + B u_s (3.10), then the speed bound
@@ -587,7 +593,7 @@ def peer_contingencies(core: AgentCore, peers: Mapping[str, PeerRecord], k: int)
     speed = np.hypot(nxt[:, 2], nxt[:, 3])
     over = speed > vmax
     nxt[over, 2:] *= (vmax[over] / speed[over])[:, None]
-    ages = np.array([k - peers[i].step - 1 for i in ids])
+    ages = np.array([k - r.step - 1 for r in recs])
     grown = vmax * np.maximum(ages, 0) * dt
     return safety.PeerSet(tuple(ids), nxt, grown)
 
@@ -597,8 +603,8 @@ def _safe_input(core: AgentCore, u_nominal: np.ndarray, state: np.ndarray, peers
     if core.safety is None:
         return safety.SafeInput(u_nominal)
     p = core.params
-    unheard = any(a != p.agent_id and a not in peers for a in roster)
-    hold = unheard and k - first < safety.UNHEARD_HOLD_STEPS
+    # a roster peer never heard from holds us for the first steps (set operations: the team may be large)
+    hold = k - first < safety.UNHEARD_HOLD_STEPS and not (roster - {p.agent_id}) <= peers.keys()
     return safety.filter_input(u_nominal, state, p.agent_id, peer_contingencies(core, peers, k), core.safety,
                                p.limits, p.dt_s, p.separation_m, hold=hold)
 

@@ -350,7 +350,7 @@ def _predict_many(ts: list, step: int, cfg: TrackingConfig, dt_s: float,
 
 def _moved(t: Track, x: np.ndarray, p: np.ndarray, step: int, modes: Modes | None) -> Track:
     """Track ``t`` with its prediction to ``step``."""
-    return _track(t.target_id, x, p, step, t.last_detection_step, t.applied, t.nis, t.last_z, modes)
+    return evolve(t, x=x, P=p, step=step, modes=modes)
 
 
 def _predict_tracks(tracks: dict, step: int, cfg: TrackingConfig, dt_s: float,
@@ -472,8 +472,9 @@ def _took(t: Track, x: np.ndarray, p: np.ndarray, modes: Modes | None, d: Detect
     appended to its window and ``d`` the point a re-initialisation starts from."""
     last = max(t.last_detection_step, int(d.step))
     if not monitor_on(cfg):
-        return _track(t.target_id, x, p, t.step, last, applied, modes=modes)
-    return _track(t.target_id, x, p, t.step, last, applied, (t.nis + (nis,))[-cfg.nis_window:], _last_z(d), modes)
+        return evolve(t, x=x, P=p, last_detection_step=last, applied=applied, nis=(), last_z=(), modes=modes)
+    return evolve(t, x=x, P=p, last_detection_step=last, applied=applied, nis=(t.nis + (nis,))[-cfg.nis_window:],
+                  last_z=_last_z(d), modes=modes)
 
 
 def _imm_took(t: Track, d: Detection) -> tuple[np.ndarray, np.ndarray, float, Modes]:
