@@ -292,12 +292,15 @@ class ForkServer:
     Start it before this process opens a Zenoh session? Not needed: the server is a new
     program (fork + exec); what matters is that the SERVER never opens one. ``env`` is the
     server's environment (set the BLAS and Zenoh thread variables there: numpy reads them at
-    import). ``spawn`` blocks until the server names the child's PID. ``close`` closes the
-    server's stdin (it ends whatever children are left, see the module docstring) and waits.
+    import). With ``wait=False`` the constructor returns as soon as the server is started, so
+    that the caller can do its own start-up (open its session, import what it needs later)
+    while the server imports; :meth:`wait_ready` then waits for it (``spawn`` does too).
+    ``spawn`` blocks until the server names the child's PID. ``close`` closes the server's
+    stdin (it ends whatever children are left, see the module docstring) and waits.
     """
 
     def __init__(self, preload: list[str], env: dict[str, str], log_path: Path, start_timeout_s: float = 60.0,
-                 calls: list[tuple[str, str]] = ()):
+                 calls: list[tuple[str, str]] = (), wait: bool = True):
         log = open(log_path, "wb")
         try:
             self.proc = subprocess.Popen(
@@ -314,14 +317,25 @@ class ForkServer:
         self._closed = False
         self._ready: dict | None = None
         self._exit_events: list[threading.Event] = []
+        self._log_path, self._start_timeout_s = log_path, start_timeout_s
+        self.info: dict = {}
         self._reader = threading.Thread(target=self._read, name="forkserver-reader", daemon=True)
         self._reader.start()
+        if wait:
+            self.wait_ready()
+
+    def wait_ready(self) -> dict:
+        """Wait until the server has imported its modules (at most the start timeout from now);
+        its ``ready`` line (``pid``, ``import_s``, ``threads``). Raises ForkServerError (the
+        server closed) if it does not get there."""
         with self._cond:
-            self._cond.wait_for(lambda: self._ready is not None or self._closed, timeout=start_timeout_s)
-            if self._ready is None:
-                self.close()
-                raise ForkServerError(f"the fork server did not start (log {log_path})")
-        self.info = self._ready
+            self._cond.wait_for(lambda: self._ready is not None or self._closed, timeout=self._start_timeout_s)
+            ready = self._ready
+        if ready is None:
+            self.close()
+            raise ForkServerError(f"the fork server did not start (log {self._log_path})")
+        self.info = ready
+        return ready
 
     def _read(self) -> None:
         for line in self.proc.stdout:
@@ -355,6 +369,8 @@ class ForkServer:
 
     def spawn(self, module: str, args: list[str], log_path: Path, env: dict[str, str],
               timeout_s: float = 30.0) -> ForkedProcess:
+        if not self.info:
+            self.wait_ready()
         with self._cond:
             rid, self._next = self._next, self._next + 1
         req = json.dumps({"id": rid, "module": module, "args": list(args), "log": str(log_path), "env": env})

@@ -53,12 +53,14 @@ from common.edges import EdgeCounters
 from common.lifecycle import PARENT_PID_ENV
 from common.mapquery import query_map
 from common.messages import MapSnapshot
-from common.session import DEFAULT_LEASE_MS, MeshConfig, free_port, open_session, tls_files_in
+from common import keys
+from common.session import DEFAULT_LEASE_MS, LivelinessWatcher, MeshConfig, free_port, open_session, tls_files_in
 from experiments.forkserver import ForkedProcess, ForkServer, ForkServerError
-from experiments.recorder import Recorder, load_records
+from experiments.recorder import STAND_IN_PREFIX, Recorder, load_records
 
 
 MAP_QUERY_TIMEOUT_S = 10.0  # an agent's map (and cost terms) at the end or at --cost-step
+MAP_QUERY_THREADS = 8       # the final maps are asked for in this many threads at once
 # Lockstep runs use Zenoh's 10 s link lease (realtime keeps common.session's 1 s): a saturated
 # machine (N=100 on 2 cores) lets 1 s leases expire and drops live agents from the roster, and a
 # lockstep run needs no fast detection of a frozen process (a killed one is noticed in ms).
@@ -71,6 +73,11 @@ START_TIMEOUT_PER_PROCESS_S = 2.0
 # ~1 s of CPU to start; a stand-in that starts later steps the missed steps silently)
 ONBOARD_START_BASE_S = 3.0
 ONBOARD_START_PER_PROCESS_S = 1.0
+# the same with the stand-ins and agents forked by the fork server (their modules imported): they
+# are ready (session, MAVLink link, token) ~0.1-0.3 s after the fork on this machine
+ONBOARD_FORKED_START_BASE_S = 1.0
+ONBOARD_FORKED_START_PER_PROCESS_S = 0.1
+ONBOARD_FORK_PRELOAD = ("agent.node", "pymavlink.mavutil", "experiments.sim_vehicle")
 ONBOARD_END_GRACE_S = 5.0      # after the last step's time: the run is over even if a Truth is missing
 VEHICLES = ("world", "mavlink")
 POLL_S = 0.02          # the run loop's period when some child is a new program (only polling sees it end)
@@ -187,13 +194,14 @@ def _cpu_s(pid: int) -> float | None:
         return None
 
 
-def _thread_cpu_s() -> dict[str, float]:
-    """CPU seconds used so far by this process's threads (``/proc/self/task/*/schedstat``),
-    grouped: Zenoh's pools by name without the number (``tx``, ``rx``, ``acc``, ``net``, ...),
-    ``loop`` (the calling thread: the run loop) and ``python`` (the other Python threads: the
-    recorder's callback thread, the fork server's reader); empty where ``/proc`` is missing."""
+def _thread_cpu_s() -> dict[str, tuple[str, float]]:
+    """CPU seconds used so far by each of this process's threads (``/proc/self/task/*/schedstat``),
+    by thread id, with its group: Zenoh's pools by name without the number (``tx``, ``rx``,
+    ``acc``, ``net``, ...), ``loop`` (the calling thread: the run loop) and ``python`` (the other
+    Python threads: the recorder's callback thread, the fork server's reader); empty where
+    ``/proc`` is missing. :func:`_thread_split` turns two of these into a window's figures."""
     loop = str(threading.get_native_id())
-    found: dict[str, float] = {}
+    found: dict[str, tuple[str, float]] = {}
     try:
         tids = os.listdir("/proc/self/task")
         with open("/proc/self/comm", "rb") as f:
@@ -215,8 +223,22 @@ def _thread_cpu_s() -> dict[str, float]:
             name = "python"
         else:
             name = pool if pool and number.isdigit() else comm
-        found[name] = found.get(name, 0.0) + ns / 1e9
+        found[tid] = (name, ns / 1e9)
     return found
+
+
+def _thread_split(before: dict[str, tuple[str, float]], after: dict[str, tuple[str, float]]) -> dict[str, float]:
+    """CPU seconds each thread group used between two :func:`_thread_cpu_s` readings, never
+    negative. A thread present at both counts its difference; one that appeared in between
+    (absent before, or its id reused by a thread of another group) counts all it used, all of
+    it inside the window; one that ended in between is left out (what it used after ``before``
+    is unknown): a group's figure is then a lower bound."""
+    split: dict[str, float] = {}
+    for tid, (name, s1) in after.items():
+        name0, s0 = before.get(tid, (None, 0.0))
+        used = s1 - s0 if name0 == name else s1
+        split[name] = split.get(name, 0.0) + max(0.0, used)
+    return split
 
 
 def _memory_mib(pid: int) -> dict[str, float]:
@@ -265,7 +287,7 @@ class _CpuWindow:
         # world's place; there is none)
         self.vehicles = frozenset(vehicles)
         self.first: tuple[int, float, dict] | None = None
-        self.threads0: dict[str, float] = {}
+        self.threads0: dict[str, tuple[str, float]] = {}
         self.figures: dict | None = None
 
     def _sample(self) -> dict[str, float | None]:
@@ -297,7 +319,7 @@ class _CpuWindow:
                 "cores": os.cpu_count(),
             }
             # which of the launcher's threads use it (Zenoh's routing, the recorder, the run loop)
-            split = {k: round(1e3 * (v - self.threads0.get(k, 0.0)) / n, 3) for k, v in threads.items()}
+            split = {k: round(1e3 * v / n, 3) for k, v in _thread_split(self.threads0, threads).items()}
             if split:
                 self.figures["launcher_threads_ms_per_step"] = dict(sorted(split.items(), key=lambda kv: -kv[1]))
             mem = {k: _memory_mib(pid) for k, pid in self.pids.items()}
@@ -459,23 +481,53 @@ FORK_PRELOAD = ("agent.node", "world.node")  # what the fork server imports for 
 
 
 @contextmanager
-def fork_server(wanted: bool, env: dict[str, str], log_dir: Path,
-                calls: list[tuple[str, str]] = ()) -> Iterator[ForkServer | None]:
-    """A fork server with the nodes' modules imported (``experiments.forkserver``) while the
-    block runs, or None: not ``wanted``, no ``os.fork`` here, or it failed to start (said on
-    stderr; the children are then started as new programs). Closed afterwards: it ends any
+def fork_server(wanted: bool, env: dict[str, str], log_dir: Path, calls: list[tuple[str, str]] = (),
+                preload: tuple[str, ...] = FORK_PRELOAD) -> Iterator[ForkServer | None]:
+    """A fork server importing ``preload`` (``experiments.forkserver``) while the block runs, or
+    None: not ``wanted``, or no ``os.fork`` here. It is only started: the caller does its own
+    start-up meanwhile, then takes it from :func:`_ready_server`. Closed afterwards: it ends any
     child still running (the caller ends its children before)."""
     server = None
     if wanted and hasattr(os, "fork") and sys.platform.startswith("linux"):
         try:
-            server = ForkServer(list(FORK_PRELOAD), env, log_dir / "forkserver.log", calls=calls)
+            server = ForkServer(list(preload), env, log_dir / "forkserver.log", calls=calls, wait=False)
         except (ForkServerError, OSError) as exc:
-            print(f"swarmtrack: no fork server ({exc}): starting each process as a new program", file=sys.stderr)
+            _say_no_fork_server(exc)
     try:
         yield server
     finally:
         if server is not None:
             server.close()
+
+
+def _say_no_fork_server(exc: Exception) -> None:
+    print(f"swarmtrack: no fork server ({exc}): starting each process as a new program", file=sys.stderr)
+
+
+def _ready_server(server: ForkServer | None) -> ForkServer | None:
+    """``server`` once its imports are done, or None if it failed to start (said on stderr; the
+    children are then started as new programs)."""
+    if server is None:
+        return None
+    try:
+        server.wait_ready()
+    except ForkServerError as exc:
+        _say_no_fork_server(exc)
+        return None
+    return server
+
+
+def _import_results(opts: RunOptions) -> None:
+    """Import what the run's end needs (the metrics, and matplotlib for the plots: ~0.3-1 s of
+    CPU) while the fork server imports the nodes' modules and the router opens, instead of
+    after the last step."""
+    import experiments.results  # noqa: F401
+
+    if opts.plots or opts.animate_frames:
+        try:
+            import experiments.plots  # noqa: F401
+        except ImportError:  # said where the plots are drawn
+            pass
 
 
 def _launch(opts: RunOptions, tls_dir: Path | None) -> dict:
@@ -528,9 +580,11 @@ def _launch(opts: RunOptions, tls_dir: Path | None) -> dict:
                                           access_control=access_control(opts.run, sc.agent_ids()))
     # the caches every agent of this scenario would build alike (agent.node.warm_up), built once
     warm = [("agent.node:warm_up", str(scenario_path))]
-    with fork_server(opts.fork, env, out / "logs", warm) as server, open_session(router_mesh) as router:
+    with fork_server(opts.fork, env, out / "logs", warm) as starting, open_session(router_mesh) as router:
         recorder = Recorder(router, opts.run, out / "recording.bin")
         try:
+            _import_results(opts)
+            server = _ready_server(starting)
             for a in sc.agent_ids():
                 agents[a] = spawn_agent(a)
             world = _spawn("world", "world", [*common_args, *tls_args("world"), "--start-timeout",
@@ -680,7 +734,15 @@ def onboard_agent_args(mavlink_url: str, epoch_s: float) -> list[str]:
 def launch_onboard(opts: RunOptions) -> dict:
     """``--vehicles mavlink``: the router and recorder, one stand-in vehicle per agent (each on its
     own free UDP port of 127.0.0.1, step 0 at one wall-clock epoch for all), one agent per
-    stand-in in MAVLink mode, realtime. The run is over when every stand-in still running has
+    stand-in in MAVLink mode, realtime. The stand-ins and agents are forked by a fork server
+    that has their modules imported (``RunOptions.fork``; else new programs), so the epoch is
+    ``ONBOARD_FORKED_START_BASE_S + ONBOARD_FORKED_START_PER_PROCESS_S`` per process after they
+    are forked (new programs: ``ONBOARD_START_BASE_S + ONBOARD_START_PER_PROCESS_S`` per
+    process): the agent takes its epoch on its command line (``--epoch-s``), so it is fixed
+    when the agents start. The launcher then waits until the team is ready: every agent's
+    liveliness token and every stand-in's (declared once its agent's first MAVLink message came:
+    the link is up), at most ``start_timeout_s``; who is not ready by then is named in the
+    error. The run is over when every stand-in still running has
     sent its Truth of the last step (or ``ONBOARD_END_GRACE_S`` after that step's time); then
     every child gets SIGTERM (SIGKILL after a grace) and the run folder is written from the
     recording. A child killed by a signal is a loss under study (``timing.killed``); one that
@@ -692,38 +754,58 @@ def launch_onboard(opts: RunOptions) -> dict:
     dump_scenario(sc, scenario_path)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     env = _child_env(opts)
+    env.setdefault("MAVLINK20", "1")  # before pymavlink is imported (the fork server imports it): MAVLink 2
     mesh_args = ["--run", opts.run, "--scenario", str(scenario_path), "--connect", endpoint, "--exit-with-parent"]
     ids = sc.agent_ids()
     ports = {a: free_udp_port() for a in ids}
-    epoch_s = time.time() + ONBOARD_START_BASE_S + ONBOARD_START_PER_PROCESS_S * 2 * len(ids)
-    end_by_s = epoch_s + sc.steps * sc.dt_s + ONBOARD_END_GRACE_S
     vehicles: dict[str, _Child] = {}
     agents: dict[str, _Child] = {}
     lost: list[dict] = []
     noted: set[int] = set()
     bar = None
+    ready_timeout_s = opts.start_timeout_s
+    if ready_timeout_s is None:
+        ready_timeout_s = START_TIMEOUT_BASE_S + START_TIMEOUT_PER_PROCESS_S * 2 * len(ids)
 
     def every_child() -> dict[str, _Child]:
         return {**{c.name: c for c in vehicles.values()}, **agents}
 
     t_start = time.monotonic()
     router_mesh = MeshConfig(mode="router", listen=(endpoint,), lease_ms=DEFAULT_LEASE_MS)
-    with open_session(router_mesh) as router:
+    warm = [("agent.node:warm_up", str(scenario_path))]
+    with fork_server(opts.fork, env, out / "logs", warm, preload=ONBOARD_FORK_PRELOAD) as starting, \
+            open_session(router_mesh) as router:
         recorder = Recorder(router, opts.run, out / "recording.bin")
+        team = LivelinessWatcher(router, keys.all_alive(opts.run))
         try:
+            _import_results(opts)
+            server = _ready_server(starting)
+            if server is not None:
+                lead_s = ONBOARD_FORKED_START_BASE_S + ONBOARD_FORKED_START_PER_PROCESS_S * 2 * len(ids)
+            else:
+                lead_s = ONBOARD_START_BASE_S + ONBOARD_START_PER_PROCESS_S * 2 * len(ids)
+            epoch_s = time.time() + lead_s
+            end_by_s = epoch_s + sc.steps * sc.dt_s + ONBOARD_END_GRACE_S
+            # the stand-ins first: each binds its UDP port before its agent's first heartbeat
             for a in ids:
                 vehicles[a] = _spawn(f"sim_{a}", "experiments.sim_vehicle",
                                      ["--id", a, "--mavlink", f"udpin:127.0.0.1:{ports[a]}", *mesh_args,
-                                      "--epoch-s", repr(epoch_s)], out / "logs", env)
+                                      "--epoch-s", repr(epoch_s)], out / "logs", env, server=server)
             for a in ids:
                 agents[a] = _spawn(a, "agent", ["--id", a, *mesh_args, *onboard_agent_args(
-                    f"udpout:127.0.0.1:{ports[a]}", epoch_s), *opts.agent_args], out / "logs", env)
+                    f"udpout:127.0.0.1:{ports[a]}", epoch_s), *opts.agent_args], out / "logs", env, server=server)
             pids = {name: c.proc.pid for name, c in every_child().items()}
             (out / "logs" / "pids.json").write_text(json.dumps(pids, indent=2))
-            (out / "logs" / "launch.json").write_text(json.dumps(
-                {"run": opts.run, "endpoint": endpoint, "scenario": str(scenario_path), "dt_s": sc.dt_s,
-                 "vehicles": "mavlink", "epoch_s": epoch_s, "mavlink_ports": ports,
-                 "commands": {name: c.proc.args for name, c in every_child().items()}}, indent=2))
+            launch_info = {"run": opts.run, "endpoint": endpoint, "scenario": str(scenario_path), "dt_s": sc.dt_s,
+                           "vehicles": "mavlink", "epoch_s": epoch_s, "mavlink_ports": ports,
+                           "commands": {name: c.proc.args for name, c in every_child().items()}}
+            if server is not None:
+                launch_info["forkserver"] = {"pid": server.proc.pid, "import_s": server.info.get("import_s")}
+            (out / "logs" / "launch.json").write_text(json.dumps(launch_info, indent=2))
+            launch_info["ready_before_epoch_s"] = round(
+                epoch_s - _await_onboard_team(team, ids, every_child(), time.monotonic() + ready_timeout_s), 3)
+            (out / "logs" / "launch.json").write_text(json.dumps(launch_info, indent=2))
+            team.close()
             ctx = RunContext(session=router, run=opts.run, endpoint=endpoint, pids=pids,
                              restart_agent=_no_restart)
             cpu = _CpuWindow(sc.steps, pids, vehicles=tuple(c.name for c in vehicles.values()))
@@ -776,6 +858,35 @@ def launch_onboard(opts: RunOptions) -> dict:
     return _results(opts)
 
 
+def _await_onboard_team(team: LivelinessWatcher, ids: list[str], children: dict[str, _Child],
+                        deadline: float) -> float:
+    """Wait until every agent of ``ids`` and its stand-in ``sim_<id>`` has its liveliness token
+    (``team``; a stand-in's says its MAVLink link is up); the wall-clock time (``time.time``) it
+    happened. Raises RunFailed when a child exits first (naming it, with its log's tail) or at
+    ``deadline`` (``time.monotonic``), naming who is not ready and why."""
+    expected = {*ids, *(f"{STAND_IN_PREFIX}{a}" for a in ids)}
+    while True:
+        missing = expected - team.alive()
+        if not missing:
+            return time.time()
+        for c in children.values():
+            rc = c.proc.poll()
+            if rc is not None:
+                raise RunFailed(f"{c.name} {_describe_exit(rc)} before the run started; log {c.log_path}:\n"
+                                f"{c.tail()}")
+        if time.monotonic() >= deadline:
+            why = []
+            for who in sorted(missing):
+                if who.startswith(STAND_IN_PREFIX):
+                    agent = who[len(STAND_IN_PREFIX):]
+                    why.append(f"{who} (no MAVLink message from {agent} yet)")
+                else:
+                    why.append(f"{who} (no liveliness token: not started, or no session)")
+            raise RunFailed(f"the team is not ready ({len(expected) - len(missing)} of {len(expected)} are): "
+                            f"{', '.join(why)}; logs in {next(iter(children.values())).log_path.parent}")
+        team.wait_for(expected, timeout_s=min(0.05, max(0.0, deadline - time.monotonic())))
+
+
 def _no_restart(agent_id: str) -> int:
     raise ValueError(f"cannot restart {agent_id!r}: --vehicles mavlink runs have no restarts")
 
@@ -815,13 +926,25 @@ def _collect_final_maps(router, opts: RunOptions, out: Path, terms_saved: bool, 
     """Ask every live agent for its knowledge map (and, unless saved during the run, one
     agent for its cost terms); bad replies are counted in ``counters``."""
     cost_agent = opts.cost_agent or opts.scenario.agent_ids()[0]
-    snapshots: dict[str, MapSnapshot] = {}
-    for a in opts.scenario.agent_ids():
-        snap, _ = query_map(router, opts.run, a, MAP_QUERY_TIMEOUT_S, terms=(a == cost_agent and not terms_saved),
-                            counters=counters)
-        if snap is not None:
-            snapshots[a] = snap
-    write_map_files(out, snapshots)
+    ids = opts.scenario.agent_ids()
+    replies: dict[str, MapSnapshot | None] = {}
+
+    def ask(todo: list[str]) -> None:
+        for a in todo:
+            replies[a] = query_map(router, opts.run, a, MAP_QUERY_TIMEOUT_S,
+                                   terms=(a == cost_agent and not terms_saved), counters=counters)[0]
+
+    # the queries at once (a few threads, each asking its share in turn): each waits on one
+    # agent's reply, and an agent that is gone answers only at the timeout
+    lanes = [ids[i::MAP_QUERY_THREADS] for i in range(min(MAP_QUERY_THREADS, len(ids)))]
+    threads = [threading.Thread(target=ask, args=(lane,), name="map-query", daemon=True) for lane in lanes[1:]]
+    for t in threads:
+        t.start()
+    if lanes:
+        ask(lanes[0])
+    for t in threads:
+        t.join()
+    write_map_files(out, {a: replies[a] for a in ids if replies.get(a) is not None})
 
 
 def write_map_files(out: Path, snapshots: dict[str, MapSnapshot]) -> None:

@@ -50,6 +50,8 @@ at exposure, frame ``map`` or ``--frame camera``), and for the recorder a ``Trut
 state, the targets present, its footprint, roster ``(id,)``, ``silent`` ``(id,)`` when the
 vehicle was braking for want of setpoints, and its detections' truth. The recorder's reading
 (``experiments.recorder.load_records``) merges the stand-ins' Truths of one step into one.
+Once its agent's first MAVLink message came (the link is up; a heartbeat goes back at once),
+it declares the liveliness token ``keys.alive(run, "sim_<id>")``: the launcher waits for it.
 
 It stops on SIGTERM/SIGINT (``common.lifecycle``), with ``--exit-with-parent`` when its
 starter ends, and by itself ``--linger-s`` after the scenario's last step.
@@ -245,6 +247,8 @@ class SimVehicle:
         self.sim_id = f"{SIM_PREFIX}{agent_id}"
         keys.validate_id(self.sim_id, "stand-in id")
         self.truth_pub = self.report_pub = None
+        self.session, self.token = session, None
+        self.linked = False           # the agent heard from (MAVLink link up)
         if session is not None:
             self.truth_pub = declare_publisher(session, keys.truth(run))
             self.report_pub = declare_publisher(session, keys.detections(run, agent_id))
@@ -305,7 +309,21 @@ class SimVehicle:
             if msg is None:
                 return
             if msg.get_type() != "BAD_DATA":
+                if not self.linked:
+                    self._on_link()
                 self._handle(msg)
+
+    def _on_link(self) -> None:
+        """The agent's first message: we now know where to send (``udpin`` learns the address
+        from it). A heartbeat at once (the agent takes states only from a vehicle whose heartbeat
+        it saw: no waiting for the 1 Hz one), and our liveliness token ``alive(run, sim_<id>)``:
+        the launcher starts the run once every stand-in has its link (peers' rosters take only
+        team ids, so the token is no peer to them)."""
+        self.linked = True
+        log.info("MAVLink link up (the agent is heard)")
+        self.send_heartbeat()
+        if self.session is not None:
+            self.token = self.session.liveliness().declare_token(keys.alive(self.run_id, self.sim_id))
 
     # ---------------------------------------------------------------- MAVLink out
 

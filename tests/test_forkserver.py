@@ -135,6 +135,24 @@ def test_a_server_that_cannot_import_its_preload_fails_to_start(tmp_path, node_m
     assert "No module named" in (tmp_path / "server.log").read_text()
 
 
+def test_a_server_started_without_waiting_is_ready_when_asked_or_at_the_first_spawn(tmp_path, node_module):
+    """The launcher opens its router while the server imports (``wait=False``)."""
+    name, env = node_module
+    server = ForkServer(["numpy"], env, tmp_path / "server.log", wait=False)
+    try:
+        assert server.info == {}  # not waited for yet
+        kid = server.spawn(name, [str(tmp_path / "stopped")], tmp_path / "node.log", env)  # waits for ready
+        assert server.info["ready"] and _said(tmp_path / "node.log")["preimported"] is True
+        assert server.wait_ready() == server.info
+        kid.terminate()
+        assert kid.wait(timeout=20) == 0
+    finally:
+        server.close()
+    bad = ForkServer(["no_such_module_h9"], env, tmp_path / "bad.log", start_timeout_s=30, wait=False)
+    with pytest.raises(ForkServerError, match="did not start"):
+        bad.wait_ready()
+
+
 # the launcher: starts a server and one child through it, says both PIDs, then sleeps until killed
 LAUNCHER = """
 import json, os, sys, time

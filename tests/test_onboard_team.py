@@ -168,6 +168,28 @@ def test_sigterm_to_the_launcher_ends_every_process(processes, tmp_path):
     assert undecodable == 0 and any(isinstance(r.message, Truth) for r in records)
 
 
+def test_a_team_not_ready_in_time_is_named(tmp_path):
+    from experiments.launcher import RunFailed, _await_onboard_team, _Child
+
+    class Team:
+        def alive(self):
+            return frozenset({"uav_0", "sim_uav_0", "uav_1"})
+
+        def wait_for(self, expected, timeout_s):
+            return self.alive()
+
+    class Running:
+        def poll(self):
+            return None
+
+    children = {"uav_0": _Child("uav_0", Running(), tmp_path / "uav_0.log")}
+    with pytest.raises(RunFailed) as err:
+        _await_onboard_team(Team(), ["uav_0", "uav_1"], children, deadline=0.0)
+    text = str(err.value)
+    assert "3 of 4" in text and "sim_uav_1 (no MAVLink message from uav_1" in text, text
+    assert "uav_0" not in text.replace("uav_0.log", ""), text
+
+
 @pytest.mark.parametrize("flag", ["--in-process", "--secure"])
 def test_mavlink_vehicles_refuse_what_they_cannot_do(tmp_path, capsys, flag):
     from experiments.cli import main
