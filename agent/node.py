@@ -57,7 +57,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import functools
 import logging
 import resource
 import threading
@@ -73,7 +72,7 @@ from agent.core import (AgentCore, cmd_of, core_step, cost_terms_of, new_core, n
                         with_recovered_map, with_weights)
 from common import codec, keys
 from common.config import Scenario, load_scenario
-from common.edges import EdgeCounters, claimed_sender, key_sender, pack_edges
+from common.edges import EdgeCounters, claimed_sender, key_agent, key_sender, pack_edges
 from common.lifecycle import add_lifecycle_arguments, stop_event
 from common.mapquery import query_map
 from common.messages import Header, MapSnapshot, Sense
@@ -87,8 +86,6 @@ SHARE_QUEUE_PER_SENDER = 64  # payloads of one sender held between two drains (a
 QUEUE_PER_SENDER = 64        # Senses, and operator changes of one kind, of one claimed sender
 PEER_MAP_TIMEOUT_S = 0.5    # one map query to a peer when joining late
 CONTROL_KINDS = ("mission_weights", "fault_change")
-# the agent a share key names: the same few keys every step (bounded: made-up ids are many)
-_agent_of = functools.lru_cache(maxsize=1024)(keys.agent_of)
 
 
 
@@ -114,7 +111,8 @@ class AgentNode:
         self.core: AgentCore = new_core(agent_id, scenario)
         self.workspace = new_workspace(self.core)
         self.rs = receive.new_state(agent_id, scenario, realtime)
-        self.snapshot: MapSnapshot | None = None
+        # what the last step's MapSnapshot is made of, made into one only when queried
+        self.mapped: tuple | None = None
         self.wake = threading.Event()
         self.edges = EdgeCounters()
         self.edges_sent: dict | None = None
@@ -186,8 +184,17 @@ class AgentNode:
             if counts:
                 log.info("edges: dropped %d message(s): %s", self.edges.total(), counts)
 
+    def snapshot(self) -> MapSnapshot | None:
+        """The knowledge map of the last step done (None before the first)."""
+        mapped = self.mapped  # one reference: the main loop replaces it whole
+        if mapped is None:
+            return None
+        header, km, digest, waypoint_m, rs = mapped
+        return MapSnapshot(header=header, region=km.region, map_step=km.step, digest=digest, knowledge=km.values,
+                           waypoint_m=waypoint_m, link_stats=receive.link_stats(rs))
+
     def _on_map_query(self, query: zenoh.Query) -> None:
-        snap = self.snapshot
+        snap = self.snapshot()
         if snap is None:
             query.reply_err(b"no map yet")
             return
@@ -220,7 +227,7 @@ class AgentNode:
             return
         arrivals = []
         for (kind, queue, key, payload), msg in zip(items, self._decoded(items)):
-            sender = _agent_of(key) or queue  # the rules (and link counters) go by the key
+            sender = key_agent(key) or queue  # the rules (and link counters) go by the key
             # our own never come back (remote only): one on our key is someone else's
             if msg is not None and (sender == self.me or receive.share_refused(self.rs, sender, msg)):
                 self.edges.add(kind, queue, "refused")
@@ -343,10 +350,7 @@ class AgentNode:
                 self.ports.command(out.u_mps2, k)
                 if not steps:
                     log.info("step %d: first step, %.2f s after the node started", k, time.monotonic() - self.started_s)
-            km = self.core.knowledge
-            self.snapshot = MapSnapshot(header=header, region=km.region, map_step=km.step, digest=out.map_digest,
-                                        knowledge=km.values, waypoint_m=out.waypoint_m,
-                                        link_stats=receive.link_stats(self.rs))
+            self.mapped = (header, self.core.knowledge, out.map_digest, out.waypoint_m, self.rs)
             if sense.final:  # only an accepted Sense: from the world, at the run's last step
                 done_by = time.monotonic() + self.linger_s
                 self.publish_edges()

@@ -28,6 +28,7 @@ validates one read back from a recording.
 
 from __future__ import annotations
 
+import functools
 import re
 import threading
 from dataclasses import dataclass, field
@@ -41,12 +42,15 @@ UNKNOWN = "?"            # a sender we cannot tell, or not one we know
 EDGES_CAP = 64 * 1024    # an edges record's payload
 _KIND = re.compile(r"[a-z_]{1,32}")
 _MAX_COUNT = 2 ** 62
+# the agent a key names, for a node's callbacks and drains: the same few keys every step
+# (bounded: made-up keys are many)
+key_agent = functools.lru_cache(maxsize=1024)(agent_of)
 
 
 def key_sender(key: str, payload: bytes | None) -> str | None:
     """The agent named by ``key`` if ``payload`` (None: not read, e.g. oversized) names it as its
     header's sender too, else None."""
-    sender = agent_of(key)
+    sender = key_agent(key)
     if payload is None or sender is None:
         return sender
     return sender if codec.peek_sender(payload) == sender else None

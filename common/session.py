@@ -465,6 +465,7 @@ class SenderQueues:
         self._lock = threading.Lock()
         self._queues: dict[tuple[str, str], deque[tuple[str, bytes]]] = {}
         self._awaited: set[str] | None = None
+        self._count = 0  # payloads queued, over every queue
 
     def wake_when(self, senders: Collection[str] | None) -> None:
         """Set ``event`` only once every one of ``senders`` has a payload queued (any kind;
@@ -487,7 +488,7 @@ class SenderQueues:
 
     def put(self, kind: str, sender: str | None, key: str, payload: bytes) -> None:
         """Queue ``payload`` (that came on ``key``) for ``(kind, bucket(sender))``."""
-        who = self.bucket(sender)
+        who = sender if sender in self.senders else UNKNOWN
         with self._lock:
             q = self._queues.get((kind, who))
             if q is None:
@@ -495,20 +496,27 @@ class SenderQueues:
             if len(q) >= self.per_queue:
                 q.popleft()
                 self.counters.add(kind, who, "evicted")
+            else:
+                self._count += 1
             q.append((key, payload))
             awaited = self._awaited
             if awaited is not None:
                 awaited.discard(who)
                 if awaited:
                     return
-        self.event.set()
+        # set already: a waiter clears it before it drains, so this arrival is seen either way
+        if not self.event.is_set():
+            self.event.set()
 
     def drain(self) -> list[tuple[str, str, str, bytes]]:
         """Every queued ``(kind, sender, key, payload)``, by kind and sender, oldest first per queue."""
         with self._lock:
+            if not self._count:
+                return []
             out = [(kind, who, key, p) for (kind, who), q in sorted(self._queues.items()) for key, p in q]
             for q in self._queues.values():
                 q.clear()
+            self._count = 0
         return out
 
     def __len__(self) -> int:
@@ -528,6 +536,22 @@ def subscribe_edge(session: zenoh.Session, key_expr: str, queues: SenderQueues, 
     """
     put_kind = zenoh.SampleKind.PUT
     counters = queues.counters
+    put = queues.put
+
+    if isinstance(kind, str) and not isinstance(cap_bytes, Mapping):
+        # one kind and cap (every subscription of the nodes): nothing to look up per sample
+        def on_sample(sample: zenoh.Sample) -> None:
+            if sample.kind != put_kind:
+                return
+            key = str(sample.key_expr)
+            payload = sample.payload
+            if len(payload) > cap_bytes:  # ZBytes knows its length: nothing is copied
+                counters.add(kind, queues.bucket(sender_of(key, None)), "oversized")
+                return
+            payload = payload.to_bytes()
+            put(kind, sender_of(key, payload), key, payload)
+
+        return session.declare_subscriber(key_expr, on_sample, **options)
 
     def on_sample(sample: zenoh.Sample) -> None:
         if sample.kind != put_kind:
@@ -535,11 +559,12 @@ def subscribe_edge(session: zenoh.Session, key_expr: str, queues: SenderQueues, 
         key = str(sample.key_expr)
         k = kind(key) if callable(kind) else kind
         cap = cap_bytes[k] if isinstance(cap_bytes, Mapping) else cap_bytes
-        if len(sample.payload) > cap:  # ZBytes knows its length: nothing is copied
+        payload = sample.payload
+        if len(payload) > cap:  # ZBytes knows its length: nothing is copied
             counters.add(k, queues.bucket(sender_of(key, None)), "oversized")
             return
-        payload = sample.payload.to_bytes()
-        queues.put(k, sender_of(key, payload), key, payload)
+        payload = payload.to_bytes()
+        put(k, sender_of(key, payload), key, payload)
 
     return session.declare_subscriber(key_expr, on_sample, **options)
 
