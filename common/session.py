@@ -18,6 +18,8 @@ ZENOH-NOTES.md):
   every peer's pool (1.4 GiB of shared RSS per agent with 100 agents and 100 targets) and
   left the pools behind in ``/dev/shm`` when a process was killed. A ``config_file`` decides
   for itself.
+- a router that connects to nobody and scouts no multicast opens without Zenoh's 500 ms
+  ``scouting/delay`` (there is nobody for it to wait for: open 0.5 s -> 0.003 s).
 
 A user's own Zenoh JSON5 file (``config_file``) is the base; only what the :class:`MeshConfig`
 states explicitly is inserted over it (non-empty ``connect``/``listen``, ``multicast_scouting``
@@ -269,6 +271,10 @@ def zenoh_config(mc: MeshConfig) -> zenoh.Config:
         _insert(conf, "transport/link/tx/lease", mc.lease_ms)
     if mc.config_file is None:
         _insert(conf, "transport/shared_memory/enabled", False)  # see the module docstring
+        if mc.mode == "router" and not mc.connect and not mc.multicast_scouting:
+            # opening waits scouting/delay (500 ms) for peers to be scouted: a router that
+            # only listens has none to find (measured: open 0.504 s -> 0.003 s)
+            _insert(conf, "scouting/delay", 0)
     if (mc.mode == "client" and not json.loads(conf.get_json("connect/endpoints"))
             and json.loads(conf.get_json("scouting/multicast/enabled")) is False):
         raise MeshConfigError("client mode needs a router to connect to: give --connect tcp/HOST:PORT "

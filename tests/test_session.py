@@ -8,6 +8,7 @@ import time
 import uuid
 
 import pytest
+import zenoh
 
 from common import keys
 from common import session as ms
@@ -190,6 +191,12 @@ def test_multicast_off_and_loopback_by_default():
     assert _get(ms.zenoh_config(MeshConfig(mode="peer", multicast_scouting=True)),
                 "scouting/multicast/enabled") is True
     assert _get(ms.zenoh_config(MeshConfig(mode="peer", lease_ms=None)), "transport/link/tx/lease") == 10000
+    # only a router that has nobody to scout skips the scouting delay
+    default_delay = _get(zenoh.Config(), "scouting/delay")
+    assert _get(ms.zenoh_config(MeshConfig(mode="router")), "scouting/delay") == 0 != default_delay
+    for mc in (MeshConfig(mode="peer"), MeshConfig(mode="router", connect=("tcp/127.0.0.1:7448",)),
+               MeshConfig(mode="router", multicast_scouting=True)):
+        assert _get(ms.zenoh_config(mc), "scouting/delay") == default_delay
 
 
 def test_arguments_to_mesh_config():
