@@ -439,10 +439,60 @@ def _track_rows(xp: bytes, n: int) -> np.ndarray:
 
 def _rows_valid(rows: np.ndarray) -> str | None:
     """Why track rows ``(n, 20)`` (n >= 1) are refused, or None: a value not finite, or a
-    covariance not positive definite with a margin (one Cholesky over every row)."""
+    covariance not positive definite with a margin (LAPACK's Cholesky decides, run only on the
+    rows :func:`_surely_cholesky` cannot vouch for; :func:`_rows_valid_lapack` runs it on all)."""
     # float32 values: as in _grid; every wire value is in a row
     if not math.isfinite(np.add.reduce(rows, None)):
         return "trk.xp: contains NaN or inf"
+    if len(rows) < _SURE_ROWS:
+        return _cholesky_refusal(rows)
+    doubtful = np.flatnonzero(~_surely_cholesky(rows))
+    return None if doubtful.size == 0 else _cholesky_refusal(rows[doubtful])
+
+
+def _rows_valid_lapack(rows: np.ndarray) -> str | None:
+    """:func:`_rows_valid` with LAPACK's Cholesky on every row (the reference it is tested against)."""
+    if not math.isfinite(np.add.reduce(rows, None)):
+        return "trk.xp: contains NaN or inf"
+    return _cholesky_refusal(rows)
+
+
+# the upper triangle of P in a row [x (4), P row-major (16)]: P00 P01 P02 P03 P11 P12 P13 P22 P23 P33
+_UPPER_COLUMNS = 4 + np.array([0, 1, 2, 3, 5, 6, 7, 10, 11, 15])
+_SURE_DET = 1e-8  # det of the unit-diagonal scaling, above which the Cholesky surely succeeds
+_SURE_ROWS = 128  # fewer rows: LAPACK on all is cheaper than the ~40 array operations of the test
+
+
+def _surely_cholesky(rows: np.ndarray) -> np.ndarray:
+    """Whether LAPACK's Cholesky of each row's ``P - 1e-9 (tr P / 4) I`` surely succeeds, shape
+    (n,) bool (False: not known; rows finite). Sufficient, never necessary, so decisions stay
+    LAPACK's: an LDL^T in floating point with pivots d_k > 0 is the exact one of A + E, |E| <=
+    ~6 eps |L| D |L^T| (Higham, Accuracy and Stability, ch. 10), so H = diag(A)^-1/2 A
+    diag(A)^-1/2 has lambda_min >= prod(d_k / a_kk) / 4.1^3 - 3e-15 >= 1.5e-10 when that product
+    is >= 1e-8, far above 4 gamma_5 / (1 - 4 gamma_5) ~ 2.3e-15, past which Cholesky in floating
+    point succeeds in any order of summation (Demmel's theorem, Higham Thm 10.7)."""
+    a00, a01, a02, a03, a11, a12, a13, a22, a23, a33 = rows.T[_UPPER_COLUMNS]
+    margin = (_PD_MARGIN / 4.0) * (a00 + a11 + a22 + a33)
+    a00, a11, a22, a33 = a00 - margin, a11 - margin, a22 - margin, a33 - margin
+    with np.errstate(all="ignore"):  # a zero pivot gives inf or NaN: not sure
+        # LDL^T, column by column: l_ij = b_ij / d_j, b_ij = a_ij - sum_k<j l_ik b_jk, d_j = b_jj
+        l10, l20, l30 = a01 / a00, a02 / a00, a03 / a00
+        d1 = a11 - l10 * a01
+        b12, b13 = a12 - l10 * a02, a13 - l10 * a03
+        l21, l31 = b12 / d1, b13 / d1
+        d2 = a22 - l20 * a02 - l21 * b12
+        b23 = a23 - l20 * a03 - l21 * b13
+        d3 = a33 - l30 * a03 - l31 * b13 - (b23 / d2) * b23
+        # pivot d_k over diagonal a_kk (both > 0) for k = 0..3, multiplied: det of the scaling
+        sure = (d1 / a11) * (d2 / a22) * (d3 / a33) >= _SURE_DET
+        sure &= (a00 > 0.0) & (a11 > 0.0) & (a22 > 0.0) & (a33 > 0.0)
+        sure &= (d1 > 0.0) & (d2 > 0.0) & (d3 > 0.0)
+    return sure
+
+
+def _cholesky_refusal(rows: np.ndarray) -> str | None:
+    """Why finite track rows ``(n, 20)`` are refused by LAPACK's Cholesky of their margined
+    covariances, or None (per row: a row's decision does not depend on the others')."""
     cov = rows[:, 4:].reshape(-1, 4, 4)
     # PD with a margin: a Cholesky of P - 1e-9 (tr P / 4) I, so that a matrix at the edge of
     # singular (which passes a plain Cholesky, then shows an eigenvalue <= 0 to whoever
@@ -516,6 +566,12 @@ def _check_sense(w: _SenseW) -> None:
 def _share_refusal(w: _ShareW) -> str | None:
     """Why a share is refused for anything but its values (track steps, track rows, the
     summary), or None."""
+    why = _share_head_refusal(w)
+    return why if why is not None else _track_shape(w.trk)
+
+
+def _share_head_refusal(w: _ShareW) -> str | None:
+    """:func:`_share_refusal` but for the tracks (:func:`_track_shape`)."""
     step = w.step
     if w.mstep > step:
         return f"mstep: map step {w.mstep} after the message's step {step}"
@@ -529,9 +585,7 @@ def _share_refusal(w: _ShareW) -> str | None:
                         f"the {HELD_WINDOW_STEPS} steps before it)")
     held = w.held
     why = _unsorted([h.sender for h in held], "held") if len(held) > 1 else None
-    if why is None:
-        why = _duplicate_keys(w.det)
-    return why if why is not None else _track_shape(w.trk)
+    return why if why is not None else _duplicate_keys(w.det)
 
 
 def _check_share(w: _ShareW) -> tuple:
@@ -1065,44 +1119,143 @@ def decode_many(payloads: Sequence[bytes], expected_kind: str | None = None) -> 
     (returned, not raised; nothing else escapes).
 
     The same messages and errors as ``[decode(p, expected_kind) for p in payloads]``, but the
-    Shares' float checks (finite track rows and summaries, positive definite covariances) run
-    once over the whole batch: one Cholesky for every track. A Share whose rows fail them, or
-    that fails any other check, takes :func:`decode`'s own path, alone (a batch that fails is
-    bisected to find whose rows fail): one malformed payload changes nothing for the others.
-    A Share's table owns its arrays as with :func:`decode` (copied out of the batch's).
+    Shares' track columns and float checks (finite track rows and summaries, positive definite
+    covariances, unique ids, track steps >= 0) run once over the whole batch: one array of
+    every track. A Share whose tracks fail them, or that fails any other check, takes
+    :func:`decode`'s own path, alone (a batch whose rows fail is bisected to find whose): one
+    malformed payload changes nothing for the others. A Share's table owns its arrays as with
+    :func:`decode` (copied out of the batch's).
     """
     if not (expected_kind is None or (isinstance(expected_kind, str) and expected_kind == "share")):
         return [_decoded(p, expected_kind) for p in payloads]
     out: list = [None] * len(payloads)
     cap = SIZE_CAPS["share"]
-    batch = []  # (index, wire share)
+    packed = []  # (index, wire share, ids, ages, since: the packed bytes of lists of fixints)
+    listed = []  # (index, wire share): shares with larger ints in their track columns
     for i, payload in enumerate(payloads):
         # a Share within its cap that passes every check but those of its values is batched;
         # anything else goes decode's way (which also says why)
         w = None
         if isinstance(payload, (bytes, bytearray, memoryview)) and len(payload) <= cap:
             try:
-                w = _DECODER.decode(payload)
+                w = _BATCH_DECODER.decode(payload)
             except Exception:  # noqa: BLE001 - decode says why
                 pass
-        if type(w) is _ShareW:
+        if type(w) is _ShareBatchW:
             g = w.summary
             if (g.dtype != "f8" and len(g.data) == g.rows * g.cols * _DTYPES[g.dtype].itemsize
-                    and _share_refusal(w) is None):
-                batch.append((i, w))
-                continue
+                    and _share_head_refusal(w) is None):
+                t = w.trk
+                ids, age, since = _fixints(t.ids), _fixints(t.age), _fixints(t.since)
+                if ids is not None and age is not None and since is not None:
+                    n = len(ids)
+                    if len(age) == n and len(since) == n and len(t.xp) == 56 * n:
+                        packed.append((i, w, ids, age, since))
+                        continue
+                else:
+                    listed.append(i)
+                    continue
         out[i] = _decoded(payload, expected_kind)
-    if batch:
-        tables = _batch_tables([w for _, w in batch])
-        for (i, w), table in zip(batch, tables):
-            if table is None:
-                out[i] = _decoded(payloads[i], expected_kind)
+    if packed:
+        # the batch's columns, ids then ages then since: a (3, total) array of the packed bytes;
+        # each byte of a list of positive fixints is < 0x80 (one byte >= 0x80: a list of other
+        # values, as many bytes as values, which takes the lists' path)
+        columns = _packed_columns(packed)
+        if columns.size and columns.max() >= 0x80:
+            starts = np.cumsum([0] + [len(p[2]) for p in packed])
+            other = set(np.searchsorted(starts, np.flatnonzero((columns >= 0x80).any(axis=0)),
+                                        side="right").tolist())
+            listed += [p[0] for m, p in enumerate(packed, 1) if m in other]
+            packed = [p for m, p in enumerate(packed, 1) if m not in other]
+            columns = _packed_columns(packed)
+        if packed:
+            shares = [p[1] for p in packed]
+            counts = [len(p[2]) for p in packed]
+            bad = _duplicate_ids(columns[0], counts, [p[2] for p in packed])
+            _place(out, payloads, expected_kind, [p[0] for p in packed], shares,
+                   _batch_tables(shares, counts, columns.astype(np.int64), bad))
+    if listed:
+        listed.sort()
+        indices, shares = [], []
+        for i in listed:
+            w = None
+            try:
+                w = _DECODER.decode(payloads[i])
+            except Exception:  # noqa: BLE001 - decode says why
+                pass
+            if type(w) is _ShareW and _track_shape(w.trk) is None:
+                indices.append(i)
+                shares.append(w)
             else:
-                g = w.summary
-                summary = np.frombuffer(g.data, _DTYPES[g.dtype]).reshape(g.rows, g.cols).astype(np.float64)
-                out[i] = _share_of(w, (table, summary))
+                out[i] = _decoded(payloads[i], expected_kind)
+        if shares:
+            counts = [len(w.trk.ids) for w in shares]
+            columns = np.array(([v for w in shares for v in w.trk.ids], [v for w in shares for v in w.trk.age],
+                                [v for w in shares for v in w.trk.since]), dtype=np.int64).reshape(3, -1)
+            _place(out, payloads, expected_kind, indices, shares, _batch_tables(shares, counts, columns, set()))
     return out
 
+
+class _TracksBatchW(_Record):
+    """:class:`_TracksW` with its int columns left packed (checked by decode_many)."""
+
+    ids: msgspec.Raw
+    age: msgspec.Raw
+    since: msgspec.Raw
+    xp: bytes
+
+
+class _ShareBatchW(_ShareW, tag="share"):
+    trk: _TracksBatchW
+
+
+_BATCH_DECODER = msgspec.msgpack.Decoder(Union[tuple(_ShareBatchW if w is _ShareW else w for w in _WIRE.values())])
+
+
+def _fixints(raw: msgspec.Raw) -> bytes | None:
+    """The values of a packed list, as bytes, when it holds as many bytes as values past its
+    header (then they are positive fixints 0..127 iff every byte is < 0x80), else None."""
+    b = bytes(raw)
+    head = b[0]
+    if 0x90 <= head <= 0x9F:  # fixarray
+        return b[1:] if len(b) - 1 == head - 0x90 else None
+    if head == 0xDC:  # array 16
+        return b[3:] if len(b) - 3 == b[1] << 8 | b[2] else None
+    return None
+
+
+def _packed_columns(packed: list) -> np.ndarray:
+    """The packed ids, ages and since of ``(index, share, ids, age, since)`` rows, one after
+    the other per column, as a ``(3, total)`` uint8 array."""
+    return np.frombuffer(b"".join([p[k] for k in (2, 3, 4) for p in packed]), np.uint8).reshape(3, -1)
+
+
+def _duplicate_ids(ids: np.ndarray, counts: list, packed_ids: list) -> set:
+    """The positions of the shares (``counts`` tracks each, ids one after the other in
+    ``ids``) with a target id twice: only those whose ids are not increasing are looked at."""
+    if ids.size < 2:
+        return set()
+    increasing = np.empty(ids.size, dtype=bool)
+    np.greater(ids[1:], ids[:-1], out=increasing[1:])
+    starts = np.cumsum([0] + counts)
+    increasing[starts[:-1][np.array(counts) > 0]] = True
+    if increasing.all():
+        return set()
+    suspects = set(np.searchsorted(starts, np.flatnonzero(~increasing), side="right").tolist())
+    return {m - 1 for m in suspects if len(set(packed_ids[m - 1])) != counts[m - 1]}
+
+
+def _place(out: list, payloads: Sequence, expected_kind: str | None, indices: list, shares: list,
+           tables: list) -> None:
+    """Fill ``out`` at ``indices`` with the shares built on their tables (decode's own outcome
+    for a share whose table is None)."""
+    for i, w, table in zip(indices, shares, tables):
+        if table is None:
+            out[i] = _decoded(payloads[i], expected_kind)
+        else:
+            g = w.summary
+            summary = np.frombuffer(g.data, _DTYPES[g.dtype]).reshape(g.rows, g.cols).astype(np.float64)
+            out[i] = _share_of(w, (table, summary))
 
 # the exponent bits of a float16 / float32: all set in NaN and inf only
 _NONFINITE_BITS = {"f2": (np.dtype("<u2"), 0x7C00), "f4": (np.dtype("<u4"), 0x7F800000)}
@@ -1114,40 +1267,37 @@ def _nonfinite(data: bytes, dtype: str) -> bool:
     return bool((np.frombuffer(data, bits) & exponent == exponent).any())
 
 
-def _batch_tables(shares: list) -> list:
-    """The track tables of wire shares that passed :func:`_share_refusal`, with their values
-    checked over all of them at once (None for a share whose values :func:`decode` refuses:
-    a track step < 0, track rows not finite or not positive definite, a summary not finite)."""
-    bad = set()
+def _batch_tables(shares: list, counts: list, columns: np.ndarray, bad: set) -> list:
+    """The track tables of wire shares that passed :func:`_share_refusal` (but for the
+    positions in ``bad``), with their values checked over all of them at once (None for a
+    share whose values :func:`decode` refuses: a track step < 0, track rows not finite or not
+    positive definite, a summary not finite; and for those in ``bad``).
+
+    ``counts``: the number of tracks of each share; ``columns``: int64 ``(3, sum(counts))``,
+    the shares' ids, ages and since one after the other (overwritten)."""
+    bad = set(bad)
     for dtype in ("f2", "f4"):
         members = [j for j, w in enumerate(shares) if w.summary.dtype == dtype]
         if members and _nonfinite(b"".join([shares[j].summary.data for j in members]), dtype):
             bad.update(j for j in members if _nonfinite(shares[j].summary.data, dtype))
     tables: list = [None] * len(shares)
-    with_tracks, ids, age, since, xp, steps, start = [], [], [], [], [], [], [0]
-    for j, w in enumerate(shares):
-        t = w.trk
-        if not t.ids:
-            if j not in bad:
-                tables[j] = _empty_table()
-            continue
-        with_tracks.append(j)
-        ids += t.ids
-        age += t.age
-        since += t.since
-        xp.append(t.xp)
-        steps.append(w.step)
-        start.append(start[-1] + len(t.ids))
+    with_tracks, start = [], [0]
+    for j, n in enumerate(counts):
+        if n:
+            with_tracks.append(j)
+            start.append(start[-1] + n)
+        elif j not in bad:
+            tables[j] = _empty_table()
     if not with_tracks:
         return tables
-    columns = np.array((ids, age, since), dtype=np.int64)
+    steps = np.array([shares[j].step for j in with_tracks], dtype=np.int64)
     # track step = header step - age, last detection step = track step - since (all < 2**62)
-    np.subtract(np.repeat(np.array(steps, dtype=np.int64), np.diff(start)), columns[1], out=columns[1])
+    np.subtract(np.repeat(steps, np.diff(start)), columns[1], out=columns[1])
     np.subtract(columns[1], columns[2], out=columns[2])
     negative = np.flatnonzero(columns[2] < 0)
     if negative.size:
         bad.update(with_tracks[m] for m in np.searchsorted(start, negative, side="right") - 1)
-    rows = _track_rows(b"".join(xp), start[-1])
+    rows = _track_rows(b"".join([shares[j].trk.xp for j in with_tracks]), start[-1])
 
     def failing(lo: int, hi: int) -> list:
         """Of ``with_tracks[lo:hi]``, those whose rows fail (bisecting a failing range)."""

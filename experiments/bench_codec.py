@@ -12,8 +12,8 @@ with a 20- and 100-id roster, a Truth of 100 agents, Shares with 0/4/20 tracks a
 the conversion and packing alone.
 
 Then what an agent does with its peers' shares of one step, ``--peers`` Shares (one per peer)
-with 0, 4 and 20 tracks each: ``{"case": "peers_<n_tracks>", "peers", "bytes", "decode_us",
-"decode_many_us"}``, the time per share of decoding them one by one (:func:`common.codec.decode`)
+with 0, 4 and 20 tracks each, and 99 Shares of 90 tracks (a swarm of 100 tracking 100 targets):
+``{"case": "peers_<n_tracks>", "peers", "bytes", "decode_us", "decode_many_us"}``, the time per share of decoding them one by one (:func:`common.codec.decode`)
 and as one batch (:func:`common.codec.decode_many`, as ``agent.node`` does).
 """
 
@@ -160,14 +160,15 @@ def main(argv: list[str] | None = None) -> None:
         print(json.dumps({"case": f"encode_{name}", "kind": kind, "bytes": len(codec.encode(msg)),
                           "encode_us": round(enc, 2), "checked_us": round(ref, 2), "pack_us": round(pack, 2)}),
               flush=True)
-    reps = max(1, args.batch // args.peers)
-    for n_tracks in (0, 4, 20):
-        payloads = [codec.encode(share(n_tracks, n_det=i % 3, seed=i, sender=f"uav_{i}")) for i in range(args.peers)]
+    # and a step of a swarm of 100 tracking 100 targets: 99 peers' shares of ~90 tracks each
+    for n_tracks, peers in ((0, args.peers), (4, args.peers), (20, args.peers), (90, 99)):
+        reps = max(1, args.batch // peers)
+        payloads = [codec.encode(share(n_tracks, n_det=i % 3, seed=i, sender=f"uav_{i}")) for i in range(peers)]
         one = median_us(lambda: [codec.decode(p, "share") for p in payloads], args.batches, reps)
         many = median_us(lambda: codec.decode_many(payloads, "share"), args.batches, reps)
-        print(json.dumps({"case": f"peers_{n_tracks}", "peers": args.peers,
-                          "bytes": round(sum(map(len, payloads)) / args.peers),
-                          "decode_us": round(one / args.peers, 2), "decode_many_us": round(many / args.peers, 2)}),
+        print(json.dumps({"case": f"peers_{n_tracks}", "peers": peers,
+                          "bytes": round(sum(map(len, payloads)) / peers),
+                          "decode_us": round(one / peers, 2), "decode_many_us": round(many / peers, 2)}),
               flush=True)
 
 

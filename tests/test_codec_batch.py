@@ -235,3 +235,64 @@ def test_every_share_of_a_batch_with_a_bad_covariance_elsewhere_still_decodes():
         _same(a, b)
         assert (i == 7) == isinstance(a, DecodeError)
     assert codec.decode_many([bad, bad], "share")[1].reason == out[7].reason
+
+
+def _big_share(n_tracks: int, seed: int, ids=None) -> bytes:
+    """A share of ``n_tracks`` tracks (target ids ``ids`` on the wire, default 0..n-1)."""
+    payload = encode(_share(n_tracks=n_tracks, seed=seed))
+    if ids is None:
+        return payload
+    wire = msgpack.unpackb(payload, raw=False)
+    wire["trk"][0] = list(ids)
+    return msgpack.packb(wire, use_bin_type=True)
+
+
+def test_a_large_batch_decodes_as_decode_does_one_by_one():
+    """A step of a swarm of 100 (tracks enough for the batch's quick positive definiteness test,
+    ids and steps packed as single bytes), with target ids past 127, unsorted and duplicated
+    ids (packed as larger ints, or out of order) and a bad covariance among them."""
+    payloads = [_big_share(40 + i % 9, seed=i) for i in range(60)]
+    payloads[3] = _big_share(30, 3, ids=[200 + 5 * i for i in range(30)])  # ids past a fixint
+    payloads[7] = _big_share(30, 4, ids=list(range(29, -1, -1)))           # not increasing, unique
+    payloads[11] = _big_share(30, 5, ids=[4] + list(range(1, 30)))          # a duplicate, out of order
+    payloads[12] = _big_share(30, 6, ids=[300 + i for i in range(29)] + [300])  # a duplicate past 127
+    payloads[20] = _edge_share(1e-12)
+    payloads[21] = _edge_share(7.5e-10 * (1 + 4e-7))  # accepted at the margin's edge
+    out = decode_many(payloads, "share")
+    for a, b in zip(out, _one_by_one(payloads, "share")):
+        _same(a, b)
+    assert [i for i, m in enumerate(out) if isinstance(m, DecodeError)] == [11, 12, 20]
+    assert "duplicate target id" in out[11].reason and "duplicate target id" in out[12].reason
+    assert sum(len(m.tracks) for m in out if not isinstance(m, DecodeError)) >= codec._SURE_ROWS
+
+
+def _covariance_rows(rng, m: int) -> np.ndarray:
+    """Track rows ``(m, 20)`` with covariances from well conditioned to singular and indefinite,
+    at scales from 1e-30 to 1e30, rounded through float32 as on the wire."""
+    a = rng.normal(size=(m, 4, 4)) * rng.choice([1e-3, 1.0, 1e3], size=(m, 1, 4))
+    cov = a @ a.transpose(0, 2, 1)
+    w, v = np.linalg.eigh(cov)
+    # the least eigenvalue relative to the largest: around the margin (1e-9), tiny, zero, negative
+    rel = rng.choice([1e-2, 1e-6, 1e-8, 5e-9, 1.1e-9, 1e-9, 9e-10, 1e-12, 0.0, -1e-9, -1e-3], size=m)
+    w[:, 0] = rel * w[:, 3]
+    cov = (v * w[:, None, :]) @ v.transpose(0, 2, 1)
+    cov *= rng.choice([1e-30, 1e-10, 1.0, 1e10, 1e30], size=(m, 1, 1))
+    upper = cov[:, codec._TRIU[0], codec._TRIU[1]]
+    xp = np.concatenate([rng.normal(size=(m, 4)), upper], axis=1).astype(np.float32)
+    return codec._track_rows(xp.tobytes(), m)
+
+
+def test_the_quick_positive_definiteness_test_decides_as_lapack():
+    """_surely_cholesky only vouches for rows LAPACK accepts; with it, every row is decided as
+    by LAPACK alone, and it vouches for the well conditioned ones (else it would save nothing)."""
+    rng = np.random.default_rng(14)
+    rows = _covariance_rows(rng, 4000)
+    sure = codec._surely_cholesky(rows)
+    lapack = np.array([codec._rows_valid_lapack(rows[i:i + 1]) is None for i in range(len(rows))])
+    assert not (sure & ~lapack).any()
+    assert sure.sum() > 300 and (~lapack).sum() > 1000 and (lapack & ~sure).sum() > 300
+    for lo in range(0, len(rows), 500):
+        block = rows[lo:lo + 500]
+        assert (codec._rows_valid(block) is None) == lapack[lo:lo + 500].all()
+        good = block[lapack[lo:lo + 500]]
+        assert len(good) >= codec._SURE_ROWS and codec._rows_valid(good) is None
