@@ -221,6 +221,10 @@ def braking_input(state, limits: MotionLimits, dt_s: float) -> np.ndarray:
     return -v * (min(limits.max_accel_mps2, s / dt_s) / s)
 
 
+# below this speed L(|v|) / |v| could overflow (L is at most ~1e4 m)
+_TINY_SPEED_MPS = 1e-290
+
+
 def braking_segment(states: np.ndarray, max_accel_mps2: float, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
     """Start and end of the braking segments of states ``(..., 4)``: two arrays ``(..., 2)``.
 
@@ -231,8 +235,14 @@ def braking_segment(states: np.ndarray, max_accel_mps2: float, dt_s: float) -> t
     speed = np.hypot(v[..., 0], v[..., 1])
     # L(|v|) = |v|^2 / 2a + a dt^2 / 8, along v
     length = speed ** 2 / (2.0 * max_accel_mps2) + max_accel_mps2 * dt_s ** 2 / 8.0
-    scale = np.divide(length, speed, out=np.zeros_like(speed), where=speed > 0.0)
-    return p, p + v * scale[..., None]
+    scale = np.divide(length, speed, out=np.zeros_like(speed), where=speed > _TINY_SPEED_MPS)
+    end = p + v * scale[..., None]
+    tiny = (speed > 0.0) & (speed <= _TINY_SPEED_MPS)
+    if tiny.any():
+        # L / |v| overflows for a subnormal |v|: its direction first, from v scaled up exactly
+        w = v[tiny] * 2.0 ** 600
+        end[tiny] = p[tiny] + (w / np.hypot(w[..., 0], w[..., 1])[..., None]) * length[tiny][..., None]
+    return p, end
 
 
 def _next_states(state: np.ndarray, u: np.ndarray, limits: MotionLimits, dt_s: float) -> np.ndarray:

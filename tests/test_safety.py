@@ -155,6 +155,20 @@ def test_braking_segment_closed_form():
     assert 1.5 <= braking_length_m(3.0)
 
 
+def test_a_subnormal_speed_brakes_along_its_direction_without_overflow():
+    """|v| a few 1e-310 m/s: L / |v| would overflow to inf (and v * inf to NaN); the segment
+    is then the rest length along v's direction, finite, with no floating-point warning."""
+    import warnings
+
+    states = np.array([[0.0, 0.0, 1e-310, 0.0], [2.0, 1.0, 5e-324, -5e-324], [0.0, 0.0, 3e-300, 4e-300]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _, end = safety.braking_segment(states, A_MPS2, DT_S)
+    rest_m = A_MPS2 * DT_S ** 2 / 8.0
+    np.testing.assert_allclose(end, [[rest_m, 0.0], [2.0 + rest_m / np.sqrt(2), 1.0 - rest_m / np.sqrt(2)],
+                                     [0.6 * rest_m, 0.8 * rest_m]], rtol=1e-12)
+
+
 @settings(max_examples=300, **FAST)
 @given(SEEDS)
 def test_a_braking_step_keeps_the_new_segment_within_the_old_one(seed):
