@@ -228,7 +228,9 @@ class Workspace:
     def factors(self, rank: int) -> tuple[np.ndarray, np.ndarray]:
         """Fortran-order float32 buffers ``(nx, rank)`` and ``(ny, rank)`` for the separable factors."""
         if rank > self._rank:
-            self._rank = max(rank, 2 * self._rank)
+            # an eighth of headroom, not double: the rank creeps up a target or a peer at a time,
+            # and at N=100 doubling held 1.3 MiB more than the ~1,400 columns ever used
+            self._rank = max(rank, self._rank + self._rank // 8)
             self.gx = np.empty((self.grid.nx, self._rank), dtype=np.float32, order="F")
             self.gy = np.empty((self.grid.ny, self._rank), dtype=np.float32, order="F")
         return self.gx[:, :rank], self.gy[:, :rank]
