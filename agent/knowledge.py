@@ -278,8 +278,10 @@ def _add_gains(values: np.ndarray, grid: Grid, fps: Sequence[Footprint], vector:
 
 
 @lru_cache(maxsize=32)
+@lru_cache(maxsize=16)
 def _kernel(sigma_cells: float) -> np.ndarray:
-    """Normalised 1-D Gaussian weights, the same as scipy.ndimage.gaussian_filter's."""
+    """Normalised 1-D Gaussian weights, the same as scipy.ndimage.gaussian_filter's (read-only,
+    cached: every step asks for the same two)."""
     if sigma_cells == 0.0:
         return np.ones(1)
     radius = int(_TRUNCATE * sigma_cells + 0.5)
@@ -350,6 +352,25 @@ def _blur_shift_add(values: np.ndarray, wx: np.ndarray, wy: np.ndarray) -> np.nd
     return out
 
 
+def _decay_method(grid: Grid, cfg: KnowledgeConfig) -> str:
+    """Which implementation :func:`_decay` uses: ``"fade"`` (no blur), ``"dct"``, ``"shift"``
+    (shifted adds) or ``"correlate"``."""
+    sigma_m = float(cfg.blur_sigma_m)
+    if sigma_m == 0.0:
+        return "fade"
+    wy, wx = _kernel(sigma_m / grid.dy_m), _kernel(sigma_m / grid.dx_m)
+    if len(wx) + len(wy) >= _DCT_MIN_TAPS:
+        return "dct"
+    if len(wx) <= 5 and len(wy) <= 5 and len(wx) // 2 < grid.nx and len(wy) // 2 < grid.ny:
+        return "shift"
+    return "correlate"
+
+
+def decay_imports(grid: Grid, cfg: KnowledgeConfig) -> tuple[str, ...]:
+    """The modules :func:`_decay` imports on first use on ``grid`` (for a warm-up)."""
+    return {"dct": ("scipy.fft",), "correlate": ("scipy.ndimage",)}.get(_decay_method(grid, cfg), ())
+
+
 def _decay(values: np.ndarray, grid: Grid, cfg: KnowledgeConfig) -> np.ndarray:
     """``alpha * blur(K)`` as a new C-contiguous float32 array (never aliases ``values``).
 
@@ -359,18 +380,18 @@ def _decay(values: np.ndarray, grid: Grid, cfg: KnowledgeConfig) -> np.ndarray:
     rounding and keeps the blur's far tails out of the (very slow) float32 subnormal range.
     """
     alpha, sigma_m = float(cfg.alpha_fading), float(cfg.blur_sigma_m)
+    method = _decay_method(grid, cfg)
     wy, wx = _kernel(sigma_m / grid.dy_m), _kernel(sigma_m / grid.dx_m)
-    ny, nx = grid.shape
-    if sigma_m == 0.0:
+    if method == "fade":
         # K_fade = alpha K
         out = np.multiply(values, DTYPE(alpha), dtype=DTYPE)
-    elif len(wx) + len(wy) >= _DCT_MIN_TAPS:
+    elif method == "dct":
         # alpha * blur(K) = IDCT(DCT(K) * alpha Hy Hx^T): exact for reflect-mode blur
         import scipy.fft
         c = scipy.fft.dctn(values, type=2, norm="ortho")
         c *= _dct_transfer(grid, sigma_m, alpha)
         out = np.ascontiguousarray(scipy.fft.idctn(c, type=2, norm="ortho", overwrite_x=True))
-    elif len(wx) <= 5 and len(wy) <= 5 and len(wx) // 2 < nx and len(wy) // 2 < ny:
+    elif method == "shift":
         # alpha * blur(K) = (alpha w_x) along x, then w_y along y (3.14, separable)
         out = _blur_shift_add(values, (wx * alpha).astype(DTYPE), wy.astype(DTYPE))
     else:

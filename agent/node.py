@@ -66,6 +66,7 @@ from pathlib import Path
 import zenoh
 
 from agent import receive
+from agent.knowledge import decay_imports
 from agent.mavlink import POSITION_SOURCES, SETPOINT_KINDS, MavlinkConfig
 from agent.vehicle import REPORT_QUEUE, SENSORS, VEHICLES, DetectorSensor, OnboardConfig, OnboardPorts, StampedQueues
 from agent.core import (AgentCore, cmd_of, core_step, cost_terms_of, new_core, new_workspace, share_of,
@@ -415,23 +416,30 @@ class AgentNode:
         self.queryable.undeclare()
 
 
-# what the core imports on first use, in a step (agent.association: scipy.stats for a chi-square
-# band, scipy.optimize for the assignment; agent.knowledge: scipy.fft, scipy.ndimage); measured:
-# scipy.stats alone is ~25 MiB of private memory and a stall of ~0.3 s in the step that needs it
-STEP_IMPORTS = ("scipy.optimize", "scipy.fft", "scipy.ndimage")
+def step_imports(scenario: Scenario) -> tuple[str, ...]:
+    """The modules this scenario's agent steps import on first use: the blur's
+    (``agent.knowledge.decay_imports``: scipy.fft for wide kernels, scipy.ndimage for middle
+    ones, nothing for the thesis's narrow one) and, without camera identities, the assignment's
+    (scipy.optimize). Only those are preloaded: every module the fork server imports is
+    resident in each agent forked from it (measured on ``default``: preloading all three gave
+    77 MiB RSS per agent, these alone 67 MiB)."""
+    names = {m for r in scenario.regions for m in decay_imports(r.to_grid(), scenario.knowledge)}
+    if not scenario.agents.camera.identities:
+        names.add("scipy.optimize")
+    return tuple(sorted(names))
 
 
 def warm_up(scenario_path: str | Path) -> None:
     """Build what every agent of this scenario builds alike when it starts -- the core's
     per-process caches (``agent.core.new_core``: e.g. the controller's repulsion fit, tens of
-    milliseconds) and the modules its steps import on first use (``STEP_IMPORTS``) -- so that
-    agents forked afterwards (``experiments.forkserver``) share them instead of each building
-    them again. Opens no session and starts no thread."""
+    milliseconds) and the modules its steps import on first use (:func:`step_imports`) -- so
+    that agents forked afterwards (``experiments.forkserver``) share them instead of each
+    building them again. Opens no session and starts no thread."""
     import importlib
 
-    for name in STEP_IMPORTS:
-        importlib.import_module(name)
     scenario = load_scenario(Path(scenario_path))
+    for name in step_imports(scenario):
+        importlib.import_module(name)
     new_workspace(new_core(scenario.agent_ids()[0], scenario))
 
 
