@@ -65,7 +65,7 @@ import time
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Collection, Mapping
+from typing import Any, Callable, Collection
 
 import zenoh
 
@@ -530,47 +530,30 @@ class SenderQueues:
             return sum(len(q) for q in self._queues.values())
 
 
-def subscribe_edge(session: zenoh.Session, key_expr: str, queues: SenderQueues, kind: str | Callable[[str], str],
-                   cap_bytes: int | Mapping[str, int], sender_of: Callable[[str, bytes | None], str | None],
-                   **options: Any) -> zenoh.Subscriber:
+def subscribe_edge(session: zenoh.Session, key_expr: str, queues: SenderQueues, kind: str, cap_bytes: int,
+                   sender_of: Callable[[str, bytes | None], str | None], **options: Any) -> zenoh.Subscriber:
     """A subscriber that checks each PUT sample's size before copying it, then queues it by sender.
 
-    ``kind`` is the kind of every sample (or a function of its key), ``cap_bytes`` its size cap
-    (or one per kind); ``sender_of(key, payload)`` names the sender, first with ``payload=None``
-    (for a payload over its cap, counted ``oversized``: from the key alone), then with the
-    bytes. DELETE samples are skipped; ``options`` go to ``declare_subscriber``.
+    Every sample is of ``kind``, with the size cap ``cap_bytes``; ``sender_of(key, payload)``
+    names the sender, first with ``payload=None`` (for a payload over its cap, counted
+    ``oversized``: from the key alone), then with the bytes. DELETE samples are skipped;
+    ``options`` go to ``declare_subscriber``. The callback runs once per message of every
+    peer: nothing is looked up or checked in it but the sample itself.
     """
     put_kind = zenoh.SampleKind.PUT
     counters = queues.counters
     put = queues.put
 
-    if isinstance(kind, str) and not isinstance(cap_bytes, Mapping):
-        # one kind and cap (every subscription of the nodes): nothing to look up per sample
-        def on_sample(sample: zenoh.Sample) -> None:
-            if sample.kind != put_kind:
-                return
-            key = str(sample.key_expr)
-            payload = sample.payload
-            if len(payload) > cap_bytes:  # ZBytes knows its length: nothing is copied
-                counters.add(kind, queues.bucket(sender_of(key, None)), "oversized")
-                return
-            payload = payload.to_bytes()
-            put(kind, sender_of(key, payload), key, payload)
-
-        return session.declare_subscriber(key_expr, on_sample, **options)
-
     def on_sample(sample: zenoh.Sample) -> None:
         if sample.kind != put_kind:
             return
         key = str(sample.key_expr)
-        k = kind(key) if callable(kind) else kind
-        cap = cap_bytes[k] if isinstance(cap_bytes, Mapping) else cap_bytes
         payload = sample.payload
-        if len(payload) > cap:  # ZBytes knows its length: nothing is copied
-            counters.add(k, queues.bucket(sender_of(key, None)), "oversized")
+        if len(payload) > cap_bytes:  # ZBytes knows its length: nothing is copied
+            counters.add(kind, queues.bucket(sender_of(key, None)), "oversized")
             return
         payload = payload.to_bytes()
-        put(k, sender_of(key, payload), key, payload)
+        put(kind, sender_of(key, payload), key, payload)
 
     return session.declare_subscriber(key_expr, on_sample, **options)
 

@@ -92,23 +92,19 @@ def _through(kind, cap_bytes, samples):
     return q.drain(), counters.snapshot()
 
 
-def test_one_kind_and_cap_queue_and_count_as_a_kind_of_the_key_and_caps_per_kind_do():
+def test_a_subscription_queues_by_the_key_and_header_sender_and_counts_what_it_refuses():
     share = keys.share("r", "uav_1")
     own = codec.pack_json_like({"sender": "uav_1", "step": 3})  # a payload whose header names uav_1
     other = codec.pack_json_like({"sender": "uav_2", "step": 3})
     samples = [_Sample(share, own), _Sample(share, other), _Sample(share, b"\xc1"), _Sample(share, own + b"x" * 1000),
                _Sample(share, own, zenoh.SampleKind.DELETE), _Sample(keys.share("r", "uav_7"), own),
                *(_Sample(share, own) for _ in range(3))]
-    fixed = _through("share", 1000, samples)
-    assert fixed == _through(lambda key: "share", {"share": 1000}, samples)
-    drained, counts = fixed
+    drained, counts = _through("share", 1000, samples)
     assert [(kind, who) for kind, who, _, _ in drained] == [("share", UNKNOWN)] * 2 + [("share", "uav_1")] * 2
     assert counts == {"share": {"uav_1": {"oversized": 1, "evicted": 2}, UNKNOWN: {"evicted": 1}}}
-    # the cap is the largest payload taken, on either path
-    for kind, caps in (("share", len(own)), (lambda key: "share", {"share": len(own)})):
-        assert _through(kind, caps, [_Sample(share, own)]) == ([("share", "uav_1", share, own)], {})
-    for kind, caps in (("share", len(own) - 1), (lambda key: "share", {"share": len(own) - 1})):
-        assert _through(kind, caps, [_Sample(share, own)]) == ([], {"share": {"uav_1": {"oversized": 1}}})
+    # the cap is the largest payload taken
+    assert _through("share", len(own), [_Sample(share, own)]) == ([("share", "uav_1", share, own)], {})
+    assert _through("share", len(own) - 1, [_Sample(share, own)]) == ([], {"share": {"uav_1": {"oversized": 1}}})
 
 
 def test_the_cached_agent_of_a_key_is_the_keys_own():
