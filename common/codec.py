@@ -131,7 +131,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Annotated, Any, Iterator, Literal, Sequence, Union
+from typing import Annotated, Any, Callable, Iterator, Literal, Sequence, Union
 
 import msgpack
 import msgspec
@@ -599,12 +599,14 @@ def _check_nothing(w: Any) -> None:
     """Kinds the schema states completely."""
 
 
-def _check_truth(w: _TruthW) -> None:
+def _check_truth(w: _TruthW, check_ids: Callable[[Any, str], None] | None = None) -> None:
+    """The Truth's post-check; ``check_ids`` checks its id lists (default :func:`_sorted_ids`;
+    encode passes its check of packed lists)."""
     for what, pairs in (("agents", w.agents), ("targets", w.targets)):
         if len({key for key, _ in pairs}) != len(pairs):
             raise DecodeError(f"{what}: duplicate id")
     for what in ("roster", "silent", "lost"):
-        _sorted_ids(getattr(w, what), what)
+        (check_ids or _sorted_ids)(getattr(w, what), what)
     if len({a for a, _ in w.dtruth}) != len(w.dtruth):
         raise DecodeError("dtruth: duplicate agent id")
 
@@ -985,14 +987,7 @@ def _sent_share(payload: bytes, parts: tuple[np.ndarray, np.ndarray]) -> None:
 
 
 def _sent_truth(payload: bytes, _: None) -> None:
-    w = _TRUTH_SENT.decode(payload)
-    for what, pairs in (("agents", w.agents), ("targets", w.targets)):
-        if len({key for key, _ in pairs}) != len(pairs):
-            raise DecodeError(f"{what}: duplicate id")
-    for what in ("roster", "silent", "lost"):
-        _sent_ids(getattr(w, what), what)
-    if len({a for a, _ in w.dtruth}) != len(w.dtruth):
-        raise DecodeError("dtruth: duplicate agent id")
+    _check_truth(_TRUTH_SENT.decode(payload), _sent_ids)
 
 
 def _sent_by_decoding(kind: str) -> Any:
