@@ -1252,6 +1252,7 @@ def _place(out: list, payloads: Sequence, expected_kind: str | None, indices: li
             summary = np.frombuffer(g.data, _DTYPES[g.dtype]).reshape(g.rows, g.cols).astype(np.float64)
             out[i] = _share_of(w, (table, summary))
 
+
 # the exponent bits of a float16 / float32: all set in NaN and inf only
 _NONFINITE_BITS = {"f2": (np.dtype("<u2"), 0x7C00), "f4": (np.dtype("<u4"), 0x7F800000)}
 

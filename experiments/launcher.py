@@ -48,12 +48,12 @@ from typing import Callable, Iterator
 
 import numpy as np
 
+from common import keys
 from common.config import Scenario, dump_scenario
 from common.edges import EdgeCounters
 from common.lifecycle import PARENT_PID_ENV
 from common.mapquery import query_map
 from common.messages import MapSnapshot
-from common import keys
 from common.session import DEFAULT_LEASE_MS, LivelinessWatcher, MeshConfig, free_port, open_session, tls_files_in
 from experiments.forkserver import ForkedProcess, ForkServer, ForkServerError
 from experiments.recorder import STAND_IN_PREFIX, Recorder, load_records
