@@ -34,7 +34,7 @@ import numpy as np
 import tomli_w
 
 from common.faults import ModelError, check_probability, model_params, parse_link
-from common.grid import Grid, points_in_polygon, zone_clearance_m
+from common.grid import Grid, points_in_polygon, polygon_overlaps_rect, zone_clearance_m
 from common.messages import HELD_WINDOW_STEPS
 from common.motion import WallMode
 
@@ -973,10 +973,61 @@ def start_room_problem(scenario: "Scenario") -> str | None:
             'or give start = "list"')
 
 
+# What one agent holds of its grid at the peak of a step, per cell: its knowledge map and the
+# blur's buffers (float32), the base map and the cost map's float64 terms with their coordinate
+# meshes and temporaries, and the launcher's copy of its final map (an upper bound: tracemalloc
+# of a one-agent in-process run peaks at about 260 bytes per cell; tests/test_validation.py).
+AGENT_BYTES_PER_CELL = 320
+
+
+def memory_need_bytes(scenario: "Scenario", agents: int) -> int:
+    """Estimated bytes the grid-sized arrays of ``agents`` agents (and the world and launcher
+    around them) need at once on one machine: cells of the agents' region times
+    :data:`AGENT_BYTES_PER_CELL` per agent."""
+    nx, ny = scenario.region().grid
+    return int(nx) * int(ny) * AGENT_BYTES_PER_CELL * max(int(agents), 1)
+
+
+def available_memory_bytes() -> int | None:
+    """This machine's available memory (``MemAvailable`` of /proc/meminfo), None where unknown."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            key, _, rest = line.partition(":")
+            if key == "MemAvailable":
+                return int(rest.split()[0]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def _bytes_text(n: float) -> str:
+    return f"{n / 2 ** 30:.1f} GiB" if n >= 2 ** 30 else f"{n / 2 ** 20:.1f} MiB"
+
+
+def memory_problem(scenario: "Scenario", agents: int, available_bytes: int | None) -> str | None:
+    """Why the maps of ``agents`` agents do not fit in ``available_bytes`` (field: the agents'
+    region's ``grid``), or None when they fit or the memory is unknown."""
+    need = memory_need_bytes(scenario, agents)
+    if available_bytes is None or need <= available_bytes:
+        return None
+    nx, ny = scenario.region().grid
+    who = "one agent" if agents == 1 else f"{agents} agents on one machine"
+    return (f"the maps of {who} on {nx} x {ny} cells need about {need} bytes ({_bytes_text(need)}; "
+            f"{AGENT_BYTES_PER_CELL} bytes per cell and agent), more than the {available_bytes} bytes "
+            f"({_bytes_text(available_bytes)}) this machine has available (MemAvailable)")
+
+
 def _check_space(sc: "Scenario", walk: "_Walk") -> None:
-    """The rules about space: zones that leave the agents no cell, starts in zones, room."""
+    """The rules about space: zones outside the region or leaving the agents no cell, starts in
+    zones, room."""
     a = sc.agents
     grid = sc.region(a.region).to_grid()
+    for i, zone in enumerate(sc.no_fly_zones):
+        if not polygon_overlaps_rect(zone.vertices_m, grid.bounds_m):
+            x0, x1, y0, y1 = grid.bounds_m
+            raise walk.fail(f"no_fly_zones[{i}]", f"lies entirely outside region {a.region!r} (x {x0:g}..{x1:g}, "
+                                                  f"y {y0:g}..{y1:g}): it keeps the agents out of nothing",
+                            zone.name, "move it into the region or remove it")
     xs, ys = grid.mesh()
     covered = np.zeros(grid.shape, dtype=bool)
     for zone in sc.no_fly_zones:
@@ -1019,6 +1070,16 @@ def _check_comm(c: CommConfig, team: list[str], walk: "_Walk") -> None:
             raw = getattr(getattr(obj, table, None), key, None) if key else None
             raise walk.fail(_join(where, exc.field), exc.problem, raw) from None
 
+    def in_team(pattern: str, where: str) -> None:
+        for side in parse_link(pattern):
+            if side != "*" and side not in team:
+                raise walk.fail(where, f"{side!r} is not in the team ({', '.join(team)})", pattern,
+                                did_you_mean(side, team))
+
+    for where, links in [("comm.links", c.links)] + [(f"comm.changes[{i}].links", ch.links)
+                                                     for i, ch in enumerate(c.changes)]:
+        for pattern, _ in links:
+            in_team(pattern, where)
     models(c, "comm", c.params)
     for where, overrides in [("comm.overrides", c.overrides)] + [
             (f"comm.changes[{i}].overrides", ch.overrides) for i, ch in enumerate(c.changes)]:
@@ -1027,6 +1088,7 @@ def _check_comm(c: CommConfig, team: list[str], walk: "_Walk") -> None:
                 parse_link(o.link)
             except ValueError as exc:
                 raise walk.fail(f"{where}[{j}].link", str(exc)) from None
+            in_team(o.link, f"{where}[{j}].link")
             if not o.params():
                 raise walk.fail(f"{where}[{j}]", "an override needs at least one model table "
                                 "(burst, delay, range, bandwidth)", o.link)
@@ -1136,6 +1198,10 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
             raise walk.fail(f"{where}.restart_step", f"must be before the run's last step ({sc.steps - 1})",
                             c.restart_step)
 
+    problem = memory_problem(dataclasses.replace(sc, agents=a), 1, available_memory_bytes())
+    if problem:  # before _check_space, whose own arrays are of the grid's size
+        raise walk.fail(f"regions[{names.index(a.region)}].grid", problem, list(sc.region(a.region).grid),
+                        "make the grid coarser")
     _check_space(dataclasses.replace(sc, agents=a), walk)
 
     comm = dataclasses.replace(sc.comm, changes=tuple(sorted(sc.comm.changes, key=lambda c: c.step)))

@@ -153,3 +153,38 @@ def zone_clearance_m(x: np.ndarray, y: np.ndarray, vertices_m: np.ndarray) -> np
                 0.0, 1.0)
     d = np.min(np.hypot(a[:, 0] + t * ab[:, 0] - px, a[:, 1] + t * ab[:, 1] - py), axis=1).reshape(x.shape)
     return np.where(points_in_polygon(x, y, a), -d, d)
+
+
+def polygon_overlaps_rect(vertices_m: np.ndarray, bounds_m: tuple[float, float, float, float]) -> bool:
+    """Whether a polygon and a closed rectangle share area (touching edges or corners do not count).
+
+    Parameters
+    ----------
+    vertices_m : array-like, shape (k, 2), the polygon's corners in order (even-odd rule)
+    bounds_m : ``(x_min, x_max, y_min, y_max)`` of the rectangle
+
+    Returns
+    -------
+    bool
+    """
+    x0, x1, y0, y1 = bounds_m
+    a = np.asarray(vertices_m, dtype=float)
+    b = np.roll(a, -1, axis=0)
+    for (px, py), (qx, qy) in zip(a, b):
+        # Liang-Barsky: the part t0..t1 of the edge p + t (q - p) inside the rectangle
+        t0, t1, dx, dy = 0.0, 1.0, qx - px, qy - py
+        for p, q in ((-dx, px - x0), (dx, x1 - px), (-dy, py - y0), (dy, y1 - py)):
+            if p == 0.0:
+                if q < 0.0:
+                    t0, t1 = 1.0, 0.0
+            elif p < 0.0:
+                t0 = max(t0, q / p)
+            else:
+                t1 = min(t1, q / p)
+        if t0 < t1:
+            # a chord of the rectangle is in its interior iff its midpoint is
+            mx, my = px + 0.5 * (t0 + t1) * dx, py + 0.5 * (t0 + t1) * dy
+            if x0 < mx < x1 and y0 < my < y1:
+                return True
+    # no edge crosses the open rectangle: it lies wholly inside the polygon or wholly outside
+    return bool(points_in_polygon(np.array([(x0 + x1) / 2]), np.array([(y0 + y1) / 2]), a)[0])

@@ -129,6 +129,16 @@ def _floats(text: str) -> list[float]:
         raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
 
 
+def _frames(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = -1
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"expected a number of frames >= 0 (0: no GIF), got {text!r}")
+    return n
+
+
 def _ints(text: str) -> list[int]:
     try:
         return [int(x) for x in text.split(",") if x.strip()]
@@ -259,7 +269,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--run", help="run id (default: derived from scenario, team, seed and time)")
     r.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
-    r.add_argument("--animate", type=int, default=0, metavar="FRAMES", help="also write an animated GIF")
+    r.add_argument("--animate", type=_frames, default=0, metavar="FRAMES", help="also write an animated GIF")
     r.add_argument("--cost-step", type=int, metavar="K",
                    help="take the cost-map panel around step K (default: the last step)")
     r.add_argument("--cost-agent", metavar="ID", help="whose cost map to draw (default: uav_0)")
@@ -272,7 +282,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     pl = add("plot", "Redraw a run's plots from its folder.")
     pl.add_argument("run_dir")
-    pl.add_argument("--animate", type=int, default=0, metavar="FRAMES", help="also write an animated GIF")
+    pl.add_argument("--animate", type=_frames, default=0, metavar="FRAMES", help="also write an animated GIF")
     pl.set_defaults(func=cmd_plot)
 
     sw = add("sweep", "Run a grid of runs (team size x loss x seeds) and aggregate them.")

@@ -6,7 +6,9 @@ run``), learns the run's current step from its ``Truth`` stream, and publishes o
 every agent applies at the same step (``--at-step``, default: the current step plus
 :func:`lead_steps` -- half a second of the run's observed pace, at least two steps -- so
 that the message reaches every agent before any of them gets there; in lockstep the run
-then stays reproducible given that step). Prints one JSON line per message sent.
+then stays reproducible given that step). Prints one JSON line per message sent: its step and
+what it sets (only that). A run that is over (its ``summary.json`` written) or whose router
+does not answer is refused in one line, exit code 1.
 
 A secure run (``swarmtrack run --secure``; its endpoint is ``tls/``) needs the operator's
 certificate: ``--tls-dir DIR`` (default: the run's fleet directory named in ``launch.json``,
@@ -27,7 +29,7 @@ from pathlib import Path
 import zenoh
 
 from common import codec, keys
-from common.config import CostWeights, ScenarioError, load_scenario
+from common.config import CostWeights, ScenarioError, did_you_mean, load_scenario
 from common.faults import MODELS, Partition, check_probability, model_params, parse_link
 from common.messages import FaultChange, Header, MissionWeights
 from common.session import MeshConfig, MeshConfigError, MeshOpenError, open_session, tls_files_in
@@ -41,6 +43,10 @@ MATCH_WAIT_S = 5.0      # how long to wait for the agents' subscriptions to reac
 
 class InjectError(RuntimeError):
     """The injection cannot be done; the message says why."""
+
+
+class NotRunning(InjectError):
+    """The run folder's run is over or its router is gone (exit code 1, not a usage error)."""
 
 
 def read_launch(run_dir: Path) -> tuple[str, str, float]:
@@ -180,7 +186,9 @@ def parse_weights(items: list[str]) -> dict[str, float]:
         if not (math.isfinite(w) and w >= 0.0):
             raise InjectError(f"--weight {item!r}: expected NAME=VALUE with a finite VALUE >= 0")
         if name not in names:
-            raise InjectError(f"--weight {item!r}: unknown cost weight {name!r} (known: {', '.join(names)})")
+            hint = did_you_mean(name, names)
+            raise InjectError(f"--weight {item!r}: unknown cost weight {name!r}" + (f"; {hint}" if hint else "")
+                              + f" (known: {', '.join(names)})")
         weights[name] = w
     return weights
 
@@ -268,7 +276,23 @@ def main(argv: list[str] | None = None) -> int:
         return _main(args)
     except (InjectError, MeshConfigError, MeshOpenError) as exc:
         print(f"swarmtrack inject: {exc}", file=sys.stderr)
-        return 2
+        return 1 if isinstance(exc, NotRunning) else 2
+
+
+def _check_running(run_dir: Path, run: str) -> None:
+    """A run whose folder holds its summary is over: nobody would apply a change."""
+    if (run_dir / "summary.json").exists():
+        raise NotRunning(f"run {run!r} in {run_dir} is not running: its summary.json is written")
+
+
+def _changes(loss: float | None, links: dict, params: dict, link_params: dict,
+             partition: tuple[tuple[str, ...], ...] | None) -> dict:
+    """What a fault change sets, and only that (what it leaves out stays as it is in the run)."""
+    out: dict = {} if loss is None else {"loss": loss}
+    out.update({k: v for k, v in (("links", links), ("params", params), ("link_params", link_params)) if v})
+    if partition is not None:
+        out["partition"] = [list(g) for g in partition]
+    return out
 
 
 def _main(args: argparse.Namespace) -> int:
@@ -285,6 +309,7 @@ def _main(args: argparse.Namespace) -> int:
         raise InjectError("nothing to inject: give --loss, --link, --model, --link-model, --partition, --heal "
                           "or --weight")
     run, endpoint, dt_s = read_launch(args.run_dir)
+    _check_running(args.run_dir, run)
     if partition:
         _check_team(args.run_dir, partition)
     mesh = MeshConfig(mode="client", connect=(endpoint,))
@@ -295,20 +320,30 @@ def _main(args: argparse.Namespace) -> int:
                               f"{args.tls_name}.pem and {args.tls_name}.key" + ("" if tls_dir is None else
                                                                                 f" ({tls_dir} is gone)"))
         mesh = MeshConfig(mode="client", connect=(endpoint,), tls=tls_files_in(tls_dir, args.tls_name))
-    with open_session(mesh) as session:
+    try:
+        session = open_session(mesh)
+    except MeshOpenError as exc:
+        if mesh.tls is not None:
+            raise  # its message says what to check of the certificates
+        raise NotRunning(f"run {run!r} in {args.run_dir} is not running: no router answers at {endpoint}") \
+            from exc
+    with session:
         if args.at_step is not None:
             step = args.at_step
         else:
-            now, pace = current_step(session, run, STEP_WAIT_S)
+            try:
+                now, pace = current_step(session, run, STEP_WAIT_S)
+            except InjectError:
+                _check_running(args.run_dir, run)  # it ended meanwhile: say so
+                raise
             step = now + lead_steps(pace)
         header = Header("operator", step, step * dt_s)
         if faults:
             change = FaultChange(header=header, loss=args.loss, links=links, params=params, link_params=link_params,
                                  partition=partition)
             _publish(session, keys.faults(run), codec.encode(change))
-            print(json.dumps({"sent": "fault_change", "run": run, "step": step, "loss": args.loss, "links": links,
-                              "params": params, "link_params": link_params,
-                              "partition": None if partition is None else [list(g) for g in partition]}))
+            print(json.dumps({"sent": "fault_change", "run": run, "step": step,
+                              **_changes(args.loss, links, params, link_params, partition)}))
         if weights:
             _publish(session, keys.mission_weights(run), codec.encode(MissionWeights(header=header, weights=weights)))
             print(json.dumps({"sent": "mission_weights", "run": run, "step": step, "weights": weights}))

@@ -49,7 +49,8 @@ from typing import Callable, Iterator
 import numpy as np
 
 from common import keys
-from common.config import Scenario, dump_scenario
+from common.config import (Scenario, ScenarioError, available_memory_bytes, did_you_mean, dump_scenario,
+                           memory_problem)
 from common.edges import EdgeCounters
 from common.lifecycle import PARENT_PID_ENV
 from common.mapquery import query_map
@@ -122,6 +123,34 @@ class RunOptions:
     certs_dir: Path | None = None  # with secure: the fleet's directory (default: a temporary one)
     vehicles: str = "world"        # "mavlink": stand-in vehicles over MAVLink, no world (module docstring)
     fork: bool = True              # start the world and agents from a pre-imported fork server (module docstring)
+
+    def __post_init__(self) -> None:
+        check_options(self)
+
+
+def check_options(opts: RunOptions, available_bytes: int | None = None) -> None:
+    """The rules that tie a run's options to its (resolved) scenario, checked when the options are
+    made, before any process or folder exists: raises :class:`~common.config.ScenarioError` naming
+    the command-line option (or the scenario field) and the value. ``available_bytes`` (default:
+    this machine's MemAvailable) must hold the maps of the whole team, every agent on this machine."""
+    sc = opts.scenario
+    team = sc.agent_ids()
+    frames = opts.animate_frames
+    if isinstance(frames, bool) or not isinstance(frames, int) or frames < 0:
+        raise ScenarioError("command line", "--animate", "must be an integer >= 0 (frames of the GIF; 0: none)",
+                            frames)
+    if opts.cost_step is not None and not (isinstance(opts.cost_step, int) and 0 <= opts.cost_step < sc.steps):
+        raise ScenarioError("command line", "--cost-step", f"must be a step of the run (0 .. {sc.steps - 1}: "
+                                                           f"run.steps = {sc.steps})", opts.cost_step)
+    if opts.cost_agent is not None and opts.cost_agent not in team:
+        raise ScenarioError("command line", "--cost-agent", f"is not in the team ({', '.join(team)})",
+                            opts.cost_agent, did_you_mean(opts.cost_agent, team))
+    problem = memory_problem(sc, sc.agents.count,
+                             available_memory_bytes() if available_bytes is None else available_bytes)
+    if problem:
+        index = [r.name for r in sc.regions].index(sc.agents.region)
+        raise ScenarioError(f"scenario {sc.name!r}", f"regions[{index}].grid", problem, list(sc.region().grid),
+                            "make the grid coarser or the team smaller")
 
 
 @dataclass(frozen=True)
