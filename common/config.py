@@ -1278,14 +1278,25 @@ process crashes and restarts (`[[crashes]]`) and no-fly zones as rectangles or p
 (`[[no_fly_zones]]`).
 
 Space is checked before anything starts, too: a zone polygon needs 3 distinct corners not
-all on one line; the zones must leave at least one cell of the agents' region free; a
+all on one line; a zone must overlap the agents' region; the zones must leave at least one
+cell of it free; a
 listed start must lie inside the region and outside every zone (unless
 `agents.allow_start_in_zone = true`); random starts need room for the team at
 `safety.separation_m` (see `[agents]`). Scripted target routes may cross zones: zones bind
 the agents only.
 
     lab.toml: agents.start_positions_m[1]: is inside no-fly zone 'airfield' (got [600.0, 1300.0]); set agents.allow_start_in_zone = true to start there on purpose
-"""
+
+So are the team and the machine: every agent id in a link pattern (`comm.links`, the
+overrides' `link`, the changes'), a partition or a crash must be one of the team's, and a
+crash step one of the run's (after `--agents` and `--steps` on the command line: the resolved
+scenario is checked, not the file). The maps of the agents' region must fit in this
+machine's available memory (MemAvailable): about {per_cell} bytes per cell for one agent when a
+file is read, times the team size when a run starts (every agent on one machine):
+
+    big.toml: regions[0].grid: the maps of one agent on 100000 x 100000 cells need about {need} bytes ({need_gib:.1f} GiB; {per_cell} bytes per cell and agent), more than the 24429268992 bytes (22.8 GiB) this machine has available (MemAvailable) (got [100000, 100000]); make the grid coarser
+""".format(per_cell=AGENT_BYTES_PER_CELL, need=10 ** 10 * AGENT_BYTES_PER_CELL,
+           need_gib=10 ** 10 * AGENT_BYTES_PER_CELL / 2 ** 30)
 
 # Examples per table (each is a whole scenario file; the tests load every one of them).
 _EXAMPLES = {

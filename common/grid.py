@@ -169,8 +169,7 @@ def polygon_overlaps_rect(vertices_m: np.ndarray, bounds_m: tuple[float, float, 
     """
     x0, x1, y0, y1 = bounds_m
     a = np.asarray(vertices_m, dtype=float)
-    b = np.roll(a, -1, axis=0)
-    for (px, py), (qx, qy) in zip(a, b):
+    for (px, py), (qx, qy) in zip(a.tolist(), np.roll(a, -1, axis=0).tolist()):
         # Liang-Barsky: the part t0..t1 of the edge p + t (q - p) inside the rectangle
         t0, t1, dx, dy = 0.0, 1.0, qx - px, qy - py
         for p, q in ((-dx, px - x0), (dx, x1 - px), (-dy, py - y0), (dy, y1 - py)):

@@ -285,13 +285,14 @@ def _check_running(run_dir: Path, run: str) -> None:
         raise NotRunning(f"run {run!r} in {run_dir} is not running: its summary.json is written")
 
 
-def _changes(loss: float | None, links: dict, params: dict, link_params: dict,
-             partition: tuple[tuple[str, ...], ...] | None) -> dict:
-    """What a fault change sets, and only that (what it leaves out stays as it is in the run)."""
-    out: dict = {} if loss is None else {"loss": loss}
-    out.update({k: v for k, v in (("links", links), ("params", params), ("link_params", link_params)) if v})
-    if partition is not None:
-        out["partition"] = [list(g) for g in partition]
+def change_summary(change: FaultChange) -> dict:
+    """What a fault change sets, and only that (what it leaves out stays as it is in the run):
+    the fields of the message itself, so the line printed is what the agents apply."""
+    out: dict = {} if change.loss is None else {"loss": change.loss}
+    out.update({k: v for k, v in (("links", change.links), ("params", change.params),
+                                  ("link_params", change.link_params)) if v})
+    if change.partition is not None:
+        out["partition"] = [list(g) for g in change.partition]
     return out
 
 
@@ -342,8 +343,7 @@ def _main(args: argparse.Namespace) -> int:
             change = FaultChange(header=header, loss=args.loss, links=links, params=params, link_params=link_params,
                                  partition=partition)
             _publish(session, keys.faults(run), codec.encode(change))
-            print(json.dumps({"sent": "fault_change", "run": run, "step": step,
-                              **_changes(args.loss, links, params, link_params, partition)}))
+            print(json.dumps({"sent": "fault_change", "run": run, "step": step, **change_summary(change)}))
         if weights:
             _publish(session, keys.mission_weights(run), codec.encode(MissionWeights(header=header, weights=weights)))
             print(json.dumps({"sent": "mission_weights", "run": run, "step": step, "weights": weights}))
