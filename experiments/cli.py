@@ -284,6 +284,10 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--steps", type=int, help="steps per run")
     sw.add_argument("--jobs", type=int, default=1, help="runs in parallel")
     sw.add_argument("--out", default="runs/sweep", help="sweep folder")
+    sw.add_argument("--redo-changed", action="store_true",
+                    help="run again the finished runs whose stored scenario differs from the sweep's "
+                         "(default: refuse, naming them and the fields)")
+    sw.add_argument("--no-progress", action="store_true", help="no line per finished run on stderr")
     sw.set_defaults(func=cmd_sweep)
 
     st = add("study", "Run a built-in study (a sweep with its figure), e.g. 'links': loss models and repair.")
@@ -293,6 +297,10 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--steps", type=int, default=None, help="steps per run (default: the study's)")
     st.add_argument("--loss", type=_floats, default=None, help="mean losses (default: the study's)")
     st.add_argument("--jobs", type=int, default=None, help="runs in parallel (default: the study's)")
+    st.add_argument("--redo-changed", action="store_true",
+                    help="run again the finished runs whose stored scenario differs from the study's "
+                         "(default: refuse, naming them and the fields)")
+    st.add_argument("--no-progress", action="store_true", help="no line per finished run on stderr")
     st.set_defaults(func=cmd_study)
 
     inj = add("inject", "Change a running team's link faults or cost weights (swarmtrack inject RUN_DIR -h).")

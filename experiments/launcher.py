@@ -57,6 +57,7 @@ from common.messages import MapSnapshot
 from common.session import DEFAULT_LEASE_MS, LivelinessWatcher, MeshConfig, free_port, open_session, tls_files_in
 from experiments.forkserver import ForkedProcess, ForkServer, ForkServerError
 from experiments.recorder import STAND_IN_PREFIX, Recorder, load_records
+from experiments.runfolder import new_run_folder
 
 
 MAP_QUERY_TIMEOUT_S = 10.0  # an agent's map (and cost terms) at the end or at --cost-step
@@ -533,7 +534,7 @@ def _import_results(opts: RunOptions) -> None:
 def _launch(opts: RunOptions, tls_dir: Path | None) -> dict:
     sc = opts.scenario
     out = opts.out_dir
-    (out / "logs").mkdir(parents=True, exist_ok=True)
+    new_run_folder(out)
     scenario_path = out / "scenario.toml"
     dump_scenario(sc, scenario_path)
     port = free_port()
@@ -749,7 +750,7 @@ def launch_onboard(opts: RunOptions) -> dict:
     exits with an error ends the run, naming it and the tail of its log."""
     sc = opts.scenario
     out = opts.out_dir
-    (out / "logs").mkdir(parents=True, exist_ok=True)
+    new_run_folder(out)
     scenario_path = out / "scenario.toml"
     dump_scenario(sc, scenario_path)
     endpoint = f"tcp/127.0.0.1:{free_port()}"

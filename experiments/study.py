@@ -13,10 +13,13 @@ from pathlib import Path
 
 from common.config import dump_scenario
 from experiments.launcher import Terminated, signals_held, sigterm_raises
-from experiments.sweep import (RunCell, SweepSpec, aggregate, load_sweep, plot_study, run_sweep, summarise_sweep,
-                               sweep_from_values, write_sweep_csv)
+from experiments.sweep import (RunCell, SweepChanged, SweepSpec, aggregate, load_sweep, plot_study, run_sweep,
+                               summarise_sweep, sweep_from_values, write_sweep_csv)
 
 STUDIES = Path(__file__).resolve().parent / "studies"
+
+REDO_HINT = ("nothing was run; give another --out, or --redo-changed to run those again (their run files are "
+             "replaced)")
 
 # a launcher told to stop ends its children within its own grace time (5 s + 5 s)
 LAUNCHER_STOP_WAIT_S = 30.0
@@ -109,7 +112,11 @@ def sweep_main(args: argparse.Namespace) -> int:
     out = Path(args.out)
     try:
         with sigterm_raises():
-            rows = run_sweep(spec, out, CellRunner(), jobs=args.jobs if not args.spec else None)
+            rows = run_sweep(spec, out, CellRunner(), jobs=args.jobs if not args.spec else None,
+                             progress=not args.no_progress, redo_changed=args.redo_changed)
+    except SweepChanged as exc:
+        print(f"swarmtrack sweep: {exc}\n{REDO_HINT}", file=sys.stderr)
+        return 2
     except (KeyboardInterrupt, Terminated) as exc:
         why = "Ctrl-C" if isinstance(exc, KeyboardInterrupt) else "SIGTERM"
         print(f"swarmtrack sweep: interrupted ({why}); running runs ended, finished ones kept in {out} "
@@ -151,7 +158,10 @@ def study_main(args: argparse.Namespace) -> int:
     out = Path(args.out or f"runs/study_{args.name}")
     try:
         with sigterm_raises():
-            rows = run_sweep(spec, out, CellRunner())
+            rows = run_sweep(spec, out, CellRunner(), progress=not args.no_progress, redo_changed=args.redo_changed)
+    except SweepChanged as exc:
+        print(f"swarmtrack study: {exc}\n{REDO_HINT}", file=sys.stderr)
+        return 2
     except (KeyboardInterrupt, Terminated):
         print(f"swarmtrack study: interrupted; finished runs kept in {out} (run it again to resume)", file=sys.stderr)
         return 1

@@ -4,8 +4,11 @@ A sweep is a :class:`SweepSpec`; :func:`cells` expands it into one :class:`RunCe
 ``(agents, loss, seed)`` with a stable run name (``n4_loss0.2_s3``); :func:`run_sweep`
 runs the cells through an injected ``run_one(cell) -> run folder`` (the launcher starts
 ``swarmtrack run ...`` as a subprocess), skipping any cell whose run folder already holds a
-``summary.json`` (resume); :func:`aggregate` gives mean and 95 % confidence interval per
-``(agents, loss)``; :func:`write_sweep_csv` and :func:`plot_sweep` write the results.
+``summary.json`` of the very scenario the cell would run now (resume; a finished run of
+another scenario is refused, or redone with ``redo_changed``: :class:`SweepChanged`);
+:func:`aggregate` gives mean and 95 % confidence interval per ``(agents, loss)``, within each
+metric's range (``METRIC_RANGES``); :func:`write_sweep_csv` and :func:`plot_sweep` write the
+results.
 
 Sweep TOML file (paths relative to the file's folder)::
 
@@ -33,7 +36,9 @@ import dataclasses
 import json
 import math
 import re
+import sys
 import threading
+import time
 import tomllib
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -42,14 +47,27 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 from scipy.stats import t as student_t
-from tqdm import tqdm
 
 from common.config import Scenario, ScenarioError, load_scenario, parse_scenario, scenario_to_dict
 from experiments.metrics import write_rows_csv
+from experiments.runfolder import clear_run_files
 
 DEFAULT_METRICS = ("coverage_final", "mission_achievement_mean", "tracking_rmse_m", "ospa_mean",
                    "gospa_mean", "nees_mean", "map_divergence_mean", "messages_per_agent_step",
                    "bytes_per_agent_step", "near_misses", "nfz_steps", "missed_deadlines")
+
+# the values a metric can take: its 95 % interval is clipped to them (metrics not named here are
+# not clipped); clipping to where the true mean must lie cannot exclude it, so the interval's
+# coverage is at least the t-interval's
+METRIC_RANGES: dict[str, tuple[float, float]] = {
+    "coverage_final": (0.0, 1.0),  # a fraction of the region's cells
+    **{name: (0.0, math.inf) for name in (
+        "tracking_rmse_m", "ospa_mean", "gospa_mean", "nees_mean", "nis_mean", "map_divergence_mean",
+        "map_divergence_final", "messages_per_agent_step", "bytes_per_agent_step", "share_bytes_per_agent_step",
+        "near_misses", "nfz_steps", "missed_deadlines", "time_to_first_detection_mean_s", "min_separation_m",
+        "false_tracks_mean", "missed_targets_mean", "identity_switches", "gospa_agent_mean",
+        "time_to_first_track_mean_s", "wall_s", "steps_per_s", "launch_s")},
+}
 
 
 class SweepError(ScenarioError):
@@ -386,17 +404,65 @@ def _read_summary(run_dir: Path) -> dict[str, Any]:
     return data
 
 
+def _differences(stored: Any, now: Any, path: str = "") -> list[str]:
+    """``"field: stored -> now"`` for every dotted field whose value differs (tables recursed)."""
+    if isinstance(stored, dict) and isinstance(now, dict):
+        out = []
+        for key in sorted(set(stored) | set(now), key=str):
+            name = f"{path}.{key}" if path else str(key)
+            if key not in stored:
+                out.append(f"{name}: (none) -> {now[key]!r}")
+            elif key not in now:
+                out.append(f"{name}: {stored[key]!r} -> (none)")
+            else:
+                out.extend(_differences(stored[key], now[key], name))
+        return out
+    return [] if stored == now else [f"{path}: {stored!r} -> {now!r}"]
+
+
+def scenario_changes(run_dir: Path, scenario: Scenario) -> list[str]:
+    """How the scenario stored in a finished run folder (``scenario.toml``) differs from
+    ``scenario``, one ``"field: stored -> now"`` per field ([] when they are equal); a folder
+    whose scenario is missing or unreadable differs in that (said as the only entry)."""
+    path = run_dir / "scenario.toml"
+    if not path.is_file():
+        return ["scenario.toml: missing (what was run is unknown)"]
+    try:
+        stored = load_scenario(path)
+    except ScenarioError as exc:
+        return [f"scenario.toml: cannot be read ({exc})"]
+    if stored == scenario:
+        return []
+    return _differences(scenario_to_dict(stored), scenario_to_dict(scenario)) or ["scenario: differs"]
+
+
+class SweepChanged(RuntimeError):
+    """Finished runs in the sweep folder were run with another scenario than the cells would
+    run now (``changed``: each run folder with its ``"field: stored -> now"`` lines)."""
+
+    def __init__(self, changed: list[tuple[Path, list[str]]]):
+        lines = [f"  {run_dir}: {'; '.join(fields)}" for run_dir, fields in changed]
+        super().__init__(f"{len(changed)} finished run(s) of this sweep's folder were run with another scenario "
+                         "than this sweep's (field: stored -> now):\n" + "\n".join(lines))
+        self.changed = changed
+
+
 def run_sweep(spec: SweepSpec, out_dir: str | Path, run_one: Callable[[RunCell], Path],
-              jobs: int | None = None, progress: bool | None = None) -> list[dict[str, Any]]:
+              jobs: int | None = None, progress: bool = True, redo_changed: bool = False) -> list[dict[str, Any]]:
     """Run every cell not yet finished and return one row per cell, in :func:`cells` order.
 
-    A cell is finished when ``out_dir/<name>/summary.json`` exists; it is then read, not
-    run again (resume). ``run_one(cell)`` must create the run in ``cell.run_dir`` and
-    return the run folder holding ``summary.json``. Up to ``jobs`` (default
-    ``spec.jobs``) cells run at once on a thread pool: each ``run_one`` waits on its own
-    subprocess, so the threads only wait. A failing cell gets ``status = "failed"`` with
-    the error text and does not stop the others. ``progress=None`` shows a tqdm bar only
-    on a terminal.
+    A cell is finished when ``out_dir/<name>/summary.json`` exists and the run's stored
+    ``scenario.toml`` is the cell's scenario (:meth:`RunCell.resolve`: every field, steps
+    included); it is then read, not run again (resume). When a finished run's scenario
+    differs, nothing runs: :class:`SweepChanged` names each such folder and its differing
+    fields; with ``redo_changed`` those runs' files are removed
+    (:func:`experiments.runfolder.clear_run_files`) and they run again, each said on stderr.
+    ``run_one(cell)`` must create the run in ``cell.run_dir`` and return the run folder
+    holding ``summary.json``. Up to ``jobs`` (default ``spec.jobs``) cells run at once on a
+    thread pool: each ``run_one`` waits on its own subprocess, so the threads only wait. A
+    failing cell gets ``status = "failed"`` with the error text and does not stop the others.
+    With ``progress`` each finished run is one line on stderr: ``k/n``, the run, its status
+    and its wall seconds.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -406,20 +472,33 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, run_one: Callable[[RunCell],
     todo = cells(spec, out)
     results: dict[str, dict[str, Any]] = {}
     pending: list[RunCell] = []
+    changed: list[tuple[RunCell, list[str]]] = []
     for cell in todo:
         if (cell.run_dir / "summary.json").is_file():
             try:
-                results[cell.name] = _row(cell, "skipped", _read_summary(cell.run_dir))
-                continue
+                summary = _read_summary(cell.run_dir)
             except (OSError, ValueError):
-                pass  # an unreadable summary is an unfinished run: run it again
+                pending.append(cell)  # an unreadable summary is an unfinished run: run it again
+                continue
+            fields = scenario_changes(cell.run_dir, cell.resolve())
+            if not fields:
+                results[cell.name] = _row(cell, "skipped", summary)
+                continue
+            changed.append((cell, fields))
         pending.append(cell)
+    if changed and not redo_changed:
+        raise SweepChanged([(cell.run_dir, fields) for cell, fields in changed])
+    for cell, fields in changed:
+        print(f"sweep: redoing {cell.run_dir} (its scenario differs: {'; '.join(fields)})", file=sys.stderr)
+        clear_run_files(cell.run_dir)
 
     lock = threading.Lock()
-    bar = tqdm(total=len(todo), initial=len(todo) - len(pending), unit="run", desc="sweep",
-               disable=(None if progress is None else not progress))
+    done = [len(todo) - len(pending)]
+    if progress and done[0]:
+        print(f"sweep: {done[0]}/{len(todo)} runs finished before, read from {out}", file=sys.stderr, flush=True)
 
     def one(cell: RunCell) -> None:
+        t0 = time.monotonic()
         try:
             run_dir = Path(run_one(cell))
             row = _row(cell, "ok", _read_summary(run_dir))
@@ -427,28 +506,28 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, run_one: Callable[[RunCell],
             row = _row(cell, "failed", None, f"{type(exc).__name__}: {exc}")
         with lock:
             results[cell.name] = row
-            bar.update(1)
+            done[0] += 1
+            if progress:
+                print(f"sweep: {done[0]}/{len(todo)} {cell.name} {row['status']} {time.monotonic() - t0:.1f} s",
+                      file=sys.stderr, flush=True)
 
     interrupt = getattr(run_one, "interrupt", None)
-    try:
-        if jobs == 1:
-            for cell in pending:
-                one(cell)
-        else:
-            pool = ThreadPoolExecutor(max_workers=jobs)
-            try:
-                list(pool.map(one, pending))
-            except BaseException:
-                # Ctrl-C or SIGTERM reaches the main thread only: start no more cells and
-                # let the runner stop the running ones before the workers are joined
-                pool.shutdown(wait=False, cancel_futures=True)
-                if interrupt is not None:
-                    interrupt()
-                raise
-            finally:
-                pool.shutdown(wait=True)
-    finally:
-        bar.close()
+    if jobs == 1:
+        for cell in pending:
+            one(cell)
+    else:
+        pool = ThreadPoolExecutor(max_workers=jobs)
+        try:
+            list(pool.map(one, pending))
+        except BaseException:
+            # Ctrl-C or SIGTERM reaches the main thread only: start no more cells and
+            # let the runner stop the running ones before the workers are joined
+            pool.shutdown(wait=False, cancel_futures=True)
+            if interrupt is not None:
+                interrupt()
+            raise
+        finally:
+            pool.shutdown(wait=True)
     return [results[c.name] for c in todo]
 
 
@@ -474,11 +553,25 @@ def mean_ci95(values: Iterable[float]) -> tuple[float, float, int]:
     return mean, float(student_t.ppf(0.975, n - 1) * s / math.sqrt(n)), n
 
 
+def interval95(values: Iterable[float], bounds: tuple[float, float] = (-math.inf, math.inf)
+               ) -> tuple[float, float, float, int]:
+    """Mean, the 95 % interval's ends and the count of the finite values: the Student t
+    interval ``mean -+ half`` of :func:`mean_ci95` clipped to ``bounds``, the values the metric
+    can take (a fraction's [0, 1], a count's [0, inf)). The true mean lies in ``bounds``, so
+    clipping never excludes it: the coverage stays the t-interval's. One value: NaN ends."""
+    mean, half, n = mean_ci95(values)
+    if not math.isfinite(half):
+        return mean, math.nan, math.nan, n
+    lo, hi = bounds
+    return mean, min(max(mean - half, lo), hi), max(min(mean + half, hi), lo), n
+
+
 def aggregate(rows: Sequence[dict[str, Any]], metrics: Sequence[str] = DEFAULT_METRICS) -> list[dict[str, Any]]:
     """Mean and 95 % CI of each metric per (agents, loss, variant), over the finished runs' rows.
 
     Each output row: ``agents``, ``loss``, ``variant``, ``runs`` (finished runs in the cell), and
-    per metric ``<m>_mean``, ``<m>_ci95`` (half-width; NaN for a single run), ``<m>_n`` (finite
+    per metric ``<m>_mean``, ``<m>_ci95_lo`` and ``<m>_ci95_hi`` (the ends of
+    :func:`interval95`, within ``METRIC_RANGES[m]``; NaN for a single run), ``<m>_n`` (finite
     values). Rows with ``status == "failed"`` are left out. Sorted by (agents, variant, loss),
     variants in order of first appearance.
     """
@@ -497,8 +590,8 @@ def aggregate(rows: Sequence[dict[str, Any]], metrics: Sequence[str] = DEFAULT_M
         for m in metrics:
             vals = [r.get(m) for r in members]
             vals = [v for v in vals if isinstance(v, (int, float)) and not isinstance(v, bool)]
-            mean, half, count = mean_ci95(vals)
-            row[f"{m}_mean"], row[f"{m}_ci95"], row[f"{m}_n"] = mean, half, count
+            mean, lo, hi, count = interval95(vals, METRIC_RANGES.get(m, (-math.inf, math.inf)))
+            row[f"{m}_mean"], row[f"{m}_ci95_lo"], row[f"{m}_ci95_hi"], row[f"{m}_n"] = mean, lo, hi, count
         out.append(row)
     return out
 
@@ -506,6 +599,11 @@ def aggregate(rows: Sequence[dict[str, Any]], metrics: Sequence[str] = DEFAULT_M
 def write_sweep_csv(rows: Sequence[dict[str, Any]], path: str | Path) -> Path:
     """CSV of per-run or aggregate rows (header = union of keys in first-seen order)."""
     return write_rows_csv(rows, path)
+
+
+def _columns(pts: Sequence[tuple]) -> tuple[np.ndarray, ...]:
+    """Each column of ``(loss, mean, lo, hi)`` points as a float array (None as NaN)."""
+    return tuple(np.array([math.nan if q[i] is None else q[i] for q in pts], dtype=float) for i in range(4))
 
 
 def plot_sweep(aggregate_rows: Sequence[dict[str, Any]], out_dir: str | Path,
@@ -528,17 +626,17 @@ def plot_sweep(aggregate_rows: Sequence[dict[str, Any]], out_dir: str | Path,
         FigureCanvasAgg(fig)
         ax = fig.add_subplot(1, 1, 1)
         for n, variant in lines:
-            pts = sorted((float(r["loss"]), r.get(f"{m}_mean", math.nan), r.get(f"{m}_ci95", math.nan))
+            pts = sorted((float(r["loss"]), r.get(f"{m}_mean"), r.get(f"{m}_ci95_lo"), r.get(f"{m}_ci95_hi"))
                          for r in aggregate_rows
                          if int(r["agents"]) == n and str(r.get("variant", BASE_VARIANT)) == variant)
             if not pts:
                 continue
-            x = np.array([q[0] for q in pts])
-            y = np.array([math.nan if q[1] is None else q[1] for q in pts], dtype=float)
-            e = np.array([math.nan if q[2] is None else q[2] for q in pts], dtype=float)
+            x, y, lo, hi = _columns(pts)
+            e = np.array([y - lo, hi - y])
             label = f"{n} agents" if variants == [BASE_VARIANT] else (
                 variant if len(sizes) == 1 else f"{n} agents, {variant}")
-            ax.errorbar(x, y, yerr=np.where(np.isfinite(e), e, 0.0), marker="o", capsize=3, label=label)
+            ax.errorbar(x, y, yerr=np.where(np.isfinite(e), np.maximum(e, 0.0), 0.0), marker="o", capsize=3,
+                        label=label)
         ax.set_xlabel("message loss probability")
         ax.set_ylabel(m)
         ax.set_title(f"{m} vs loss (mean, 95 % CI)")
@@ -566,19 +664,18 @@ def plot_study(aggregate_rows: Sequence[dict[str, Any]], path: str | Path, metri
         ax = fig.add_subplot(2, 2, i + 1)
         for n in sizes:
             for j, variant in enumerate(variants):
-                pts = sorted((float(r["loss"]), r.get(f"{m}_mean"), r.get(f"{m}_ci95")) for r in aggregate_rows
+                pts = sorted((float(r["loss"]), r.get(f"{m}_mean"), r.get(f"{m}_ci95_lo"), r.get(f"{m}_ci95_hi"))
+                             for r in aggregate_rows
                              if int(r["agents"]) == n and str(r.get("variant", BASE_VARIANT)) == variant)
-                x = np.array([q[0] for q in pts])
-                y = np.array([math.nan if q[1] is None else q[1] for q in pts], dtype=float)
-                e = np.array([math.nan if q[2] is None else q[2] for q in pts], dtype=float)
+                x, y, lo, hi = _columns(pts)
                 # repaired variants dashed, the same colour as their unrepaired twin
                 style = "--" if "repair" in variant else "-"
                 colour = f"C{variants.index(variant.replace('_repair', '')) % 10}" \
                     if variant.replace("_repair", "") in variants else f"C{j % 10}"
                 label = variant if len(sizes) == 1 else f"{n} agents, {variant}"
                 ax.plot(x, y, style, marker="o", markersize=3, color=colour, label=label)
-                ok = np.isfinite(e)
-                ax.fill_between(x[ok], (y - e)[ok], (y + e)[ok], color=colour, alpha=0.12, linewidth=0)
+                ok = np.isfinite(lo) & np.isfinite(hi)
+                ax.fill_between(x[ok], lo[ok], hi[ok], color=colour, alpha=0.12, linewidth=0)
         ax.set_xlabel("mean loss probability")
         ax.set_ylabel(m)
         ax.grid(True, alpha=0.3)

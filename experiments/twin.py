@@ -47,6 +47,7 @@ from common import codec, keys
 from common.config import Scenario, dump_scenario, load_scenario
 from common.edges import pack_edges
 from common.messages import Header, MapSnapshot
+from experiments.runfolder import new_run_folder
 from world import core as world
 
 RECV_TICK_S = 1e-6  # spacing of the recorded receive times within one step
@@ -258,7 +259,7 @@ def run_in_process(opts) -> dict:
     check_supported(opts)
     t_start = time.monotonic()
     out = opts.out_dir
-    (out / "logs").mkdir(parents=True, exist_ok=True)
+    new_run_folder(out)
     scenario_path = out / "scenario.toml"
     dump_scenario(opts.scenario, scenario_path)
     sc = load_scenario(scenario_path)  # what the nodes would load

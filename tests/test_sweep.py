@@ -1,20 +1,22 @@
 import json
 import math
+import re
 import threading
 from pathlib import Path
 
 import pytest
 from PIL import Image
 
-from common.config import ScenarioError
-from experiments.sweep import (RunCell, SweepError, aggregate, cells, load_sweep, mean_ci95, plot_sweep,
-                               run_name, run_sweep, summarise_sweep, sweep_from_values, write_sweep_csv)
+from common.config import ScenarioError, dump_scenario
+from experiments.sweep import (RunCell, SweepChanged, SweepError, aggregate, cells, load_sweep, mean_ci95,
+                               plot_sweep, run_name, run_sweep, summarise_sweep, sweep_from_values, write_sweep_csv)
 
 SPEC = sweep_from_values(agents=[4, 2], loss=[0.2, 0.0], seeds=2)
 
 
 class FakeRunner:
-    """Stands in for the launcher: writes a summary.json derived from the cell."""
+    """Stands in for the launcher: writes the cell's scenario.toml (as a run does) and a
+    summary.json derived from the cell."""
 
     def __init__(self, fail: set[str] = frozenset()):
         self.calls: list[str] = []
@@ -27,6 +29,7 @@ class FakeRunner:
         if cell.name in self.fail:
             raise RuntimeError("world crashed")
         cell.run_dir.mkdir(parents=True, exist_ok=True)
+        dump_scenario(cell.resolve(), cell.run_dir / "scenario.toml")
         summary = {"agents": cell.agents, "loss": cell.loss, "seed": cell.seed,
                    "coverage_final": 0.1 * cell.agents - cell.loss + 0.01 * cell.seed,
                    "nees_mean": None, "messages": {"sent": 10 * cell.agents, "late": 0},
@@ -68,10 +71,13 @@ def test_run_aggregate_and_resume(tmp_path):
     # cell (2, 0.0): values 0.21, 0.22 -> mean 0.215, s = 0.01/sqrt(2), t(0.975, 1) = 12.706204736
     first = agg[0]
     assert first["coverage_final_mean"] == pytest.approx(0.215)
-    assert first["coverage_final_ci95"] == pytest.approx(12.706204736 * (0.01 / math.sqrt(2)) / math.sqrt(2))
+    half = 12.706204736 * (0.01 / math.sqrt(2)) / math.sqrt(2)
+    assert first["coverage_final_ci95_lo"] == pytest.approx(0.215 - half)
+    assert first["coverage_final_ci95_hi"] == pytest.approx(0.215 + half)
     assert first["coverage_final_n"] == 2
     assert math.isnan(first["nees_mean_mean"]) and first["nees_mean_n"] == 0
-    assert first["messages.sent_mean"] == 20.0 and first["messages.sent_ci95"] == 0.0
+    assert first["messages.sent_mean"] == 20.0
+    assert first["messages.sent_ci95_lo"] == first["messages.sent_ci95_hi"] == 20.0
 
 
 def test_parallel_jobs_and_failures(tmp_path):
@@ -83,7 +89,8 @@ def test_parallel_jobs_and_failures(tmp_path):
     assert [b["run"] for b in bad] == ["n2_loss0.2_s2"] and "world crashed" in bad[0]["error"]
     agg = aggregate(rows, ["coverage_final"])
     cell = next(r for r in agg if (r["agents"], r["loss"]) == (2, 0.2))
-    assert cell["runs"] == 1 and math.isnan(cell["coverage_final_ci95"])
+    assert cell["runs"] == 1 and math.isnan(cell["coverage_final_ci95_lo"])
+    assert math.isnan(cell["coverage_final_ci95_hi"])
     # the failed run is retried on resume, the rest are not
     run_sweep(SPEC, tmp_path, runner, progress=False)
     assert runner.calls[8:] == ["n2_loss0.2_s2"]
@@ -104,7 +111,7 @@ def test_csv_and_plots(tmp_path):
     agg = aggregate(rows, ["coverage_final", "messages.sent"])
     csv_path = write_sweep_csv(agg, tmp_path / "aggregate.csv")
     header = csv_path.read_text().splitlines()[0].split(",")
-    assert header[:4] == ["agents", "loss", "variant", "runs"] and "coverage_final_ci95" in header
+    assert header[:4] == ["agents", "loss", "variant", "runs"] and "coverage_final_ci95_lo" in header
     paths = plot_sweep(agg, tmp_path / "plots", ["coverage_final", "messages.sent"])
     assert [p.name for p in paths] == ["sweep_coverage_final.png", "sweep_messages_sent.png"]
     for p in paths:
@@ -213,3 +220,69 @@ def test_a_bad_variant_names_its_field_and_value(tmp_path, variant, field, value
         load_sweep(path)
     msg = str(info.value)
     assert str(path) in msg and field in msg and value in msg, msg
+
+
+def test_a_finished_run_of_another_scenario_is_refused_by_name_and_field_or_redone(tmp_path, capsys):
+    long = sweep_from_values(agents=[2], loss=[0.0, 0.2], seeds=2, steps=100)
+    runner = FakeRunner()
+    run_sweep(long, tmp_path, runner, progress=False)
+    assert len(runner.calls) == 4
+    (tmp_path / "n2_loss0_s1" / "notes.txt").write_text("mine")
+    short = sweep_from_values(agents=[2], loss=[0.0, 0.2], seeds=2, steps=50)
+    with pytest.raises(SweepChanged) as info:
+        run_sweep(short, tmp_path, runner, progress=False)
+    msg = str(info.value)
+    assert len(runner.calls) == 4  # nothing ran
+    for c in cells(short, tmp_path):
+        assert f"{c.run_dir}: run.steps: 100 -> 50" in msg
+    assert [d.name for d, _ in info.value.changed] == [c.name for c in cells(short)]
+    # one stored field changed by hand: only that run is named, with that field
+    stored = tmp_path / "n2_loss0.2_s2" / "scenario.toml"
+    stored.write_text(stored.read_text().replace("seed = 2", "seed = 9"))
+    with pytest.raises(SweepChanged) as info:
+        run_sweep(long, tmp_path, runner, progress=False)
+    assert info.value.changed == [(tmp_path / "n2_loss0.2_s2", ["run.seed: 9 -> 2"])]
+    # redo: the changed runs' files go, they run again (said on stderr), a user's file stays
+    capsys.readouterr()
+    rows = run_sweep(short, tmp_path, runner, progress=False, redo_changed=True)
+    assert sorted(runner.calls[4:]) == sorted(c.name for c in cells(short))
+    assert [r["status"] for r in rows] == ["ok"] * 4
+    assert capsys.readouterr().err.count("sweep: redoing ") == 4
+    assert (tmp_path / "n2_loss0_s1" / "notes.txt").read_text() == "mine"
+    assert [r["status"] for r in run_sweep(short, tmp_path, runner, progress=False)] == ["skipped"] * 4
+
+
+def test_intervals_stay_within_each_metrics_range():
+    def rows(metric, values):
+        return [{"agents": 2, "loss": 0.0, "seed": i, "status": "ok", metric: v} for i, v in enumerate(values)]
+
+    cases = [("coverage_final", [0.0, 0.01, 0.2], 0.0, 1.0), ("coverage_final", [1.0, 0.99, 0.8], 0.0, 1.0),
+             ("near_misses", [0, 0, 5], 0.0, math.inf), ("tracking_rmse_m", [1.0, 2.0, 40.0], 0.0, math.inf)]
+    for metric, values, lo, hi in cases:
+        mean, half, _ = mean_ci95(values)
+        assert mean - half < lo or mean + half > hi  # the t-interval alone leaves the range
+        (row,) = aggregate(rows(metric, values), [metric])
+        assert lo <= row[f"{metric}_ci95_lo"] <= row[f"{metric}_mean"] <= row[f"{metric}_ci95_hi"] <= hi, row
+        assert max(row[f"{metric}_ci95_lo"], mean - half) == pytest.approx(row[f"{metric}_ci95_lo"])
+        assert min(row[f"{metric}_ci95_hi"], mean + half) == pytest.approx(row[f"{metric}_ci95_hi"])
+    # a metric of unbounded range keeps the t-interval
+    (row,) = aggregate(rows("mission_achievement_mean", [0.0, 0.01, 0.2]), ["mission_achievement_mean"])
+    mean, half, _ = mean_ci95([0.0, 0.01, 0.2])
+    assert (row["mission_achievement_mean_ci95_lo"], row["mission_achievement_mean_ci95_hi"]) == \
+        pytest.approx((mean - half, mean + half))
+
+
+def test_progress_is_a_line_per_finished_run_on_stderr(tmp_path, capsys):
+    run_sweep(SPEC, tmp_path, FakeRunner(fail={"n4_loss0_s2"}), progress=True)
+    out, err = capsys.readouterr()
+    lines = err.splitlines()
+    assert out == "" and len(lines) == 8, err
+    for k, (line, cell) in enumerate(zip(lines, cells(SPEC)), start=1):
+        status = "failed" if cell.name == "n4_loss0_s2" else "ok"
+        assert re.fullmatch(rf"sweep: {k}/8 {re.escape(cell.name)} {status} \d+\.\d s", line), line
+    run_sweep(SPEC, tmp_path, FakeRunner(), progress=True)
+    before, rerun = capsys.readouterr().err.splitlines()
+    assert before == f"sweep: 7/8 runs finished before, read from {tmp_path}"
+    assert re.fullmatch(r"sweep: 8/8 n4_loss0_s2 ok \d+\.\d s", rerun), rerun
+    run_sweep(SPEC, tmp_path, FakeRunner(), progress=False)
+    assert capsys.readouterr().err == ""
