@@ -121,6 +121,8 @@ def test_sweep_runs_the_grid_resumes_and_aggregates(tmp_path):
             "--steps", "10", "--jobs", "2", "--out", str(out))
     proc = swarmtrack(*args, timeout_s=600)
     assert proc.returncode == 0, proc.stderr + proc.stdout
+    progress = [line for line in proc.stderr.splitlines() if line.startswith("sweep: ")]
+    assert [line.split()[1] for line in progress] == ["1/4", "2/4", "3/4", "4/4"], proc.stderr
     runs = rows_of(out / "sweep.csv")
     assert len(runs) == 4 and {r["status"] for r in runs} == {"ok"}
     for r in runs:
@@ -132,11 +134,18 @@ def test_sweep_runs_the_grid_resumes_and_aggregates(tmp_path):
     assert [(r["agents"], r["loss"], r["runs"]) for r in agg] == [("2", "0.0", "2"), ("2", "0.5", "2")]
     mtimes = {p: p.stat().st_mtime for p in out.glob("*/summary.json")}
     assert len(mtimes) == 4
-    again = swarmtrack(*args, timeout_s=600)
+    again = swarmtrack(*args, "--no-progress", timeout_s=600)
     assert again.returncode == 0, again.stderr
+    assert "sweep: " not in again.stderr
     assert {r["status"] for r in rows_of(out / "sweep.csv")} == {"skipped"}
     assert {p: p.stat().st_mtime for p in out.glob("*/summary.json")} == mtimes
     assert list(out.glob("sweep_*.png"))
+    # the same folder with fewer steps: refused before any run, naming every run and the field
+    shorter = swarmtrack(*[("5" if a == "10" else a) for a in args], timeout_s=600)
+    assert shorter.returncode == 2, shorter.stderr
+    for r in runs:
+        assert f"{out / r['run']}: run.steps: 10 -> 5" in shorter.stderr
+    assert {p: p.stat().st_mtime for p in out.glob("*/summary.json")} == mtimes
 
 
 def test_the_built_in_links_study_runs_its_variants_and_draws_its_figure(tmp_path):
