@@ -255,7 +255,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "world, each agent flies a stand-in vehicle (swarmtrack sim-vehicle) over MAVLink and "
                         "sees through its simulated detector, in realtime (implies --realtime)")
     r.add_argument("--out", help="run folder (default runs/<run>)")
-    r.add_argument("--overwrite", action="store_true", help="run even if the folder holds a finished run")
+    r.add_argument("--overwrite", action="store_true",
+                   help="replace the finished run the folder holds (its run files are removed first, other files stay)")
     r.add_argument("--run", help="run id (default: derived from scenario, team, seed and time)")
     r.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
