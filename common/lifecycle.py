@@ -41,6 +41,8 @@ PARENT_POLL_S = 0.5
 STOP_GRACE_S = 5.0    # asked to stop, a process still running this much later exits at once
 PARENT_PID_ENV = "SWARMTRACK_PARENT_PID"  # set by a starter to its own PID (closes the start-up race)
 PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+PR_SET_NAME = 15
+PROCESS_NAME_MAX = 15  # a task's comm: 16 bytes with the final NUL
 
 
 def add_lifecycle_arguments(parser: argparse.ArgumentParser) -> None:
@@ -49,22 +51,40 @@ def add_lifecycle_arguments(parser: argparse.ArgumentParser) -> None:
                         help="stop when the process that started this one ends (the launcher passes it)")
 
 
+def _prctl():
+    """libc's ``prctl`` with its argument types, or None (not Linux, or no libc)."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+    prctl.restype = ctypes.c_int
+    prctl.argtypes = [ctypes.c_int, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong]
+    return prctl
+
+
 def parent_death_signal(sig: int) -> bool:
     """Ask the kernel to send ``sig`` to this process when its parent (thread) ends; False
     where that is unavailable (not Linux, no libc, or the call failed)."""
-    if not sys.platform.startswith("linux"):
+    prctl = _prctl()
+    if prctl is None:
         return False
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        prctl = libc.prctl
-    except (OSError, AttributeError):
-        return False
-    prctl.restype = ctypes.c_int
-    prctl.argtypes = [ctypes.c_int, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong]
     if prctl(PR_SET_PDEATHSIG, sig, 0, 0, 0) != 0:
         log.warning("prctl(PR_SET_PDEATHSIG) failed: %s", os.strerror(ctypes.get_errno()))
         return False
     return True
+
+
+def set_process_name(name: str) -> bool:
+    """Name the calling thread (the main thread: the process) ``name`` in ``ps``, ``top`` and
+    ``/proc/PID/comm`` (``prctl(PR_SET_NAME)``; the kernel keeps the first
+    :data:`PROCESS_NAME_MAX` bytes); False where that is unavailable."""
+    prctl = _prctl()
+    if prctl is None:
+        return False
+    buf = ctypes.create_string_buffer(name.encode()[:PROCESS_NAME_MAX])
+    return prctl(PR_SET_NAME, ctypes.cast(buf, ctypes.c_void_p).value, 0, 0, 0) == 0
 
 
 def _starter_pid() -> int:

@@ -52,7 +52,7 @@ def _run_name(sc: Scenario) -> str:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from experiments.launcher import RunFailed, RunInexact, RunOptions, launch
+    from experiments.launcher import RunFailed, RunInexact, RunInterrupted, RunOptions, launch
 
     sc = _scenario_from_args(args)
     run = args.run or _run_name(sc)
@@ -89,6 +89,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     except RunInexact as exc:
         print(f"swarmtrack run: --strict: {exc}", file=sys.stderr)
         return 3
+    except RunInterrupted as exc:
+        print(f"swarmtrack run: {exc}", file=sys.stderr)
+        return exc.exit_code
     except RunFailed as exc:
         print(f"swarmtrack run: {exc}", file=sys.stderr)
         return 1

@@ -16,7 +16,7 @@ function fills, e.g. ``agent.node.warm_up``: the same for every child, so comput
 
 Protocol (JSON lines; requests on the server's stdin, replies and events on its stdout):
 
-- ``{"id": n, "module": "agent", "args": [...], "log": PATH, "env": {...}}`` ->
+- ``{"id": n, "module": "agent", "args": [...], "log": PATH, "env": {...}, "name": "st-uav_3"}`` ->
   ``{"id": n, "pid": PID}`` or ``{"id": n, "error": "..."}``;
 - whenever a child ends: ``{"exit": PID, "code": C}`` (``C`` as ``Popen.returncode``:
   negative for a signal).
@@ -50,19 +50,22 @@ import threading
 import time
 from pathlib import Path
 
-from common.lifecycle import PARENT_PID_ENV, parent_death_signal
+from common.lifecycle import PARENT_PID_ENV, parent_death_signal, set_process_name
 
 STOP_GRACE_S = 5.0
 READY = "ready"
+SERVER_NAME = "st-forkserver"  # its name in ps (each child is named by its request)
 
 
 # ------------------------------------------------------------------ server side
 
-def _child(module: str, args: list[str], log: str, env: dict[str, str], close_fds: list[int]) -> None:
-    """In the forked child: become a fresh node process and run ``module`` as ``__main__``; never returns."""
+def _child(module: str, args: list[str], log: str, env: dict[str, str], close_fds: list[int], name: str) -> None:
+    """In the forked child: become a fresh node process named ``name`` and run ``module`` as
+    ``__main__``; never returns."""
     code = 1
     try:
         os.setsid()
+        set_process_name(name)
         for sig in (signal.SIGCHLD, signal.SIGTERM, signal.SIGINT, signal.SIGPIPE):
             signal.signal(sig, signal.SIG_DFL)
         signal.set_wakeup_fd(-1)
@@ -143,6 +146,7 @@ class _Server:
         rid = req.get("id")
         try:
             module, args, log, env = req["module"], list(req["args"]), str(req["log"]), dict(req["env"])
+            name = str(req.get("name") or module)
         except (KeyError, TypeError, ValueError) as exc:
             self.say({"id": rid, "error": f"bad request: {exc!r}"})
             return
@@ -156,7 +160,7 @@ class _Server:
             self.say({"id": rid, "error": f"fork failed: {exc}"})
             return
         if pid == 0:
-            _child(module, args, log, env, [self.out_fd, self.wake_r, self.wake_w])
+            _child(module, args, log, env, [self.out_fd, self.wake_r, self.wake_w], name)
         self.children.add(pid)
         self.say({"id": rid, "pid": pid})
 
@@ -220,6 +224,7 @@ def serve(preload: list[str], calls: list[tuple[str, str]] = ()) -> int:
     ``ready`` line, then the loop."""
     starter = os.environ.get(PARENT_PID_ENV, "")
     parent_death_signal(signal.SIGTERM)
+    set_process_name(SERVER_NAME)
     if starter.isdigit() and os.getppid() != int(starter):
         return 0  # the launcher ended before the server was ready
     out_fd = os.dup(1)
@@ -368,12 +373,15 @@ class ForkServer:
                 event.set()
 
     def spawn(self, module: str, args: list[str], log_path: Path, env: dict[str, str],
-              timeout_s: float = 30.0) -> ForkedProcess:
+              timeout_s: float = 30.0, name: str | None = None) -> ForkedProcess:
+        """Fork a child running ``python -m module args``, named ``name`` in ``ps`` (at most
+        ``common.lifecycle.PROCESS_NAME_MAX`` bytes are kept; default: the module's name)."""
         if not self.info:
             self.wait_ready()
         with self._cond:
             rid, self._next = self._next, self._next + 1
-        req = json.dumps({"id": rid, "module": module, "args": list(args), "log": str(log_path), "env": env})
+        req = json.dumps({"id": rid, "module": module, "args": list(args), "log": str(log_path), "env": env,
+                          "name": name or module})
         try:
             with self._write_lock:
                 self.proc.stdin.write((req + "\n").encode())

@@ -80,6 +80,7 @@ ONBOARD_FORKED_START_PER_PROCESS_S = 0.1
 ONBOARD_FORK_PRELOAD = ("agent.node", "pymavlink.mavutil", "experiments.sim_vehicle")
 ONBOARD_END_GRACE_S = 5.0      # after the last step's time: the run is over even if a Truth is missing
 VEHICLES = ("world", "mavlink")
+PROCESS_NAME_PREFIX = "st-"  # a forked child's name in ps: st-uav_3, st-world (15 bytes kept)
 POLL_S = 0.02          # the run loop's period when some child is a new program (only polling sees it end)
 # with every child forked by the server, the run loop wakes on each step's Truth and each child's
 # exit (experiments.forkserver); this timeout is only a safety net
@@ -90,6 +91,21 @@ ZENOH_RUNTIME_LEAN = ("(app: (worker_threads: 1), acc: (worker_threads: 1), rx: 
 
 class RunFailed(RuntimeError):
     """A child process failed; the message names it and why."""
+
+
+def interrupted_exit_code(signum: int) -> int:
+    """A command's exit code when a signal stopped it: 128 + the signal's number, as a shell
+    reports a process killed by it (Ctrl-C 130, SIGTERM 143)."""
+    return 128 + int(signum)
+
+
+class RunInterrupted(RunFailed):
+    """Ctrl-C or SIGTERM stopped the run; every child was ended. ``exit_code``: 130 or 143."""
+
+    def __init__(self, signum: int):
+        why = "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
+        super().__init__(f"interrupted ({why}); all children ended")
+        self.signum, self.exit_code = signum, interrupted_exit_code(signum)
 
 
 class RunInexact(RunFailed):
@@ -160,7 +176,7 @@ def _spawn(name: str, module: str, args: list[str], log_dir: Path, env: dict[str
     ``server`` if given (imports already done), else as a new program."""
     log_path = log_dir / f"{log_name or name}.log"
     if server is not None:
-        return _Child(name, server.spawn(module, args, log_path, env), log_path)
+        return _Child(name, server.spawn(module, args, log_path, env, name=PROCESS_NAME_PREFIX + name), log_path)
     log_file = open(log_path, "wb")
     proc = subprocess.Popen([sys.executable, "-m", module, *args], stdout=log_file, stderr=subprocess.STDOUT,
                             stdin=subprocess.DEVNULL, env=env, start_new_session=True)
@@ -685,9 +701,9 @@ def _launch(opts: RunOptions, tls_dir: Path | None) -> dict:
                                    "launch_s": round((t_first or t_end) - t_start, 3), "killed": lost,
                                    "restarted": restarted, "cpu": cpu.figures or {}, "realtime": opts.realtime})
         except KeyboardInterrupt:
-            raise RunFailed("interrupted (Ctrl-C); all children ended") from None
+            raise RunInterrupted(signal.SIGINT) from None
         except Terminated:
-            raise RunFailed("interrupted (SIGTERM); all children ended") from None
+            raise RunInterrupted(signal.SIGTERM) from None
         finally:
             _close_run(bar, every_child(), recorder, out)
     return _results(opts)
@@ -850,9 +866,9 @@ def launch_onboard(opts: RunOptions) -> dict:
                                    "launch_s": round((t_first or t_end) - t_start, 3), "killed": lost,
                                    "restarted": [], "cpu": cpu.figures or {}, "realtime": True})
         except KeyboardInterrupt:
-            raise RunFailed("interrupted (Ctrl-C); all children ended") from None
+            raise RunInterrupted(signal.SIGINT) from None
         except Terminated:
-            raise RunFailed("interrupted (SIGTERM); all children ended") from None
+            raise RunInterrupted(signal.SIGTERM) from None
         finally:
             _close_run(bar, every_child(), recorder, out)
     return _results(opts)

@@ -12,7 +12,7 @@ import threading
 from pathlib import Path
 
 from common.config import dump_scenario
-from experiments.launcher import Terminated, signals_held, sigterm_raises
+from experiments.launcher import Terminated, interrupted_exit_code, signals_held, sigterm_raises
 from experiments.sweep import (RunCell, SweepSpec, aggregate, load_sweep, plot_study, run_sweep, summarise_sweep,
                                sweep_from_values, write_sweep_csv)
 
@@ -114,7 +114,7 @@ def sweep_main(args: argparse.Namespace) -> int:
         why = "Ctrl-C" if isinstance(exc, KeyboardInterrupt) else "SIGTERM"
         print(f"swarmtrack sweep: interrupted ({why}); running runs ended, finished ones kept in {out} "
               "(run the same command again to resume)", file=sys.stderr)
-        return 1
+        return interrupted_exit_code(signal.SIGINT if isinstance(exc, KeyboardInterrupt) else signal.SIGTERM)
     paths = summarise_sweep(rows, out, spec.metrics)
     failed = [r["run"] for r in rows if r.get("status") == "failed"]
     for p in paths:
@@ -152,9 +152,9 @@ def study_main(args: argparse.Namespace) -> int:
     try:
         with sigterm_raises():
             rows = run_sweep(spec, out, CellRunner())
-    except (KeyboardInterrupt, Terminated):
+    except (KeyboardInterrupt, Terminated) as exc:
         print(f"swarmtrack study: interrupted; finished runs kept in {out} (run it again to resume)", file=sys.stderr)
-        return 1
+        return interrupted_exit_code(signal.SIGINT if isinstance(exc, KeyboardInterrupt) else signal.SIGTERM)
     agg = aggregate(rows, spec.metrics)
     paths = [write_sweep_csv(rows, out / "sweep.csv"), write_sweep_csv(agg, out / f"study_{args.name}.csv"),
              plot_study(agg, out / f"study_{args.name}.png", spec.metrics,

@@ -95,6 +95,31 @@ def test_children_are_processes_of_their_own_ended_by_pid(tmp_path, node_module)
     assert server.proc.returncode == 0
 
 
+def _comm(pid: int) -> str:
+    return Path(f"/proc/{pid}/comm").read_text().rstrip("\n")
+
+
+def test_each_child_and_the_server_have_their_own_name_in_ps(tmp_path, node_module):
+    """Not ``python3`` N times: ``ps`` and ``top`` show whose process it is (the kernel keeps 15 bytes)."""
+    name, env = node_module
+    server = ForkServer([], env, tmp_path / "server.log")
+    try:
+        named = server.spawn(name, [str(tmp_path / "s0")], tmp_path / "n0.log", env, name="st-uav_3")
+        long = server.spawn(name, [str(tmp_path / "s1")], tmp_path / "n1.log", env, name="st-sim_uav_123456")
+        default = server.spawn(name, [str(tmp_path / "s2")], tmp_path / "n2.log", env)
+        for i in range(3):
+            _said(tmp_path / f"n{i}.log")
+        assert _comm(named.pid) == "st-uav_3"
+        assert _comm(long.pid) == "st-sim_uav_1234"
+        assert _comm(default.pid) == name[:15]
+        assert _comm(server.proc.pid) == "st-forkserver"
+        for kid in (named, long, default):
+            kid.terminate()
+            assert kid.wait(timeout=20) == 0
+    finally:
+        server.close()
+
+
 def test_a_childs_exit_code_and_a_bad_module_are_reported(tmp_path, node_module):
     _, env = node_module
     server = ForkServer([], env, tmp_path / "server.log")

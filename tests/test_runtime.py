@@ -191,6 +191,8 @@ def test_a_killed_and_restarted_agent_rejoins_and_steers_its_vehicle_again(tmp_p
     events = {}
 
     def kill_then_restart(step: int, ctx: RunContext) -> None:
+        if "names" not in events:  # each forked child is named in ps (PR_SET_NAME), not python3
+            events["names"] = {who: Path(f"/proc/{pid}/comm").read_text().strip() for who, pid in ctx.pids.items()}
         if step >= 15 and "killed" not in events:
             events["old_pid"] = ctx.pids["uav_1"]
             os.kill(ctx.pids["uav_1"], signal.SIGKILL)
@@ -205,6 +207,7 @@ def test_a_killed_and_restarted_agent_rejoins_and_steers_its_vehicle_again(tmp_p
     steps = 400
     summary, out = run_once(tmp_path, "restart", scenario(steps=steps), on_step=kill_then_restart)
     assert summary["steps"] == steps
+    assert events["names"] == {"uav_0": "st-uav_0", "uav_1": "st-uav_1", "uav_2": "st-uav_2", "world": "st-world"}
     assert [x["agent"] for x in summary["lost_agents"]] == ["uav_1"]
     back = summary["rejoined_agents"]
     assert [x["agent"] for x in back] == ["uav_1"]
@@ -320,7 +323,8 @@ def test_interrupting_the_launcher_ends_every_child(tmp_path, sig, processes):
     processes.children_of([out])
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=30)
-    assert proc.returncode == 1 and f"interrupted ({'Ctrl-C' if sig == signal.SIGINT else 'SIGTERM'})" in err
+    # the shell's convention for a command a signal stopped: 128 + its number (130, 143)
+    assert proc.returncode == 128 + sig and f"interrupted ({'Ctrl-C' if sig == signal.SIGINT else 'SIGTERM'})" in err
     for who, pid in json.loads((out / "logs" / "pids.json").read_text()).items():
         assert not Path(f"/proc/{pid}").exists(), who
 

@@ -177,7 +177,7 @@ def test_interrupting_a_sweep_ends_its_runs_and_starts_no_more(tmp_path, how, jo
     else:
         proc.send_signal(signal.SIGTERM)     # a batch system stopping the sweep process alone
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 1 and "interrupted" in err, err
+    assert proc.returncode == (130 if how == "ctrl-c" else 143) and "interrupted" in err, (proc.returncode, err)
     pids = processes.children_of(out.iterdir())
     # a world and two agents per started run; the third cell never started
     assert len(pids) == 3 * jobs, pids
