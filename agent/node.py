@@ -72,13 +72,13 @@ from agent.vehicle import REPORT_QUEUE, SENSORS, VEHICLES, DetectorSensor, Onboa
 from agent.core import (AgentCore, cmd_of, core_step, cost_terms_of, new_core, new_workspace, share_of,
                         with_recovered_map, with_weights)
 from common import codec, keys
-from common.config import Scenario, load_scenario
+from common.config import Scenario, load_scenario, parse_scenario
 from common.edges import EdgeCounters, claimed_sender, key_agent, key_sender, pack_edges
 from common.lifecycle import add_lifecycle_arguments, stop_event
 from common.mapquery import query_map
 from common.messages import Header, MapSnapshot, Sense
 from common.session import (LivelinessWatcher, MeshConfig, MeshConfigError, SenderQueues, add_mesh_arguments,
-                            mesh_config_from_args, node_exit_code, open_session, subscribe_edge)
+                            mesh_config_from_args, node_exit_code, open_session, subscribe_edge, zenoh_config)
 
 log = logging.getLogger("swarmtrack.agent")
 
@@ -522,16 +522,28 @@ def onboard_config(args: argparse.Namespace) -> OnboardConfig | None:
         raise SystemExit(f"python -m agent: {exc}") from None
 
 
-def _main(args: argparse.Namespace) -> int:
-    logging.basicConfig(level=args.log_level,
-                        format=f"%(asctime)s {args.agent_id} %(levelname)s %(message)s")
-    scenario = load_scenario(args.scenario)
-    if args.loss is not None:
-        scenario = scenario.with_overrides(loss=args.loss)
+def check_options(args: argparse.Namespace, files: bool = True
+                  ) -> tuple[Scenario | None, OnboardConfig | None, MeshConfig]:
+    """Everything ``python -m agent`` checks before it opens anything: the scenario (its team,
+    ``--loss``), the ids, ``--linger-s``, ``--tls-name``, the onboard ports and the mesh (the
+    endpoints, TLS's ``tls/`` endpoints and files, a client's router, the ``--zenoh-config`` file).
+
+    With ``files=False`` only what the options alone decide, for a command line that will run
+    elsewhere (``agent.service``: a unit for a vehicle): no file is read, so the scenario's own
+    checks and a ``--zenoh-config`` file's settings are left for the start; the scenario is
+    then None. Raises SystemExit, ScenarioError, MeshConfigError or ValueError naming the option.
+    """
+    scenario = None
+    if files:
+        scenario = load_scenario(args.scenario)
+        if args.loss is not None:
+            scenario = scenario.with_overrides(loss=args.loss)
+    elif args.loss is not None:
+        parse_scenario({}).with_overrides(loss=args.loss)
     keys.alive(args.run, args.agent_id)  # validates both ids before anything opens
     if not args.linger_s >= 0:
         raise SystemExit(f"--linger-s must be a number of seconds >= 0 (got {args.linger_s!r})")
-    if args.agent_id not in scenario.agent_ids():
+    if scenario is not None and args.agent_id not in scenario.agent_ids():
         raise SystemExit(f"agent id {args.agent_id!r} is not in the scenario's team {scenario.agent_ids()}")
     # the access rules know an agent by its certificate's name: it must be its id
     if args.tls_dir is not None and args.tls_name is None:
@@ -541,8 +553,21 @@ def _main(args: argparse.Namespace) -> int:
                               "would drop everything it sends (give the agent its own certificate, or leave "
                               "--tls-name out: it defaults to --id)")
     onboard = onboard_config(args)
+    if files:
+        mesh = mesh_config_from_args(args)
+        zenoh_config(mesh)
+    else:  # the options alone: the files are the vehicle's
+        mesh = mesh_config_from_args(argparse.Namespace(**{**vars(args), "zenoh_config": None}))
+        if args.zenoh_config is None:
+            zenoh_config(dataclasses.replace(mesh, tls=None))
+    return scenario, onboard, mesh
+
+
+def _main(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=args.log_level,
+                        format=f"%(asctime)s {args.agent_id} %(levelname)s %(message)s")
+    scenario, onboard, mesh = check_options(args)
     stop = stop_event(args.exit_with_parent)
-    mesh: MeshConfig = mesh_config_from_args(args)
     with open_session(mesh) as session:
         node = AgentNode(session, scenario, args.agent_id, args.run, args.realtime, stop, linger_s=args.linger_s,
                          onboard=onboard)

@@ -1,14 +1,18 @@
 """The agent as a systemd service: ``python -m agent --print-systemd-unit [agent options]``.
 
 The unit runs ``python -m agent`` with the options given, and with a placeholder for each of
-``--id``, ``--run``, ``--scenario`` and ``--connect`` left out (``--connect`` only when none of
-it, ``--listen`` and ``--zenoh-config`` is given), so that a unit printed with no options is a
+``--id``, ``--run``, ``--scenario`` and ``--connect`` left out (``--connect`` unless a
+``--zenoh-config``, multicast scouting, or ``--listen`` in peer or router mode decides the mesh:
+a client needs its router), so that a unit printed with no options is a
 template to edit: every placeholder is in angle brackets (``<AGENT_ID>``) and the agent refuses
 to start until it is replaced (not a valid id, no such file, not an endpoint). The secure
 profile is the default onboard: without ``--tls-dir`` or a ``--zenoh-config`` of the user's own
 the unit adds ``--tls-dir /etc/swarmtrack/tls`` (the vehicle's ``ca.pem``, ``<id>.pem`` and
-``<id>.key``; ``--tls-name`` is the agent's id) and the placeholder endpoint is ``tls/``. The options are
-parsed by the agent's own parser first, so a misspelt option is an error here, not at boot.
+``<id>.key``; ``--tls-name`` is the agent's id) and the placeholder endpoint is ``tls/``; a plain
+``tcp/`` endpoint is then refused here (give ``tls/``, or a ``--zenoh-config`` of your own). The
+options, with each placeholder standing for a valid value, go through the agent's own parser and
+checks (``agent.node.check_options`` without the files, which are the vehicle's), so a
+combination the agent would refuse is an error here (exit 2), never a unit that restarts in a loop.
 
 What the unit does, and why:
 
@@ -21,6 +25,9 @@ What the unit does, and why:
 - Logs go to stdout/stderr, unbuffered, which systemd hands to the journal
   (``journalctl -u swarmtrack-agent``).
 - ``OPENBLAS_NUM_THREADS=1``: one BLAS thread, as the launcher gives every agent.
+- ``PrivateTmp=yes`` (a /tmp of the service's own) unless the interpreter, the package or a file
+  of the options is under /tmp or /var/tmp: the private one would hide it, so the unit then says
+  ``PrivateTmp=no`` and the command warns (such a directory may also be emptied at boot).
 - ``--vehicle mavlink`` (the onboard agent flying its autopilot) without ``--mavlink``: the
   placeholder ``<MAVLINK_URL>`` (e.g. ``/dev/ttyACM0`` or ``udpin:0.0.0.0:14540``); a serial port
   needs the account in its group (``usermod -aG dialout swarmtrack``).
@@ -34,6 +41,7 @@ from __future__ import annotations
 
 import re
 import sys
+from pathlib import Path, PurePosixPath
 from typing import Sequence
 
 FLAG = "--print-systemd-unit"
@@ -87,23 +95,55 @@ Environment=PYTHONUNBUFFERED=1 OPENBLAS_NUM_THREADS=1
 NoNewPrivileges=yes
 ProtectSystem=strict
 ProtectHome=read-only
-PrivateTmp=yes
+{private_tmp}
 
 [Install]
 WantedBy=multi-user.target
 """
 
 
+# a placeholder's stand-in when the options are checked (the agent refuses the placeholder itself)
+SAMPLES = {"<AGENT_ID>": "uav_0", "<RUN>": "r1", PLACEHOLDERS["--connect"]: "tls/192.0.2.1:7447",
+           MAVLINK_PLACEHOLDER: "udpin:0.0.0.0:14540"}
+# a service's private /tmp hides what is in the machine's
+TEMPORARY_DIRS = ("/tmp", "/var/tmp")
+# options that name a file or directory the agent reads
+PATH_OPTIONS = ("--scenario", "--tls-dir", "--zenoh-config")
+PRIVATE_TMP = "PrivateTmp=yes"
+NO_PRIVATE_TMP = ("# not PrivateTmp=yes: the service's own /tmp would hide {paths}\n"
+                  "PrivateTmp=no")
+
+
 def _given(argv: Sequence[str], option: str) -> bool:
     return any(a == option or a.startswith(option + "=") for a in argv)
 
 
+def _values(argv: Sequence[str], option: str) -> list[str]:
+    """The values given to ``option`` in ``argv`` (``--option VALUE`` or ``--option=VALUE``)."""
+    out = []
+    for i, a in enumerate(argv):
+        if a == option and i + 1 < len(argv):
+            out.append(argv[i + 1])
+        elif a.startswith(option + "="):
+            out.append(a.split("=", 1)[1])
+    return out
+
+
+def _mesh_decided(argv: Sequence[str]) -> bool:
+    """Whether the mesh needs no ``--connect``: a Zenoh file, multicast scouting, or a peer or
+    router that listens (a client, the default mode, needs a router to connect to)."""
+    mode = (_values(argv, "--mode") or ["client"])[-1]
+    return (_given(argv, "--zenoh-config") or _given(argv, "--multicast-scouting")
+            or (_given(argv, "--listen") and mode != "client"))
+
+
 def agent_argv(options: Sequence[str]) -> list[str]:
     """The agent's options: ``options`` with a placeholder for each of :data:`PLACEHOLDERS`
-    not among them (``--connect`` is not added when ``--listen`` or ``--zenoh-config`` is given)."""
+    not among them (``--connect`` only when the mesh needs it, see :func:`_mesh_decided`), and
+    the default ``--tls-dir`` unless a ``--tls-dir`` or ``--zenoh-config`` is given."""
     out = list(options)
     for option, placeholder in PLACEHOLDERS.items():
-        if _given(out, option) or (option == "--connect" and any(_given(out, o) for o in MESH_WITHOUT_CONNECT)):
+        if _given(out, option) or (option == "--connect" and _mesh_decided(out)):
             continue
         out += [option, placeholder]
     if not _given(out, "--tls-dir") and not _given(out, "--zenoh-config"):
@@ -115,8 +155,7 @@ def agent_argv(options: Sequence[str]) -> list[str]:
 
 def _vehicle_port(argv: Sequence[str]) -> bool:
     """Whether ``argv`` asks for ``--vehicle mavlink``."""
-    return any(a == "--vehicle=mavlink" or (a == "--vehicle" and i + 1 < len(argv) and argv[i + 1] == "mavlink")
-               for i, a in enumerate(argv))
+    return (_values(argv, "--vehicle") or ["world"])[-1] == "mavlink"
 
 
 def _exec_quote(arg: str) -> str:
@@ -129,24 +168,79 @@ def _exec_quote(arg: str) -> str:
     return f'"{escaped}"'
 
 
-def systemd_unit(options: Sequence[str] = (), python: str = DEFAULT_PYTHON) -> str:
-    """The unit file text running ``python -m agent`` with ``options`` (see :func:`agent_argv`)."""
+def temporary_paths(options: Sequence[str], python: str, code_dir: str | None = None) -> list[str]:
+    """The paths the unit's agent needs (the interpreter, the package's directory, the files of
+    :data:`PATH_OPTIONS`) that lie under one of :data:`TEMPORARY_DIRS`."""
+    paths = [python, *([code_dir] if code_dir else []), *(v for o in PATH_OPTIONS for v in _values(options, o))]
+    return [p for p in paths
+            if any(PurePosixPath(p).is_relative_to(d) for d in TEMPORARY_DIRS)]
+
+
+def systemd_unit(options: Sequence[str] = (), python: str = DEFAULT_PYTHON, code_dir: str | None = None) -> str:
+    """The unit file text running ``python -m agent`` with ``options`` (see :func:`agent_argv`);
+    ``code_dir``: where the package is imported from, when it is not under ``python``'s prefix."""
     command = [python, "-m", "agent", *agent_argv(options)]
+    in_tmp = temporary_paths(options, python, code_dir)
+    private_tmp = NO_PRIVATE_TMP.format(paths=", ".join(in_tmp)) if in_tmp else PRIVATE_TMP
     return UNIT.format(unit_name=UNIT_NAME, flag=FLAG, exec_start=" ".join(_exec_quote(a) for a in command),
-                       restart_sec=RESTART_SEC, stop_timeout_s=STOP_TIMEOUT_S)
+                       restart_sec=RESTART_SEC, stop_timeout_s=STOP_TIMEOUT_S, private_tmp=private_tmp)
+
+
+def check_unit_options(options: Sequence[str]) -> None:
+    """Refuse (SystemExit with the message, as the agent's own parser does) the options of a
+    unit whose agent would not start: the agent's parser and its checks of the options alone
+    (``agent.node.check_options(files=False)``) on :func:`agent_argv`, each placeholder
+    standing for a valid value (:data:`SAMPLES`)."""
+    from agent.node import build_parser, check_options
+    from common.config import ScenarioError
+    from common.session import MeshConfigError
+
+    argv = agent_argv(options)
+    prog = f"python -m agent {FLAG}"
+    if _given(argv, "--exit-with-parent"):
+        raise SystemExit(f"{prog}: --exit-with-parent makes no sense under systemd")
+    for option in PATH_OPTIONS:
+        for value in _values(options, option):
+            if not value.startswith("/"):
+                raise SystemExit(f"{prog}: {option} {value!r} is relative: give an absolute path (the service "
+                                 "runs in /)")
+    samples = dict(SAMPLES)
+    if _values(argv, "--tls-name"):  # the certificate's name is the agent's id
+        samples["<AGENT_ID>"] = _values(argv, "--tls-name")[-1]
+    args = build_parser().parse_args([samples.get(a, a) for a in argv])
+    try:
+        check_options(args, files=False)
+    except MeshConfigError as exc:
+        secure_default = not _given(options, "--tls-dir") and not _given(options, "--zenoh-config")
+        hint = (f" (the unit is secure by default, --tls-dir {DEFAULT_TLS_DIR}: give tls/HOST:PORT endpoints, "
+                "or a --zenoh-config FILE of your own for another mesh)") if secure_default and "plain" in str(exc) else ""
+        raise SystemExit(f"{prog}: bad mesh configuration: {exc}{hint}") from None
+    except (ScenarioError, ValueError) as exc:
+        raise SystemExit(f"{prog}: {exc}") from None
+    except SystemExit as exc:
+        raise SystemExit(f"{prog}: {exc.code}") from None
 
 
 def print_unit(options: Sequence[str]) -> int:
-    """``python -m agent --print-systemd-unit [options]``: check the options with the agent's
-    parser (a bad one exits 2 with its message), then print the unit for this interpreter."""
-    from agent.node import build_parser
+    """``python -m agent --print-systemd-unit [options]``: check the options
+    (:func:`check_unit_options`: a bad one exits 2 with its message), then print the unit for
+    this interpreter (and warn when it must do without a private /tmp)."""
+    import agent
 
-    argv = agent_argv(options)
-    if _given(argv, "--exit-with-parent"):
-        print(f"python -m agent {FLAG}: --exit-with-parent makes no sense under systemd", file=sys.stderr)
-        return 2
-    build_parser().parse_args(argv)
-    sys.stdout.write(systemd_unit(options, python=sys.executable))
+    try:
+        check_unit_options(options)
+    except SystemExit as exc:
+        if isinstance(exc.code, str):
+            print(exc.code, file=sys.stderr)
+            return 2
+        return 2 if exc.code is None else int(exc.code)
+    code_dir = str(Path(agent.__file__).resolve().parent)
+    in_tmp = temporary_paths(options, sys.executable, code_dir)
+    if in_tmp:
+        print(f"python -m agent {FLAG}: warning: {', '.join(in_tmp)} under a temporary directory: the unit does "
+              "without PrivateTmp=yes (it would hide them), and the directory may be emptied at boot; install "
+              f"to a lasting place (e.g. {DEFAULT_PYTHON})", file=sys.stderr)
+    sys.stdout.write(systemd_unit(options, python=sys.executable, code_dir=code_dir))
     return 0
 
 
@@ -155,4 +249,3 @@ def split_flag(argv: Sequence[str]) -> list[str] | None:
     if FLAG not in argv:
         return None
     return [a for a in argv if a != FLAG]
-
