@@ -244,7 +244,16 @@ def test_a_scenario_crash_schedule_kills_and_restarts_an_agent(tmp_path):
     assert [x["agent"] for x in summary["lost_agents"]] == ["uav_2"] and 15 <= summary["lost_agents"][0]["step"]
     assert [x["agent"] for x in summary["restarted"]] == ["uav_2"] and summary["restarted"][0]["step"] >= 40
     back = summary["rejoined_agents"]
+    # the README's relation: the team steps on while the new process starts (it is not waited
+    # for), and it joins at the first step after it is up, that step's roster, with the map of the step before
     assert [x["agent"] for x in back] == ["uav_2"] and back[0]["step"] > 40
+    k = back[0]["step"]
+    with open(out / "metrics.csv") as f:
+        roster = {int(r["step"]): int(r["roster_size"]) for r in csv.DictReader(f)}
+    assert roster[k - 1] == 2 and roster[k] == 3
+    log = (out / "logs" / "uav_2.restart1.log").read_text()
+    assert f"step {k}: joined late: recovered the knowledge map of step {k - 1}" in log
+    assert f"{sc.steps - k} steps; ms per step" in log  # its first step is the rejoin step
     assert len(set(summary["map_digests"].values())) == 1
 
 
