@@ -212,8 +212,10 @@ def check_unit_options(options: Sequence[str]) -> None:
         check_options(args, files=False)
     except MeshConfigError as exc:
         secure_default = not _given(options, "--tls-dir") and not _given(options, "--zenoh-config")
-        hint = (f" (the unit is secure by default, --tls-dir {DEFAULT_TLS_DIR}: give tls/HOST:PORT endpoints, "
-                "or a --zenoh-config FILE of your own for another mesh)") if secure_default and "plain" in str(exc) else ""
+        hint = ""
+        if secure_default and "plain" in str(exc):
+            hint = (f" (the unit is secure by default, --tls-dir {DEFAULT_TLS_DIR}: give tls/HOST:PORT endpoints, "
+                    "or a --zenoh-config FILE of your own for another mesh)")
         raise SystemExit(f"{prog}: bad mesh configuration: {exc}{hint}") from None
     except (ScenarioError, ValueError) as exc:
         raise SystemExit(f"{prog}: {exc}") from None
@@ -238,8 +240,8 @@ def print_unit(options: Sequence[str]) -> int:
     in_tmp = temporary_paths(options, sys.executable, code_dir)
     if in_tmp:
         print(f"python -m agent {FLAG}: warning: {', '.join(in_tmp)} under a temporary directory: the unit does "
-              "without PrivateTmp=yes (it would hide them), and the directory may be emptied at boot; install "
-              f"to a lasting place (e.g. {DEFAULT_PYTHON})", file=sys.stderr)
+              "without PrivateTmp=yes (it would hide them), and the directory may be emptied at boot; move "
+              f"them to a lasting place (the interpreter e.g. to {DEFAULT_PYTHON})", file=sys.stderr)
     sys.stdout.write(systemd_unit(options, python=sys.executable, code_dir=code_dir))
     return 0
 

@@ -200,8 +200,8 @@ def test_the_unit_takes_the_options_given_and_quotes_them_for_systemd():
     assert exec_start == (f'ExecStart={sys.executable} -m agent --id uav_3 --realtime '
                           '--scenario "/etc/swarm track/50%%.toml" --zenoh-config /etc/z.json5 --run <RUN>')
     assert service._exec_quote("$HOME") == "$$HOME" and service._exec_quote('a"b') == '"a\\"b"'
-    assert service.agent_argv(["--mode", "peer", "--listen", "tls/0.0.0.0:7447"])[-4:] == ["--scenario", "<SCENARIO_TOML>",
-                                                                         "--tls-dir", "/etc/swarmtrack/tls"]
+    peer = service.agent_argv(["--mode", "peer", "--listen", "tls/0.0.0.0:7447"])
+    assert peer[-4:] == ["--scenario", "<SCENARIO_TOML>", "--tls-dir", "/etc/swarmtrack/tls"]
     # a Zenoh file of the user's own decides the mesh, TLS included
     assert "--tls-dir" not in service.agent_argv(["--zenoh-config", "/etc/z.json5"])
 

@@ -175,8 +175,8 @@ def _verify(unit_text: str, tmp_path: Path) -> list[str]:
     out = subprocess.run(["systemd-analyze", "verify", str(unit)], capture_output=True, text=True, timeout=120)
     # verify exits 0 on a line it ignores: every line naming the unit file is a defect of it
     # (User= may name an account this machine does not have)
-    return [x for x in (out.stdout + out.stderr).splitlines()
-            if service.UNIT_NAME in x and "user" not in x.lower()] + ([f"exit {out.returncode}"] if out.returncode else [])
+    problems = [x for x in (out.stdout + out.stderr).splitlines() if service.UNIT_NAME in x and "user" not in x.lower()]
+    return problems + ([f"exit {out.returncode}"] if out.returncode else [])
 
 
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None,
