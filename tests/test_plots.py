@@ -1,12 +1,16 @@
+import dataclasses
+
 import numpy as np
 import pytest
+from matplotlib.image import AxesImage
+from matplotlib.patches import Ellipse, Polygon
 from PIL import Image
 
 from common.config import AgentsConfig, NoFlyZone, RegionConfig, Scenario, TargetsConfig
 from experiments.bench_metrics import synthetic_records
 from experiments.metrics import analyse_records
-from experiments.plots import (COST_TERM_ORDER, FIGURE_SIZES_PX, MAP_BOX, covariance_ellipse, estimates_figure,
-                               plot_run, trajectories_figure)
+from experiments.plots import (COST_TERM_ORDER, FIGURE_SIZES_PX, covariance_ellipse, estimates_figure, plot_run,
+                               trajectories_figure)
 
 # a non-square grid so that a transposed map fails the shape check
 SCEN = Scenario(name="plots", steps=15,
@@ -97,34 +101,130 @@ def _extent(fig, artist):
     return artist.get_window_extent(fig.canvas.get_renderer())
 
 
+def _legend_texts(fig):
+    assert len(fig.legends) == 1
+    return [t.get_text() for t in fig.legends[0].get_texts()]
+
+
+def _map_checks(fig, long_side_fraction):
+    """The map keeps its aspect, fills the figure along its long side, has its title centred
+    over it, and the legend is outside every axes (tick and axis labels included), inside the figure."""
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    ax = fig.axes[0]
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    box = _extent(fig, ax)
+    # one metre is as long on x as on y: the box has the data's shape
+    assert ax.get_aspect() == 1.0
+    assert box.height / box.width == pytest.approx((y1 - y0) / (x1 - x0), rel=0.01)
+    fw, fh = fig.bbox.width, fig.bbox.height
+    assert max(box.width / fw, box.height / fh) >= long_side_fraction
+    title = _extent(fig, ax.title)
+    assert ax.title.get_text() and (title.x0 + title.x1) / 2 == pytest.approx((box.x0 + box.x1) / 2, abs=1.0)
+    assert title.x0 >= 0 and title.x1 <= fw and title.y0 >= box.y1 and title.y1 <= fh
+    assert ax.get_legend() is None and len(fig.legends) == 1
+    legend = _extent(fig, fig.legends[0])
+    for other in fig.axes:   # the map, its colour bar: their boxes, titles, ticks and labels
+        parts = [_extent(fig, other), other.xaxis.get_tightbbox(renderer), other.yaxis.get_tightbbox(renderer)]
+        if other.title.get_text():
+            parts.append(_extent(fig, other.title))
+        assert not any(legend.overlaps(p) for p in parts if p is not None)
+    assert legend.x0 >= 0 and legend.x1 <= fw and legend.y0 >= 0 and legend.y1 <= fh
+    return box
+
+
 @pytest.mark.parametrize("size_m, grid", [((300.0, 2400.0), (6, 48)),     # tall: 1 : 8
                                           ((4000.0, 250.0), (80, 5))])    # wide: 16 : 1
 def test_tall_and_wide_regions_keep_their_aspect_a_centred_title_and_the_legend_off_the_map(size_m, grid):
     sc = _region_scenario(size_m, grid)
     an = analyse_records(synthetic_records(sc, seed=3, summary_blocks=(1, 2)), sc)
-    # legend entries: the agents on the trajectories, the targets on the estimates
-    for fig, entries in ((trajectories_figure(an, sc, None), 12), (estimates_figure(an, sc), 2)):
-        fig.canvas.draw()
+    traj, est = trajectories_figure(an, sc, None), estimates_figure(an, sc)
+    for fig in (traj, est):
+        _map_checks(fig, 0.75)
+    assert [f"uav_{i}" for i in range(12)] == [t for t in _legend_texts(traj) if t.startswith("uav_")]
+    assert {"target 0", "target 1"} <= set(_legend_texts(est))
+
+
+def test_a_map_of_the_default_regions_shape_fills_most_of_its_figure():
+    """2400 x 1500 m (the default region): the map, not blank paper, takes most of the figure."""
+    sc = _region_scenario((2400.0, 1500.0), (48, 30))
+    an = analyse_records(synthetic_records(sc, seed=3, summary_blocks=(1, 2)), sc)
+    for fig in (trajectories_figure(an, sc, None), estimates_figure(an, sc)):
+        box = _map_checks(fig, 0.75)
+        assert box.width * box.height >= 0.5 * fig.bbox.width * fig.bbox.height
+
+
+def _static_and_departed(records, leave_row=9):
+    """The synthetic run with target 0 static and target 1 gone from ``leave_row + 1`` on (its
+    team estimate still there: the agents coast their tracks)."""
+    pos = records.target_pos_m.copy()
+    pos[:, 0] = pos[0, 0]
+    pos[leave_row + 1:, 1] = np.nan
+    return dataclasses.replace(records, target_pos_m=pos)
+
+
+def _points(fig):
+    """Every point a line or marker of the map draws, and every ellipse centre: (n, 2)."""
+    ax = fig.axes[0]
+    pts = [np.asarray(line.get_xydata(), float).reshape(-1, 2) for line in ax.lines]
+    pts += [np.asarray([p.center]) for p in ax.patches if isinstance(p, Ellipse)]
+    pts = np.concatenate(pts)
+    return pts[np.all(np.isfinite(pts), axis=1)]
+
+
+def test_a_static_target_is_drawn_and_a_departed_one_ends_where_it_left(records):
+    an = _static_and_departed(records)
+    est = estimates_figure(an, SCEN)
+    traj = trajectories_figure(an, SCEN, None)
+    for fig in (est, traj):
         ax = fig.axes[0]
-        (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
-        box = _extent(fig, ax)
-        # one metre is as long on x as on y: the box has the data's shape
-        assert ax.get_aspect() == 1.0
-        assert box.height / box.width == pytest.approx((y1 - y0) / (x1 - x0), rel=0.01)
-        # the map fills its box along its long side, centred
-        fw, fh = fig.bbox.width, fig.bbox.height
-        bl, bb, bw, bh = MAP_BOX
-        along = (box.height, bh * fh) if size_m[1] > size_m[0] else (box.width, bw * fw)
-        assert along[0] == pytest.approx(along[1], rel=0.01)
-        assert (box.x0 + box.x1) / 2 == pytest.approx((bl + bw / 2) * fw, abs=1.0)
-        assert (box.y0 + box.y1) / 2 == pytest.approx((bb + bh / 2) * fh, abs=1.0)
-        title = _extent(fig, ax.title)
-        assert ax.title.get_text() and (title.x0 + title.x1) / 2 == pytest.approx((box.x0 + box.x1) / 2, abs=1.0)
-        assert title.x0 >= 0 and title.x1 <= fw and title.y0 >= box.y1 and title.y1 <= fh
-        # the legend is the figure's, outside the map (and its colour bar), inside the figure
-        assert ax.get_legend() is None and len(fig.legends) == 1
-        legend = _extent(fig, fig.legends[0])
-        for other in fig.axes:
-            assert not legend.overlaps(_extent(fig, other))
-        assert legend.x0 >= box.x1 and legend.x1 <= fw and legend.y0 >= 0 and legend.y1 <= fh
-        assert len(fig.legends[0].get_texts()) == entries
+        # the static target has a marker at its place (a line of zero length shows nothing)
+        assert any(line.get_marker() not in ("None", "", None) and
+                   np.allclose(np.asarray(line.get_xydata(), float).reshape(-1, 2), an.target_pos_m[0, 0])
+                   for line in ax.lines)
+        # nothing of target 1 after it left: no truth point, and (estimates) no estimate either
+        pts = _points(fig)
+        after = np.concatenate([records.target_pos_m[10:, 1], an.team_state[10:, 1, :2]])
+        assert not any(np.any(np.all(np.isclose(pts, p), axis=1)) for p in after)
+        assert np.any(np.all(np.isclose(pts, an.target_pos_m[9, 1]), axis=1))   # its path reaches step 9
+        texts = [t.get_text() for t in ax.texts]
+        assert "T1 left at step 10" in texts and "T0" in texts
+        assert "target that left, where it left" in _legend_texts(fig)
+    # its team estimate is drawn up to its last step
+    assert np.any(np.all(np.isclose(_points(est), an.team_state[9, 1, :2]), axis=1))
+
+
+def test_every_kind_of_thing_drawn_on_a_map_is_in_its_legend(records):
+    traj = _legend_texts(trajectories_figure(records, SCEN, None))
+    assert traj == ["uav_0", "uav_1", "uav_2", "agent start", "agent end", "target path (truth)",
+                    "target at the end", "no-fly zone box"]
+    est = _legend_texts(estimates_figure(records, SCEN))
+    assert est == ["target 0", "target 1", "truth path", "team estimate (+ sampled)", "2-sigma ellipse",
+                   "target at the end", "no-fly zone box"]
+
+
+def test_a_zone_stands_out_over_the_knowledge_map_and_is_named_in_the_legend_not_on_the_map(records):
+    grid = SCEN.region().to_grid()
+    fig = trajectories_figure(records, SCEN, {"uav_0": np.ones(grid.shape)})
+    ax = fig.axes[0]
+    (zone,) = [p for p in ax.patches if isinstance(p, Polygon)]
+    (image,) = [i for i in ax.get_children() if isinstance(i, AxesImage)]
+    assert zone.get_zorder() > image.get_zorder()
+    assert zone.get_edgecolor()[3] == 1.0 and zone.get_hatch()
+    assert "box" not in [t.get_text() for t in ax.texts]
+
+
+def test_an_animation_frame_has_a_legend_and_each_agents_id_at_its_head(records):
+    from experiments.plots import animation_frame
+
+    row = 7
+    fig = animation_frame(records, SCEN, row)
+    _map_checks(fig, 0.75)
+    legend = _legend_texts(fig)
+    assert legend[:3] == ["uav_0", "uav_1", "uav_2"] and "no-fly zone box" in legend
+    assert {"target (truth)", "team estimate"} <= set(legend)
+    tags = {t.get_text(): t.xy for t in fig.axes[0].texts if t.get_visible()}
+    for i, a in enumerate(records.agent_ids):
+        assert tags[a] == pytest.approx(tuple(records.agent_pos_m[row, i]))
+    for j, t in enumerate(records.target_ids):
+        assert tags[f"T{t}"] == pytest.approx(tuple(records.target_pos_m[row, j]))
