@@ -36,9 +36,13 @@ Choices, stated once:
   agents); ``missed_targets``, the present targets no agent's share holds a track assigned
   to; ``gospa_agent_mean``, the mean over agents of each one's GOSPA; the time to the first
   track of a target (``time_to_first_track_s``), from its first step in the truth to the first
-  step some share holds a track assigned to it (never
-  tracked counts the rest of the run in the mean; without identities a share holds
-  confirmed tracks only).
+  step some share holds a track assigned to it (without identities a share holds confirmed
+  tracks only).
+* **Times to a first detection or track** are censored: a target never detected (tracked) by
+  the run's end is counted (``targets_undetected_count``, ``time_to_first_detection_censored``;
+  ``time_to_first_track_censored``), and ``time_to_first_detection_mean_s`` and
+  ``time_to_first_track_mean_s`` are the means over the targets that were (NaN for none).
+  A target's time runs from its first step in the truth (a scheduled target's appearance).
 * **Identity switches.** Per agent, the track id assigned to each target at each step it
   shared. A switch is counted at step ``k`` for (agent, target) when the target is assigned
   at ``k`` and at the agent's previous assessed step, to different track ids. A step where the
@@ -517,18 +521,39 @@ def report_mission(tl: Timeline) -> Report:
     return Report(columns=columns, summary={"mission_achievement_mean": _finite_mean(team)})
 
 
+def _times_to_first(dt_s: float, spans: Mapping[int, tuple[int, int | None]]) -> tuple[dict, float, int]:
+    """Time to a first event per target, censored where none came.
+
+    ``spans``: target id -> (its reference step, the step of its first event or None). Returns
+    the times (str id -> seconds, None without an event), their mean over the targets that had
+    one (NaN for none) and how many had none: their times are censored at the run's end, so they
+    are counted, not averaged in as if the event had come then.
+    """
+    times = {str(t): None if first is None else (first - ref) * dt_s for t, (ref, first) in spans.items()}
+    found = [v for v in times.values() if v is not None]
+    return times, float(np.mean(found)) if found else math.nan, len(times) - len(found)
+
+
 def report_detections(tl: Timeline) -> Report:
-    """Which targets were detected, and how long after the first step; their mean over the
-    targets (``time_to_first_detection_mean_s``) counts a target never detected as the whole
-    run's duration (a censored time, so that a study's mean never improves by missing one)."""
+    """Which targets were detected and how long after their first step in the truth (the run's
+    first step for a target no truth holds): ``time_to_first_detection_mean_s`` is the mean over
+    the detected targets; a target never detected is censored, counted in
+    ``targets_undetected_count`` and ``time_to_first_detection_censored``, not in the mean."""
     first = tl.counts.first_detection
     k0 = tl.steps[0] if tl.steps else 0
-    times = {str(t): ((first[t] - k0) * tl.scenario.dt_s if t in first else None) for t in tl.target_ids}
-    duration_s = len(tl.steps) * tl.scenario.dt_s
-    censored = [duration_s if v is None else v for v in times.values()]
+    present = np.all(np.isfinite(tl.target_state[:, :, :2]), axis=2)
+    spans: dict[int, tuple[int, int | None]] = {}
+    for t in tl.target_ids:
+        seen = np.flatnonzero(present[:, tl.t_index[t]])
+        # a target of the scenario that no truth ever held (not there yet) is not missed
+        if seen.size or t in first or not tl.truths:
+            ref = tl.steps[int(seen[0])] if seen.size else k0
+            spans[t] = (min(ref, first.get(t, ref)), first.get(t))
+    times, mean_s, censored = _times_to_first(tl.scenario.dt_s, spans)
     return Report(summary={
-        "targets_detected": sorted(first), "time_to_first_detection_s": times,
-        "time_to_first_detection_mean_s": float(np.mean(censored)) if censored else math.nan})
+        "targets_detected": sorted(first), "targets_detected_count": len(spans) - censored,
+        "targets_undetected_count": censored, "time_to_first_detection_s": times,
+        "time_to_first_detection_mean_s": mean_s, "time_to_first_detection_censored": censored})
 
 
 def report_tracking(tl: Timeline) -> Report:
@@ -659,20 +684,15 @@ def report_assignment(tl: Timeline) -> Report:
     switches, by_agent = _switches(tl)
     agent_mean = np.array([_finite_mean(row) for row in tl.agent_gospa[:, :, 0]], dtype=float)
     # time to the first track: from the target's first step in the truth to the first step an
-    # agent's share holds a track assigned to it; never tracked counts the rest of the run
-    dt_s = tl.scenario.dt_s
-    first_track: dict[str, float | None] = {}
-    censored: list[float] = []
-    end = tl.steps[-1] + 1 if tl.steps else 0
+    # agent's share holds a track assigned to it; never tracked is censored (counted, not averaged)
+    spans: dict[int, tuple[int, int | None]] = {}
     for t in tl.target_ids:
         ti = tl.t_index[t]
         seen = np.flatnonzero(present[:, ti])
-        if not seen.size:
-            continue
-        k0 = tl.steps[int(seen[0])]
-        got = np.flatnonzero(held[:, ti])
-        first_track[str(t)] = (tl.steps[int(got[0])] - k0) * dt_s if got.size else None
-        censored.append(first_track[str(t)] if got.size else (end - k0) * dt_s)
+        if seen.size:
+            got = np.flatnonzero(held[:, ti])
+            spans[t] = (tl.steps[int(seen[0])], tl.steps[int(got[0])] if got.size else None)
+    first_track, track_mean_s, track_censored = _times_to_first(tl.scenario.dt_s, spans)
     false_col = np.where(assessed, false_tracks, 0)
     return Report(columns={"false_tracks": false_col, "missed_targets": np.where(assessed, missed, 0),
                            "identity_switches": switches, "gospa_agent_mean": agent_mean}, summary={
@@ -680,8 +700,8 @@ def report_assignment(tl: Timeline) -> Report:
         "missed_targets_mean": float(missed[assessed].mean()) if assessed.any() else math.nan,
         "identity_switches": int(switches.sum()), "identity_switches_by_agent": by_agent,
         "gospa_agent_mean": _finite_mean(agent_mean),
-        "time_to_first_track_s": first_track,
-        "time_to_first_track_mean_s": float(np.mean(censored)) if censored else math.nan})
+        "time_to_first_track_s": first_track, "time_to_first_track_mean_s": track_mean_s,
+        "time_to_first_track_censored": track_censored})
 
 
 def _in_footprint(pos: np.ndarray, fp) -> np.ndarray:

@@ -125,6 +125,29 @@ def sweep_main(args: argparse.Namespace) -> int:
     return 0
 
 
+def _counted(n: int, noun: str) -> str:
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
+
+
+def study_title(name: str, spec: SweepSpec, agg: list[dict]) -> str:
+    """The study figure's title: the seeds each point really averages (the finished runs of its
+    cell: fewer than asked where runs failed), the team sizes and the steps."""
+    asked = len(spec.seeds)
+    runs = sorted({int(r["runs"]) for r in agg})
+    if not runs:
+        seeds = "no finished run"
+    elif runs == [asked]:
+        seeds = f"{_counted(asked, 'seed')} per point"
+    else:
+        got = str(runs[0]) if len(runs) == 1 else f"{runs[0]}-{runs[-1]}"
+        seeds = f"{got} of {_counted(asked, 'seed')} per point (failed runs left out)"
+    agents = ", ".join(str(n) for n in spec.agents)
+    parts = [seeds, f"{agents} agent{'' if spec.agents == (1,) else 's'}"]
+    if spec.steps is not None:
+        parts.append(_counted(spec.steps, "step"))
+    return f"{name}: {', '.join(parts)} (mean, 95 % CI)"
+
+
 def builtin_studies() -> list[str]:
     """The names of the built-in studies (``experiments/studies/*.toml``)."""
     return sorted(p.stem for p in STUDIES.glob("*.toml"))
@@ -157,9 +180,7 @@ def study_main(args: argparse.Namespace) -> int:
         return 1
     agg = aggregate(rows, spec.metrics)
     paths = [write_sweep_csv(rows, out / "sweep.csv"), write_sweep_csv(agg, out / f"study_{args.name}.csv"),
-             plot_study(agg, out / f"study_{args.name}.png", spec.metrics,
-                        f"{args.name}: {len(spec.seeds)} seeds per point, {spec.agents[0]} agents, "
-                        f"{spec.steps} steps (mean, 95 % CI)")]
+             plot_study(agg, out / f"study_{args.name}.png", spec.metrics, study_title(args.name, spec, agg))]
     for p in paths:
         print(p)
     failed = [r["run"] for r in rows if r.get("status") == "failed"]

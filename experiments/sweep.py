@@ -474,13 +474,25 @@ def mean_ci95(values: Iterable[float]) -> tuple[float, float, int]:
     return mean, float(student_t.ppf(0.975, n - 1) * s / math.sqrt(n)), n
 
 
+# a run's mean over the targets that had the event leaves the others out (censored): their
+# count goes with the metric, summed over a cell's runs as ``<m>_censored``
+CENSORED_BY = {"time_to_first_detection_mean_s": "time_to_first_detection_censored",
+               "time_to_first_track_mean_s": "time_to_first_track_censored"}
+
+
+def _count(v: Any) -> int:
+    return int(v) if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) else 0
+
+
 def aggregate(rows: Sequence[dict[str, Any]], metrics: Sequence[str] = DEFAULT_METRICS) -> list[dict[str, Any]]:
     """Mean and 95 % CI of each metric per (agents, loss, variant), over the finished runs' rows.
 
     Each output row: ``agents``, ``loss``, ``variant``, ``runs`` (finished runs in the cell), and
     per metric ``<m>_mean``, ``<m>_ci95`` (half-width; NaN for a single run), ``<m>_n`` (finite
-    values). Rows with ``status == "failed"`` are left out. Sorted by (agents, variant, loss),
-    variants in order of first appearance.
+    values); for a censored mean (:data:`CENSORED_BY`, e.g. the time to first detection, a mean
+    over the detected targets) also ``<m>_censored``, the targets left out of it summed over the
+    cell's runs. Rows with ``status == "failed"`` are left out. Sorted by (agents, variant,
+    loss), variants in order of first appearance.
     """
     groups: dict[tuple[int, float, str], list[dict[str, Any]]] = {}
     order: dict[str, int] = {}
@@ -499,6 +511,8 @@ def aggregate(rows: Sequence[dict[str, Any]], metrics: Sequence[str] = DEFAULT_M
             vals = [v for v in vals if isinstance(v, (int, float)) and not isinstance(v, bool)]
             mean, half, count = mean_ci95(vals)
             row[f"{m}_mean"], row[f"{m}_ci95"], row[f"{m}_n"] = mean, half, count
+            if m in CENSORED_BY:
+                row[f"{m}_censored"] = sum(_count(r.get(CENSORED_BY[m])) for r in members)
         out.append(row)
     return out
 
@@ -506,6 +520,20 @@ def aggregate(rows: Sequence[dict[str, Any]], metrics: Sequence[str] = DEFAULT_M
 def write_sweep_csv(rows: Sequence[dict[str, Any]], path: str | Path) -> Path:
     """CSV of per-run or aggregate rows (header = union of keys in first-seen order)."""
     return write_rows_csv(rows, path)
+
+
+CENSORED_NOTE = "open marker: some targets never found, left out of the mean"
+
+
+def _mark_censored(ax, rows: Sequence[dict[str, Any]], m: str, colour) -> bool:
+    """Open markers (white face, in ``colour``) at the points of ``rows`` (one line's cells)
+    whose censored mean left targets out; whether there were any."""
+    pts = [(float(r["loss"]), r.get(f"{m}_mean")) for r in rows if _count(r.get(f"{m}_censored")) > 0]
+    pts = [(x, y) for x, y in pts if isinstance(y, (int, float)) and math.isfinite(y)]
+    if pts:
+        ax.plot([p[0] for p in pts], [p[1] for p in pts], "o", markersize=7, markerfacecolor="white",
+                markeredgecolor=colour, linestyle="none", zorder=3)
+    return bool(pts)
 
 
 def plot_sweep(aggregate_rows: Sequence[dict[str, Any]], out_dir: str | Path,
@@ -527,10 +555,12 @@ def plot_sweep(aggregate_rows: Sequence[dict[str, Any]], out_dir: str | Path,
         fig = Figure(figsize=(8, 5), dpi=100)
         FigureCanvasAgg(fig)
         ax = fig.add_subplot(1, 1, 1)
+        censored = False
         for n, variant in lines:
+            cell_rows = [r for r in aggregate_rows
+                         if int(r["agents"]) == n and str(r.get("variant", BASE_VARIANT)) == variant]
             pts = sorted((float(r["loss"]), r.get(f"{m}_mean", math.nan), r.get(f"{m}_ci95", math.nan))
-                         for r in aggregate_rows
-                         if int(r["agents"]) == n and str(r.get("variant", BASE_VARIANT)) == variant)
+                         for r in cell_rows)
             if not pts:
                 continue
             x = np.array([q[0] for q in pts])
@@ -538,10 +568,11 @@ def plot_sweep(aggregate_rows: Sequence[dict[str, Any]], out_dir: str | Path,
             e = np.array([math.nan if q[2] is None else q[2] for q in pts], dtype=float)
             label = f"{n} agents" if variants == [BASE_VARIANT] else (
                 variant if len(sizes) == 1 else f"{n} agents, {variant}")
-            ax.errorbar(x, y, yerr=np.where(np.isfinite(e), e, 0.0), marker="o", capsize=3, label=label)
+            bars = ax.errorbar(x, y, yerr=np.where(np.isfinite(e), e, 0.0), marker="o", capsize=3, label=label)
+            censored = _mark_censored(ax, cell_rows, m, bars.lines[0].get_color()) or censored
         ax.set_xlabel("message loss probability")
         ax.set_ylabel(m)
-        ax.set_title(f"{m} vs loss (mean, 95 % CI)")
+        ax.set_title(f"{m} vs loss (mean, 95 % CI)" + (f"\n{CENSORED_NOTE}" if censored else ""))
         ax.grid(True, alpha=0.3)
         if sizes:
             ax.legend(loc="best", fontsize=8)
@@ -553,8 +584,17 @@ def plot_sweep(aggregate_rows: Sequence[dict[str, Any]], out_dir: str | Path,
 
 def plot_study(aggregate_rows: Sequence[dict[str, Any]], path: str | Path, metrics: Sequence[str],
                title: str) -> Path:
-    """One figure of a study (1200 x 900 px): a panel per metric (at most four, 2 x 2), each
-    metric vs loss with one line per variant (and team size), 95 % CI bands."""
+    """One figure of a study (1200 x 900 px, :func:`study_figure`) saved as ``path``."""
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    study_figure(aggregate_rows, metrics, title).savefig(out, dpi=100, format="png")
+    return out
+
+
+def study_figure(aggregate_rows: Sequence[dict[str, Any]], metrics: Sequence[str], title: str):
+    """A study's figure: a panel per metric (at most four, 2 x 2), each metric vs loss with one
+    line per variant (and team size), 95 % CI bands; a censored mean's points that left targets
+    out are open markers, said in the panel's title."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -564,10 +604,12 @@ def plot_study(aggregate_rows: Sequence[dict[str, Any]], path: str | Path, metri
     sizes = sorted({int(r["agents"]) for r in aggregate_rows})
     for i, m in enumerate(list(metrics)[:4]):
         ax = fig.add_subplot(2, 2, i + 1)
+        censored = False
         for n in sizes:
             for j, variant in enumerate(variants):
-                pts = sorted((float(r["loss"]), r.get(f"{m}_mean"), r.get(f"{m}_ci95")) for r in aggregate_rows
-                             if int(r["agents"]) == n and str(r.get("variant", BASE_VARIANT)) == variant)
+                cell_rows = [r for r in aggregate_rows
+                             if int(r["agents"]) == n and str(r.get("variant", BASE_VARIANT)) == variant]
+                pts = sorted((float(r["loss"]), r.get(f"{m}_mean"), r.get(f"{m}_ci95")) for r in cell_rows)
                 x = np.array([q[0] for q in pts])
                 y = np.array([math.nan if q[1] is None else q[1] for q in pts], dtype=float)
                 e = np.array([math.nan if q[2] is None else q[2] for q in pts], dtype=float)
@@ -579,17 +621,17 @@ def plot_study(aggregate_rows: Sequence[dict[str, Any]], path: str | Path, metri
                 ax.plot(x, y, style, marker="o", markersize=3, color=colour, label=label)
                 ok = np.isfinite(e)
                 ax.fill_between(x[ok], (y - e)[ok], (y + e)[ok], color=colour, alpha=0.12, linewidth=0)
+                censored = _mark_censored(ax, cell_rows, m, colour) or censored
         ax.set_xlabel("mean loss probability")
         ax.set_ylabel(m)
+        if censored:
+            ax.set_title(CENSORED_NOTE, fontsize=8)
         ax.grid(True, alpha=0.3)
         if i == 0:
             ax.legend(loc="best", fontsize=7)
     fig.suptitle(title)
     fig.tight_layout()
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=100, format="png")
-    return out
+    return fig
 
 
 def summarise_sweep(rows: Sequence[dict[str, Any]], out_dir: str | Path,

@@ -359,14 +359,35 @@ def test_identity_switches_false_tracks_missed_and_first_track_by_hand():
     assert {r["step"]: r["n_tracked"] for r in rows_id}[6] == 2  # ids 7 and 8 tracked as themselves
 
 
-def test_a_never_tracked_target_counts_the_rest_of_the_run():
+def test_a_never_tracked_target_is_censored_not_averaged_as_tracked_at_the_end():
     recs = [truth(k, FAR, {0: [1.0, 1.0, 0.0, 0.0]} if k < 2 else {0: [1.0, 1.0, 0.0, 0.0], 1: [4.0, 1.0, 0, 0]})
             for k in range(4)]
     recs += [share("uav_0", k, [est(3, k, [1.0, 1.0, 0.0, 0.0])]) for k in range(4)]
     _, summary = compute_metrics(recs, BLIND)
-    # target 1 appears at step 2 and is never tracked: 2 steps to the end of the run
+    # target 1 appears at step 2 and is never tracked: counted as censored, the mean is target 0's
     assert summary["time_to_first_track_s"] == {"0": 0.0, "1": None}
-    assert summary["time_to_first_track_mean_s"] == pytest.approx(1.0)
+    assert summary["time_to_first_track_mean_s"] == 0.0
+    assert summary["time_to_first_track_censored"] == 1
+
+
+def test_an_undetected_target_is_censored_and_a_late_one_counts_from_its_appearance():
+    """Target 0 there from step 0, first seen at step 2; target 1 appears at step 2, seen at 3;
+    target 2 there all along and never seen; target 3 of the scenario never appears (not missed)."""
+    fps = [fp("uav_0", 0, (1.0, 1.0), (1.0, 1.0))]
+    seen_at = {2: (0,), 3: (1,)}
+    records = []
+    for k in range(5):
+        states = {0: [1.0, 1.0, 0, 0], 2: [9.0, 9.0, 0, 0]} | ({1: [1.5, 1.0, 0, 0]} if k >= 2 else {})
+        t, key, msg, n = truth(k, FAR, states, fps=fps)
+        records.append((t, key, dataclasses.replace(msg, detection_truth={"uav_0": seen_at.get(k, ())}), n))
+    _, summary = compute_metrics(records, dataclasses.replace(TINY, targets=TargetsConfig(count=4)))
+    assert summary["targets_detected"] == [0, 1]
+    assert summary["time_to_first_detection_s"] == {"0": 2.0, "1": 1.0, "2": None}
+    assert summary["targets_detected_count"] == 2 and summary["targets_undetected_count"] == 1
+    assert summary["time_to_first_detection_mean_s"] == pytest.approx(1.5)   # over the detected only
+    assert summary["time_to_first_detection_censored"] == 1
+    _, none = compute_metrics(records[:2], TINY)   # targets 0 and 2 there, neither seen yet
+    assert none["time_to_first_detection_mean_s"] is None and none["time_to_first_detection_censored"] == 2
 
 
 def _consistency_records(scale, n_steps=60, seed=0):

@@ -159,6 +159,21 @@ def test_the_built_in_links_study_runs_its_variants_and_draws_its_figure(tmp_pat
     assert bad.returncode == 2 and "built-in: links" in bad.stderr and not (tmp_path / "none").exists()
 
 
+def test_the_study_title_states_the_seeds_each_point_really_averages():
+    from experiments.study import study_title
+    from experiments.sweep import sweep_from_values
+
+    one = sweep_from_values([4], [0.0, 0.4], 1, steps=8)
+    assert study_title("links", one, [{"runs": 1}, {"runs": 1}]) == \
+        "links: 1 seed per point, 4 agents, 8 steps (mean, 95 % CI)"
+    ten = sweep_from_values([4], [0.0, 0.4], 10, steps=150)
+    assert study_title("links", ten, [{"runs": 10}, {"runs": 10}]).startswith("links: 10 seeds per point,")
+    # failed runs are left out of a point: the title says what the points hold
+    assert study_title("links", ten, [{"runs": 8}, {"runs": 10}]).startswith(
+        "links: 8-10 of 10 seeds per point (failed runs left out),")
+    assert study_title("links", ten, [{"runs": 9}, {"runs": 9}]).startswith("links: 9 of 10 seeds per point")
+
+
 @pytest.mark.parametrize("how,jobs", [("ctrl-c", 1), ("sigterm", 1), ("ctrl-c", 2), ("sigterm", 2)])
 def test_interrupting_a_sweep_ends_its_runs_and_starts_no_more(tmp_path, how, jobs, processes):
     import os

@@ -213,3 +213,25 @@ def test_a_bad_variant_names_its_field_and_value(tmp_path, variant, field, value
         load_sweep(path)
     msg = str(info.value)
     assert str(path) in msg and field in msg and value in msg, msg
+
+
+def test_a_censored_mean_carries_the_targets_it_left_out_into_the_aggregate_and_the_study_figure():
+    """The time to first detection is a mean over the detected targets: a cell sums the targets
+    its runs left out (censored), and the study figure marks those points open."""
+    from experiments.sweep import CENSORED_NOTE, study_figure
+
+    rows = [{"agents": 2, "loss": 0.0, "seed": s, "status": "ok", "time_to_first_detection_mean_s": v,
+             "time_to_first_detection_censored": c, "coverage_final": 0.5}
+            for s, v, c in ((1, 10.0, 0), (2, 20.0, 1), (3, None, 3))]
+    rows += [dict(r, loss=0.5, time_to_first_detection_censored=0) for r in rows[:2]]
+    agg = aggregate(rows, ["time_to_first_detection_mean_s", "coverage_final"])
+    first, second = agg
+    assert first["time_to_first_detection_mean_s_mean"] == 15.0 and first["time_to_first_detection_mean_s_n"] == 2
+    assert first["time_to_first_detection_mean_s_censored"] == 4
+    assert second["time_to_first_detection_mean_s_censored"] == 0
+    assert "coverage_final_censored" not in first
+    fig = study_figure(agg, ["time_to_first_detection_mean_s", "coverage_final"], "t")
+    ttd, cov = fig.axes[:2]
+    assert ttd.get_title() == CENSORED_NOTE and cov.get_title() == ""
+    open_points = [tuple(line.get_xydata()[0]) for line in ttd.lines if line.get_markerfacecolor() == "white"]
+    assert open_points == [(0.0, 15.0)]
