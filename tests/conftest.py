@@ -101,6 +101,20 @@ def run_world_and_agent(python: str | Path, common: list[str], endpoint: str, li
     return world, world_log, agent, agent_log
 
 
+def slowdown(window_s: float = 0.2) -> float:
+    """How much slower than when idle this machine runs a process now (>= 1): the larger of
+    the run queue per core (1-minute load average) and, measured over ``window_s``, the wall
+    time a busy loop takes per second of CPU it gets (2 where another job shares its core).
+    Realtime tests scale their leads and timeouts by it, so that a busy machine gives them
+    the margins an idle one does."""
+    wall0, cpu0 = time.perf_counter(), time.thread_time()
+    while time.perf_counter() - wall0 < window_s:
+        pass
+    share = (time.thread_time() - cpu0) / (time.perf_counter() - wall0)
+    queued = os.getloadavg()[0] / (os.cpu_count() or 1)
+    return max(1.0, queued, 1.0 / max(share, 0.05))
+
+
 def wait_for(predicate: Callable[[], bool], timeout_s: float) -> bool:
     """Poll ``predicate`` every 50 ms until it holds (True) or ``timeout_s`` passes (False)."""
     deadline = time.monotonic() + timeout_s

@@ -14,13 +14,16 @@ import csv
 import dataclasses
 import hashlib
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
 import tomllib
 
-from common.config import load_scenario, parse_scenario
+from common.config import dump_scenario, load_scenario, parse_scenario
 from experiments.launcher import RunOptions
 from experiments.twin import run_in_process
 
@@ -29,7 +32,7 @@ DEFAULT = ROOT / "experiments" / "scenarios" / "default.toml"
 
 # the metrics.csv columns of commit 14612db (before issue 12), and their sha256 over 80 steps
 # of the default scenario, seed 2 (loss 0 and 0.3: 1-2 targets tracked from step 7 on), computed on
-# that commit; `bytes` is left
+# that commit with numpy's AVX2 loops (recorded_platform_env); `bytes` is left
 # out (schema 4 carries a detection's index and the share's NIS)
 FIRST_LANDING_COLUMNS = (
     "step", "t_s", "coverage", "mission_achievement_team", "mission_achievement_uav_0", "mission_achievement_uav_1",
@@ -107,11 +110,31 @@ def scenario_with(path: Path, text: str, source: str):
     return parse_scenario(_merged(tomllib.loads(path.read_text()), tomllib.loads(text)), source)
 
 
+def recorded_platform_env() -> dict[str, str]:
+    """The environment that gives a new process the numeric platform the digests were recorded
+    on: numpy's ufunc loops no wider than AVX2 (its AVX-512 loops of exp, log, ... round
+    differently in the last bit, and a closed loop with loss amplifies that) and OpenBLAS's
+    Haswell kernels. Skips where this machine has no AVX2."""
+    from numpy._core import _multiarray_umath as umath
+
+    found = {f for f, on in umath.__cpu_features__.items() if on}
+    if not {"AVX2", "FMA3"} <= found:
+        pytest.skip("the digests were recorded with numpy's AVX2 loops; this machine has no AVX2")
+    wider = [f for f in umath.__cpu_dispatch__ if f in found and (f.startswith("AVX512") or f == "X86_V4")]
+    return {**os.environ, "NPY_DISABLE_CPU_FEATURES": " ".join(wider), "OPENBLAS_CORETYPE": "Haswell"}
+
+
 @pytest.mark.parametrize("loss", [0.0, 0.3])
 def test_identities_with_the_first_landings_settings_give_its_run(tmp_path, loss):
     sc = scenario_with(DEFAULT, FIRST_LANDING_SETTINGS, "first-landing.toml")
     sc = sc.with_overrides(steps=80, seed=2, loss=loss)
-    _, out = twin_run(tmp_path, f"first-{loss}", sc)
+    path, out = tmp_path / "first-landing.toml", tmp_path / f"first-{loss}"
+    dump_scenario(sc, path)
+    # a new process: numpy picks its loops when it is first imported
+    done = subprocess.run([sys.executable, "-m", "experiments", "run", "--in-process", "--scenario", str(path),
+                           "--out", str(out), "--no-plots", "--no-progress"], env=recorded_platform_env(),
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
     assert columns_digest(out / "metrics.csv", FIRST_LANDING_COLUMNS) == FIRST_LANDING_DIGESTS[loss]
     # and the thesis defaults (issue 12 item 7) do change the run: the digest is not vacuous
     sc_now = load_scenario(DEFAULT).with_overrides(steps=80, seed=2, loss=loss)

@@ -242,19 +242,21 @@ def test_a_lab_free_install_flies_the_stand_in_over_mavlink(lab_free_venv, tmp_p
 
     from common.config import dump_scenario, load_scenario
     from common.session import free_port
-    from conftest import wait_for
+    from conftest import slowdown, wait_for
     from experiments.launcher import free_udp_port
 
     python = lab_free_venv / "bin" / "python"
     helped = _run([lab_free_venv / "bin" / "swarmtrack", "sim-vehicle", "--help"], cwd=tmp_path)
     assert helped.returncode == 0 and "--mavlink" in helped.stdout, helped.stderr
+    # realtime: on a busy machine the processes start, and the stand-in answers, that much slower
+    slow = slowdown()
     sc = load_scenario(SMALL).with_overrides(agents=1, targets=1, steps=8, seed=3)
     path = tmp_path / "onboard.toml"
-    dump_scenario(dataclasses.replace(sc, dt_s=0.5), path)
+    dump_scenario(dataclasses.replace(sc, dt_s=0.5 * slow), path)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     mesh = ["--run", f"t-onboard-{uuid.uuid4().hex[:8]}", "--scenario", str(path), "--connect", endpoint]
     port = free_udp_port()
-    epoch = repr(time.time() + 6.0)
+    epoch = repr(time.time() + 6.0 * slow)
     procs = []
     logs = {name: tmp_path / f"{name}.log" for name in ("router", "vehicle", "agent")}
 
@@ -273,10 +275,10 @@ def test_a_lab_free_install_flies_the_stand_in_over_mavlink(lab_free_venv, tmp_p
                         tmp_path)
         agent = start("agent", [python, "-m", "agent", "--id", "uav_0", *mesh, "--realtime", "--vehicle", "mavlink",
                                 "--mavlink", f"udpout:127.0.0.1:{port}", "--sensor", "detector", "--epoch-s", epoch,
-                                "--linger-s", "1"], tmp_path)
+                                "--mavlink-timeout-s", repr(1.0 * slow), "--linger-s", "1"], tmp_path)
         # bounded: the run is 8 steps of 0.5 s from the epoch, 6 s ahead; a vehicle that ends early
         # (an error) leaves the agent without state, so stop waiting for it then
-        assert wait_for(lambda: vehicle.poll() is not None, 60), "the stand-in did not end"
+        assert wait_for(lambda: vehicle.poll() is not None, 60 * slow), "the stand-in did not end"
         assert vehicle.returncode == 0, logs["vehicle"].read_text()[-2000:]
         agent.wait(timeout=30)
     finally:

@@ -23,6 +23,7 @@ from common import codec, keys
 from common.messages import Footprint, Header, MissionWeights, Sense
 from common.config import load_scenario
 from experiments.launcher import RunContext, RunOptions, launch
+from conftest import slowdown
 
 # 3 agents, 2 targets on a 1200 m x 800 m region (96 x 64 grid); with seed 13 both targets
 # are found within 60 steps (runs are deterministic, so this holds on every machine)
@@ -408,8 +409,8 @@ def test_in_realtime_a_restarted_agent_rejoins_with_a_peers_map(tmp_path):
             events["restarted"] = ctx.restart_agent("uav_2")
 
     # 0.05 s steps: the new process (forked by the fork server, a fraction of a second to join
-    # on a loaded machine) has some 3.5 s to join
-    sc = dataclasses.replace(scenario(steps=80), dt_s=0.05)
+    # on an idle machine) has some 3.5 s to join, times how busy the machine is
+    sc = dataclasses.replace(scenario(steps=round(80 * slowdown())), dt_s=0.05)
     run = f"t-rtrestart-{uuid.uuid4().hex[:8]}"
     out = tmp_path / run
     summary = launch(RunOptions(scenario=sc, run=run, out_dir=out, progress=False, plots=False, realtime=True,

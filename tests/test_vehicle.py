@@ -15,7 +15,7 @@ from agent import receive
 from agent.vehicle import (DetectorSensor, OnboardConfig, OnboardPorts, PlacedReport, footprint_at, map_positions,
                            merge_detections, place_report)
 from agent.mavlink import MavlinkConfig
-from common import codec
+from common import codec, keys
 from common.config import CameraConfig, load_scenario
 from common.edges import EdgeCounters
 from common.messages import DetectionReport, Header
@@ -143,6 +143,8 @@ def test_the_agent_process_drops_and_counts_what_its_detector_sends(tmp_path):
         ap = tm.Autopilot(mport, start_ned=(20.0, -30.0))   # scenario (-30, 20)
         det = tm.Detector(router, run, ap)
         _, proc = tm._agent(tmp_path, zport, mport, run=run)
+        shares: list[float] = []
+        share_sub = router.declare_subscriber(keys.share(run, "uav_0"), lambda _: shares.append(time.monotonic()))
         try:
             assert tm._wait(lambda: len(ap.setpoints) >= 3 or proc.poll() is not None, 60), "no setpoint"
             det.extra += [det.report("camera", [[10.0, 0.0], [500.0, 0.0]], [4.0, 4.0], [0, 1]),   # 1 out
@@ -150,9 +152,13 @@ def test_the_agent_process_drops_and_counts_what_its_detector_sends(tmp_path):
                           b"\x00\x01not msgpack", b"\x00" * 100_000,
                           det.report("map", [[-30.0, 20.0]], [4.0], [3], sender="uav_7")]
             assert tm._wait(lambda: not det.extra, 5)
-            time.sleep(1.5)  # two steps of 0.5 s take them
+            # a step reads the reports that came before it began: two whole steps after the last
+            # one was put have taken every report in, however slow the machine
+            sent = len(shares)
+            assert tm._wait(lambda: len(shares) >= sent + 3 or proc.poll() is not None, 60), "the agent stopped"
         finally:
             out = tm._end(proc)
+            share_sub.undeclare()
             det.close()
             ap.close()
     m = re.search(r"detector: reports (\d+), malformed (\d+), refused (\d+), unplaced (\d+), detections (\d+), "
