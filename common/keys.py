@@ -1,4 +1,4 @@
-"""Zenoh key space of one run (DESIGN.md "Key space"): every key lives under ``swarmtrack/<run>``.
+"""Zenoh key space of one run (docs/architecture.md, "Key space"): every key lives under ``swarmtrack/<run>``.
 
 ::
 

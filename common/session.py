@@ -2,7 +2,7 @@
 that opens Zenoh sessions.
 
 Defaults that keep a run on loopback (Zenoh's own defaults leak onto the network, see
-ZENOH-NOTES.md):
+docs/zenoh.md):
 
 - multicast scouting OFF unless asked for (Zenoh turns it on in every mode);
 - a peer with no listen endpoint listens on ``tcp/127.0.0.1:0`` (Zenoh: ``tcp/[::]:0``), a router
@@ -27,7 +27,7 @@ when true, ``lease_ms`` when not None, and ``mode``). The loopback defaults abov
 what the file leaves unset.
 
 Secure profile (``MeshConfig.tls``, ``--tls-dir DIR --tls-name NAME``): mutual TLS with a fleet
-CA (ZENOH-NOTES.md, "Security"). Every endpoint must then be ``tls/`` (or ``quic/``): a plain
+CA (docs/zenoh.md, "TLS"). Every endpoint must then be ``tls/`` (or ``quic/``): a plain
 ``tcp``/``udp`` one is refused, and a secure peer or router with no listen endpoint listens on
 ``tls/127.0.0.1:0`` / ``tls/127.0.0.1:7447``, never on Zenoh's plain default. Keys are given as
 FILES, never inline (Zenoh logs inline keys when a connection fails); a key file that the group
@@ -283,7 +283,7 @@ def zenoh_config(mc: MeshConfig) -> zenoh.Config:
 
 
 def _insert_tls(conf: zenoh.Config, mc: MeshConfig) -> None:
-    """The mTLS settings of ZENOH-NOTES.md "Security", after checking the files; every
+    """The mTLS settings of docs/zenoh.md "TLS", after checking the files; every
     endpoint of the result (a ``config_file``'s too) must be secure."""
     tls = mc.tls
     _check_tls_files(tls)

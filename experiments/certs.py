@@ -4,7 +4,7 @@ A fleet directory holds ``ca.pem`` and ``ca.key`` (the CA, :func:`init_ca`) and,
 ``<name>.pem`` and ``<name>.key`` signed by it (:func:`issue`); :func:`tls_files` gives a
 node's three files as the :class:`common.session.TlsFiles` a session opens with. The
 certificate's common name is the node's name: the subject of its access rules
-(``common.access``). What Zenoh 1.10 needs of them (ZENOH-NOTES.md, "Security"): P-256 keys,
+(``common.access``). What Zenoh 1.10 needs of them (docs/zenoh.md, "TLS"): P-256 keys,
 v3 extensions, the clientAuth extended key usage to connect and serverAuth to listen (every
 leaf here carries both, so one pair serves a client, a peer and a router), and for a router
 a subject alternative name for the address clients connect to (``127.0.0.1`` and

@@ -2,7 +2,7 @@
 
 ``python -m experiments.forkserver --preload agent.node --preload world.node`` imports the
 named modules once (numpy, scipy's parts, msgspec, zenoh's Python module, the cores), opens
-NO Zenoh session (ZENOH-NOTES.md: never fork after a session is open; importing ``zenoh`` and
+NO Zenoh session (docs/zenoh.md: never fork after a session is open; importing ``zenoh`` and
 building a ``zenoh.Config`` start no runtime and no thread, checked at start-up: the server
 refuses to fork with more than one thread), freezes the garbage collector's view of what it
 imported (``gc.freeze``: the children's collections then never write to those shared pages),

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 IP_TIMEOUT_S = 10.0
-# iproute2's "radio-like" cap of ONBOARD-NOTES.md: 2 Mbit/s, 32 kbit bucket, 200 ms queue
+# iproute2's "radio-like" cap of docs/onboard.md: 2 Mbit/s, 32 kbit bucket, 200 ms queue
 RADIO_TBF = ("rate", "2mbit", "burst", "32kbit", "latency", "200ms")
 
 

@@ -1,4 +1,4 @@
-"""The dependency rules of DESIGN.md, read from the source's imports."""
+"""The dependency rules of docs/architecture.md ("Layering"), read from the source's imports."""
 
 from __future__ import annotations
 
