@@ -109,7 +109,7 @@ def test_no_tracked_file_points_outside_the_repository():
 
 
 def test_the_outside_check_sees_each_kind_of_reference(tmp_path):
-    names = "../shared/x.md", "DESIGN" + ".md", "ZENOH-NOTES" + ".md", "ONBOARD-NOTES" + ".md"
+    names = ".." + "/shared/x.md", "DESIGN" + ".md", "ZENOH-NOTES" + ".md", "ONBOARD-NOTES" + ".md"
     for i, name in enumerate(names):
         (tmp_path / f"f{i}.py").write_text(f'"""see {name}"""\n')
     (tmp_path / "clean.md").write_text("see docs/architecture.md\n")
