@@ -183,7 +183,8 @@ def test_the_unit_file_in_the_repo_is_the_generated_one():
 def test_the_printed_unit_runs_this_interpreter_with_placeholders_for_what_is_missing():
     out = _run([sys.executable, "-m", "agent", "--print-systemd-unit"], cwd=ROOT)
     assert out.returncode == 0, out.stderr
-    assert out.stdout == service.systemd_unit(python=sys.executable)
+    code_dir = str(Path(service.__file__).resolve().parent)
+    assert out.stdout == service.systemd_unit(python=sys.executable, code_dir=code_dir)
     lines = dict(line.split("=", 1) for line in out.stdout.splitlines() if "=" in line and not line.startswith("#"))
     assert lines["Restart"] == "on-failure" and lines["KillSignal"] == "SIGTERM"
     assert lines["User"] not in ("root", "0") and lines["StandardOutput"] == "journal"

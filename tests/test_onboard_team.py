@@ -159,7 +159,7 @@ def test_sigterm_to_the_launcher_ends_every_process(processes, tmp_path):
     assert len(pids) == 6
     proc.send_signal(signal.SIGTERM)
     text, _ = proc.communicate(timeout=60)
-    assert proc.returncode == 1 and "SIGTERM" in text, text
+    assert proc.returncode == 128 + signal.SIGTERM and "SIGTERM" in text, text
     assert all(_gone(pid) for pid in pids.values()), {k: p for k, p in pids.items() if not _gone(p)}
     exits = json.loads((out / "logs" / "exits.json").read_text())
     assert exits == dict.fromkeys(exits, 0) and len(exits) == 6   # each one stopped on SIGTERM itself

@@ -42,7 +42,8 @@ def files(tmp_path_factory) -> dict[str, str]:
     for a in load_scenario(SMALL).agent_ids():
         (fleet / f"{a}.pem").write_text("")
         (fleet / f"{a}.key").touch(mode=0o600)
-    (d / "zenoh.json5").write_text("{}\n")
+    # a file of the user's own sets where to connect (the unit then gives no --connect)
+    (d / "zenoh.json5").write_text('{ connect: { endpoints: ["tls/192.0.2.1:7447"] } }\n')
     return {"fleet": str(fleet), "zenoh": str(d / "zenoh.json5")}
 
 
