@@ -25,6 +25,23 @@ if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
     signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
+@pytest.fixture(autouse=True)
+def _processes_are_marked(request, monkeypatch):
+    """A test that starts an OS process must be marked ``processes`` (or ``install``), so that
+    ``-m 'not processes'`` really is the quick part: elsewhere starting one fails the test."""
+    if request.node.get_closest_marker("processes") or request.node.get_closest_marker("install"):
+        yield
+        return
+    real_init = subprocess.Popen.__init__
+
+    def refused(self, args, *a, **kw):
+        raise AssertionError(f"{request.node.nodeid} starts a process ({args!r}): mark it processes")
+
+    monkeypatch.setattr(subprocess.Popen, "__init__", refused)
+    yield
+    monkeypatch.setattr(subprocess.Popen, "__init__", real_init)
+
+
 class Processes:
     """What a test started: its ``swarmtrack`` commands and the PIDs of their children."""
 

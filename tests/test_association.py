@@ -43,6 +43,7 @@ def test_odd_and_large_dof_quantiles_are_scipy_stats_to_the_bit(p, k):
     assert A._chi2_ppf(p, dof) == float(chi2.ppf(p, dof))
 
 
+@pytest.mark.processes
 def test_gates_and_bands_do_not_import_scipy_stats():
     """A step's gates and NIS bands (even dof) come from the closed form: an agent process does
     not load scipy.stats (about 25 MiB) in the middle of a step."""

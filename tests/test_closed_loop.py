@@ -124,6 +124,7 @@ def recorded_platform_env() -> dict[str, str]:
     return {**os.environ, "NPY_DISABLE_CPU_FEATURES": " ".join(wider), "OPENBLAS_CORETYPE": "Haswell"}
 
 
+@pytest.mark.processes
 @pytest.mark.parametrize("loss", [0.0, 0.3])
 def test_identities_with_the_first_landings_settings_give_its_run(tmp_path, loss):
     sc = scenario_with(DEFAULT, FIRST_LANDING_SETTINGS, "first-landing.toml")

@@ -396,6 +396,7 @@ def test_reference_names_every_field_and_its_examples_load(tmp_path):
         load_scenario(path)
 
 
+@pytest.mark.processes
 def test_reference_command_prints_the_reference():
     out = subprocess.run([sys.executable, "-m", "common.config", "--reference"], cwd=ROOT, capture_output=True,
                          text=True, check=True).stdout

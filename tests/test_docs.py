@@ -101,6 +101,7 @@ def missing_links(doc: Path) -> list[str]:
     return bad
 
 
+@pytest.mark.processes
 def test_no_tracked_file_points_outside_the_repository():
     files = tracked_files()
     assert "README.md" in files
@@ -144,3 +145,23 @@ def test_the_path_check_finds_wrong_paths_and_ignores_what_is_no_path():
         "../outside/x.md"]
     assert missing_paths(text) == ["agent/nodes.py", "tests/test_docs.py::no_such_test", "tests/test_docs.py:99999",
                                    "experiments/scenario/", "seeds/thesis.txt", "../outside/x.md"]
+
+
+def _requirement_names(requirements: list[str]) -> set[str]:
+    return {re.match(r"[A-Za-z0-9._-]+", r).group(0).lower() for r in requirements}
+
+
+def test_the_readme_names_exactly_the_packages_each_install_brings():
+    """The onboard paragraph lists the runtime dependencies and the lab extra by name: each list
+    is the one ``pyproject.toml`` declares (a package added to one and not the other fails)."""
+    import tomllib
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    text = " ".join((ROOT / "README.md").read_text().split())
+    runtime = re.search(r"`python -m world` import \(([^)]*)\)", text)
+    lab = re.search(r"need the `lab` extra \(([^:]*):", text)
+    assert runtime and lab, "the README's onboard paragraph no longer lists the packages"
+    listed_runtime = {w.strip(" ,").lower() for w in re.split(r",|\band\b", runtime.group(1).split(" for ")[0])}
+    listed_lab = {w.strip().lower() for w in lab.group(1).split(",")}
+    assert listed_runtime - {""} == _requirement_names(project["dependencies"])
+    assert listed_lab == _requirement_names(project["optional-dependencies"]["lab"])

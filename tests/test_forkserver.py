@@ -60,6 +60,7 @@ def node_module(tmp_path, monkeypatch):
     return name, env
 
 
+@pytest.mark.processes
 def test_children_are_processes_of_their_own_ended_by_pid(tmp_path, node_module):
     name, env = node_module
     warm = name.replace("fsnode_", "fswarm_")
@@ -99,6 +100,7 @@ def _comm(pid: int) -> str:
     return Path(f"/proc/{pid}/comm").read_text().rstrip("\n")
 
 
+@pytest.mark.processes
 def test_each_child_and_the_server_have_their_own_name_in_ps(tmp_path, node_module):
     """Not ``python3`` N times: ``ps`` and ``top`` show whose process it is (the kernel keeps 15 bytes)."""
     name, env = node_module
@@ -120,6 +122,7 @@ def test_each_child_and_the_server_have_their_own_name_in_ps(tmp_path, node_modu
         server.close()
 
 
+@pytest.mark.processes
 def test_a_childs_exit_code_and_a_bad_module_are_reported(tmp_path, node_module):
     _, env = node_module
     server = ForkServer([], env, tmp_path / "server.log")
@@ -132,6 +135,7 @@ def test_a_childs_exit_code_and_a_bad_module_are_reported(tmp_path, node_module)
         server.close()
 
 
+@pytest.mark.processes
 def test_an_exit_event_is_set_by_each_childs_exit_and_by_the_servers_end(tmp_path, node_module):
     """The launcher's run loop waits on this event instead of polling its children."""
     name, env = node_module
@@ -153,6 +157,7 @@ def test_an_exit_event_is_set_by_each_childs_exit_and_by_the_servers_end(tmp_pat
     assert late.is_set()
 
 
+@pytest.mark.processes
 def test_a_server_that_cannot_import_its_preload_fails_to_start(tmp_path, node_module):
     _, env = node_module
     with pytest.raises(ForkServerError, match="did not start"):
@@ -160,6 +165,7 @@ def test_a_server_that_cannot_import_its_preload_fails_to_start(tmp_path, node_m
     assert "No module named" in (tmp_path / "server.log").read_text()
 
 
+@pytest.mark.processes
 def test_a_server_started_without_waiting_is_ready_when_asked_or_at_the_first_spawn(tmp_path, node_module):
     """The launcher opens its router while the server imports (``wait=False``)."""
     name, env = node_module
@@ -191,6 +197,7 @@ time.sleep(120)
 """
 
 
+@pytest.mark.processes
 @pytest.mark.parametrize("victim", ["launcher", "server"])
 def test_children_stop_when_the_launcher_or_the_server_is_killed_outright(tmp_path, node_module, victim):
     name, env = node_module

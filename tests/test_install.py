@@ -135,6 +135,7 @@ def test_a_lab_free_install_runs_the_agent_and_the_world(lab_free_venv, tmp_path
     assert "Traceback" not in ran.stderr and not (tmp_path / "runs").exists()
 
 
+@pytest.mark.processes
 def test_the_agent_and_the_world_load_nothing_of_the_lab_even_where_it_is_installed():
     """In this venv the lab is installed: nothing on the agent's or world's path may load it."""
     probe = ("import sys, runpy\n"
@@ -180,6 +181,7 @@ def test_the_unit_file_in_the_repo_is_the_generated_one():
     assert (ROOT / "docs" / service.UNIT_NAME).read_text() == service.systemd_unit()
 
 
+@pytest.mark.processes
 def test_the_printed_unit_runs_this_interpreter_with_placeholders_for_what_is_missing():
     out = _run([sys.executable, "-m", "agent", "--print-systemd-unit"], cwd=ROOT)
     assert out.returncode == 0, out.stderr
@@ -193,6 +195,7 @@ def test_the_printed_unit_runs_this_interpreter_with_placeholders_for_what_is_mi
                                   "--tls-dir /etc/swarmtrack/tls")
 
 
+@pytest.mark.processes
 def test_the_unit_takes_the_options_given_and_quotes_them_for_systemd():
     out = _run([sys.executable, "-m", "agent", "--print-systemd-unit", "--id", "uav_3", "--realtime",
                 "--scenario", "/etc/swarm track/50%.toml", "--zenoh-config", "/etc/z.json5"], cwd=ROOT)
@@ -207,6 +210,7 @@ def test_the_unit_takes_the_options_given_and_quotes_them_for_systemd():
     assert "--tls-dir" not in service.agent_argv(["--zenoh-config", "/etc/z.json5"])
 
 
+@pytest.mark.processes
 def test_a_misspelt_option_is_refused_before_a_unit_is_printed():
     out = _run([sys.executable, "-m", "agent", "--print-systemd-unit", "--sceanrio", "s.toml"], cwd=ROOT)
     assert out.returncode == 2 and "--sceanrio" in out.stderr and out.stdout == ""
@@ -214,6 +218,7 @@ def test_a_misspelt_option_is_refused_before_a_unit_is_printed():
     assert out.returncode == 2 and "--exit-with-parent" in out.stderr and out.stdout == ""
 
 
+@pytest.mark.processes
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze is not installed")
 def test_systemd_accepts_the_printed_unit(tmp_path):
     unit = tmp_path / service.UNIT_NAME

@@ -34,6 +34,7 @@ def _ppid(log: Path) -> int:
     raise AssertionError(f"no lifecycle line in {log}")
 
 
+@pytest.mark.processes
 def test_a_lockstep_run_through_the_fork_server_is_the_run_without_it(tmp_path):
     forked, spawned = _run(tmp_path, True), _run(tmp_path, False)
     assert (forked / "metrics.csv").read_bytes() == (spawned / "metrics.csv").read_bytes()

@@ -43,6 +43,7 @@ time.sleep(120)
 """
 
 
+@pytest.mark.processes
 @pytest.mark.skipif(not Path("/proc").is_dir(), reason="reads /proc")
 @pytest.mark.parametrize("how", ["kernel", "poll"])
 def test_a_node_stops_as_on_sigterm_when_its_parent_is_killed(tmp_path, how):
@@ -67,6 +68,7 @@ def test_a_node_stops_as_on_sigterm_when_its_parent_is_killed(tmp_path, how):
     assert wait_for(lambda: pid_gone(node_pid), 15)
 
 
+@pytest.mark.processes
 def test_a_node_whose_starter_ended_before_it_was_ready_stops_at_once(tmp_path):
     # the starter's PID (here one that is not the node's parent: as if the starter had died and
     # the node been re-parented before it called stop_event)
@@ -80,6 +82,7 @@ def test_a_node_whose_starter_ended_before_it_was_ready_stops_at_once(tmp_path):
     assert stopped.read_text() == "stopped"
 
 
+@pytest.mark.processes
 def test_without_exit_with_parent_nothing_watches_the_parent():
     code = ("import json, threading, common.lifecycle as lc; s = lc.stop_event(False); "
             "print(json.dumps([s.is_set(), [t.name for t in threading.enumerate()]]))")
@@ -89,6 +92,7 @@ def test_without_exit_with_parent_nothing_watches_the_parent():
     assert json.loads(out.stdout) == [False, ["MainThread", "stop-signals"]]
 
 
+@pytest.mark.processes
 def test_sigterm_sets_the_stop_event():
     code = ("import os, signal, common.lifecycle as lc; s = lc.stop_event(False); "
             "os.kill(os.getpid(), signal.SIGTERM); print(s.wait(10))")
@@ -96,6 +100,7 @@ def test_sigterm_sets_the_stop_event():
     assert out.stdout.strip() == "True", out.stderr
 
 
+@pytest.mark.processes
 def test_the_parent_death_signal_is_set_on_linux():
     if not sys.platform.startswith("linux"):
         pytest.skip("Linux only")
@@ -106,6 +111,7 @@ def test_the_parent_death_signal_is_set_on_linux():
     assert out.stdout.strip() == str(int(signal.SIGTERM)), out.stderr
 
 
+@pytest.mark.processes
 def test_a_node_whose_shutdown_hangs_exits_after_the_grace():
     """Asked to stop, a node whose close never returns (here: a long sleep after the stop)
     ends by itself STOP_GRACE_S later, with code 0 and a warning, instead of outliving its run."""
@@ -118,6 +124,7 @@ def test_a_node_whose_shutdown_hangs_exits_after_the_grace():
     assert STOP_GRACE_S <= took < STOP_GRACE_S + 20
 
 
+@pytest.mark.processes
 def test_sigterm_from_outside_stops_a_node_with_threads_older_than_its_stop_event():
     """A thread started before ``stop_event`` (OpenBLAS starts its own at the numpy import)
     does not block the stop signals, so the kernel may give SIGTERM to it: the node must still

@@ -373,6 +373,7 @@ def _end(proc) -> str:
     return out
 
 
+@pytest.mark.processes
 def test_the_agent_flies_the_autopilot_with_acceleration_setpoints_and_stops_on_link_loss(tmp_path):
     zport, mport = free_port(), free_port()
     run = f"mav-{uuid.uuid4().hex[:6]}"
@@ -427,6 +428,7 @@ def test_the_agent_flies_the_autopilot_with_acceleration_setpoints_and_stops_on_
     assert proc.returncode == 0, out[-3000:]
 
 
+@pytest.mark.processes
 def test_velocity_setpoints_carry_the_velocity_mask(tmp_path):
     zport, mport = free_port(), free_port()
     run = f"mav-{uuid.uuid4().hex[:6]}"
@@ -446,6 +448,7 @@ def test_velocity_setpoints_carry_the_velocity_mask(tmp_path):
     assert proc.returncode == 0, out[-3000:]
 
 
+@pytest.mark.processes
 def test_no_arm_and_no_mode_change_unless_asked(tmp_path):
     """Every message the agent sent the autopilot in a run: heartbeats and setpoints only."""
     zport, mport = free_port(), free_port()

@@ -466,6 +466,7 @@ def test_detections_without_identity_count_for_the_target_the_truth_names():
     assert summary["time_to_first_detection_s"]["1"] is None
 
 
+@pytest.mark.processes
 def test_the_bands_are_scipy_stats_quantiles_to_the_bit_without_importing_it():
     """``_band`` computes ``chi2.ppf`` as scipy.stats does (``2 gammaincinv(k / 2, p)``), so the
     summaries are what they were with scipy.stats; and the run's analysis never imports it."""

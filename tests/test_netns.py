@@ -30,6 +30,9 @@ from netns_util import (RADIO_TBF, Host, NetnsError, TwoHosts, namespace_of, pid
                         unavailable_reason, wait_exec, wait_for_text)
 from netns_router import READY
 
+# every test here starts routers and nodes inside namespaces of its own
+pytestmark = pytest.mark.processes
+
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ROOT / "tests" / "data" / "small.toml"
 STEPS = 20

@@ -111,6 +111,7 @@ def _tracking(out: Path) -> dict[int, tuple[int, np.ndarray]]:
     return result
 
 
+@pytest.mark.processes
 def test_three_agents_with_stand_in_vehicles_find_and_track_the_targets(processes, tmp_path):
     proc, out = _start(processes, tmp_path, "onboard")
     text, _ = proc.communicate(timeout=240)
@@ -152,6 +153,7 @@ def test_three_agents_with_stand_in_vehicles_find_and_track_the_targets(processe
             f"errors {np.round(errors, 1).tolist()}")
 
 
+@pytest.mark.processes
 def test_sigterm_to_the_launcher_ends_every_process(processes, tmp_path):
     proc, out = _start(processes, tmp_path, "onboard_term")
     processes.wait_started(proc, lambda: [out / "recording.bin"], timeout_s=90)

@@ -90,6 +90,7 @@ def test_the_summary_says_what_cpu_each_role_used(baseline):
     assert 0 < cpu["agent_anon_mib"] < cpu["agent_rss_max_mib"]
 
 
+@pytest.mark.processes
 def test_same_seed_gives_the_same_run(baseline, tmp_path):
     summary_a, out_a = baseline
     summary_b, out_b = run_once(tmp_path, "again", scenario())
@@ -105,6 +106,7 @@ def test_no_loss_gives_identical_maps(baseline):
     assert summary["map_divergence_final"] == 0.0
 
 
+@pytest.mark.processes
 def test_lockstep_stays_exact_while_both_cores_are_busy(tmp_path):
     import subprocess
     import sys
@@ -128,6 +130,7 @@ def test_lockstep_stays_exact_while_both_cores_are_busy(tmp_path):
     assert summary["lost_agents"] == []
 
 
+@pytest.mark.processes
 def test_total_loss_applies_no_peer_footprint(tmp_path):
     summary, out = run_once(tmp_path, "loss1", scenario(loss=1.0))
     assert summary["messages"]["delivered"] == 0
@@ -138,6 +141,7 @@ def test_total_loss_applies_no_peer_footprint(tmp_path):
     assert all(stats["delivered"] == 0 for per_agent in links.values() for stats in per_agent.values())
 
 
+@pytest.mark.processes
 def test_partial_loss_drops_a_binomial_fraction(tmp_path):
     p = 0.3
     summary, _ = run_once(tmp_path, "loss03", scenario(loss=p, steps=80))
@@ -148,6 +152,7 @@ def test_partial_loss_drops_a_binomial_fraction(tmp_path):
     assert lo <= m["dropped"] <= hi, (m, lo, hi)
 
 
+@pytest.mark.processes
 def test_scenario_link_overrides_and_a_scheduled_change_hold_exactly(tmp_path):
     import dataclasses
 
@@ -168,6 +173,7 @@ def test_scenario_link_overrides_and_a_scheduled_change_hold_exactly(tmp_path):
     assert (out / "logs" / "uav_2.log").read_text().count("step 30: fault model now") == 1
 
 
+@pytest.mark.processes
 def test_a_killed_agent_leaves_the_roster_and_the_run_completes(tmp_path):
     killed = {}
 
@@ -188,6 +194,7 @@ def test_a_killed_agent_leaves_the_roster_and_the_run_completes(tmp_path):
     assert set(summary["map_digests"]) >= {"uav_0", "uav_2"}
 
 
+@pytest.mark.processes
 def test_a_killed_and_restarted_agent_rejoins_and_steers_its_vehicle_again(tmp_path):
     events = {}
 
@@ -233,6 +240,7 @@ def test_a_killed_and_restarted_agent_rejoins_and_steers_its_vehicle_again(tmp_p
     assert launch["commands"]["uav_1"][1:5] == ["-m", "agent", "--id", "uav_1"]
 
 
+@pytest.mark.processes
 def test_a_scenario_crash_schedule_kills_and_restarts_an_agent(tmp_path):
     import dataclasses
 
@@ -258,6 +266,7 @@ def test_a_scenario_crash_schedule_kills_and_restarts_an_agent(tmp_path):
     assert len(set(summary["map_digests"].values())) == 1
 
 
+@pytest.mark.processes
 def test_garbage_on_agent_keys_is_counted_and_changes_nothing(baseline, tmp_path):
     import msgpack  # only to forge a wrong-schema message in the test
 
@@ -309,6 +318,7 @@ def test_every_child_exits_cleanly_on_sigterm_at_the_end(baseline):
     assert exits == {"uav_0": 0, "uav_1": 0, "uav_2": 0, "world": 0}
 
 
+@pytest.mark.processes
 def test_a_crashing_agent_ends_the_run_with_an_error_naming_it(tmp_path):
     from experiments.launcher import RunFailed
 
@@ -321,6 +331,7 @@ def test_a_crashing_agent_ends_the_run_with_an_error_naming_it(tmp_path):
         assert not Path(f"/proc/{pid}").exists(), who
 
 
+@pytest.mark.processes
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
 def test_interrupting_the_launcher_ends_every_child(tmp_path, sig, processes):
     import subprocess
@@ -339,6 +350,7 @@ def test_interrupting_the_launcher_ends_every_child(tmp_path, sig, processes):
         assert not Path(f"/proc/{pid}").exists(), who
 
 
+@pytest.mark.processes
 def test_children_stop_by_themselves_when_the_launcher_is_killed_outright(tmp_path, processes):
     import subprocess
     import sys
@@ -364,6 +376,7 @@ def test_children_stop_by_themselves_when_the_launcher_is_killed_outright(tmp_pa
     assert not alive, f"still running after the launcher died: {alive}"
 
 
+@pytest.mark.processes
 def test_a_world_and_an_agent_started_by_hand_run_and_both_end_by_themselves(tmp_path):
     import sys
 
@@ -382,6 +395,7 @@ def test_a_world_and_an_agent_started_by_hand_run_and_both_end_by_themselves(tmp
     assert agent.returncode == 0 and "run over" in agent_log and "20 steps" in agent_log, agent_log
 
 
+@pytest.mark.processes
 def test_realtime_paces_steps_by_the_wall_clock(tmp_path):
     import dataclasses
 
@@ -395,6 +409,7 @@ def test_realtime_paces_steps_by_the_wall_clock(tmp_path):
     assert summary["coverage_final"] > 0.0
 
 
+@pytest.mark.processes
 def test_in_realtime_a_restarted_agent_rejoins_with_a_peers_map(tmp_path):
     import dataclasses
 

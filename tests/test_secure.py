@@ -173,6 +173,7 @@ def test_tls_options_of_the_nodes_command_lines(tmp_path):
                                                 "--tls-name", "uav_3"]))
 
 
+@pytest.mark.processes
 def test_an_agent_takes_its_own_certificate_and_says_in_one_line_what_fails(tmp_path):
     """``--tls-name`` defaults to ``--id`` and may not differ from it (the router would drop
     everything the agent sends); a refused configuration exits 2, a mesh that cannot be
@@ -343,6 +344,7 @@ def test_no_key_material_in_a_secure_runs_folder_or_logs(forged):
     assert stat.S_IMODE((fleet / "uav_1.key").stat().st_mode) == 0o600
 
 
+@pytest.mark.processes
 def test_the_operators_certificate_changes_a_secure_runs_faults(tmp_path):
     from experiments.inject import main as inject
 

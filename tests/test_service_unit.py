@@ -188,6 +188,7 @@ def _verify(unit_text: str, tmp_path: Path) -> list[str]:
     ["--mode", "peer", "--listen", "tls/0.0.0.0:7447", "--vehicle", "mavlink", "--mavlink", "/dev/ttyACM0"],
     ["--zenoh-config", "/etc/z.json5", "--scenario", "/tmp/s.toml"],
 ], ids=["template", "quoted", "onboard-peer", "own-zenoh-in-tmp"])
+@pytest.mark.processes
 def test_systemd_reads_the_unit_without_a_complaint(tmp_path, options):
     problems = _verify(service.systemd_unit(options, python=sys.executable), tmp_path)
     assert not problems, problems

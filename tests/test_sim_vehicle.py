@@ -314,6 +314,7 @@ def test_detection_reports_and_truths_follow_the_worlds_targets(px4, mesh, tmp_p
                 np.testing.assert_array_equal(by_step[k].target_states[tid], s)
 
 
+@pytest.mark.processes
 def test_ardupilot_heartbeat_and_require_arm(mesh, tmp_path):
     reports: list = []
     sub = mesh[2].declare_subscriber(keys.detections("sv_ardu", "uav_0"),

@@ -51,6 +51,7 @@ def test_run_command_prints_the_summary_and_writes_the_run_folder(finished_run):
     assert load_scenario(finished_run / "scenario.toml").steps == 40
 
 
+@pytest.mark.processes
 def test_replay_reproduces_the_live_summary_exactly(finished_run):
     proc = swarmtrack("replay", str(finished_run))
     assert proc.returncode == 0, proc.stderr
@@ -60,6 +61,7 @@ def test_replay_reproduces_the_live_summary_exactly(finished_run):
     assert (finished_run / "metrics_replay.csv").read_bytes() == (finished_run / "metrics.csv").read_bytes()
 
 
+@pytest.mark.processes
 def test_plot_command_redraws_pngs_of_the_fixed_size_and_a_gif_of_the_asked_frames(finished_run):
     for png in finished_run.glob("*.png"):
         png.unlink()
@@ -73,6 +75,7 @@ def test_plot_command_redraws_pngs_of_the_fixed_size_and_a_gif_of_the_asked_fram
         assert gif.n_frames == 6
 
 
+@pytest.mark.processes
 def test_map_divergence_is_zero_without_loss_and_positive_with_loss(finished_run, tmp_path):
     assert all(float(r["map_divergence"]) == 0.0 for r in rows_of(finished_run / "metrics.csv"))
     sc = load_scenario(SMALL).with_overrides(steps=40, seed=13, loss=0.5)
@@ -83,6 +86,7 @@ def test_map_divergence_is_zero_without_loss_and_positive_with_loss(finished_run
     assert divergence[-1] > 0.0 and summary["map_divergence_final"] > 0.0
 
 
+@pytest.mark.processes
 def test_a_finished_run_folder_is_not_overwritten_unless_asked(finished_run):
     before = (finished_run / "summary.json").read_bytes()
     proc = swarmtrack("run", "--scenario", str(SMALL), "--steps", "5", "--no-progress", "--no-plots",
@@ -91,6 +95,7 @@ def test_a_finished_run_folder_is_not_overwritten_unless_asked(finished_run):
     assert (finished_run / "summary.json").read_bytes() == before
 
 
+@pytest.mark.processes
 def test_overwrite_runs_again_in_a_finished_folder(finished_run, tmp_path):
     # a copy of the module's finished run (40 steps), so that the other tests keep theirs
     out = tmp_path / "again"
@@ -102,6 +107,7 @@ def test_overwrite_runs_again_in_a_finished_folder(finished_run, tmp_path):
     assert json.loads((out / "summary.json").read_text())["steps"] == 7
 
 
+@pytest.mark.processes
 def test_bad_scenario_stops_before_anything_starts(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[agents]\ncount = -2\n")
@@ -112,6 +118,7 @@ def test_bad_scenario_stops_before_anything_starts(tmp_path):
     assert not out.exists()
 
 
+@pytest.mark.processes
 def test_sweep_runs_the_grid_resumes_and_aggregates(tmp_path):
     """A real 2 losses x 2 seeds grid (every axis the runs get from the command line: the
     scenario has 3 agents, the cells 2); the many-cell grid, resume and statistics are
@@ -148,6 +155,7 @@ def test_sweep_runs_the_grid_resumes_and_aggregates(tmp_path):
     assert {p: p.stat().st_mtime for p in out.glob("*/summary.json")} == mtimes
 
 
+@pytest.mark.processes
 def test_the_built_in_links_study_runs_its_variants_and_draws_its_figure(tmp_path):
     """``swarmtrack study links`` cut down to 1 seed, 2 losses, 8 steps: every variant at every
     loss runs in-process; with no loss every variant is the same run (repair and bursts change
@@ -183,6 +191,7 @@ def test_the_study_title_states_the_seeds_each_point_really_averages():
     assert study_title("links", ten, [{"runs": 9}, {"runs": 9}]).startswith("links: 9 of 10 seeds per point")
 
 
+@pytest.mark.processes
 @pytest.mark.parametrize("how,jobs", [("ctrl-c", 1), ("sigterm", 1), ("ctrl-c", 2), ("sigterm", 2)])
 def test_interrupting_a_sweep_ends_its_runs_and_starts_no_more(tmp_path, how, jobs, processes):
     import os
@@ -226,6 +235,7 @@ def _ends_within(pid: int, timeout_s: float) -> bool:
         time.sleep(0.05)
 
 
+@pytest.mark.processes
 def test_inject_changes_a_running_teams_faults_and_weights_at_one_step(tmp_path, processes):
     out = tmp_path / "inj"
     # the change lands some 80 steps in (seen on a loaded machine): 400 leave 300 to spare
@@ -269,11 +279,13 @@ def test_inject_changes_a_running_teams_faults_and_weights_at_one_step(tmp_path,
     (["--link-model", "uav_0>*:range.far_m=3"], ["range.far_m", "d50_m"]),
     (["--partition", "uav_0", "--heal"], ["--partition or --heal"]),
 ])
+@pytest.mark.processes
 def test_inject_names_bad_input_and_sends_nothing(tmp_path, args, words):
     proc = swarmtrack("inject", str(tmp_path), *args)
     assert proc.returncode == 2 and all(w in proc.stderr for w in words), proc.stderr
 
 
+@pytest.mark.processes
 def test_inject_refuses_a_partition_of_ids_outside_the_team(tmp_path):
     from common.config import dump_scenario
 
@@ -284,6 +296,7 @@ def test_inject_refuses_a_partition_of_ids_outside_the_team(tmp_path):
     assert proc.returncode == 2 and "'uav_9' not in the run's team (uav_0, uav_1, uav_2)" in proc.stderr, proc.stderr
 
 
+@pytest.mark.processes
 def test_inject_into_a_folder_that_is_not_a_run_says_so(tmp_path):
     proc = swarmtrack("inject", str(tmp_path), "--loss", "0.5")
     assert proc.returncode == 2 and "launch.json" in proc.stderr and str(tmp_path) in proc.stderr

@@ -89,6 +89,7 @@ def assert_same_run(a: Path, b: Path) -> None:
     assert payloads(a) == payloads(b)
 
 
+@pytest.mark.processes
 @pytest.mark.parametrize("loss", [0.0, 0.3])
 def test_the_twin_equals_the_mesh_run(tmp_path, loss):
     sc = scenario(loss=loss)
@@ -105,6 +106,7 @@ def test_the_twin_equals_the_mesh_run(tmp_path, loss):
     assert_same_run(out_mesh, out_twin)
 
 
+@pytest.mark.processes
 def test_the_twin_equals_a_loaded_twelve_agent_mesh_run(tmp_path):
     sc = scenario(agents=12, steps=25, seed=5)
     # two busy loops keep both cores saturated for the whole mesh run

@@ -223,6 +223,7 @@ def test_a_misspelt_weight_gets_a_did_you_mean():
         parse_weights(["target_atraction=2"])
 
 
+@pytest.mark.processes
 def test_inject_on_a_run_that_is_over_says_so_in_one_line(tmp_path, capsys):
     run = f"v-{uuid.uuid4().hex[:8]}"
     out = tmp_path / run

@@ -135,6 +135,7 @@ def test_the_sensor_must_be_the_detector_with_a_vehicle():
         OnboardConfig(mavlink=MavlinkConfig(url="udpout:127.0.0.1:1"), sensor="world")
 
 
+@pytest.mark.processes
 def test_the_agent_process_drops_and_counts_what_its_detector_sends(tmp_path):
     """Over the mesh: good, out-of-frame, malformed, wrong-sender and oversized reports."""
     zport, mport = free_port(), free_port()

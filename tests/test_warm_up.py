@@ -71,6 +71,7 @@ def _variant(tmp_path: Path, name: str, **knowledge) -> Path:
     ("wide_blur", ["scipy.fft"]),
     ("middle_blur", ["scipy.ndimage"]),
 ])
+@pytest.mark.processes
 def test_the_warm_up_preloads_what_the_steps_import_and_nothing_else(tmp_path, case, expected):
     if case in ("default", "clutter"):
         sc = load_scenario(SCENARIOS / f"{case}.toml").with_overrides(agents=2, seed=1)
