@@ -7,7 +7,9 @@ every agent applies at the same step (``--at-step``, default: the current step p
 :func:`lead_steps` -- half a second of the run's observed pace, at least two steps -- so
 that the message reaches every agent before any of them gets there; in lockstep the run
 then stays reproducible given that step). Prints one JSON line per message sent: its step and
-what it sets (only that). A run that is over (its ``summary.json`` written) or whose router
+what it sets (only that); exit code 1 when the run had already reached the step before it
+(its Truth of that step minus one had been published: an agent that began the step drops the
+change, so the team may not agree). A run that is over (its ``summary.json`` written) or whose router
 does not answer is refused in one line, exit code 1.
 
 A secure run (``swarmtrack run --secure``; its endpoint is ``tls/``) needs the operator's
@@ -47,6 +49,10 @@ class InjectError(RuntimeError):
 
 class NotRunning(InjectError):
     """The run folder's run is over or its router is gone (exit code 1, not a usage error)."""
+
+
+class TooLate(InjectError):
+    """Sent, but the run may have begun the change's step before it arrived (exit code 1)."""
 
 
 def read_launch(run_dir: Path) -> tuple[str, str, float]:
@@ -276,7 +282,7 @@ def main(argv: list[str] | None = None) -> int:
         return _main(args)
     except (InjectError, MeshConfigError, MeshOpenError) as exc:
         print(f"swarmtrack inject: {exc}", file=sys.stderr)
-        return 1 if isinstance(exc, NotRunning) else 2
+        return 1 if isinstance(exc, (NotRunning, TooLate)) else 2
 
 
 def _check_running(run_dir: Path, run: str) -> None:
@@ -329,22 +335,37 @@ def _main(args: argparse.Namespace) -> int:
         raise NotRunning(f"run {run!r} in {args.run_dir} is not running: no router answers at {endpoint}") \
             from exc
     with session:
-        if args.at_step is not None:
-            step = args.at_step
-        else:
-            try:
-                now, pace = current_step(session, run, STEP_WAIT_S)
-            except InjectError:
-                _check_running(args.run_dir, run)  # it ended meanwhile: say so
-                raise
-            step = now + lead_steps(pace)
+        # the run's newest step while we send: a change that comes after an agent began its
+        # step is dropped there (counted), and the team would no longer agree
+        newest: list[int] = []
+        seen_at_send: list[int] = []
+        watch = session.declare_subscriber(keys.truth(run), lambda s: _note_step(newest, s.payload.to_bytes()))
+        try:  # with --at-step too: what the run is at decides whether the change comes in time
+            now, pace = current_step(session, run, STEP_WAIT_S)
+        except InjectError:
+            _check_running(args.run_dir, run)  # it ended meanwhile: say so
+            raise
+        step = now + lead_steps(pace) if args.at_step is None else args.at_step
         header = Header("operator", step, step * dt_s)
         if faults:
             change = FaultChange(header=header, loss=args.loss, links=links, params=params, link_params=link_params,
                                  partition=partition)
             _publish(session, keys.faults(run), codec.encode(change))
+            seen_at_send.append(max(newest, default=-1))
             print(json.dumps({"sent": "fault_change", "run": run, "step": step, **change_summary(change)}))
         if weights:
             _publish(session, keys.mission_weights(run), codec.encode(MissionWeights(header=header, weights=weights)))
+            seen_at_send.append(max(newest, default=-1))
             print(json.dumps({"sent": "mission_weights", "run": run, "step": step, "weights": weights}))
+        watch.undeclare()
+    if max(seen_at_send, default=-1) >= step - 1:
+        raise TooLate(f"the run was at step {max(seen_at_send)} when the change for step {step} was sent: an agent "
+                      f"that had begun step {step} drops it (counted in its edges), so the team may not agree; "
+                      "give --at-step further ahead")
     return 0
+
+
+def _note_step(newest: list[int], payload: bytes) -> None:
+    step = codec.peek_step(payload)
+    if step is not None:
+        newest.append(step)

@@ -13,7 +13,6 @@ from __future__ import annotations
 import base64
 import csv
 import json
-import math
 import os
 import stat
 import time
@@ -30,7 +29,6 @@ from common.messages import Cmd, FaultChange, Footprint, Header, MissionWeights,
 from common.session import MeshConfig, MeshConfigError, MeshOpenError, TlsFiles, tls_files_in
 from experiments.certs import fleet_names, init_ca, issue
 from experiments.launcher import RunContext, RunOptions, launch
-from conftest import slowdown
 from test_runtime import SMALL, scenario, without_timing
 
 STEPS = 24
@@ -346,22 +344,26 @@ def test_no_key_material_in_a_secure_runs_folder_or_logs(forged):
 
 @pytest.mark.processes
 def test_the_operators_certificate_changes_a_secure_runs_faults(tmp_path):
+    import contextlib
+    import io
+
     from experiments.inject import main as inject
 
     run = _run_id("operate")
     out = tmp_path / run
     done: dict = {}
-    # the hook does not hold the run: the change must reach every agent before the step it
-    # names, so the lead grows with how busy the machine is
-    lead = math.ceil(6 * slowdown())
 
     def operate(step: int, ctx: RunContext) -> None:
         if not done and step >= FORGE_AT_STEP:
-            done["at"] = step + lead
-            # swarmtrack inject RUN_DIR: the run's own fleet (launch.json) and the operator's certificate
-            done["rc"] = inject([str(out), "--loss", "1", "--at-step", str(done["at"])])
+            printed = io.StringIO()
+            # swarmtrack inject RUN_DIR: the run's own fleet (launch.json) and the operator's
+            # certificate; the step is inject's own (half a second of the run's pace ahead)
+            with contextlib.redirect_stdout(printed):
+                done["rc"] = inject([str(out), "--loss", "1"])
+            done["at"] = json.loads(printed.getvalue())["step"]
 
-    summary = launch(RunOptions(scenario=scenario(steps=FORGE_AT_STEP + 2 * lead + 4), run=run, out_dir=out,
+    # the hook does not hold the run: about 50 steps of learning its pace and of lead, at any load
+    summary = launch(RunOptions(scenario=scenario(steps=150), run=run, out_dir=out,
                                 progress=False, plots=False, secure=True, on_step=operate))
     assert done["rc"] == 0
     assert [c["step"] for c in summary["operator_changes"]] == [done["at"]], summary["operator_changes"]

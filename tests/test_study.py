@@ -250,16 +250,21 @@ def test_inject_changes_a_running_teams_faults_and_weights_at_one_step(tmp_path,
     sent = [json.loads(line) for line in proc.stdout.splitlines()]
     assert [s["sent"] for s in sent] == ["fault_change", "mission_weights"]
     step = sent[0]["step"]
+    # a change for a step the run has begun: sent, but the agents drop it, and inject says so
+    late = swarmtrack("inject", str(out), "--weight", "target_attraction=3", "--at-step", "1", timeout_s=60)
+    assert late.returncode == 1 and "the run was at step" in late.stderr and "drops it" in late.stderr, late.stderr
     _, err = run.communicate(timeout=120)
     assert run.returncode == 0, err
     summary = json.loads((out / "summary.json").read_text())
-    assert [(c["kind"], c["step"]) for c in summary["operator_changes"]] == [("faults", step), ("weights", step)]
+    assert [(c["kind"], c["step"]) for c in summary["operator_changes"] if c["step"] != 1] == \
+        [("faults", step), ("weights", step)]
     # every agent switched at the step asked for
     for a in ("uav_0", "uav_1", "uav_2"):
         log = (out / "logs" / f"{a}.log").read_text()
         assert f"step {step}: fault model now LinkFaults(loss=1.0" in log
         assert "params=LinkParams(" in log and "delay_steps=1," in log
         assert f"step {step}: new weights {{'target_attraction': 2.0}}" in log
+        assert "'target_attraction': 3.0" not in log
     # the one open link's shares came a step late from then on (delayed, not lost nor late)
     assert "share(s) delayed by the link model" in (out / "logs" / "uav_1.log").read_text()
     links = json.loads((out / "links.json").read_text())   # receiver -> sender -> counters
