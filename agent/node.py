@@ -540,7 +540,10 @@ def check_options(args: argparse.Namespace, files: bool = True
             scenario = scenario.with_overrides(loss=args.loss)
     elif args.loss is not None:
         parse_scenario({}).with_overrides(loss=args.loss)
-    keys.alive(args.run, args.agent_id)  # validates both ids before anything opens
+    try:
+        keys.alive(args.run, args.agent_id)  # validates both ids before anything opens
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from None
     if not args.linger_s >= 0:
         raise SystemExit(f"--linger-s must be a number of seconds >= 0 (got {args.linger_s!r})")
     if scenario is not None and args.agent_id not in scenario.agent_ids():

@@ -393,12 +393,18 @@ def mesh_config_from_args(ns: argparse.Namespace) -> MeshConfig:
 
 def node_exit_code(prog: str, body: Callable[[], int]) -> int:
     """A node's ``main``: ``body()``, with a bad scenario (``common.config.exit_code_of``: exit
-    2) and a mesh that cannot be configured (exit 2) or opened (exit 1: a refused
-    certificate, no router) said in one line on stderr instead of a traceback."""
+    2), an option it refuses (a ``SystemExit`` with a message: exit 2) and a mesh that cannot be
+    configured (exit 2) or opened (exit 1: a refused certificate, no router) said in one line
+    on stderr instead of a traceback."""
     from common.config import exit_code_of
 
     try:
         return exit_code_of(prog, body)
+    except SystemExit as exc:
+        if not isinstance(exc.code, str):
+            raise
+        print(f"{prog}: {exc.code}", file=sys.stderr)  # an option the node refuses: a usage error
+        return 2
     except MeshConfigError as exc:
         print(f"{prog}: bad mesh configuration: {exc}", file=sys.stderr)
         return 2

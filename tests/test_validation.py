@@ -248,3 +248,19 @@ def test_inject_prints_what_the_change_sets_and_only_that():
         {"loss": 0.25, "partition": []}
     params = parse_models(["delay.steps=2"])
     assert change_summary(FaultChange(header=header, params=params)) == {"params": params}
+
+
+@pytest.mark.parametrize("option,value,words", [
+    ("--id", "uav 9", ["invalid agent id 'uav 9'"]),
+    ("--run", "r/x", ["invalid run id 'r/x'"]),
+    ("--id", "uav_9", ["'uav_9' is not in the scenario's team"]),
+    ("--linger-s", "-1", ["--linger-s", "-1"]),
+])
+def test_the_agent_refuses_a_bad_option_in_one_line_with_exit_code_2(capsys, option, value, words):
+    from agent.node import main as agent_main
+
+    argv = {"--id": "uav_0", "--run": "r1", "--scenario": str(SMALL), "--connect": "tcp/127.0.0.1:9",
+            option: value}
+    assert agent_main([a for kv in argv.items() for a in kv]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("python -m agent: ") and all(w in err[0] for w in words), err
