@@ -11,9 +11,9 @@ import sys
 import time
 from pathlib import Path
 
-from common.config import Scenario, ScenarioError, did_you_mean, exit_code_of, load_scenario
+from common.config import Scenario, exit_code_of, load_scenario
+from experiments.catalog import scenario_file
 
-BUILTIN_SCENARIOS = Path(__file__).parent / "scenarios"
 # commands of the lab: they need the ``lab`` extra (plots, progress bars, the twin's thread limit)
 LAB_COMMANDS = {"run", "replay", "plot", "sweep", "study", "certs", ("bench", "swarm")}
 
@@ -34,14 +34,7 @@ EXAMPLES = {
 def _scenario_from_args(args: argparse.Namespace) -> Scenario:
     """``--scenario`` (a file, else a built-in name) with the command-line overrides applied;
     a missing file or unknown name is a :class:`ScenarioError` before anything starts."""
-    path = Path(args.scenario) if args.scenario else BUILTIN_SCENARIOS / "default.toml"
-    if args.scenario and not path.exists():
-        builtin = sorted(p.stem for p in BUILTIN_SCENARIOS.glob("*.toml"))
-        if args.scenario not in builtin:
-            raise ScenarioError("command line", "--scenario",
-                                f"is neither a file nor a built-in scenario (built-in: {', '.join(builtin)})",
-                                args.scenario, did_you_mean(args.scenario, builtin))
-        path = BUILTIN_SCENARIOS / f"{args.scenario}.toml"
+    path = scenario_file(args.scenario)
     sc = load_scenario(path)
     return sc.with_overrides(f"{path} with the command-line options", agents=args.agents, targets=args.targets,
                              steps=args.steps, seed=args.seed, loss=args.loss)

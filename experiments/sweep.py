@@ -49,6 +49,7 @@ import numpy as np
 from scipy.stats import t as student_t
 
 from common.config import Scenario, ScenarioError, load_scenario, parse_scenario, scenario_to_dict
+from experiments.catalog import DEFAULT_SCENARIO
 from experiments.metrics import write_rows_csv
 from experiments.runfolder import clear_run_files
 
@@ -147,9 +148,7 @@ class RunCell:
 
 def base_scenario(path: Path | None) -> Scenario:
     """A sweep's base scenario: its file, else the built-in default (as ``swarmtrack run`` reads it)."""
-    from experiments.cli import BUILTIN_SCENARIOS
-
-    return load_scenario(path if path is not None else BUILTIN_SCENARIOS / "default.toml")
+    return load_scenario(path if path is not None else DEFAULT_SCENARIO)
 
 
 def _merged(base: dict, over: dict) -> dict:

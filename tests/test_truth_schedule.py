@@ -135,8 +135,7 @@ def test_the_clutter_scenario_loads_and_the_world_runs_it_to_the_end():
 
 
 def test_the_cli_finds_the_clutter_scenario():
-    from experiments.cli import BUILTIN_SCENARIOS, build_parser, _scenario_from_args
+    from experiments.catalog import builtin_names, scenario_file
 
-    assert (BUILTIN_SCENARIOS / "clutter.toml").is_file()
-    args = build_parser().parse_args(["run", "--scenario", "clutter"])
-    assert _scenario_from_args(args) == load_scenario(CLUTTER)
+    assert "clutter" in builtin_names()
+    assert load_scenario(scenario_file("clutter")) == load_scenario(CLUTTER)
