@@ -6,10 +6,10 @@ per case ``{"case", "kind", "bytes", "encode_us", "decode_us"}`` with the median
 timing, as in :mod:`timeit`). Cases mirror one lockstep step of a swarm run: Shares with 3 and
 20 tracks, a Sense with 3 detections, a Cmd, a Truth of 8 agents, and a default-grid MapSnapshot.
 
-Then ``{"case": "encode_<...>", "kind", "bytes", "encode_us", "checked_us", "pack_us"}``: a Sense
+Then ``{"case": "encode_<...>", "kind", "bytes", "encode_us", "decode_us"}``: a Sense
 with a 20- and 100-id roster, a Truth of 100 agents, Shares with 0/4/20 tracks and 19 held masks;
-``checked_us`` is the reference encode (the receiver's whole decode of the packed bytes), ``pack_us``
-the conversion and packing alone.
+``decode_us`` is the receiver's whole decode of the same payload, which :func:`common.codec.encode`'s
+own check on the packed bytes avoids repeating.
 
 Then what an agent does with its peers' shares of one step, ``--peers`` Shares (one per peer)
 with 0, 4 and 20 tracks each, and 99 Shares of 90 tracks (a swarm of 100 tracking 100 targets):
@@ -149,16 +149,15 @@ def main(argv: list[str] | None = None) -> None:
         print(json.dumps({"case": name, "kind": kind, "bytes": len(payload), "encode_us": round(enc, 2),
                           "decode_us": round(dec, 2)}), flush=True)
     # what the world and an agent encode each step: a Sense with the N-id roster, a Truth of N
-    # agents, Shares with 0/4/20 tracks and 19 held masks; "checked_us" is the receiver's whole
-    # decode on the packed bytes (codec._encode_checked, the reference), "pack_us" the bare packing
+    # agents, Shares with 0/4/20 tracks and 19 held masks, and the receiver's decode of each
     for name, msg in (("sense_roster_20", roster_sense(20)), ("sense_roster_100", roster_sense(100)),
                       ("truth_100", truth(100)), *((f"share_{n}_held_19", held_share(n)) for n in (0, 4, 20))):
         kind = codec.kind_of(msg)
         enc = median_us(lambda: codec.encode(msg), args.batches, args.batch)
-        ref = median_us(lambda: codec._encode_checked(msg), args.batches, args.batch)
-        pack = median_us(lambda: codec._packed(kind, msg), args.batches, args.batch)
-        print(json.dumps({"case": f"encode_{name}", "kind": kind, "bytes": len(codec.encode(msg)),
-                          "encode_us": round(enc, 2), "checked_us": round(ref, 2), "pack_us": round(pack, 2)}),
+        payload = codec.encode(msg)
+        dec = median_us(lambda: codec.decode(payload, kind), args.batches, args.batch)
+        print(json.dumps({"case": f"encode_{name}", "kind": kind, "bytes": len(payload),
+                          "encode_us": round(enc, 2), "decode_us": round(dec, 2)}),
               flush=True)
     # and a step of a swarm of 100 tracking 100 targets: 99 peers' shares of ~90 tracks each
     for n_tracks, peers in ((0, args.peers), (4, args.peers), (20, args.peers), (90, 99)):

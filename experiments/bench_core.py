@@ -46,7 +46,7 @@ import time
 import numpy as np
 
 from agent import controller, knowledge, route, safety, tracking
-from agent.core import PeerRecord, _peer_list, core_step, new_core, new_workspace, peer_contingencies
+from agent.core import PeerRecord, core_step, new_core, new_workspace, peer_contingencies
 from common.config import NoFlyZone, RegionConfig, Scenario
 from common.messages import Detection, Footprint, Header, Sense, Share
 
@@ -151,7 +151,12 @@ def _stages(core, sense, shares, workspace, reps: int, clock=time.perf_counter) 
     bank = track()
     targets = [(t.x, t.P) for _, t in sorted(bank.tracks.items())]
     records = {s.header.sender: _record(s) for s in shares}
-    peers = _peer_list(core, records, sense.header.step)
+    # the planner's peers as core_step gives them: every share is of step k - 1, so each peer's
+    # state is predicted one step with zero input
+    ids = sorted(records)
+    states = controller.predict_states(np.array([records[i].state for i in ids]).reshape(-1, 4), 1, p.dt_s,
+                                       p.limits.walls, p.limits.bounds_m)
+    peers = [(states[n], records[i].waypoint_m, records[i].half_width_m) for n, i in enumerate(ids)]
 
     def plan():
         return controller.plan(kmap.grid, kmap.values, sense.state, p.limits, peers, targets, core.base, p.weights,
