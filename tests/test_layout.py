@@ -216,3 +216,146 @@ def test_no_command_line_option_can_be_abbreviated():
                     found += 1
                     assert no_abbrev(node), f"{path.relative_to(ROOT)}:{node.lineno} lets options be abbreviated"
     assert found >= 8
+
+
+def module_name(path: Path) -> str:
+    """``experiments/cli.py`` -> ``experiments.cli``; a package's ``__init__.py`` -> the package."""
+    parts = path.relative_to(ROOT).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def imports_of(source: str, modules: set[str]) -> set[str]:
+    """Which of ``modules`` (dotted names) a source imports, at module level or inside a
+    function: ``import a.b``, ``from a.b import x`` and ``from a import b`` (``b`` a module)
+    give ``a.b``; ``from a import x`` (``x`` no module) gives the package ``a``."""
+    out: set[str] = set()
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            out.update(a.name for a in node.names if a.name in modules)
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module in modules:
+            subs = {f"{node.module}.{a.name}" for a in node.names} & modules
+            out |= subs
+            if len(subs) < len(node.names):
+                out.add(node.module)
+    return out
+
+
+def import_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """One cycle ``[a, b, ..., a]`` per strongly connected component of more than one module
+    (or a module that imports itself)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    components: list[set[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in sorted(graph.get(v, ())):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = set()
+            while True:
+                w = stack.pop()
+                comp.add(w)
+                if w == v:
+                    break
+            if len(comp) > 1 or v in graph.get(v, ()):
+                components.append(comp)
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    cycles = []
+    for comp in components:
+        # walk inside the component from its first module until a module repeats
+        path = [min(comp)]
+        while True:
+            nxt = min(w for w in graph[path[-1]] if w in comp)
+            if nxt in path:
+                cycles.append(path[path.index(nxt):] + [nxt])
+                break
+            path.append(nxt)
+    return cycles
+
+
+def package_graph(package: str) -> dict[str, set[str]]:
+    files = {module_name(p): p for p in sources(package)}
+    return {m: imports_of(p.read_text(), set(files)) - {m} for m, p in files.items()}
+
+
+def test_the_cycle_finder_sees_cycles_through_function_level_imports():
+    modules = {"experiments", "experiments.cli", "experiments.study", "experiments.sweep"}
+    assert imports_of("def f():\n    from experiments.cli import X\n", modules) == {"experiments.cli"}
+    assert imports_of("from experiments import sweep, BUILTIN\n", modules) == {"experiments.sweep", "experiments"}
+    graph = {"experiments.cli": {"experiments.study"}, "experiments.study": {"experiments.sweep"},
+             "experiments.sweep": {"experiments.cli", "experiments"}, "experiments": set()}
+    assert import_cycles(graph) == [["experiments.cli", "experiments.study", "experiments.sweep", "experiments.cli"]]
+    assert import_cycles({**graph, "experiments.sweep": {"experiments"}}) == []
+
+
+@pytest.mark.parametrize("package", PACKAGES)
+def test_no_import_cycles_among_a_packages_modules(package):
+    """A cycle (``experiments.cli -> study -> sweep -> cli``) makes each module's meaning depend on
+    the import order; what two modules both need belongs to the module that owns it. Imports
+    inside functions count: they close the same circle, only later."""
+    graph = package_graph(package)
+    assert len(graph) > 1
+    cycles = import_cycles(graph)
+    assert not cycles, "import cycles: " + "; ".join(" -> ".join(c) for c in cycles)
+
+
+def private_imports(source: str, packages: set[str]) -> list[tuple[str, str]]:
+    """``(module, name)`` of every private name (``_x``, not dunder) a source takes from a
+    module of ``packages``: ``from m import _x`` and ``m._x`` on a module imported as ``m``
+    (``import a.b as m``, ``from a import b``)."""
+    tree = ast.parse(source)
+    aliases: dict[str, str] = {}
+    out: list[tuple[str, str]] = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module \
+                and node.module.split(".")[0] in packages:
+            for a in node.names:
+                if a.name.startswith("_") and not a.name.startswith("__"):
+                    out.append((node.module, a.name))
+                else:
+                    aliases[a.asname or a.name] = f"{node.module}.{a.name}"
+        elif isinstance(node, ast.Import):
+            for a in node.names:
+                if a.name.split(".")[0] in packages:
+                    if a.asname:
+                        aliases[a.asname] = a.name
+                    else:
+                        aliases[a.name.split(".")[0]] = a.name.split(".")[0]
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Attribute) and node.attr.startswith("_") and not node.attr.startswith("__"):
+            chain, base = [], node.value
+            while isinstance(base, ast.Attribute):
+                chain.append(base.attr)
+                base = base.value
+            if isinstance(base, ast.Name) and base.id in aliases:
+                out.append((".".join([aliases[base.id], *reversed(chain)]), node.attr))
+    return out
+
+
+def test_the_private_import_check_sees_each_form():
+    src = ("from agent.core import _peer_list, core_step\nimport agent.knowledge as kn\nfrom world import truth\n"
+           "import common.codec\nx = kn._flush\ny = truth._route_points\nz = common.codec._TRIU\n"
+           "w = truth.__name__\nv = other._private\n")
+    assert sorted(private_imports(src, set(PACKAGES))) == [
+        ("agent.core", "_peer_list"), ("agent.knowledge", "_flush"), ("common.codec", "_TRIU"),
+        ("world.truth", "_route_points")]
+
+
+@pytest.mark.parametrize("package", PACKAGES)
+def test_no_module_takes_a_private_name_from_another_package(package):
+    """Within a package its modules may share private helpers; across packages (the lab and the
+    agent's core, the agent and common) only the public API is used, so a private name can be
+    renamed or removed with a look at its own package only."""
+    bad = sorted({f"{path.relative_to(ROOT)}: {m}.{n}" for path in sources(package)
+                  for m, n in private_imports(path.read_text(), set(PACKAGES)) if m.split(".")[0] != package})
+    assert not bad, "private names of another package: " + ", ".join(bad)
