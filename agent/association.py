@@ -66,8 +66,8 @@ def _chi2_cdf_even(x: float, dof: int) -> float:
 def _chi2_ppf(probability: float, dof: int) -> float:
     """``chi2.ppf(probability, dof)``: for even ``dof`` up to ``CLOSED_FORM_MAX_DOF`` (every
     gate and band of a step: 2, 4 and ``2 nis_window``) by bisection on the closed-form CDF
-    (a step does not import ``scipy.stats``: 25 MiB per agent process, and a stall at first
-    use); odd or larger ``dof`` through ``scipy.special``."""
+    (a step does not import ``scipy.stats``: its memory in every agent process, and a stall
+    at first use); odd or larger ``dof`` through ``scipy.special``."""
     if dof % 2 or dof > CLOSED_FORM_MAX_DOF:
         from scipy.special import gammaincinv
         # chi2.ppf(p, k) = 2 gammaincinv(k / 2, p), as scipy.stats computes it

@@ -229,7 +229,7 @@ class Workspace:
         """Fortran-order float32 buffers ``(nx, rank)`` and ``(ny, rank)`` for the separable factors."""
         if rank > self._rank:
             # an eighth of headroom, not double: the rank creeps up a target or a peer at a time,
-            # and at N=100 doubling held 1.3 MiB more than the ~1,400 columns ever used
+            # and doubling holds many more columns than a large team ever uses
             self._rank = max(rank, self._rank + self._rank // 8)
             self.gx = np.empty((self.grid.nx, self._rank), dtype=np.float32, order="F")
             self.gy = np.empty((self.grid.ny, self._rank), dtype=np.float32, order="F")
@@ -421,8 +421,8 @@ def predict_own(state, last_u_mps2, horizon_s: float, dt_s: float, limits: Motio
     """The agent's own state ``horizon_s`` ahead (MovingObject.predict: last input on the first step).
 
     The steps of ``common.motion.predict`` with ``apply_limits`` (walls, then the speed
-    bound) on Python floats: equal to it up to rounding, about ten times faster than its
-    per-step small numpy calls.
+    bound) on Python floats: equal to it up to rounding, and cheaper than its per-step small
+    numpy calls.
     """
     x, y, vx, vy = np.asarray(state, dtype=float).tolist()
     ux, uy = np.asarray(last_u_mps2, dtype=float).tolist()
@@ -615,7 +615,7 @@ def _repulsion_ratio(grid: Grid, positions: np.ndarray, half_widths: np.ndarray)
 
 def warm_up(grid: Grid, half_width_m) -> None:
     """Fit the agent-repulsion exponential sum for this grid and camera now (cached per
-    process) rather than in the first :func:`plan` (tens of milliseconds), and on large grids
+    process) rather than in the first :func:`plan` (which would be the slowest step), and on large grids
     build the far field's interpolation bases."""
     hw = np.asarray(half_width_m, dtype=float)
     _inverse_exp_sum(_repulsion_ratio(grid, np.array([grid.center_m]), hw[None, :]))
@@ -792,7 +792,7 @@ def _gauss_cols(centres: np.ndarray, means: np.ndarray, sigmas: np.ndarray) -> n
     """``exp(-(c - mu)^2 / 2 sigma^2)``, shape (len(centres), len(means)), float64."""
     z = (centres[:, None] - means[None, :]) / sigmas[None, :]
     # exp(-700) is still normal in float64: no slow underflow for far-away cells; the cap
-    # stays clear of exp's range edge (near -708 numpy's vector exp takes a ~15x slower path).
+    # stays clear of exp's range edge (near -708 numpy's vector exp takes a much slower path).
     # Capped entries get the constant and exp runs only on the others: the same values as
     # exp(-min(z^2 / 2, 700)), half the time on a fine grid where most cells are far.
     arg = np.multiply(-0.5 * z, z, out=z)

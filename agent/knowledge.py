@@ -410,7 +410,7 @@ _FLUSH_BITS = int(np.array(FLUSH_BELOW, dtype=DTYPE).view(np.int32))
 
 def _flush(out: np.ndarray) -> None:
     """``out[out < FLUSH_BELOW] = 0`` in place (float32, C-contiguous), bit for bit, without the
-    masked store (4x slower on a 1600 x 1000 map where a third of the cells are below).
+    masked store (slower on a large map where many of the cells are below).
 
     On the float32 bit patterns read as int32 the order of non-negative floats is that of the
     integers and every negative float (``-0.0`` too) is a negative integer, so ``x < FLUSH_BELOW``
@@ -551,8 +551,8 @@ def digest(kmap: KnowledgeMap) -> str:
 
     Equal digests mean bit-identical float32 maps. Values are hashed as float32, the map's
     dtype, so a map that travelled as float64 (the snapshot wire form) keeps its digest.
-    SHA-1 rather than blake2b: 4x faster here on a 1600 x 1000 map (3.4 vs 15 ms), and the
-    digest only has to tell maps apart, not resist an adversary.
+    SHA-1 rather than blake2b: the fastest of the standard library's hashes on large maps
+    (docs/benchmarks.md), and the digest only has to tell maps apart, not resist an adversary.
     """
     v = np.ascontiguousarray(kmap.values, dtype=DTYPE)
     h = hashlib.sha1(repr(v.shape).encode("ascii"))
@@ -581,7 +581,7 @@ def summary(kmap: KnowledgeMap, blocks: tuple[int, int] = (16, 10)) -> np.ndarra
     ex = (np.arange(bx + 1) * nx) // bx
     ey = (np.arange(by + 1) * ny) // by
     # accumulate in float64 without first copying the whole float32 map; a reduce per band
-    # of rows is 4x faster than one reduceat over the map (the sums agree to float64 rounding,
+    # of rows is faster than one reduceat over the map (the sums agree to float64 rounding,
     # far below the float16 the summary travels as)
     values = np.asarray(kmap.values)
     if ny % by == 0 and values.flags.c_contiguous:

@@ -503,7 +503,7 @@ def _escape_input(geom: SafetyGeometry, zone: int | None, state: np.ndarray, lim
 def _clear_of_zones_fast(geom: SafetyGeometry, state: np.ndarray, u: np.ndarray, limits: MotionLimits,
                         dt_s: float, margin: float) -> tuple[bool, tuple]:
     """Whether the polyline of ``u`` is clear of the border and of every zone's box, on Python
-    floats (the usual step: about 10 us instead of the array path's 150); and that polyline
+    floats (the usual step, far cheaper than the array path); and that polyline
     ``(p1, stop)``. False only means the array path must decide."""
     x, y, vx, vy = (float(c) for c in state)
     ux, uy = float(u[0]), float(u[1])

@@ -496,7 +496,7 @@ def _cholesky_refusal(rows: np.ndarray) -> str | None:
     cov = rows[:, 4:].reshape(-1, 4, 4)
     # PD with a margin: a Cholesky of P - 1e-9 (tr P / 4) I, so that a matrix at the edge of
     # singular (which passes a plain Cholesky, then shows an eigenvalue <= 0 to whoever
-    # inverts it: seen with mutated payloads) is refused; 3x cheaper than eigenvalues
+    # inverts it: seen with mutated payloads) is refused; cheaper than eigenvalues
     margin = _PD_MARGIN * np.trace(cov, axis1=1, axis2=2) / 4.0
     try:
         np.linalg.cholesky(cov - margin[:, None, None] * _EYE4)

@@ -101,7 +101,7 @@ def _asked_to_stop(stop: threading.Event) -> None:
     """Set ``stop`` and, the first time, start the grace timer: a node finishes its step and
     closes its session, but Zenoh's close can hang when the router went away at the same
     moment (seen: a launcher killed outright, its nodes told at once by the kernel, one of
-    them still closing 15 s later, until its link lease ran out). After ``STOP_GRACE_S`` the
+    them still closing long after, until its link lease ran out). After ``STOP_GRACE_S`` the
     process exits at once (code 0: it was asked to stop) instead of outliving its run."""
     with _STOP_LOCK:
         if stop.is_set():

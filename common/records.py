@@ -1,7 +1,7 @@
 """Quick constructors of frozen dataclasses for the hot paths.
 
-A frozen dataclass's ``__init__`` sets each field through ``object.__setattr__``, about three
-times slower than filling the instance dict at once; a step builds and replaces many small
+A frozen dataclass's ``__init__`` sets each field through ``object.__setattr__``, slower than
+filling the instance dict at once; a step builds and replaces many small
 records (tracks, receive states, link counters). Both functions give the same object as the
 dataclass's own ``__init__`` and ``dataclasses.replace`` for classes without ``__post_init__``,
 slots or ``init=False`` fields (tests/test_kernels.py checks it), and raise TypeError on unknown

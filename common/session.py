@@ -13,13 +13,11 @@ docs/zenoh.md):
 - ``transport/link/tx/lease`` 1000 ms, so a frozen or partitioned process is noticed in about
   a second (Zenoh: 10 s);
 - shared memory OFF (Zenoh 1.10 turns it on, with a 16 MiB pool per session in ``/dev/shm``
-  for every message over 3 KiB): measured here it gave no speed on our message sizes (30
-  agents: 6.9 steps/s either way), cost every process 16 MiB of RAM, made every agent map
-  every peer's pool (1.4 GiB of shared RSS per agent with 100 agents and 100 targets) and
-  left the pools behind in ``/dev/shm`` when a process was killed. A ``config_file`` decides
-  for itself.
+  for every message over 3 KiB): it gives no speed on our message sizes, costs every process
+  its pool, makes every agent map every peer's pool and leaves the pools behind in ``/dev/shm``
+  when a process is killed (docs/benchmarks.md). A ``config_file`` decides for itself.
 - a router that connects to nobody and scouts no multicast opens without Zenoh's 500 ms
-  ``scouting/delay`` (there is nobody for it to wait for: open 0.5 s -> 0.003 s).
+  ``scouting/delay`` (there is nobody for it to wait for).
 
 A user's own Zenoh JSON5 file (``config_file``) is the base; only what the :class:`MeshConfig`
 states explicitly is inserted over it (non-empty ``connect``/``listen``, ``multicast_scouting``
@@ -273,7 +271,7 @@ def zenoh_config(mc: MeshConfig) -> zenoh.Config:
         _insert(conf, "transport/shared_memory/enabled", False)  # see the module docstring
         if mc.mode == "router" and not mc.connect and not mc.multicast_scouting:
             # opening waits scouting/delay (500 ms) for peers to be scouted: a router that
-            # only listens has none to find (measured: open 0.504 s -> 0.003 s)
+            # only listens has none to find
             _insert(conf, "scouting/delay", 0)
     if (mc.mode == "client" and not json.loads(conf.get_json("connect/endpoints"))
             and json.loads(conf.get_json("scouting/multicast/enabled")) is False):

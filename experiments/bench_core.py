@@ -18,13 +18,12 @@ time instead of the wall clock, which waiting for a core does not inflate); stag
 the stages' calls alone on the same inputs (``plan_ms`` includes the route's ``next_point``, ``route_ms`` is that call
 alone; ``safety_ms`` is the safety layer on the plan's input, ``safety_binding_ms`` the layer
 where it must change the input: 100 m short of the airfield at 30 m/s, pushed into it). Other
-processes on the machine inflate the figures: a busy second core
-doubles them.
+processes on the machine inflate the figures (docs/benchmarks.md).
 
 BLAS threads: ``OPENBLAS_NUM_THREADS`` defaults to 1 here (set it to compare). Agents run one
 per core; with several processes on two cores a multi-threaded BLAS waits for descheduled
-threads and the planner's matrix product becomes erratic (0.7 ms -> 15-65 ms measured at
-160x100 under load), so agent processes should run with ``OPENBLAS_NUM_THREADS=1``.
+threads and the planner's matrix product becomes erratic (docs/benchmarks.md), so agent
+processes should run with ``OPENBLAS_NUM_THREADS=1``.
 """
 
 from __future__ import annotations

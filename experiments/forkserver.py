@@ -12,7 +12,8 @@ stdin from ``/dev/null``, stdout and stderr to its log, its environment as reque
 ``runpy.run_module(module, run_name="__main__")`` with ``sys.argv`` as ``python -m module
 ARGS`` would: the same code path and arguments as a spawned process, only the imports are
 already done (and, with ``--call MODULE:FUNCTION ARG``, whatever per-process caches that
-function fills, e.g. ``agent.node.warm_up``: the same for every child, so computed once). Measured here: ~0.5 s of CPU per process for the imports, ~0.03 s for a fork.
+function fills, e.g. ``agent.node.warm_up``: the same for every child, so computed once). A
+fork costs a small part of the imports it saves (docs/benchmarks.md).
 
 Protocol (JSON lines; requests on the server's stdin, replies and events on its stdout):
 

@@ -1,18 +1,17 @@
 """``swarmtrack run``: one decentralised run on this machine.
 
-Opens a Zenoh router (a Python session in router mode on a free loopback port; measured
-here, 20 clients through one router ran about twice the all-to-all rounds of a 20-peer
-mesh), records the run's key space on it, starts one OS process per agent and the world
-as clients, shows progress, and ends every child it started, by PID: at the end, on
+Opens a Zenoh router (a Python session in router mode on a free loopback port; clients
+through one router carry the all-to-all exchange better than a mesh of peers, see
+docs/benchmarks.md), records the run's key space on it, starts one OS process per agent and
+the world as clients, shows progress, and ends every child it started, by PID: at the end, on
 Ctrl-C or SIGTERM (a batch system or a sweep stopping it), or when a child fails. The world
 and the agents are forked by a pre-imported fork server (``experiments.forkserver``, started
 before anything else; ``RunOptions.fork``): each is still its own process with its own PID,
 ended by that PID, and stops when the launcher dies (the server ends with its starter, its
-children with it); the imports (~0.5 s of CPU per process) are paid once instead of N + 1
-times. Without ``fork`` (or where the server cannot start) each is a new program. An
-agent killed by a signal is a fault under study (the world drops it from the roster and
-the run goes on); an agent or world that exits with an error ends the run with a message
-naming it and the tail of its log.
+children with it); the imports are paid once instead of N + 1 times. Without ``fork`` (or
+where the server cannot start) each is a new program. An agent killed by a signal is a fault
+under study (the world drops it from the roster and the run goes on); an agent or world that
+exits with an error ends the run with a message naming it and the tail of its log.
 
 With ``secure`` (``swarmtrack run --secure``) every link is mutual TLS (``tls/127.0.0.1:PORT``)
 with a certificate per node, and the router carries the access rules of the roster
@@ -67,16 +66,16 @@ MAP_QUERY_THREADS = 8       # the final maps are asked for in this many threads 
 # machine (N=100 on 2 cores) lets 1 s leases expire and drops live agents from the roster, and a
 # lockstep run needs no fast detection of a frozen process (a killed one is noticed in ms).
 LOCKSTEP_LEASE_MS = 10000
-# The world waits this long for the whole team to come alive: a process takes ~1 s of CPU to
-# start (imports, session), so N=100 on 2 cores needs ~100 s
+# The world waits this long for the whole team to come alive: each process imports and opens
+# its session first, and on few cores N processes start one after another
 START_TIMEOUT_BASE_S = 30.0
 START_TIMEOUT_PER_PROCESS_S = 2.0
-# --vehicles mavlink: step 0 of every stand-in this long after the launch (each process takes
-# ~1 s of CPU to start; a stand-in that starts later steps the missed steps silently)
+# --vehicles mavlink: step 0 of every stand-in this long after the launch (each process imports
+# and opens its session first; a stand-in that starts later steps the missed steps silently)
 ONBOARD_START_BASE_S = 3.0
 ONBOARD_START_PER_PROCESS_S = 1.0
 # the same with the stand-ins and agents forked by the fork server (their modules imported): they
-# are ready (session, MAVLink link, token) ~0.1-0.3 s after the fork on this machine
+# are ready (session, MAVLink link, token) soon after the fork
 ONBOARD_FORKED_START_BASE_S = 1.0
 ONBOARD_FORKED_START_PER_PROCESS_S = 0.1
 ONBOARD_FORK_PRELOAD = ("agent.node", "pymavlink.mavutil", "experiments.sim_vehicle")
@@ -515,7 +514,7 @@ def _child_env(opts: RunOptions) -> dict[str, str]:
     # depend on the user's environment and differ from the in-process twin)
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         env[var] = "1"
-    # and so would Zenoh's default runtime pools (measured: 8-process all-to-all 253 -> 536 rounds/s)
+    # and so would Zenoh's default runtime pools (docs/benchmarks.md)
     env.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME_LEAN)
     # --exit-with-parent: should this launcher be killed outright, its children stop by themselves
     # (common.lifecycle; the PID lets a child that starts after this launcher died notice it)
@@ -564,8 +563,8 @@ def _ready_server(server: ForkServer | None) -> ForkServer | None:
 
 
 def _import_results(opts: RunOptions) -> None:
-    """Import what the run's end needs (the metrics, and matplotlib for the plots: ~0.3-1 s of
-    CPU) while the fork server imports the nodes' modules and the router opens, instead of
+    """Import what the run's end needs (the metrics, and matplotlib for the plots: slow imports)
+    while the fork server imports the nodes' modules and the router opens, instead of
     after the last step."""
     import experiments.results  # noqa: F401
 

@@ -615,7 +615,7 @@ def _band(n: int, dof: int) -> list[float] | None:
     """The 95 % band of the mean of ``n`` chi-square samples of ``dof`` degrees of freedom:
     ``chi2.ppf([0.025, 0.975], dof n) / n`` (samples treated as independent), computed as
     scipy.stats computes it, ``chi2.ppf(p, k) = 2 gammaincinv(k / 2, p)``, without importing
-    scipy.stats (0.6 s of every run's summary)."""
+    scipy.stats (whose import would be a large part of every run's summary)."""
     if not n:
         return None
     return [float(2.0 * gammaincinv(0.5 * dof * n, 0.025) / n), float(2.0 * gammaincinv(0.5 * dof * n, 0.975) / n)]

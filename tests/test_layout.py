@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import ast
+import io
 import importlib.metadata
 import re
 import sys
+import tokenize
 import tomllib
 from pathlib import Path
 
@@ -359,3 +361,151 @@ def test_no_module_takes_a_private_name_from_another_package(package):
     bad = sorted({f"{path.relative_to(ROOT)}: {m}.{n}" for path in sources(package)
                   for m, n in private_imports(path.read_text(), set(PACKAGES)) if m.split(".")[0] != package})
     assert not bad, "private names of another package: " + ", ".join(bad)
+
+
+# A measured timing: a number with a unit of time, memory or rate ("0.5 s", "~0.1-0.3 s",
+# "3.4 vs 15 ms", "253 -> 536 rounds/s", "25 MiB"), or a measured factor ("4x faster",
+# "about three times slower"), in a docstring or comment of the packages.
+_FIGURE = re.compile(r"(?<![\w.])~?\d[\d,]*(?:\.\d+)?(?:\s?-\s?\d+(?:\.\d+)?)?"
+                     r"(?:\s?(?:ms|us|µs|KiB|MiB|GiB|kB|KB|MB|GB|steps/s|rounds/s|GFLOP/s)|\ss)(?![\w/^])")
+_FACTOR = re.compile(r"\b(?:\d+(?:\.\d+)?x|(?:\d+|two|three|four|five|six|seven|eight|nine|ten)\s+times)"
+                     r"\s+(?:faster|slower|cheaper|dearer)\b", re.IGNORECASE)
+# Figures that are parameters, not measurements: (file, the phrase that holds the figure) -> what it is.
+PARAMETER_FIGURES = {
+    ("common/codec.py", "fit in 2 KiB"): "the size a share's tracks must fit in",
+    ("common/session.py", "``transport/link/tx/lease`` 1000 ms"): "our link lease",
+    ("common/session.py", "(Zenoh: 10 s)"): "Zenoh's default link lease",
+    ("common/session.py", "(or Zenoh's 10 s)"): "Zenoh's default link lease",
+    ("common/session.py", "16 MiB pool per session"): "Zenoh's shared-memory pool",
+    ("common/session.py", "over 3 KiB"): "Zenoh's shared-memory message threshold",
+    ("common/session.py", "Zenoh's 500 ms"): "Zenoh's scouting/delay",
+    ("common/session.py", "scouting/delay (500 ms)"): "Zenoh's scouting/delay",
+    ("agent/vehicle.py", "dt up to 6 s"): "the step length the report queue is sized for",
+    ("experiments/check_wheels.py", "some 70 MB"): "what the check downloads, the same on every machine",
+    ("experiments/launcher.py", "Zenoh's 10 s link lease"): "the lockstep link lease",
+    ("experiments/launcher.py", "common.session's 1 s"): "the realtime link lease",
+    ("experiments/launcher.py", "lets 1 s leases"): "the realtime link lease",
+    ("experiments/sim_vehicle.py", "(0.5 s, ``--setpoint-timeout-s``)"): "SETPOINT_TIMEOUT_S",
+    ("experiments/sim_vehicle.py", "after a stall (1 s)"): "MAX_CATCH_UP_TICKS at the stand-in's tick rate",
+    ("experiments/study.py", "(5 s + 5 s)"): "the launcher's and the nodes' grace times",
+}
+# Being rewritten on another branch (issue 21): their figures are in docs/benchmarks.md; delete
+# these entries when that rewrite lands without them.
+PENDING_REWRITE = {
+    ("agent/core.py", "measured 0.7 ms -> 15-65 ms"): "BLAS threads",
+    ("agent/node.py", "77 MiB RSS per agent, these alone 67 MiB"): "step_imports",
+}
+
+
+def docs_and_comments(source: str) -> list[tuple[int, str]]:
+    """``(first line, text)`` of every module, class or function docstring and every block of
+    comments on consecutive lines, each on one line (whitespace runs as one space), so that a
+    figure broken over two lines is still one."""
+    out: list[tuple[int, str]] = []
+    last = -2
+    for t in tokenize.generate_tokens(io.StringIO(source).readline):
+        if t.type == tokenize.COMMENT:
+            text = t.string.lstrip("#").strip()
+            if t.start[0] == last + 1 and out:
+                out[-1] = (out[-1][0], f"{out[-1][1]} {text}")
+            else:
+                out.append((t.start[0], text))
+            last = t.start[0]
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)):
+            doc = node.body[0] if node.body else None
+            if isinstance(doc, ast.Expr) and isinstance(doc.value, ast.Constant) and isinstance(doc.value.value, str):
+                out.append((doc.lineno, " ".join(doc.value.value.split())))
+    return sorted(out)
+
+
+def measured_figures(text: str, rel: str = "") -> list[str]:
+    """The measured timings in one line of text; a figure inside one of ``rel``'s listed
+    phrases (:data:`PARAMETER_FIGURES`, :data:`PENDING_REWRITE`) is left out."""
+    allowed = []
+    for (path, phrase) in (*PARAMETER_FIGURES, *PENDING_REWRITE):
+        start = text.find(phrase) if path == rel else -1
+        while start >= 0:
+            allowed.append((start, start + len(phrase)))
+            start = text.find(phrase, start + 1)
+    found = [*_FIGURE.finditer(text), *_FACTOR.finditer(text)]
+    return [m.group(0).lstrip("~") for m in found
+            if not any(a <= m.start() and m.end() <= b for a, b in allowed)]
+
+
+# lines the packages' docstrings and comments carried before their figures moved to docs/benchmarks.md
+_OLD_LINES = [
+    ("common/session.py", "agents: 6.9 steps/s either way), cost every process 16 MiB of RAM, made every agent map"),
+    ("common/session.py", "every peer's pool (1.4 GiB of shared RSS per agent with 100 agents and 100 targets) and"),
+    ("common/session.py", "``scouting/delay`` (there is nobody for it to wait for: open 0.5 s -> 0.003 s)."),
+    ("common/session.py", "# only listens has none to find (measured: open 0.504 s -> 0.003 s)"),
+    ("common/lifecycle.py", "them still closing 15 s later, until its link lease ran out). After ``STOP_GRACE_S`` the"),
+    ("common/codec.py", "# inverts it: seen with mutated payloads) is refused; 3x cheaper than eigenvalues"),
+    ("common/records.py", "``object.__setattr__``, about three times slower than filling the instance dict"),
+    ("agent/association.py", "(a step does not import ``scipy.stats``: 25 MiB per agent process, and a stall at first"),
+    ("agent/controller.py", "# and at N=100 doubling held 1.3 MiB more than the ~1,400 columns ever used"),
+    ("agent/controller.py", "bound) on Python floats: equal to it up to rounding, about ten times faster than its"),
+    ("agent/controller.py", "# stays clear of exp's range edge (near -708 numpy's vector exp takes a ~15x slower path)."),
+    ("agent/knowledge.py", "masked store (4x slower on a 1600 x 1000 map where a third of the cells are below)."),
+    ("agent/knowledge.py", "SHA-1 rather than blake2b: 4x faster here on a 1600 x 1000 map (3.4 vs 15 ms), and the"),
+    ("agent/knowledge.py", "# of rows is 4x faster than one reduceat over the map (the sums agree to float64 rounding,"),
+    ("agent/safety.py", "floats (the usual step: about 10 us instead of the array path's 150); and that polyline"),
+    ("experiments/bench_core.py", "threads and the planner's matrix product becomes erratic (0.7 ms -> 15-65 ms measured at"),
+    ("experiments/forkserver.py", "Measured here: ~0.5 s of CPU per process for the imports, ~0.03 s for a fork."),
+    ("experiments/launcher.py", "children with it); the imports (~0.5 s of CPU per process) are paid once instead of N + 1"),
+    ("experiments/launcher.py", "# The world waits this long for the whole team to come alive: a process takes ~1 s of CPU to"),
+    ("experiments/launcher.py", "# start (imports, session), so N=100 on 2 cores needs ~100 s"),
+    ("experiments/launcher.py", "# ~1 s of CPU to start; a stand-in that starts later steps the missed steps silently)"),
+    ("experiments/launcher.py", "# are ready (session, MAVLink link, token) ~0.1-0.3 s after the fork on this machine"),
+    ("experiments/launcher.py", "# and so would Zenoh's default runtime pools (measured: 8-process all-to-all 253 -> 536 rounds/s)"),
+    ("experiments/launcher.py", "Import what the run's end needs (the metrics, and matplotlib for the plots: ~0.3-1 s of"),
+    ("experiments/metrics.py", "scipy.stats (0.6 s of every run's summary)."),
+    ("agent/core.py", "multi-threaded BLAS then waits for descheduled threads: measured 0.7 ms -> 15-65 ms)."),
+    ("agent/node.py", "77 MiB RSS per agent, these alone 67 MiB)."),
+]
+
+
+@pytest.mark.parametrize("rel, line", _OLD_LINES[:-2])
+def test_the_timing_check_sees_the_figures_that_moved_to_the_benchmark_page(rel, line):
+    assert measured_figures(line, rel), f"{rel}: {line}"
+
+
+@pytest.mark.parametrize("rel, line", _OLD_LINES[-2:])
+def test_the_timing_check_sees_the_figures_of_the_files_being_rewritten(rel, line):
+    assert measured_figures(line), f"{rel}: {line}"
+    assert not measured_figures(line, rel), "the pending exception covers them until that rewrite lands"
+
+
+def test_the_timing_check_sees_a_figure_broken_over_two_lines():
+    src = ('"""Sets each field, about three\n   times slower than the dict."""\n'
+           "# a process takes ~1 s of CPU to\n# start\n\nx = 1  # 0.5\n\n# s\n")
+    assert [measured_figures(t) for _, t in docs_and_comments(src)] == [["three times slower"], ["1 s"], [], []]
+
+
+def test_the_timing_check_leaves_parameters_units_and_shapes_alone():
+    assert not measured_figures("``transport/link/tx/lease`` 1000 ms, so a frozen process is noticed",
+                                "common/session.py")
+    assert measured_figures("``transport/link/tx/lease`` 1000 ms", "common/lifecycle.py") == ["1000 ms"]
+    assert measured_figures("common.session's 1 s; a process takes ~1 s of CPU", "experiments/launcher.py") == ["1 s"]
+    for text in ("velocity (m/s), acceleration (m/s^2)", "shape (n, 4)", "``dt_s`` seconds", "1e-6 after 30 steps",
+                 "several times faster", "uav_1s", "steps 0-5", "x 100s of cells", "a 10 Hz detector", "2.5 km"):
+        assert not measured_figures(text), text
+
+
+def test_every_listed_exception_still_matches_its_file():
+    """An exception that matches nothing is dead: remove it (a pending one once its file's rewrite
+    has landed without the figure)."""
+    for rel, phrase in (*PARAMETER_FIGURES, *PENDING_REWRITE):
+        texts = [t for _, t in docs_and_comments((ROOT / rel).read_text())]
+        assert any(phrase in t for t in texts), f"{rel} no longer has {phrase!r} in a docstring or comment"
+        assert _FIGURE.search(phrase) or _FACTOR.search(phrase), f"{phrase!r} holds no figure"
+
+
+def test_no_docstring_or_comment_carries_a_measured_timing():
+    """Measured timings go stale where nobody reruns them: they live in docs/benchmarks.md, with
+    what they measure and their source; the code says what it does and why."""
+    assert (ROOT / "docs" / "benchmarks.md").is_file()
+    bad = [f"{path.relative_to(ROOT)}:{n}: {figures}" for package in PACKAGES for path in sources(package)
+           for n, text in docs_and_comments(path.read_text())
+           if (figures := measured_figures(text, path.relative_to(ROOT).as_posix()))]
+    assert not bad, "measured timings (move them to docs/benchmarks.md):\n" + "\n".join(bad)
