@@ -33,14 +33,14 @@ def test_chi2_band_is_two_sided():
 @SETTINGS
 @given(st.floats(1e-4, 1 - 1e-4), st.integers(1, 3000))
 def test_the_quantile_is_scipys_for_every_even_dof(p, half_dof):
-    assert A._chi2_ppf(p, 2 * half_dof) == pytest.approx(chi2.ppf(p, 2 * half_dof), rel=1e-10)
+    assert A.gate_threshold(p, 2 * half_dof) == pytest.approx(chi2.ppf(p, 2 * half_dof), rel=1e-10)
 
 
 @SETTINGS
 @given(st.floats(1e-4, 1 - 1e-4), st.integers(0, 2000))
 def test_odd_and_large_dof_quantiles_are_scipy_stats_to_the_bit(p, k):
     dof = 2 * k + 1 if k % 3 else A.CLOSED_FORM_MAX_DOF + 2 * k + 2
-    assert A._chi2_ppf(p, dof) == float(chi2.ppf(p, dof))
+    assert A.gate_threshold(p, dof) == float(chi2.ppf(p, dof))
 
 
 @pytest.mark.processes

@@ -329,7 +329,9 @@ def test_covariances_accepted_exactly_when_cholesky_succeeds():
         p = (q * eig) @ q.T
         upper = (0.5 * (p + p.T))[np.triu_indices(4)].astype(np.float32)
         xp = np.concatenate([np.zeros(4, np.float32), upper])
-        sym = upper.astype(np.float64)[codec._SYM_FROM_UPPER]
+        sym = np.zeros((4, 4))
+        sym[np.triu_indices(4)] = upper
+        sym += np.triu(sym, 1).T
         try:
             np.linalg.cholesky(sym - 1e-9 * np.trace(sym) / 4.0 * np.eye(4))
             definite = True

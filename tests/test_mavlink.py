@@ -192,8 +192,11 @@ def _edge_distance(points, geom) -> float:
     """Least distance from ``points`` to any zone edge (inf without zones)."""
     if not len(geom.edge_a):
         return math.inf
-    pts = np.array(points)[:, None, :]
-    return float(safety._point_segment_distance(pts, geom.edge_a[None], geom.edge_b[None]).min())
+    p = np.asarray(points, dtype=float)[:, None, :]
+    a, ab = geom.edge_a[None], (geom.edge_b - geom.edge_a)[None]
+    # the nearest point of each segment: the projection onto it, clipped to its ends
+    t = np.clip(np.sum((p - a) * ab, axis=-1) / np.maximum(np.sum(ab * ab, axis=-1), 1e-300), 0.0, 1.0)
+    return float(np.hypot(*np.moveaxis(p - (a + t[..., None] * ab), -1, 0)).min())
 
 
 zones_st = st.lists(st.tuples(st.floats(-500, 500), st.floats(-300, 300), st.floats(20, 200), st.floats(20, 200)),

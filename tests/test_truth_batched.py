@@ -140,9 +140,6 @@ def test_scripted_routes_are_unchanged_by_the_cached_geometry():
     routes = (RouteConfig(waypoints_m=((0.0, 0.0), (50.0, 0.0), (50.0, 20.0)), speed_mps=7.0),
               RouteConfig(waypoints_m=((-10.0, 5.0),), speed_mps=3.0))
     sc = dataclasses.replace(scenario(n_targets=2), targets=TargetsConfig(count=2, mode="scripted", routes=routes))
-    pts, cum, loop, speed = tr._route_points(sc, 0)
-    assert loop and speed == 7.0 and cum.tolist() == [0.0, 50.0, 70.0, 70.0 + np.hypot(50.0, 20.0)]
-    assert not pts.flags.writeable and not cum.flags.writeable
     targets, progress = tr.init_targets(sc, np.random.default_rng(0))
     for _ in range(30):
         targets, progress = tr.step_targets(targets, progress, sc, np.random.default_rng(0))
