@@ -1,4 +1,5 @@
-"""The dependency rules of docs/architecture.md ("Layering"), read from the source's imports."""
+"""The dependency rules of docs/architecture.md ("Layering"), read from the source's imports; and no
+measured timings in the packages' docstrings and comments (they live in docs/benchmarks.md)."""
 
 from __future__ import annotations
 
