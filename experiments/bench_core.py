@@ -18,13 +18,12 @@ time instead of the wall clock, which waiting for a core does not inflate); stag
 the stages' calls alone on the same inputs (``plan_ms`` includes the route's ``next_point``, ``route_ms`` is that call
 alone; ``safety_ms`` is the safety layer on the plan's input, ``safety_binding_ms`` the layer
 where it must change the input: 100 m short of the airfield at 30 m/s, pushed into it). Other
-processes on the machine inflate the figures: a busy second core
-doubles them.
+processes on the machine inflate the figures (docs/benchmarks.md).
 
 BLAS threads: ``OPENBLAS_NUM_THREADS`` defaults to 1 here (set it to compare). Agents run one
 per core; with several processes on two cores a multi-threaded BLAS waits for descheduled
-threads and the planner's matrix product becomes erratic (0.7 ms -> 15-65 ms measured at
-160x100 under load), so agent processes should run with ``OPENBLAS_NUM_THREADS=1``.
+threads and the planner's matrix product becomes erratic (docs/benchmarks.md), so agent
+processes should run with ``OPENBLAS_NUM_THREADS=1``.
 """
 
 from __future__ import annotations
@@ -46,7 +45,7 @@ import time
 import numpy as np
 
 from agent import controller, knowledge, route, safety, tracking
-from agent.core import PeerRecord, _peer_list, core_step, new_core, new_workspace, peer_contingencies
+from agent.core import PeerRecord, core_step, new_core, new_workspace, peer_contingencies
 from common.config import NoFlyZone, RegionConfig, Scenario
 from common.messages import Detection, Footprint, Header, Sense, Share
 
@@ -151,7 +150,12 @@ def _stages(core, sense, shares, workspace, reps: int, clock=time.perf_counter) 
     bank = track()
     targets = [(t.x, t.P) for _, t in sorted(bank.tracks.items())]
     records = {s.header.sender: _record(s) for s in shares}
-    peers = _peer_list(core, records, sense.header.step)
+    # the planner's peers as core_step gives them: every share is of step k - 1, so each peer's
+    # state is predicted one step with zero input
+    ids = sorted(records)
+    states = controller.predict_states(np.array([records[i].state for i in ids]).reshape(-1, 4), 1, p.dt_s,
+                                       p.limits.walls, p.limits.bounds_m)
+    peers = [(states[n], records[i].waypoint_m, records[i].half_width_m) for n, i in enumerate(ids)]
 
     def plan():
         return controller.plan(kmap.grid, kmap.values, sense.state, p.limits, peers, targets, core.base, p.weights,
