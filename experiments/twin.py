@@ -1,9 +1,9 @@
 """The in-process twin of a lockstep run: the world and every agent core in one process.
 
 ``swarmtrack run --in-process`` (or :func:`run_in_process`) steps ``world.core`` and one
-``agent.core`` + ``agent.receive`` state per UAV in this process, in exactly the call order
-the nodes follow (``world.core`` and ``agent.receive`` document it), and passes every message
-through ``common.codec.encode`` / ``decode``: the twin is the mesh without Zenoh. Every agent
+``agent.step`` state per UAV in this process, in the call order the nodes follow
+(``world.core`` documents the world's; each agent step is ``agent.step.step``, the function
+the agent node calls), and passes every message through ``common.codec.encode`` / ``decode``: the twin is the mesh without Zenoh. Every agent
 receives every peer's share payload, the world every cmd payload, and every scenario agent is
 alive throughout. It writes the run folder :func:`experiments.launcher.launch` writes, from
 the same sources: ``recording.bin`` holds every payload a mesh recorder records on the run's
@@ -41,12 +41,11 @@ from typing import Callable
 
 from threadpoolctl import threadpool_limits
 
-from agent import receive
-from agent.core import AgentCore, cmd_of, core_step, cost_terms_of, new_core, new_workspace, share_of, with_weights
+from agent.core import cost_terms_of, new_workspace
+from agent.step import AgentState, Inbox, map_snapshot, new_state, step, take_sense
 from common import codec, keys
 from common.config import Scenario, dump_scenario, load_scenario
 from common.edges import pack_edges
-from common.messages import Header, MapSnapshot
 from experiments.runfolder import new_run_folder
 from world import core as world
 
@@ -81,12 +80,9 @@ def check_supported(opts) -> None:
 class _Agent:
     """One UAV of the twin: what its node holds between steps."""
 
-    me: str
-    core: AgentCore
+    state: AgentState
     workspace: object
-    rs: receive.ReceiveState
-    inbox: list        # (key sender, share payload) arrived since the last drain
-    snapshot: MapSnapshot | None = None
+    inbox: list        # (key sender, share payload) arrived since the last step
 
 
 def _decode(payload: bytes, kind: str):
@@ -99,48 +95,42 @@ def _decode(payload: bytes, kind: str):
 def _snapshot_payload(agent: _Agent, terms: bool) -> bytes:
     """What the agent's ``map`` queryable replies (``agent.node``: the last step's snapshot,
     with the current core's cost terms when asked)."""
-    snap = agent.snapshot
+    snap = map_snapshot(agent.state)
     if terms:
-        snap = dataclasses.replace(snap, cost_terms=cost_terms_of(agent.core))
+        snap = dataclasses.replace(snap, cost_terms=cost_terms_of(agent.state.core))
     return codec.encode(snap)
 
 
-def _agent_step(a: _Agent, run: str, sense_payload: bytes, record: Record, t_s: Callable[[], float]
-                ) -> tuple[bytes, bytes]:
-    """One agent's step ``k`` as ``agent.node.AgentNode.loop`` does it; returns its share and cmd payloads."""
-    # shares that arrived since the last step (the node drains them while idle and while waiting)
-    if a.inbox:
-        msgs = codec.decode_many([p for _, p in a.inbox], expected_kind="share")  # as agent.node: one batch
-        a.rs = receive.stash(a.rs, [(s, None if isinstance(m, codec.DecodeError) else m, len(p))
-                                    for (s, p), m in zip(a.inbox, msgs)])
-        a.inbox = []
-    a.rs, sense = receive.take_sense(a.rs, [_decode(sense_payload, "sense")])
+def _agent_step(a: _Agent, run: str, sense_payload: bytes, record: Record, t_s: Callable[[], float],
+                on_agent_step: Callable | None) -> tuple[bytes, bytes]:
+    """One agent's step through ``agent.step.step``, every message through the codec as on
+    the mesh; returns its share and cmd payloads."""
+    me = a.state.me
+    msgs = codec.decode_many([p for _, p in a.inbox], expected_kind="share")  # as agent.node: one batch
+    shares = tuple((s, None if isinstance(m, codec.DecodeError) else m, len(p)) for (s, p), m in zip(a.inbox, msgs))
+    a.inbox = []
+    a.state, sense = take_sense(a.state, [_decode(sense_payload, "sense")])
     if sense is None:
-        raise RuntimeError(f"twin: {a.me} refused the world's Sense (a bug: the twin's messages are well formed)")
-    k = sense.header.step
-    a.rs, weights = receive.begin_step(a.rs, sense)
-    for w in weights:
-        a.core = with_weights(a.core, w.weights)
-    if k > 0 and receive.missing(a.rs):
-        raise RuntimeError(f"twin: {a.me} lacks the shares of step {k - 1} of {sorted(receive.missing(a.rs))}")
-    a.rs, shares = receive.consume(a.rs)
-    a.core, out = core_step(a.core, sense, shares, a.workspace)
-    header = Header(a.me, k, sense.header.t_s)
-    share_payload = codec.encode(share_of(out, header, sense.state, a.rs.total))
-    record(t_s(), keys.share(run, a.me), share_payload)
-    cmd_payload = codec.encode(cmd_of(out, header))
-    record(t_s(), keys.cmd(run, a.me), cmd_payload)
+        raise RuntimeError(f"twin: {me} refused the world's Sense (a bug: the twin's messages are well formed)")
+    inbox = Inbox(sense=sense, shares=shares)
+    if on_agent_step is not None:
+        on_agent_step(a.state, inbox)
+    a.state, out = step(a.state, inbox, a.workspace)
+    if out.late:
+        raise RuntimeError(f"twin: {me} lacks the shares of step {sense.header.step - 1} of {sorted(out.late)}")
+    share_payload = codec.encode(out.share)
+    record(t_s(), keys.share(run, me), share_payload)
+    cmd_payload = codec.encode(out.cmd)
+    record(t_s(), keys.cmd(run, me), cmd_payload)
     if sense.final:  # as the node: its edge counters after the final step (nothing dropped here)
-        record(t_s(), keys.edges(run, a.me), pack_edges(a.me, {}))
-    km = a.core.knowledge
-    a.snapshot = MapSnapshot(header=header, region=km.region, map_step=km.step, digest=out.map_digest,
-                             knowledge=km.values, waypoint_m=out.waypoint_m, link_stats=receive.link_stats(a.rs))
+        record(t_s(), keys.edges(run, me), pack_edges(me, {}))
     return share_payload, cmd_payload
 
 
 def simulate(scenario: Scenario, run: str, record: Record, *, cost_agent: str | None = None,
              cost_step: int | None = None, on_step: Callable[[int], None] | None = None,
-             team_out: dict | None = None) -> tuple[dict[str, bytes], bytes | None]:
+             team_out: dict | None = None, on_agent_step: Callable | None = None
+             ) -> tuple[dict[str, bytes], bytes | None]:
     """Step the world and the team through ``scenario.steps`` lockstep steps in this process
     (every BLAS on one thread meanwhile, as in the launcher's agent processes).
 
@@ -163,6 +153,8 @@ def simulate(scenario: Scenario, run: str, record: Record, *, cost_agent: str | 
     team_out : dict, optional
         Filled with each agent's final ``(agent.receive.ReceiveState, agent.core.AgentCore)``
         (what the nodes log at their end: delayed shares, late footprints).
+    on_agent_step : callable (agent.step.AgentState, agent.step.Inbox), optional
+        Sees what each agent step is given, before the step (tests of the step itself).
 
     Returns
     -------
@@ -171,18 +163,19 @@ def simulate(scenario: Scenario, run: str, record: Record, *, cost_agent: str | 
         terms unless ``early_terms``, the payload of the ``cost_step`` query, was taken).
     """
     with threadpool_limits(limits=1, user_api="blas"):
-        return _simulate(scenario, run, record, cost_agent, cost_step, on_step, team_out)
+        return _simulate(scenario, run, record, cost_agent, cost_step, on_step, team_out, on_agent_step)
 
 
 def _simulate(sc: Scenario, run: str, record: Record, cost_agent: str | None, cost_step: int | None,
-              on_step: Callable[[int], None] | None, team_out: dict | None) -> tuple[dict[str, bytes], bytes | None]:
+              on_step: Callable[[int], None] | None, team_out: dict | None, on_agent_step: Callable | None
+              ) -> tuple[dict[str, bytes], bytes | None]:
     ids = sc.agent_ids()
     cost_agent = cost_agent or ids[0]
     alive = frozenset(ids)
     team: dict[str, _Agent] = {}
     for a in ids:
-        c = new_core(a, sc)
-        team[a] = _Agent(me=a, core=c, workspace=new_workspace(c), rs=receive.new_state(a, sc, False), inbox=[])
+        st = new_state(a, sc, False)
+        team[a] = _Agent(state=st, workspace=new_workspace(st.core), inbox=[])
     streams = world.world_streams(sc)
     state = world.new_world(sc, streams.init)
     early_terms = None
@@ -201,7 +194,7 @@ def _simulate(sc: Scenario, run: str, record: Record, cost_agent: str | None, co
         cmds = []
         shares = []
         for a in state.roster:
-            share_payload, cmd_payload = _agent_step(team[a], run, sense_payloads[a], record, t_s)
+            share_payload, cmd_payload = _agent_step(team[a], run, sense_payloads[a], record, t_s, on_agent_step)
             shares.append((a, share_payload))
             cmds.append((keys.cmd(run, a), cmd_payload))
         # the mesh: every peer gets every share; the world every cmd
@@ -223,9 +216,9 @@ def _simulate(sc: Scenario, run: str, record: Record, cost_agent: str | None, co
         if on_step is not None:
             on_step(k + 1)
     snapshots = {a: _snapshot_payload(team[a], terms=(a == cost_agent and early_terms is None))
-                 for a in ids if team[a].snapshot is not None}
+                 for a in ids if team[a].state.header is not None}
     if team_out is not None:
-        team_out.update({a: (team[a].rs, team[a].core) for a in ids})
+        team_out.update({a: (team[a].state.receive, team[a].state.core) for a in ids})
     return snapshots, early_terms
 
 

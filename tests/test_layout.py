@@ -22,14 +22,14 @@ FORBIDDEN = {
 PURE_CORE = ["common/motion.py", "common/grid.py", "common/rng.py", "agent/knowledge.py",
              "agent/tracking.py", "agent/association.py", "agent/tracker.py", "agent/controller.py",
              "agent/route.py", "agent/safety.py", "agent/core.py",
-             "agent/receive.py", "world/camera.py", "world/truth.py", "world/core.py"]
+             "agent/receive.py", "agent/step.py", "world/camera.py", "world/truth.py", "world/core.py"]
 IMPURE = {"zenoh", "msgpack", "msgspec", "time", "threading", "asyncio", "datetime", "multiprocessing", "socket"}
 # The one exception to "experiments reaches agent and world as processes": lab modules that
 # drive the pure cores in-process (the core benchmark, the in-process twin) may import the
 # pure-core modules of agent and world, and nothing else of them (never the nodes).
 # the vehicle stand-in simulates its targets and camera with the world's pure functions, as the twin does
 IN_PROCESS = {"experiments/bench_core.py", "experiments/twin.py", "experiments/sim_vehicle.py"}
-IN_PROCESS_MAY_IMPORT = {"agent.core", "agent.receive", "agent.knowledge", "agent.tracking", "agent.controller",
+IN_PROCESS_MAY_IMPORT = {"agent.core", "agent.receive", "agent.step", "agent.knowledge", "agent.tracking", "agent.controller",
                          "agent.route", "agent.safety", "world.core", "world.truth", "world.camera"}
 # what an onboard install of the agent must not need
 LAB = {"experiments", "matplotlib", "tqdm", "threadpoolctl", "cryptography", "PIL", "filterpy", "pytest", "hypothesis"}
