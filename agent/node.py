@@ -1,16 +1,20 @@
-"""One UAV's agent process: the imperative shell around ``agent.core`` and ``agent.receive``.
+"""One UAV's agent process: the imperative shell around ``agent.step``.
 
 The node never sees ground truth. It only drains its inboxes, decodes (``common.codec``: what
-decode returns is trusted), hands the messages to the receive rules and the core, and
-publishes; every decision about what a message means for this agent is a receive rule
-(``agent.receive``, which also documents the call order and the counters). Per step k:
+decode returns is trusted), folds what arrives into the pure agent state and calls the pure
+step (``agent.step``: the receive rules of ``agent.receive`` and the core of ``agent.core``,
+the function the in-process twin calls too), and publishes; every decision about what a
+message means for this agent is a receive rule (``agent.receive`` documents the counters).
+Per step k:
 
 1. take the world's ``Sense`` of step k (own state, footprint, detections, roster);
-2. begin the step (control changes due at k, the peers expected: in the rosters of k-1
-   and k, and delivered by the link fault model -- a pure function of (seed, sender,
-   receiver, step), so the node knows which shares it will drop and does not wait for them);
-3. lockstep: wait for the expected peers' ``Share`` of step k-1 (the wait rule below);
-4. consume the shares, run the pure core step, publish ``Share`` of step k, then ``Cmd``.
+2. lockstep: wait while ``agent.step.waiting_for`` names a peer (in the rosters of k-1 and
+   k, and delivered by the link fault model -- a pure function of (seed, sender, receiver,
+   step), so the node knows which shares it will drop and does not wait for them) whose
+   ``Share`` of step k-1 has not arrived (the wait rule below); a late joiner instead adopts
+   a peer's map (``agent.step.offer_map``);
+3. ``agent.step.step`` with the Sense and the shares drained last; publish its ``Share`` of
+   step k, then its ``Cmd``, and log its log lines.
 
 Wait rule (lockstep)
 --------------------
@@ -65,18 +69,18 @@ from pathlib import Path
 
 import zenoh
 
-from agent import receive
+from agent import receive, step
 from agent.knowledge import decay_imports
 from agent.mavlink import POSITION_SOURCES, SETPOINT_KINDS, MavlinkConfig
 from agent.vehicle import REPORT_QUEUE, SENSORS, VEHICLES, DetectorSensor, OnboardConfig, OnboardPorts, StampedQueues
-from agent.core import (AgentCore, cmd_of, core_step, cost_terms_of, new_core, new_workspace, share_of,
-                        with_recovered_map, with_weights)
+from agent.core import cost_terms_of, new_core, new_workspace
+from agent.step import AgentState, Inbox
 from common import codec, keys
 from common.config import Scenario, load_scenario, parse_scenario
 from common.edges import EdgeCounters, claimed_sender, key_agent, key_sender, pack_edges
 from common.lifecycle import add_lifecycle_arguments, stop_event
 from common.mapquery import query_map
-from common.messages import Header, MapSnapshot, Sense
+from common.messages import MapSnapshot, Sense
 from common.session import (LivelinessWatcher, MeshConfig, MeshConfigError, SenderQueues, add_mesh_arguments,
                             mesh_config_from_args, node_exit_code, open_session, subscribe_edge, zenoh_config)
 
@@ -109,18 +113,16 @@ class AgentNode:
         self.session, self.scenario, self.me, self.run = session, scenario, agent_id, run
         realtime = realtime or onboard is not None  # no world: nobody to wait for
         self.realtime, self.stop, self.linger_s = realtime, stop, linger_s
-        self.core: AgentCore = new_core(agent_id, scenario)
-        self.workspace = new_workspace(self.core)
-        self.rs = receive.new_state(agent_id, scenario, realtime)
-        # what the last step's MapSnapshot is made of, made into one only when queried
-        self.mapped: tuple | None = None
+        # replaced whole by the main loop: the map queryable's thread reads one reference
+        self.state: AgentState = step.new_state(agent_id, scenario, realtime)
+        self.workspace = new_workspace(self.state.core)
         self.wake = threading.Event()
         self.edges = EdgeCounters()
         self.edges_sent: dict | None = None
         self.sense_inbox = SenderQueues(QUEUE_PER_SENDER, self.edges, (receive.WORLD,), self.wake)
         self.control_inbox = SenderQueues(QUEUE_PER_SENDER, self.edges, (receive.OPERATOR,), self.wake)
         share_queues = SenderQueues if onboard is None else StampedQueues
-        self.shares = share_queues(SHARE_QUEUE_PER_SENDER, self.edges, self.rs.team)
+        self.shares = share_queues(SHARE_QUEUE_PER_SENDER, self.edges, self.state.receive.team)
         self.seen_alive: set[str] = set()
         self.started_s = time.monotonic()
         block = zenoh.CongestionControl.BLOCK
@@ -164,10 +166,10 @@ class AgentNode:
     def _onboard_ports(self, onboard: OnboardConfig) -> OnboardPorts:
         from agent.mavlink import MavlinkVehicle  # pymavlink: only in this mode
 
-        p = self.core.params
-        vehicle = MavlinkVehicle(onboard.mavlink, self.core.safety, p.limits, p.dt_s, mesh=self._mesh_status)
+        p = self.state.core.params
+        vehicle = MavlinkVehicle(onboard.mavlink, self.state.core.safety, p.limits, p.dt_s, mesh=self._mesh_status)
         sensor = DetectorSensor(self.me, p.camera, self.edges, self.reports)
-        return OnboardPorts(self.me, p.dt_s, self.scenario.steps - 1, self.rs.team, vehicle, sensor,
+        return OnboardPorts(self.me, p.dt_s, self.scenario.steps - 1, self.state.receive.team, vehicle, sensor,
                             onboard.start_unix_s)
 
     def _mesh_status(self) -> tuple[float | None, bool]:
@@ -187,20 +189,16 @@ class AgentNode:
 
     def snapshot(self) -> MapSnapshot | None:
         """The knowledge map of the last step done (None before the first)."""
-        mapped = self.mapped  # one reference: the main loop replaces it whole
-        if mapped is None:
-            return None
-        header, km, digest, waypoint_m, rs = mapped
-        return MapSnapshot(header=header, region=km.region, map_step=km.step, digest=digest, knowledge=km.values,
-                           waypoint_m=waypoint_m, link_stats=receive.link_stats(rs))
+        return step.map_snapshot(self.state)
 
     def _on_map_query(self, query: zenoh.Query) -> None:
-        snap = self.snapshot()
+        state = self.state  # one reference: the main loop replaces it whole
+        snap = step.map_snapshot(state)
         if snap is None:
             query.reply_err(b"no map yet")
             return
         if "terms" in str(query.parameters):
-            snap = dataclasses.replace(snap, cost_terms=cost_terms_of(self.core))
+            snap = dataclasses.replace(snap, cost_terms=cost_terms_of(state.core))
         query.reply(keys.map_query(self.run, self.me), codec.encode(snap))
 
     # ------------------------------------------------------------------ receive path: decode, then the rules
@@ -222,75 +220,78 @@ class AgentNode:
                     msgs[i] = msg
         return msgs
 
-    def _drain_shares(self) -> None:
+    def _arrivals(self) -> tuple:
+        """The drained shares, decoded: ``(key sender, Share or None, payload size)`` each."""
         items = self.shares.drain()
         if not items:
-            return
+            return ()
         arrivals = []
+        rs = self.state.receive
         for (kind, queue, key, payload), msg in zip(items, self._decoded(items)):
             sender = key_agent(key) or queue  # the rules (and link counters) go by the key
             # our own never come back (remote only): one on our key is someone else's
-            if msg is not None and (sender == self.me or receive.share_refused(self.rs, sender, msg)):
+            if msg is not None and (sender == self.me or receive.share_refused(rs, sender, msg)):
                 self.edges.add(kind, queue, "refused")
             arrivals.append((sender, msg, len(payload)))  # the size: the bandwidth model
-        self.rs = receive.stash(self.rs, arrivals, time.monotonic())
+        return tuple(arrivals)
+
+    def _drain_shares(self) -> None:
+        self.state = step.stash(self.state, self._arrivals(), time.monotonic())
 
     def _decode_inbox(self, items: list, applies) -> list:
         """Decode a drained inbox of one sender kind; a decoded message ``applies`` refuses is
         counted at the edge as refused (the receive rule counts it in the link stats too)."""
         msgs = self._decoded(items)
         for (kind, sender, _, _), msg in zip(items, msgs):
-            if msg is not None and not applies(self.rs, msg):
+            if msg is not None and not applies(self.state.receive, msg):
                 self.edges.add(kind, sender, "refused")
         return msgs
 
     def _log_dropped(self, sender: str, before, what: str) -> None:
-        after = self.rs.links.get(sender)
+        after = self.state.receive.links.get(sender)
         if after is not None and after != before:
-            log.warning("step %d: dropped %d %s", self.rs.step,
+            log.warning("step %d: dropped %d %s", self.state.receive.step,
                         after.malformed - (before.malformed if before else 0), what)
 
     def _drain_control(self) -> None:
         items = self.control_inbox.drain()
         if items:
-            before = self.rs.links.get(receive.OPERATOR)
-            self.rs = receive.stash_control(self.rs, self._decode_inbox(items, receive.control_applies))
+            before = self.state.receive.links.get(receive.OPERATOR)
+            self.state = step.stash_control(self.state, self._decode_inbox(items, receive.control_applies))
             self._log_dropped(receive.OPERATOR, before, "operator message(s): malformed, or for a step already begun")
 
     def _next_sense(self) -> Sense | None:
         if self.ports is not None:
-            return self.ports.next_sense(self.rs, self.alive.alive())
+            return self.ports.next_sense(self.state.receive, self.alive.alive())
         items = self.sense_inbox.drain()
         if not items:
             return None
-        before = self.rs.links.get(receive.WORLD)
-        self.rs, sense = receive.take_sense(self.rs, self._decode_inbox(items, receive.sense_applies))
+        before = self.state.receive.links.get(receive.WORLD)
+        self.state, sense = step.take_sense(self.state, self._decode_inbox(items, receive.sense_applies))
         self._log_dropped(receive.WORLD, before, "Sense message(s): malformed, or not for this agent after its step")
         return sense
 
-    def _gone(self, peers: frozenset[str]) -> frozenset[str]:
-        """Those of ``peers`` whose process was seen alive and is not any more (a peer never seen
-        is waited for: the world's roster says it is alive, our watcher may not know yet)."""
+    def _gone(self) -> frozenset[str]:
+        """The peers whose process was seen alive and is not any more (a peer never seen is
+        waited for: the world's roster says it is alive, our watcher may not know yet)."""
         self.seen_alive.update(who for who, is_alive, _ in self.alive.events() if is_alive)
-        alive = self.alive.alive()
-        return frozenset(p for p in peers if p in self.seen_alive and p not in alive)
+        return frozenset(self.seen_alive - self.alive.alive())
 
-    def _wait_shares(self) -> None:
-        """The wait rule (module docstring): until no expected peer that is alive lacks its share."""
+    def _wait_shares(self, sense: Sense) -> None:
+        """The wait rule (module docstring): until no expected peer that is alive lacks its
+        share (``agent.step.waiting_for``)."""
         stall_s = self.scenario.comm.share_wait_s
         deadline = time.monotonic() + stall_s
         ev = self.shares.event
         while not self.stop.is_set():
             ev.clear()
             self._drain_shares()
-            waiting = receive.missing(self.rs)
-            if waiting:
-                waiting -= self._gone(waiting)
+            waiting = step.waiting_for(self.state, sense, self._gone())
             if not waiting:
                 break
             remaining = deadline - time.monotonic()
             if remaining <= 0:
-                log.warning("step %d: no share from %s within the stall limit of %.1f s", self.rs.step,
+                log.warning("step %d: no share from %s within the stall limit of %.1f s", sense.header.step,
                             sorted(waiting), stall_s)
                 break
             # arrivals since the drain count: nothing is missed between the drain and the wait
@@ -316,7 +317,7 @@ class AgentNode:
                     log.info("run over (final step done %.1f s ago): exiting", self.linger_s)
                     break
                 if self.ports is not None:
-                    timeout_s = self.ports.wait_s(self.rs.step)
+                    timeout_s = self.ports.wait_s(self.state.receive.step)
                 else:  # woken by a Sense, an operator change or a stop request; else the linger's end
                     timeout_s = None if done_by is None else max(0.0, done_by - time.monotonic())
                 self.wake.wait(timeout_s)
@@ -327,31 +328,23 @@ class AgentNode:
                 continue
             k = sense.header.step
             t0, c0 = clock(), cpu_clock()
-            faults = self.rs.faults
-            self.rs, weights = receive.begin_step(self.rs, sense)
-            if self.rs.faults != faults:
-                log.info("step %d: fault model now %s", k, self.rs.faults)
-            for w in weights:
-                self.core = with_weights(self.core, w.weights)
-                log.info("step %d: new weights %s from %s", k, w.weights, w.header.sender)
-            if self.core.step < 0 and k > 0:
+            if step.joins_late(self.state, sense):
                 self._recover_map(k, sense.roster)
             elif not self.realtime and k > 0:
-                self._wait_shares()
+                self._wait_shares(sense)
             t1, c1 = clock(), cpu_clock()
-            self._drain_shares()
-            self.rs, shares = receive.consume(self.rs, time.monotonic())
+            inbox = Inbox(sense=sense, shares=self._arrivals(), now_s=time.monotonic())
             t2, c2 = clock(), cpu_clock()
-            self.core, out = core_step(self.core, sense, shares, self.workspace)
+            self.state, out = step.step(self.state, inbox, self.workspace)
+            for line in out.log:
+                log.info("%s", line)
             t3, c3 = clock(), cpu_clock()
-            header = Header(self.me, k, sense.header.t_s)
-            self.share_pub.put(codec.encode(share_of(out, header, sense.state, self.rs.total)))
-            self.cmd_pub.put(codec.encode(cmd_of(out, header)))
+            self.share_pub.put(codec.encode(out.share))
+            self.cmd_pub.put(codec.encode(out.cmd))
             if self.ports is not None:
-                self.ports.command(out.u_mps2, k)
+                self.ports.command(out.cmd.u_mps2, k)
                 if not steps:
                     log.info("step %d: first step, %.2f s after the node started", k, time.monotonic() - self.started_s)
-            self.mapped = (header, self.core.knowledge, out.map_digest, out.waypoint_m, self.rs)
             if sense.final:  # only an accepted Sense: from the world, at the run's last step
                 done_by = time.monotonic() + self.linger_s
                 self.publish_edges()
@@ -366,9 +359,9 @@ class AgentNode:
             self.publish_edges()
             log.info("%d steps; ms per step (wall/cpu): %s; links %s", steps,
                      ", ".join(f"{n} {1e3 * spent[n] / steps:.3f}/{1e3 * cpu_spent[n] / steps:.3f}" for n in spent),
-                     self.rs.total)
-            if self.rs.delayed_total:
-                log.info("%d share(s) delayed by the link model", self.rs.delayed_total)
+                     self.state.receive.total)
+            if self.state.receive.delayed_total:
+                log.info("%d share(s) delayed by the link model", self.state.receive.delayed_total)
             if steps > 1 and None not in switches:
                 log.info("main thread slept %.1f times per step (voluntary context switches: waits for "
                          "messages and for the GIL)", (switches[0] - switches[1]) / (steps - 1))
@@ -383,23 +376,20 @@ class AgentNode:
         """
         peers = sorted(p for p in roster if p != self.me)
         deadline = time.monotonic() + self.scenario.comm.share_wait_s
-        shape = self.core.knowledge.grid.shape
         while peers and not self.stop.is_set() and time.monotonic() < deadline:
             for p in peers:
                 snap, malformed = query_map(self.session, self.run, p, PEER_MAP_TIMEOUT_S, counters=self.edges)
-                for _ in range(malformed):
-                    self.rs = receive.count(self.rs, p, "malformed")
+                self.state = step.count_malformed(self.state, p, malformed)
                 if snap is None:
                     continue
-                if not receive.map_usable(self.rs, snap, shape):
-                    self.rs = receive.count(self.rs, p, "malformed")
+                self.state, verdict = step.offer_map(self.state, p, snap, k)
+                if verdict == "unusable":
                     self.edges.add("map", p, "refused")
                     log.warning("step %d: map of %s not usable (region %r, shape %s)", k, p, snap.region,
                                 snap.knowledge.shape)
                     continue
-                if not receive.map_ready(self.rs, snap, k):
+                if verdict != "adopted":
                     continue
-                self.core = with_recovered_map(self.core, snap.knowledge, snap.map_step)
                 log.info("step %d: joined late: recovered the knowledge map of step %d from %s (digest %s)",
                          k, snap.map_step, p, snap.digest)
                 return

@@ -25,8 +25,8 @@ first adopts a peer's map: the query is the shell's, the verdict :func:`offer_ma
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
-from typing import Sequence
+from dataclasses import dataclass, field, replace
+from typing import Mapping, Sequence
 
 import numpy as np
 
@@ -53,6 +53,9 @@ class AgentState:
         The digest of the map after the last step.
     waypoint_m : ndarray, shape (2,) or None
         The last step's waypoint.
+    link_stats : mapping sender -> LinkStats
+        The link counters at the end of the last step (the snapshot's: what arrives between
+        steps is counted in ``receive`` and shows in the next one).
     """
 
     receive: ReceiveState
@@ -60,6 +63,7 @@ class AgentState:
     header: Header | None = None
     map_digest: str = ""
     waypoint_m: np.ndarray | None = None
+    link_stats: Mapping = field(default_factory=dict)
 
     @property
     def me(self) -> str:
@@ -169,6 +173,8 @@ def offer_map(state: AgentState, sender: str, snapshot: MapSnapshot, k: int) -> 
 
 def count_malformed(state: AgentState, sender: str, n: int = 1) -> AgentState:
     """The state with ``n`` more malformed messages from ``sender`` (e.g. map replies)."""
+    if n <= 0:
+        return state
     rs = state.receive
     for _ in range(n):
         rs = receive.count(rs, sender, "malformed")
@@ -182,7 +188,7 @@ def map_snapshot(state: AgentState) -> MapSnapshot | None:
         return None
     km = state.core.knowledge
     return MapSnapshot(header=state.header, region=km.region, map_step=km.step, digest=state.map_digest,
-                       knowledge=km.values, waypoint_m=state.waypoint_m, link_stats=receive.link_stats(state.receive))
+                       knowledge=km.values, waypoint_m=state.waypoint_m, link_stats=state.link_stats)
 
 
 # --------------------------------------------------------------------------- the step
@@ -226,4 +232,4 @@ def step(state: AgentState, inbox: Inbox, workspace=None) -> tuple[AgentState, O
     outbox = Outbox(share=share_of(out, header, sense.state, rs.total), cmd=cmd_of(out, header), log=tuple(lines),
                     late=late)
     return AgentState(receive=rs, core=core, header=header, map_digest=out.map_digest,
-                      waypoint_m=out.waypoint_m), outbox
+                      waypoint_m=out.waypoint_m, link_stats=receive.link_stats(rs)), outbox
