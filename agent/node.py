@@ -104,6 +104,42 @@ def _sleeps() -> int | None:
         return None
 
 
+class _Phases:
+    """Wall and CPU time of the loop's phases, and the main thread's sleeps, for the end-of-run log."""
+
+    NAMES = ("idle", "wait", "receive", "core", "publish")
+
+    def __init__(self):
+        self.wall_s = dict.fromkeys(self.NAMES, 0.0)
+        self.cpu_s = dict.fromkeys(self.NAMES, 0.0)
+        self.steps = 0
+        self.switches = [None, None]  # the main thread's sleeps (wake-ups) at the first and the last step
+        self.t, self.c = time.perf_counter(), time.thread_time()
+
+    def mark(self, name: str | None) -> None:
+        """The time since the last mark was spent in phase ``name`` (None: in none)."""
+        t, c = time.perf_counter(), time.thread_time()
+        if name is not None:
+            self.wall_s[name] += t - self.t
+            self.cpu_s[name] += c - self.c
+        self.t, self.c = t, c
+
+    def stepped(self) -> None:
+        self.switches[self.steps == 0] = _sleeps()
+        self.steps += 1
+
+    def log_totals(self, rs: receive.ReceiveState) -> None:
+        n = self.steps
+        log.info("%d steps; ms per step (wall/cpu): %s; links %s", n,
+                 ", ".join(f"{p} {1e3 * self.wall_s[p] / n:.3f}/{1e3 * self.cpu_s[p] / n:.3f}" for p in self.NAMES),
+                 rs.total)
+        if rs.delayed_total:
+            log.info("%d share(s) delayed by the link model", rs.delayed_total)
+        if n > 1 and None not in self.switches:
+            log.info("main thread slept %.1f times per step (voluntary context switches: waits for "
+                     "messages and for the GIL)", (self.switches[0] - self.switches[1]) / (n - 1))
+
+
 class AgentNode:
     """The agent's mesh endpoints and its per-step loop."""
 
@@ -302,70 +338,63 @@ class AgentNode:
     # ------------------------------------------------------------------ loop
 
     def loop(self) -> int:
-        clock, cpu_clock = time.perf_counter, time.thread_time
-        spent = dict.fromkeys(("idle", "wait", "receive", "core", "publish"), 0.0)
-        cpu_spent = dict.fromkeys(spent, 0.0)
-        steps = 0
-        switches = [None, None]  # the main thread's sleeps (wake-ups) at the first and the last step
+        """Until stopped or the run is over: drain, decode, step (``agent.step.step``), publish."""
+        phases = _Phases()
         done_by = None  # after the final step: when to exit unless told earlier
         while not self.stop.is_set():
-            ti, ci = clock(), cpu_clock()
+            phases.mark(None)
             self._drain_control()
             sense = self._next_sense()
             if sense is None:
                 if done_by is not None and time.monotonic() > done_by:
                     log.info("run over (final step done %.1f s ago): exiting", self.linger_s)
                     break
-                if self.ports is not None:
-                    timeout_s = self.ports.wait_s(self.state.receive.step)
-                else:  # woken by a Sense, an operator change or a stop request; else the linger's end
-                    timeout_s = None if done_by is None else max(0.0, done_by - time.monotonic())
-                self.wake.wait(timeout_s)
-                self.wake.clear()
-                self._drain_shares()
-                spent["idle"] += clock() - ti
-                cpu_spent["idle"] += cpu_clock() - ci
+                self._idle(done_by)
+                phases.mark("idle")
                 continue
-            k = sense.header.step
-            t0, c0 = clock(), cpu_clock()
-            if step.joins_late(self.state, sense):
-                self._recover_map(k, sense.roster)
-            elif not self.realtime and k > 0:
-                self._wait_shares(sense)
-            t1, c1 = clock(), cpu_clock()
-            inbox = Inbox(sense=sense, shares=self._arrivals(), now_s=time.monotonic())
-            t2, c2 = clock(), cpu_clock()
-            self.state, out = step.step(self.state, inbox, self.workspace)
-            for line in out.log:
-                log.info("%s", line)
-            t3, c3 = clock(), cpu_clock()
-            self.share_pub.put(codec.encode(out.share))
-            self.cmd_pub.put(codec.encode(out.cmd))
-            if self.ports is not None:
-                self.ports.command(out.cmd.u_mps2, k)
-                if not steps:
-                    log.info("step %d: first step, %.2f s after the node started", k, time.monotonic() - self.started_s)
+            self._step(sense, phases)
             if sense.final:  # only an accepted Sense: from the world, at the run's last step
                 done_by = time.monotonic() + self.linger_s
                 self.publish_edges()
-            t4, c4 = clock(), cpu_clock()
-            switches[steps == 0] = _sleeps()
-            for name, dt, dc in (("wait", t1 - t0, c1 - c0), ("receive", t2 - t1, c2 - c1), ("core", t3 - t2, c3 - c2),
-                                 ("publish", t4 - t3, c4 - c3)):
-                spent[name] += dt
-                cpu_spent[name] += dc
-            steps += 1
-        if steps:
+            phases.mark("publish")
+            phases.stepped()
+        if phases.steps:
             self.publish_edges()
-            log.info("%d steps; ms per step (wall/cpu): %s; links %s", steps,
-                     ", ".join(f"{n} {1e3 * spent[n] / steps:.3f}/{1e3 * cpu_spent[n] / steps:.3f}" for n in spent),
-                     self.state.receive.total)
-            if self.state.receive.delayed_total:
-                log.info("%d share(s) delayed by the link model", self.state.receive.delayed_total)
-            if steps > 1 and None not in switches:
-                log.info("main thread slept %.1f times per step (voluntary context switches: waits for "
-                         "messages and for the GIL)", (switches[0] - switches[1]) / (steps - 1))
+            phases.log_totals(self.state.receive)
         return 0
+
+    def _idle(self, done_by: float | None) -> None:
+        """Sleep until a Sense, an operator change or a stop request (onboard: the next step's
+        time; after the final step: the linger's end at the latest); keep the shares that came."""
+        if self.ports is not None:
+            timeout_s = self.ports.wait_s(self.state.receive.step)
+        else:
+            timeout_s = None if done_by is None else max(0.0, done_by - time.monotonic())
+        self.wake.wait(timeout_s)
+        self.wake.clear()
+        self._drain_shares()
+
+    def _step(self, sense: Sense, phases: "_Phases") -> None:
+        """The step on ``sense``: wait (lockstep) or adopt a peer's map (late join), step, publish."""
+        k = sense.header.step
+        phases.mark(None)
+        if step.joins_late(self.state, sense):
+            self._recover_map(k, sense.roster)
+        elif not self.realtime and k > 0:
+            self._wait_shares(sense)
+        phases.mark("wait")
+        inbox = Inbox(sense=sense, shares=self._arrivals(), now_s=time.monotonic())
+        phases.mark("receive")
+        self.state, out = step.step(self.state, inbox, self.workspace)
+        for line in out.log:
+            log.info("%s", line)
+        phases.mark("core")
+        self.share_pub.put(codec.encode(out.share))
+        self.cmd_pub.put(codec.encode(out.cmd))
+        if self.ports is not None:
+            self.ports.command(out.cmd.u_mps2, k)
+            if not phases.steps:
+                log.info("step %d: first step, %.2f s after the node started", k, time.monotonic() - self.started_s)
 
     def _recover_map(self, k: int, roster: tuple[str, ...]) -> None:
         """Joining at step ``k > 0`` (late start, restart): adopt a peer's map of step ``k - 1``.

@@ -42,8 +42,8 @@ step ``d`` after the one that consumed it -- in lockstep a share of step j at st
 where the core's late-share path takes it. In realtime it is held also until the node's
 clock (``now_s`` of :func:`stash` and :func:`consume`) is ``wall_s`` past its arrival.
 
-Call order: what the node does, and what an in-process twin must do to get the same bytes
-----------------------------------------------------------------------------------------
+Call order: ``agent.step`` follows it, for the node and the in-process twin alike
+-------------------------------------------------------------------------------
 ::
 
     rs = new_state(me, scenario, realtime)          # once; core = agent.core.new_core(me, scenario)
