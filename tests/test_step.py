@@ -9,6 +9,7 @@ import numpy as np
 
 from agent.step import joins_late, map_snapshot, new_state, offer_map, stash, step, waiting_for
 from common.config import parse_scenario, scenario_to_dict
+from common.messages import FaultChange, Header, MissionWeights
 from experiments.twin import simulate
 from test_twin import scenario
 
@@ -66,3 +67,18 @@ def test_a_late_joiner_adopts_a_peer_map_of_the_step_before_only():
     adopted, verdict = offer_map(fresh, "uav_1", snap, 3)
     assert verdict == "adopted" and adopted.core.knowledge.step == 2
     np.testing.assert_array_equal(adopted.core.knowledge.values, snap.knowledge)
+
+
+def test_operator_changes_in_the_inbox_apply_at_their_step_and_are_logged():
+    sc = scenario(agents=3, steps=4)
+    state, inbox = captured(sc)[2]
+    weights = MissionWeights(header=Header("operator", 2, 2.0), weights={"target_attraction": 2.0})
+    later = MissionWeights(header=Header("operator", 3, 3.0), weights={"target_attraction": 5.0})
+    cut = FaultChange(header=Header("operator", 2, 2.0), loss=1.0)
+    after, out = step(state, dataclasses.replace(inbox, controls=(weights, later, cut)))
+    assert out.log == ("step 2: fault model now " + str(after.receive.faults),
+                       "step 2: new weights {'target_attraction': 2.0} from operator")
+    assert after.receive.faults.loss == 1.0 and after.core.params.weights.target_attraction == 2.0
+    assert out.share.stats.dropped == state.receive.total.dropped + 2  # both peers' shares of step 1 cut
+    _, plain = step(state, inbox)
+    assert plain.log == () and plain.share.stats.dropped == state.receive.total.dropped
