@@ -34,7 +34,7 @@ Order inside step ``k`` (with no loss every agent then holds a bit-identical kno
 
 Performance note: the planner's one large operation is a float32 BLAS matrix product; run
 agent processes with ``OPENBLAS_NUM_THREADS=1`` (several agents share the cores, and a
-multi-threaded BLAS then waits for descheduled threads: measured 0.7 ms -> 15-65 ms).
+multi-threaded BLAS then waits for descheduled threads; docs/benchmarks.md has the figure).
 
 Shares of other steps
 ---------------------

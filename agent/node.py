@@ -440,8 +440,8 @@ def step_imports(scenario: Scenario) -> tuple[str, ...]:
     (``agent.knowledge.decay_imports``: scipy.fft for wide kernels, scipy.ndimage for middle
     ones, nothing for the thesis's narrow one) and, without camera identities, the assignment's
     (scipy.optimize). Only those are preloaded: every module the fork server imports is
-    resident in each agent forked from it (measured on ``default``: preloading all three gave
-    77 MiB RSS per agent, these alone 67 MiB)."""
+    resident in each agent forked from it (docs/benchmarks.md has what preloading all three
+    costs)."""
     names = {m for r in scenario.regions for m in decay_imports(r.to_grid(), scenario.knowledge)}
     if not scenario.agents.camera.identities:
         names.add("scipy.optimize")

@@ -390,12 +390,6 @@ PARAMETER_FIGURES = {
     ("experiments/sim_vehicle.py", "after a stall (1 s)"): "MAX_CATCH_UP_TICKS at the stand-in's tick rate",
     ("experiments/study.py", "(5 s + 5 s)"): "the launcher's and the nodes' grace times",
 }
-# Being rewritten on another branch (issue 21): their figures are in docs/benchmarks.md; delete
-# these entries when that rewrite lands without them.
-PENDING_REWRITE = {
-    ("agent/core.py", "measured 0.7 ms -> 15-65 ms"): "BLAS threads",
-    ("agent/node.py", "77 MiB RSS per agent, these alone 67 MiB"): "step_imports",
-}
 
 
 def docs_and_comments(source: str) -> list[tuple[int, str]]:
@@ -422,9 +416,9 @@ def docs_and_comments(source: str) -> list[tuple[int, str]]:
 
 def measured_figures(text: str, rel: str = "") -> list[str]:
     """The measured timings in one line of text; a figure inside one of ``rel``'s listed
-    phrases (:data:`PARAMETER_FIGURES`, :data:`PENDING_REWRITE`) is left out."""
+    phrases (:data:`PARAMETER_FIGURES`) is left out."""
     allowed = []
-    for (path, phrase) in (*PARAMETER_FIGURES, *PENDING_REWRITE):
+    for (path, phrase) in PARAMETER_FIGURES:
         start = text.find(phrase) if path == rel else -1
         while start >= 0:
             allowed.append((start, start + len(phrase)))
@@ -466,15 +460,9 @@ _OLD_LINES = [
 ]
 
 
-@pytest.mark.parametrize("rel, line", _OLD_LINES[:-2])
+@pytest.mark.parametrize("rel, line", _OLD_LINES)
 def test_the_timing_check_sees_the_figures_that_moved_to_the_benchmark_page(rel, line):
     assert measured_figures(line, rel), f"{rel}: {line}"
-
-
-@pytest.mark.parametrize("rel, line", _OLD_LINES[-2:])
-def test_the_timing_check_sees_the_figures_of_the_files_being_rewritten(rel, line):
-    assert measured_figures(line), f"{rel}: {line}"
-    assert not measured_figures(line, rel), "the pending exception covers them until that rewrite lands"
 
 
 def test_the_timing_check_sees_a_figure_broken_over_two_lines():
@@ -494,9 +482,8 @@ def test_the_timing_check_leaves_parameters_units_and_shapes_alone():
 
 
 def test_every_listed_exception_still_matches_its_file():
-    """An exception that matches nothing is dead: remove it (a pending one once its file's rewrite
-    has landed without the figure)."""
-    for rel, phrase in (*PARAMETER_FIGURES, *PENDING_REWRITE):
+    """An exception that matches nothing is dead: remove it."""
+    for rel, phrase in PARAMETER_FIGURES:
         texts = [t for _, t in docs_and_comments((ROOT / rel).read_text())]
         assert any(phrase in t for t in texts), f"{rel} no longer has {phrase!r} in a docstring or comment"
         assert _FIGURE.search(phrase) or _FACTOR.search(phrase), f"{phrase!r} holds no figure"
