@@ -37,7 +37,9 @@ print(json.dumps({"pid": os.getpid(), "ppid": os.getppid(), "preimported": preim
                   "warmed": getattr(sys.modules.get("fswarm_" + __file__.rsplit("_", 1)[1][:-3]), "WARMED", None)}),
       flush=True)
 stop.wait(60)
-open(sys.argv[1], "w").write("stopped" if stop.is_set() else "timed out")
+# written whole, then renamed: a test that sees the file sees what it says
+open(sys.argv[1] + ".part", "w").write("stopped" if stop.is_set() else "timed out")
+os.replace(sys.argv[1] + ".part", sys.argv[1])
 """
 
 

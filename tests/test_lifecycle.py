@@ -31,7 +31,9 @@ if sys.argv[1] == "poll":
 stop = lc.stop_event(True)
 print(json.dumps({"threads": sorted(t.name for t in threading.enumerate()), "set": stop.is_set()}), flush=True)
 stop.wait(60)
-Path(sys.argv[2]).write_text("stopped" if stop.is_set() else "timed out")
+# written whole, then renamed: a test that sees the file sees what it says
+Path(sys.argv[2] + ".part").write_text("stopped" if stop.is_set() else "timed out")
+Path(sys.argv[2] + ".part").replace(sys.argv[2])
 """
 
 # the parent: starts the node from its main thread, says the node's PID, then sleeps until killed
