@@ -362,10 +362,13 @@ def test_the_operators_certificate_changes_a_secure_runs_faults(tmp_path):
                 done["rc"] = inject([str(out), "--loss", "1"])
             done["at"] = json.loads(printed.getvalue())["step"]
 
-    # the hook does not hold the run: about 50 steps of learning its pace and of lead, at any load
-    summary = launch(RunOptions(scenario=scenario(steps=150), run=run, out_dir=out,
+    # the hook does not hold the run: opening the operator's session, learning the run's pace and
+    # the lead take about a second of run time, some 200 steps on an idle machine
+    steps = 500
+    summary = launch(RunOptions(scenario=scenario(steps=steps), run=run, out_dir=out,
                                 progress=False, plots=False, secure=True, on_step=operate))
     assert done["rc"] == 0
+    assert done["at"] < steps, f"the change's step {done['at']} came after the run's end"
     assert [c["step"] for c in summary["operator_changes"]] == [done["at"]], summary["operator_changes"]
     for a in ("uav_0", "uav_1", "uav_2"):
         assert f"step {done['at']}: fault model now" in (out / "logs" / f"{a}.log").read_text(), a
