@@ -2,7 +2,7 @@
 
 import sys
 
-from agent.service import print_unit, split_flag
+from agent.ports.service import print_unit, split_flag
 
 if __name__ == "__main__":
     options = split_flag(sys.argv[1:])

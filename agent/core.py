@@ -9,7 +9,7 @@ they apply to this agent (the Sense is ours and after our step; shares are peers
 team and region, own shares never reach the core). Nothing is re-validated here.
 
 The core holds no mutable state: the planner's scratch memory
-(:class:`agent.controller.Workspace`) is the caller's, passed to each :func:`core_step`
+(:class:`agent.control.controller.Workspace`) is the caller's, passed to each :func:`core_step`
 (without one, each call allocates its own: same results).
 
 Order inside step ``k`` (with no loss every agent then holds a bit-identical knowledge map)
@@ -21,14 +21,14 @@ Order inside step ``k`` (with no loss every agent then holds a bit-identical kno
 2. Tracking (thesis 3.8): the peers' detections of ``k - 1``, then ``predict_to(k)``, then our
    own detections of ``k``, then covariance intersection of the peers' track estimates
    (sorted by sender). With ``camera.identities = false`` the detections carry no target id
-   and ``agent.tracker`` does the same in the same order, associating detections to its own
+   and ``agent.tracking.tracker`` does the same in the same order, associating detections to its own
    tracks and peers' tracks to its own; only its confirmed tracks are shared and planned on.
 3. Planning (thesis 4.1-4.3) on the consolidated map, with the peers' last known states
    (predicted to step ``k``, then ``horizon_s`` ahead by the controller) and waypoints.
    The mission achievement shared is the mean of ``C_global = K + C_targets`` (eq. 4.10)
    over the consolidated map and the tracks as the plan predicted them. The waypoint
-   follower steers around the zones (``agent.route``) when one stands in the way.
-4. Safety (``agent.safety``): the plan's input passes the safety layer, against the zones,
+   follower steers around the zones (``agent.control.route``) when one stands in the way.
+4. Safety (``agent.control.safety``): the plan's input passes the safety layer, against the zones,
    the border and each remembered peer's braking segment (its state of step ``k`` from its
    share of ``k - 1``: state and commanded input); the ``Cmd`` carries what the layer did.
 
@@ -68,11 +68,16 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from agent import controller, knowledge, route, safety, tracker, tracking
-from agent.controller import BaseMap, Workspace
+from agent import knowledge
+from agent.control import controller
+from agent.control import route
+from agent.control import safety
+from agent.tracking import tracker
+from agent.tracking import kalman as tracking
+from agent.control.controller import BaseMap, Workspace
 from agent.knowledge import KnowledgeMap
-from agent.tracker import TrackerState
-from agent.tracking import TrackBank
+from agent.tracking.tracker import TrackerState
+from agent.tracking.kalman import TrackBank
 from common.config import (CameraConfig, ControllerGains, CostWeights, KnowledgeConfig, RegionConfig, Scenario,
                            TrackingConfig)
 from common.messages import HELD_WINDOW_STEPS, Cmd, Footprint, Header, LinkStats, Sense, Share, TrackTable
@@ -159,7 +164,7 @@ class AgentCore:
         everyone's).
     first_step : int
         The agent's first step (-1 before it): a roster peer never heard from holds it for
-        ``agent.safety.UNHEARD_HOLD_STEPS`` steps from there.
+        ``agent.control.safety.UNHEARD_HOLD_STEPS`` steps from there.
     """
 
     params: AgentParams
@@ -452,7 +457,7 @@ def core_step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], works
     bounds = core.knowledge.grid.bounds_m
     bank, trk = core.tracks, core.tracker
     if p.camera.identities:
-        # identities known: one filter per target id (agent.tracking)
+        # identities known: one filter per target id (agent.tracking.kalman)
         bank = tracking.update(bank, [d for sh in now for d in sh.detections], p.tracking, dt, bounds_m=bounds)
         bank = tracking.predict_to(bank, k, p.tracking, dt, bounds_m=bounds)
         bank = tracking.update(bank, sense.detections, p.tracking, dt, bounds_m=bounds)
@@ -461,7 +466,7 @@ def core_step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], works
         targets = [(t.x, t.P) for _, t in sorted(bank.tracks.items())]
         table = tracking.estimates(bank)
     else:
-        # no identities: association, M-of-N, track-to-track association (agent.tracker)
+        # no identities: association, M-of-N, track-to-track association (agent.tracking.tracker)
         trk, nis = tracker.step(trk, k, sense.footprint, sense.detections,
                                 [(sh.footprint, sh.detections) for sh in now],
                                 [(sh.header.sender, sh.tracks) for sh in now], p.tracking, p.camera, dt, bounds)

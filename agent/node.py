@@ -45,9 +45,9 @@ In realtime mode nobody waits: each new ``Sense`` triggers a step with whatever 
 arrived. Zenoh callbacks only enqueue bytes; decoding and the receive rules run on the main
 thread, so a malformed message is dropped and counted and never reaches the core.
 
-Onboard (``--vehicle mavlink``, ``agent.vehicle``): no world; the node is realtime, and each
-step's Sense is built from the vehicle port (``agent.mavlink``) and the detector port
-(``agent.vehicle.DetectorSensor``) when its wall-clock time begins; the core, the receive
+Onboard (``--vehicle mavlink``, ``agent.ports.vehicle``): no world; the node is realtime, and each
+step's Sense is built from the vehicle port (``agent.ports.mavlink``) and the detector port
+(``agent.ports.vehicle.DetectorSensor``) when its wall-clock time begins; the core, the receive
 rules and the shares are the same; the input goes to the vehicle (geofenced again each time
 it is sent) and, for the recorder, in a ``Cmd``.
 
@@ -71,8 +71,8 @@ import zenoh
 
 from agent import receive, step
 from agent.knowledge import decay_imports
-from agent.mavlink import POSITION_SOURCES, SETPOINT_KINDS, MavlinkConfig
-from agent.vehicle import REPORT_QUEUE, SENSORS, VEHICLES, DetectorSensor, OnboardConfig, OnboardPorts, StampedQueues
+from agent.ports.mavlink import POSITION_SOURCES, SETPOINT_KINDS, MavlinkConfig
+from agent.ports.vehicle import REPORT_QUEUE, SENSORS, VEHICLES, DetectorSensor, OnboardConfig, OnboardPorts, StampedQueues
 from agent.core import cost_terms_of, new_core, new_workspace
 from agent.step import AgentState, Inbox
 from common import codec, keys
@@ -200,7 +200,7 @@ class AgentNode:
         self.shares.event.set()
 
     def _onboard_ports(self, onboard: OnboardConfig) -> OnboardPorts:
-        from agent.mavlink import MavlinkVehicle  # pymavlink: only in this mode
+        from agent.ports.mavlink import MavlinkVehicle  # pymavlink: only in this mode
 
         p = self.state.core.params
         vehicle = MavlinkVehicle(onboard.mavlink, self.state.core.safety, p.limits, p.dt_s, mesh=self._mesh_status)
@@ -452,7 +452,7 @@ def warm_up(scenario_path: str | Path) -> None:
     """Build what every agent of this scenario builds alike when it starts -- the core's
     per-process caches (``agent.core.new_core``: e.g. the controller's repulsion fit, tens of
     milliseconds) and the modules its steps import on first use (:func:`step_imports`) -- so
-    that agents forked afterwards (``experiments.forkserver``) share them instead of each
+    that agents forked afterwards (``experiments.run.forkserver``) share them instead of each
     building them again. Opens no session and starts no thread."""
     import importlib
 
@@ -478,7 +478,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--linger-s", type=float, default=FINAL_LINGER_S,
                    help="after the run's final step, answer map queries this long, then exit")
     p.add_argument("--log-level", default="INFO")
-    g = p.add_argument_group("onboard: a vehicle through its autopilot (agent.vehicle, agent.mavlink)")
+    g = p.add_argument_group("onboard: a vehicle through its autopilot (agent.ports.vehicle, agent.ports.mavlink)")
     g.add_argument("--vehicle", choices=VEHICLES, default="world",
                    help="vehicle port: the simulated world over the mesh (default) or MAVLink (realtime, no world)")
     g.add_argument("--sensor", choices=SENSORS, default=None,
@@ -548,7 +548,7 @@ def check_options(args: argparse.Namespace, files: bool = True
     endpoints, TLS's ``tls/`` endpoints and files, a client's router, the ``--zenoh-config`` file).
 
     With ``files=False`` only what the options alone decide, for a command line that will run
-    elsewhere (``agent.service``: a unit for a vehicle): no file is read, so the scenario's own
+    elsewhere (``agent.ports.service``: a unit for a vehicle): no file is read, so the scenario's own
     checks and a ``--zenoh-config`` file's settings are left for the start; the scenario is
     then None. Raises SystemExit, ScenarioError, MeshConfigError or ValueError naming the option.
     """

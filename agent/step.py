@@ -2,7 +2,7 @@
 
 The receive rules (``agent.receive``) and the core (``agent.core``) joined once, for every
 transport: the Zenoh node (``agent.node``) drains, decodes, asks :func:`waiting_for`, calls
-:func:`step` and publishes the :class:`Outbox`; the in-process twin (``experiments.twin``)
+:func:`step` and publishes the :class:`Outbox`; the in-process twin (``experiments.run.twin``)
 calls the same :func:`step` with the same decoded messages. No zenoh, codec, clock or
 threads here: what the shell needs to know (log lines, the peers still awaited) is data.
 
@@ -201,7 +201,7 @@ def step(state: AgentState, inbox: Inbox, workspace=None) -> tuple[AgentState, O
     ----------
     state : AgentState
     inbox : Inbox
-    workspace : agent.controller.Workspace, optional
+    workspace : agent.control.controller.Workspace, optional
         The planner's scratch memory (``agent.core.new_workspace``), the caller's; results
         are the same without one.
 

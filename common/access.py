@@ -1,7 +1,7 @@
 """Who may do what on a run's mesh: Zenoh's ``access_control`` rules, generated from the roster.
 
 Every router of a secure run carries these rules (Zenoh enforces them where a node attaches);
-a node is known by the common name of its certificate (``experiments.certs``: CN = node name),
+a node is known by the common name of its certificate (``experiments.fleet.certs``: CN = node name),
 and everything not granted below is denied. Denied traffic is dropped silently by Zenoh: the
 sender gets no error, the receiver gets nothing. Keys are those of ``common.keys``, all under
 ``swarmtrack/<run>``.

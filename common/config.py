@@ -420,7 +420,7 @@ class CostWeights:
 @dataclass(frozen=True)
 class SafetyConfig:
     """How close the agents may come to each other. `separation_m` is the one near-miss
-    distance: the agents' safety layer (`agent/safety.py`) keeps every pair at least this far
+    distance: the agents' safety layer (`agent/control/safety.py`) keeps every pair at least this far
     apart, two agents closer than it are a near miss (summary `near_misses`), random starts
     keep it from each other and from the no-fly zones, and listed starts must keep it from
     each other. `run.near_miss_m`, its old name, is still read (give one of the two)."""

@@ -16,10 +16,10 @@ and a parent gone before then goes unnoticed).
 
 PR_SET_PDEATHSIG fires when the parent THREAD that forked the node ends, not only the
 parent process. The launcher starts every child (and every restarted agent) from the thread
-that runs ``experiments.launcher.launch`` -- the main thread of a ``swarmtrack run`` process,
+that runs ``experiments.run.launcher.launch`` -- the main thread of a ``swarmtrack run`` process,
 also in a sweep, whose worker threads start whole launcher processes, not nodes -- and that
 thread ends the children before ``launch`` returns, so no node outlives its starting thread
-while the launcher lives. With the launcher's fork server (``experiments.forkserver``) a node's
+while the launcher lives. With the launcher's fork server (``experiments.run.forkserver``) a node's
 parent is the server, a single-threaded process that the launcher started the same way: the
 server takes the parent-death signal relative to the launcher and names itself in
 ``PARENT_PID_ENV`` for its children, so the chain launcher -> server -> node ends as one.

@@ -226,7 +226,7 @@ class Share:
 
 
 class SafetyFlags(IntFlag):
-    """What the agent's safety layer (``agent.safety``) did to a step's input (a ``Cmd``'s ``safety``)."""
+    """What the agent's safety layer (``agent.control.safety``) did to a step's input (a ``Cmd``'s ``safety``)."""
 
     NONE = 0
     ZONE = 1         # a no-fly zone or the region's border changed the input

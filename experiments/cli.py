@@ -45,7 +45,7 @@ def _run_name(sc: Scenario) -> str:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from experiments.launcher import RunFailed, RunInexact, RunInterrupted, RunOptions, launch
+    from experiments.run.launcher import RunFailed, RunInexact, RunInterrupted, RunOptions, launch
 
     sc = _scenario_from_args(args)
     run = args.run or _run_name(sc)
@@ -69,7 +69,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                       certs_dir=Path(args.certs) if args.certs is not None else None)
     try:
         if args.in_process:
-            from experiments.twin import TwinUnsupported, check_supported, run_in_process
+            from experiments.run.twin import TwinUnsupported, check_supported, run_in_process
 
             try:
                 check_supported(opts)
@@ -97,13 +97,13 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_sim_vehicle(args: argparse.Namespace) -> int:
-    from experiments.sim_vehicle import main as sim_vehicle
+    from experiments.fleet.sim_vehicle import main as sim_vehicle
 
     return sim_vehicle(args.rest)
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from experiments.results import replay
+    from experiments.analysis.results import replay
 
     summary = replay(Path(args.run_dir), out_name=args.out_name)
     print(json.dumps(summary, sort_keys=True))
@@ -111,7 +111,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
-    from experiments.results import replot
+    from experiments.analysis.results import replot
 
     for p in replot(Path(args.run_dir), animate_frames=args.animate):
         print(p)
@@ -143,33 +143,33 @@ def _ints(text: str) -> list[int]:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from experiments.study import sweep_main
+    from experiments.run.study import sweep_main
 
     return sweep_main(args)
 
 
 def cmd_study(args: argparse.Namespace) -> int:
-    from experiments.study import study_main
+    from experiments.run.study import study_main
 
     return study_main(args)
 
 
 def cmd_inject(args: argparse.Namespace) -> int:
-    from experiments.inject import main as inject
+    from experiments.run.inject import main as inject
 
     return inject(args.rest)
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "core":
-        return subprocess.call([sys.executable, "-m", "experiments.bench_core", *args.rest])
-    from experiments.bench_swarm import main as bench_swarm
+        return subprocess.call([sys.executable, "-m", "experiments.bench.core", *args.rest])
+    from experiments.bench.swarm import main as bench_swarm
 
     return bench_swarm(args.rest)
 
 
 def cmd_certs(args: argparse.Namespace) -> int:
-    from experiments.certs import CertError, check_tls_files, init_ca, issue, tls_files
+    from experiments.fleet.certs import CertError, check_tls_files, init_ca, issue, tls_files
 
     if args.action == "acl":
         # the router's access rules for a run of this scenario's team, as a Zenoh JSON5 file
@@ -360,7 +360,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["sim-vehicle"]:  # its own parser, -h included
-        from experiments.sim_vehicle import main as sim_vehicle
+        from experiments.fleet.sim_vehicle import main as sim_vehicle
 
         return sim_vehicle(argv[1:])
     args = build_parser().parse_args(argv)

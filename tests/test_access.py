@@ -14,7 +14,7 @@ import zenoh
 from common import keys
 from common.access import FLEET_NODES, OPERATIONS, access_control, grants
 from common.session import MeshConfig, MeshOpenError, free_port, open_session
-from experiments import certs
+from experiments.fleet import certs
 
 RUN = "r1"
 TEAM = ["uav_0", "uav_1", "uav_2"]

@@ -1,4 +1,4 @@
-"""Gating, GNN and JPDA (agent.association) against closed forms and brute force."""
+"""Gating, GNN and JPDA (agent.tracking.association) against closed forms and brute force."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 from scipy.stats import chi2
 
-from agent import association as A
+from agent.tracking import association as A
 
 SETTINGS = settings(derandomize=True, max_examples=150, deadline=None)
 

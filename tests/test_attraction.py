@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agent import controller as C
+from agent.control import controller as C
 from common.config import ControllerGains, CostWeights
 from common.grid import Grid
 from common.motion import MotionLimits, WallMode

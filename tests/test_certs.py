@@ -1,4 +1,4 @@
-"""The fleet's certificates (experiments/certs.py), parsed back with ``cryptography``."""
+"""The fleet's certificates (experiments/fleet/certs.py), parsed back with ``cryptography``."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 from cryptography.x509.verification import PolicyBuilder, Store
 
 from common.session import TlsFiles
-from experiments import certs
+from experiments.fleet import certs
 from experiments.cli import main as cli_main
 
 

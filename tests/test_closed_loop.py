@@ -24,8 +24,8 @@ import pytest
 import tomllib
 
 from common.config import dump_scenario, load_scenario, parse_scenario
-from experiments.launcher import RunOptions
-from experiments.twin import run_in_process
+from experiments.run.launcher import RunOptions
+from experiments.run.twin import run_in_process
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT = ROOT / "experiments" / "scenarios" / "default.toml"

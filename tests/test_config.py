@@ -456,13 +456,13 @@ def test_cli_refuses_a_bad_file_before_anything_starts(tmp_path, capsys):
      "region larger, the team or the separation smaller, or give start = \"list\" (got 200)"),
 ])
 def test_cli_refuses_bad_space_before_anything_starts(tmp_path, capsys, monkeypatch, text, extra, message):
-    import experiments.launcher
+    import experiments.run.launcher
     from experiments.cli import main
 
     def no_launch(*args, **kwargs):
         raise AssertionError("the launcher was reached")
 
-    monkeypatch.setattr(experiments.launcher, "launch", no_launch)
+    monkeypatch.setattr(experiments.run.launcher, "launch", no_launch)
     bad = tmp_path / "space.toml"
     bad.write_text(text)
     out = tmp_path / "run"

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from agent import controller as C
+from agent.control import controller as C
 from common.config import ControllerGains, CostWeights, NoFlyZone
 from common.grid import Grid
 from common.motion import MotionLimits, WallMode

@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent import knowledge, tracking
+from agent import knowledge
+from agent.tracking import kalman as tracking
 from agent.core import MAX_DEFERRED, cmd_of, core_step, cost_terms_of, new_core, share_of, with_weights
 from common.config import load_scenario
 from common.messages import Header, Sense, Share

@@ -19,10 +19,10 @@ from common import codec, keys
 from common.edges import UNKNOWN, EdgeCounters, NodeEdges, pack_edges, unpack_edges
 from common.messages import Footprint, Header, Sense
 from experiments.cli import main as swarmtrack
-from experiments.launcher import RunContext
+from experiments.run.launcher import RunContext
 from common.session import SenderQueues
-from experiments.metrics import analyse_records
-from experiments.recorder import load_records
+from experiments.analysis.metrics import analyse_records
+from experiments.run.recorder import load_records
 from test_runtime import run_once, scenario
 
 STEPS = 40

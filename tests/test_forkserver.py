@@ -1,4 +1,4 @@
-"""``experiments.forkserver``: pre-imported children that are still processes of their own.
+"""``experiments.run.forkserver``: pre-imported children that are still processes of their own.
 
 Each test starts its own server (never in the test process's own tree of sessions: the server
 opens no Zenoh session, and neither does this file before forking); every wait is bounded and
@@ -20,7 +20,7 @@ import pytest
 from conftest import pid_gone, wait_for
 
 from common.lifecycle import PARENT_PID_ENV
-from experiments.forkserver import ForkServer, ForkServerError
+from experiments.run.forkserver import ForkServer, ForkServerError
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="fork server: Linux only")
 
@@ -190,7 +190,7 @@ def test_a_server_started_without_waiting_is_ready_when_asked_or_at_the_first_sp
 LAUNCHER = """
 import json, os, sys, time
 from pathlib import Path
-from experiments.forkserver import ForkServer
+from experiments.run.forkserver import ForkServer
 env = dict(os.environ, SWARMTRACK_PARENT_PID=str(os.getpid()))
 server = ForkServer(["numpy"], env, Path(sys.argv[2]) / "server.log")
 kid = server.spawn(sys.argv[1], [str(Path(sys.argv[2]) / "stopped")], Path(sys.argv[2]) / "node.log", env)

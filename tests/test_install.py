@@ -24,7 +24,7 @@ from pathlib import Path
 
 import pytest
 
-from agent import service
+from agent.ports import service
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ROOT / "tests" / "data" / "small.toml"
@@ -139,7 +139,7 @@ def test_a_lab_free_install_runs_the_agent_and_the_world(lab_free_venv, tmp_path
 def test_the_agent_and_the_world_load_nothing_of_the_lab_even_where_it_is_installed():
     """In this venv the lab is installed: nothing on the agent's or world's path may load it."""
     probe = ("import sys, runpy\n"
-             "import agent.node, agent.service, world.node\n"
+             "import agent.node, agent.ports.service, world.node\n"
              f"lab = {sorted(LAB_MODULES)!r}\n"
              "print(sorted({m.split('.')[0] for m in sys.modules} & set(lab)))\n")
     out = _run([sys.executable, "-c", probe], cwd=ROOT)
@@ -249,7 +249,7 @@ def test_a_lab_free_install_flies_the_stand_in_over_mavlink(lab_free_venv, tmp_p
     from common.config import dump_scenario, load_scenario
     from common.session import free_port
     from conftest import slowdown, wait_for
-    from experiments.launcher import free_udp_port
+    from experiments.run.launcher import free_udp_port
 
     python = lab_free_venv / "bin" / "python"
     helped = _run([lab_free_venv / "bin" / "swarmtrack", "sim-vehicle", "--help"], cwd=tmp_path)

@@ -1,6 +1,6 @@
 """Batched fast paths against the per-item reference code they replace on the hot path.
 
-The filters' measurement update batched over targets (``agent.tracking``): the same
+The filters' measurement update batched over targets (``agent.tracking.kalman``): the same
 arithmetic per row, so the results are compared bit for bit with the one-at-a-time
 reference (and with filterpy's ``KalmanFilter.update``, the reference filter).
 """
@@ -13,7 +13,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agent import tracking as T
+from agent.tracking import kalman as T
 from common.config import TrackingConfig
 from common.messages import Detection
 
@@ -166,7 +166,7 @@ def test_summary_of_equal_bands_in_one_reduce_is_the_band_loop_bit_for_bit():
 
 
 def test_gaussian_columns_are_the_capped_exponential_bit_for_bit():
-    from agent import controller as C
+    from agent.control import controller as C
 
     rng = np.random.default_rng(8)
     centres = np.linspace(0.0, 2400.0, 1600)
@@ -181,7 +181,7 @@ def test_gaussian_columns_are_the_capped_exponential_bit_for_bit():
 
 
 def test_exp_sum_at_cells_is_the_columns_entry_bit_for_bit():
-    from agent import controller as C
+    from agent.control import controller as C
 
     rng = np.random.default_rng(11)
     centres = np.linspace(0.75, 2399.25, 1600)
@@ -198,7 +198,7 @@ def test_exp_sum_at_cells_is_the_columns_entry_bit_for_bit():
     np.testing.assert_array_equal(C._exp_sum_at(xs32, idx, pos, half, t, None) * c.astype(np.float32), got)
 
 def test_far_field_is_the_wide_terms_sum_to_its_stated_error():
-    from agent import controller as C
+    from agent.control import controller as C
     from common.grid import Grid
 
     grid = Grid.from_region((0.0, 1000.0), (2400.0, 1500.0), (800, 500))
@@ -223,7 +223,7 @@ def test_far_field_is_the_wide_terms_sum_to_its_stated_error():
 
 
 def test_far_field_is_off_on_small_grids_and_for_few_agents():
-    from agent import controller as C
+    from agent.control import controller as C
     from common.grid import Grid
 
     small = Grid.from_region((0.0, 1000.0), (2400.0, 1500.0), (160, 100))
@@ -237,7 +237,7 @@ def test_far_field_is_off_on_small_grids_and_for_few_agents():
 
 
 def test_predict_states_all_inside_shortcut_is_the_per_row_wall_test():
-    from agent import controller as C
+    from agent.control import controller as C
     from common.motion import WallMode
 
     rng = np.random.default_rng(10)

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from common.config import load_scenario
-from experiments.launcher import RunOptions, launch
+from experiments.run.launcher import RunOptions, launch
 
 SMALL = Path(__file__).resolve().parent / "data" / "small.toml"
 
@@ -59,7 +59,7 @@ def test_a_lockstep_run_through_the_fork_server_is_the_run_without_it(tmp_path):
 
 
 def test_the_launcher_threads_split_is_never_negative():
-    from experiments.launcher import _thread_split
+    from experiments.run.launcher import _thread_split
 
     before = {"1": ("loop", 1.0), "2": ("net", 5.0), "3": ("net", 2.0), "4": ("rx", 3.0)}
     # 2 ended (its use after `before` unknown: left out), 5 appeared (all of it inside the window),

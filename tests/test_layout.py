@@ -23,17 +23,17 @@ FORBIDDEN = {
     "experiments": {"agent", "world"},
 }
 PURE_CORE = ["common/motion.py", "common/grid.py", "common/rng.py", "agent/knowledge.py",
-             "agent/tracking.py", "agent/association.py", "agent/tracker.py", "agent/controller.py",
-             "agent/route.py", "agent/safety.py", "agent/core.py",
+             "agent/tracking/kalman.py", "agent/tracking/association.py", "agent/tracking/tracker.py", "agent/control/controller.py",
+             "agent/control/route.py", "agent/control/safety.py", "agent/core.py",
              "agent/receive.py", "agent/step.py", "world/camera.py", "world/truth.py", "world/core.py"]
 IMPURE = {"zenoh", "msgpack", "msgspec", "time", "threading", "asyncio", "datetime", "multiprocessing", "socket"}
 # The one exception to "experiments reaches agent and world as processes": lab modules that
 # drive the pure cores in-process (the core benchmark, the in-process twin) may import the
 # pure-core modules of agent and world, and nothing else of them (never the nodes).
 # the vehicle stand-in simulates its targets and camera with the world's pure functions, as the twin does
-IN_PROCESS = {"experiments/bench_core.py", "experiments/twin.py", "experiments/sim_vehicle.py"}
-IN_PROCESS_MAY_IMPORT = {"agent.core", "agent.receive", "agent.step", "agent.knowledge", "agent.tracking", "agent.controller",
-                         "agent.route", "agent.safety", "world.core", "world.truth", "world.camera"}
+IN_PROCESS = {"experiments/bench/core.py", "experiments/run/twin.py", "experiments/fleet/sim_vehicle.py"}
+IN_PROCESS_MAY_IMPORT = {"agent.core", "agent.receive", "agent.step", "agent.knowledge", "agent.tracking.kalman", "agent.control.controller",
+                         "agent.control.route", "agent.control.safety", "world.core", "world.truth", "world.camera"}
 # what an onboard install of the agent must not need
 LAB = {"experiments", "matplotlib", "tqdm", "threadpoolctl", "cryptography", "PIL", "filterpy", "pytest", "hypothesis"}
 
@@ -52,7 +52,8 @@ def imported_modules(source: str) -> set[str]:
 def imported_targets(source: str, packages: set[str]) -> set[str]:
     """Dotted modules of ``packages`` a source imports: ``import agent.core`` and
     ``from agent.core import x`` give ``agent.core``; ``from agent import core`` gives
-    ``agent.core``; ``import agent`` gives ``agent``."""
+    ``agent.core``, as does ``from agent.control import safety`` give ``agent.control.safety``;
+    ``import agent`` gives ``agent``."""
     out: set[str] = set()
     for node in ast.walk(ast.parse(source)):
         if isinstance(node, ast.Import):
@@ -60,10 +61,11 @@ def imported_targets(source: str, packages: set[str]) -> set[str]:
         elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
             if node.module.split(".")[0] not in packages:
                 continue
-            if node.module in packages:
-                out.update(f"{node.module}.{a.name}" for a in node.names)
-            else:
-                out.add(node.module)
+            for a in node.names:
+                # ``from agent.control import safety`` names the module agent.control.safety
+                sub = f"{node.module}.{a.name}"
+                is_module = (ROOT / (sub.replace(".", "/") + ".py")).exists() or (ROOT / sub.replace(".", "/")).is_dir()
+                out.add(sub if node.module in packages or is_module else node.module)
     return out
 
 
@@ -102,7 +104,7 @@ def test_package_imports_follow_the_layering(package):
 
 def test_in_process_lab_modules_import_only_the_pure_cores():
     present = [rel for rel in sorted(IN_PROCESS) if (ROOT / rel).exists()]
-    assert "experiments/bench_core.py" in present
+    assert "experiments/bench/core.py" in present
     for rel in present:
         reached = imported_targets((ROOT / rel).read_text(), {"agent", "world"})
         bad = {m for m in reached if m not in IN_PROCESS_MAY_IMPORT}
@@ -381,14 +383,14 @@ PARAMETER_FIGURES = {
     ("common/session.py", "over 3 KiB"): "Zenoh's shared-memory message threshold",
     ("common/session.py", "Zenoh's 500 ms"): "Zenoh's scouting/delay",
     ("common/session.py", "scouting/delay (500 ms)"): "Zenoh's scouting/delay",
-    ("agent/vehicle.py", "dt up to 6 s"): "the step length the report queue is sized for",
-    ("experiments/check_wheels.py", "some 70 MB"): "what the check downloads, the same on every machine",
-    ("experiments/launcher.py", "Zenoh's 10 s link lease"): "the lockstep link lease",
-    ("experiments/launcher.py", "common.session's 1 s"): "the realtime link lease",
-    ("experiments/launcher.py", "lets 1 s leases"): "the realtime link lease",
-    ("experiments/sim_vehicle.py", "(0.5 s, ``--setpoint-timeout-s``)"): "SETPOINT_TIMEOUT_S",
-    ("experiments/sim_vehicle.py", "after a stall (1 s)"): "MAX_CATCH_UP_TICKS at the stand-in's tick rate",
-    ("experiments/study.py", "(5 s + 5 s)"): "the launcher's and the nodes' grace times",
+    ("agent/ports/vehicle.py", "dt up to 6 s"): "the step length the report queue is sized for",
+    ("experiments/fleet/check_wheels.py", "some 70 MB"): "what the check downloads, the same on every machine",
+    ("experiments/run/launcher.py", "Zenoh's 10 s link lease"): "the lockstep link lease",
+    ("experiments/run/launcher.py", "common.session's 1 s"): "the realtime link lease",
+    ("experiments/run/launcher.py", "lets 1 s leases"): "the realtime link lease",
+    ("experiments/fleet/sim_vehicle.py", "(0.5 s, ``--setpoint-timeout-s``)"): "SETPOINT_TIMEOUT_S",
+    ("experiments/fleet/sim_vehicle.py", "after a stall (1 s)"): "MAX_CATCH_UP_TICKS at the stand-in's tick rate",
+    ("experiments/run/study.py", "(5 s + 5 s)"): "the launcher's and the nodes' grace times",
 }
 
 
@@ -437,24 +439,24 @@ _OLD_LINES = [
     ("common/lifecycle.py", "them still closing 15 s later, until its link lease ran out). After ``STOP_GRACE_S`` the"),
     ("common/codec.py", "# inverts it: seen with mutated payloads) is refused; 3x cheaper than eigenvalues"),
     ("common/records.py", "``object.__setattr__``, about three times slower than filling the instance dict"),
-    ("agent/association.py", "(a step does not import ``scipy.stats``: 25 MiB per agent process, and a stall at first"),
-    ("agent/controller.py", "# and at N=100 doubling held 1.3 MiB more than the ~1,400 columns ever used"),
-    ("agent/controller.py", "bound) on Python floats: equal to it up to rounding, about ten times faster than its"),
-    ("agent/controller.py", "# stays clear of exp's range edge (near -708 numpy's vector exp takes a ~15x slower path)."),
+    ("agent/tracking/association.py", "(a step does not import ``scipy.stats``: 25 MiB per agent process, and a stall at first"),
+    ("agent/control/controller.py", "# and at N=100 doubling held 1.3 MiB more than the ~1,400 columns ever used"),
+    ("agent/control/controller.py", "bound) on Python floats: equal to it up to rounding, about ten times faster than its"),
+    ("agent/control/controller.py", "# stays clear of exp's range edge (near -708 numpy's vector exp takes a ~15x slower path)."),
     ("agent/knowledge.py", "masked store (4x slower on a 1600 x 1000 map where a third of the cells are below)."),
     ("agent/knowledge.py", "SHA-1 rather than blake2b: 4x faster here on a 1600 x 1000 map (3.4 vs 15 ms), and the"),
     ("agent/knowledge.py", "# of rows is 4x faster than one reduceat over the map (the sums agree to float64 rounding,"),
-    ("agent/safety.py", "floats (the usual step: about 10 us instead of the array path's 150); and that polyline"),
-    ("experiments/bench_core.py", "threads and the planner's matrix product becomes erratic (0.7 ms -> 15-65 ms measured at"),
-    ("experiments/forkserver.py", "Measured here: ~0.5 s of CPU per process for the imports, ~0.03 s for a fork."),
-    ("experiments/launcher.py", "children with it); the imports (~0.5 s of CPU per process) are paid once instead of N + 1"),
-    ("experiments/launcher.py", "# The world waits this long for the whole team to come alive: a process takes ~1 s of CPU to"),
-    ("experiments/launcher.py", "# start (imports, session), so N=100 on 2 cores needs ~100 s"),
-    ("experiments/launcher.py", "# ~1 s of CPU to start; a stand-in that starts later steps the missed steps silently)"),
-    ("experiments/launcher.py", "# are ready (session, MAVLink link, token) ~0.1-0.3 s after the fork on this machine"),
-    ("experiments/launcher.py", "# and so would Zenoh's default runtime pools (measured: 8-process all-to-all 253 -> 536 rounds/s)"),
-    ("experiments/launcher.py", "Import what the run's end needs (the metrics, and matplotlib for the plots: ~0.3-1 s of"),
-    ("experiments/metrics.py", "scipy.stats (0.6 s of every run's summary)."),
+    ("agent/control/safety.py", "floats (the usual step: about 10 us instead of the array path's 150); and that polyline"),
+    ("experiments/bench/core.py", "threads and the planner's matrix product becomes erratic (0.7 ms -> 15-65 ms measured at"),
+    ("experiments/run/forkserver.py", "Measured here: ~0.5 s of CPU per process for the imports, ~0.03 s for a fork."),
+    ("experiments/run/launcher.py", "children with it); the imports (~0.5 s of CPU per process) are paid once instead of N + 1"),
+    ("experiments/run/launcher.py", "# The world waits this long for the whole team to come alive: a process takes ~1 s of CPU to"),
+    ("experiments/run/launcher.py", "# start (imports, session), so N=100 on 2 cores needs ~100 s"),
+    ("experiments/run/launcher.py", "# ~1 s of CPU to start; a stand-in that starts later steps the missed steps silently)"),
+    ("experiments/run/launcher.py", "# are ready (session, MAVLink link, token) ~0.1-0.3 s after the fork on this machine"),
+    ("experiments/run/launcher.py", "# and so would Zenoh's default runtime pools (measured: 8-process all-to-all 253 -> 536 rounds/s)"),
+    ("experiments/run/launcher.py", "Import what the run's end needs (the metrics, and matplotlib for the plots: ~0.3-1 s of"),
+    ("experiments/analysis/metrics.py", "scipy.stats (0.6 s of every run's summary)."),
     ("agent/core.py", "multi-threaded BLAS then waits for descheduled threads: measured 0.7 ms -> 15-65 ms)."),
     ("agent/node.py", "77 MiB RSS per agent, these alone 67 MiB)."),
 ]
@@ -475,7 +477,7 @@ def test_the_timing_check_leaves_parameters_units_and_shapes_alone():
     assert not measured_figures("``transport/link/tx/lease`` 1000 ms, so a frozen process is noticed",
                                 "common/session.py")
     assert measured_figures("``transport/link/tx/lease`` 1000 ms", "common/lifecycle.py") == ["1000 ms"]
-    assert measured_figures("common.session's 1 s; a process takes ~1 s of CPU", "experiments/launcher.py") == ["1 s"]
+    assert measured_figures("common.session's 1 s; a process takes ~1 s of CPU", "experiments/run/launcher.py") == ["1 s"]
     for text in ("velocity (m/s), acceleration (m/s^2)", "shape (n, 4)", "``dt_s`` seconds", "1e-6 after 30 steps",
                  "several times faster", "uav_1s", "steps 0-5", "x 100s of cells", "a 10 Hz detector", "2.5 km"):
         assert not measured_figures(text), text

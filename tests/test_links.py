@@ -12,9 +12,9 @@ import pytest
 from common import codec
 from common.config import load_scenario, parse_scenario, scenario_to_dict
 from common.messages import FaultChange, Header
-from experiments.launcher import RunOptions
-from experiments.results import replay
-from experiments.twin import run_in_process, simulate
+from experiments.run.launcher import RunOptions
+from experiments.analysis.results import replay
+from experiments.run.twin import run_in_process, simulate
 
 SMALL = Path(__file__).resolve().parent / "data" / "small.toml"
 STEPS = 30

@@ -1,4 +1,4 @@
-"""The MAVLink vehicle port (agent/mavlink.py): frames, type masks, geofence, watchdog, modes,
+"""The MAVLink vehicle port (agent/ports/mavlink.py): frames, type masks, geofence, watchdog, modes,
 and the agent process flying a small pymavlink autopilot of this test over UDP on 127.0.0.1."""
 
 from __future__ import annotations
@@ -23,10 +23,10 @@ from hypothesis import strategies as st
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
-from agent import mavlink as mv  # noqa: E402
+from agent.ports import mavlink as mv  # noqa: E402
 from common import codec, keys  # noqa: E402
 from common.messages import DetectionReport, Header  # noqa: E402
-from agent import safety  # noqa: E402
+from agent.control import safety  # noqa: E402
 from common.config import dump_scenario, load_scenario  # noqa: E402
 from common.motion import MotionLimits, WallMode  # noqa: E402
 from common.session import MeshConfig, free_port, open_session  # noqa: E402

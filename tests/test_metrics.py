@@ -10,8 +10,8 @@ from scipy.stats import chi2
 from common.config import AgentsConfig, NoFlyZone, RegionConfig, SafetyConfig, Scenario, TargetsConfig
 from common.messages import (Cmd, Detection, Footprint, Header, LinkStats, Sense, Share, TrackEstimate,
                              TrackTable, Truth)
-from experiments.bench_metrics import synthetic_records
-from experiments.metrics import (REPORTERS, LAUNCHER_FIELDS, Report, analyse_records, compute_metrics,
+from experiments.bench.metrics import synthetic_records
+from experiments.analysis.metrics import (REPORTERS, LAUNCHER_FIELDS, Report, analyse_records, compute_metrics,
                                  write_metrics_csv, write_summary)
 
 # 5 x 3 cells of 1 m: x centres 0.5 .. 4.5, y centres 0.5 .. 2.5
@@ -473,14 +473,14 @@ def test_the_bands_are_scipy_stats_quantiles_to_the_bit_without_importing_it():
     import subprocess
     import sys
 
-    from experiments.metrics import _band
+    from experiments.analysis.metrics import _band
 
     rng = np.random.default_rng(7)
     for n, dof in [(1, 2), (1, 4), (3, 2), *((int(n), int(d)) for n, d in zip(rng.integers(1, 50000, 200),
                                                                                 rng.integers(1, 9, 200)))]:
         assert _band(n, dof) == [float(chi2.ppf(0.025, dof * n) / n), float(chi2.ppf(0.975, dof * n) / n)]
     assert _band(0, 4) is None
-    code = ("import sys, experiments.metrics, experiments.launcher, experiments.plots; "
+    code = ("import sys, experiments.analysis.metrics, experiments.run.launcher, experiments.analysis.plots; "
             "print('scipy.stats' in sys.modules)")
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           check=True).stdout.strip() == "False"

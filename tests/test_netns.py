@@ -38,7 +38,7 @@ SMALL = ROOT / "tests" / "data" / "small.toml"
 STEPS = 20
 # a fresh namespace has every port free: no free_port() race
 ROUTER_PORT = 7447
-# lockstep runs use the launcher's long lease (experiments/launcher.py LOCKSTEP_LEASE_MS)
+# lockstep runs use the launcher's long lease (experiments/run/launcher.py LOCKSTEP_LEASE_MS)
 LEASE_MS = "10000"
 START_S = 20.0   # one process's import and session (about 1 s here; generous for a loaded CI)
 RUN_S = 30.0     # the world's whole short run, its start included
@@ -65,7 +65,7 @@ def hosts():
 
 def node_env() -> dict[str, str]:
     """The launcher's child environment: unbuffered logs, one BLAS thread, lean Zenoh pools."""
-    from experiments.launcher import ZENOH_RUNTIME_LEAN
+    from experiments.run.launcher import ZENOH_RUNTIME_LEAN
 
     env = dict(os.environ, PYTHONUNBUFFERED="1", OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1",
                MKL_NUM_THREADS="1")

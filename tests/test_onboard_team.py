@@ -23,7 +23,7 @@ import pytest
 
 from agent.node import build_parser as agent_parser
 from common.messages import Share, Truth
-from experiments.recorder import load_records
+from experiments.run.recorder import load_records
 
 TRACK_BOUND_M = 10.0
 TRACKED_FRACTION = 0.9
@@ -171,7 +171,7 @@ def test_sigterm_to_the_launcher_ends_every_process(processes, tmp_path):
 
 
 def test_a_team_not_ready_in_time_is_named(tmp_path):
-    from experiments.launcher import RunFailed, _await_onboard_team, _Child
+    from experiments.run.launcher import RunFailed, _await_onboard_team, _Child
 
     class Team:
         def alive(self):

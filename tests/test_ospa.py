@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from experiments.ospa import gospa, ospa, ospa_result
+from experiments.analysis.ospa import gospa, ospa, ospa_result
 
 EMPTY = np.zeros((0, 2))
 
@@ -104,7 +104,7 @@ def test_bad_input_is_named():
 
 
 def test_gospa_closed_forms_and_its_assignment():
-    from experiments.ospa import gospa_assignment
+    from experiments.analysis.ospa import gospa_assignment
     c, p = 10.0, 2.0
     # one target, one track at d < c: localisation d^p, nothing missed or false
     g, pairs = gospa_assignment([[0.0, 0.0]], [[3.0, 4.0]], c, p)

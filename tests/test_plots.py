@@ -7,9 +7,9 @@ from matplotlib.patches import Ellipse, Polygon
 from PIL import Image
 
 from common.config import AgentsConfig, NoFlyZone, RegionConfig, Scenario, TargetsConfig
-from experiments.bench_metrics import synthetic_records
-from experiments.metrics import analyse_records
-from experiments.plots import (COST_TERM_ORDER, FIGURE_SIZES_PX, covariance_ellipse, estimates_figure, plot_run,
+from experiments.bench.metrics import synthetic_records
+from experiments.analysis.metrics import analyse_records
+from experiments.analysis.plots import (COST_TERM_ORDER, FIGURE_SIZES_PX, covariance_ellipse, estimates_figure, plot_run,
                                trajectories_figure)
 
 # a non-square grid so that a transposed map fails the shape check
@@ -215,7 +215,7 @@ def test_a_zone_stands_out_over_the_knowledge_map_and_is_named_in_the_legend_not
 
 
 def test_an_animation_frame_has_a_legend_and_each_agents_id_at_its_head(records):
-    from experiments.plots import animation_frame
+    from experiments.analysis.plots import animation_frame
 
     row = 7
     fig = animation_frame(records, SCEN, row)

@@ -108,13 +108,13 @@ def test_bursts_shorter_than_the_retransmission_lose_nothing(scenario):
 
 
 def test_the_twin_repairs_a_healed_partition_through_the_codec_and_the_receive_rules(tmp_path):
-    """The same in whole runs (``experiments.twin``: every share through encode/decode and the
+    """The same in whole runs (``experiments.run.twin``: every share through encode/decode and the
     receive rules' partition): the agents' final maps end equal within KNOWLEDGE_RTOL with
     repair, and stay apart without it."""
     import uuid
 
-    from experiments.launcher import RunOptions
-    from experiments.twin import run_in_process
+    from experiments.run.launcher import RunOptions
+    from experiments.run.twin import run_in_process
 
     base = load_scenario(DEFAULT).with_overrides(agents=4, targets=2, seed=3, steps=HEAL + 15)
     finals = {}

@@ -1,4 +1,4 @@
-"""Route to the waypoint around no-fly zones (agent/route.py): the goal itself on a free line,
+"""Route to the waypoint around no-fly zones (agent/control/route.py): the goal itself on a free line,
 closed-form lengths, U-shaped pockets, valid and near-shortest routes on random zones
 (against an 8-connected grid Dijkstra), and a kinematic follower that gets out of a U."""
 
@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from agent import route as R
+from agent.control import route as R
 from common.grid import points_in_polygon, zone_clearance_m
 
 BOUNDS = (0.0, 600.0, 0.0, 600.0)

@@ -1,4 +1,4 @@
-"""The run folder: what a run writes (experiments/runfolder.py), the README's table of it, and
+"""The run folder: what a run writes (experiments/run/runfolder.py), the README's table of it, and
 a run into a folder that holds an earlier run.
 
 One real mesh run (world and agents over Zenoh on a free loopback port, its own key prefix,
@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from experiments.cli import main as swarmtrack
-from experiments.runfolder import RUN_FILES, is_run_file
+from experiments.run.runfolder import RUN_FILES, is_run_file
 
 SMALL = Path(__file__).resolve().parent / "data" / "small.toml"
 README = Path(__file__).resolve().parents[1] / "README.md"

@@ -22,7 +22,7 @@ from scipy.stats import binom
 from common import codec, keys
 from common.messages import Footprint, Header, MissionWeights, Sense
 from common.config import load_scenario
-from experiments.launcher import RunContext, RunOptions, launch
+from experiments.run.launcher import RunContext, RunOptions, launch
 from conftest import slowdown
 
 # 3 agents, 2 targets on a 1200 m x 800 m region (96 x 64 grid); with seed 13 both targets
@@ -320,7 +320,7 @@ def test_every_child_exits_cleanly_on_sigterm_at_the_end(baseline):
 
 @pytest.mark.processes
 def test_a_crashing_agent_ends_the_run_with_an_error_naming_it(tmp_path):
-    from experiments.launcher import RunFailed
+    from experiments.run.launcher import RunFailed
 
     run = f"t-crash-{uuid.uuid4().hex[:8]}"
     out = tmp_path / run

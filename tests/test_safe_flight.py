@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, Phase, given, settings, strategies as st
 
-from agent import safety
+from agent.control import safety
 from agent.core import cmd_of, core_step, new_core, peer_contingencies, share_of, with_recovered_map
 from common.config import parse_scenario
 from common.grid import points_in_polygon, zone_clearance_m
@@ -340,7 +340,7 @@ def test_in_a_team_an_agent_started_in_a_zone_also_leaves_it_the_shortest_way():
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_where_nothing_binds_the_commanded_input_is_the_controllers_bit_for_bit(seed):
     """One agent, no zone, a region so large that no braking segment comes near the border:
-    every step commands ``agent.controller.plan``'s input itself, the same bits as a core
+    every step commands ``agent.control.controller.plan``'s input itself, the same bits as a core
     without the layer (``safety=None``), and the two runs fly the same trajectory."""
     sc = scenario([], 1, seed=seed, starts=[(0.0, 0.0)], targets=1, size_m=(6000.0, 4500.0))
     x0, x1, y0, y1 = sc.region().to_grid().bounds_m
@@ -423,7 +423,7 @@ def test_with_half_the_shares_lost_agents_keep_to_their_lines_and_apart(seed):
 # --------------------------------------------------------------------------- U-shaped zones
 
 
-REACH_STEPS = 120      # an ideal route follower (agent.route + eq. 4.1 + the layer) needs 31-32 steps
+REACH_STEPS = 120      # an ideal route follower (agent.control.route + eq. 4.1 + the layer) needs 31-32 steps
 GOAL_RADIUS_M = 60.0   # the patch left unexplored behind the U; its cells hold the waypoint
 
 

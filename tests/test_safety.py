@@ -1,4 +1,4 @@
-"""Unit and property tests of the safety layer (agent/safety.py), without the agent core.
+"""Unit and property tests of the safety layer (agent/control/safety.py), without the agent core.
 
 The layer's claims, tested here against ``common.motion.step`` (the world's motion model):
 braking segments only shrink under braking; the closest points and separating lines are
@@ -16,8 +16,8 @@ import math
 import numpy as np
 from hypothesis import HealthCheck, settings, strategies as st, given
 
-from agent import safety
-from agent.safety import PeerContingency, SafetyGeometry, filter_input
+from agent.control import safety
+from agent.control.safety import PeerContingency, SafetyGeometry, filter_input
 from common.grid import points_in_polygon, zone_clearance_m
 from common.messages import SafetyFlags
 from common.motion import MotionLimits, WallMode, step as motion_step

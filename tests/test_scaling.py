@@ -9,7 +9,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agent import controller as C
+from agent.control import controller as C
 from agent import core as AC
 from common.motion import WallMode
 

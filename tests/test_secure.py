@@ -27,8 +27,8 @@ from common.edges import UNKNOWN
 from common import session as ms
 from common.messages import Cmd, FaultChange, Footprint, Header, MissionWeights, Sense, Share, TrackTable
 from common.session import MeshConfig, MeshConfigError, MeshOpenError, TlsFiles, tls_files_in
-from experiments.certs import fleet_names, init_ca, issue
-from experiments.launcher import RunContext, RunOptions, launch
+from experiments.fleet.certs import fleet_names, init_ca, issue
+from experiments.run.launcher import RunContext, RunOptions, launch
 from test_runtime import SMALL, scenario, without_timing
 
 STEPS = 24
@@ -347,7 +347,7 @@ def test_the_operators_certificate_changes_a_secure_runs_faults(tmp_path):
     import contextlib
     import io
 
-    from experiments.inject import main as inject
+    from experiments.run.inject import main as inject
 
     run = _run_id("operate")
     out = tmp_path / run
@@ -377,7 +377,7 @@ def test_the_operators_certificate_changes_a_secure_runs_faults(tmp_path):
 
 def test_a_given_fleet_directory_is_completed_or_the_run_refused(tmp_path, capsys):
     from experiments.cli import main as swarmtrack
-    from experiments.launcher import RunFailed, fleet
+    from experiments.run.launcher import RunFailed, fleet
 
     sc = scenario(steps=STEPS)
 

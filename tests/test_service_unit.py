@@ -22,7 +22,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from agent import service
+from agent.ports import service
 from agent.node import build_parser, check_options
 from common.config import ScenarioError, load_scenario
 from common.session import MeshConfigError

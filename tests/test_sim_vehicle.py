@@ -3,7 +3,7 @@
 One stand-in process (PX4 heartbeat) serves the tests of this module in order; a second one
 (ArduPilot, ``--require-arm``) the arming test. Rates and times are read from the vehicle's
 own clock (``time_boot_ms``), never from the test's; every motion figure is the point mass's
-prediction (``experiments.sim_vehicle``: eq. 3.10 with the agent's limits, ticks of 20 ms).
+prediction (``experiments.fleet.sim_vehicle``: eq. 3.10 with the agent's limits, ticks of 20 ms).
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from common import codec, keys  # noqa: E402
 from common.config import load_scenario  # noqa: E402
 from common.messages import DetectionReport, Truth  # noqa: E402
 from common.session import MeshConfig, free_port, open_session  # noqa: E402
-from experiments import sim_vehicle as sv  # noqa: E402
+from experiments.fleet import sim_vehicle as sv  # noqa: E402
 from world import core as world_core  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -47,7 +47,7 @@ def _scenario(tmp_path: Path) -> Path:
 
 
 def _udp_port() -> int:
-    from experiments.launcher import free_udp_port
+    from experiments.run.launcher import free_udp_port
 
     return free_udp_port()
 
@@ -393,7 +393,7 @@ def test_velocity_mode_is_reached_at_the_acceleration_bound():
 
 def test_the_stand_ins_truths_of_a_step_are_read_as_one():
     from common.messages import Footprint, Header
-    from experiments.recorder import Record, merge_stand_in_truths
+    from experiments.run.recorder import Record, merge_stand_in_truths
 
     def truth(sender: str, step: int, agent: str, silent: bool = False) -> Truth:
         fp = Footprint(agent, step, (1.0, 2.0), (10.0, 5.0), 1.0, 0.01)

@@ -10,7 +10,7 @@ import numpy as np
 from agent.step import joins_late, map_snapshot, new_state, offer_map, stash, step, waiting_for
 from common.config import parse_scenario, scenario_to_dict
 from common.messages import FaultChange, Header, MissionWeights
-from experiments.twin import simulate
+from experiments.run.twin import simulate
 from test_twin import scenario
 
 

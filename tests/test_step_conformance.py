@@ -14,7 +14,7 @@ from agent.step import map_snapshot, step
 from common import codec
 from common.config import parse_scenario, scenario_to_dict
 from common.rng import stream
-from experiments.twin import simulate
+from experiments.run.twin import simulate
 from test_twin import assert_same_run, mesh, scenario, twin
 
 # the link models of README "Imperfect links" (docs/scenario.md: [comm], [comm.burst], [comm.delay])

@@ -18,7 +18,7 @@ import pytest
 from PIL import Image
 
 from common.config import load_scenario
-from experiments.launcher import RunOptions, launch
+from experiments.run.launcher import RunOptions, launch
 
 SMALL = Path(__file__).resolve().parent / "data" / "small.toml"
 
@@ -177,8 +177,8 @@ def test_the_built_in_links_study_runs_its_variants_and_draws_its_figure(tmp_pat
 
 
 def test_the_study_title_states_the_seeds_each_point_really_averages():
-    from experiments.study import study_title
-    from experiments.sweep import sweep_from_values
+    from experiments.run.study import study_title
+    from experiments.run.sweep import sweep_from_values
 
     one = sweep_from_values([4], [0.0, 0.4], 1, steps=8)
     assert study_title("links", one, [{"runs": 1}, {"runs": 1}]) == \

@@ -8,7 +8,7 @@ import pytest
 from PIL import Image
 
 from common.config import ScenarioError, dump_scenario
-from experiments.sweep import (RunCell, SweepChanged, SweepError, aggregate, cells, load_sweep, mean_ci95,
+from experiments.run.sweep import (RunCell, SweepChanged, SweepError, aggregate, cells, load_sweep, mean_ci95,
                                plot_sweep, run_name, run_sweep, summarise_sweep, sweep_from_values, write_sweep_csv)
 
 SPEC = sweep_from_values(agents=[4, 2], loss=[0.2, 0.0], seeds=2)
@@ -291,7 +291,7 @@ def test_progress_is_a_line_per_finished_run_on_stderr(tmp_path, capsys):
 def test_a_censored_mean_carries_the_targets_it_left_out_into_the_aggregate_and_the_study_figure():
     """The time to first detection is a mean over the detected targets: a cell sums the targets
     its runs left out (censored), and the study figure marks those points open."""
-    from experiments.sweep import CENSORED_NOTE, study_figure
+    from experiments.run.sweep import CENSORED_NOTE, study_figure
 
     rows = [{"agents": 2, "loss": 0.0, "seed": s, "status": "ok", "time_to_first_detection_mean_s": v,
              "time_to_first_detection_censored": c, "coverage_final": 0.5}

@@ -1,4 +1,4 @@
-"""The tracker without identities (agent.tracker): association cases by hand, M-of-N and
+"""The tracker without identities (agent.tracking.tracker): association cases by hand, M-of-N and
 deletion, consistency (NEES/NIS bands over Monte Carlo runs), the IMM against filterpy,
 track-to-track association, and three agent cores without identities."""
 
@@ -13,7 +13,7 @@ import pytest
 from hypothesis import given, settings, strategies as hst
 from scipy.stats import chi2
 
-from agent import tracker as TR
+from agent.tracking import tracker as TR
 from agent.core import core_step, new_core, share_of
 from common.config import CameraConfig, TrackingConfig, load_scenario
 from common.messages import Detection, Footprint, Header, TrackTable

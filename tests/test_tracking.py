@@ -9,7 +9,7 @@ import pytest
 from scipy.optimize import minimize_scalar
 from scipy.stats import chi2
 
-from agent import tracking as T
+from agent.tracking import kalman as T
 from common.config import TrackingConfig
 from common.messages import Detection, TrackEstimate, TrackTable
 from common.motion import predict_gaussian, predict_reflected

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from agent import tracker as TR
-from agent import tracking as T
+from agent.tracking import tracker as TR
+from agent.tracking import kalman as T
 from common.config import TrackingConfig
 from common.messages import Detection, TrackTable
 from common.motion import predict_reflected, process_noise, transition

@@ -1,4 +1,4 @@
-"""The in-process twin (experiments/twin.py) against the mesh run, and on its own.
+"""The in-process twin (experiments/run/twin.py) against the mesh run, and on its own.
 
 Mesh runs are real world and agent processes over Zenoh on loopback (the launcher opens
 its router on a free 127.0.0.1 port, every run has its own key prefix, every wait is
@@ -24,9 +24,9 @@ from common import codec, keys
 from common.config import Crash, load_scenario
 from common.edges import unpack_edges
 from experiments.cli import main as swarmtrack
-from experiments.launcher import RunOptions, launch
-from experiments.recorder import TIMING_KEY, TIMING_KEY_SUFFIX
-from experiments.twin import TwinUnsupported, run_in_process
+from experiments.run.launcher import RunOptions, launch
+from experiments.run.recorder import TIMING_KEY, TIMING_KEY_SUFFIX
+from experiments.run.twin import TwinUnsupported, run_in_process
 
 SMALL = Path(__file__).resolve().parent / "data" / "small.toml"
 TIMING = ("wall_s", "steps_per_s", "launch_s", "killed", "restarted", "cpu")

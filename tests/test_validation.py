@@ -18,11 +18,11 @@ from common.config import (AGENT_BYTES_PER_CELL, ScenarioError, load_scenario, m
 from common.grid import polygon_overlaps_rect
 from common.messages import FaultChange, Header
 from experiments import cli
-from experiments.inject import (InjectError, change_summary, parse_links, parse_models, parse_partition,
+from experiments.run.inject import (InjectError, change_summary, parse_links, parse_models, parse_partition,
                                 parse_weights)
-from experiments.inject import main as inject
-from experiments.launcher import RunOptions, check_options, launch
-from experiments.twin import simulate
+from experiments.run.inject import main as inject
+from experiments.run.launcher import RunOptions, check_options, launch
+from experiments.run.twin import simulate
 
 SMALL = Path(__file__).resolve().parent / "data" / "small.toml"
 # the default scenario's agents' region: centre (0, 1000), 2400 x 1500 m

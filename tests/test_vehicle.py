@@ -1,4 +1,4 @@
-"""The agent's sensor port over the mesh (agent/vehicle.py, agent.receive's detector rules):
+"""The agent's sensor port over the mesh (agent/ports/vehicle.py, agent.receive's detector rules):
 camera-frame to map frame, out-of-frame and malformed reports dropped and counted, and the
 agent process counting what its detector sent it."""
 
@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from agent import receive
-from agent.vehicle import (DetectorSensor, OnboardConfig, OnboardPorts, PlacedReport, footprint_at, map_positions,
+from agent.ports.vehicle import (DetectorSensor, OnboardConfig, OnboardPorts, PlacedReport, footprint_at, map_positions,
                            merge_detections, place_report)
-from agent.mavlink import MavlinkConfig
+from agent.ports.mavlink import MavlinkConfig
 from common import codec, keys
 from common.config import CameraConfig, load_scenario
 from common.edges import EdgeCounters

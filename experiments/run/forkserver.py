@@ -1,6 +1,6 @@
 """A pre-imported fork server: N node processes without paying their imports N times.
 
-``python -m experiments.forkserver --preload agent.node --preload world.node`` imports the
+``python -m experiments.run.forkserver --preload agent.node --preload world.node`` imports the
 named modules once (numpy, scipy's parts, msgspec, zenoh's Python module, the cores), opens
 NO Zenoh session (docs/zenoh.md: never fork after a session is open; importing ``zenoh`` and
 building a ``zenoh.Config`` start no runtime and no thread, checked at start-up: the server
@@ -31,7 +31,7 @@ every live child, waits ``STOP_GRACE_S`` for them, SIGKILLs the rest and exits. 
 ``--exit-with-parent`` takes its parent-death signal relative to the server: the launcher dies
 -> the server ends -> its children end, even if the server itself is SIGKILLed.
 
-Client: :class:`ForkServer` (used by ``experiments.launcher``) and :class:`ForkedProcess`, a
+Client: :class:`ForkServer` (used by ``experiments.run.launcher``) and :class:`ForkedProcess`, a
 ``subprocess.Popen``-like handle (``pid``, ``args``, ``poll``, ``wait``, ``send_signal``,
 ``terminate``, ``kill``, ``returncode``) so the launcher ends each child by its PID as before.
 """
@@ -245,7 +245,7 @@ def serve(preload: list[str], calls: list[tuple[str, str]] = ()) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m experiments.forkserver", description=__doc__.split("\n\n")[0],
+    p = argparse.ArgumentParser(prog="python -m experiments.run.forkserver", description=__doc__.split("\n\n")[0],
                                 allow_abbrev=False)
     p.add_argument("--preload", action="append", default=[], metavar="MODULE", help="import before forking")
     p.add_argument("--call", action="append", nargs=2, default=[], metavar=("MODULE:FUNCTION", "ARG"),
@@ -293,7 +293,7 @@ class ForkedProcess:
 
 
 class ForkServer:
-    """Start the server (``python -m experiments.forkserver``) and ask it for children.
+    """Start the server (``python -m experiments.run.forkserver``) and ask it for children.
 
     Start it before this process opens a Zenoh session? Not needed: the server is a new
     program (fork + exec); what matters is that the SERVER never opens one. ``env`` is the
@@ -310,7 +310,7 @@ class ForkServer:
         log = open(log_path, "wb")
         try:
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "experiments.forkserver", *(f"--preload={m}" for m in preload),
+                [sys.executable, "-m", "experiments.run.forkserver", *(f"--preload={m}" for m in preload),
                  *(a for target, arg in calls for a in ("--call", target, arg))],
                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log, env=env, start_new_session=True)
         finally:

@@ -1,6 +1,6 @@
-"""Benchmark of :func:`experiments.metrics.compute_metrics` on a synthetic recording.
+"""Benchmark of :func:`experiments.analysis.metrics.compute_metrics` on a synthetic recording.
 
-``python -m experiments.bench_metrics [--agents 8] [--steps 1000] [--targets 3]`` builds a
+``python -m experiments.bench.metrics [--agents 8] [--steps 1000] [--targets 3]`` builds a
 record list shaped like a real run (per step one Truth, and per agent one Sense, Share and
 Cmd) and prints how long the metrics take. :func:`synthetic_records` is also used by tests.
 """
@@ -81,7 +81,7 @@ def synthetic_records(scenario: Scenario, steps: int | None = None, seed: int = 
 
 
 def main(argv: list[str] | None = None) -> None:
-    from experiments.metrics import compute_metrics
+    from experiments.analysis.metrics import compute_metrics
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], allow_abbrev=False)
     ap.add_argument("--agents", type=int, default=8)

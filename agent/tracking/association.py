@@ -2,7 +2,7 @@
 
 Stone Soup's split, kept small: the data are arrays (predicted measurements, innovation
 covariances, detections) and every function here has one role; the tracker
-(``agent.tracker``) owns the tracks and applies what these functions decide.
+(``agent.tracking.tracker``) owns the tracks and applies what these functions decide.
 
 Gating (chi-square on the innovation)::
 

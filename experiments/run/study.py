@@ -12,11 +12,11 @@ import threading
 from pathlib import Path
 
 from common.config import dump_scenario
-from experiments.launcher import Terminated, interrupted_exit_code, signals_held, sigterm_raises
-from experiments.sweep import (RunCell, SweepChanged, SweepSpec, aggregate, load_sweep, plot_study, run_sweep,
+from experiments.run.launcher import Terminated, interrupted_exit_code, signals_held, sigterm_raises
+from experiments.run.sweep import (RunCell, SweepChanged, SweepSpec, aggregate, load_sweep, plot_study, run_sweep,
                                summarise_sweep, sweep_from_values, write_sweep_csv)
 
-STUDIES = Path(__file__).resolve().parent / "studies"
+STUDIES = Path(__file__).resolve().parents[1] / "studies"
 
 REDO_HINT = ("nothing was run; give another --out, or --redo-changed to run those again (their run files are "
              "replaced)")
@@ -28,7 +28,7 @@ LAUNCHER_STOP_WAIT_S = 30.0
 class CellRunner:
     """Runs each cell as its own ``swarmtrack run`` process (its own router, world and agents).
 
-    :meth:`interrupt` (called by :func:`~experiments.sweep.run_sweep` when the sweep is
+    :meth:`interrupt` (called by :func:`~experiments.run.sweep.run_sweep` when the sweep is
     interrupted) asks every running launcher to stop with SIGTERM, so that each ends its
     own children, and starts no more runs.
     """

@@ -50,8 +50,8 @@ from scipy.stats import t as student_t
 
 from common.config import Scenario, ScenarioError, load_scenario, parse_scenario, scenario_to_dict
 from experiments.catalog import DEFAULT_SCENARIO
-from experiments.metrics import write_rows_csv
-from experiments.runfolder import clear_run_files
+from experiments.analysis.metrics import write_rows_csv
+from experiments.run.runfolder import clear_run_files
 
 DEFAULT_METRICS = ("coverage_final", "mission_achievement_mean", "tracking_rmse_m", "ospa_mean",
                    "gospa_mean", "nees_mean", "map_divergence_mean", "messages_per_agent_step",
@@ -455,7 +455,7 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, run_one: Callable[[RunCell],
     included); it is then read, not run again (resume). When a finished run's scenario
     differs, nothing runs: :class:`SweepChanged` names each such folder and its differing
     fields; with ``redo_changed`` those runs' files are removed
-    (:func:`experiments.runfolder.clear_run_files`) and they run again, each said on stderr.
+    (:func:`experiments.run.runfolder.clear_run_files`) and they run again, each said on stderr.
     ``run_one(cell)`` must create the run in ``cell.run_dir`` and return the run folder
     holding ``summary.json``. Up to ``jobs`` (default ``spec.jobs``) cells run at once on a
     thread pool: each ``run_one`` waits on its own subprocess, so the threads only wait. A

@@ -43,7 +43,7 @@ Geofence (every setpoint, every time it is sent)
 ------------------------------------------------
 The agent's input already passed the safety layer at its step's state (zones, border and
 peers). Each time the I/O thread sends it (re-sent at ``setpoint_hz`` between steps, with the
-vehicle's newest state), it passes ``agent.safety.filter_input`` again, against the region's
+vehicle's newest state), it passes ``agent.control.safety.filter_input`` again, against the region's
 zones and border, at that newest state: the input sent is admissible, i.e. held for one step
 ``dt_s`` and followed by full braking it keeps ``safety.margin_m`` inside the region and out
 of every zone. In velocity mode the velocity sent is that of the admissible polyline's next
@@ -79,7 +79,7 @@ from typing import Callable
 
 import numpy as np
 
-from agent import safety
+from agent.control import safety
 from common.motion import MotionLimits
 
 log = logging.getLogger("swarmtrack.agent")

@@ -1,6 +1,6 @@
 """Benchmark of :mod:`common.codec`: encode and decode time per message kind.
 
-``python -m experiments.bench_codec [--batches 200] [--batch 50] [--peers 19]`` prints one JSON line
+``python -m experiments.bench.codec [--batches 200] [--batch 50] [--peers 19]`` prints one JSON line
 per case ``{"case", "kind", "bytes", "encode_us", "decode_us"}`` with the median time of one call
 (median over ``batches`` batches of ``batch`` calls each; the garbage collector is off while
 timing, as in :mod:`timeit`). Cases mirror one lockstep step of a swarm run: Shares with 3 and

@@ -1,6 +1,6 @@
 """One-off check: has every runtime dependency a wheel for Linux aarch64 (an onboard computer)?
 
-``python -m experiments.check_wheels [--glibc 2.31] [--python-version 3.11]``
+``python -m experiments.fleet.check_wheels [--glibc 2.31] [--python-version 3.11]``
 
 For each requirement of ``pip install swarmtrack`` (``[project] dependencies`` of
 pyproject.toml, and what they require in turn, read from the installed metadata), asks the
@@ -26,7 +26,7 @@ import tempfile
 import tomllib
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 MUSL = ("musllinux_1_1_aarch64", "musllinux_1_2_aarch64")
 
 
@@ -75,7 +75,7 @@ def find_wheel(requirement: str, platforms: list[str], python_version: str, dest
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m experiments.check_wheels", description=__doc__.splitlines()[0],
+    p = argparse.ArgumentParser(prog="python -m experiments.fleet.check_wheels", description=__doc__.splitlines()[0],
                                 allow_abbrev=False)
     p.add_argument("--glibc", default="2.31", help="oldest glibc of the onboard computers (Ubuntu 20.04: 2.31)")
     p.add_argument("--python-version", default="3.11")

@@ -10,7 +10,7 @@ Adapters (``python -m agent --vehicle ... --sensor ...``):
 
 - ``world`` (the default): the simulated world over the mesh is both ports at once: its
   ``Sense`` comes in, the ``Cmd`` goes out (``agent.node``; today's path, untouched).
-- ``mavlink``: the vehicle port over MAVLink (``agent.mavlink.MavlinkVehicle``).
+- ``mavlink``: the vehicle port over MAVLink (``agent.ports.mavlink.MavlinkVehicle``).
 - ``detector``: the sensor port over the mesh: an onboard detector publishes
   :class:`~common.messages.DetectionReport` s on ``common.keys.detections(run, id)``
   (:class:`DetectorSensor`).
@@ -53,7 +53,7 @@ from typing import Callable
 import numpy as np
 
 from agent import receive
-from agent.mavlink import MavlinkConfig
+from agent.ports.mavlink import MavlinkConfig
 from common import codec
 from common.config import CameraConfig
 from common.edges import EdgeCounters
@@ -253,7 +253,7 @@ class OnboardPorts:
     Parameters
     ----------
     vehicle : object with ``start()``, ``latest()``, ``pose_at(t_s)``, ``command(u, step)``, ``close()``
-        (:class:`agent.mavlink.MavlinkVehicle`).
+        (:class:`agent.ports.mavlink.MavlinkVehicle`).
     sensor : DetectorSensor
     """
 

@@ -105,7 +105,7 @@ from common.edges import NodeEdges
 from common.grid import Grid, points_in_polygon
 from common.messages import Cmd, FaultChange, MissionWeights, SafetyFlags, Sense, Share, Truth
 from common.motion import predict_reflected
-from experiments.ospa import DEFAULT_C_M, DEFAULT_P, gospa, gospa_assignment, ospa
+from experiments.analysis.ospa import DEFAULT_C_M, DEFAULT_P, gospa, gospa_assignment, ospa
 
 _EPS = 1e-12
 NEES_DOF = 4

@@ -20,7 +20,7 @@ from common.session import MeshConfig, open_session, tls_files_in
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m experiments.bare_peer", allow_abbrev=False)
+    p = argparse.ArgumentParser(prog="python -m experiments.bench.bare_peer", allow_abbrev=False)
     p.add_argument("--id", required=True)
     p.add_argument("--n", type=int, required=True)
     p.add_argument("--rounds", type=int, required=True)

@@ -5,7 +5,7 @@ through one router carry the all-to-all exchange better than a mesh of peers, se
 docs/benchmarks.md), records the run's key space on it, starts one OS process per agent and
 the world as clients, shows progress, and ends every child it started, by PID: at the end, on
 Ctrl-C or SIGTERM (a batch system or a sweep stopping it), or when a child fails. The world
-and the agents are forked by a pre-imported fork server (``experiments.forkserver``, started
+and the agents are forked by a pre-imported fork server (``experiments.run.forkserver``, started
 before anything else; ``RunOptions.fork``): each is still its own process with its own PID,
 ended by that PID, and stops when the launcher dies (the server ends with its starter, its
 children with it); the imports are paid once instead of N + 1 times. Without ``fork`` (or
@@ -21,10 +21,10 @@ temporary directory outside the run folder (removed when the run ends), or taken
 ``logs/launch.json`` names the directory, not its contents.
 
 With ``vehicles="mavlink"`` (``swarmtrack run --vehicles mavlink``) there is no world: each
-agent flies a stand-in vehicle (``swarmtrack sim-vehicle``, :mod:`experiments.sim_vehicle`) through
+agent flies a stand-in vehicle (``swarmtrack sim-vehicle``, :mod:`experiments.fleet.sim_vehicle`) through
 its MAVLink port and sees through the stand-in's simulated detector, in realtime with the
 scenario's ``dt_s`` (:func:`launch_onboard`). Ground truth comes from the stand-ins' Truths,
-merged per step when the recording is read (:func:`experiments.recorder.merge_stand_in_truths`).
+merged per step when the recording is read (:func:`experiments.run.recorder.merge_stand_in_truths`).
 """
 
 from __future__ import annotations
@@ -55,9 +55,9 @@ from common.lifecycle import PARENT_PID_ENV
 from common.mapquery import query_map
 from common.messages import MapSnapshot
 from common.session import DEFAULT_LEASE_MS, LivelinessWatcher, MeshConfig, free_port, open_session, tls_files_in
-from experiments.forkserver import ForkedProcess, ForkServer, ForkServerError
-from experiments.recorder import STAND_IN_PREFIX, Recorder, load_records
-from experiments.runfolder import new_run_folder
+from experiments.run.forkserver import ForkedProcess, ForkServer, ForkServerError
+from experiments.run.recorder import STAND_IN_PREFIX, Recorder, load_records
+from experiments.run.runfolder import new_run_folder
 
 
 MAP_QUERY_TIMEOUT_S = 10.0  # an agent's map (and cost terms) at the end or at --cost-step
@@ -78,13 +78,13 @@ ONBOARD_START_PER_PROCESS_S = 1.0
 # are ready (session, MAVLink link, token) soon after the fork
 ONBOARD_FORKED_START_BASE_S = 1.0
 ONBOARD_FORKED_START_PER_PROCESS_S = 0.1
-ONBOARD_FORK_PRELOAD = ("agent.node", "pymavlink.mavutil", "experiments.sim_vehicle")
+ONBOARD_FORK_PRELOAD = ("agent.node", "pymavlink.mavutil", "experiments.fleet.sim_vehicle")
 ONBOARD_END_GRACE_S = 5.0      # after the last step's time: the run is over even if a Truth is missing
 VEHICLES = ("world", "mavlink")
 PROCESS_NAME_PREFIX = "st-"  # a forked child's name in ps: st-uav_3, st-world (15 bytes kept)
 POLL_S = 0.02          # the run loop's period when some child is a new program (only polling sees it end)
 # with every child forked by the server, the run loop wakes on each step's Truth and each child's
-# exit (experiments.forkserver); this timeout is only a safety net
+# exit (experiments.run.forkserver); this timeout is only a safety net
 FORKED_WAIT_S = 0.5
 ZENOH_RUNTIME_LEAN = ("(app: (worker_threads: 1), acc: (worker_threads: 1), rx: (worker_threads: 1), "
                       "net: (worker_threads: 1))")
@@ -441,7 +441,7 @@ def fleet(opts: RunOptions) -> Iterator[Path | None]:
     if not opts.secure:
         yield None
         return
-    from experiments.certs import CertError, fleet_names, init_ca, issue
+    from experiments.fleet.certs import CertError, fleet_names, init_ca, issue
 
     try:
         names = fleet_names(opts.scenario.agent_ids())
@@ -528,7 +528,7 @@ FORK_PRELOAD = ("agent.node", "world.node")  # what the fork server imports for 
 @contextmanager
 def fork_server(wanted: bool, env: dict[str, str], log_dir: Path, calls: list[tuple[str, str]] = (),
                 preload: tuple[str, ...] = FORK_PRELOAD) -> Iterator[ForkServer | None]:
-    """A fork server importing ``preload`` (``experiments.forkserver``) while the block runs, or
+    """A fork server importing ``preload`` (``experiments.run.forkserver``) while the block runs, or
     None: not ``wanted``, or no ``os.fork`` here. It is only started: the caller does its own
     start-up meanwhile, then takes it from :func:`_ready_server`. Closed afterwards: it ends any
     child still running (the caller ends its children before)."""
@@ -566,11 +566,11 @@ def _import_results(opts: RunOptions) -> None:
     """Import what the run's end needs (the metrics, and matplotlib for the plots: slow imports)
     while the fork server imports the nodes' modules and the router opens, instead of
     after the last step."""
-    import experiments.results  # noqa: F401
+    import experiments.analysis.results  # noqa: F401
 
     if opts.plots or opts.animate_frames:
         try:
-            import experiments.plots  # noqa: F401
+            import experiments.analysis.plots  # noqa: F401
         except ImportError:  # said where the plots are drawn
             pass
 
@@ -751,7 +751,7 @@ def _close_run(bar, children: dict, recorder: Recorder, out: Path) -> None:
 
 def _results(opts: RunOptions) -> dict:
     """The run folder's results from its recording; with ``strict`` an inexact run raises."""
-    from experiments.results import write_results  # late: keeps `swarmtrack --help` fast
+    from experiments.analysis.results import write_results  # late: keeps `swarmtrack --help` fast
 
     out = opts.out_dir
     records, timing, undecodable = load_records(out / "recording.bin")
@@ -833,7 +833,7 @@ def launch_onboard(opts: RunOptions) -> dict:
             end_by_s = epoch_s + sc.steps * sc.dt_s + ONBOARD_END_GRACE_S
             # the stand-ins first: each binds its UDP port before its agent's first heartbeat
             for a in ids:
-                vehicles[a] = _spawn(f"sim_{a}", "experiments.sim_vehicle",
+                vehicles[a] = _spawn(f"sim_{a}", "experiments.fleet.sim_vehicle",
                                      ["--id", a, "--mavlink", f"udpin:127.0.0.1:{ports[a]}", *mesh_args,
                                       "--epoch-s", repr(epoch_s)], out / "logs", env, server=server)
             for a in ids:

@@ -1,4 +1,4 @@
-"""Benchmark of one agent step (``python -m experiments.bench_core``, ``swarmtrack bench core``):
+"""Benchmark of one agent step (``python -m experiments.bench.core``, ``swarmtrack bench core``):
 one JSON line per case.
 
 Cases: the default region (2400 m x 1500 m) on grids 160x100, 480x300 and 1600x1000, each with
@@ -44,7 +44,11 @@ import time
 
 import numpy as np
 
-from agent import controller, knowledge, route, safety, tracking
+from agent import knowledge
+from agent.control import controller
+from agent.control import route
+from agent.control import safety
+from agent.tracking import kalman as tracking
 from agent.core import PeerRecord, core_step, new_core, new_workspace, peer_contingencies
 from common.config import NoFlyZone, RegionConfig, Scenario
 from common.messages import Detection, Footprint, Header, Sense, Share
@@ -238,7 +242,7 @@ def _grid_arg(text: str) -> list[tuple[int, int]]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m experiments.bench_core", description=__doc__.split("\n\n")[0],
+    ap = argparse.ArgumentParser(prog="python -m experiments.bench.core", description=__doc__.split("\n\n")[0],
                                  allow_abbrev=False)
     ap.add_argument("--grids", type=_grid_arg, default=list(GRIDS), help="e.g. 160x100,480x300")
     ap.add_argument("--n", type=lambda s: [int(x) for x in s.split(",")], default=list(TEAMS),

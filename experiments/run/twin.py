@@ -5,11 +5,11 @@
 (``world.core`` documents the world's; each agent step is ``agent.step.step``, the function
 the agent node calls), and passes every message through ``common.codec.encode`` / ``decode``: the twin is the mesh without Zenoh. Every agent
 receives every peer's share payload, the world every cmd payload, and every scenario agent is
-alive throughout. It writes the run folder :func:`experiments.launcher.launch` writes, from
+alive throughout. It writes the run folder :func:`experiments.run.launcher.launch` writes, from
 the same sources: ``recording.bin`` holds every payload a mesh recorder records on the run's
 key space (senses, shares, cmds, truths, then the timing record, with ``"in_process": true``),
 the final maps, link counters and cost terms come from each agent's last map snapshot through
-``MapSnapshot`` encode/decode, and ``experiments.results.write_results`` derives the rest. A
+``MapSnapshot`` encode/decode, and ``experiments.analysis.results.write_results`` derives the rest. A
 lockstep mesh run of the same scenario with every process alive gives the same
 ``metrics.csv`` byte for byte and the same summary apart from the timing fields
 (tests/test_twin.py).
@@ -46,7 +46,7 @@ from agent.step import AgentState, Inbox, map_snapshot, new_state, step, take_se
 from common import codec, keys
 from common.config import Scenario, dump_scenario, load_scenario
 from common.edges import pack_edges
-from experiments.runfolder import new_run_folder
+from experiments.run.runfolder import new_run_folder
 from world import core as world
 
 RECV_TICK_S = 1e-6  # spacing of the recorded receive times within one step
@@ -61,7 +61,7 @@ class TwinUnsupported(ValueError):
 def check_supported(opts) -> None:
     """Raise :class:`TwinUnsupported` for options or a scenario the twin cannot run exactly.
 
-    ``opts`` is an :class:`experiments.launcher.RunOptions`.
+    ``opts`` is an :class:`experiments.run.launcher.RunOptions`.
     """
     if opts.realtime:
         raise TwinUnsupported("--in-process runs lockstep only: realtime mode needs a wall clock and processes "
@@ -224,8 +224,8 @@ def _simulate(sc: Scenario, run: str, record: Record, cost_agent: str | None, co
 
 def _write_maps(out: Path, snapshots: dict[str, bytes], early_terms: bytes | None, cost_agent: str) -> None:
     """``final_maps.npz``, ``links.json``, ``cost_terms_<agent>.npz`` from the snapshot replies,
-    as ``experiments.launcher`` writes them from its map queries."""
-    from experiments.launcher import save_cost_terms, write_map_files
+    as ``experiments.run.launcher`` writes them from its map queries."""
+    from experiments.run.launcher import save_cost_terms, write_map_files
 
     if early_terms is not None:
         snap = codec.decode(early_terms, expected_kind="map")
@@ -235,19 +235,19 @@ def _write_maps(out: Path, snapshots: dict[str, bytes], early_terms: bytes | Non
 
 
 def run_in_process(opts) -> dict:
-    """Run ``opts`` (an :class:`experiments.launcher.RunOptions`) in this process and write its
-    run folder exactly as :func:`experiments.launcher.launch` does; returns the summary.
+    """Run ``opts`` (an :class:`experiments.run.launcher.RunOptions`) in this process and write its
+    run folder exactly as :func:`experiments.run.launcher.launch` does; returns the summary.
 
     Raises
     ------
     TwinUnsupported
         Realtime mode, scheduled crashes, a step hook or agent arguments (nothing is written).
-    experiments.launcher.RunInexact
+    experiments.run.launcher.RunInexact
         ``opts.strict`` and the run is not exact (its folder is written).
     """
-    from experiments.launcher import RunInexact
-    from experiments.recorder import TIMING_KEY, load_records, write_launcher_record
-    from experiments.results import write_results
+    from experiments.run.launcher import RunInexact
+    from experiments.run.recorder import TIMING_KEY, load_records, write_launcher_record
+    from experiments.analysis.results import write_results
 
     check_supported(opts)
     t_start = time.monotonic()

@@ -101,7 +101,7 @@ from typing import Sequence
 import numpy as np
 from scipy.linalg import blas
 
-from agent.route import RouteMap, next_point
+from agent.control.route import RouteMap, next_point
 from common.config import ControllerGains, CostWeights, NoFlyZone
 from common.grid import Grid, points_in_polygon
 from common.motion import MotionLimits, WallMode, bounce_off_walls_batch, clamp_input, predict, propagation
@@ -1121,7 +1121,7 @@ def plan(grid: Grid, knowledge: np.ndarray, own_state, own_limits: MotionLimits,
     workspace : Workspace, optional
         Scratch memory for this grid, reused between calls.
     route : RouteMap, optional
-        The zones' visibility graph (``agent.route``): the waypoint follower steers at the
+        The zones' visibility graph (``agent.control.route``): the waypoint follower steers at the
         first corner of the shortest path around the zones instead of straight at the
         waypoint (thesis 4.3, end: a route "with maze theory"); none, or a free line of
         sight, steers at the waypoint itself.

@@ -56,8 +56,8 @@ NIS monitor and IMM (issue 12 item 3)
 With ``nis_action`` "reinit" or "delete" each track keeps the NIS of its last ``nis_window``
 detection updates (own and peers') since its (re)initialisation; after an :func:`update`,
 a track whose window is full and sums past the upper end of the two-sided
-``nis_band_probability`` band of chi2(2 window) (``agent.association.chi2_band``, as
-``agent.tracker``) is re-initialised at its newest detection (``x = [z, 0, 0]``, ``P`` as a
+``nis_band_probability`` band of chi2(2 window) (``agent.tracking.association.chi2_band``, as
+``agent.tracking.tracker``) is re-initialised at its newest detection (``x = [z, 0, 0]``, ``P`` as a
 new track, predicted to the bank's step) or deleted; counted in ``TrackBank.reinitialised``,
 ``nis_deleted``. A deleted track is not re-adopted from a peer's estimate without a detection
 newer than its own (``TrackBank.deleted_at``): the peers' tracks of the target are as wrong,
@@ -71,9 +71,9 @@ probabilities: predicted by :func:`imm_predict`, updated by :func:`imm_update` (
 ``IMMEstimator``, which tests compare), ``x``, ``P`` the combined estimate
 (:func:`imm_combine`); an IMM track's NIS is that of the combined prediction. Fusion is
 covariance intersection on the combined estimate, then both models set to it
-(probabilities kept), as ``agent.tracker`` does; peers' estimates are predicted with the
+(probabilities kept), as ``agent.tracking.tracker`` does; peers' estimates are predicted with the
 KF's ``accel_sigma_mps2``; a re-initialised or adopted track starts with equal
-probabilities. These IMM pieces are shared with ``agent.tracker``, which imports them.
+probabilities. These IMM pieces are shared with ``agent.tracking.tracker``, which imports them.
 
 Track-to-track fusion
 ---------------------
@@ -103,7 +103,7 @@ from typing import Sequence
 
 import numpy as np
 
-from agent import association
+from agent.tracking import association
 from common.config import TrackingConfig
 from common.messages import Detection, TrackTable
 from common.motion import predict_reflected
@@ -302,7 +302,7 @@ def new_modes(x: np.ndarray, p: np.ndarray, cfg: TrackingConfig) -> Modes | None
 
 
 def _with_estimate(t, x: np.ndarray, p: np.ndarray, **changes):
-    """The track (of this module or ``agent.tracker``) with a new estimate (an IMM track's models all set
+    """The track (of this module or ``agent.tracking.tracker``) with a new estimate (an IMM track's models all set
     to it, ``mu`` kept)."""
     modes = t.modes
     if modes is not None:
@@ -498,7 +498,7 @@ def _monitor(tracks: dict, touched: set, step: int, cfg: TrackingConfig, dt_s: f
 
     A consistent filter's NIS are chi2(2) and independent, so their sum over the window is
     chi2(2 window): the moving average's band times the window. Only the upper side acts
-    (as ``agent.tracker``: below the band the filter is pessimistic, not wrong).
+    (as ``agent.tracking.tracker``: below the band the filter is pessimistic, not wrong).
 
     Returns the tracks (the dict modified in place), the count re-initialised and the deleted
     tracks' newest detection steps by target id.

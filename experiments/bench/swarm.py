@@ -43,9 +43,9 @@ from pathlib import Path
 
 from common.config import load_scenario
 from common.session import MeshConfig, free_port, open_session, tls_files_in
-from experiments.launcher import ZENOH_RUNTIME_LEAN, RunOptions, launch
+from experiments.run.launcher import ZENOH_RUNTIME_LEAN, RunOptions, launch
 
-DEFAULT = Path(__file__).parent / "scenarios" / "default.toml"
+DEFAULT = Path(__file__).parents[1] / "scenarios" / "default.toml"
 
 
 def bare_rounds_per_s(n: int, rounds: int, n_bytes: int, tls_dir: Path | None = None) -> float:
@@ -59,7 +59,7 @@ def bare_rounds_per_s(n: int, rounds: int, n_bytes: int, tls_dir: Path | None = 
     with open_session(router):
         env = dict(os.environ, ZENOH_RUNTIME=os.environ.get("ZENOH_RUNTIME", ZENOH_RUNTIME_LEAN))
         tls_args = [] if tls_dir is None else ["--tls-dir", str(tls_dir)]
-        procs = [subprocess.Popen([sys.executable, "-m", "experiments.bare_peer", "--id", f"p{i}", "--n", str(n),
+        procs = [subprocess.Popen([sys.executable, "-m", "experiments.bench.bare_peer", "--id", f"p{i}", "--n", str(n),
                                    "--rounds", str(rounds), "--bytes", str(n_bytes), "--run", run,
                                    "--connect", endpoint, *tls_args], stdout=subprocess.PIPE, text=True, env=env)
                  for i in range(n)]
@@ -114,7 +114,7 @@ def bench_line(base, n: int, steps: int, rounds: int, secure: bool, say_secure: 
     with (tempfile.TemporaryDirectory(prefix="swarmtrack-certs-") if secure else nullcontext()) as certs:
         tls_dir = None
         if certs is not None:
-            from experiments.certs import init_ca, issue
+            from experiments.fleet.certs import init_ca, issue
 
             tls_dir = Path(certs) / "fleet"
             init_ca(tls_dir)

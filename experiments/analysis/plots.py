@@ -27,7 +27,7 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Ellipse, Patch, Polygon, Rectangle
 
 from common.config import Scenario
-from experiments.metrics import Analysis
+from experiments.analysis.metrics import Analysis
 
 DPI = 100
 FIGURE_SIZES_PX: dict[str, tuple[int, int]] = {  # (width, height)
@@ -506,7 +506,7 @@ def plot_run(run_dir: str | Path, an: Analysis, scenario: Scenario,
              animate_frames: int = 0, *, cost_title: str = "") -> list[Path]:
     """Write the run's figures into ``run_dir`` and return their paths.
 
-    ``an`` is the run's :func:`experiments.metrics.analyse_records` result, the one its
+    ``an`` is the run's :func:`experiments.analysis.metrics.analyse_records` result, the one its
     summary was made from. Files: ``trajectories.png``, ``estimates.png``, ``mission.png``,
     ``ospa.png``, and ``cost_map.png`` when ``cost_terms`` (name -> (ny, nx)) is given,
     ``animation.gif`` when ``animate_frames > 0``.

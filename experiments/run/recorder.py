@@ -18,7 +18,7 @@ key under ``swarmtrack/<run>/``, so nobody on the mesh can forge them (a sample 
 validated on reading like any message; a bad one is counted, never fatal.
 
 Runs without a world (``swarmtrack run --vehicles mavlink``): each stand-in vehicle
-(``experiments.sim_vehicle``) publishes a ``Truth`` of its own vehicle and the targets per step,
+(``experiments.fleet.sim_vehicle``) publishes a ``Truth`` of its own vehicle and the targets per step,
 from sender ``sim_<agent>``. :func:`load_records` merges the stand-ins' Truths of one step into
 one (:func:`merge_stand_in_truths`), so the metrics, plots and ``swarmtrack replay`` read one
 Truth per step as from a world. The recording keeps every stand-in's Truth as it came.
@@ -43,7 +43,7 @@ RECORDER_KEY = LAUNCHER_PREFIX + "recorder"
 TIMING_KEY_SUFFIX = "launcher/timing"     # what a record's key ends with, theirs or forged
 RECORDER_NODE = "launcher"   # the recorder's counters (and the launcher's map queries') in the summary's edges
 READER_NODE = "recording"    # what load_records refused
-STAND_IN_PREFIX = "sim_"     # a stand-in vehicle's Truth sender (experiments.sim_vehicle.SIM_PREFIX)
+STAND_IN_PREFIX = "sim_"     # a stand-in vehicle's Truth sender (experiments.fleet.sim_vehicle.SIM_PREFIX)
 MERGED_SENDER = "sim"        # the sender of a step's merged stand-in Truth
 _PUT = zenoh.SampleKind.PUT
 _PAYLOAD_CAP = codec.RECORD_PAYLOAD_CAP

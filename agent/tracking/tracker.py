@@ -1,9 +1,9 @@
 """The tracker for detections without identities (camera ``identities = false``), pure.
 
-The identity-known filter bank (``agent.tracking``) keys tracks by the true target id; a real
+The identity-known filter bank (``agent.tracking.kalman``) keys tracks by the true target id; a real
 camera gives positions only, misses targets and reports false ones. This tracker keeps its
 own tracks, named by serial ids scoped to the agent (``(agent, track id)`` names a track in
-the team), and decides which detection is whose (``agent.association``).
+the team), and decides which detection is whose (``agent.tracking.association``).
 
 One :func:`step` at step ``k`` (the agent core's order)
 -------------------------------------------------------
@@ -21,7 +21,7 @@ One :func:`step` at step ``k`` (the agent core's order)
    ``d2 = (xa - xb)^T (Pa + Pb)^-1 (xa - xb)`` (chi-square, 4 dof; near a wall also with the
    normal velocity mirrored, as one estimate may have bounced a step before the other), the
    pair of ``peer_map`` kept while it stays inside the gate, the rest by GNN; pairs fused by
-   covariance intersection (``agent.tracking.covariance_intersection_batch``), a tentative
+   covariance intersection (``agent.tracking.kalman.covariance_intersection_batch``), a tentative
    track of ours so paired is confirmed (the team confirmed it); a peer track left over is
    adopted as a confirmed track of ours when it was detected recently
    (``last_detection_step > k - delete_misses``).
@@ -65,9 +65,9 @@ from typing import Sequence
 
 import numpy as np
 
-from agent import association
+from agent.tracking import association
 # the IMM pieces live with the identity-known filters, which use them too (_switch_matrix: tests)
-from agent.tracking import (Modes, _dominated, _gauss_likelihood, _kf_update, _switch_matrix, _with_estimate,  # noqa: F401
+from agent.tracking.kalman import (Modes, _dominated, _gauss_likelihood, _kf_update, _switch_matrix, _with_estimate,  # noqa: F401
                             covariance_intersection_batch, imm_combine, imm_predict, imm_update, new_modes, prior)
 from common.config import CameraConfig, TrackingConfig
 from common.messages import Detection, Footprint, TrackTable
@@ -472,7 +472,7 @@ def _fuse_pairs(tracks: dict, pairs: list, xb: np.ndarray, pb: np.ndarray, lasts
     pairs ``(own id, row)`` at once.
 
     Every pair is fused: skipping estimates whose newest detection is not newer than ours
-    (``agent.tracking.fuse`` does) lets the agents' tracks drift apart under loss, and drifted
+    (``agent.tracking.kalman.fuse`` does) lets the agents' tracks drift apart under loss, and drifted
     tracks no longer gate, so the team picture gets duplicates (measured).
     """
     if not pairs:

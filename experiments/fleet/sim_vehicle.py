@@ -49,7 +49,7 @@ at exposure, frame ``map`` or ``--frame camera``), and for the recorder a ``Trut
 ``k`` on ``keys.truth(run)`` from sender ``sim_<id>`` (:data:`SIM_PREFIX`): this vehicle's
 state, the targets present, its footprint, roster ``(id,)``, ``silent`` ``(id,)`` when the
 vehicle was braking for want of setpoints, and its detections' truth. The recorder's reading
-(``experiments.recorder.load_records``) merges the stand-ins' Truths of one step into one.
+(``experiments.run.recorder.load_records``) merges the stand-ins' Truths of one step into one.
 Once its agent's first MAVLink message came (the link is up; a heartbeat goes back at once),
 it declares the liveliness token ``keys.alive(run, "sim_<id>")``: the launcher waits for it.
 
@@ -76,7 +76,7 @@ from common.lifecycle import add_lifecycle_arguments, stop_event
 from common.messages import DetectionReport, Header
 from common.motion import MotionLimits, clamp_input, step as motion_step
 from common.session import add_mesh_arguments, declare_publisher, mesh_config_from_args, node_exit_code, open_session
-from experiments.recorder import STAND_IN_PREFIX
+from experiments.run.recorder import STAND_IN_PREFIX
 from world import core as world_core
 from world.truth import agent_limits
 

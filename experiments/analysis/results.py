@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 
 from common.config import Scenario, load_scenario
-from experiments.metrics import Analysis, analyse_records, write_metrics_csv, write_summary
-from experiments.recorder import Record, load_records
+from experiments.analysis.metrics import Analysis, analyse_records, write_metrics_csv, write_summary
+from experiments.run.recorder import Record, load_records
 
 
 def analyse_run(run_dir: Path, records: list[Record], scenario: Scenario, timing: dict, undecodable: int
@@ -41,7 +41,7 @@ _PANEL_NAMES = {"region": "exploration", "deviation": "state_deviation", "local"
 
 
 def draw(run_dir: Path, analysis: Analysis, scenario: Scenario, animate_frames: int = 0) -> list[Path]:
-    from experiments.plots import plot_run
+    from experiments.analysis.plots import plot_run
 
     final_maps = _load_npz(run_dir / "final_maps.npz")
     cost_files = sorted(run_dir.glob("cost_terms_*.npz"))

@@ -1,0 +1,1 @@
+"""Ports to the outside: the vehicle and sensor ports, MAVLink, the systemd service."""

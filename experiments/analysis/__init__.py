@@ -1,0 +1,1 @@
+"""Analysing runs: metrics as named reporters, OSPA/GOSPA, plots, a run folder's derived files."""
