@@ -47,7 +47,7 @@ def test_odd_and_large_dof_quantiles_are_scipy_stats_to_the_bit(p, k):
 def test_gates_and_bands_do_not_import_scipy_stats():
     """A step's gates and NIS bands (even dof) come from the closed form: an agent process does
     not load scipy.stats (about 25 MiB) in the middle of a step."""
-    code = ("import sys; from agent import association as A; A.gate_threshold(0.99, 4); "
+    code = ("import sys; from agent.tracking import association as A; A.gate_threshold(0.99, 4); "
             "A.chi2_band(0.99, 20); A.gate_threshold(0.95, 2); print('scipy.stats' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.stdout.strip() == "False", out.stderr
