@@ -81,7 +81,7 @@ from agent.tracking.kalman import TrackBank
 from common.config import (CameraConfig, ControllerGains, CostWeights, KnowledgeConfig, RegionConfig, Scenario,
                            TrackingConfig)
 from common.messages import HELD_WINDOW_STEPS, Cmd, Footprint, Header, LinkStats, Sense, Share, TrackTable
-from common.motion import MotionLimits, WallMode
+from common.motion import MotionLimits, WallMode, step_batch
 from common.records import build, evolve
 
 PEER_MEMORY_STEPS = 10   # forget a silent peer after this many steps
@@ -579,9 +579,9 @@ def peer_contingencies(core: AgentCore, peers: Mapping[str, PeerRecord], k: int)
     """What the safety layer knows of each remembered peer at step ``k``, sorted by id.
 
     A record of step ``s`` holds the peer's state and commanded input, so its state of step
-    ``s + 1`` is known exactly: eq. 3.10 and the peer's speed bound, as ``common.motion.step``
-    moves it inside the region (the layer keeps every vehicle off the walls), batched over
-    the peers. From then on it may have gone ``v_max (k - s - 1) dt`` anywhere.
+    ``s + 1`` is known exactly: eq. 3.10 and the peer's speed bound, the truth's step
+    (``common.motion.step_batch``) inside the region (the layer keeps every vehicle off the
+    walls), batched over the peers. From then on it may have gone ``v_max (k - s - 1) dt`` anywhere.
     """
     if not peers:
         return safety.PeerSet((), np.zeros((0, 4)), np.zeros(0))
@@ -594,10 +594,7 @@ def peer_contingencies(core: AgentCore, peers: Mapping[str, PeerRecord], k: int)
     speeds = dict(p.peer_max_speed_mps)
     vmax = np.array([speeds.get(i, p.limits.max_speed_mps) for i in ids])
     # x_{s+1} = F x_s + B u_s (3.10), then the speed bound
-    nxt = np.concatenate([x[:, :2] + x[:, 2:] * dt + u * (dt * dt / 2.0), x[:, 2:] + u * dt], axis=1)
-    speed = np.hypot(nxt[:, 2], nxt[:, 3])
-    over = speed > vmax
-    nxt[over, 2:] *= (vmax[over] / speed[over])[:, None]
+    nxt = step_batch(x, u, dt, vmax)
     ages = np.array([k - r.step - 1 for r in recs])
     grown = vmax * np.maximum(ages, 0) * dt
     return safety.PeerSet(tuple(ids), nxt, grown)

@@ -10,6 +10,7 @@ the object backwards).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from enum import Enum
 from functools import lru_cache
@@ -86,13 +87,31 @@ def process_noise(dt_s: float, accel_sigma_mps2: float) -> np.ndarray:
 
 
 def clamp_input(u: np.ndarray, max_accel_mps2: float) -> np.ndarray:
-    """Scale ``u`` (shape (2,)) down so that ``|u| <= max_accel_mps2``."""
-    norm = float(np.hypot(u[0], u[1]))
-    if norm > max_accel_mps2 > 0.0:
-        return u * (max_accel_mps2 / norm)
+    """Scale ``u`` (shape (2,)) down so that ``|u| <= max_accel_mps2``; a new array
+    (:func:`clamp_inputs` of one row)."""
+    return clamp_inputs(np.asarray(u, dtype=float).reshape(1, 2), max_accel_mps2)[0]
+
+
+def clamp_inputs(u: np.ndarray, max_accel_mps2: float) -> np.ndarray:
+    """Scale each row of ``u`` down so that its norm is at most ``max_accel_mps2`` (zero when
+    the bound is not positive).
+
+    Parameters
+    ----------
+    u : ndarray, shape (m, 2)
+
+    Returns
+    -------
+    ndarray, shape (m, 2), a new array
+    """
+    u = np.array(u, dtype=float).reshape(-1, 2)
     if max_accel_mps2 <= 0.0:
-        return np.zeros(2)
-    return np.asarray(u, dtype=float)
+        return np.zeros_like(u)
+    norm = np.hypot(u[:, 0], u[:, 1])
+    big = norm > max_accel_mps2
+    if big.any():
+        u[big] = u[big] * (max_accel_mps2 / norm[big])[:, None]
+    return u
 
 
 def bounce_off_walls(state: np.ndarray, bounds_m: tuple[float, float, float, float]
@@ -155,25 +174,76 @@ def apply_limits(state: np.ndarray, limits: MotionLimits) -> np.ndarray:
     -------
     ndarray, shape (4,), a new array.
     """
-    if limits.walls is WallMode.BOUNCE:
-        s, _ = bounce_off_walls(state, limits.bounds_m)
-    else:
-        s = np.array(state, dtype=float)
-    if limits.walls is WallMode.STOP:
-        x_min, x_max, y_min, y_max = limits.bounds_m
-        for pos, vel, lo, hi in ((0, 2, x_min, x_max), (1, 3, y_min, y_max)):
-            if s[pos] < lo or s[pos] > hi:
-                s[pos] = min(max(s[pos], lo), hi)
-                s[vel] = 0.0
-    speed = float(np.hypot(s[2], s[3]))
-    if speed > limits.max_speed_mps:
-        s[2:] *= limits.max_speed_mps / speed
+    s = np.array(state, dtype=float).reshape(1, 4)
+    return _bound(s, limits.max_speed_mps, limits.walls, limits.bounds_m)[0]
+
+
+def step_batch(states: np.ndarray, u_mps2: np.ndarray, dt_s: float, max_speed_mps=None,
+               walls: WallMode = WallMode.NONE, bounds_m: tuple[float, float, float, float] | None = None,
+               noise: np.ndarray | None = None) -> np.ndarray:
+    """One step of eq. 3.8/3.10 with bounds for every row: ``x_k = F x_{k-1} + B u_{k-1} + w_k``,
+    then the walls, then the speed bound (the one motion step of the project: the truth, the
+    safety layer, the peers' next states and the predictions all take it).
+
+    ``F x + B u`` is computed from the non-zero entries of ``F`` and ``B`` alone, element by
+    element, so a row gets the same bits in a batch of any size, and the bits of the matrix
+    form ``f @ x + b @ u`` (a matrix product sums from +0, hence ``B u`` plus 0.0: an exact
+    zero comes out +0). The input is taken as given (:func:`clamp_inputs` bounds it).
+
+    Parameters
+    ----------
+    states : ndarray, shape (m, 4), or shape (4,) for one state under every input
+    u_mps2 : ndarray, shape (m, 2)
+    max_speed_mps : float, ndarray of shape (m,), or None
+        Bound on each row's velocity norm; None (or an infinite float) for none.
+    walls : WallMode
+        Border behaviour at ``bounds_m = (x_min, x_max, y_min, y_max)``.
+    noise : ndarray, shape (m, 4), optional
+        Process noise ``w_k``, added before the bounds.
+
+    Returns
+    -------
+    ndarray, shape (m, 4), a new array
+    """
+    u = np.asarray(u_mps2, dtype=float).reshape(-1, 2)
+    x = np.broadcast_to(np.asarray(states, dtype=float), (len(u), 4))
+    f, b = _transition(float(dt_s), 1.0)
+    s = np.empty((len(u), 4))
+    # F x: r + dt v, v; B u: dt^2/2 u, dt u
+    s[:, :2] = x[:, :2] + f[0, 2] * x[:, 2:]
+    s[:, 2:] = x[:, 2:]
+    s[:, :2] += b[0, 0] * u + 0.0
+    s[:, 2:] += b[2, 0] * u + 0.0
+    if noise is not None:
+        s += noise
+    return _bound(s, max_speed_mps, walls, bounds_m)
+
+
+def _bound(s: np.ndarray, max_speed_mps, walls: WallMode, bounds_m) -> np.ndarray:
+    """The walls, then the speed bound, of states ``s`` (m, 4) (changed in place unless the
+    walls bounce); see :func:`step_batch`."""
+    if walls is WallMode.BOUNCE:
+        s, _ = bounce_off_walls_batch(s, bounds_m)
+    elif walls is WallMode.STOP:
+        for pos, vel, lo, hi in ((0, 2, bounds_m[0], bounds_m[1]), (1, 3, bounds_m[2], bounds_m[3])):
+            out = (s[:, pos] < lo) | (s[:, pos] > hi)
+            if out.any():
+                s[out, pos] = np.minimum(np.maximum(s[out, pos], lo), hi)
+                s[out, vel] = 0.0
+    if max_speed_mps is None or (np.ndim(max_speed_mps) == 0 and math.isinf(max_speed_mps)):
+        return s
+    vmax = np.broadcast_to(np.asarray(max_speed_mps, dtype=float), (len(s),))
+    speed = np.hypot(s[:, 2], s[:, 3])
+    fast = speed > vmax
+    if fast.any():
+        s[fast, 2:] *= (vmax[fast] / speed[fast])[:, None]
     return s
 
 
 def step(state: np.ndarray, u: np.ndarray, dt_s: float, limits: MotionLimits,
          noise: np.ndarray | None = None) -> np.ndarray:
-    """One step of eq. 3.8/3.10 with bounds: ``x_k = F x_{k-1} + B u_{k-1} + w_k``.
+    """One step of eq. 3.8/3.10 with bounds: ``x_k = F x_{k-1} + B u_{k-1} + w_k``
+    (:func:`step_batch` of one row).
 
     Parameters
     ----------
@@ -182,37 +252,45 @@ def step(state: np.ndarray, u: np.ndarray, dt_s: float, limits: MotionLimits,
         Input, clamped to ``limits.max_accel_mps2``.
     noise : ndarray, shape (4,), optional
         Process noise sample ``w_k`` (drawn by the caller from its own Generator).
+
+    Returns
+    -------
+    ndarray, shape (4,), a new array
     """
-    f, b = _transition(float(dt_s), 1.0)
-    u = clamp_input(np.asarray(u, dtype=float), limits.max_accel_mps2)
-    # x_k = F x_{k-1} + B u_{k-1} (+ w_k)
-    nxt = f @ np.asarray(state, dtype=float) + b @ u
-    if noise is not None:
-        nxt = nxt + noise
-    return apply_limits(nxt, limits)
+    w = None if noise is None else np.asarray(noise, dtype=float).reshape(1, 4)
+    return step_batch(np.asarray(state, dtype=float).reshape(1, 4), clamp_input(u, limits.max_accel_mps2), dt_s,
+                      limits.max_speed_mps, limits.walls, limits.bounds_m, noise=w)[0]
 
 
 def predict(state: np.ndarray, seconds: float, dt_s: float, limits: MotionLimits | None = None,
             u: np.ndarray | None = None) -> np.ndarray:
-    """Noise-free prediction ``seconds`` ahead (MovingObject.predict).
+    """Noise-free prediction ``seconds`` ahead (MovingObject.predict), of one state or of
+    every row.
 
-    The input is applied on the first step only, then zero, as in the thesis. With
-    ``limits`` the walls and speed bound are applied each step.
+    The input is applied on the first step only, then zero, as in the thesis (not clamped).
+    With ``limits`` the walls and speed bound are applied each step (:func:`step_batch`).
+
+    Parameters
+    ----------
+    state : ndarray, shape (4,) or (m, 4)
+    u : ndarray, shape (2,) or (m, 2), optional
 
     Returns
     -------
-    ndarray, shape (4,)
+    ndarray, the shape of ``state``
     """
     n = int(round(seconds / dt_s))
     s = np.array(state, dtype=float)
-    f, b = _transition(float(dt_s), 1.0)
-    uu = np.zeros(2) if u is None else np.asarray(u, dtype=float)
+    shape = s.shape
+    s = s.reshape(-1, 4)
+    zero = np.zeros((len(s), 2))
+    uu = zero if u is None else np.broadcast_to(np.asarray(u, dtype=float), (len(s), 2))
+    speed, walls, bounds = (None, WallMode.NONE, None) if limits is None else (
+        limits.max_speed_mps, limits.walls, limits.bounds_m)
     for _ in range(n):
-        s = f @ s + b @ uu
-        if limits is not None:
-            s = apply_limits(s, limits)
-        uu = np.zeros(2)
-    return s
+        s = step_batch(s, uu, dt_s, speed, walls, bounds)
+        uu = zero
+    return s.reshape(shape)
 
 
 def propagation(dt_s: float, n: int, accel_sigma_mps2: float) -> tuple[np.ndarray, np.ndarray]:

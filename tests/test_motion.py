@@ -8,8 +8,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from common.motion import (MotionLimits, WallMode, apply_limits, bounce_off_walls, bounce_off_walls_batch,
-                           clamp_input, predict, predict_gaussian, predict_reflected, process_noise, step,
-                           transition)
+                           clamp_input, clamp_inputs, predict, predict_gaussian, predict_reflected, process_noise,
+                           step, step_batch, transition)
+from reference import motion_reference
 
 BOUNDS = (0.0, 10.0, -5.0, 25.0)  # non-square: x in [0, 10], y in [-5, 25]
 
@@ -110,6 +111,80 @@ def test_predict_with_limits_bounces():
     got = predict(np.array([8.0, 0.0, 1.0, 0.0]), 4.0, 1.0, limits=limits())
     np.testing.assert_allclose(got, [8.0, 0.0, -1.0, 0.0])
     np.testing.assert_allclose(predict(np.array([8.0, 0.0, 1.0, 0.0]), 4.0, 1.0), [12.0, 0.0, 1.0, 0.0])
+
+
+# --------------------------------------------------------------------------- the one step
+
+
+def _bits(a) -> bytes:
+    # float64 bit patterns: -0.0 and 0.0 differ
+    return np.ascontiguousarray(a, dtype=np.float64).tobytes()
+
+
+def _random_rows(rng, m):
+    """States inside, on and outside BOUNDS, inputs over and under the bound, signed zeros."""
+    x = np.column_stack([rng.uniform(-8.0, 18.0, m), rng.uniform(-12.0, 32.0, m), rng.normal(0.0, 9.0, (m, 2))])
+    u = rng.normal(0.0, 6.0, (m, 2))
+    x[: m // 4, 2:] = [-0.0, 0.0]
+    x[m // 4: m // 3, :2] = [BOUNDS[1], BOUNDS[2]]
+    u[: m // 5] = [-0.0, -0.0]
+    return x, u
+
+
+@pytest.mark.parametrize("walls", list(WallMode))
+@pytest.mark.parametrize("dt_s", [1.0, 0.1, 0.37, 1.0 / 3.0, 0.25])
+def test_step_is_the_matrix_form_bit_for_bit(walls, dt_s):
+    """step_batch of every row at once and step of one row give the reference's bits
+    (F x + B u by matrix products, then the walls and the speed bound), noise or not."""
+    rng = np.random.default_rng(7)
+    x, u = _random_rows(rng, 120)
+    lim = limits(walls, speed=11.0, accel=5.0)
+    noise = rng.normal(0.0, 0.3, (120, 4))
+    want = [motion_reference.step(x[i], u[i], dt_s, lim) for i in range(120)]
+    want_noisy = [motion_reference.step(x[i], u[i], dt_s, lim, noise=noise[i]) for i in range(120)]
+    batch = step_batch(x, clamp_inputs(u, lim.max_accel_mps2), dt_s, lim.max_speed_mps, walls, BOUNDS)
+    for i in range(120):
+        assert _bits(step(x[i], u[i], dt_s, lim)) == _bits(want[i]) == _bits(batch[i]), i
+        assert _bits(step(x[i], u[i], dt_s, lim, noise=noise[i])) == _bits(want_noisy[i]), i
+    assert (np.hypot(batch[:, 2], batch[:, 3]) <= 11.0 * (1 + 1e-15)).all()
+
+
+def test_step_batch_takes_one_state_under_many_inputs_and_a_speed_per_row():
+    rng = np.random.default_rng(8)
+    state = np.array([2.0, 3.0, 4.0, -1.0])
+    u = rng.normal(0.0, 3.0, (30, 2))
+    vmax = rng.uniform(1.0, 6.0, 30)
+    got = step_batch(state, u, 0.5, vmax)
+    assert got.shape == (30, 4)
+    for i in range(30):
+        lim = MotionLimits(max_speed_mps=float(vmax[i]), max_accel_mps2=math.inf, walls=WallMode.NONE,
+                           bounds_m=BOUNDS)
+        assert _bits(got[i]) == _bits(motion_reference.step(state, u[i], 0.5, lim)), i
+    # no speed bound: None and an infinite one alike; the state is not changed
+    np.testing.assert_array_equal(step_batch(state, u, 0.5), step_batch(state, u, 0.5, math.inf))
+    assert state.tolist() == [2.0, 3.0, 4.0, -1.0]
+
+
+def test_clamp_inputs_is_clamp_input_row_by_row():
+    rng = np.random.default_rng(9)
+    u = np.vstack([rng.normal(0.0, 6.0, (50, 2)), [[-0.0, 0.0], [3.0, 4.0], [np.nan, 1.0]]])
+    for a in (5.0, 0.0, -1.0, math.inf):
+        got = clamp_inputs(u, a)
+        for i in range(len(u)):
+            assert _bits(got[i]) == _bits(motion_reference.clamp_input(u[i], a)) == _bits(clamp_input(u[i], a))
+    assert clamp_inputs(u, 5.0) is not u and np.isnan(u[-1, 0])
+
+
+@pytest.mark.parametrize("walls", list(WallMode))
+def test_predict_of_rows_is_the_reference_row_by_row(walls):
+    rng = np.random.default_rng(10)
+    x, u = _random_rows(rng, 40)
+    lim = limits(walls, speed=11.0)
+    got = predict(x, 6.0, 0.5, lim, u=u)
+    assert got.shape == (40, 4)
+    for i in range(40):
+        want = motion_reference.predict(x[i], 6.0, 0.5, lim, u=u[i])
+        assert _bits(got[i]) == _bits(want) == _bits(predict(x[i], 6.0, 0.5, lim, u=u[i])), i
 
 
 # --------------------------------------------------------------------------- the one prediction

@@ -3,6 +3,7 @@ they replace, bit for bit on random cases."""
 
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 
 import numpy as np
@@ -11,7 +12,8 @@ from hypothesis import strategies as st
 
 from agent.control import controller as C
 from agent import core as AC
-from common.motion import WallMode
+from common.motion import MotionLimits, WallMode, predict
+from reference import motion_reference
 
 BOUNDS = (-1200.0, 1200.0, 250.0, 1750.0)
 
@@ -32,9 +34,9 @@ def test_batched_wall_prediction_is_motion_predict_row_by_row(seed, m, n, dt, wa
     if m:
         states[0, :2] = (BOUNDS[0], BOUNDS[3])
         states[-1, 2:] = (-0.0, 0.0)
-    got = C._predict_walls(states, n, dt, walls, BOUNDS)
+    got = predict(states, n * dt, dt, MotionLimits(math.inf, math.inf, walls, BOUNDS))
     assert got.shape == (m, 4)
-    np.testing.assert_array_equal(_bits(got), _bits(C._predict_walls_naive(states, n, dt, walls, BOUNDS)))
+    np.testing.assert_array_equal(_bits(got), _bits(motion_reference.predict_walls(states, n, dt, walls, BOUNDS)))
 
 
 def test_predict_states_redoes_only_the_rows_that_meet_a_wall():

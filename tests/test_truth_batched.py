@@ -1,6 +1,6 @@
 """The batched truth step (all targets, all agents in one numpy pass) is bit for bit the
-one-object step of :func:`common.motion.step` with :func:`world.truth.target_limits` /
-:func:`world.truth.agent_limits`, which stays the reference."""
+one-object step in matrix form (``reference.motion_reference.step``) with
+:func:`world.truth.target_limits` / :func:`world.truth.agent_limits`."""
 
 import dataclasses
 
@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from common.config import AgentsConfig, RegionConfig, RouteConfig, Scenario, TargetSchedule, TargetsConfig
-from common.motion import clamp_input, step as motion_step, transition
+from common.motion import clamp_input, transition
+from reference.motion_reference import step as motion_step
 from world import truth as tr
 
 # x in [-100, 100], y in [-30, 30]: small, so that walls are hit every few steps

@@ -41,7 +41,7 @@ import numpy as np
 
 from common.config import RouteConfig, Scenario, ScenarioError, start_lattice_m, start_room_problem
 from common.grid import zone_clearance_m
-from common.motion import MotionLimits, WallMode, bounce_off_walls_batch, transition
+from common.motion import MotionLimits, WallMode, clamp_inputs, step_batch
 
 _MAX_PLACEMENT_TRIES = 10_000
 
@@ -194,9 +194,8 @@ def step_targets(targets: Mapping[int, np.ndarray], route_progress_m: Mapping[in
     # a ~ N(0, sigma^2 I2) per target, drawn as n draws of two in increasing id
     a = rng.standard_normal((n, 2)) * t.accel_sigma_mps2
     # x_k = F x_{k-1} + B a (eq. 3.10; no input), then the walls and the speed bound
-    nxt = _free_step(x, a, scenario.dt_s)
     max_speed_mps = _cycled(t.max_speed_mps, n)
-    nxt = _apply_limits(nxt, max_speed_mps, WallMode(t.walls), scenario.regions[0].to_grid().bounds_m)
+    nxt = step_batch(x, a, scenario.dt_s, max_speed_mps, WallMode(t.walls), scenario.regions[0].to_grid().bounds_m)
     static = max_speed_mps == 0.0
     nxt[static] = x[static]  # static: its noise drawn, not applied
     return dict(zip(ids, nxt)), new_progress
@@ -205,59 +204,6 @@ def step_targets(targets: Mapping[int, np.ndarray], route_progress_m: Mapping[in
 def _cycled(values: tuple[float, ...], n: int) -> np.ndarray:
     """``values[i % len(values)]`` for ``i`` in ``0 .. n - 1`` (``speed_of``), shape (n,)."""
     return np.asarray(values, dtype=float)[np.arange(n) % len(values)]
-
-
-def _free_step(x: np.ndarray, u: np.ndarray, dt_s: float) -> np.ndarray:
-    """``F x + B u`` of eq. 3.10 for every row, bit for bit :func:`common.motion.step`'s
-    ``f @ x + b @ u`` (a batched ``@`` is not: BLAS fuses its multiply-adds): each product
-    from the non-zero entries of ``F`` and ``B`` alone, ``B u`` plus 0.0 (a matrix product
-    sums from +0, so its exact zeros are +0, and so is then a zero sum).
-
-    Parameters
-    ----------
-    x : ndarray, shape (m, 4)
-    u : ndarray, shape (m, 2)
-
-    Returns
-    -------
-    ndarray, shape (m, 4), a new array
-    """
-    f, b = transition(dt_s)
-    out = np.empty_like(x)
-    # F x: r + dt v, v; B u: dt^2/2 u, dt u
-    out[:, :2] = x[:, :2] + f[0, 2] * x[:, 2:]
-    out[:, 2:] = x[:, 2:]
-    out[:, :2] += b[0, 0] * u + 0.0
-    out[:, 2:] += b[2, 0] * u + 0.0
-    return out
-
-
-def _apply_limits(s: np.ndarray, max_speed_mps: np.ndarray, walls: WallMode,
-                  bounds_m: tuple[float, float, float, float]) -> np.ndarray:
-    """:func:`common.motion.apply_limits` of every row (walls, then each row's speed bound).
-
-    Parameters
-    ----------
-    s : ndarray, shape (m, 4), changed in place unless the walls bounce
-    max_speed_mps : ndarray, shape (m,)
-
-    Returns
-    -------
-    ndarray, shape (m, 4)
-    """
-    if walls is WallMode.BOUNCE:
-        s, _ = bounce_off_walls_batch(s, bounds_m)
-    elif walls is WallMode.STOP:
-        for pos, vel, lo, hi in ((0, 2, bounds_m[0], bounds_m[1]), (1, 3, bounds_m[2], bounds_m[3])):
-            out = (s[:, pos] < lo) | (s[:, pos] > hi)
-            if out.any():
-                s[out, pos] = np.minimum(np.maximum(s[out, pos], lo), hi)
-                s[out, vel] = 0.0
-    speed = np.hypot(s[:, 2], s[:, 3])
-    fast = speed > max_speed_mps
-    if fast.any():
-        s[fast, 2:] *= (max_speed_mps[fast] / speed[fast])[:, None]
-    return s
 
 
 def present_targets(targets: Mapping[int, np.ndarray], step: int, scenario: Scenario) -> dict[int, np.ndarray]:
@@ -362,23 +308,13 @@ def step_agents(agents: Mapping[str, np.ndarray], inputs: Mapping[str, np.ndarra
     n = len(ids)
     if n == 0:
         return {}
-    u = _inputs_of(ids, inputs)
-    max_accel_mps2 = a.max_accel_mps2
-    # the input clamped to |u| <= max_accel (common.motion.clamp_input)
-    if max_accel_mps2 <= 0.0:
-        u = np.zeros((n, 2))
-    else:
-        norm = np.hypot(u[:, 0], u[:, 1])
-        big = norm > max_accel_mps2
-        if big.any():
-            u[big] = u[big] * (max_accel_mps2 / norm[big])[:, None]
+    u = clamp_inputs(_inputs_of(ids, inputs), a.max_accel_mps2)
     x = np.array([agents[aid] for aid in ids], dtype=float)
     if x.shape != (n, 4):
         raise ValueError(f"agent states: each must have shape (4,) [x, y, vx, vy], got {x.shape[1:]}")
     # x_k = F x_{k-1} + B u_{k-1} (eq. 3.10), then the walls and the speed bound
     speeds = _cycled(a.max_speed_mps, len(index))[[index[aid] for aid in ids]]
-    nxt = _apply_limits(_free_step(x, u, scenario.dt_s), speeds, WallMode(a.walls),
-                        scenario.region(a.region).to_grid().bounds_m)
+    nxt = step_batch(x, u, scenario.dt_s, speeds, WallMode(a.walls), scenario.region(a.region).to_grid().bounds_m)
     return dict(zip(ids, nxt))
 
 

@@ -104,7 +104,7 @@ from scipy.linalg import blas
 from agent.control.route import RouteMap, next_point
 from common.config import ControllerGains, CostWeights, NoFlyZone
 from common.grid import Grid, points_in_polygon
-from common.motion import MotionLimits, WallMode, bounce_off_walls_batch, clamp_input, predict, propagation
+from common.motion import MotionLimits, WallMode, clamp_input, predict, propagation
 
 NFZ_COST = 10.0          # base map inside no-fly zones: ten times the largest distance cost
 REPULSION_CAP = 10.0     # min(10, 1/q) of getAgentRepulsionMap
@@ -269,39 +269,8 @@ def predict_states(states: np.ndarray, n: int, dt_s: float, walls: WallMode, bou
         # outside at the start or the end, either axis (both axes in one comparison)
         out = ((cur[:, :2] < lo) | (cur[:, :2] > hi) | (s[:, :2] < lo) | (s[:, :2] > hi)).any(axis=1)
         if out.any():
-            cur[out] = _predict_walls(s[out], n, dt_s, walls, bounds_m)
+            cur[out] = predict(s[out], n * dt_s, dt_s, _free_limits(walls, bounds_m))
     return cur
-
-
-def _predict_walls(states: np.ndarray, n: int, dt_s: float, walls: WallMode, bounds_m) -> np.ndarray:
-    """``common.motion.predict`` of each row ``n`` steps with zero input and the wall mode (no
-    speed bound), all rows at once; returns (m, 4).
-
-    Each element gets the operations of the one-row call in its order: ``F s`` by a stacked
-    ``np.matmul`` (numpy hands each row to the BLAS as ``f @ s`` does), plus ``B 0``, then the
-    walls elementwise (:func:`_predict_walls_naive` is the reference; a test checks it bit for bit).
-    """
-    f, _ = propagation(dt_s, 1, 0.0)   # F^1 = F I: F itself, exactly
-    s = np.array(states, dtype=float).reshape(-1, 4)
-    x_min, x_max, y_min, y_max = bounds_m
-    for _ in range(n):
-        # x_k = F x_{k-1} + B 0 (3.10)
-        s = np.matmul(f, s[:, :, None])[:, :, 0] + 0.0
-        if walls is WallMode.BOUNCE:
-            s, _ = bounce_off_walls_batch(s, bounds_m)
-        elif walls is WallMode.STOP:
-            for pos, vel, lo, hi in ((0, 2, x_min, x_max), (1, 3, y_min, y_max)):
-                hit = (s[:, pos] < lo) | (s[:, pos] > hi)
-                if hit.any():
-                    s[hit, pos] = np.minimum(np.maximum(s[hit, pos], lo), hi)
-                    s[hit, vel] = 0.0
-    return s
-
-
-def _predict_walls_naive(states: np.ndarray, n: int, dt_s: float, walls: WallMode, bounds_m) -> np.ndarray:
-    """Reference for :func:`_predict_walls`: ``common.motion.predict`` row by row."""
-    s = np.array(states, dtype=float).reshape(-1, 4)
-    return np.array([predict(row, n * dt_s, dt_s, _free_limits(walls, bounds_m)) for row in s]).reshape(-1, 4)
 
 
 @dataclass(frozen=True, eq=False)

@@ -81,7 +81,7 @@ import numpy as np
 
 from common.grid import points_in_polygon
 from common.messages import SafetyFlags
-from common.motion import MotionLimits
+from common.motion import MotionLimits, step_batch
 
 ZONE_MARGIN_M = 1.0         # clearance kept from zone edges and the border, beyond the arc's bulge
 UNHEARD_HOLD_STEPS = 10     # brake while a roster peer was never heard from, for at most this many steps
@@ -246,16 +246,10 @@ def braking_segment(states: np.ndarray, max_accel_mps2: float, dt_s: float) -> t
 
 
 def _next_states(state: np.ndarray, u: np.ndarray, limits: MotionLimits, dt_s: float) -> np.ndarray:
-    """States one step after ``state`` (4,) under inputs ``u`` (m, 2), as ``common.motion.step``
-    computes them inside the region (eq. 3.10, then the speed bound); shape (m, 4)."""
-    p, v = state[:2], state[2:4]
-    # p' = p + v dt + u dt^2 / 2;  v' = v + u dt  (3.10)
-    pn = p + v * dt_s + u * (dt_s ** 2 / 2.0)
-    vn = v + u * dt_s
-    speed = np.hypot(vn[:, 0], vn[:, 1])
-    over = speed > limits.max_speed_mps
-    vn[over] *= (limits.max_speed_mps / speed[over])[:, None]
-    return np.concatenate([pn, vn], axis=1)
+    """States one step after ``state`` (4,) under inputs ``u`` (m, 2), ``common.motion.step_batch``
+    inside the region (eq. 3.10, then the speed bound; the layer keeps the vehicle off the walls);
+    shape (m, 4)."""
+    return step_batch(state, u, dt_s, limits.max_speed_mps)
 
 
 # --------------------------------------------------------------------------- geometry
