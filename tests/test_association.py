@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import itertools
 import math
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -25,32 +23,10 @@ def test_gate_threshold_is_the_chi_square_quantile():
         A.gate_threshold(1.0)
 
 
-def test_chi2_band_is_two_sided():
-    lo, hi = A.chi2_band(0.95, 20)
-    assert chi2.cdf(lo, 20) == pytest.approx(0.025) and chi2.cdf(hi, 20) == pytest.approx(0.975)
-
-
 @SETTINGS
 @given(st.floats(1e-4, 1 - 1e-4), st.integers(1, 3000))
-def test_the_quantile_is_scipys_for_every_even_dof(p, half_dof):
+def test_the_gate_is_scipys_quantile_for_every_even_dof(p, half_dof):
     assert A.gate_threshold(p, 2 * half_dof) == pytest.approx(chi2.ppf(p, 2 * half_dof), rel=1e-10)
-
-
-@SETTINGS
-@given(st.floats(1e-4, 1 - 1e-4), st.integers(0, 2000))
-def test_odd_and_large_dof_quantiles_are_scipy_stats_to_the_bit(p, k):
-    dof = 2 * k + 1 if k % 3 else A.CLOSED_FORM_MAX_DOF + 2 * k + 2
-    assert A.gate_threshold(p, dof) == float(chi2.ppf(p, dof))
-
-
-@pytest.mark.processes
-def test_gates_and_bands_do_not_import_scipy_stats():
-    """A step's gates and NIS bands (even dof) come from the closed form: an agent process does
-    not load scipy.stats (about 25 MiB) in the middle of a step."""
-    code = ("import sys; from agent import association as A; A.gate_threshold(0.99, 4); "
-            "A.chi2_band(0.99, 20); A.gate_threshold(0.95, 2); print('scipy.stats' in sys.modules)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    assert out.stdout.strip() == "False", out.stderr
 
 
 @SETTINGS

@@ -56,7 +56,7 @@ NIS monitor and IMM (issue 12 item 3)
 With ``nis_action`` "reinit" or "delete" each track keeps the NIS of its last ``nis_window``
 detection updates (own and peers') since its (re)initialisation; after an :func:`update`,
 a track whose window is full and sums past the upper end of the two-sided
-``nis_band_probability`` band of chi2(2 window) (``agent.tracking.association.chi2_band``, as
+``nis_band_probability`` band of chi2(2 window) (``common.stats.chi2_band``, as
 ``agent.tracking.tracker``) is re-initialised at its newest detection (``x = [z, 0, 0]``, ``P`` as a
 new track, predicted to the bank's step) or deleted; counted in ``TrackBank.reinitialised``,
 ``nis_deleted``. A deleted track is not re-adopted from a peer's estimate without a detection
@@ -103,11 +103,11 @@ from typing import Sequence
 
 import numpy as np
 
-from agent.tracking import association
 from common.config import TrackingConfig
 from common.messages import Detection, TrackTable
 from common.motion import predict_reflected
 from common.records import build, evolve
+from common.stats import chi2_band
 
 # Applied detection keys are remembered for this many steps before the track's step
 # (older detections are out of sequence anyway, so forgetting them changes no result,
@@ -511,7 +511,7 @@ def _monitor(tracks: dict, touched: set, step: int, cfg: TrackingConfig, dt_s: f
         if t is None or len(t.nis) < cfg.nis_window:
             continue
         # the band only once a window is full (scipy.stats is imported on first use)
-        if not sum(t.nis) > association.chi2_band(cfg.nis_band_probability, 2 * cfg.nis_window)[1]:
+        if not sum(t.nis) > chi2_band(cfg.nis_band_probability, 2 * cfg.nis_window)[1]:
             continue
         if cfg.nis_action == "delete":
             deleted[tid] = t.last_detection_step

@@ -72,6 +72,7 @@ from agent.tracking.kalman import (Modes, _dominated, _gauss_likelihood, _kf_upd
 from common.config import CameraConfig, TrackingConfig
 from common.messages import Detection, Footprint, TrackTable
 from common.motion import predict_reflected
+from common.stats import chi2_band
 
 SCAN_MEMORY_STEPS = 4   # scans (sender, step) remembered so that a repeated one is applied once
 T2T_DOF = 4             # track-to-track gating on the whole state [x, y, vx, vy]
@@ -370,7 +371,7 @@ def _bookkeeping(tracks: dict, log: _StepLog, k: int, cfg: TrackingConfig, dt_s:
     """Confirmation, deletion and the NIS monitor, once per step (see the module docstring)."""
     out = {}
     limit_m2 = 2.0 * cfg.drop_position_sigma_m ** 2
-    band = association.chi2_band(cfg.nis_band_probability, 2 * cfg.nis_window) if cfg.nis_window > 0 else None
+    band = chi2_band(cfg.nis_band_probability, 2 * cfg.nis_window) if cfg.nis_window > 0 else None
     for tid, t in tracks.items():
         hit = tid in log.hit
         if not t.confirmed:
