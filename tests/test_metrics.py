@@ -468,17 +468,23 @@ def test_detections_without_identity_count_for_the_target_the_truth_names():
 
 @pytest.mark.processes
 def test_the_bands_are_scipy_stats_quantiles_to_the_bit_without_importing_it():
-    """``_band`` computes ``chi2.ppf`` as scipy.stats does (``2 gammaincinv(k / 2, p)``), so the
-    summaries are what they were with scipy.stats; and the run's analysis never imports it."""
+    """``_band`` is ``chi2.ppf`` of ``common.stats``: past its closed form's degrees of freedom
+    as scipy.stats computes it (``2 gammaincinv(k / 2, p)``), to the bit, below within rounding;
+    and the run's analysis never imports scipy.stats."""
     import subprocess
     import sys
 
+    from common.stats import CLOSED_FORM_MAX_DOF
     from experiments.analysis.metrics import _band
 
     rng = np.random.default_rng(7)
     for n, dof in [(1, 2), (1, 4), (3, 2), *((int(n), int(d)) for n, d in zip(rng.integers(1, 50000, 200),
                                                                                 rng.integers(1, 9, 200)))]:
-        assert _band(n, dof) == [float(chi2.ppf(0.025, dof * n) / n), float(chi2.ppf(0.975, dof * n) / n)]
+        want = [float(chi2.ppf(0.025, dof * n) / n), float(chi2.ppf(0.975, dof * n) / n)]
+        if dof * n > CLOSED_FORM_MAX_DOF:
+            assert _band(n, dof) == want
+        else:
+            assert _band(n, dof) == pytest.approx(want, rel=1e-12)
     assert _band(0, 4) is None
     code = ("import sys, experiments.analysis.metrics, experiments.run.launcher, experiments.analysis.plots; "
             "print('scipy.stats' in sys.modules)")

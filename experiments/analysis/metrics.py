@@ -98,13 +98,13 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
-from scipy.special import gammaincinv
 
 from common.config import Scenario
 from common.edges import NodeEdges
 from common.grid import Grid, points_in_polygon
 from common.messages import Cmd, FaultChange, MissionWeights, SafetyFlags, Sense, Share, Truth
 from common.motion import predict_reflected
+from common.stats import chi2_ppf
 from experiments.analysis.ospa import DEFAULT_C_M, DEFAULT_P, gospa, gospa_assignment, ospa
 
 _EPS = 1e-12
@@ -613,12 +613,12 @@ def report_nees(tl: Timeline) -> Report:
 
 def _band(n: int, dof: int) -> list[float] | None:
     """The 95 % band of the mean of ``n`` chi-square samples of ``dof`` degrees of freedom:
-    ``chi2.ppf([0.025, 0.975], dof n) / n`` (samples treated as independent), computed as
-    scipy.stats computes it, ``chi2.ppf(p, k) = 2 gammaincinv(k / 2, p)``, without importing
-    scipy.stats (whose import would be a large part of every run's summary)."""
+    ``chi2.ppf([0.025, 0.975], dof n) / n`` (samples treated as independent;
+    :func:`common.stats.chi2_ppf`, which does not import scipy.stats, whose import would be a
+    large part of every run's summary)."""
     if not n:
         return None
-    return [float(2.0 * gammaincinv(0.5 * dof * n, 0.025) / n), float(2.0 * gammaincinv(0.5 * dof * n, 0.975) / n)]
+    return [chi2_ppf(0.025, dof * n) / n, chi2_ppf(0.975, dof * n) / n]
 
 
 def report_nis(tl: Timeline) -> Report:
