@@ -159,7 +159,6 @@ class AgentNode:
         self.control_inbox = SenderQueues(QUEUE_PER_SENDER, self.edges, (receive.OPERATOR,), self.wake)
         share_queues = SenderQueues if onboard is None else StampedQueues
         self.shares = share_queues(SHARE_QUEUE_PER_SENDER, self.edges, self.state.receive.team)
-        self.seen_alive: set[str] = set()
         self.started_s = time.monotonic()
         block = zenoh.CongestionControl.BLOCK
         self.share_pub = session.declare_publisher(keys.share(run, agent_id), congestion_control=block)
@@ -310,8 +309,7 @@ class AgentNode:
     def _gone(self) -> frozenset[str]:
         """The peers whose process was seen alive and is not any more (a peer never seen is
         waited for: the world's roster says it is alive, our watcher may not know yet)."""
-        self.seen_alive.update(who for who, is_alive, _ in self.alive.events() if is_alive)
-        return frozenset(self.seen_alive - self.alive.alive())
+        return self.alive.gone()
 
     def _wait_shares(self, sense: Sense) -> None:
         """The wait rule (module docstring): until no expected peer that is alive lacks its

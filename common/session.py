@@ -563,29 +563,33 @@ def subscribe_edge(session: zenoh.Session, key_expr: str, queues: SenderQueues, 
 
 
 class LivelinessWatcher:
-    """The set of live ids (last key chunk) under a liveliness key expression, kept current by a
-    liveliness subscriber with history (tokens that exist at declaration count as alive).
+    """The set of live ids under a liveliness key expression, kept current by a liveliness
+    subscriber with history (tokens that exist at declaration count as alive): the one
+    watcher of the team's tokens (the world's roster, an agent's wait for its peers, the
+    launcher's start).
 
-    ``alive()`` the current set; ``events()`` drains ``(id, is_alive, recv_time_s)`` transitions
-    (a token declared while the history query is in flight is reported twice by Zenoh; the
-    duplicate is dropped here);
-    ``wait_for(expected, timeout_s)`` blocks until all of ``expected`` are alive; ``event``, if
-    given, is set on every transition too (a node waiting on one event for messages and
-    departures alike). Use as a
-    context manager or call :meth:`close` (before the session closes, or let the session do it).
+    ``alive()`` the current set; ``gone()`` the ids seen alive that are not any more (a token
+    declared while the history query is in flight is reported twice by Zenoh; the duplicate
+    is dropped here); ``wait_for(expected, timeout_s)`` blocks until all of ``expected`` are
+    alive; ``event``, if given, is set on every transition (a node waiting on one event for
+    messages and departures alike). ``id_of`` maps a token's key to its id, None to ignore
+    the token (default: the key's last chunk). Use as a context manager or call
+    :meth:`close` (before the session closes, or let the session do it).
     """
 
-    def __init__(self, session: zenoh.Session, key_expr: str, clock: Callable[[], float] = time.time,
-                 event: threading.Event | None = None):
+    def __init__(self, session: zenoh.Session, key_expr: str, event: threading.Event | None = None,
+                 id_of: Callable[[str], str | None] = _last_chunk):
         self._cond = threading.Condition()
         self._alive: set[str] = set()
-        self._events: list[tuple[str, bool, float]] = []
-        self._clock = clock
+        self._seen: set[str] = set()
+        self._id_of = id_of
         self._event = event  # also set on every transition: a waiter on it needs no polling
         self._sub = session.liveliness().declare_subscriber(key_expr, self._on_sample, history=True)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        who = _last_chunk(str(sample.key_expr))
+        who = self._id_of(str(sample.key_expr))
+        if who is None:
+            return
         is_alive = sample.kind == zenoh.SampleKind.PUT
         with self._cond:
             # history and live declarations can both report one token: keep transitions only
@@ -593,9 +597,9 @@ class LivelinessWatcher:
                 return
             if is_alive:
                 self._alive.add(who)
+                self._seen.add(who)
             else:
                 self._alive.discard(who)
-            self._events.append((who, is_alive, self._clock()))
             self._cond.notify_all()
         if self._event is not None:
             self._event.set()
@@ -604,10 +608,10 @@ class LivelinessWatcher:
         with self._cond:
             return frozenset(self._alive)
 
-    def events(self) -> list[tuple[str, bool, float]]:
+    def gone(self) -> frozenset[str]:
+        """The ids whose token was seen and is not alive now (an id never seen is not gone)."""
         with self._cond:
-            out, self._events = self._events, []
-            return out
+            return frozenset(self._seen - self._alive)
 
     def wait_for(self, expected: set[str], timeout_s: float) -> frozenset[str]:
         """Wait until ``expected`` are all alive (or timeout); return the live set then."""

@@ -76,15 +76,36 @@ def test_liveliness_token_put_and_delete_seen():
                 assert watch.wait_for({"uav_a", "uav_c"}, 10.0) == {"uav_a", "uav_c"}
                 assert ms.wait_for_liveliness(observer, keys.all_alive(run), {"uav_a", "uav_c"}, 10.0) \
                     == {"uav_a", "uav_c"}
+                assert watch.gone() == set()
                 token.undeclare()
                 assert watch.wait_gone("uav_a", 10.0)
-                assert watch.alive() == {"uav_c"}
+                assert watch.alive() == {"uav_c"} and watch.gone() == {"uav_a"}
             # leaving the with block closed c's session: its token goes too
             assert watch.wait_gone("uav_c", 10.0)
-            events = [(who, up) for who, up, _ in watch.events()]
+            assert watch.alive() == set() and watch.gone() == {"uav_a", "uav_c"}
     assert token_c is not None
-    assert sorted(events[:2]) == [("uav_a", True), ("uav_c", True)]
-    assert events[2:] == [("uav_a", False), ("uav_c", False)]
+
+
+def test_a_watcher_keeps_the_ids_its_id_of_names_and_counts_a_return_as_alive():
+    """The world's watcher: only agent tokens of its run (``keys.agent_of``), a token that
+    comes back is alive again, not gone."""
+    run, port = _run_id(), ms.free_port()
+    router, client = _router_and_client(port)
+    ev = threading.Event()
+    with ms.open_session(router), ms.open_session(client) as a, ms.open_session(client) as b:
+        with ms.LivelinessWatcher(a, keys.all_alive(run), event=ev, id_of=keys.agent_of) as watch:
+            # not an agent id: ignored, no wake-up
+            stray = b.liveliness().declare_token(f"{keys.run_prefix(run)}/alive/not an id")
+            token = b.liveliness().declare_token(keys.alive(run, "uav_1"))
+            assert watch.wait_for({"uav_1"}, 10.0) == {"uav_1"} and ev.is_set()
+            token.undeclare()
+            assert watch.wait_gone("uav_1", 10.0) and watch.gone() == {"uav_1"}
+            token = b.liveliness().declare_token(keys.alive(run, "uav_1"))
+            assert watch.wait_for({"uav_1"}, 10.0) == {"uav_1"} and watch.gone() == set()
+            stray.undeclare()
+            token.undeclare()
+            assert watch.wait_gone("uav_1", 10.0)
+            assert watch.alive() == set() and watch.gone() == {"uav_1"}
 
 
 def test_wait_for_liveliness_returns_what_is_alive_on_timeout():

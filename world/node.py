@@ -47,8 +47,8 @@ from common.config import Scenario, load_scenario
 from common.edges import EdgeCounters, key_sender, pack_edges
 from common.lifecycle import add_lifecycle_arguments, stop_event
 from common.messages import Cmd
-from common.session import (SenderQueues, add_mesh_arguments, mesh_config_from_args, node_exit_code, open_session,
-                            subscribe_edge)
+from common.session import (LivelinessWatcher, SenderQueues, add_mesh_arguments, mesh_config_from_args,
+                            node_exit_code, open_session, subscribe_edge)
 from world import core
 from world.core import WorldState
 
@@ -77,8 +77,6 @@ class WorldNode:
         self.edges = EdgeCounters()
         self.cmd_inbox = SenderQueues(CMD_QUEUE_PER_SENDER, self.edges, self.agent_ids, self.wake)
         self.malformed = 0
-        self._lock = threading.Lock()
-        self._alive: set[str] = set()
         # a stop request (signal, parent gone) must end a wait on ``wake`` too
         threading.Thread(target=lambda: (stop.wait(), self.wake.set()), name="stop-wake", daemon=True).start()
         block = zenoh.CongestionControl.BLOCK
@@ -88,24 +86,10 @@ class WorldNode:
         self.edges_pub = session.declare_publisher(keys.edges(opts.run, core.WORLD_SENDER), congestion_control=block)
         self.cmd_sub = subscribe_edge(session, keys.all_cmds(opts.run), self.cmd_inbox, "cmd", codec.SIZE_CAPS["cmd"],
                                       key_sender)
-        self.alive_sub = session.liveliness().declare_subscriber(
-            keys.all_alive(opts.run), self._on_alive, history=True)
-
-    # callbacks: enqueue only
-    def _on_alive(self, sample: zenoh.Sample) -> None:
-        agent = keys.agent_of(str(sample.key_expr))
-        if agent is None:
-            return
-        with self._lock:
-            if sample.kind == zenoh.SampleKind.PUT:
-                self._alive.add(agent)
-            else:
-                self._alive.discard(agent)
-        self.wake.set()
+        self.team = LivelinessWatcher(session, keys.all_alive(opts.run), event=self.wake, id_of=keys.agent_of)
 
     def alive(self) -> frozenset[str]:
-        with self._lock:
-            return frozenset(self._alive)
+        return self.team.alive()
 
     def _receive(self, state: WorldState) -> WorldState:
         """Decode what the Cmd inbox holds and hand it to the core's receive rule."""
