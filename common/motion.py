@@ -206,12 +206,12 @@ def step_batch(states: np.ndarray, u_mps2: np.ndarray, dt_s: float, max_speed_mp
     ndarray, shape (m, 4), a new array
     """
     u = np.asarray(u_mps2, dtype=float).reshape(-1, 2)
-    x = np.broadcast_to(np.asarray(states, dtype=float), (len(u), 4))
+    x = np.asarray(states, dtype=float)
     f, b = _transition(float(dt_s), 1.0)
     s = np.empty((len(u), 4))
-    # F x: r + dt v, v; B u: dt^2/2 u, dt u
-    s[:, :2] = x[:, :2] + f[0, 2] * x[:, 2:]
-    s[:, 2:] = x[:, 2:]
+    # F x: r + dt v, v; B u: dt^2/2 u, dt u (one state broadcast over every input)
+    np.add(x[..., :2], f[0, 2] * x[..., 2:], out=s[:, :2])
+    s[:, 2:] = x[..., 2:]
     s[:, :2] += b[0, 0] * u + 0.0
     s[:, 2:] += b[2, 0] * u + 0.0
     if noise is not None:
@@ -230,13 +230,14 @@ def _bound(s: np.ndarray, max_speed_mps, walls: WallMode, bounds_m) -> np.ndarra
             if out.any():
                 s[out, pos] = np.minimum(np.maximum(s[out, pos], lo), hi)
                 s[out, vel] = 0.0
-    if max_speed_mps is None or (np.ndim(max_speed_mps) == 0 and math.isinf(max_speed_mps)):
+    one_bound = np.ndim(max_speed_mps) == 0
+    if max_speed_mps is None or (one_bound and math.isinf(max_speed_mps)):
         return s
-    vmax = np.broadcast_to(np.asarray(max_speed_mps, dtype=float), (len(s),))
     speed = np.hypot(s[:, 2], s[:, 3])
-    fast = speed > vmax
+    fast = speed > max_speed_mps
     if fast.any():
-        s[fast, 2:] *= (vmax[fast] / speed[fast])[:, None]
+        vmax = max_speed_mps if one_bound else np.asarray(max_speed_mps, dtype=float)[fast]
+        s[fast, 2:] *= (vmax / speed[fast])[:, None]
     return s
 
 
