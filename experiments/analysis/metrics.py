@@ -147,18 +147,85 @@ class _Counts:
     edges: dict[str, NodeEdges] = field(default_factory=dict)            # node -> its fullest edges record
 
 
+def _count_edges(col: _Counts, msg: NodeEdges) -> None:
+    """Keep a node's fullest edges record (its counters are cumulative: the last it sent)."""
+    old = col.edges.get(msg.node)
+    if old is None or (msg.total(), json.dumps(msg.edges, sort_keys=True)) > (
+            old.total(), json.dumps(old.edges, sort_keys=True)):
+        col.edges[msg.node] = msg
+
+
+def _count_truth(col: _Counts, msg: Truth, rec: tuple) -> None:
+    k = int(msg.header.step)
+    col.truths[k] = _pick(col.truths.get(k), rec)
+
+
+def _count_share(col: _Counts, msg: Share, rec: tuple) -> None:
+    k, sender = int(msg.header.step), str(msg.header.sender)
+    by = col.shares.setdefault(k, {})
+    by[sender] = _pick(by.get(sender), rec)
+    col.sent += 1
+    col.sent_bytes += rec[3]
+    col.share_bytes += rec[3]
+
+
+def _count_cmd(col: _Counts, msg: Cmd, rec: tuple) -> None:
+    k, sender = int(msg.header.step), str(msg.header.sender)
+    by = col.cmds.setdefault(k, {})
+    by[sender] = _pick(by.get(sender), rec)
+    col.sent += 1
+    col.sent_bytes += rec[3]
+
+
+def _count_faults(col: _Counts, msg: FaultChange, rec: tuple) -> None:
+    change = {"step": int(msg.header.step), "sender": str(msg.header.sender), "kind": "faults",
+              "loss": msg.loss, "links": dict(sorted(msg.links.items()))}
+    # the other link models' fields, when the change touched them
+    if msg.params:
+        change["params"] = dict(sorted(msg.params.items()))
+    if msg.link_params:
+        change["link_params"] = {k: dict(sorted(v.items())) for k, v in sorted(msg.link_params.items())}
+    if msg.partition is not None:
+        change["partition"] = [list(g) for g in msg.partition]
+    col.changes.append(change)
+
+
+def _count_weights(col: _Counts, msg: MissionWeights, rec: tuple) -> None:
+    col.changes.append({"step": int(msg.header.step), "sender": str(msg.header.sender), "kind": "weights",
+                        "weights": dict(sorted(msg.weights.items()))})
+
+
+# what the collection pass keeps of each kind of message, by its type
+_COUNTERS: dict[type, Callable[[_Counts, Any, tuple], None]] = {
+    Truth: _count_truth, Share: _count_share, Cmd: _count_cmd, FaultChange: _count_faults,
+    MissionWeights: _count_weights}
+
+
+def _count_first_detections(col: _Counts, msg: Any) -> None:
+    """The earliest step each target was detected at, by anyone."""
+    # a detection without identity (or a false alarm) is some target's only by the truth's
+    # detection_truth; with identities both say the same
+    seen = []
+    if isinstance(msg, (Share, Sense)):
+        seen = [(int(d.target_id), int(d.step)) for d in msg.detections]
+    elif isinstance(msg, Truth):
+        seen = [(int(t), int(msg.header.step)) for ids in msg.detection_truth.values() for t in ids]
+    for tid, s in seen:
+        if tid >= 0 and (tid not in col.first_detection or s < col.first_detection[tid]):
+            col.first_detection[tid] = s
+
+
 def _count(records: Iterable[Sequence]) -> _Counts:
+    """Every record once, kept by kind (:data:`_COUNTERS`), sender and step, with the traffic
+    per step and the first detections."""
     col = _Counts()
     for index, rec in enumerate(records):
         if not isinstance(rec, (tuple, list)) or len(rec) != 4:
             raise ValueError(f"record {index} must be (t_recv_s, key, message, n_bytes), got {rec!r:.80}")
         t_recv, _key, msg, n_bytes = rec
         rec = (float(t_recv), str(_key), msg, int(n_bytes))
-        if isinstance(msg, NodeEdges):  # counters only: cumulative, so the fullest is the last sent
-            old = col.edges.get(msg.node)
-            if old is None or (msg.total(), json.dumps(msg.edges, sort_keys=True)) > (
-                    old.total(), json.dumps(old.edges, sort_keys=True)):
-                col.edges[msg.node] = msg
+        if isinstance(msg, NodeEdges):  # counters only, no traffic of the run
+            _count_edges(col, msg)
             continue
         col.total += 1
         if msg is None:
@@ -169,46 +236,10 @@ def _count(records: Iterable[Sequence]) -> _Counts:
             k = int(header.step)
             col.msg_count[k] = col.msg_count.get(k, 0) + 1
             col.msg_bytes[k] = col.msg_bytes.get(k, 0) + rec[3]
-        if isinstance(msg, Truth):
-            k = int(msg.header.step)
-            col.truths[k] = _pick(col.truths.get(k), rec)
-        elif isinstance(msg, Share):
-            k, sender = int(msg.header.step), str(msg.header.sender)
-            by = col.shares.setdefault(k, {})
-            by[sender] = _pick(by.get(sender), rec)
-            col.sent += 1
-            col.sent_bytes += rec[3]
-            col.share_bytes += rec[3]
-        elif isinstance(msg, Cmd):
-            k, sender = int(msg.header.step), str(msg.header.sender)
-            by = col.cmds.setdefault(k, {})
-            by[sender] = _pick(by.get(sender), rec)
-            col.sent += 1
-            col.sent_bytes += rec[3]
-        elif isinstance(msg, FaultChange):
-            change = {"step": int(msg.header.step), "sender": str(msg.header.sender), "kind": "faults",
-                      "loss": msg.loss, "links": dict(sorted(msg.links.items()))}
-            # the other link models' fields, when the change touched them
-            if msg.params:
-                change["params"] = dict(sorted(msg.params.items()))
-            if msg.link_params:
-                change["link_params"] = {k: dict(sorted(v.items())) for k, v in sorted(msg.link_params.items())}
-            if msg.partition is not None:
-                change["partition"] = [list(g) for g in msg.partition]
-            col.changes.append(change)
-        elif isinstance(msg, MissionWeights):
-            col.changes.append({"step": int(msg.header.step), "sender": str(msg.header.sender), "kind": "weights",
-                                "weights": dict(sorted(msg.weights.items()))})
-        # a detection without identity (or a false alarm) is some target's only by the truth's
-        # detection_truth; with identities both say the same
-        seen = []
-        if isinstance(msg, (Share, Sense)):
-            seen = [(int(d.target_id), int(d.step)) for d in msg.detections]
-        elif isinstance(msg, Truth):
-            seen = [(int(t), int(msg.header.step)) for ids in msg.detection_truth.values() for t in ids]
-        for tid, s in seen:
-            if tid >= 0 and (tid not in col.first_detection or s < col.first_detection[tid]):
-                col.first_detection[tid] = s
+        counter = _COUNTERS.get(type(msg))
+        if counter is not None:
+            counter(col, msg, rec)
+        _count_first_detections(col, msg)
     return col
 
 
@@ -289,18 +320,9 @@ def _target_bounds(scenario: Scenario) -> tuple[float, float, float, float] | No
     return scenario.regions[0].to_grid().bounds_m
 
 
-def collect(records: Iterable[Sequence], scenario: Scenario, timing: Mapping[str, Any] | None = None,
-            c_m: float = DEFAULT_C_M, p: float = DEFAULT_P) -> Timeline:
-    """The collection pass: the records once, into a :class:`Timeline`."""
-    col = _count(records)
-    grid = scenario.region().to_grid()
-    dt_s, sigma = scenario.dt_s, scenario.tracking.accel_sigma_mps2
-    bounds = _target_bounds(scenario)
-    identities = _identities(scenario)
-    steps = sorted(set(col.truths) | set(col.shares))
-    truths = {k: col.truths[k][2] for k in col.truths}
-    shares = {k: {a: col.shares[k][a][2] for a in col.shares[k]} for k in col.shares}
-
+def _ids(scenario: Scenario, truths: Mapping[int, Truth], shares: Mapping[int, Mapping[str, Share]],
+         identities: bool) -> tuple[list[str], list[int]]:
+    """Every agent id (naturally sorted) and target id (sorted) of the scenario and the records."""
     agent_set = set(scenario.agent_ids())
     target_set = set(scenario.target_ids())
     for tr in truths.values():
@@ -311,48 +333,74 @@ def collect(records: Iterable[Sequence], scenario: Scenario, timing: Mapping[str
         if identities:  # else track ids are the agents' own, no target's
             for sh in by.values():
                 target_set.update(sh.tracks.target_ids.tolist())
-    agent_ids = sorted(agent_set, key=natural_key)
-    target_ids = sorted(target_set)
-    a_index = {a: i for i, a in enumerate(agent_ids)}
-    t_index = {t: i for i, t in enumerate(target_ids)}
-    n_s, n_a, n_t = len(steps), len(agent_ids), len(target_ids)
+    return sorted(agent_set, key=natural_key), sorted(target_set)
 
-    t_s = np.zeros(n_s)
-    agent_pos = np.full((n_s, n_a, 2), np.nan)
-    target_state = np.full((n_s, n_t, 4), np.nan)
-    team_state = np.full((n_s, n_t, 4), np.nan)
-    team_cov = np.full((n_s, n_t, 4, 4), np.nan)
-    tracked = np.zeros((n_s, n_t), dtype=bool)
-    agent_gospa = np.full((n_s, n_a, 4), np.nan)
-    agent_counts = np.zeros((n_s, n_a, 3), dtype=int)
-    est: dict[str, list] = {name: [] for name in ("row", "target", "agent", "track", "assigned", "x", "cov")}
+
+def _true_states(steps: list[int], truths: Mapping[int, Truth], a_index: Mapping[str, int],
+                 t_index: Mapping[int, int], dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The truths as arrays: sim time, shape (S,) (``step * dt_s`` without a truth), agent
+    positions, shape (S, A, 2), and target states, shape (S, T, 4) (NaN where absent)."""
+    t_s = np.zeros(len(steps))
+    agent_pos = np.full((len(steps), len(a_index), 2), np.nan)
+    target_state = np.full((len(steps), len(t_index), 4), np.nan)
     for si, k in enumerate(steps):
         tr = truths.get(k)
         t_s[si] = float(tr.header.t_s) if tr is not None else k * dt_s
-        present: list[int] = []
         if tr is not None:
             for a, s in tr.agent_states.items():
                 agent_pos[si, a_index[str(a)]] = np.asarray(s, dtype=float)[:2]
             for t, s in tr.target_states.items():
                 target_state[si, t_index[int(t)]] = np.asarray(s, dtype=float)[:4]
-            present = sorted(int(t) for t in tr.target_states)
+    return t_s, agent_pos, target_state
+
+
+class _Estimates:
+    """Every track estimate of the shares brought to its step, and what is made of them
+    (the :class:`Timeline` fields of the same names; ``est`` holds the ``est_`` lists)."""
+
+    def __init__(self, n_s: int, n_a: int, n_t: int):
+        self.est: dict[str, list] = {name: [] for name in ("row", "target", "agent", "track", "assigned", "x", "cov")}
+        self.agent_gospa = np.full((n_s, n_a, 4), np.nan)
+        self.agent_counts = np.zeros((n_s, n_a, 3), dtype=int)
+        self.team_state = np.full((n_s, n_t, 4), np.nan)
+        self.team_cov = np.full((n_s, n_t, 4, 4), np.nan)
+        self.tracked = np.zeros((n_s, n_t), dtype=bool)
+
+    def ints(self, name: str) -> np.ndarray:
+        return np.asarray(self.est[name], dtype=int)
+
+
+def _brought_to_step(tab, k: int, dt_s: float, sigma_mps2: float,
+                     bounds: tuple[float, float, float, float] | None) -> tuple[np.ndarray, np.ndarray]:
+    """A share's track table's estimates brought to step ``k`` by the agents' own prediction:
+    states, shape (R, 4), and covariances, shape (R, 4, 4)."""
+    if not len(tab.target_ids):
+        return np.zeros((0, 4)), np.zeros((0, 4, 4))
+    return predict_reflected(tab.states, tab.covariances, k - tab.steps, dt_s, sigma_mps2, bounds)
+
+
+def _estimates(steps: list[int], truths: Mapping[int, Truth], shares: Mapping[int, Mapping[str, Share]],
+               a_index: Mapping[str, int], t_index: Mapping[int, int], target_state: np.ndarray,
+               scenario: Scenario, identities: bool, c_m: float, p: float) -> _Estimates:
+    """Each share's estimates at its step, assigned to the true targets (GOSPA within ``c_m``),
+    and per target the team estimate: the smallest position trace (module docstring)."""
+    out = _Estimates(len(steps), len(a_index), len(t_index))
+    motion = (scenario.dt_s, scenario.tracking.accel_sigma_mps2, _target_bounds(scenario))
+    for si, k in enumerate(steps):
+        tr = truths.get(k)
+        present = sorted(int(t) for t in tr.target_states) if tr is not None else []
         true_pos = target_state[si, [t_index[t] for t in present], :2] if present else np.zeros((0, 2))
         best: dict[int, tuple] = {}
         by = shares.get(k, {})
         for a in sorted(by, key=natural_key):
             tab = by[a].tracks
             ai = a_index[a]
-            n_rows = len(tab.target_ids)
-            assigned = np.full(n_rows, -1, dtype=np.int64)
-            if n_rows:
-                # every estimate brought to the share's step by the agents' own prediction
-                xs, covs = predict_reflected(tab.states, tab.covariances, k - tab.steps, dt_s, sigma, bounds)
-            else:
-                xs, covs = np.zeros((0, 4)), np.zeros((0, 4, 4))
+            xs, covs = _brought_to_step(tab, k, *motion)
+            assigned = np.full(len(tab.target_ids), -1, dtype=np.int64)
             if tr is not None:
                 g, pairs = gospa_assignment(true_pos, xs[:, :2], c_m, p)
-                agent_gospa[si, ai] = (g.distance, g.localisation, g.missed, g.false)
-                agent_counts[si, ai] = (g.n_assigned, g.n_missed, g.n_false)
+                out.agent_gospa[si, ai] = (g.distance, g.localisation, g.missed, g.false)
+                out.agent_counts[si, ai] = (g.n_assigned, g.n_missed, g.n_false)
                 assigned[pairs[:, 1]] = np.asarray(present, dtype=np.int64)[pairs[:, 0]]
             for r, (tid, last) in enumerate(zip(tab.target_ids.tolist(), tab.last_detection_steps.tolist())):
                 x, cov = xs[r], covs[r]
@@ -361,33 +409,44 @@ def collect(records: Iterable[Sequence], scenario: Scenario, timing: Mapping[str
                 else:
                     ti = t_index[int(assigned[r])] if assigned[r] >= 0 else -1
                 if ti >= 0:
-                    tracked[si, ti] = True
+                    out.tracked[si, ti] = True
                     key = (float(np.trace(cov[:2, :2])), -last, natural_key(a))
                     if ti not in best or key < best[ti][0]:
                         best[ti] = (key, x, cov)
                 for name, v in (("row", si), ("target", ti), ("agent", ai), ("track", tid),
                                 ("assigned", int(assigned[r])), ("x", x), ("cov", cov)):
-                    est[name].append(v)
+                    out.est[name].append(v)
         for ti, (_, x, cov) in best.items():
-            team_state[si, ti] = x
-            team_cov[si, ti] = cov
+            out.team_state[si, ti] = x
+            out.team_cov[si, ti] = cov
+    return out
 
-    last_share: dict[str, Share] = {}
-    for k in sorted(shares):
-        for a, sh in shares[k].items():
-            last_share[a] = sh
 
-    def ints(name: str) -> np.ndarray:
-        return np.asarray(est[name], dtype=int)
-
-    return Timeline(scenario=scenario, grid=grid, timing=timing, c_m=float(c_m), p=float(p), counts=col,
-                    steps=steps, truths=truths, shares=shares, last_share=last_share, agent_ids=agent_ids,
-                    target_ids=target_ids, a_index=a_index, t_index=t_index, t_s=t_s, agent_pos_m=agent_pos,
-                    target_state=target_state, identities=identities, est_row=ints("row"),
-                    est_target=ints("target"), est_agent=ints("agent"), est_track=ints("track"),
-                    est_assigned=ints("assigned"), est_x=np.asarray(est["x"]).reshape(-1, 4),
-                    est_cov=np.asarray(est["cov"]).reshape(-1, 4, 4), agent_gospa=agent_gospa,
-                    agent_counts=agent_counts, team_state=team_state, team_cov=team_cov, tracked=tracked)
+def collect(records: Iterable[Sequence], scenario: Scenario, timing: Mapping[str, Any] | None = None,
+            c_m: float = DEFAULT_C_M, p: float = DEFAULT_P) -> Timeline:
+    """The collection pass: the records once (:func:`_count`), then their ids, the true states
+    and the estimates, into a :class:`Timeline`."""
+    col = _count(records)
+    identities = _identities(scenario)
+    steps = sorted(set(col.truths) | set(col.shares))
+    truths = {k: col.truths[k][2] for k in col.truths}
+    shares = {k: {a: col.shares[k][a][2] for a in col.shares[k]} for k in col.shares}
+    agent_ids, target_ids = _ids(scenario, truths, shares, identities)
+    a_index = {a: i for i, a in enumerate(agent_ids)}
+    t_index = {t: i for i, t in enumerate(target_ids)}
+    t_s, agent_pos, target_state = _true_states(steps, truths, a_index, t_index, scenario.dt_s)
+    est = _estimates(steps, truths, shares, a_index, t_index, target_state, scenario, identities, c_m, p)
+    last_share = {a: sh for k in sorted(shares) for a, sh in shares[k].items()}
+    return Timeline(scenario=scenario, grid=scenario.region().to_grid(), timing=timing, c_m=float(c_m),
+                    p=float(p), counts=col, steps=steps, truths=truths, shares=shares, last_share=last_share,
+                    agent_ids=agent_ids, target_ids=target_ids, a_index=a_index, t_index=t_index, t_s=t_s,
+                    agent_pos_m=agent_pos, target_state=target_state, identities=identities,
+                    est_row=est.ints("row"), est_target=est.ints("target"), est_agent=est.ints("agent"),
+                    est_track=est.ints("track"), est_assigned=est.ints("assigned"),
+                    est_x=np.asarray(est.est["x"]).reshape(-1, 4),
+                    est_cov=np.asarray(est.est["cov"]).reshape(-1, 4, 4), agent_gospa=est.agent_gospa,
+                    agent_counts=est.agent_counts, team_state=est.team_state, team_cov=est.team_cov,
+                    tracked=est.tracked)
 
 
 # --------------------------------------------------------------------------- helpers
