@@ -59,11 +59,11 @@ def test_a_lockstep_run_through_the_fork_server_is_the_run_without_it(tmp_path):
 
 
 def test_the_launcher_threads_split_is_never_negative():
-    from experiments.run.launcher import _thread_split
+    from experiments.run.procstats import thread_split
 
     before = {"1": ("loop", 1.0), "2": ("net", 5.0), "3": ("net", 2.0), "4": ("rx", 3.0)}
     # 2 ended (its use after `before` unknown: left out), 5 appeared (all of it inside the window),
     # 4's id now names a thread of another group (a new thread: all of it counts)
     after = {"1": ("loop", 1.5), "3": ("net", 2.25), "4": ("tx", 0.5), "5": ("net", 0.125)}
-    assert _thread_split(before, after) == {"loop": 0.5, "net": 0.375, "tx": 0.5}
-    assert _thread_split(after, before) == {"loop": 0.0, "net": 5.0, "rx": 3.0}
+    assert thread_split(before, after) == {"loop": 0.5, "net": 0.375, "tx": 0.5}
+    assert thread_split(after, before) == {"loop": 0.0, "net": 5.0, "rx": 3.0}

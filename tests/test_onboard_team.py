@@ -171,7 +171,7 @@ def test_sigterm_to_the_launcher_ends_every_process(processes, tmp_path):
 
 
 def test_a_team_not_ready_in_time_is_named(tmp_path):
-    from experiments.run.launcher import RunFailed, _await_onboard_team, _Child
+    from experiments.run.launcher import Child, RunFailed, await_onboard_team
 
     class Team:
         def alive(self):
@@ -184,9 +184,9 @@ def test_a_team_not_ready_in_time_is_named(tmp_path):
         def poll(self):
             return None
 
-    children = {"uav_0": _Child("uav_0", Running(), tmp_path / "uav_0.log")}
+    children = {"uav_0": Child("uav_0", Running(), tmp_path / "uav_0.log")}
     with pytest.raises(RunFailed) as err:
-        _await_onboard_team(Team(), ["uav_0", "uav_1"], children, deadline=0.0)
+        await_onboard_team(Team(), ["uav_0", "uav_1"], children, deadline=0.0)
     text = str(err.value)
     assert "3 of 4" in text and "sim_uav_1 (no MAVLink message from uav_1" in text, text
     assert "uav_0" not in text.replace("uav_0.log", ""), text

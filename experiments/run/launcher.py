@@ -25,6 +25,14 @@ agent flies a stand-in vehicle (``swarmtrack sim-vehicle``, :mod:`experiments.fl
 its MAVLink port and sees through the stand-in's simulated detector, in realtime with the
 scenario's ``dt_s`` (:func:`launch_onboard`). Ground truth comes from the stand-ins' Truths,
 merged per step when the recording is read (:func:`experiments.run.recorder.merge_stand_in_truths`).
+
+The module reads as a run's phases, each a section: **fleet** (the certificates and the router's
+Zenoh config), **processes** (starting the world, the agents and the stand-ins through the fork
+server, restarts, the scenario's crashes, how a child's exit is judged), **the run loop**
+(signals, the steps as they complete, the end of the run) and **results** (the run folder's
+files, the final maps, the timing record, the summary). :func:`_launch` and
+:func:`launch_onboard` call them in order. The processes' CPU and memory figures come from
+:mod:`experiments.run.procstats`.
 """
 
 from __future__ import annotations
@@ -56,6 +64,7 @@ from common.mapquery import query_map
 from common.messages import MapSnapshot
 from common.session import DEFAULT_LEASE_MS, LivelinessWatcher, MeshConfig, free_port, open_session, tls_files_in
 from experiments.run.forkserver import ForkedProcess, ForkServer, ForkServerError
+from experiments.run.procstats import CpuWindow
 from experiments.run.recorder import STAND_IN_PREFIX, Recorder, load_records
 from experiments.run.runfolder import new_run_folder
 
@@ -185,252 +194,135 @@ class RunContext:
     tls_dir: Path | None = None
 
 
-@dataclass
-class _Child:
-    name: str
-    proc: "subprocess.Popen | ForkedProcess"
-    log_path: Path
+def launch(opts: RunOptions) -> dict:
+    """Run one scenario end to end and write its run folder; returns the summary.
 
-    def tail(self, n: int = 15) -> str:
+    Raises RunFailed when a child fails or the launcher is interrupted (Ctrl-C, or SIGTERM
+    when called from the main thread); every child has ended by then.
+    """
+    if opts.vehicles not in VEHICLES:
+        raise RunFailed(f"vehicles {opts.vehicles!r}: expected one of {', '.join(VEHICLES)}")
+    if opts.vehicles == "mavlink":
+        if opts.secure:
+            raise RunFailed("--vehicles mavlink runs on a plain loopback mesh (the access rules know no "
+                            "stand-in vehicles): leave out --secure")
+        if opts.scenario.crashes:
+            raise RunFailed("--vehicles mavlink does not carry out the scenario's [[crashes]] (no restarts without "
+                            "a world); remove them, or kill a process by its PID from logs/pids.json")
+        with sigterm_raises():
+            return launch_onboard(opts)
+    with sigterm_raises(), fleet(opts) as tls_dir:
+        return _launch(opts, tls_dir)
+
+
+# --------------------------------------------------------------------------- the two runs, phase by phase
+
+
+def _launch(opts: RunOptions, tls_dir: Path | None) -> dict:
+    """A run with a world, in its phases: the run folder and the router (its Zenoh config from
+    :func:`_router_mesh`, the fleet's certificates in ``tls_dir``), the recorder, the agents and
+    the world (:class:`_Processes`), the run loop until the world ends
+    (:func:`_await_world_end`), the end of the run (:func:`_finish`), every child ended
+    (:func:`_close_run`), and the run folder's results (:func:`_results`)."""
+    sc, out = opts.scenario, opts.out_dir
+    scenario_path = _prepare_folder(opts)
+    endpoint = f"{'tcp' if tls_dir is None else 'tls'}/127.0.0.1:{free_port()}"
+    env = _child_env(opts)
+    team = _Processes(out / "logs", env, _node_args(opts, scenario_path, endpoint, realtime=opts.realtime),
+                      opts.agent_args, tls_dir)
+    start_timeout_s = opts.start_timeout_s
+    if start_timeout_s is None:
+        start_timeout_s = START_TIMEOUT_BASE_S + START_TIMEOUT_PER_PROCESS_S * (sc.agents.count + 1)
+    t_start = time.monotonic()
+    bar = None
+    router_mesh = _router_mesh(opts, endpoint, DEFAULT_LEASE_MS if opts.realtime else LOCKSTEP_LEASE_MS, tls_dir)
+    # the caches every agent of this scenario would build alike (agent.node.warm_up), built once
+    warm = [("agent.node:warm_up", str(scenario_path))]
+    with fork_server(opts.fork, env, out / "logs", warm) as starting, open_session(router_mesh) as router:
+        recorder = Recorder(router, opts.run, out / "recording.bin")
         try:
-            lines = self.log_path.read_text(errors="replace").splitlines()
-        except OSError:
-            return ""
-        return "\n".join(lines[-n:])
+            with _interruptions_end_the_run():
+                _import_results(opts)
+                team.server = _ready_server(starting)
+                team.start_world_run(sc.agent_ids(), start_timeout_s)
+                _write_launch_info(out, _launch_info(opts, endpoint, scenario_path, team, tls_dir=tls_dir))
+                ctx = RunContext(session=router, run=opts.run, endpoint=endpoint, pids=team.pids,
+                                 restart_agent=team.restart_agent, tls_dir=tls_dir)
+                cpu = CpuWindow(sc.steps, team.pids)
+                bar = _progress_bar(opts)
+                watch = _StepWatch(opts, ctx, cpu, bar)
+                terms_saved = _await_world_end(opts, team, recorder, router, watch)
+                _finish(router, opts, recorder, team, watch, t_start, terms_saved, sc.steps, opts.realtime)
+        finally:
+            _close_run(bar, team.every_child(), recorder, out)
+    return _results(opts)
 
 
-def _spawn(name: str, module: str, args: list[str], log_dir: Path, env: dict[str, str],
-           log_name: str | None = None, server: ForkServer | None = None) -> _Child:
-    """Start ``python -m module args`` logging to ``<log_name or name>.log``: forked by
-    ``server`` if given (imports already done), else as a new program."""
-    log_path = log_dir / f"{log_name or name}.log"
-    if server is not None:
-        return _Child(name, server.spawn(module, args, log_path, env, name=PROCESS_NAME_PREFIX + name), log_path)
-    log_file = open(log_path, "wb")
-    proc = subprocess.Popen([sys.executable, "-m", module, *args], stdout=log_file, stderr=subprocess.STDOUT,
-                            stdin=subprocess.DEVNULL, env=env, start_new_session=True)
-    log_file.close()
-    return _Child(name, proc, log_path)
+def launch_onboard(opts: RunOptions) -> dict:
+    """``--vehicles mavlink``: the router and recorder, one stand-in vehicle per agent (each on its
+    own free UDP port of 127.0.0.1, step 0 at one wall-clock epoch for all), one agent per
+    stand-in in MAVLink mode, realtime. The stand-ins and agents are forked by a fork server
+    that has their modules imported (``RunOptions.fork``; else new programs), so the epoch is
+    ``ONBOARD_FORKED_START_BASE_S + ONBOARD_FORKED_START_PER_PROCESS_S`` per process after they
+    are forked (new programs: ``ONBOARD_START_BASE_S + ONBOARD_START_PER_PROCESS_S`` per
+    process): the agent takes its epoch on its command line (``--epoch-s``), so it is fixed
+    when the agents start. The launcher then waits until the team is ready: every agent's
+    liveliness token and every stand-in's (declared once its agent's first MAVLink message came:
+    the link is up), at most ``start_timeout_s``; who is not ready by then is named in the
+    error. The run is over when every stand-in still running has
+    sent its Truth of the last step (or ``ONBOARD_END_GRACE_S`` after that step's time); then
+    every child gets SIGTERM (SIGKILL after a grace) and the run folder is written from the
+    recording. A child killed by a signal is a loss under study (``timing.killed``); one that
+    exits with an error ends the run, naming it and the tail of its log.
 
-
-def _end(children: list[_Child], grace_s: float = 5.0) -> None:
-    """SIGTERM every live child we started, then SIGKILL what is left after the grace time."""
-    for c in children:
-        if c.proc.poll() is None:
-            c.proc.send_signal(signal.SIGTERM)
-    deadline = time.monotonic() + grace_s
-    for c in children:
-        remaining = max(0.0, deadline - time.monotonic())
+    The phases are those of a run with a world (:func:`_launch`), with the stand-ins in the
+    world's place: :meth:`_Processes.start_onboard`, :func:`await_onboard_team` and
+    :func:`_await_onboard_end`."""
+    sc, out = opts.scenario, opts.out_dir
+    scenario_path = _prepare_folder(opts)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    env = _child_env(opts)
+    env.setdefault("MAVLINK20", "1")  # before pymavlink is imported (the fork server imports it): MAVLink 2
+    ids = sc.agent_ids()
+    ports = {a: free_udp_port() for a in ids}
+    team = _Processes(out / "logs", env, _node_args(opts, scenario_path, endpoint), opts.agent_args)
+    ready_timeout_s = opts.start_timeout_s
+    if ready_timeout_s is None:
+        ready_timeout_s = START_TIMEOUT_BASE_S + START_TIMEOUT_PER_PROCESS_S * 2 * len(ids)
+    t_start = time.monotonic()
+    bar = None
+    router_mesh = _router_mesh(opts, endpoint, DEFAULT_LEASE_MS)
+    warm = [("agent.node:warm_up", str(scenario_path))]
+    with fork_server(opts.fork, env, out / "logs", warm, preload=ONBOARD_FORK_PRELOAD) as starting, \
+            open_session(router_mesh) as router:
+        recorder = Recorder(router, opts.run, out / "recording.bin")
+        alive = LivelinessWatcher(router, keys.all_alive(opts.run))
         try:
-            c.proc.wait(timeout=remaining)
-        except subprocess.TimeoutExpired:
-            c.proc.kill()
-            c.proc.wait(timeout=5.0)
+            with _interruptions_end_the_run():
+                _import_results(opts)
+                team.server = _ready_server(starting)
+                epoch_s = time.time() + _onboard_lead_s(team.server is not None, len(ids))
+                team.start_onboard(ids, ports, epoch_s)
+                info = _launch_info(opts, endpoint, scenario_path, team, extra={
+                    "vehicles": "mavlink", "epoch_s": epoch_s, "mavlink_ports": ports})
+                _write_launch_info(out, info)
+                ready_s = await_onboard_team(alive, ids, team.every_child(), time.monotonic() + ready_timeout_s)
+                info["ready_before_epoch_s"] = round(epoch_s - ready_s, 3)
+                _write_launch_info(out, info)
+                alive.close()
+                ctx = RunContext(session=router, run=opts.run, endpoint=endpoint, pids=team.pids,
+                                 restart_agent=_no_restart)
+                cpu = CpuWindow(sc.steps, team.pids, vehicles=tuple(c.name for c in team.vehicles.values()))
+                bar = _progress_bar(opts)
+                watch = _StepWatch(opts, ctx, cpu, bar)
+                _await_onboard_end(sc, team, recorder, watch, epoch_s + sc.steps * sc.dt_s + ONBOARD_END_GRACE_S)
+                _finish(router, opts, recorder, team, watch, t_start, False, watch.done, True)
+        finally:
+            _close_run(bar, team.every_child(), recorder, out)
+    return _results(opts)
 
 
-def _cpu_s(pid: int) -> float | None:
-    """CPU seconds (user + system, all threads) a live process has used; None where unknown
-    (no ``/proc``, or the process is gone)."""
-    try:
-        with open(f"/proc/{pid}/stat", "rb") as f:
-            fields = f.read().rsplit(b")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    except (OSError, ValueError, IndexError):
-        return None
-
-
-def _thread_cpu_s() -> dict[str, tuple[str, float]]:
-    """CPU seconds used so far by each of this process's threads (``/proc/self/task/*/schedstat``),
-    by thread id, with its group: Zenoh's pools by name without the number (``tx``, ``rx``,
-    ``acc``, ``net``, ...), ``loop`` (the calling thread: the run loop) and ``python`` (the other
-    Python threads: the recorder's callback thread, the fork server's reader); empty where
-    ``/proc`` is missing. :func:`_thread_split` turns two of these into a window's figures."""
-    loop = str(threading.get_native_id())
-    found: dict[str, tuple[str, float]] = {}
-    try:
-        tids = os.listdir("/proc/self/task")
-        with open("/proc/self/comm", "rb") as f:
-            own = f.read().decode(errors="replace").strip()  # what threads not named otherwise are called
-    except OSError:
-        return found
-    for tid in tids:
-        try:
-            with open(f"/proc/self/task/{tid}/comm", "rb") as f:
-                comm = f.read().decode(errors="replace").strip()
-            with open(f"/proc/self/task/{tid}/schedstat", "rb") as f:
-                ns = int(f.read().split()[0])
-        except (OSError, ValueError, IndexError):
-            continue  # a thread that ended meanwhile
-        pool, _, number = comm.rpartition("-")
-        if tid == loop:
-            name = "loop"
-        elif comm == own:
-            name = "python"
-        else:
-            name = pool if pool and number.isdigit() else comm
-        found[tid] = (name, ns / 1e9)
-    return found
-
-
-def _thread_split(before: dict[str, tuple[str, float]], after: dict[str, tuple[str, float]]) -> dict[str, float]:
-    """CPU seconds each thread group used between two :func:`_thread_cpu_s` readings, never
-    negative. A thread present at both counts its difference; one that appeared in between
-    (absent before, or its id reused by a thread of another group) counts all it used, all of
-    it inside the window; one that ended in between is left out (what it used after ``before``
-    is unknown): a group's figure is then a lower bound."""
-    split: dict[str, float] = {}
-    for tid, (name, s1) in after.items():
-        name0, s0 = before.get(tid, (None, 0.0))
-        used = s1 - s0 if name0 == name else s1
-        split[name] = split.get(name, 0.0) + max(0.0, used)
-    return split
-
-
-def _memory_mib(pid: int) -> dict[str, float]:
-    """``VmRSS`` (resident memory) and ``RssAnon`` (its private, anonymous part) of a live
-    process in MiB, from ``/proc/<pid>/status``, and ``Pss`` (``/proc/<pid>/smaps_rollup``:
-    each shared page divided by the number of processes mapping it, so the processes' Pss
-    add up to the machine's memory they use); what is unknown is left out."""
-    found = {}
-    try:
-        with open(f"/proc/{pid}/status", "rb") as f:
-            for line in f:
-                name, _, value = line.partition(b":")
-                if name in (b"VmRSS", b"RssAnon"):
-                    found[name.decode()] = int(value.split()[0]) / 1024  # kB
-    except (OSError, ValueError, IndexError):
-        pass
-    try:  # the proportional share: shared pages divided among the processes that map them
-        with open(f"/proc/{pid}/smaps_rollup", "rb") as f:
-            for line in f:
-                name, _, value = line.partition(b":")
-                if name == b"Pss":
-                    found["Pss"] = int(value.split()[0]) / 1024
-                    break
-    except (OSError, ValueError, IndexError):
-        pass
-    return found
-
-
-class _CpuWindow:
-    """CPU used per step by each role, over a steady window of the run (10 % to 90 % of its
-    steps: process start-up and shutdown left out), from ``/proc``: the cost that sets how
-    many steps per second a machine's cores can carry. At the window's end it also reads
-    each process's resident memory (``VmRSS``), in MiB: ``agent_rss_mib`` (median over the
-    agent processes), ``agent_rss_max_mib``, ``world_rss_mib``, ``launcher_rss_mib`` (router
-    and recorder), and ``agent_anon_mib``, the median agent's private anonymous part
-    (``RssAnon``: what one more agent costs; the rest of its RSS is mostly shared libraries,
-    held once for all processes) and ``agent_pss_mib``, the median agent's proportional set
-    size (shared pages split among their users: with the fork server the imported modules'
-    pages are shared by every agent). ``launcher_threads_ms_per_step`` splits the launcher's
-    CPU by thread (:func:`_thread_cpu_s`)."""
-
-    def __init__(self, steps: int, pids: dict[str, int], vehicles: tuple[str, ...] = ()):
-        self.lo, self.hi = max(1, steps // 10), max(2, (9 * steps) // 10)
-        self.pids = dict(pids, launcher=os.getpid())
-        # --vehicles mavlink: the stand-ins' processes, summed as ``vehicles_ms_per_step`` (the
-        # world's place; there is none)
-        self.vehicles = frozenset(vehicles)
-        self.first: tuple[int, float, dict] | None = None
-        self.threads0: dict[str, tuple[str, float]] = {}
-        self.figures: dict | None = None
-
-    def _sample(self) -> dict[str, float | None]:
-        return {name: _cpu_s(pid) for name, pid in self.pids.items()}
-
-    def at(self, step: int) -> None:
-        if self.first is None and step >= self.lo:
-            self.first = (step, time.monotonic(), self._sample())
-            self.threads0 = _thread_cpu_s()
-        elif self.first is not None and self.figures is None and step >= self.hi:
-            s0, t0, c0 = self.first
-            c1, n, wall = self._sample(), step - s0, time.monotonic() - t0
-            threads = _thread_cpu_s()
-            used = {k: c1[k] - c0[k] for k in c0 if c0[k] is not None and c1[k] is not None}
-            if self.vehicles:
-                used["vehicles"] = sum(used.pop(k) for k in list(used) if k in self.vehicles)
-            support = "vehicles" if self.vehicles else "world"
-            agents = [v for k, v in used.items() if k not in (support, "launcher")]
-            if n <= 0 or wall <= 0 or support not in used or "launcher" not in used or not agents:
-                self.figures = {}
-                return
-            self.figures = {
-                "window_steps": n,
-                "agent_ms_per_step": round(1e3 * sum(agents) / len(agents) / n, 3),
-                f"{support}_ms_per_step": round(1e3 * used[support] / n, 3),
-                "launcher_ms_per_step": round(1e3 * used["launcher"] / n, 3),  # router + recorder
-                "total_ms_per_step": round(1e3 * sum(used.values()) / n, 3),
-                "cores_busy": round(sum(used.values()) / wall, 3),
-                "cores": os.cpu_count(),
-            }
-            # which of the launcher's threads use it (Zenoh's routing, the recorder, the run loop)
-            split = {k: round(1e3 * v / n, 3) for k, v in _thread_split(self.threads0, threads).items()}
-            if split:
-                self.figures["launcher_threads_ms_per_step"] = dict(sorted(split.items(), key=lambda kv: -kv[1]))
-            mem = {k: _memory_mib(pid) for k, pid in self.pids.items()}
-            not_agents = {"world", "launcher"} | self.vehicles
-            agent_rss = [m["VmRSS"] for k, m in mem.items() if k not in not_agents and "VmRSS" in m]
-            agent_anon = [m["RssAnon"] for k, m in mem.items() if k not in not_agents and "RssAnon" in m]
-            if agent_rss:
-                self.figures.update({"agent_rss_mib": round(float(np.median(agent_rss)), 1),
-                                     "agent_rss_max_mib": round(max(agent_rss), 1)})
-            if agent_anon:
-                self.figures["agent_anon_mib"] = round(float(np.median(agent_anon)), 1)
-            agent_pss = [m["Pss"] for k, m in mem.items() if k not in not_agents and "Pss" in m]
-            if agent_pss:
-                self.figures["agent_pss_mib"] = round(float(np.median(agent_pss)), 1)
-            self.figures.update({f"{k}_rss_mib": round(mem[k]["VmRSS"], 1) for k in ("world", "launcher")
-                                 if "VmRSS" in mem.get(k, {})})
-            vehicle_rss = [mem[k]["VmRSS"] for k in self.vehicles if "VmRSS" in mem.get(k, {})]
-            if vehicle_rss:
-                self.figures["vehicle_rss_mib"] = round(float(np.median(vehicle_rss)), 1)
-
-
-def _describe_exit(code: int) -> str:
-    if code < 0:
-        try:
-            return f"killed by {signal.Signals(-code).name}"
-        except ValueError:
-            return f"killed by signal {-code}"
-    return f"exited with code {code}"
-
-
-class Terminated(BaseException):
-    """SIGTERM reached this process (a BaseException, as KeyboardInterrupt: it stops the work
-    instead of being handled as one failed item)."""
-
-
-def _raise_terminated(signum: int, frame: object) -> None:
-    raise Terminated()
-
-
-@contextmanager
-def sigterm_raises() -> Iterator[None]:
-    """Within the block, SIGTERM raises :class:`Terminated` in the main thread (elsewhere
-    this does nothing: Python delivers signals to the main thread only)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = signal.signal(signal.SIGTERM, _raise_terminated)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
-@contextmanager
-def signals_held() -> Iterator[None]:
-    """Within the block (a clean-up), Ctrl-C and SIGTERM are ignored so that a second one
-    cannot cut it short; the previous handlers come back afterwards."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+# --------------------------------------------------------------------------- fleet: certificates, the router's config
 
 
 @contextmanager
@@ -483,25 +375,76 @@ def _complete_fleet(d: Path, names: list[str], init_ca: Callable, issue: Callabl
     return d
 
 
-def launch(opts: RunOptions) -> dict:
-    """Run one scenario end to end and write its run folder; returns the summary.
+def _router_mesh(opts: RunOptions, endpoint: str, lease_ms: int, tls_dir: Path | None = None) -> MeshConfig:
+    """The router's Zenoh config: listening on ``endpoint``; with the fleet's ``tls_dir``, mutual
+    TLS with the router's certificate and the roster's access rules (:mod:`common.access`)."""
+    mesh = MeshConfig(mode="router", listen=(endpoint,), lease_ms=lease_ms)
+    if tls_dir is None:
+        return mesh
+    from common.access import access_control
 
-    Raises RunFailed when a child fails or the launcher is interrupted (Ctrl-C, or SIGTERM
-    when called from the main thread); every child has ended by then.
-    """
-    if opts.vehicles not in VEHICLES:
-        raise RunFailed(f"vehicles {opts.vehicles!r}: expected one of {', '.join(VEHICLES)}")
-    if opts.vehicles == "mavlink":
-        if opts.secure:
-            raise RunFailed("--vehicles mavlink runs on a plain loopback mesh (the access rules know no "
-                            "stand-in vehicles): leave out --secure")
-        if opts.scenario.crashes:
-            raise RunFailed("--vehicles mavlink does not carry out the scenario's [[crashes]] (no restarts without "
-                            "a world); remove them, or kill a process by its PID from logs/pids.json")
-        with sigterm_raises():
-            return launch_onboard(opts)
-    with sigterm_raises(), fleet(opts) as tls_dir:
-        return _launch(opts, tls_dir)
+    return dataclasses.replace(mesh, tls=tls_files_in(tls_dir, "router"),
+                               access_control=access_control(opts.run, opts.scenario.agent_ids()))
+
+
+# --------------------------------------------------------------------------- processes
+
+
+@dataclass
+class Child:
+    """A process the launcher started: its name (``uav_3``, ``world``, ``sim_uav_3``), the
+    process (a ``subprocess.Popen`` or the fork server's :class:`ForkedProcess`, anything with
+    ``poll``, ``wait``, ``send_signal``, ``kill``, ``pid`` and ``returncode``) and its log."""
+
+    name: str
+    proc: "subprocess.Popen | ForkedProcess"
+    log_path: Path
+
+    def tail(self, n: int = 15) -> str:
+        """The last ``n`` lines of its log ("" if it cannot be read)."""
+        try:
+            lines = self.log_path.read_text(errors="replace").splitlines()
+        except OSError:
+            return ""
+        return "\n".join(lines[-n:])
+
+
+def _spawn(name: str, module: str, args: list[str], log_dir: Path, env: dict[str, str],
+           log_name: str | None = None, server: ForkServer | None = None) -> Child:
+    """Start ``python -m module args`` logging to ``<log_name or name>.log``: forked by
+    ``server`` if given (imports already done), else as a new program."""
+    log_path = log_dir / f"{log_name or name}.log"
+    if server is not None:
+        return Child(name, server.spawn(module, args, log_path, env, name=PROCESS_NAME_PREFIX + name), log_path)
+    log_file = open(log_path, "wb")
+    proc = subprocess.Popen([sys.executable, "-m", module, *args], stdout=log_file, stderr=subprocess.STDOUT,
+                            stdin=subprocess.DEVNULL, env=env, start_new_session=True)
+    log_file.close()
+    return Child(name, proc, log_path)
+
+
+def _end(children: list[Child], grace_s: float = 5.0) -> None:
+    """SIGTERM every live child we started, then SIGKILL what is left after the grace time."""
+    for c in children:
+        if c.proc.poll() is None:
+            c.proc.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + grace_s
+    for c in children:
+        remaining = max(0.0, deadline - time.monotonic())
+        try:
+            c.proc.wait(timeout=remaining)
+        except subprocess.TimeoutExpired:
+            c.proc.kill()
+            c.proc.wait(timeout=5.0)
+
+
+def _describe_exit(code: int) -> str:
+    if code < 0:
+        try:
+            return f"killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exited with code {code}"
 
 
 def _child_env(opts: RunOptions) -> dict[str, str]:
@@ -562,204 +505,148 @@ def _ready_server(server: ForkServer | None) -> ForkServer | None:
     return server
 
 
-def _import_results(opts: RunOptions) -> None:
-    """Import what the run's end needs (the metrics, and matplotlib for the plots: slow imports)
-    while the fork server imports the nodes' modules and the router opens, instead of
-    after the last step."""
-    import experiments.analysis.results  # noqa: F401
-
-    if opts.plots or opts.animate_frames:
-        try:
-            import experiments.analysis.plots  # noqa: F401
-        except ImportError:  # said where the plots are drawn
-            pass
+def _node_args(opts: RunOptions, scenario_path: Path, endpoint: str, realtime: bool | None = None) -> list[str]:
+    """The flags every node of the run takes (the run, its scenario, the router); with
+    ``realtime`` given (a run with a world), the mode: ``--realtime``, or lockstep's long lease."""
+    args = ["--run", opts.run, "--scenario", str(scenario_path), "--connect", endpoint, "--exit-with-parent"]
+    if realtime is True:
+        args.append("--realtime")
+    elif realtime is False:
+        args += ["--lease-ms", str(LOCKSTEP_LEASE_MS)]
+    return args
 
 
-def _launch(opts: RunOptions, tls_dir: Path | None) -> dict:
-    sc = opts.scenario
-    out = opts.out_dir
-    new_run_folder(out)
-    scenario_path = out / "scenario.toml"
-    dump_scenario(sc, scenario_path)
-    port = free_port()
-    endpoint = f"{'tcp' if tls_dir is None else 'tls'}/127.0.0.1:{port}"
-    env = _child_env(opts)
-    common_args = ["--run", opts.run, "--scenario", str(scenario_path), "--connect", endpoint, "--exit-with-parent"]
-    if opts.realtime:
-        common_args.append("--realtime")
-    else:
-        common_args += ["--lease-ms", str(LOCKSTEP_LEASE_MS)]
-    start_timeout_s = opts.start_timeout_s
-    if start_timeout_s is None:
-        start_timeout_s = START_TIMEOUT_BASE_S + START_TIMEOUT_PER_PROCESS_S * (sc.agents.count + 1)
-    agents: dict[str, _Child] = {}   # each agent's current process
-    retired: list[_Child] = []       # processes of agents that were restarted
-    world: _Child | None = None
+class _Processes:
+    """The run's children, by role, and what became of them.
 
-    def every_child() -> dict[str, _Child]:
-        """Everything started, by name: the current processes, then the earlier ones of
-        restarted agents as ``<agent>#<n>`` (the names of pids.json and exits.json)."""
-        named = dict(agents, **({} if world is None else {"world": world}))
-        named.update({f"{c.name}#{n}": c for n, c in enumerate(retired)})
+    ``agents`` holds each agent's current process, ``retired`` the earlier processes of
+    restarted agents, ``world`` the world (a run with one), ``vehicles`` the stand-ins by agent
+    (``--vehicles mavlink``). ``pids`` are the current PIDs by name (the step hook's; pids.json
+    has every child's), ``lost`` the children killed by a signal and ``restarted`` the restarts,
+    for the timing record. Every child is started with ``node_args``, an agent with its own
+    flags and ``agent_args`` after them, forked by ``server`` once it is set (else as a new
+    program); with ``tls_dir`` each node takes its certificate there.
+    """
+
+    def __init__(self, log_dir: Path, env: dict[str, str], node_args: list[str], agent_args: tuple[str, ...] = (),
+                 tls_dir: Path | None = None):
+        self.log_dir, self.env, self.node_args, self.agent_args, self.tls_dir = (
+            log_dir, env, node_args, agent_args, tls_dir)
+        self.server: ForkServer | None = None
+        self.agents: dict[str, Child] = {}
+        self.retired: list[Child] = []
+        self.world: Child | None = None
+        self.vehicles: dict[str, Child] = {}
+        self.pids: dict[str, int] = {}
+        self.lost: list[dict] = []
+        self.restarted: list[dict] = []
+        self.noted: set[int] = set()  # id() of the children whose loss is recorded
+        self.at_step = 0              # steps done, as the step hook was told
+
+    def every_child(self) -> dict[str, Child]:
+        """Everything started, by name: the stand-ins, the current processes, then the earlier
+        ones of restarted agents as ``<agent>#<n>`` (the names of pids.json and exits.json)."""
+        named = {c.name: c for c in self.vehicles.values()}
+        named.update(self.agents)
+        if self.world is not None:
+            named["world"] = self.world
+        named.update({f"{c.name}#{n}": c for n, c in enumerate(self.retired)})
         return named
 
-    def tls_args(name: str) -> list[str]:
-        return [] if tls_dir is None else ["--tls-dir", str(tls_dir), "--tls-name", name]
+    def _tls_args(self, name: str) -> list[str]:
+        return [] if self.tls_dir is None else ["--tls-dir", str(self.tls_dir), "--tls-name", name]
 
-    def spawn_agent(a: str, log_name: str | None = None) -> _Child:
-        return _spawn(a, "agent", ["--id", a, *common_args, *tls_args(a), *opts.agent_args], out / "logs", env,
-                      log_name=log_name, server=server)
+    def _spawn_agent(self, a: str, mode_args: list[str] = (), log_name: str | None = None) -> Child:
+        return _spawn(a, "agent", ["--id", a, *self.node_args, *self._tls_args(a), *mode_args, *self.agent_args],
+                      self.log_dir, self.env, log_name=log_name, server=self.server)
 
-    lost: list[dict] = []
-    restarted: list[dict] = []
-    noted: set[int] = set()          # id() of the children whose loss is recorded
-    at_step = [0]                    # steps done, as the step hook was told
-    t_start = time.monotonic()
-    bar = None
-    lease_ms = DEFAULT_LEASE_MS if opts.realtime else LOCKSTEP_LEASE_MS
-    router_mesh = MeshConfig(mode="router", listen=(endpoint,), lease_ms=lease_ms)
-    if tls_dir is not None:
-        from common.access import access_control
+    def start_world_run(self, ids: list[str], start_timeout_s: float) -> None:
+        """The agents, then the world (which waits ``start_timeout_s`` for the team to come alive)."""
+        for a in ids:
+            self.agents[a] = self._spawn_agent(a)
+        self.world = _spawn("world", "world", [*self.node_args, *self._tls_args("world"), "--start-timeout",
+                                               str(start_timeout_s)], self.log_dir, self.env, server=self.server)
+        self._started()
 
-        router_mesh = dataclasses.replace(router_mesh, tls=tls_files_in(tls_dir, "router"),
-                                          access_control=access_control(opts.run, sc.agent_ids()))
-    # the caches every agent of this scenario would build alike (agent.node.warm_up), built once
-    warm = [("agent.node:warm_up", str(scenario_path))]
-    with fork_server(opts.fork, env, out / "logs", warm) as starting, open_session(router_mesh) as router:
-        recorder = Recorder(router, opts.run, out / "recording.bin")
-        try:
-            _import_results(opts)
-            server = _ready_server(starting)
-            for a in sc.agent_ids():
-                agents[a] = spawn_agent(a)
-            world = _spawn("world", "world", [*common_args, *tls_args("world"), "--start-timeout",
-                                              str(start_timeout_s)], out / "logs", env, server=server)
-            pids = {name: c.proc.pid for name, c in every_child().items()}  # current ones, for the step hook
+    def start_onboard(self, ids: list[str], ports: dict[str, int], epoch_s: float) -> None:
+        """A stand-in vehicle per agent on its UDP port, then the agents flying them, step 0 at
+        ``epoch_s``."""
+        # the stand-ins first: each binds its UDP port before its agent's first heartbeat
+        for a in ids:
+            self.vehicles[a] = _spawn(f"sim_{a}", "experiments.fleet.sim_vehicle",
+                                      ["--id", a, "--mavlink", f"udpin:127.0.0.1:{ports[a]}", *self.node_args,
+                                       "--epoch-s", repr(epoch_s)], self.log_dir, self.env, server=self.server)
+        for a in ids:
+            self.agents[a] = self._spawn_agent(a, onboard_agent_args(f"udpout:127.0.0.1:{ports[a]}", epoch_s))
+        self._started()
 
-            def write_pids() -> None:
-                (out / "logs" / "pids.json").write_text(
-                    json.dumps({name: c.proc.pid for name, c in every_child().items()}, indent=2))
+    def _started(self) -> None:
+        self.pids.update({name: c.proc.pid for name, c in self.every_child().items()})
+        self.write_pids()
 
-            def restart_agent(a: str) -> int:
-                old = agents.get(a)
-                if old is None:
-                    raise ValueError(f"no agent {a!r} in this run (agents: {', '.join(agents)})")
-                if old.proc.poll() is None:
-                    raise ValueError(f"agent {a!r} is still running (pid {old.proc.pid}); end it first")
-                n = sum(c.name == a for c in retired) + 1
-                new = spawn_agent(a, log_name=f"{a}.restart{n}")
-                retired.append(old)
-                agents[a] = new
-                pids[a] = new.proc.pid
-                restarted.append({"agent": a, "step": at_step[0], "pid": new.proc.pid})
-                write_pids()
-                return new.proc.pid
+    def write_pids(self) -> None:
+        (self.log_dir / "pids.json").write_text(
+            json.dumps({name: c.proc.pid for name, c in self.every_child().items()}, indent=2))
 
-            write_pids()
-            # what a user needs to reach this run's mesh or start one of its processes by hand
-            # (a restarted agent, an extra tool): the router endpoint and every command line
-            launch_info = {"run": opts.run, "endpoint": endpoint, "scenario": str(scenario_path), "dt_s": sc.dt_s,
-                           "commands": {name: c.proc.args for name, c in every_child().items()}}
-            if tls_dir is not None:  # the directory only (a temporary one is gone after the run)
-                launch_info["tls_dir"] = str(tls_dir)
-            if server is not None:  # the children's parent (each child's own PID is in pids.json)
-                launch_info["forkserver"] = {"pid": server.proc.pid, "import_s": server.info.get("import_s")}
-            (out / "logs" / "launch.json").write_text(json.dumps(launch_info, indent=2))
-            ctx = RunContext(session=router, run=opts.run, endpoint=endpoint, pids=pids,
-                             restart_agent=restart_agent, tls_dir=tls_dir)
-            cpu = _CpuWindow(sc.steps, pids)
-            crash_state = ["pending"] * len(sc.crashes)
-            if opts.progress:
-                from tqdm import tqdm
-                bar = tqdm(total=sc.steps, desc=f"run {opts.run}", unit="step", file=sys.stderr)
-            t_first = None
-            done_steps = 0
-            terms_saved = False
-            cost_agent = opts.cost_agent or sc.agent_ids()[0]
-            # the loop wakes on each step's Truth and, with the fork server, on each child's exit;
-            # a child started as a new program can only be polled
-            wake = recorder.progress
-            if server is not None:
-                server.wake_on_exit(wake)
-            wait_s = FORKED_WAIT_S if server is not None else POLL_S
-            while True:
-                wake.wait(wait_s)
-                wake.clear()
-                code = world.proc.poll()
-                steps_now = recorder.truth_steps
-                if steps_now and t_first is None:
-                    t_first = time.monotonic()
-                if steps_now > done_steps:
-                    at_step[0] = steps_now
-                    cpu.at(steps_now)
-                    if bar is not None:
-                        bar.update(steps_now - done_steps)
-                    if opts.on_step is not None:
-                        opts.on_step(steps_now, ctx)
-                    if opts.cost_step is not None and not terms_saved and steps_now >= opts.cost_step:
-                        snap, _ = query_map(router, opts.run, cost_agent, MAP_QUERY_TIMEOUT_S, terms=True,
-                                            counters=recorder.edges)
-                        if snap is not None and snap.cost_terms:
-                            save_cost_terms(snap, out, cost_agent)
-                            terms_saved = True
-                done_steps = steps_now
-                _carry_out_crashes(sc, crash_state, steps_now, agents, restart_agent)
-                for c in list(agents.values()):
-                    rc = c.proc.poll()
-                    if rc is None or id(c) in noted:
-                        continue
-                    if rc < 0 and code is None:
-                        noted.add(id(c))
-                        lost.append({"agent": c.name, "step": steps_now, "why": _describe_exit(rc)})
-                        continue
-                    if code is None:
-                        raise RunFailed(f"agent {c.name} {_describe_exit(rc)} at step {steps_now}; "
-                                        f"log {c.log_path}:\n{c.tail()}")
-                if code is not None:
-                    if code != 0:
-                        raise RunFailed(f"world {_describe_exit(code)} at step {steps_now}; "
-                                        f"log {world.log_path}:\n{world.tail()}")
-                    break
-            t_end = time.monotonic()
-            # a lost agent sends no last share: wait only for the agents still running
-            running = sum(c.proc.poll() is None for c in agents.values())
-            _await_final_shares(recorder, sc.steps - 1, running, timeout_s=3.0)
-            _collect_final_maps(router, opts, out, terms_saved, recorder.edges)
-            wall_s = t_end - (t_first or t_start)
-            recorder.write_timing({"wall_s": round(wall_s, 3), "steps_per_s": round(sc.steps / wall_s, 2),
-                                   "launch_s": round((t_first or t_end) - t_start, 3), "killed": lost,
-                                   "restarted": restarted, "cpu": cpu.figures or {}, "realtime": opts.realtime})
-        except KeyboardInterrupt:
-            raise RunInterrupted(signal.SIGINT) from None
-        except Terminated:
-            raise RunInterrupted(signal.SIGTERM) from None
-        finally:
-            _close_run(bar, every_child(), recorder, out)
-    return _results(opts)
+    def restart_agent(self, a: str) -> int:
+        """A new process for agent ``a``, whose process is gone (``RunContext.restart_agent``)."""
+        old = self.agents.get(a)
+        if old is None:
+            raise ValueError(f"no agent {a!r} in this run (agents: {', '.join(self.agents)})")
+        if old.proc.poll() is None:
+            raise ValueError(f"agent {a!r} is still running (pid {old.proc.pid}); end it first")
+        n = sum(c.name == a for c in self.retired) + 1
+        new = self._spawn_agent(a, log_name=f"{a}.restart{n}")
+        self.retired.append(old)
+        self.agents[a] = new
+        self.pids[a] = new.proc.pid
+        self.restarted.append({"agent": a, "step": self.at_step, "pid": new.proc.pid})
+        self.write_pids()
+        return new.proc.pid
+
+    def _lose(self, c: Child, rc: int, step: int) -> None:
+        self.noted.add(id(c))
+        self.lost.append({"agent": c.name, "step": step, "why": _describe_exit(rc)})
+
+    def note_agent_exits(self, step: int, world_running: bool) -> None:
+        """A run with a world: while the world runs, an agent killed by a signal is a loss
+        under study and one that exited otherwise fails the run (RunFailed naming it)."""
+        for c in list(self.agents.values()):
+            rc = c.proc.poll()
+            if rc is None or id(c) in self.noted or not world_running:
+                continue
+            if rc < 0:
+                self._lose(c, rc, step)
+                continue
+            raise RunFailed(f"agent {c.name} {_describe_exit(rc)} at step {step}; log {c.log_path}:\n{c.tail()}")
+
+    def note_onboard_exits(self, step: int) -> None:
+        """``--vehicles mavlink``: a child killed by a signal is a loss under study, one that
+        exited with an error fails the run (RunFailed naming it)."""
+        for c in self.every_child().values():
+            rc = c.proc.poll()
+            if rc is None or rc == 0 or id(c) in self.noted:
+                continue
+            if rc < 0:
+                self._lose(c, rc, step)
+                continue
+            raise RunFailed(f"{c.name} {_describe_exit(rc)} at step {step}; log {c.log_path}:\n{c.tail()}")
 
 
-def _close_run(bar, children: dict, recorder: Recorder, out: Path) -> None:
-    """End every child (by PID), close the progress bar and the recording, write the exit codes."""
-    with signals_held():
-        if bar is not None:
-            bar.close()
-        _end(list(children.values()))
-        recorder.close()
-        exits = {name: c.proc.returncode for name, c in children.items()}
-        (out / "logs" / "exits.json").write_text(json.dumps(exits, indent=2))
-
-
-def _results(opts: RunOptions) -> dict:
-    """The run folder's results from its recording; with ``strict`` an inexact run raises."""
-    from experiments.analysis.results import write_results  # late: keeps `swarmtrack --help` fast
-
-    out = opts.out_dir
-    records, timing, undecodable = load_records(out / "recording.bin")
-    summary = write_results(out, records, opts.scenario, timing, undecodable, plots=opts.plots,
-                            animate_frames=opts.animate_frames)
-    if opts.strict and not summary.get("exact"):
-        raise RunInexact(out, summary.get("inexact_reasons") or ["unknown"])
-    return summary
+def _carry_out_crashes(sc: Scenario, state: list[str], step: int, agents: dict[str, Child],
+                       restart_agent: Callable[[str], int]) -> None:
+    """The scenario's ``[[crashes]]``: SIGKILL an agent's process at its step, start a new one at
+    its restart step (once the old one is gone). ``state[i]`` goes pending -> killed -> restarted."""
+    for i, crash in enumerate(sc.crashes):
+        proc = agents[crash.agent].proc
+        if state[i] == "pending" and step >= crash.step:
+            if proc.poll() is None:
+                proc.kill()
+            state[i] = "killed"
+        elif (state[i] == "killed" and crash.restart_step is not None and step >= crash.restart_step
+              and proc.poll() is not None):
+            restart_agent(crash.agent)
+            state[i] = "restarted"
 
 
 def free_udp_port() -> int:
@@ -776,135 +663,16 @@ def onboard_agent_args(mavlink_url: str, epoch_s: float) -> list[str]:
             "--epoch-s", repr(epoch_s)]
 
 
-def launch_onboard(opts: RunOptions) -> dict:
-    """``--vehicles mavlink``: the router and recorder, one stand-in vehicle per agent (each on its
-    own free UDP port of 127.0.0.1, step 0 at one wall-clock epoch for all), one agent per
-    stand-in in MAVLink mode, realtime. The stand-ins and agents are forked by a fork server
-    that has their modules imported (``RunOptions.fork``; else new programs), so the epoch is
-    ``ONBOARD_FORKED_START_BASE_S + ONBOARD_FORKED_START_PER_PROCESS_S`` per process after they
-    are forked (new programs: ``ONBOARD_START_BASE_S + ONBOARD_START_PER_PROCESS_S`` per
-    process): the agent takes its epoch on its command line (``--epoch-s``), so it is fixed
-    when the agents start. The launcher then waits until the team is ready: every agent's
-    liveliness token and every stand-in's (declared once its agent's first MAVLink message came:
-    the link is up), at most ``start_timeout_s``; who is not ready by then is named in the
-    error. The run is over when every stand-in still running has
-    sent its Truth of the last step (or ``ONBOARD_END_GRACE_S`` after that step's time); then
-    every child gets SIGTERM (SIGKILL after a grace) and the run folder is written from the
-    recording. A child killed by a signal is a loss under study (``timing.killed``); one that
-    exits with an error ends the run, naming it and the tail of its log."""
-    sc = opts.scenario
-    out = opts.out_dir
-    new_run_folder(out)
-    scenario_path = out / "scenario.toml"
-    dump_scenario(sc, scenario_path)
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    env = _child_env(opts)
-    env.setdefault("MAVLINK20", "1")  # before pymavlink is imported (the fork server imports it): MAVLink 2
-    mesh_args = ["--run", opts.run, "--scenario", str(scenario_path), "--connect", endpoint, "--exit-with-parent"]
-    ids = sc.agent_ids()
-    ports = {a: free_udp_port() for a in ids}
-    vehicles: dict[str, _Child] = {}
-    agents: dict[str, _Child] = {}
-    lost: list[dict] = []
-    noted: set[int] = set()
-    bar = None
-    ready_timeout_s = opts.start_timeout_s
-    if ready_timeout_s is None:
-        ready_timeout_s = START_TIMEOUT_BASE_S + START_TIMEOUT_PER_PROCESS_S * 2 * len(ids)
-
-    def every_child() -> dict[str, _Child]:
-        return {**{c.name: c for c in vehicles.values()}, **agents}
-
-    t_start = time.monotonic()
-    router_mesh = MeshConfig(mode="router", listen=(endpoint,), lease_ms=DEFAULT_LEASE_MS)
-    warm = [("agent.node:warm_up", str(scenario_path))]
-    with fork_server(opts.fork, env, out / "logs", warm, preload=ONBOARD_FORK_PRELOAD) as starting, \
-            open_session(router_mesh) as router:
-        recorder = Recorder(router, opts.run, out / "recording.bin")
-        team = LivelinessWatcher(router, keys.all_alive(opts.run))
-        try:
-            _import_results(opts)
-            server = _ready_server(starting)
-            if server is not None:
-                lead_s = ONBOARD_FORKED_START_BASE_S + ONBOARD_FORKED_START_PER_PROCESS_S * 2 * len(ids)
-            else:
-                lead_s = ONBOARD_START_BASE_S + ONBOARD_START_PER_PROCESS_S * 2 * len(ids)
-            epoch_s = time.time() + lead_s
-            end_by_s = epoch_s + sc.steps * sc.dt_s + ONBOARD_END_GRACE_S
-            # the stand-ins first: each binds its UDP port before its agent's first heartbeat
-            for a in ids:
-                vehicles[a] = _spawn(f"sim_{a}", "experiments.fleet.sim_vehicle",
-                                     ["--id", a, "--mavlink", f"udpin:127.0.0.1:{ports[a]}", *mesh_args,
-                                      "--epoch-s", repr(epoch_s)], out / "logs", env, server=server)
-            for a in ids:
-                agents[a] = _spawn(a, "agent", ["--id", a, *mesh_args, *onboard_agent_args(
-                    f"udpout:127.0.0.1:{ports[a]}", epoch_s), *opts.agent_args], out / "logs", env, server=server)
-            pids = {name: c.proc.pid for name, c in every_child().items()}
-            (out / "logs" / "pids.json").write_text(json.dumps(pids, indent=2))
-            launch_info = {"run": opts.run, "endpoint": endpoint, "scenario": str(scenario_path), "dt_s": sc.dt_s,
-                           "vehicles": "mavlink", "epoch_s": epoch_s, "mavlink_ports": ports,
-                           "commands": {name: c.proc.args for name, c in every_child().items()}}
-            if server is not None:
-                launch_info["forkserver"] = {"pid": server.proc.pid, "import_s": server.info.get("import_s")}
-            (out / "logs" / "launch.json").write_text(json.dumps(launch_info, indent=2))
-            launch_info["ready_before_epoch_s"] = round(
-                epoch_s - _await_onboard_team(team, ids, every_child(), time.monotonic() + ready_timeout_s), 3)
-            (out / "logs" / "launch.json").write_text(json.dumps(launch_info, indent=2))
-            team.close()
-            ctx = RunContext(session=router, run=opts.run, endpoint=endpoint, pids=pids,
-                             restart_agent=_no_restart)
-            cpu = _CpuWindow(sc.steps, pids, vehicles=tuple(c.name for c in vehicles.values()))
-            if opts.progress:
-                from tqdm import tqdm
-                bar = tqdm(total=sc.steps, desc=f"run {opts.run}", unit="step", file=sys.stderr)
-            t_first = None
-            done_steps = 0
-            while True:
-                with recorder.lock:
-                    steps_now = recorder.truth_steps
-                    last_truths = recorder.truths_by_step.get(sc.steps - 1, 0)
-                if steps_now and t_first is None:
-                    t_first = time.monotonic()
-                if steps_now > done_steps:
-                    cpu.at(steps_now)
-                    if bar is not None:
-                        bar.update(steps_now - done_steps)
-                    if opts.on_step is not None:
-                        opts.on_step(steps_now, ctx)
-                done_steps = steps_now
-                for c in every_child().values():
-                    rc = c.proc.poll()
-                    if rc is None or rc == 0 or id(c) in noted:
-                        continue
-                    if rc < 0:
-                        noted.add(id(c))
-                        lost.append({"agent": c.name, "step": steps_now, "why": _describe_exit(rc)})
-                        continue
-                    raise RunFailed(f"{c.name} {_describe_exit(rc)} at step {steps_now}; log {c.log_path}:\n"
-                                    f"{c.tail()}")
-                flying = sum(c.proc.poll() is None for c in vehicles.values())
-                if (flying and last_truths >= flying) or not flying or time.time() > end_by_s:
-                    break
-                time.sleep(0.02)
-            t_end = time.monotonic()
-            running = sum(c.proc.poll() is None for c in agents.values())
-            _await_final_shares(recorder, sc.steps - 1, running, timeout_s=3.0)
-            _collect_final_maps(router, opts, out, False, recorder.edges)
-            wall_s = t_end - (t_first or t_start)
-            recorder.write_timing({"wall_s": round(wall_s, 3), "steps_per_s": round(done_steps / max(wall_s, 1e-9), 2),
-                                   "launch_s": round((t_first or t_end) - t_start, 3), "killed": lost,
-                                   "restarted": [], "cpu": cpu.figures or {}, "realtime": True})
-        except KeyboardInterrupt:
-            raise RunInterrupted(signal.SIGINT) from None
-        except Terminated:
-            raise RunInterrupted(signal.SIGTERM) from None
-        finally:
-            _close_run(bar, every_child(), recorder, out)
-    return _results(opts)
+def _onboard_lead_s(forked: bool, n_agents: int) -> float:
+    """How long after now step 0 of a ``--vehicles mavlink`` run is (its stand-ins and agents
+    forked by the fork server, or started as new programs)."""
+    if forked:
+        return ONBOARD_FORKED_START_BASE_S + ONBOARD_FORKED_START_PER_PROCESS_S * 2 * n_agents
+    return ONBOARD_START_BASE_S + ONBOARD_START_PER_PROCESS_S * 2 * n_agents
 
 
-def _await_onboard_team(team: LivelinessWatcher, ids: list[str], children: dict[str, _Child],
-                        deadline: float) -> float:
+def await_onboard_team(team: LivelinessWatcher, ids: list[str], children: dict[str, Child],
+                       deadline: float) -> float:
     """Wait until every agent of ``ids`` and its stand-in ``sim_<id>`` has its liveliness token
     (``team``; a stand-in's says its MAVLink link is up); the wall-clock time (``time.time``) it
     happened. Raises RunFailed when a child exits first (naming it, with its log's tail) or at
@@ -936,20 +704,195 @@ def _no_restart(agent_id: str) -> int:
     raise ValueError(f"cannot restart {agent_id!r}: --vehicles mavlink runs have no restarts")
 
 
-def _carry_out_crashes(sc: Scenario, state: list[str], step: int, agents: dict[str, _Child],
-                       restart_agent: Callable[[str], int]) -> None:
-    """The scenario's ``[[crashes]]``: SIGKILL an agent's process at its step, start a new one at
-    its restart step (once the old one is gone). ``state[i]`` goes pending -> killed -> restarted."""
-    for i, crash in enumerate(sc.crashes):
-        proc = agents[crash.agent].proc
-        if state[i] == "pending" and step >= crash.step:
-            if proc.poll() is None:
-                proc.kill()
-            state[i] = "killed"
-        elif (state[i] == "killed" and crash.restart_step is not None and step >= crash.restart_step
-              and proc.poll() is not None):
-            restart_agent(crash.agent)
-            state[i] = "restarted"
+# --------------------------------------------------------------------------- the run loop
+
+
+class Terminated(BaseException):
+    """SIGTERM reached this process (a BaseException, as KeyboardInterrupt: it stops the work
+    instead of being handled as one failed item)."""
+
+
+def _raise_terminated(signum: int, frame: object) -> None:
+    raise Terminated()
+
+
+@contextmanager
+def sigterm_raises() -> Iterator[None]:
+    """Within the block, SIGTERM raises :class:`Terminated` in the main thread (elsewhere
+    this does nothing: Python delivers signals to the main thread only)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+@contextmanager
+def signals_held() -> Iterator[None]:
+    """Within the block (a clean-up), Ctrl-C and SIGTERM are ignored so that a second one
+    cannot cut it short; the previous handlers come back afterwards."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+@contextmanager
+def _interruptions_end_the_run() -> Iterator[None]:
+    """Ctrl-C or SIGTERM (:func:`sigterm_raises`) within the block raise :class:`RunInterrupted`."""
+    try:
+        yield
+    except KeyboardInterrupt:
+        raise RunInterrupted(signal.SIGINT) from None
+    except Terminated:
+        raise RunInterrupted(signal.SIGTERM) from None
+
+
+def _progress_bar(opts: RunOptions):
+    """The run's progress bar on stderr, or None without ``progress``."""
+    if not opts.progress:
+        return None
+    from tqdm import tqdm
+    return tqdm(total=opts.scenario.steps, desc=f"run {opts.run}", unit="step", file=sys.stderr)
+
+
+class _StepWatch:
+    """The run loop's view of the steps: when the first one was done (``t_first``), how many
+    are done (``done``), and what each new one is told to: the CPU window, the progress bar
+    and the step hook (``RunOptions.on_step``)."""
+
+    def __init__(self, opts: RunOptions, ctx: RunContext, cpu: CpuWindow, bar):
+        self.opts, self.ctx, self.cpu, self.bar = opts, ctx, cpu, bar
+        self.t_first: float | None = None
+        self.done = 0
+
+    def advance(self, steps_now: int) -> bool:
+        """``steps_now`` steps are done; whether that is more than before."""
+        if steps_now and self.t_first is None:
+            self.t_first = time.monotonic()
+        more = steps_now > self.done
+        if more:
+            self.cpu.at(steps_now)
+            if self.bar is not None:
+                self.bar.update(steps_now - self.done)
+            if self.opts.on_step is not None:
+                self.opts.on_step(steps_now, self.ctx)
+        self.done = steps_now
+        return more
+
+
+def _await_world_end(opts: RunOptions, team: _Processes, recorder: Recorder, router, watch: _StepWatch) -> bool:
+    """The run loop of a run with a world, until the world exits: each new step told to
+    ``watch``, the cost terms taken at ``--cost-step``, the scenario's crashes carried out,
+    the agents' exits noted. Raises RunFailed when the world (or an agent) fails; whether the
+    cost terms were saved."""
+    sc = opts.scenario
+    terms_saved = False
+    cost_agent = opts.cost_agent or sc.agent_ids()[0]
+    crash_state = ["pending"] * len(sc.crashes)
+    # the loop wakes on each step's Truth and, with the fork server, on each child's exit;
+    # a child started as a new program can only be polled
+    wake = recorder.progress
+    if team.server is not None:
+        team.server.wake_on_exit(wake)
+    wait_s = FORKED_WAIT_S if team.server is not None else POLL_S
+    while True:
+        wake.wait(wait_s)
+        wake.clear()
+        code = team.world.proc.poll()
+        steps_now = recorder.truth_steps
+        team.at_step = steps_now
+        if watch.advance(steps_now) and opts.cost_step is not None and not terms_saved \
+                and steps_now >= opts.cost_step:
+            terms_saved = _save_cost_terms_now(router, opts, recorder, cost_agent)
+        _carry_out_crashes(sc, crash_state, steps_now, team.agents, team.restart_agent)
+        team.note_agent_exits(steps_now, world_running=code is None)
+        if code is not None:
+            if code != 0:
+                raise RunFailed(f"world {_describe_exit(code)} at step {steps_now}; "
+                                f"log {team.world.log_path}:\n{team.world.tail()}")
+            return terms_saved
+
+
+def _await_onboard_end(sc: Scenario, team: _Processes, recorder: Recorder, watch: _StepWatch,
+                       end_by_s: float) -> None:
+    """The run loop of ``--vehicles mavlink``: until every stand-in still flying has sent its
+    Truth of the last step, none flies, or ``end_by_s`` (``time.time``) is past; each new step
+    told to ``watch``, the children's exits noted (RunFailed on a failure)."""
+    while True:
+        with recorder.lock:
+            steps_now = recorder.truth_steps
+            last_truths = recorder.truths_by_step.get(sc.steps - 1, 0)
+        watch.advance(steps_now)
+        team.note_onboard_exits(steps_now)
+        flying = sum(c.proc.poll() is None for c in team.vehicles.values())
+        if (flying and last_truths >= flying) or not flying or time.time() > end_by_s:
+            return
+        time.sleep(POLL_S)
+
+
+# --------------------------------------------------------------------------- results
+
+
+def _prepare_folder(opts: RunOptions) -> Path:
+    """A new run folder with the resolved scenario in it; the scenario file's path."""
+    new_run_folder(opts.out_dir)
+    scenario_path = opts.out_dir / "scenario.toml"
+    dump_scenario(opts.scenario, scenario_path)
+    return scenario_path
+
+
+def _import_results(opts: RunOptions) -> None:
+    """Import what the run's end needs (the metrics, and matplotlib for the plots: slow imports)
+    while the fork server imports the nodes' modules and the router opens, instead of
+    after the last step."""
+    import experiments.analysis.results  # noqa: F401
+
+    if opts.plots or opts.animate_frames:
+        try:
+            import experiments.analysis.plots  # noqa: F401
+        except ImportError:  # said where the plots are drawn
+            pass
+
+
+def _launch_info(opts: RunOptions, endpoint: str, scenario_path: Path, team: _Processes, extra: dict | None = None,
+                 tls_dir: Path | None = None) -> dict:
+    """``logs/launch.json``: what a user needs to reach this run's mesh or start one of its
+    processes by hand (a restarted agent, an extra tool): the router endpoint and every command line."""
+    info = {"run": opts.run, "endpoint": endpoint, "scenario": str(scenario_path), "dt_s": opts.scenario.dt_s,
+            **(extra or {}), "commands": {name: c.proc.args for name, c in team.every_child().items()}}
+    if tls_dir is not None:  # the directory only (a temporary one is gone after the run)
+        info["tls_dir"] = str(tls_dir)
+    if team.server is not None:  # the children's parent (each child's own PID is in pids.json)
+        info["forkserver"] = {"pid": team.server.proc.pid, "import_s": team.server.info.get("import_s")}
+    return info
+
+
+def _write_launch_info(out: Path, info: dict) -> None:
+    (out / "logs" / "launch.json").write_text(json.dumps(info, indent=2))
+
+
+def _finish(router, opts: RunOptions, recorder: Recorder, team: _Processes, watch: _StepWatch, t_start: float,
+            terms_saved: bool, steps_done: int, realtime: bool) -> None:
+    """The run's end, its children still running: the last step's shares awaited, the final
+    maps asked for, the timing record written (``steps_done`` steps in the wall time)."""
+    t_end = time.monotonic()
+    # a lost agent sends no last share: wait only for the agents still running
+    running = sum(c.proc.poll() is None for c in team.agents.values())
+    _await_final_shares(recorder, opts.scenario.steps - 1, running, timeout_s=3.0)
+    _collect_final_maps(router, opts, opts.out_dir, terms_saved, recorder.edges)
+    wall_s = t_end - (watch.t_first or t_start)
+    recorder.write_timing({"wall_s": round(wall_s, 3), "steps_per_s": round(steps_done / max(wall_s, 1e-9), 2),
+                           "launch_s": round((watch.t_first or t_end) - t_start, 3), "killed": team.lost,
+                           "restarted": team.restarted, "cpu": watch.cpu.figures or {}, "realtime": realtime})
 
 
 def _await_final_shares(recorder: Recorder, last_step: int, expected: int, timeout_s: float) -> None:
@@ -965,6 +908,15 @@ def _await_final_shares(recorder: Recorder, last_step: int, expected: int, timeo
 
 def save_cost_terms(snap: MapSnapshot, out: Path, agent: str) -> None:
     np.savez_compressed(out / f"cost_terms_{agent}.npz", _step=np.array(snap.map_step + 1), **snap.cost_terms)
+
+
+def _save_cost_terms_now(router, opts: RunOptions, recorder: Recorder, agent: str) -> bool:
+    """``--cost-step``: ask ``agent`` for its cost terms now and save them; whether it answered."""
+    snap, _ = query_map(router, opts.run, agent, MAP_QUERY_TIMEOUT_S, terms=True, counters=recorder.edges)
+    if snap is not None and snap.cost_terms:
+        save_cost_terms(snap, opts.out_dir, agent)
+        return True
+    return False
 
 
 def _collect_final_maps(router, opts: RunOptions, out: Path, terms_saved: bool, counters: EdgeCounters) -> None:
@@ -1004,3 +956,27 @@ def write_map_files(out: Path, snapshots: dict[str, MapSnapshot]) -> None:
     if maps:
         np.savez_compressed(out / "final_maps.npz", **maps)
     (out / "links.json").write_text(json.dumps(links, indent=2, sort_keys=True))
+
+
+def _close_run(bar, children: dict, recorder: Recorder, out: Path) -> None:
+    """End every child (by PID), close the progress bar and the recording, write the exit codes."""
+    with signals_held():
+        if bar is not None:
+            bar.close()
+        _end(list(children.values()))
+        recorder.close()
+        exits = {name: c.proc.returncode for name, c in children.items()}
+        (out / "logs" / "exits.json").write_text(json.dumps(exits, indent=2))
+
+
+def _results(opts: RunOptions) -> dict:
+    """The run folder's results from its recording; with ``strict`` an inexact run raises."""
+    from experiments.analysis.results import write_results  # late: keeps `swarmtrack --help` fast
+
+    out = opts.out_dir
+    records, timing, undecodable = load_records(out / "recording.bin")
+    summary = write_results(out, records, opts.scenario, timing, undecodable, plots=opts.plots,
+                            animate_frames=opts.animate_frames)
+    if opts.strict and not summary.get("exact"):
+        raise RunInexact(out, summary.get("inexact_reasons") or ["unknown"])
+    return summary
