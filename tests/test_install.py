@@ -162,8 +162,12 @@ def test_the_lab_commands_name_the_extra_when_it_is_missing(monkeypatch, capsys)
         err = capsys.readouterr().err
         assert err == f"swarmtrack {argv[0]}: needs the lab extra (not installed: matplotlib, tqdm): " \
                       "pip install 'swarmtrack[lab]'\n"
-    assert cli._needs_lab(cli.build_parser().parse_args(["bench", "core"])) is False
-    assert cli._needs_lab(cli.build_parser().parse_args(["inject", "x"])) is False
+    # the commands that need no lab extra reach their body (stubbed here) all the same
+    reached = []
+    monkeypatch.setattr(cli, "exit_code_of", lambda prog, body: reached.append(prog) or 0)
+    for argv in (["bench", "core"], ["inject", "x"]):
+        assert cli.main(argv) == 0 and capsys.readouterr().err == "", argv
+    assert reached == ["swarmtrack", "swarmtrack"]
 
 
 def test_the_lab_extra_is_declared_and_installed_here():
@@ -203,11 +207,17 @@ def test_the_unit_takes_the_options_given_and_quotes_them_for_systemd():
     exec_start = next(line for line in out.stdout.splitlines() if line.startswith("ExecStart="))
     assert exec_start == (f'ExecStart={sys.executable} -m agent --id uav_3 --realtime '
                           '--scenario "/etc/swarm track/50%%.toml" --zenoh-config /etc/z.json5 --run <RUN>')
-    assert service._exec_quote("$HOME") == "$$HOME" and service._exec_quote('a"b') == '"a\\"b"'
     peer = service.agent_argv(["--mode", "peer", "--listen", "tls/0.0.0.0:7447"])
     assert peer[-4:] == ["--scenario", "<SCENARIO_TOML>", "--tls-dir", "/etc/swarmtrack/tls"]
     # a Zenoh file of the user's own decides the mesh, TLS included
     assert "--tls-dir" not in service.agent_argv(["--zenoh-config", "/etc/z.json5"])
+
+
+def test_the_unit_doubles_dollars_and_quotes_quotes_for_systemd():
+    unit = service.systemd_unit(["--id", "uav_$1", "--scenario", '/etc/a"b.toml'], python="/usr/bin/python3")
+    exec_start = next(line for line in unit.splitlines() if line.startswith("ExecStart="))
+    assert exec_start.startswith('ExecStart=/usr/bin/python3 -m agent --id uav_$$1 --scenario "/etc/a\\"b.toml" '), \
+        exec_start
 
 
 @pytest.mark.processes

@@ -347,7 +347,9 @@ def _scenario_file(tmp: Path, dt_s=0.5, steps=400) -> Path:
     return path
 
 
-def _agent(tmp, zport, mport, *extra, run):
+def start_agent(tmp, zport, mport, *extra, run):
+    """An agent process (``uav_0`` of a one-agent scenario) flying a vehicle over MAVLink at
+    ``mport`` and meshing through the router at ``zport``; ``(run, process)``, its output piped."""
     cmd = [sys.executable, "-m", "agent", "--id", "uav_0", "--run", run, "--scenario", str(_scenario_file(tmp)),
            "--connect", f"tcp/127.0.0.1:{zport}", "--vehicle", "mavlink", "--mavlink", f"udpout:127.0.0.1:{mport}",
            "--linger-s", "0", *extra]
@@ -355,7 +357,8 @@ def _agent(tmp, zport, mport, *extra, run):
                                  env={**os.environ, "OPENBLAS_NUM_THREADS": "1"})
 
 
-def _wait(pred, timeout_s):
+def wait_until(pred, timeout_s):
+    """Whether ``pred()`` came true within ``timeout_s`` (polled)."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if pred():
@@ -364,7 +367,8 @@ def _wait(pred, timeout_s):
     return False
 
 
-def _end(proc) -> str:
+def end_agent(proc) -> str:
+    """SIGTERM ``proc`` (SIGKILL if it outlives the wait); its output."""
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
     try:
@@ -384,11 +388,11 @@ def test_the_agent_flies_the_autopilot_with_acceleration_setpoints_and_stops_on_
         ap = Autopilot(mport)
         det = Detector(router, run, ap)
         t_start = time.monotonic()
-        _, proc = _agent(tmp_path, zport, mport, "--mavlink-timeout-s", "1.0", "--setpoint-hz", "10", run=run)
+        _, proc = start_agent(tmp_path, zport, mport, "--mavlink-timeout-s", "1.0", "--setpoint-hz", "10", run=run)
         try:
-            assert _wait(lambda: len(ap.setpoints) >= 1 or proc.poll() is not None, 60), "no setpoint"
+            assert wait_until(lambda: len(ap.setpoints) >= 1 or proc.poll() is not None, 60), "no setpoint"
             first_s = ap.setpoints[0][0] - t_start
-            assert _wait(lambda: len(ap.setpoints) >= 30 or proc.poll() is not None, 30)
+            assert wait_until(lambda: len(ap.setpoints) >= 30 or proc.poll() is not None, 30)
             assert proc.poll() is None
             got = [m for _, m in ap.setpoints]
             assert {m.type_mask for m in got} == {3135}
@@ -402,25 +406,25 @@ def test_the_agent_flies_the_autopilot_with_acceleration_setpoints_and_stops_on_
             ap.quiet.set()
             lost_at = time.monotonic()
             # until a second passes with no setpoint (10 periods), bounded: never if they go on
-            _wait(lambda: time.monotonic() - ap.setpoints[-1][0] >= 1.0, 10)
+            wait_until(lambda: time.monotonic() - ap.setpoints[-1][0] >= 1.0, 10)
             late = [t for t, _ in ap.setpoints if t > lost_at + 1.0 + 0.5]
             assert not late, f"{len(late)} setpoints after the link was lost for more than the timeout"
             n_before = len(ap.setpoints)
             ap.quiet.clear()
             back_at = time.monotonic()
-            assert _wait(lambda: len(ap.setpoints) > n_before + 5, 10), "setpoints did not resume"
+            assert wait_until(lambda: len(ap.setpoints) > n_before + 5, 10), "setpoints did not resume"
             resumed_s = next(t for t, _ in ap.setpoints[n_before:]) - back_at
             # the mesh goes silent (the detector, the only thing expected on it): the same
             det.quiet.set()
             lost_at = time.monotonic()
-            _wait(lambda: time.monotonic() - ap.setpoints[-1][0] >= 1.0, 10)
+            wait_until(lambda: time.monotonic() - ap.setpoints[-1][0] >= 1.0, 10)
             assert not [t for t, _ in ap.setpoints if t > lost_at + 1.0 + 0.5 + 0.5]  # timeout + dt + slack
             n_before = len(ap.setpoints)
             det.quiet.clear()
-            assert _wait(lambda: len(ap.setpoints) > n_before + 5, 10), "setpoints did not resume"
+            assert wait_until(lambda: len(ap.setpoints) > n_before + 5, 10), "setpoints did not resume"
             assert proc.poll() is None
         finally:
-            out = _end(proc)
+            out = end_agent(proc)
             det.close()
             ap.close()
     print(f"first setpoint {first_s:.2f} s after the agent process started; setpoint rate {rate:.1f} Hz "
@@ -438,14 +442,14 @@ def test_velocity_setpoints_carry_the_velocity_mask(tmp_path):
     with open_session(MeshConfig(mode="router", listen=(f"tcp/127.0.0.1:{zport}",))) as router:
         ap = Autopilot(mport)
         det = Detector(router, run, ap)
-        _, proc = _agent(tmp_path, zport, mport, "--setpoint", "velocity", "--origin-m", "100", "-50", run=run)
+        _, proc = start_agent(tmp_path, zport, mport, "--setpoint", "velocity", "--origin-m", "100", "-50", run=run)
         try:
-            assert _wait(lambda: len(ap.setpoints) >= 10 or proc.poll() is not None, 60), "no setpoint"
+            assert wait_until(lambda: len(ap.setpoints) >= 10 or proc.poll() is not None, 60), "no setpoint"
             got = [m for _, m in ap.setpoints]
             assert {m.type_mask for m in got} == {3527}
             assert all(m.vz == 0.0 and math.hypot(m.vx, m.vy) <= 30.0 + 1e-6 for m in got)
         finally:
-            out = _end(proc)
+            out = end_agent(proc)
             det.close()
             ap.close()
     assert proc.returncode == 0, out[-3000:]
@@ -468,11 +472,11 @@ def test_no_arm_and_no_mode_change_unless_asked(tmp_path):
                 seen.append(m.get_type())
             return m
         ap.conn.recv_match = spy
-        _, proc = _agent(tmp_path, zport, mport, run=run)
+        _, proc = start_agent(tmp_path, zport, mport, run=run)
         try:
-            assert _wait(lambda: len(ap.setpoints) >= 25 or proc.poll() is not None, 60)
+            assert wait_until(lambda: len(ap.setpoints) >= 25 or proc.poll() is not None, 60)
         finally:
-            _end(proc)
+            end_agent(proc)
             det.close()
             ap.close()
     assert set(seen) <= {"HEARTBEAT", "SET_POSITION_TARGET_LOCAL_NED"}, set(seen)

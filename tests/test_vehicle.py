@@ -143,22 +143,22 @@ def test_the_agent_process_drops_and_counts_what_its_detector_sends(tmp_path):
     with open_session(MeshConfig(mode="router", listen=(f"tcp/127.0.0.1:{zport}",))) as router:
         ap = tm.Autopilot(mport, start_ned=(20.0, -30.0))   # scenario (-30, 20)
         det = tm.Detector(router, run, ap)
-        _, proc = tm._agent(tmp_path, zport, mport, run=run)
+        _, proc = tm.start_agent(tmp_path, zport, mport, run=run)
         shares: list[float] = []
         share_sub = router.declare_subscriber(keys.share(run, "uav_0"), lambda _: shares.append(time.monotonic()))
         try:
-            assert tm._wait(lambda: len(ap.setpoints) >= 3 or proc.poll() is not None, 60), "no setpoint"
+            assert tm.wait_until(lambda: len(ap.setpoints) >= 3 or proc.poll() is not None, 60), "no setpoint"
             det.extra += [det.report("camera", [[10.0, 0.0], [500.0, 0.0]], [4.0, 4.0], [0, 1]),   # 1 out
                           det.report("map", [[-30.0, 20.0], [-30.0, 900.0]], [4.0, 4.0], [-1, -1]),  # 1 out
                           b"\x00\x01not msgpack", b"\x00" * 100_000,
                           det.report("map", [[-30.0, 20.0]], [4.0], [3], sender="uav_7")]
-            assert tm._wait(lambda: not det.extra, 5)
+            assert tm.wait_until(lambda: not det.extra, 5)
             # a step reads the reports that came before it began: two whole steps after the last
             # one was put have taken every report in, however slow the machine
             sent = len(shares)
-            assert tm._wait(lambda: len(shares) >= sent + 3 or proc.poll() is not None, 60), "the agent stopped"
+            assert tm.wait_until(lambda: len(shares) >= sent + 3 or proc.poll() is not None, 60), "the agent stopped"
         finally:
-            out = tm._end(proc)
+            out = tm.end_agent(proc)
             share_sub.undeclare()
             det.close()
             ap.close()
