@@ -170,13 +170,10 @@ def test_agent_speed_bound_and_stop_at_walls():
     assert t.agents["uav_1"][0] == -500.0 and t.agents["uav_1"][2] == 0.0
 
 
-def test_remove_agent_and_unknown_inputs():
+def test_unknown_inputs():
     s = scenario()
     t = init(s)
-    t2 = tr.remove_agent(t, "uav_2")
-    assert "uav_2" not in t2.agents and "uav_2" in t.agents and len(t2.agents) == 4
-    with pytest.raises(KeyError, match="uav_2"):
-        tr.remove_agent(t2, "uav_2")
+    t2 = dataclasses.replace(t, agents={a: v for a, v in t.agents.items() if a != "uav_2"})
     with pytest.raises(KeyError, match="uav_2"):
         tr.advance_truth(t2, {"uav_2": np.zeros(2)}, s, np.random.default_rng(0))
     with pytest.raises(ValueError, match="uav_0"):

@@ -166,7 +166,8 @@ def test_an_agent_without_a_vehicle_is_not_in_the_roster():
 
     sc = scenario()
     state, streams = start(sc)
-    state = dataclasses.replace(state, truth=W.remove_agent(state.truth, "uav_1"))
+    agents = {a: v for a, v in state.truth.agents.items() if a != "uav_1"}
+    state = dataclasses.replace(state, truth=dataclasses.replace(state.truth, agents=agents))
     state, senses = core.sense(state, sc.agent_ids(), streams.cameras)
     assert state.roster == ("uav_0", "uav_2") and "uav_1" not in senses
     # a scenario agent: its cmd is not refused, but it steers nothing

@@ -33,7 +33,7 @@ stream from the targets' one when it is given only one).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from functools import lru_cache
 from typing import Mapping
 
@@ -425,10 +425,3 @@ def advance_truth(truth: TruthState, inputs: Mapping[str, np.ndarray], scenario:
     targets, progress = step_targets(truth.targets, truth.route_progress_m, scenario, rng)
     return TruthState(targets=targets, route_progress_m=progress,
                       agents=step_agents(truth.agents, inputs, scenario), step=truth.step + 1)
-
-
-def remove_agent(truth: TruthState, agent_id: str) -> TruthState:
-    """The world without ``agent_id`` (crashed or left)."""
-    if agent_id not in truth.agents:
-        raise KeyError(f"cannot remove agent {agent_id!r}: not live (live: {', '.join(sorted(truth.agents))})")
-    return replace(truth, agents={k: v for k, v in truth.agents.items() if k != agent_id})

@@ -73,10 +73,11 @@ import numpy as np
 from common import codec, keys
 from common.config import Scenario, load_scenario
 from common.lifecycle import add_lifecycle_arguments, stop_event
-from common.messages import DetectionReport, Header
+from common.messages import Header
 from common.motion import MotionLimits, clamp_input, step as motion_step
 from common.session import add_mesh_arguments, declare_publisher, mesh_config_from_args, node_exit_code, open_session
 from experiments.run.recorder import STAND_IN_PREFIX
+from world import camera as world_camera
 from world import core as world_core
 from world.truth import agent_limits
 
@@ -369,13 +370,8 @@ class SimVehicle:
         if not publish:
             self.counters.steps_skipped += 1
             return
-        dets = sense.detections
-        positions = np.array([d.position_m for d in dets], dtype=float).reshape(-1, 2)
-        if self.frame == "camera":
-            positions = positions - np.asarray(sense.footprint.center_m, dtype=float)
-        report = DetectionReport(header=Header(self.me, k, self.clock_s), frame=self.frame, positions_m=positions,
-                                 variances_m2=np.array([d.variance_m2 for d in dets], dtype=float),
-                                 target_ids=np.array([d.target_id for d in dets], dtype=np.int64))
+        report = world_camera.detection_report(self.me, k, self.clock_s, sense.footprint, sense.detections,
+                                               frame=self.frame)
         truth = replace(truth, header=Header(self.sim_id, k, k * self.sc.dt_s),
                         silent=(self.me,) if self.braking() else ())
         if self.report_pub is not None:
