@@ -187,17 +187,6 @@ class CameraConfig:
         # P_D(s) = P_D,centre + (P_D,edge - P_D,centre) s
         return self.detection_probability + (edge - self.detection_probability) * normalised_distance
 
-    @property
-    def ideal(self) -> bool:
-        """The thesis's camera: identities, every target in view detected, no false alarms."""
-        return (self.identities and self.detection_probability == 1.0 and self.false_alarms_per_footprint == 0.0
-                and self.detection_probability_edge in (None, 1.0))
-
-    @property
-    def area_m2(self) -> float:
-        """Area of the footprint rectangle, ``4 hx hy``."""
-        return 4.0 * self.half_width_m[0] * self.half_width_m[1]
-
 
 @dataclass(frozen=True)
 class AgentsConfig:
@@ -289,18 +278,6 @@ class TargetsConfig:
 
     def speed_of(self, index: int) -> float:
         return self.max_speed_mps[index % len(self.max_speed_mps)]
-
-    def window(self, target_id: int) -> tuple[int, int | None]:
-        """``(appear_step, leave_step)`` of a target (``leave_step`` None: never leaves)."""
-        for entry in self.schedule:
-            if entry.target == target_id:
-                return entry.appear_step, entry.leave_step
-        return 0, None
-
-    def is_present(self, target_id: int, step: int) -> bool:
-        """Whether the target exists at ``step``: ``appear_step <= step < leave_step``."""
-        appear, leave = self.window(target_id)
-        return appear <= step and (leave is None or step < leave)
 
 
 @dataclass(frozen=True)

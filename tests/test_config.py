@@ -514,7 +514,7 @@ def test_new_fields_default_to_the_thesis_camera_and_round_trip(tmp_path):
     sc = parse_scenario({})
     cam, tr = sc.agents.camera, sc.tracking
     assert (cam.identities, cam.detection_probability, cam.detection_probability_edge,
-            cam.false_alarms_per_footprint) == (True, 1.0, None, 0.0) and cam.ideal
+            cam.false_alarms_per_footprint) == (True, 1.0, None, 0.0)
     assert (tr.associator, tr.gate_probability, tr.confirm_m, tr.confirm_n, tr.delete_misses, tr.nis_window,
             tr.nis_band_probability, tr.nis_action, tr.filter, tr.imm_accel_sigma_mps2,
             tr.imm_switch_probability, tr.clutter_density_per_m2) == (
@@ -526,14 +526,12 @@ def test_new_fields_default_to_the_thesis_camera_and_round_trip(tmp_path):
             "appear_step = 40\n[tracking]\nassociator = 'jpda'\nfilter = 'imm'\nclutter_density_per_m2 = 1e-5\n")
     rich = _load_text(tmp_path, text)
     cam = rich.agents.camera
-    assert not cam.identities and not cam.ideal and cam.false_alarms_per_footprint == 1.0
+    assert not cam.identities and cam.false_alarms_per_footprint == 1.0
     assert cam.detection_probability_at(0.0) == 0.9 and cam.detection_probability_at(1.0) == pytest.approx(0.7)
-    assert cam.detection_probability_at(0.5) == pytest.approx(0.8) and cam.area_m2 == 4 * 100.0 * 75.0
+    assert cam.detection_probability_at(0.5) == pytest.approx(0.8)
     assert parse_scenario({}).agents.camera.detection_probability_at(1.0) == 1.0
     t = rich.targets
-    assert t.window(0) == (0, None) and t.window(1) == (40, None) and t.window(2) == (0, 150)
-    assert [t.is_present(1, k) for k in (0, 39, 40, 500)] == [False, False, True, True]
-    assert [t.is_present(2, k) for k in (0, 149, 150)] == [True, True, False]
+    assert [(e.target, e.appear_step, e.leave_step) for e in t.schedule] == [(2, 0, 150), (1, 40, None)]
     assert t.speed_of(0) == 0.0 and t.speed_of(2) == 0.0
     path = tmp_path / "back.toml"
     dump_scenario(rich, path)

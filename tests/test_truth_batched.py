@@ -152,6 +152,12 @@ def test_scripted_routes_are_unchanged_by_the_cached_geometry():
     np.testing.assert_array_equal(targets[1], [-10.0, 5.0, 0.0, 0.0])
 
 
+def _present(sc, target_id: int, step: int) -> bool:
+    """The schedule's rule: a target's first entry decides, present for appear_step <= step < leave_step."""
+    entry = next((e for e in sc.targets.schedule if e.target == target_id), None)
+    return entry is None or (entry.appear_step <= step and (entry.leave_step is None or step < entry.leave_step))
+
+
 def test_present_targets_reads_each_targets_first_window():
     sc = scenario(n_targets=3)
     sched = (TargetSchedule(target=0, appear_step=5), TargetSchedule(target=2, appear_step=0, leave_step=3))
@@ -159,5 +165,5 @@ def test_present_targets_reads_each_targets_first_window():
     targets = {i: np.full(4, float(i)) for i in range(3)}
     for step in range(8):
         got = tr.present_targets(targets, step, sc)
-        assert list(got) == [i for i in range(3) if sc.targets.is_present(i, step)]
+        assert list(got) == [i for i in range(3) if _present(sc, i, step)]
         assert all(got[i] is targets[i] for i in got)

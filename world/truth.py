@@ -275,7 +275,7 @@ def present_targets(targets: Mapping[int, np.ndarray], step: int, scenario: Scen
     t = scenario.targets
     if not t.schedule:
         return dict(targets)
-    # TargetsConfig.window of every target (its first entry), the schedule read once
+    # each target's first entry decides, the schedule read once
     window = {e.target: (e.appear_step, e.leave_step) for e in reversed(t.schedule)}
     out = {}
     for tid, x in targets.items():
