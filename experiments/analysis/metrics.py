@@ -160,21 +160,22 @@ def _count_truth(col: _Counts, msg: Truth, rec: tuple) -> None:
     col.truths[k] = _pick(col.truths.get(k), rec)
 
 
-def _count_share(col: _Counts, msg: Share, rec: tuple) -> None:
+def _count_sent(col: _Counts, by_step: dict[int, dict[str, tuple]], msg: Share | Cmd, rec: tuple) -> None:
+    """An agent's share or cmd: kept by step and sender, counted as sent."""
     k, sender = int(msg.header.step), str(msg.header.sender)
-    by = col.shares.setdefault(k, {})
+    by = by_step.setdefault(k, {})
     by[sender] = _pick(by.get(sender), rec)
     col.sent += 1
     col.sent_bytes += rec[3]
+
+
+def _count_share(col: _Counts, msg: Share, rec: tuple) -> None:
+    _count_sent(col, col.shares, msg, rec)
     col.share_bytes += rec[3]
 
 
 def _count_cmd(col: _Counts, msg: Cmd, rec: tuple) -> None:
-    k, sender = int(msg.header.step), str(msg.header.sender)
-    by = col.cmds.setdefault(k, {})
-    by[sender] = _pick(by.get(sender), rec)
-    col.sent += 1
-    col.sent_bytes += rec[3]
+    _count_sent(col, col.cmds, msg, rec)
 
 
 def _count_faults(col: _Counts, msg: FaultChange, rec: tuple) -> None:

@@ -223,7 +223,7 @@ def _launch(opts: RunOptions, tls_dir: Path | None) -> dict:
     :func:`_router_mesh`, the fleet's certificates in ``tls_dir``), the recorder, the agents and
     the world (:class:`_Processes`), the run loop until the world ends
     (:func:`_await_world_end`), the end of the run (:func:`_finish`), every child ended
-    (:func:`_close_run`), and the run folder's results (:func:`_results`)."""
+    (:func:`_close_run`), and the run folder's results (:func:`finish_run_folder`)."""
     sc, out = opts.scenario, opts.out_dir
     scenario_path = _prepare_folder(opts)
     endpoint = f"{'tcp' if tls_dir is None else 'tls'}/127.0.0.1:{free_port()}"
@@ -255,7 +255,7 @@ def _launch(opts: RunOptions, tls_dir: Path | None) -> dict:
                 _finish(router, opts, recorder, team, watch, t_start, terms_saved, sc.steps, opts.realtime)
         finally:
             _close_run(bar, team.every_child(), recorder, out)
-    return _results(opts)
+    return finish_run_folder(opts)
 
 
 def launch_onboard(opts: RunOptions) -> dict:
@@ -319,7 +319,7 @@ def launch_onboard(opts: RunOptions) -> dict:
                 _finish(router, opts, recorder, team, watch, t_start, False, watch.done, True)
         finally:
             _close_run(bar, team.every_child(), recorder, out)
-    return _results(opts)
+    return finish_run_folder(opts)
 
 
 # --------------------------------------------------------------------------- fleet: certificates, the router's config
@@ -969,8 +969,10 @@ def _close_run(bar, children: dict, recorder: Recorder, out: Path) -> None:
         (out / "logs" / "exits.json").write_text(json.dumps(exits, indent=2))
 
 
-def _results(opts: RunOptions) -> dict:
-    """The run folder's results from its recording; with ``strict`` an inexact run raises."""
+def finish_run_folder(opts: RunOptions) -> dict:
+    """The run folder's results (``metrics.csv``, ``summary.json``, the plots) from its
+    recording, as every run writes them (this launcher's and the in-process twin's); the
+    summary. With ``strict`` an inexact run raises :class:`RunInexact` (the folder written)."""
     from experiments.analysis.results import write_results  # late: keeps `swarmtrack --help` fast
 
     out = opts.out_dir

@@ -245,9 +245,8 @@ def run_in_process(opts) -> dict:
     experiments.run.launcher.RunInexact
         ``opts.strict`` and the run is not exact (its folder is written).
     """
-    from experiments.run.launcher import RunInexact
-    from experiments.run.recorder import TIMING_KEY, load_records, write_launcher_record
-    from experiments.analysis.results import write_results
+    from experiments.run.launcher import finish_run_folder
+    from experiments.run.recorder import TIMING_KEY, write_launcher_record
 
     check_supported(opts)
     t_start = time.monotonic()
@@ -291,9 +290,4 @@ def run_in_process(opts) -> dict:
         f"{sum(core.late_footprints for _, core in agents.values())}\n")
     (out / "logs" / "launch.json").write_text(json.dumps(
         {"run": opts.run, "in_process": True, "scenario": str(scenario_path), "dt_s": sc.dt_s}, indent=2))
-    records, timing_read, undecodable = load_records(out / "recording.bin")
-    summary = write_results(out, records, opts.scenario, timing_read, undecodable, plots=opts.plots,
-                            animate_frames=opts.animate_frames)
-    if opts.strict and not summary.get("exact"):
-        raise RunInexact(out, summary.get("inexact_reasons") or ["unknown"])
-    return summary
+    return finish_run_folder(opts)
