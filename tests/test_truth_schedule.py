@@ -127,7 +127,7 @@ def test_the_clutter_scenario_loads_and_the_world_runs_it_to_the_end():
     assert (cam.identities, cam.detection_probability, cam.detection_probability_edge,
             cam.false_alarms_per_footprint) == (False, 0.9, 0.7, 1.0)
     assert [sc.targets.speed_of(i) for i in range(4)] == [0.0, 0.0, 5.0, 10.0]
-    assert sc.targets.window(2) == (40, None) and sc.targets.window(3) == (0, 150)
+    assert {e.target: (e.appear_step, e.leave_step) for e in sc.targets.schedule} == {2: (40, None), 3: (0, 150)}
     runs = _world_run(sc, sc.steps)
     present = [sorted(truth.target_states) for _, truth in runs]
     assert present[0] == present[39] == [0, 1, 3] and present[40] == present[149] == [0, 1, 2, 3]
