@@ -3,12 +3,11 @@
 Each field of the dataclasses below carries its metadata once (:func:`_f`): unit, bounds or
 allowed values, a one-line description and where its default comes from -- the thesis with
 its section and file (``thesis 4.1, AgentController.m``) or ``ours`` with the reason. One
-generic reader (:func:`_read_table`) walks the dataclasses and the TOML data together; the
+generic reader (:class:`_Walk`) walks the dataclasses and the TOML data together; the
 rules that tie fields to each other follow it in :func:`parse_scenario`.
-:func:`scenario_to_dict` is the same walk backwards, and :func:`reference_markdown` writes
-the field reference ``docs/scenario.md`` from it::
-
-    python -m common.config --reference > docs/scenario.md
+:func:`scenario_to_dict` is the same walk backwards (:func:`dump_scenario` writes it as TOML).
+The field reference ``docs/scenario.md`` is generated from the same metadata by
+:mod:`common.scenario_doc`, which is also the command line that checks a file.
 
 A file states only what it changes. Unknown tables or keys (with a "did you mean" for a
 misspelt one), wrong types and out-of-range values raise :class:`ScenarioError`, whose
@@ -720,14 +719,15 @@ def agent_id(index: int) -> str:
 
 
 @lru_cache(maxsize=None)
-def _fields(cls: type) -> tuple[tuple[dataclasses.Field, Any], ...]:
+def schema_fields(cls: type) -> tuple[tuple[dataclasses.Field, Any], ...]:
     """``(field, resolved type)`` of a schema dataclass, in declaration order."""
     hints = typing.get_type_hints(cls)
     return tuple((f, hints[f.name]) for f in dataclasses.fields(cls))
 
 
-def _shape(tp: Any) -> tuple[str, Any]:
-    """What a type is in TOML: ``(kind, detail)``."""
+def toml_shape(tp: Any) -> tuple[str, Any]:
+    """What a type is in TOML: ``(kind, detail)``, kind one of ``optional``, ``table``, ``tables``
+    (an array of tables), ``numbers``, ``points``, ``links``, ``groups``, ``vector``, ``scalar``."""
     args = typing.get_args(tp)
     if typing.get_origin(tp) in (typing.Union, types.UnionType):
         return "optional", next(a for a in args if a is not type(None))
@@ -753,7 +753,8 @@ def _shape(tp: Any) -> tuple[str, Any]:
     raise TypeError(f"no TOML form for {tp!r}")
 
 
-def _join(path: str, key: str) -> str:
+def join_path(path: str, key: str) -> str:
+    """The dotted name of ``key`` in the table at ``path`` (``""``: the top)."""
     return f"{path}.{key}" if path else key
 
 
@@ -786,34 +787,34 @@ class _Walk:
         if not isinstance(data, dict):
             raise self.fail(path or "<top>", "must be a table", data)
         groups: dict[str | None, dict[str, tuple[dataclasses.Field, Any]]] = {}
-        for f, tp in _fields(cls):
+        for f, tp in schema_fields(cls):
             groups.setdefault(f.metadata.get("table"), {})[f.name] = (f, tp)
         holders = {None: (data, path)}
         for t in groups:
             if t is not None:
                 sub = data.get(t, {})
                 if not isinstance(sub, dict):
-                    raise self.fail(_join(path, t), "must be a table", sub)
-                holders[t] = (sub, _join(path, t))
+                    raise self.fail(join_path(path, t), "must be a table", sub)
+                holders[t] = (sub, join_path(path, t))
         top_known = set(groups.get(None, {})) | {t for t in groups if t is not None}
         for t, (holder, hpath) in holders.items():
             known = top_known if t is None else set(groups[t])
             hints = known | ({f"{g}.{k}" for g in groups if g is not None for k in groups[g]} if t is None else set())
             for key in holder:
                 if key not in known:
-                    raise self.fail(_join(hpath, key), "unknown field", holder[key], did_you_mean(key, hints))
+                    raise self.fail(join_path(hpath, key), "unknown field", holder[key], did_you_mean(key, hints))
         values = {}
         for t, fields_of in groups.items():
             holder, hpath = holders[t]
             for name, (f, tp) in fields_of.items():
                 if name in holder:
-                    values[name] = self.value(tp, holder[name], _join(hpath, name), f.metadata)
+                    values[name] = self.value(tp, holder[name], join_path(hpath, name), f.metadata)
                 elif f.default is MISSING and f.default_factory is MISSING:
-                    raise self.fail(_join(hpath, name), f"is required ({f.metadata['doc']})")
+                    raise self.fail(join_path(hpath, name), f"is required ({f.metadata['doc']})")
         return cls(**values)
 
     def value(self, tp: Any, v: Any, path: str, meta: dict) -> Any:
-        kind, detail = _shape(tp)
+        kind, detail = toml_shape(tp)
         if kind == "optional":
             return self.value(detail, v, path, meta)
         if kind == "table":
@@ -829,7 +830,7 @@ class _Walk:
                 where = f"{path}[{i}]"
                 spec = self.table(form, e, where)
                 out.append(spec.build(i, e, lambda key, problem, value=None, _w=where:
-                                      self.fail(_join(_w, key), problem, value)))
+                                      self.fail(join_path(_w, key), problem, value)))
             return tuple(out)
         if kind == "links":
             return self.links(v, path)
@@ -909,13 +910,13 @@ class _Walk:
 def _to_toml(obj: Any) -> dict:
     """The TOML table of a schema dataclass (the walk of :class:`_Walk` backwards)."""
     out: dict[str, Any] = {}
-    for f, tp in _fields(type(obj)):
+    for f, tp in schema_fields(type(obj)):
         v = getattr(obj, f.name)
         if v is None:
             continue  # TOML has no null: an absent optional field reads back as None
-        kind, _ = _shape(tp)
+        kind, _ = toml_shape(tp)
         if kind == "optional":
-            kind, _ = _shape(_shape(tp)[1])
+            kind, _ = toml_shape(toml_shape(tp)[1])
         if kind == "table":
             v = _to_toml(v)
         elif kind == "tables":
@@ -1068,7 +1069,7 @@ def _check_comm(c: CommConfig, team: list[str], walk: "_Walk") -> None:
         except ModelError as exc:
             table, _, key = exc.field.partition(".")
             raw = getattr(getattr(obj, table, None), key, None) if key else None
-            raise walk.fail(_join(where, exc.field), exc.problem, raw) from None
+            raise walk.fail(join_path(where, exc.field), exc.problem, raw) from None
 
     def in_team(pattern: str, where: str) -> None:
         for side in parse_link(pattern):
@@ -1121,7 +1122,7 @@ def _old_names(data: dict, walk: "_Walk") -> dict:
     if isinstance(safety, dict) and "separation_m" in safety:
         raise walk.fail("run.near_miss_m", "is the old name of safety.separation_m: give only one",
                         run["near_miss_m"])
-    meta = next(f.metadata for f, _ in _fields(SafetyConfig) if f.name == "separation_m")
+    meta = next(f.metadata for f, _ in schema_fields(SafetyConfig) if f.name == "separation_m")
     value = walk.scalar(float, run["near_miss_m"], "run.near_miss_m", meta)
     moved = {**data, "run": {k: v for k, v in run.items() if k != "near_miss_m"}}
     moved["safety"] = {**(safety if isinstance(safety, dict) else {}), "separation_m": value}
@@ -1241,203 +1242,3 @@ def scenario_to_dict(s: Scenario) -> dict:
 def dump_scenario(s: Scenario, path: str | Path) -> None:
     """Write the resolved scenario as TOML that :func:`load_scenario` reads back equal."""
     Path(path).write_text(tomli_w.dumps(scenario_to_dict(s)), encoding="utf-8")
-
-
-# --------------------------------------------------------------------------- the reference
-
-_INTRO = """\
-# Scenario files
-
-<!-- Generated from the schema in common/config.py by
-     `python -m common.config --reference > docs/scenario.md`; do not edit by hand
-     (tests/test_config.py fails when this file and the schema differ). -->
-
-A scenario is a TOML file; every field has a default, so a file states only what it
-changes (an empty file is the default scenario). `swarmtrack run --scenario FILE` (or a
-built-in name from `experiments/scenarios/`) reads it; command-line options such as
-`--agents` and `--loss` override it, and the run folder's `scenario.toml` is the resolved
-result. A bad file stops the run before anything starts, with one line naming the file,
-the field (`comm.changes[1].loss`: `[i]` is the i-th of an array of tables) and the value,
-and a "did you mean" for a misspelt field:
-
-    default.toml: agents.cout: unknown field (got 4); did you mean 'count'?
-
-The column "default from" says where each default comes from: the thesis (A. Hackbarth,
-2009) with its section and MATLAB file (`x = 10` is main.m's scaling factor), or `ours`
-with the reason. `docs/internals.md` lists where the build departs from the thesis.
-
-Features beyond the plain tables, each shown below with an example: agents started at
-given positions (`start = "list"` with `start_positions_m`), a camera without target
-identities, with missed detections and false alarms (`[agents.camera]`), scripted targets
-(`[[targets.routes]]`), static targets and targets that appear and leave
-(`[[targets.schedule]]`), the target filters and the association of detections without
-identities (`[tracking]`), the cost weights (`[weights]`),
-per-link losses and scheduled changes (`[comm]` `links`, `[[comm.changes]]`), link models
-(bursty loss, delay, range, bandwidth, partitions: `[comm.burst]` and below), scheduled
-process crashes and restarts (`[[crashes]]`) and no-fly zones as rectangles or polygons
-(`[[no_fly_zones]]`).
-
-Space is checked before anything starts, too: a zone polygon needs 3 distinct corners not
-all on one line; a zone must overlap the agents' region; the zones must leave at least one
-cell of it free; a
-listed start must lie inside the region and outside every zone (unless
-`agents.allow_start_in_zone = true`); random starts need room for the team at
-`safety.separation_m` (see `[agents]`). Scripted target routes may cross zones: zones bind
-the agents only.
-
-    lab.toml: agents.start_positions_m[1]: is inside no-fly zone 'airfield' (got [600.0, 1300.0]); set agents.allow_start_in_zone = true to start there on purpose
-
-So are the team and the machine: every agent id in a link pattern (`comm.links`, the
-overrides' `link`, the changes'), a partition or a crash must be one of the team's, and a
-crash step one of the run's (after `--agents` and `--steps` on the command line: the resolved
-scenario is checked, not the file). The maps of the agents' region must fit in this
-machine's available memory (MemAvailable): about {per_cell} bytes per cell for one agent when a
-file is read, times the team size when a run starts (every agent on one machine):
-
-    big.toml: regions[0].grid: the maps of one agent on 100000 x 100000 cells need about {need} bytes ({need_gib:.1f} GiB; {per_cell} bytes per cell and agent), more than the 24429268992 bytes (22.8 GiB) this machine has available (MemAvailable) (got [100000, 100000]); make the grid coarser
-""".format(per_cell=AGENT_BYTES_PER_CELL, need=10 ** 10 * AGENT_BYTES_PER_CELL,
-           need_gib=10 ** 10 * AGENT_BYTES_PER_CELL / 2 ** 30)
-
-# Examples per table (each is a whole scenario file; the tests load every one of them).
-_EXAMPLES = {
-    "run": '[run]\nname = "study"\nsteps = 300\nseed = 7\n',
-    "regions": '[[regions]]\nname = "main"\ncenter_m = [0.0, 1000.0]\nsize_m = [2400.0, 1500.0]\n'
-               'grid = [160, 100]\n',
-    "no_fly_zones": '[[no_fly_zones]]\nname = "airfield"\nkind = "rect"\ncenter_m = [600.0, 1300.0]\n'
-                    'size_m = [240.0, 180.0]\n\n[[no_fly_zones]]\nkind = "polygon"\n'
-                    'vertices_m = [[-900.0, 400.0], [-700.0, 400.0], [-800.0, 600.0]]\n',
-    "agents": '[agents]\ncount = 2\nstart = "list"\nstart_positions_m = [[-500.0, 800.0], [500.0, 800.0]]\n',
-    "agents.camera": '[agents.camera]                     # a real detector: no ids, misses and false alarms\n'
-                     'identities = false\ndetection_probability = 0.9\ndetection_probability_edge = 0.7\n'
-                     'false_alarms_per_footprint = 1.0\n',
-    "safety": '[safety]\nseparation_m = 50.0\n',
-    "targets": '[targets]\ncount = 2\nmode = "scripted"\n\n[[targets.routes]]\n'
-               'waypoints_m = [[-800.0, 500.0], [800.0, 500.0]]\nspeed_mps = 10.0\n\n'
-               '[[targets.routes]]\nwaypoints_m = [[0.0, 400.0], [0.0, 1600.0], [600.0, 1600.0]]\n'
-               'loop = false\n',
-    "targets.schedule": '[targets]\ncount = 3\nmax_speed_mps = [0.0, 10.0]         # target 0 and 2 static\n\n'
-                        '[[targets.schedule]]                # target 1 from step 40 to step 149\n'
-                        'target = 1\nappear_step = 40\nleave_step = 150\n',
-    "tracking": '[tracking]\naccel_sigma_mps2 = 0.1\ndrop_position_sigma_m = 300.0\n'
-                'associator = "jpda"                 # used when agents.camera.identities = false\n'
-                'filter = "imm"\nimm_accel_sigma_mps2 = [0.1, 3.0]\n',
-    "weights": '[weights]\ntarget_attraction = 8.0\nregion_exploration = 0.5\n',
-    "comm": '[comm]\nloss = 0.1                          # every link\n'
-            'links = { "uav_0>*" = 1.0 }         # nothing uav_0 sends arrives\n\n'
-            '[[comm.changes]]                    # from step 100 on\nstep = 100\n'
-            'links = { "*>uav_2" = 1.0 }\n\n[[comm.changes]]\nstep = 150\nloss = 0.0\n'
-            'delay = { steps = 2 }                # and every share from then on 2 steps late\n',
-    "comm.burst": '[comm.burst]                        # Gilbert-Elliott: 20 % lost, in bursts of 5 steps\n'
-                  'mean_loss = 0.2\nburst_steps = 5.0\n',
-    "comm.range": '[comm.range]\nd50_m = 800.0\nwidth_m = 100.0\ncutoff_m = 1200.0\n',
-    "comm.overrides": '[[comm.overrides]]                  # uav_0 hears everyone late\nlink = "*>uav_0"\n'
-                      'delay = { steps = 3, jitter_steps = 2 }\nbandwidth = { bytes_per_step = 20000 }\n',
-    "comm.partitions": '[[comm.partitions]]                 # two halves from step 40, healed at 80\n'
-                       'groups = [["uav_0", "uav_1"], ["uav_2", "uav_3"]]\nfrom_step = 40\nto_step = 80\n',
-    "crashes": '[[crashes]]                         # SIGKILL uav_1\'s process at step 50\n'
-               'agent = "uav_1"\nstep = 50\nrestart_step = 80                   # and start a new one at 80\n',
-}
-
-
-def _type_text(tp: Any, meta: dict) -> str:
-    kind, detail = _shape(tp)
-    if kind == "optional":
-        return _type_text(detail, meta)
-    names = {bool: "boolean", int: "integer", float: "float", str: "string"}
-    return {"scalar": lambda: names.get(detail, "?"),
-            "vector": lambda: "[" + ", ".join(names[a] for a in detail) + "]",
-            "numbers": lambda: "float or [float, ...]",
-            "points": lambda: "[[x, y], ...]",
-            "links": lambda: 'table "sender>receiver" = float',
-            "groups": lambda: "[[string, ...], ...]",
-            "table": lambda: "table", "tables": lambda: "array of tables"}[kind]()
-
-
-def _toml_text(v: Any, kind: str = "") -> str:
-    if kind == "links":
-        return "{ " + ", ".join(f'"{k}" = {x!r}' for k, x in v) + " }" if v else "{}"
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, str):
-        return f'"{v}"'
-    if isinstance(v, tuple):
-        return "[" + ", ".join(_toml_text(e) for e in v) + "]"
-    return repr(v)
-
-
-def _allowed_text(meta: dict) -> str:
-    if "choices" in meta:
-        return ", ".join(f"`{c}`" for c in meta["choices"])
-    parts = [f"{op} {meta[k]}" for k, op in (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<=")) if k in meta]
-    if "min_len" in meta:
-        parts.append(f"at least {meta['min_len']} [x, y]")
-    return ", ".join(parts)
-
-
-def _sections(cls: type, path: str, array: bool) -> list[tuple[str, bool, type, list]]:
-    """``(toml path, is array of tables, class, [(key, field, type)])`` for ``cls`` and below."""
-    own: dict[str, list] = {}
-    below: list = []
-    for f, tp in _fields(cls):
-        kind, detail = _shape(tp)
-        if kind == "table":
-            below += _sections(detail, _join(path, f.name), False)
-        elif kind == "tables":
-            below += _sections(f.metadata.get("form") or detail, _join(path, f.name), True)
-        else:
-            own.setdefault(f.metadata.get("table") or "", []).append((f.name, f, tp))
-    out = [(_join(path, t) if t else path, array, cls, rows) for t, rows in own.items()]
-    return out + below
-
-
-def reference_markdown() -> str:
-    """The field reference of scenario files (``docs/scenario.md``), generated from the schema."""
-    lines = [_INTRO]
-    for path, array, cls, rows in _sections(Scenario, "", False):
-        lines.append(f"## `{'[[' if array else '['}{path}{']]' if array else ']'}`\n")
-        intro = "Top-level settings of the run." if cls is Scenario else " ".join(
-            (cls.__doc__ or "").split())
-        lines.append(intro + ("" if not array else " An array of tables: repeat the header once per entry.")
-                     + "\n")
-        lines.append("| field | type | unit | default | allowed | description | default from |")
-        lines.append("| --- | --- | --- | --- | --- | --- | --- |")
-        for key, f, tp in rows:
-            m = f.metadata
-            if "default_doc" in m:
-                default = m["default_doc"]
-            elif f.default is MISSING:
-                default = "(required)"
-            else:
-                default = f"`{_toml_text(f.default, _shape(tp)[0])}`"
-            cells = [f"`{key}`", _type_text(tp, m), m["unit"], default, _allowed_text(m), m["doc"], m["src"]]
-            lines.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")
-        if path in _EXAMPLES:
-            lines.append(f"\n```toml\n{_EXAMPLES[path]}```")
-        lines.append("")
-    return "\n".join(lines)
-
-
-def main(argv: list[str] | None = None) -> int:
-    import argparse
-
-    p = argparse.ArgumentParser(prog="python -m common.config", allow_abbrev=False,
-                                description="Scenario files: check one, or print the field reference.")
-    p.add_argument("--reference", action="store_true", help="print docs/scenario.md (Markdown)")
-    p.add_argument("file", nargs="?", help="a scenario file to check")
-    args = p.parse_args(argv)
-    if args.reference:
-        sys.stdout.write(reference_markdown())
-        return 0
-    if not args.file:
-        p.error("give --reference or a scenario file")
-
-    def check() -> int:
-        sc = load_scenario(args.file)
-        print(f"{args.file}: ok ({sc.agents.count} agents, {sc.targets.count} targets, {sc.steps} steps)")
-        return 0
-
-    return exit_code_of("python -m common.config", check)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

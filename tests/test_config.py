@@ -15,8 +15,9 @@ import numpy as np
 import pytest
 
 from common import config
-from common.config import (CostWeights, Scenario, ScenarioError, dump_scenario, load_scenario,
-                           parse_scenario, reference_markdown, scenario_to_dict)
+from common.config import (CostWeights, Scenario, ScenarioError, dump_scenario, load_scenario, parse_scenario,
+                           scenario_to_dict)
+from common.scenario_doc import reference_markdown
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT = ROOT / "experiments" / "scenarios" / "default.toml"
@@ -373,7 +374,7 @@ def test_defaults_the_thesis_does_not_give_say_ours(field_name, cls):
 
 def test_reference_is_up_to_date_with_the_schema():
     assert REFERENCE.read_text(encoding="utf-8") == reference_markdown(), (
-        "docs/scenario.md is out of date: run `python -m common.config --reference > docs/scenario.md`")
+        "docs/scenario.md is out of date: run `python -m common.scenario_doc --reference > docs/scenario.md`")
 
 
 def test_reference_names_every_field_and_its_examples_load(tmp_path):
@@ -398,7 +399,7 @@ def test_reference_names_every_field_and_its_examples_load(tmp_path):
 
 @pytest.mark.processes
 def test_reference_command_prints_the_reference():
-    out = subprocess.run([sys.executable, "-m", "common.config", "--reference"], cwd=ROOT, capture_output=True,
+    out = subprocess.run([sys.executable, "-m", "common.scenario_doc", "--reference"], cwd=ROOT, capture_output=True,
                          text=True, check=True).stdout
     assert out == reference_markdown()
 
