@@ -19,7 +19,7 @@ _INTRO = """\
 # Scenario files
 
 <!-- Generated from the schema in common/config.py by
-     `python -m common.config --reference > docs/scenario.md`; do not edit by hand
+     `python -m common.scenario_doc --reference > docs/scenario.md`; do not edit by hand
      (tests/test_config.py fails when this file and the schema differ). -->
 
 A scenario is a TOML file; every field has a default, so a file states only what it
