@@ -1,5 +1,5 @@
-"""Wire format of every mesh message, and the recording file. The only module importing
-msgpack and msgspec.
+"""Wire format of every mesh message (and the msgpack of the recording file's records). The
+only module importing msgpack and msgspec.
 
 Message payloads
 ----------------
@@ -118,20 +118,15 @@ Decoded arrays are writable float64 and own their data, except the table's: its 
 covariances are (disjoint) views of one ``(n, 20)`` float64 array per message, its ids, steps
 and last detection steps rows of one ``(3, n)`` int64 array.
 
-Recording file
---------------
-A stream of msgpack arrays ``[recv_time_s: float, key: str, payload: bytes]``
-(:class:`RecordWriter`, :func:`iter_records`); a truncated tail (killed run) is ignored.
+The recording file (:mod:`common.recording`) is a stream of msgpack values too: its records
+are packed and read here (:func:`pack_record`, :func:`unpack_stream`).
 """
 
 import dataclasses
 import math
 import re
 import sys
-import threading
-import time
-from pathlib import Path
-from typing import Annotated, Any, Callable, Iterator, Literal, Sequence, Union
+from typing import Annotated, Any, BinaryIO, Callable, Iterator, Literal, Sequence, Union
 
 import msgpack
 import msgspec
@@ -172,10 +167,6 @@ SIZE_CAPS: dict[str, int] = {
 }
 MAX_PAYLOAD = max(SIZE_CAPS.values())
 JSON_LIKE_CAP = 1 * MIB
-# a recording holds payloads up to this size (a Truth's cap; a recorder skips and counts larger
-# ones) and keys up to RECORD_KEY_CAP characters: iter_records reads whatever RecordWriter wrote
-RECORD_PAYLOAD_CAP = 8 * MIB
-RECORD_KEY_CAP = 4 * KIB
 
 _MAX_INT = 2 ** 62
 _MAX_DIM = 1 << 20
@@ -1402,96 +1393,26 @@ def unpack_json_like(payload: bytes) -> Any:
         raise DecodeError(f"invalid JSON-like payload: {type(e).__name__}: {e}") from None
 
 
-# ---------------------------------------------------------------- recording file
+# ---------------------------------------------------------------- records of a recording file
 
-class RecordError(ValueError):
-    """A recording that is corrupt (not merely cut short)."""
+def pack_record(recv_time_s: float, key: str, payload: bytes) -> bytes:
+    """One record of a recording file (:mod:`common.recording`): msgpack ``[recv_time_s, key, payload]``."""
+    return msgpack.packb([float(recv_time_s), key, bytes(payload)], use_bin_type=True)
 
 
-class RecordWriter:
-    """Append ``[recv_time_s, key, payload]`` records to a recording file (payloads up to
-    :data:`RECORD_PAYLOAD_CAP` bytes, keys up to :data:`RECORD_KEY_CAP` characters: what
-    :func:`iter_records` reads back).
+def unpack_stream(file: BinaryIO, max_buffer_size: int) -> Iterator[Any]:
+    """The msgpack values of an open binary file, in file order (arrays as lists, strings as
+    str, maps with str keys only), none of more than ``max_buffer_size`` bytes.
 
-    Thread-safe (Zenoh callbacks of different subscribers run on different threads). Data are
-    flushed to the OS at least every ``flush_interval_s`` while writes arrive, and on
-    :meth:`flush` / close; a killed process leaves at most a truncated last record, which
-    :func:`iter_records` ignores. Use as ``with RecordWriter(path) as rec: rec.write(...)``.
+    Stops at the end and at a truncated last value; raises :class:`DecodeError` for corrupt data.
     """
-
-    def __init__(self, path: str | Path, flush_interval_s: float = 0.25):
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.flush_interval_s = float(flush_interval_s)
-        self._lock = threading.Lock()
-        self._file = open(self.path, "wb")
-        self._last_flush = time.monotonic()
-        self.records = 0
-        self.bytes = 0
-
-    def write(self, recv_time_s: float, key: str, payload: bytes) -> None:
-        """Append one record. Raises ValueError for wrong types or a closed writer."""
-        if isinstance(recv_time_s, bool) or not isinstance(recv_time_s, (int, float)):
-            raise ValueError(f"recv_time_s must be a number (got {recv_time_s!r})")
-        if not isinstance(key, str):
-            raise ValueError(f"key must be a str (got {type(key).__name__})")
-        if not isinstance(payload, (bytes, bytearray, memoryview)):
-            raise ValueError(f"payload must be bytes (got {type(payload).__name__})")
-        if len(payload) > RECORD_PAYLOAD_CAP or len(key) > RECORD_KEY_CAP:
-            raise ValueError(f"record on {key[:80]!r}: {len(payload)} bytes (cap {RECORD_PAYLOAD_CAP}), "
-                             f"key of {len(key)} characters (cap {RECORD_KEY_CAP})")
-        record = msgpack.packb([float(recv_time_s), key, bytes(payload)], use_bin_type=True)
-        with self._lock:
-            if self._file is None:
-                raise ValueError(f"recording {self.path} is closed")
-            self._file.write(record)
-            self.records += 1
-            self.bytes += len(record)
-            now = time.monotonic()
-            if now - self._last_flush >= self.flush_interval_s:
-                self._file.flush()
-                self._last_flush = now
-
-    def flush(self) -> None:
-        with self._lock:
-            if self._file is not None:
-                self._file.flush()
-                self._last_flush = time.monotonic()
-
-    def close(self) -> None:
-        with self._lock:
-            if self._file is not None:
-                self._file.close()
-                self._file = None
-
-    def __enter__(self) -> "RecordWriter":
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-
-def iter_records(path: str | Path) -> Iterator[tuple[float, str, bytes]]:
-    """The ``(recv_time_s, key, payload)`` records of a recording, in file order.
-
-    Stops cleanly at a truncated tail; raises :class:`RecordError` for corrupt data.
-    """
-    with open(path, "rb") as f:
-        unpacker = msgpack.Unpacker(f, raw=False, strict_map_key=True, use_list=True,
-                                    max_buffer_size=RECORD_PAYLOAD_CAP + 4 * RECORD_KEY_CAP + 64)
-        index = 0
-        while True:
-            try:
-                record = next(unpacker)
-            except StopIteration:
-                return
-            except msgpack.OutOfData:
-                return
-            except Exception as e:  # noqa: BLE001
-                raise RecordError(f"{path}: record {index} is corrupt: {type(e).__name__}: {e}") from None
-            if (not isinstance(record, list) or len(record) != 3
-                    or isinstance(record[0], bool) or not isinstance(record[0], (int, float))
-                    or not isinstance(record[1], str) or not isinstance(record[2], bytes)):
-                raise RecordError(f"{path}: record {index} is not [recv_time_s, key, payload]")
-            yield float(record[0]), record[1], record[2]
-            index += 1
+    unpacker = msgpack.Unpacker(file, raw=False, strict_map_key=True, use_list=True,
+                                max_buffer_size=max_buffer_size)
+    while True:
+        try:
+            value = next(unpacker)
+        except (StopIteration, msgpack.OutOfData):
+            return
+        except Exception as e:  # noqa: BLE001
+            raise DecodeError(f"{type(e).__name__}: {e}") from None
+        yield value

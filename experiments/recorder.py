@@ -6,7 +6,7 @@ counters used for the progress bar (and sets :attr:`Recorder.progress` on each T
 the launcher's run loop waits on); decoding happens later, off the hot path, in
 :func:`load_records`.
 
-Edges: a payload over ``codec.RECORD_PAYLOAD_CAP`` is skipped from its length (never
+Edges: a payload over ``recording.RECORD_PAYLOAD_CAP`` is skipped from its length (never
 copied) and counted per key kind and key node (``common.edges``, in :attr:`Recorder.edges`,
 which the launcher's map queries count into too); nothing a publisher sends can make the
 recorder fail or write what :func:`load_records` cannot read.
@@ -33,7 +33,7 @@ from typing import Any, NamedTuple
 
 import zenoh
 
-from common import codec, keys
+from common import codec, keys, recording
 from common.edges import UNKNOWN, EdgeCounters, NodeEdges, pack_edges, unpack_edges
 from common.messages import Cmd, Header, Sense, Share, Truth
 
@@ -46,8 +46,8 @@ READER_NODE = "recording"    # what load_records refused
 STAND_IN_PREFIX = "sim_"     # a stand-in vehicle's Truth sender (experiments.sim_vehicle.SIM_PREFIX)
 MERGED_SENDER = "sim"        # the sender of a step's merged stand-in Truth
 _PUT = zenoh.SampleKind.PUT
-_PAYLOAD_CAP = codec.RECORD_PAYLOAD_CAP
-_KEY_CAP = codec.RECORD_KEY_CAP
+_PAYLOAD_CAP = recording.RECORD_PAYLOAD_CAP
+_KEY_CAP = recording.RECORD_KEY_CAP
 # the timing record's fields and their types (launcher.py and twin.py write them)
 TIMING_FIELDS: dict[str, tuple[type, ...]] = {
     "wall_s": (int, float), "steps_per_s": (int, float), "launch_s": (int, float), "killed": (list,),
@@ -63,7 +63,7 @@ class Record(NamedTuple):
     n_bytes: int
 
 
-def write_launcher_record(writer: codec.RecordWriter, t_recv_s: float, key: str, payload: bytes) -> None:
+def write_launcher_record(writer: recording.RecordWriter, t_recv_s: float, key: str, payload: bytes) -> None:
     """Write one of the launcher's own records (``key`` one of ``TIMING_KEY``, ``RECORDER_KEY``)."""
     if not key.startswith(LAUNCHER_PREFIX):
         raise ValueError(f"{key!r} is not a launcher record key ({LAUNCHER_PREFIX}...)")
@@ -76,7 +76,7 @@ class Recorder:
     def __init__(self, session: zenoh.Session, run: str, path: Path):
         self.run = run
         self.path = path
-        self.writer = codec.RecordWriter(path)
+        self.writer = recording.RecordWriter(path)
         self.writer.__enter__()
         self.t0 = time.monotonic()
         self.lock = threading.Lock()
@@ -176,7 +176,7 @@ def load_records(path: Path) -> tuple[list[Record], dict, int]:
     timing: dict = {}
     bad = 0
     refused = EdgeCounters()
-    for t, key, payload in codec.iter_records(path):
+    for t, key, payload in recording.iter_records(path):
         if key.startswith(LAUNCHER_PREFIX):
             try:
                 if key == TIMING_KEY:

@@ -43,7 +43,7 @@ from threadpoolctl import threadpool_limits
 
 from agent.core import cost_terms_of, new_workspace
 from agent.step import AgentState, Inbox, map_snapshot, new_state, step, take_sense
-from common import codec, keys
+from common import codec, keys, recording
 from common.config import Scenario, dump_scenario, load_scenario
 from common.edges import pack_edges
 from experiments.runfolder import new_run_folder
@@ -263,7 +263,7 @@ def run_in_process(opts) -> dict:
         from tqdm import tqdm
         bar = tqdm(total=sc.steps, desc=f"run {opts.run} (in-process)", unit="step", file=sys.stderr)
     last_t = [0.0]
-    with codec.RecordWriter(out / "recording.bin") as writer:
+    with recording.RecordWriter(out / "recording.bin") as writer:
         def record(t: float, key: str, payload: bytes) -> None:
             last_t[0] = t
             writer.write(t, key, payload)

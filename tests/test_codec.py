@@ -1,4 +1,4 @@
-"""Wire format and recording file (common/codec.py).
+"""Wire format (common/codec.py).
 
 The ``msgpack`` package is the oracle of the wire: every payload must read with a plain
 ``msgpack.unpackb``, and payloads built by hand with ``msgpack.packb`` must decode.
@@ -7,7 +7,6 @@ The ``msgpack`` package is the oracle of the wire: every payload must read with 
 import dataclasses
 import math
 import struct
-import threading
 
 import msgpack
 import numpy as np
@@ -878,66 +877,6 @@ def test_json_like_round_trip_and_errors():
         codec.unpack_json_like(_pack({1: 2}))
     with pytest.raises(DecodeError):
         codec.unpack_json_like(b"\xcb" + struct.pack(">d", float("inf")))
-
-
-# ---------------------------------------------------------------- recording
-
-def test_recording_round_trip_from_threads(tmp_path):
-    path = tmp_path / "run" / "recording.bin"
-    payloads = {t: [encode(m) for m in _messages()] for t in range(4)}
-    with codec.RecordWriter(path) as rec:
-        def work(t):
-            for i, p in enumerate(payloads[t]):
-                rec.write(float(t * 100 + i), f"swarmtrack/r/agent/t{t}/share", p)
-        threads = [threading.Thread(target=work, args=(t,)) for t in range(4)]
-        for th in threads:
-            th.start()
-        for th in threads:
-            th.join()
-    records = list(codec.iter_records(path))
-    assert len(records) == sum(len(v) for v in payloads.values())
-    for t in range(4):
-        mine = [r for r in records if r[1] == f"swarmtrack/r/agent/t{t}/share"]
-        assert [r[0] for r in mine] == [float(t * 100 + i) for i in range(len(payloads[t]))]
-        assert [r[2] for r in mine] == payloads[t]
-    with pytest.raises(ValueError, match="closed"):
-        rec.write(0.0, "k", b"")
-
-
-def test_recording_truncated_tail_stops_cleanly(tmp_path):
-    path = tmp_path / "rec.bin"
-    with codec.RecordWriter(path) as rec:
-        for i in range(5):
-            rec.write(float(i), "swarmtrack/r/faults", bytes([i]) * 50)
-    data = path.read_bytes()
-    size = len(data) // 5
-    for cut in range(len(data) + 1):
-        path.write_bytes(data[:cut])
-        records = list(codec.iter_records(path))
-        assert len(records) == cut // size
-        assert [r[0] for r in records] == [float(i) for i in range(cut // size)]
-
-
-def test_recording_corrupt_middle_raises(tmp_path):
-    path = tmp_path / "rec.bin"
-    with codec.RecordWriter(path) as rec:
-        rec.write(1.0, "k", b"abc")
-    path.write_bytes(path.read_bytes() + b"\xc1" + path.read_bytes())
-    with pytest.raises(codec.RecordError, match="record 1"):
-        list(codec.iter_records(path))
-    path.write_bytes(_pack([1.0, 2, b""]))
-    with pytest.raises(codec.RecordError, match="record 0"):
-        list(codec.iter_records(path))
-
-
-def test_record_writer_rejects_bad_arguments(tmp_path):
-    with codec.RecordWriter(tmp_path / "r.bin") as rec:
-        with pytest.raises(ValueError, match="payload"):
-            rec.write(1.0, "k", "text")
-        with pytest.raises(ValueError, match="key"):
-            rec.write(1.0, b"k", b"")
-        with pytest.raises(ValueError, match="recv_time_s"):
-            rec.write("1", "k", b"")
 
 
 def test_peek_step():

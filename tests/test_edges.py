@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from common import codec, keys
+from common import codec, keys, recording
 from common.edges import UNKNOWN, EdgeCounters, NodeEdges, pack_edges, unpack_edges
 from common.messages import Footprint, Header, Sense
 from experiments.cli import main as swarmtrack
@@ -163,8 +163,8 @@ def test_a_recording_with_arbitrary_bytes_under_any_key_replays(clean, tmp_path)
     leaves = ["world/truth", "world/sense/uav_0", "agent/uav_1/share", "agent/uav_2/cmd", "faults", "mission/weights",
               "edges/world", "launcher/timing", "x/y/z", "alive/uav_0"]
     junk_keys = [f"{prefix}/{leaf}" for leaf in leaves] + ["launcher/timing", "launcher/recorder", "launcher/x", "", "?"]
-    original = list(codec.iter_records(out / "recording.bin"))
-    with codec.RecordWriter(out / "recording.bin") as w:
+    original = list(recording.iter_records(out / "recording.bin"))
+    with recording.RecordWriter(out / "recording.bin") as w:
         for i, (t, key, payload) in enumerate(original):
             w.write(t, key, payload)
             if i == 5:
@@ -189,16 +189,16 @@ def test_a_recording_with_arbitrary_bytes_under_any_key_replays(clean, tmp_path)
 
 def test_a_recording_holds_what_its_reader_reads(tmp_path):
     path = tmp_path / "r.bin"
-    with codec.RecordWriter(path) as w:
-        w.write(0.0, "k", b"\x07" * codec.RECORD_PAYLOAD_CAP)
+    with recording.RecordWriter(path) as w:
+        w.write(0.0, "k", b"\x07" * recording.RECORD_PAYLOAD_CAP)
         with pytest.raises(ValueError, match="cap"):
-            w.write(0.0, "k", b"\x07" * (codec.RECORD_PAYLOAD_CAP + 1))
+            w.write(0.0, "k", b"\x07" * (recording.RECORD_PAYLOAD_CAP + 1))
         with pytest.raises(ValueError, match="cap"):
-            w.write(0.0, "k" * (codec.RECORD_KEY_CAP + 1), b"")
-        w.write(1.0, "é" * codec.RECORD_KEY_CAP, b"\x08" * codec.RECORD_PAYLOAD_CAP)
-    got = list(codec.iter_records(path))
-    assert [(t, len(k), len(p)) for t, k, p in got] == [(0.0, 1, codec.RECORD_PAYLOAD_CAP),
-                                                        (1.0, codec.RECORD_KEY_CAP, codec.RECORD_PAYLOAD_CAP)]
+            w.write(0.0, "k" * (recording.RECORD_KEY_CAP + 1), b"")
+        w.write(1.0, "é" * recording.RECORD_KEY_CAP, b"\x08" * recording.RECORD_PAYLOAD_CAP)
+    got = list(recording.iter_records(path))
+    assert [(t, len(k), len(p)) for t, k, p in got] == [(0.0, 1, recording.RECORD_PAYLOAD_CAP),
+                                                        (1.0, recording.RECORD_KEY_CAP, recording.RECORD_PAYLOAD_CAP)]
     records, timing, bad = load_records(path)
     assert timing == {} and bad == 2
 

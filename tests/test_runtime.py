@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 from scipy.stats import binom
 
-from common import codec, keys
+from common import codec, keys, recording
 from common.messages import Footprint, Header, MissionWeights, Sense
 from common.config import load_scenario
 from experiments.launcher import RunContext, RunOptions, launch
@@ -121,7 +121,7 @@ def test_lockstep_stays_exact_while_both_cores_are_busy(tmp_path):
             hog.wait()
     truth_key = keys.truth(out.name)
     truths = [codec.decode(payload, expected_kind="truth")
-              for _, key, payload in codec.iter_records(out / "recording.bin") if key == truth_key]
+              for _, key, payload in recording.iter_records(out / "recording.bin") if key == truth_key]
     assert [t.header.step for t in truths] == list(range(30))
     for t in truths:
         assert len(t.roster) == 6 and t.silent == () and t.lost == (), (t.header.step, t.roster, t.silent, t.lost)

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common import codec, keys
+from common import codec, keys, recording
 from common.edges import UNKNOWN
 from common import session as ms
 from common.messages import Cmd, FaultChange, Footprint, Header, MissionWeights, Sense, Share, TrackTable
@@ -307,7 +307,7 @@ def test_forged_messages_with_a_peers_certificate_reach_no_receiver(forged, secu
     summary, out, sent, fleet = forged
     clean, clean_out, _ = secure
     assert FORGE_AT_STEP <= sent["step"] < STEPS - 5, sent
-    recorded = list(codec.iter_records(out / "recording.bin"))
+    recorded = list(recording.iter_records(out / "recording.bin"))
     marked = [(key, payload) for _, key, payload in recorded if _marked(payload)]
     # the forger's session was up and routed: its control payload on its own key is recorded ...
     assert marked == [(keys.share(out.name, "uav_1"), CONTROL)], marked

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common import codec, keys
+from common import codec, keys, recording
 from common.config import Crash, load_scenario
 from common.edges import unpack_edges
 from experiments.cli import main as swarmtrack
@@ -63,7 +63,7 @@ def without_timing(summary: dict) -> dict:
 def payloads(out: Path) -> Counter:
     """Every recorded (key without the run prefix, payload) but the timing record."""
     prefix = keys.run_prefix(out.name)
-    return Counter((key.removeprefix(prefix), p) for _, key, p in codec.iter_records(out / "recording.bin")
+    return Counter((key.removeprefix(prefix), p) for _, key, p in recording.iter_records(out / "recording.bin")
                    if not key.endswith(TIMING_KEY_SUFFIX))
 
 
@@ -132,11 +132,11 @@ def test_the_twin_is_reproducible_seeded_and_decodable(tmp_path):
     assert (out_a / "metrics.csv").read_bytes() != (out_c / "metrics.csv").read_bytes()
     assert first["map_digests"] != other["map_digests"]
     # the same receive times too: the twin's recording is a function of the seed
-    assert [(t, p) for t, k, p in codec.iter_records(out_a / "recording.bin") if not k.endswith(TIMING_KEY_SUFFIX)] \
-        == [(t, p) for t, k, p in codec.iter_records(out_b / "recording.bin") if not k.endswith(TIMING_KEY_SUFFIX)]
+    assert [(t, p) for t, k, p in recording.iter_records(out_a / "recording.bin") if not k.endswith(TIMING_KEY_SUFFIX)] \
+        == [(t, p) for t, k, p in recording.iter_records(out_b / "recording.bin") if not k.endswith(TIMING_KEY_SUFFIX)]
     kinds = Counter()
     timing = None
-    for _, key, payload in codec.iter_records(out_a / "recording.bin"):
+    for _, key, payload in recording.iter_records(out_a / "recording.bin"):
         if key == TIMING_KEY:  # the launcher's own record, outside the run's key space
             timing = codec.unpack_json_like(payload)
             continue
