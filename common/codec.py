@@ -77,7 +77,8 @@ patterns (:func:`common.faults.parse_link`), ``map_step <= step``.
 :func:`decode_many` decodes a batch (a node's drained shares of one step) to exactly what
 :func:`decode` gives for each payload, message or DecodeError, returned in a list: the Shares'
 value checks (finite track rows and summaries, positive definite covariances, track steps
->= 0) run once over the batch, and a payload that fails any check takes decode's path alone.
+>= 0) run once over the batch, by the function decode runs on one share (``_share_values``),
+and a payload that fails any other check takes decode's path alone.
 
 What decode returns is TRUSTED by nodes and cores (nothing validates it again). The contract:
 
@@ -403,14 +404,27 @@ def _sorted_ids(ids: list[str], what: str) -> None:
         raise DecodeError(why)
 
 
+def _grid_refusal(g: _GridW, what: str, dtypes: tuple[str, ...]) -> str | None:
+    """Why a grid is refused for its dtype or its size (the checks before its values), or None."""
+    if g.dtype not in dtypes:
+        return f"{what}: dtype {g.dtype!r} not one of {dtypes}"
+    if len(g.data) != g.rows * g.cols * _DTYPES[g.dtype].itemsize:
+        return f"{what}: {len(g.data)} bytes for {g.rows} x {g.cols} {g.dtype}"
+    return None
+
+
+def _grid_array(g: _GridW) -> np.ndarray:
+    """The values of a grid that passed :func:`_grid_refusal`, float64 ``(rows, cols)``, its own."""
+    return np.frombuffer(g.data, _DTYPES[g.dtype]).reshape(g.rows, g.cols).astype(np.float64)
+
+
 def _grid(g: _GridW, what: str, dtypes: tuple[str, ...]) -> np.ndarray:
     """A grid as a finite float64 ``(rows, cols)`` array of its own."""
-    if g.dtype not in dtypes:
-        raise DecodeError(f"{what}: dtype {g.dtype!r} not one of {dtypes}")
+    why = _grid_refusal(g, what, dtypes)
+    if why is not None:
+        raise DecodeError(why)
     dtype = _DTYPES[g.dtype]
-    if len(g.data) != g.rows * g.cols * dtype.itemsize:
-        raise DecodeError(f"{what}: {len(g.data)} bytes for {g.rows} x {g.cols} {g.dtype}")
-    arr = np.frombuffer(g.data, dtype).reshape(g.rows, g.cols).astype(np.float64)
+    arr = _grid_array(g)
     # a float64 sum of float16/32 values cannot overflow: it is finite iff every value is
     if not (math.isfinite(np.add.reduce(arr, None)) if dtype.itemsize < 8 else np.isfinite(arr).all()):
         raise DecodeError(f"{what}: contains NaN or inf")
@@ -431,7 +445,7 @@ def _track_rows(xp: bytes, n: int) -> np.ndarray:
 def _rows_valid(rows: np.ndarray) -> str | None:
     """Why track rows ``(n, 20)`` (n >= 1) are refused, or None: a value not finite, or a
     covariance not positive definite with a margin (LAPACK's Cholesky decides, run only on the
-    rows :func:`_surely_cholesky` cannot vouch for; :func:`_rows_valid_lapack` runs it on all)."""
+    rows :func:`_surely_cholesky` cannot vouch for; the tests' reference runs it on all)."""
     # float32 values: as in _grid; every wire value is in a row
     if not math.isfinite(np.add.reduce(rows, None)):
         return "trk.xp: contains NaN or inf"
@@ -439,13 +453,6 @@ def _rows_valid(rows: np.ndarray) -> str | None:
         return _cholesky_refusal(rows)
     doubtful = np.flatnonzero(~_surely_cholesky(rows))
     return None if doubtful.size == 0 else _cholesky_refusal(rows[doubtful])
-
-
-def _rows_valid_lapack(rows: np.ndarray) -> str | None:
-    """:func:`_rows_valid` with LAPACK's Cholesky on every row (the reference it is tested against)."""
-    if not math.isfinite(np.add.reduce(rows, None)):
-        return "trk.xp: contains NaN or inf"
-    return _cholesky_refusal(rows)
 
 
 # the upper triangle of P in a row [x (4), P row-major (16)]: P00 P01 P02 P03 P11 P12 P13 P22 P23 P33
@@ -514,26 +521,6 @@ def _table(columns: np.ndarray, rows: np.ndarray) -> TrackTable:
     return _Table(columns[0], columns[1], columns[2], rows[:, :4], rows[:, 4:].reshape(-1, 4, 4))
 
 
-def _tracks(t: _TracksW, step: int) -> TrackTable:
-    """The tracks (:func:`_track_shape` passed) as a table, built from the wire arrays (no
-    object per track): its states and covariances are views of one ``(n, 20)`` float64 array
-    of rows ``[x (4), P (16)]``."""
-    n = len(t.ids)
-    if n == 0:
-        return _empty_table()
-    # track step = header step - age, last detection step = track step - since (all < 2**62)
-    steps = [step - a for a in t.age]
-    lasts = [s - d for s, d in zip(steps, t.since)]
-    if min(lasts) < 0:
-        raise DecodeError("trk: a track or last detection step < 0")
-    columns = np.array((t.ids, steps, lasts), dtype=np.int64)
-    rows = _track_rows(t.xp, n)
-    why = _rows_valid(rows)
-    if why is not None:
-        raise DecodeError(why)
-    return _table(columns, rows)
-
-
 def _duplicate_keys(det: list[_DetectionW]) -> str | None:
     """Why detections are refused (two of one key), or None: keys unique, target ids among the
     identified, indices among the others (``Detection.key``), so that every detection of a
@@ -583,7 +570,92 @@ def _check_share(w: _ShareW) -> tuple:
     why = _share_refusal(w)
     if why is not None:
         raise DecodeError(why)
-    return _tracks(w.trk, w.step), _grid(w.summary, "summary", ("f2", "f4"))
+    t = w.trk
+    columns = np.array((t.ids, t.age, t.since), dtype=np.int64) if t.ids else _NO_COLUMNS
+    values = _share_values([w], [len(t.ids)], columns)[0]
+    if isinstance(values, str):
+        raise DecodeError(values)
+    return values
+
+
+_NO_COLUMNS = np.empty((3, 0), np.int64)  # of a share without tracks (read, never written)
+_SUMMARY_DTYPES = ("f2", "f4")
+
+
+def _share_values(shares: list, counts: list, columns: np.ndarray, skip: frozenset | set = frozenset()) -> list:
+    """The values of wire shares that passed :func:`_share_refusal` (but for the positions in
+    ``skip``), checked over all of them at once (:func:`decode` checks one, :func:`decode_many`
+    a step's): per share its ``(tracks, summary)`` for :func:`_share_of`, or why it is refused,
+    the first of: a track or last detection step < 0, track rows not finite or a covariance not
+    positive definite, a summary of another dtype or size, or not finite; None for those in ``skip``.
+
+    ``counts``: the number of tracks of each share; ``columns``: int64 ``(3, sum(counts))``,
+    the shares' ids, ages and since one after the other (overwritten; the table's own when one
+    share has tracks). A table's states and covariances are views of one ``(n, 20)`` float64
+    array of rows ``[x (4), P (16)]`` of its own, its ids, steps and last detection steps rows
+    of one ``(3, n)`` int64 array (no object per track)."""
+    why: dict[int, str] = {}
+    with_tracks = [j for j, n in enumerate(counts) if n]
+    start = [0]
+    for j in with_tracks:
+        start.append(start[-1] + counts[j])
+    rows = None
+    if with_tracks:
+        steps = shares[with_tracks[0]].step if len(with_tracks) == 1 else np.repeat(
+            np.array([shares[j].step for j in with_tracks], dtype=np.int64), np.diff(start))
+        # track step = header step - age, last detection step = track step - since (all < 2**62)
+        np.subtract(steps, columns[1], out=columns[1])
+        np.subtract(columns[1], columns[2], out=columns[2])
+        if np.minimum.reduce(columns[2]) < 0:
+            for m in set(np.searchsorted(start, np.flatnonzero(columns[2] < 0), side="right").tolist()):
+                why[with_tracks[m - 1]] = "trk: a track or last detection step < 0"
+        rows = _track_rows(b"".join([shares[j].trk.xp for j in with_tracks]), start[-1])
+        for m, why_rows in _refused_rows(rows, start, 0, len(with_tracks)):
+            why.setdefault(with_tracks[m], why_rows)
+    summaries: dict[int, np.ndarray] = {}
+    for j, w in enumerate(shares):
+        if j not in why and j not in skip:
+            why_grid = _grid_refusal(w.summary, "summary", _SUMMARY_DTYPES)
+            if why_grid is None:
+                summaries[j] = _grid_array(w.summary)
+            else:
+                why[j] = why_grid
+    # a float64 sum of float16/32 values cannot overflow: it is finite iff every value is
+    if summaries and not math.isfinite(np.add.reduce(
+            np.concatenate([a.ravel() for a in summaries.values()]) if len(summaries) > 1
+            else next(iter(summaries.values())), None)):
+        why.update((j, "summary: contains NaN or inf") for j, a in summaries.items()
+                   if not math.isfinite(np.add.reduce(a, None)))
+    out: list = []
+    at = {j: m for m, j in enumerate(with_tracks)}
+    for j in range(len(shares)):
+        if j in skip:
+            out.append(None)
+        elif j in why:
+            out.append(why[j])
+        else:
+            m = at.get(j)
+            if m is None:
+                table = _empty_table()
+            elif len(with_tracks) == 1:
+                table = _table(columns, rows)
+            else:
+                a, b = start[m], start[m + 1]
+                table = _table(columns[:, a:b].copy(), rows[a:b].copy())
+            out.append((table, summaries[j]))
+    return out
+
+
+def _refused_rows(rows: np.ndarray, start: list, lo: int, hi: int) -> list:
+    """``(m, why)`` of the shares ``lo <= m < hi`` whose track rows, ``rows[start[m]:start[m + 1]]``,
+    :func:`_rows_valid` refuses (bisecting a failing range)."""
+    why = _rows_valid(rows[start[lo]:start[hi]])
+    if why is None:
+        return []
+    if hi - lo == 1:
+        return [(lo, why)]
+    mid = (lo + hi) // 2
+    return _refused_rows(rows, start, lo, mid) + _refused_rows(rows, start, mid, hi)
 
 
 def _check_nothing(w: Any) -> None:
@@ -1105,12 +1177,12 @@ def decode_many(payloads: Sequence[bytes], expected_kind: str | None = None) -> 
     (returned, not raised; nothing else escapes).
 
     The same messages and errors as ``[decode(p, expected_kind) for p in payloads]``, but the
-    Shares' track columns and float checks (finite track rows and summaries, positive definite
-    covariances, unique ids, track steps >= 0) run once over the whole batch: one array of
-    every track. A Share whose tracks fail them, or that fails any other check, takes
-    :func:`decode`'s own path, alone (a batch whose rows fail is bisected to find whose): one
-    malformed payload changes nothing for the others. A Share's table owns its arrays as with
-    :func:`decode` (copied out of the batch's).
+    Shares' track columns and value checks (:func:`_share_values`, decode's own: finite track
+    rows and summaries, positive definite covariances, track steps >= 0) run once over the
+    whole batch, one array of every track, and their unique ids on the packed columns. A Share
+    that fails any other check takes :func:`decode`'s path, alone; a batch whose rows fail is
+    bisected to find whose: one malformed payload changes nothing for the others. A Share's
+    table owns its arrays as with :func:`decode` (copied out of the batch's).
     """
     if not (expected_kind is None or (isinstance(expected_kind, str) and expected_kind == "share")):
         return [_decoded(p, expected_kind) for p in payloads]
@@ -1119,28 +1191,25 @@ def decode_many(payloads: Sequence[bytes], expected_kind: str | None = None) -> 
     packed = []  # (index, wire share, ids, ages, since: the packed bytes of lists of fixints)
     listed = []  # (index, wire share): shares with larger ints in their track columns
     for i, payload in enumerate(payloads):
-        # a Share within its cap that passes every check but those of its values is batched;
-        # anything else goes decode's way (which also says why)
+        # a Share within its cap that passes every check but those of its values and its ids'
+        # uniqueness is batched; anything else goes decode's way (which also says why)
         w = None
         if isinstance(payload, (bytes, bytearray, memoryview)) and len(payload) <= cap:
             try:
                 w = _BATCH_DECODER.decode(payload)
             except Exception:  # noqa: BLE001 - decode says why
                 pass
-        if type(w) is _ShareBatchW:
-            g = w.summary
-            if (g.dtype != "f8" and len(g.data) == g.rows * g.cols * _DTYPES[g.dtype].itemsize
-                    and _share_head_refusal(w) is None):
-                t = w.trk
-                ids, age, since = _fixints(t.ids), _fixints(t.age), _fixints(t.since)
-                if ids is not None and age is not None and since is not None:
-                    n = len(ids)
-                    if len(age) == n and len(since) == n and len(t.xp) == 56 * n:
-                        packed.append((i, w, ids, age, since))
-                        continue
-                else:
-                    listed.append(i)
+        if type(w) is _ShareBatchW and _share_head_refusal(w) is None:
+            t = w.trk
+            ids, age, since = _fixints(t.ids), _fixints(t.age), _fixints(t.since)
+            if ids is not None and age is not None and since is not None:
+                n = len(ids)
+                if len(age) == n and len(since) == n and len(t.xp) == 56 * n:
+                    packed.append((i, w, ids, age, since))
                     continue
+            else:
+                listed.append(i)
+                continue
         out[i] = _decoded(payload, expected_kind)
     if packed:
         # the batch's columns, ids then ages then since: a (3, total) array of the packed bytes;
@@ -1157,9 +1226,9 @@ def decode_many(payloads: Sequence[bytes], expected_kind: str | None = None) -> 
         if packed:
             shares = [p[1] for p in packed]
             counts = [len(p[2]) for p in packed]
-            bad = _duplicate_ids(columns[0], counts, [p[2] for p in packed])
+            duplicated = _duplicate_ids(columns[0], counts, [p[2] for p in packed])
             _place(out, payloads, expected_kind, [p[0] for p in packed], shares,
-                   _batch_tables(shares, counts, columns.astype(np.int64), bad))
+                   _share_values(shares, counts, columns.astype(np.int64), duplicated))
     if listed:
         listed.sort()
         indices, shares = [], []
@@ -1178,7 +1247,7 @@ def decode_many(payloads: Sequence[bytes], expected_kind: str | None = None) -> 
             counts = [len(w.trk.ids) for w in shares]
             columns = np.array(([v for w in shares for v in w.trk.ids], [v for w in shares for v in w.trk.age],
                                 [v for w in shares for v in w.trk.since]), dtype=np.int64).reshape(3, -1)
-            _place(out, payloads, expected_kind, indices, shares, _batch_tables(shares, counts, columns, set()))
+            _place(out, payloads, expected_kind, indices, shares, _share_values(shares, counts, columns))
     return out
 
 
@@ -1232,75 +1301,16 @@ def _duplicate_ids(ids: np.ndarray, counts: list, packed_ids: list) -> set:
 
 
 def _place(out: list, payloads: Sequence, expected_kind: str | None, indices: list, shares: list,
-           tables: list) -> None:
-    """Fill ``out`` at ``indices`` with the shares built on their tables (decode's own outcome
-    for a share whose table is None)."""
-    for i, w, table in zip(indices, shares, tables):
-        if table is None:
+           values: list) -> None:
+    """Fill ``out`` at ``indices`` with the shares of their :func:`_share_values`: the message,
+    the DecodeError of its refusal, or decode's own outcome (None: values not checked)."""
+    for i, w, v in zip(indices, shares, values):
+        if v is None:
             out[i] = _decoded(payloads[i], expected_kind)
+        elif isinstance(v, str):
+            out[i] = DecodeError(v)
         else:
-            g = w.summary
-            summary = np.frombuffer(g.data, _DTYPES[g.dtype]).reshape(g.rows, g.cols).astype(np.float64)
-            out[i] = _share_of(w, (table, summary))
-
-
-# the exponent bits of a float16 / float32: all set in NaN and inf only
-_NONFINITE_BITS = {"f2": (np.dtype("<u2"), 0x7C00), "f4": (np.dtype("<u4"), 0x7F800000)}
-
-
-def _nonfinite(data: bytes, dtype: str) -> bool:
-    """Whether little-endian float16 / float32 ``data`` hold a NaN or inf."""
-    bits, exponent = _NONFINITE_BITS[dtype]
-    return bool((np.frombuffer(data, bits) & exponent == exponent).any())
-
-
-def _batch_tables(shares: list, counts: list, columns: np.ndarray, bad: set) -> list:
-    """The track tables of wire shares that passed :func:`_share_refusal` (but for the
-    positions in ``bad``), with their values checked over all of them at once (None for a
-    share whose values :func:`decode` refuses: a track step < 0, track rows not finite or not
-    positive definite, a summary not finite; and for those in ``bad``).
-
-    ``counts``: the number of tracks of each share; ``columns``: int64 ``(3, sum(counts))``,
-    the shares' ids, ages and since one after the other (overwritten)."""
-    bad = set(bad)
-    for dtype in ("f2", "f4"):
-        members = [j for j, w in enumerate(shares) if w.summary.dtype == dtype]
-        if members and _nonfinite(b"".join([shares[j].summary.data for j in members]), dtype):
-            bad.update(j for j in members if _nonfinite(shares[j].summary.data, dtype))
-    tables: list = [None] * len(shares)
-    with_tracks, start = [], [0]
-    for j, n in enumerate(counts):
-        if n:
-            with_tracks.append(j)
-            start.append(start[-1] + n)
-        elif j not in bad:
-            tables[j] = _empty_table()
-    if not with_tracks:
-        return tables
-    steps = np.array([shares[j].step for j in with_tracks], dtype=np.int64)
-    # track step = header step - age, last detection step = track step - since (all < 2**62)
-    np.subtract(np.repeat(steps, np.diff(start)), columns[1], out=columns[1])
-    np.subtract(columns[1], columns[2], out=columns[2])
-    negative = np.flatnonzero(columns[2] < 0)
-    if negative.size:
-        bad.update(with_tracks[m] for m in np.searchsorted(start, negative, side="right") - 1)
-    rows = _track_rows(b"".join([shares[j].trk.xp for j in with_tracks]), start[-1])
-
-    def failing(lo: int, hi: int) -> list:
-        """Of ``with_tracks[lo:hi]``, those whose rows fail (bisecting a failing range)."""
-        if _rows_valid(rows[start[lo]:start[hi]]) is None:
-            return []
-        if hi - lo == 1:
-            return [with_tracks[lo]]
-        mid = (lo + hi) // 2
-        return failing(lo, mid) + failing(mid, hi)
-
-    bad.update(failing(0, len(with_tracks)))
-    for m, j in enumerate(with_tracks):
-        if j not in bad:
-            a, b = start[m], start[m + 1]
-            tables[j] = _table(columns[:, a:b].copy(), rows[a:b].copy())
-    return tables
+            out[i] = _share_of(w, v)
 
 
 class _StepOnly(Struct):

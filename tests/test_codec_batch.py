@@ -18,6 +18,7 @@ from hypothesis import strategies as st
 from common import codec
 from common.codec import DecodeError, decode, decode_many, encode
 from common.messages import UNKNOWN_TARGET, Footprint, TrackTable
+from reference.codec_reference import rows_valid_lapack
 from test_codec import _POOL, _det, _messages, _paths, _share, assert_same
 
 
@@ -288,7 +289,7 @@ def test_the_quick_positive_definiteness_test_decides_as_lapack():
     rng = np.random.default_rng(14)
     rows = _covariance_rows(rng, 4000)
     sure = codec._surely_cholesky(rows)
-    lapack = np.array([codec._rows_valid_lapack(rows[i:i + 1]) is None for i in range(len(rows))])
+    lapack = np.array([rows_valid_lapack(rows[i:i + 1]) is None for i in range(len(rows))])
     assert not (sure & ~lapack).any()
     assert sure.sum() > 300 and (~lapack).sum() > 1000 and (lapack & ~sure).sum() > 300
     for lo in range(0, len(rows), 500):

@@ -193,6 +193,8 @@ def test_numeric_core_is_pure(rel):
 
 
 def test_only_the_codec_imports_msgpack_or_msgspec_and_only_the_session_module_opens_sessions():
+    # the one codec module (rule 4): the recording file and the small dict payloads go through it too
+    assert {"msgpack", "msgspec"} <= imported_modules((ROOT / "common" / "codec.py").read_text())
     for package in PACKAGES:
         for path in sources(package):
             rel = path.relative_to(ROOT).as_posix()
