@@ -612,7 +612,7 @@ def _share_values(shares: list, counts: list, columns: np.ndarray, skip: frozens
         rows = _track_rows(b"".join([shares[j].trk.xp for j in with_tracks]), start[-1])
         for m, why_rows in _refused_rows(rows, start, 0, len(with_tracks)):
             why.setdefault(with_tracks[m], why_rows)
-    summaries: dict[int, np.ndarray] = {}
+    summaries: dict[int, np.ndarray] = {}  # of the shares not refused so far (nor skipped)
     for j, w in enumerate(shares):
         if j not in why and j not in skip:
             why_grid = _grid_refusal(w.summary, "summary", _SUMMARY_DTYPES)
@@ -624,25 +624,21 @@ def _share_values(shares: list, counts: list, columns: np.ndarray, skip: frozens
     if summaries and not math.isfinite(np.add.reduce(
             np.concatenate([a.ravel() for a in summaries.values()]) if len(summaries) > 1
             else next(iter(summaries.values())), None)):
-        why.update((j, "summary: contains NaN or inf") for j, a in summaries.items()
-                   if not math.isfinite(np.add.reduce(a, None)))
-    out: list = []
-    at = {j: m for m, j in enumerate(with_tracks)}
-    for j in range(len(shares)):
-        if j in skip:
-            out.append(None)
-        elif j in why:
-            out.append(why[j])
-        else:
-            m = at.get(j)
-            if m is None:
-                table = _empty_table()
-            elif len(with_tracks) == 1:
-                table = _table(columns, rows)
+        for j, a in list(summaries.items()):
+            if not math.isfinite(np.add.reduce(a, None)):
+                why[j] = "summary: contains NaN or inf"
+                del summaries[j]
+    out: list = [None if j in skip else why.get(j) for j in range(len(shares))]
+    for m, j in enumerate(with_tracks):
+        if j in summaries:
+            if len(with_tracks) == 1:
+                out[j] = (_table(columns, rows), summaries[j])
             else:
                 a, b = start[m], start[m + 1]
-                table = _table(columns[:, a:b].copy(), rows[a:b].copy())
-            out.append((table, summaries[j]))
+                out[j] = (_table(columns[:, a:b].copy(), rows[a:b].copy()), summaries[j])
+    for j, summary in summaries.items():
+        if out[j] is None:  # no tracks
+            out[j] = (_empty_table(), summary)
     return out
 
 
