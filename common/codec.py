@@ -127,6 +127,7 @@ import dataclasses
 import math
 import re
 import sys
+from itertools import accumulate
 from typing import Annotated, Any, BinaryIO, Callable, Iterator, Literal, Sequence, Union
 
 import msgpack
@@ -594,11 +595,9 @@ def _share_values(shares: list, counts: list, columns: np.ndarray, skip: frozens
     share has tracks). A table's states and covariances are views of one ``(n, 20)`` float64
     array of rows ``[x (4), P (16)]`` of its own, its ids, steps and last detection steps rows
     of one ``(3, n)`` int64 array (no object per track)."""
-    why: dict[int, str] = {}
+    out: list = [None] * len(shares)  # why each share is refused, until its values replace None
     with_tracks = [j for j, n in enumerate(counts) if n]
-    start = [0]
-    for j in with_tracks:
-        start.append(start[-1] + counts[j])
+    start = [0, *accumulate([counts[j] for j in with_tracks])]
     rows = None
     if with_tracks:
         steps = shares[with_tracks[0]].step if len(with_tracks) == 1 else np.repeat(
@@ -608,37 +607,38 @@ def _share_values(shares: list, counts: list, columns: np.ndarray, skip: frozens
         np.subtract(columns[1], columns[2], out=columns[2])
         if np.minimum.reduce(columns[2]) < 0:
             for m in set(np.searchsorted(start, np.flatnonzero(columns[2] < 0), side="right").tolist()):
-                why[with_tracks[m - 1]] = "trk: a track or last detection step < 0"
+                out[with_tracks[m - 1]] = "trk: a track or last detection step < 0"
         rows = _track_rows(b"".join([shares[j].trk.xp for j in with_tracks]), start[-1])
-        for m, why_rows in _refused_rows(rows, start, 0, len(with_tracks)):
-            why.setdefault(with_tracks[m], why_rows)
-    summaries: dict[int, np.ndarray] = {}  # of the shares not refused so far (nor skipped)
+        for m, why in _refused_rows(rows, start, 0, len(with_tracks)):
+            if out[with_tracks[m]] is None:
+                out[with_tracks[m]] = why
+    summaries = {}  # of the shares not refused so far (nor skipped)
     for j, w in enumerate(shares):
-        if j not in why and j not in skip:
-            why_grid = _grid_refusal(w.summary, "summary", _SUMMARY_DTYPES)
-            if why_grid is None:
+        if out[j] is None and j not in skip:
+            why = _grid_refusal(w.summary, "summary", _SUMMARY_DTYPES)
+            if why is None:
                 summaries[j] = _grid_array(w.summary)
             else:
-                why[j] = why_grid
+                out[j] = why
     # a float64 sum of float16/32 values cannot overflow: it is finite iff every value is
     if summaries and not math.isfinite(np.add.reduce(
             np.concatenate([a.ravel() for a in summaries.values()]) if len(summaries) > 1
             else next(iter(summaries.values())), None)):
         for j, a in list(summaries.items()):
             if not math.isfinite(np.add.reduce(a, None)):
-                why[j] = "summary: contains NaN or inf"
+                out[j] = "summary: contains NaN or inf"
                 del summaries[j]
-    out: list = [None if j in skip else why.get(j) for j in range(len(shares))]
     for m, j in enumerate(with_tracks):
         if j in summaries:
             if len(with_tracks) == 1:
-                out[j] = (_table(columns, rows), summaries[j])
+                out[j] = (_table(columns, rows), summaries.pop(j))
             else:
                 a, b = start[m], start[m + 1]
-                out[j] = (_table(columns[:, a:b].copy(), rows[a:b].copy()), summaries[j])
-    for j, summary in summaries.items():
-        if out[j] is None:  # no tracks
-            out[j] = (_empty_table(), summary)
+                out[j] = (_table(columns[:, a:b].copy(), rows[a:b].copy()), summaries.pop(j))
+    for j, summary in summaries.items():  # the accepted shares without tracks
+        out[j] = (_empty_table(), summary)
+    for j in skip:  # their rows were checked with the others': whatever that found is decode's to say
+        out[j] = None
     return out
 
 
