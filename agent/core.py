@@ -74,12 +74,11 @@ from agent.control import route
 from agent.control import safety
 from agent.tracking import tracker
 from agent.tracking import kalman as tracking
-from agent.control.controller import BaseMap, Workspace
+from agent.control.controller import BaseMap, Maps, Own, Peer, PlanConfig, Target, Workspace
 from agent.knowledge import KnowledgeMap
 from agent.tracking.tracker import TrackerState
 from agent.tracking.kalman import TrackBank
-from common.config import (CameraConfig, ControllerGains, CostWeights, KnowledgeConfig, RegionConfig, Scenario,
-                           TrackingConfig)
+from common.config import CameraConfig, KnowledgeConfig, RegionConfig, Scenario, TrackingConfig
 from common.messages import HELD_WINDOW_STEPS, Cmd, Footprint, Header, LinkStats, Sense, Share, TrackTable
 from common.motion import MotionLimits, WallMode
 from common.records import build, evolve
@@ -93,7 +92,9 @@ SUMMARY_BLOCKS = (16, 10)
 
 @dataclass(frozen=True)
 class AgentParams:
-    """What an agent takes from the scenario."""
+    """What an agent takes from the scenario (:func:`params_of`; no field has a default of its
+    own: the defaults are the scenario schema's). ``planner``: the controller's weights, gains
+    and the rest of its parameters, built once."""
 
     agent_id: str
     dt_s: float
@@ -102,12 +103,11 @@ class AgentParams:
     camera: CameraConfig
     knowledge: KnowledgeConfig
     tracking: TrackingConfig
-    gains: ControllerGains
-    weights: CostWeights
-    separation_m: float = 30.0
-    peer_max_speed_mps: tuple[tuple[str, float], ...] = ()
-    retransmit_steps: int = 0
-    repair: bool = False
+    planner: PlanConfig
+    separation_m: float
+    peer_max_speed_mps: tuple[tuple[str, float], ...]
+    retransmit_steps: int
+    repair: bool
 
 
 @dataclass(frozen=True)
@@ -264,8 +264,10 @@ def params_of(agent_id: str, scenario: Scenario) -> AgentParams:
                           walls=WallMode(a.walls), bounds_m=region.to_grid().bounds_m)
     speeds = tuple((aid, a.speed_of(i)) for i, aid in enumerate(scenario.agent_ids()) if aid != agent_id)
     return AgentParams(agent_id=agent_id, dt_s=scenario.dt_s, region=region, limits=limits, camera=a.camera,
-                       knowledge=scenario.knowledge, tracking=scenario.tracking, gains=scenario.controller,
-                       weights=scenario.weights, separation_m=scenario.safety.separation_m,
+                       knowledge=scenario.knowledge, tracking=scenario.tracking,
+                       planner=controller.plan_config(scenario.weights, scenario.controller, scenario.dt_s,
+                                                      scenario.tracking, a.camera),
+                       separation_m=scenario.safety.separation_m,
                        peer_max_speed_mps=speeds, retransmit_steps=scenario.comm.retransmit_steps,
                        repair=scenario.comm.repair)
 
@@ -299,7 +301,8 @@ def with_weights(core: AgentCore, weights: Mapping[str, float]) -> AgentCore:
     decode contract of ``MissionWeights``).
     """
     changes = {name: float(value) for name, value in weights.items()}
-    return replace(core, params=replace(core.params, weights=replace(core.params.weights, **changes)))
+    p = core.params
+    return replace(core, params=replace(p, planner=replace(p.planner, weights=replace(p.planner.weights, **changes))))
 
 
 def with_recovered_map(core: AgentCore, values, map_step: int) -> AgentCore:
@@ -336,7 +339,7 @@ def with_recovered_map(core: AgentCore, values, map_step: int) -> AgentCore:
 # --------------------------------------------------------------------------- the step
 
 
-def _consolidate(core: AgentCore, kmap: KnowledgeMap, footprints: list[Footprint], k: int, reference: bool
+def _consolidate(core: AgentCore, kmap: KnowledgeMap, footprints: list[Footprint], k: int
                  ) -> tuple[KnowledgeMap, dict, list[Footprint], int, int, int]:
     """Advance the map to ``k - 1`` with the footprints of the steps it does not hold yet, and
     add those of steps it holds but never had, exactly (``knowledge.add_late``).
@@ -365,13 +368,12 @@ def _consolidate(core: AgentCore, kmap: KnowledgeMap, footprints: list[Footprint
                 dup += 1
             else:
                 late[key] = fp
-    advance = knowledge.advance_naive if reference else knowledge.advance
     cfg = core.params.knowledge
     ordered = sorted(by_key.items())
     for s in sorted({key[0] for key in by_key}):
-        kmap = advance(kmap, [fp for key, fp in ordered if key[0] == s], cfg, s)
+        kmap = knowledge.advance(kmap, [fp for key, fp in ordered if key[0] == s], cfg, s)
     if k - 1 > kmap.step:
-        kmap = advance(kmap, [], cfg, k - 1)
+        kmap = knowledge.advance(kmap, [], cfg, k - 1)
     if late:
         kmap = knowledge.add_late(kmap, late.values(), cfg)
     new_held = {s: senders for s, senders in held.items() if s >= oldest}
@@ -386,7 +388,7 @@ def _consolidate(core: AgentCore, kmap: KnowledgeMap, footprints: list[Footprint
     return kmap, new_held, list(by_key.values()) + list(late.values()), too_old, dup, len(late)
 
 
-def _peer_list(core: AgentCore, peers: dict[str, PeerRecord], k: int) -> list[tuple]:
+def _peer_list(core: AgentCore, peers: dict[str, PeerRecord], k: int) -> list[Peer]:
     """``(state at k, waypoint, half width)`` of every remembered peer, sorted by id.
 
     A record of step ``s`` is predicted ``k - s`` steps with zero input (its input is not shared).
@@ -405,11 +407,11 @@ def _peer_list(core: AgentCore, peers: dict[str, PeerRecord], k: int) -> list[tu
         for age in np.unique(ages):
             on = ages == age
             states[on] = controller.predict_states(states[on], int(age), p.dt_s, p.limits.walls, p.limits.bounds_m)
-    return [(states[n], peers[i].waypoint_m, peers[i].half_width_m) for n, i in enumerate(ids)]
+    return [Peer(states[n], peers[i].waypoint_m, peers[i].half_width_m) for n, i in enumerate(ids)]
 
 
-def core_step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], workspace: Workspace | None = None, *,
-              reference: bool = False) -> tuple[AgentCore, StepOutput]:
+def core_step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], workspace: Workspace | None = None
+              ) -> tuple[AgentCore, StepOutput]:
     """One step ``k = sense.header.step`` of the agent (see the module docstring for the order).
 
     Parameters
@@ -424,9 +426,6 @@ def core_step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], works
     workspace : Workspace, optional
         The planner's scratch memory for this grid (:func:`new_workspace`), owned by the caller
         and reused between steps; None allocates one for this call. Results are the same.
-    reference : bool
-        Use the reference implementations (``advance_naive``, ``plan_naive``) instead of the
-        fast paths (benchmarks and tests).
 
     Returns
     -------
@@ -448,7 +447,7 @@ def core_step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], works
     if core.own_footprint is not None:
         footprints.append(core.own_footprint)
     footprints.extend(fp for sh in now for fp in sh.extra_footprints)
-    kmap, held, applied, late, dup, repaired = _consolidate(core, core.knowledge, footprints, k, reference)
+    kmap, held, applied, late, dup, repaired = _consolidate(core, core.knowledge, footprints, k)
     log = _footprint_log(core, applied, k)
     extra, held_masks = _repair_outputs(core, log, held, now, k)
 
@@ -463,7 +462,7 @@ def core_step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], works
         bank = tracking.update(bank, sense.detections, p.tracking, dt, bounds_m=bounds)
         nis = bank.nis
         bank = tracking.fuse(bank, [sh.tracks for sh in now], p.tracking, dt, bounds_m=bounds)
-        targets = [(t.x, t.P) for _, t in sorted(bank.tracks.items())]
+        targets = [Target(t.x, t.P) for _, t in sorted(bank.tracks.items())]
         table = tracking.estimates(bank)
     else:
         # no identities: association, M-of-N, track-to-track association (agent.tracking.tracker)
@@ -487,14 +486,8 @@ def core_step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], works
 
     # 4. plan on the consolidated map
     state = np.asarray(sense.state, dtype=float)
-    args = (kmap.grid, kmap.values, state, p.limits, _peer_list(core, peers, k), targets, core.base, p.weights,
-            p.gains, dt)
-    kw = dict(target_accel_sigma_mps2=p.tracking.accel_sigma_mps2, last_u_mps2=core.last_u_mps2, route=core.route,
-              camera_half_width_m=p.camera.half_width_m)
-    if reference:
-        result = controller.plan_naive(*args, **kw)
-    else:
-        result = controller.plan(*args, **kw, workspace=workspace)
+    result = controller.plan(Own(state, p.limits, core.last_u_mps2), _peer_list(core, peers, k), targets,
+                             Maps(kmap.values, core.base, core.route), p.planner, workspace=workspace)
     # mission achievement (4.2, eq. 4.10): mean C_global = mean K + mean C_targets
     achievement = float(np.sum(kmap.values, dtype=np.float64)) / kmap.values.size + result.targets_mean
 
@@ -637,22 +630,19 @@ def cost_terms_of(core: AgentCore) -> dict[str, np.ndarray]:
 
     Unweighted terms ``base, region, targets, agents, waypoints, deviation`` plus ``local``
     (``C_local``, eq. 4.14) and ``global`` (``C_global``, eq. 4.10), each ``(ny, nx)`` float64,
-    computed by the reference planner from the consolidated map, the tracks, the own state
-    and the remembered peers at the core's step.
+    computed in float64 (``agent.control.controller.cost_terms``) from the consolidated map, the
+    tracks, the own state and the remembered peers at the core's step.
     """
     p = core.params
     grid = core.knowledge.grid
     state = core.state if core.step >= 0 else np.array([*grid.center_m, 0.0, 0.0])
     k = max(core.step, 0)
     if p.camera.identities:
-        targets = [(t.x, t.P) for _, t in sorted(core.tracks.tracks.items())]
+        targets = [Target(t.x, t.P) for _, t in sorted(core.tracks.tracks.items())]
     else:
         targets = tracker.targets(core.tracker)
-    res = controller.plan_naive(grid, core.knowledge.values, state, p.limits, _peer_list(core, core.peers, k),
-                                targets, core.base, p.weights, p.gains, p.dt_s,
-                                target_accel_sigma_mps2=p.tracking.accel_sigma_mps2, last_u_mps2=core.last_u_mps2,
-                                camera_half_width_m=p.camera.half_width_m, want_cost_map=True, want_terms=True)
-    terms = dict(res.terms)
-    terms["local"] = res.cost_map
+    terms = controller.cost_terms(Own(state, p.limits, core.last_u_mps2), _peer_list(core, core.peers, k), targets,
+                                  Maps(core.knowledge.values, core.base, core.route), p.planner)
+    terms["local"] = controller.local_cost(terms, p.planner.weights)
     terms["global"] = terms["region"] + terms["targets"]
     return terms

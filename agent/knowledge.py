@@ -39,7 +39,8 @@ range). Footprint gains are computed on their windows only: one vectorised pass 
 footprints when their windows are small, a loop of windowed adds otherwise; both give
 bit-identical maps.
 
-Tolerance: the result agrees with the float64 reference :func:`advance_naive` to within
+Tolerance: the result agrees with the float64 step written the obvious way (full grid,
+``scipy.ndimage.gaussian_filter``; the tests' reference) to within
 ``KNOWLEDGE_RTOL = 1e-5`` times the map's maximum (measured about 1e-6 after 30 steps).
 float32 rounding is about 6e-8 relative per operation and is damped by ``alpha < 1``; with
 ``alpha = 1`` the error can grow linearly with the number of steps. Bit-exactness holds
@@ -136,7 +137,7 @@ def _exact_span(centres: list[float], c: float, h: float, lo: int, hi: int) -> t
     """Adjust a guessed index range ``[lo, hi)`` to exactly the centres with ``|x - c| <= h``.
 
     The guess comes from :meth:`Grid.window`; the exact float test here is the one the
-    reference uses, so the fast and naive paths pick the same cells even at the boundary.
+    float64 reference (the tests') uses, so both pick the same cells even at the boundary.
     """
     n = len(centres)
     lo, hi = min(max(lo, 0), n), min(max(hi, 0), n)
@@ -513,34 +514,9 @@ def add_late(kmap: KnowledgeMap, footprints: Iterable[Footprint], cfg: Knowledge
         late += scipy.fft.idctn(spectrum, type=2, norm="ortho", overwrite_x=True)
     # the DCT's rounding leaves tiny negatives: no footprint takes knowledge away
     late[late < FLUSH_BELOW] = 0.0
-    dtype = np.float64 if np.asarray(kmap.values).dtype == np.float64 else DTYPE  # the reference path's maps
+    dtype = np.float64 if np.asarray(kmap.values).dtype == np.float64 else DTYPE  # a float64 map stays float64
     values = (np.asarray(kmap.values, dtype=np.float64) + late).astype(dtype)
     return KnowledgeMap(region=kmap.region, grid=grid, values=values, step=kmap.step)
-
-
-def advance_naive(kmap: KnowledgeMap, footprints: Iterable[Footprint], cfg: KnowledgeConfig,
-                  step: int) -> KnowledgeMap:
-    """Reference for :func:`advance`: the same step written the obvious way, float64, full grid."""
-    n = _decays(kmap, step)
-    fps = _sorted_footprints(footprints, step)
-    grid = kmap.grid
-    from scipy import ndimage
-    k = np.array(kmap.values, dtype=np.float64)
-    sigma_cells = (cfg.blur_sigma_m / grid.dy_m, cfg.blur_sigma_m / grid.dx_m)  # (rows=y, cols=x)
-    for _ in range(n):
-        if cfg.blur_sigma_m > 0:
-            # K_blur = G * K (3.14)
-            k = ndimage.gaussian_filter(k, sigma=sigma_cells, mode="reflect", truncate=_TRUNCATE)
-        k = cfg.alpha_fading * k
-    x, y = grid.mesh()
-    for fp in fps:
-        cx, cy, hx, hy, s2, l2 = _footprint_params(fp)
-        inside = (np.abs(x - cx) <= hx) & (np.abs(y - cy) <= hy)
-        # Var = sigma_disc^2 + sigma_lens^2 |r - r_c|^2 (3.12)
-        var = s2 + l2 * ((x - cx) ** 2 + (y - cy) ** 2)
-        # K += 1 / Var inside the footprint (3.13, 3.15)
-        k = k + np.where(inside, 1.0 / var, 0.0)
-    return KnowledgeMap(region=kmap.region, grid=grid, values=k, step=int(step))
 
 
 # --------------------------------------------------------------------------- digests, summaries

@@ -13,6 +13,7 @@ from agent.control import controller as C
 from common.config import ControllerGains, CostWeights
 from common.grid import Grid
 from common.motion import MotionLimits, WallMode
+from reference.planner_reference import plan_naive
 
 GRID = Grid(x0_m=-600.0, y0_m=0.0, dx_m=20.0, dy_m=25.0, nx=60, ny=40)
 LIMITS = MotionLimits(max_speed_mps=30.0, max_accel_mps2=5.0, walls=WallMode.STOP, bounds_m=GRID.bounds_m)
@@ -48,7 +49,7 @@ def test_gate_by_hand():
     assert a[2] == pytest.approx(math.sqrt((30.0 + 20.0 + 8.0) / 4))
     np.testing.assert_array_equal(C.target_amplitude(sd, amplitude_rule="norm"),
                                   np.sqrt(np.linalg.norm(sd, axis=1)))
-    assert C.tracked_sigma(HW, 0.0) is None and C.tracked_sigma(None) is None
+    assert C.tracked_sigma(HW, 0.0) is None and C.tracked_sigma(None, 1.0 / 3.0) is None
     with pytest.raises(ValueError, match="amplitude_rule"):
         C.target_amplitude(sd, amplitude_rule="max")
 
@@ -70,72 +71,71 @@ def test_a_smaller_covariance_never_attracts_more(sd, extra, rule):
         assert C.target_amplitude(small[None], amplitude_rule=rule, tracked_sigma_m=S0)[0] == 0.0
 
 
-def _case(cov):
-    """Explored everywhere (K = 2) but one unexplored patch far from a target with covariance ``cov``."""
+def _case(cov, rule, fraction=0.0, hw=None):
+    """Explored everywhere (K = 2) but one unexplored patch far from a target with covariance
+    ``cov``: ``plan``'s arguments with the amplitude ``rule``, the gate's ``fraction`` and the
+    own camera's half widths ``hw`` (None: no gate)."""
     base = C.base_map(GRID, GRID.center_m)
     k = np.full(GRID.shape, 2.0)
     k[30:34, 5:9] = 0.0
-    target = (np.array([200.0, 300.0, 0.0, 0.0]), cov)
+    target = C.Target(np.array([200.0, 300.0, 0.0, 0.0]), cov)
     w = CostWeights(agent_repulsion=0.0, waypoint_repulsion=0.0, state_deviation=0.0, base_multiplier=0.0)
-    args = (GRID, k, np.array([0.0, 500.0, 0.0, 0.0]), LIMITS, [], [target], base, w, ControllerGains(), 1.0)
-    return args, k
+    gains = ControllerGains(target_amplitude=rule, tracked_sigma_fraction=fraction)
+    cfg = C.PlanConfig(weights=w, gains=gains, dt_s=1.0, target_accel_sigma_mps2=0.1, camera_half_width_m=hw)
+    return C.Own(np.array([0.0, 500.0, 0.0, 0.0]), LIMITS), [], [target], C.Maps(k, base), cfg
+
+
+WELL, LOST = np.diag([4.0, 4.0, 0.01, 0.01]), np.diag([60.0 ** 2, 40.0 ** 2, 1.0, 1.0])
 
 
 @pytest.mark.parametrize("rule", C.AMPLITUDE_RULES)
 def test_a_well_tracked_target_attracts_less_than_unexplored_space(rule):
-    well, _ = _case(np.diag([4.0, 4.0, 0.01, 0.01]))
-    lost, _ = _case(np.diag([60.0 ** 2, 40.0 ** 2, 1.0, 1.0]))
-    for fn in (C.plan, C.plan_naive):
-        kw = dict(target_accel_sigma_mps2=0.1, camera_half_width_m=HW, amplitude_rule=rule, want_terms=True,
-                  tracked_sigma_fraction=1.0 / 3.0)
-        res = fn(*well, **kw)
+    gated = _case(WELL, rule, 1.0 / 3.0, tuple(HW))
+    k = gated[3].knowledge
+    assert np.all(C.cost_terms(*gated)["targets"] == 0.0)
+    for fn in (C.plan, plan_naive):
+        res = fn(*gated)
         i, j = GRID.cell_of(*res.waypoint_m)
-        assert well[1][i, j] == 0.0                 # the unexplored patch wins
-        assert np.all(res.terms["targets"] == 0.0)
+        assert k[i, j] == 0.0                 # the unexplored patch wins
         # without the gate the same well-tracked target wins (eq. 4.9 alone)
-        ungated = fn(*well, target_accel_sigma_mps2=0.1, amplitude_rule=rule)
+        ungated = fn(*_case(WELL, rule))
         assert np.linalg.norm(ungated.waypoint_m - [200.0, 300.0]) < 30.0
         # a target whose position sigma left the footprint's third attracts again
-        res = fn(*lost, **kw)
+        res = fn(*_case(LOST, rule, 1.0 / 3.0, tuple(HW)))
         assert np.linalg.norm(res.waypoint_m - [200.0, 300.0]) < 30.0
-        # the gate's fraction 0 is no gate
-        off = fn(*well, **{**kw, "tracked_sigma_fraction": 0.0})
-        np.testing.assert_array_equal(off.terms["targets"], ungated_terms(fn, well, rule))
-
-
-def ungated_terms(fn, args, rule):
-    return fn(*args, target_accel_sigma_mps2=0.1, amplitude_rule=rule, want_terms=True).terms["targets"]
+    # the gate's fraction 0 is no gate
+    np.testing.assert_array_equal(C.cost_terms(*_case(WELL, rule, 0.0, tuple(HW)))["targets"],
+                                  C.cost_terms(*_case(WELL, rule))["targets"])
+    assert C.cost_terms(*_case(WELL, rule))["targets"].min() < 0.0
 
 
 @pytest.mark.parametrize("rule", C.AMPLITUDE_RULES)
-def test_fast_and_naive_planners_agree_with_the_gate(rule):
+def test_fast_and_reference_planners_agree_with_the_gate(rule):
     rng = np.random.default_rng(7)
     grid = Grid.from_region((0.0, 1000.0), (2400.0, 1500.0), (160, 100))
     base = C.base_map(grid, grid.center_m)
     x0, x1, y0, y1 = grid.bounds_m
+    gains = ControllerGains(target_amplitude=rule, tracked_sigma_fraction=1.0 / 3.0)
+    cfg = C.PlanConfig(weights=CostWeights(), gains=gains, dt_s=1.0, target_accel_sigma_mps2=0.3,
+                       camera_half_width_m=(100.0, 75.0))
     for _ in range(3):
-        targets = [(np.array([rng.uniform(x0, x1), rng.uniform(y0, y1), *rng.normal(0, 3, 2)]),
-                    np.diag([rng.uniform(1, 6000)] * 2 + [rng.uniform(0.1, 20)] * 2)) for _ in range(6)]
-        peers = [(np.array([rng.uniform(x0, x1), rng.uniform(y0, y1), 0.0, 0.0]),
-                  np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)]), (100.0, 75.0)) for _ in range(3)]
+        targets = [C.Target(np.array([rng.uniform(x0, x1), rng.uniform(y0, y1), *rng.normal(0, 3, 2)]),
+                            np.diag([rng.uniform(1, 6000)] * 2 + [rng.uniform(0.1, 20)] * 2)) for _ in range(6)]
+        peers = [C.Peer(np.array([rng.uniform(x0, x1), rng.uniform(y0, y1), 0.0, 0.0]),
+                        np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)]), (100.0, 75.0)) for _ in range(3)]
         k = (rng.random(grid.shape) * 3).astype(np.float32)
-        args = (grid, k, np.array([0.0, 1000.0, 1.0, 0.0]), MotionLimits(30.0, 5.0, WallMode.STOP, grid.bounds_m),
-                peers, targets, base, CostWeights(), ControllerGains(), 1.0)
-        kw = dict(target_accel_sigma_mps2=0.3, camera_half_width_m=(100.0, 75.0), amplitude_rule=rule,
-                  tracked_sigma_fraction=1.0 / 3.0, want_cost_map=True)
-        fast, naive = C.plan(*args, **kw), C.plan_naive(*args, **kw)
-        tol = C.fast_tolerance(args[7], len(peers), float(np.abs(naive.cost_map).max()))
+        args = (C.Own(np.array([0.0, 1000.0, 1.0, 0.0]), MotionLimits(30.0, 5.0, WallMode.STOP, grid.bounds_m)),
+                peers, targets, C.Maps(k, base), cfg)
+        fast, naive = C.plan(*args, want_cost_map=True), plan_naive(*args, want_cost_map=True)
+        tol = C.fast_tolerance(cfg.weights, len(peers), float(np.abs(naive.cost_map).max()))
         assert np.abs(fast.cost_map - naive.cost_map).max() <= tol
         i, j = grid.cell_of(*fast.waypoint_m)
         assert naive.cost_map[i, j] <= naive.cost_map[base.eligible].min() + 2 * tol
         assert fast.targets_mean == pytest.approx(naive.targets_mean, rel=1e-12)
 
 
-def test_gains_choose_the_rule_when_the_call_does_not():
-    args, _ = _case(np.diag([400.0, 400.0, 1.0, 1.0]))
-    default = C.plan_naive(*args, target_accel_sigma_mps2=0.1, want_terms=True)
-    norm = C.plan_naive(*args, target_accel_sigma_mps2=0.1, amplitude_rule="norm", want_terms=True)
-    mean = C.plan_naive(*args, target_accel_sigma_mps2=0.1, amplitude_rule="mean", want_terms=True)
-    expect = norm if getattr(ControllerGains(), "target_amplitude", C.AMPLITUDE_RULE) == "norm" else mean
-    np.testing.assert_array_equal(default.terms["targets"], expect.terms["targets"])
-    assert mean.terms["targets"].min() > norm.terms["targets"].min()   # the mean pulls less
+def test_the_gains_choose_the_rule():
+    norm = C.cost_terms(*_case(np.diag([400.0, 400.0, 1.0, 1.0]), "norm"))["targets"]
+    mean = C.cost_terms(*_case(np.diag([400.0, 400.0, 1.0, 1.0]), "mean"))["targets"]
+    assert mean.min() > norm.min()   # the mean pulls less
+    assert ControllerGains().target_amplitude in C.AMPLITUDE_RULES

@@ -1,4 +1,4 @@
-"""Cost-map controller (thesis 4.1-4.3): each term by hand, waypoint rules, fast == naive."""
+"""Cost-map controller (thesis 4.1-4.3): each term by hand, waypoint rules, fast == the float64 reference."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ from agent.control import controller as C
 from common.config import ControllerGains, CostWeights, NoFlyZone
 from common.grid import Grid
 from common.motion import MotionLimits, WallMode
+from reference.planner_reference import plan_naive
 
 # non-square cells and grid: 20 m x 25 m cells, nx = 60, ny = 40
 GRID = Grid(x0_m=-600.0, y0_m=0.0, dx_m=20.0, dy_m=25.0, nx=60, ny=40)
@@ -26,11 +27,14 @@ def cell(i, j, grid=GRID):
     return np.array([grid.x_centers_m[j], grid.y_centers_m[i]])
 
 
-def plan_both(*args, **kw):
-    kw.setdefault("target_accel_sigma_mps2", 0.3)
-    fast = C.plan(*args, want_cost_map=True, **kw)
-    naive = C.plan_naive(*args, want_cost_map=True, **kw)
-    return fast, naive
+def inputs(k, state, peers, targets, base, weights, gains=GAINS, limits=LIMITS, dt_s=1.0, accel_sigma_mps2=0.3):
+    """``plan``'s arguments: the own agent, peers, targets, maps and configuration."""
+    cfg = C.PlanConfig(weights=weights, gains=gains, dt_s=dt_s, target_accel_sigma_mps2=accel_sigma_mps2)
+    return C.Own(np.asarray(state, dtype=float), limits), peers, targets, C.Maps(k, base), cfg
+
+
+def plan_both(*args):
+    return C.plan(*args, want_cost_map=True), plan_naive(*args, want_cost_map=True)
 
 
 # --------------------------------------------------------------------------- terms by hand
@@ -69,21 +73,25 @@ def test_target_attraction_by_hand():
 
 def test_predicted_target_blob_by_hand():
     p = np.diag([1.0, 4.0, 0.25, 0.25])
-    b = C.predict_target([0.0, 500.0, 2.0, -1.0], p, GRID, horizon_s=5.0, dt_s=1.0, accel_sigma_mps2=0.0)
+    b = C.predict_target([0.0, 500.0, 2.0, -1.0], p, GRID, horizon_s=5.0, dt_s=1.0, accel_sigma_mps2=0.0,
+                         amplitude_rule="mean")
     np.testing.assert_allclose(b.position_m, [10.0, 495.0])
     np.testing.assert_allclose(b.velocity_mps, [2.0, -1.0])
     # P_xx = 1 + 25 * 0.25 = 7.25 (< one cell: floored at dx = 20), P_yy = 4 + 6.25
     np.testing.assert_allclose(b.sigma_m, [20.0, 25.0])
     sd = np.sqrt([7.25, 10.25, 0.25, 0.25])
-    # eq. 4.9 with the mean of the standard deviations, as the thesis's text says (the default)
+    # eq. 4.9 with the mean of the standard deviations, as the thesis's text says (the schema's default)
+    assert GAINS.target_amplitude == "mean"
     assert b.amplitude == pytest.approx(math.sqrt(sd.mean()))
-    wide = C.predict_target([0.0, 500.0, 0.0, 0.0], np.diag([900.0, 1600.0, 1, 1]), GRID, 0.0, 1.0, 0.3)
+    wide = C.predict_target([0.0, 500.0, 0.0, 0.0], np.diag([900.0, 1600.0, 1, 1]), GRID, 0.0, 1.0, 0.3,
+                             amplitude_rule="mean")
     np.testing.assert_allclose(wide.sigma_m, [30.0, 40.0])
 
 
 def test_target_prediction_bounces_off_the_wall():
     # x: -594, -598, -602 -> reflected to -598 with vx = +4, -594, -590
-    b = C.predict_target([-590.0, 500.0, -4.0, 0.0], np.eye(4), GRID, horizon_s=5.0, dt_s=1.0, accel_sigma_mps2=0.3)
+    b = C.predict_target([-590.0, 500.0, -4.0, 0.0], np.eye(4), GRID, horizon_s=5.0, dt_s=1.0, accel_sigma_mps2=0.3,
+                         amplitude_rule="mean")
     assert b.position_m[0] == pytest.approx(-590.0)
     assert b.velocity_mps[0] == pytest.approx(4.0)
 
@@ -114,21 +122,22 @@ def test_state_deviation_by_hand():
     assert term[12, 25] == pytest.approx(1e-2 * d2 / (2 * 30.0 ** 2))
 
 
-def test_weighted_sum_and_mission_achievement():
+def test_weighted_sum_and_the_targets_mean():
     rng = np.random.default_rng(1)
     k = rng.random(GRID.shape)
-    targets = [(np.array([0.0, 500.0, 1.0, 0.0]), np.diag([100.0, 100.0, 4.0, 4.0]))]
-    cmap, mean = C.mission_achievement(k, targets, GRID, 5.0, 1.0, 0.3)
-    blob = C.predict_target(*targets[0], GRID, 5.0, 1.0, 0.3)
-    np.testing.assert_allclose(cmap, k + C.target_attraction(GRID, [blob]))
-    assert mean == pytest.approx(cmap.mean())
-    assert C.mission_achievement_mean(k, targets, GRID, 5.0, 1.0, 0.3) == pytest.approx(mean, rel=1e-12)
+    targets = [C.Target(np.array([0.0, 500.0, 1.0, 0.0]), np.diag([100.0, 100.0, 4.0, 4.0]))]
     w = CostWeights(target_attraction=2.0, region_exploration=0.5, agent_repulsion=0.0, waypoint_repulsion=0.0,
                     state_deviation=0.0, base_multiplier=1.5)
     base = C.base_map(GRID, CENTER)
-    res = C.plan_naive(GRID, k, [0.0, 500.0, 0.0, 0.0], LIMITS, [], targets, base, w, GAINS, 1.0,
-                       target_accel_sigma_mps2=0.3, want_cost_map=True, want_terms=True)
-    np.testing.assert_allclose(res.cost_map, 1.5 * base.values + 0.5 * k + 2.0 * res.terms["targets"])
+    args = inputs(k, [0.0, 500.0, 0.0, 0.0], [], targets, base, w)
+    terms = C.cost_terms(*args)
+    blob = C.predict_target(*targets[0], GRID, 5.0, 1.0, 0.3, amplitude_rule=GAINS.target_amplitude)
+    np.testing.assert_array_equal(terms["targets"], C.target_attraction(GRID, [blob]))
+    np.testing.assert_array_equal(terms["region"], k)
+    np.testing.assert_allclose(C.local_cost(terms, w), 1.5 * base.values + 0.5 * k + 2.0 * terms["targets"])
+    # the plan's mean C_targets (eq. 4.10's second half) from its separable sums
+    assert C.plan(*args).targets_mean == pytest.approx(terms["targets"].mean(), rel=1e-12)
+    assert terms["targets"].mean() < 0.0
 
 
 # --------------------------------------------------------------------------- waypoint and input
@@ -137,8 +146,7 @@ def test_weighted_sum_and_mission_achievement():
 def test_zero_cost_picks_the_first_cell_and_input_is_eq_4_1():
     base = C.base_map(GRID, CENTER)
     state = np.array([100.0, 400.0, 3.0, -2.0])
-    res = C.plan(GRID, np.zeros(GRID.shape), state, LIMITS, [], [], base, ZERO, GAINS, 1.0,
-                 target_accel_sigma_mps2=0.3)
+    res = C.plan(*inputs(np.zeros(GRID.shape), state, [], [], base, ZERO))
     np.testing.assert_array_equal(res.waypoint_m, cell(0, 0))
     np.testing.assert_array_equal(res.gradient, [0.0, 0.0])
     u = 0.4 * (cell(0, 0) - state[:2] - 2.0 * state[2:])
@@ -153,19 +161,18 @@ def test_gradient_term_descends_the_cost():
     base = C.base_map(GRID, CENTER)
     state = np.array([0.0, 500.0, 0.0, 0.0])
     gains = ControllerGains(feedback_gain=0.0)
-    for fn in (C.plan, C.plan_naive):
-        res = fn(GRID, k, state, LIMITS, [], [], base, w, gains, 1.0, target_accel_sigma_mps2=0.3)
+    for fn in (C.plan, plan_naive):
+        res = fn(*inputs(k, state, [], [], base, w, gains))
         np.testing.assert_allclose(res.gradient, [a, 0.0], rtol=1e-4, atol=1e-9)
         np.testing.assert_allclose(res.u_mps2, [-2000.0 * a, 0.0], rtol=1e-4, atol=1e-6)
-    far = C.plan(GRID, k, [5000.0, 500.0, 0.0, 0.0], MotionLimits(30.0, 5.0, WallMode.NONE, GRID.bounds_m), [],
-                 [], base, w, gains, 1.0, target_accel_sigma_mps2=0.3)
+    far = C.plan(*inputs(k, [5000.0, 500.0, 0.0, 0.0], [], [], base, w, gains,
+                         MotionLimits(30.0, 5.0, WallMode.NONE, GRID.bounds_m)))
     np.testing.assert_array_equal(far.gradient, [0.0, 0.0])  # predicted position outside the region
 
 
 def test_input_is_clamped_to_the_max_acceleration():
     base = C.base_map(GRID, CENTER)
-    res = C.plan(GRID, np.zeros(GRID.shape), [500.0, 900.0, 0.0, 0.0], LIMITS, [], [], base, ZERO, GAINS, 1.0,
-                 target_accel_sigma_mps2=0.3)
+    res = C.plan(*inputs(np.zeros(GRID.shape), [500.0, 900.0, 0.0, 0.0], [], [], base, ZERO))
     assert np.linalg.norm(res.u_mps2) == pytest.approx(5.0)
 
 
@@ -175,13 +182,12 @@ def test_velocity_feedforward_uses_the_target_under_the_waypoint():
     target = (np.array([0.0, 500.0, 3.0, 1.0]), np.diag([25.0, 25.0, 1.0, 1.0]))
     state = np.array([-100.0, 450.0, 1.0, 0.0])
     gains = ControllerGains(velocity_feedforward=True, gradient_gain=0.0)
-    res = C.plan(GRID, np.zeros(GRID.shape), state, LIMITS, [], [target], base, w, gains, 1.0,
-                 target_accel_sigma_mps2=0.3)
-    np.testing.assert_allclose(res.waypoint_velocity_mps, [3.0, 1.0])
-    u = 0.4 * (res.waypoint_m - state[:2] + 2.0 * (np.array([3.0, 1.0]) - state[2:]))
-    np.testing.assert_allclose(res.u_mps2, u * min(1.0, 5.0 / np.linalg.norm(u)))
-    off = C.plan(GRID, np.zeros(GRID.shape), state, LIMITS, [], [target], base, ZERO, gains, 1.0,
-                 target_accel_sigma_mps2=0.3)
+    for fn in (C.plan, plan_naive):
+        res = fn(*inputs(np.zeros(GRID.shape), state, [], [target], base, w, gains))
+        np.testing.assert_allclose(res.waypoint_velocity_mps, [3.0, 1.0])
+        u = 0.4 * (res.waypoint_m - state[:2] + 2.0 * (np.array([3.0, 1.0]) - state[2:]))
+        np.testing.assert_allclose(res.u_mps2, u * min(1.0, 5.0 / np.linalg.norm(u)))
+    off = C.plan(*inputs(np.zeros(GRID.shape), state, [], [target], base, ZERO, gains))
     np.testing.assert_array_equal(off.waypoint_velocity_mps, [0.0, 0.0])  # waypoint (0, 0) is on no target
 
 
@@ -192,7 +198,7 @@ def test_waypoint_is_never_inside_a_no_fly_zone():
     target = (np.array([300.0, 700.0, 0.0, 0.0]), np.diag([400.0, 400.0, 1.0, 1.0]))  # target in the zone
     for w in (CostWeights(), CostWeights(base_multiplier=0.0)):
         for state in ([300.0, 550.0, 0.0, 0.0], [300.0, 700.0, 0.0, 0.0], [-500.0, 100.0, 5.0, 5.0]):
-            fast, naive = plan_both(GRID, k, state, LIMITS, [], [target], base, w, GAINS, 1.0)
+            fast, naive = plan_both(*inputs(k, state, [], [target], base, w))
             for res in (fast, naive):
                 i, j = GRID.cell_of(*res.waypoint_m)
                 assert base.eligible[i, j], res.waypoint_m
@@ -208,20 +214,19 @@ def test_two_agents_with_repulsion_pick_different_waypoints():
     target = (np.array([100.0, 500.0, 0.0, 0.0]), np.diag([900.0, 900.0, 4.0, 4.0]))
     a = np.array([0.0, 400.0, 0.0, 0.0])
     b = np.array([50.0, 400.0, 0.0, 0.0])
-    alone = C.plan(GRID, k, b, LIMITS, [], [target], base, CostWeights(), GAINS, 1.0, target_accel_sigma_mps2=0.3)
-    pa = C.plan(GRID, k, a, LIMITS, [], [target], base, CostWeights(), GAINS, 1.0, target_accel_sigma_mps2=0.3)
+    alone = C.plan(*inputs(k, b, [], [target], base, CostWeights()))
+    pa = C.plan(*inputs(k, a, [], [target], base, CostWeights()))
     np.testing.assert_array_equal(alone.waypoint_m, pa.waypoint_m)  # both want the target
-    pb = C.plan(GRID, k, b, LIMITS, [(a, pa.waypoint_m, (100.0, 75.0))], [target], base, CostWeights(), GAINS, 1.0,
-                target_accel_sigma_mps2=0.3)
+    pb = C.plan(*inputs(k, b, [C.Peer(a, pa.waypoint_m, (100.0, 75.0))], [target], base, CostWeights()))
     assert not np.array_equal(pb.waypoint_m, pa.waypoint_m)
 
 
 def test_same_inputs_give_the_same_outputs():
     rng = np.random.default_rng(3)
     args = random_case(rng, GRID, n_peers=5, n_targets=4)
-    base = args[6]
-    one = C.plan(*args, target_accel_sigma_mps2=0.3, want_cost_map=True)
-    two = C.plan(*args, target_accel_sigma_mps2=0.3, want_cost_map=True, workspace=C.Workspace(GRID))
+    base = args[3].base
+    one = C.plan(*args, want_cost_map=True)
+    two = C.plan(*args, want_cost_map=True, workspace=C.Workspace(GRID))
     np.testing.assert_array_equal(one.cost_map, two.cost_map)
     np.testing.assert_array_equal(one.u_mps2, two.u_mps2)
     np.testing.assert_array_equal(one.waypoint_m, two.waypoint_m)
@@ -239,10 +244,11 @@ def random_case(rng, grid, n_peers, n_targets, zones=()):
         return np.array([rng.uniform(x0, x1), rng.uniform(y0, y1), rng.normal(scale=5), rng.normal(scale=5)])
 
     k = (rng.random(grid.shape) * 3).astype(np.float32)
-    peers = [(rs(), rs()[:2], (rng.uniform(50, 150), rng.uniform(40, 120))) for _ in range(n_peers)]
-    targets = [(rs(), np.diag([rng.uniform(1, 2000)] * 2 + [rng.uniform(0.1, 20)] * 2)) for _ in range(n_targets)]
-    limits = MotionLimits(30.0, 5.0, WallMode.STOP, grid.bounds_m)
-    return (grid, k, rs(), limits, peers, targets, base, CostWeights(), GAINS, 1.0)
+    peers = [C.Peer(rs(), rs()[:2], (rng.uniform(50, 150), rng.uniform(40, 120))) for _ in range(n_peers)]
+    targets = [C.Target(rs(), np.diag([rng.uniform(1, 2000)] * 2 + [rng.uniform(0.1, 20)] * 2))
+               for _ in range(n_targets)]
+    return inputs(k, rs(), peers, targets, base, CostWeights(), limits=MotionLimits(30.0, 5.0, WallMode.STOP,
+                                                                                   grid.bounds_m))
 
 
 @pytest.mark.parametrize("shape", [(97, 61), (61, 97), (160, 100), (333, 211), (800, 500)])
@@ -254,12 +260,12 @@ def test_fast_plan_equals_naive_plan_within_the_stated_tolerance(shape):
     for n_peers, n_targets in ((0, 0), (1, 1), (7, 5), (19, 20)):
         args = random_case(rng, grid, n_peers, n_targets, zones=[zone])
         fast, naive = plan_both(*args)
-        tol = C.fast_tolerance(args[7], n_peers, float(np.abs(naive.cost_map).max()))
+        tol = C.fast_tolerance(args[4].weights, n_peers, float(np.abs(naive.cost_map).max()))
         assert np.abs(fast.cost_map - naive.cost_map).max() <= tol
         assert tol < 1e-2
         # the fast waypoint is a minimiser of the reference map up to the tolerance
         i, j = grid.cell_of(*fast.waypoint_m)
-        assert naive.cost_map[i, j] <= naive.cost_map[args[6].eligible].min() + 2 * tol
+        assert naive.cost_map[i, j] <= naive.cost_map[args[3].base.eligible].min() + 2 * tol
         # gradient: a mean of central differences, so |d grad| <= tol / cell size per axis
         bound = tol / min(grid.dx_m, grid.dy_m)
         assert np.abs(fast.gradient - naive.gradient).max() <= bound
@@ -279,19 +285,21 @@ def test_exponential_sum_meets_its_relative_error_bound():
 # --------------------------------------------------------------------------- errors
 
 
-def test_a_base_map_of_another_grid_is_refused():
-    with pytest.raises(ValueError, match="another grid"):
-        C.plan(GRID, np.zeros(GRID.shape), [0, 0, 0, 0], LIMITS, [], [], C.base_map(Grid(0, 0, 1, 1, 4, 3), (2, 1)),
-               ZERO, GAINS, 1.0, target_accel_sigma_mps2=0.3)
+def test_a_knowledge_map_off_the_base_maps_grid_is_refused():
+    with pytest.raises(ValueError, match="not on the base map's grid"):
+        C.plan(*inputs(np.zeros(GRID.shape), [0, 0, 0, 0], [], [], C.base_map(Grid(0, 0, 1, 1, 4, 3), (2, 1)), ZERO))
 
 
 def test_plan_reports_the_mission_achievement_of_its_targets():
     rng = np.random.default_rng(5)
     args = random_case(rng, GRID, n_peers=2, n_targets=3)
-    k = args[1]
-    for fn in (C.plan, C.plan_naive):
-        res = fn(*args, target_accel_sigma_mps2=0.3)
-        _, mean = C.mission_achievement(k, args[5], GRID, GAINS.horizon_s, 1.0, 0.3)
+    k = args[3].knowledge
+    # C_global = K + C_targets (eq. 4.10), with the targets predicted as the plan predicts them
+    terms = C.cost_terms(*args)
+    mean = float((terms["region"] + terms["targets"]).mean())
+    assert terms["targets"].min() < 0.0
+    for fn in (C.plan, plan_naive):
+        res = fn(*args)
         assert float(np.mean(k, dtype=np.float64)) + res.targets_mean == pytest.approx(mean, rel=1e-9)
 
 

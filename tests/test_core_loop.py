@@ -10,11 +10,14 @@ import numpy as np
 import pytest
 
 from agent import knowledge
+from agent.control import controller
 from agent.tracking import kalman as tracking
 from agent.core import MAX_DEFERRED, cmd_of, core_step, cost_terms_of, new_core, share_of, with_weights
 from common.config import load_scenario
 from common.messages import Header, Sense, Share
 from common.rng import stream
+from reference.knowledge_reference import advance_naive
+from reference.planner_reference import plan_naive
 from world import camera, core as world_core, truth as W
 
 DEFAULT = Path(__file__).resolve().parents[1] / "experiments" / "scenarios" / "default.toml"
@@ -28,7 +31,7 @@ ERROR_TRACKED_M = 30.0
 TRACKED_STEPS = 5
 
 
-def team_run(sc, steps, drop=lambda sender, receiver, step: False, reference=False, make_core=None):
+def team_run(sc, steps, drop=lambda sender, receiver, step: False, make_core=None):
     """Lockstep in one process: the world is world.core; every agent gets its peers' shares of
     k - 1 (unless dropped); ``make_core(agent_id, scenario)`` builds the cores (default new_core)."""
     ids = sc.agent_ids()
@@ -41,7 +44,7 @@ def team_run(sc, steps, drop=lambda sender, receiver, step: False, reference=Fal
         outs = {}
         for a in ids:
             got = [s for b, s in sorted(shares.items()) if b != a and not drop(b, a, k - 1)]
-            cores[a], outs[a] = core_step(cores[a], senses[a], got, reference=reference)
+            cores[a], outs[a] = core_step(cores[a], senses[a], got)
         tr = world.truth
         shares = {a: share_of(o, Header(a, k, k * sc.dt_s), tr.agents[a].copy()) for a, o in outs.items()}
         yield k, tr, cores, outs
@@ -203,10 +206,14 @@ def test_duplicate_footprints_are_applied_once():
     assert out1.map_digest == out2.map_digest and two.duplicate_footprints == 1
 
 
-def test_reference_step_matches_the_fast_step():
+def test_reference_step_matches_the_fast_step(monkeypatch):
     sc = load_scenario(DEFAULT).with_overrides(agents=3, targets=3, seed=2)
     fast = list(team_run(sc, 5))
-    ref = list(team_run(sc, 5, reference=True))
+    # the same step with the float64 references in place of the fast map and planner
+    monkeypatch.setattr(knowledge, "advance", advance_naive)
+    monkeypatch.setattr(controller, "plan", plan_naive)
+    ref = list(team_run(sc, 5))
+    assert all(c.knowledge.values.dtype == np.float64 for c in ref[-1][2].values())   # the references ran
     for (k, _, _, fo), (_, _, _, ro) in zip(fast, ref):
         for a in fo:
             np.testing.assert_array_equal(fo[a].waypoint_m, ro[a].waypoint_m)
@@ -219,7 +226,8 @@ def test_weights_and_cost_terms():
     core = new_core("uav_0", sc)
     core, _ = core_step(core, step_inputs(sc, "uav_0", 0, np.array([0.0, 1000.0, 1.0, 0.0])), [])
     changed = with_weights(core, {"target_attraction": 0.5})
-    assert changed.params.weights.target_attraction == 0.5 and core.params.weights.target_attraction == 4.0
+    assert changed.params.planner.weights.target_attraction == 0.5
+    assert core.params.planner.weights.target_attraction == 4.0
     terms = cost_terms_of(core)
     assert set(terms) == {"base", "region", "targets", "agents", "waypoints", "deviation", "local", "global"}
     assert all(v.shape == core.knowledge.grid.shape for v in terms.values())

@@ -14,6 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from agent.tracking import kalman as T
+from reference.kalman_reference import update_naive
 from common.config import TrackingConfig
 from common.messages import Detection
 
@@ -91,10 +92,10 @@ def test_update_in_rounds_equals_the_one_at_a_time_reference(first, second):
         return [Detection(f"uav_{s}", step0 + k, tid, (x, y), var) for k, s, tid, x, y, var in rows]
 
     fast = T.update(T.TrackBank(), dets(first, 2), CFG, 0.5, bounds_m=BOUNDS)
-    ref = T.update_naive(T.TrackBank(), dets(first, 2), CFG, 0.5, bounds_m=BOUNDS)
+    ref = update_naive(T.TrackBank(), dets(first, 2), CFG, 0.5, bounds_m=BOUNDS)
     _bank_equal(fast, ref)
     fast = T.update(T.predict_to(fast, 6, CFG, 0.5, bounds_m=BOUNDS), dets(second, 4), CFG, 0.5, bounds_m=BOUNDS)
-    ref = T.update_naive(T.predict_to(ref, 6, CFG, 0.5, bounds_m=BOUNDS), dets(second, 4), CFG, 0.5,
+    ref = update_naive(T.predict_to(ref, 6, CFG, 0.5, bounds_m=BOUNDS), dets(second, 4), CFG, 0.5,
                          bounds_m=BOUNDS)
     _bank_equal(fast, ref)
 
@@ -104,7 +105,7 @@ def test_update_of_many_targets_applies_each_detection_once_in_order():
     dets = [Detection(f"uav_{s}", 3, tid, tuple(rng.uniform(0, 300, 2)), 4.0) for s in range(3) for tid in range(6)]
     bank = T.update(T.TrackBank(), dets[:6], CFG, 0.5)
     fast = T.update(bank, dets + dets[:4], CFG, 0.5)
-    ref = T.update_naive(bank, dets + dets[:4], CFG, 0.5)
+    ref = update_naive(bank, dets + dets[:4], CFG, 0.5)
     _bank_equal(fast, ref)
     # 6 first detections made the tracks; the repeats of them and the 4 extra copies are duplicates
     assert fast.duplicates == 10 and len(fast.nis) == 12

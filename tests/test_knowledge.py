@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from agent import knowledge as kn
+from reference.knowledge_reference import advance_naive
 from common.config import KnowledgeConfig, RegionConfig
 from common.messages import Footprint
 
@@ -33,7 +34,7 @@ def test_footprint_gain_hits_the_right_rows_and_cols():
     np.testing.assert_allclose(gain, expected, rtol=1e-12)
 
 
-@pytest.mark.parametrize("fn", [kn.advance, kn.advance_naive])
+@pytest.mark.parametrize("fn", [kn.advance, advance_naive])
 def test_advance_adds_gain_only_inside_footprint(fn):
     m = fn(kn.new_map(SMALL), [fp()], NO_CHANGE, 0)
     expected = np.zeros((4, 7))
@@ -91,7 +92,7 @@ def test_blur_of_a_point_on_non_square_cells():
     wy /= wy.sum()
     expected = np.zeros((5, 9))
     expected[1:4, 2:7] = 0.5 * np.outer(wy, wx)
-    for fn in (kn.advance, kn.advance_naive):
+    for fn in (kn.advance, advance_naive):
         got = fn(start, [], cfg, 1).values
         np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-12)
     # wider along x than along y, as the cells are narrower along x
@@ -143,7 +144,7 @@ def test_fast_matches_naive(sigma):
     fast = naive = kn.new_map(GRID)
     for k in range(25):
         fps = random_footprints(rng, g, k, 6)
-        fast, naive = kn.advance(fast, fps, cfg, k), kn.advance_naive(naive, fps, cfg, k)
+        fast, naive = kn.advance(fast, fps, cfg, k), advance_naive(naive, fps, cfg, k)
         scale = float(naive.values.max())
         assert np.abs(fast.values - naive.values).max() <= kn.KNOWLEDGE_RTOL * scale
     assert scale > 0

@@ -366,6 +366,48 @@ def test_no_module_takes_a_private_name_from_another_package(package):
     assert not bad, "private names of another package: " + ", ".join(bad)
 
 
+def reference_switches(source: str) -> list[str]:
+    """What in a source keeps a second implementation beside the fast one: a parameter named
+    ``reference`` or ``naive`` (any kind: positional, keyword-only, ``*``/``**``) and a
+    function or method whose name ends in ``_naive``, each as ``line: name``."""
+    out = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)):
+            a = node.args
+            params = [*a.posonlyargs, *a.args, *a.kwonlyargs, *(x for x in (a.vararg, a.kwarg) if x)]
+            out += [f"{node.lineno}: parameter {x.arg}" for x in params if x.arg in ("reference", "naive")]
+            if not isinstance(node, ast.Lambda) and node.name.endswith("_naive"):
+                out.append(f"{node.lineno}: function {node.name}")
+    return out
+
+
+def test_the_switch_check_sees_each_form():
+    src = ("def plan(grid, *, reference=False):\n    pass\n"
+           "def advance_naive(kmap):\n    pass\n"
+           "class A:\n    async def go(self, naive, /):\n        f = lambda reference: 0\n"
+           "def run(grid, naive_ms=0.0, referenced=True):\n    pass\n")
+    assert reference_switches(src) == ["1: parameter reference", "3: function advance_naive",
+                                       "6: parameter naive", "7: parameter reference"]
+
+
+# Moved into tests/reference/ by another change of issue 21 (item 2, one motion step): drop it then.
+SWITCH_EXCEPTIONS = {"agent/control/controller.py": {"function _predict_walls_naive"}}
+
+
+@pytest.mark.parametrize("package", PACKAGES)
+def test_the_packages_ship_one_implementation_of_each_computation(package):
+    """The fast path alone: reference implementations live in ``tests/reference/``, where the
+    equivalence tests compare the packages with them, and no production signature selects one."""
+    bad = []
+    for path in sources(package):
+        rel = path.relative_to(ROOT).as_posix()
+        allowed = SWITCH_EXCEPTIONS.get(rel, set())
+        found = reference_switches(path.read_text())
+        assert allowed <= {f.split(": ", 1)[1] for f in found}, f"{rel}: the exception {allowed} is gone: remove it"
+        bad += [f"{rel}:{f}" for f in found if f.split(": ", 1)[1] not in allowed]
+    assert not bad, "reference switches or second implementations in the packages:\n" + "\n".join(bad)
+
+
 # A measured timing: a number with a unit of time, memory or rate ("0.5 s", "~0.1-0.3 s",
 # "3.4 vs 15 ms", "253 -> 536 rounds/s", "25 MiB"), or a measured factor ("4x faster",
 # "about three times slower"), in a docstring or comment of the packages.

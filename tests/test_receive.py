@@ -209,7 +209,7 @@ def test_control_changes_apply_at_their_step_in_step_then_sender_order():
     core = new_core("uav_0", sc)
     for w in (weights(3, "op_a", target_attraction=1.0), weights(3, "op_b", target_attraction=2.0)):
         core = with_weights(core, w.weights)
-    assert core.params.weights.target_attraction == 2.0
+    assert core.params.planner.weights.target_attraction == 2.0
 
 
 def test_a_control_change_for_a_step_already_begun_is_dropped_in_lockstep_only():

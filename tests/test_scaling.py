@@ -85,6 +85,6 @@ def test_consolidated_held_record_is_the_per_footprint_union(data):
     core = AC.replace(core, held=held, knowledge=kmap)
     fps = [Footprint(f"uav_{a}", s, (0.0, 1000.0), (100.0, 75.0), 2.0, 0.02)
            for s, a in data.draw(st.lists(st.tuples(st.sampled_from(steps), st.integers(1, 6)), max_size=20))]
-    _, new_held, applied, *_ = AC._consolidate(core, kmap, fps, k, False)
+    _, new_held, applied, *_ = AC._consolidate(core, kmap, fps, k)
     ref = _held_reference(held, [(fp.step, fp.sender) for fp in applied], k - AC.HELD_WINDOW_STEPS)
     assert new_held == ref and list(new_held) == list(ref)

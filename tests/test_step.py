@@ -78,7 +78,7 @@ def test_operator_changes_in_the_inbox_apply_at_their_step_and_are_logged():
     after, out = step(state, dataclasses.replace(inbox, controls=(weights, later, cut)))
     assert out.log == ("step 2: fault model now " + str(after.receive.faults),
                        "step 2: new weights {'target_attraction': 2.0} from operator")
-    assert after.receive.faults.loss == 1.0 and after.core.params.weights.target_attraction == 2.0
+    assert after.receive.faults.loss == 1.0 and after.core.params.planner.weights.target_attraction == 2.0
     assert out.share.stats.dropped == state.receive.total.dropped + 2  # both peers' shares of step 1 cut
     _, plain = step(state, inbox)
     assert plain.log == () and plain.share.stats.dropped == state.receive.total.dropped

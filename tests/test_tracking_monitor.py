@@ -13,6 +13,7 @@ from agent.tracking import kalman as T
 from common.config import TrackingConfig
 from common.messages import Detection, TrackTable
 from common.motion import predict_reflected, process_noise, transition
+from reference.kalman_reference import update_naive
 
 CFG = TrackingConfig()                                   # monitor on: nis_action "reinit"
 OFF = dataclasses.replace(CFG, nis_action="none")        # today's bank
@@ -175,7 +176,7 @@ def test_monitor_off_and_kf_is_todays_update_bit_for_bit():
     assert bank.reinitialised == bank.nis_deleted == 0 and on.reinitialised == 0
 
 
-def test_update_and_update_naive_agree_with_the_monitor_and_imm():
+def test_update_agrees_with_the_one_at_a_time_reference_with_the_monitor_and_imm():
     for cfg in (CFG, dataclasses.replace(CFG, filter="imm")):
         rng = np.random.default_rng(8)
         a = b = T.TrackBank()
@@ -184,7 +185,7 @@ def test_update_and_update_naive_agree_with_the_monitor_and_imm():
             v = 5.0 if k < 20 else 40.0     # a jump: the monitor fires
             dets = [det(k, tid, (v * k + rng.normal(0, 2), 50.0 * tid + rng.normal(0, 2)), sender=s)
                     for tid in range(4) for s in ("uav_0", "uav_1")]
-            a, b = T.update(a, dets, cfg, 1.0), T.update_naive(b, dets, cfg, 1.0)
+            a, b = T.update(a, dets, cfg, 1.0), update_naive(b, dets, cfg, 1.0)
             assert a.nis == b.nis and a.reinitialised == b.reinitialised
             for tid in a.tracks:
                 np.testing.assert_array_equal(a.tracks[tid].x, b.tracks[tid].x)

@@ -13,13 +13,13 @@ Cost terms (each a pure function over the grid, arrays of shape ``(ny, nx)``)
   narrower Gaussian falls between cell centres and its attraction flickers or vanishes;
   with the floor the nearest cell centre sees at least ``exp(-1/4)`` of the peak), peak
   ``a_t = sqrt(|sigma_state|)`` with ``sigma_state`` the 4 standard deviations of the
-  predicted state (eq. 4.9 as printed, ``amplitude_rule="norm"``, today's default) or
+  predicted state (eq. 4.9 as printed, ``controller.target_amplitude = "norm"``) or
   ``sqrt(mean sigma_state)`` (the text above eq. 4.9, ``"mean"``; 0.5-0.71 of the norm's value).
   Optional gate (:func:`target_amplitude`): a target whose predicted position sigmas are at
   most ``s_0 = tracked_sigma_fraction x`` the own camera half widths is tracked well enough
   and does not attract; the pull ramps up to full at ``2 s_0`` with the position sigmas
   capped at ``s_0`` inside the amplitude, so a lost target attracts no more than one just
-  tracked well enough (off by default: fraction 0). The covariance is predicted with the
+  tracked well enough (``controller.tracked_sigma_fraction``; 0: no gate). The covariance is predicted with the
   tracking filter's process noise; the position with walls that bounce (targets stay in
   the region).
 - :func:`agent_repulsion` ``C_agents = sum_a min(10, 1 / ((dx/hx)^2 + (dy/hy)^2))`` (eq. 4.11,
@@ -56,8 +56,8 @@ its Gaussian; of several, the one attracting most there), else zero.
 
 Waypoint: the eligible cell of least cost; ties go to the first in row-major order.
 
-Fast path (:func:`plan`) versus reference (:func:`plan_naive`)
--------------------------------------------------------------
+The fast path (:func:`plan`)
+----------------------------
 Every term but the agent repulsion is a sum of separable (rank-1) functions: the base and
 travel terms are ``f(x) + g(y)`` (plus a sparse no-fly-zone correction), and axis-aligned
 Gaussians are ``gx(x) gy(y)``. ``1/q`` is written as an exponential sum
@@ -74,12 +74,13 @@ one block of ``_FAR_DEGREE + 1 = 41`` columns, interpolated on Chebyshev points 
 about 180 columns instead of 269. Smaller grids (the default 160 x 100) keep every column.
 Exponent arguments are capped at ``_EXP_ARG_CAP`` (factors below 2.3e-16 of their peak are
 raised to it) so no float32 product is subnormal, which would slow BLAS tenfold. Per cell the
-fast map agrees with the float64 reference within :func:`fast_tolerance` (float32 rounding,
-``2e-6`` of ``max |C|``, plus ``REPULSION_RTOL`` and ``FARFIELD_ATOL`` per agent); the
-waypoint is a minimiser of the reference map to twice that, and the gradient agrees to the
-tolerance over the cell size (tests check all three on non-square grids, one past
-``_FAR_MIN_CELLS``). :func:`mission_achievement_mean` uses the exact separable sums
-of the Gaussians instead of the map.
+fast map agrees with the float64 sum of the terms (:func:`cost_terms`, :func:`local_cost`)
+within :func:`fast_tolerance` (float32 rounding, ``2e-6`` of ``max |C|``, plus
+``REPULSION_RTOL`` and ``FARFIELD_ATOL`` per agent); the waypoint is a minimiser of the
+float64 map to twice that, and the gradient agrees to the tolerance over the cell size (tests
+check all three against a reference planner, on non-square grids, one past
+``_FAR_MIN_CELLS``). ``Plan.targets_mean`` uses the exact separable sums of the Gaussians
+instead of the map.
 
 Values the thesis leaves open (chosen here): ``NFZ_COST = 10`` (a no-fly cell costs ten
 times the farthest corner, so the gradient term pushes agents out of zones; eligibility,
@@ -96,13 +97,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from functools import lru_cache
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import numpy as np
 from scipy.linalg import blas
 
 from agent.control.route import RouteMap, next_point
-from common.config import ControllerGains, CostWeights, NoFlyZone
+from common.config import CameraConfig, ControllerGains, CostWeights, NoFlyZone, TrackingConfig
 from common.grid import Grid, points_in_polygon
 from common.motion import MotionLimits, WallMode, bounce_off_walls_batch, clamp_input, predict, propagation
 
@@ -122,14 +123,113 @@ _FAR_SPAN_SIGMAS = 12.0   # a term is wide when the grid's span is at most this 
 FARFIELD_ATOL = 1e-7      # bound on the merged terms' interpolation error per agent, unit weight
 _EXP_CAP64 = float(np.exp(np.full(1, -_EXP_ARG_CAP64))[0])  # by the same vector exp as the others
 AMPLITUDE_RULES = ("norm", "mean")
-AMPLITUDE_RULE = "mean"  # eq. 4.9 as the text says; "norm" is the formula as printed (see target_amplitude)
-TRACKED_SIGMA_FRACTION = 0.0  # s_0 = this x camera half widths; 0: no gate (1/3 measured, see target_amplitude)
-
-Peer = tuple  # (state (4,), waypoint (2,), half_width (2,))
-Target = tuple  # (state (4,), covariance (4, 4))
 
 
 # --------------------------------------------------------------------------- data
+
+
+class Peer(NamedTuple):
+    """Another agent as the planner sees it (a tuple: built for every peer at every step).
+
+    Attributes
+    ----------
+    state : ndarray, shape (4,)
+        Its last known state, predicted to the step.
+    waypoint_m : ndarray, shape (2,)
+        Its last waypoint.
+    half_width_m : tuple of float or ndarray, shape (2,)
+        Its camera's half widths ``(hx, hy)``.
+    """
+
+    state: np.ndarray
+    waypoint_m: np.ndarray
+    half_width_m: tuple[float, float]
+
+
+class Target(NamedTuple):
+    """A target estimate: state ``(x, y, vx, vy)`` (4,) and covariance (4, 4)."""
+
+    state: np.ndarray
+    covariance: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class Own:
+    """The planning agent itself.
+
+    Attributes
+    ----------
+    state : ndarray, shape (4,)
+    limits : MotionLimits
+        Its max speed (travel cost, gradient window), max acceleration (input clamp), walls
+        and region bounds (predictions).
+    last_u_mps2 : ndarray, shape (2,) or None
+        Input of the previous step, used on the first step of the own prediction (None: zero).
+    """
+
+    state: np.ndarray
+    limits: MotionLimits
+    last_u_mps2: np.ndarray | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class Maps:
+    """The maps a plan is made on.
+
+    Attributes
+    ----------
+    knowledge : ndarray, shape (ny, nx)
+        Consolidated knowledge map ``K``.
+    base : BaseMap
+        From :func:`base_map` for the region's grid (computed once per region).
+    route : RouteMap or None
+        The zones' visibility graph (``agent.control.route``): the waypoint follower steers at
+        the first corner of the shortest path around the zones instead of straight at the
+        waypoint (thesis 4.3, end: a route "with maze theory"); None, or a free line of
+        sight, steers at the waypoint itself.
+    """
+
+    knowledge: np.ndarray
+    base: "BaseMap"
+    route: RouteMap | None = None
+
+    @property
+    def grid(self) -> Grid:
+        return self.base.grid
+
+
+@dataclass(frozen=True)
+class PlanConfig:
+    """The planner's parameters, built once from the scenario (:func:`plan_config`).
+
+    Attributes
+    ----------
+    weights : CostWeights
+        ``w_i`` of eq. 4.14 (an operator may change them during a run).
+    gains : ControllerGains
+        Follower gains, horizon, and the attraction's ``target_amplitude`` rule and
+        ``tracked_sigma_fraction`` gate (:func:`target_amplitude`).
+    dt_s : float
+    target_accel_sigma_mps2 : float
+        Process noise of the target filters, to predict their covariance.
+    camera_half_width_m : tuple of float or None
+        The own camera's half widths ``(hx, hy)``, for the tracked-well-enough gate
+        (:func:`tracked_sigma`); None: no gate.
+    """
+
+    weights: CostWeights
+    gains: ControllerGains
+    dt_s: float
+    target_accel_sigma_mps2: float
+    camera_half_width_m: tuple[float, float] | None = None
+
+
+def plan_config(weights: CostWeights, gains: ControllerGains, dt_s: float, tracking: TrackingConfig,
+                camera: CameraConfig | None) -> PlanConfig:
+    """The :class:`PlanConfig` of a scenario's sections (``camera`` None: no tracked-well-enough gate)."""
+    hw = None if camera is None else tuple(float(h) for h in camera.half_width_m)
+    return PlanConfig(weights=weights, gains=gains, dt_s=float(dt_s),
+                      target_accel_sigma_mps2=float(tracking.accel_sigma_mps2), camera_half_width_m=hw)
 
 
 @dataclass(frozen=True, eq=False)
@@ -192,8 +292,6 @@ class Plan:
         Commanded acceleration, norm at most the agent's maximum.
     cost_map : ndarray, shape (ny, nx) or None
         ``C_local`` when asked for.
-    terms : dict name -> ndarray (ny, nx) or None
-        Unweighted terms ``base, region, targets, agents, waypoints, deviation`` when asked for.
     gradient : ndarray, shape (2,)
         ``grad J`` at the predicted position (cost per metre).
     waypoint_velocity_mps : ndarray, shape (2,)
@@ -208,7 +306,6 @@ class Plan:
     waypoint_m: np.ndarray
     u_mps2: np.ndarray
     cost_map: np.ndarray | None = None
-    terms: dict | None = None
     gradient: np.ndarray = field(default_factory=lambda: np.zeros(2))
     waypoint_velocity_mps: np.ndarray = field(default_factory=lambda: np.zeros(2))
     targets_mean: float = 0.0
@@ -324,7 +421,7 @@ def _check_rule(rule: str) -> str:
     return rule
 
 
-def target_amplitude(sd: np.ndarray, *, amplitude_rule: str = AMPLITUDE_RULE, tracked_sigma_m=None) -> np.ndarray:
+def target_amplitude(sd: np.ndarray, *, amplitude_rule: str, tracked_sigma_m=None) -> np.ndarray:
     """Peak ``a`` of each target's Gaussian (eq. 4.9) from its predicted standard deviations.
 
     Parameters
@@ -380,7 +477,7 @@ def _thesis_amplitude(sd: np.ndarray, rule: str) -> np.ndarray:
     return np.sqrt(np.sqrt(np.add.reduce(sd * sd, axis=1)))
 
 
-def tracked_sigma(camera_half_width_m, fraction: float = TRACKED_SIGMA_FRACTION):
+def tracked_sigma(camera_half_width_m, fraction: float):
     """``s_0 = fraction * (hx, hy)``: the position standard deviations below which a target counts
     as tracked well enough (shape (2,)), or None (no gate) without a camera or with ``fraction = 0``."""
     if camera_half_width_m is None or fraction <= 0.0:
@@ -389,8 +486,7 @@ def tracked_sigma(camera_half_width_m, fraction: float = TRACKED_SIGMA_FRACTION)
 
 
 def _predict_targets(targets: Sequence[Target], grid: Grid, horizon_s: float, dt_s: float,
-                     accel_sigma_mps2: float, amplitude_rule: str = AMPLITUDE_RULE,
-                     tracked_sigma_m=None) -> _Targets:
+                     accel_sigma_mps2: float, amplitude_rule: str, tracked_sigma_m=None) -> _Targets:
     states = np.array([ts for ts, _ in targets], dtype=float).reshape(-1, 4)
     covs = np.array([tp for _, tp in targets], dtype=float).reshape(-1, 4, 4)
     n = _steps(horizon_s, dt_s)
@@ -405,8 +501,7 @@ def _predict_targets(targets: Sequence[Target], grid: Grid, horizon_s: float, dt
 
 
 def predict_target(state, covariance, grid: Grid, horizon_s: float, dt_s: float,
-                   accel_sigma_mps2: float, *, amplitude_rule: str = AMPLITUDE_RULE,
-                   tracked_sigma_m=None) -> TargetBlob:
+                   accel_sigma_mps2: float, *, amplitude_rule: str, tracked_sigma_m=None) -> TargetBlob:
     """A target estimate predicted ``horizon_s`` ahead, as the cost map's Gaussian (eq. 4.9).
 
     Position: the motion model with walls that bounce; covariance:
@@ -526,39 +621,6 @@ def state_deviation(grid: Grid, predicted_m, max_speed_mps: float) -> np.ndarray
     return STATE_DEVIATION_SCALE * ((x - px) ** 2 + (y - py) ** 2) / (2.0 * max_speed_mps ** 2)
 
 
-def mission_achievement(knowledge: np.ndarray, targets: Sequence[Target], grid: Grid, horizon_s: float,
-                        dt_s: float, target_accel_sigma_mps2: float, *, amplitude_rule: str = AMPLITUDE_RULE,
-                        tracked_sigma_m=None) -> tuple[np.ndarray, float]:
-    """``C_global = C_region + C_targets`` (eq. 4.10) and its mean over the grid.
-
-    ``targets`` are ``(state, covariance)`` estimates, predicted ``horizon_s`` ahead as in
-    the cost map, so ``C_global`` is the sum of the two agent-invariant cost terms;
-    ``amplitude_rule`` and ``tracked_sigma_m`` as in :func:`target_amplitude`.
-
-    Returns
-    -------
-    c_global : ndarray, shape (ny, nx), float64
-    mean : float
-    """
-    k = np.asarray(knowledge)
-    blobs = _predict_targets(targets, grid, horizon_s, dt_s, target_accel_sigma_mps2, amplitude_rule,
-                             tracked_sigma_m).blobs()
-    c = exploration(k) + target_attraction(grid, blobs)
-    return c, float(c.mean())
-
-
-def mission_achievement_mean(knowledge: np.ndarray, targets: Sequence[Target], grid: Grid, horizon_s: float,
-                             dt_s: float, target_accel_sigma_mps2: float, *, amplitude_rule: str = AMPLITUDE_RULE,
-                             tracked_sigma_m=None) -> float:
-    """The mean of :func:`mission_achievement`'s map without forming it.
-
-    ``mean C_targets = -sum a (sum_j gx_j)(sum_i gy_i) / (nx ny)`` exactly (separable).
-    """
-    k = np.asarray(knowledge)
-    t = _predict_targets(targets, grid, horizon_s, dt_s, target_accel_sigma_mps2, amplitude_rule, tracked_sigma_m)
-    return float(np.sum(k, dtype=np.float64)) / (grid.nx * grid.ny) + _targets_mean(grid, t)
-
-
 def _targets_mean(grid: Grid, t: _Targets) -> float:
     """Mean over the grid of ``C_targets`` (eq. 4.9), from the separable sums."""
     if len(t.amplitude) == 0:
@@ -625,7 +687,7 @@ def warm_up(grid: Grid, half_width_m) -> None:
 
 
 def fast_tolerance(weights: CostWeights, n_peers: int, cost_scale: float) -> float:
-    """Bound on ``|plan cost map - plan_naive cost map|`` per cell.
+    """Bound on ``|plan cost map - local_cost(cost_terms)|`` per cell (the float64 map).
 
     ``cost_scale`` is ``max |C_local|``. Float32 assembly rounds to about ``_COST_RTOL`` of it;
     the exponential sum errs by at most ``REPULSION_RTOL / q <= REPULSION_RTOL`` per agent
@@ -650,33 +712,23 @@ class _Inputs:
     targets: _Targets
 
 
-def _attraction_rule(gains: ControllerGains, camera_half_width_m, amplitude_rule: str | None,
-                     tracked_sigma_fraction: float | None) -> tuple[str, object]:
-    """The amplitude rule and ``s_0`` of :func:`target_amplitude` for one plan.
-
-    The rule: ``amplitude_rule``, else ``gains.target_amplitude``, else :data:`AMPLITUDE_RULE`;
-    ``s_0``: :func:`tracked_sigma` of the own camera with ``tracked_sigma_fraction``, else
-    ``gains.tracked_sigma_fraction``, else :data:`TRACKED_SIGMA_FRACTION`.
-    """
-    rule = amplitude_rule if amplitude_rule is not None else getattr(gains, "target_amplitude", AMPLITUDE_RULE)
-    fraction = tracked_sigma_fraction if tracked_sigma_fraction is not None else \
-        float(getattr(gains, "tracked_sigma_fraction", TRACKED_SIGMA_FRACTION))
-    return _check_rule(rule), tracked_sigma(camera_half_width_m, fraction)
-
-
-def _prepare(grid: Grid, knowledge, own_state, own_limits: MotionLimits, peers, targets, gains: ControllerGains,
-             dt_s: float, target_accel_sigma_mps2: float, last_u_mps2, camera_half_width_m=None,
-             amplitude_rule: str | None = None, tracked_sigma_fraction: float | None = None) -> _Inputs:
-    state = np.asarray(own_state, dtype=float)
-    u_last = np.zeros(2) if last_u_mps2 is None else last_u_mps2
-    own_pred = predict_own(state, u_last, gains.horizon_s, dt_s, own_limits)[:2]
+def _prepare(own: Own, peers: Sequence[Peer], targets: Sequence[Target], maps: Maps, cfg: PlanConfig) -> _Inputs:
+    if np.shape(maps.knowledge) != maps.grid.shape:
+        raise ValueError(f"the knowledge map {np.shape(maps.knowledge)} is not on the base map's grid "
+                         f"{maps.grid.shape}")
+    gains, dt_s, limits = cfg.gains, cfg.dt_s, own.limits
+    state = np.asarray(own.state, dtype=float)
+    u_last = np.zeros(2) if own.last_u_mps2 is None else own.last_u_mps2
+    own_pred = predict_own(state, u_last, gains.horizon_s, dt_s, limits)[:2]
     ps = np.array([a for a, _, _ in peers], dtype=float).reshape(-1, 4)
     pw = np.array([b for _, b, _ in peers], dtype=float).reshape(-1, 2)
     ph = np.array([c for _, _, c in peers], dtype=float).reshape(-1, 2)
-    peer_pos = predict_states(ps, _steps(gains.horizon_s, dt_s), dt_s, own_limits.walls, own_limits.bounds_m)[:, :2]
-    rule, s0 = _attraction_rule(gains, camera_half_width_m, amplitude_rule, tracked_sigma_fraction)
-    tg = _predict_targets(targets, grid, gains.horizon_s, dt_s, target_accel_sigma_mps2, rule, s0)
-    return _Inputs(k=np.asarray(knowledge), state=state, own_pred=own_pred, peer_pos=peer_pos, peer_wp=pw,
+    peer_pos = predict_states(ps, _steps(gains.horizon_s, dt_s), dt_s, limits.walls, limits.bounds_m)[:, :2]
+    # the amplitude rule and s_0 of target_amplitude
+    s0 = tracked_sigma(cfg.camera_half_width_m, float(gains.tracked_sigma_fraction))
+    tg = _predict_targets(targets, maps.grid, gains.horizon_s, dt_s, cfg.target_accel_sigma_mps2,
+                          _check_rule(gains.target_amplitude), s0)
+    return _Inputs(k=np.asarray(maps.knowledge), state=state, own_pred=own_pred, peer_pos=peer_pos, peer_wp=pw,
                    peer_hw=ph, targets=tg)
 
 
@@ -731,27 +783,33 @@ def _cell_centre(grid: Grid, idx: int) -> np.ndarray:
     return np.array([grid.x_centers_m[j], grid.y_centers_m[i]])
 
 
-def _terms(grid: Grid, base: BaseMap, inp: _Inputs, vmax: float) -> dict:
+def cost_terms(own: Own, peers: Sequence[Peer], targets: Sequence[Target], maps: Maps, cfg: PlanConfig) -> dict:
+    """The unweighted cost terms of a plan, each over the full grid in float64 (for plots and
+    map queries; :func:`plan` sums them by the fast path).
+
+    Returns
+    -------
+    dict name -> ndarray, shape (ny, nx), float64
+        ``base, region, targets, agents, waypoints, deviation`` (the module docstring's terms),
+        with the peers and targets predicted ``gains.horizon_s`` ahead as :func:`plan` does.
+    """
+    grid, inp = maps.grid, _prepare(own, peers, targets, maps, cfg)
     return {
-        "base": np.array(base.values),
+        "base": np.array(maps.base.values),
         "region": exploration(inp.k),
         "targets": target_attraction(grid, inp.targets.blobs()),
         "agents": agent_repulsion(grid, inp.peer_pos, inp.peer_hw),
         "waypoints": waypoint_repulsion(grid, inp.peer_wp, inp.peer_hw),
-        "deviation": state_deviation(grid, inp.own_pred, vmax),
+        "deviation": state_deviation(grid, inp.own_pred, own.limits.max_speed_mps),
     }
 
 
-def _weighted(terms: dict, w: CostWeights) -> np.ndarray:
-    # C_local = sum w_i C_i  (4.14)
+def local_cost(terms: dict, weights: CostWeights) -> np.ndarray:
+    """``C_local = sum w_i C_i`` (eq. 4.14) of :func:`cost_terms`' terms, float64 (ny, nx)."""
+    w = weights
     return (w.base_multiplier * terms["base"] + w.region_exploration * terms["region"]
             + w.target_attraction * terms["targets"] + w.agent_repulsion * terms["agents"]
             + w.waypoint_repulsion * terms["waypoints"] + w.state_deviation * terms["deviation"])
-
-
-def _check_base(grid: Grid, base: BaseMap) -> None:
-    if base.grid != grid:
-        raise ValueError("the base map was made for another grid")
 
 
 def _finish(grid: Grid, cost: np.ndarray, base: BaseMap, inp: _Inputs, own_limits: MotionLimits,
@@ -766,26 +824,6 @@ def _finish(grid: Grid, cost: np.ndarray, base: BaseMap, inp: _Inputs, own_limit
         v_wp = np.zeros(2)
     u = _input(inp.state, steer, v_wp, grad, gains, own_limits.max_accel_mps2)
     return wp, u, grad, v_wp, steer
-
-
-def plan_naive(grid: Grid, knowledge: np.ndarray, own_state, own_limits: MotionLimits, peers: Sequence[Peer],
-               targets: Sequence[Target], base: BaseMap, weights: CostWeights, gains: ControllerGains,
-               dt_s: float, *, target_accel_sigma_mps2: float, last_u_mps2=None, want_cost_map: bool = False,
-               want_terms: bool = False, route: RouteMap | None = None, camera_half_width_m=None,
-               amplitude_rule: str | None = None, tracked_sigma_fraction: float | None = None) -> Plan:
-    """Reference planner: every term over the full grid in float64, summed (eq. 4.14).
-
-    Same parameters as :func:`plan` (no workspace).
-    """
-    _check_base(grid, base)
-    inp = _prepare(grid, knowledge, own_state, own_limits, peers, targets, gains, dt_s, target_accel_sigma_mps2,
-                   last_u_mps2, camera_half_width_m, amplitude_rule, tracked_sigma_fraction)
-    terms = _terms(grid, base, inp, own_limits.max_speed_mps)
-    cost = _weighted(terms, weights)
-    wp, u, grad, v_wp, steer = _finish(grid, cost, base, inp, own_limits, gains, dt_s, route)
-    return Plan(waypoint_m=wp, u_mps2=u, cost_map=cost if want_cost_map else None,
-                terms=terms if want_terms else None, gradient=grad, waypoint_velocity_mps=v_wp,
-                targets_mean=_targets_mean(grid, inp.targets), steer_m=steer)
 
 
 def _gauss_cols(centres: np.ndarray, means: np.ndarray, sigmas: np.ndarray) -> np.ndarray:
@@ -1085,67 +1123,37 @@ def _repulsion_fix(grid: Grid, inp: _Inputs, ex: np.ndarray, ey: np.ndarray, n_m
             out[i0[p]:i1[p], j0[p]:j1[p]] += fix[p, :hb[p], :wb[p]]
 
 
-def plan(grid: Grid, knowledge: np.ndarray, own_state, own_limits: MotionLimits, peers: Sequence[Peer],
-         targets: Sequence[Target], base: BaseMap, weights: CostWeights, gains: ControllerGains, dt_s: float,
-         *, target_accel_sigma_mps2: float, last_u_mps2=None, want_cost_map: bool = False,
-         want_terms: bool = False, workspace: Workspace | None = None, route: RouteMap | None = None,
-         camera_half_width_m=None, amplitude_rule: str | None = None,
-         tracked_sigma_fraction: float | None = None) -> Plan:
-    """Waypoint and input of one agent (fast path; equal to :func:`plan_naive` within ``fast_tolerance``).
+def plan(own: Own, peers: Sequence[Peer], targets: Sequence[Target], maps: Maps, cfg: PlanConfig, *,
+         want_cost_map: bool = False, workspace: Workspace | None = None) -> Plan:
+    """Waypoint and input of one agent (thesis 4.1-4.3).
+
+    The cost map by the fast path (module docstring): within :func:`fast_tolerance` of the
+    float64 sum of :func:`cost_terms` weighted by :func:`local_cost`.
 
     Parameters
     ----------
-    grid : Grid
-        The region's grid.
-    knowledge : ndarray, shape (ny, nx)
-        Consolidated knowledge map ``K``.
-    own_state : ndarray, shape (4,)
-    own_limits : MotionLimits
-        The agent's max speed (travel cost, gradient window), max acceleration (input
-        clamp), walls and region bounds (predictions).
-    peers : sequence of (state (4,), waypoint (2,), half_width (2,))
+    own : Own
+        The agent's state, motion limits and last input.
+    peers : sequence of Peer
         The other agents: last known state, waypoint and camera half widths.
-    targets : sequence of (state (4,), covariance (4, 4))
+    targets : sequence of Target
         Target estimates (predicted here ``gains.horizon_s`` ahead).
-    base : BaseMap
-        From :func:`base_map` for this grid (computed once per region).
-    weights, gains : CostWeights, ControllerGains
-    dt_s : float
-    target_accel_sigma_mps2 : float
-        Process noise of the target filters, to predict their covariance.
-    last_u_mps2 : ndarray, shape (2,), optional
-        Input of the previous step, used on the first step of the own prediction.
-    want_cost_map, want_terms : bool
-        Return ``C_local`` / the unweighted terms (the terms are computed by the reference
-        functions: for plots, not the hot path).
+    maps : Maps
+        The knowledge map, the region's base map and route map.
+    cfg : PlanConfig
+        Weights, gains, step and the targets' process noise (:func:`plan_config`).
+    want_cost_map : bool
+        Return ``C_local`` (float64 of the fast path's float32 map).
     workspace : Workspace, optional
         Scratch memory for this grid, reused between calls.
-    route : RouteMap, optional
-        The zones' visibility graph (``agent.control.route``): the waypoint follower steers at the
-        first corner of the shortest path around the zones instead of straight at the
-        waypoint (thesis 4.3, end: a route "with maze theory"); none, or a free line of
-        sight, steers at the waypoint itself.
-    camera_half_width_m : ndarray, shape (2,), optional
-        The own camera's half widths ``(hx, hy)``: a target whose predicted position standard
-        deviations are at most ``tracked_sigma_fraction`` of them (both axes) is tracked
-        well enough and does not attract (:func:`target_amplitude`); None: every target
-        attracts with the full amplitude (the rule before this gate).
-    amplitude_rule : {"norm", "mean"}, optional
-        Eq. 4.9's amplitude (:func:`target_amplitude`); None: ``gains.target_amplitude`` if
-        the config has it, else :data:`AMPLITUDE_RULE`.
-    tracked_sigma_fraction : float, optional
-        ``s_0 / (hx, hy)`` of the gate; None: ``gains.tracked_sigma_fraction`` if the config
-        has it, else :data:`TRACKED_SIGMA_FRACTION` (0: no gate).
     """
-    _check_base(grid, base)
-    inp = _prepare(grid, knowledge, own_state, own_limits, peers, targets, gains, dt_s, target_accel_sigma_mps2,
-                   last_u_mps2, camera_half_width_m, amplitude_rule, tracked_sigma_fraction)
+    inp = _prepare(own, peers, targets, maps, cfg)
+    grid, base = maps.grid, maps.base
     if workspace is None or workspace.grid != grid:
         workspace = Workspace(grid)
-    _fast_cost(grid, base, weights, inp, own_limits.max_speed_mps, workspace)
+    _fast_cost(grid, base, cfg.weights, inp, own.limits.max_speed_mps, workspace)
     cost = workspace.cost
-    wp, u, grad, v_wp, steer = _finish(grid, cost, base, inp, own_limits, gains, dt_s, route)
-    terms = _terms(grid, base, inp, own_limits.max_speed_mps) if want_terms else None
+    wp, u, grad, v_wp, steer = _finish(grid, cost, base, inp, own.limits, cfg.gains, cfg.dt_s, maps.route)
     return Plan(waypoint_m=wp, u_mps2=u, cost_map=cost.astype(np.float64) if want_cost_map else None,
-                terms=terms, gradient=grad, waypoint_velocity_mps=v_wp, targets_mean=_targets_mean(grid, inp.targets),
+                gradient=grad, waypoint_velocity_mps=v_wp, targets_mean=_targets_mean(grid, inp.targets),
                 steer_m=steer)

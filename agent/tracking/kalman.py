@@ -21,8 +21,8 @@ function of ``(x, P, z, R)`` (no filter object is kept; tests check it bit for b
 fresh ``KalmanFilter``), with a closed-form 2x2 inverse of ``S``. It uses the Joseph form:
 equal to eq. 3.22 ``P = (I - K H) P`` for the optimal gain, but symmetric positive definite
 under rounding. :func:`update` applies the detections of one step to all targets at once
-(:func:`_kf_update_batch`, bit for bit the per-detection update; :func:`update_naive` is the
-one-at-a-time reference the tests compare it with). The prediction ``n`` steps ahead is
+(:func:`_kf_update_batch`, bit for bit the per-detection update; the tests compare it with a
+one-at-a-time reference). The prediction ``n`` steps ahead is
 ``x = F^n x``, ``P = F^n P F^nT + Q_n``, reflected at the region's walls step by step as the
 truth moves (``x' = b(x)``,
 ``P' = J P J^T``): ``common.motion.predict_reflected``, the one multi-step prediction, used
@@ -580,7 +580,7 @@ def update(bank: TrackBank, detections: Sequence[Detection], cfg: TrackingConfig
     in rounds: round ``r`` holds each target's ``r``-th detection of the step, and its
     updates run as one batch (:func:`_kf_update_batch`, bit for bit the per-detection
     update); each target still sees its detections in order, and ``nis`` keeps the applied
-    order. :func:`update_naive` is the one-at-a-time reference. IMM tracks are updated one
+    order (bit for bit the detections one at a time, the tests' reference). IMM tracks are updated one
     by one (:func:`imm_update`). Then the NIS monitor (:func:`_monitor`) judges the tracks
     that took a detection.
     """
@@ -657,49 +657,6 @@ def update(bank: TrackBank, detections: Sequence[Detection], cfg: TrackingConfig
                   nis=tuple(e for _, e in nis), reinitialised=bank.reinitialised + reinit,
                   nis_deleted=bank.nis_deleted + len(deleted),
                   deleted_at={**bank.deleted_at, **deleted} if deleted else bank.deleted_at)
-
-
-def update_naive(bank: TrackBank, detections: Sequence[Detection], cfg: TrackingConfig, dt_s: float,
-                 bounds_m: tuple[float, float, float, float] | None = None) -> TrackBank:
-    """Reference for :func:`update`: the detections one at a time through :func:`_kf_update`
-    (IMM tracks :func:`imm_update`), then the same NIS monitor."""
-    if not detections:
-        return replace(bank, nis=()) if bank.nis else bank
-    checked = sorted(((d.step, d.sender, d.target_id, d.key, np.array(d.position_m, dtype=float),
-                       float(d.variance_m2), d) for d in detections), key=lambda c: c[:3])
-    tracks = dict(bank.tracks)
-    step, dup, oos = bank.step, bank.duplicates, bank.out_of_sequence
-    nis: list[float] = []
-    touched: set = set()
-    for d_step, _, tid, key, z, var, d in checked:
-        if d_step > step:
-            step = d_step
-            tracks = _predict_tracks(tracks, step, cfg, dt_s, bounds_m)
-        t = tracks.get(tid)
-        if t is None:
-            tracks[tid] = _predict_tracks({tid: new_track(d, cfg)}, step, cfg, dt_s, bounds_m)[tid]
-            continue
-        if key in t.applied:
-            dup += 1
-            continue
-        if d_step < t.step:
-            oos += 1
-            continue
-        if t.modes is None:
-            # eq. 3.18-3.22 with R = variance I2 (3.12)
-            x, p, e = _kf_update(t.x, t.P, z, var)
-            p, modes = 0.5 * (p + p.T), None
-        else:
-            x, p, e, modes = _imm_took(t, d)
-        nis.append(e)
-        touched.add(tid)
-        lo = t.step - KEY_MEMORY_STEPS
-        applied = frozenset([k for k in t.applied if k[1] >= lo] + [key])
-        tracks[tid] = _took(t, x, p, modes, d, applied, e, cfg)
-    tracks, reinit, deleted = _monitor(tracks, touched, step, cfg, dt_s, bounds_m)
-    return replace(bank, tracks=tracks, step=step, duplicates=dup, out_of_sequence=oos, nis=tuple(nis),
-                   reinitialised=bank.reinitialised + reinit, nis_deleted=bank.nis_deleted + len(deleted),
-                   deleted_at={**bank.deleted_at, **deleted} if deleted else bank.deleted_at)
 
 
 # --------------------------------------------------------------------------- covariance intersection

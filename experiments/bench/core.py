@@ -10,9 +10,8 @@ fuse) and plans around ``n - 1`` other agents.
 The team runs a few warm-up steps in this process (synthetic straight-line motion, no
 world); then ``core_step`` of ``uav_0`` at the next step is timed repeatedly on the same
 inputs (the step is pure; the planner's scratch ``Workspace`` is made once and passed in, as
-the agent node does), the fast path and the reference path (``advance_naive`` +
-``plan_naive``, ``reference=True``). Figures are medians over the repetitions (``ms_p10`` and
-``ms_p90`` show the spread of the fast step, ``ms_min`` its fastest repetition: the figure
+the agent node does). Figures are medians over the repetitions (``ms_p10`` and
+``ms_p90`` show the spread of the step, ``ms_min`` its fastest repetition: the figure
 least inflated by other processes on a busy machine; ``--clock cpu`` times this thread's CPU
 time instead of the wall clock, which waiting for a core does not inflate); stage figures time
 the stages' calls alone on the same inputs (``plan_ms`` includes the route's ``next_point``, ``route_ms`` is that call
@@ -139,7 +138,7 @@ def _median_ms(fn, reps: int, clock=time.perf_counter) -> float:
 
 
 def _stages(core, sense, shares, workspace, reps: int, clock=time.perf_counter) -> dict[str, float]:
-    """Median milliseconds of each stage of the fast step, called alone on the same inputs."""
+    """Median milliseconds of each stage of the step, called alone on the same inputs."""
     p = core.params
     bounds_m = core.knowledge.grid.bounds_m
     fps = [s.footprint for s in shares] + ([core.own_footprint] if core.own_footprint else [])
@@ -152,19 +151,19 @@ def _stages(core, sense, shares, workspace, reps: int, clock=time.perf_counter) 
         return tracking.fuse(bank, [s.tracks for s in shares], p.tracking, p.dt_s)
 
     bank = track()
-    targets = [(t.x, t.P) for _, t in sorted(bank.tracks.items())]
+    targets = [controller.Target(t.x, t.P) for _, t in sorted(bank.tracks.items())]
     records = {s.header.sender: _record(s) for s in shares}
     # the planner's peers as core_step gives them: every share is of step k - 1, so each peer's
     # state is predicted one step with zero input
     ids = sorted(records)
     states = controller.predict_states(np.array([records[i].state for i in ids]).reshape(-1, 4), 1, p.dt_s,
                                        p.limits.walls, p.limits.bounds_m)
-    peers = [(states[n], records[i].waypoint_m, records[i].half_width_m) for n, i in enumerate(ids)]
+    peers = [controller.Peer(states[n], records[i].waypoint_m, records[i].half_width_m) for n, i in enumerate(ids)]
+    maps = controller.Maps(kmap.values, core.base, core.route)
 
     def plan():
-        return controller.plan(kmap.grid, kmap.values, sense.state, p.limits, peers, targets, core.base, p.weights,
-                               p.gains, p.dt_s, target_accel_sigma_mps2=p.tracking.accel_sigma_mps2,
-                               last_u_mps2=core.last_u_mps2, workspace=workspace, route=core.route)
+        return controller.plan(controller.Own(sense.state, p.limits, core.last_u_mps2), peers, targets, maps,
+                               p.planner, workspace=workspace)
 
     planned = plan()
     u_nominal = planned.u_mps2
@@ -209,7 +208,7 @@ def _record(share: Share) -> PeerRecord:
                       half_width_m=tuple(share.footprint.half_width_m), u_mps2=np.asarray(share.u_mps2))
 
 
-def run_case(grid: tuple[int, int], n: int, reps_scale: float = 1.0, naive: bool = True, clock: str = "wall") -> dict:
+def run_case(grid: tuple[int, int], n: int, reps_scale: float = 1.0, clock: str = "wall") -> dict:
     core, sense, shares = build_case(grid, n)
     cells = grid[0] * grid[1]
     reps = max(9, int(reps_scale * min(300, 3e6 / cells)))
@@ -219,11 +218,6 @@ def run_case(grid: tuple[int, int], n: int, reps_scale: float = 1.0, naive: bool
     row = {"grid": f"{grid[0]}x{grid[1]}", "n": n, "cells": cells, "ms_per_agent_step": statistics.median(times),
            "ms_p10": float(np.percentile(times, 10)), "ms_p90": float(np.percentile(times, 90)),
            "ms_min": min(times), "reps": reps}
-    if naive:
-        nreps = max(3, int(reps_scale * min(30, 2e5 / cells)))
-        row["naive_ms_per_agent_step"] = _median_ms(lambda: core_step(core, sense, shares, reference=True), nreps, tick)
-        row["naive_reps"] = nreps
-        row["speedup"] = row["naive_ms_per_agent_step"] / row["ms_per_agent_step"]
     row.update(_stages(core, sense, shares, workspace, reps, tick))
     row["blas_threads"] = os.environ.get("OPENBLAS_NUM_THREADS", "default")
     row["clock"] = clock
@@ -248,13 +242,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--n", type=lambda s: [int(x) for x in s.split(",")], default=list(TEAMS),
                     help="team sizes, e.g. 4,20")
     ap.add_argument("--reps-scale", type=float, default=1.0, help="scale the number of repetitions")
-    ap.add_argument("--no-naive", action="store_true", help="skip the reference path")
     ap.add_argument("--clock", choices=sorted(CLOCKS), default="wall",
                     help="wall: perf_counter; cpu: this thread's CPU time (a loaded machine inflates it less)")
     args = ap.parse_args(argv)
     for grid in args.grids:
         for n in args.n:
-            print(json.dumps(run_case(grid, n, args.reps_scale, not args.no_naive, args.clock)), flush=True)
+            print(json.dumps(run_case(grid, n, args.reps_scale, args.clock)), flush=True)
     return 0
 
 
