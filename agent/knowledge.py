@@ -170,6 +170,9 @@ def _window_of(grid: Grid, cx: float, cy: float, hx: float, hy: float) -> tuple[
 def footprint_gain(grid: Grid, fp: Footprint) -> tuple[slice, slice, np.ndarray]:
     """Knowledge gain of one footprint on its window (eq. 3.12/3.13).
 
+    Public API for one footprint (analysis, tests): :func:`advance` adds the gains of all its
+    footprints at once, on the same windows.
+
     Returns
     -------
     rows, cols : slice
@@ -353,9 +356,10 @@ def _blur_shift_add(values: np.ndarray, wx: np.ndarray, wy: np.ndarray) -> np.nd
     return out
 
 
-def _decay_method(grid: Grid, cfg: KnowledgeConfig) -> str:
-    """Which implementation :func:`_decay` uses: ``"fade"`` (no blur), ``"dct"``, ``"shift"``
-    (shifted adds) or ``"correlate"``."""
+def decay_method(grid: Grid, cfg: KnowledgeConfig) -> str:
+    """Which of the exact implementations of the fade-and-blur (eq. 3.14) :func:`advance` uses on
+    ``grid``: ``"fade"`` (no blur), ``"shift"`` (shifted adds, kernel radius <= 2 cells),
+    ``"correlate"`` (two ``correlate1d`` passes) or ``"dct"`` (``taps_x + taps_y >= 25``)."""
     sigma_m = float(cfg.blur_sigma_m)
     if sigma_m == 0.0:
         return "fade"
@@ -369,7 +373,7 @@ def _decay_method(grid: Grid, cfg: KnowledgeConfig) -> str:
 
 def decay_imports(grid: Grid, cfg: KnowledgeConfig) -> tuple[str, ...]:
     """The modules :func:`_decay` imports on first use on ``grid`` (for a warm-up)."""
-    return {"dct": ("scipy.fft",), "correlate": ("scipy.ndimage",)}.get(_decay_method(grid, cfg), ())
+    return {"dct": ("scipy.fft",), "correlate": ("scipy.ndimage",)}.get(decay_method(grid, cfg), ())
 
 
 def _decay(values: np.ndarray, grid: Grid, cfg: KnowledgeConfig) -> np.ndarray:
@@ -381,7 +385,7 @@ def _decay(values: np.ndarray, grid: Grid, cfg: KnowledgeConfig) -> np.ndarray:
     rounding and keeps the blur's far tails out of the (very slow) float32 subnormal range.
     """
     alpha, sigma_m = float(cfg.alpha_fading), float(cfg.blur_sigma_m)
-    method = _decay_method(grid, cfg)
+    method = decay_method(grid, cfg)
     wy, wx = _kernel(sigma_m / grid.dy_m), _kernel(sigma_m / grid.dx_m)
     if method == "fade":
         # K_fade = alpha K

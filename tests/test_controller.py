@@ -275,7 +275,7 @@ def test_fast_plan_equals_naive_plan_within_the_stated_tolerance(shape):
 
 def test_exponential_sum_meets_its_relative_error_bound():
     for log2_ratio in (1, 2, 3, 10, 15):
-        t, c, err = C._inverse_exp_sum(log2_ratio)
+        t, c, err = C.inverse_exp_sum(log2_ratio)
         u = np.geomspace(1.0, 2.0 ** log2_ratio, 20011)
         approx = np.exp(-np.outer(u, t)) @ c
         assert np.abs(approx * u - 1.0).max() <= C.REPULSION_RTOL
@@ -333,7 +333,7 @@ def test_local_gradient_is_the_mean_of_numpy_gradient():
         rows, cols = GRID.window(pos[0] - r, pos[0] + r, pos[1] - r, pos[1] + r)
         win = cost[rows, cols].astype(np.float64)
         gy, gx = np.gradient(win, GRID.dy_m, GRID.dx_m)
-        np.testing.assert_allclose(C._local_gradient(GRID, cost, pos, r), [gx.mean(), gy.mean()], rtol=1e-12,
+        np.testing.assert_allclose(C.local_gradient(GRID, cost, pos, r), [gx.mean(), gy.mean()], rtol=1e-12,
                                    atol=1e-15)
 
 

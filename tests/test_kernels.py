@@ -7,6 +7,7 @@ reference (and with filterpy's ``KalmanFilter.update``, the reference filter).
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +15,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from agent.tracking import kalman as T
-from reference.kalman_reference import update_naive
+from reference.kalman_reference import inv2, update_naive
 from common.config import TrackingConfig
 from common.messages import Detection
 
@@ -62,7 +63,7 @@ def test_batched_kalman_update_is_filterpys_update_bit_for_bit():
     for i in range(5):
         kf = KalmanFilter(dim_x=4, dim_z=2)
         kf.H = np.hstack([np.eye(2), np.zeros((2, 2))])
-        kf.inv = T._inv2
+        kf.inv = inv2
         kf.x, kf.P = x[i].copy(), p[i].copy()
         kf.update(z[i], R=float(var[i]))
         np.testing.assert_array_equal(xb[i], kf.x)
@@ -207,7 +208,7 @@ def test_far_field_is_the_wide_terms_sum_to_its_stated_error():
     # agents inside, on the edge and just outside; cameras as small as the criterion admits
     pos = np.vstack([rng.uniform((0, 1000), (2400, 2500), size=(9, 2)), [[0.0, 1000.0], [2500.0, 900.0]]])
     hw = rng.uniform((50.0, 40.0), (150.0, 120.0), size=(len(pos), 2))
-    t, c, _ = C._inverse_exp_sum(C._repulsion_ratio(grid, pos, hw))
+    t, c, _ = C.inverse_exp_sum(C._repulsion_ratio(grid, pos, hw))
     n_w = C._wide_terms(grid, t, hw)
     assert n_w >= 4
     sigma = hw.min(axis=0) / np.sqrt(2.0 * t[n_w - 1])
@@ -230,7 +231,7 @@ def test_far_field_is_off_on_small_grids_and_for_few_agents():
     small = Grid.from_region((0.0, 1000.0), (2400.0, 1500.0), (160, 100))
     big = Grid.from_region((0.0, 1000.0), (2400.0, 1500.0), (800, 500))
     hw = np.full((19, 2), 100.0)
-    t, _, _ = C._inverse_exp_sum(10)
+    t, _, _ = C.inverse_exp_sum(10)
     assert C._wide_terms(small, t, hw) == 0
     assert C._wide_terms(big, t, hw) > 0
     # one agent's wide terms fill fewer columns than the basis: not merged
@@ -239,11 +240,11 @@ def test_far_field_is_off_on_small_grids_and_for_few_agents():
 
 def test_predict_states_all_inside_shortcut_is_the_per_row_wall_test():
     from agent.control import controller as C
-    from common.motion import WallMode
+    from common.motion import MotionLimits, WallMode, predict, propagation
 
     rng = np.random.default_rng(10)
     bounds = (0.0, 400.0, 0.0, 300.0)
-    fn, _ = C.propagation(1.0, 12, 0.0)
+    fn, _ = propagation(1.0, 12, 0.0)
     for walls in (WallMode.BOUNCE, WallMode.STOP):
         inside = np.column_stack([rng.uniform(50, 350, 8), rng.uniform(50, 250, 8), rng.normal(0, 1, (8, 2))])
         got = C.predict_states(inside, 12, 1.0, walls, bounds)
@@ -254,7 +255,8 @@ def test_predict_states_all_inside_shortcut_is_the_per_row_wall_test():
         mixed[5] = [-5.0, 100.0, 1.0, 0.0]
         got, free = C.predict_states(mixed, 12, 1.0, walls, bounds), mixed @ fn.T
         for i in range(len(mixed)):
-            ref = C.predict(mixed[i], 12.0, 1.0, C._free_limits(walls, bounds)) if i in (2, 5) else free[i]
+            free_limits = MotionLimits(math.inf, math.inf, walls, bounds)   # nothing speeds up
+            ref = predict(mixed[i], 12.0, 1.0, free_limits) if i in (2, 5) else free[i]
             np.testing.assert_array_equal(got[i], ref)
         assert bounds[0] <= got[2, 0] <= bounds[1]
     assert C.predict_states(np.zeros((0, 4)), 12, 1.0, WallMode.BOUNCE, bounds).shape == (0, 4)
@@ -275,9 +277,9 @@ def test_quick_constructors_build_the_dataclasses_own_objects():
 
     x, p = np.arange(4.0), np.eye(4)
     args = (3, x, p, 7, 6, frozenset({("a", 6, 3)}), (1.5,), (6, 1.0, 2.0, 4.0), None)
-    fast, ref = T._track(*args), T.Track(*args)
+    names = ("target_id", "x", "P", "step", "last_detection_step", "applied", "nis", "last_z", "modes")
+    fast, ref = build(T.Track, **dict(zip(names, args))), T.Track(*args)
     assert type(fast) is T.Track and vars(fast) == vars(ref)
-    assert vars(T._track(*args[:5])) == vars(T.Track(*args[:5]))   # the defaults
     with pytest.raises(dataclasses.FrozenInstanceError):
         fast.step = 8
     bank = T.TrackBank(tracks={3: ref}, step=7, duplicates=2)

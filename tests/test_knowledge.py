@@ -123,10 +123,8 @@ GRID = RegionConfig(name="main", center_m=(100.0, -50.0), size_m=(600.0, 460.0),
 
 def test_blur_widths_cover_every_path():
     g = GRID.to_grid()
-    taps = [(len(kn._kernel(s / g.dx_m)), len(kn._kernel(s / g.dy_m))) for s in BLURS]
-    assert taps[1][0] <= 5 and taps[1][1] <= 5
-    assert 5 < max(taps[2]) and sum(taps[2]) < kn._DCT_MIN_TAPS
-    assert sum(taps[3]) >= kn._DCT_MIN_TAPS
+    methods = [kn.decay_method(g, KnowledgeConfig(blur_sigma_m=s)) for s in BLURS]
+    assert methods == ["fade", "shift", "correlate", "dct"]
 
 
 def random_footprints(rng, grid, step, n, sender_prefix="uav_"):
@@ -177,7 +175,7 @@ def test_gain_paths_are_bit_identical():
     rng = np.random.default_rng(4)
     g = GRID.to_grid()
     base = rng.uniform(0, 1, g.shape).astype(np.float32)
-    fps = kn._sorted_footprints(random_footprints(rng, g, 3, 12), 3)
+    fps = sorted(random_footprints(rng, g, 3, 12), key=lambda f: f.order_key)
     a, b = base.copy(), base.copy()
     kn._add_gains(a, g, fps, vector=True)
     kn._add_gains(b, g, fps, vector=False)

@@ -3,6 +3,7 @@ they replace, bit for bit on random cases."""
 
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 
 import numpy as np
@@ -11,7 +12,7 @@ from hypothesis import strategies as st
 
 from agent.control import controller as C
 from agent import core as AC
-from common.motion import WallMode
+from common.motion import MotionLimits, WallMode, predict
 
 BOUNDS = (-1200.0, 1200.0, 250.0, 1750.0)
 
@@ -49,7 +50,7 @@ def test_predict_states_redoes_only_the_rows_that_meet_a_wall():
         met = ((free[:, :2] < lo) | (free[:, :2] > hi) | (states[:, :2] < lo) | (states[:, :2] > hi)).any(axis=1)
         assert 0 < met.sum() < 50
         for i in range(50):
-            ref = C.predict(states[i], 5.0, 1.0, C._free_limits(walls, BOUNDS)) if met[i] else free[i]
+            ref = predict(states[i], 5.0, 1.0, MotionLimits(math.inf, math.inf, walls, BOUNDS)) if met[i] else free[i]
             np.testing.assert_array_equal(_bits(got[i]), _bits(ref))
         assert np.all((got[:, :2] >= lo) & (got[:, :2] <= hi))
 
@@ -61,19 +62,29 @@ def _core() -> AC.AgentCore:
     return AC.new_core("uav_0", Scenario(seed=1))
 
 
-def _held_reference(held: dict, keys: list, oldest: int) -> dict:
-    # the per-footprint union _consolidate did before (one new frozenset per footprint)
+def _held_reference(held: dict, fps: list, k: int, map_step: int) -> dict:
+    """The held record after a step ``k`` that consolidates ``fps`` onto a map of ``map_step``:
+    the footprints the step applies (after the map, or in the window and not held yet, each
+    key once), added to the record one footprint at a time."""
+    oldest = k - AC.HELD_WINDOW_STEPS
     new = {s: senders for s, senders in held.items() if s >= oldest}
-    for s, sender in keys:
-        if new.get(s, frozenset()) is not AC.ALL_SENDERS:
-            new[s] = new.get(s, frozenset()) | {sender}
+    seen = set()
+    # those after the map first, then the late ones (the order the step adds them in)
+    for fp in [f for f in fps if f.step > map_step] + [f for f in fps if f.step <= map_step]:
+        key = (fp.step, fp.sender)
+        have = held.get(fp.step, frozenset())
+        if key in seen or fp.step < oldest or (fp.step <= map_step and (have is AC.ALL_SENDERS or fp.sender in have)):
+            continue
+        seen.add(key)
+        if new.get(fp.step, frozenset()) is not AC.ALL_SENDERS:
+            new[fp.step] = new.get(fp.step, frozenset()) | {fp.sender}
     return new
 
 
 @settings(max_examples=40, deadline=None)
 @given(data=st.data())
 def test_consolidated_held_record_is_the_per_footprint_union(data):
-    from common.messages import Footprint
+    from common.messages import Footprint, Header, Sense, Share, TrackTable
 
     core = _core()
     k = data.draw(st.integers(12, 20))
@@ -81,10 +92,16 @@ def test_consolidated_held_record_is_the_per_footprint_union(data):
     held = {s: (AC.ALL_SENDERS if data.draw(st.booleans()) and s % 3 == 0 else
                 frozenset(data.draw(st.lists(st.sampled_from(["uav_1", "uav_2", "uav_3"]), max_size=3))))
             for s in steps[:-1]}
-    kmap = AC.replace(core.knowledge, step=k - 2)
-    core = AC.replace(core, held=held, knowledge=kmap)
+    core = AC.replace(core, held=held, knowledge=AC.replace(core.knowledge, step=k - 2), step=k - 1)
     fps = [Footprint(f"uav_{a}", s, (0.0, 1000.0), (100.0, 75.0), 2.0, 0.02)
            for s, a in data.draw(st.lists(st.tuples(st.sampled_from(steps), st.integers(1, 6)), max_size=20))]
-    _, new_held, applied, *_ = AC._consolidate(core, kmap, fps, k)
-    ref = _held_reference(held, [(fp.step, fp.sender) for fp in applied], k - AC.HELD_WINDOW_STEPS)
-    assert new_held == ref and list(new_held) == list(ref)
+    # one peer's share of k - 1 carries them all again (its own footprint of k - 1 first)
+    own = Footprint("uav_1", k - 1, (0.0, 1000.0), (100.0, 75.0), 2.0, 0.02)
+    share = Share(Header("uav_1", k - 1, float(k - 1)), core.knowledge.region, np.array([0.0, 1000.0, 0.0, 0.0]),
+                  np.zeros(2), own, (), TrackTable.empty(), k - 2, "", np.zeros((10, 16)), 0.0,
+                  extra_footprints=tuple(fps))
+    sense = Sense(Header("world", k, float(k)), "uav_0", np.array([0.0, 1000.0, 0.0, 0.0]),
+                  Footprint("uav_0", k, (0.0, 1000.0), (100.0, 75.0), 2.0, 0.02), (), ())
+    after, _ = AC.core_step(core, sense, [share])
+    ref = _held_reference(held, [own, *fps], k, k - 2)
+    assert after.held == ref and list(after.held) == list(ref)

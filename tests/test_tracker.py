@@ -283,7 +283,7 @@ def test_imm_equals_filterpy_imm_estimator(seed):
         kf.H = np.hstack([np.eye(2), np.zeros((2, 2))])
         kf.R = 4.0 * np.eye(2)
         filters.append(kf)
-    mat = TR._switch_matrix(p_switch)
+    mat = np.array([[1.0 - p_switch, p_switch], [p_switch, 1.0 - p_switch]])   # symmetric switching
     ref = IMMEstimator(filters, np.array([0.5, 0.5]), mat)
     modes = TR.Modes(np.array([0.5, 0.5]), np.repeat(x0[None], 2, axis=0), np.repeat(p0[None], 2, axis=0))
     truth = x0.copy()

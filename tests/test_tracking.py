@@ -13,6 +13,7 @@ from agent.tracking import kalman as T
 from common.config import TrackingConfig
 from common.messages import Detection, TrackEstimate, TrackTable
 from common.motion import predict_gaussian, predict_reflected
+from reference.kalman_reference import inv2
 
 CFG = TrackingConfig(accel_sigma_mps2=0.3, init_velocity_sigma_mps=10.0)
 
@@ -339,8 +340,8 @@ def _fuse_one_by_one(bank, estimates, cfg, dt_s):
         used.append(e)
     if not used:
         return dataclasses.replace(bank, estimates_ahead=ahead)
-    xs, ps = T._predict_batch(np.array([e.state for e in used]), np.array([e.covariance for e in used]),
-                              np.array([bank.step - e.step for e in used]), cfg, dt_s)
+    xs, ps = predict_reflected(np.array([e.state for e in used]), np.array([e.covariance for e in used]),
+                               np.array([bank.step - e.step for e in used]), dt_s, cfg.accel_sigma_mps2, None)
     tracks = dict(bank.tracks)
     for e, xb, pb in zip(used, xs, ps):
         t = tracks.get(e.target_id)
@@ -455,7 +456,7 @@ def test_update_equals_a_fresh_filterpy_filter_bit_for_bit():
     for tid, z, var in ((1, (11.0, 19.5), 2.0), (2, (-4.0, 3.5), 25.0)):
         kf = KalmanFilter(dim_x=4, dim_z=2)
         kf.H = np.hstack([np.eye(2), np.zeros((2, 2))])
-        kf.inv = T._inv2
+        kf.inv = inv2
         kf.x, kf.P = before[tid]
         kf.update(np.array(z), R=var)
         np.testing.assert_array_equal(out.tracks[tid].x, kf.x)

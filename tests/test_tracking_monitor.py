@@ -13,7 +13,7 @@ from agent.tracking import kalman as T
 from common.config import TrackingConfig
 from common.messages import Detection, TrackTable
 from common.motion import predict_reflected, process_noise, transition
-from reference.kalman_reference import update_naive
+from reference.kalman_reference import inv2, update_naive
 
 CFG = TrackingConfig()                                   # monitor on: nis_action "reinit"
 OFF = dataclasses.replace(CFG, nis_action="none")        # today's bank
@@ -159,7 +159,7 @@ def test_monitor_off_and_kf_is_todays_update_bit_for_bit():
             if d.target_id not in ref:
                 kf = ref[d.target_id] = KalmanFilter(dim_x=4, dim_z=2)
                 kf.H = np.hstack([np.eye(2), np.zeros((2, 2))])
-                kf.inv = T._inv2
+                kf.inv = inv2
                 t0 = T.new_track(d, OFF)
                 kf.x, kf.P = t0.x.copy(), t0.P.copy()
                 continue
@@ -212,7 +212,8 @@ def test_imm_bank_equals_filterpys_imm_estimator_and_the_trackers_functions():
         kf.H = np.hstack([np.eye(2), np.zeros((2, 2))])
         kf.R = VAR * np.eye(2)
         filters.append(kf)
-    ref = IMMEstimator(filters, np.array([0.5, 0.5]), TR._switch_matrix(IMM.imm_switch_probability))
+    q = IMM.imm_switch_probability
+    ref = IMMEstimator(filters, np.array([0.5, 0.5]), np.array([[1.0 - q, q], [q, 1.0 - q]]))  # symmetric switching
     modes = t0.modes
     for k in range(1, 40):
         truth = F @ truth + B @ rng.normal(0, 3.0 if 15 <= k < 25 else 0.1, 2)

@@ -507,6 +507,9 @@ def predict_target(state, covariance, grid: Grid, horizon_s: float, dt_s: float,
     Position: the motion model with walls that bounce; covariance:
     ``P = F P F^T + Q`` repeated (the filter's prediction, eq. 3.17); amplitude:
     :func:`target_amplitude` of the predicted standard deviations.
+
+    Public API for one estimate (analysis, tests): the step predicts all its targets at once,
+    by the same arithmetic.
     """
     return _predict_targets([(state, covariance)], grid, horizon_s, dt_s, accel_sigma_mps2, amplitude_rule,
                             tracked_sigma_m).blobs()[0]
@@ -634,13 +637,21 @@ def _targets_mean(grid: Grid, t: _Targets) -> float:
 
 
 @lru_cache(maxsize=32)
-def _inverse_exp_sum(log2_ratio: int) -> tuple[np.ndarray, np.ndarray, float]:
-    """``1/u ~= sum_m c_m exp(-t_m u)`` on ``1 <= u <= 2^log2_ratio``, relative error <= REPULSION_RTOL.
+def inverse_exp_sum(log2_ratio: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """``1/u ~= sum_m c_m exp(-t_m u)`` on ``1 <= u <= 2^log2_ratio``, relative error <= REPULSION_RTOL
+    (the exponential sum that makes the agent repulsion separable; cached per range).
 
     Exponents log-spaced from ``exp(-ln R - 1)`` to ``exp(1.5)``, weights by least squares on
     the relative error; terms are added until the bound holds on a dense check with all
     weights positive (a sum of positive terms has no cancellation in float32). When no
     such fit exists the fit for twice the range is used (it covers this one).
+
+    Returns
+    -------
+    t, c : ndarray, shape (m,), read-only
+        Exponents (ascending) and weights, all positive.
+    err : float
+        The largest relative error on the check points, at most ``REPULSION_RTOL``.
     """
     if log2_ratio > 40:
         raise ValueError(f"agent repulsion range 2^{log2_ratio} is too large for the exponential sum")
@@ -656,7 +667,7 @@ def _inverse_exp_sum(log2_ratio: int) -> tuple[np.ndarray, np.ndarray, float]:
             t.flags.writeable = False
             c.flags.writeable = False
             return t, c, err
-    return _inverse_exp_sum(log2_ratio + 1)
+    return inverse_exp_sum(log2_ratio + 1)
 
 
 def _repulsion_ratio(grid: Grid, positions: np.ndarray, half_widths: np.ndarray) -> int:
@@ -680,7 +691,7 @@ def warm_up(grid: Grid, half_width_m) -> None:
     process) rather than in the first :func:`plan` (which would be the slowest step), and on large grids
     build the far field's interpolation bases."""
     hw = np.asarray(half_width_m, dtype=float)
-    _inverse_exp_sum(_repulsion_ratio(grid, np.array([grid.center_m]), hw[None, :]))
+    inverse_exp_sum(_repulsion_ratio(grid, np.array([grid.center_m]), hw[None, :]))
     if grid.nx * grid.ny >= _FAR_MIN_CELLS:
         _chebyshev_basis(grid, 0)
         _chebyshev_basis(grid, 1)
@@ -732,8 +743,10 @@ def _prepare(own: Own, peers: Sequence[Peer], targets: Sequence[Target], maps: M
                    peer_hw=ph, targets=tg)
 
 
-def _local_gradient(grid: Grid, cost: np.ndarray, pos: np.ndarray, radius_m: float) -> np.ndarray:
-    """Mean ``np.gradient`` of the cost over the cells within ``radius_m`` of ``pos`` (computeLocalGradient)."""
+def local_gradient(grid: Grid, cost: np.ndarray, pos: np.ndarray, radius_m: float) -> np.ndarray:
+    """``grad J`` (computeLocalGradient): the mean ``np.gradient`` of ``cost`` (ny, nx) over the
+    cells within ``radius_m`` of ``pos`` (2,), per metre, shape (2,); zero when ``pos`` is outside
+    the region or the window is thinner than two cells."""
     if not grid.contains(pos[0], pos[1]):
         return np.zeros(2)
     rows, cols = grid.window(pos[0] - radius_m, pos[0] + radius_m, pos[1] - radius_m, pos[1] + radius_m)
@@ -816,7 +829,7 @@ def _finish(grid: Grid, cost: np.ndarray, base: BaseMap, inp: _Inputs, own_limit
             gains: ControllerGains, dt_s: float, route: RouteMap | None
             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     wp = _cell_centre(grid, _argmin_eligible(cost, base.eligible))
-    grad = _local_gradient(grid, cost, inp.own_pred, own_limits.max_speed_mps * dt_s)
+    grad = local_gradient(grid, cost, inp.own_pred, own_limits.max_speed_mps * dt_s)
     v_wp = _waypoint_velocity(wp, inp.targets, gains)
     # the follower steers at the route's next corner while a zone stands between us and the waypoint
     steer = wp if route is None else next_point(route, inp.state[:2], wp)
@@ -873,7 +886,7 @@ def _fast_cost(grid: Grid, base: BaseMap, weights: CostWeights, inp: _Inputs, vm
         amp.append(np.full(n_p, w.waypoint_repulsion))
     n_m = n_w = 0
     if repel:
-        t, c, _ = _inverse_exp_sum(_repulsion_ratio(grid, inp.peer_pos, inp.peer_hw))
+        t, c, _ = inverse_exp_sum(_repulsion_ratio(grid, inp.peer_pos, inp.peer_hw))
         tq, cq = t / _Q_NEAR, w.agent_repulsion * c / _Q_NEAR
         n_m = len(t)
         n_w = _wide_terms(grid, tq, inp.peer_hw)

@@ -107,7 +107,7 @@ from agent.tracking import association
 from common.config import TrackingConfig
 from common.messages import Detection, TrackTable
 from common.motion import predict_reflected
-from common.records import build, evolve
+from common.records import evolve
 
 # Applied detection keys are remembered for this many steps before the track's step
 # (older detections are out of sequence anyway, so forgetting them changes no result,
@@ -168,13 +168,6 @@ class Track:
     nis: tuple = ()
     last_z: tuple = ()
     modes: Modes | None = None
-
-
-def _track(target_id: int, x: np.ndarray, p: np.ndarray, step: int, last_detection_step: int,
-           applied: frozenset = frozenset(), nis: tuple = (), last_z: tuple = (), modes: Modes | None = None) -> Track:
-    """``Track(...)`` by :func:`build` (positional, with the defaults)."""
-    return build(Track, target_id=target_id, x=x, P=p, step=step, last_detection_step=last_detection_step,
-                 applied=applied, nis=nis, last_z=last_z, modes=modes)
 
 
 @dataclass(frozen=True, eq=False)

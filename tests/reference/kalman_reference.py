@@ -52,3 +52,10 @@ def update_naive(bank, detections, cfg, dt_s: float,
     return replace(bank, tracks=tracks, step=step, duplicates=dup, out_of_sequence=oos, nis=tuple(nis),
                    reinitialised=bank.reinitialised + reinit, nis_deleted=bank.nis_deleted + len(deleted),
                    deleted_at={**bank.deleted_at, **deleted} if deleted else bank.deleted_at)
+
+
+def inv2(s: np.ndarray) -> np.ndarray:
+    """The closed-form inverse of a 2x2 matrix, ``[[d, -b], [-c, a]] / (a d - b c)`` (the
+    ``inv`` hook a filterpy ``KalmanFilter`` is given to compute the filters' update bit for bit)."""
+    (a, b), (c, d) = np.asarray(s, dtype=float).tolist()
+    return np.array([[d, -b], [-c, a]]) / (a * d - b * c)
