@@ -7,17 +7,19 @@ reference (and with filterpy's ``KalmanFilter.update``, the reference filter).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from agent.tracking import kalman as T
-from reference.kalman_reference import inv2, update_naive
 from common.config import TrackingConfig
 from common.messages import Detection
+from reference.kalman_reference import inv2, update_naive
 
 CFG = TrackingConfig(accel_sigma_mps2=0.3, init_velocity_sigma_mps=10.0)
 BOUNDS = (0.0, 400.0, 0.0, 300.0)
@@ -40,44 +42,40 @@ def _bank_equal(a: T.TrackBank, b: T.TrackBank) -> None:
                                                                          b.lost, b.nis)
 
 
-def test_batched_kalman_update_is_the_single_update_bit_for_bit():
+def _bank_of(x, p, step=5):
+    """A bank of one track per row of ``x`` (m, 4), ``p`` (m, 4, 4), target ids 0 .. m - 1."""
+    return T.TrackBank(tracks={i: T.Track(i, x[i], p[i], step, step) for i in range(len(x))}, step=step)
+
+
+def test_update_of_many_targets_is_filterpys_update_bit_for_bit():
+    # one detection per target: alone one at a time, from three on in one batch
+    from filterpy.kalman import KalmanFilter
+
     rng = np.random.default_rng(3)
+    quiet = dataclasses.replace(CFG, nis_action="none")
     for m in (1, 2, 3, 7, 20):
         x, p = rng.normal(scale=100.0, size=(m, 4)), _spd(rng, m)
         z, var = rng.normal(scale=100.0, size=(m, 2)), rng.uniform(0.5, 50.0, size=m)
-        xb, pb, nb = T._kf_update_batch(x, p, z, var)
+        dets = [Detection("uav_0", 5, i, (float(z[i, 0]), float(z[i, 1])), float(var[i])) for i in range(m)]
+        out = T.update(_bank_of(x, p), dets, quiet, 0.5)
+        nis = []
         for i in range(m):
-            xr, pr, nr = T._kf_update(x[i], p[i], z[i], float(var[i]))
-            np.testing.assert_array_equal(xb[i], xr)
-            np.testing.assert_array_equal(pb[i], pr)
-            assert nb[i] == nr
+            kf = KalmanFilter(dim_x=4, dim_z=2)
+            kf.H = np.hstack([np.eye(2), np.zeros((2, 2))])
+            kf.inv = inv2
+            kf.x, kf.P = x[i].copy(), p[i].copy()
+            kf.update(z[i], R=float(var[i]))
+            np.testing.assert_array_equal(out.tracks[i].x, kf.x)
+            np.testing.assert_array_equal(out.tracks[i].P, 0.5 * (kf.P + kf.P.T))
+            nis.append(float(kf.y @ kf.SI @ kf.y))
+        np.testing.assert_allclose(out.nis, nis, rtol=1e-12)
 
 
-def test_batched_kalman_update_is_filterpys_update_bit_for_bit():
-    from filterpy.kalman import KalmanFilter
-
-    rng = np.random.default_rng(4)
-    x, p = rng.normal(size=(5, 4)), _spd(rng, 5)
-    z, var = rng.normal(size=(5, 2)), rng.uniform(1.0, 9.0, size=5)
-    xb, pb, _ = T._kf_update_batch(x, p, z, var)
-    for i in range(5):
-        kf = KalmanFilter(dim_x=4, dim_z=2)
-        kf.H = np.hstack([np.eye(2), np.zeros((2, 2))])
-        kf.inv = inv2
-        kf.x, kf.P = x[i].copy(), p[i].copy()
-        kf.update(z[i], R=float(var[i]))
-        np.testing.assert_array_equal(xb[i], kf.x)
-        np.testing.assert_array_equal(pb[i], kf.P)
-
-
-def test_batched_update_rejects_a_singular_innovation_covariance():
-    p = np.zeros((3, 4, 4))
-    try:
-        T._kf_update_batch(np.zeros((3, 4)), p, np.zeros((3, 2)), np.array([1.0, 0.0, 1.0]))
-    except ValueError as exc:
-        assert "positive definite" in str(exc)
-    else:
-        raise AssertionError("a zero S was accepted")
+def test_update_rejects_a_singular_innovation_covariance():
+    for m in (1, 3):
+        dets = [Detection("uav_0", 5, i, (0.0, 0.0), 1.0 if i else 0.0) for i in range(m)]
+        with pytest.raises(ValueError, match="positive definite"):
+            T.update(_bank_of(np.zeros((m, 4)), np.zeros((m, 4, 4))), dets, CFG, 0.5)
 
 
 _det = st.tuples(st.integers(0, 3), st.integers(0, 5), st.integers(0, 7),
