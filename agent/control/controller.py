@@ -487,8 +487,9 @@ def tracked_sigma(camera_half_width_m, fraction: float):
 
 def _predict_targets(targets: Sequence[Target], grid: Grid, horizon_s: float, dt_s: float,
                      accel_sigma_mps2: float, amplitude_rule: str, tracked_sigma_m=None) -> _Targets:
-    states = np.array([ts for ts, _ in targets], dtype=float).reshape(-1, 4)
-    covs = np.array([tp for _, tp in targets], dtype=float).reshape(-1, 4, 4)
+    states, covs = zip(*targets) if targets else ((), ())
+    states = np.array(states, dtype=float).reshape(-1, 4)
+    covs = np.array(covs, dtype=float).reshape(-1, 4, 4)
     n = _steps(horizon_s, dt_s)
     fn, qn = propagation(dt_s, n, accel_sigma_mps2)
     xp = predict_states(states, n, dt_s, WallMode.BOUNCE, grid.bounds_m)
@@ -731,9 +732,11 @@ def _prepare(own: Own, peers: Sequence[Peer], targets: Sequence[Target], maps: M
     state = np.asarray(own.state, dtype=float)
     u_last = np.zeros(2) if own.last_u_mps2 is None else own.last_u_mps2
     own_pred = predict_own(state, u_last, gains.horizon_s, dt_s, limits)[:2]
-    ps = np.array([a for a, _, _ in peers], dtype=float).reshape(-1, 4)
-    pw = np.array([b for _, b, _ in peers], dtype=float).reshape(-1, 2)
-    ph = np.array([c for _, _, c in peers], dtype=float).reshape(-1, 2)
+    # the columns in one pass (unpacking a tuple subclass element by element is slower)
+    states, waypoints, half_widths = zip(*peers) if peers else ((), (), ())
+    ps = np.array(states, dtype=float).reshape(-1, 4)
+    pw = np.array(waypoints, dtype=float).reshape(-1, 2)
+    ph = np.array(half_widths, dtype=float).reshape(-1, 2)
     peer_pos = predict_states(ps, _steps(gains.horizon_s, dt_s), dt_s, limits.walls, limits.bounds_m)[:, :2]
     # the amplitude rule and s_0 of target_amplitude
     s0 = tracked_sigma(cfg.camera_half_width_m, float(gains.tracked_sigma_fraction))
