@@ -11,19 +11,11 @@ TRUNCATE = 4.0  # the blur kernel's radius in standard deviations (scipy's defau
 
 
 def advance_naive(kmap: KnowledgeMap, footprints, cfg, step: int) -> KnowledgeMap:
-    """The map at ``step``: ``step - kmap.step`` fades and blurs, then ``1 / Var`` of each
-    footprint (sorted by ``(step, sender)``) inside its rectangle; the same errors as
-    ``agent.knowledge.advance``."""
-    if kmap.step >= 0 and step <= kmap.step:
-        raise ValueError(f"knowledge map of region {kmap.region!r} is at step {kmap.step}; "
-                         f"cannot advance it to step {step}")
+    """The map at ``step`` (after ``kmap.step``): ``step - kmap.step`` fades and blurs (none for
+    a new map), then ``1 / Var`` of each footprint, in ``(step, sender)`` order, inside its
+    rectangle. Inputs are ``advance``'s valid ones (its refusals are tested on it alone)."""
     n = 0 if kmap.step < 0 else int(step) - kmap.step
     fps = sorted(footprints, key=lambda f: f.order_key)
-    for a, b in zip(fps, fps[1:]):
-        if a.order_key == b.order_key:
-            raise ValueError(f"two footprints with the same (step, sender) {a.order_key!r}")
-    if fps and fps[-1].step > step:
-        raise ValueError(f"footprint {fps[-1].order_key!r} is from after the map's new step {step}")
     grid = kmap.grid
     k = np.array(kmap.values, dtype=np.float64)
     sigma_cells = (cfg.blur_sigma_m / grid.dy_m, cfg.blur_sigma_m / grid.dx_m)  # (rows=y, cols=x)
