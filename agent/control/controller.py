@@ -190,7 +190,7 @@ class Maps:
     """
 
     knowledge: np.ndarray
-    base: "BaseMap"
+    base: BaseMap
     route: RouteMap | None = None
 
     @property
