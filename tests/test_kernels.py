@@ -7,15 +7,19 @@ reference (and with filterpy's ``KalmanFilter.update``, the reference filter).
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from pathlib import Path
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from agent.tracking import kalman as T
 from common.config import TrackingConfig
 from common.messages import Detection
+from reference.kalman_reference import inv2, update_naive
 
 CFG = TrackingConfig(accel_sigma_mps2=0.3, init_velocity_sigma_mps=10.0)
 BOUNDS = (0.0, 400.0, 0.0, 300.0)
@@ -38,44 +42,40 @@ def _bank_equal(a: T.TrackBank, b: T.TrackBank) -> None:
                                                                          b.lost, b.nis)
 
 
-def test_batched_kalman_update_is_the_single_update_bit_for_bit():
+def _bank_of(x, p, step=5):
+    """A bank of one track per row of ``x`` (m, 4), ``p`` (m, 4, 4), target ids 0 .. m - 1."""
+    return T.TrackBank(tracks={i: T.Track(i, x[i], p[i], step, step) for i in range(len(x))}, step=step)
+
+
+def test_update_of_many_targets_is_filterpys_update_bit_for_bit():
+    # one detection per target: alone one at a time, from three on in one batch
+    from filterpy.kalman import KalmanFilter
+
     rng = np.random.default_rng(3)
+    quiet = dataclasses.replace(CFG, nis_action="none")
     for m in (1, 2, 3, 7, 20):
         x, p = rng.normal(scale=100.0, size=(m, 4)), _spd(rng, m)
         z, var = rng.normal(scale=100.0, size=(m, 2)), rng.uniform(0.5, 50.0, size=m)
-        xb, pb, nb = T._kf_update_batch(x, p, z, var)
+        dets = [Detection("uav_0", 5, i, (float(z[i, 0]), float(z[i, 1])), float(var[i])) for i in range(m)]
+        out = T.update(_bank_of(x, p), dets, quiet, 0.5)
+        nis = []
         for i in range(m):
-            xr, pr, nr = T._kf_update(x[i], p[i], z[i], float(var[i]))
-            np.testing.assert_array_equal(xb[i], xr)
-            np.testing.assert_array_equal(pb[i], pr)
-            assert nb[i] == nr
+            kf = KalmanFilter(dim_x=4, dim_z=2)
+            kf.H = np.hstack([np.eye(2), np.zeros((2, 2))])
+            kf.inv = inv2
+            kf.x, kf.P = x[i].copy(), p[i].copy()
+            kf.update(z[i], R=float(var[i]))
+            np.testing.assert_array_equal(out.tracks[i].x, kf.x)
+            np.testing.assert_array_equal(out.tracks[i].P, 0.5 * (kf.P + kf.P.T))
+            nis.append(float(kf.y @ kf.SI @ kf.y))
+        np.testing.assert_allclose(out.nis, nis, rtol=1e-12)
 
 
-def test_batched_kalman_update_is_filterpys_update_bit_for_bit():
-    from filterpy.kalman import KalmanFilter
-
-    rng = np.random.default_rng(4)
-    x, p = rng.normal(size=(5, 4)), _spd(rng, 5)
-    z, var = rng.normal(size=(5, 2)), rng.uniform(1.0, 9.0, size=5)
-    xb, pb, _ = T._kf_update_batch(x, p, z, var)
-    for i in range(5):
-        kf = KalmanFilter(dim_x=4, dim_z=2)
-        kf.H = np.hstack([np.eye(2), np.zeros((2, 2))])
-        kf.inv = T._inv2
-        kf.x, kf.P = x[i].copy(), p[i].copy()
-        kf.update(z[i], R=float(var[i]))
-        np.testing.assert_array_equal(xb[i], kf.x)
-        np.testing.assert_array_equal(pb[i], kf.P)
-
-
-def test_batched_update_rejects_a_singular_innovation_covariance():
-    p = np.zeros((3, 4, 4))
-    try:
-        T._kf_update_batch(np.zeros((3, 4)), p, np.zeros((3, 2)), np.array([1.0, 0.0, 1.0]))
-    except ValueError as exc:
-        assert "positive definite" in str(exc)
-    else:
-        raise AssertionError("a zero S was accepted")
+def test_update_rejects_a_singular_innovation_covariance():
+    for m in (1, 3):
+        dets = [Detection("uav_0", 5, i, (0.0, 0.0), 1.0 if i else 0.0) for i in range(m)]
+        with pytest.raises(ValueError, match="positive definite"):
+            T.update(_bank_of(np.zeros((m, 4)), np.zeros((m, 4, 4))), dets, CFG, 0.5)
 
 
 _det = st.tuples(st.integers(0, 3), st.integers(0, 5), st.integers(0, 7),
@@ -91,10 +91,10 @@ def test_update_in_rounds_equals_the_one_at_a_time_reference(first, second):
         return [Detection(f"uav_{s}", step0 + k, tid, (x, y), var) for k, s, tid, x, y, var in rows]
 
     fast = T.update(T.TrackBank(), dets(first, 2), CFG, 0.5, bounds_m=BOUNDS)
-    ref = T.update_naive(T.TrackBank(), dets(first, 2), CFG, 0.5, bounds_m=BOUNDS)
+    ref = update_naive(T.TrackBank(), dets(first, 2), CFG, 0.5, bounds_m=BOUNDS)
     _bank_equal(fast, ref)
     fast = T.update(T.predict_to(fast, 6, CFG, 0.5, bounds_m=BOUNDS), dets(second, 4), CFG, 0.5, bounds_m=BOUNDS)
-    ref = T.update_naive(T.predict_to(ref, 6, CFG, 0.5, bounds_m=BOUNDS), dets(second, 4), CFG, 0.5,
+    ref = update_naive(T.predict_to(ref, 6, CFG, 0.5, bounds_m=BOUNDS), dets(second, 4), CFG, 0.5,
                          bounds_m=BOUNDS)
     _bank_equal(fast, ref)
 
@@ -104,7 +104,7 @@ def test_update_of_many_targets_applies_each_detection_once_in_order():
     dets = [Detection(f"uav_{s}", 3, tid, tuple(rng.uniform(0, 300, 2)), 4.0) for s in range(3) for tid in range(6)]
     bank = T.update(T.TrackBank(), dets[:6], CFG, 0.5)
     fast = T.update(bank, dets + dets[:4], CFG, 0.5)
-    ref = T.update_naive(bank, dets + dets[:4], CFG, 0.5)
+    ref = update_naive(bank, dets + dets[:4], CFG, 0.5)
     _bank_equal(fast, ref)
     # 6 first detections made the tracks; the repeats of them and the 4 extra copies are duplicates
     assert fast.duplicates == 10 and len(fast.nis) == 12
@@ -206,7 +206,7 @@ def test_far_field_is_the_wide_terms_sum_to_its_stated_error():
     # agents inside, on the edge and just outside; cameras as small as the criterion admits
     pos = np.vstack([rng.uniform((0, 1000), (2400, 2500), size=(9, 2)), [[0.0, 1000.0], [2500.0, 900.0]]])
     hw = rng.uniform((50.0, 40.0), (150.0, 120.0), size=(len(pos), 2))
-    t, c, _ = C._inverse_exp_sum(C._repulsion_ratio(grid, pos, hw))
+    t, c, _ = C.inverse_exp_sum(C._repulsion_ratio(grid, pos, hw))
     n_w = C._wide_terms(grid, t, hw)
     assert n_w >= 4
     sigma = hw.min(axis=0) / np.sqrt(2.0 * t[n_w - 1])
@@ -229,7 +229,7 @@ def test_far_field_is_off_on_small_grids_and_for_few_agents():
     small = Grid.from_region((0.0, 1000.0), (2400.0, 1500.0), (160, 100))
     big = Grid.from_region((0.0, 1000.0), (2400.0, 1500.0), (800, 500))
     hw = np.full((19, 2), 100.0)
-    t, _, _ = C._inverse_exp_sum(10)
+    t, _, _ = C.inverse_exp_sum(10)
     assert C._wide_terms(small, t, hw) == 0
     assert C._wide_terms(big, t, hw) > 0
     # one agent's wide terms fill fewer columns than the basis: not merged
@@ -238,11 +238,11 @@ def test_far_field_is_off_on_small_grids_and_for_few_agents():
 
 def test_predict_states_all_inside_shortcut_is_the_per_row_wall_test():
     from agent.control import controller as C
-    from common.motion import WallMode
+    from common.motion import MotionLimits, WallMode, predict, propagation
 
     rng = np.random.default_rng(10)
     bounds = (0.0, 400.0, 0.0, 300.0)
-    fn, _ = C.propagation(1.0, 12, 0.0)
+    fn, _ = propagation(1.0, 12, 0.0)
     for walls in (WallMode.BOUNCE, WallMode.STOP):
         inside = np.column_stack([rng.uniform(50, 350, 8), rng.uniform(50, 250, 8), rng.normal(0, 1, (8, 2))])
         got = C.predict_states(inside, 12, 1.0, walls, bounds)
@@ -253,7 +253,8 @@ def test_predict_states_all_inside_shortcut_is_the_per_row_wall_test():
         mixed[5] = [-5.0, 100.0, 1.0, 0.0]
         got, free = C.predict_states(mixed, 12, 1.0, walls, bounds), mixed @ fn.T
         for i in range(len(mixed)):
-            ref = C.predict(mixed[i], 12.0, 1.0, C._free_limits(walls, bounds)) if i in (2, 5) else free[i]
+            free_limits = MotionLimits(math.inf, math.inf, walls, bounds)   # nothing speeds up
+            ref = predict(mixed[i], 12.0, 1.0, free_limits) if i in (2, 5) else free[i]
             np.testing.assert_array_equal(got[i], ref)
         assert bounds[0] <= got[2, 0] <= bounds[1]
     assert C.predict_states(np.zeros((0, 4)), 12, 1.0, WallMode.BOUNCE, bounds).shape == (0, 4)
@@ -274,9 +275,9 @@ def test_quick_constructors_build_the_dataclasses_own_objects():
 
     x, p = np.arange(4.0), np.eye(4)
     args = (3, x, p, 7, 6, frozenset({("a", 6, 3)}), (1.5,), (6, 1.0, 2.0, 4.0), None)
-    fast, ref = T._track(*args), T.Track(*args)
+    names = ("target_id", "x", "P", "step", "last_detection_step", "applied", "nis", "last_z", "modes")
+    fast, ref = build(T.Track, **dict(zip(names, args))), T.Track(*args)
     assert type(fast) is T.Track and vars(fast) == vars(ref)
-    assert vars(T._track(*args[:5])) == vars(T.Track(*args[:5]))   # the defaults
     with pytest.raises(dataclasses.FrozenInstanceError):
         fast.step = 8
     bank = T.TrackBank(tracks={3: ref}, step=7, duplicates=2)
