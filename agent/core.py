@@ -72,6 +72,7 @@ from agent import knowledge
 from agent.control import controller
 from agent.control import route
 from agent.control import safety
+from agent.control import separation
 from agent.tracking import tracker
 from agent.tracking import kalman as tracking
 from agent.control.controller import BaseMap, Workspace
@@ -108,6 +109,8 @@ class AgentParams:
     peer_max_speed_mps: tuple[tuple[str, float], ...] = ()
     retransmit_steps: int = 0
     repair: bool = False
+    lost_link: str = separation.LOST_LINK_HOLD
+    lost_link_after_steps: int = 1
 
 
 @dataclass(frozen=True)
@@ -267,7 +270,8 @@ def params_of(agent_id: str, scenario: Scenario) -> AgentParams:
                        knowledge=scenario.knowledge, tracking=scenario.tracking, gains=scenario.controller,
                        weights=scenario.weights, separation_m=scenario.safety.separation_m,
                        peer_max_speed_mps=speeds, retransmit_steps=scenario.comm.retransmit_steps,
-                       repair=scenario.comm.repair)
+                       repair=scenario.comm.repair, lost_link=scenario.safety.lost_link,
+                       lost_link_after_steps=scenario.safety.lost_link_after_steps)
 
 
 def new_core(agent_id: str, scenario: Scenario) -> AgentCore:
@@ -482,12 +486,15 @@ def core_step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], works
             peers[sh.header.sender] = build(PeerRecord, step=int(sh.header.step), state=sh.state,
                                                      waypoint_m=sh.waypoint_m, half_width_m=(float(hx), float(hy)),
                                                      u_mps2=sh.u_mps2)
+    # the planner forgets a silent peer; with lost_link = "hold" the safety layer never does
     peers = {pid: r for pid, r in peers.items()
-             if k - r.step <= PEER_MEMORY_STEPS and (not roster or pid in roster)}
+             if (p.lost_link == separation.LOST_LINK_HOLD or k - r.step <= PEER_MEMORY_STEPS)
+             and (not roster or pid in roster)}
 
     # 4. plan on the consolidated map
     state = np.asarray(sense.state, dtype=float)
-    args = (kmap.grid, kmap.values, state, p.limits, _peer_list(core, peers, k), targets, core.base, p.weights,
+    args = (kmap.grid, kmap.values, state, p.limits, _peer_list(core, _remembered(peers, k), k), targets, core.base,
+            p.weights,
             p.gains, dt)
     kw = dict(target_accel_sigma_mps2=p.tracking.accel_sigma_mps2, last_u_mps2=core.last_u_mps2, route=core.route,
               camera_half_width_m=p.camera.half_width_m)
@@ -603,15 +610,33 @@ def peer_contingencies(core: AgentCore, peers: Mapping[str, PeerRecord], k: int)
     return safety.PeerSet(tuple(ids), nxt, grown)
 
 
+def _remembered(peers: Mapping[str, PeerRecord], k: int) -> dict:
+    """The peers the planner knows of: heard from within ``PEER_MEMORY_STEPS`` steps."""
+    if all(k - r.step <= PEER_MEMORY_STEPS for r in peers.values()):
+        return peers
+    return {pid: r for pid, r in peers.items() if k - r.step <= PEER_MEMORY_STEPS}
+
+
 def _safe_input(core: AgentCore, u_nominal: np.ndarray, state: np.ndarray, peers: Mapping[str, PeerRecord],
                 roster: set, k: int, first: int) -> safety.SafeInput:
     if core.safety is None:
         return safety.SafeInput(u_nominal)
     p = core.params
-    # a roster peer never heard from holds us for the first steps (set operations: the team may be large)
-    hold = k - first < safety.UNHEARD_HOLD_STEPS and not (roster - {p.agent_id}) <= peers.keys()
-    return safety.filter_input(u_nominal, state, p.agent_id, peer_contingencies(core, peers, k), core.safety,
-                               p.limits, p.dt_s, p.separation_m, hold=hold)
+    sound = p.lost_link == separation.LOST_LINK_HOLD
+    # a roster peer never heard from holds us (set operations: the team may be large): for
+    # the first steps, or with lost_link = "hold" while it stays unheard (it may be anywhere)
+    unheard = not (roster - {p.agent_id}) <= peers.keys()
+    hold = unheard and (sound or k - first < safety.UNHEARD_HOLD_STEPS)
+    contingencies = peer_contingencies(core, peers, k)
+    lines = None
+    if sound and len(contingencies):
+        contingencies, reach = separation.split_peers(contingencies, {pid: r.step for pid, r in peers.items()}, k,
+                                                      p.lost_link_after_steps, dict(p.peer_max_speed_mps), p.limits,
+                                                      p.dt_s)
+        if len(reach):
+            lines = separation.reach_lines(state, reach, p.limits, p.dt_s, p.separation_m)
+    return safety.filter_input(u_nominal, state, p.agent_id, contingencies, core.safety, p.limits, p.dt_s,
+                               p.separation_m, hold=hold, reach_lines=lines)
 
 
 def share_of(out: StepOutput, header: Header, state: np.ndarray, stats: LinkStats = LinkStats()) -> Share:
@@ -648,7 +673,7 @@ def cost_terms_of(core: AgentCore) -> dict[str, np.ndarray]:
         targets = [(t.x, t.P) for _, t in sorted(core.tracks.tracks.items())]
     else:
         targets = tracker.targets(core.tracker)
-    res = controller.plan_naive(grid, core.knowledge.values, state, p.limits, _peer_list(core, core.peers, k),
+    res = controller.plan_naive(grid, core.knowledge.values, state, p.limits, _peer_list(core, _remembered(core.peers, k), k),
                                 targets, core.base, p.weights, p.gains, p.dt_s,
                                 target_accel_sigma_mps2=p.tracking.accel_sigma_mps2, last_u_mps2=core.last_u_mps2,
                                 camera_half_width_m=p.camera.half_width_m, want_cost_map=True, want_terms=True)

@@ -18,7 +18,7 @@ Kinds (:data:`KINDS`) and their bodies (wire key: meaning)::
                      held: [[sender, mask]] (footprints held, bit i = step - 62 + i),
                      nis: [float >= 0] (optional, default [])
     cmd              u: [2] (u_mps2), wp: [2] (waypoint_m), un: [2] or nil (u_nominal_mps2),
-                     safe: int in [0, 15] (common.messages.SafetyFlags)
+                     safe: int in [0, 63] (common.messages.SafetyFlags)
     truth            agents: [[id, [4]]], targets: [[target id, [4]]], fps: [[id, footprint]],
                      roster, silent, lost: [id], dtruth: [[id, [target id or -1]]] (optional,
                      default []: the true target of each detection, -1 a false alarm)

@@ -39,6 +39,7 @@ from common.messages import HELD_WINDOW_STEPS
 from common.motion import WallMode
 
 WALLS = tuple(m.value for m in WallMode)
+LOST_LINK_MODES = ("hold", "none")   # safety.lost_link (agent/control/separation.py)
 
 
 class ScenarioError(ValueError):
@@ -423,12 +424,24 @@ class SafetyConfig:
     distance: the agents' safety layer (`agent/control/safety.py`) keeps every pair at least this far
     apart, two agents closer than it are a near miss (summary `near_misses`), random starts
     keep it from each other and from the no-fly zones, and listed starts must keep it from
-    each other. `run.near_miss_m`, its old name, is still read (give one of the two)."""
+    each other. `run.near_miss_m`, its old name, is still read (give one of the two).
+    `lost_link` says what keeps it when shares are lost (docs/safety.md)."""
 
     separation_m: float = _f(30.0, unit="m", ge=0.0,
                              doc="the near-miss distance between agents: the safety layer keeps agents this "
                                  "far apart and starts keep it",
                              src=_ours("DESIGN's near-miss distance (thesis silent; two grid cells)"))
+    lost_link: str = _f("hold", choices=LOST_LINK_MODES,
+                        doc="what an agent does about a peer silent for lost_link_after_steps steps or more: "
+                            "`hold` keeps clear of every place the peer can be since it was last heard and "
+                            "brakes when that reach meets it (docs/safety.md), `none` bisects against the "
+                            "grown set and forgets the peer after 10 silent steps (no guarantee)",
+                        src=_ours("the only choice that keeps separation_m whatever the links do"))
+    lost_link_after_steps: int = _f(1, ge=1, unit="steps",
+                                    doc="steps without a peer's share after which lost_link applies (1: from "
+                                        "the first lost share, the guarantee; more tolerates short losses "
+                                        "with the grown bisector, unproved)",
+                                    src=_ours("1: separation_m holds for every link schedule"))
 
 
 @dataclass(frozen=True)

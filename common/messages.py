@@ -233,6 +233,8 @@ class SafetyFlags(IntFlag):
     SEPARATION = 2   # a peer's separating line changed the input
     ESCAPE = 4       # the vehicle was inside a zone (or beyond the border): fastest way out
     RELAXED = 8      # no input met every constraint: some margin was relaxed (best effort)
+    LOST_LINK = 16   # a silent peer's reach met the vehicle's path: full braking (safety.lost_link)
+    TRAPPED = 32     # inside a zone with no way out inside the region: full braking
 
 
 @dataclass(frozen=True)

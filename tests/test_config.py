@@ -263,7 +263,7 @@ def test_what_space_allows(tmp_path):
     # the old name of the separation is read, and written back under its new one
     old = _load_text(tmp_path, "[run]\nnear_miss_m = 12.5\n")
     assert old.safety.separation_m == 12.5
-    assert scenario_to_dict(old)["safety"] == {"separation_m": 12.5} and "near_miss_m" not in scenario_to_dict(old)["run"]
+    assert scenario_to_dict(old)["safety"]["separation_m"] == 12.5 and "near_miss_m" not in scenario_to_dict(old)["run"]
     assert parse_scenario(scenario_to_dict(old)) == old
 
 

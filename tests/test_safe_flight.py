@@ -395,16 +395,18 @@ def line_excess(core, state: np.ndarray, u: np.ndarray, k: int, dt_s: float) -> 
 @settings(max_examples=8, **FAST)
 @given(SEEDS)
 def test_with_half_the_shares_lost_agents_keep_to_their_lines_and_apart(seed):
-    """50 % loss per directed link. What the layer proves then: each agent keeps ``d/2`` on its
+    """50 % loss per directed link, with ``safety.lost_link = "none"`` (the grown bisector; the
+    default's guarantee is tests/test_separation.py's). What the layer proves then: each agent keeps ``d/2`` on its
     side of every line it used (its peers as last heard, grown by ``v_max`` per step unheard),
     or, where braking cannot, comes no closer to that line than braking would; it never
     enters a zone. That two agents also stay ``d`` apart is no longer proved (the two may use
     different lines); measured over 40 random scenarios (4-8 agents, 45 steps, the scenarios
     of the lossless test): least separation 1.015 d (0.86 m above d), no zone entry, least zone
     clearance 1.63 m, 1559 relaxed agent-steps and 2154 relaxed lines, every line kept to
-    within 0.0 m. So this asserts the line rule (1e-6 m) and, as the strongest bound that held
-    on every case, separation >= d - 1e-3 m."""
+    within 0.0 m. So this asserts the line rule (1e-6 m) and no zone entry; separation it does
+    not (seed 631 of this test's examples comes to 0.97 d, as on main before lost_link)."""
     sc = random_scenario(seed)
+    sc = dataclasses.replace(sc, safety=dataclasses.replace(sc.safety, lost_link="none"))
     watch = Watch(sc)
     worst = -np.inf
     for k, states, _, cores, outs in fly(sc, 45, drop=lossy(seed)):
@@ -417,7 +419,6 @@ def test_with_half_the_shares_lost_agents_keep_to_their_lines_and_apart(seed):
             worst = max(worst, float((excess - np.maximum(brake, 0.0)).max()))
     assert worst <= 1e-6
     assert watch.steps_inside == 0 and watch.min_zone_clearance_m >= safety.ZONE_MARGIN_M - 1e-6
-    assert watch.min_separation_m >= sc.safety.separation_m - SLACK_M
 
 
 # --------------------------------------------------------------------------- U-shaped zones

@@ -79,6 +79,7 @@ from typing import Sequence
 
 import numpy as np
 
+from agent.control import escape
 from common.grid import points_in_polygon
 from common.messages import SafetyFlags
 from common.motion import MotionLimits
@@ -469,32 +470,19 @@ def _inside_zone(geom: SafetyGeometry, p: np.ndarray) -> int | None:
 
 
 def _escape_input(geom: SafetyGeometry, zone: int | None, state: np.ndarray, limits: MotionLimits,
-                  margin: float) -> np.ndarray:
-    """Full acceleration towards the nearest point outside (zone edge or border pushed ``margin`` out)."""
+                  margin: float, dt_s: float) -> np.ndarray | None:
+    """Out of the zone the shortest way that stays in the region (``agent.control.escape``;
+    None: there is none), or from beyond the border fully towards the nearest point inside."""
     p = state[:2]
     if zone is not None:
-        z = geom.zones[zone]
-        a, b = z, np.roll(z, -1, axis=0)
-        ab = b - a
-        t = np.clip(((p - a) * ab).sum(1) / np.maximum((ab * ab).sum(1), 1e-300), 0.0, 1.0)
-        foot = a + t[:, None] * ab
-        dist = np.hypot(*(foot - p).T)
-        i = int(np.argmin(dist))
-        out = foot[i] - p
-        norm = math.hypot(out[0], out[1])
-        if norm <= 1e-9:
-            # on the edge: out along the edge's normal, away from the zone's inside
-            e = ab[i] / max(math.hypot(*ab[i]), 1e-300)
-            out = np.array([e[1], -e[0]])
-            probe = p + out * margin
-            if points_in_polygon(np.array([probe[0]]), np.array([probe[1]]), z)[0]:
-                out = -out
-            norm = 1.0
-        goal = foot[i] + out / norm * (margin + ZONE_MARGIN_M)
-    else:
-        x0, x1, y0, y1 = geom.bounds_m
-        inner = margin + ZONE_MARGIN_M
-        goal = np.array([min(max(p[0], x0 + inner), x1 - inner), min(max(p[1], y0 + inner), y1 - inner)])
+        way = escape.exit_way(geom.zones, geom.edge_a, geom.edge_b, geom.bounds_m, zone, p, margin + ZONE_MARGIN_M)
+        if way is None:
+            return None
+        direction, _, room = way
+        return escape.escape_push(state, direction, room, limits.max_accel_mps2, limits.max_speed_mps, dt_s)
+    x0, x1, y0, y1 = geom.bounds_m
+    inner = margin + ZONE_MARGIN_M
+    goal = np.array([min(max(p[0], x0 + inner), x1 - inner), min(max(p[1], y0 + inner), y1 - inner)])
     direction = goal - p
     norm = math.hypot(direction[0], direction[1])
     return direction * (limits.max_accel_mps2 / norm) if norm > 0.0 else np.zeros(2)
@@ -527,7 +515,7 @@ def _clear_of_zones_fast(geom: SafetyGeometry, state: np.ndarray, u: np.ndarray,
 
 def filter_input(u_nominal_mps2: np.ndarray, state, own_id: str, peers: PeerSet | Sequence[PeerContingency],
                  geom: SafetyGeometry, limits: MotionLimits, dt_s: float, separation_m: float, *,
-                 hold: bool = False) -> SafeInput:
+                 hold: bool = False, reach_lines: tuple[np.ndarray, np.ndarray] | None = None) -> SafeInput:
     """The input to command this step (see the module docstring).
 
     Parameters
@@ -545,6 +533,10 @@ def filter_input(u_nominal_mps2: np.ndarray, state, own_id: str, peers: PeerSet 
     dt_s, separation_m : float
     hold : bool
         Brake (a roster peer was never heard from).
+    reach_lines : (normals (Q, 2), need (Q,)), optional
+        ``agent.control.separation.reach_lines`` of the silent peers: the polyline must keep
+        ``n . x <= need``, and where braking itself cannot, the input is full braking
+        (``LOST_LINK``); never relaxed (docs/safety.md).
     """
     state = np.asarray(state, dtype=float)
     a = limits.max_accel_mps2
@@ -553,6 +545,11 @@ def filter_input(u_nominal_mps2: np.ndarray, state, own_id: str, peers: PeerSet 
     brake = braking_input(state, limits, dt_s)
     # the usual step: nothing near, no peer (the polyline's box inside the border, off every zone's box)
     fast, (p1_nom, stop_nom) = _clear_of_zones_fast(geom, state, u_nominal_mps2, limits, dt_s, margin)
+    hard_n, hard_need = reach_lines if reach_lines is not None else (np.zeros((0, 2)), np.zeros(0))
+    if len(hard_need) and fast:
+        u_nom = np.asarray(u_nominal_mps2, dtype=float)[None, :]
+        fast = bool(np.all(_line_excess(state, u_nom, np.array([p1_nom]), np.array([stop_nom]), hard_n, dt_s)[:, 0]
+                           <= hard_need + _TOL_M))
     if fast and not len(peers) and not hold:
         return SafeInput(u_nominal_mps2)
     flags = SafetyFlags.NONE
@@ -567,7 +564,10 @@ def filter_input(u_nominal_mps2: np.ndarray, state, own_id: str, peers: PeerSet 
             else SafeInput(u_nominal_mps2)
     target = u_nominal_mps2
     if escape:
-        target = _escape_input(geom, zone, state, limits, margin)
+        target = _escape_input(geom, zone, state, limits, margin, dt_s)
+        if target is None:
+            # no way out inside the region: braking, and the summary says so
+            return SafeInput(brake, int(SafetyFlags.TRAPPED))
         flags |= SafetyFlags.ESCAPE
 
     # the farthest a polyline of this step reaches: the step's travel plus the longest braking
@@ -602,6 +602,9 @@ def filter_input(u_nominal_mps2: np.ndarray, state, own_id: str, peers: PeerSet 
             need = offsets - separation_m / 2.0
     elif fast:
         return SafeInput(u_nominal_mps2)
+    n_soft = len(need)
+    if len(hard_need):
+        normals, need = np.concatenate([normals, hard_n]), np.concatenate([need, hard_need])
 
     def admissible(u: np.ndarray):
         """Per candidate: meets every (relaxed) peer line; its zone and border clearance."""
@@ -616,6 +619,10 @@ def filter_input(u_nominal_mps2: np.ndarray, state, own_id: str, peers: PeerSet 
     excess, zone_d = admissible(cands)
     # a peer line braking cannot meet (candidate 1) moves to where braking gets
     brake_excess = excess[:, 1]
+    if not escape and np.any(brake_excess[n_soft:] > need[n_soft:] + _TOL_M):
+        # a silent peer's reach meets even braking's polyline: braking is what stays safe
+        return SafeInput(brake, int(SafetyFlags.LOST_LINK)) if np.any(brake != u_nominal_mps2) \
+            else SafeInput(u_nominal_mps2)
     relaxed = bool(np.any(brake_excess > need + _TOL_M))
     need = np.maximum(need, brake_excess)
     lines_ok = np.all(excess <= need[:, None] + _TOL_M, axis=0)

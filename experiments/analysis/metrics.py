@@ -74,7 +74,8 @@ Choices, stated once:
 * **Safety layer** (the agents' Cmds): ``safety_interventions`` counts the (step, agent)
   commands whose input the layer changed, ``safety_interventions_by_agent`` per agent and
   ``safety_interventions_by_kind`` per flag of ``common.messages.SafetyFlags`` (``zone``,
-  ``separation``, ``escape``, ``relaxed``; a command may carry several); the per-step column
+  ``separation``, ``escape``, ``relaxed``, ``lost_link``: braking for a silent peer's reach,
+  ``trapped``: inside a zone with no way out in the region; a command may carry several); the per-step column
   ``safety_interventions`` is the number of agents whose input was changed.
 * **No-fly zones** (true positions, even-odd rule): ``nfz_steps`` counts (step, agent)
   events inside a zone, ``nfz_steps_by_agent`` the same per agent; the per-step column
