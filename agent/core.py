@@ -52,7 +52,9 @@ Shares of other steps
   processed at the step where they are ``k - 1`` (at most ``MAX_DEFERRED`` of them; more are
   dropped and counted in ``deferred_dropped``).
 - A peer not heard from this step keeps its last record (predicted from its age) for
-  ``PEER_MEMORY_STEPS`` steps, or until it leaves the roster.
+  ``PEER_MEMORY_STEPS`` steps in the plan, or until it leaves the roster; the safety layer
+  keeps it until it leaves the roster (``safety.lost_link = "hold"``: its reach, see
+  ``agent.control.separation``).
 - A duplicate footprint (same ``(step, sender)``) is applied once.
 - ``comm.retransmit_steps = R``: each share carries our own footprints of the last ``R``
   steps, so a burst shorter than ``R`` loses nothing. ``comm.repair``: each share also says

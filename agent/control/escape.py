@@ -97,6 +97,9 @@ def exit_way(zones: tuple, edge_a: np.ndarray, edge_b: np.ndarray, bounds_m, zon
         hits = _ray_hits(p, d, edge_a, edge_b)
         if np.any(hits < length - 1e-6):
             continue     # the ray meets an edge before this one's: not the way out here
+        probe = p + d * (length + 0.5 * clearance_m)
+        if any(points_in_polygon(probe[:1], probe[1:], other)[0] for other in zones):
+            continue     # out of this zone straight into another (they touch)
         beyond = hits[hits > length + 1e-6]
         next_m = float(beyond.min()) if len(beyond) else math.inf
         t_in, t_out = _box_interval(p, d, inner)

@@ -56,14 +56,20 @@ grown by ``v_max (k - s - 1) dt`` (the farthest it can have gone since), and the
 taken to that grown set. That keeps the agent clear of where the peer can be, but the peer,
 not knowing which line we use, no longer mirrors it: with loss the guarantee is the one the
 tests state, not the lockstep one. A peer of the roster never heard from makes the agent
-hold (brake) for its first ``UNHEARD_HOLD_STEPS`` steps.
+hold (brake) for its first ``UNHEARD_HOLD_STEPS`` steps. That is ``safety.lost_link = "none"``;
+the default, ``"hold"``, gives a silent peer's reach to ``reach_lines`` instead (half-planes
+never relaxed: full braking, ``LOST_LINK``, where braking breaks one; the unheard hold lasts
+while the peer is unheard), and with it separation holds whatever the links do
+(``agent.control.separation``, docs/safety.md).
 
 When no candidate meets every requirement (the invariant was broken: a start inside a zone,
 starts closer than ``d``, a grown peer set over us) the layer relaxes, never fails:
 
-- inside a zone or beyond the border (``ESCAPE``): full acceleration towards the nearest
-  point outside, the zone's nearest edge pushed out by the margin (the shortest way out),
-  keeping the peer lines; once out, the invariant holds and the vehicle does not re-enter;
+- inside a zone (``ESCAPE``): the shortest way out that stays in the region and out of the
+  other zones (``agent.control.escape``), full acceleration unless it could then not stop
+  before the next obstacle, keeping the peer lines; once out, the invariant holds and the
+  vehicle does not re-enter; no way out: full braking (``TRAPPED``);
+- beyond the border (``ESCAPE``): full acceleration towards the nearest point inside;
 - a peer line that braking itself cannot meet is moved to where braking gets (``RELAXED``):
   the agent comes no closer to that line than braking would;
 - zones that braking cannot clear: the candidate with most clearance (``RELAXED``).
