@@ -675,8 +675,9 @@ def cost_terms_of(core: AgentCore) -> dict[str, np.ndarray]:
         targets = [(t.x, t.P) for _, t in sorted(core.tracks.tracks.items())]
     else:
         targets = tracker.targets(core.tracker)
-    res = controller.plan_naive(grid, core.knowledge.values, state, p.limits, _peer_list(core, _remembered(core.peers, k), k),
-                                targets, core.base, p.weights, p.gains, p.dt_s,
+    peers = _peer_list(core, _remembered(core.peers, k), k)
+    res = controller.plan_naive(grid, core.knowledge.values, state, p.limits, peers, targets, core.base, p.weights,
+                                p.gains, p.dt_s,
                                 target_accel_sigma_mps2=p.tracking.accel_sigma_mps2, last_u_mps2=core.last_u_mps2,
                                 camera_half_width_m=p.camera.half_width_m, want_cost_map=True, want_terms=True)
     terms = dict(res.terms)

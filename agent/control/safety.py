@@ -85,7 +85,7 @@ from typing import Sequence
 
 import numpy as np
 
-from agent.control import escape
+from agent.control import escape as zone_escape
 from common.grid import points_in_polygon
 from common.messages import SafetyFlags
 from common.motion import MotionLimits
@@ -481,11 +481,12 @@ def _escape_input(geom: SafetyGeometry, zone: int | None, state: np.ndarray, lim
     None: there is none), or from beyond the border fully towards the nearest point inside."""
     p = state[:2]
     if zone is not None:
-        way = escape.exit_way(geom.zones, geom.edge_a, geom.edge_b, geom.bounds_m, zone, p, margin + ZONE_MARGIN_M)
+        way = zone_escape.exit_way(geom.zones, geom.edge_a, geom.edge_b, geom.bounds_m, zone, p,
+                                   margin + ZONE_MARGIN_M)
         if way is None:
             return None
         direction, _, room = way
-        return escape.escape_push(state, direction, room, limits.max_accel_mps2, limits.max_speed_mps, dt_s)
+        return zone_escape.escape_push(state, direction, room, limits.max_accel_mps2, limits.max_speed_mps, dt_s)
     x0, x1, y0, y1 = geom.bounds_m
     inner = margin + ZONE_MARGIN_M
     goal = np.array([min(max(p[0], x0 + inner), x1 - inner), min(max(p[1], y0 + inner), y1 - inner)])
