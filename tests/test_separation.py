@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,10 +20,11 @@ from hypothesis import given, settings, strategies as st
 
 from agent.control import safety
 from agent.control.separation import reach_radius_m
+from common.config import CommConfig, PartitionConfig, load_scenario
 from common.grid import points_in_polygon
 from common.messages import SafetyFlags
 from common.motion import MotionLimits, WallMode, step as motion_step
-from experiments.run.launcher import RunOptions
+from experiments.run.launcher import RunOptions, launch
 from experiments.run.twin import run_in_process
 from test_safe_flight import FAST, SLACK_M, Watch, arc, fly, scenario, steps_to_leave
 
@@ -234,7 +236,6 @@ def test_the_summary_counts_lost_link_interventions(tmp_path):
     sc = scenario([], 6, seed=2, size_m=(400.0, 300.0), grid=(16, 10), separation_m=SEPARATION_M,
                   starts=[(-40.0 + 35.0 * (i % 3), -20.0 + 35.0 * (i // 3)) for i in range(6)])
     ids = sc.agent_ids()
-    from common.config import CommConfig, PartitionConfig
     sc = dataclasses.replace(sc, steps=40, comm=dataclasses.replace(
         CommConfig(), partitions=(PartitionConfig(groups=(tuple(ids[:3]), tuple(ids[3:])), from_step=5),)))
     summary = run_in_process(RunOptions(scenario=sc, run="lostlink", out_dir=tmp_path / "run", progress=False,
@@ -322,3 +323,20 @@ def test_an_agent_that_cannot_get_out_says_so(tmp_path):
     summary = run_in_process(RunOptions(scenario=sc, run="trapped", out_dir=tmp_path / "run", progress=False,
                                         plots=False))
     assert summary["safety_interventions_by_kind"]["trapped"] == 10
+
+
+# --------------------------------------------------------------------------- through real processes
+
+
+@pytest.mark.processes
+def test_a_crowded_partition_of_12_keeps_apart_through_processes(tmp_path):
+    """Issue 22's partition (tests/data/crowded12_partition.toml: 12 agents, 600 m x 400 m, two
+    groups of 6 from step 20, never healed), 45 steps over the mesh: no near miss at the steps,
+    braking for the silent half counted, and the mesh run is the twin's, metrics byte for byte."""
+    sc = load_scenario(Path(__file__).parent / "data" / "crowded12_partition.toml").with_overrides(steps=45)
+    mesh = launch(RunOptions(scenario=sc, run="sep-mesh", out_dir=tmp_path / "mesh", progress=False, plots=False))
+    twin = run_in_process(RunOptions(scenario=sc, run="sep-twin", out_dir=tmp_path / "twin", progress=False,
+                                     plots=False))
+    assert mesh["near_misses"] == 0 and mesh["safety_interventions_by_kind"]["lost_link"] > 0
+    assert (tmp_path / "mesh" / "metrics.csv").read_bytes() == (tmp_path / "twin" / "metrics.csv").read_bytes()
+    assert twin["near_misses"] == 0
