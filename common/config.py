@@ -337,14 +337,38 @@ class TrackingConfig:
     gate_probability: float = _f(0.99, gt=0.0, lt=1.0,
                                  doc="chi-square gate on the innovation: probability a true detection passes",
                                  src=_ours("the usual 99 % gate (Stone Soup, Bar-Shalom)"))
-    confirm_m: int = _f(4, ge=1, doc="a tentative track is confirmed after confirm_m hits in its last confirm_n "
-                                     "looks (steps at which a footprint covered it)",
+    track_management: str = _f(
+        "existence", choices=("existence", "m_of_n"),
+        doc="without camera identities: confirm and delete tracks on an existence probability updated at each "
+            "look that covered the track (IPDA-like, Pd-weighted), or M-of-N over looks (confirm_m, confirm_n, "
+            "delete_misses)",
+        src=_ours("measured (docs/tracking.md): M-of-N deleted targets seen on 1-3 looks of a passing camera "
+                  "before a second pass; the team confirmed none on the schema defaults"))
+    confirm_existence: float = _f(0.95, gt=0.0, lt=1.0,
+                                  doc="track_management = \"existence\": a track is confirmed once its existence "
+                                      "probability reaches this",
+                                  src=_ours("clutter (1 false alarm per footprint): 3 good hits confirm"))
+    delete_existence: float = _f(0.01, gt=0.0, lt=1.0,
+                                 doc="track_management = \"existence\": a track is deleted once its existence "
+                                     "probability falls below this",
+                                 src=_ours("a false alarm's track dies at its first miss in `clutter`"))
+    max_existence: float = _f(0.999, gt=0.0, lt=1.0,
+                              doc="track_management = \"existence\": cap of the existence probability, so that "
+                                  "a target gone is deleted after a few looks",
+                              src=_ours("3 misses with P_D 1, about 6 with P_D 0.9"))
+    birth_density_per_m2: float = _f(1e-6, unit="1/m^2", gt=0.0,
+                                     doc="track_management = \"existence\": density of targets not yet tracked; a "
+                                         "new track's existence is its share against the clutter density",
+                                     src=_ours("about 3.6 targets over the default 2400 x 1500 m region"))
+    confirm_m: int = _f(4, ge=1, doc="track_management = \"m_of_n\": a tentative track is confirmed after confirm_m "
+                                     "hits in its last confirm_n looks (steps at which a footprint covered it)",
                         src=_ours("measured on `clutter` (1 false alarm per footprint), 3 seeds: 4 of 6 keeps "
                                   "0.4-1.2 false tracks in the team, 3 of 5 keeps 6-7"))
     confirm_n: int = _f(6, ge=1, doc="window of the M-of-N confirmation (>= confirm_m)", src=_ours("4 of 6"))
     delete_misses: int = _f(4, unit="steps", ge=1,
-                            doc="a track is deleted after this many consecutive steps predicted inside the "
-                                "agent's own footprint without an associated detection",
+                            doc="track_management = \"m_of_n\": a track is deleted after this many consecutive "
+                                "steps predicted inside a footprint without an associated detection; both: a peer's "
+                                "track is adopted only if detected within this many steps",
                             src=_ours("a few frames: with P_D 0.9, 4 misses in a row have P 1e-4"))
     nis_window: int = _f(10, unit="steps", ge=1, doc="steps of the moving NIS average per track",
                          src=_ours("Bar-Shalom's sliding-window test"))
@@ -1179,6 +1203,9 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     tr = sc.tracking
     if tr.confirm_m > tr.confirm_n:
         raise walk.fail("tracking.confirm_m", f"must be <= confirm_n ({tr.confirm_n})", tr.confirm_m)
+    if not tr.delete_existence < tr.confirm_existence < tr.max_existence:
+        raise walk.fail("tracking.confirm_existence", f"must lie between delete_existence ({tr.delete_existence}) "
+                        f"and max_existence ({tr.max_existence})", tr.confirm_existence)
     low, high = tr.imm_accel_sigma_mps2
     if not low < high:
         raise walk.fail("tracking.imm_accel_sigma_mps2", "must be [low, high] with low < high", [low, high])

@@ -22,7 +22,7 @@ from world import core as world_core
 
 CAM = CameraConfig(identities=False, half_width_m=(1000.0, 1000.0))
 # the hand cases are worked out for 3 of 5 (the defaults confirm 4 of 6)
-CFG = TrackingConfig(accel_sigma_mps2=0.1, confirm_m=3, confirm_n=5)
+CFG = TrackingConfig(accel_sigma_mps2=0.1, track_management="m_of_n", confirm_m=3, confirm_n=5)
 F, B = transition(1.0)
 
 
@@ -430,7 +430,8 @@ def test_three_agents_have_no_duplicated_tracks_of_one_target(loss, pd, false_al
 
 def test_the_core_without_identities_shares_and_plans_on_confirmed_tracks_only():
     from agent.core import cost_terms_of
-    sc = no_id_scenario(7, pd=1.0, false_alarms=0.0).with_overrides(agents=1)
+    # false alarms: a perfect camera's tracks are confirmed at birth (existence scores)
+    sc = no_id_scenario(7, pd=1.0, false_alarms=0.5).with_overrides(agents=1)
     # every confirmed track attracts (no tracked-well-enough gate), tentative ones never
     sc = dataclasses.replace(sc, controller=dataclasses.replace(sc.controller, tracked_sigma_fraction=0.0))
     saw_tentative_only = saw_confirmed = False

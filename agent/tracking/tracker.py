@@ -65,7 +65,7 @@ from typing import Sequence
 
 import numpy as np
 
-from agent.tracking import association
+from agent.tracking import association, existence
 # the IMM pieces live with the identity-known filters, which use them too (_switch_matrix: tests)
 from agent.tracking.kalman import (Modes, _dominated, _gauss_likelihood, _kf_update, _switch_matrix, _with_estimate,  # noqa: F401
                             covariance_intersection_batch, imm_combine, imm_predict, imm_update, new_modes, prior)
@@ -76,6 +76,10 @@ from common.motion import predict_reflected
 SCAN_MEMORY_STEPS = 4   # scans (sender, step) remembered so that a repeated one is applied once
 T2T_DOF = 4             # track-to-track gating on the whole state [x, y, vx, vy]
 _FLOOR = 1e-12          # floor of the detection probability and the clutter density (logs)
+NEAR_GATE_PROBABILITY = 1.0 - 1e-6   # a new track this close to a track starts at even odds
+# with existence scores a peer's track is adopted only if detected at one of the last two steps:
+# two misses of a perfect camera delete a track, and its peers' older copies must not bring it back
+EXISTENCE_ADOPT_STEPS = 2
 
 
 @dataclass(frozen=True, eq=False)
@@ -105,6 +109,9 @@ class Track:
     scans : frozenset of (sender, step)
         The scans of the last ``SCAN_MEMORY_STEPS`` steps that hit the track (two tracks hit
         together by two scans are two targets: never merged).
+    score : float
+        Log-odds of the target's existence (``track_management = "existence"``,
+        ``agent.tracking.existence``); 0 with M-of-N.
     """
 
     track_id: int
@@ -119,6 +126,7 @@ class Track:
     last_z: tuple = ()
     modes: Modes | None = None
     scans: frozenset = frozenset()
+    score: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -214,11 +222,105 @@ def _pda_imm(modes: Modes, zs: np.ndarray, vs: np.ndarray, beta: np.ndarray, bet
 
 
 def _born(track_id: int, step: int, z: np.ndarray, var: float, cfg: TrackingConfig, confirmed: bool = False,
-          hits: tuple = ()) -> Track:
+          hits: tuple = (), score: float = 0.0) -> Track:
     """A track started at a detection: ``x = [z, 0, 0]``, ``P = diag(R, R, v0^2, v0^2)``."""
     x, p = prior(z, var, cfg)
     return Track(track_id, x, p, step, step, confirmed=confirmed, hits=hits,
-                 last_z=(step, float(z[0]), float(z[1]), float(var)), modes=new_modes(x, p, cfg))
+                 last_z=(step, float(z[0]), float(z[1]), float(var)), modes=new_modes(x, p, cfg), score=score)
+
+
+# --------------------------------------------------------------------------- initiator and deleter
+
+
+def _uses_existence(cfg: TrackingConfig) -> bool:
+    return cfg.track_management == "existence"
+
+
+def _thresholds(cfg: TrackingConfig) -> tuple[float, float, float]:
+    """Scores ``(delete, confirm, max)`` of ``track_management = "existence"``."""
+    return existence.logit(cfg.delete_existence), existence.logit(cfg.confirm_existence), \
+        existence.logit(cfg.max_existence)
+
+
+def initial_score(footprint: Footprint, cfg: TrackingConfig, camera: CameraConfig) -> float:
+    """The initiator's score of a track started at one of the footprint's detections (0 with M-of-N)."""
+    if not _uses_existence(cfg):
+        return 0.0
+    return min(existence.birth_score(cfg.birth_density_per_m2, clutter_density(footprint, cfg, camera)),
+               _thresholds(cfg)[2])
+
+
+def _looked_at(tracks: dict, ts: list, footprint: Footprint, cfg: TrackingConfig, camera: CameraConfig,
+               ratio_sum: np.ndarray) -> dict:
+    """``tracks`` with the scores of ``ts`` (as predicted to the scan) after one look
+    (``agent.tracking.existence``): ``Pd`` of the look is the camera's at the predicted
+    position times the predicted position's mass inside the footprint."""
+    if not ts:
+        return tracks
+    zhat = np.array([t.x[:2] for t in ts])
+    pd = detection_probability(zhat, footprint, camera) * existence.look_probability(
+        zhat, np.array([t.P[:2, :2] for t in ts]), footprint.center_m, footprint.half_width_m)
+    new = existence.score_update(np.array([t.score for t in ts]), pd, cfg.gate_probability, ratio_sum,
+                                 _thresholds(cfg)[2])
+    out = dict(tracks)
+    for t, score in zip(ts, new.tolist()):
+        if score != t.score:
+            out[t.track_id] = replace(out[t.track_id], score=float(score))
+    return out
+
+
+def _shadowed(tracks: dict) -> set:
+    """Tentative tracks inside the near gate of a confirmed track (position only,
+    ``(za - zb)^T (Pa + Pb)^-1 (za - zb)``): one target's second track from a detection that
+    missed an over-confident gate; confirmed only once the two are apart or the other is gone."""
+    conf = [t for t in tracks.values() if t.confirmed]
+    tent = [t for t in tracks.values() if not t.confirmed]
+    if not conf or not tent:
+        return set()
+    inn = association.innovations(np.array([t.x[:2] for t in conf]), np.array([t.P[:2, :2] for t in conf]),
+                                  np.array([t.x[:2] for t in tent]), np.array([t.P[:2, :2] for t in tent]))
+    near = (inn.d2 <= association.gate_threshold(NEAR_GATE_PROBABILITY, 2)).any(axis=0)
+    return {t.track_id for t, n in zip(tent, near.tolist()) if n}
+
+
+def _confirm_or_delete(t: Track, k: int, hit: bool, looked: bool, cfg: TrackingConfig, c: dict,
+                       shadowed: bool = False) -> Track | None:
+    """The deleter and the confirmation of one track, once per step: the track kept (perhaps
+    confirmed now) or None (deleted, counted)."""
+    if _uses_existence(cfg):
+        low, confirm, _ = _thresholds(cfg)
+        if t.score < low:
+            c["deleted_misses" if t.confirmed else "deleted_tentative"] += 1
+            return None
+        if not t.confirmed and t.score >= confirm and not shadowed:
+            c["confirmed"] += 1
+            t = replace(t, confirmed=True)
+        return replace(t, misses=0 if hit else t.misses + looked)
+    if not t.confirmed:
+        # the window holds the steps a camera could have seen the track: a target crossing
+        # two footprints a few steps apart is judged on its looks, not on the steps between
+        hits = t.hits + (hit,) if hit or looked else t.hits
+        if sum(hits[-cfg.confirm_n:]) >= cfg.confirm_m:
+            t = replace(t, confirmed=True, hits=())
+            c["confirmed"] += 1
+        elif len(hits) >= cfg.confirm_n or k - t.last_detection_step >= cfg.confirm_n:
+            c["deleted_tentative"] += 1
+            return None
+        else:
+            t = replace(t, hits=hits)
+    misses = 0 if hit else t.misses + looked
+    if misses >= cfg.delete_misses:
+        c["deleted_misses"] += 1
+        return None
+    return replace(t, misses=misses)
+
+
+def _team_confirmed(t: Track, cfg: TrackingConfig) -> Track:
+    """Our track after a peer's confirmed track of its target was paired with it (no sum of
+    the two scores: the peers' detections reach us as their scans, counted there once)."""
+    if _uses_existence(cfg):
+        return replace(t, confirmed=True, hits=(), score=max(t.score, _thresholds(cfg)[1]))
+    return replace(t, confirmed=True, hits=())
 
 
 def _predict_tracks(tracks: dict, step: int, cfg: TrackingConfig, dt_s: float, bounds_m) -> dict:
@@ -298,7 +400,10 @@ def _apply_scan(tracks: dict, next_id: int, footprint: Footprint, dets: Sequence
     for i in np.flatnonzero(_inside(zhat, footprint)).tolist():
         log.looked.add(ids[i])
     m = len(dets)
+    scored = _uses_existence(cfg)
     if m == 0:
+        if scored:
+            tracks = _looked_at(tracks, ts, footprint, cfg, camera, np.zeros(len(ts)))
         return tracks, next_id
     z = np.array([d.position_m for d in dets], dtype=float).reshape(m, 2)
     var = np.array([float(d.variance_m2) for d in dets])
@@ -337,6 +442,11 @@ def _apply_scan(tracks: dict, next_id: int, footprint: Footprint, dets: Sequence
             else:
                 tracks[t.track_id] = replace(t, x=x, P=p, modes=modes)
         starts = np.flatnonzero(w.beta.sum(axis=0) < 0.5).tolist()
+        if scored:
+            # a detection's likelihood ratio shared among the tracks by their weights
+            share = w.beta / np.maximum(w.beta.sum(axis=0, keepdims=True), _FLOOR)
+            ratio = existence.likelihood_ratio(inn.d2, inn.log_det_s, lam)
+            ratio_sum = np.where(gated, ratio * share, 0.0).sum(axis=1)
     else:
         pairs = association.gnn(inn.d2, gated)
         for i, j in pairs:
@@ -354,8 +464,21 @@ def _apply_scan(tracks: dict, next_id: int, footprint: Footprint, dets: Sequence
                 log.nis_own.append(float(inn.d2[i, j]))
         used = {j for _, j in pairs}
         starts = [j for j in range(m) if j not in used]
+        if scored:
+            ratio_sum = np.zeros(len(ts))
+            if pairs:
+                i, j = np.array(pairs).T
+                ratio_sum[i] = existence.likelihood_ratio(inn.d2[i, j], inn.log_det_s[i, j],
+                                                          clutter_density(footprint, cfg, camera))
+    if scored:
+        tracks = _looked_at(tracks, ts, footprint, cfg, camera, ratio_sum)
+    score0 = initial_score(footprint, cfg, camera)
+    # a detection just outside a track's gate may be that target's (an over-confident
+    # filter): its track starts at even odds and needs a second hit (measured: duplicates)
+    near = (inn.d2 <= association.gate_threshold(NEAR_GATE_PROBABILITY, 2)).any(axis=0) if scored and ts else ()
     for j in starts:
-        tracks[next_id] = _born(next_id, step, z[j], float(var[j]), cfg)
+        score = min(score0, 0.0) if len(near) and near[j] else score0
+        tracks[next_id] = _born(next_id, step, z[j], float(var[j]), cfg, score=score)
         hit(next_id)
         log.new_nis.discard(next_id)
         log.created += 1
@@ -371,30 +494,16 @@ def _bookkeeping(tracks: dict, log: _StepLog, k: int, cfg: TrackingConfig, dt_s:
     out = {}
     limit_m2 = 2.0 * cfg.drop_position_sigma_m ** 2
     band = association.chi2_band(cfg.nis_band_probability, 2 * cfg.nis_window) if cfg.nis_window > 0 else None
+    shadowed = _shadowed(tracks) if _uses_existence(cfg) else set()
     for tid, t in tracks.items():
-        hit = tid in log.hit
-        if not t.confirmed:
-            # the window holds the steps a camera could have seen the track: a target crossing
-            # two footprints a few steps apart is judged on its looks, not on the steps between
-            looked = hit or tid in log.looked
-            hits = t.hits + (hit,) if looked else t.hits
-            if sum(hits[-cfg.confirm_n:]) >= cfg.confirm_m:
-                t = replace(t, confirmed=True, hits=())
-                c["confirmed"] += 1
-            elif len(hits) >= cfg.confirm_n or k - t.last_detection_step >= cfg.confirm_n:
-                c["deleted_tentative"] += 1
-                continue
-            else:
-                t = replace(t, hits=hits)
-        misses = 0 if hit else t.misses + (tid in log.looked)
-        if misses >= cfg.delete_misses:
-            c["deleted_misses"] += 1
+        t = _confirm_or_delete(t, k, tid in log.hit, tid in log.looked, cfg, c, tid in shadowed)
+        if t is None:
             continue
         if not t.P[0, 0] + t.P[1, 1] <= limit_m2:
             c["deleted_sigma"] += 1
             continue
         nis = t.nis[-cfg.nis_window:] if cfg.nis_window > 0 else ()
-        t = replace(t, misses=misses, nis=nis, scans=frozenset(sc for sc in t.scans if sc[1] > k - SCAN_MEMORY_STEPS))
+        t = replace(t, nis=nis, scans=frozenset(sc for sc in t.scans if sc[1] > k - SCAN_MEMORY_STEPS))
         if band is not None and cfg.nis_action != "none" and tid in log.new_nis and len(nis) == cfg.nis_window:
             # a consistent filter's NIS are chi2(2) and independent: their sum over the window
             # is chi2(2 window), the moving average's band times the window
@@ -410,7 +519,7 @@ def _bookkeeping(tracks: dict, log: _StepLog, k: int, cfg: TrackingConfig, dt_s:
                 zs, zx, zy, zv = t.last_z
                 fresh = _born(tid, int(zs), np.array([zx, zy]), zv, cfg, confirmed=t.confirmed, hits=t.hits)
                 fresh = _predict_tracks({tid: fresh}, k, cfg, dt_s, bounds_m)[tid]
-                t = replace(fresh, last_detection_step=t.last_detection_step)
+                t = replace(fresh, last_detection_step=t.last_detection_step, score=t.score)
         out[tid] = t
     return out
 
@@ -467,7 +576,8 @@ def _t2t_match(xa: np.ndarray, pa: np.ndarray, xb: np.ndarray, pb: np.ndarray, b
     return d2, flip
 
 
-def _fuse_pairs(tracks: dict, pairs: list, xb: np.ndarray, pb: np.ndarray, lasts: list) -> dict:
+def _fuse_pairs(tracks: dict, pairs: list, xb: np.ndarray, pb: np.ndarray, lasts: list, cfg: TrackingConfig
+                ) -> dict:
     """Our tracks and peers' estimates of their targets fused by covariance intersection, all
     pairs ``(own id, row)`` at once.
 
@@ -491,6 +601,8 @@ def _fuse_pairs(tracks: dict, pairs: list, xb: np.ndarray, pb: np.ndarray, lasts
         changes = {"last_detection_step": max(t.last_detection_step, int(lasts[b]))}
         if lasts[b] > t.last_detection_step:
             changes["misses"] = 0  # a peer saw the target after our last detection
+            if _uses_existence(cfg):
+                changes["score"] = max(t.score, _thresholds(cfg)[1])
         if n in fused:
             tracks[own] = _with_estimate(t, x[fused[n]], p[fused[n]], **changes)
         else:
@@ -503,6 +615,7 @@ def _fuse_peers(tracks: dict, next_id: int, peer_map: dict, tables: Sequence[tup
     """Step 4 of the module docstring: peers' confirmed tracks associated, fused or adopted."""
     thr = association.gate_threshold(cfg.gate_probability, T2T_DOF)
     limit_m2 = 2.0 * cfg.drop_position_sigma_m ** 2
+    recent = EXISTENCE_ADOPT_STEPS if _uses_existence(cfg) else cfg.delete_misses
     tracks, peer_map = dict(tracks), dict(peer_map)
     for peer, table in sorted(tables, key=lambda pt: pt[0]):
         keep = table.steps <= k
@@ -544,17 +657,18 @@ def _fuse_peers(tracks: dict, next_id: int, peer_map: dict, tables: Sequence[tup
             xb[b], pb[b] = xb[b] * j, pb[b] * np.outer(j, j)
             t = tracks[own]
             if not t.confirmed:
-                tracks[own] = replace(t, confirmed=True, hits=())   # the team confirmed it
+                tracks[own] = _team_confirmed(t, cfg)   # the team confirmed it
                 c["confirmed"] += 1
             peer_map[(peer, pids[b])] = own
         c["fused"] += len(pairs)
-        tracks = _fuse_pairs(tracks, sorted((own, b) for b, own in pairs.items()), xb, pb, lasts)
+        tracks = _fuse_pairs(tracks, sorted((own, b) for b, own in pairs.items()), xb, pb, lasts, cfg)
         for b, pid in enumerate(pids):
             if b in pairs:
                 continue
             # adopted only if detected after the newest step at which a looker may have deleted it
-            if lasts[b] > k - cfg.delete_misses and pb[b][0, 0] + pb[b][1, 1] <= limit_m2:
-                t = _born(next_id, k, xb[b][:2], 1.0, cfg, confirmed=True)
+            if lasts[b] > k - recent and pb[b][0, 0] + pb[b][1, 1] <= limit_m2:
+                t = _born(next_id, k, xb[b][:2], 1.0, cfg, confirmed=True,
+                          score=_thresholds(cfg)[1] if _uses_existence(cfg) else 0.0)
                 tracks[next_id] = _with_estimate(t, xb[b].copy(), pb[b].copy(), last_detection_step=int(lasts[b]),
                                                  last_z=())
                 peer_map[(peer, pid)] = next_id
@@ -594,7 +708,8 @@ def _merge_duplicates(tracks: dict, peer_map: dict, cfg: TrackingConfig, dt_s: f
         last = max(ta.last_detection_step, tb.last_detection_step)
         newest = ta if ta.last_detection_step >= tb.last_detection_step else tb
         tracks[ia] = _with_estimate(ta, x2[0], p2[0], last_detection_step=last, misses=min(ta.misses, tb.misses),
-                                    last_z=newest.last_z or ta.last_z, scans=ta.scans | tb.scans)
+                                    last_z=newest.last_z or ta.last_z, scans=ta.scans | tb.scans,
+                                    score=max(ta.score, tb.score))
         del tracks[ib]
         gone.add(ib)
         for key, own in list(peer_map.items()):
