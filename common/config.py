@@ -344,10 +344,12 @@ class TrackingConfig:
             "delete_misses)",
         src=_ours("measured (docs/tracking.md): M-of-N deleted targets seen on 1-3 looks of a passing camera "
                   "before a second pass; the team confirmed none on the schema defaults"))
-    confirm_existence: float = _f(0.95, gt=0.0, lt=1.0,
+    confirm_existence: float = _f(0.98, gt=0.0, lt=1.0,
                                   doc="track_management = \"existence\": a track is confirmed once its existence "
                                       "probability reaches this",
-                                  src=_ours("clutter (1 false alarm per footprint): 3 good hits confirm"))
+                                  src=_ours("measured on `clutter`, seeds 1-3: 0.95 let three false alarms in a row confirm a "
+                                            "track (0.15 false tracks per step on seed 1), 0.98 keeps 0.03, 0.99 "
+                                            "confirmed no target on seed 1 (docs/tracking.md)"))
     delete_existence: float = _f(0.01, gt=0.0, lt=1.0,
                                  doc="track_management = \"existence\": a track is deleted once its existence "
                                      "probability falls below this",
