@@ -8,34 +8,52 @@ the team), and decides which detection is whose (``agent.tracking.association``)
 One :func:`step` at step ``k`` (the agent core's order)
 -------------------------------------------------------
 1. Each peer's scan of ``k - 1`` (its footprint and detections, from its share), sorted by
-   ``(step, sender)``, at the tracks' step: gate, associate (GNN or JPDA), update.
+   ``(step, sender)``, at the tracks' step: gate, associate (GNN or JPDA), update; with
+   ``track_management = "existence"`` (the default) every track the scan's footprint may
+   have seen gets the look's evidence in its existence score (``agent.tracking.existence``:
+   Pd-weighted, a track no footprint covered is not penalised), and the initiator starts a
+   track at each unused detection with the score of a new target against clutter
+   (:func:`initial_score`; even odds for one just outside a track's gate).
 2. Predict every track to ``k``; our own scan of ``k`` the same way.
-3. Bookkeeping once per step: M-of-N confirmation of tentative tracks, over the last
+3. Bookkeeping once per step (:func:`_confirm_or_delete`, the deleter): with existence, a
+   track is confirmed once its existence reaches ``confirm_existence`` (a tentative one in
+   the near gate of a confirmed track waits: one target's second track) and deleted below
+   ``delete_existence``; with M-of-N, confirmation over the last
    ``confirm_n`` steps at which a footprint covered the track's predicted position (a
    tentative track whose window is full without ``confirm_m`` hits, or with no detection for
-   ``confirm_n`` steps, is deleted); deletion after
+   ``confirm_n`` steps, is deleted) and deletion after
    ``delete_misses`` consecutive steps whose predicted position lay inside a footprint of
-   the step (ours of ``k`` or a peer's of ``k - 1``) without an associated detection; the
-   covariance bound ``drop_position_sigma_m``; the NIS monitor.
+   the step (ours of ``k`` or a peer's of ``k - 1``) without an associated detection. Both:
+   the covariance bound ``drop_position_sigma_m``; the NIS monitor.
 4. Peers' confirmed tracks (their ``TrackTable`` s) associated track to track: gate on
    ``d2 = (xa - xb)^T (Pa + Pb)^-1 (xa - xb)`` (chi-square, 4 dof; near a wall also with the
    normal velocity mirrored, as one estimate may have bounced a step before the other), the
    pair of ``peer_map`` kept while it stays inside the gate, the rest by GNN; pairs fused by
    covariance intersection (``agent.tracking.kalman.covariance_intersection_batch``), a tentative
-   track of ours so paired is confirmed (the team confirmed it); a peer track left over is
+   track of ours so paired is confirmed (the team confirmed it; with existence its score is
+   raised to the confirmation score, never summed with the peer's: the peer's evidence
+   reached us as its scans); a peer track left over is
    adopted as a confirmed track of ours when it was detected recently
-   (``last_detection_step > k - delete_misses``).
+   (``last_detection_step > k - delete_misses``; with existence ``k - 2``, see
+   ``EXISTENCE_ADOPT_STEPS``).
 5. Confirmed own tracks that became duplicates of one target (gated against each other as
    in 4, not both hit by two or more scans of the last ``SCAN_MEMORY_STEPS`` steps: two
    targets are seen together scan after scan, a false alarm beside a target once) are
    merged by covariance intersection into the older one (``peer_map`` follows). Tentative
-   tracks are left to M-of-N: one near a confirmed track may be a second target.
+   tracks are left to confirmation: one near a confirmed track may be a second target.
+
+Why existence and not M-of-N (measured, docs/tracking.md): a searching camera passes a
+target in one to three looks and does not come back to a tentative track (the controller
+plans on confirmed tracks only); M-of-N deleted such tracks six steps after their last
+detection whether anybody had looked or not, and needed four hits, so the team confirmed
+none of the targets on the schema defaults.
 
 Decisions (the issue leaves them open)
 --------------------------------------
 - Misses count peers' footprints too: a track whose target has left is otherwise kept by
   every agent that does not look there, shared as confirmed, and re-adopted by the one that
-  looked -- a ghost that circulates. A miss is counted per step, not per footprint.
+  looked -- a ghost that circulates. With M-of-N a miss is counted per step, not per
+  footprint; an existence score takes each footprint's look (independent draws).
 - Adoption needs a recent detection, for the same reason (a peer's coasting track of a
   target we deleted is not brought back).
 - The NIS monitor acts on the upper side of its band only (the filter is over-confident:
@@ -80,6 +98,7 @@ NEAR_GATE_PROBABILITY = 1.0 - 1e-6   # a new track this close to a track starts 
 # with existence scores a peer's track is adopted only if detected at one of the last two steps:
 # two misses of a perfect camera delete a track, and its peers' older copies must not bring it back
 EXISTENCE_ADOPT_STEPS = 2
+LOOK_SIGMAS = 8.0   # beyond this many position sigmas outside a footprint a track's mass in it is below 1e-15
 
 
 @dataclass(frozen=True, eq=False)
@@ -258,10 +277,17 @@ def _looked_at(tracks: dict, ts: list, footprint: Footprint, cfg: TrackingConfig
     if not ts:
         return tracks
     zhat = np.array([t.x[:2] for t in ts])
-    pd = detection_probability(zhat, footprint, camera) * existence.look_probability(
-        zhat, np.array([t.P[:2, :2] for t in ts]), footprint.center_m, footprint.half_width_m)
-    new = existence.score_update(np.array([t.score for t in ts]), pd, cfg.gate_probability, ratio_sum,
-                                 _thresholds(cfg)[2])
+    hph = np.array([t.P[:2, :2] for t in ts])
+    # tracks further than LOOK_SIGMAS from the rectangle have no mass in it (score unchanged)
+    reach = np.asarray(footprint.half_width_m) + LOOK_SIGMAS * np.sqrt(np.diagonal(hph, axis1=1, axis2=2))
+    on = np.flatnonzero(np.all(np.abs(zhat - np.asarray(footprint.center_m)) <= reach, axis=1))
+    if not len(on):
+        return tracks
+    ts = [ts[i] for i in on.tolist()]
+    pd = detection_probability(zhat[on], footprint, camera) * existence.look_probability(
+        zhat[on], hph[on], footprint.center_m, footprint.half_width_m)
+    new = existence.score_update(np.array([t.score for t in ts]), pd, cfg.gate_probability,
+                                 np.asarray(ratio_sum)[on], _thresholds(cfg)[2])
     out = dict(tracks)
     for t, score in zip(ts, new.tolist()):
         if score != t.score:
