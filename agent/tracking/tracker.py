@@ -517,10 +517,10 @@ def _apply_scan(tracks: dict, next_id: int, footprint: Footprint, dets: Sequence
 
 def _bookkeeping(tracks: dict, log: _StepLog, k: int, cfg: TrackingConfig, dt_s: float, bounds_m, c: dict) -> dict:
     """Confirmation, deletion and the NIS monitor, once per step (see the module docstring)."""
+    shadowed = _shadowed(tracks) if _uses_existence(cfg) else set()
     out = {}
     limit_m2 = 2.0 * cfg.drop_position_sigma_m ** 2
     band = association.chi2_band(cfg.nis_band_probability, 2 * cfg.nis_window) if cfg.nis_window > 0 else None
-    shadowed = _shadowed(tracks) if _uses_existence(cfg) else set()
     for tid, t in tracks.items():
         t = _confirm_or_delete(t, k, tid in log.hit, tid in log.looked, cfg, c, tid in shadowed)
         if t is None:
