@@ -98,7 +98,7 @@ NEAR_GATE_PROBABILITY = 1.0 - 1e-6   # a new track this close to a track starts 
 # with existence scores a peer's track is adopted only if detected at one of the last two steps:
 # two misses of a perfect camera delete a track, and its peers' older copies must not bring it back
 EXISTENCE_ADOPT_STEPS = 2
-LOOK_SIGMAS = 8.0   # beyond this many position sigmas outside a footprint a track's mass in it is below 1e-15
+LOOK_SIGMAS = 5.0   # beyond this many position sigmas outside a footprint a track's mass in it is below 3e-7
 
 
 @dataclass(frozen=True, eq=False)
@@ -269,15 +269,14 @@ def initial_score(footprint: Footprint, cfg: TrackingConfig, camera: CameraConfi
                _thresholds(cfg)[2])
 
 
-def _looked_at(tracks: dict, ts: list, footprint: Footprint, cfg: TrackingConfig, camera: CameraConfig,
-               ratio_sum: np.ndarray) -> dict:
-    """``tracks`` with the scores of ``ts`` (as predicted to the scan) after one look
-    (``agent.tracking.existence``): ``Pd`` of the look is the camera's at the predicted
-    position times the predicted position's mass inside the footprint."""
+def _looked_at(tracks: dict, ts: list, zhat: np.ndarray, hph: np.ndarray, footprint: Footprint, cfg: TrackingConfig,
+               camera: CameraConfig, ratio_sum: np.ndarray) -> dict:
+    """``tracks`` with the scores of ``ts`` (as predicted to the scan: positions ``zhat`` (t, 2),
+    their covariances ``hph`` (t, 2, 2)) after one look (``agent.tracking.existence``): ``Pd``
+    of the look is the camera's at the predicted position times the predicted position's
+    mass inside the footprint."""
     if not ts:
         return tracks
-    zhat = np.array([t.x[:2] for t in ts])
-    hph = np.array([t.P[:2, :2] for t in ts])
     # tracks further than LOOK_SIGMAS from the rectangle have no mass in it (score unchanged)
     reach = np.asarray(footprint.half_width_m) + LOOK_SIGMAS * np.sqrt(np.diagonal(hph, axis1=1, axis2=2))
     on = np.flatnonzero(np.all(np.abs(zhat - np.asarray(footprint.center_m)) <= reach, axis=1))
@@ -423,18 +422,19 @@ def _apply_scan(tracks: dict, next_id: int, footprint: Footprint, dets: Sequence
     ids = sorted(tracks)
     ts = [tracks[i] for i in ids]
     zhat = np.array([t.x[:2] for t in ts]).reshape(-1, 2)
+    hph = np.array([t.P[:2, :2] for t in ts]).reshape(-1, 2, 2)
     for i in np.flatnonzero(_inside(zhat, footprint)).tolist():
         log.looked.add(ids[i])
     m = len(dets)
     scored = _uses_existence(cfg)
     if m == 0:
         if scored:
-            tracks = _looked_at(tracks, ts, footprint, cfg, camera, np.zeros(len(ts)))
+            tracks = _looked_at(tracks, ts, zhat, hph, footprint, cfg, camera, np.zeros(len(ts)))
         return tracks, next_id
     z = np.array([d.position_m for d in dets], dtype=float).reshape(m, 2)
     var = np.array([float(d.variance_m2) for d in dets])
     r = var[:, None, None] * np.eye(2)[None]
-    inn = association.innovations(zhat, np.array([t.P[:2, :2] for t in ts]).reshape(-1, 2, 2), z, r)
+    inn = association.innovations(zhat, hph, z, r)
     gated = association.gate(inn.d2, association.gate_threshold(cfg.gate_probability, 2))
     tracks = dict(tracks)
 
@@ -497,7 +497,7 @@ def _apply_scan(tracks: dict, next_id: int, footprint: Footprint, dets: Sequence
                 ratio_sum[i] = existence.likelihood_ratio(inn.d2[i, j], inn.log_det_s[i, j],
                                                           clutter_density(footprint, cfg, camera))
     if scored:
-        tracks = _looked_at(tracks, ts, footprint, cfg, camera, ratio_sum)
+        tracks = _looked_at(tracks, ts, zhat, hph, footprint, cfg, camera, ratio_sum)
     score0 = initial_score(footprint, cfg, camera)
     # a detection just outside a track's gate may be that target's (an over-confident
     # filter): its track starts at even odds and needs a second hit (measured: duplicates)
