@@ -189,7 +189,7 @@ def test_the_unit_file_in_the_repo_is_the_generated_one():
 def test_the_printed_unit_runs_this_interpreter_with_placeholders_for_what_is_missing():
     out = _run([sys.executable, "-m", "agent", "--print-systemd-unit"], cwd=ROOT)
     assert out.returncode == 0, out.stderr
-    code_dir = str(Path(service.__file__).resolve().parent)
+    code_dir = str(Path(service.__file__).resolve().parents[1])  # the agent package
     assert out.stdout == service.systemd_unit(python=sys.executable, code_dir=code_dir)
     lines = dict(line.split("=", 1) for line in out.stdout.splitlines() if "=" in line and not line.startswith("#"))
     assert lines["Restart"] == "on-failure" and lines["KillSignal"] == "SIGTERM"
