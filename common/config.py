@@ -177,7 +177,7 @@ class CameraConfig:
         src=_ours("no fall-off unless asked for"))
     false_alarms_per_footprint: float = _f(
         0.0, ge=0.0, le=50.0, doc="Poisson mean of false alarms per footprint and step, placed uniformly in it "
-                                  "(variance eq. 3.12 at their position, target id -1)",
+                                  "(variance eq. 3.12 at their position, target id -1; needs identities = false)",
         src="thesis 3.6: no false alarms (at most 50 keeps a Sense and a Share within their size caps)")
 
     def detection_probability_at(self, normalised_distance: np.ndarray | float) -> np.ndarray | float:
@@ -1194,6 +1194,12 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
                             entry.leave_step)
 
     tr = sc.tracking
+    cam = a.camera
+    if cam.identities and cam.false_alarms_per_footprint > 0:
+        # a false alarm has no target id (-1): only the tracker without identities can take it
+        raise walk.fail("agents.camera.false_alarms_per_footprint",
+                        "needs agents.camera.identities = false (false alarms carry no target id)",
+                        cam.false_alarms_per_footprint, hint="set identities = false, or no false alarms")
     if tr.confirm_m > tr.confirm_n:
         raise walk.fail("tracking.confirm_m", f"must be <= confirm_n ({tr.confirm_n})", tr.confirm_m)
     if not tr.delete_existence < tr.confirm_existence < tr.max_existence:

@@ -228,6 +228,8 @@ def test_scenarios_are_frozen():
     ("[run]\nnear_miss_m = -1\n", "run.near_miss_m", "must be >= 0.0 (got -1.0)"),
     ("[run]\nnear_miss_m = 20\n[safety]\nseparation_m = 20\n", "run.near_miss_m",
      "is the old name of safety.separation_m: give only one (got 20)"),
+    ("[agents.camera]\nfalse_alarms_per_footprint = 0.5\n", "agents.camera.false_alarms_per_footprint",
+     "needs agents.camera.identities = false (false alarms carry no target id) (got 0.5)"),
 ])
 def test_bad_fields_name_file_field_and_value(tmp_path, text, field, value):
     path = tmp_path / "bad.toml"
