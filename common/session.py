@@ -30,7 +30,10 @@ CA (docs/zenoh.md, "TLS"). Every endpoint must then be ``tls/`` (or ``quic/``): 
 ``tls/127.0.0.1:0`` / ``tls/127.0.0.1:7447``, never on Zenoh's plain default. Keys are given as
 FILES, never inline (Zenoh logs inline keys when a connection fails); a key file that the group
 or others may read is refused before anything opens. ``MeshConfig.access_control`` is Zenoh's
-``access_control`` object, carried by the router (``common.access``).
+``access_control`` object, carried by the router (``common.access``). A connecting session
+verifies the name it connects to (``verify_name_on_connect``) against a certificate that must
+carry serverAuth: only a router-profile certificate can listen (``experiments.fleet.certs``), so
+a node's stolen key cannot pose as the router.
 
 Shutdown: always open sessions in a ``with open_session(mc) as session:`` block (or call
 ``session.close()`` in a ``finally``). A session left open with a Python-callback subscriber
@@ -287,7 +290,7 @@ def _insert_tls(conf: zenoh.Config, mc: MeshConfig) -> None:
     _check_tls_files(tls)
     settings: dict[str, Any] = {"root_ca_certificate": tls.ca_pem, "enable_mtls": True,
                                 "verify_name_on_connect": True, "close_link_on_expiration": True,
-                                # a node certificate carries both EKUs: one pair serves listening and connecting
+                                # a listener's pair connects too (a router to another router)
                                 "connect_private_key": tls.key_pem, "connect_certificate": tls.cert_pem}
     if mc.mode != "client":
         settings.update(listen_private_key=tls.key_pem, listen_certificate=tls.cert_pem)
@@ -312,7 +315,8 @@ def _tls_hint(mc: MeshConfig) -> str:
     tls = mc.tls
     return (f"; with TLS check that the router listens on tls/ at that address, that {tls.cert_pem} is "
             f"signed by the CA the router trusts (this node trusts {tls.ca_pem}), is not expired and is "
-            f"the certificate of {tls.key_pem}, and that the router's certificate names the host in --connect "
+            f"the certificate of {tls.key_pem}, and that the router's certificate is a router's (serverAuth: "
+            "swarmtrack certs check DIR NAME prints the profile) and names the host in --connect "
             "(set RUST_LOG=warn to see Zenoh's reason)")
 
 

@@ -169,7 +169,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def cmd_certs(args: argparse.Namespace) -> int:
-    from experiments.fleet.certs import CertError, check_tls_files, init_ca, issue, tls_files
+    from experiments.fleet.certs import CertError, check_tls_files, describe_profile, init_ca, issue, tls_files
 
     if args.action == "acl":
         # the router's access rules for a run of this scenario's team, as a Zenoh JSON5 file
@@ -184,13 +184,16 @@ def cmd_certs(args: argparse.Namespace) -> int:
             init_ca(d, days=args.days, overwrite=args.overwrite)
             written = [d / "ca.pem", d / "ca.key"]
         elif args.action == "issue":
-            written = issue(d, args.names, days=args.days, hosts=args.host, overwrite=args.overwrite)
+            written = issue(d, args.names, days=args.days, hosts=args.host, overwrite=args.overwrite,
+                            server=True if args.router else None)
         else:
             bad = 0
             for name in args.names:
-                problems = check_tls_files(tls_files(d, name), name=name)
+                files = tls_files(d, name)
+                problems = check_tls_files(files, name=name, profile=args.profile)
                 bad += bool(problems)
-                print(f"{name}: " + ("ok" if not problems else "; ".join(problems)))
+                print(f"{name}: " + ("ok" if not problems else "; ".join(problems))
+                      + f" [{describe_profile(files.cert_pem)}]")
             return 1 if bad else 0
     except CertError as exc:
         print(f"swarmtrack certs {args.action}: {exc}", file=sys.stderr)
@@ -339,14 +342,21 @@ def build_parser() -> argparse.ArgumentParser:
     cis.add_argument("names", nargs="+", metavar="NAME",
                      help="node names: agent ids, world, operator, recorder, launcher, router")
     cis.add_argument("--days", type=int, default=365, help="validity in days (default 365)")
+    cis.add_argument("--router", action="store_true",
+                     help="the router profile (serverAuth, host names) for every NAME, e.g. a peer that listens "
+                          "in a secure mesh (default: the router profile for 'router' only; every other node "
+                          "gets clientAuth only and cannot serve as a router)")
     cis.add_argument("--host", action="append", default=[], metavar="HOST",
-                     help="another IP address or DNS name the node is reached by (a router on another "
-                          "host; 127.0.0.1 and localhost are always in); repeatable")
+                     help="another IP address or DNS name a router-profile certificate is reached by (a router "
+                          "on another host; 127.0.0.1 and localhost are always in); repeatable")
     cis.add_argument("--overwrite", action="store_true", help="replace existing files of these names")
     cc = cs.add_parser("check", help="say what is wrong with nodes' files (missing, mode, expired, other CA, "
                                      "name); exit 1 if anything is", allow_abbrev=False)
     cc.add_argument("dir", metavar="DIR")
     cc.add_argument("names", nargs="+", metavar="NAME")
+    cc.add_argument("--profile", choices=("router", "node"), default=None,
+                    help="the profile each NAME must have (default: router for 'router', either for the others); "
+                         "the profile found is printed in brackets")
     ca = cs.add_parser("acl", help="print the router's access rules for a run of a scenario's team (a Zenoh "
                                    "JSON5 file for --zenoh-config)", allow_abbrev=False)
     ca.add_argument("--run", required=True, help="run id (the key prefix swarmtrack/<run>/...)")

@@ -32,7 +32,8 @@ def _cert(path) -> x509.Certificate:
 def fleet(tmp_path_factory):
     d = tmp_path_factory.mktemp("fleet") / "certs"
     certs.init_ca(d)
-    certs.issue(d, ["uav_0", "router"], hosts=("10.1.2.3", "ground.example"))
+    certs.issue(d, ["uav_0"])
+    certs.issue(d, ["router"], hosts=("10.1.2.3", "ground.example"))
     return d
 
 
@@ -66,14 +67,24 @@ def test_a_leaf_names_its_node_and_carries_what_zenoh_mtls_needs(fleet):
     assert not leaf.extensions.get_extension_for_class(x509.BasicConstraints).value.ca
     ku = leaf.extensions.get_extension_for_class(x509.KeyUsage).value
     assert ku.digital_signature and ku.key_agreement and not ku.key_cert_sign
-    eku = leaf.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value
+    key = serialization.load_pem_private_key((fleet / "uav_0.key").read_bytes(), password=None)
+    assert key.public_key() == leaf.public_key()
+
+
+def test_a_node_connects_only_and_a_router_listens_at_its_host_names(fleet):
+    node, router = _cert(fleet / "uav_0.pem"), _cert(fleet / "router.pem")
+    assert list(node.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value) == [
+        ExtendedKeyUsageOID.CLIENT_AUTH]
+    with pytest.raises(x509.ExtensionNotFound):
+        node.extensions.get_extension_for_class(x509.SubjectAlternativeName)
+    eku = router.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value
     assert set(eku) == {ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH}
-    san = leaf.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    san = router.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
     assert san.get_values_for_type(x509.IPAddress) == [ipaddress.ip_address("127.0.0.1"),
                                                        ipaddress.ip_address("10.1.2.3")]
     assert san.get_values_for_type(x509.DNSName) == ["localhost", "ground.example"]
-    key = serialization.load_pem_private_key((fleet / "uav_0.key").read_bytes(), password=None)
-    assert key.public_key() == leaf.public_key()
+    assert certs.profile_of(node) == ("node", [])
+    assert certs.profile_of(router) == ("router", ["127.0.0.1", "10.1.2.3", "localhost", "ground.example"])
 
 
 def test_the_chain_verifies_for_a_client_and_for_a_server_at_every_san(fleet):
@@ -91,6 +102,35 @@ def test_the_chain_verifies_for_a_client_and_for_a_server_at_every_san(fleet):
     certs.init_ca(other)
     with pytest.raises(Exception):
         PolicyBuilder().store(Store([_cert(other / "ca.pem")])).build_client_verifier().verify(leaf, [])
+    # a node's certificate verifies as no server's, at any name (as a client's it needs a SAN
+    # for cryptography's verifier, not for Zenoh's: tests/test_secure.py connects with it)
+    node = _cert(fleet / "uav_0.pem")
+    for name in (x509.IPAddress(ipaddress.ip_address("127.0.0.1")), x509.DNSName("localhost")):
+        with pytest.raises(Exception):
+            PolicyBuilder().store(store).build_server_verifier(name).verify(node, [])
+
+
+def test_the_router_profile_is_asked_for_by_name_or_explicitly(tmp_path):
+    d = tmp_path / "certs"
+    certs.init_ca(d)
+    certs.issue(d, ["router", "world"])
+    assert certs.profile_of(_cert(d / "router.pem")) == ("router", ["127.0.0.1", "localhost"])
+    assert certs.profile_of(_cert(d / "world.pem"))[0] == "node"
+    certs.issue(d, ["uav_5"], server=True, hosts=["uav5.example"])  # a peer that listens
+    assert certs.profile_of(_cert(d / "uav_5.pem")) == ("router", ["127.0.0.1", "localhost", "uav5.example"])
+    certs.issue(d, ["router_b"], server=False)
+    assert certs.profile_of(_cert(d / "router_b.pem"))[0] == "node"
+    # host names for a node certificate would name nothing: refused, and nothing written
+    with pytest.raises(certs.CertError, match=r"uav_6.*node profile.*--router"):
+        certs.issue(d, ["router_c", "uav_6"], hosts=["10.0.0.1"])
+    assert not (d / "router_c.pem").exists() and not (d / "uav_6.pem").exists()
+    # check: the name "router" must have the router profile; another name either, unless asked
+    certs.issue(d, ["router"], server=False, overwrite=True)
+    problems = certs.check_tls_files(certs.tls_files(d, "router"), name="router")
+    assert len(problems) == 1 and "not a router certificate" in problems[0] and "--router" in problems[0], problems
+    assert certs.check_tls_files(certs.tls_files(d, "uav_5"), name="uav_5") == []
+    assert certs.check_tls_files(certs.tls_files(d, "uav_5"), profile="router") == []
+    assert "could serve as the router" in certs.check_tls_files(certs.tls_files(d, "uav_5"), profile="node")[0]
 
 
 def test_keys_are_0600_and_the_directory_0700_even_under_a_permissive_umask(tmp_path):
@@ -215,17 +255,28 @@ def _key_texts(d) -> list[str]:
 def test_the_cli_makes_a_fleet_and_prints_paths_only(tmp_path, capsys):
     d = tmp_path / "fleet"
     assert cli_main(["certs", "init", str(d), "--days", "20"]) == 0
-    assert cli_main(["certs", "issue", str(d), "uav_0", "world", "--host", "192.168.7.1"]) == 0
-    assert cli_main(["certs", "check", str(d), "uav_0"]) == 0
+    assert cli_main(["certs", "issue", str(d), "uav_0", "world"]) == 0
+    assert cli_main(["certs", "issue", str(d), "router", "--host", "192.168.7.1"]) == 0
+    assert cli_main(["certs", "issue", str(d), "uav_9", "--router"]) == 0
+    assert cli_main(["certs", "check", str(d), "uav_0", "router", "uav_9"]) == 0
     out, err = capsys.readouterr()
     printed = out + err
-    for name in ("ca.pem", "ca.key", "uav_0.pem", "uav_0.key", "world.pem", "world.key"):
+    for name in ("ca.pem", "ca.key", "uav_0.pem", "uav_0.key", "world.pem", "world.key", "router.pem"):
         assert str(d / name) in printed
     assert "PRIVATE KEY" not in printed
     for text in _key_texts(d):
         assert text not in printed
-    san = _cert(d / "world.pem").extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    # check reports each certificate's profile
+    assert "uav_0: ok [node profile (clientAuth)]" in out
+    assert "router: ok [router profile (serverAuth, clientAuth; 127.0.0.1, 192.168.7.1, localhost)]" in out
+    assert "uav_9: ok [router profile (serverAuth, clientAuth; 127.0.0.1, localhost)]" in out
+    san = _cert(d / "router.pem").extensions.get_extension_for_class(x509.SubjectAlternativeName).value
     assert ipaddress.ip_address("192.168.7.1") in san.get_values_for_type(x509.IPAddress)
+    # a profile asked for that a certificate does not have fails the check, saying how to fix it
+    assert cli_main(["certs", "check", str(d), "uav_9", "--profile", "node"]) == 1
+    assert "could serve as the router" in capsys.readouterr().out
+    assert cli_main(["certs", "issue", str(d), "world", "--host", "192.168.7.1", "--overwrite"]) == 2
+    assert "node profile" in capsys.readouterr().err
     assert cli_main(["certs", "issue", str(d), "uav_0"]) == 2
     assert "refusing to overwrite" in capsys.readouterr().err
     assert cli_main(["certs", "issue", str(d), "bad/name"]) == 2

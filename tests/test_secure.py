@@ -198,6 +198,47 @@ def test_an_agent_takes_its_own_certificate_and_says_in_one_line_what_fails(tmp_
     assert str(fleet / "uav_0.pem") in err[0] and "Traceback" not in out.stderr
 
 
+@pytest.mark.processes
+def test_a_nodes_certificate_cannot_serve_as_the_router(tmp_path):
+    """Issue 29's first row: a router holding uav_3's certificate (a node's: clientAuth only, no
+    host names), the agent uav_0 pointed at it. uav_0's TLS refuses it (no serverAuth), the
+    agent exits 1 with one line saying what to check, and nothing reaches the rogue router.
+    The control: a certificate of the router profile (what every leaf was before) in its place
+    is accepted and routes uav_0's put, so the refusal is the profile's doing."""
+    import subprocess
+    import sys
+
+    fleet = _fleet(tmp_path / "fleet", ["uav_0", "uav_3"])
+    issue(fleet, ["uav_3_dual"], server=True)
+    run = _run_id("rogue")
+    endpoint = f"tls/127.0.0.1:{ms.free_port()}"
+    got: list[str] = []
+    with ms.open_session(MeshConfig(mode="router", listen=(endpoint,), tls=tls_files_in(fleet, "uav_3"))) as rogue:
+        rogue.declare_subscriber(keys.everything(run), lambda sample: got.append(str(sample.key_expr)))
+        out = subprocess.run([sys.executable, "-m", "agent", "--id", "uav_0", "--run", run, "--scenario", str(SMALL),
+                              "--connect", endpoint, "--tls-dir", str(fleet)],
+                             capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL,
+                             env={**os.environ, "RUST_LOG": "warn"})
+        time.sleep(0.2)
+    assert out.returncode == 1, out.stderr
+    ours = [line for line in out.stderr.splitlines() if line.startswith("python -m agent:")]
+    assert len(ours) == 1 and "could not open a Zenoh client session" in ours[0] and "serverAuth" in ours[0], ours
+    assert "Traceback" not in out.stderr
+    # Zenoh's own reason, in its log
+    assert "does not allow extended key usage for server authentication" in out.stdout + out.stderr
+    assert got == []
+    endpoint = f"tls/127.0.0.1:{ms.free_port()}"
+    with ms.open_session(MeshConfig(mode="router", listen=(endpoint,), tls=tls_files_in(fleet, "uav_3_dual"))) as r:
+        r.declare_subscriber(keys.everything(run), lambda sample: got.append(str(sample.key_expr)))
+        with ms.open_session(MeshConfig(mode="client", connect=(endpoint,), tls=tls_files_in(fleet, "uav_0"))) as s:
+            pub = ms.declare_publisher(s, keys.share(run, "uav_0"))
+            deadline = time.monotonic() + 10.0
+            while not got and time.monotonic() < deadline:
+                pub.put(b"control")
+                time.sleep(0.05)
+    assert keys.share(run, "uav_0") in got
+
+
 # ---------------------------------------------------------------- runs
 
 @pytest.fixture(scope="module")

@@ -5,10 +5,18 @@ A fleet directory holds ``ca.pem`` and ``ca.key`` (the CA, :func:`init_ca`) and,
 node's three files as the :class:`common.session.TlsFiles` a session opens with. The
 certificate's common name is the node's name: the subject of its access rules
 (``common.access``). What Zenoh 1.10 needs of them (docs/zenoh.md, "TLS"): P-256 keys,
-v3 extensions, the clientAuth extended key usage to connect and serverAuth to listen (every
-leaf here carries both, so one pair serves a client, a peer and a router), and for a router
-a subject alternative name for the address clients connect to (``127.0.0.1`` and
-``localhost`` always; more with ``hosts``).
+v3 extensions, the clientAuth extended key usage to connect and serverAuth to listen, and
+for a listener a subject alternative name for the address others connect to.
+
+Two profiles (:data:`PROFILES`), so that a node's key cannot serve as the router: a connecting
+node's TLS accepts only a certificate with serverAuth that names the address it connects to.
+
+- ``router``: serverAuth and clientAuth (a router also connects to other routers), subject
+  alternative names ``127.0.0.1``, ``localhost`` and ``hosts``. Issued to the names in
+  :data:`ROUTER_NAMES`, or to any name when asked (``server=True``: a peer that listens in a
+  secure mesh is a server too).
+- ``node``: clientAuth only and no subject alternative name: an agent, the world, the
+  operator, the recorder or the launcher, which connect to a router and never listen.
 
 Secrets: private keys are created with mode 0600 from their first byte (``os.open`` with
 ``O_CREAT | O_EXCL``, never world-readable even briefly) in a directory of mode 0700, and
@@ -43,12 +51,15 @@ DEFAULT_DAYS = 365
 MAX_DAYS = 100 * 365
 BACKDATE = dt.timedelta(minutes=5)   # a clock a little behind the issuer's still accepts a new certificate
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost")
+ROUTER_NAMES = ("router",)           # issued the router profile unless told otherwise
+PROFILES = ("router", "node")
 DIR_MODE = 0o700
 KEY_MODE = 0o600
 CERT_MODE = 0o644                    # certificates are public
 _DNS_LABEL = re.compile(r"(?!-)[A-Za-z0-9-]{1,63}(?<!-)")
 
-__all__ = ["FLEET_NODES", "CertError", "check_tls_files", "fleet_names", "init_ca", "issue", "tls_files"]
+__all__ = ["FLEET_NODES", "PROFILES", "ROUTER_NAMES", "CertError", "check_tls_files", "fleet_names", "init_ca",
+           "describe_profile", "issue", "profile_of", "tls_files"]
 
 
 class CertError(ValueError):
@@ -193,15 +204,34 @@ def _load_ca(d: Path) -> tuple[x509.Certificate, ec.EllipticCurvePrivateKey]:
     return cert, key
 
 
+def _leaf_extensions(router: bool, alt_names: list[x509.GeneralName]) -> list[tuple[x509.ExtensionType, bool]]:
+    """The profile's extensions (module docstring) as ``(extension, critical)``."""
+    usages = [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH] if router \
+        else [ExtendedKeyUsageOID.CLIENT_AUTH]
+    out: list[tuple[x509.ExtensionType, bool]] = [
+        (x509.BasicConstraints(ca=False, path_length=None), True),
+        (x509.KeyUsage(digital_signature=True, content_commitment=False, key_encipherment=False,
+                       data_encipherment=False, key_agreement=True, key_cert_sign=False, crl_sign=False,
+                       encipher_only=False, decipher_only=False), True),
+        (x509.ExtendedKeyUsage(usages), False)]
+    if router:
+        out.append((x509.SubjectAlternativeName(alt_names), False))
+    return out
+
+
 def issue(directory: Path, names: Iterable[str], days: int = DEFAULT_DAYS, hosts: Iterable[str] = (),
-          overwrite: bool = False) -> list[Path]:
+          overwrite: bool = False, server: bool | None = None) -> list[Path]:
     """Issue a certificate and key per node name, signed by the fleet CA in ``directory``.
 
     Each ``<name>.pem``: CN = name, basicConstraints CA:false, keyUsage digitalSignature and
-    keyAgreement, extended key usage serverAuth and clientAuth, subject alternative names IP
-    127.0.0.1, DNS localhost and ``hosts`` (IP addresses or DNS names a multi-host router is
-    reached by), P-256, valid ``days`` days; ``<name>.key`` mode 0600. Every name is checked,
-    and no existing file may be in the way (unless ``overwrite``), before anything is written.
+    keyAgreement, P-256, valid ``days`` days, and the extensions of its profile (module
+    docstring): ``router`` for the names of :data:`ROUTER_NAMES` (``server=None``) or for every
+    name (``server=True``), with subject alternative names IP 127.0.0.1, DNS localhost and
+    ``hosts`` (IP addresses or DNS names a router on another host is reached by); ``node``
+    otherwise (``server=False``: every name). ``hosts`` given for a ``node`` certificate is
+    refused (it would name nothing: a node certificate cannot listen). ``<name>.key`` mode
+    0600. Every name is checked, and no existing file may be in the way (unless
+    ``overwrite``), before anything is written.
 
     Returns
     -------
@@ -217,7 +247,16 @@ def issue(directory: Path, names: Iterable[str], days: int = DEFAULT_DAYS, hosts
     dupes = sorted({n for n in names if names.count(n) > 1})
     if dupes:
         raise CertError(f"node name(s) given twice: {dupes}")
-    alt_names = _host_names([hosts] if isinstance(hosts, str) else list(hosts))
+    if server not in (None, True, False):
+        raise CertError(f"server must be True, False or None (got {server!r})")
+    is_router = {n: (n in ROUTER_NAMES) if server is None else server for n in names}
+    host_list = [hosts] if isinstance(hosts, str) else list(hosts)
+    alt_names = _host_names(host_list)
+    nodes = [n for n in names if not is_router[n]]
+    if host_list and nodes:
+        raise CertError(f"hosts {host_list} are where a router listens, but {', '.join(nodes)} would get the node "
+                        "profile (clientAuth only, no host names): issue them separately, or ask for the "
+                        "router profile (--router) for a peer that listens")
     d = _fleet_dir(directory, create=False)
     ca_cert, ca_key = _load_ca(d)
     files = [(d / f"{n}.pem", d / f"{n}.key") for n in names]
@@ -227,19 +266,14 @@ def issue(directory: Path, names: Iterable[str], days: int = DEFAULT_DAYS, hosts
     for n, (pem, key_path) in zip(names, files):
         key = ec.generate_private_key(ec.SECP256R1())
         now = _now()
-        cert = (x509.CertificateBuilder()
-                .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, n)]))
-                .issuer_name(ca_cert.subject).public_key(key.public_key())
-                .serial_number(x509.random_serial_number())
-                .not_valid_before(now - BACKDATE).not_valid_after(now + dt.timedelta(days=days))
-                .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-                .add_extension(x509.KeyUsage(digital_signature=True, content_commitment=False,
-                                             key_encipherment=False, data_encipherment=False, key_agreement=True,
-                                             key_cert_sign=False, crl_sign=False, encipher_only=False,
-                                             decipher_only=False), critical=True)
-                .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH,
-                                                      ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
-                .add_extension(x509.SubjectAlternativeName(alt_names), critical=False)
+        builder = (x509.CertificateBuilder()
+                   .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, n)]))
+                   .issuer_name(ca_cert.subject).public_key(key.public_key())
+                   .serial_number(x509.random_serial_number())
+                   .not_valid_before(now - BACKDATE).not_valid_after(now + dt.timedelta(days=days)))
+        for ext, critical in _leaf_extensions(is_router[n], alt_names):
+            builder = builder.add_extension(ext, critical=critical)
+        cert = (builder
                 .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
                 .add_extension(x509.AuthorityKeyIdentifier.from_issuer_subject_key_identifier(ca_ski),
                                critical=False)
@@ -248,6 +282,31 @@ def issue(directory: Path, names: Iterable[str], days: int = DEFAULT_DAYS, hosts
         _write_new(pem, cert.public_bytes(serialization.Encoding.PEM), CERT_MODE, overwrite)
         written += [pem, key_path]
     return written
+
+
+def profile_of(cert: x509.Certificate) -> tuple[str, list[str]]:
+    """A certificate's profile and the host names it may serve at.
+
+    Returns
+    -------
+    profile : str
+        ``"router"`` (serverAuth: it can listen), ``"node"`` (clientAuth, no serverAuth) or
+        ``"none"`` (neither: it can do nothing in the mesh).
+    hosts : list of str
+        Its subject alternative names (IP addresses and DNS names), in order.
+    """
+    try:
+        eku = list(cert.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value)
+    except x509.ExtensionNotFound:
+        eku = []
+    try:
+        san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+        hosts = [str(v) for v in san.get_values_for_type(x509.IPAddress)] + san.get_values_for_type(x509.DNSName)
+    except x509.ExtensionNotFound:
+        hosts = []
+    if ExtendedKeyUsageOID.SERVER_AUTH in eku:
+        return "router", hosts
+    return ("node" if ExtendedKeyUsageOID.CLIENT_AUTH in eku else "none"), hosts
 
 
 def tls_files(directory: Path, name: str) -> TlsFiles:
@@ -271,17 +330,23 @@ def _common_name(cert: x509.Certificate) -> str | None:
     return str(attrs[0].value) if attrs else None
 
 
-def check_tls_files(files: TlsFiles, *, name: str | None = None, now: dt.datetime | None = None) -> list[str]:
+def check_tls_files(files: TlsFiles, *, name: str | None = None, now: dt.datetime | None = None,
+                    profile: str | None = None) -> list[str]:
     """What is wrong with one node's TLS files, in words (empty: nothing found).
 
     Checks that the three files exist and parse; that the key is not readable by the group
     or others and is the certificate's key; that the CA and the certificate are valid at
     ``now`` (default: the current time); that the certificate is signed by the CA and has
-    the clientAuth extended key usage; and, when ``name`` is given, that its common name is
-    ``name``. Zenoh itself only says ``Unable to connect``; these are the usual reasons.
-    Never reads key material into a message.
+    the clientAuth extended key usage; when ``name`` is given, that its common name is
+    ``name``; and that it has ``profile`` (:func:`profile_of`; default: ``"router"`` for a name
+    of :data:`ROUTER_NAMES`, else either). Zenoh itself only says ``Unable to connect``; these
+    are the usual reasons. Never reads key material into a message.
     """
     now = _now() if now is None else now
+    if profile is None and name in ROUTER_NAMES:
+        profile = "router"
+    if profile not in (None, *PROFILES):
+        raise CertError(f"profile must be one of {PROFILES} (got {profile!r})")
     problems: list[str] = []
     loaded: dict[str, object] = {}
     for what, path in (("CA certificate", files.ca_pem), ("certificate", files.cert_pem),
@@ -322,6 +387,13 @@ def check_tls_files(files: TlsFiles, *, name: str | None = None, now: dt.datetim
                 problems.append(f"certificate {files.cert_pem} lacks the clientAuth extended key usage")
         except x509.ExtensionNotFound:
             problems.append(f"certificate {files.cert_pem} has no extended key usage (clientAuth, serverAuth)")
+        has, where = profile_of(cert)[0], Path(files.cert_pem).parent
+        if profile == "router" and has != "router":
+            problems.append(f"certificate {files.cert_pem} is not a router certificate (no serverAuth): nobody "
+                            f"accepts it as a router (swarmtrack certs issue {where} {cn} --router --overwrite)")
+        elif profile == "node" and has == "router":
+            problems.append(f"certificate {files.cert_pem} is a router certificate (serverAuth): it could serve "
+                            f"as the router (swarmtrack certs issue {where} {cn} --overwrite gives the node profile)")
         if isinstance(ca, x509.Certificate):
             try:
                 cert.verify_directly_issued_by(ca)
@@ -330,3 +402,17 @@ def check_tls_files(files: TlsFiles, *, name: str | None = None, now: dt.datetim
         if key is not None and key.public_key() != cert.public_key():
             problems.append(f"private key {files.key_pem} is not the key of certificate {files.cert_pem}")
     return problems
+
+
+def describe_profile(cert_pem: str | Path) -> str:
+    """One certificate's profile in words, for ``swarmtrack certs check``: ``node profile
+    (clientAuth)`` or ``router profile (serverAuth, clientAuth; 127.0.0.1, localhost)``;
+    ``unreadable`` when the file is no PEM certificate."""
+    try:
+        cert = x509.load_pem_x509_certificate(Path(cert_pem).read_bytes())
+    except (OSError, ValueError):
+        return "unreadable"
+    profile, hosts = profile_of(cert)
+    if profile == "router":
+        return f"router profile (serverAuth, clientAuth; {', '.join(hosts) or 'no host names'})"
+    return "node profile (clientAuth)" if profile == "node" else "no usable profile (neither clientAuth nor serverAuth)"
