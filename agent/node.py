@@ -271,7 +271,12 @@ class AgentNode:
         return tuple(arrivals)
 
     def _drain_shares(self) -> None:
+        before = self.state.receive.stale
         self.state = step.stash(self.state, self._arrivals(), time.monotonic())
+        after = self.state.receive.stale
+        if after is not before:  # replays and duplicates: counted at the edge, where outside traffic is
+            for sender, n in after.items():
+                self.edges.add("share", sender, "stale", n - before.get(sender, 0))
 
     def _decode_inbox(self, items: list, applies) -> list:
         """Decode a drained inbox of one sender kind; a decoded message ``applies`` refuses is

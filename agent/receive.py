@@ -27,10 +27,16 @@ Counters (``common.messages.LinkStats``, per sender in ``ReceiveState.links`` an
   of the wrong kind or, in lockstep, of a step already begun (counted under ``"operator"``);
   a peer's map snapshot of another region or grid.
 - ``late`` (lockstep only): an expected share (:attr:`ReceiveState.expected`) that was not
-  there when its step was consumed (counted once, at consumption), plus every share that
-  arrives after its step was consumed; no ``(step, sender)`` is counted twice (a share
-  counted late when it was missing, or counted dropped, is ignored when it turns up).
-  Counted keys are remembered for ``SETTLED_MEMORY_STEPS`` steps.
+  there when its step was consumed (counted once, at consumption), plus a share that
+  arrives after its step was consumed and whose ``(step, sender)`` was not decided then (a
+  sender that was no candidate); no ``(step, sender)`` is counted twice. Counted keys are
+  remembered for ``SETTLED_MEMORY_STEPS`` steps.
+
+Not in the link counters (the Share's wire format has the four above): ``stale``
+(:attr:`ReceiveState.stale`, lockstep only), a share of a consumed step whose
+``(step, sender)`` is already decided (a duplicate, a replay, the share of one counted late
+or dropped turning up) or that is older than the memory of decided keys (nothing of that step
+is waited for any more). It changes nothing; the node counts it at its edge (``stale``).
 
 Own shares (our own key) are ignored without counting. In realtime nobody waits and
 nothing is late: every stashed share up to the current step is consumed.
@@ -145,6 +151,9 @@ class ReceiveState:
         Delivered shares waiting out their delay.
     delayed : mapping sender -> int
         Shares held for a delay (cumulative); ``delayed_total`` their sum.
+    stale : mapping sender -> int
+        Shares of a decided or forgotten ``(step, sender)`` that arrived after it (cumulative,
+        module docstring).
     """
 
     me: str
@@ -172,6 +181,7 @@ class ReceiveState:
     held: Mapping = field(default_factory=dict)
     delayed: Mapping = field(default_factory=dict)
     delayed_total: int = 0
+    stale: Mapping = field(default_factory=dict)
 
 
 def new_state(me: str, scenario: Scenario, realtime: bool) -> ReceiveState:
@@ -444,16 +454,19 @@ def stash(state: ReceiveState, arrivals: Sequence[tuple], now_s: float | None = 
     with a third element, the payload's size in bytes (the bandwidth model; without it a
     share fits any budget); ``now_s`` the node's clock (the realtime wall-clock delay). Our own
     are ignored; failed, key/header sender mismatch, sender outside the team, another region
-    count as malformed; in lockstep a share of a consumed step is late (once per key). A
-    second share of one ``(step, sender)`` replaces the first. More than
-    ``PENDING_PER_SENDER`` waiting shares of one sender: the newest steps are malformed.
+    count as malformed; in lockstep a share of a consumed step is stale if its key was decided
+    or is forgotten, else late (once per key). A second share of one ``(step, sender)``
+    replaces the first. More than ``PENDING_PER_SENDER`` waiting shares of one sender: the
+    newest steps are malformed.
     """
     events: list[tuple[str, str]] = []
     pending = dict(state.pending)
     meta = dict(state.meta)
     settled = _Settled(state.settled)
+    stale: dict[str, int] = {}
     me, team, region = state.me, state.team, state.region
     consumed = -math.inf if state.realtime else state.consumed_step
+    forgotten = consumed - SETTLED_MEMORY_STEPS  # settled keeps the steps after it
     for arrival in arrivals:
         sender, msg = arrival[0], arrival[1]
         if sender == me:
@@ -464,7 +477,9 @@ def stash(state: ReceiveState, arrivals: Sequence[tuple], now_s: float | None = 
             continue
         key = (int(msg.header.step), sender)
         if key[0] <= consumed:
-            if key not in settled:
+            if key in settled or key[0] <= forgotten:
+                stale[sender] = stale.get(sender, 0) + 1
+            else:
                 events.append((sender, "late"))
                 settled.add(key)
             continue
@@ -484,6 +499,9 @@ def stash(state: ReceiveState, arrivals: Sequence[tuple], now_s: float | None = 
                 del pending[key]
                 events.append((sender, "malformed"))
     meta = {key: m for key, m in meta.items() if key in pending}
+    if stale:
+        stale = {s: state.stale.get(s, 0) + stale.get(s, 0) for s in sorted({*state.stale, *stale})}
+        return _counted(state, events, pending=pending, meta=meta, settled=settled.merged(), stale=stale)
     return _counted(state, events, pending=pending, meta=meta, settled=settled.merged())
 
 

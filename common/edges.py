@@ -11,6 +11,8 @@ Counters (:data:`COUNTERS`), each per ``(kind, sender)``:
 - ``refused``: decoded, then refused by a receive rule (a key/header sender mismatch, a sender
   outside the team, a Sense not for this agent or not from the world, a change for a step
   already begun, ...).
+- ``stale``: decoded and applicable, but of a ``(step, sender)`` already decided or forgotten
+  (a duplicate, a replay of an old message: ``agent.receive``); dropped, changing nothing.
 
 Kinds are the codec's (``sense``, ``share``, ``cmd``, ``mission_weights``, ``fault_change``,
 ``map``) and, for the recorder, the key's leaf (:func:`common.keys.kind_of_key`). The sender
@@ -37,7 +39,7 @@ from typing import Any, Mapping
 from common import codec
 from common.keys import agent_of, is_valid_id
 
-COUNTERS = ("oversized", "evicted", "malformed", "refused")
+COUNTERS = ("oversized", "evicted", "malformed", "refused", "stale")
 UNKNOWN = "?"            # a sender we cannot tell, or not one we know
 EDGES_CAP = 64 * 1024    # an edges record's payload
 _KIND = re.compile(r"[a-z_]{1,32}")

@@ -74,18 +74,31 @@ def clean(tmp_path_factory):
     return run_once(tmp_path_factory.mktemp("clean"), "clean", scenario(steps=STEPS))
 
 
+REPLAY_BEHIND = 3  # steps: a replayed share's step is consumed at every agent by then
+
+
 @pytest.fixture(scope="module")
 def attacked(tmp_path_factory):
-    done = []
+    """The attack at step 10, and then a replay of uav_1's own earlier shares (their bytes as
+    uav_1 sent them, recorded by a subscriber of the hook's): ``(summary, out, replayed)``."""
+    done, heard, replayed = [], [], []
 
     def hook(step: int, ctx: RunContext) -> None:
+        if not heard:
+            heard.append(ctx.session.declare_subscriber(keys.share(ctx.run, "uav_1"),
+                                                        lambda sample: heard.append(sample.payload.to_bytes())))
         if step >= 10 and not done:
+            sent = heard[1:]  # before the attack: the hook's own puts reach its subscriber too
             attack(step, ctx)
+            old = [p for p in sent if codec.decode(p, expected_kind="share").header.step <= step - REPLAY_BEHIND]
+            for payload in old:
+                ctx.session.put(keys.share(ctx.run, "uav_1"), payload, congestion_control=BLOCK)
+            replayed.extend(old)
             done.append(step)
 
     summary, out = run_once(tmp_path_factory.mktemp("attacked"), "attacked", scenario(steps=STEPS), on_step=hook)
-    assert done
-    return summary, out
+    assert done and len(replayed) >= 5
+    return summary, out, len(replayed)
 
 
 def metrics_without(out, columns) -> list[dict]:
@@ -94,7 +107,7 @@ def metrics_without(out, columns) -> list[dict]:
 
 
 def test_an_attacked_run_has_the_clean_runs_results(clean, attacked):
-    (base, out_base), (summary, out) = clean, attacked
+    (base, out_base), (summary, out, _) = clean, attacked
     exits = json.loads((out / "logs" / "exits.json").read_text())
     assert exits == {"uav_0": 0, "uav_1": 0, "uav_2": 0, "world": 0}
     # every agent answered the final map query
@@ -110,7 +123,7 @@ def test_an_attacked_run_has_the_clean_runs_results(clean, attacked):
 
 
 def test_every_drop_is_counted_per_node_kind_and_sender(attacked):
-    summary, _ = attacked
+    summary, _, replayed = attacked
     edges = summary["edges"]
 
     def n(node, kind, sender, *what):
@@ -141,12 +154,30 @@ def test_every_drop_is_counted_per_node_kind_and_sender(attacked):
     assert n("recording", "fault_change", UNKNOWN, "malformed") == FAULTS_FLOOD
     assert n("recording", "other", UNKNOWN, "malformed") == 3  # the 5 MB payload, two forged timings
     assert n("recording", "edges", "uav_0", "malformed") == 1
+    # the replay: stale at the peers, uav_1's own shares come back to it from outside
+    for a in ("uav_0", "uav_2"):
+        assert n(a, "share", "uav_1", "stale") == replayed, edges[a]["share"]
+    assert n("uav_1", "share", "uav_1", "refused") == replayed
     assert summary["edges_dropped"] == sum(
         c for node in edges.values() for by in node.values() for counts in by.values() for c in counts.values())
 
 
+@pytest.mark.processes
+def test_an_attacked_run_is_still_the_one_its_seed_defines_and_says_what_hit_it(clean, attacked):
+    """Issue 29, item 4: refused forgeries, garbage, huge payloads and a replay that changed
+    nothing leave ``exact`` true; every message of them is ``interference``."""
+    (base, _), (summary, _, replayed) = clean, attacked
+    assert base["exact"] is True and base["interference"] == {"dropped": 0, "by_reason": {}, "by_node": {}}
+    assert summary["exact"] is True, summary["inexact_reasons"]
+    interference = summary["interference"]
+    assert interference["dropped"] == summary["edges_dropped"] > SHARE_FLOOD + CMD_FLOOD
+    assert set(interference["by_reason"]) == {"oversized", "evicted", "malformed", "refused", "stale"}
+    assert interference["by_reason"]["stale"] == 2 * replayed
+    assert set(interference["by_node"]) == {"uav_0", "uav_1", "uav_2", "world", "launcher", "recording"}
+
+
 def test_the_attacked_recording_replays_to_the_same_summary(attacked):
-    summary, out = attacked
+    summary, out, _ = attacked
     assert swarmtrack(["replay", str(out)]) == 0
     replayed = json.loads((out / "summary_replay.json").read_text())
     assert replayed == summary

@@ -11,8 +11,9 @@ from common.config import AgentsConfig, NoFlyZone, RegionConfig, SafetyConfig, S
 from common.messages import (Cmd, Detection, Footprint, Header, LinkStats, Sense, Share, TrackEstimate,
                              TrackTable, Truth)
 from experiments.bench.metrics import synthetic_records
+from common.edges import UNKNOWN, NodeEdges
 from experiments.analysis.metrics import (REPORTERS, LAUNCHER_FIELDS, Report, analyse_records, compute_metrics,
-                                 write_metrics_csv, write_summary)
+                                          drop_changed_the_run, judge_drops, write_metrics_csv, write_summary)
 
 # 5 x 3 cells of 1 m: x centres 0.5 .. 4.5, y centres 0.5 .. 2.5
 TINY = Scenario(
@@ -282,9 +283,57 @@ def test_inexact_reasons_name_what_and_where():
         "world gave up waiting for uav_2's cmd at steps 1-2, 4",
         "agents left the roster: uav_1 at step 5",
         "uav_0 missed 3 peer shares (late)",
-        "uav_0 dropped 2 malformed peer messages",
         "uav_2 missed 1 peer share (late)",
     ]
+    assert summary["interference"] == {"dropped": 0, "by_reason": {}, "by_node": {}}
+
+
+def edges_record(node, edges, k=0):
+    return (0.1 * k + 0.02, f"swarmtrack/t/edges/{node}", NodeEdges(node, edges), 30)
+
+
+def test_outside_traffic_that_changed_nothing_is_interference_not_inexact():
+    """Issue 29, item 4: one refused forged Sense, garbage on a share key, a replay: the run is
+    still the one its seed defines (each agent's link counters count the malformed ones too)."""
+    agents = {"uav_0": (0.5, 2.5), "uav_1": (4.5, 2.5)}
+    recs = [truth(0, agents), share("uav_0", 0), share("uav_1", 0), truth(1, agents),
+            share("uav_0", 1, stats=LinkStats(1, 0, 2, 0)), share("uav_1", 1, stats=LinkStats(1, 0, 1, 0)),
+            edges_record("uav_0", {"sense": {"world": {"refused": 1}}, "share": {UNKNOWN: {"malformed": 1},
+                                                                                 "uav_1": {"stale": 3}}}),
+            edges_record("uav_1", {"share": {UNKNOWN: {"malformed": 1, "evicted": 4}}}),
+            edges_record("recording", {"share": {"uav_1": {"malformed": 1}}})]
+    summary = analyse_records(recs, TINY, timing={"realtime": False}).summary
+    assert summary["exact"] is True, summary["inexact_reasons"]
+    assert summary["interference"] == {"dropped": 11, "by_reason": {"evicted": 4, "malformed": 3, "refused": 1,
+                                                                    "stale": 3},
+                                       "by_node": {"uav_0": 5, "uav_1": 5, "recording": 1}}
+    assert summary["edges"]["uav_0"]["share"]["uav_1"] == {"stale": 3}
+
+
+def test_a_drop_that_may_have_mattered_makes_the_run_inexact():
+    agents = {"uav_0": (0.5, 2.5), "uav_1": (4.5, 2.5)}
+    recs = [truth(0, agents), share("uav_0", 0), truth(1, agents),
+            edges_record("uav_0", {"share": {"uav_1": {"evicted": 5, "malformed": 2}},
+                                   "mission_weights": {"operator": {"refused": 1}}})]
+    summary = analyse_records(recs, TINY).summary
+    assert summary["exact"] is False
+    assert summary["inexact_reasons"] == [
+        "uav_0: 1 mission_weights changes from operator were refused for a step already begun "
+        "(agents may apply different ones)",
+        "uav_0: 5 share messages queued for uav_1 were evicted (a flood may have pushed out real ones)"]
+    assert summary["interference"] == {"dropped": 2, "by_reason": {"malformed": 2}, "by_node": {"uav_0": 2}}
+
+
+@pytest.mark.parametrize("kind, sender, counter, changed", [
+    ("share", "uav_1", "evicted", True), ("cmd", "uav_1", "evicted", True), ("fault_change", "operator", "evicted", True),
+    ("share", UNKNOWN, "evicted", False), ("mission_weights", "operator", "refused", True),
+    ("fault_change", UNKNOWN, "refused", True), ("mission_weights", "operator", "malformed", False),
+    ("sense", "world", "refused", False), ("share", "uav_1", "refused", False), ("share", "uav_1", "stale", False),
+    ("share", "uav_1", "oversized", False), ("cmd", "uav_1", "malformed", False), ("map", "uav_1", "refused", False)])
+def test_which_drops_may_change_a_run(kind, sender, counter, changed):
+    assert (drop_changed_the_run(kind, sender, counter) is not None) == changed
+    reasons, interference = judge_drops({"n": {kind: {sender: {counter: 2}}}})
+    assert len(reasons) == changed and interference["dropped"] == (0 if changed else 2)
 
 
 def test_a_crash_study_is_inexact_once_and_realtime_is_named():

@@ -129,19 +129,19 @@ def test_late_is_a_missing_expected_share_or_one_after_its_step_counted_once():
     rs, shares, _ = step(rs, sc, 1, arrivals=[("uav_1", share(sc, "uav_1", 0))])
     assert [s.header.sender for s in shares] == ["uav_1"]
     assert rs.links["uav_2"] == LinkStats(late=1) and rs.total == LinkStats(delivered=1, late=1)
-    # it arrives now, twice: already counted
+    # it arrives now, twice: already counted (stale: outside the link counters)
     rs = R.stash(rs, [("uav_2", share(sc, "uav_2", 0))] * 2)
-    assert rs.links["uav_2"] == LinkStats(late=1)
-    # a repeat of a delivered share: that (step, sender) is counted already
+    assert rs.links["uav_2"] == LinkStats(late=1) and rs.stale == {"uav_2": 2}
+    # a repeat (a replay) of a delivered share: that (step, sender) is counted already
     rs = R.stash(rs, [("uav_1", share(sc, "uav_1", 0))])
-    assert rs.links["uav_1"] == LinkStats(delivered=1)
+    assert rs.links["uav_1"] == LinkStats(delivered=1) and rs.stale == {"uav_1": 1, "uav_2": 2}
     # step 2 without uav_2 in the roster: its share of step 1 is nobody's expected one, and
     # counts late when it comes after step 2 consumed step 1, once however often it comes
     rs, _, _ = step(rs, sc, 2, roster=["uav_0", "uav_1"])
     assert rs.links["uav_2"] == LinkStats(late=1) and rs.links["uav_1"] == LinkStats(delivered=2)
     rs = R.stash(rs, [("uav_2", share(sc, "uav_2", 1))])
     rs = R.stash(rs, [("uav_2", share(sc, "uav_2", 1))])
-    assert rs.links["uav_2"] == LinkStats(late=2)
+    assert rs.links["uav_2"] == LinkStats(late=2) and rs.stale["uav_2"] == 3
     # a stashed share older than the consumed step (after a gap) is late too, and not given
     rs = R.stash(rs, [("uav_1", share(sc, "uav_1", 3))])
     rs, _ = R.begin_step(rs, sense(sc, "uav_0", 5))
@@ -548,17 +548,31 @@ def test_consume_takes_begin_steps_decisions_as_a_fresh_decision_would(model):
     assert len(fates) > 1 and (model == "delay") != (None in fates)  # the model decided both ways
 
 
-def test_settled_keys_are_forgotten_after_the_memory_and_a_share_that_late_counts_late_again():
+def test_settled_keys_are_forgotten_after_the_memory_and_a_replay_is_stale_either_way():
     sc = scenario(agents=2)
     rs = R.new_state("uav_0", sc, realtime=False)
     for k in range(R.SETTLED_MEMORY_STEPS + 5):
         rs, _, _ = step(rs, sc, k)
     assert min(rs.settled) > rs.consumed_step - R.SETTLED_MEMORY_STEPS
     assert all(isinstance(s, frozenset) for s in rs.settled.values())
-    late = rs.total.late
+    total = rs.total
     remembered, forgotten = rs.consumed_step - 1, rs.consumed_step - R.SETTLED_MEMORY_STEPS
     rs = R.stash(rs, [("uav_1", share(sc, "uav_1", remembered))] * 2)
-    assert rs.total.late == late  # delivered at its step: settled, not counted again
+    assert rs.total == total and rs.stale == {"uav_1": 2}  # delivered at its step: settled
     rs = R.stash(rs, [("uav_1", share(sc, "uav_1", forgotten))] * 2)
-    assert rs.total.late == late + 1  # forgotten: late once more, then settled again
+    assert rs.total == total and rs.stale == {"uav_1": 4}  # forgotten: nothing of it is waited for
     assert (forgotten, "uav_1") not in rs.pending
+    # a replay of the whole run so far changes none of what the core is given next
+    replayed = R.stash(rs, [("uav_1", share(sc, "uav_1", k)) for k in range(rs.consumed_step + 1)])
+    assert replayed.total == total and replayed.pending == rs.pending
+    assert replayed.stale == {"uav_1": 4 + rs.consumed_step + 1}
+    assert R.consume(R.begin_step(replayed, sense(sc, "uav_0", rs.step + 1))[0])[1] == ()
+
+
+def test_realtime_counts_nothing_stale():
+    sc = scenario(agents=2)
+    rs = R.new_state("uav_0", sc, realtime=True)
+    rs, _, _ = step(rs, sc, 0)
+    rs, shares, _ = step(rs, sc, 1)
+    rs = R.stash(rs, [("uav_1", share(sc, "uav_1", 0))])
+    assert rs.stale == {}

@@ -372,6 +372,19 @@ def test_forged_messages_with_a_peers_certificate_reach_no_receiver(forged, secu
     assert "uav_0" not in [x["agent"] for x in summary["lost_agents"]]
 
 
+@pytest.mark.processes
+def test_a_refused_forgery_leaves_a_secure_run_exact_and_is_counted_as_interference(forged, secure):
+    """Issue 29, item 4: what the router refused reaches nobody, and the one malformed payload
+    that got through (on the forger's own key) changed nothing: exact, not a false alarm."""
+    summary, clean = forged[0], secure[0]
+    assert clean["exact"] is True and clean["interference"] == {"dropped": 0, "by_reason": {}, "by_node": {}}
+    assert summary["exact"] is True, summary["inexact_reasons"]
+    assert summary["interference"] == {"dropped": 4, "by_reason": {"malformed": 4},
+                                       "by_node": {"recording": 1, "uav_0": 1, "uav_1": 1, "uav_2": 1}}
+    # the peers' link counters still count it (uav_1 skips what comes on its own key)
+    assert summary["messages"]["malformed"] == 2
+
+
 def test_no_key_material_in_a_secure_runs_folder_or_logs(forged):
     _, out, _, fleet = forged
     bodies = _key_bodies(fleet)

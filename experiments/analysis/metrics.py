@@ -80,10 +80,15 @@ Choices, stated once:
   events inside a zone, ``nfz_steps_by_agent`` the same per agent; the per-step column
   ``nfz_agents`` is the number of agents inside a zone.
 * **Summary totals**: ``missed_deadlines`` sums ``Truth.silent`` over steps.
-* **Exactness**: a run is ``exact`` when nothing made it depend on timing: no agent was
-  waited for in vain (``Truth.silent``) or left the roster, no agent counted a late or
-  malformed peer share, no process was killed or restarted, and it ran in lockstep.
-  ``inexact_reasons`` names what and where (see :func:`report_exactness`).
+* **Exactness**: a run is ``exact`` when it is the one its seed defines: no agent was
+  waited for in vain (``Truth.silent``) or left the roster, no agent missed a peer share it
+  expected (``late``), no node's edge dropped something that may have been real and mattered
+  (:func:`judge_drops`: an eviction from a known sender's queue, an operator change refused
+  for a step already begun), no process was killed or restarted, and it ran in lockstep.
+  ``inexact_reasons`` names what and where (see :func:`report_exactness`). Outside traffic
+  dropped without changing anything (oversized, malformed, refused, stale, evicted from the
+  queue of unknown senders) is ``interference``: ``{"dropped": n, "by_reason": {counter: n},
+  "by_node": {node: n}}``, each message also in ``edges``.
 * Undefined values are NaN in rows (an empty CSV cell) and ``null`` in the summary.
 """
 
@@ -100,7 +105,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 import numpy as np
 
 from common.config import Scenario
-from common.edges import NodeEdges
+from common.edges import UNKNOWN, NodeEdges
 from common.grid import Grid, points_in_polygon
 from common.messages import Cmd, FaultChange, MissionWeights, SafetyFlags, Sense, Share, Truth
 from common.motion import predict_reflected
@@ -920,7 +925,7 @@ def report_operator(tl: Timeline) -> Report:
 
 def report_edges(tl: Timeline) -> Report:
     """What each node's edges dropped (``common.edges``): ``edges`` = ``{node: {kind: {sender:
-    {oversized, evicted, malformed, refused}}}}`` (non-zero counters of the nodes that dropped
+    {oversized, evicted, malformed, refused, stale}}}}`` (non-zero counters of the nodes that dropped
     anything: the agents, the world, the recorder, and ``recording``, what the reader refused)
     and ``edges_dropped``, their sum. A node's counters are those of its last record (a killed
     process leaves none; a restarted one's record replaces its first process's)."""
@@ -940,11 +945,67 @@ def report_launcher(tl: Timeline) -> Report:
     return Report(summary={name: tl.timing.get(name, defaults.get(name)) for name in LAUNCHER_FIELDS})
 
 
+CONTROL_KINDS = ("mission_weights", "fault_change")  # the codec's kinds of operator changes
+
+
+def drop_changed_the_run(kind: str, sender: str, counter: str) -> str | None:
+    """Why dropping messages of ``kind`` from ``sender`` at an edge (``counter`` of
+    ``common.edges.COUNTERS``) may have changed the run, or None when it changed nothing.
+
+    A full queue of a known sender may have pushed out that sender's real messages (a share
+    or a Cmd lost so is also seen as a late share or a silent agent; an operator change is
+    not); an operator change refused for a step already begun reached some agents in time
+    and others not. Everything else dropped was no message of the run: what failed decoding
+    or a rule (a sender that is not who the key says, a Sense of a step gone, ...), was over
+    its size cap, is a replay or duplicate (``stale``), or was evicted from the queue of
+    unknown senders.
+    """
+    if counter == "evicted" and sender != UNKNOWN:
+        return f"{kind} messages queued for {sender} were evicted (a flood may have pushed out real ones)"
+    if counter == "refused" and kind in CONTROL_KINDS:
+        return f"{kind} changes from {sender} were refused for a step already begun (agents may apply different ones)"
+    return None
+
+
+def judge_drops(edges: Mapping[str, Mapping[str, Mapping[str, Mapping[str, int]]]]) -> tuple[list[str], dict]:
+    """Split what the nodes dropped at their edges (``{node: {kind: {sender: {counter: n}}}}``,
+    the summary's ``edges``) by :func:`drop_changed_the_run`.
+
+    Returns
+    -------
+    reasons : list of str
+        One per (node, kind, sender, counter) that may have changed the run, with its count.
+    interference : dict
+        The rest: ``{"dropped": n, "by_reason": {counter: n}, "by_node": {node: n}}``
+        (non-zero entries, sorted).
+    """
+    reasons: list[str] = []
+    by_reason: dict[str, int] = {}
+    by_node: dict[str, int] = {}
+    for node in sorted(edges, key=natural_key):
+        for kind in sorted(edges[node]):
+            for sender in sorted(edges[node][kind], key=natural_key):
+                for counter, n in sorted(edges[node][kind][sender].items()):
+                    if n <= 0:
+                        continue
+                    why = drop_changed_the_run(kind, sender, counter)
+                    if why is not None:
+                        reasons.append(f"{node}: {n} {why}")
+                    else:
+                        by_reason[counter] = by_reason.get(counter, 0) + int(n)
+                        by_node[node] = by_node.get(node, 0) + int(n)
+    return reasons, {"dropped": sum(by_reason.values()), "by_reason": dict(sorted(by_reason.items())),
+                     "by_node": by_node}
+
+
 def report_exactness(tl: Timeline) -> Report:
-    """``exact`` and ``inexact_reasons``: was this run the one its seed defines, or did timing
-    decide something? From the truths (silent and lost agents), each agent's last link
-    counters (``late`` and ``malformed`` peer shares), and the launcher's record (killed and
+    """``exact``, ``inexact_reasons`` and ``interference``: was this run the one its seed
+    defines, or did timing (or a flood) decide something? From the truths (silent and lost
+    agents), each agent's last link counters (``late``: expected peer shares missed), the
+    nodes' edge counters (:func:`judge_drops`) and the launcher's record (killed and
     restarted processes, realtime mode; without a record: lockstep, nothing killed).
+    Malformed and refused messages, counted in the link counters too, make no run inexact:
+    they are in ``interference``.
 
     The silent and lost entries of an agent whose process was killed are left out: the
     crash already makes the run inexact and is named as such. So are all silent entries of a
@@ -983,10 +1044,9 @@ def report_exactness(tl: Timeline) -> Report:
         stats = tl.last_share[a].stats
         if stats.late:
             reasons.append(f"{a} missed {int(stats.late)} peer share{'s' if stats.late != 1 else ''} (late)")
-        if stats.malformed:
-            reasons.append(f"{a} dropped {int(stats.malformed)} malformed peer "
-                           f"message{'s' if stats.malformed != 1 else ''}")
-    return Report(summary={"exact": not reasons, "inexact_reasons": reasons})
+    dropped, interference = judge_drops({n: e.edges for n, e in tl.counts.edges.items()})
+    reasons += dropped
+    return Report(summary={"exact": not reasons, "inexact_reasons": reasons, "interference": interference})
 
 
 def report_safety(tl: Timeline) -> Report:
