@@ -55,6 +55,16 @@ Only links that end at a router carrying the rules are checked: in a secure run 
 connects as a client of such a router (a direct peer-to-peer link between two nodes would
 bypass them).
 
+Limits (:func:`limits`, carried by the same routers): every key a node may put is rate-limited
+at the router's ingress (Zenoh's ``downsampling``: a put on that key closer than
+``1 / freq`` to the last one let through from the same link is dropped) and every kind is
+size-limited there (``low_pass_filter``: a payload over the codec's cap of its kind is dropped
+before it is routed to anyone). The state of a rate limit is Zenoh's per link and per key:
+another node's traffic on its own keys never counts against it, and a node's own puts within
+the rate are never cut. Zenoh 1.10 has no limit per certificate: a stolen key that opens
+several links gets the rate once per link, and what passes the limit still lands at the
+receivers in the queue of the sender its header claims (``common.session.SenderQueues``).
+
 ``delete`` is granted to nobody (no node deletes). Zenoh matches a declaration against the
 rules by inclusion: an agent declaring a subscriber on ``swarmtrack/<run>/**`` is refused,
 not narrowed. There is no templating in Zenoh's rules, so there is one subject, one policy
@@ -66,6 +76,8 @@ from __future__ import annotations
 from typing import Iterable
 
 from common import keys
+from common.codec import SIZE_CAPS
+from common.edges import EDGES_CAP
 
 FLEET_NODES = ("world", "operator", "recorder", "launcher", "router")
 
@@ -106,6 +118,42 @@ def grants(run: str, agent_ids: Iterable[str]) -> dict[str, list[tuple[str, str]
     out["launcher"] = control + reader
     out["recorder"] = list(reader)
     return out
+
+
+# puts per second a key takes from one link: two puts of one key from one node are a lockstep
+# step apart (a round trip through the world and a core step: docs/zenoh.md, "Rate and size
+# limits"), several times the interval this allows; control changes are rarer still
+STEP_KEY_RATE_HZ = 4000.0
+CONTROL_KEY_RATE_HZ = 100.0
+
+
+def limits(run: str, agent_ids: Iterable[str]) -> dict[str, list[dict]]:
+    """Zenoh's ``downsampling`` and ``low_pass_filter`` lists for a router of run ``run``
+    (module docstring): ``{"downsampling": [...], "low_pass_filter": [...]}``, each to be
+    inserted under its own key. One rate rule per key a node may put (a rule's state is one
+    timestamp, so keys never share one), all at ingress; one size filter per kind's cap.
+    """
+    ids = check_roster(agent_ids)
+    # edges records are not rate-limited: a node may put two within a millisecond (after its
+    # last step and at its exit), and the summary keeps each node's fullest
+    step_keys = [k for a in ids for k in (keys.share(run, a), keys.cmd(run, a), keys.sense(run, a))]
+    step_keys.append(keys.truth(run))
+    rules = [{"key_expr": k, "freq": STEP_KEY_RATE_HZ} for k in step_keys]
+    rules += [{"key_expr": k, "freq": CONTROL_KEY_RATE_HZ} for k in (keys.mission_weights(run), keys.faults(run))]
+    downsampling = [{"id": "puts", "messages": ["put"], "flows": ["ingress"], "rules": rules}]
+    p = keys.run_prefix(run)
+    by_kind = {"share": [keys.all_shares(run)], "cmd": [keys.all_cmds(run)], "sense": [f"{p}/world/sense/*"],
+               "truth": [keys.truth(run)], "mission_weights": [keys.mission_weights(run)],
+               "fault_change": [keys.faults(run)]}
+    sizes: dict[int, list[str]] = {}
+    for kind, exprs in by_kind.items():
+        sizes.setdefault(SIZE_CAPS[kind], []).extend(exprs)
+    sizes.setdefault(EDGES_CAP, []).append(f"{p}/edges/*")
+    low_pass = [{"id": f"size-{cap}", "messages": ["put"], "flows": ["ingress"], "key_exprs": exprs,
+                 "size_limit": cap} for cap, exprs in sorted(sizes.items())]
+    low_pass.append({"id": "size-map", "messages": ["reply"], "flows": ["ingress"],
+                     "key_exprs": [f"{p}/agent/*/map"], "size_limit": SIZE_CAPS["map"]})
+    return {"downsampling": downsampling, "low_pass_filter": low_pass}
 
 
 def check_roster(agent_ids: Iterable[str]) -> list[str]:

@@ -177,6 +177,9 @@ class MeshConfig:
         Mutual TLS with these files (the secure profile); every endpoint must be ``tls/``.
     access_control : dict or None
         Zenoh's ``access_control`` object (a router's rules, ``common.access``).
+    limits : dict or None
+        Zenoh's ``downsampling`` and ``low_pass_filter`` lists by key (a router's rate and size
+        limits, ``common.access.limits``).
     """
 
     mode: str = "client"
@@ -187,6 +190,7 @@ class MeshConfig:
     lease_ms: int | None = DEFAULT_LEASE_MS
     tls: TlsFiles | None = None
     access_control: dict | None = None
+    limits: dict | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -209,6 +213,9 @@ class MeshConfig:
             raise MeshConfigError(f"tls must be a TlsFiles (got {self.tls!r})")
         if self.access_control is not None and not isinstance(self.access_control, dict):
             raise MeshConfigError(f"access_control must be a dict (got {self.access_control!r})")
+        if self.limits is not None and (not isinstance(self.limits, dict)
+                                        or not set(self.limits) <= {"downsampling", "low_pass_filter"}):
+            raise MeshConfigError(f"limits must be a dict of downsampling and low_pass_filter (got {self.limits!r})")
         if self.tls is not None:
             for name in ("connect", "listen"):
                 for endpoint in getattr(self, name):
@@ -264,6 +271,8 @@ def zenoh_config(mc: MeshConfig) -> zenoh.Config:
         _insert_tls(conf, mc)
     if mc.access_control is not None:
         _insert(conf, "access_control", mc.access_control)
+    for key, value in (mc.limits or {}).items():
+        _insert(conf, key, value)
     if mc.multicast_scouting:
         _insert(conf, "scouting/multicast/enabled", True)
     elif json.loads(conf.get_json("scouting/multicast/enabled")) is None:

@@ -172,11 +172,12 @@ def cmd_certs(args: argparse.Namespace) -> int:
     from experiments.fleet.certs import CertError, check_tls_files, describe_profile, init_ca, issue, tls_files
 
     if args.action == "acl":
-        # the router's access rules for a run of this scenario's team, as a Zenoh JSON5 file
-        from common.access import access_control
+        # the router's access rules and limits for a run of this scenario's team, as a Zenoh JSON5 file
+        from common.access import access_control, limits
 
         sc = _scenario_from_args(args)
-        print(json.dumps({"access_control": access_control(args.run, sc.agent_ids())}, indent=1))
+        print(json.dumps({"access_control": access_control(args.run, sc.agent_ids()),
+                          **limits(args.run, sc.agent_ids())}, indent=1))
         return 0
     d = Path(args.dir)
     try:
@@ -357,8 +358,8 @@ def build_parser() -> argparse.ArgumentParser:
     cc.add_argument("--profile", choices=("router", "node"), default=None,
                     help="the profile each NAME must have (default: router for 'router', either for the others); "
                          "the profile found is printed in brackets")
-    ca = cs.add_parser("acl", help="print the router's access rules for a run of a scenario's team (a Zenoh "
-                                   "JSON5 file for --zenoh-config)", allow_abbrev=False)
+    ca = cs.add_parser("acl", help="print the router's access rules and rate and size limits for a run of a "
+                                   "scenario's team (a Zenoh JSON5 file for --zenoh-config)", allow_abbrev=False)
     ca.add_argument("--run", required=True, help="run id (the key prefix swarmtrack/<run>/...)")
     ca.add_argument("--scenario", help="scenario TOML file or built-in name (default: built-in 'default')")
     ca.add_argument("--agents", type=int, default=None, help="team size override")

@@ -12,7 +12,8 @@ import pytest
 import zenoh
 
 from common import keys
-from common.access import FLEET_NODES, OPERATIONS, access_control, grants
+from common.access import CONTROL_KEY_RATE_HZ, FLEET_NODES, OPERATIONS, STEP_KEY_RATE_HZ, access_control, grants, limits
+from common.codec import SIZE_CAPS
 from common.session import MeshConfig, MeshOpenError, free_port, open_session
 from experiments.fleet import certs
 
@@ -190,7 +191,8 @@ def fleet(tmp_path_factory):
 def _router(stack: ExitStack, d, endpoint: str):
     return stack.enter_context(open_session(MeshConfig(mode="router", listen=(endpoint,),
                                                        tls=certs.tls_files(d, "router"),
-                                                       access_control=access_control(RUN, TEAM))))
+                                                       access_control=access_control(RUN, TEAM),
+                                                       limits=limits(RUN, TEAM))))
 
 
 def _client(stack: ExitStack, d, name: str, endpoint: str):
@@ -311,3 +313,81 @@ def test_no_certificate_of_the_fleet_no_session(fleet):
         conf.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(d / "ca.pem")))
         with pytest.raises(Exception, match="(?i)unable to connect"):
             stack.enter_context(zenoh.open(conf))
+
+
+# ---------------------------------------------------------------- rate and size limits at the router
+
+def test_every_key_a_node_puts_has_its_limits_and_zenoh_takes_them():
+    lim = limits(RUN, TEAM)
+    conf = zenoh.Config()
+    for key, value in lim.items():
+        conf.insert_json5(key, json.dumps(value))
+        assert json.loads(conf.get_json(key)) != []
+    (item,) = lim["downsampling"]
+    assert item["flows"] == ["ingress"] and item["messages"] == ["put"]
+    rates = {r["key_expr"]: r["freq"] for r in item["rules"]}
+    assert len(rates) == len(item["rules"])  # one rule, one timestamp, per key
+    for a in TEAM:
+        for key in (keys.share(RUN, a), keys.cmd(RUN, a), keys.sense(RUN, a)):
+            assert rates[key] == STEP_KEY_RATE_HZ
+    assert rates[keys.truth(RUN)] == STEP_KEY_RATE_HZ
+    assert rates[keys.mission_weights(RUN)] == rates[keys.faults(RUN)] == CONTROL_KEY_RATE_HZ
+    # every key a node may put (but its edges record, once or twice a run) is rate-limited
+    for node, granted in grants(RUN, TEAM).items():
+        for op, key in granted:
+            if op == "publish" and "/edges/" not in key:
+                for concrete in {key.replace("*", a) for a in TEAM}:  # world/sense/* for each agent
+                    assert concrete in rates, (node, concrete)
+    size = {k: f["size_limit"] for f in lim["low_pass_filter"] for k in f["key_exprs"]}
+    assert size[keys.all_shares(RUN)] == SIZE_CAPS["share"] and size[keys.all_cmds(RUN)] == SIZE_CAPS["cmd"]
+
+
+def test_a_certified_flood_is_cut_at_the_router_and_the_real_traffic_passes(fleet):
+    """Issue 29, item 2: a second link with uav_1's certificate floods uav_1's share key; the
+    router lets through at most its rate of it, never an oversized payload, and every put of
+    uav_1's own link (paced as in lockstep, during the flood) arrives."""
+    d, _ = fleet
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    share = keys.share(RUN, "uav_1")
+    with ExitStack() as stack:
+        _router(stack, d, endpoint)
+        recorder, real, rogue = (_client(stack, d, n, endpoint) for n in ("recorder", "uav_1", "uav_1"))
+        at_recorder = Collector()
+        recorder.declare_subscriber(keys.everything(RUN), at_recorder)
+        real_pub = real.declare_publisher(share, congestion_control=zenoh.CongestionControl.BLOCK)
+        rogue_pub = rogue.declare_publisher(share, congestion_control=zenoh.CongestionControl.BLOCK)
+        assert _matched(real_pub) and _matched(rogue_pub)
+        rogue_pub.put(b"x" * (SIZE_CAPS["share"] + 1))
+        rogue.put(keys.cmd(RUN, "uav_1"), b"y" * (SIZE_CAPS["cmd"] + 1))
+        stop = threading.Event()
+        real_sent: list[bytes] = []
+
+        def own_link() -> None:
+            # paced as a lockstep node is: its next put only once the last one was routed (a
+            # node's next share waits for the world's next Sense), then 10 ms of "core step"
+            while not stop.is_set():
+                real_sent.append(b"real %d" % len(real_sent))
+                real_pub.put(real_sent[-1])
+                at_recorder.wait_for(share, real_sent[-1])
+                time.sleep(0.01)
+
+        sender = threading.Thread(target=own_link)
+        sender.start()
+        t0, sent = time.monotonic(), 0
+        try:
+            while time.monotonic() - t0 < 1.0:
+                for _ in range(100):
+                    rogue_pub.put(b"flood %d" % sent)
+                    sent += 1
+            elapsed = time.monotonic() - t0
+        finally:
+            stop.set()
+            sender.join(timeout=WAIT_S)
+        assert at_recorder.wait_for(share, real_sent[-1])
+        time.sleep(SETTLE_S)
+        got = at_recorder.payloads()
+        flooded = sum(p.startswith(b"flood ") for p in got)
+        assert sent > 3 * STEP_KEY_RATE_HZ * elapsed, "the flood was no flood: nothing to cut"
+        assert 0 < flooded <= STEP_KEY_RATE_HZ * elapsed + 50, (flooded, sent, elapsed)
+        assert set(real_sent) <= got, sorted(set(real_sent) - got)
+        assert not any(len(p) > SIZE_CAPS["cmd"] for p in got)

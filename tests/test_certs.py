@@ -290,15 +290,18 @@ def test_the_cli_makes_a_fleet_and_prints_paths_only(tmp_path, capsys):
 
 
 def test_certs_acl_prints_the_rules_a_router_file_takes(capsys):
-    """``swarmtrack certs acl`` for a ground router: the team's rules as Zenoh JSON5 that Zenoh accepts."""
+    """``swarmtrack certs acl`` for a ground router: the team's rules and limits as Zenoh JSON5 that Zenoh accepts."""
     import json
 
     import zenoh
 
-    from common.access import access_control
+    from common.access import access_control, limits
     from experiments.cli import main
 
     assert main(["certs", "acl", "--run", "r1", "--agents", "3"]) == 0
     data = json.loads(capsys.readouterr().out)
-    assert data == {"access_control": access_control("r1", ["uav_0", "uav_1", "uav_2"])}
-    zenoh.Config().insert_json5("access_control", json.dumps(data["access_control"]))
+    team = ["uav_0", "uav_1", "uav_2"]
+    assert data == {"access_control": access_control("r1", team), **limits("r1", team)}
+    conf = zenoh.Config()
+    for key, value in data.items():
+        conf.insert_json5(key, json.dumps(value))

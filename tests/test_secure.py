@@ -57,10 +57,10 @@ def _secure_router(fleet: Path, port: int, agents: list[str], run: str) -> MeshC
                       access_control=access_control(run, agents))
 
 
-def _launch(tmp: Path, name: str, **options) -> tuple[dict, Path]:
+def _launch(tmp: Path, name: str, steps: int = STEPS, **options) -> tuple[dict, Path]:
     run = _run_id(name)
     out = tmp / run
-    summary = launch(RunOptions(scenario=scenario(steps=STEPS), run=run, out_dir=out, progress=False, plots=False,
+    summary = launch(RunOptions(scenario=scenario(steps=steps), run=run, out_dir=out, progress=False, plots=False,
                                 **options))
     for who, pid in json.loads((out / "logs" / "pids.json").read_text()).items():
         assert not Path(f"/proc/{pid}").exists(), f"{who} (pid {pid}) still running"
@@ -383,6 +383,59 @@ def test_a_refused_forgery_leaves_a_secure_run_exact_and_is_counted_as_interfere
                                        "by_node": {"recording": 1, "uav_0": 1, "uav_1": 1, "uav_2": 1}}
     # the peers' link counters still count it (uav_1 skips what comes on its own key)
     assert summary["messages"]["malformed"] == 2
+
+
+FLOOD_S = 0.5
+FLOOD_STEPS = 60  # the flood ends well before the run does (after it, nobody drains the queues)
+
+
+@pytest.fixture(scope="module")
+def flooded(tmp_path_factory):
+    """A secure run during which a second link with uav_1's certificate floods uav_1's share key
+    for ``FLOOD_S`` with payloads whose header claims uav_1 (they queue with its real shares at
+    the receivers): issue 29's second row. Returns it and the same run without the flood."""
+    sent: dict = {}
+
+    def flood(step: int, ctx: RunContext) -> None:
+        if sent or step < FORGE_AT_STEP:
+            return
+        with ms.open_session(MeshConfig(mode="client", connect=(ctx.endpoint,),
+                                        tls=tls_files_in(ctx.tls_dir, "uav_1"))) as s:
+            pub = ms.declare_publisher(s, keys.share(ctx.run, "uav_1"))
+            t0, n = time.monotonic(), 0
+            while time.monotonic() - t0 < FLOOD_S:
+                for _ in range(100):
+                    pub.put(codec.pack_json_like({"sender": "uav_1", "n": n}))
+                    n += 1
+            sent.update(n=n, s=time.monotonic() - t0, step=step)
+
+    tmp = tmp_path_factory.mktemp("flooded")
+    clean = _launch(tmp, "unflooded", secure=True, steps=FLOOD_STEPS)
+    summary, out = _launch(tmp, "flooded", secure=True, on_step=flood, steps=FLOOD_STEPS)
+    return summary, out, sent, clean
+
+
+@pytest.mark.processes
+def test_a_certified_flood_is_cut_at_the_router_and_changes_no_result(flooded):
+    from common.access import STEP_KEY_RATE_HZ
+
+    summary, out, sent, (clean, clean_out) = flooded
+    assert sent["step"] < FLOOD_STEPS // 2 and sent["n"] > 3 * STEP_KEY_RATE_HZ * sent["s"], sent
+    through = summary["edges"]["recording"]["share"]["uav_1"]["malformed"]
+    assert 0 < through <= STEP_KEY_RATE_HZ * sent["s"] + 50, (through, sent)
+    for a in ("uav_0", "uav_1", "uav_2"):  # uav_1 too: its key's puts from another link reach it
+        assert summary["edges"][a]["share"] == {"uav_1": {"malformed": through}}, summary["edges"][a]
+    assert summary["exact"] is True, summary["inexact_reasons"]
+    # the results are the clean run's; the traffic's bytes are not (a share carries its
+    # sender's link counters, which counted the flood)
+    def results(folder: Path) -> list[dict]:
+        with open(folder / "metrics.csv") as f:
+            return [{k: v for k, v in row.items() if k != "bytes"} for row in csv.DictReader(f)]
+
+    assert results(out) == results(clean_out) and len(results(out)) == FLOOD_STEPS
+    assert summary["map_digests"] == clean["map_digests"]
+    assert summary["coverage_final"] == clean["coverage_final"] and summary["gospa_mean"] == clean["gospa_mean"]
+    assert summary["interference"]["by_reason"] == {"malformed": 4 * through}
 
 
 def test_no_key_material_in_a_secure_runs_folder_or_logs(forged):

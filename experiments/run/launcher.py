@@ -377,14 +377,16 @@ def _complete_fleet(d: Path, names: list[str], init_ca: Callable, issue: Callabl
 
 def _router_mesh(opts: RunOptions, endpoint: str, lease_ms: int, tls_dir: Path | None = None) -> MeshConfig:
     """The router's Zenoh config: listening on ``endpoint``; with the fleet's ``tls_dir``, mutual
-    TLS with the router's certificate and the roster's access rules (:mod:`common.access`)."""
+    TLS with the router's certificate, the roster's access rules and its rate and size limits
+    (:mod:`common.access`)."""
     mesh = MeshConfig(mode="router", listen=(endpoint,), lease_ms=lease_ms)
     if tls_dir is None:
         return mesh
-    from common.access import access_control
+    from common.access import access_control, limits
 
-    return dataclasses.replace(mesh, tls=tls_files_in(tls_dir, "router"),
-                               access_control=access_control(opts.run, opts.scenario.agent_ids()))
+    team = opts.scenario.agent_ids()
+    return dataclasses.replace(mesh, tls=tls_files_in(tls_dir, "router"), access_control=access_control(opts.run, team),
+                               limits=limits(opts.run, team))
 
 
 # --------------------------------------------------------------------------- processes
