@@ -30,7 +30,10 @@ CA (docs/zenoh.md, "TLS"). Every endpoint must then be ``tls/`` (or ``quic/``): 
 ``tls/127.0.0.1:0`` / ``tls/127.0.0.1:7447``, never on Zenoh's plain default. Keys are given as
 FILES, never inline (Zenoh logs inline keys when a connection fails); a key file that the group
 or others may read is refused before anything opens. ``MeshConfig.access_control`` is Zenoh's
-``access_control`` object, carried by the router (``common.access``).
+``access_control`` object, carried by the router (``common.access``). A connecting session
+verifies the name it connects to (``verify_name_on_connect``) against a certificate that must
+carry serverAuth: only a router-profile certificate can listen (``experiments.fleet.certs``), so
+a node's stolen key cannot pose as the router.
 
 Shutdown: always open sessions in a ``with open_session(mc) as session:`` block (or call
 ``session.close()`` in a ``finally``). A session left open with a Python-callback subscriber
@@ -174,6 +177,9 @@ class MeshConfig:
         Mutual TLS with these files (the secure profile); every endpoint must be ``tls/``.
     access_control : dict or None
         Zenoh's ``access_control`` object (a router's rules, ``common.access``).
+    limits : dict or None
+        Zenoh's ``downsampling`` and ``low_pass_filter`` lists by key (a router's rate and size
+        limits, ``common.access.limits``).
     """
 
     mode: str = "client"
@@ -184,6 +190,7 @@ class MeshConfig:
     lease_ms: int | None = DEFAULT_LEASE_MS
     tls: TlsFiles | None = None
     access_control: dict | None = None
+    limits: dict | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -206,6 +213,9 @@ class MeshConfig:
             raise MeshConfigError(f"tls must be a TlsFiles (got {self.tls!r})")
         if self.access_control is not None and not isinstance(self.access_control, dict):
             raise MeshConfigError(f"access_control must be a dict (got {self.access_control!r})")
+        if self.limits is not None and (not isinstance(self.limits, dict)
+                                        or not set(self.limits) <= {"downsampling", "low_pass_filter"}):
+            raise MeshConfigError(f"limits must be a dict of downsampling and low_pass_filter (got {self.limits!r})")
         if self.tls is not None:
             for name in ("connect", "listen"):
                 for endpoint in getattr(self, name):
@@ -261,6 +271,8 @@ def zenoh_config(mc: MeshConfig) -> zenoh.Config:
         _insert_tls(conf, mc)
     if mc.access_control is not None:
         _insert(conf, "access_control", mc.access_control)
+    for key, value in (mc.limits or {}).items():
+        _insert(conf, key, value)
     if mc.multicast_scouting:
         _insert(conf, "scouting/multicast/enabled", True)
     elif json.loads(conf.get_json("scouting/multicast/enabled")) is None:
@@ -287,7 +299,7 @@ def _insert_tls(conf: zenoh.Config, mc: MeshConfig) -> None:
     _check_tls_files(tls)
     settings: dict[str, Any] = {"root_ca_certificate": tls.ca_pem, "enable_mtls": True,
                                 "verify_name_on_connect": True, "close_link_on_expiration": True,
-                                # a node certificate carries both EKUs: one pair serves listening and connecting
+                                # a listener's pair connects too (a router to another router)
                                 "connect_private_key": tls.key_pem, "connect_certificate": tls.cert_pem}
     if mc.mode != "client":
         settings.update(listen_private_key=tls.key_pem, listen_certificate=tls.cert_pem)
@@ -312,7 +324,8 @@ def _tls_hint(mc: MeshConfig) -> str:
     tls = mc.tls
     return (f"; with TLS check that the router listens on tls/ at that address, that {tls.cert_pem} is "
             f"signed by the CA the router trusts (this node trusts {tls.ca_pem}), is not expired and is "
-            f"the certificate of {tls.key_pem}, and that the router's certificate names the host in --connect "
+            f"the certificate of {tls.key_pem}, and that the router's certificate is a router's (serverAuth: "
+            "swarmtrack certs check DIR NAME prints the profile) and names the host in --connect "
             "(set RUST_LOG=warn to see Zenoh's reason)")
 
 
