@@ -125,6 +125,22 @@ def _floats(text: str) -> list[float]:
         raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
 
 
+def _target_ci(text: str) -> dict[str, float]:
+    """``"coverage_final=0.01,gospa_mean=2"`` -> ``{"coverage_final": 0.01, "gospa_mean": 2.0}``."""
+    out: dict[str, float] = {}
+    for part in (p.strip() for p in text.split(",")):
+        name, eq, value = part.partition("=")
+        try:
+            half = float(value)
+        except ValueError:
+            half = float("nan")
+        if not eq or not name.strip() or not 0.0 < half < float("inf"):
+            raise argparse.ArgumentTypeError(f"{part!r}: give METRIC=HALF_WIDTH with HALF_WIDTH > 0, e.g. "
+                                             "coverage_final=0.01,gospa_mean=2")
+        out[name.strip()] = half
+    return out
+
+
 def _frames(text: str) -> int:
     try:
         n = int(text)
@@ -295,6 +311,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="run again the finished runs whose stored scenario differs from the sweep's "
                          "(default: refuse, naming them and the fields)")
     sw.add_argument("--no-progress", action="store_true", help="no line per finished run on stderr")
+    sw.add_argument("--target-ci", type=_target_ci, default=None, metavar="METRIC=HALF,...",
+                    help="also print the seeds each metric needs for a 95 %% interval of that half-width, "
+                         "estimated from this sweep as a pilot, e.g. coverage_final=0.01,gospa_mean=2")
     sw.set_defaults(func=cmd_sweep)
 
     st = add("study", "Run a built-in study (a sweep with its figure), e.g. 'links': loss models and repair.")
@@ -308,6 +327,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="run again the finished runs whose stored scenario differs from the study's "
                          "(default: refuse, naming them and the fields)")
     st.add_argument("--no-progress", action="store_true", help="no line per finished run on stderr")
+    st.add_argument("--target-ci", type=_target_ci, default=None, metavar="METRIC=HALF,...",
+                    help="also print the seeds each metric needs for a 95 %% interval of that half-width, "
+                         "estimated from this study as a pilot, e.g. coverage_final=0.01,gospa_mean=2")
     st.set_defaults(func=cmd_study)
 
     inj = add("inject", "Change a running team's link faults or cost weights (swarmtrack inject RUN_DIR -h).")

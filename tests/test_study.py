@@ -170,8 +170,11 @@ def test_the_built_in_links_study_runs_its_variants_and_draws_its_figure(tmp_pat
     assert len({r["coverage_final_mean"] for r in agg if r["loss"] == "0.0"}) == 1
     lossy = {r["variant"]: r["coverage_final_mean"] for r in agg if r["loss"] == "0.4"}
     assert lossy["ge_b20"] != lossy["bernoulli"]
+    paired = rows_of(out / "study_links_paired.csv")
+    assert [(r["loss"], r["variant"], r["baseline_loss"]) for r in paired] == [("0.4", v, "0.0") for v in variants]
+    # a row per metric: the means left, the paired differences from loss 0 right
     with Image.open(out / "study_links.png") as im:
-        assert im.size == (1200, 900)
+        assert im.size == (1300, 1500)
     bad = swarmtrack("study", "linkz", "--out", str(tmp_path / "none"))
     assert bad.returncode == 2 and "built-in: links" in bad.stderr and not (tmp_path / "none").exists()
 

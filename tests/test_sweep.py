@@ -8,8 +8,9 @@ import pytest
 from PIL import Image
 
 from common.config import ScenarioError, dump_scenario
-from experiments.run.sweep import (RunCell, SweepChanged, SweepError, aggregate, cells, load_sweep, mean_ci95,
-                               plot_sweep, run_name, run_sweep, summarise_sweep, sweep_from_values, write_sweep_csv)
+from experiments.analysis.intervals import mean_ci95
+from experiments.run.sweep import (RunCell, SweepChanged, SweepError, aggregate, cells, load_sweep, plot_sweep,
+                                   run_name, run_sweep, summarise_sweep, sweep_from_values, write_sweep_csv)
 
 SPEC = sweep_from_values(agents=[4, 2], loss=[0.2, 0.0], seeds=2)
 
@@ -118,7 +119,10 @@ def test_csv_and_plots(tmp_path):
         with Image.open(p) as im:
             assert im.size == (800, 500)
     written = summarise_sweep(rows, tmp_path / "out", ["coverage_final"])
-    assert [p.name for p in written] == ["sweep.csv", "aggregate.csv", "sweep_coverage_final.png"]
+    assert [p.name for p in written] == ["sweep.csv", "aggregate.csv", "paired.csv", "sweep_coverage_final.png"]
+    # the differences from loss 0 are drawn beside the means
+    with Image.open(written[-1]) as im:
+        assert im.size == (1400, 500)
 
 
 def _write(tmp_path, text, name="sweep.toml"):

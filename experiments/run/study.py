@@ -13,8 +13,9 @@ from pathlib import Path
 
 from common.config import dump_scenario
 from experiments.run.launcher import Terminated, interrupted_exit_code, signals_held, sigterm_raises
-from experiments.run.sweep import (RunCell, SweepChanged, SweepSpec, aggregate, load_sweep, plot_study, run_sweep,
-                               summarise_sweep, sweep_from_values, write_sweep_csv)
+from experiments.run.sweep import (RunCell, SweepChanged, SweepSpec, aggregate, load_sweep, paired_differences,
+                                   paired_table, plot_study, run_sweep, seeds_for_targets, seeds_table,
+                                   summarise_sweep, sweep_from_values, write_sweep_csv)
 
 STUDIES = Path(__file__).resolve().parents[1] / "studies"
 
@@ -122,14 +123,35 @@ def sweep_main(args: argparse.Namespace) -> int:
         print(f"swarmtrack sweep: interrupted ({why}); running runs ended, finished ones kept in {out} "
               "(run the same command again to resume)", file=sys.stderr)
         return interrupted_exit_code(signal.SIGINT if isinstance(exc, KeyboardInterrupt) else signal.SIGTERM)
-    paths = summarise_sweep(rows, out, spec.metrics)
-    failed = [r["run"] for r in rows if r.get("status") == "failed"]
+    paths = summarise_sweep(rows, out, spec.metrics, spec.baseline)
     for p in paths:
         print(p)
+    report(rows, spec, out, args.target_ci)
+    failed = [r["run"] for r in rows if r.get("status") == "failed"]
     if failed:
         print(f"swarmtrack sweep: {len(failed)} run(s) failed: {', '.join(failed)}", file=sys.stderr)
         return 1
     return 0
+
+
+def report(rows: list[dict], spec: SweepSpec, out: Path, target_ci: dict[str, float] | None,
+           prefix: str = "") -> None:
+    """Print the paired differences from the baseline (the table of
+    :func:`~experiments.run.sweep.paired_table`) and, with ``target_ci`` (metric -> 95 %
+    half-width), the seeds each metric needs, estimated from these runs, also written to
+    ``<prefix>seeds_needed.csv``."""
+    paired = paired_differences(rows, spec.metrics, spec.baseline)
+    if paired:
+        print(paired_table(paired, spec.metrics, spec.baseline))
+    if target_ci:
+        unknown = [m for m in target_ci if m not in spec.metrics]
+        if unknown:
+            print(f"--target-ci: {', '.join(unknown)} not among the sweep's metrics ({', '.join(spec.metrics)})",
+                  file=sys.stderr)
+        seeds = seeds_for_targets(rows, {m: h for m, h in target_ci.items() if m in spec.metrics}, spec.baseline)
+        if seeds:
+            print(seeds_table(seeds))
+            print(write_sweep_csv(seeds, out / f"{prefix}seeds_needed.csv"))
 
 
 def _counted(n: int, noun: str) -> str:
@@ -162,7 +184,9 @@ def builtin_studies() -> list[str]:
 
 def study_main(args: argparse.Namespace) -> int:
     """Run a built-in study (resumable, as a sweep) and write ``study_<name>.csv`` (mean and
-    95 % CI per loss and variant) and ``study_<name>.png`` (a panel per metric)."""
+    95 % CI per loss and variant), ``study_<name>_paired.csv`` (the paired differences from the
+    baseline) and ``study_<name>.png`` (a row per metric: means, differences); print the
+    differences (and with ``--target-ci`` the seeds needed)."""
     names = builtin_studies()
     if args.name not in names:
         print(f"swarmtrack study: no built-in study {args.name!r} (built-in: {', '.join(names)})", file=sys.stderr)
@@ -189,10 +213,14 @@ def study_main(args: argparse.Namespace) -> int:
         print(f"swarmtrack study: interrupted; finished runs kept in {out} (run it again to resume)", file=sys.stderr)
         return interrupted_exit_code(signal.SIGINT if isinstance(exc, KeyboardInterrupt) else signal.SIGTERM)
     agg = aggregate(rows, spec.metrics)
+    paired = paired_differences(rows, spec.metrics, spec.baseline)
     paths = [write_sweep_csv(rows, out / "sweep.csv"), write_sweep_csv(agg, out / f"study_{args.name}.csv"),
-             plot_study(agg, out / f"study_{args.name}.png", spec.metrics, study_title(args.name, spec, agg))]
+             write_sweep_csv(paired, out / f"study_{args.name}_paired.csv"),
+             plot_study(agg, out / f"study_{args.name}.png", spec.metrics, study_title(args.name, spec, agg),
+                        paired or None, spec.baseline)]
     for p in paths:
         print(p)
+    report(rows, spec, out, args.target_ci, prefix=f"study_{args.name}_")
     failed = [r["run"] for r in rows if r.get("status") == "failed"]
     if failed:
         print(f"swarmtrack study: {len(failed)} run(s) failed: {', '.join(failed)}", file=sys.stderr)

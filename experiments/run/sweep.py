@@ -7,8 +7,9 @@ runs the cells through an injected ``run_one(cell) -> run folder`` (the launcher
 ``summary.json`` of the very scenario the cell would run now (resume; a finished run of
 another scenario is refused, or redone with ``redo_changed``: :class:`SweepChanged`);
 :func:`aggregate` gives mean and 95 % confidence interval per ``(agents, loss)``, within each
-metric's range (``METRIC_RANGES``); :func:`write_sweep_csv` and :func:`plot_sweep` write the
-results.
+metric's range (``METRIC_RANGES``); :func:`paired_differences` each cell's difference from its
+:class:`Baseline` over the same seeds with its 95 % paired interval; :func:`write_sweep_csv`
+and :func:`plot_sweep` write the results.
 
 Sweep TOML file (paths relative to the file's folder)::
 
@@ -21,6 +22,8 @@ Sweep TOML file (paths relative to the file's folder)::
     jobs = 2                             # optional, runs at once
     metrics = ["coverage_final"]         # optional, summary fields to aggregate
     in_process = true                    # optional: each cell as `swarmtrack run --in-process`
+    baseline = { variant = "plain" }     # optional: what differences are taken from (default:
+                                         # the lowest loss, same variant; or { loss = 0.2 })
 
     [[sweep.variants]]                   # optional: more axes, each a named set of scenario
     name = "ge_b5_repair"                # fields merged over the cell's scenario ("{loss}": the
@@ -43,13 +46,13 @@ import tomllib
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
-from scipy.stats import t as student_t
 
 from common.config import Scenario, ScenarioError, load_scenario, parse_scenario, scenario_to_dict
 from experiments.catalog import DEFAULT_SCENARIO
+from experiments.analysis.intervals import excludes_zero, interval95, paired_interval, seeds_needed
 from experiments.analysis.metrics import write_rows_csv
 from experiments.run.runfolder import clear_run_files
 
@@ -95,6 +98,44 @@ class Variant:
 
 
 @dataclass(frozen=True)
+class Baseline:
+    """What each cell of a sweep is compared with, seed by seed.
+
+    The baseline of the cell ``(agents, loss, variant)`` is the cell ``(agents, loss or
+    self.loss, variant or self.variant)``: with neither set, the same team size and variant at
+    the sweep's lowest loss (loss 0 in a sweep that has it); with ``variant``, that variant at
+    the same loss (repair against none); with both, that one cell of each team size.
+
+    Attributes
+    ----------
+    loss : float or None
+        The baseline's loss, one of the sweep's; None: the lowest unless ``variant`` is set,
+        then the cell's own.
+    variant : str or None
+        The baseline's variant, one of the sweep's; None: the cell's own.
+    """
+
+    loss: float | None = None
+    variant: str | None = None
+
+    def of(self, loss: float, variant: str, lowest_loss: float) -> tuple[float, str]:
+        """The ``(loss, variant)`` a cell at ``loss`` of ``variant`` is compared with."""
+        base_loss = self.loss if self.loss is not None else (loss if self.variant is not None else lowest_loss)
+        return float(base_loss), self.variant if self.variant is not None else variant
+
+    def describe(self, lowest_loss: float | None = None) -> str:
+        """``from loss 0 (same team size and variant)``, ``from variant bernoulli (same team
+        size and loss)``, ...; ``lowest_loss``: the sweep's, said when the baseline is it."""
+        loss = self.loss if self.loss is not None else (lowest_loss if self.variant is None else None)
+        loss = None if loss is None else _loss_text(loss)
+        if self.variant is None:
+            return f"from {f'loss {loss}' if loss is not None else 'the lowest loss'} (same team size and variant)"
+        if loss is None:
+            return f"from variant {self.variant} (same team size and loss)"
+        return f"from variant {self.variant} at loss {loss} (same team size)"
+
+
+@dataclass(frozen=True)
 class SweepSpec:
     """What to sweep.
 
@@ -107,6 +148,9 @@ class SweepSpec:
     steps : steps override, or None for the scenario's
     jobs : runs at once
     metrics : summary fields to aggregate
+    variants : the named variants every (agents, loss) is run with
+    in_process : each cell as ``swarmtrack run --in-process``
+    baseline : what each cell's paired differences are taken from
     """
 
     agents: tuple[int, ...]
@@ -118,6 +162,7 @@ class SweepSpec:
     metrics: tuple[str, ...] = DEFAULT_METRICS
     variants: tuple[Variant, ...] = (Variant(),)
     in_process: bool = False
+    baseline: Baseline = Baseline()
 
 
 @dataclass(frozen=True)
@@ -264,7 +309,8 @@ def sweep_from_values(agents: Any, loss: Any, seeds: Any, scenario: str | Path |
                      metrics=metric_names)
 
 
-_SWEEP_KEYS = ("scenario", "agents", "loss", "seeds", "steps", "jobs", "metrics", "variants", "in_process")
+_SWEEP_KEYS = ("scenario", "agents", "loss", "seeds", "steps", "jobs", "metrics", "variants", "in_process",
+               "baseline")
 _VARIANT_NAME = re.compile(r"[A-Za-z0-9_.\-]{1,64}")
 
 
@@ -344,7 +390,23 @@ def load_sweep(path: str | Path) -> SweepSpec:
     if "variants" in table:
         base = base_scenario(scenario)
         extra["variants"] = _variants(src, table["variants"], base, spec.loss)
+    if "baseline" in table:
+        names = [v.name for v in extra.get("variants", spec.variants)]
+        extra["baseline"] = _baseline(src, table["baseline"], spec.loss, names)
     return dataclasses.replace(spec, **extra)
+
+
+def _baseline(source: str, v: Any, losses: Sequence[float], variants: Sequence[str]) -> Baseline:
+    if not isinstance(v, dict) or not v or set(v) - {"loss", "variant"}:
+        raise SweepError(source, "sweep.baseline", "must be a table of loss and/or variant, e.g. { loss = 0.0 }", v)
+    loss, variant = v.get("loss"), v.get("variant")
+    if loss is not None and (isinstance(loss, bool) or not isinstance(loss, (int, float))
+                             or float(loss) not in losses):
+        raise SweepError(source, "sweep.baseline.loss", f"must be one of the sweep's losses {list(losses)}", loss)
+    if variant is not None and variant not in variants:
+        raise SweepError(source, "sweep.baseline.variant", f"must name one of the sweep's variants {list(variants)}",
+                         variant)
+    return Baseline(None if loss is None else float(loss), variant)
 
 
 def _loss_text(loss: float) -> str:
@@ -533,38 +595,6 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, run_one: Callable[[RunCell],
 # --------------------------------------------------------------------------- aggregation
 
 
-def mean_ci95(values: Iterable[float]) -> tuple[float, float, int]:
-    """Mean, 95 % CI half-width (Student t) and count of the finite values.
-
-    ``half = t.ppf(0.975, n - 1) * s / sqrt(n)`` with the sample standard deviation ``s``
-    (ddof = 1). With one value the interval is undefined: NaN. With none: (NaN, NaN, 0).
-    """
-    a = np.asarray([v for v in values if v is not None], dtype=float)
-    a = a[np.isfinite(a)]
-    n = int(a.size)
-    if n == 0:
-        return math.nan, math.nan, 0
-    mean = float(a.mean())
-    if n == 1:
-        return mean, math.nan, 1
-    s = float(a.std(ddof=1))
-    # CI half-width = t_{0.975, n-1} * s / sqrt(n)
-    return mean, float(student_t.ppf(0.975, n - 1) * s / math.sqrt(n)), n
-
-
-def interval95(values: Iterable[float], bounds: tuple[float, float] = (-math.inf, math.inf)
-               ) -> tuple[float, float, float, int]:
-    """Mean, the 95 % interval's ends and the count of the finite values: the Student t
-    interval ``mean -+ half`` of :func:`mean_ci95` clipped to ``bounds``, the values the metric
-    can take (a fraction's [0, 1], a count's [0, inf)). The true mean lies in ``bounds``, so
-    clipping never excludes it: the coverage stays the t-interval's. One value: NaN ends."""
-    mean, half, n = mean_ci95(values)
-    if not math.isfinite(half):
-        return mean, math.nan, math.nan, n
-    lo, hi = bounds
-    return mean, min(max(mean - half, lo), hi), max(min(mean + half, hi), lo), n
-
-
 # a run's mean over the targets that had the event leaves the others out (censored): their
 # count goes with the metric, summed over a cell's runs as ``<m>_censored``
 CENSORED_BY = {"time_to_first_detection_mean_s": "time_to_first_detection_censored",
@@ -586,16 +616,9 @@ def aggregate(rows: Sequence[dict[str, Any]], metrics: Sequence[str] = DEFAULT_M
     cell's runs. Rows with ``status == "failed"`` are left out. Sorted by (agents, variant,
     loss), variants in order of first appearance.
     """
-    groups: dict[tuple[int, float, str], list[dict[str, Any]]] = {}
-    order: dict[str, int] = {}
-    for r in rows:
-        if r.get("status") == "failed":
-            continue
-        variant = str(r.get("variant", BASE_VARIANT))
-        order.setdefault(variant, len(order))
-        groups.setdefault((int(r["agents"]), float(r["loss"]), variant), []).append(r)
+    groups, order = _groups(rows)
     out = []
-    for (n, loss, variant) in sorted(groups, key=lambda g: (g[0], order[g[2]], g[1])):
+    for (n, loss, variant) in sorted(groups, key=lambda g: (g[0], order.index(g[2]), g[1])):
         members = sorted(groups[(n, loss, variant)], key=lambda r: (r.get("seed", 0), r.get("run", "")))
         row: dict[str, Any] = {"agents": n, "loss": loss, "variant": variant, "runs": len(members)}
         for m in metrics:
@@ -607,6 +630,137 @@ def aggregate(rows: Sequence[dict[str, Any]], metrics: Sequence[str] = DEFAULT_M
                 row[f"{m}_censored"] = sum(_count(r.get(CENSORED_BY[m])) for r in members)
         out.append(row)
     return out
+
+
+def _groups(rows: Sequence[dict[str, Any]]) -> tuple[dict[tuple[int, float, str], list[dict[str, Any]]], list[str]]:
+    """The finished runs' rows by (agents, loss, variant), and the variants in order of first appearance."""
+    groups: dict[tuple[int, float, str], list[dict[str, Any]]] = {}
+    order: dict[str, int] = {}
+    for r in rows:
+        if r.get("status") == "failed":
+            continue
+        variant = str(r.get("variant", BASE_VARIANT))
+        order.setdefault(variant, len(order))
+        groups.setdefault((int(r["agents"]), float(r["loss"]), variant), []).append(r)
+    return groups, list(order)
+
+
+def _by_seed(members: Sequence[dict[str, Any]], metric: str) -> dict[int, float | None]:
+    out: dict[int, float | None] = {}
+    for r in members:
+        v = r.get(metric)
+        out[int(r.get("seed", 0))] = float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else None
+    return out
+
+
+def paired_differences(rows: Sequence[dict[str, Any]], metrics: Sequence[str] = DEFAULT_METRICS,
+                       baseline: Baseline = Baseline()) -> list[dict[str, Any]]:
+    """Per cell, each metric's mean difference from the cell's baseline (:class:`Baseline`)
+    over the seeds both ran, with its 95 % paired t-interval
+    (:func:`experiments.analysis.intervals.paired_interval`, clipped to the differences the
+    metric's range allows: [-1, 1] for a fraction).
+
+    Each output row: ``agents``, ``loss``, ``variant``, ``baseline_loss``, ``baseline_variant``,
+    and per metric ``<m>_diff`` (mean of the per-seed differences cell - baseline),
+    ``<m>_diff_lo``, ``<m>_diff_hi`` (the interval; NaN below two pairs), ``<m>_diff_sd`` (their
+    standard deviation), ``<m>_diff_n`` (pairs) and ``<m>_excludes_0`` (the interval lies on one
+    side of 0: the paired t-test rejects no difference at 5 %). A cell that is its own baseline,
+    or whose baseline did not run, has no row. Failed runs are left out. Each interval is a
+    95 % interval on its own: among many cells without any effect about 1 in 20 excludes 0.
+    Sorted as :func:`aggregate`.
+    """
+    groups, order = _groups(rows)
+    lowest = {n: min(loss for (m, loss, _) in groups if m == n) for (n, _, _) in groups}
+    out = []
+    for (n, loss, variant) in sorted(groups, key=lambda g: (g[0], order.index(g[2]), g[1])):
+        base_loss, base_variant = baseline.of(loss, variant, lowest[n])
+        if (base_loss, base_variant) == (loss, variant) or (n, base_loss, base_variant) not in groups:
+            continue
+        treated, base = groups[(n, loss, variant)], groups[(n, base_loss, base_variant)]
+        row: dict[str, Any] = {"agents": n, "loss": loss, "variant": variant, "baseline_loss": base_loss,
+                               "baseline_variant": base_variant}
+        for m in metrics:
+            mean, lo, hi, sd, count = paired_interval(_by_seed(treated, m), _by_seed(base, m),
+                                                      METRIC_RANGES.get(m, (-math.inf, math.inf)))
+            row.update({f"{m}_diff": mean, f"{m}_diff_lo": lo, f"{m}_diff_hi": hi, f"{m}_diff_sd": sd,
+                        f"{m}_diff_n": count, f"{m}_excludes_0": excludes_zero(lo, hi)})
+        out.append(row)
+    return out
+
+
+def _lowest(paired_rows: Sequence[dict[str, Any]]) -> float | None:
+    return min((float(r["baseline_loss"]) for r in paired_rows), default=None)
+
+
+def _number(v: float) -> str:
+    return "nan" if not math.isfinite(v) else f"{v:+.3g}"
+
+
+def paired_table(paired_rows: Sequence[dict[str, Any]], metrics: Sequence[str], baseline: Baseline = Baseline()
+                 ) -> str:
+    """The paired differences as a text table: a line per cell, per metric ``diff [lo, hi]``,
+    ``*`` where the interval excludes 0."""
+    head = ["agents", "loss", "variant"] + list(metrics)
+    body = [[str(r["agents"]), _loss_text(r["loss"]), str(r["variant"])]
+            + [f"{_number(r[f'{m}_diff'])} [{_number(r[f'{m}_diff_lo'])}, {_number(r[f'{m}_diff_hi'])}]"
+               + (" *" if r[f"{m}_excludes_0"] else "  ") for m in metrics] for r in paired_rows]
+    widths = [max(len(x) for x in col) for col in zip(head, *body)]
+    lines = ["  ".join(x.ljust(w) for x, w in zip(line, widths)).rstrip() for line in [head, *body]]
+    note = (f"paired differences {baseline.describe(_lowest(paired_rows))} over the same seeds, mean [95 % paired t-interval]; "
+            "* = the interval excludes 0")
+    return "\n".join([note, *lines])
+
+
+def seeds_for_targets(rows: Sequence[dict[str, Any]], targets: Mapping[str, float],
+                      baseline: Baseline = Baseline()) -> list[dict[str, Any]]:
+    """The seeds each metric needs for a 95 % half-width ``targets[m]``, estimated from a
+    pilot sweep's runs (``rows``): for the paired difference from the baseline (from the
+    spread of the per-seed differences) and for a cell's mean (from the spread of its values),
+    each at the cell that needs most (:func:`experiments.analysis.intervals.seeds_needed`: a
+    plug-in estimate from the pilot's spread).
+
+    Each output row: ``metric``, ``half_width``, ``pilot_seeds`` (the fewest finite pairs of
+    any cell), ``seeds_difference`` and ``cell_difference`` (the cell needing most, as
+    ``n4_loss0.6_base``), ``seeds_mean`` and ``cell_mean``; a count is None where no cell
+    has two values.
+    """
+    groups, _ = _groups(rows)
+    paired = paired_differences(rows, list(targets), baseline)
+    out = []
+    for m, half in targets.items():
+        diff = [(seeds_needed(r[f"{m}_diff_sd"], half), r) for r in paired]
+        diff = [(k, r) for k, r in diff if k is not None]
+        means = []
+        for (n, loss, variant), members in groups.items():
+            values = np.array([v for v in _by_seed(members, m).values() if v is not None and math.isfinite(v)])
+            if values.size >= 2:
+                k = seeds_needed(float(values.std(ddof=1)), half)
+                if k is not None:
+                    means.append((k, {"agents": n, "loss": loss, "variant": variant}))
+        worst_diff = max(diff, key=lambda x: x[0], default=(None, None))
+        worst_mean = max(means, key=lambda x: x[0], default=(None, None))
+        out.append({"metric": m, "half_width": float(half),
+                    "pilot_seeds": min((r[f"{m}_diff_n"] for r in paired), default=0),
+                    "seeds_difference": worst_diff[0], "cell_difference": _cell_name(worst_diff[1]),
+                    "seeds_mean": worst_mean[0], "cell_mean": _cell_name(worst_mean[1])})
+    return out
+
+
+def _cell_name(row: dict[str, Any] | None) -> str:
+    return "" if row is None else f"n{row['agents']}_loss{_loss_text(row['loss'])}_{row['variant']}"
+
+
+def seeds_table(seed_rows: Sequence[dict[str, Any]]) -> str:
+    """:func:`seeds_for_targets` as text: a line per metric."""
+    lines = ["seeds for a 95 % interval of half-width h (plug-in estimate from this sweep's spread; "
+             "the cell needing most):"]
+    for r in seed_rows:
+        def said(k, cell):
+            return "unknown (fewer than two values)" if k is None else f"{k} ({cell})"
+        lines.append(f"  {r['metric']} +-{r['half_width']:g}: difference from baseline "
+                     f"{said(r['seeds_difference'], r['cell_difference'])}, cell mean "
+                     f"{said(r['seeds_mean'], r['cell_mean'])}; pilot {r['pilot_seeds']} seeds")
+    return "\n".join(lines)
 
 
 def write_sweep_csv(rows: Sequence[dict[str, Any]], path: str | Path) -> Path:
@@ -633,10 +787,45 @@ def _mark_censored(ax, rows: Sequence[dict[str, Any]], m: str, colour) -> bool:
     return bool(pts)
 
 
+DIFFERENCE_NOTE = "difference from the baseline, 95 % paired t; filled: excludes 0"
+
+
+def _draw_differences(ax, paired_rows: Sequence[dict[str, Any]], m: str, colour, style: str = "-",
+                      label: str | None = None) -> None:
+    """One line of paired differences vs loss: error bars of the 95 % interval, a filled marker
+    where it excludes 0, an open one where it does not."""
+    pts = sorted((float(r["loss"]), r.get(f"{m}_diff"), r.get(f"{m}_diff_lo"), r.get(f"{m}_diff_hi"),
+                  bool(r.get(f"{m}_excludes_0"))) for r in paired_rows)
+    if not pts:
+        return
+    x, y, lo, hi = _columns([p[:4] for p in pts])
+    e = np.array([y - lo, hi - y])
+    ax.errorbar(x, y, yerr=np.where(np.isfinite(e), np.maximum(e, 0.0), 0.0), linestyle=style, color=colour,
+                capsize=3, label=label, marker="none")
+    sig = np.array([p[4] for p in pts], dtype=bool)
+    ax.plot(x[sig], y[sig], "o", color=colour, markersize=5, linestyle="none")
+    ax.plot(x[~sig], y[~sig], "o", color=colour, markerfacecolor="white", markersize=5, linestyle="none")
+
+
+def _difference_axes(ax, m: str, baseline: Baseline, paired_rows: Sequence[dict[str, Any]]) -> None:
+    ax.axhline(0.0, color="black", linewidth=0.8)
+    ax.set_xlabel("message loss probability")
+    ax.set_ylabel(f"{m} difference")
+    ax.set_title(f"{DIFFERENCE_NOTE}\n{baseline.describe(_lowest(paired_rows))}", fontsize=8)
+    ax.grid(True, alpha=0.3)
+
+
+def _line_rows(rows: Sequence[dict[str, Any]], n: int, variant: str) -> list[dict[str, Any]]:
+    return [r for r in rows if int(r["agents"]) == n and str(r.get("variant", BASE_VARIANT)) == variant]
+
+
 def plot_sweep(aggregate_rows: Sequence[dict[str, Any]], out_dir: str | Path,
-               metrics: Sequence[str] | None = None) -> list[Path]:
-    """One PNG per metric (``sweep_<metric>.png``, 800 x 500 px): metric vs loss, one line
-    per team size and variant, 95 % CI error bars."""
+               metrics: Sequence[str] | None = None, paired_rows: Sequence[dict[str, Any]] | None = None,
+               baseline: Baseline = Baseline()) -> list[Path]:
+    """One PNG per metric (``sweep_<metric>.png``): metric vs loss, one line per team size and
+    variant, 95 % CI error bars (800 x 500 px); with ``paired_rows``
+    (:func:`paired_differences`) the differences from the baseline with their 95 % paired
+    intervals beside it (1400 x 500 px)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -649,13 +838,13 @@ def plot_sweep(aggregate_rows: Sequence[dict[str, Any]], out_dir: str | Path,
     lines = [(n, v) for n in sizes for v in variants]
     paths = []
     for m in metrics:
-        fig = Figure(figsize=(8, 5), dpi=100)
+        fig = Figure(figsize=(8, 5) if paired_rows is None else (14, 5), dpi=100)
         FigureCanvasAgg(fig)
-        ax = fig.add_subplot(1, 1, 1)
+        ax = fig.add_subplot(1, 1 if paired_rows is None else 2, 1)
+        diff_ax = None if paired_rows is None else fig.add_subplot(1, 2, 2)
         censored = False
         for n, variant in lines:
-            cell_rows = [r for r in aggregate_rows
-                         if int(r["agents"]) == n and str(r.get("variant", BASE_VARIANT)) == variant]
+            cell_rows = _line_rows(aggregate_rows, n, variant)
             pts = sorted((float(r["loss"]), r.get(f"{m}_mean"), r.get(f"{m}_ci95_lo"), r.get(f"{m}_ci95_hi"))
                          for r in cell_rows)
             if not pts:
@@ -666,13 +855,19 @@ def plot_sweep(aggregate_rows: Sequence[dict[str, Any]], out_dir: str | Path,
                 variant if len(sizes) == 1 else f"{n} agents, {variant}")
             bars = ax.errorbar(x, y, yerr=np.where(np.isfinite(e), np.maximum(e, 0.0), 0.0), marker="o", capsize=3,
                                label=label)
-            censored = _mark_censored(ax, cell_rows, m, bars.lines[0].get_color()) or censored
+            colour = bars.lines[0].get_color()
+            censored = _mark_censored(ax, cell_rows, m, colour) or censored
+            if diff_ax is not None:
+                _draw_differences(diff_ax, _line_rows(paired_rows, n, variant), m, colour, label=label)
         ax.set_xlabel("message loss probability")
         ax.set_ylabel(m)
         ax.set_title(f"{m} vs loss (mean, 95 % CI)" + (f"\n{CENSORED_NOTE}" if censored else ""))
         ax.grid(True, alpha=0.3)
         if sizes:
             ax.legend(loc="best", fontsize=8)
+        if diff_ax is not None:
+            _difference_axes(diff_ax, m, baseline, paired_rows)
+        fig.tight_layout()
         path = out / f"sweep_{m.replace('.', '_')}.png"
         fig.savefig(path, dpi=100, format="png")
         paths.append(path)
@@ -680,44 +875,58 @@ def plot_sweep(aggregate_rows: Sequence[dict[str, Any]], out_dir: str | Path,
 
 
 def plot_study(aggregate_rows: Sequence[dict[str, Any]], path: str | Path, metrics: Sequence[str],
-               title: str) -> Path:
-    """One figure of a study (1200 x 900 px, :func:`study_figure`) saved as ``path``."""
+               title: str, paired_rows: Sequence[dict[str, Any]] | None = None,
+               baseline: Baseline = Baseline()) -> Path:
+    """One figure of a study (:func:`study_figure`) saved as ``path``."""
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    study_figure(aggregate_rows, metrics, title).savefig(out, dpi=100, format="png")
+    study_figure(aggregate_rows, metrics, title, paired_rows, baseline).savefig(out, dpi=100, format="png")
     return out
 
 
-def study_figure(aggregate_rows: Sequence[dict[str, Any]], metrics: Sequence[str], title: str):
-    """A study's figure: a panel per metric (at most four, 2 x 2), each metric vs loss with one
-    line per variant (and team size), 95 % CI bands; a censored mean's points that left targets
-    out are open markers, said in the panel's title."""
+def _study_style(variant: str, variants: Sequence[str], j: int) -> tuple[str, str]:
+    """Repaired variants dashed, the same colour as their unrepaired twin."""
+    style = "--" if "repair" in variant else "-"
+    twin = variant.replace("_repair", "")
+    return style, f"C{variants.index(twin) % 10}" if twin in variants else f"C{j % 10}"
+
+
+def study_figure(aggregate_rows: Sequence[dict[str, Any]], metrics: Sequence[str], title: str,
+                 paired_rows: Sequence[dict[str, Any]] | None = None, baseline: Baseline = Baseline()):
+    """A study's figure: a panel per metric (at most four), each metric vs loss with one line
+    per variant (and team size), 95 % CI bands; a censored mean's points that left targets out
+    are open markers, said in the panel's title. Without ``paired_rows`` the panels are 2 x 2
+    (1200 x 900 px); with them each metric is a row, its means left and its paired differences
+    from the baseline (:func:`paired_differences`) with their 95 % intervals right
+    (1300 x 350 px a metric, plus 100)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(12, 9), dpi=100)
+    shown = list(metrics)[:4]
+    fig = Figure(figsize=(12, 9) if paired_rows is None else (13, 3.5 * len(shown) + 1), dpi=100)
     FigureCanvasAgg(fig)
     variants = list(dict.fromkeys(str(r.get("variant", BASE_VARIANT)) for r in aggregate_rows))
     sizes = sorted({int(r["agents"]) for r in aggregate_rows})
-    for i, m in enumerate(list(metrics)[:4]):
-        ax = fig.add_subplot(2, 2, i + 1)
+    for i, m in enumerate(shown):
+        if paired_rows is None:
+            ax, diff_ax = fig.add_subplot(2, 2, i + 1), None
+        else:
+            ax, diff_ax = fig.add_subplot(len(shown), 2, 2 * i + 1), fig.add_subplot(len(shown), 2, 2 * i + 2)
         censored = False
         for n in sizes:
             for j, variant in enumerate(variants):
-                cell_rows = [r for r in aggregate_rows
-                             if int(r["agents"]) == n and str(r.get("variant", BASE_VARIANT)) == variant]
+                cell_rows = _line_rows(aggregate_rows, n, variant)
                 pts = sorted((float(r["loss"]), r.get(f"{m}_mean"), r.get(f"{m}_ci95_lo"), r.get(f"{m}_ci95_hi"))
                              for r in cell_rows)
                 x, y, lo, hi = _columns(pts)
-                # repaired variants dashed, the same colour as their unrepaired twin
-                style = "--" if "repair" in variant else "-"
-                colour = f"C{variants.index(variant.replace('_repair', '')) % 10}" \
-                    if variant.replace("_repair", "") in variants else f"C{j % 10}"
+                style, colour = _study_style(variant, variants, j)
                 label = variant if len(sizes) == 1 else f"{n} agents, {variant}"
                 ax.plot(x, y, style, marker="o", markersize=3, color=colour, label=label)
                 ok = np.isfinite(lo) & np.isfinite(hi)
                 ax.fill_between(x[ok], lo[ok], hi[ok], color=colour, alpha=0.12, linewidth=0)
                 censored = _mark_censored(ax, cell_rows, m, colour) or censored
+                if diff_ax is not None:
+                    _draw_differences(diff_ax, _line_rows(paired_rows, n, variant), m, colour, style)
         ax.set_xlabel("mean loss probability")
         ax.set_ylabel(m)
         if censored:
@@ -725,15 +934,20 @@ def study_figure(aggregate_rows: Sequence[dict[str, Any]], metrics: Sequence[str
         ax.grid(True, alpha=0.3)
         if i == 0:
             ax.legend(loc="best", fontsize=7)
+        if diff_ax is not None:
+            _difference_axes(diff_ax, m, baseline, paired_rows)
+            diff_ax.set_xlabel("mean loss probability")
     fig.suptitle(title)
     fig.tight_layout()
     return fig
 
 
 def summarise_sweep(rows: Sequence[dict[str, Any]], out_dir: str | Path,
-                    metrics: Sequence[str] = DEFAULT_METRICS) -> list[Path]:
-    """Write ``sweep.csv`` (one row per run), ``aggregate.csv`` and the sweep plots into ``out_dir``."""
+                    metrics: Sequence[str] = DEFAULT_METRICS, baseline: Baseline = Baseline()) -> list[Path]:
+    """Write ``sweep.csv`` (one row per run), ``aggregate.csv``, ``paired.csv``
+    (:func:`paired_differences` from ``baseline``) and the sweep plots into ``out_dir``."""
     out = Path(out_dir)
     agg = aggregate(rows, metrics)
+    paired = paired_differences(rows, metrics, baseline)
     return [write_sweep_csv(rows, out / "sweep.csv"), write_sweep_csv(agg, out / "aggregate.csv"),
-            *plot_sweep(agg, out, metrics)]
+            write_sweep_csv(paired, out / "paired.csv"), *plot_sweep(agg, out, metrics, paired or None, baseline)]
