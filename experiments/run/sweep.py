@@ -867,6 +867,7 @@ def plot_sweep(aggregate_rows: Sequence[dict[str, Any]], out_dir: str | Path,
             ax.legend(loc="best", fontsize=8)
         if diff_ax is not None:
             _difference_axes(diff_ax, m, baseline, paired_rows)
+            diff_ax.set_xlim(ax.get_xlim())
         fig.tight_layout()
         path = out / f"sweep_{m.replace('.', '_')}.png"
         fig.savefig(path, dpi=100, format="png")
@@ -937,6 +938,7 @@ def study_figure(aggregate_rows: Sequence[dict[str, Any]], metrics: Sequence[str
         if diff_ax is not None:
             _difference_axes(diff_ax, m, baseline, paired_rows)
             diff_ax.set_xlabel("mean loss probability")
+            diff_ax.set_xlim(ax.get_xlim())
     fig.suptitle(title)
     fig.tight_layout()
     return fig
