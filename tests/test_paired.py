@@ -191,3 +191,16 @@ def test_a_sweep_prints_its_paired_table_and_with_target_ci_the_seeds(tmp_path, 
     assert out[2].split()[:3] == ["4", "0.6", "base"] and out[2].endswith("*")
     assert out[3].startswith("seeds for a 95 % interval") and "coverage_final +-0.01" in out[4]
     assert out[-1] == str(tmp_path / "seeds_needed.csv") and (tmp_path / "seeds_needed.csv").is_file()
+
+
+def test_the_study_figure_draws_differences_beside_means_a_colour_per_team_size():
+    from experiments.run.sweep import aggregate, study_figure
+
+    rows = [dict(r, agents=n) for n in (4, 8) for r in synthetic_rows(np.random.default_rng(n), -0.05)]
+    fig = study_figure(aggregate(rows, ["coverage_final"]), ["coverage_final"], "t",
+                       paired_differences(rows, ["coverage_final"]))
+    means, diffs = fig.axes
+    assert len({line.get_color() for line in means.lines}) == 2
+    filled = [tuple(line.get_xydata()[0]) for line in diffs.lines
+              if line.get_markerfacecolor() != "white" and line.get_marker() == "o" and len(line.get_xydata())]
+    assert [x for x, _ in filled] == [0.6, 0.6] and all(y < 0 for _, y in filled)

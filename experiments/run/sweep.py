@@ -885,11 +885,13 @@ def plot_study(aggregate_rows: Sequence[dict[str, Any]], path: str | Path, metri
     return out
 
 
-def _study_style(variant: str, variants: Sequence[str], j: int) -> tuple[str, str]:
-    """Repaired variants dashed, the same colour as their unrepaired twin."""
+def _study_style(variant: str, variants: Sequence[str], j: int, size_index: int = 0) -> tuple[str, str]:
+    """Repaired variants dashed, the same colour as their unrepaired twin; each team size its
+    own colours."""
     style = "--" if "repair" in variant else "-"
     twin = variant.replace("_repair", "")
-    return style, f"C{variants.index(twin) % 10}" if twin in variants else f"C{j % 10}"
+    index = variants.index(twin) if twin in variants else j
+    return style, f"C{(index + size_index * len(variants)) % 10}"
 
 
 def study_figure(aggregate_rows: Sequence[dict[str, Any]], metrics: Sequence[str], title: str,
@@ -920,7 +922,7 @@ def study_figure(aggregate_rows: Sequence[dict[str, Any]], metrics: Sequence[str
                 pts = sorted((float(r["loss"]), r.get(f"{m}_mean"), r.get(f"{m}_ci95_lo"), r.get(f"{m}_ci95_hi"))
                              for r in cell_rows)
                 x, y, lo, hi = _columns(pts)
-                style, colour = _study_style(variant, variants, j)
+                style, colour = _study_style(variant, variants, j, sizes.index(n))
                 label = variant if len(sizes) == 1 else f"{n} agents, {variant}"
                 ax.plot(x, y, style, marker="o", markersize=3, color=colour, label=label)
                 ok = np.isfinite(lo) & np.isfinite(hi)
