@@ -52,6 +52,8 @@ tracked_sigma_fraction = 0.0
 identities = true
 detection_probability = 1.0
 false_alarms_per_footprint = 0.0
+[safety]
+lost_link = "none"
 """
 
 STATIC_FOUR = """
