@@ -81,7 +81,7 @@ from agent.control.controller import BaseMap, Maps, Own, Peer, PlanConfig, Targe
 from agent.knowledge import KnowledgeMap
 from agent.tracking.tracker import TrackerState
 from agent.tracking.kalman import TrackBank
-from common.config import CameraConfig, KnowledgeConfig, RegionConfig, Scenario, TrackingConfig
+from common.config import CameraConfig, KnowledgeConfig, ProximityConfig, RegionConfig, Scenario, TrackingConfig
 from common.messages import HELD_WINDOW_STEPS, Cmd, Footprint, Header, LinkStats, Sense, Share, TrackTable
 from common.motion import MotionLimits, WallMode, step_batch
 from common.records import build, evolve
@@ -113,6 +113,7 @@ class AgentParams:
     repair: bool
     lost_link: str
     lost_link_after_steps: int
+    proximity: ProximityConfig
 
 
 @dataclass(frozen=True)
@@ -170,6 +171,8 @@ class AgentCore:
     first_step : int
         The agent's first step (-1 before it): a roster peer never heard from holds it for
         ``agent.control.safety.UNHEARD_HOLD_STEPS`` steps from there.
+    proximity : dict vehicle id -> ProximityReport
+        The newest proximity report of each vehicle (``[agents.proximity]``; empty without).
     """
 
     params: AgentParams
@@ -193,6 +196,7 @@ class AgentCore:
     repaired_footprints: int = 0
     footprint_log: dict = field(default_factory=dict)
     tracker: TrackerState = field(default_factory=TrackerState)
+    proximity: dict = field(default_factory=dict)
 
     @property
     def agent_id(self) -> str:
@@ -275,7 +279,7 @@ def params_of(agent_id: str, scenario: Scenario) -> AgentParams:
                        separation_m=scenario.safety.separation_m,
                        peer_max_speed_mps=speeds, retransmit_steps=scenario.comm.retransmit_steps,
                        repair=scenario.comm.repair, lost_link=scenario.safety.lost_link,
-                       lost_link_after_steps=scenario.safety.lost_link_after_steps)
+                       lost_link_after_steps=scenario.safety.lost_link_after_steps, proximity=a.proximity)
 
 
 def new_core(agent_id: str, scenario: Scenario) -> AgentCore:
@@ -492,6 +496,14 @@ def core_step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], works
              if (p.lost_link == separation.LOST_LINK_HOLD or k - r.step <= PEER_MEMORY_STEPS)
              and (not roster or pid in roster)}
 
+    # the newest proximity report of each vehicle (the safety layer's, never the planner's)
+    near = core.proximity
+    if sense.proximity:
+        near = dict(near)
+        for rep in sense.proximity:
+            if rep.vehicle not in near or rep.step > near[rep.vehicle].step:
+                near[rep.vehicle] = rep
+
     # 4. plan on the consolidated map
     state = np.asarray(sense.state, dtype=float)
     result = controller.plan(Own(state, p.limits, core.last_u_mps2), _peer_list(core, _remembered(peers, k), k), targets,
@@ -501,7 +513,7 @@ def core_step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], works
 
     # 5. the safety layer between the controller's input and the command
     first = k if core.first_step < 0 else core.first_step
-    safe = _safe_input(core, result.u_mps2, state, peers, roster, k, first)
+    safe = _safe_input(core, result.u_mps2, state, peers, near, roster, k, first)
     out = StepOutput(region=kmap.region, footprint=sense.footprint, detections=tuple(sense.detections),
                      tracks=table, waypoint_m=result.waypoint_m, u_mps2=safe.u_mps2,
                      map_step=kmap.step, map_digest=knowledge.digest(kmap),
@@ -513,7 +525,8 @@ def core_step(core: AgentCore, sense: Sense, peer_shares: Sequence[Share], works
                           deferred=tuple(deferred),
                           late_footprints=core.late_footprints + late, deferred_dropped=dropped,
                           duplicate_footprints=core.duplicate_footprints + dup, first_step=first, held=held,
-                          repaired_footprints=core.repaired_footprints + repaired, footprint_log=log)
+                          repaired_footprints=core.repaired_footprints + repaired, footprint_log=log,
+                          proximity=near)
     return new, out
 
 
@@ -609,23 +622,31 @@ def _remembered(peers: Mapping[str, PeerRecord], k: int) -> dict:
 
 
 def _safe_input(core: AgentCore, u_nominal: np.ndarray, state: np.ndarray, peers: Mapping[str, PeerRecord],
-                roster: set, k: int, first: int) -> safety.SafeInput:
+                near: Mapping, roster: set, k: int, first: int) -> safety.SafeInput:
     if core.safety is None:
         return safety.SafeInput(u_nominal)
     p = core.params
     sound = p.lost_link == separation.LOST_LINK_HOLD
+    near = {pid: rep for pid, rep in near.items() if pid != p.agent_id} if sound else {}
     # a roster peer never heard from holds us (set operations: the team may be large): for
-    # the first steps, or with lost_link = "hold" while it stays unheard (it may be anywhere)
-    unheard = not (roster - {p.agent_id}) <= peers.keys()
+    # the first steps, or with lost_link = "hold" while it stays unheard (it may be anywhere);
+    # a proximity report says where it is
+    unheard = not (roster - {p.agent_id}) <= (peers.keys() | near.keys() if near else peers.keys())
     hold = unheard and (sound or k - first < safety.UNHEARD_HOLD_STEPS)
     contingencies = peer_contingencies(core, peers, k)
     lines = None
+    reach = separation.EMPTY
+    speeds = dict(p.peer_max_speed_mps)
     if sound and len(contingencies):
         contingencies, reach = separation.split_peers(contingencies, {pid: r.step for pid, r in peers.items()}, k,
-                                                      p.lost_link_after_steps, dict(p.peer_max_speed_mps), p.limits,
-                                                      p.dt_s)
-        if len(reach):
-            lines = separation.reach_lines(state, reach, p.limits, p.dt_s, p.separation_m)
+                                                      p.lost_link_after_steps, speeds, p.limits, p.dt_s)
+    if near:
+        # a silent or unheard peer (or a vehicle without an agent): the smaller of its discs
+        sensed = separation.proximity_reach(near, k, p.proximity.position_bound_m, p.proximity.velocity_bound_mps,
+                                            speeds, p.limits, p.dt_s)
+        reach = separation.tightest(reach, sensed, skip=frozenset(contingencies.agent_ids))
+    if len(reach):
+        lines = separation.reach_lines(state, reach, p.limits, p.dt_s, p.separation_m)
     return safety.filter_input(u_nominal, state, p.agent_id, contingencies, core.safety, p.limits, p.dt_s,
                                p.separation_m, hold=hold, reach_lines=lines)
 

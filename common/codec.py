@@ -10,7 +10,9 @@ A payload is one msgpack map, declared once below as msgspec Structs (``_SenseW`
 
 Kinds (:data:`KINDS`) and their bodies (wire key: meaning)::
 
-    sense            agent: id, state: [4], fp: footprint, det: [detection], roster: [id], final: bool
+    sense            agent: id, state: [4], fp: footprint, det: [detection], roster: [id], final: bool,
+                     prox: [proximity report] (optional, default [] and then not sent: the
+                     bytes of a Sense without proximity reports are those of before)
     share            region: id, state: [4], wp: [2], fp: footprint, det: [detection], trk: tracks,
                      mstep: map_step, digest: bin, summary: grid, ma: mission_achievement,
                      stats: link stats, u: [2] (the step's commanded input),
@@ -40,6 +42,8 @@ Sub-records are positional arrays (msgspec ``array_like``) to stay small:
 - detection: ``[target_id, x, y, variance_m2, index]`` (``target_id`` -1: no identity);
   sender and step likewise the message's
 - link stats: ``[delivered, dropped, malformed, late]``
+- proximity report: ``[vehicle, step, x, y, vx, vy]`` (``common.messages.ProximityReport``);
+  vehicle ids sorted, unique and not the Sense's agent, steps at most the message's
 - tracks (columnar): ``[ids, age, since, xp]``: ``age`` = header step - track step and
   ``since`` = track step - last detection step (small ints >= 0, so the track relations hold
   by the schema), ``xp`` the ``(n, 14)`` little-endian **float32** rows ``[x (4), P (10)]``,
@@ -88,7 +92,8 @@ What decode returns is TRUSTED by nodes and cores (nothing validates it again). 
   > 0, target id >= -1 (-1: unknown), index >= 0, keys (``Detection.key``: the target id, or
   without one the index) unique within the message; a Sense's or
   Share's footprint and detections are its own (the message's sender or agent, and its step);
-  rosters, silent and lost lists sorted and unique; a Share's NIS values finite >= 0;
+  rosters, silent and lost lists sorted and unique; a Share's NIS values finite >= 0; a Sense's
+  proximity reports of vehicles sorted, unique and not its agent, of steps <= its step;
 - a Truth's detection truth: unique valid agent ids, target ids >= -1;
 - a DetectionReport: frame ``"map"`` or ``"camera"``, at most 256 detections, positions
   ``(m, 2)``, variances ``(m,)`` finite > 0, target ids ``(m,)`` int64 >= -1;
@@ -140,7 +145,8 @@ from common.faults import PARAM_NAMES, Partition, check_params, parse_link
 from common.keys import MAX_ID_LEN
 from common.messages import (DETECTION_FRAMES, HELD_WINDOW_STEPS, MAX_REPORT_DETECTIONS, SCHEMA_VERSION,
                              UNKNOWN_TARGET, Cmd, Detection, DetectionReport, FaultChange, Footprint, Header,
-                             LinkStats, MapSnapshot, MissionWeights, SafetyFlags, Sense, Share, TrackTable, Truth)
+                             LinkStats, MapSnapshot, MissionWeights, ProximityReport, SafetyFlags, Sense, Share,
+                             TrackTable, Truth)
 
 KIB = 1024
 MIB = 1024 * KIB
@@ -287,13 +293,23 @@ class _MessageW(Struct, tag_field="kind", forbid_unknown_fields=True, frozen=Tru
     t_s: Finite
 
 
-class _SenseW(_MessageW, tag="sense"):
+class _ProximityW(_Record):
+    vehicle: Id
+    step: Count
+    x: Finite
+    y: Finite
+    vx: Finite
+    vy: Finite
+
+
+class _SenseW(_MessageW, tag="sense", omit_defaults=True):
     agent: Id
     state: Vec4
     fp: _FootprintW
     det: list[_DetectionW]
     roster: list[Id]
     final: bool
+    prox: list[_ProximityW] = []
 
 
 class _LateFootprintW(_Record):
@@ -535,9 +551,25 @@ def _duplicate_keys(det: list[_DetectionW]) -> str | None:
     return None
 
 
+def _proximity_refusal(w: _SenseW) -> str | None:
+    """Why a Sense's proximity reports are refused (ids not sorted and unique, the agent's
+    own, a step after the message's), or None."""
+    if not w.prox:
+        return None
+    ids = [r.vehicle for r in w.prox]
+    why = _unsorted(ids, "prox")
+    if why is not None:
+        return why
+    if w.agent in ids:
+        return f"prox: a report of the Sense's own agent {w.agent!r}"
+    if any(r.step > w.step for r in w.prox):
+        return f"prox: a report of a step after the message's ({w.step})"
+    return None
+
+
 def _check_sense(w: _SenseW) -> None:
     _sorted_ids(w.roster, "roster")
-    why = _duplicate_keys(w.det)
+    why = _duplicate_keys(w.det) or _proximity_refusal(w)
     if why is not None:
         raise DecodeError(why)
 
@@ -752,7 +784,8 @@ def _stats(s: _StatsW) -> LinkStats:
 
 def _sense_of(w: _SenseW, _: None) -> Sense:
     return _Sense(_header(w), w.agent, np.array(w.state), _footprint(w.fp, w.agent, w.step),
-                  _detections(w.det, w.agent, w.step), tuple(w.roster), w.final)
+                  _detections(w.det, w.agent, w.step), tuple(w.roster), w.final,
+                  tuple([ProximityReport(r.vehicle, r.step, (r.x, r.y), (r.vx, r.vy)) for r in w.prox]))
 
 
 def _share_of(w: _ShareW, parts: tuple) -> Share:
@@ -893,7 +926,8 @@ def _sense_w(m: Sense) -> _SenseW:
     h = m.header
     return _SenseW(h.version, h.sender, h.step, h.t_s, m.agent, _vec(m.state, 4, "state"),
                    _footprint_w(m.footprint, m.agent, h.step, "footprint"),
-                   _detections_w(m.detections, m.agent, h.step), list(m.roster), m.final)
+                   _detections_w(m.detections, m.agent, h.step), list(m.roster), m.final,
+                   [_ProximityW(r.vehicle, r.step, *r.position_m, *r.velocity_mps) for r in m.proximity])
 
 
 def _share_w(m: Share) -> _ShareW:
@@ -1018,7 +1052,7 @@ def _sent_ids(raw: msgspec.Raw, what: str) -> None:
 def _sent_sense(payload: bytes, _: None) -> None:
     w = _SENSE_SENT.decode(payload)
     _sent_ids(w.roster, "roster")
-    why = _duplicate_keys(w.det)
+    why = _duplicate_keys(w.det) or _proximity_refusal(w)
     if why is not None:
         raise DecodeError(why)
 

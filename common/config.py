@@ -189,6 +189,45 @@ class CameraConfig:
 
 
 @dataclass(frozen=True)
+class ProximityConfig:
+    """An independent proximity sense, as real vehicles carry (ADS-B In, FLARM, Remote ID
+    receivers, a short-range radar): every `update_every_steps` steps each agent's `Sense`
+    reports every other vehicle within `range_m` (true distance), its position and velocity
+    with Gaussian noise, each report lost with `drop_probability`. The safety layer takes a
+    reported position within `bound_sigmas * position_sigma_m` of the truth (the stated
+    noise bound) and uses a report where a peer's share is stale or missing (docs/safety.md).
+    Reports are used with `safety.lost_link = "hold"` only."""
+
+    enabled: bool = _f(False, doc="the world sends proximity reports in each Sense",
+                       src=_ours("off: the thesis's agents know each other only from their shares"))
+    range_m: float = _f(1000.0, unit="m", gt=0.0, doc="vehicles within this true distance are reported",
+                        src=_ours("a FLARM-class receiver at low altitude; ADS-B In reaches further"))
+    update_every_steps: int = _f(1, ge=1, unit="steps", doc="reports at the steps that are a multiple of this",
+                                 src=_ours("ADS-B and FLARM send about once a second"))
+    position_sigma_m: float = _f(3.0, unit="m", ge=0.0, doc="std of each reported position coordinate",
+                                 src=_ours("GNSS-based position reports (ADS-B NACp 9 is 30 m at 95 %)"))
+    velocity_sigma_mps: float = _f(0.5, unit="m/s", ge=0.0, doc="std of each reported velocity coordinate",
+                                   src=_ours("GNSS velocity (ADS-B NACv 2 is 3 m/s at 95 %)"))
+    drop_probability: float = _f(0.0, ge=0.0, le=1.0, doc="probability that one report is lost, on its own",
+                                 src=_ours("none unless asked for"))
+    bound_sigmas: float = _f(4.0, gt=0.0, le=10.0,
+                             doc="the agents take a report's position within bound_sigmas * position_sigma_m "
+                                 "of the truth and its velocity within bound_sigmas * velocity_sigma_mps "
+                                 "(4: exceeded by one report in 3000)",
+                             src=_ours("P(|error| > k sigma) = exp(-k^2 / 2) for a 2-d Gaussian"))
+
+    @property
+    def position_bound_m(self) -> float:
+        """The stated noise bound of a reported position, ``bound_sigmas * position_sigma_m``."""
+        return self.bound_sigmas * self.position_sigma_m
+
+    @property
+    def velocity_bound_mps(self) -> float:
+        """The stated noise bound of a reported velocity, ``bound_sigmas * velocity_sigma_mps``."""
+        return self.bound_sigmas * self.velocity_sigma_mps
+
+
+@dataclass(frozen=True)
 class AgentsConfig:
     """The team: `count` agents with ids `uav_0`, `uav_1`, ... They start at rest, at random
     (at least `safety.separation_m` from every no-fly zone and from each other) or, with
@@ -219,6 +258,8 @@ class AgentsConfig:
                      doc="name of the region the agents search",
                      src="thesis A.2, Environment.m: agents use Environment.Region, the first")
     camera: CameraConfig = _f(factory=CameraConfig, doc="the agents' camera", src="see [agents.camera]")
+    proximity: ProximityConfig = _f(factory=ProximityConfig, doc="the agents' proximity sense",
+                                    src="see [agents.proximity]")
 
     def speed_of(self, index: int) -> float:
         return self.max_speed_mps[index % len(self.max_speed_mps)]
@@ -1173,6 +1214,10 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     low, high = tr.imm_accel_sigma_mps2
     if not low < high:
         raise walk.fail("tracking.imm_accel_sigma_mps2", "must be [low, high] with low < high", [low, high])
+
+    if a.proximity.enabled and sc.safety.lost_link != "hold":
+        raise walk.fail("agents.proximity.enabled", 'needs safety.lost_link = "hold" (the reports feed its '
+                        'reach rule)', True, f"safety.lost_link is {sc.safety.lost_link!r}")
 
     team = [agent_id(i) for i in range(a.count)]
     _check_comm(sc.comm, team, walk)

@@ -156,8 +156,21 @@ class TrackTable:
 
 
 @dataclass(frozen=True)
+class ProximityReport:
+    """One other vehicle as the agent's proximity sense reported it (``[agents.proximity]``:
+    ADS-B In, FLARM, a radar): its id and its noisy position and velocity at ``step``."""
+
+    vehicle: str
+    step: int
+    position_m: tuple[float, float]
+    velocity_mps: tuple[float, float]
+
+
+@dataclass(frozen=True)
 class Sense:
-    """world -> agent, step k: own state measurement, footprint, detections, roster."""
+    """world -> agent, step k: own state measurement, footprint, detections, roster, and the
+    proximity reports of the vehicles near it (sorted by vehicle id; empty without
+    ``[agents.proximity]``)."""
 
     header: Header
     agent: str
@@ -166,6 +179,7 @@ class Sense:
     detections: tuple[Detection, ...]
     roster: tuple[str, ...]  # live agents at step k, sorted
     final: bool = False      # True on the run's last step
+    proximity: tuple[ProximityReport, ...] = ()
 
 
 @dataclass(frozen=True)

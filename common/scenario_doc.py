@@ -38,7 +38,8 @@ with the reason. `docs/internals.md` lists where the build departs from the thes
 
 Features beyond the plain tables, each shown below with an example: agents started at
 given positions (`start = "list"` with `start_positions_m`), a camera without target
-identities, with missed detections and false alarms (`[agents.camera]`), scripted targets
+identities, with missed detections and false alarms (`[agents.camera]`), a proximity sense that
+reports the other vehicles near each agent (`[agents.proximity]`), scripted targets
 (`[[targets.routes]]`), static targets and targets that appear and leave
 (`[[targets.schedule]]`), the target filters and the association of detections without
 identities (`[tracking]`), the cost weights (`[weights]`),
@@ -80,6 +81,8 @@ _EXAMPLES = {
     "agents.camera": '[agents.camera]                     # a real detector: no ids, misses and false alarms\n'
                      'identities = false\ndetection_probability = 0.9\ndetection_probability_edge = 0.7\n'
                      'false_alarms_per_footprint = 1.0\n',
+    "agents.proximity": '[agents.proximity]                  # ADS-B In: every vehicle within 800 m, 1 in 10 lost\n'
+                        'enabled = true\nrange_m = 800.0\nposition_sigma_m = 5.0\ndrop_probability = 0.1\n',
     "safety": '[safety]\nseparation_m = 50.0\n',
     "targets": '[targets]\ncount = 2\nmode = "scripted"\n\n[[targets.routes]]\n'
                'waypoints_m = [[-800.0, 500.0], [800.0, 500.0]]\nspeed_mps = 10.0\n\n'

@@ -20,8 +20,8 @@ from common.config import CostWeights
 from common.faults import parse_link
 from common.keys import is_valid_id
 from common.messages import (SCHEMA_VERSION, UNKNOWN_TARGET, Cmd, Detection, DetectionReport, FaultChange,
-                             Footprint, Header, LinkStats, MapSnapshot, MissionWeights, SafetyFlags, Sense, Share,
-                             TrackEstimate, TrackTable, Truth)
+                             Footprint, Header, LinkStats, MapSnapshot, MissionWeights, ProximityReport, SafetyFlags,
+                             Sense, Share, TrackEstimate, TrackTable, Truth)
 
 DIGEST = "0123456789abcdef" * 2  # as agent.knowledge.digest makes them: 32 lowercase hex digits
 
@@ -102,6 +102,8 @@ def _messages():
     return [
         _sense(),
         _sense(detections=(), roster=(), final=False),
+        _sense(proximity=(ProximityReport("uav_0", 7, (10.5, -3.25), (1.0, -2.0)),
+                          ProximityReport("uav_2", 5, (0.0, 400.0), (0.0, 0.0)))),
         _share(),
         _share(n_tracks=0, n_det=0, summary_shape=(1, 1), digest="00", step=0),
         dataclasses.replace(_share(), detections=tuple(_det(i, target_id=UNKNOWN_TARGET) for i in range(3)),
@@ -954,3 +956,18 @@ def test_detection_report_round_trip_and_rules():
     big = DetectionReport(Header("uav_1", 1, 0.0), "map", np.zeros((256, 2)) + 1e300, np.full(256, 1e300),
                           np.arange(256, dtype=np.int64))
     assert len(encode(big)) <= codec.SIZE_CAPS["detections"]  # the largest valid report fits its cap
+
+
+def test_a_sense_without_proximity_reports_keeps_its_bytes_and_refuses_bad_ones():
+    """The reports are optional on the wire: a Sense without them packs no ``prox`` key (old
+    runs keep their bytes); reports of the agent itself, unsorted or of a later step are refused."""
+    plain = _sense()
+    assert b"prox" not in encode(plain)
+    assert decode(encode(plain)).proximity == ()
+    rep = ProximityReport("uav_0", 7, (1.0, 2.0), (3.0, 4.0))
+    assert b"prox" in encode(_sense(proximity=(rep,)))
+    for bad, why in (((dataclasses.replace(rep, vehicle="uav_1"),), "own agent"),
+                     ((dataclasses.replace(rep, vehicle="uav_3"), rep), "sorted"),
+                     ((dataclasses.replace(rep, step=8),), "after")):
+        with pytest.raises(EncodeError, match=why):
+            encode(_sense(proximity=bad))

@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 
 from common import codec
 from common.codec import EncodeError, decode, encode
-from common.messages import UNKNOWN_TARGET, Footprint, Header, LinkStats, Sense, TrackTable, Truth
+from common.messages import UNKNOWN_TARGET, Footprint, Header, LinkStats, ProximityReport, Sense, TrackTable, Truth
 from test_codec import _det, _fp, _messages, _share
 
 _SETTINGS = settings(max_examples=400, deadline=None, derandomize=True,
@@ -124,14 +124,32 @@ def _chosen(data, fields):
     return data.draw(st.sampled_from([None] * max(1, len(fields) // 3) + fields), label="field varied")
 
 
+def _proximity(data, agent, step, chosen):
+    """0-4 reports of other vehicles; maybe of the agent itself, unsorted, after the step, or not finite."""
+    n = data.draw(st.integers(0, 4), label="reports")
+    reps = [ProximityReport(f"uav_{i + 2}", step - i % 2, (10.0 * i, -5.0), (1.0, 2.0)) for i in range(n)]
+    how = _pick(data, chosen, "proximity", ["ok", "own", "unsorted", "step", "value", "id"], "proximity defect")
+    if n and how == "own":
+        reps[-1] = dataclasses.replace(reps[-1], vehicle=agent)
+    elif n > 1 and how == "unsorted":
+        reps[0], reps[1] = reps[1], reps[0]
+    elif n and how == "step":
+        reps[0] = dataclasses.replace(reps[0], step=step + 1)
+    elif n and how == "value":
+        reps[0] = dataclasses.replace(reps[0], velocity_mps=(_value(data, "velocity"), 0.0))
+    elif n and how == "id":
+        reps[0] = dataclasses.replace(reps[0], vehicle=data.draw(st.sampled_from(_BAD_IDS)))
+    return tuple(reps)
+
+
 def _sense(data):
-    chosen = _chosen(data, ["header", "agent", "final", "state", "footprint", "detections", "roster"])
+    chosen = _chosen(data, ["header", "agent", "final", "state", "footprint", "detections", "roster", "proximity"])
     h = _header(data, "world", chosen)
     agent = _pick(data, chosen, "agent", ["uav_1", "a b", ""], "agent")
     final = _pick(data, chosen, "final", [False, True, np.bool_(True), 1, None], "final")
     return Sense(header=h, agent=agent, state=_vector(data, 4, "state", chosen),
                  footprint=_footprint(data, agent, h.step, chosen), detections=_detections(data, agent, h.step, chosen),
-                 roster=_roster(data, 120, chosen), final=final)
+                 roster=_roster(data, 120, chosen), final=final, proximity=_proximity(data, agent, h.step, chosen))
 
 
 def _tracks(data, step, chosen):

@@ -126,7 +126,7 @@ def fly(sc, steps: int, drop=lambda sender, receiver, step: False, make_core=new
     cores = dict(cores) if cores is not None else {a: make_core(a, sc) for a in ids}
     shares = {}
     for k in range(steps):
-        world, senses = world_core.sense(world, ids, streams.cameras)
+        world, senses = world_core.sense(world, ids, streams.cameras, streams.proximity)
         before, outs = dict(cores), {}
         for a in ids:
             got = [s for b, s in sorted(shares.items()) if b != a and not drop(b, a, k - 1)]

@@ -12,7 +12,7 @@ Call order per step ``k`` (the lockstep protocol; the in-process twin follows it
     streams = world_streams(scenario)
     state = new_world(scenario, streams.init)              # realtime=True for realtime mode
     for k in range(scenario.steps):
-        state, senses = sense(state, alive, streams.cameras)    # publish senses[a] to a
+        state, senses = sense(state, alive, streams.cameras, streams.proximity)  # senses[a] to a
         # each roster agent computes its Cmd of step k; any number of calls, any grouping:
         state, refused = receive_cmds(state, [(key_sender, cmd), ...])
         #   (lockstep: until waiting_for(state, alive) is empty or the wait gives up)
@@ -41,7 +41,9 @@ Rules
 
 Randomness: as the world always drew it, ``common.rng.stream(seed, "world", "init")`` places
 targets and agents, ``("world", "truth")`` drives the target noise, and
-``("world", "camera", agent)`` each camera's noise (drawn only while the agent is in the roster).
+``("world", "camera", agent)`` each camera's noise (drawn only while the agent is in the roster),
+``("world", "proximity", agent)`` its proximity sense's (``world.proximity``, with
+``[agents.proximity]`` only).
 
 Targets: the cameras see and the Truth reports only the targets present at the step
 (``targets.schedule``, :func:`world.truth.present_targets`); the Truth's ``detection_truth``
@@ -59,6 +61,7 @@ from common.config import Scenario
 from common.messages import Cmd, Footprint, Header, Sense, Truth
 from common.rng import stream
 from world.camera import sense_team
+from world.proximity import is_due, sense_proximity
 from world.truth import TruthState, advance_truth, init_truth, present_targets
 
 WORLD_SENDER = "world"
@@ -72,6 +75,7 @@ class WorldStreams:
     init: np.random.Generator
     truth: np.random.Generator
     cameras: Mapping[str, np.random.Generator]
+    proximity: Mapping[str, np.random.Generator] = field(default_factory=dict)
 
 
 @dataclass(frozen=True, eq=False)
@@ -135,7 +139,8 @@ def world_streams(scenario: Scenario) -> WorldStreams:
     """The world's Generators for ``scenario.seed`` (one camera stream per scenario agent)."""
     seed = scenario.seed
     return WorldStreams(init=stream(seed, "world", "init"), truth=stream(seed, "world", "truth"),
-                        cameras={a: stream(seed, "world", "camera", a) for a in scenario.agent_ids()})
+                        cameras={a: stream(seed, "world", "camera", a) for a in scenario.agent_ids()},
+                        proximity={a: stream(seed, "world", "proximity", a) for a in scenario.agent_ids()})
 
 
 def new_world(scenario: Scenario, rng_init: np.random.Generator, *, realtime: bool = False) -> WorldState:
@@ -148,8 +153,8 @@ def _scenario_alive(state: WorldState, alive: Collection[str]) -> frozenset[str]
     return frozenset(a for a in alive if a in state.truth.agents)
 
 
-def sense(state: WorldState, alive: Collection[str], cameras: Mapping[str, np.random.Generator]
-          ) -> tuple[WorldState, dict[str, Sense]]:
+def sense(state: WorldState, alive: Collection[str], cameras: Mapping[str, np.random.Generator],
+          proximity: Mapping[str, np.random.Generator] | None = None) -> tuple[WorldState, dict[str, Sense]]:
     """Fix the roster of step ``k`` and take every roster camera's measurement.
 
     Parameters
@@ -158,6 +163,9 @@ def sense(state: WorldState, alive: Collection[str], cameras: Mapping[str, np.ra
         Ids whose liveliness token is alive now.
     cameras : mapping agent id -> Generator
         ``WorldStreams.cameras``; only the roster's are drawn from.
+    proximity : mapping agent id -> Generator, optional
+        ``WorldStreams.proximity``, with ``[agents.proximity]`` enabled (``world.proximity``);
+        None: the Senses carry no proximity reports.
 
     Returns
     -------
@@ -176,11 +184,13 @@ def sense(state: WorldState, alive: Collection[str], cameras: Mapping[str, np.ra
     targets = present_targets(truth.targets, k, sc)
     final = k == sc.steps - 1
     seen = sense_team(roster, k, truth.agents, sc.agents.camera, targets, cameras)
+    near = sense_proximity(roster, k, truth.agents, sc.agents.proximity, proximity) \
+        if proximity is not None and is_due(sc.agents.proximity, k) else {}
     for a in roster:
         fp, dets, detection_truth[a] = seen[a]
         footprints.append(fp)
         senses[a] = Sense(header=header, agent=a, state=truth.agents[a].copy(), footprint=fp, detections=dets,
-                          roster=roster, final=final)
+                          roster=roster, final=final, proximity=near.get(a, ()))
     joined = tuple(a for a in roster if a not in state.roster) if k > 0 else ()
     return replace(state, sensed=True, alive=now, roster=roster, joined=joined, footprints=tuple(footprints),
                    detection_truth=detection_truth, leaving=tuple(sorted(state.alive - now))), senses

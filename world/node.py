@@ -171,7 +171,7 @@ class WorldNode:
                 return 1
             if self.opts.realtime:
                 self._sleep_until(t0 + k * sc.dt_s)
-            state, senses = core.sense(state, self.alive(), streams.cameras)
+            state, senses = core.sense(state, self.alive(), streams.cameras, streams.proximity)
             for a in state.joined:
                 log.warning("step %d: agent %s joined the roster (liveliness token)", k, a)
             for a, msg in senses.items():

@@ -8,13 +8,17 @@ braking segment at the end of it, given only its last exact state and its bounds
 half-plane that keeps this agent's polyline ``d`` clear of that disc. A peer whose disc the
 vehicle cannot keep clear of makes it brake (``SafetyFlags.LOST_LINK``). docs/safety.md
 proves that, with every agent following the rule, no two come closer than ``d``, whatever
-the links lose.
+the links lose. With ``[agents.proximity]`` a peer's disc may come from the proximity sense
+instead (:func:`proximity_reach`: its report's position and velocity within their stated
+noise bounds), whichever disc is smaller; separation then holds whatever the mesh does,
+within the noise bound (docs/safety.md).
 
 Pure: arrays in, arrays out.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Mapping
 
@@ -104,6 +108,53 @@ def split_peers(peers: safety.PeerSet, record_steps: Mapping[str, int], k: int, 
         radii.append(reach_radius_m(float(np.hypot(st[2], st[3])), k - record_steps[pid],
                                     peer_max_speed_mps.get(pid, limits.max_speed_mps), limits.max_accel_mps2, dt_s))
     return lines, ReachSet(tuple(ids), np.array(centers, dtype=float), np.array(radii, dtype=float))
+
+
+def proximity_reach(reports: Mapping, k: int, position_bound_m: float, velocity_bound_mps: float,
+                    peer_max_speed_mps: Mapping[str, float], limits: MotionLimits, dt_s: float) -> ReachSet:
+    """The reach at step ``k`` of the vehicles the proximity sense reported (``[agents.proximity]``).
+
+    A report of step ``s`` gives the position within ``b = position_bound_m`` and the velocity
+    within ``b_v = velocity_bound_mps`` (the stated noise bounds), and nothing of the inputs of
+    steps ``s .. k``: the disc is centred at the reported position with radius
+    ``reach_radius_m(min(v_max, |v_reported| + b_v), k - s + 1) + b``, which holds every place
+    the vehicle can be during step ``k`` and its braking segment after it whenever both errors
+    are within their bounds (:func:`reach_radius_m` grows with the speed).
+
+    Parameters
+    ----------
+    reports : mapping id -> ProximityReport
+        The newest report of each vehicle (steps ``<= k``).
+    peer_max_speed_mps : mapping id -> float
+        The vehicles' speed bounds (missing: our own).
+    """
+    if not reports:
+        return EMPTY
+    ids = tuple(sorted(reports))
+    centers, radii = [], []
+    for pid in ids:
+        rep = reports[pid]
+        vmax = peer_max_speed_mps.get(pid, limits.max_speed_mps)
+        speed = min(vmax, math.hypot(*rep.velocity_mps) + velocity_bound_mps)
+        centers.append(rep.position_m)
+        radii.append(reach_radius_m(speed, k - rep.step + 1, vmax, limits.max_accel_mps2, dt_s) + position_bound_m)
+    return ReachSet(ids, np.array(centers, dtype=float).reshape(-1, 2), np.array(radii, dtype=float))
+
+
+def tightest(reach: ReachSet, other: ReachSet, skip=frozenset()) -> ReachSet:
+    """Per vehicle the smaller of its discs in ``reach`` and ``other`` (each holds it, so keeping
+    clear of either one keeps clear of it), leaving out the ids in ``skip`` (peers the
+    separating lines take), sorted by id."""
+    best: dict = {}
+    for rs in (reach, other):
+        for i, pid in enumerate(rs.agent_ids):
+            if pid not in skip and (pid not in best or rs.radii_m[i] < best[pid][1]):
+                best[pid] = (rs.centers_m[i], float(rs.radii_m[i]))
+    if not best:
+        return EMPTY
+    ids = tuple(sorted(best))
+    return ReachSet(ids, np.array([best[i][0] for i in ids], dtype=float).reshape(-1, 2),
+                    np.array([best[i][1] for i in ids], dtype=float))
 
 
 def reach_lines(state: np.ndarray, reach: ReachSet, limits: MotionLimits, dt_s: float, separation_m: float

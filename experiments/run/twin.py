@@ -186,7 +186,7 @@ def _simulate(sc: Scenario, run: str, record: Record, cost_agent: str | None, co
             n[0] += 1
             return k * sc.dt_s + n[0] * RECV_TICK_S
 
-        state, senses = world.sense(state, alive, streams.cameras)
+        state, senses = world.sense(state, alive, streams.cameras, streams.proximity)
         sense_payloads = {}
         for a, msg in senses.items():
             sense_payloads[a] = codec.encode(msg)
