@@ -114,8 +114,8 @@ def test_the_world_sends_reports_only_when_enabled_and_leaves_the_other_draws_al
 @given(SEEDS)
 def test_a_reported_vehicle_never_leaves_its_disc_while_the_errors_are_within_the_bound(seed):
     """A report of step ``s`` whose position and velocity errors are within the stated bounds:
-    whatever inputs the vehicle takes up to step ``k``, its arcs and its braking segment at
-    ``k + 1`` lie in the disc of ``proximity_reach``."""
+    whatever inputs the vehicle takes up to step ``k``, its arc of step ``k`` and its braking
+    segment at ``k + 1`` lie in the disc of ``proximity_reach``."""
     rng = np.random.default_rng(seed)
     vmax = float(rng.choice([30.0, 40.0, 50.0]))
     lim = MotionLimits(vmax, 5.0, WallMode.NONE, (-1e5, 1e5, -1e5, 1e5))
@@ -131,11 +131,11 @@ def test_a_reported_vehicle_never_leaves_its_disc_while_the_errors_are_within_th
     rep = ProximityReport("uav_1", s, tuple(x[:2] + within(b)), tuple(x[2:] + within(b_v)))
     k = s + int(rng.integers(0, 6))
     disc = proximity_reach({"uav_1": rep}, k, b, b_v, {"uav_1": vmax}, lim, 1.0)
-    far = 0.0
     for _ in range(k - s + 1):
         u = rng.normal(size=2)
         u = u / np.hypot(*u) * 5.0 * (1.0 if rng.random() < 0.7 else rng.random())
-        far = max(far, float(np.hypot(*(arc(x, u, 1.0) - disc.centers_m[0]).T).max()))
+        # the arc of step k, then the braking segment of k + 1
+        far = float(np.hypot(*(arc(x, u, 1.0) - disc.centers_m[0]).T).max())
         x = motion_step(x, u, 1.0, lim)
     start, end = safety.braking_segment(x, 5.0, 1.0)
     far = max(far, float(np.hypot(*(start[:2] - disc.centers_m[0]))), float(np.hypot(*(end[:2] - disc.centers_m[0]))))

@@ -114,12 +114,19 @@ def proximity_reach(reports: Mapping, k: int, position_bound_m: float, velocity_
                     peer_max_speed_mps: Mapping[str, float], limits: MotionLimits, dt_s: float) -> ReachSet:
     """The reach at step ``k`` of the vehicles the proximity sense reported (``[agents.proximity]``).
 
-    A report of step ``s`` gives the position within ``b = position_bound_m`` and the velocity
-    within ``b_v = velocity_bound_mps`` (the stated noise bounds), and nothing of the inputs of
-    steps ``s .. k``: the disc is centred at the reported position with radius
-    ``reach_radius_m(min(v_max, |v_reported| + b_v), k - s + 1) + b``, which holds every place
-    the vehicle can be during step ``k`` and its braking segment after it whenever both errors
-    are within their bounds (:func:`reach_radius_m` grows with the speed).
+    A report of step ``s`` gives the position ``p_r`` within ``b = position_bound_m`` and the
+    velocity ``v_r`` within ``b_v = velocity_bound_mps`` (the stated noise bounds), nothing of
+    the inputs. After the (unknown) input of step ``s`` the vehicle is within
+    ``e = b + b_v dt + a dt^2 / 2`` of ``c = p_r + v_r dt`` (eq. 3.10) at a speed of at most
+    ``s_1 = min(v_max, |v_r| + b_v + a dt)``. The disc is centred at ``c`` (inside the region:
+    the truth's walls only project a position onto it) with radius
+
+    - ``e + max(|v_r| dt, L(s_1))`` for a report of this step (``s = k``: the arc of step ``k``
+      runs from ``p`` to about ``c``, then its braking segment from there), else
+    - ``e + reach_radius_m(s_1, k - s)`` (the ``k - s`` steps since, then the braking),
+
+    which holds every place the vehicle can be during step ``k`` and its braking segment after
+    it whenever both errors are within their bounds.
 
     Parameters
     ----------
@@ -130,14 +137,22 @@ def proximity_reach(reports: Mapping, k: int, position_bound_m: float, velocity_
     """
     if not reports:
         return EMPTY
+    a = limits.max_accel_mps2
+    x0, x1, y0, y1 = limits.bounds_m
+    spread = position_bound_m + velocity_bound_mps * dt_s + a * dt_s ** 2 / 2.0
     ids = tuple(sorted(reports))
     centers, radii = [], []
     for pid in ids:
         rep = reports[pid]
         vmax = peer_max_speed_mps.get(pid, limits.max_speed_mps)
-        speed = min(vmax, math.hypot(*rep.velocity_mps) + velocity_bound_mps)
-        centers.append(rep.position_m)
-        radii.append(reach_radius_m(speed, k - rep.step + 1, vmax, limits.max_accel_mps2, dt_s) + position_bound_m)
+        (px, py), (vx, vy) = rep.position_m, rep.velocity_mps
+        speed = math.hypot(vx, vy)
+        s1 = min(vmax, speed + velocity_bound_mps + a * dt_s)
+        centers.append((min(max(px + vx * dt_s, x0), x1), min(max(py + vy * dt_s, y0), y1)))
+        steps = k - rep.step
+        far = max(speed * dt_s, braking_length_m(s1, a, dt_s)) if steps == 0 else \
+            reach_radius_m(s1, steps, vmax, a, dt_s)
+        radii.append(spread + far)
     return ReachSet(ids, np.array(centers, dtype=float).reshape(-1, 2), np.array(radii, dtype=float))
 
 
