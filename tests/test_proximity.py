@@ -20,6 +20,8 @@ from agent.control.separation import proximity_reach
 from common.config import ScenarioError, load_scenario, parse_scenario
 from common.messages import ProximityReport
 from common.motion import MotionLimits, WallMode, step as motion_step
+from experiments.run.launcher import RunOptions, launch
+from experiments.run.twin import run_in_process
 from world import core as world_core
 from world.proximity import sense_proximity
 from test_safe_flight import FAST, SLACK_M, arc, fly, scenario
@@ -32,7 +34,7 @@ DATA = Path(__file__).parent / "data"
 
 def with_proximity(sc, **fields):
     """``sc`` with the proximity sense on (``fields`` of ``[agents.proximity]`` changed)."""
-    prox = dataclasses.replace(sc.agents.proximity, enabled=True, **fields)
+    prox = dataclasses.replace(sc.agents.proximity, **{"enabled": True, **fields})
     return dataclasses.replace(sc, agents=dataclasses.replace(sc.agents, proximity=prox))
 
 
@@ -203,3 +205,23 @@ def test_issue_22s_crowded_partition_moves_faster_with_proximity():
     prox, least = mean_speed_and_least(prox_sc, 60, drop, 25)
     assert least >= sc.safety.separation_m - prox_sc.agents.proximity.position_bound_m - SLACK_M
     assert prox > 3.0 * max(hold, 0.5)
+
+
+# --------------------------------------------------------------------------- through real processes
+
+
+@pytest.mark.processes
+def test_the_crowded_partition_with_proximity_through_processes_is_the_twins(tmp_path):
+    """Issue 22's partition of 12 with the proximity sense on, 45 steps over the mesh: the
+    reports travel in the Senses (the world node's streams, the codec's ``prox``), no near
+    miss, and the mesh run is the twin's, metrics byte for byte."""
+    sc = with_proximity(load_scenario(DATA / "crowded12_partition.toml").with_overrides(steps=45), drop_probability=0.2)
+    mesh = launch(RunOptions(scenario=sc, run="prox-mesh", out_dir=tmp_path / "mesh", progress=False, plots=False))
+    twin = run_in_process(RunOptions(scenario=sc, run="prox-twin", out_dir=tmp_path / "twin", progress=False,
+                                     plots=False))
+    assert mesh["near_misses"] == 0 and twin["near_misses"] == 0
+    assert (tmp_path / "mesh" / "metrics.csv").read_bytes() == (tmp_path / "twin" / "metrics.csv").read_bytes()
+    # and the reports changed the flight (the team moves where the hold alone stops it)
+    run_in_process(RunOptions(scenario=with_proximity(sc, enabled=False), run="hold-twin", out_dir=tmp_path / "hold",
+                              progress=False, plots=False))
+    assert (tmp_path / "hold" / "metrics.csv").read_bytes() != (tmp_path / "twin" / "metrics.csv").read_bytes()
