@@ -114,7 +114,7 @@ region and team, the key names the header's sender) are receive rules: ``agent.r
 on the packed bytes, so it raises :class:`EncodeError` instead of ever sending what a receiver
 would reject (a footprint or detection of another sender or step, a non-PD covariance after
 rounding to float32, a digest that is not lowercase hex, too large for its kind, ...). It decides
-as that full decode (``_encode_checked``, tested against it) but cheaper: an id list it found
+as that full decode (``pack_unchecked`` then ``decode``, tested against it) but cheaper: an id list it found
 valid before (the roster of every Sense of a step) is a lookup of its packed bytes, and a Share's
 tracks and summary are checked on the arrays it packed.
 
@@ -1114,17 +1114,11 @@ def encode(msg: Any) -> bytes:
     return payload
 
 
-def _encode_checked(msg: Any) -> bytes:
-    """:func:`encode` by the receiver's own path: the full schema and post-check
-    (:data:`_CHECKS`) on the packed bytes. The reference :func:`encode` is tested against
-    (same payloads, EncodeError in the same cases)."""
-    kind = kind_of(msg)
-    payload, _ = _packed(kind, msg)
-    try:
-        _CHECKS[kind](_DECODER.decode(payload))
-    except (DecodeError, msgspec.DecodeError) as e:
-        raise EncodeError(f"cannot encode {kind}: a receiver would reject it: {e}") from None
-    return payload
+def pack_unchecked(msg: Any) -> bytes:
+    """The payload of ``msg`` packed within its kind's cap, without the receiver's checks that
+    :func:`encode` runs before it returns: for tools and tests that build a payload a receiver
+    may refuse (and for checking :func:`encode`'s decisions against the receiver's own)."""
+    return _packed(kind_of(msg), msg)[0]
 
 
 def _packed(kind: str, msg: Any, to_parts: Any = None) -> tuple[bytes, Any]:

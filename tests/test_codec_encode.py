@@ -2,7 +2,7 @@
 
 ``encode`` checks a packed payload without building the message: a Sense's and a Truth's id
 lists by a lookup of their packed bytes (each distinct list checked once), a Share's tracks
-and summary on the arrays it packed. ``codec._encode_checked`` is the reference: the packed
+and summary on the arrays it packed. ``reference.codec_reference.encode_checked`` is the reference: the packed
 bytes through the receiver's whole schema and post-check. For random valid and invalid
 messages (NaN and inf, float32 and float16 overflow, bad ids, unsorted or duplicate rosters,
 wrong shapes and types, covariances at the edge of positive definite, oversized payloads) both
@@ -20,6 +20,7 @@ from common import codec
 from common.codec import EncodeError, decode, encode
 from common.messages import UNKNOWN_TARGET, Footprint, Header, LinkStats, ProximityReport, Sense, TrackTable, Truth
 from test_codec import _det, _fp, _messages, _share
+from reference.codec_reference import encode_checked
 
 _SETTINGS = settings(max_examples=400, deadline=None, derandomize=True,
                      suppress_health_check=[HealthCheck.too_slow])
@@ -267,7 +268,7 @@ def _outcome(fn, msg):
 
 def _agree(msg):
     """encode and the reference raise in the same cases, else return the same decodable bytes."""
-    ref = _outcome(codec._encode_checked, msg)
+    ref = _outcome(encode_checked, msg)
     got = _outcome(encode, msg)
     assert (got is None) == (ref is None), (ref is None, msg)
     if got is not None:
@@ -311,7 +312,7 @@ def test_the_property_tests_meet_both_outcomes():
     @given(st.data())
     def run(data):
         for name, build in (("sense", _sense), ("share", _share_msg), ("truth", _truth)):
-            outcomes.setdefault(name, set()).add(_outcome(codec._encode_checked, build(data)) is None)
+            outcomes.setdefault(name, set()).add(_outcome(encode_checked, build(data)) is None)
 
     with np.errstate(all="ignore"):
         run()
@@ -336,7 +337,7 @@ def test_a_checked_roster_is_still_checked_with_the_rest():
             encode(dataclasses.replace(ok, roster=unsorted))
         with pytest.raises(EncodeError, match="roster"):
             encode(dataclasses.replace(ok, roster=roster + ("a b",)))
-    assert encode(ok) == codec._encode_checked(ok)
+    assert encode(ok) == encode_checked(ok)
 
 
 def test_the_id_list_memory_stays_bounded():

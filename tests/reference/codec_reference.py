@@ -4,6 +4,8 @@ import math
 
 import numpy as np
 
+from common import codec
+
 # the least eigenvalue a covariance may have, relative to the mean one (common.codec's contract)
 PD_MARGIN = 1e-9
 
@@ -21,3 +23,15 @@ def rows_valid_lapack(rows: np.ndarray) -> str | None:
     except np.linalg.LinAlgError:
         return "trk.xp: a covariance is not positive definite"
     return None
+
+
+def encode_checked(msg) -> bytes:
+    """``common.codec.encode`` by the receiver's own path: the packed bytes, then the full
+    decode of their kind; a payload the receiver refuses is an EncodeError."""
+    kind = codec.kind_of(msg)
+    payload = codec.pack_unchecked(msg)
+    try:
+        codec.decode(payload, kind)
+    except codec.DecodeError as e:
+        raise codec.EncodeError(f"cannot encode {kind}: a receiver would reject it: {e}") from None
+    return payload
