@@ -107,7 +107,7 @@ def test_jpda_one_track_one_detection_is_the_closed_form(d2, pd, lam):
 
 
 @SETTINGS
-@given(st.integers(0, 2**32 - 1), st.integers(1, 5), st.integers(1, 6))
+@given(st.integers(0, 2**32 - 1), st.integers(1, 8), st.integers(1, 6))
 def test_jpda_weights_sum_to_one_and_match_event_enumeration(seed, t, m):
     rng = np.random.default_rng(seed)
     zhat = rng.uniform(0, 30, (t, 2))
@@ -147,7 +147,7 @@ def test_jpda_weights_sum_to_one_and_match_event_enumeration(seed, t, m):
 
 
 def test_jpda_falls_back_to_gnn_for_a_big_cluster_and_counts_it():
-    t = A.JPDA_MAX_TRACKS + 1
+    t = A.JPDA_MAX_DETECTIONS + 1
     zhat = np.array([[float(i), 0.0] for i in range(t)])
     hph = np.repeat(np.eye(2)[None] * 4.0, t, axis=0)
     z = zhat + 0.1

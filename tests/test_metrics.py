@@ -407,11 +407,13 @@ def _consistency_records(scale, n_steps=60, seed=0):
 def test_nees_band_holds_a_consistent_set_and_rejects_a_scaled_one():
     _, ok = compute_metrics(_consistency_records(1.0), TINY)
     assert ok["nees_samples"] == 240 and ok["nees_inside_band"] is True
-    assert ok["nees_band_95"][0] < 4.0 < ok["nees_band_95"][1]
+    assert ok["nees_band_95"][0] < 4.0 < ok["nees_band_95"][1] and ok["nees_consistency"] == "consistent"
     _, over = compute_metrics(_consistency_records(0.25), TINY)  # claims 4x less variance than it has
     assert over["nees_inside_band"] is False and over["nees_mean"] > over["nees_band_95"][1]
+    assert over["nees_consistency"] == "over-confident"
     _, under = compute_metrics(_consistency_records(4.0), TINY)
     assert under["nees_inside_band"] is False and under["nees_mean"] < under["nees_band_95"][0]
+    assert under["nees_consistency"] == "pessimistic"
 
 
 def test_nis_band_from_the_shares():
@@ -432,9 +434,11 @@ def test_nis_band_from_the_shares():
     assert ok["nis_band_95"] == [pytest.approx(lo), pytest.approx(hi)]
     assert all(np.isfinite(r["nis_mean"]) for r in rows)
     _, bad = compute_metrics(recs(3.0), TINY)
-    assert bad["nis_inside_band"] is False
+    assert bad["nis_inside_band"] is False and bad["nis_consistency"] == "over-confident"
+    assert ok["nis_consistency"] == "consistent"
     _, none = compute_metrics([truth(0, FAR), share("uav_0", 0)], TINY)
     assert none["nis_samples"] == 0 and none["nis_band_95"] is None and none["nis_inside_band"] is None
+    assert none["nis_consistency"] is None
 
 
 def test_camera_figures_from_the_detection_truth():

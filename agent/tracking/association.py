@@ -25,9 +25,19 @@ gates) has::
 
 (``lambda`` the clutter density per m^2, ``Pg`` the gate probability); the marginal
 ``beta_ij`` sums the events that pair ``i`` with ``j``, ``beta_i0 = 1 - sum_j beta_ij``.
-Events are enumerated exactly for clusters of at most ``JPDA_MAX_TRACKS`` tracks and
-``JPDA_MAX_DETECTIONS`` detections; a larger cluster takes the GNN assignment as hard
-weights (0 or 1), counted in the result.
+The marginals are exact for a cluster of any number of tracks and at most
+``JPDA_MAX_DETECTIONS`` detections (:func:`_marginals`: a forward-backward sum over the tracks
+whose state is the set of detections already used, ``t 2^m`` terms instead of the events'
+``~(m + 1)^t``); a cluster with more detections takes the GNN assignment as hard weights (0
+or 1), counted in the result. Why exact for many tracks (measured, docs/tracking.md): in
+clutter a target's confirmed track shares its cluster with the tentative tracks of false
+alarms around it; their old limit of six tracks sent such clusters to GNN, whose ``d2`` cost
+gave the target's detection to a tentative track with a wide gate, and the confirmed track
+coasted, over-confident (matched Monte Carlo NEES 6.4, band 3.3-4.8).
+
+With the spread of means: the tracker's PDA update (``agent.tracking.tracker``) is the
+moments of the mixture ``beta_i0 N(x, P) + sum_j beta_ij N(x_j, P_j)``, whose covariance
+holds ``sum beta (x_j - x_bar)(x_j - x_bar)^T``.
 """
 
 from __future__ import annotations
@@ -40,8 +50,7 @@ import numpy as np
 
 from common.stats import chi2_ppf
 
-JPDA_MAX_TRACKS = 6        # a cluster with more tracks falls back to GNN weights
-JPDA_MAX_DETECTIONS = 8    # ... or with more detections (events grow combinatorially)
+JPDA_MAX_DETECTIONS = 10   # a cluster with more detections falls back to GNN weights (2^m sums)
 # an ungated pair's cost in the GNN matrix is this plus the sum of every gated cost
 _UNGATED_MARGIN = 1.0e6
 
@@ -185,36 +194,40 @@ class JpdaWeights:
     fallbacks: int = 0
 
 
-def _log_event_weights(log_pair: np.ndarray, log_miss: np.ndarray, gated: np.ndarray
-                       ) -> tuple[list[tuple[int, ...]], np.ndarray]:
-    """Every feasible joint event of a cluster and its log weight.
+def _marginals(pair: np.ndarray, miss: np.ndarray, gated: np.ndarray) -> np.ndarray:
+    """Exact JPDA marginals of one cluster: ``beta`` (t, m) from the pair weights ``pair`` (t, m)
+    (``Pd N / lambda``), the miss weights ``miss`` (t,) and ``gated`` (t, m).
 
-    An event gives each track a detection index or -1 (missed); no detection twice.
-    ``log_pair`` (t, m), ``log_miss`` (t,). Returns ``(events, log weights (e,))``.
+    ``f_i(U)``: the summed weight of the events of tracks ``0..i-1`` that use exactly the
+    detections ``U``; ``b_i(U)``: of tracks ``i..t-1`` given ``U`` used. Then
+    ``beta_ij = sum_{U not holding j} f_i(U) w_ij b_{i+1}(U + j) / b_0({})``.
+    A track's weights may be scaled by any factor (each event takes one of them per track):
+    :func:`jpda` passes them relative to the track's largest, so that nothing overflows.
     """
     t, m = gated.shape
-    options = [[-1] + np.flatnonzero(gated[i]).tolist() for i in range(t)]
-    events: list[tuple[int, ...]] = []
-    weights: list[float] = []
-
-    def walk(i: int, used: set, chosen: list, w: float) -> None:
-        if i == t:
-            events.append(tuple(chosen))
-            weights.append(w)
-            return
-        for j in options[i]:
-            if j >= 0 and j in used:
-                continue
-            chosen.append(j)
-            if j >= 0:
-                used.add(j)
-            walk(i + 1, used, chosen, w + (log_miss[i] if j < 0 else log_pair[i, j]))
-            if j >= 0:
-                used.discard(j)
-            chosen.pop()
-
-    walk(0, set(), [], 0.0)
-    return events, np.array(weights)
+    w, a = np.where(gated, pair, 0.0), miss
+    n = 1 << m
+    masks = np.arange(n)
+    has = [(masks >> j) & 1 == 1 for j in range(m)]
+    f = np.zeros((t + 1, n))
+    f[0, 0] = 1.0
+    for i in range(t):
+        f[i + 1] = f[i] * a[i]
+        for j in np.flatnonzero(gated[i]).tolist():
+            bit = 1 << j
+            f[i + 1, has[j]] += f[i, masks[has[j]] ^ bit] * w[i, j]
+    b = np.ones((t + 1, n))
+    for i in range(t - 1, -1, -1):
+        b[i] = b[i + 1] * a[i]
+        for j in np.flatnonzero(gated[i]).tolist():
+            free = ~has[j]
+            b[i, free] += w[i, j] * b[i + 1, masks[free] | (1 << j)]
+    beta = np.zeros((t, m))
+    for i in range(t):
+        for j in np.flatnonzero(gated[i]).tolist():
+            free = ~has[j]
+            beta[i, j] = w[i, j] * float(f[i, free] @ b[i + 1, masks[free] | (1 << j)])
+    return beta / b[0, 0]
 
 
 def jpda(inn: Innovations, gated: np.ndarray, pd: np.ndarray, gate_probability: float,
@@ -248,21 +261,16 @@ def jpda(inn: Innovations, gated: np.ndarray, pd: np.ndarray, gate_probability: 
     log_miss = np.log1p(-pd * gate_probability)
     for rows, cols in clusters(gated):
         g = gated[np.ix_(rows, cols)]
-        if len(rows) > JPDA_MAX_TRACKS or len(cols) > JPDA_MAX_DETECTIONS:
+        if len(cols) > JPDA_MAX_DETECTIONS:
             fallbacks += 1
             for i, j in gnn(inn.d2[np.ix_(rows, cols)], g):
                 beta[rows[i], cols[j]] = 1.0
                 beta_miss[rows[i]] = 0.0
             continue
-        events, logw = _log_event_weights(log_pair[np.ix_(rows, cols)], log_miss[rows], g)
-        # normalise in log space: P(theta) = exp(lw - logsumexp(lw))
-        w = np.exp(logw - logw.max())
-        w /= w.sum()
-        b = np.zeros((len(rows), len(cols)))
-        for e, we in zip(events, w.tolist()):
-            for i, j in enumerate(e):
-                if j >= 0:
-                    b[i, j] += we
+        # weights relative to each track's largest, in logs first (exp of a large ratio overflows)
+        lp = np.where(g, log_pair[np.ix_(rows, cols)], -np.inf)
+        top = np.maximum(log_miss[rows], lp.max(axis=1))
+        b = _marginals(np.exp(lp - top[:, None]), np.exp(log_miss[rows] - top), g)
         beta[np.ix_(rows, cols)] = b
         beta_miss[rows] = np.maximum(0.0, 1.0 - b.sum(axis=1))
     return JpdaWeights(beta, beta_miss, fallbacks)

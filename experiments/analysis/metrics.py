@@ -57,6 +57,9 @@ Choices, stated once:
   independent, as in Bar-Shalom's consistency tests).
 * **NIS** likewise from the agents' ``Share.nis`` (each own detection their filters
   applied, 2 dof): ``nis_mean``, its band ``chi2.ppf([0.025, 0.975], 2 N) / N``.
+  The monitor's verdicts ``nees_consistency`` and ``nis_consistency``
+  (:func:`filter_consistency`): ``"over-confident"`` above the band flags a mismatched
+  filter (NIS needs no truth), ``"pessimistic"`` below, ``"consistent"`` inside.
 * **Cameras** (the truth's ``detection_truth``): ``detection_probability_measured`` = the
   detections of real targets (distinct per footprint) over the present targets inside the
   footprints' rectangles; ``false_alarms`` (per step and total), ``false_alarms_per_footprint``.
@@ -669,7 +672,8 @@ def report_nees(tl: Timeline) -> Report:
     mean = float(finite.mean()) if n else math.nan
     return Report(columns={"nees_mean": per_step}, summary={
         "nees_mean": mean, "nees_samples": n, "nees_dof": NEES_DOF, "nees_band_95": band,
-        "nees_inside_band": (bool(band[0] <= mean <= band[1]) if band else None)})
+        "nees_inside_band": (bool(band[0] <= mean <= band[1]) if band else None),
+        "nees_consistency": filter_consistency(mean, band)})
 
 
 def _band(n: int, dof: int) -> list[float] | None:
@@ -680,6 +684,18 @@ def _band(n: int, dof: int) -> list[float] | None:
     if not n:
         return None
     return [chi2_ppf(0.025, dof * n) / n, chi2_ppf(0.975, dof * n) / n]
+
+
+def filter_consistency(mean: float, band: Sequence[float] | None) -> str | None:
+    """The monitor's verdict on a mean NEES or NIS and its 95 % band: ``"over-confident"``
+    above it (the filter's covariance smaller than its errors: a mismatched model, e.g. too
+    little process noise), ``"pessimistic"`` below it, else ``"consistent"``; None without
+    samples."""
+    if band is None or not math.isfinite(mean):
+        return None
+    if mean > band[1]:
+        return "over-confident"
+    return "pessimistic" if mean < band[0] else "consistent"
 
 
 def report_nis(tl: Timeline) -> Report:
@@ -701,7 +717,8 @@ def report_nis(tl: Timeline) -> Report:
     mean = float(np.mean(samples)) if n else math.nan
     return Report(columns={"nis_mean": per_step}, summary={
         "nis_mean": mean, "nis_samples": n, "nis_dof": NIS_DOF, "nis_band_95": band,
-        "nis_inside_band": (bool(band[0] <= mean <= band[1]) if band else None)})
+        "nis_inside_band": (bool(band[0] <= mean <= band[1]) if band else None),
+        "nis_consistency": filter_consistency(mean, band)})
 
 
 def _switches(tl: Timeline) -> tuple[np.ndarray, dict[str, int]]:
