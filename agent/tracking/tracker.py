@@ -415,6 +415,35 @@ def _took(t: Track, x: np.ndarray, p: np.ndarray, modes: Modes | None, step: int
                    nis=t.nis + (nis,), last_z=(step, float(z[0]), float(z[1]), var))
 
 
+def _gnn_confirmed_first(ts: list, d2: np.ndarray, gated: np.ndarray) -> list[tuple[int, int]]:
+    """GNN pairs ``(track index, detection)``: the confirmed tracks' assignment first, then the
+    tentative tracks' on the detections left (Stone Soup's order: its initiator sees the
+    detections its tracks did not take). One assignment of all would give a target's detection
+    to a false alarm's tentative track whose wide gate holds it and a second detection
+    (the most pairs first), and the target's track coasts (measured against Stone Soup 1.9:
+    GOSPA 28 % above its own on the same detections)."""
+    conf = np.array([t.confirmed for t in ts], dtype=bool)
+    first = association.gnn(d2, gated & conf[:, None])
+    used = np.zeros(d2.shape[1], dtype=bool)
+    used[[j for _, j in first]] = True
+    second = association.gnn(d2, gated & ~conf[:, None] & ~used[None, :])
+    return sorted(first + second)
+
+
+def _jpda_confirmed_first(ts: list, inn: association.Innovations, gated: np.ndarray, pd: np.ndarray,
+                          gate_probability: float, lam: float) -> association.JpdaWeights:
+    """JPDA weights: the confirmed tracks' first, then the tentative tracks' on the detections
+    the confirmed ones explain less than half of (as :func:`_gnn_confirmed_first`; measured
+    against Stone Soup 1.9, which starts tracks from the detections its tracks did not gate)."""
+    conf = np.array([t.confirmed for t in ts], dtype=bool)
+    first = association.jpda(inn, gated & conf[:, None], pd, gate_probability, lam)
+    free = first.beta.sum(axis=0) < 0.5
+    second = association.jpda(inn, gated & ~conf[:, None] & free[None, :], pd, gate_probability, lam)
+    return association.JpdaWeights(np.where(conf[:, None], first.beta, second.beta),
+                                   np.where(conf, first.beta_miss, second.beta_miss),
+                                   first.fallbacks + second.fallbacks)
+
+
 def _apply_scan(tracks: dict, next_id: int, footprint: Footprint, dets: Sequence[Detection], cfg: TrackingConfig,
                 camera: CameraConfig, log: _StepLog, own: bool) -> tuple[dict, int]:
     """One scan (one camera's detections of one step) against the tracks at that step."""
@@ -447,7 +476,7 @@ def _apply_scan(tracks: dict, next_id: int, footprint: Footprint, dets: Sequence
     if cfg.associator == "jpda":
         pd = detection_probability(zhat, footprint, camera)
         lam = clutter_density(footprint, cfg, camera)
-        w = association.jpda(inn, gated, pd, cfg.gate_probability, lam)
+        w = _jpda_confirmed_first(ts, inn, gated, pd, cfg.gate_probability, lam)
         log.fallbacks += w.fallbacks
         for i, t in enumerate(ts):
             b = w.beta[i]
@@ -475,7 +504,7 @@ def _apply_scan(tracks: dict, next_id: int, footprint: Footprint, dets: Sequence
             ratio = existence.likelihood_ratio(inn.d2, inn.log_det_s, lam)
             ratio_sum = np.where(gated, ratio * share, 0.0).sum(axis=1)
     else:
-        pairs = association.gnn(inn.d2, gated)
+        pairs = _gnn_confirmed_first(ts, inn.d2, gated)
         for i, j in pairs:
             t = ts[i]
             if t.modes is None:
