@@ -242,7 +242,7 @@ def test_systemd_accepts_the_printed_unit(tmp_path):
 
 def test_ci_runs_the_readmes_test_command_verbatim():
     readme = (ROOT / "README.md").read_text()
-    command = next(line for line in readme.splitlines() if line.endswith("python -m pytest -q"))
+    command = next(line for line in readme.splitlines() if "python -m pytest -q" in line and "pip install" in line)
     assert "'.[lab,test]'" in command
     assert command in (ROOT / ".ci" / "run").read_text()
     assert "pip install -q -e '.[lab]'" in readme
