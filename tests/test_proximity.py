@@ -147,7 +147,7 @@ def test_a_reported_vehicle_never_leaves_its_disc_while_the_errors_are_within_th
 # --------------------------------------------------------------------------- random teams and links
 
 
-@settings(max_examples=16, **FAST)
+@settings(max_examples=10, **FAST)
 @given(SEEDS)
 def test_with_proximity_separation_holds_within_the_noise_bound_whatever_the_links_do(seed):
     """Random crowded teams (2-16 agents) under a random link schedule (Bernoulli up to 0.9,

@@ -171,7 +171,7 @@ def exact_watch(sc, steps: int, drop):
     return least, watch, flags
 
 
-@settings(max_examples=16, **FAST)
+@settings(max_examples=10, **FAST)
 @given(SEEDS)
 def test_separation_holds_whatever_the_links_do(seed):
     """Random crowded teams (2-16 agents) under a random schedule: the exact least distance

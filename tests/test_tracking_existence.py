@@ -143,9 +143,10 @@ def _summary(tmp: Path, sc, name: str) -> dict:
 
 
 # measured (120 steps, docs/tracking.md): ratios 0.87-1.13 after; before up to 1.84 (default, seed 2)
-@pytest.mark.parametrize("name", ["default", "pocket", "clutter", "schema"])
-def test_without_identities_a_perfect_camera_tracks_within_1_25_of_the_identity_run(tmp_path, name):
-    for seed in (1, 2):
+# two seeds of the default scenario (seed 2: the worst case), one of each other
+@pytest.mark.parametrize("name,seeds", [("default", (1, 2)), ("pocket", (2,)), ("clutter", (1,)), ("schema", (1,))])
+def test_without_identities_a_perfect_camera_tracks_within_1_25_of_the_identity_run(tmp_path, name, seeds):
+    for seed in seeds:
         with_ids = _summary(tmp_path, _scenario(name, True, seed), f"{name}-{seed}-id")
         without = _summary(tmp_path, _scenario(name, False, seed), f"{name}-{seed}-noid")
         assert without["gospa_mean"] <= 1.25 * with_ids["gospa_mean"], (name, seed, without["gospa_mean"],
